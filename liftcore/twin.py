@@ -1,0 +1,306 @@
+"""The high-fidelity digital twin: every Table 1 state, compiled fixed-step simulation.
+
+The equations are those of :mod:`liftcore.equations` with every component on (:data:`TWIN`),
+compiled by :mod:`liftcore.codegen`. A trip starts from the static equilibrium at its start height
+(holding torque from the speed loop's integrator, brake released) and is driven by the speed
+reference ``w_ref`` sampled at the log rate (linear between samples, as a drive's reference is).
+
+The internal step is chosen from the model's fastest mode at the start equilibrium:
+``h = min(1/2000 s, STEP_FACTOR / |lambda|max)``, rounded down to an integer number of steps per
+output sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Sequence
+
+import numpy as np
+
+from . import codegen
+from .equations import TWIN, lift_model
+from .params import G as GRAVITY
+from .params import LiftParams
+from .rails import Fault, RailSet
+
+STEP_FACTOR = 0.5  # |lambda|max * h; RK4 is stable to 2.78, accurate to ~1e-4 per unit time at 0.5
+MIN_INTERNAL_RATE = 2000.0  # Hz
+
+
+def compiled_twin() -> ModuleType:
+    """The compiled twin module (generated and compiled on first use, then cached on disk)."""
+    return codegen.compiled("twin", lambda: lift_model(TWIN), with_jacobian=True)
+
+
+def warmup() -> None:
+    """Generate and compile the twin (and run a tiny simulation so numba's cache is populated)."""
+    from .params import preset
+    simulate_trip(preset("test-bench"), 0.4, 0.45, rate_hz=200.0, t_before=0.05, t_after=0.05)
+
+
+# --- parameters -------------------------------------------------------------------------------------
+
+def parameter_values(params: LiftParams, load_kg: float = 0.0,
+                     load_offset: tuple[float, float] = (0.0, 0.0)) -> dict[str, float]:
+    """Numeric values of every twin parameter for a lift carrying ``load_kg`` at ``load_offset``.
+
+    The load is a point mass at (x, y) = load_offset on the car floor, at ``params.load_height``
+    above the guide reference point; it moves the cabin's centre of mass and adds inertia by the
+    parallel-axis theorem.
+    """
+    if load_kg < 0 or not math.isfinite(load_kg):
+        raise ValueError(f"load must be a finite mass >= 0 kg, got {load_kg!r}")
+    ox, oy = load_offset
+    c, w = params.cabin, params.counterweight
+    for k, (o, lim) in enumerate(((ox, c.half_gauge), (oy, c.half_gauge))):
+        if abs(o) >= lim:
+            raise ValueError(f"load offset {'xy'[k]}={o} m lies outside the car (|offset| < {lim} m)")
+    m_c = c.mass + load_kg
+    ex, ey = load_kg * ox / m_c, load_kg * oy / m_c
+    ez = (c.mass * c.com_height + load_kg * params.load_height) / m_c
+    # parallel-axis: car about its own centre of mass at (0, 0, com_height), load as a point mass
+    car = np.array([0.0, 0.0, c.com_height])
+    load = np.array([ox, oy, params.load_height])
+    com = np.array([ex, ey, ez])
+
+    def shift(mass, at, axis):
+        d = at - com
+        d[axis] = 0.0
+        return mass * float(d @ d)
+
+    inertia = [getattr(c, f"inertia_{a}") + shift(c.mass, car, i) + shift(load_kg, load, i)
+               for i, a in enumerate("xyz")]
+    values: dict[str, float] = {
+        "m_c": m_c, "ex_c": ex, "ey_c": ey, "ez_c": ez, "hitch_c": c.hitch_height,
+        "Ix_c": inertia[0], "Iy_c": inertia[1], "Iz_c": inertia[2],
+        "m_cw": w.mass, "ex_cw": 0.0, "ey_cw": 0.0, "ez_cw": w.com_height, "hitch_cw": w.hitch_height,
+        "Ix_cw": w.inertia_x, "Iy_cw": w.inertia_y, "Iz_cw": w.inertia_z,
+    }
+    for s, body, shoes in (("c", c, params.cabin_shoes), ("cw", w, params.counterweight_shoes)):
+        values.update({
+            f"gauge_{s}": body.half_gauge, f"shoe_half_{s}": body.shoe_half_spacing,
+            f"k_head_{s}": shoes.stiffness_head, f"k_blade_{s}": shoes.stiffness_blade,
+            f"n0_head_{s}": shoes.preload_head, f"n0_blade_{s}": shoes.preload_blade,
+            f"c_head_{s}": shoes.damping_head, f"c_blade_{s}": shoes.damping_blade,
+            f"smooth_{s}": shoes.contact_smoothing, f"vslide_{s}": shoes.sliding_velocity_scale,
+        })
+    m, r, mo, ct = params.machine, params.rope, params.motor, params.controller
+    values.update({
+        "m_m": m.mass, "k_m": m.support_stiffness, "c_m": m.support_damping,
+        "J_m": m.rocking_inertia, "k_am": m.rocking_stiffness, "c_am": m.rocking_damping,
+        "e_s": m.sheave_offset, "J_r": m.rotor_inertia, "b_r": m.bearing_damping,
+        "r": r.sheave_radius, "H_s": r.sheave_height, "EA": r.axial_stiffness,
+        "k_hitch": r.hitch_stiffness, "tau_rope": r.damping_ratio_time,
+        "H_sum": params.motion.lowest + params.motion.highest,
+        "pole_pairs": mo.pole_pairs, "psi": mo.flux_linkage, "R_s": mo.resistance,
+        "L_d": mo.inductance_d, "L_q": mo.inductance_q,
+        "kp_w": ct.speed_kp, "ki_w": ct.speed_ki, "kp_i": ct.current_kp, "ki_i": ct.current_ki,
+    })
+    return values
+
+
+def parameter_vector(module: ModuleType, values: dict[str, float]) -> np.ndarray:
+    missing = [n for n in module.PARAM_NAMES if n not in values]
+    if missing:
+        raise KeyError(f"no value for model parameter(s) {missing}")
+    return np.array([values[n] for n in module.PARAM_NAMES], dtype=np.float64)
+
+
+# --- equilibrium and step size ----------------------------------------------------------------------
+
+def equilibrium(module: ModuleType, p: np.ndarray, FT: np.ndarray, MT: np.ndarray, height: float,
+                values: dict[str, float], tol: float = 1e-8) -> np.ndarray:
+    """Static equilibrium at cabin height ``height`` with zero speed reference.
+
+    Solves f(x, 0) = 0 by Newton's method with the exact Jacobian, with z_c held at ``height`` and
+    the sheave angle phi free (the rope stretch makes r*phi differ from the height).
+    """
+    names = list(module.STATE_NAMES)
+    iz, iphi = names.index("z_c"), names.index("phi")
+    n = len(names)
+    x = np.zeros(n)
+    k_c = 1.0 / ((values["H_s"] - height - values["hitch_c"]) / values["EA"] + 1.0 / values["k_hitch"])
+    x[iz] = height
+    x[iphi] = (height + values["m_c"] * GRAVITY / k_c) / values["r"]
+    x[names.index("z_cw")] = values["H_sum"] - height
+    u = np.zeros(len(module.INPUT_NAMES))
+    f = np.empty(n)
+    J = np.empty((n, n))
+    for _ in range(50):
+        module.rhs(0.0, x, u, p, FT, MT, f)
+        module.jac(0.0, x, u, p, FT, MT, J)
+        J[:, iz] = J[:, iphi]  # unknown iz now stands for phi
+        step = np.linalg.solve(J, -f)
+        x[iphi] += step[iz]
+        step[iz] = 0.0
+        x += step
+        if np.max(np.abs(f)) < tol:
+            break
+    else:
+        raise RuntimeError(f"no static equilibrium found at height {height} m (residual {np.max(np.abs(f)):.3g})")
+    module.rhs(0.0, x, u, p, FT, MT, f)
+    return x
+
+
+def fastest_mode(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: np.ndarray) -> float:
+    """|lambda|max of the Jacobian at x (rad/s)."""
+    n = x.size
+    J = np.empty((n, n))
+    module.jac(0.0, x, np.zeros(len(module.INPUT_NAMES)), p, FT, MT, J)
+    return float(np.max(np.abs(np.linalg.eigvals(J))))
+
+
+def substeps(rate_hz: float, lam_max: float, step_factor: float = STEP_FACTOR) -> int:
+    """Internal steps per output sample: h <= min(1/2000 s, step_factor/|lambda|max)."""
+    h_max = min(1.0 / MIN_INTERNAL_RATE, step_factor / lam_max)
+    return max(1, int(math.ceil((1.0 / rate_hz) / h_max - 1e-9)))
+
+
+# --- simulation ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TwinResult:
+    """One simulated trip: states and outputs at the log rate, plus what produced them."""
+
+    t: np.ndarray
+    w_ref: np.ndarray
+    states: np.ndarray  # (n, n_states)
+    outputs: dict[str, np.ndarray]
+    state_names: tuple[str, ...]
+    params: LiftParams
+    rails: RailSet
+    load_kg: float
+    load_offset: tuple[float, float]
+    rate_hz: float
+    internal_rate_hz: float
+    energy: np.ndarray | None = None  # columns: stored, integrated input, integrated loss
+    info: dict = field(default_factory=dict)
+
+    def state(self, name: str) -> np.ndarray:
+        return self.states[:, self.state_names.index(name)]
+
+    @property
+    def height(self) -> np.ndarray:
+        return self.outputs["z_cabin"]
+
+
+def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
+        load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
+        rails: RailSet | None = None, with_energy: bool = False,
+        step_factor: float = STEP_FACTOR) -> TwinResult:
+    """Run the twin with a sampled speed reference (rad/s of the sheave) from ``start_height``."""
+    w_ref = np.ascontiguousarray(w_ref, dtype=np.float64)
+    if w_ref.ndim != 1 or w_ref.size < 2 or not np.all(np.isfinite(w_ref)):
+        raise ValueError("w_ref must be a finite 1-D array of at least 2 samples")
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+    lo, hi = params.motion.lowest, params.motion.highest
+    if not (lo - 1e-9 <= start_height <= hi + 1e-9):
+        raise ValueError(f"start height {start_height} m is outside the travel {lo}..{hi} m of {params.name}")
+    rails = rails or RailSet.for_lift(params)
+    module = compiled_twin()
+    values = parameter_values(params, load_kg, load_offset)
+    p = parameter_vector(module, values)
+    FT, MT = rails.tables()
+    x0 = equilibrium(module, p, FT, MT, start_height, values)
+    lam = fastest_mode(module, x0, p, FT, MT)
+    n_sub = substeps(rate_hz, lam, step_factor)
+    n = w_ref.size
+    U = w_ref.reshape(n, 1)
+    X = np.empty((n, x0.size))
+    Y = np.empty((n, len(module.OUTPUT_NAMES)))
+    E = np.empty((n, 3)) if with_energy else np.empty((1, 3))
+    module.simulate(x0, U, 1.0 / rate_hz, n_sub, p, FT, MT, with_energy, X, Y, E)
+    if not np.all(np.isfinite(X)):
+        raise FloatingPointError("twin simulation diverged (non-finite states)")
+    return TwinResult(
+        t=np.arange(n) / rate_hz, w_ref=w_ref, states=X,
+        outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},
+        state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
+        load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
+        energy=E if with_energy else None, info={"lambda_max": lam, "x0": x0, "n_sub": n_sub})
+
+
+def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,
+                    t_before: float = 0.5, t_after: float = 0.5) -> np.ndarray:
+    """Sheave speed reference (rad/s) of a jerk-limited ride from h0 to h1, sampled at rate_hz."""
+    from .profiles import MotionLimits, jerk_limited_profile
+
+    lo, hi = params.motion.lowest, params.motion.highest
+    for name, h in (("from-height", h0), ("to-height", h1)):
+        if not (lo - 1e-9 <= h <= hi + 1e-9):
+            raise ValueError(f"{name} {h} m is outside the travel {lo}..{hi} m of {params.name}")
+    mo = params.motion
+    profile = jerk_limited_profile(h0, h1, MotionLimits(mo.rated_speed, mo.acceleration, mo.jerk),
+                                   t_before=t_before, t_after=t_after)
+    _, _, v, _ = profile.sample(rate_hz)
+    return v / params.rope.sheave_radius
+
+
+def simulate_trip(params: LiftParams, h0: float, h1: float, *, load_kg: float = 0.0,
+                  load_offset: tuple[float, float] = (0.0, 0.0), faults: Sequence[Fault] = (),
+                  rate_hz: float = 1000.0, t_before: float = 0.5, t_after: float = 0.5,
+                  with_energy: bool = False, rails: RailSet | None = None) -> TwinResult:
+    """Simulate one trip from h0 to h1 (heights of the cabin's guide reference point)."""
+    w_ref = speed_reference(params, h0, h1, rate_hz, t_before, t_after)
+    rails = rails or RailSet.for_lift(params, faults)
+    return run(params, w_ref, rate_hz, h0, load_kg=load_kg, load_offset=load_offset, rails=rails,
+               with_energy=with_energy)
+
+
+def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
+              load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
+              rails: RailSet | None = None, method: str = "Radau", rtol: float = 1e-8,
+              atol: float = 1e-10, use_jacobian: bool = True) -> TwinResult:
+    """Reference solution of the same right-hand side with ``scipy.integrate.solve_ivp``.
+
+    Used by the accuracy tests and the benchmark; the speed reference is interpolated linearly
+    between samples exactly as the compiled simulator does.
+    """
+    from scipy.integrate import solve_ivp
+
+    rails = rails or RailSet.for_lift(params)
+    module = compiled_twin()
+    values = parameter_values(params, load_kg, load_offset)
+    p = parameter_vector(module, values)
+    FT, MT = rails.tables()
+    x0 = equilibrium(module, p, FT, MT, start_height, values)
+    n = w_ref.size
+    t_eval = np.arange(n) / rate_hz
+    u = np.empty(1)
+
+    def wref_at(t):
+        return np.interp(t, t_eval, w_ref)
+
+    def f(t, x):
+        u[0] = wref_at(t)
+        dx = np.empty_like(x)
+        module.rhs(t, x, u, p, FT, MT, dx)
+        return dx
+
+    def jac(t, x):
+        u[0] = wref_at(t)
+        J = np.empty((x.size, x.size))
+        module.jac(t, x, u, p, FT, MT, J)
+        return J
+
+    kwargs = {"jac": jac} if use_jacobian and method in ("Radau", "BDF", "LSODA") else {}
+    sol = solve_ivp(f, (0.0, t_eval[-1]), x0, method=method, t_eval=t_eval, rtol=rtol, atol=atol,
+                    **kwargs)
+    if not sol.success:
+        raise RuntimeError(f"solve_ivp failed: {sol.message}")
+    X = sol.y.T.copy()
+    Y = np.empty((n, len(module.OUTPUT_NAMES)))
+    dx = np.empty(x0.size)
+    for k in range(n):
+        u[0] = w_ref[k]
+        module.rhs(t_eval[k], X[k], u, p, FT, MT, dx)
+        module.outputs(t_eval[k], X[k], u, p, FT, MT, dx, Y[k])
+    return TwinResult(
+        t=t_eval, w_ref=w_ref, states=X,
+        outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},
+        state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
+        load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=float("nan"),
+        info={"nfev": sol.nfev, "njev": getattr(sol, "njev", 0), "method": method})

@@ -114,12 +114,16 @@ def equilibrium(module: ModuleType, p: np.ndarray, FT: np.ndarray, MT: np.ndarra
                 values: dict[str, float], tol: float = 1e-8) -> np.ndarray:
     """Static equilibrium at cabin height ``height`` with zero speed reference.
 
-    Solves f(x, 0) = 0 by Newton's method with the exact Jacobian, with z_c held at ``height`` and
-    the sheave angle phi free (the rope stretch makes r*phi differ from the height).
+    Solves f(x, 0) = 0 by Newton's method with the exact Jacobian, with z_c held at ``height``.
+    At rest the speed integrator's equation (w_ref - omega = 0) repeats the sheave's (omega = 0),
+    so it is dropped, leaving a square system in the other states (phi free: the rope stretch
+    makes r*phi differ from the height).
     """
     names = list(module.STATE_NAMES)
     iz, iphi = names.index("z_c"), names.index("phi")
     n = len(names)
+    unknowns = [i for i in range(n) if i != iz]
+    equations = [i for i in range(n) if i != names.index("x_s")]
     x = np.zeros(n)
     k_c = 1.0 / ((values["H_s"] - height - values["hitch_c"]) / values["EA"] + 1.0 / values["k_hitch"])
     x[iz] = height
@@ -130,14 +134,10 @@ def equilibrium(module: ModuleType, p: np.ndarray, FT: np.ndarray, MT: np.ndarra
     J = np.empty((n, n))
     for _ in range(50):
         module.rhs(0.0, x, u, p, FT, MT, f)
-        module.jac(0.0, x, u, p, FT, MT, J)
-        J[:, iz] = J[:, iphi]  # unknown iz now stands for phi
-        step = np.linalg.solve(J, -f)
-        x[iphi] += step[iz]
-        step[iz] = 0.0
-        x += step
         if np.max(np.abs(f)) < tol:
             break
+        module.jac(0.0, x, u, p, FT, MT, J)
+        x[unknowns] += np.linalg.solve(J[np.ix_(equations, unknowns)], -f[equations])
     else:
         raise RuntimeError(f"no static equilibrium found at height {height} m (residual {np.max(np.abs(f)):.3g})")
     module.rhs(0.0, x, u, p, FT, MT, f)

@@ -1,0 +1,208 @@
+"""``liftmon`` command line: the domain commands (simulate, warmup).
+
+The service commands (serve, worker, upload, ...) live in ``app.cli``, which composes these with its
+own; ``liftcore`` never imports ``app``. Wrong arguments exit with status 2 and a message naming
+the argument.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+class CommandError(Exception):
+    """A usage error detected after parsing (bad value combination); exit status 2."""
+
+
+def _load_offset(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres (e.g. 0.1,0), got {text!r}") from None
+    return x, y
+
+
+def _fault(text: str):
+    from .rails import parse_fault
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return v
+
+
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+# --- simulate ---------------------------------------------------------------------------------------
+
+def _cruise(result, fraction: float = 0.9) -> np.ndarray:
+    v = np.abs(result.outputs["v_cabin"])
+    return v > fraction * v.max() if v.max() > 0 else np.zeros(v.size, bool)
+
+
+def trip_summary(result, healthy=None) -> dict:
+    """Duration, peak speed, friction ranges and where the cabin friction changes most.
+
+    With ``healthy`` (the same trip on fault-free rails) the change is measured against it; else
+    against the median friction at cruise speed.
+    """
+    o = result.outputs
+    fric = o["f_fric_cabin"]
+    moving = np.abs(o["v_cabin"]) > 0.2 * np.abs(o["v_cabin"]).max()
+    if healthy is not None:
+        change = fric - healthy.outputs["f_fric_cabin"]
+        reference = "fault-free twin"
+    else:
+        cruise = _cruise(result)
+        change = fric - (np.median(fric[cruise]) if cruise.any() else 0.0)
+        reference = "median at cruise speed"
+    k = int(np.argmax(np.abs(change) * moving))
+    return {
+        "preset": result.params.name,
+        "duration_s": float(result.t[-1]),
+        "samples": int(result.t.size),
+        "rate_hz": result.rate_hz,
+        "internal_rate_hz": result.internal_rate_hz,
+        "from_height_m": float(o["z_cabin"][0]),
+        "to_height_m": float(o["z_cabin"][-1]),
+        "peak_speed_m_s": float(np.abs(o["v_cabin"]).max()),
+        "cabin_friction_range_n": [float(fric[moving].min()), float(fric[moving].max())],
+        "cw_friction_range_n": [float(o["f_fric_cw"][moving].min()), float(o["f_fric_cw"][moving].max())],
+        "rope_tension_cabin_range_n": [float(o["f_rope_cabin"].min()), float(o["f_rope_cabin"].max())],
+        "largest_friction_change_n": float(change[k]),
+        "largest_friction_change_height_m": float(o["z_cabin"][k]),
+        "friction_change_reference": reference,
+    }
+
+
+def _print_summary(s: dict, out_path: str) -> None:
+    lines = [
+        f"trip on {s['preset']}: {s['from_height_m']:.3f} m -> {s['to_height_m']:.3f} m, written to {out_path}",
+        f"  duration            {s['duration_s']:.3f} s ({s['samples']} samples at {s['rate_hz']:g} Hz, "
+        f"internal {s['internal_rate_hz']:g} Hz)",
+        f"  peak speed          {s['peak_speed_m_s']:.3f} m/s",
+        f"  cabin friction      {s['cabin_friction_range_n'][0]:.2f} .. {s['cabin_friction_range_n'][1]:.2f} N (while moving)",
+        f"  cw friction         {s['cw_friction_range_n'][0]:.2f} .. {s['cw_friction_range_n'][1]:.2f} N (while moving)",
+        f"  cabin rope tension  {s['rope_tension_cabin_range_n'][0]:.1f} .. {s['rope_tension_cabin_range_n'][1]:.1f} N",
+        f"  largest friction change {s['largest_friction_change_n']:+.2f} N at height "
+        f"{s['largest_friction_change_height_m']:.3f} m (vs {s['friction_change_reference']})",
+    ]
+    print("\n".join(lines))
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from . import sensors, twin
+    from .io import write_trip
+    from .params import preset
+    from .rails import RailSet
+
+    if not (args.output.endswith(".parquet") or args.output.endswith(".csv")):
+        raise CommandError(f"-o/--output must end in .parquet or .csv, got {args.output!r}")
+    params = preset(args.preset)
+    faults = list(args.fault or [])
+    try:
+        rails = RailSet.for_lift(params, faults)
+        result = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
+                                    load_offset=args.load_offset, rails=rails, rate_hz=args.rate)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    healthy = None
+    if faults:
+        healthy = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
+                                     load_offset=args.load_offset, rate_hz=args.rate)
+    noise = sensors.default_noise(params.name).scaled(args.noise_scale)
+    log = sensors.trip_log(result, trip_id=args.trip_id, mode=args.mode, noise=noise, seed=args.seed,
+                           faults=faults)
+    write_trip(log, args.output)
+    _print_summary(trip_summary(result, healthy), args.output)
+    return 0
+
+
+def cmd_warmup(args: argparse.Namespace) -> int:
+    import time
+
+    from . import twin
+    t0 = time.perf_counter()
+    twin.warmup()
+    print(f"twin generated and compiled in {time.perf_counter() - t0:.1f} s (cached for later runs)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the domain commands to a ``liftmon`` sub-parser set."""
+    from .params import PRESETS
+
+    s = sub.add_parser("simulate", help="simulate one trip with the digital twin and write its log",
+                       description="Simulate one trip and write a trip log with every sensor channel "
+                                   "and the true_* ground truth; print a one-screen summary.")
+    s.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    s.add_argument("--from-height", type=float, required=True, metavar="H0",
+                   help="start height of the cabin guide reference point (m)")
+    s.add_argument("--to-height", type=float, required=True, metavar="H1", help="end height (m)")
+    s.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
+    s.add_argument("--load-offset", type=_load_offset, default=(0.0, 0.0), metavar="X,Y",
+                   help="load position on the car floor from its centre (m)")
+    s.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
+                   help="rail fault, repeatable: joint:HEIGHT:OFFSET_MM[:RAIL], "
+                        "bump:HEIGHT:HEIGHT_MM[:RAIL], narrowing:START:END:DEPTH_MM[:RAIL]; "
+                        "RAIL is cabin-left, cabin-right (default), cw-left or cw-right")
+    s.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="log rate (Hz)")
+    s.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sensor noise")
+    s.add_argument("--noise-scale", type=_non_negative, default=1.0, metavar="F",
+                   help="multiply every sensor's noise (0: noise-free)")
+    s.add_argument("--mode", choices=("commissioning", "service"), default="commissioning",
+                   help="service logs carry only encoder and drive channels")
+    s.add_argument("--trip-id", default="sim-0001", help="trip id recorded in the log's metadata")
+    s.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.parquet or OUT.csv")
+    s.set_defaults(func=cmd_simulate)
+
+    w = sub.add_parser("warmup", help="generate and compile the twin once (numba cache)")
+    w.set_defaults(func=cmd_warmup)
+
+
+def build_parser(extra: Sequence[Callable[[argparse._SubParsersAction], None]] = ()) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="liftmon", description="Guide-rail condition monitoring for lift fleets.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    register(sub)
+    for reg in extra:
+        reg(sub)
+    return parser
+
+
+def run(argv: Sequence[str] | None, parser: argparse.ArgumentParser) -> int:
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CommandError as exc:
+        parser.exit(2, f"liftmon {args.command}: error: {exc}\n")
+    except KeyboardInterrupt:
+        return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(argv, build_parser())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,420 @@
+"""Service commands of ``liftmon``: keys, migrate, worker, serve, upload, demo.
+
+``register(subparsers)`` adds them to the ``liftmon`` parser (liftcore.cli composes it); every
+command sets ``func`` and returns an exit status. ``python -m app.cli ...`` runs them on their own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+log = logging.getLogger("liftmon")
+
+
+def _settings(args: argparse.Namespace):
+    from app.settings import get_settings
+
+    over = {}
+    if getattr(args, "data_dir", None):
+        over["data_dir"] = args.data_dir
+    if getattr(args, "database_url", None):
+        over["database_url"] = args.database_url
+    if getattr(args, "redis_url", None):
+        over["redis_url"] = args.redis_url
+    return get_settings(**over)
+
+
+def _service_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", help="data directory (default: $LIFTMON_DATA_DIR or ./data)")
+    p.add_argument("--database-url", help="SQLAlchemy URL (default: $LIFTMON_DATABASE_URL or SQLite in the data dir)")
+    p.add_argument("--redis-url", help="dispatch through Redis (default: $LIFTMON_REDIS_URL, else SqliteHuey)")
+
+
+def _export_env(args: argparse.Namespace) -> None:
+    """Hand command-line service options to child processes (workers) through the environment."""
+    for opt, env in (("data_dir", "LIFTMON_DATA_DIR"), ("database_url", "LIFTMON_DATABASE_URL"),
+                     ("redis_url", "LIFTMON_REDIS_URL")):
+        v = getattr(args, opt, None)
+        if v:
+            os.environ[env] = str(Path(v).resolve()) if opt == "data_dir" else v
+
+
+def _logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+# -- keys -------------------------------------------------------------------------------------------------
+
+def cmd_keys_create(args: argparse.Namespace) -> int:
+    from app.db import make_engine, make_sessionmaker, session_scope
+    from app.errors import ServiceError
+    from app.services.tenants import create_key
+
+    settings = _settings(args)
+    engine = make_engine(settings)
+    try:
+        with session_scope(make_sessionmaker(engine)) as s:
+            row, key = create_key(s, args.tenant, args.role, installation_id=args.installation, label=args.label)
+    except ServiceError as exc:
+        print(f"liftmon keys create: error: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    # The key is shown once, on stdout alone so it can be captured; it is stored only as a hash.
+    print(key)
+    print(f"created {args.role} key {row.key_id} for tenant {args.tenant!r}; store it now, it is not shown again",
+          file=sys.stderr)
+    return 0
+
+
+def cmd_keys_revoke(args: argparse.Namespace) -> int:
+    from app.db import make_engine, make_sessionmaker, session_scope
+    from app.errors import ServiceError
+    from app.services.tenants import revoke_key
+
+    engine = make_engine(_settings(args))
+    try:
+        with session_scope(make_sessionmaker(engine)) as s:
+            revoke_key(s, args.key_id)
+    except ServiceError as exc:
+        print(f"liftmon keys revoke: error: {exc.message}", file=sys.stderr)
+        return 2
+    finally:
+        engine.dispose()
+    print(f"revoked key {args.key_id}", file=sys.stderr)
+    return 0
+
+
+# -- migrate ----------------------------------------------------------------------------------------------
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from app.db import migrate
+
+    settings = _settings(args)
+    migrate(settings.effective_database_url, args.revision)
+    return 0
+
+
+# -- worker -----------------------------------------------------------------------------------------------
+
+def warmup() -> None:
+    """Compile/load the numba code before taking work, so the first job is not slow."""
+    try:
+        from liftcore import twin
+    except ImportError:
+        return
+    if hasattr(twin, "warmup"):
+        t0 = time.perf_counter()
+        try:
+            twin.warmup()
+        except Exception:  # a broken twin must not keep the worker from serving other jobs' errors
+            log.exception("twin warmup failed")
+            return
+        log.info("twin warmed up in %.1f s", time.perf_counter() - t0)
+
+
+def run_worker(settings, threads: int) -> int:
+    from app.jobs.queue import Queue
+    from app.jobs.reconciler import ReconcilerThread
+    from app.jobs.runner import JobContext
+
+    warmup()
+    ctx = JobContext.create(settings)
+    queue = Queue(settings)
+    queue.context = ctx
+    log.info("worker %s: queue %s, analysis %s, %d thread(s)", ctx.worker_id, queue.backend, ctx.analysis_name,
+             threads)
+    rec = ReconcilerThread(ctx.sessions, queue, settings)
+    rec.start()
+    consumer = queue.huey.create_consumer(workers=threads, worker_type="thread", periodic=False,
+                                          initial_delay=0.05, max_delay=1.0, backoff=1.5)
+    try:
+        consumer.run()
+    finally:
+        rec.stop.set()
+        ctx.engine.dispose()
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    # Small matrices get ~30x slower with threaded BLAS; the variable must be set before numpy loads,
+    # so re-exec once with it when we were started without it.
+    if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
+        _export_env(args)
+        argv = [sys.executable, "-m", "app.cli", "worker"] + (["--threads", str(args.threads)] if args.threads else [])
+        os.execv(sys.executable, argv)
+    _export_env(args)
+    _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
+    settings = _settings(args)
+    return run_worker(settings, args.threads or settings.worker_threads)
+
+
+# -- serve ------------------------------------------------------------------------------------------------
+
+class _Workers(threading.Thread):
+    """Starts N worker processes and restarts any that exits until stopped."""
+
+    def __init__(self, n: int, env: dict[str, str]):
+        super().__init__(daemon=True, name="worker-supervisor")
+        self.n, self.env = n, env
+        self.procs: list[subprocess.Popen] = []
+        self.stopping = threading.Event()
+
+    def _spawn(self) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], env=self.env)
+
+    def run(self) -> None:
+        self.procs = [self._spawn() for _ in range(self.n)]
+        while not self.stopping.wait(1.0):
+            for i, p in enumerate(self.procs):
+                if p.poll() is not None and not self.stopping.is_set():
+                    log.warning("worker pid %s exited with %s; restarting", p.pid, p.returncode)
+                    self.procs[i] = self._spawn()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)  # huey: finish the running task, then exit
+        deadline = time.monotonic() + 20
+        for p in self.procs:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.db import migrate
+
+    _export_env(args)
+    _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
+    settings = _settings(args)
+    url = settings.effective_database_url
+    if url.startswith("sqlite") or args.migrate:
+        migrate(url)
+    n = settings.workers if args.workers is None else args.workers
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "LIFTMON_DATA_DIR": str(settings.data_dir)}
+    sup = _Workers(n, env)
+    sup.start()
+    log.info("liftmon: API on http://%s:%s (docs at /docs), %d worker process(es), data in %s",
+             args.host or settings.host, args.port or settings.port, n, settings.data_dir)
+    try:
+        uvicorn.run("app.main:create_app", factory=True, host=args.host or settings.host,
+                    port=args.port or settings.port, log_level=settings.log_level)
+    finally:
+        sup.stop()
+    return 0
+
+
+# -- upload -----------------------------------------------------------------------------------------------
+
+CONTENT_TYPE = {".parquet": "application/vnd.apache.parquet", ".csv": "text/csv", ".json": "application/json"}
+RETRY_STATUS = {429, 502, 503, 504}
+
+
+def upload_file(client, url: str, installation: int, path: Path, *, retries: int = 5, backoff: float = 0.5,
+                params: dict | None = None) -> tuple[int, dict]:
+    """POST one trip file; retries connection errors and 429/5xx with exponential backoff (honouring
+    Retry-After). Re-sending is safe: the server answers an identical re-upload with the same ids."""
+    import httpx
+
+    ctype = CONTENT_TYPE.get(path.suffix.lower())
+    if ctype is None:
+        raise ValueError(f"{path}: unknown extension {path.suffix!r}; use .parquet, .csv or .json")
+    data = path.read_bytes()
+    endpoint = f"{url.rstrip('/')}/api/v1/installations/{installation}/trips"
+    delay = backoff
+    for attempt in range(retries + 1):
+        try:
+            r = client.post(endpoint, content=data, headers={"Content-Type": ctype}, params=params or {})
+        except httpx.TransportError as exc:
+            if attempt == retries:
+                return 0, {"detail": f"{type(exc).__name__}: {exc}"}
+        else:
+            if r.status_code not in RETRY_STATUS or attempt == retries:
+                try:
+                    body = r.json()
+                except ValueError:
+                    body = {"detail": r.text[:500]}
+                return r.status_code, body
+            ra = r.headers.get("retry-after")
+            if ra and ra.isdigit():
+                delay = max(delay, float(ra))
+        time.sleep(delay)
+        delay = min(delay * 2, 30.0)
+    return 0, {"detail": "unreachable"}  # pragma: no cover
+
+
+def cmd_upload(args: argparse.Namespace) -> int:
+    import httpx
+
+    key = args.key or os.environ.get("LIFTMON_API_KEY")
+    if not key:
+        print("liftmon upload: error: --key (or $LIFTMON_API_KEY) is required", file=sys.stderr)
+        return 2
+    failed = 0
+    with httpx.Client(headers={"Authorization": f"Bearer {key}"}, timeout=args.timeout) as client:
+        for p in args.paths:
+            path = Path(p)
+            if not path.is_file():
+                print(f"{p}: error: no such file", file=sys.stderr)
+                failed += 1
+                continue
+            try:
+                status, body = upload_file(client, args.url, args.installation, path, retries=args.retries)
+            except ValueError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                failed += 1
+                continue
+            if status == 202:
+                what = "accepted" if body.get("created") else "already stored"
+                print(f"{p}: {what}: trip {body['trip_id']} ({body['trip_uid']}), job {body['job_id']}")
+            else:
+                failed += 1
+                print(f"{p}: failed ({status or 'no response'}): {body.get('detail')}", file=sys.stderr)
+                for prob in body.get("problems") or []:
+                    print(f"    channel {prob.get('channel')!s} row {prob.get('row')!s}: {prob.get('message')}",
+                          file=sys.stderr)
+    return 1 if failed else 0
+
+
+# -- demo -------------------------------------------------------------------------------------------------
+
+DEMO_FLEET = [  # name, faults (liftcore.rails.parse_fault specs)
+    ("bench-healthy", []),
+    ("bench-joint-1.25", ["joint:1.25:1.0"]),
+    ("bench-joint-0.625", ["joint:0.625:1.5"]),
+    ("bench-healthy-2", []),
+]
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Seed a demo fleet through the HTTP API: installations (admin key) and simulated trips."""
+    import datetime as dt
+    import tempfile
+
+    import httpx
+
+    from liftcore import io, params, rails, sensors, twin
+
+    key = args.key or os.environ.get("LIFTMON_API_KEY")
+    if not key:
+        print("liftmon demo: error: --key (an admin key; `liftmon keys create --role admin`) is required",
+              file=sys.stderr)
+        return 2
+    p = params.preset("test-bench")
+    lo, hi = p.motion.lowest + 0.05, p.motion.highest - 0.05
+    start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(hours=args.trips)
+    failed = 0
+    with httpx.Client(headers={"Authorization": f"Bearer {key}"}, timeout=60) as client, \
+            tempfile.TemporaryDirectory() as tmp:
+        base = args.url.rstrip("/")
+        for name, specs in DEMO_FLEET[: args.installations]:
+            r = client.get(f"{base}/api/v1/installations", params={"limit": 1000})
+            r.raise_for_status()
+            found = [i for i in r.json()["items"] if i["name"] == f"demo-{name}"]
+            if found:
+                inst = found[0]
+            else:
+                r = client.post(f"{base}/api/v1/installations", json={
+                    "name": f"demo-{name}", "preset": "test-bench",
+                    "alarms": {"threshold_n": args.threshold, "k": 3, "n": 5}})
+                r.raise_for_status()
+                inst = r.json()
+            faults = [rails.parse_fault(s) for s in specs]
+            for k in range(args.trips):
+                h0, h1 = (lo, hi) if k % 2 == 0 else (hi, lo)
+                res = twin.simulate_trip(p, h0, h1, faults=faults, rate_hz=args.rate)
+                tl = sensors.trip_log(res, trip_id=f"demo-{name}-{k:04d}", mode="service", faults=faults, seed=k,
+                                      start_time=start + dt.timedelta(hours=k), installation=inst["name"])
+                path = Path(tmp) / f"{name}-{k}.parquet"
+                io.write_trip(tl, path)
+                status, body = upload_file(client, base, inst["id"], path)
+                ok = status == 202
+                failed += not ok
+                print(f"{inst['name']} trip {k}: {'ok' if ok else f'failed ({status}): ' + str(body.get('detail'))}")
+    return 1 if failed else 0
+
+
+# -- registration -----------------------------------------------------------------------------------------
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the service commands to a ``liftmon`` sub-parser set."""
+    k = sub.add_parser("keys", help="API keys: create (printed once) or revoke")
+    ksub = k.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    kc = ksub.add_parser("create", help="create a key and print it once on stdout")
+    kc.add_argument("--tenant", required=True, help="tenant name (created if new)")
+    kc.add_argument("--role", required=True, choices=("uploader", "viewer", "admin"))
+    kc.add_argument("--installation", type=int, help="bind an uploader key to one installation id (a device)")
+    kc.add_argument("--label", help="free text, e.g. the device's serial number")
+    _service_options(kc)
+    kc.set_defaults(func=cmd_keys_create)
+    kr = ksub.add_parser("revoke", help="revoke a key by its id (the part after 'lm_')")
+    kr.add_argument("key_id")
+    _service_options(kr)
+    kr.set_defaults(func=cmd_keys_revoke)
+
+    m = sub.add_parser("migrate", help="bring the database schema up to date (alembic upgrade)")
+    m.add_argument("--revision", default="head")
+    _service_options(m)
+    m.set_defaults(func=cmd_migrate)
+
+    w = sub.add_parser("worker", help="run a job worker (any number, on any machine)")
+    w.add_argument("--threads", type=int, help="concurrent jobs in this process (default $LIFTMON_WORKER_THREADS or 1)")
+    _service_options(w)
+    w.set_defaults(func=cmd_worker)
+
+    s = sub.add_parser("serve", help="migrate (SQLite), start the API and the worker processes")
+    s.add_argument("--host")
+    s.add_argument("--port", type=int)
+    s.add_argument("--workers", type=int, help="worker processes (default $LIFTMON_WORKERS or 2)")
+    s.add_argument("--migrate", action="store_true", help="also migrate a non-SQLite database")
+    _service_options(s)
+    s.set_defaults(func=cmd_serve)
+
+    u = sub.add_parser("upload", help="upload trip files (retries; safe to re-run)")
+    u.add_argument("paths", nargs="+", metavar="PATH")
+    u.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
+    u.add_argument("--key", help="uploader or admin key (default $LIFTMON_API_KEY)")
+    u.add_argument("--installation", type=int, required=True, help="installation id")
+    u.add_argument("--retries", type=int, default=5)
+    u.add_argument("--timeout", type=float, default=60.0)
+    u.set_defaults(func=cmd_upload)
+
+    d = sub.add_parser("demo", help="seed a demo fleet (some with rail faults) through the HTTP API")
+    d.add_argument("--url", default="http://127.0.0.1:8000")
+    d.add_argument("--key", help="admin key (default $LIFTMON_API_KEY)")
+    d.add_argument("--installations", type=int, default=len(DEMO_FLEET))
+    d.add_argument("--trips", type=int, default=6, help="trips per installation")
+    d.add_argument("--rate", type=float, default=500.0, help="log rate (Hz)")
+    d.add_argument("--threshold", type=float, default=2.0, help="alarm threshold (N)")
+    d.set_defaults(func=cmd_demo)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="liftmon", description="liftmon service commands")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    register(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

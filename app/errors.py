@@ -1,0 +1,38 @@
+"""Service-level errors; the API maps each to one HTTP status (see app.main)."""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    status_code = 400
+
+    def __init__(self, message: str, **extra):
+        super().__init__(message)
+        self.message = message
+        self.extra = extra
+
+
+class NotFound(ServiceError):
+    status_code = 404
+
+
+class Forbidden(ServiceError):
+    status_code = 403
+
+
+class Conflict(ServiceError):
+    status_code = 409
+
+
+class Invalid(ServiceError):
+    """Bad input: ``problems`` is a list of {channel/field, row, message} dicts."""
+
+    status_code = 422
+
+    def __init__(self, message: str, problems: list[dict] | None = None):
+        super().__init__(message, problems=problems or [])
+        self.problems = problems or []
+
+
+class PayloadTooLarge(ServiceError):
+    status_code = 413

@@ -1,0 +1,98 @@
+"""The reconciler: the table is the truth, the queue may have lost messages.
+
+Every ``reconcile_interval_s`` it re-dispatches
+
+* ``queued`` jobs not dispatched within ``queued_redispatch_s`` (the queue was down at upload time,
+  or a message was lost), and
+* ``running`` jobs whose lease expired (their worker died: SIGKILL, OOM, power). Those go back to
+  ``queued``; after ``max_attempts`` claims they are marked ``failed`` with the reason.
+
+Several reconcilers (one per worker process) may run at once: every transition is a conditional
+UPDATE and a duplicate dispatch is dropped by :func:`app.jobs.runner.claim`.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import threading
+
+from sqlalchemy import or_, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db import session_scope
+from app.jobs.queue import Queue
+from app.models import Job, utcnow
+from app.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+def mark_dispatched(sessions: sessionmaker[Session], job_ids: list[int]) -> None:
+    if not job_ids:
+        return
+    with session_scope(sessions) as s:
+        s.execute(update(Job).where(Job.id.in_(job_ids)).values(dispatched_at=utcnow())
+                  .execution_options(synchronize_session=False))
+
+
+def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) -> list[int]:
+    """Dispatch the jobs; returns the ids that reached the queue (the others stay queued)."""
+    sent = []
+    for jid in job_ids:
+        try:
+            queue.dispatch(jid)
+        except Exception as exc:  # queue down: the reconciler will try again
+            log.warning("dispatch of job %s failed (%s: %s); it stays queued", jid, type(exc).__name__, exc)
+            break
+        sent.append(jid)
+    mark_dispatched(sessions, sent)
+    return sent
+
+
+def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
+              now: dt.datetime | None = None, limit: int = 500) -> dict[str, int]:
+    now = now or utcnow()
+    counts = {"requeued": 0, "failed": 0, "dispatched": 0}
+    with session_scope(sessions) as s:
+        expired = list(s.execute(select(Job.id, Job.attempts, Job.max_attempts)
+                                 .where(Job.status == "running", Job.lease_until < now).limit(limit)))
+        for jid, attempts, max_attempts in expired:
+            cond = (Job.id == jid) & (Job.status == "running") & (Job.lease_until < now)
+            if attempts >= max_attempts:
+                res = s.execute(update(Job).where(cond).values(
+                    status="failed", lease_until=None, finished_at=now, updated_at=now,
+                    error=f"lease expired on each of {attempts} attempts (the worker died or hung); "
+                          "retry through the API once the cause is fixed")
+                    .execution_options(synchronize_session=False))
+                counts["failed"] += res.rowcount
+            else:
+                res = s.execute(update(Job).where(cond).values(
+                    status="queued", worker_id=None, lease_until=None, dispatched_at=None, updated_at=now,
+                    error=f"attempt {attempts}: lease expired (worker died or hung); re-dispatched")
+                    .execution_options(synchronize_session=False))
+                counts["requeued"] += res.rowcount
+    stale = now - dt.timedelta(seconds=settings.queued_redispatch_s)
+    with sessions() as s:
+        ids = list(s.scalars(select(Job.id).where(
+            Job.status == "queued", or_(Job.dispatched_at.is_(None), Job.dispatched_at < stale))
+            .order_by(Job.id).limit(limit)))
+    counts["dispatched"] = len(dispatch(sessions, queue, ids))
+    if any(counts.values()):
+        log.info("reconciler: %s", counts)
+    return counts
+
+
+class ReconcilerThread(threading.Thread):
+    def __init__(self, sessions: sessionmaker[Session], queue: Queue, settings: Settings):
+        super().__init__(daemon=True, name="reconciler")
+        self.sessions, self.queue, self.settings = sessions, queue, settings
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            try:
+                reconcile(self.sessions, self.queue, self.settings)
+            except Exception:  # database or queue down: next round
+                log.warning("reconciler round failed", exc_info=True)
+            self.stop.wait(self.settings.reconcile_interval_s)

@@ -1,0 +1,220 @@
+"""Database models (SQLAlchemy 2). Every row below ``tenants`` carries ``tenant_id`` so every query can
+be scoped by it; the migrations in ``migrations/`` create exactly these tables (``alembic check``)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+JOB_STATES = ("queued", "running", "done", "failed")
+ROLES = ("uploader", "viewer", "admin")
+ALARM_STATES = ("open", "acknowledged", "resolved")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """Timezone-aware UTC datetimes on both backends (SQLite stores naive text)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime given to a UTC column")
+        return value.astimezone(dt.timezone.utc)
+
+    def process_result_value(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=dt.timezone.utc)
+        return value.astimezone(dt.timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dt.datetime: UTCDateTime, dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class Tenant(Base):
+    __tablename__ = "tenants"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class ApiKey(Base):
+    """An API key: the public ``key_id`` finds the row, only a SHA-256 of the secret is stored."""
+
+    __tablename__ = "api_keys"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    key_id: Mapped[str] = mapped_column(String(32), unique=True)
+    secret_hash: Mapped[str] = mapped_column(String(64))
+    role: Mapped[str] = mapped_column(String(16))
+    # An uploader key may be bound to one installation (a device); it sees nothing else.
+    installation_id: Mapped[int | None] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    label: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[dt.datetime | None]
+
+
+class Installation(Base):
+    __tablename__ = "installations"
+    __table_args__ = (UniqueConstraint("tenant_id", "name", name="uq_installations_tenant_name"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    preset: Mapped[str] = mapped_column(String(64))
+    overrides: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    twin_version: Mapped[str] = mapped_column(String(64))
+    estimator: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    alarm_config: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    bins: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class Trip(Base):
+    __tablename__ = "trips"
+    __table_args__ = (
+        UniqueConstraint("installation_id", "trip_uid", name="uq_trips_installation_trip_uid"),
+        Index("ix_trips_installation_started", "installation_id", "started_at"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    trip_uid: Mapped[str] = mapped_column(String(200))
+    started_at: Mapped[dt.datetime]
+    load_kg: Mapped[float | None] = mapped_column(Float)
+    mode: Mapped[str] = mapped_column(String(32))
+    fmt: Mapped[str] = mapped_column(String(16))
+    sha256: Mapped[str] = mapped_column(String(64))
+    size_bytes: Mapped[int] = mapped_column(BigInteger)
+    storage_path: Mapped[str] = mapped_column(String(500))
+    n_samples: Mapped[int] = mapped_column(Integer)
+    duration_s: Mapped[float] = mapped_column(Float)
+    # The effective trip-log metadata (file meta with the upload's query overrides), to re-read the file.
+    meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Job(Base):
+    """The durable record of a background job; the queue only carries its id."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (Index("ix_jobs_status_lease", "status", "lease_until"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(32), default="trip_analysis")
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    worker_id: Mapped[str | None] = mapped_column(String(200))
+    lease_until: Mapped[dt.datetime | None]
+    heartbeat_at: Mapped[dt.datetime | None]
+    dispatched_at: Mapped[dt.datetime | None]
+    started_at: Mapped[dt.datetime | None]
+    finished_at: Mapped[dt.datetime | None]
+    duration_s: Mapped[float | None] = mapped_column(Float)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class TripKpi(Base):
+    """Per-trip, per-direction scalar KPIs; the history and fleet queries read this table."""
+
+    __tablename__ = "trip_kpis"
+    __table_args__ = (
+        UniqueConstraint("trip_id", "direction", name="uq_trip_kpis_trip_direction"),
+        Index("ix_trip_kpis_history", "installation_id", "started_at", "id"),
+        Index("ix_trip_kpis_history_dir", "installation_id", "direction", "started_at", "id"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
+    direction: Mapped[str] = mapped_column(String(8))
+    started_at: Mapped[dt.datetime]
+    n_samples: Mapped[int] = mapped_column(Integer)
+    rms_deviation: Mapped[float | None] = mapped_column(Float)
+    max_abs_deviation: Mapped[float | None] = mapped_column(Float)
+    max_deviation_height: Mapped[float | None] = mapped_column(Float)
+    mean_f_estimated: Mapped[float | None] = mapped_column(Float)
+    mean_f_twin: Mapped[float | None] = mapped_column(Float)
+    mean_f_measured: Mapped[float | None] = mapped_column(Float)
+
+
+class TripProfile(Base):
+    """Friction-vs-height profiles of one trip and direction on the installation's fixed bins."""
+
+    __tablename__ = "trip_profiles"
+    __table_args__ = (UniqueConstraint("trip_id", "direction", name="uq_trip_profiles_trip_direction"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"), index=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
+    direction: Mapped[str] = mapped_column(String(8))
+    started_at: Mapped[dt.datetime]
+    bin_edges: Mapped[list[Any]]
+    counts: Mapped[list[Any]]
+    estimated: Mapped[list[Any]]
+    twin: Mapped[list[Any]]
+    deviation: Mapped[list[Any]]
+    measured: Mapped[list[Any] | None] = mapped_column(JSON)
+    meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class Alarm(Base):
+    """A height bin whose deviation persisted over recent trips (k of n, or CUSUM)."""
+
+    __tablename__ = "alarms"
+    __table_args__ = (Index("ix_alarms_installation_status", "installation_id", "status"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    direction: Mapped[str] = mapped_column(String(8))
+    rule: Mapped[str] = mapped_column(String(16))
+    bin_index: Mapped[int] = mapped_column(Integer)
+    height_m: Mapped[float] = mapped_column(Float)
+    height_lo_m: Mapped[float] = mapped_column(Float)
+    height_hi_m: Mapped[float] = mapped_column(Float)
+    deviation_n: Mapped[float] = mapped_column(Float)
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    message: Mapped[str] = mapped_column(Text)
+    raised_by_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
+    last_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
+    raised_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    acknowledged_at: Mapped[dt.datetime | None]
+    resolved_at: Mapped[dt.datetime | None]

@@ -1,0 +1,225 @@
+"""Request/response schemas (pydantic), in the ``Base/Create/Update/Public`` style."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+MODELS = tuple(f"x{i}" for i in range(1, 14)) + ("x5np",)
+SENSOR_SETS = tuple(f"y{i}" for i in range(1, 19))
+ModelName = Literal[MODELS]  # type: ignore[valid-type]
+SensorSet = Literal[SENSOR_SETS]  # type: ignore[valid-type]
+Direction = Literal["up", "down"]
+JobStatus = Literal["queued", "running", "done", "failed"]
+AlarmStatus = Literal["open", "acknowledged", "resolved"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class EstimatorConfig(Strict):
+    """Which reduced model and sensor set the EKF uses; ``x5np`` is "x5 without the pulley states"."""
+
+    model: ModelName = "x5np"
+    sensors: SensorSet = "y6"
+    cw_friction: Literal["twin", "estimated", "zero"] = Field(
+        "twin", description="Counterweight friction: the twin's prediction as virtual input (default), "
+        "estimated as a second unknown input, or neglected.")
+
+
+class AlarmConfig(Strict):
+    """A bin alarms when its deviation |estimated - twin| exceeds ``threshold_n`` in ``k`` of the last
+    ``n`` trips of one direction, and/or (when both CUSUM values are set) when a two-sided CUSUM of the
+    bin's deviation with slack ``cusum_slack_n`` exceeds ``cusum_limit_n``."""
+
+    threshold_n: float = Field(10.0, gt=0, le=1e6, description="deviation threshold, N")
+    k: int = Field(3, ge=1, le=100)
+    n: int = Field(5, ge=1, le=100)
+    cusum_slack_n: float | None = Field(None, ge=0, le=1e6)
+    cusum_limit_n: float | None = Field(None, gt=0, le=1e7)
+
+    @model_validator(mode="after")
+    def _k_le_n(self):
+        if self.k > self.n:
+            raise ValueError(f"k ({self.k}) must not exceed n ({self.n})")
+        if (self.cusum_slack_n is None) != (self.cusum_limit_n is None):
+            raise ValueError("set both cusum_slack_n and cusum_limit_n, or neither")
+        return self
+
+
+class BinConfig(Strict):
+    """Fixed height bins [z_min, z_max) of width ``width_m``; default: the preset's travel, 5 cm (test-bench)
+    or 25 cm (mid-rise)."""
+
+    z_min: float = Field(ge=-1e3, le=1e3)
+    z_max: float = Field(ge=-1e3, le=1e3)
+    width_m: float = Field(gt=0, le=100)
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.z_max <= self.z_min:
+            raise ValueError(f"z_max ({self.z_max}) must exceed z_min ({self.z_min})")
+        if (self.z_max - self.z_min) / self.width_m > 2000:
+            raise ValueError("at most 2000 bins")
+        return self
+
+
+Overrides = dict[str, dict[str, float]]
+
+
+class InstallationBase(Strict):
+    name: str = Field(min_length=1, max_length=200)
+    preset: Literal["test-bench", "mid-rise"] = "test-bench"
+    overrides: Overrides = Field(default_factory=dict, description='per-group parameter overrides, '
+                                 'e.g. {"motor": {"resistance": 0.6}}')
+    twin_version: str = Field("1", min_length=1, max_length=64)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    alarms: AlarmConfig = Field(default_factory=AlarmConfig)
+
+
+class InstallationCreate(InstallationBase):
+    bins: BinConfig | None = None
+
+
+class InstallationUpdate(Strict):
+    name: str | None = Field(None, min_length=1, max_length=200)
+    preset: Literal["test-bench", "mid-rise"] | None = None
+    overrides: Overrides | None = None
+    twin_version: str | None = Field(None, min_length=1, max_length=64)
+    estimator: EstimatorConfig | None = None
+    alarms: AlarmConfig | None = None
+    bins: BinConfig | None = None
+
+
+class InstallationPublic(InstallationBase):
+    model_config = ConfigDict(extra="forbid", from_attributes=True)
+    id: int
+    bins: BinConfig
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+
+class InstallationList(BaseModel):
+    items: list[InstallationPublic]
+    next_cursor: str | None = None
+
+
+class UploadAccepted(BaseModel):
+    trip_id: int
+    job_id: int
+    trip_uid: str
+    sha256: str
+    created: bool = Field(description="false when this was an identical re-upload of a stored trip")
+
+
+class Problem(BaseModel):
+    channel: str | None
+    row: int | None
+    message: str
+
+
+class ErrorBody(BaseModel):
+    detail: str
+    problems: list[Problem] | None = None
+
+
+class JobPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    trip_id: int
+    kind: str
+    status: JobStatus
+    attempts: int
+    max_attempts: int
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    duration_s: float | None
+
+
+class KpiPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    trip_id: int
+    direction: Direction
+    started_at: dt.datetime
+    n_samples: int
+    rms_deviation: float | None
+    max_abs_deviation: float | None
+    max_deviation_height: float | None
+    mean_f_estimated: float | None
+    mean_f_twin: float | None
+    mean_f_measured: float | None
+
+
+class KpiPage(BaseModel):
+    items: list[KpiPublic]
+    next_cursor: str | None = None
+
+
+class ProfilePublic(BaseModel):
+    direction: Direction
+    bin_edges: list[float]
+    counts: list[int]
+    estimated: list[float | None]
+    twin: list[float | None]
+    deviation: list[float | None]
+    measured: list[float | None] | None
+
+
+class TripPublic(BaseModel):
+    id: int
+    installation_id: int
+    trip_uid: str
+    started_at: dt.datetime
+    load_kg: float | None
+    mode: str
+    fmt: str
+    sha256: str
+    size_bytes: int
+    n_samples: int
+    duration_s: float
+    created_at: dt.datetime
+    job: JobPublic | None
+    kpis: list[KpiPublic]
+    profiles: list[ProfilePublic]
+
+
+class AlarmPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    installation_id: int
+    direction: Direction
+    rule: str
+    bin_index: int
+    height_m: float
+    height_lo_m: float
+    height_hi_m: float
+    deviation_n: float
+    status: AlarmStatus
+    message: str
+    raised_at: dt.datetime
+    acknowledged_at: dt.datetime | None
+    resolved_at: dt.datetime | None
+
+
+class FleetEntry(BaseModel):
+    installation: InstallationPublic
+    condition: float | None = Field(description="ranking score, higher is worse: the latest max |deviation| "
+                                    "over directions divided by the alarm threshold, plus one per open alarm")
+    latest: list[KpiPublic]
+    open_alarms: list[AlarmPublic]
+
+
+class Fleet(BaseModel):
+    items: list[FleetEntry]
+
+
+class Figure(BaseModel):
+    """A Plotly figure (``data`` traces and ``layout``), ready for ``Plotly.newPlot``."""
+
+    data: list[dict[str, Any]]
+    layout: dict[str, Any]

@@ -1,0 +1,123 @@
+"""KPI history, fleet ranking and plot figures (read side)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.errors import Invalid
+from app.models import Alarm, Installation, TripKpi, TripProfile
+from app.services import installations
+from app.services.installations import decode_cursor, encode_cursor
+from app.services.tenants import Principal
+
+
+def kpi_history(s: Session, who: Principal, installation_id: int, *, since: dt.datetime | None = None,
+                until: dt.datetime | None = None, direction: str | None = None, limit: int = 100,
+                cursor: str | None = None) -> tuple[list[TripKpi], str | None]:
+    """Newest first; keyset pagination on (started_at, id) so deep pages cost the same as the first."""
+    installations.get(s, who, installation_id)
+    q = select(TripKpi).where(TripKpi.installation_id == installation_id, TripKpi.tenant_id == who.tenant_id)
+    if direction:
+        q = q.where(TripKpi.direction == direction)
+    if since:
+        q = q.where(TripKpi.started_at >= since)
+    if until:
+        q = q.where(TripKpi.started_at < until)
+    if cursor:
+        ts, rid = decode_cursor(cursor, 2)
+        try:
+            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
+        except ValueError:
+            raise Invalid("cursor: not a cursor returned by this API") from None
+        q = q.where((TripKpi.started_at < c_t) | ((TripKpi.started_at == c_t) & (TripKpi.id < c_id)))
+    rows = list(s.scalars(q.order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit + 1)))
+    nxt = None
+    if len(rows) > limit:
+        last = rows[limit - 1]
+        nxt = encode_cursor(last.started_at.isoformat(), last.id)
+    return rows[:limit], nxt
+
+
+def _threshold(inst: Installation) -> float:
+    return float(inst.alarm_config.get("threshold_n") or 1.0)
+
+
+def fleet(s: Session, who: Principal, limit: int = 1000) -> list[dict[str, Any]]:
+    """Installations ranked by condition (worst first): latest max |deviation| / threshold over the
+    directions, plus one per open or acknowledged alarm. Installations without KPIs come last."""
+    q = select(Installation).where(Installation.tenant_id == who.tenant_id)
+    if who.installation_id is not None:
+        q = q.where(Installation.id == who.installation_id)
+    insts = list(s.scalars(q.order_by(Installation.id).limit(limit)))
+    ids = [i.id for i in insts]
+    if not ids:
+        return []
+    rn = func.row_number().over(partition_by=(TripKpi.installation_id, TripKpi.direction),
+                                order_by=(TripKpi.started_at.desc(), TripKpi.id.desc())).label("rn")
+    sub = select(TripKpi.id, rn).where(TripKpi.tenant_id == who.tenant_id,
+                                       TripKpi.installation_id.in_(ids)).subquery()
+    latest = list(s.scalars(select(TripKpi).join(sub, sub.c.id == TripKpi.id).where(sub.c.rn == 1)))
+    alarms = list(s.scalars(select(Alarm).where(Alarm.tenant_id == who.tenant_id, Alarm.installation_id.in_(ids),
+                                                Alarm.status.in_(("open", "acknowledged")))
+                            .order_by(Alarm.raised_at.desc())))
+    by_inst: dict[int, dict[str, Any]] = {i.id: {"installation": i, "latest": [], "open_alarms": []} for i in insts}
+    for k in latest:
+        by_inst[k.installation_id]["latest"].append(k)
+    for a in alarms:
+        by_inst[a.installation_id]["open_alarms"].append(a)
+    out = []
+    for inst in insts:
+        e = by_inst[inst.id]
+        devs = [k.max_abs_deviation for k in e["latest"] if k.max_abs_deviation is not None]
+        e["condition"] = (max(devs) / _threshold(inst) + len(e["open_alarms"])) if devs else (
+            float(len(e["open_alarms"])) if e["open_alarms"] else None)
+        e["latest"].sort(key=lambda k: k.direction, reverse=True)
+        out.append(e)
+    out.sort(key=lambda e: (e["condition"] is None, -(e["condition"] or 0.0), e["installation"].id))
+    return out
+
+
+def _figure(fig) -> dict[str, Any]:
+    return json.loads(fig.to_json())
+
+
+def trip_figure(profiles: list[TripProfile], title: str) -> dict[str, Any]:
+    """Friction vs height per direction (estimated, twin, measured) and the deviation (the KPI)."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    fig = make_subplots(rows=1, cols=2, subplot_titles=("friction vs height", "deviation (estimated − twin)"),
+                        shared_yaxes=True)
+    for p in profiles:
+        e = p.bin_edges
+        z = [0.5 * (a + b) for a, b in zip(e[:-1], e[1:])]
+        fig.add_trace(go.Scatter(x=p.estimated, y=z, name=f"{p.direction}: estimated", mode="lines"), 1, 1)
+        fig.add_trace(go.Scatter(x=p.twin, y=z, name=f"{p.direction}: twin", mode="lines",
+                                 line={"dash": "dash"}), 1, 1)
+        if p.measured is not None:
+            fig.add_trace(go.Scatter(x=p.measured, y=z, name=f"{p.direction}: measured", mode="markers"), 1, 1)
+        fig.add_trace(go.Scatter(x=p.deviation, y=z, name=f"{p.direction}: deviation", mode="lines"), 1, 2)
+    fig.update_layout(title=title, yaxis_title="height (m)", xaxis_title="friction (N)", xaxis2_title="N")
+    return _figure(fig)
+
+
+def history_figure(rows: list[TripKpi], title: str) -> dict[str, Any]:
+    import plotly.graph_objects as go
+
+    fig = go.Figure()
+    for d in ("up", "down"):
+        rs = sorted((r for r in rows if r.direction == d), key=lambda r: (r.started_at, r.id))
+        if not rs:
+            continue
+        t = [r.started_at.isoformat() for r in rs]
+        fig.add_trace(go.Scatter(x=t, y=[r.max_abs_deviation for r in rs], name=f"{d}: max |deviation|",
+                                 mode="lines+markers"))
+        fig.add_trace(go.Scatter(x=t, y=[r.rms_deviation for r in rs], name=f"{d}: RMS deviation",
+                                 mode="lines"))
+    fig.update_layout(title=title, xaxis_title="trip start", yaxis_title="N")
+    return _figure(fig)

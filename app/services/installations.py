@@ -1,0 +1,142 @@
+"""Installations: a lift's parameters (preset + overrides), twin version, estimator, bins, alarm rules."""
+
+from __future__ import annotations
+
+import base64
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app import schemas
+from app.errors import Conflict, Invalid, NotFound
+from app.models import Installation
+from app.services.tenants import Principal
+
+# Bin width per preset: ~1/40 of the travel, fine enough to resolve a joint's kink (±bracket span).
+DEFAULT_BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}
+
+
+def lift_params(preset: str, overrides: dict[str, dict[str, float]]):
+    """The liftcore parameter set, overrides applied; bad override names raise Invalid naming them."""
+    from liftcore import params
+
+    try:
+        return params.preset(preset).with_overrides(overrides)
+    except (KeyError, TypeError, ValueError) as exc:
+        msg = exc.args[0] if exc.args else str(exc)
+        raise Invalid(f"overrides: {msg}", [{"channel": "overrides", "row": None, "message": str(msg)}]) from None
+
+
+def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
+    lp = lift_params(preset, overrides)
+    return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest),
+                             width_m=DEFAULT_BIN_WIDTH.get(preset, 0.1))
+
+
+def to_public(inst: Installation) -> schemas.InstallationPublic:
+    return schemas.InstallationPublic(
+        id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
+        twin_version=inst.twin_version, estimator=schemas.EstimatorConfig(**inst.estimator),
+        alarms=schemas.AlarmConfig(**inst.alarm_config), bins=schemas.BinConfig(**inst.bins),
+        created_at=inst.created_at, updated_at=inst.updated_at)
+
+
+def analysis_config(inst: Installation) -> dict[str, Any]:
+    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.trip_job)."""
+    from liftcore import kpi
+
+    b = inst.bins
+    return {
+        "installation_id": inst.id,
+        "preset": inst.preset,
+        "overrides": inst.overrides,
+        "twin_version": inst.twin_version,
+        "estimator": dict(inst.estimator),
+        "bin_edges": kpi.height_bins(b["z_min"], b["z_max"], b["width_m"]).tolist(),
+        "alarms": dict(inst.alarm_config),
+    }
+
+
+def get(session: Session, who: Principal, installation_id: int) -> Installation:
+    """The installation if the caller may see it; otherwise NotFound (never reveal other tenants' ids)."""
+    inst = session.scalar(select(Installation).where(Installation.id == installation_id,
+                                                     Installation.tenant_id == who.tenant_id))
+    if inst is None or not who.can_see_installation(inst.id):
+        raise NotFound(f"installation {installation_id} not found")
+    return inst
+
+
+def create(session: Session, who: Principal, body: schemas.InstallationCreate) -> Installation:
+    lift_params(body.preset, body.overrides)
+    bins = body.bins or default_bins(body.preset, body.overrides)
+    inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=body.preset, overrides=body.overrides,
+                        twin_version=body.twin_version, estimator=body.estimator.model_dump(),
+                        alarm_config=body.alarms.model_dump(), bins=bins.model_dump())
+    session.add(inst)
+    try:
+        session.flush()
+    except IntegrityError:
+        session.rollback()
+        raise Conflict(f"an installation named {body.name!r} already exists") from None
+    return inst
+
+
+def update(session: Session, who: Principal, installation_id: int, body: schemas.InstallationUpdate) -> Installation:
+    inst = get(session, who, installation_id)
+    changes = body.model_dump(exclude_unset=True, exclude_none=True)
+    preset = changes.get("preset", inst.preset)
+    overrides = changes.get("overrides", inst.overrides)
+    if "preset" in changes or "overrides" in changes:
+        lift_params(preset, overrides)
+    if "name" in changes:
+        inst.name = changes["name"]
+    inst.preset, inst.overrides = preset, overrides
+    if "twin_version" in changes:
+        inst.twin_version = changes["twin_version"]
+    if body.estimator is not None:
+        inst.estimator = body.estimator.model_dump()
+    if body.alarms is not None:
+        inst.alarm_config = body.alarms.model_dump()
+    if body.bins is not None:
+        inst.bins = body.bins.model_dump()
+    elif "preset" in changes:
+        inst.bins = default_bins(preset, overrides).model_dump()
+    try:
+        session.flush()
+    except IntegrityError:
+        session.rollback()
+        raise Conflict(f"an installation named {inst.name!r} already exists") from None
+    return inst
+
+
+def encode_cursor(*parts: Any) -> str:
+    return base64.urlsafe_b64encode("|".join(str(p) for p in parts).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str, n: int) -> list[str]:
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+        parts = raw.split("|")
+        if len(parts) != n:
+            raise ValueError
+        return parts
+    except (ValueError, UnicodeDecodeError):
+        raise Invalid("cursor: not a cursor returned by this API",
+                      [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
+
+
+def list_(session: Session, who: Principal, limit: int = 100, cursor: str | None = None) -> tuple[list[Installation], str | None]:
+    q = select(Installation).where(Installation.tenant_id == who.tenant_id)
+    if who.installation_id is not None:
+        q = q.where(Installation.id == who.installation_id)
+    if cursor:
+        (after,) = decode_cursor(cursor, 1)
+        try:
+            q = q.where(Installation.id > int(after))
+        except ValueError:
+            raise Invalid("cursor: malformed") from None
+    rows = list(session.scalars(q.order_by(Installation.id).limit(limit + 1)))
+    nxt = encode_cursor(rows[limit - 1].id) if len(rows) > limit else None
+    return rows[:limit], nxt

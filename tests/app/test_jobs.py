@@ -1,0 +1,181 @@
+"""The trip job end to end (in-process worker), result idempotency, failures, retries, reconciler."""
+
+import datetime as dt
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select, update
+
+from app.db import session_scope
+from app.jobs import runner
+from app.jobs.reconciler import reconcile
+from app.models import Job, TripKpi, TripProfile, utcnow
+from tests.app.factories import START, upload
+
+
+@pytest.fixture
+def worker(app, client, settings):
+    """Run queued jobs in this process through the real queue (huey dequeue/execute)."""
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings)
+    yield queue
+    queue.context.engine.dispose()
+
+
+def _counts(sessions, trip_id):
+    with sessions() as s:
+        return (s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == trip_id)),
+                s.scalar(select(func.count()).select_from(TripProfile).where(TripProfile.trip_id == trip_id)))
+
+
+def test_upload_job_kpis_end_to_end_peak_at_fault(client, keys, installation, worker, sessions):
+    acc = upload(client, installation["id"], keys["a_uploader"], fault_height=1.25).json()
+    assert worker.drain() == 1
+    job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
+    assert job["status"] == "done" and job["attempts"] == 1 and job["duration_s"] > 0
+    trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
+                      headers=keys["a_viewer"]).json()
+    (prof,) = trip["profiles"]
+    assert prof["direction"] == "up"
+    dev = np.array([np.nan if x is None else x for x in prof["deviation"]])
+    edges = np.array(prof["bin_edges"])
+    centre = 0.5 * (edges[:-1] + edges[1:])
+    peak = centre[np.nanargmax(np.abs(dev))]
+    assert abs(peak - 1.25) <= 0.05, peak
+    (k,) = trip["kpis"]
+    assert abs(k["max_deviation_height"] - 1.25) <= 0.05
+    assert k["max_abs_deviation"] > 4.0 and k["mean_f_twin"] == pytest.approx(24.0, abs=1.0)
+    hist = client.get(f"/api/v1/installations/{installation['id']}/kpis", headers=keys["a_viewer"]).json()
+    assert [i["trip_id"] for i in hist["items"]] == [acc["trip_id"]]
+
+
+def test_healthy_trip_has_small_deviation(client, keys, installation, worker):
+    acc = upload(client, installation["id"], keys["a_uploader"], fault_height=None).json()
+    worker.drain()
+    trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
+                      headers=keys["a_viewer"]).json()
+    assert trip["kpis"][0]["max_abs_deviation"] < 1.0
+
+
+def test_rerun_is_harmless_one_result_set(client, keys, installation, worker, sessions, settings):
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    worker.drain()
+    assert runner.run_job(worker.context, acc["job_id"]) == "skipped"  # done jobs are not claimed again
+    # Even a forced second computation replaces, never duplicates, the results.
+    with session_scope(sessions) as s:
+        s.execute(update(Job).values(status="queued"))
+    assert runner.run_job(worker.context, acc["job_id"]) == "done"
+    assert _counts(sessions, acc["trip_id"]) == (1, 1)
+
+
+def test_two_workers_racing_for_a_job_claim_it_once(client, keys, installation, worker, sessions):
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    ctx = worker.context
+    assert runner.claim(ctx, acc["job_id"], "w1") is True
+    assert runner.claim(ctx, acc["job_id"], "w2") is False
+
+
+def test_failed_job_keeps_error_and_can_be_retried(client, keys, installation, worker, sessions):
+    acc = upload(client, installation["id"], keys["a_uploader"], drop=("true_f_fric_cabin",)).json()
+    worker.drain()
+    job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
+    if worker.context.analysis_name.startswith("liftcore.analysis"):
+        pytest.skip("the real analysis does not need ground truth")
+    assert job["status"] == "failed" and "true_f_fric_cabin" in job["error"]
+    assert client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_viewer"]).status_code == 403
+    r = client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_admin"])
+    assert r.status_code == 202 and r.json()["status"] == "queued" and "true_f_fric_cabin" in r.json()["error"]
+    # fix the cause (here: a different analysis), run again
+    worker.context.analysis = lambda log, cfg: __import__("app.jobs.standin", fromlist=["x"]).analyse_trip(
+        log.with_columns({"true_f_fric_cabin": np.full(log.n_rows, 24.0)}), cfg)
+    worker.drain()
+    job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
+    assert job["status"] == "done" and job["error"] is None
+    r = client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_admin"])
+    assert r.status_code == 422 and "only failed jobs" in r.json()["detail"]
+
+
+def test_reconciler_requeues_expired_lease_then_fails_after_max_attempts(client, keys, installation, worker,
+                                                                         sessions, settings):
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    jid = acc["job_id"]
+    worker.flush()  # the message is lost
+    later = utcnow() + dt.timedelta(seconds=settings.job_lease_s + 1)
+    for attempt in range(1, settings.job_max_attempts + 1):
+        assert runner.claim(worker.context, jid, f"dead-{attempt}")  # a worker claims it and dies
+        counts = reconcile(sessions, worker, settings, now=later + dt.timedelta(seconds=attempt * 10))
+        with sessions() as s:
+            job = s.get(Job, jid)
+        if attempt < settings.job_max_attempts:
+            assert counts["requeued"] == 1 and job.status == "queued" and "lease expired" in job.error
+            assert counts["dispatched"] == 1  # re-dispatched at once
+        else:
+            assert counts["failed"] == 1 and job.status == "failed"
+            assert f"{settings.job_max_attempts} attempts" in job.error
+
+
+def test_reconciler_dispatches_jobs_never_dispatched(client, keys, installation, worker, sessions, settings):
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    worker.flush()
+    with session_scope(sessions) as s:
+        s.execute(update(Job).values(dispatched_at=None))
+    assert reconcile(sessions, worker, settings)["dispatched"] == 1
+    assert reconcile(sessions, worker, settings)["dispatched"] == 0  # dispatched recently: left alone
+    worker.drain()
+    with sessions() as s:
+        assert s.get(Job, acc["job_id"]).status == "done"
+
+
+def test_alarms_k_of_n_fleet_ranking_and_ack_resolve(client, keys, installation, worker):
+    iid = installation["id"]  # threshold 3 N, k=2 of n=3
+    healthy = client.post("/api/v1/installations", json={"name": "healthy"}, headers=keys["a_admin"]).json()
+    for k in range(3):
+        t = START + dt.timedelta(hours=k)
+        upload(client, iid, keys["a_uploader"], trip_id=f"f{k}", start=t, seed=k, fault_height=1.25)
+        upload(client, healthy["id"], keys["a_uploader"], trip_id=f"h{k}", start=t, seed=k, fault_height=None)
+    assert worker.drain() == 6
+    alarms = client.get("/api/v1/alarms", params={"installation_id": iid}, headers=keys["a_viewer"]).json()
+    assert alarms, "a persistent deviation must raise an alarm"
+    assert all(a["rule"] == "k_of_n" and a["status"] == "open" for a in alarms)
+    assert all(abs(a["height_m"] - 1.25) <= 0.1 for a in alarms)
+    assert client.get("/api/v1/alarms", params={"installation_id": healthy["id"]},
+                      headers=keys["a_viewer"]).json() == []
+    fleet = client.get("/api/v1/fleet", headers=keys["a_viewer"]).json()["items"]
+    assert [e["installation"]["id"] for e in fleet] == [iid, healthy["id"]]
+    assert fleet[0]["condition"] > fleet[1]["condition"] and fleet[0]["open_alarms"]
+    assert fleet[0]["latest"][0]["trip_id"] is not None
+    a = alarms[0]["id"]
+    r = client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_viewer"])
+    assert r.status_code == 200 and r.json()["status"] == "acknowledged"
+    assert client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_viewer"]).status_code == 422
+    assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["a_viewer"]).json()["status"] == "resolved"
+    assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["b_admin"]).status_code == 404
+
+
+def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
+    iid = installation["id"]
+    for k in range(5):
+        upload(client, iid, keys["a_uploader"], trip_id=f"t{k}", up=k % 2 == 0, seed=k,
+               start=START + dt.timedelta(hours=k))
+    worker.drain()
+    url = f"/api/v1/installations/{iid}/kpis"
+    h = keys["a_viewer"]
+    items, cursor = [], None
+    while True:
+        r = client.get(url, params={"limit": 2, **({"cursor": cursor} if cursor else {})}, headers=h).json()
+        items += r["items"]
+        cursor = r["next_cursor"]
+        if not cursor:
+            break
+    starts = [i["started_at"] for i in items]
+    assert len(items) == 5 and starts == sorted(starts, reverse=True)
+    ups = client.get(url, params={"direction": "up"}, headers=h).json()["items"]
+    assert len(ups) == 3 and {i["direction"] for i in ups} == {"up"}
+    window = client.get(url, params={"since": (START + dt.timedelta(hours=1)).isoformat(),
+                                     "until": (START + dt.timedelta(hours=3)).isoformat()}, headers=h).json()
+    assert len(window["items"]) == 2
+    fig = client.get(f"{url}/plot", headers=h).json()
+    assert {t["name"] for t in fig["data"]} >= {"up: max |deviation|", "down: max |deviation|"}
+    trip_id = items[0]["trip_id"]
+    fig = client.get(f"/api/v1/installations/{iid}/trips/{trip_id}/plot", headers=h).json()
+    assert any(t["name"].endswith("deviation") for t in fig["data"]) and "layout" in fig

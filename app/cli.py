@@ -128,7 +128,8 @@ def run_worker(settings, threads: int) -> int:
     from app.jobs.reconciler import ReconcilerThread
     from app.jobs.runner import JobContext
 
-    warmup()
+    if settings.warmup:
+        warmup()
     ctx = JobContext.create(settings)
     queue = Queue(settings)
     queue.context = ctx

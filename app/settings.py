@@ -34,6 +34,7 @@ class Settings(BaseSettings):
         description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip "
         "(or the temporary stand-in while that module does not exist).",
     )
+    warmup: bool = Field(True, description="Workers compile/load the numba twin before taking work.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")
     sqlite_busy_timeout_s: float = Field(15.0, ge=0)
     host: str = "127.0.0.1"

@@ -21,7 +21,7 @@ from app.services.storage import Upload
 
 log = logging.getLogger(__name__)
 
-ERRORS = {code: {"model": schemas.ErrorBody} for code in (401, 403, 404, 409, 413, 415, 422, 503)}
+ERRORS = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
 
 Id = Annotated[int, Path(ge=1, le=2**31 - 1)]

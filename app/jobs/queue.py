@@ -24,9 +24,13 @@ TASK_NAME = "liftmon.run_job"
 
 def _make_huey(settings: Settings) -> Huey:
     if settings.redis_url:
-        # socket_timeout must exceed huey's blocking read_timeout (1 s).
-        return RedisHuey(settings.queue_name, url=settings.redis_url, results=False,
-                         socket_connect_timeout=2, socket_timeout=10, health_check_interval=30)
+        import redis
+
+        # Fail fast when Redis is down (the upload is accepted anyway); socket_timeout must exceed
+        # huey's blocking read_timeout (1 s).
+        pool = redis.ConnectionPool.from_url(settings.redis_url, socket_connect_timeout=2, socket_timeout=10,
+                                             health_check_interval=30)
+        return RedisHuey(settings.queue_name, connection_pool=pool, results=False)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     return SqliteHuey(settings.queue_name, filename=str(settings.data_dir / "queue.db"), results=False,
                       timeout=10)

@@ -34,14 +34,38 @@ Friction = Literal["contact", "input"]
 
 @dataclass(frozen=True)
 class LiftModelConfig:
-    """Which components a model has. Read once when the model is built."""
+    """Which components a model has. Read once, when the model is built.
+
+    The paper's groups (Table 2) map onto these switches: a ``controller``; b ``motor="dq"``;
+    c ``motor="q"``; d ``machine_set="vertical"``; e ``vertical``; f the sheave (always present);
+    g/h cabin/counterweight friction as inputs (augmented to unknown inputs by
+    ``liftcore.models``); i ``torque_input``. The twin has everything on, with lateral 6-DOF bodies
+    whose friction emerges from shoe contact.
+    """
 
     name: str = "twin"
     lateral: bool = True  # 6-DOF bodies with guide-shoe contact; else vertical-only bodies
+    vertical: bool = True  # elastic ropes and body heights as states; else rigid coupling z = r*phi
     cabin_friction: Friction = "contact"  # emerges from shoe contact, or an input force
     cw_friction: Friction = "contact"
     machine_set: Literal["full", "vertical", "rigid"] = "full"
-    controller: bool = True
+    motor: Literal["dq", "q", "torque-input"] = "dq"  # currents i_d,i_q / i_q only / torque as input
+    controller: bool = True  # FOC PI states; else the drive's voltages are inputs
+    torque_input: bool = False  # the sheave's drive torque is an input (group i) instead of the PMSM's
+
+    def __post_init__(self) -> None:
+        if self.lateral and not self.vertical:
+            raise ValueError("lateral body dynamics need the vertical dynamics (group e)")
+        if not self.vertical and self.machine_set != "rigid":
+            raise ValueError("the machine-set vibration (group d) needs the vertical dynamics (group e)")
+        if self.lateral and "input" in (self.cabin_friction, self.cw_friction):
+            raise ValueError("with lateral dynamics friction emerges from the shoes; it is not an input")
+        if not self.lateral and "contact" in (self.cabin_friction, self.cw_friction):
+            raise ValueError("without lateral dynamics friction must be an input")
+        if self.controller and self.motor == "torque-input":
+            raise ValueError("the controller (group a) needs a machine model (group b or c)")
+        if self.motor == "torque-input" and self.torque_input:
+            raise ValueError("torque is already an input without a machine model")
 
 
 TWIN = LiftModelConfig()
@@ -65,16 +89,25 @@ def _cross_small(theta, p):
     return (b * pz - g * py, g * px - a * pz, a * py - b * px)
 
 
-def guided_body(m: ModelBuilder, s: str, rails: tuple[int, int], lateral: bool, friction: Friction):
+def guided_body(m: ModelBuilder, s: str, rails: tuple[int, int], lateral: bool, friction: Friction,
+                rigid_height: sp.Expr | None = None):
     """A cabin (s='c') or counterweight (s='cw') with gravity and, if lateral, four guide shoes.
 
+    With ``rigid_height`` (no vertical dynamics) the body has no coordinate of its own: its height
+    is that expression of the sheave angle and its mass is carried by the sheave's inertia.
     Returns the height of the rope hitch as a function of the coordinates.
     """
     mass = m.param(f"m_{s}")
-    z, dz = m.coordinate(f"z_{s}", mass)
-    m.potential(mass * GRAVITY * z)
     ex, ey, ez = m.param(f"ex_{s}"), m.param(f"ey_{s}"), m.param(f"ez_{s}")
     hitch = m.param(f"hitch_{s}")
+    if rigid_height is not None:
+        m.potential(mass * GRAVITY * rigid_height)
+        velocity = m.time_derivative(rigid_height)
+        m.load(m.input(f"f_fric_{s}"), velocity, tag=f"guide_{s}", dissipative=False)
+        m.input_power += m.input(f"f_fric_{s}") * velocity
+        return rigid_height + hitch
+    z, dz = m.coordinate(f"z_{s}", mass)
+    m.potential(mass * GRAVITY * z)
     if not lateral:
         if friction == "input":
             m.external_force(f"z_{s}", m.input(f"f_fric_{s}"), tag=f"guide_{s}")
@@ -115,8 +148,6 @@ def guided_body(m: ModelBuilder, s: str, rails: tuple[int, int], lateral: bool, 
                     (m.coord(f"alpha_{s}").v, m.coord(f"beta_{s}").v, m.coord(f"gamma_{s}").v), p)[2]
                 f_coulomb = -RailMu(rail, 0, h) * normal * sp.tanh(v_slide / vscale)
                 m.load(f_coulomb, v_slide, tag=(f"guide_{s}", f"coulomb_{s}"))
-    if friction == "input":
-        m.external_force(f"z_{s}", m.input(f"f_fric_{s}"), tag=f"guide_{s}")
     # rope hitch at (0, 0, hitch) from the guide reference point
     ph = (-ex, -ey, hitch - ez)
     return z + hitch + _cross_small(theta, ph)[2]
@@ -149,72 +180,106 @@ def rope_side(m: ModelBuilder, s: str, stretch: sp.Expr, span: sp.Expr):
 def lift_model(cfg: LiftModelConfig = TWIN) -> SymbolicModel:
     """Assemble the lift model of configuration ``cfg`` from the component equations."""
     m = ModelBuilder(cfg.name)
-    w_ref = m.input("w_ref")
-
-    zc_hitch = guided_body(m, "c", (0, 1), cfg.lateral, cfg.cabin_friction)
-    zw_hitch = guided_body(m, "cw", (2, 3), cfg.lateral, cfg.cw_friction)
-
-    s_m, stator, dstator = machine_set(m, cfg.machine_set)
-    phi, omega = m.coordinate("phi", m.param("J_r"), rate_name="omega")
     r = m.param("r")
-    h_s = m.param("H_s")
-    # stretch = geometric span - unstretched span; see the module docstring for the phi convention
-    zc = m.coord("z_c").q
-    zw = m.coord("z_cw").q
-    stretch_c = r * phi + s_m - (zc_hitch - m.param("hitch_c"))
-    stretch_w = m.param("H_sum") - r * phi + s_m - (zw_hitch - m.param("hitch_cw"))
-    rope_side(m, "c", stretch_c, h_s - zc - m.param("hitch_c"))
-    rope_side(m, "cw", stretch_w, h_s - zw - m.param("hitch_cw"))
+
+    # machine set first: its deflection moves the sheave
+    s_m, stator, dstator = machine_set(m, cfg.machine_set)
+    sheave_inertia = m.param("J_r")
+    if not cfg.vertical:  # rigid ropes: the bodies move with the sheave rim
+        sheave_inertia = sheave_inertia + (m.param("m_c") + m.param("m_cw")) * r * r
+    phi, omega = m.coordinate("phi", sheave_inertia, rate_name="omega")
+
+    if cfg.vertical:
+        zc_hitch = guided_body(m, "c", (0, 1), cfg.lateral, cfg.cabin_friction)
+        zw_hitch = guided_body(m, "cw", (2, 3), cfg.lateral, cfg.cw_friction)
+        zc, zw = m.coord("z_c").q, m.coord("z_cw").q
+        # stretch = geometric span - unstretched span; see the module docstring for the phi convention
+        stretch_c = r * phi + s_m - (zc_hitch - m.param("hitch_c"))
+        stretch_w = m.param("H_sum") - r * phi + s_m - (zw_hitch - m.param("hitch_cw"))
+        h_s = m.param("H_s")
+        rope_side(m, "c", stretch_c, h_s - zc - m.param("hitch_c"))
+        rope_side(m, "cw", stretch_w, h_s - zw - m.param("hitch_cw"))
+    else:
+        zc = r * phi
+        zw = m.param("H_sum") - r * phi
+        guided_body(m, "c", (0, 1), False, "input", rigid_height=zc)
+        guided_body(m, "cw", (2, 3), False, "input", rigid_height=zw)
 
     # sheave bearing and motor act between rotor and stator
     w_rel = omega - dstator
     m.damper(phi - stator, m.param("b_r"))
-
-    # PMSM in dq (amplitude-invariant: P = 3/2 (v_d i_d + v_q i_q))
-    i_d, i_q = m.state("i_d"), m.state("i_q")
     pp, psi, R = m.param("pole_pairs"), m.param("psi"), m.param("R_s")
     Ld, Lq = m.param("L_d"), m.param("L_q")
     w_e = pp * w_rel
 
-    # field-oriented control with back-EMF / cross-coupling feed-forward
-    x_s, x_q, x_d = m.state("x_s"), m.state("x_q"), m.state("x_d")
-    e_w = w_ref - w_rel
-    iq_ref = m.param("kp_w") * e_w + m.param("ki_w") * x_s
-    e_q, e_d = iq_ref - i_q, -i_d
-    v_q = m.param("kp_i") * e_q + m.param("ki_i") * x_q + w_e * (Ld * i_d + psi)
-    v_d = m.param("kp_i") * e_d + m.param("ki_i") * x_d - w_e * Lq * i_q
-    m.rhs("x_s", e_w)
-    m.rhs("x_q", e_q)
-    m.rhs("x_d", e_d)
+    i_d = m.state("i_d") if cfg.motor == "dq" else sp.Integer(0)
+    i_q = m.state("i_q") if cfg.motor in ("dq", "q") else None
+    if i_q is not None:
+        torque = sp.Rational(3, 2) * pp * (psi * i_q + (Ld - Lq) * i_d * i_q)
+        if cfg.controller:
+            # field-oriented control with back-EMF / cross-coupling feed-forward
+            w_ref = m.input("w_ref")
+            x_s, x_q = m.state("x_s"), m.state("x_q")
+            e_w = w_ref - w_rel
+            iq_ref = m.param("kp_w") * e_w + m.param("ki_w") * x_s
+            e_q = iq_ref - i_q
+            v_q = m.param("kp_i") * e_q + m.param("ki_i") * x_q + w_e * (Ld * i_d + psi)
+            m.rhs("x_s", e_w)
+            m.rhs("x_q", e_q)
+            if cfg.motor == "dq":
+                x_d = m.state("x_d")
+                v_d = m.param("kp_i") * (-i_d) + m.param("ki_i") * x_d - w_e * Lq * i_q
+                m.rhs("x_d", -i_d)
+        else:  # the drive's measured voltages drive the machine model
+            v_q = m.input("v_q")
+            v_d = m.input("v_d") if cfg.motor == "dq" else sp.Integer(0)
+        if cfg.motor == "dq":
+            m.rhs("i_d", (v_d - R * i_d + w_e * Lq * i_q) / Ld)
+            m.input_power += sp.Rational(3, 2) * v_d * i_d
+            m.loss += sp.Rational(3, 2) * R * i_d * i_d
+            m.stored += sp.Rational(3, 4) * Ld * i_d * i_d
+        m.rhs("i_q", (v_q - R * i_q - w_e * (Ld * i_d + psi)) / Lq)
+        m.input_power += sp.Rational(3, 2) * v_q * i_q
+        m.loss += sp.Rational(3, 2) * R * i_q * i_q
+        m.stored += sp.Rational(3, 4) * Lq * i_q * i_q
+    if cfg.torque_input or i_q is None:
+        # group i (or no machine model): the drive torque on the sheave is an input
+        tau = m.input("tau")
+        m.load(tau, w_rel, dissipative=False)
+        m.input_power += tau * w_rel
+    else:
+        m.load(torque, w_rel, dissipative=False)
 
-    m.rhs("i_d", (v_d - R * i_d + w_e * Lq * i_q) / Ld)
-    m.rhs("i_q", (v_q - R * i_q - w_e * (Ld * i_d + psi)) / Lq)
-    torque = sp.Rational(3, 2) * pp * (psi * i_q + (Ld - Lq) * i_d * i_q)
-    m.load(torque, w_rel, dissipative=False)
-    m.input_power += sp.Rational(3, 2) * (v_d * i_d + v_q * i_q)
-    m.loss += sp.Rational(3, 2) * R * (i_d * i_d + i_q * i_q)
-    m.stored += sp.Rational(3, 4) * (Ld * i_d * i_d + Lq * i_q * i_q)
-
-    # sensors and ground truth
+    # sensors and ground truth: only what this model describes
     m.output("phi", phi - stator)
     m.output("alpha", m.rate_of("omega") - (m.rate_of("dalpha_m") if cfg.machine_set == "full" else 0))
-    m.output("i_q", i_q)
-    m.output("i_d", i_d)
-    m.output("v_q", v_q)
-    m.output("v_d", v_d)
-    m.output("a_cabin", m.rate_of("dz_c"))
-    m.output("z_cabin", zc)
-    m.output("f_rope_cabin", m.tagged_force("rope_c", "z_c"))
-    m.output("f_rope_cw", m.tagged_force("rope_cw", "z_cw"))
-    m.output("f_fric_cabin", m.tagged_force("guide_c", "z_c"))
-    m.output("f_fric_cw", m.tagged_force("guide_cw", "z_cw"))
-    m.output("f_coulomb_cabin", m.tagged_force("coulomb_c", "z_c"))
-    m.output("f_coulomb_cw", m.tagged_force("coulomb_cw", "z_cw"))
-    m.output("v_cabin", m.coord("z_c").v)
+    if i_q is not None:
+        m.output("i_q", i_q)
+        if cfg.motor == "dq":
+            m.output("i_d", i_d)
+        if cfg.controller:
+            m.output("v_q", v_q)
+            if cfg.motor == "dq":
+                m.output("v_d", v_d)
+        m.output("torque", torque)
+    if cfg.vertical:
+        m.output("a_cabin", m.rate_of("dz_c"))
+        m.output("z_cabin", zc)
+        m.output("f_rope_cabin", m.tagged_force("rope_c", "z_c"))
+        m.output("f_rope_cw", m.tagged_force("rope_cw", "z_cw"))
+        m.output("v_cabin", m.coord("z_c").v)
+        if cfg.machine_set == "rigid":  # the support carries the machine and both rope sides
+            m.output("f_support", m.param("m_m") * GRAVITY + m.tagged_force("rope_c", "z_c")
+                     + m.tagged_force("rope_cw", "z_cw"))
+    else:
+        m.output("z_cabin", zc)
+        m.output("v_cabin", r * omega)
     m.output("z_cw", zw)
-    m.output("torque", torque)
-    if cfg.machine_set == "rigid":
-        m.output("f_support", m.tagged_force("rope_c", "z_c") + m.tagged_force("rope_cw", "z_cw"))
+    if cfg.lateral:
+        m.output("f_fric_cabin", m.tagged_force("guide_c", "z_c"))
+        m.output("f_fric_cw", m.tagged_force("guide_cw", "z_cw"))
+        m.output("f_coulomb_cabin", m.tagged_force("coulomb_c", "z_c"))
+        m.output("f_coulomb_cw", m.tagged_force("coulomb_cw", "z_cw"))
 
     if cfg == TWIN:
         m.order(TWIN_STATE_ORDER)

@@ -137,6 +137,7 @@ def trip_log(result: TwinResult, *, trip_id: str, mode: str = "commissioning",
     if truth:
         columns.update({col: result.outputs[out] for col, out in TRUTH.items()})
     extra: dict[str, Any] = {
+        "start_height_m": float(result.outputs["z_cabin"][0]),
         "load_offset": list(result.load_offset),
         "faults": [{"kind": type(f).__name__, **dataclasses.asdict(f)} for f in faults],
         "seed": seed,

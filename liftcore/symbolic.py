@@ -181,9 +181,13 @@ class ModelBuilder:
             self._add(name, -d, tag)
         self.stored += V
 
+    def time_derivative(self, expr: sp.Expr) -> sp.Expr:
+        """d expr/dt for an expression of the coordinates (chain rule through their rates)."""
+        return sum((d * self.coord(n).v for n, d in self._grad(expr).items()), sp.Integer(0))
+
     def damper(self, delta: sp.Expr, c: sp.Expr, tag: Tag = None) -> sp.Expr:
         grad = self._grad(delta)
-        rate = sum((d * self.coord(n).v for n, d in grad.items()), sp.Integer(0))
+        rate = self.time_derivative(delta)
         for name, d in grad.items():
             self._add(name, -c * rate * d, tag)
         self.loss += c * rate * rate

@@ -1,0 +1,235 @@
+"""Extended Kalman filtering of trips with an estimation model (the paper's Algorithm 1).
+
+The filter itself is the compiled whole-trip kernel ``ekf_run`` generated for each model (see
+:mod:`liftcore.codegen`): one call runs a trip. This module prepares what it needs from a trip
+log: the model inputs (speed reference, virtual inputs from the twin, drive voltages or torque where
+the model takes them), the measurements of the chosen sensor set, the initial state (the model's
+static equilibrium at the trip's start height) and the tuning (Q, R, P0), and wraps the result.
+
+The filter knows nothing of lifts: a model is data (its compiled functions and names), and the
+unknown-input augmentation is a transformation of the model (:func:`liftcore.models.augment`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from .io import TripLog
+from .models import Model, ModelError, build_model
+from .params import LiftParams
+from .sensors import SensorNoise, default_noise
+from .twin import TwinResult, parameter_values
+from . import twin as _twin
+
+#: Default process noise per step (variance), by state name; unknown inputs are random walks.
+DEFAULT_Q: dict[str, float] = {
+    "phi": 1e-12, "omega": 1e-6, "z_c": 1e-10, "dz_c": 1e-6, "z_cw": 1e-10, "dz_cw": 1e-6,
+    "z_m": 1e-14, "dz_m": 1e-8, "i_d": 1e-4, "i_q": 1e-4, "x_s": 1e-8, "x_q": 1e-8, "x_d": 1e-8,
+    "f_fric_c": 1.0, "f_fric_cw": 1.0, "tau": 1e-2,
+}
+#: Default initial variance by state name.
+DEFAULT_P0: dict[str, float] = {
+    "phi": 1e-6, "omega": 1e-6, "z_c": 1e-6, "dz_c": 1e-6, "z_cw": 1e-6, "dz_cw": 1e-6,
+    "z_m": 1e-10, "dz_m": 1e-8, "i_d": 1e-2, "i_q": 1e-2, "x_s": 1e-4, "x_q": 1e-4, "x_d": 1e-4,
+    "f_fric_c": 400.0, "f_fric_cw": 400.0, "tau": 1.0,
+}
+
+
+def measurement_variance(channel: str, noise: SensorNoise) -> float:
+    """R entry of a channel from its sensor's noise (an encoder: quantisation q²/12)."""
+    if channel == "phi":
+        q = 2 * math.pi / noise.counts_per_rev if noise.counts_per_rev else 0.0
+        return max(noise.phi ** 2 + q * q / 12.0, 1e-14)
+    return max(getattr(noise, channel) ** 2, 1e-14)
+
+
+@dataclass(frozen=True)
+class Tuning:
+    """Q (per-step process variances), R (measurement variances) and P0, by name.
+
+    ``q_scale`` multiplies Q (the epsilon of the paper's automatic tuning, section 3.2).
+    """
+
+    q: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_Q))
+    p0: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_P0))
+    r: Mapping[str, float] | None = None  # None: from the preset's sensor noise
+    q_scale: float = 1.0
+
+    def matrices(self, model: Model, channels: tuple[str, ...], noise: SensorNoise):
+        try:
+            Q = np.diag([self.q[s] * self.q_scale for s in model.state_names])
+            P0 = np.diag([self.p0[s] for s in model.state_names])
+        except KeyError as exc:
+            raise ModelError(f"tuning has no Q/P0 entry for state {exc.args[0]!r}") from None
+        r = self.r or {}
+        R = np.diag([r.get(c, measurement_variance(c, noise)) for c in channels])
+        return Q, R, P0
+
+
+@dataclass(frozen=True)
+class EKFResult:
+    """Estimates of one trip: posterior states and variances, innovations and NIS per sample."""
+
+    t: np.ndarray
+    states: np.ndarray
+    variances: np.ndarray
+    innovations: np.ndarray
+    nis: np.ndarray
+    model: Model
+    sensor_set: str
+    channels: tuple[str, ...]
+    inputs: dict[str, np.ndarray]
+
+    def estimate(self, state: str) -> np.ndarray:
+        return self.states[:, self.model.index(state)]
+
+    def variance(self, state: str) -> np.ndarray:
+        return self.variances[:, self.model.index(state)]
+
+    @property
+    def height(self) -> np.ndarray:
+        """Estimated cabin height (z_c, or r*phi for rigid models is not available here)."""
+        if "z_c" in self.model.state_names:
+            return self.estimate("z_c")
+        raise ModelError(f"model {self.model.name} has no cabin height state (group e)")
+
+
+def start_height(log: TripLog) -> float:
+    """The cabin height at the start of a trip: metadata ``extra.start_height_m`` or ``z_cabin[0]``."""
+    h = log.meta.extra.get("start_height_m")
+    if h is not None:
+        return float(h)
+    if log.has("z_cabin"):
+        return float(log["z_cabin"][0])
+    raise ModelError("the trip log has no start height: set metadata extra.start_height_m "
+                     "(the lift controller's position at departure) or include a z_cabin channel")
+
+
+def twin_for_log(log: TripLog, params: LiftParams) -> TwinResult:
+    """Run the twin with a trip's own inputs: its speed reference and load (load centred)."""
+    return _twin.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, start_height(log),
+                     load_kg=log.meta.load_kg or 0.0)
+
+
+def model_inputs(model: Model, log: TripLog, params: LiftParams, twin_result: TwinResult | None,
+                 cw_friction: str = "twin") -> dict[str, np.ndarray]:
+    """The model's input signals for a trip (each an array over the log's samples)."""
+    n = log.n_rows
+    out: dict[str, np.ndarray] = {}
+    for name in model.input_names:
+        if name == "w_ref":
+            out[name] = np.asarray(log["w_ref"], float)
+        elif name in ("v_q", "v_d"):
+            _need_channel(log, name, model)
+            out[name] = np.asarray(log[name], float)
+        elif name == "tau":  # no machine model: torque from the measured currents
+            _need_channel(log, "i_q", model)
+            mo = params.motor
+            i_d = np.asarray(log["i_d"], float) if log.has("i_d") else np.zeros(n)
+            i_q = np.asarray(log["i_q"], float)
+            out[name] = 1.5 * mo.pole_pairs * (mo.flux_linkage * i_q
+                                               + (mo.inductance_d - mo.inductance_q) * i_d * i_q)
+        elif name == "f_fric_cw":
+            if cw_friction == "zero":
+                out[name] = np.zeros(n)
+            elif cw_friction == "twin":
+                if twin_result is None:
+                    raise ModelError("counterweight friction 'twin' needs the twin's run of this trip")
+                out[name] = twin_result.outputs["f_fric_cw"]
+            else:
+                raise ModelError(f"cw_friction must be 'twin' or 'zero' for a virtual input, got {cw_friction!r}")
+        elif name == "f_fric_c":
+            if twin_result is None:
+                raise ModelError("cabin friction as a virtual input needs the twin's run of this trip")
+            out[name] = twin_result.outputs["f_fric_cabin"]
+        else:
+            raise ModelError(f"no source for model input {name!r}")
+    return out
+
+
+def _need_channel(log: TripLog, channel: str, model: Model) -> None:
+    if not log.has(channel):
+        raise ModelError(f"the trip log lacks channel {channel!r}, which model {model.name} needs")
+
+
+def initial_state(model: Model, p: np.ndarray, height: float, u0: np.ndarray,
+                  guess: Mapping[str, float] | None = None) -> np.ndarray:
+    """The model's static equilibrium at ``height`` (least-squares Newton, exact Jacobian).
+
+    Held fixed: the height (z_c, or phi = height/r for rigid models) and the friction unknowns
+    (zero at rest). Free directions the equations leave undetermined keep the ``guess`` values.
+    """
+    names = list(model.state_names)
+    n = len(names)
+    x = np.zeros(n)
+    for k, v in (guess or {}).items():
+        if k in names:
+            x[names.index(k)] = v
+    fixed = {i for i, s in enumerate(names) if s in ("f_fric_c", "f_fric_cw")}
+    r = p[model.param_names.index("r")]
+    if "z_c" in names:
+        anchor = names.index("z_c")
+        x[anchor] = height
+        x[names.index("phi")] = height / r
+        if "z_cw" in names:
+            x[names.index("z_cw")] = p[model.param_names.index("H_sum")] - height
+    else:
+        anchor = names.index("phi")
+        x[anchor] = height / r
+    fixed.add(anchor)
+    free = [i for i in range(n) if i not in fixed]
+    rows = [i for i in range(n) if i not in fixed or i == anchor]
+    for _ in range(30):
+        f = model.f(x, u0, p)
+        if np.max(np.abs(f[rows])) < 1e-9:
+            break
+        J = model.A(x, u0, p)
+        step, *_ = np.linalg.lstsq(J[np.ix_(rows, free)], -f[rows], rcond=None)
+        x[free] += step
+    return x
+
+
+def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParams, *,
+            twin_result: TwinResult | None = None, cw_friction: str = "twin",
+            tuning: Tuning | None = None, noise: SensorNoise | None = None,
+            n_sub: int | None = None) -> EKFResult:
+    """Run the EKF of ``model`` with ``sensor_set`` over a trip log.
+
+    ``cw_friction``: ``twin`` (virtual input from the twin's run of the same trip), ``zero``, or
+    ``estimate`` (the model is extended with group h, estimating it as an unknown input).
+    """
+    if isinstance(model, str):
+        model = build_model(model)
+    if cw_friction == "estimate" and "h" not in model.groups:
+        model = build_model(model.groups | {"h"}, name=f"{model.name}+h")
+    rows = model.sensor_rows(sensor_set)
+    for ch in rows.channels + rows.input_channels:
+        _need_channel(log, ch, model)
+    needs_twin = any(u in ("f_fric_cw", "f_fric_c") for u in model.input_names) and cw_friction == "twin"
+    if twin_result is None and (needs_twin or "f_fric_c" in model.input_names):
+        twin_result = twin_for_log(log, params)
+    inputs = model_inputs(model, log, params, twin_result, cw_friction)
+    U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names])
+                             if model.input_names else np.zeros((log.n_rows, 0)))
+    Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
+    values = parameter_values(params, log.meta.load_kg or 0.0)
+    p = model.parameters(values)
+    noise = noise or default_noise(params.name)
+    Q, R, P0 = (tuning or Tuning()).matrices(model, rows.channels, noise)
+    guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
+    x0 = initial_state(model, p, start_height(log), U[0], guess)
+    dt = 1.0 / log.meta.rate_hz
+    if n_sub is None:
+        lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
+        n_sub = _twin.substeps(log.meta.rate_hz, lam)
+    n, nx, m = log.n_rows, model.n_states, len(rows.channels)
+    X, Pd = np.empty((n, nx)), np.empty((n, nx))
+    NU, NIS = np.empty((n, m)), np.empty(n)
+    FT, MT = np.zeros((0, 7)), np.zeros((4, 5))
+    model.module.ekf_run(x0, P0, U, Z, rows.rows, Q, R, dt, n_sub, p, FT, MT, X, Pd, NU, NIS)
+    return EKFResult(t=np.asarray(log["t"], float), states=X, variances=Pd, innovations=NU, nis=NIS,
+                     model=model, sensor_set=sensor_set, channels=rows.channels, inputs=inputs)

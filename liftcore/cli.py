@@ -139,13 +139,116 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- estimate ---------------------------------------------------------------------------------------
+
+#: est_* columns written by ``liftmon estimate``: column -> (source, name); source "state" or "output".
+ESTIMATE_COLUMNS = {
+    "est_f_fric_cabin": ("state", "f_fric_c"),
+    "est_f_fric_cw": ("state", "f_fric_cw"),
+    "est_torque": ("state", "tau"),
+    "est_z_cabin": ("state", "z_c"),
+    "est_v_cabin": ("state", "dz_c"),
+    "est_z_cw": ("state", "z_cw"),
+}
+#: est_* column -> the true_* column it is compared with
+TRUTH_OF = {
+    "est_f_fric_cabin": "true_f_fric_cabin", "est_f_fric_cw": "true_f_fric_cw",
+    "est_z_cabin": "true_z_cabin", "est_v_cabin": "true_v_cabin", "est_z_cw": "true_z_cw",
+}
+
+
+def estimate_columns(res, twin_result) -> dict[str, np.ndarray]:
+    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction)."""
+    cols: dict[str, np.ndarray] = {}
+    for col, (_, state) in ESTIMATE_COLUMNS.items():
+        if state in res.model.state_names:
+            cols[col] = res.estimate(state)
+            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(res.variance(state), 0.0))
+    if "est_f_fric_cw" not in cols and "f_fric_cw" in res.inputs:
+        cols["est_f_fric_cw"] = res.inputs["f_fric_cw"]  # the virtual input the filter used
+    if twin_result is not None:
+        cols["est_twin_f_fric_cabin"] = twin_result.outputs["f_fric_cabin"]
+        cols["est_twin_f_fric_cw"] = twin_result.outputs["f_fric_cw"]
+    return cols
+
+
+def estimate_summary(log, res, cols: dict[str, np.ndarray], runtime_s: float) -> dict:
+    v = cols.get("est_v_cabin")
+    moving = np.abs(v) > 0.05 * np.abs(v).max() if v is not None else np.ones(log.n_rows, bool)
+    summary: dict = {
+        "trip_id": log.meta.trip_id,
+        "model": res.model.name,
+        "groups": "".join(sorted(res.model.groups)),
+        "states": list(res.model.state_names),
+        "sensors": res.sensor_set,
+        "channels": list(res.channels),
+        "samples": log.n_rows,
+        "rate_hz": log.meta.rate_hz,
+        "ekf_seconds": runtime_s,
+        "us_per_step": 1e6 * runtime_s / max(1, log.n_rows - 1),
+        "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
+        "rmse": {},
+    }
+    for est, true in TRUTH_OF.items():
+        if est in cols and log.has(true):
+            err = cols[est][moving] - np.asarray(log[true])[moving]
+            truth = np.asarray(log[true])[moving]
+            summary["rmse"][est.removeprefix("est_")] = {
+                "rmse": float(np.sqrt(np.mean(err ** 2))),
+                "relative_to_peak_to_peak": float(np.sqrt(np.mean(err ** 2)) / max(np.ptp(truth), 1e-12)),
+            }
+    if "est_twin_f_fric_cabin" in cols and "est_f_fric_cabin" in cols and "est_z_cabin" in cols:
+        dev = (cols["est_f_fric_cabin"] - cols["est_twin_f_fric_cabin"]) * moving
+        k = int(np.argmax(np.abs(dev)))
+        summary["kpi"] = {
+            "rms_deviation_n": float(np.sqrt(np.mean(dev[moving] ** 2))),
+            "max_deviation_n": float(dev[k]),
+            "max_deviation_height_m": float(cols["est_z_cabin"][k]),
+        }
+    return summary
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from . import estimation
+    from .io import TripLogError, load_trip, write_trip
+    from .models import ModelError
+    from .params import preset
+
+    try:
+        log = load_trip(args.trip)
+    except (TripLogError, OSError) as exc:
+        raise CommandError(f"cannot use trip log {args.trip!r}: {exc}") from None
+    params = preset(args.preset)
+    try:
+        twin_result = estimation.twin_for_log(log, params)
+        t0 = time.perf_counter()
+        res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
+                                 cw_friction=args.cw_friction)
+        runtime = time.perf_counter() - t0
+    except (ModelError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+    cols = estimate_columns(res, twin_result)
+    if args.output:
+        write_trip(log.with_columns(cols), args.output)
+    summary = estimate_summary(log, res, cols, runtime)
+    if args.output:
+        summary["output"] = args.output
+    json.dump(summary, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
 def cmd_warmup(args: argparse.Namespace) -> int:
     import time
 
-    from . import twin
+    from . import estimation
     t0 = time.perf_counter()
-    twin.warmup()
-    print(f"twin generated and compiled in {time.perf_counter() - t0:.1f} s (cached for later runs)")
+    estimation.warmup()
+    print(f"twin and estimation model x5np ready in {time.perf_counter() - t0:.1f} s "
+          f"(generated code and numba cache reused by later runs)")
     return 0
 
 
@@ -176,6 +279,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--trip-id", default="sim-0001", help="trip id recorded in the log's metadata")
     s.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.parquet or OUT.csv")
     s.set_defaults(func=cmd_simulate)
+
+    e = sub.add_parser("estimate", help="estimate a trip's guide friction with the twin and an EKF",
+                       description="Run the twin with the trip's inputs (virtual inputs), run the EKF "
+                                   "of an estimation model with a sensor set, write est_* columns and "
+                                   "print a JSON summary (with RMSE against true_* columns if present).")
+    e.add_argument("trip", metavar="TRIP", help="trip log (.parquet, .csv or .json)")
+    e.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    e.add_argument("--model", default="x5np", help="catalogue model (x1..x13, x5np) or groups, e.g. abefg")
+    e.add_argument("--sensors", default="y6", help="sensor set y1..y18")
+    e.add_argument("--cw-friction", choices=("twin", "estimate", "zero"), default="twin",
+                   help="counterweight friction: the twin's prediction (virtual input), estimated, or zero")
+    e.add_argument("-o", "--output", metavar="OUT", help="write the log with est_* columns (.parquet/.csv)")
+    e.set_defaults(func=cmd_estimate)
 
     w = sub.add_parser("warmup", help="generate and compile the twin once (numba cache)")
     w.set_defaults(func=cmd_warmup)

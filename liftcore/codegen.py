@@ -76,8 +76,9 @@ class _NumbaPrinter(PythonCodePrinter):
     def _print_Pow(self, expr, rational=False):  # noqa: N802
         base, e = expr.args
         if e.is_Integer and 1 < int(e) <= 4:
+            # parenthesised as a whole: the Mul printer treats a Pow as one factor (y/x**2)
             b = self.parenthesize(base, 100)
-            return "*".join([b] * int(e))
+            return "(" + "*".join([b] * int(e)) + ")"
         if e == -1:
             return f"1.0/{self.parenthesize(base, 100)}"
         return super()._print_Pow(expr, rational=rational)

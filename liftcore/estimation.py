@@ -233,3 +233,10 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     model.module.ekf_run(x0, P0, U, Z, rows.rows, Q, R, dt, n_sub, p, FT, MT, X, Pd, NU, NIS)
     return EKFResult(t=np.asarray(log["t"], float), states=X, variances=Pd, innovations=NU, nis=NIS,
                      model=model, sensor_set=sensor_set, channels=rows.channels, inputs=inputs)
+
+
+def warmup(models_to_build: tuple[str, ...] = ("x5np",)) -> None:
+    """Generate and compile the twin and the given estimation models (numba's on-disk cache)."""
+    _twin.warmup()
+    for name in models_to_build:
+        build_model(name)

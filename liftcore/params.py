@@ -190,7 +190,7 @@ class LiftParams:
     cabin_rails: RailGeometry
     counterweight_rails: RailGeometry
     motion: MotionParams
-    load_height: float = 0.0  # m, height of a load's centre of mass above the cabin guide reference point
+    load_height: float = p(0.0, "m", "height of a load's centre of mass above the cabin guide reference point")
 
     def replace(self, **changes: Any) -> "LiftParams":
         """A copy with whole sub-systems replaced, e.g. ``replace(motor=MotorParams(...))``."""

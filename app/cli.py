@@ -333,7 +333,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             else:
                 r = client.post(f"{base}/api/v1/installations", json={
                     "name": f"demo-{name}", "preset": "test-bench",
-                    "alarms": {"threshold_n": args.threshold, "k": 3, "n": 5}})
+                    "alarms": {"threshold_n": args.threshold, "k": 2, "n": 3}})
                 r.raise_for_status()
                 inst = r.json()
             faults = [rails.parse_fault(s) for s in specs]
@@ -402,7 +402,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--installations", type=int, default=len(DEMO_FLEET))
     d.add_argument("--trips", type=int, default=6, help="trips per installation")
     d.add_argument("--rate", type=float, default=500.0, help="log rate (Hz)")
-    d.add_argument("--threshold", type=float, default=2.0, help="alarm threshold (N)")
+    d.add_argument("--threshold", type=float, default=5.0, help="alarm threshold (N)")
     d.set_defaults(func=cmd_demo)
 
 

@@ -179,3 +179,25 @@ def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
     trip_id = items[0]["trip_id"]
     fig = client.get(f"/api/v1/installations/{iid}/trips/{trip_id}/plot", headers=h).json()
     assert any(t["name"].endswith("deviation") for t in fig["data"]) and "layout" in fig
+
+
+def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, worker):
+    """A trip simulated by the digital twin with a misaligned rail joint at 1.25 m, uploaded over HTTP:
+    the stored deviation profile peaks at the joint."""
+    from liftcore import io, params, rails, sensors, twin
+
+    p = params.preset("test-bench")
+    faults = [rails.parse_fault("joint:1.25:1.0")]
+    res = twin.simulate_trip(p, 0.4, 2.1, faults=faults, rate_hz=500.0)
+    log = sensors.trip_log(res, trip_id="twin-1", mode="service", faults=faults, start_time=START)
+    acc = upload(client, installation["id"], keys["a_uploader"], body=io.write_trip_bytes(log, "parquet"))
+    assert acc.status_code == 202, acc.text
+    assert worker.drain() == 1
+    trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc.json()['trip_id']}",
+                      headers=keys["a_viewer"]).json()
+    (prof,) = trip["profiles"]
+    dev = np.array([np.nan if x is None else x for x in prof["deviation"]])
+    edges = np.array(prof["bin_edges"])
+    peak = (0.5 * (edges[:-1] + edges[1:]))[np.nanargmax(np.abs(dev))]
+    assert abs(peak - 1.25) <= 0.05, peak
+    assert abs(trip["kpis"][0]["max_deviation_height"] - 1.25) <= 0.05

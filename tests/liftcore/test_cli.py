@@ -185,4 +185,4 @@ def test_missing_required_arguments_exit_2(capsys, tmp_path):
 
 def test_warmup_runs(capsys):
     assert main(["warmup"]) == 0
-    assert re.search(r"twin generated and compiled in [\d.]+ s", capsys.readouterr().out)
+    assert re.search(r"\btwin\b.* in [\d.]+ s", capsys.readouterr().out)

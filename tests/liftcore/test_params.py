@@ -70,12 +70,9 @@ def test_field_info_works_on_classes_and_instances():
     assert field_info(MotorParams)["resistance"] == ("Ohm", "stator phase resistance")
 
 
-@pytest.mark.xfail(strict=True, reason="liftcore bug: LiftParams.load_height is a plain field "
-                                       "without unit/doc metadata (reported to the owner)")
 def test_lift_level_parameters_have_a_unit_and_a_doc():
-    info = field_info(LiftParams)
-    unit, doc = info["load_height"]
-    assert unit == "m" and doc
+    unit, doc = field_info(LiftParams)["load_height"]
+    assert unit == "m" and len(doc.split()) >= 2
 
 
 def test_with_overrides_changes_only_the_named_fields():

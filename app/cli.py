@@ -108,19 +108,24 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 # -- worker -----------------------------------------------------------------------------------------------
 
 def warmup() -> None:
-    """Compile/load the numba code before taking work, so the first job is not slow."""
-    try:
-        from liftcore import twin
-    except ImportError:
-        return
-    if hasattr(twin, "warmup"):
+    """Compile/load the numba code (twin, then estimator) before taking work, so the first job is not
+    slow. Each module's ``warmup`` is optional (guarded) and a failing one is logged, not fatal."""
+    import importlib
+
+    for name in ("liftcore.twin", "liftcore.estimation"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        if not hasattr(mod, "warmup"):
+            continue
         t0 = time.perf_counter()
         try:
-            twin.warmup()
-        except Exception:  # a broken twin must not keep the worker from serving other jobs' errors
-            log.exception("twin warmup failed")
-            return
-        log.info("twin warmed up in %.1f s", time.perf_counter() - t0)
+            mod.warmup()
+        except Exception:  # a broken model must not keep the worker from recording jobs' errors
+            log.exception("%s.warmup failed", name)
+            continue
+        log.info("%s warmed up in %.1f s", name, time.perf_counter() - t0)
 
 
 def run_worker(settings, threads: int) -> int:

@@ -188,6 +188,27 @@ class TripPublic(BaseModel):
     profiles: list[ProfilePublic]
 
 
+class TripSummary(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    trip_uid: str
+    started_at: dt.datetime
+    mode: str
+    n_samples: int
+    duration_s: float
+    created_at: dt.datetime
+
+
+class TripPage(BaseModel):
+    items: list[TripSummary]
+    next_cursor: str | None = None
+
+
+class JobPage(BaseModel):
+    items: list[JobPublic]
+    next_cursor: str | None = None
+
+
 class AlarmPublic(BaseModel):
     model_config = ConfigDict(from_attributes=True)
     id: int

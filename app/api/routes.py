@@ -166,6 +166,13 @@ def _profile(p) -> schemas.ProfilePublic:
                                  estimated=p.estimated, twin=p.twin, deviation=p.deviation, measured=p.measured)
 
 
+@router.get("/installations/{installation_id}/trips", response_model=schemas.TripPage, tags=["trips"])
+def list_trips(installation_id: Id, s: SessionDep, who: Viewer, limit: Limit = 100,
+               cursor: str | None = Query(None, max_length=200)):
+    rows, nxt = trips.list_trips(s, who, installation_id, limit, cursor)
+    return schemas.TripPage(items=[schemas.TripSummary.model_validate(t) for t in rows], next_cursor=nxt)
+
+
 @router.get("/installations/{installation_id}/trips/{trip_id}", response_model=schemas.TripPublic, tags=["trips"])
 def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
     trip = trips.get_trip(s, who, installation_id, trip_id)
@@ -244,6 +251,13 @@ def _get_job(s, who, job_id: int) -> Job:
     if job is None:
         raise NotFound(f"job {job_id} not found")
     return job
+
+
+@router.get("/jobs", response_model=schemas.JobPage, tags=["jobs"])
+def list_jobs(s: SessionDep, who: Reader, status: schemas.JobStatus | None = None, limit: Limit = 100,
+              cursor: str | None = Query(None, max_length=200)):
+    rows, nxt = trips.list_jobs(s, who, status, limit, cursor)
+    return schemas.JobPage(items=[_job(j) for j in rows], next_cursor=nxt)
 
 
 @router.get("/jobs/{job_id}", response_model=schemas.JobPublic, tags=["jobs"])

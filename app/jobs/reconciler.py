@@ -46,7 +46,10 @@ def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) 
             log.warning("dispatch of job %s failed (%s: %s); it stays queued", jid, type(exc).__name__, exc)
             break
         sent.append(jid)
-    mark_dispatched(sessions, sent)
+    try:
+        mark_dispatched(sessions, sent)
+    except Exception as exc:  # the job is in the queue; a later reconcile may dispatch it again (harmless)
+        log.warning("could not record dispatch of jobs %s (%s)", sent, type(exc).__name__)
     return sent
 
 

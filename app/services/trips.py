@@ -150,3 +150,42 @@ def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
     profiles = list(s.scalars(select(TripProfile).where(TripProfile.trip_id == trip.id)
                               .order_by(TripProfile.direction.desc())))
     return {"trip": trip, "job": job, "kpis": kpis, "profiles": profiles}
+
+
+def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 100,
+               cursor: str | None = None) -> tuple[list[Trip], str | None]:
+    """Newest first (keyset on started_at, id)."""
+    from app.services.installations import decode_cursor, encode_cursor
+
+    installations.get(s, who, installation_id)
+    q = select(Trip).where(Trip.installation_id == installation_id, Trip.tenant_id == who.tenant_id)
+    if cursor:
+        ts, rid = decode_cursor(cursor, 2)
+        try:
+            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
+        except ValueError:
+            raise Invalid("cursor: not a cursor returned by this API") from None
+        q = q.where((Trip.started_at < c_t) | ((Trip.started_at == c_t) & (Trip.id < c_id)))
+    rows = list(s.scalars(q.order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit + 1)))
+    nxt = encode_cursor(rows[limit - 1].started_at.isoformat(), rows[limit - 1].id) if len(rows) > limit else None
+    return rows[:limit], nxt
+
+
+def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int = 100,
+              cursor: str | None = None) -> tuple[list[Job], str | None]:
+    """Newest first; a device key sees only its installation's jobs."""
+    from app.services.installations import decode_cursor, encode_cursor
+
+    q = select(Job).where(Job.tenant_id == who.tenant_id)
+    if who.installation_id is not None:
+        q = q.join(Trip, Trip.id == Job.trip_id).where(Trip.installation_id == who.installation_id)
+    if status:
+        q = q.where(Job.status == status)
+    if cursor:
+        (after,) = decode_cursor(cursor, 1)
+        if not after.isdigit():
+            raise Invalid("cursor: not a cursor returned by this API")
+        q = q.where(Job.id < int(after))
+    rows = list(s.scalars(q.order_by(Job.id.desc()).limit(limit + 1)))
+    nxt = encode_cursor(rows[limit - 1].id) if len(rows) > limit else None
+    return rows[:limit], nxt

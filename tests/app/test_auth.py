@@ -48,6 +48,7 @@ def test_tenant_b_gets_404_for_tenant_a_objects(client, keys, installation):
     for url in (f"/api/v1/installations/{iid}", f"/api/v1/installations/{iid}/trips/{tid}",
                 f"/api/v1/installations/{iid}/kpis", f"/api/v1/installations/{iid}/kpis/plot",
                 f"/api/v1/installations/{iid}/trips/{tid}/plot", f"/api/v1/jobs/{jid}",
+                f"/api/v1/installations/{iid}/trips",
                 f"/api/v1/alarms?installation_id={iid}"):
         r = client.get(url, headers=b)
         assert r.status_code == 404, (url, r.status_code)

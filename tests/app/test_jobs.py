@@ -82,6 +82,9 @@ def test_failed_job_keeps_error_and_can_be_retried(client, keys, installation, w
     if worker.context.analysis_name.startswith("liftcore.analysis"):
         pytest.skip("the real analysis does not need ground truth")
     assert job["status"] == "failed" and "true_f_fric_cabin" in job["error"]
+    failed = client.get("/api/v1/jobs", params={"status": "failed"}, headers=keys["a_viewer"]).json()["items"]
+    assert [j["id"] for j in failed] == [acc["job_id"]]
+    assert client.get("/api/v1/jobs", params={"status": "failed"}, headers=keys["b_admin"]).json()["items"] == []
     assert client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_viewer"]).status_code == 403
     r = client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_admin"])
     assert r.status_code == 202 and r.json()["status"] == "queued" and "true_f_fric_cabin" in r.json()["error"]
@@ -167,6 +170,11 @@ def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
         cursor = r["next_cursor"]
         if not cursor:
             break
+    listed = client.get(f"/api/v1/installations/{iid}/trips", params={"limit": 3}, headers=h).json()
+    assert len(listed["items"]) == 3 and listed["next_cursor"]
+    rest = client.get(f"/api/v1/installations/{iid}/trips", params={"cursor": listed["next_cursor"]},
+                      headers=h).json()
+    assert [t["trip_uid"] for t in listed["items"] + rest["items"]] == [f"t{k}" for k in range(4, -1, -1)]
     starts = [i["started_at"] for i in items]
     assert len(items) == 5 and starts == sorted(starts, reverse=True)
     ups = client.get(url, params={"direction": "up"}, headers=h).json()["items"]

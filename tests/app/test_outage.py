@@ -17,9 +17,9 @@ def _assert_503(r):
     assert "database unavailable" in r.json()["detail"]
 
 
-def test_postgresql_outage_is_503(db_url, settings, keys, backend):
-    if backend != "postgresql":
-        pytest.skip("network outage: PostgreSQL; SQLite's outage is a lock, see below")
+@pytest.mark.parametrize("db_url", ["postgresql"], indirect=True)
+def test_postgresql_outage_is_503(db_url, settings, keys):
+    """PostgreSQL's outage: the network path to the server goes away (a TCP proxy is cut)."""
     u = make_url(db_url)
     proxy = Proxy(u.host, u.port or 5432)
     try:
@@ -43,9 +43,9 @@ def test_postgresql_outage_is_503(db_url, settings, keys, backend):
         proxy.close()
 
 
-def test_sqlite_locked_database_is_503(db_url, settings, keys, installation, backend):
-    if backend != "sqlite":
-        pytest.skip("SQLite only")
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_sqlite_locked_database_is_503(db_url, settings, keys, installation):
+    """SQLite's outage: another process holds the write lock longer than the busy timeout."""
     s = settings.model_copy(update={"sqlite_busy_timeout_s": 0.2})
     path = make_url(db_url).database
     with TestClient(create_app(s)) as c:

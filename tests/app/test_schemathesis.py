@@ -32,6 +32,11 @@ CHECKS = [not_a_server_error, response_schema_conformance, status_code_conforman
 _HEADERS: dict[str, str] = {}
 
 
+@schemathesis.serializer("application/vnd.apache.parquet")
+def _parquet(ctx, value):  # the schema says "binary": send whatever bytes were generated
+    return value if isinstance(value, bytes) else str(value).encode()
+
+
 # schemathesis needs the schema when tests are collected; the app's OpenAPI document needs no database,
 # so the app is built here and its lifespan (database, queue) starts in the module fixture below.
 _DIR = Path(tempfile.mkdtemp(prefix="liftmon-schemathesis-"))

@@ -8,6 +8,7 @@ the argument.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Callable, Sequence
 
@@ -241,6 +242,39 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- study ------------------------------------------------------------------------------------------
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from .models import ModelError
+    from .progress import Progress
+    from .selection import run_study
+
+    bar: list[Progress] = []
+
+    def progress(done: int, total: int, note: str) -> None:
+        if not bar:
+            bar.append(Progress(total, "study"))
+            bar[0].advance(done, note)
+        else:
+            bar[0].advance(done - bar[0].done, note)
+
+    split = (lambda text: [v.strip() for v in text.split(",") if v.strip()] if text else None)
+    try:
+        results = run_study(args.preset, args.out, models=split(args.models), sensors=split(args.sensors),
+                            n_trips=args.trips, jobs=args.jobs, q0_basis=args.q0, progress=progress)
+    except (ModelError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+    finally:
+        if bar:
+            bar[0].close()
+    top = results["recommendation"][:3]
+    print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s: "
+          f"{args.out}/results.json, {args.out}/report.html")
+    for r in top:
+        print(f"  {r['rank']}. {r['model']} ({r['groups']}) + {r['sensors']}: {'; '.join(r['reasons'][:2])}")
+    return 0
+
+
 def cmd_warmup(args: argparse.Namespace) -> int:
     import time
 
@@ -292,6 +326,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="counterweight friction: the twin's prediction (virtual input), estimated, or zero")
     e.add_argument("-o", "--output", metavar="OUT", help="write the log with est_* columns (.parquet/.csv)")
     e.set_defaults(func=cmd_estimate)
+
+    st = sub.add_parser("study", help="model-sensor selection study (the paper's Figure 6)",
+                        description="Evaluate every applicable (model, sensor set) pair on synthetic "
+                                    "trips: PBH condition, RMSE of the unknown inputs, covariance "
+                                    "growth; write DIR/results.json and DIR/report.html. Resumable.")
+    st.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    st.add_argument("--models", help="comma-separated catalogue models (default: all)")
+    st.add_argument("--sensors", help="comma-separated sensor sets (default: y1..y18)")
+    st.add_argument("--trips", type=int, default=4, metavar="N", help="synthetic trips per pair")
+    st.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N", help="worker processes")
+    st.add_argument("--out", required=True, metavar="DIR", help="output directory (resumes if it exists)")
+    st.add_argument("--q0", choices=("magnitude", "engineered"), default="magnitude",
+                    help="Q0 of the automatic tuning: the paper's 1 %% of each state's magnitude, "
+                         "or process noise on the unknown inputs (see liftcore.tuning)")
+    st.set_defaults(func=cmd_study)
 
     w = sub.add_parser("warmup", help="generate and compile the twin once (numba cache)")
     w.set_defaults(func=cmd_warmup)

@@ -197,6 +197,12 @@ class Model:
                         f"model {self.describe()} does not have it")
         if not channels:
             raise ModelError(f"sensor set {sensor_set} leaves model {self.name} nothing to measure")
+        voltages = [v for v in ("v_q", "v_d") if v in self.input_names and v not in inputs]
+        if voltages:
+            raise ModelError(
+                f"model {self.describe()} takes the drive voltages {', '.join(voltages)} as inputs "
+                f"(it has no group a, control), which needs group a or the machine sensors G/H; "
+                f"sensor set {sensor_set} does not read them")
         rows = np.array([self.output_names.index(c) for c in channels], dtype=np.int64)
         return SensorRows(sensor_set, tuple(channels), rows, tuple(inputs))
 

@@ -21,6 +21,7 @@ Two presets:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,13 +47,15 @@ class _Validated:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             value = getattr(self, f.name)
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
-                if value != value or value in (float("inf"), float("-inf")):
-                    raise ValueError(f"{type(self).__name__}.{f.name} must be finite, got {value!r}")
-                if f.name not in self._may_be_zero_or_negative and value <= 0:
-                    raise ValueError(
-                        f"{type(self).__name__}.{f.name} must be > 0 "
-                        f"({f.metadata.get('unit', '')}), got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"{type(self).__name__}.{f.name} must be a number "
+                                f"({f.metadata.get('unit', '')}), got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{type(self).__name__}.{f.name} must be finite, got {value!r}")
+            if f.name not in self._may_be_zero_or_negative and value <= 0:
+                raise ValueError(
+                    f"{type(self).__name__}.{f.name} must be > 0 "
+                    f"({f.metadata.get('unit', '')}), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -153,6 +156,11 @@ class RailGeometry(_Validated):
     mu_nominal: float = p(0.20, "1", "nominal equivalent friction coefficient mu_eq of a healthy, lubricated rail")
     _may_be_zero_or_negative = ("bottom",)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.n_segments != int(self.n_segments):
+            raise ValueError(f"RailGeometry.n_segments must be a whole number, got {self.n_segments!r}")
+
     @property
     def top(self) -> float:
         return self.bottom + self.segment_length * self.n_segments
@@ -173,6 +181,11 @@ class MotionParams(_Validated):
     jerk: float = p(1.0, "m/s³", "jerk limit of the speed reference")
     rated_load: float = p(20.0, "kg", "rated load")
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.lowest < self.highest:
+            raise ValueError(f"MotionParams.lowest ({self.lowest} m) must be below highest ({self.highest} m)")
+
 
 @dataclass(frozen=True)
 class LiftParams:
@@ -191,6 +204,20 @@ class LiftParams:
     counterweight_rails: RailGeometry
     motion: MotionParams
     load_height: float = p(0.0, "m", "height of a load's centre of mass above the cabin guide reference point")
+
+    def __post_init__(self) -> None:
+        # the travel must keep every shoe on its rails and every rope hitch below the sheave
+        for body, rails, lo, hi in (
+                (self.cabin, self.cabin_rails, self.motion.lowest, self.motion.highest),
+                (self.counterweight, self.counterweight_rails,
+                 self.motion.lowest, self.motion.highest)):
+            if lo - body.shoe_half_spacing < rails.bottom or hi + body.shoe_half_spacing > rails.top:
+                raise ValueError(
+                    f"{self.name}: travel {lo}..{hi} m with shoes +-{body.shoe_half_spacing} m leaves "
+                    f"the rails ({rails.bottom}..{rails.top} m)")
+        if self.motion.highest + self.cabin.hitch_height >= self.rope.sheave_height:
+            raise ValueError(f"{self.name}: the cabin hitch at the top landing reaches the sheave "
+                             f"({self.rope.sheave_height} m)")
 
     def replace(self, **changes: Any) -> "LiftParams":
         """A copy with whole sub-systems replaced, e.g. ``replace(motor=MotorParams(...))``."""

@@ -119,7 +119,13 @@ def parse_fault(spec: str) -> Fault:
     """
     parts = spec.split(":")
     kind = parts[0]
+    numbers = parts[1:4] if kind == "narrowing" else parts[1:3]
+    rail = parts[len(numbers) + 1:]
     try:
+        if any(not math.isfinite(float(v)) for v in numbers):
+            raise ValueError("sizes and heights must be finite numbers")
+        if rail:
+            rail_index(rail[0])
         if kind == "joint" and len(parts) in (3, 4):
             return JointMisalignment(float(parts[1]), float(parts[2]), *(parts[3:4]))
         if kind == "bump" and len(parts) in (3, 4):

@@ -10,16 +10,14 @@
 import numpy as np
 import pytest
 import scipy.linalg
-import sympy as sp
 from filterpy.kalman import ExtendedKalmanFilter
 
-from liftcore import codegen, estimation, models, sensors, twin
+from liftcore import estimation, models, sensors, twin
 from liftcore.models import ModelError
 from liftcore.params import preset
 from liftcore.rails import JointMisalignment
-from liftcore.symbolic import ModelBuilder
 
-NO_RAILS = (np.zeros((0, 7)), np.zeros((4, 5)))
+from .linear_model import NO_RAILS, oscillator_module, parameters
 
 
 @pytest.fixture(scope="module")
@@ -29,21 +27,10 @@ def bench():
 
 # --- linear model: EKF == Kalman filter --------------------------------------------------------------
 
-def _oscillator():
-    m = ModelBuilder("linear-oscillator")
-    q, v = m.coordinate("q", m.param("mass"))
-    m.potential(m.param("k") * q * q / 2)
-    m.damper(q, m.param("c"))
-    m.external_force("q", m.input("force"))
-    m.output("q", q)
-    m.output("acc", m.rate_of("dq"))
-    return m.build()
-
-
 def test_ekf_on_a_linear_model_equals_the_kalman_filter():
-    module = codegen.compiled("test-linear-oscillator", _oscillator, estimation=True)
+    module = oscillator_module()
     mass, k, c = 2.0, 50.0, 1.5  # omega = 5 rad/s: |A| Ts = 5e-3, far inside T4's accuracy
-    p = np.array([{"mass": mass, "k": k, "c": c}[n] for n in module.PARAM_NAMES])
+    p = parameters(module, mass, k, c)
     dt, n = 1e-3, 3000
     rng = np.random.default_rng(7)
     t = np.arange(n) * dt

@@ -126,7 +126,7 @@ def test_every_applicable_pair_produces_a_working_h(family, operating_point):
         x, u = _state_from_twin(model, r, k), _inputs(model, r, k)
         for s in SENSOR_SETS:
             if not model.applies(s):
-                with pytest.raises(ModelError, match="needs model group|nothing to measure"):
+                with pytest.raises(ModelError, match="needs model group|nothing to measure|needs group a or the machine sensors"):
                     model.sensor_rows(s)
                 continue
             rows = model.sensor_rows(s)

@@ -337,9 +337,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--trips", type=int, default=4, metavar="N", help="synthetic trips per pair")
     st.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N", help="worker processes")
     st.add_argument("--out", required=True, metavar="DIR", help="output directory (resumes if it exists)")
-    st.add_argument("--q0", choices=("magnitude", "engineered"), default="magnitude",
-                    help="Q0 of the automatic tuning: the paper's 1 %% of each state's magnitude, "
-                         "or process noise on the unknown inputs (see liftcore.tuning)")
+    st.add_argument("--q0", choices=("magnitude", "engineered"), default="engineered",
+                    help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
+                         "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
     st.set_defaults(func=cmd_study)
 
     w = sub.add_parser("warmup", help="generate and compile the twin once (numba cache)")

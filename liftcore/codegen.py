@@ -35,7 +35,7 @@ from sympy.printing.pycode import PythonCodePrinter
 from .symbolic import RailMu, RailOffset, SymbolicModel
 
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("symbolic.py", "equations.py", "codegen.py", "models.py")
+_SOURCES = ("symbolic.py", "equations.py", "codegen.py")
 
 
 def cache_dir() -> Path:
@@ -458,13 +458,14 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
 _LOADED: dict[str, ModuleType] = {}
 
 
-def compiled(tag: str, build, with_jacobian: bool = True, estimation: bool = False) -> ModuleType:
+def compiled(tag: str, build, with_jacobian: bool = True, estimation: bool = False,
+             key_extra: str = "") -> ModuleType:
     """Import (generating on first use) the compiled module of the model ``build()`` returns.
 
     ``tag`` identifies the model configuration; generated code is reused while the equation
-    sources are unchanged.
+    sources (and ``key_extra``: the source of any transformation ``build`` applies) are unchanged.
     """
-    key = f"{tag}-{source_key(tag + str(with_jacobian) + str(estimation))}"
+    key = f"{tag}-{source_key(tag + str(with_jacobian) + str(estimation) + key_extra)}"
     if key in _LOADED:
         return _LOADED[key]
     modname = "liftmon_gen_" + key.replace("-", "_")

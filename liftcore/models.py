@@ -25,6 +25,7 @@ output Jacobian, the whole-trip EKF kernel) is generated once and cached on disk
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import ModuleType
@@ -259,6 +260,8 @@ def symbolic_model(groups: str | Iterable[str], name: str | None = None) -> Symb
 
 
 _BUILT: dict[tuple[str, frozenset[str]], Model] = {}
+# the generated code depends on these transformations too (not on the rest of this module)
+_TRANSFORM_SOURCE = "".join(inspect.getsource(f) for f in (config_for, augment, symbolic_model))
 
 
 def build_model(groups: str | Iterable[str], name: str | None = None) -> Model:
@@ -274,7 +277,8 @@ def build_model(groups: str | Iterable[str], name: str | None = None) -> Model:
     if key in _BUILT:
         return _BUILT[key]
     tag = "model-" + "".join(sorted(gs))
-    module = codegen.compiled(tag, lambda: symbolic_model(gs, label), with_jacobian=True, estimation=True)
+    module = codegen.compiled(tag, lambda: symbolic_model(gs, label), with_jacobian=True, estimation=True,
+                              key_extra=_TRANSFORM_SOURCE)
     model = Model(
         name=label, groups=gs, state_names=tuple(module.STATE_NAMES),
         input_names=tuple(module.INPUT_NAMES), output_names=tuple(module.OUTPUT_NAMES),

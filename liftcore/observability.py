@@ -66,6 +66,13 @@ class PBHResult:
         """Modes that lose rank or whose condition number exceeds ``cond_limit``."""
         return [m for m in self.modes if m.rank < self.n_states or m.condition > cond_limit]
 
+    @property
+    def detectable(self) -> bool:
+        """Every mode that does not decay by itself (Re s >= 0: integrators, random walks) is
+        observable. A Kalman filter needs detectability, not observability: an unseen but stable
+        mode (say the d-axis current loop without an i_d sensor) decays on its own."""
+        return all(m.rank == self.n_states for m in self.modes if m.eigenvalue.real >= -1e-9)
+
 
 def _distinct(values: np.ndarray, tol: float) -> list[complex]:
     out: list[complex] = []
@@ -143,6 +150,10 @@ class TrajectoryPBH:
     @property
     def observable(self) -> bool:
         return all(r.observable for r in self.results)
+
+    @property
+    def detectable(self) -> bool:
+        return all(r.detectable for r in self.results)
 
 
 def pbh_along(model, sensor_set: str, X: np.ndarray, U: np.ndarray, p: np.ndarray, t: np.ndarray,

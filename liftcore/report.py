@@ -70,7 +70,7 @@ A * marks a pair judged not observable (PBH rank or covariance). Study time {res
 <h2>Recommendation for continuous monitoring (no rope-tension sensor)</h2><ol>{recs}</ol>
 {_heatmap('PBH worst condition number (Figure 6, left)', results, lambda r: r['pbh_cond'], g, 1e2, 1e14,
           'Along the training trajectory, states and outputs scaled by their magnitudes.')}
-{_heatmap('RMSE of the estimated unknown input, relative to its span (Figure 6, right)', results, rmse, g, 1e-3, 1.0,
+{_heatmap('RMSE of the estimated unknown input, relative to its RMS (Figure 6, right)', results, rmse, g, 1e-3, 1.0,
           'Cabin friction where it is estimated, else the machine torque; RMS over all trips while moving.')}
 {_heatmap('Covariance: smallest variance of the augmented state over its initial variance', results, info, g, 1e-6, 1.0,
           'Near 1: the sensors never informed the unknown input (the view the paper left out for space).')}

@@ -7,10 +7,14 @@ For every applicable (model, sensor set) pair (the exclusion rule of :meth:`Mode
 3. RMSE of each estimated unknown input against the twin's truth over several synthetic trips
    (loads, both directions, a rail fault), the twin run on healthy rails supplying the virtual
    inputs, as the service does;
-4. covariance indicators of the augmented states: ``information`` (smallest variance while moving
-   over the initial variance: near 1 means the sensors never told the filter anything) and
-   ``growth`` (variance at the end of the ride over its smallest value);
-5. a verdict: ``not observable (PBH)``, ``not observable (covariance)`` or ``observable``.
+4. covariance indicators of the augmented states: ``information`` (median, while moving, of the
+   filter's variance over the variance of the same random walk with no measurement at all,
+   P0 + k*q: near 1 means the sensors never told the filter anything) and ``growth`` (variance at
+   the end of the ride over its smallest value while moving);
+5. a verdict: ``not observable (covariance)``, ``not detectable (PBH)`` (a mode that does not
+   decay by itself is unobservable), or ``observable``; ``pbh_observable`` records the strict
+   PBH test as well (a stable unobservable mode, such as the d-axis loop without an i_d sensor,
+   breaks it but not the filter).
 
 Pairs run in worker processes; each finished pair is written to ``DIR/pairs/`` at once, so an
 interrupted study resumes where it stopped.
@@ -133,11 +137,12 @@ def evaluate_pair(preset_name: str, model_name: str, sensor_set: str, trips: tup
     record.update(
         channels=list(rows.channels), input_channels=list(rows.input_channels),
         epsilon=tuned.epsilon, tuning_mismatch=[float(m) for m in tuned.mismatch],
-        pbh_cond=float(traj.worst_condition), pbh_rank_deficient=not traj.observable,
+        pbh_cond=float(traj.worst_condition), pbh_observable=traj.observable,
+        pbh_detectable=traj.detectable,
         pbh_weakest_states=list(worst.dominant_states), pbh_weakest_eigenvalue=[worst.eigenvalue.real, worst.eigenvalue.imag],
     )
     sq_err = {u: [] for u in model.unknown_inputs}
-    spans = {u: [] for u in model.unknown_inputs}
+    true_rms = {u: [] for u in model.unknown_inputs}
     information = {u: [] for u in model.unknown_inputs}
     growth = {u: [] for u in model.unknown_inputs}
     for trip, truth_run, healthy, log in data:
@@ -150,14 +155,17 @@ def evaluate_pair(preset_name: str, model_name: str, sensor_set: str, trips: tup
             i = model.index(u)
             sq_err[u].append(np.mean((res.states[mask, i] - tr[mask, i]) ** 2)
                              if np.all(np.isfinite(res.states[:, i])) else np.inf)
-            spans[u].append(np.ptp(tr[mask, i]))
+            true_rms[u].append(float(np.sqrt(np.mean(tr[mask, i] ** 2))))
             var = res.variances[:, i]
             vmin = float(np.min(var[mask]))
-            information[u].append(vmin / var[0])
+            q_step = tuned.q[u] * tuned.epsilon
+            blind = var[0] + q_step * np.arange(len(var))  # the same random walk, never measured
+            information[u].append(float(np.median(var[mask] / blind[mask])))
             growth[u].append(float(var[last] / vmin) if vmin > 0 else np.inf)
     rmse = {u: float(np.sqrt(np.mean(v))) for u, v in sq_err.items()}
     record["rmse"] = rmse
-    record["rmse_relative"] = {u: rmse[u] / max(float(np.mean(spans[u])), 1e-12) for u in rmse}
+    # relative to the RMS of the true unknown input (its span can be ~0 on a healthy trip)
+    record["rmse_relative"] = {u: rmse[u] / max(float(np.mean(true_rms[u])), 1e-12) for u in rmse}
     record["covariance_information"] = {u: float(np.max(v)) for u, v in information.items()}
     record["covariance_growth"] = {u: float(np.max(v)) for u, v in growth.items()}
     flagged = [u for u in model.unknown_inputs
@@ -166,8 +174,8 @@ def evaluate_pair(preset_name: str, model_name: str, sensor_set: str, trips: tup
     record["covariance_flagged"] = flagged
     if flagged:
         record["verdict"] = "not observable (covariance)"
-    elif record["pbh_rank_deficient"]:
-        record["verdict"] = "not observable (PBH)"
+    elif not record["pbh_detectable"]:
+        record["verdict"] = "not detectable (PBH)"
     else:
         record["verdict"] = "observable"
     record["seconds"] = time.perf_counter() - t0
@@ -211,7 +219,7 @@ def recommend(records: Sequence[dict], tolerance: float = 0.05) -> list[dict]:
     result = []
     for rank, r in enumerate(out, 1):
         reasons = [f"sensor cost {pair_cost(r['sensors']):g} ({'drive signals only' if pair_cost(r['sensors']) == 0 else 'extra sensors'})",
-                   f"cabin-friction RMSE {r['rmse']['f_fric_c']:.3g} N ({100 * r['rmse_relative']['f_fric_c']:.1f} % of its span)",
+                   f"cabin-friction RMSE {r['rmse']['f_fric_c']:.3g} N ({100 * r['rmse_relative']['f_fric_c']:.1f} % of its RMS)",
                    f"{r['n_states']} states", f"PBH worst condition {r['pbh_cond']:.3g}"]
         if pair_cost(r["sensors"]) == best_cost and rank == 1:
             reasons.append("cheapest sensors, and the most accurate (or as accurate with fewer states) among them")
@@ -237,7 +245,7 @@ def _worker_init() -> None:
 
 def run_study(preset_name: str, out: str | os.PathLike, *, models: Iterable[str] | None = None,
               sensors: Iterable[str] | None = None, n_trips: int = 4, jobs: int = 2,
-              q0_basis: str = "magnitude",
+              q0_basis: str = "engineered",
               progress: Callable[[int, int, str], None] | None = None) -> dict:
     """Run (or resume) the study; writes ``out/results.json`` and ``out/report.html``."""
     models = list(models or CATALOGUE)

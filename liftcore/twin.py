@@ -25,7 +25,9 @@ from .params import G as GRAVITY
 from .params import LiftParams
 from .rails import Fault, RailSet
 
-STEP_FACTOR = 0.5  # |lambda|max * h; RK4 is stable to 2.78, accurate to ~1e-4 per unit time at 0.5
+# |lambda|max * h. RK4 is stable to 2.78; at 1.0 the fastest mode (the well-damped current loop) is
+# resolved to ~2 % per step and hardly excited, so outputs match Radau to ~1e-8 (tests, benchmark).
+STEP_FACTOR = 1.0
 MIN_INTERNAL_RATE = 2000.0  # Hz
 
 

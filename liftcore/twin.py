@@ -188,11 +188,8 @@ class TwinResult:
         return self.outputs["z_cabin"]
 
 
-def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
-        load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
-        rails: RailSet | None = None, with_energy: bool = False,
-        step_factor: float = STEP_FACTOR) -> TwinResult:
-    """Run the twin with a sampled speed reference (rad/s of the sheave) from ``start_height``."""
+def _prepare(params, w_ref, rate_hz, start_height, load_kg, load_offset, rails):
+    """Checked inputs, parameter vector, rail tables and the start equilibrium of one trip."""
     w_ref = np.ascontiguousarray(w_ref, dtype=np.float64)
     if w_ref.ndim != 1 or w_ref.size < 2 or not np.all(np.isfinite(w_ref)):
         raise ValueError("w_ref must be a finite 1-D array of at least 2 samples")
@@ -207,6 +204,16 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
     p = parameter_vector(module, values)
     FT, MT = rails.tables()
     x0 = equilibrium(module, p, FT, MT, start_height, values)
+    return w_ref, rails, module, p, FT, MT, x0
+
+
+def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
+        load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
+        rails: RailSet | None = None, with_energy: bool = False,
+        step_factor: float = STEP_FACTOR) -> TwinResult:
+    """Run the twin with a sampled speed reference (rad/s of the sheave) from ``start_height``."""
+    w_ref, rails, module, p, FT, MT, x0 = _prepare(params, w_ref, rate_hz, start_height, load_kg,
+                                                   load_offset, rails)
     lam = fastest_mode(module, x0, p, FT, MT)
     n_sub = substeps(rate_hz, lam, step_factor)
     n = w_ref.size
@@ -263,12 +270,8 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
     """
     from scipy.integrate import solve_ivp
 
-    rails = rails or RailSet.for_lift(params)
-    module = compiled_twin()
-    values = parameter_values(params, load_kg, load_offset)
-    p = parameter_vector(module, values)
-    FT, MT = rails.tables()
-    x0 = equilibrium(module, p, FT, MT, start_height, values)
+    w_ref, rails, module, p, FT, MT, x0 = _prepare(params, w_ref, rate_hz, start_height, load_kg,
+                                                   load_offset, rails)
     n = w_ref.size
     t_eval = np.arange(n) / rate_hz
     u = np.empty(1)

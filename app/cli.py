@@ -220,7 +220,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
              args.host or settings.host, args.port or settings.port, n, settings.data_dir)
     try:
         uvicorn.run("app.main:create_app", factory=True, host=args.host or settings.host,
-                    port=args.port or settings.port, log_level=settings.log_level)
+                    port=args.port or settings.port, log_level=settings.log_level,
+                    workers=args.api_processes or settings.api_processes)
     finally:
         sup.stop()
     return 0
@@ -388,6 +389,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--host")
     s.add_argument("--port", type=int)
     s.add_argument("--workers", type=int, help="worker processes (default $LIFTMON_WORKERS or 2)")
+    s.add_argument("--api-processes", type=int, help="API server processes (default $LIFTMON_API_PROCESSES or 1)")
     s.add_argument("--migrate", action="store_true", help="also migrate a non-SQLite database")
     _service_options(s)
     s.set_defaults(func=cmd_serve)

@@ -29,10 +29,10 @@ class Settings(BaseSettings):
     queued_redispatch_s: float = Field(30.0, gt=0, description="A queued job not claimed within this is dispatched again.")
     worker_threads: int = Field(1, ge=1, description="Jobs run concurrently inside one worker process.")
     workers: int = Field(2, ge=0, description="Worker processes started by `liftmon serve`.")
+    api_processes: int = Field(1, ge=1, description="API server processes started by `liftmon serve`.")
     analysis: str | None = Field(
         None,
-        description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip "
-        "(or the temporary stand-in while that module does not exist).",
+        description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip.",
     )
     warmup: bool = Field(True, description="Workers compile/load the numba twin before taking work.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")

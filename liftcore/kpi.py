@@ -211,6 +211,23 @@ class TripAnalysis:
         return cls(edges, out, dict(d.get("meta") or {}))
 
 
+G = 9.80665  # m/s², standard gravity (as liftcore.params.G)
+
+
+def measured_friction(f_rope_cabin, a_cabin, mass_kg: float, g: float = G) -> np.ndarray:
+    """Cabin guide friction measured on a commissioning trip: rope tension minus inertia and weight.
+
+    The cabin's vertical balance ``m a = F_rope − m g + F_fric`` gives ``F_fric = m (a + g) − F_rope``,
+    with ``m`` the cabin mass plus its load and ``F_fric`` signed along +z (negative while the cabin
+    moves up), the sign convention of the twin's ``true_f_fric_cabin``.
+    """
+    f = _as_1d("f_rope_cabin", f_rope_cabin)
+    a = _as_1d("a_cabin", a_cabin, f.shape[0])
+    if not (math.isfinite(mass_kg) and mass_kg > 0):
+        raise ValueError(f"measured_friction: mass_kg must be positive, got {mass_kg}")
+    return mass_kg * (a + g) - f
+
+
 def direction_masks(v, v_min: float = 0.02) -> dict[str, np.ndarray]:
     """Samples moving up (v > v_min) and down (v < -v_min)."""
     v = _as_1d("v", v)

@@ -14,7 +14,7 @@ from sqlalchemy import select
 from app import schemas
 from app.api.deps import Admin, Reader, SessionDep, StateDep, Uploader, Viewer
 from app.errors import Invalid, NotFound, PayloadTooLarge
-from app.jobs.reconciler import dispatch
+from app.jobs.reconciler import dispatch, dispatch_new
 from app.models import Job, Trip, utcnow
 from app.services import alarms, history, installations, trips
 from app.services.storage import Upload
@@ -105,6 +105,8 @@ async def upload_trip(
     load_kg: Annotated[float | None, Query(ge=0, le=1e5)] = None,
     mode: Literal["service", "commissioning"] | None = None,
     rate_hz: Annotated[float | None, Query(gt=0, le=1e6)] = None,
+    start_height_m: Annotated[float | None, Query(ge=-10, le=1000, description="cabin height at departure "
+                                                   "(metadata extra.start_height_m)")] = None,
     format: Literal["parquet", "csv", "json"] | None = Query(None, description="default: from Content-Type"),
 ):
     t0 = time.perf_counter()
@@ -113,9 +115,11 @@ async def upload_trip(
 
     def lookup():  # 404 for other tenants' (or other devices') installations, before reading the body
         with state.sessions() as s:
-            installations.get(s, who, installation_id)
+            inst = installations.get(s, who, installation_id)
+            s.expunge(inst)
+            return inst
 
-    await run_in_threadpool(lookup)
+    inst = await run_in_threadpool(lookup)
     cap = state.settings.max_upload_bytes
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > cap:
@@ -136,9 +140,11 @@ async def upload_trip(
         raise
     overrides = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time, "load_kg": load_kg,
                                    "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
+    if start_height_m is not None:
+        overrides["extra"] = {"start_height_m": start_height_m}
     try:
-        acc = await run_in_threadpool(trips.ingest, state.sessions, state.settings, who, installation_id,
-                                      upload, fmt, overrides)
+        acc = await run_in_threadpool(trips.ingest, state.sessions, state.settings, who, inst, upload, fmt,
+                                      overrides)
     except Invalid:
         m.uploads.labels("invalid").inc()
         raise
@@ -148,8 +154,7 @@ async def upload_trip(
     if acc.created:
         m.uploads.labels("accepted").inc()
         m.upload_bytes.inc(upload.size)
-        sent = await run_in_threadpool(dispatch, state.sessions, state.queue, [acc.job_id])
-        if not sent:
+        if not await run_in_threadpool(dispatch_new, state.sessions, state.queue, acc.job_id):
             m.dispatch_failures.inc()
     else:
         m.uploads.labels("duplicate").inc()

@@ -53,6 +53,24 @@ def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) 
     return sent
 
 
+def dispatch_new(sessions: sessionmaker[Session], queue: Queue, job_id: int) -> bool:
+    """Dispatch a job committed with ``dispatched_at`` already set (the upload path: one commit fewer).
+    When the queue is down, clear ``dispatched_at`` so the next reconcile round dispatches it."""
+    try:
+        queue.dispatch(job_id)
+        return True
+    except Exception as exc:
+        log.warning("dispatch of job %s failed (%s: %s); the reconciler will dispatch it", job_id,
+                    type(exc).__name__, exc)
+    try:
+        with session_scope(sessions) as s:
+            s.execute(update(Job).where(Job.id == job_id).values(dispatched_at=None)
+                      .execution_options(synchronize_session=False))
+    except Exception as exc:  # then it waits for queued_redispatch_s instead
+        log.warning("could not clear dispatched_at of job %s (%s)", job_id, type(exc).__name__)
+    return False
+
+
 def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
               now: dt.datetime | None = None, limit: int = 500) -> dict[str, int]:
     now = now or utcnow()

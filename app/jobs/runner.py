@@ -36,23 +36,13 @@ AnalysisFn = Callable[[Any, dict], Any]
 
 
 def resolve_analysis(spec: str | None) -> tuple[AnalysisFn, str]:
-    """The analysis function: ``spec`` ('module:function') if given, else
-    ``liftcore.analysis:analyse_trip``, else (only while that module is missing) the stand-in."""
-    if spec:
-        mod, _, fn = spec.partition(":")
-        if not fn:
-            raise ValueError(f"LIFTMON_ANALYSIS must be 'module:function', got {spec!r}")
-        return getattr(importlib.import_module(mod), fn), spec
-    try:
-        from liftcore.analysis import analyse_trip  # type: ignore[import-not-found]
-    except ModuleNotFoundError as exc:
-        if exc.name != "liftcore.analysis":
-            raise
-        from app.jobs import standin
-
-        log.warning("liftcore.analysis is missing: using %s", standin.NAME)
-        return standin.analyse_trip, standin.NAME
-    return analyse_trip, "liftcore.analysis:analyse_trip"
+    """The analysis function: ``spec`` ('module:function', e.g. from ``LIFTMON_ANALYSIS``) if given,
+    else ``liftcore.analysis:analyse_trip`` (the twin + the installation's estimator)."""
+    spec = spec or "liftcore.analysis:analyse_trip"
+    mod, _, fn = spec.partition(":")
+    if not fn:
+        raise ValueError(f"LIFTMON_ANALYSIS must be 'module:function', got {spec!r}")
+    return getattr(importlib.import_module(mod), fn), spec
 
 
 @dataclass

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
 from app.errors import Conflict, Invalid, NotFound
-from app.models import Job, Trip, TripKpi, TripProfile
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
 from app.services import installations
 from app.services.storage import Upload, commit
 from app.services.tenants import Principal
@@ -48,7 +48,9 @@ def parse(data: bytes, fmt: str | None, overrides: dict[str, Any]):
         try:
             log_ = io.read_trip_bytes(data, fmt)
             if overrides:
-                meta = io.TripMeta.model_validate({**log_.meta.model_dump(), **overrides})
+                base = log_.meta.model_dump()
+                merged = {**base, **overrides, "extra": {**base.get("extra", {}), **overrides.get("extra", {})}}
+                meta = io.TripMeta.model_validate(merged)
                 log_ = io.TripLog(meta, log_.columns)
         except io.TripLogError:
             if not overrides:
@@ -83,12 +85,17 @@ def _same_or_conflict(found: tuple[Trip, Job], sha: str) -> Accepted:
     return Accepted(trip.id, job.id, trip.trip_uid, sha, created=False)
 
 
-def ingest(sessions: sessionmaker[Session], settings, who: Principal, installation_id: int, upload: Upload,
+def ingest(sessions: sessionmaker[Session], settings, who: Principal, inst: Installation, upload: Upload,
            fmt: str | None, meta_overrides: dict[str, Any]) -> Accepted:
-    """Everything after the body has been received into ``upload`` (a finished temp file)."""
+    """Everything after the body has been received into ``upload`` (a finished temp file).
+
+    ``inst`` was looked up for ``who`` (tenant- and device-scoped) before the body was read. The new
+    job row is committed with ``dispatched_at`` set, as the caller dispatches right after the commit;
+    if that fails the caller clears it (:func:`app.jobs.reconciler.dispatch_new`).
+    """
+    if inst.tenant_id != who.tenant_id or not who.can_see_installation(inst.id):  # defence in depth
+        raise NotFound(f"installation {inst.id} not found")
     try:
-        with sessions() as s:  # the caller's scope was checked by the route; check tenancy again here
-            inst = installations.get(s, who, installation_id)
         log_ = parse(upload.read(), fmt, meta_overrides)
         fmt_used = fmt or _sniffed(upload)
         sha = upload.sha256
@@ -112,7 +119,7 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
             s.add(trip)
             s.flush()
             job = Job(tenant_id=who.tenant_id, trip_id=trip.id, kind="trip_analysis", status="queued",
-                      max_attempts=settings.job_max_attempts)
+                      max_attempts=settings.job_max_attempts, dispatched_at=utcnow())
             s.add(job)
             s.flush()
             accepted = Accepted(trip.id, job.id, trip.trip_uid, sha, created=True)

@@ -3,9 +3,9 @@
 import os
 import time
 
-from app.jobs.standin import analyse_trip as _standin
+from liftcore.analysis import analyse_trip as _analyse
 
 
 def analyse_trip(log, config):
     time.sleep(float(os.environ.get("LIFTMON_TEST_ANALYSIS_SLEEP_S", "30")))
-    return _standin(log, config)
+    return _analyse(log, config)

@@ -44,7 +44,8 @@ def test_upload_job_kpis_end_to_end_peak_at_fault(client, keys, installation, wo
     assert abs(peak - 1.25) <= 0.05, peak
     (k,) = trip["kpis"]
     assert abs(k["max_deviation_height"] - 1.25) <= 0.05
-    assert k["max_abs_deviation"] > 4.0 and k["mean_f_twin"] == pytest.approx(24.0, abs=1.0)
+    assert k["max_abs_deviation"] > 10.0
+    assert k["mean_f_twin"] == pytest.approx(-24.06, abs=0.5)  # opposes the upward motion: along -z
     hist = client.get(f"/api/v1/installations/{installation['id']}/kpis", headers=keys["a_viewer"]).json()
     assert [i["trip_id"] for i in hist["items"]] == [acc["trip_id"]]
 
@@ -76,21 +77,23 @@ def test_two_workers_racing_for_a_job_claim_it_once(client, keys, installation, 
 
 
 def test_failed_job_keeps_error_and_can_be_retried(client, keys, installation, worker, sessions):
-    acc = upload(client, installation["id"], keys["a_uploader"], drop=("true_f_fric_cabin",)).json()
+    iid = installation["id"]
+    # x9 (groups a,b,f,i) estimates the machine torque, not the cabin friction: the job must fail
+    client.patch(f"/api/v1/installations/{iid}", json={"estimator": {"model": "x9", "sensors": "y6"}},
+                 headers=keys["a_admin"])
+    acc = upload(client, iid, keys["a_uploader"]).json()
     worker.drain()
     job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
-    if worker.context.analysis_name.startswith("liftcore.analysis"):
-        pytest.skip("the real analysis does not need ground truth")
-    assert job["status"] == "failed" and "true_f_fric_cabin" in job["error"]
+    assert job["status"] == "failed" and "cabin friction" in job["error"], job["error"]
     failed = client.get("/api/v1/jobs", params={"status": "failed"}, headers=keys["a_viewer"]).json()["items"]
     assert [j["id"] for j in failed] == [acc["job_id"]]
     assert client.get("/api/v1/jobs", params={"status": "failed"}, headers=keys["b_admin"]).json()["items"] == []
     assert client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_viewer"]).status_code == 403
+    # fix the cause, then retry: the error stays visible until the retry succeeds
+    client.patch(f"/api/v1/installations/{iid}", json={"estimator": {"model": "x5np", "sensors": "y6"}},
+                 headers=keys["a_admin"])
     r = client.post(f"/api/v1/jobs/{acc['job_id']}/retry", headers=keys["a_admin"])
-    assert r.status_code == 202 and r.json()["status"] == "queued" and "true_f_fric_cabin" in r.json()["error"]
-    # fix the cause (here: a different analysis), run again
-    worker.context.analysis = lambda log, cfg: __import__("app.jobs.standin", fromlist=["x"]).analyse_trip(
-        log.with_columns({"true_f_fric_cabin": np.full(log.n_rows, 24.0)}), cfg)
+    assert r.status_code == 202 and r.json()["status"] == "queued" and "cabin friction" in r.json()["error"]
     worker.drain()
     job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
     assert job["status"] == "done" and job["error"] is None
@@ -140,7 +143,10 @@ def test_alarms_k_of_n_fleet_ranking_and_ack_resolve(client, keys, installation,
     alarms = client.get("/api/v1/alarms", params={"installation_id": iid}, headers=keys["a_viewer"]).json()
     assert alarms, "a persistent deviation must raise an alarm"
     assert all(a["rule"] == "k_of_n" and a["status"] == "open" for a in alarms)
-    assert all(abs(a["height_m"] - 1.25) <= 0.1 for a in alarms)
+    worst = max(alarms, key=lambda a: abs(a["deviation_n"]))
+    assert abs(worst["height_m"] - 1.25) <= 0.1, worst
+    # a misaligned joint bends the rail over +-0.31 m (its brackets): every alarm lies within that span
+    assert all(abs(a["height_m"] - 1.25) <= 0.4 for a in alarms), [a["height_m"] for a in alarms]
     assert client.get("/api/v1/alarms", params={"installation_id": healthy["id"]},
                       headers=keys["a_viewer"]).json() == []
     fleet = client.get("/api/v1/fleet", headers=keys["a_viewer"]).json()["items"]
@@ -209,3 +215,29 @@ def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, 
     peak = (0.5 * (edges[:-1] + edges[1:]))[np.nanargmax(np.abs(dev))]
     assert abs(peak - 1.25) <= 0.05, peak
     assert abs(trip["kpis"][0]["max_deviation_height"] - 1.25) <= 0.05
+
+
+def test_commissioning_trip_stores_measured_profile(client, keys, installation, worker):
+    """With commissioning sensors (rope tension, cabin acceleration) the measured friction profile
+    (tension minus inertia and weight) is stored next to the estimated and twin ones."""
+    from liftcore import io, params, rails, sensors, twin
+
+    faults = [rails.parse_fault("joint:1.25:1.0")]
+    res = twin.simulate_trip(params.preset("test-bench"), 2.1, 0.4, load_kg=10.0, faults=faults, rate_hz=500.0)
+    log = sensors.trip_log(res, trip_id="comm-1", mode="commissioning", faults=faults, start_time=START)
+    acc = upload(client, installation["id"], keys["a_uploader"], body=io.write_trip_bytes(log, "parquet")).json()
+    worker.drain()
+    trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
+                      headers=keys["a_viewer"]).json()
+    (prof,) = trip["profiles"]
+    assert prof["direction"] == "down"
+    meas = np.array([np.nan if x is None else x for x in prof["measured"]])
+    # against the ground truth binned the same way (independent of which analysis produced the estimate)
+    from liftcore import kpi
+
+    z, v = np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"])
+    truth, _ = kpi.binned_mean(z, log["true_f_fric_cabin"], prof["bin_edges"], kpi.direction_masks(v)["down"])
+    ok = np.isfinite(meas) & np.isfinite(truth)
+    assert ok.sum() > 20
+    assert np.max(np.abs(meas[ok] - truth[ok])) < 2.0  # sensor noise only
+    assert trip["kpis"][0]["mean_f_measured"] is not None

@@ -27,7 +27,7 @@ def test_upload_accepted_stored_and_job_queued(client, keys, installation, sessi
         trip = s.get(Trip, out["trip_id"])
         job = s.get(Job, out["job_id"])
         assert job.trip_id == trip.id and job.status == "queued" and job.dispatched_at is not None
-        assert trip.fmt == fmt and trip.n_samples == 800 and trip.mode == "service"
+        assert trip.fmt == fmt and trip.n_samples == trip_log().n_rows and trip.mode == "service"
         stored = settings.data_dir / trip.storage_path
     assert stored.read_bytes() == body
     assert list(settings.tmp_dir.iterdir()) == []  # no temp file left behind
@@ -62,14 +62,18 @@ def test_query_metadata_overrides_file(client, keys, installation, sessions):
         assert trip.started_at.isoformat() == "2026-02-03T03:05:06+00:00"
 
 
-def test_csv_without_meta_line_needs_query_metadata(client, keys, installation):
+def test_csv_without_meta_line_needs_query_metadata(client, keys, installation, sessions):
     csv = trip_bytes("csv").split(b"\n", 1)[1]  # strip the '# liftmon.meta:' line (a device export)
     r = upload(client, installation["id"], keys["a_uploader"], "csv", body=csv)
     assert r.status_code == 422
     assert "metadata" in r.json()["detail"]
     r = upload(client, installation["id"], keys["a_uploader"], "csv", body=csv,
-               params={"trip_id": "dev-1", "start_time": "2026-01-01T00:00:00Z", "rate_hz": 200, "mode": "service"})
+               params={"trip_id": "dev-1", "start_time": "2026-01-01T00:00:00Z", "rate_hz": 500, "mode": "service",
+                       "start_height_m": 0.4})
     assert r.status_code == 202, r.text
+    with sessions() as s:
+        trip = s.get(Trip, r.json()["trip_id"])
+        assert trip.meta["extra"] == {"start_height_m": 0.4} and trip.meta["rate_hz"] == 500
 
 
 def test_413_from_content_length_before_reading(client, keys, installation, settings):

@@ -134,3 +134,14 @@ def test_evaluate_alarms_reports_height():
     assert alarms[0].deviation == 7.0 and alarms[0].statistic == 3.0
     assert alarms[1].statistic == pytest.approx(7 + 8 + 6)
     assert kpi.evaluate_alarms(np.empty((0, 3)), edges, threshold=5, k=2, n=3) == []
+
+
+def test_measured_friction_known_answer():
+    # 40 kg hanging still on 40 g of tension: no friction. Accelerating up at 0.5 m/s² needs 40 g + 20 N;
+    # with only 40 g + 10 N of tension the rails must push up 10 N (friction along +z while moving down).
+    f = kpi.measured_friction([40 * kpi.G, 40 * kpi.G + 10], [0.0, 0.5], 40.0)
+    np.testing.assert_allclose(f, [0.0, 10.0], atol=1e-9)
+    with pytest.raises(ValueError, match="mass_kg must be positive"):
+        kpi.measured_friction([1.0], [0.0], 0.0)
+    with pytest.raises(ValueError, match="a_cabin has 2 samples, expected 1"):
+        kpi.measured_friction([1.0], [0.0, 1.0], 1.0)

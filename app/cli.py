@@ -1,13 +1,13 @@
 """Service commands of ``liftmon``: keys, migrate, worker, serve, upload, demo.
 
-``register(subparsers)`` adds them to the ``liftmon`` parser (liftcore.cli composes it); every
-command sets ``func`` and returns an exit status. ``python -m app.cli ...`` runs them on their own.
+``register(subparsers)`` adds them to a parser; every command sets ``func`` and returns an exit
+status. :func:`main` (the ``liftmon`` console script, also ``python -m app.cli``) composes them with
+liftcore's domain commands (simulate, estimate, study, warmup).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -201,6 +201,38 @@ class _Workers(threading.Thread):
                 p.kill()
 
 
+def _seed_demo(settings, args: argparse.Namespace) -> None:
+    """For `serve --demo`: once the API answers, create an admin key for tenant 'demo' (printed once)
+    and seed the demo fleet through the HTTP API, like `liftmon demo`."""
+    import httpx
+
+    from app.db import make_engine, make_sessionmaker, session_scope
+    from app.services.tenants import create_key
+
+    url = f"http://{args.host or settings.host}:{args.port or settings.port}"
+    for _ in range(300):
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    engine = make_engine(settings)
+    try:
+        with session_scope(make_sessionmaker(engine)) as s:
+            _, key = create_key(s, "demo", "admin", label="serve --demo")
+    finally:
+        engine.dispose()
+    print(f"\ndemo tenant admin key (shown once): {key}\nAPI docs: {url}/docs   fleet: {url}/api/v1/fleet\n",
+          flush=True)
+    ns = argparse.Namespace(url=url, key=key, installations=len(DEMO_FLEET), trips=args.demo_trips, rate=500.0,
+                            threshold=5.0)
+    try:
+        cmd_demo(ns)
+    except Exception:
+        log.exception("seeding the demo fleet failed")
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -216,6 +248,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "LIFTMON_DATA_DIR": str(settings.data_dir)}
     sup = _Workers(n, env)
     sup.start()
+    if args.demo:
+        threading.Thread(target=_seed_demo, args=(settings, args), daemon=True, name="demo").start()
     log.info("liftmon: API on http://%s:%s (docs at /docs), %d worker process(es), data in %s",
              args.host or settings.host, args.port or settings.port, n, settings.data_dir)
     try:
@@ -391,6 +425,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--workers", type=int, help="worker processes (default $LIFTMON_WORKERS or 2)")
     s.add_argument("--api-processes", type=int, help="API server processes (default $LIFTMON_API_PROCESSES or 1)")
     s.add_argument("--migrate", action="store_true", help="also migrate a non-SQLite database")
+    s.add_argument("--demo", action="store_true",
+                   help="also seed a demo fleet (some installations with rail faults) through the API")
+    s.add_argument("--demo-trips", type=int, default=6, metavar="N", help="trips per demo installation")
     _service_options(s)
     s.set_defaults(func=cmd_serve)
 
@@ -414,14 +451,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="liftmon", description="liftmon service commands")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    register(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
+    """The whole ``liftmon`` command: liftcore's domain commands plus the service commands above
+    (composed here because liftcore never imports app)."""
+    from liftcore import cli as core_cli
+
+    return core_cli.run(argv, core_cli.build_parser(extra=[register]))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""`liftmon serve` (embedded: SQLite + SqliteHuey + worker processes) driven over real HTTP:
+"""`liftmon serve --demo` (embedded: SQLite + SqliteHuey + worker processes) driven over real HTTP:
 demo fleet with rail faults, `liftmon upload` re-runs, the upload cap on a real socket, shutdown."""
 
 import os
@@ -37,7 +37,8 @@ def served(tmp_path):
     env.update({"LIFTMON_DATA_DIR": str(tmp_path / "data"), "LIFTMON_MAX_UPLOAD_BYTES": str(CAP),
                 "LIFTMON_RECONCILE_INTERVAL_S": "1", "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"})
     log = (tmp_path / "serve.log").open("wb")
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--workers", "2"],
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--workers", "2",
+                             "--demo", "--demo-trips", "3"],
                             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -51,7 +52,7 @@ def served(tmp_path):
             assert proc.poll() is None, (tmp_path / "serve.log").read_text()
             assert time.monotonic() < deadline, "serve did not become ready"
             time.sleep(0.3)
-        yield url, env, proc
+        yield url, env, proc, tmp_path / "serve.log"
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
@@ -62,35 +63,31 @@ def served(tmp_path):
                 proc.wait()
 
 
-def _wait_jobs_done(client, url, n, timeout=120):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        fleet = client.get(f"{url}/api/v1/fleet").json()["items"]
-        if sum(len(e["latest"]) > 0 for e in fleet) >= n:
-            return fleet
-        time.sleep(0.5)
-    raise AssertionError("jobs did not finish")
-
-
 def test_serve_demo_fleet_upload_cap_and_shutdown(served, tmp_path):
-    url, env, proc = served
-    r = _cli(env, "keys", "create", "--tenant", "demo", "--role", "admin")
-    assert r.returncode == 0, r.stderr
-    key = r.stdout.strip()
-    r = _cli(env, "demo", "--url", url, "--key", key, "--installations", "2", "--trips", "3", timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    client = httpx.Client(headers={"X-API-Key": key}, timeout=30)
+    """`liftmon serve --demo`: one command, and the fleet fills with analysed trips."""
+    url, env, proc, log_path = served
     deadline = time.monotonic() + 120
+    key = None
+    while key is None:
+        for line in log_path.read_text(errors="replace").splitlines():
+            if "demo tenant admin key (shown once):" in line:
+                key = line.rsplit(" ", 1)[1]
+        assert time.monotonic() < deadline, "serve --demo printed no key"
+        time.sleep(0.3)
+    assert log_path.read_text().count(key) == 1  # printed once, never logged again
+    client = httpx.Client(headers={"X-API-Key": key}, timeout=30)
     while True:  # every demo trip analysed
-        hist = {e["installation"]["name"]: e for e in client.get(f"{url}/api/v1/fleet").json()["items"]}
-        faulty = hist.get("demo-bench-joint-1.25")
-        if faulty and faulty["latest"] and len(client.get(
-                f"{url}/api/v1/installations/{faulty['installation']['id']}/kpis").json()["items"]) == 3:
+        fleet = client.get(f"{url}/api/v1/fleet").json()["items"]
+        counts = [len(client.get(f"{url}/api/v1/installations/{e['installation']['id']}/kpis").json()["items"])
+                  for e in fleet]
+        if len(fleet) == 4 and counts == [3] * 4:
             break
-        assert time.monotonic() < deadline, "demo trips were not analysed"
+        assert time.monotonic() < deadline + 120, f"demo trips were not analysed: {counts}"
         time.sleep(0.5)
     fleet = client.get(f"{url}/api/v1/fleet").json()["items"]
-    assert fleet[0]["installation"]["name"] == "demo-bench-joint-1.25"  # ranked worst
+    assert fleet[0]["installation"]["name"] in ("demo-bench-joint-1.25", "demo-bench-joint-0.625")  # worst
+    fleet = [e for e in fleet if e["installation"]["name"] == "demo-bench-joint-1.25"] + [
+        e for e in fleet if e["installation"]["name"] != "demo-bench-joint-1.25"]
     assert abs(fleet[0]["latest"][0]["max_deviation_height"] - 1.25) <= 0.05
     alarms = fleet[0]["open_alarms"]
     assert alarms, "the misaligned joint must raise alarms"
@@ -98,7 +95,8 @@ def test_serve_demo_fleet_upload_cap_and_shutdown(served, tmp_path):
     assert abs(worst["height_m"] - 1.25) <= 0.1, worst
     # a misaligned joint bends the rail over +-0.31 m (brackets): alarms stay within that span
     assert all(abs(a["height_m"] - 1.25) <= 0.4 for a in alarms), [a["height_m"] for a in alarms]
-    assert all(not e["open_alarms"] for e in fleet if e["installation"]["name"] == "demo-bench-healthy")
+    assert all(not e["open_alarms"] for e in fleet if e["installation"]["name"].startswith("demo-bench-healthy"))
+    assert {e["installation"]["name"] for e in fleet[-2:]} == {"demo-bench-healthy", "demo-bench-healthy-2"}
 
     # `liftmon upload`: a re-run of the same files is safe and says so
     iid = fleet[1]["installation"]["id"]

@@ -24,6 +24,8 @@ class Settings(BaseSettings):
 
     max_upload_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Trip uploads larger than this get 413.")
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
+    job_timeout_s: float = Field(900.0, gt=0, description="A job still running after this stops renewing "
+                                 "its lease, so a hung analysis is retried elsewhere and finally failed.")
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job before it is marked failed.")
     reconcile_interval_s: float = Field(15.0, gt=0)
     queued_redispatch_s: float = Field(30.0, gt=0, description="A queued job not claimed within this is dispatched again.")

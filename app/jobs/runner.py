@@ -106,7 +106,12 @@ class _Heartbeat(threading.Thread):
 
     def run(self) -> None:
         period = max(0.2, self.ctx.settings.job_lease_s / 3)
+        deadline = time.monotonic() + self.ctx.settings.job_timeout_s
         while not self.done.wait(period):
+            if time.monotonic() > deadline:  # hung: let the lease lapse; the reconciler takes it from here
+                log.warning("job %s exceeded job_timeout_s; no longer renewing its lease", self.job_id)
+                self.lost = True
+                return
             try:
                 if not heartbeat(self.ctx, self.job_id, self.worker_id):
                     self.lost = True

@@ -241,3 +241,27 @@ def test_commissioning_trip_stores_measured_profile(client, keys, installation, 
     assert ok.sum() > 20
     assert np.max(np.abs(meas[ok] - truth[ok])) < 2.0  # sensor noise only
     assert trip["kpis"][0]["mean_f_measured"] is not None
+
+
+def test_hung_job_stops_renewing_its_lease(client, keys, installation, worker, sessions, settings):
+    """A job over job_timeout_s lets its lease lapse (the reconciler re-dispatches it) and its late
+    results are discarded: the row is no longer held by that worker."""
+    import time as _time
+
+    ctx = worker.context
+    ctx.settings = settings.model_copy(update={"job_timeout_s": 0.3, "job_lease_s": 0.6})
+    real = ctx.analysis
+
+    def hangs(log, cfg):
+        _time.sleep(1.5)
+        return real(log, cfg)
+
+    ctx.analysis = hangs
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    worker.flush()
+    assert runner.run_job(ctx, acc["job_id"]) == "lost"
+    with sessions() as s:
+        job = s.get(Job, acc["job_id"])
+    assert job.status == "running" and job.lease_until < utcnow()  # lapsed: reconcilable
+    assert _counts(sessions, acc["trip_id"]) == (0, 0)
+    assert reconcile(sessions, worker, ctx.settings)["requeued"] == 1

@@ -1,8 +1,10 @@
 """Property tests of the API against its own OpenAPI schema: no server errors, no response that
-breaks the schema. Bounded (max_examples) so the whole module stays well under a minute."""
+breaks the schema, on SQLite and on PostgreSQL. Bounded (max_examples) so the module stays under a
+minute on this 2-core machine."""
 
 import shutil
 import tempfile
+import uuid
 import warnings
 from pathlib import Path
 
@@ -18,18 +20,21 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
+from sqlalchemy import text
+
 from app.db import make_engine, make_sessionmaker, session_scope
 from app.jobs import runner
 from app.main import create_app
 from app.services.tenants import create_key
 from app.settings import Settings
+from tests.app.conftest import _pg_admin, _pg_url
 from tests.app.factories import upload
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 CHECKS = [not_a_server_error, response_schema_conformance, status_code_conformance, content_type_conformance,
           response_headers_conformance]
-_HEADERS: dict[str, str] = {}
+_HEADERS: dict[str, dict[str, str]] = {}
 
 
 @schemathesis.serializer("application/vnd.apache.parquet")
@@ -38,35 +43,68 @@ def _parquet(ctx, value):  # the schema says "binary": send whatever bytes were 
 
 
 # schemathesis needs the schema when tests are collected; the app's OpenAPI document needs no database,
-# so the app is built here and its lifespan (database, queue) starts in the module fixture below.
-_DIR = Path(tempfile.mkdtemp(prefix="liftmon-schemathesis-"))
-_SETTINGS = Settings(data_dir=_DIR, database_url=f"sqlite:///{_DIR / 'liftmon.db'}", max_upload_bytes=1024 * 1024)
-APP = create_app(_SETTINGS)
-schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+# so one app per backend is built here and its lifespan (database, queue) starts in the fixtures below.
+_DIRS = {b: Path(tempfile.mkdtemp(prefix=f"liftmon-schemathesis-{b}-")) for b in ("sqlite", "postgresql")}
+_PG_DB = f"liftmon_st_{uuid.uuid4().hex[:10]}"
+_SETTINGS = {
+    "sqlite": Settings(data_dir=_DIRS["sqlite"], database_url=f"sqlite:///{_DIRS['sqlite'] / 'liftmon.db'}",
+                       max_upload_bytes=1024 * 1024),
+    "postgresql": Settings(data_dir=_DIRS["postgresql"], database_url=_pg_url(_PG_DB), max_upload_bytes=1024 * 1024),
+}
+APPS = {b: create_app(st) for b, st in _SETTINGS.items()}
+schema_sqlite = schemathesis.openapi.from_asgi("/openapi.json", APPS["sqlite"])
+schema_pg = schemathesis.openapi.from_asgi("/openapi.json", APPS["postgresql"])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def seeded_app(sqlite_template):
-    """The app on SQLite with a tenant, an installation, a processed trip and an alarm to find."""
-    shutil.copy(sqlite_template, _DIR / "liftmon.db")
-    engine = make_engine(_SETTINGS)
+def _seed(backend: str):
+    """A tenant, an installation, a processed trip and an alarm for the generated requests to find."""
+    st, app = _SETTINGS[backend], APPS[backend]
+    engine = make_engine(st)
     with session_scope(make_sessionmaker(engine)) as s:
         _, key = create_key(s, "A", "admin")
     engine.dispose()
-    with TestClient(APP) as c:  # runs the lifespan; the state stays on the app for schemathesis
+    with TestClient(app) as c:  # runs the lifespan; the state stays on the app for schemathesis
         h = {"X-API-Key": key}
         inst = c.post("/api/v1/installations", json={"name": "s", "alarms": {"threshold_n": 1, "k": 1, "n": 1}},
                       headers=h).json()
         upload(c, inst["id"], h)
-        q = APP.state.liftmon.queue
-        q.context = runner.JobContext.create(_SETTINGS)
+        q = app.state.liftmon.queue
+        q.context = runner.JobContext.create(st)
         q.drain()
-        _HEADERS.update(h)
-        yield APP
-    shutil.rmtree(_DIR, ignore_errors=True)
+        _HEADERS[backend] = h
+        yield app
+    shutil.rmtree(_DIRS[backend], ignore_errors=True)
 
 
-@schema.parametrize()
-@hsettings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
-def test_api_conforms_to_its_schema(case):
-    case.call_and_validate(headers=_HEADERS, checks=CHECKS)
+@pytest.fixture(scope="module")
+def sqlite_app(sqlite_template):
+    shutil.copy(sqlite_template, _DIRS["sqlite"] / "liftmon.db")
+    yield from _seed("sqlite")
+
+
+@pytest.fixture(scope="module")
+def pg_app(pg_template):
+    admin = _pg_admin()
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{_PG_DB}" TEMPLATE "{pg_template}"'))
+    try:
+        yield from _seed("postgresql")
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{_PG_DB}" WITH (FORCE)'))
+        admin.dispose()
+
+
+SETTINGS = hsettings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+
+
+@schema_sqlite.parametrize()
+@SETTINGS
+def test_api_conforms_to_its_schema_sqlite(case, sqlite_app):
+    case.call_and_validate(headers=_HEADERS["sqlite"], checks=CHECKS)
+
+
+@schema_pg.parametrize()
+@SETTINGS
+def test_api_conforms_to_its_schema_postgresql(case, pg_app):
+    case.call_and_validate(headers=_HEADERS["postgresql"], checks=CHECKS)

@@ -13,11 +13,11 @@ $(BIN)/liftmon: pyproject.toml
 
 setup: $(BIN)/liftmon
 
-# The main job: simulate a demo trip on the test bench (with a misaligned rail joint) and summarise it.
+# The main job: the service on the embedded default (SQLite, in-process workers) with a demo fleet
+# (some installations with misaligned rail joints) uploaded through its HTTP API. Ctrl-C stops it.
 run: setup
 	$(BIN)/liftmon warmup
-	$(BIN)/liftmon simulate --preset test-bench --from-height 0.4 --to-height 2.1 --load 10 \
-	    --fault joint:1.25:1.0 --seed 1 -o demo-trip.parquet
+	$(BIN)/liftmon serve --demo
 
 test: setup
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
@@ -26,4 +26,4 @@ bench: setup
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/run.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache demo-trip.parquet
+	rm -rf $(VENV) .pytest_cache data

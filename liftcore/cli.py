@@ -342,7 +342,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
     st.set_defaults(func=cmd_study)
 
-    w = sub.add_parser("warmup", help="generate and compile the twin once (numba cache)")
+    w = sub.add_parser("warmup", help="generate and compile the twin and the default estimation model (numba cache)")
     w.set_defaults(func=cmd_warmup)
 
 

@@ -291,6 +291,15 @@ def bench_twin(ctx: Context) -> Report:
     return report
 
 
+# --- benchmarks: the service (issue 5), in bench_service.py ---------------------------------------------
+
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+import bench_service  # noqa: E402
+
+bench_service.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

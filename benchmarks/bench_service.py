@@ -147,6 +147,23 @@ def redis_queue(url: str) -> Iterator[str | None]:
         r.close()
 
 
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of ``pid`` and its descendants, from /proc (0 where unreadable)."""
+    total, todo = 0.0, [pid]
+    tick = os.sysconf("SC_CLK_TCK")
+    while todo:
+        p = todo.pop()
+        try:
+            stat = Path(f"/proc/{p}/stat").read_text()
+            fields = stat[stat.rindex(")") + 2:].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, ValueError, IndexError):
+            continue
+    return total
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -339,9 +356,12 @@ def _upload_variant(report: Any, ctx: Any, label: str, bodies: list[bytes], data
             # a fresh installation per level, so the same bodies (trip ids) are new uploads, not re-uploads
             inst = _create_installation(server.url, key, f"{label}-c{conc}")
             results = []
+            cpu_client, cpu_server = time.process_time(), _proc_cpu(server.proc.pid)
             for r_i in range(rounds):
                 chunk = bodies[r_i * per_round:(r_i + 1) * per_round]
                 results.append(asyncio.run(_load(server.url, key, inst, chunk, conc, UPLOAD_MAX_SECONDS / rounds)))
+            cpu_client = time.process_time() - cpu_client
+            cpu_server = _proc_cpu(server.proc.pid) - cpu_server
             lat = [x for r in results for x in r.latencies]
             errors: dict[str, int] = {}
             for r in results:
@@ -354,6 +374,9 @@ def _upload_variant(report: Any, ctx: Any, label: str, bodies: list[bytes], data
                 "accepted": sum(r.accepted for r in results), "errors": sum(errors.values()),
             }
             wall = sum(r.elapsed for r in results)
+            n_acc = max(1, figures["accepted"])
+            figures["server CPU ms/upload"] = 1000.0 * cpu_server / n_acc
+            figures["client CPU ms/upload"] = 1000.0 * cpu_client / n_acc
             note = (f"{rounds} round(s) of <= {per_round} uploads / {UPLOAD_MAX_SECONDS / rounds:g} s; "
                     f"accepted/s [min..max] {min(rates):.1f}..{max(rates):.1f}; latency over all "
                     f"{len(lat)} requests; {wall:.1f} s; load avg after {_loadavg()}")
@@ -488,7 +511,7 @@ def bench_history(ctx: Any) -> Any:
             key, iid, rows = _bulk_history(db_url, data_dir, HISTORY_TRIPS)
             setup = time.perf_counter() - t
             report.rows.append(H.Row("setup: migrate + bulk insert + ANALYZE (not a measurement)", H.Timing((setup,)),
-                                     {"trips + KPI rows each": rows},
+                                     {"trip rows (= KPI rows), both installations": rows},
                                      note=f"{HISTORY_TRIPS} trips on the measured installation, {HISTORY_TRIPS // 5} "
                                           "on a second one; one KPI row per trip, alternating up/down"))
             server = Server(data_dir, _service_env(data_dir, db_url, None, None), processes=API_PROCESSES)
@@ -533,7 +556,8 @@ def bench_history(ctx: Any) -> Any:
                     if target:
                         report.targets.append(H.Target(f"history '{label}': p95 latency", figures["p95 ms"], "<=",
                                                        HISTORY_TARGET_P95_MS, " ms"))
-            report.notes.append(_plan(db_url, iid))
+            report.notes.append(_plan(db_url, iid, None))
+            report.notes.append(_plan(db_url, iid, deep))
             server.stop()
     finally:
         if server is not None:
@@ -544,17 +568,28 @@ def bench_history(ctx: Any) -> Any:
     return report
 
 
-def _plan(db_url: str, iid: int) -> str:
-    from sqlalchemy import create_engine, text
+def _plan(db_url: str, iid: int, cursor: str | None) -> str:
+    """EXPLAIN ANALYZE of the SQL the endpoint sends (compiled from app.services.history's query)."""
+    from sqlalchemy import create_engine, select, text
 
+    from app.models import TripKpi
+    from app.services.installations import decode_cursor
+
+    q = select(TripKpi).where(TripKpi.installation_id == iid)
+    if cursor:
+        ts, rid = decode_cursor(cursor, 2)
+        c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
+        q = q.where((TripKpi.started_at < c_t) | ((TripKpi.started_at == c_t) & (TripKpi.id < c_id)))
+    q = q.order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(101)
     eng = create_engine(db_url)
     try:
         with eng.connect() as c:
-            plan = [r[0] for r in c.execute(text(
-                "EXPLAIN ANALYZE SELECT * FROM trip_kpis WHERE installation_id = :i "
-                "ORDER BY started_at DESC, id DESC LIMIT 101"), {"i": iid})]
+            sql = q.compile(eng, compile_kwargs={"literal_binds": True})
+            plan = [r[0] for r in c.execute(text(f"EXPLAIN (ANALYZE, BUFFERS) {sql}"))]
     finally:
         eng.dispose()
     scan = next((p.strip() for p in plan if "Scan" in p), plan[0].strip())
+    removed = next((p.strip() for p in plan if "Rows Removed" in p), "")
     total = next((p.strip() for p in plan if p.startswith("Execution Time")), "")
-    return f"plan of 'newest 100' in SQL: {scan[:110]}; {total}"
+    what = "page 401 via cursor" if cursor else "newest 100"
+    return f"SQL plan of '{what}': {scan.split('  (')[0].lstrip('-> ')}; {removed + '; ' if removed else ''}{total}"

@@ -300,6 +300,13 @@ import bench_service  # noqa: E402
 bench_service.register(sys.modules[__name__])
 
 
+# --- benchmark: the EKF (issue 3), in bench_ekf.py ---------------------------------------------------
+
+import bench_ekf  # noqa: E402
+
+bench_ekf.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

@@ -8,7 +8,11 @@ The generated module has, for one model:
 ``energy(t, x, u, p, FT, MT, e)``        stored energy, input power, loss power
 ``hx(t, x, u, p, FT, MT, y)``, ``hjac(t, x, u, p, FT, MT, H)``   (estimation models)
     outputs as explicit functions of (x, u) (derivatives substituted) and their Jacobian
-``ekf_run(...)``                          (estimation models) the whole-trip EKF, see ``_EKF``
+``ekf_run(...)``                          (estimation models) the whole-trip EKF, see ``_EKF``;
+    its parts ``predict_state``, ``transition`` (F) and ``transition_transposed`` (F') take
+    ``q = ekf_params(p)``, the parameters with every parameter-only subexpression of f, h and their
+    Jacobians computed once (``rhs_q``, ``hx_q``, ``jac_nz``, ``hjac_nz`` use it; the last two give
+    the Jacobians' structural nonzeros, listed in ``JAC_ROWS``/``JAC_COLS``, ``HJAC_ROWS``/...)
 ``simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E)``
     fixed-step RK4 over a whole trip: inputs U sampled every dt (linear in between), n_sub
     internal steps per sample, states/outputs recorded at every sample; with_energy also
@@ -17,6 +21,9 @@ The generated module has, for one model:
 ``FT``/``MT`` are the rail fault and mu tables of :class:`liftcore.rails.RailSet`. Generated
 sources live in a cache directory keyed by a hash of the equations' source, so a change to the
 equations regenerates them and numba's on-disk cache (``cache=True``) is reused otherwise.
+
+The EKF's matrix products are vector code from :func:`row_combination`, unrolled over the
+sparsity patterns of A = df/dx and H = dh/dx (numba does not vectorize 12 x 12 loops by itself).
 """
 
 from __future__ import annotations
@@ -84,12 +91,145 @@ class _NumbaPrinter(PythonCodePrinter):
         return super()._print_Pow(expr, rational=rational)
 
 
+class _EKFPrinter(_NumbaPrinter):
+    """For the EKF's functions: x**-2 .. x**-4 also as one division (instead of a power call)."""
+
+    def _print_Pow(self, expr, rational=False):  # noqa: N802
+        base, e = expr.args
+        if e.is_Integer and -4 <= int(e) <= -2:
+            b = self.parenthesize(base, 100)
+            return "(1.0/(" + "*".join([b] * -int(e)) + "))"
+        return super()._print_Pow(expr, rational=rational)
+
+
 def _body(printer: _NumbaPrinter, exprs: list[sp.Expr], targets: list[str], indent: str = "    ") -> str:
     """CSE a list of expressions and print assignments ``target = expr``."""
     replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("c_"), order="none")
     lines = [f"{indent}{printer.doprint(sym)} = {printer.doprint(val)}" for sym, val in replacements]
     lines += [f"{indent}{t} = {printer.doprint(e)}" for t, e in zip(targets, reduced)]
     return "\n".join(lines) if lines else f"{indent}pass"
+
+
+def row_combination(n_cols: int, rows, *, widths=None, scale: bool = False, identity: bool = False,
+                    start: str | None = None, sign: int = 1):
+    """A numba intrinsic computing, for every row i of ``out``,
+
+        out[i, :w] = start[i, :w] + sign * s * sum(c[e] * B[l, :w] for l, e in rows[i])  (+ e_i)
+
+    in <w x double> vector operations, w = ``widths[i]`` (default ``n_cols``): each output row is
+    accumulated in registers and stored once. ``rows`` is fixed when the code is generated (per
+    output row, a sequence of (l, e) pairs, e an index into c: an int for a 1-D c, a tuple for a
+    2-D one), so a sparse product is unrolled over its pattern and a dense one over (i, l).
+    Arguments: ``f(c, B, out)``, then ``base`` if ``start == "base"``, then ``s`` if ``scale``;
+    ``start`` None is zero, "out" updates out in place; ``identity`` adds the unit row e_i.
+
+    The sum is accumulated left to right, then scaled, then added (so: no reassociation and no
+    fused multiply-add, bitwise the scalar loop in that order). B, out and base are C-contiguous
+    2-D float64 arrays with at least n_cols columns and the rows the pattern uses (not checked at
+    run time: the EKF allocates them); out must not overlap c, B or base.
+    """
+    from llvmlite import ir
+    from numba import types
+    from numba.core import cgutils
+    from numba.core.errors import TypingError
+    from numba.extending import intrinsic
+
+    if start not in (None, "out", "base") or sign not in (1, -1) or (sign == -1 and start is None):
+        raise ValueError(f"row_combination: start must be None, 'out' or 'base' and sign +-1 "
+                         f"(-1 needs a start), got {start!r}, {sign!r}")
+    rows = tuple(tuple((int(l), tuple(int(k) for k in e) if isinstance(e, tuple) else (int(e),))
+                       for l, e in r) for r in rows)
+    widths = tuple(int(w) for w in widths) if widths is not None else (n_cols,) * len(rows)
+    if len(widths) != len(rows) or not all(1 <= w <= n_cols for w in widths):
+        raise ValueError("row_combination: one width in 1..n_cols per row")
+    c_ndim = {len(e) for r in rows for _, e in r} or {1}
+    if len(c_ndim) != 1:
+        raise ValueError("row_combination: every coefficient index must have the same length")
+    c_ndim = c_ndim.pop()
+    dbl = ir.DoubleType()
+    i32 = ir.IntType(32)
+
+    def vec(w):
+        return ir.VectorType(dbl, w)
+
+    arrays = ("c", "B", "out") + (("base",) if start == "base" else ())
+
+    def check(*arrs):
+        for name, arr in zip(arrays, arrs):
+            ndim = c_ndim if name == "c" else 2
+            if not (isinstance(arr, types.Array) and arr.dtype == types.float64 and arr.ndim == ndim):
+                raise TypingError(f"row_combination: {name} must be a {ndim}-D float64 array, got {arr}")
+            if name != "c" and arr.layout != "C":
+                raise TypingError(f"row_combination: {name} must be C-contiguous, got layout {arr.layout!r}")
+
+    def codegen(context, builder, sig, args):
+        na = len(arrays)
+        tys = sig.args[:na]
+        c, B, out, *base = (context.make_array(t)(context, builder, a) for t, a in zip(tys, args[:na]))
+        intp = context.get_value_type(types.intp)
+
+        def row_ptr(k, ary, i, w):
+            ptr = cgutils.get_item_pointer(context, builder, tys[k], ary, [intp(i), intp(0)])
+            return builder.bitcast(ptr, vec(w).as_pointer())
+
+        def splat(x, w):
+            v = builder.insert_element(ir.Constant(vec(w), ir.Undefined), x, i32(0))
+            return builder.shuffle_vector(v, ir.Constant(vec(w), ir.Undefined),
+                                          ir.Constant(ir.VectorType(i32, w), [0] * w))
+
+        def head(v, w):  # the first w lanes
+            if w == n_cols:
+                return v
+            return builder.shuffle_vector(v, ir.Constant(vec(n_cols), ir.Undefined),
+                                          ir.Constant(ir.VectorType(i32, w), list(range(w))))
+
+        # every row of B the pattern uses, loaded before out is written
+        b_rows = {l: builder.load(row_ptr(1, B, l, n_cols), align=8)
+                  for l in sorted({l for r in rows for l, _ in r})}
+        for i, (terms, w) in enumerate(zip(rows, widths)):
+            acc = None
+            for l, e in terms:
+                ce = builder.load(cgutils.get_item_pointer(context, builder, tys[0], c, [intp(k) for k in e]))
+                term = builder.fmul(splat(ce, w), head(b_rows[l], w))
+                acc = term if acc is None else builder.fadd(acc, term)
+            if acc is not None and scale:
+                acc = builder.fmul(splat(args[-1], w), acc)
+            if identity and i < w:
+                unit = ir.Constant(vec(w), [1.0 if j == i else 0.0 for j in range(w)])
+                acc = unit if acc is None else builder.fadd(acc, unit)
+            if start is not None:
+                if acc is None and start == "out":
+                    continue
+                first = builder.load(row_ptr(2, out, i, w) if start == "out" else row_ptr(3, base[0], i, w),
+                                     align=8)
+                if acc is not None:
+                    acc = builder.fadd(first, acc) if sign == 1 else builder.fsub(first, acc)
+                else:
+                    acc = first
+            elif acc is None:
+                acc = ir.Constant(vec(w), [0.0] * w)
+            builder.store(acc, row_ptr(2, out, i, w), align=8)
+        return context.get_dummy_value()
+
+    n_args = len(arrays) + int(scale)
+
+    def typer(*args):
+        check(*args[:len(arrays)])
+        if scale and not isinstance(args[-1], types.Float):
+            raise TypingError(f"row_combination: s must be a float, got {args[-1]}")
+        return types.void(*args[:len(arrays)], *((types.float64,) if scale else ())), codegen
+
+    # numba's intrinsic takes its arity from the signature
+    if n_args == 3:
+        def combine(typingctx, c, B, out):
+            return typer(c, B, out)
+    elif n_args == 4:
+        def combine(typingctx, c, B, out, x):
+            return typer(c, B, out, x)
+    else:
+        def combine(typingctx, c, B, out, x, y):
+            return typer(c, B, out, x, y)
+    return intrinsic(combine)
 
 
 _SIMULATE = '''
@@ -169,218 +309,353 @@ def simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E):
 '''
 
 
+# forceinline on the EKF's parts: an njit call that is not inlined passes each array as a struct of
+# fields, which costs more than the work in these small functions
 _EKF = '''
-@njit(cache=True, error_model="numpy")
-def predict_state(x, U, k, dt, n_sub, p, FT, MT, out, k1, k2, k3, k4, xt, ua):
-    """RK4 over one sample interval [k, k+1] (inputs linear in between), as the twin integrates."""
-    nx = x.shape[0]
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _inputs_at(U, k, a, out):
+    """The inputs a fraction a of the way from sample k to k+1 (``_input_at``, inlined)."""
+    for j in range(U.shape[1]):
+        out[j] = U[k, j] + (U[k + 1, j] - U[k, j]) * a
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def predict_state(x, U, k, dt, n_sub, q, FT, MT, out, k1, k2, k3, k4, xt, ua):
+    """RK4 over one sample interval [k, k+1] (inputs linear in between), as the twin integrates;
+    q = ekf_params(p)."""
     h = dt / n_sub
-    for i in range(nx):
+    for i in range(NX):
         out[i] = x[i]
     for s in range(n_sub):
         t0 = k * dt + s * h
-        _input_at(U, k, s / n_sub, ua)
-        rhs(t0, out, ua, p, FT, MT, k1)
-        for i in range(nx):
+        _inputs_at(U, k, s / n_sub, ua)
+        rhs_q(t0, out, ua, q, FT, MT, k1)
+        for i in range(NX):
             xt[i] = out[i] + 0.5 * h * k1[i]
-        _input_at(U, k, (s + 0.5) / n_sub, ua)
-        rhs(t0 + 0.5 * h, xt, ua, p, FT, MT, k2)
-        for i in range(nx):
+        _inputs_at(U, k, (s + 0.5) / n_sub, ua)
+        rhs_q(t0 + 0.5 * h, xt, ua, q, FT, MT, k2)
+        for i in range(NX):
             xt[i] = out[i] + 0.5 * h * k2[i]
-        rhs(t0 + 0.5 * h, xt, ua, p, FT, MT, k3)
-        for i in range(nx):
+        rhs_q(t0 + 0.5 * h, xt, ua, q, FT, MT, k3)
+        for i in range(NX):
             xt[i] = out[i] + h * k3[i]
-        _input_at(U, k, (s + 1.0) / n_sub, ua)
-        rhs(t0 + h, xt, ua, p, FT, MT, k4)
-        for i in range(nx):
+        _inputs_at(U, k, (s + 1.0) / n_sub, ua)
+        rhs_q(t0 + h, xt, ua, q, FT, MT, k4)
+        for i in range(NX):
             out[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-@njit(cache=True, error_model="numpy")
-def _matmul(A, B, out):
-    n, m = A.shape
-    q = B.shape[1]
-    for i in range(n):
-        for j in range(q):
-            out[i, j] = 0.0
-        for l in range(m):
-            a = A[i, l]
-            if a != 0.0:
-                for j in range(q):
-                    out[i, j] += a * B[l, j]
+@njit(cache=True, error_model="numpy", forceinline=True)
+def transition_squarings(n_sub):
+    """s of ``transition``: the smallest s >= 0 with 2**s >= n_sub."""
+    s = 0
+    while (1 << s) < n_sub:
+        s += 1
+    return s
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _taylor4_t(a, h, X, Y):
+    """Y = T4(A h)' = I + Z' (I + Z'/2 (I + Z'/3 (I + Z'/4))), Z = A h, by Horner; X is workspace."""
+    _AT_STEP(a, _EYE, X, h / 4.0)
+    _AT_STEP(a, X, Y, h / 3.0)
+    _AT_STEP(a, Y, X, h / 2.0)
+    _AT_STEP(a, X, Y, h)
 
 
 @njit(cache=True, error_model="numpy")
-def transition(x, u, dt, n_sub, p, FT, MT, A, F, M, T):
-    """F ~ expm(A dt) with A = df/dx(x, u): the 4th-order Taylor polynomial of expm(A h), h = dt/n_sub,
-    raised to the n_sub-th power. This is exactly the transition matrix of the RK4 predictor for a
-    linear model; for ||A h|| <= 1 it differs from expm(A h) by at most ||A h||^5 / 120 * e^||A h||.
+def transition(x, u, dt, n_sub, q, FT, MT, a, F, M):
+    """F ~ expm(A dt) with A = df/dx(x, u), by scaling and squaring: the 4th-order Taylor
+    polynomial T4(A h), h = dt / N, squared s times, N = 2**s the smallest power of two >= n_sub.
+
+    The substep h is thus no longer than the RK4 predictor's (dt / n_sub), and for n_sub = N,
+    T4(A h)^N is exactly the predictor's transition matrix on a linear model. F differs from
+    expm(A dt) by at most N ||A h||^5 / 120 e^(N ||A h||) in any submultiplicative norm and, for
+    A = V diag(lambda) V^-1, by at most cond(V) max (|lambda| dt)^5 / (120 N^4) e^(|lambda| dt).
+    q = ekf_params(p); A enters through its structural nonzeros (``jac_nz``), which ``a``
+    receives; M is workspace.
     """
-    n = x.shape[0]
-    jac(0.0, x, u, p, FT, MT, A)
-    h = dt / n_sub
-    # Horner: M = I + Z/4; M = I + Z/3 M; M = I + Z/2 M; M = I + Z M, with Z = A h
-    for i in range(n):
-        for j in range(n):
-            M[i, j] = A[i, j] * h / 4.0
-        M[i, i] += 1.0
-    for c in (3.0, 2.0, 1.0):
-        _matmul(A, M, T)
-        for i in range(n):
-            for j in range(n):
-                M[i, j] = T[i, j] * h / c
-            M[i, i] += 1.0
-    for i in range(n):
-        for j in range(n):
-            F[i, j] = M[i, j]
-    for _ in range(n_sub - 1):
-        _matmul(F, M, T)
-        for i in range(n):
-            for j in range(n):
-                F[i, j] = T[i, j]
+    transition_transposed(x, u, dt, n_sub, q, FT, MT, a, M, F)
+    for i in range(NX):
+        for j in range(NX):
+            F[i, j] = M[j, i]
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def transition_transposed(x, u, dt, n_sub, q, FT, MT, a, Ft, M):
+    """F' of ``transition``, the form the EKF uses: the rows of F' (F's columns) are what the
+    products F P and (F P) F' read as vectors. Computed as T4(A' h)^N, which is (T4(A h)^N)'.
+    """
+    jac_nz(0.0, x, u, q, FT, MT, a)
+    s = transition_squarings(n_sub)
+    h = dt / (1 << s)
+    # T4 ends in Ft when there is nothing to square, else in M and the squarings alternate
+    # M -> Ft -> M ... (the result copied into Ft after an even number)
+    if s == 0:
+        _taylor4_t(a, h, M, Ft)
+    else:
+        _taylor4_t(a, h, Ft, M)
+    for r in range(s):
+        if r % 2 == 0:
+            _MFT(M, M, Ft)
+        else:
+            _MFT(Ft, Ft, M)
+    if s > 0 and s % 2 == 0:
+        for i in range(NX):
+            for j in range(NX):
+                Ft[i, j] = M[i, j]
 
 
 @njit(cache=True, error_model="numpy")
 def ekf_run(x0, P0, U, Z, sel, Q, R, dt, n_sub, p, FT, MT, X, Pd, NU, NIS):
     """The EKF of the paper's Algorithm 1 over a whole trip.
 
-    Sample 0 holds the initial estimate (x0, P0); each later sample k predicts from k-1 (RK4 on f,
-    P = F P F' + Q with F from ``transition``) and updates with the measured outputs Z[k] of the
-    output rows ``sel``: S = H P H' + R, K = P H' S^-1 through a Cholesky solve (never an
-    inverse), x += K nu, and the Joseph form P = (I-KH) P (I-KH)' + K R K', kept symmetric.
+    Sample 0 holds the initial estimate (x0, P0); each later sample k predicts from k-1 (RK4 on f
+    with n_sub steps; P = F P F' + Q with F as in ``transition``, one triangle mirrored) and updates
+    with the measured outputs Z[k] of the output rows ``sel``: S = H P H' + R = L L' (Cholesky;
+    solve, never invert), W = L^-1 H P and w = L^-1 nu, so that with K = P H' S^-1 = W' L^-1
+
+        x += K nu = W' w,    P -= K S K' = W' W,    NIS = nu' S^-1 nu = |w|^2.
+
+    P - K S K' is the symmetrized update (for this optimal K it equals the Joseph form in exact
+    arithmetic); the entries of W' W are exactly symmetric, so P stays so. A and H enter through
+    their structural nonzeros (``jac_nz``, ``hjac_nz``), the matrix products through
+    ``row_combination`` (vector code), and f, h and the Jacobians through their forms in
+    q = ekf_params(p).
     Records the posterior states X, diag(P) Pd, innovations NU and normalized innovation squared NIS.
     """
-    nx = x0.shape[0]
     n = U.shape[0]
     m = sel.shape[0]
     ny = len(OUTPUT_NAMES)
+    if x0.shape[0] != NX or P0.shape != (NX, NX) or Q.shape != (NX, NX):
+        raise ValueError("ekf_run: x0, P0 and Q must have the model's state dimension")
+    if m > ny or R.shape != (m, m) or Z.shape[1] != m or Z.shape[0] != n:
+        raise ValueError("ekf_run: sel, R and Z must agree on the measured outputs")
+    q = ekf_params(p)
     x = x0.copy()
-    xp = np.empty(nx)
+    xp = np.empty(NX)
     P = P0.copy()
-    A = np.empty((nx, nx))
-    F = np.empty((nx, nx))
-    M = np.empty((nx, nx))
-    T = np.empty((nx, nx))
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
-    xt = np.empty(nx)
+    a = np.empty(max(JAC_NNZ, 1))
+    Ft = np.empty((NX, NX))
+    M = np.empty((NX, NX))
+    T = np.empty((NX, NX))
+    k1 = np.empty(NX)
+    k2 = np.empty(NX)
+    k3 = np.empty(NX)
+    k4 = np.empty(NX)
+    xt = np.empty(NX)
     ua = np.empty(U.shape[1])
     yall = np.empty(ny)
-    Hall = np.empty((ny, nx))
-    H = np.empty((m, nx))
-    PHt = np.empty((nx, m))
+    hv = np.empty(max(HJAC_NNZ, 1))
+    HP = np.empty((ny, NX))
     S = np.empty((m, m))
     L = np.empty((m, m))
-    K = np.empty((nx, m))
-    W = np.empty((m, nx))
+    W = np.empty((m, NX))
     nu = np.empty(m)
     w = np.empty(m)
-    IKH = np.empty((nx, nx))
-    for i in range(nx):
+    dinv = np.empty(m)
+    # the rows sel of dh/dx as compressed sparse rows: entry e of row b is hv[hidx[e]] at hcol[e]
+    hptr = np.zeros(m + 1, np.int64)
+    for b in range(m):
+        if sel[b] < 0 or sel[b] >= ny:
+            raise ValueError("ekf_run: sel holds an output row out of range")
+        hptr[b + 1] = hptr[b]
+        for e in range(HJAC_NNZ):
+            if HJAC_ROWS[e] == sel[b]:
+                hptr[b + 1] += 1
+    hidx = np.empty(max(hptr[m], 1), np.int64)
+    hcol = np.empty(max(hptr[m], 1), np.int64)
+    for b in range(m):
+        pos = hptr[b]
+        for e in range(HJAC_NNZ):
+            if HJAC_ROWS[e] == sel[b]:
+                hidx[pos] = e
+                hcol[pos] = HJAC_COLS[e]
+                pos += 1
+    for i in range(NX):
         X[0, i] = x[i]
         Pd[0, i] = P[i, i]
     for j in range(m):
         NU[0, j] = 0.0
     NIS[0] = 0.0
     for k in range(1, n):
-        # --- predict
-        _input_at(U, k - 1, 0.0, ua)
-        transition(x, ua, dt, n_sub, p, FT, MT, A, F, M, T)
-        predict_state(x, U, k - 1, dt, n_sub, p, FT, MT, xp, k1, k2, k3, k4, xt, ua)
-        _matmul(F, P, T)
-        for i in range(nx):
-            for j in range(nx):
-                acc = Q[i, j]
-                for l in range(nx):
-                    acc += T[i, l] * F[j, l]
-                P[i, j] = acc
+        # --- predict: x by RK4; P = Q + (F P) F' on and below the diagonal, mirrored
+        _inputs_at(U, k - 1, 0.0, ua)
+        transition_transposed(x, ua, dt, n_sub, q, FT, MT, a, Ft, M)
+        predict_state(x, U, k - 1, dt, n_sub, q, FT, MT, xp, k1, k2, k3, k4, xt, ua)
+        _FP(Ft, P, T)
+        _FPFT(T, Ft, P, Q)
+        for i in range(NX):
+            for j in range(i):
+                P[j, i] = P[i, j]
         # --- update
         t1 = k * dt
-        hx(t1, xp, U[k], p, FT, MT, yall)
-        hjac(t1, xp, U[k], p, FT, MT, Hall)
-        for a in range(m):
-            nu[a] = Z[k, a] - yall[sel[a]]
-            for i in range(nx):
-                H[a, i] = Hall[sel[a], i]
-        for i in range(nx):
-            for a in range(m):
-                acc = 0.0
-                for l in range(nx):
-                    acc += P[i, l] * H[a, l]
-                PHt[i, a] = acc
-        for a in range(m):
-            for b in range(m):
-                acc = R[a, b]
-                for l in range(nx):
-                    acc += H[a, l] * PHt[l, b]
-                S[a, b] = acc
-        # Cholesky S = L L'
-        for a in range(m):
-            for b in range(a + 1):
-                acc = S[a, b]
-                for l in range(b):
-                    acc -= L[a, l] * L[b, l]
-                if a == b:
-                    L[a, a] = math.sqrt(acc)
+        hx_q(t1, xp, U[k], q, FT, MT, yall)
+        hjac_nz(t1, xp, U[k], q, FT, MT, hv)
+        for b in range(m):
+            nu[b] = Z[k, b] - yall[sel[b]]
+        # HP = H P for every output (the transpose of P H', P being symmetric)
+        _HP(hv, P, HP)
+        # S = H P H' + R = L L' (lower triangles)
+        for b in range(m):
+            for c in range(b + 1):
+                acc = R[b, c]
+                for e in range(hptr[c], hptr[c + 1]):
+                    acc += HP[sel[b], hcol[e]] * hv[hidx[e]]
+                S[b, c] = acc
+        # Cholesky S = L L' (1/L[b, b] kept: the substitutions multiply by it)
+        for b in range(m):
+            for c in range(b + 1):
+                acc = S[b, c]
+                for l in range(c):
+                    acc -= L[b, l] * L[c, l]
+                if b == c:
+                    L[b, b] = math.sqrt(acc)
+                    dinv[b] = 1.0 / L[b, b]
                 else:
-                    L[a, b] = acc / L[b, b]
-            for b in range(a + 1, m):
-                L[a, b] = 0.0
-        # K' = S^-1 (P H')' : forward then backward substitution, column by column
-        for i in range(nx):
-            for a in range(m):
-                acc = PHt[i, a]
-                for l in range(a):
-                    acc -= L[a, l] * W[l, i]
-                W[a, i] = acc / L[a, a]
-            for a in range(m - 1, -1, -1):
-                acc = W[a, i]
-                for l in range(a + 1, m):
-                    acc -= L[l, a] * K[i, l]
-                K[i, a] = acc / L[a, a]
-        # NIS = nu' S^-1 nu = |L^-1 nu|^2
+                    L[b, c] = acc * dinv[c]
+        # forward substitution W = L^-1 H P, w = L^-1 nu; x = xp + W' w
         nis = 0.0
-        for a in range(m):
-            acc = nu[a]
-            for l in range(a):
-                acc -= L[a, l] * w[l]
-            w[a] = acc / L[a, a]
-            nis += w[a] * w[a]
-        for i in range(nx):
-            acc = xp[i]
-            for a in range(m):
-                acc += K[i, a] * nu[a]
-            x[i] = acc
-        # Joseph form: P = (I - K H) P (I - K H)' + K R K'
-        for i in range(nx):
-            for j in range(nx):
-                acc = 0.0
-                for a in range(m):
-                    acc -= K[i, a] * H[a, j]
-                IKH[i, j] = acc
-            IKH[i, i] += 1.0
-        _matmul(IKH, P, T)
-        for i in range(nx):
-            for j in range(i + 1):
-                acc = 0.0
-                for l in range(nx):
-                    acc += T[i, l] * IKH[j, l]
-                for a in range(m):
-                    kr = 0.0
-                    for b in range(m):
-                        kr += K[i, b] * R[b, a]
-                    acc += kr * K[j, a]
-                P[i, j] = acc
-                P[j, i] = acc
-        for i in range(nx):
+        for i in range(NX):
+            x[i] = xp[i]
+        for b in range(m):
+            acc = nu[b]
+            for l in range(b):
+                acc -= L[b, l] * w[l]
+            wb = acc * dinv[b]
+            w[b] = wb
+            nis += wb * wb
+            o = sel[b]
+            for j in range(NX):
+                acc = HP[o, j]
+                for l in range(b):
+                    acc -= L[b, l] * W[l, j]
+                acc *= dinv[b]
+                W[b, j] = acc
+                x[j] += acc * wb
+        # P -= W' W: (W'W)[i, j] and [j, i] are the same products summed in the same order, so P
+        # stays exactly symmetric
+        _subtract_wtw(m, W, P)
+        for i in range(NX):
             X[k, i] = x[i]
             Pd[k, i] = P[i, i]
-        for a in range(m):
-            NU[k, a] = nu[a]
+        for b in range(m):
+            NU[k, b] = nu[b]
         NIS[k] = nis
 '''
+
+
+def sparse_rows(rows, cols, n_rows: int) -> list[list[tuple[int, int]]]:
+    """The pattern of a sparse matrix, given by its nonzeros' (rows, cols), as ``row_combination``
+    rows: for each row i the (column, index of the nonzero) pairs."""
+    out: list[list[tuple[int, int]]] = [[] for _ in range(n_rows)]
+    for e, (i, j) in enumerate(zip(rows, cols)):
+        out[int(i)].append((int(j), e))
+    return out
+
+
+def dense_rows(n: int, pattern=None) -> list[list[tuple[int, tuple[int, int]]]]:
+    """``row_combination`` rows of a product C B with an n x n coefficient matrix C, skipping the
+    entries where the boolean ``pattern`` (default: none) says C is structurally zero."""
+    return [[(l, (i, l)) for l in range(n) if pattern is None or pattern[i][l]] for i in range(n)]
+
+
+def transition_pattern(rows, cols, n: int) -> list[list[bool]]:
+    """Where a polynomial in A (T4(A h), its powers, F) can be nonzero: the reflexive transitive
+    closure of A's pattern (i reaches j through nonzeros of A)."""
+    reach = [[i == j for j in range(n)] for i in range(n)]
+    for i, j in zip(rows, cols):
+        reach[int(i)][int(j)] = True
+    for via in range(n):  # Warshall
+        for i in range(n):
+            if reach[i][via]:
+                reach[i] = [r or v for r, v in zip(reach[i], reach[via])]
+    return reach
+
+
+_EKF_PRODUCTS = """
+# the EKF's products as vector code, unrolled over their patterns (liftcore.codegen.row_combination)
+_EYE = np.eye(NX)
+# I + s A' B: the Horner steps of T4(A h)'
+_AT_STEP = row_combination(NX, sparse_rows(JAC_COLS, JAC_ROWS, NX), scale=True, identity=True)
+# where F, T4(A h) and their powers can be nonzero
+_FPAT = transition_pattern(JAC_ROWS, JAC_COLS, NX)
+# F' B (the squarings), and F B with F read from F' (F P)
+_MFT = row_combination(NX, [[(l, (i, l)) for l in range(NX) if _FPAT[l][i]] for i in range(NX)])
+_FP = row_combination(NX, [[(l, (l, i)) for l in range(NX) if _FPAT[i][l]] for i in range(NX)])
+# Q + T F' on and below the diagonal: row i of the lower triangle is i + 1 lanes
+_FPFT = row_combination(NX, dense_rows(NX), widths=range(1, NX + 1), start="base")
+# H P for every output
+_HP = row_combination(NX, sparse_rows(HJAC_ROWS, HJAC_COLS, len(OUTPUT_NAMES)))
+# P - W' W with the first m rows of W: one per number of measured channels
+"""
+
+
+def _ekf_products(n_outputs: int) -> str:
+    """The EKF's products (``_EKF_PRODUCTS``) and ``_subtract_wtw(m, W, P)``, P -= W[:m]' W[:m]."""
+    lines = [_EKF_PRODUCTS.strip("\n")]
+    lines += [f"_WTW_{m} = row_combination(NX, [[(b, (b, i)) for b in range({m})] for i in range(NX)], "
+              f'start="out", sign=-1)' for m in range(1, n_outputs + 1)]
+    lines += ["", "", '@njit(cache=True, error_model="numpy", forceinline=True)', "def _subtract_wtw(m, W, P):",
+              '    """P -= W[:m]\' W[:m]."""']
+    for m in range(1, n_outputs + 1):
+        lines += [f"    {'if' if m == 1 else 'elif'} m == {m}:", f"        _WTW_{m}(W, W, P)"]
+    return "\n".join(lines + [""])
+
+
+def _hoist_parameters(expr_lists, params):
+    """Replace the maximal parameter-only subexpressions of the expressions by new symbols.
+
+    Returns ({subexpression: symbol}, the expression lists rewritten). A product or sum keeps its
+    other factors or terms and has its parameter-only ones grouped into one symbol, so that
+    ``x / m`` becomes ``x * q`` with q = 1/m computed once.
+    """
+    pset = frozenset(params)
+    found: dict[sp.Expr, sp.Symbol] = {}
+
+    def name(e):
+        if e not in found:
+            found[e] = sp.Symbol(f"_q{len(found)}", real=True)
+        return found[e]
+
+    def fixed(e):
+        return e.free_symbols <= pset
+
+    def visit(e):
+        if e.is_Atom:
+            return e
+        if fixed(e):
+            return name(e) if e.free_symbols else e
+        if e.is_Add or e.is_Mul:
+            const = [a for a in e.args if fixed(a)]
+            rest = [visit(a) for a in e.args if not fixed(a)]
+            if len(const) > 1 or (const and not const[0].is_Atom):
+                group = e.func(*const)
+                const = [name(group) if group.free_symbols and not group.is_Atom else group]
+            return e.func(*const, *rest)
+        return e.func(*[visit(a) for a in e.args])
+
+    rewritten = [[visit(sp.sympify(e)) for e in exprs] for exprs in expr_lists]
+    return found, rewritten
+
+
+def _function(pr: _NumbaPrinter, name: str, signature: str, doc: str, exprs, targets) -> str:
+    """Source of ``name(signature)`` assigning the CSE'd ``exprs`` to ``targets``, inlined into its
+    callers (an njit call passes every array as a struct of fields: costly at 8 calls a step)."""
+    dec = '@njit(cache=True, error_model="numpy", forceinline=True)'
+    return "\n".join([dec, f"def {name}({signature}):", f'    """{doc}"""', _body(pr, list(exprs), targets),
+                      ""])
+
+
+def _ekf_params(pr: _NumbaPrinter, derived: list, n_p: int) -> str:
+    """``ekf_params(p)``: the EKF functions' q, p followed by the hoisted subexpressions."""
+    lines = ['@njit(cache=True, error_model="numpy")', "def ekf_params(p):",
+             '    """q of the EKF\'s functions: p, then the parameter-only subexpressions of f, h and their',
+             '    Jacobians (``_hoist_parameters``), computed once per trip instead of at every step."""',
+             "    q = np.empty(NQ)", f"    q[:{n_p}] = p"]
+    if derived:
+        lines.append(_body(pr, derived, [f"q[{n_p + k}]" for k in range(len(derived))]))
+    return "\n".join(lines + ["    return q", ""])
 
 
 def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation: bool = False) -> str:
@@ -402,6 +677,8 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
         "import numpy as np",
         "from numba import njit",
         "from liftcore.rails import rail_offset, rail_mu",
+        *(["from liftcore.codegen import dense_rows, row_combination, sparse_rows, transition_pattern"]
+          if estimation else []),
         "",
         f"MODEL_NAME = {model.name!r}",
         f"STATE_NAMES = {tuple(model.state_names)!r}",
@@ -437,7 +714,17 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
         subs = dict(zip(model.dx, model.f))
         h = [sp.sympify(e).xreplace(subs) for e in model.outputs]
         hm = sp.Matrix(h).jacobian(sp.Matrix(model.states))
-        entries = [(i, j, hm[i, j]) for i in range(hm.rows) for j in range(hm.cols) if hm[i, j] != 0]
+        hentries = [(i, j, hm[i, j]) for i in range(hm.rows) for j in range(hm.cols) if hm[i, j] != 0]
+        jm = sp.Matrix(model.f).jacobian(sp.Matrix(model.states))
+        jentries = [(i, j, jm[i, j]) for i in range(jm.rows) for j in range(jm.cols) if jm[i, j] != 0]
+        # the EKF's own f, h and Jacobian nonzeros, with the parameter-only subexpressions hoisted
+        # into q = ekf_params(p): no division by a parameter is left in the per-step code
+        derived, (fq, jq, hq, hjq) = _hoist_parameters(
+            [list(model.f), [e for _, _, e in jentries], h, [e for _, _, e in hentries]], model.params)
+        n_p = len(model.params)
+        qnames = {**names, **{s.name: f"q[{i}]" for i, s in enumerate(model.params)},
+                  **{s.name: f"q[{n_p + k}]" for k, s in enumerate(derived.values())}}
+        qpr = _EKFPrinter(qnames)
         parts += [
             dec,
             "def hx(t, x, u, p, FT, MT, y):",
@@ -446,8 +733,29 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
             dec,
             "def hjac(t, x, u, p, FT, MT, H):",
             "    H[:, :] = 0.0",
-            _body(pr, [e for _, _, e in entries], [f"H[{i}, {j}]" for i, j, _ in entries]),
+            _body(pr, [e for _, _, e in hentries], [f"H[{i}, {j}]" for i, j, _ in hentries]),
             "",
+            "# structural nonzeros of df/dx and dh/dx (row-major), for the EKF's sparse products",
+            f"NX = {model.n_states}",
+            f"JAC_NNZ = {len(jentries)}",
+            f"JAC_ROWS = np.array({[i for i, _, _ in jentries]!r}, dtype=np.int64)",
+            f"JAC_COLS = np.array({[j for _, j, _ in jentries]!r}, dtype=np.int64)",
+            f"HJAC_NNZ = {len(hentries)}",
+            f"HJAC_ROWS = np.array({[i for i, _, _ in hentries]!r}, dtype=np.int64)",
+            f"HJAC_COLS = np.array({[j for _, j, _ in hentries]!r}, dtype=np.int64)",
+            f"NQ = {n_p + len(derived)}",
+            "",
+            _ekf_params(pr, list(derived), n_p),
+            _function(qpr, "rhs_q", "t, x, u, q, FT, MT, dx", "f(x, u), q = ekf_params(p).",
+                      fq, [f"dx[{i}]" for i in range(model.n_states)]),
+            _function(qpr, "hx_q", "t, x, u, q, FT, MT, y", "h(x, u), q = ekf_params(p).",
+                      hq, [f"y[{i}]" for i in range(len(h))]),
+            _function(qpr, "jac_nz", "t, x, u, q, FT, MT, v", "df/dx at (JAC_ROWS, JAC_COLS), q = ekf_params(p).",
+                      jq, [f"v[{k}]" for k in range(len(jentries))]),
+            _function(qpr, "hjac_nz", "t, x, u, q, FT, MT, v",
+                      "dh/dx at (HJAC_ROWS, HJAC_COLS), q = ekf_params(p).",
+                      hjq, [f"v[{k}]" for k in range(len(hentries))]),
+            _ekf_products(len(model.outputs)),
         ]
     parts.append(_SIMULATE)
     if estimation:

@@ -1,6 +1,8 @@
 """The EKF against independent references and the paper's finding on a misaligned joint.
 
 * on a linear model it equals the plain Kalman filter (exact first-order-hold discretisation);
+* its vector products are the scalar loops they unroll, bit for bit, and its F is the scaled and
+  squared Taylor polynomial, within the error bound its docstring states;
 * on x5np + y6 the compiled whole-trip kernel equals filterpy's ExtendedKalmanFilter driven step
   by step with the same model functions;
 * on a test-bench trip with a misaligned joint at 1.25 m it tracks the true cabin friction and its
@@ -12,7 +14,7 @@ import pytest
 import scipy.linalg
 from filterpy.kalman import ExtendedKalmanFilter
 
-from liftcore import estimation, models, sensors, twin
+from liftcore import codegen, estimation, models, sensors, twin
 from liftcore.models import ModelError
 from liftcore.params import preset
 from liftcore.rails import JointMisalignment
@@ -77,6 +79,77 @@ def test_ekf_on_a_linear_model_equals_the_kalman_filter():
     np.testing.assert_allclose(Pd[-1], np.diag(Pk), rtol=1e-8)
 
 
+# --- the EKF's vector products --------------------------------------------------------------------
+
+def test_row_combination_is_the_scalar_loop_over_its_pattern():
+    from numba import njit
+
+    rng = np.random.default_rng(3)
+    n = 5
+    rows, cols = np.nonzero(rng.random((n, n)) < 0.4)
+    a = rng.normal(size=rows.size)
+    A, B, base = (rng.normal(size=(n, n)) for _ in range(3))
+    sparse, dense = codegen.sparse_rows(rows, cols, n), codegen.dense_rows(n)
+    gram = [[(b, (b, i)) for b in range(3)] for i in range(n)]  # (B[:3]' B[:3]) rows
+    step = codegen.row_combination(n, sparse, scale=True, identity=True)
+    lower = codegen.row_combination(n, dense, widths=range(1, n + 1), start="base")
+    minus = codegen.row_combination(n, gram, start="out", sign=-1)
+
+    @njit
+    def run(a, A, B, base, out1, out2, out3):
+        step(a, B, out1, 0.25)
+        lower(A, B, out2, base)
+        minus(B, B, out3)
+
+    def loop(pattern, c, i, w):  # the sum of one row, left to right, elementwise (no FMA)
+        acc = np.zeros(w)
+        for l, e in pattern[i]:
+            acc = acc + c[e] * B[l, :w]
+        return acc
+
+    out1, out2, out3 = np.empty((n, n)), np.zeros((n, n)), base.copy()
+    run(a, A, B, base, out1, out2, out3)
+    for i in range(n):
+        np.testing.assert_array_equal(out1[i], 0.25 * loop(sparse, a, i, n) + np.eye(n)[i])
+        np.testing.assert_array_equal(out2[i, :i + 1], base[i, :i + 1] + loop(dense, A, i, i + 1))
+        np.testing.assert_array_equal(out3[i], base[i] - loop(gram, B, i, n))
+    assert not np.triu(out2, 1).any()  # widths: only the lower triangle is written
+    np.testing.assert_allclose(out3, base - B[:3].T @ B[:3], rtol=1e-13, atol=1e-13)
+
+
+# --- the transition matrix: scaled and squared Taylor polynomial, within its error bound ------------
+
+@pytest.fixture(scope="module")
+def accelerating_point(bench, faulty_trip):
+    """x5np's estimated state and inputs where the cabin accelerates hardest on the faulty trip."""
+    result, log = faulty_trip
+    model = models.build_model("x5np")
+    res = estimation.run_ekf(model, "y6", log, bench, twin_result=result)
+    inputs = estimation.model_inputs(model, log, bench, result)
+    k = int(np.argmax(np.abs(result.outputs["a_cabin"])))
+    u = np.array([inputs[name][k] for name in model.input_names])
+    return model, res.states[k], u, model.parameters(twin.parameter_values(bench, 10.0))
+
+
+@pytest.mark.parametrize("n_sub, squarings", [(1, 0), (2, 1), (3, 2), (4, 2), (5, 3)])
+def test_transition_is_the_squared_taylor_polynomial_within_its_bound(accelerating_point, n_sub, squarings):
+    model, x, u, p = accelerating_point
+    mod = model.module
+    assert mod.transition_squarings(n_sub) == squarings
+    dt = 1e-3
+    a, F, M = np.empty(mod.JAC_NNZ), np.empty((model.n_states,) * 2), np.empty((model.n_states,) * 2)
+    mod.transition(x, u, dt, n_sub, mod.ekf_params(p), *NO_RAILS, a, F, M)
+    A = model.A(x, u, p)
+    n, N = model.n_states, 2 ** squarings
+    I, Z = np.eye(n), A * dt / N
+    ref = np.linalg.matrix_power(I + Z @ (I + Z / 2 @ (I + Z / 3 @ (I + Z / 4))), N)  # Horner
+    np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    # the docstring's bound, in the eigenbasis: cond(V) max (|lambda| dt)^5 / (120 N^4) e^(|lambda| dt)
+    lam, V = np.linalg.eig(A)
+    bound = np.linalg.cond(V) * np.max(np.abs(lam * dt) ** 5 / (120 * N ** 4) * np.exp(np.abs(lam) * dt))
+    assert np.linalg.norm(F - scipy.linalg.expm(A * dt), 2) <= bound
+
+
 # --- x5np + y6: compiled kernel == filterpy ------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -85,10 +158,11 @@ def faulty_trip(bench):
     return result, sensors.trip_log(result, trip_id="joint-1mm", mode="service", seed=11)
 
 
-def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip):
+@pytest.mark.parametrize("n_sub", [1, 2, 3])  # F with 0, 1 and 2 squarings (see transition)
+def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip, n_sub):
     result, log = faulty_trip
     model = models.build_model("x5np")
-    ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, n_sub=2)
+    ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, n_sub=n_sub)
     # drive filterpy with the same model functions, step by step
     mod = model.module
     rows = model.sensor_rows("y6")
@@ -98,19 +172,21 @@ def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip):
     p = model.parameters(twin.parameter_values(bench, 10.0))
     Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise("test-bench"))
     x0 = ours.states[0]
-    nx, dt, n_sub = model.n_states, 1.0 / log.meta.rate_hz, 2
+    nx, dt = model.n_states, 1.0 / log.meta.rate_hz
     ekf = ExtendedKalmanFilter(dim_x=nx, dim_z=len(rows.channels))
     ekf.x, ekf.P, ekf.Q, ekf.R = x0.copy(), P0.copy(), Q, R
     buf = [np.empty(nx) for _ in range(5)]
-    A, F, M, T = (np.empty((nx, nx)) for _ in range(4))
+    q = mod.ekf_params(p)  # the EKF functions' parameters
+    a = np.empty(mod.JAC_NNZ)
+    F, M = np.empty((nx, nx)), np.empty((nx, nx))
     ua = np.empty(U.shape[1])
     X = [x0.copy()]
     n = 1500  # 1.5 s: standstill, jerk, acceleration and cruise
     for k in range(1, n):
-        mod.transition(ekf.x, U[k - 1], dt, n_sub, p, *NO_RAILS, A, F, M, T)
+        mod.transition(ekf.x, U[k - 1], dt, n_sub, q, *NO_RAILS, a, F, M)
         ekf.F = F.copy()
         prior = np.empty(nx)
-        mod.predict_state(ekf.x, U, k - 1, dt, n_sub, p, *NO_RAILS, prior, *buf, ua)
+        mod.predict_state(ekf.x, U, k - 1, dt, n_sub, q, *NO_RAILS, prior, *buf, ua)
         ekf.predict_x = lambda u=0, prior=prior: setattr(ekf, "x", prior.copy())
         ekf.predict()
 

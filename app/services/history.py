@@ -9,10 +9,8 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid
 from app.models import Alarm, Installation, TripKpi, TripProfile
 from app.services import installations
-from app.services.installations import decode_cursor, encode_cursor
 from app.services.tenants import Principal
 
 
@@ -28,19 +26,7 @@ def kpi_history(s: Session, who: Principal, installation_id: int, *, since: dt.d
         q = q.where(TripKpi.started_at >= since)
     if until:
         q = q.where(TripKpi.started_at < until)
-    if cursor:
-        ts, rid = decode_cursor(cursor, 2)
-        try:
-            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
-        except ValueError:
-            raise Invalid("cursor: not a cursor returned by this API") from None
-        q = q.where((TripKpi.started_at < c_t) | ((TripKpi.started_at == c_t) & (TripKpi.id < c_id)))
-    rows = list(s.scalars(q.order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit + 1)))
-    nxt = None
-    if len(rows) > limit:
-        last = rows[limit - 1]
-        nxt = encode_cursor(last.started_at.isoformat(), last.id)
-    return rows[:limit], nxt
+    return installations.newest_first_page(s, q, TripKpi.started_at, TripKpi.id, limit, cursor)
 
 
 def _threshold(inst: Installation) -> float:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import base64
+import datetime as dt
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, tuple_
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -125,6 +126,28 @@ def decode_cursor(cursor: str, n: int) -> list[str]:
     except (ValueError, UnicodeDecodeError):
         raise Invalid("cursor: not a cursor returned by this API",
                       [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
+
+
+def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor: str | None):
+    """One page of ``q`` newest first, keyset-paginated on (time, id).
+
+    The cursor condition is a row-value comparison ``(time, id) < (t, i)``, which both SQLite and
+    PostgreSQL answer by seeking the (time, id) index instead of filtering every newer row.
+    """
+    if cursor:
+        ts, rid = decode_cursor(cursor, 2)
+        try:
+            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
+        except ValueError:
+            raise Invalid("cursor: not a cursor returned by this API",
+                          [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
+        q = q.where(tuple_(time_col, id_col) < tuple_(c_t, c_id))
+    rows = list(session.scalars(q.order_by(time_col.desc(), id_col.desc()).limit(limit + 1)))
+    nxt = None
+    if len(rows) > limit:
+        last = rows[limit - 1]
+        nxt = encode_cursor(getattr(last, time_col.key).isoformat(), getattr(last, id_col.key))
+    return rows[:limit], nxt
 
 
 def list_(session: Session, who: Principal, limit: int = 100, cursor: str | None = None) -> tuple[list[Installation], str | None]:

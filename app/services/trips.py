@@ -162,20 +162,9 @@ def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
 def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 100,
                cursor: str | None = None) -> tuple[list[Trip], str | None]:
     """Newest first (keyset on started_at, id)."""
-    from app.services.installations import decode_cursor, encode_cursor
-
     installations.get(s, who, installation_id)
     q = select(Trip).where(Trip.installation_id == installation_id, Trip.tenant_id == who.tenant_id)
-    if cursor:
-        ts, rid = decode_cursor(cursor, 2)
-        try:
-            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
-        except ValueError:
-            raise Invalid("cursor: not a cursor returned by this API") from None
-        q = q.where((Trip.started_at < c_t) | ((Trip.started_at == c_t) & (Trip.id < c_id)))
-    rows = list(s.scalars(q.order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit + 1)))
-    nxt = encode_cursor(rows[limit - 1].started_at.isoformat(), rows[limit - 1].id) if len(rows) > limit else None
-    return rows[:limit], nxt
+    return installations.newest_first_page(s, q, Trip.started_at, Trip.id, limit, cursor)
 
 
 def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int = 100,

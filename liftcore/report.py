@@ -74,5 +74,5 @@ A * marks a pair judged not observable (PBH rank or covariance). Study time {res
           'Cabin friction where it is estimated, else the machine torque; RMS over all trips while moving.')}
 {_heatmap('Covariance: smallest variance of the augmented state over its initial variance', results, info, g, 1e-6, 1.0,
           'Near 1: the sensors never informed the unknown input (the view the paper left out for space).')}
-<h2>Notes</h2><ul>{notes}</ul>
+<h2>The paper's findings against this study</h2><ul>{notes}</ul>
 <h2>Trips</h2><ul>{trips}</ul></body></html>"""

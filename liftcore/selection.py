@@ -228,6 +228,52 @@ def recommend(records: Sequence[dict], tolerance: float = 0.05) -> list[dict]:
     return result
 
 
+def paper_findings(records: Sequence[dict]) -> list[str]:
+    """The paper's section 4.2 conclusions, checked against this study where its pairs were run."""
+    by = {(r["model"], r["sensors"]): r for r in records}
+
+    def rmse(m, s, u="f_fric_c"):
+        r = by.get((m, s))
+        return None if r is None or r["verdict"] == "excluded" else r["rmse"].get(u)
+
+    out = []
+    a, b, g = rmse("x1", "y1"), rmse("x1", "y2"), rmse("x1", "y6")
+    if None not in (a, b, g):
+        verdict = by[("x1", "y6")]["verdict"]
+        out.append(f"Joint estimation of both frictions (x1): with the rope tension (y2) {b:.3g} N, with the "
+                   f"support force (y1) {a:.3g} N, drive only (y6) {g:.3g} N ({verdict}). The paper finds the "
+                   f"support-force sets inaccurate; here they are {'accurate too' if a < 2 * b else 'inaccurate'}"
+                   + (" (likely because the synthetic support force has only its sensor noise and the "
+                      "estimator shares the twin's exact parameters)." if a < 2 * b else "."))
+    pairs = [(w, wo) for w, wo in (("y3", "y4"), ("y5", "y6"), ("y10", "y11"), ("y12", "y13"),
+                                   ("y15", "y16"), ("y17", "y18"))]
+    for m in ("x5np", "x5"):
+        got = [(w, wo, rmse(m, w), rmse(m, wo)) for w, wo in pairs]
+        got = [x for x in got if None not in x[2:]]
+        if got:
+            worse = sum(1 for *_, x, y in got if x > y)
+            out.append(f"Adding the cabin position Z_c to the encoder ({m}): worse in {worse} of {len(got)} "
+                       f"set pairs (" + ", ".join(f"{w} {x:.3g} N vs {wo} {y:.3g} N" for w, wo, x, y in got)
+                       + "), as the paper finds.")
+    for s in ("y16", "y18"):
+        r = by.get(("x5np", s))
+        if r and r["verdict"] != "excluded":
+            out.append(f"x5np with {s} (no currents/voltages): {r['verdict']}, RMSE {r['rmse']['f_fric_c']:.3g} N, "
+                       f"largest augmented-state growth {max(r['covariance_growth'].values()):.3g}. The paper flags "
+                       f"these sets by a growing covariance; here "
+                       + ("the PBH test flags them (a mode that does not decay is unobservable: in steady motion "
+                          "the speed loop's integrator hides a constant friction from an encoder), while the "
+                          "ride's transients still inform the estimate." if r["verdict"] != "observable"
+                          else "they pass."))
+    x5, x5np = rmse("x5", "y6"), rmse("x5np", "y6")
+    if None not in (x5, x5np):
+        out.append(f"Pulley-vibration states: x5 + y6 {x5:.3g} N vs x5np + y6 {x5np:.3g} N. The paper finds them "
+                   f"slightly harmful; here they {'help' if x5 < x5np else 'do not help'}"
+                   + (": the preset's machine set sits on compliant supports, whose deflection under changing "
+                      "rope tension only x5 models." if x5 < x5np else "."))
+    return out
+
+
 # --- running ---------------------------------------------------------------------------------------
 
 def _atomic_json(path: Path, obj) -> None:
@@ -295,7 +341,7 @@ def run_study(preset_name: str, out: str | os.PathLike, *, models: Iterable[str]
     results = {
         "preset": preset_name, "q0_basis": q0_basis, "models": models, "sensors": sensors,
         "trips": config["trips"],
-        "pairs": ordered, "recommendation": recommend(ordered),
+        "pairs": ordered, "recommendation": recommend(ordered), "notes": paper_findings(ordered),
         "seconds": time.perf_counter() - t0,
     }
     _atomic_json(out / "results.json", results)

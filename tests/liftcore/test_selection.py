@@ -80,3 +80,5 @@ def test_report_is_self_contained_with_both_heatmaps(study):
     html = (out / "report.html").read_text()
     assert "PBH worst condition number" in html and "RMSE of the estimated unknown input" in html
     assert "<script" not in html and "http" not in html.replace("http-equiv", "")
+    # the paper's conclusions, checked against this run, are stated in the report
+    assert "findings against this study" in html and "Adding the cabin position Z_c" in html

@@ -116,35 +116,9 @@ def run_kernel(pb: Problem) -> np.ndarray:
 
 def run_filterpy(pb: Problem, n: int) -> np.ndarray:
     """filterpy's ExtendedKalmanFilter over samples 0..n-1, driven as the equality test drives it."""
-    from filterpy.kalman import ExtendedKalmanFilter
+    from tests.liftcore.filterpy_reference import run_filterpy as reference
 
-    model, mod, p, U = pb.model, pb.model.module, pb.p, pb.U
-    nx, dt, n_sub = pb.x0.size, pb.dt, pb.n_sub
-    ekf = ExtendedKalmanFilter(dim_x=nx, dim_z=pb.sel.size)
-    ekf.x, ekf.P, ekf.Q, ekf.R = pb.x0.copy(), pb.P0.copy(), pb.Q, pb.R
-    buf = [np.empty(nx) for _ in range(5)]
-    q = mod.ekf_params(p)
-    a = np.empty(mod.JAC_NNZ)
-    F, M = np.empty((nx, nx)), np.empty((nx, nx))
-    ua = np.empty(U.shape[1])
-    X = [pb.x0.copy()]
-    for k in range(1, n):
-        mod.transition(ekf.x, U[k - 1], dt, n_sub, q, *NO_RAILS, a, F, M)
-        ekf.F = F.copy()
-        prior = np.empty(nx)
-        mod.predict_state(ekf.x, U, k - 1, dt, n_sub, q, *NO_RAILS, prior, *buf, ua)
-        ekf.predict_x = lambda u=0, prior=prior: setattr(ekf, "x", prior.copy())
-        ekf.predict()
-
-        def hjac(x, k=k):
-            return model.H(x, U[k], p, pb.sensor_set)
-
-        def hx(x, k=k):
-            return model.h(x, U[k], p, pb.sensor_set)
-
-        ekf.update(pb.Z[k], HJacobian=hjac, Hx=hx)
-        X.append(ekf.x.copy())
-    return np.array(X)
+    return reference(pb.model, pb.sensor_set, pb.x0, pb.P0, pb.Q, pb.R, pb.U, pb.Z, pb.p, pb.dt, pb.n_sub, n)
 
 
 def max_rel_diff(a: np.ndarray, ref: np.ndarray) -> float:

@@ -12,13 +12,13 @@
 import numpy as np
 import pytest
 import scipy.linalg
-from filterpy.kalman import ExtendedKalmanFilter
 
 from liftcore import codegen, estimation, models, sensors, twin
 from liftcore.models import ModelError
 from liftcore.params import preset
 from liftcore.rails import JointMisalignment
 
+from .filterpy_reference import run_filterpy
 from .linear_model import NO_RAILS, oscillator_module, parameters
 
 
@@ -164,41 +164,14 @@ def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip, n_sub):
     model = models.build_model("x5np")
     ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, n_sub=n_sub)
     # drive filterpy with the same model functions, step by step
-    mod = model.module
     rows = model.sensor_rows("y6")
     inputs = estimation.model_inputs(model, log, bench, result)
     U = np.column_stack([inputs[u] for u in model.input_names])
     Z = np.column_stack([log[c] for c in rows.channels])
     p = model.parameters(twin.parameter_values(bench, 10.0))
     Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise("test-bench"))
-    x0 = ours.states[0]
-    nx, dt = model.n_states, 1.0 / log.meta.rate_hz
-    ekf = ExtendedKalmanFilter(dim_x=nx, dim_z=len(rows.channels))
-    ekf.x, ekf.P, ekf.Q, ekf.R = x0.copy(), P0.copy(), Q, R
-    buf = [np.empty(nx) for _ in range(5)]
-    q = mod.ekf_params(p)  # the EKF functions' parameters
-    a = np.empty(mod.JAC_NNZ)
-    F, M = np.empty((nx, nx)), np.empty((nx, nx))
-    ua = np.empty(U.shape[1])
-    X = [x0.copy()]
     n = 1500  # 1.5 s: standstill, jerk, acceleration and cruise
-    for k in range(1, n):
-        mod.transition(ekf.x, U[k - 1], dt, n_sub, q, *NO_RAILS, a, F, M)
-        ekf.F = F.copy()
-        prior = np.empty(nx)
-        mod.predict_state(ekf.x, U, k - 1, dt, n_sub, q, *NO_RAILS, prior, *buf, ua)
-        ekf.predict_x = lambda u=0, prior=prior: setattr(ekf, "x", prior.copy())
-        ekf.predict()
-
-        def hjac(x, k=k):
-            return model.H(x, U[k], p, "y6")
-
-        def hx(x, k=k):
-            return model.h(x, U[k], p, "y6")
-
-        ekf.update(Z[k], HJacobian=hjac, Hx=hx)
-        X.append(ekf.x.copy())
-    X = np.array(X)
+    X = run_filterpy(model, "y6", ours.states[0], P0, Q, R, U, Z, p, 1.0 / log.meta.rate_hz, n_sub, n)
     scale = np.maximum(np.max(np.abs(X), axis=0), 1e-6)
     rel = np.max(np.abs(ours.states[:n] - X) / scale)
     assert rel < 1e-8, rel

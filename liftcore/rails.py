@@ -233,15 +233,22 @@ def _cos2_bell(u: float, der: int) -> float:
 
 @nb.njit(cache=True)
 def rail_offset(faults: np.ndarray, rail: int, axis: int, der: int, h: float) -> float:
-    """Deviation of rail ``rail`` in ``axis`` at height h (der = 0), or its slope (1), curvature (2)."""
+    """Deviation of rail ``rail`` in ``axis`` at height h (der = 0), or its slope (1), curvature (2).
+
+    The twin calls this 32 times per right-hand side, nearly always away from every fault, so a
+    row is rejected by comparisons alone (every shape is zero outside [h_start - w, h_end + w])
+    before anything is divided.
+    """
     total = 0.0
     for i in range(faults.shape[0]):
-        if int(faults[i, 0]) != rail or int(faults[i, 1]) != axis:
+        if faults[i, 0] != rail or faults[i, 1] != axis:
             continue
         h0 = faults[i, 3]
         h1 = faults[i, 4]
-        mag = faults[i, 5]
         w = faults[i, 6]
+        if h <= h0 - w or h >= h1 + w:
+            continue
+        mag = faults[i, 5]
         scale = 1.0
         for _ in range(der):
             scale /= w

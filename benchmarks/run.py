@@ -224,9 +224,10 @@ def bench_twin(ctx: Context) -> Report:
                                note="sympy code generation + numba compilation + first trip"))
 
     variants: list[tuple[str, Callable[[], Any], int | None, str]] = [
-        ("compiled RK4 (twin.run, default step)", compiled(), None, ""),
-        ("compiled RK4 at the 2 kHz floor", compiled(step_factor=10.0), None,
-         "step_factor=10: the step is set by the 2 kHz minimum, not the fastest mode"),
+        ("compiled AB2 (twin.run, the default)", compiled(), None,
+         "the default method and step (module docstring of liftcore.twin)"),
+        ("compiled midpoint rule", compiled(method="midpoint"), None, "same step"),
+        ("compiled RK4", compiled(method="rk4"), None, "same step"),
         ("solve_ivp LSODA rtol 1e-6, exact Jacobian", scipy("LSODA", 1e-6, 1e-8, True), None, "atol 1e-8"),
         ("solve_ivp LSODA rtol 1e-6, no Jacobian", scipy("LSODA", 1e-6, 1e-8, False), None,
          "atol 1e-8, finite-difference Jacobian"),
@@ -243,7 +244,7 @@ def bench_twin(ctx: Context) -> Report:
             row.figures["jac calls"] = float(result.info.get("njev") or 0)
         else:
             row.figures["internal rate (Hz)"] = result.internal_rate_hz
-            row.figures["rhs calls"] = 4.0 * (w_ref.size - 1) * result.info["n_sub"]
+            row.figures["rhs calls"] = float(result.info["rhs_calls"])
         report.rows.append(row)
 
     truth = results[variants[-1][0]]
@@ -255,7 +256,7 @@ def bench_twin(ctx: Context) -> Report:
 
     rows = {r.label: r for r in report.rows}
     fast = rows[variants[0][0]]
-    lsoda = [rows[variants[2][0]], rows[variants[3][0]]]
+    lsoda = [rows[variants[3][0]], rows[variants[4][0]]]
     t_fast = fast.timing.median
     for ref in lsoda:
         ref.figures["time / compiled"] = ref.timing.median / t_fast
@@ -269,16 +270,18 @@ def bench_twin(ctx: Context) -> Report:
         Target(f"compiled: wall time of the whole {duration:.1f} s trip (stricter than per 20 s)",
                t_fast, "<=", TWIN_TARGET_WALL, "s"),
     ]
-    floor = rows[variants[1][0]]
+    others = [rows[variants[1][0]], rows[variants[2][0]]]
     report.notes += [
-        f"wall time per 20 s of trip: compiled {t_fast * 20 / duration:.3f} s, "
-        f"2 kHz floor {floor.timing.median * 20 / duration:.3f} s, "
-        f"LSODA {best_lsoda.timing.median * 20 / duration:.3f} s",
-        f"speed-up vs LSODA: with Jacobian {lsoda[0].figures['time / compiled']:.2f}x, "
-        f"without {lsoda[1].figures['time / compiled']:.2f}x; at the 2 kHz floor "
-        f"{best_lsoda.timing.median / floor.timing.median:.2f}x",
+        f"wall time per 20 s of trip: compiled AB2 {t_fast * 20 / duration:.3f} s, "
+        + ", ".join(f"{r.label.split()[1]} {r.timing.median * 20 / duration:.3f} s" for r in others)
+        + f", LSODA {best_lsoda.timing.median * 20 / duration:.3f} s",
+        f"speed-up of AB2 vs LSODA: with Jacobian {lsoda[0].figures['time / compiled']:.2f}x, "
+        f"without {lsoda[1].figures['time / compiled']:.2f}x; of the midpoint rule "
+        f"{best_lsoda.timing.median / others[0].timing.median:.2f}x, of RK4 "
+        f"{best_lsoda.timing.median / others[1].timing.median:.2f}x",
         f"LSODA's own accuracy: worst rel RMS {min(r.figures['rel RMS worst'] for r in lsoda):.2e} "
-        f"(target {TWIN_TARGET_ACCURACY:g}); the compiled twin's: {fast.figures['rel RMS worst']:.2e}",
+        f"(target {TWIN_TARGET_ACCURACY:g}); the compiled twin's: AB2 {fast.figures['rel RMS worst']:.2e}, "
+        + ", ".join(f"{r.label.split()[1]} {r.figures['rel RMS worst']:.2e}" for r in others),
     ]
     report.info.update({
         "trip": {"preset": params.name, "from_height_m": h0, "to_height_m": h1, "duration_s": duration,

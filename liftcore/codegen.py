@@ -13,10 +13,12 @@ The generated module has, for one model:
     ``q = ekf_params(p)``, the parameters with every parameter-only subexpression of f, h and their
     Jacobians computed once (``rhs_q``, ``hx_q``, ``jac_nz``, ``hjac_nz`` use it; the last two give
     the Jacobians' structural nonzeros, listed in ``JAC_ROWS``/``JAC_COLS``, ``HJAC_ROWS``/...)
-``simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E)``
-    fixed-step RK4 over a whole trip: inputs U sampled every dt (linear in between), n_sub
-    internal steps per sample, states/outputs recorded at every sample; with_energy also
-    integrates input and loss power with the same RK4 weights (for the energy balance).
+``simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E)``
+    (simulation models) fixed-step integration over a whole trip by AB2, the midpoint rule or
+    RK4: inputs U sampled every dt (linear in between), n_sub internal steps per sample,
+    states/outputs recorded at every sample; with_energy also integrates input and loss power
+    with the method's own weights (for the energy balance). Its parts ``sim_rhs`` and
+    ``sim_rhs_outputs`` take ``q = sim_params(p)`` (parameter-only subexpressions computed once).
 
 ``FT``/``MT`` are the rail fault and mu tables of :class:`liftcore.rails.RailSet`. Generated
 sources live in a cache directory keyed by a hash of the equations' source, so a change to the
@@ -42,7 +44,9 @@ from sympy.printing.pycode import PythonCodePrinter
 from .symbolic import RailMu, RailOffset, SymbolicModel
 
 _HERE = Path(__file__).resolve().parent
-_SOURCES = ("symbolic.py", "equations.py", "codegen.py")
+# Everything the generated code is made from or calls: numba's on-disk cache checks only the file
+# of the cached function itself, so a change to a callee (rails.py's kernels) must change the key.
+_SOURCES = ("symbolic.py", "equations.py", "codegen.py", "rails.py")
 
 
 def cache_dir() -> Path:
@@ -240,7 +244,15 @@ def _input_at(U, k, a, out):
 
 
 @njit(cache=True, error_model="numpy")
-def simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E):
+def simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E):
+    """Fixed-step integration over a whole trip, n_sub steps per input sample, by ``method``:
+    1 the two-step Adams-Bashforth rule (AB2, one f per step; its first step is a midpoint
+    step), 2 the explicit midpoint rule, 4 the classical RK4.
+
+    The derivative at each recorded sample is computed once, with the outputs
+    (sim_rhs_outputs shares their subexpressions), and is also the first stage of the next step.
+    """
+    q = sim_params(p)
     nx = x0.shape[0]
     n = U.shape[0]
     x = x0.copy()
@@ -249,17 +261,17 @@ def simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E):
     k2 = np.empty(nx)
     k3 = np.empty(nx)
     k4 = np.empty(nx)
-    dx = np.empty(nx)
+    f_prev = np.empty(nx)
     ua = np.empty(U.shape[1])
     e1 = np.empty(3)
     e2 = np.empty(3)
     e3 = np.empty(3)
     e4 = np.empty(3)
+    e_prev = np.zeros(3)
     h = dt / n_sub
     e_in = 0.0
     e_loss = 0.0
-    rhs(0.0, x, U[0], p, FT, MT, dx)
-    outputs(0.0, x, U[0], p, FT, MT, dx, Y[0])
+    sim_rhs_outputs(0.0, x, U[0], q, FT, MT, k1, Y[0])
     X[0, :] = x
     if with_energy:
         energy(0.0, x, U[0], p, FT, MT, e1)
@@ -269,28 +281,46 @@ def simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E):
     for k in range(n - 1):
         for s in range(n_sub):
             t0 = k * dt + s * h
-            a0 = s / n_sub
-            am = (s + 0.5) / n_sub
-            a1 = (s + 1.0) / n_sub
-            _input_at(U, k, a0, ua)
-            rhs(t0, x, ua, p, FT, MT, k1)
+            _input_at(U, k, s / n_sub, ua)
+            if s > 0:
+                sim_rhs(t0, x, ua, q, FT, MT, k1)
             if with_energy:
                 energy(t0, x, ua, p, FT, MT, e1)
+            if method == 1 and (k > 0 or s > 0):
+                for i in range(nx):
+                    x[i] += h * (1.5 * k1[i] - 0.5 * f_prev[i])
+                    f_prev[i] = k1[i]
+                if with_energy:
+                    e_in += h * (1.5 * e1[1] - 0.5 * e_prev[1])
+                    e_loss += h * (1.5 * e1[2] - 0.5 * e_prev[2])
+                    e_prev[1] = e1[1]
+                    e_prev[2] = e1[2]
+                continue
             for i in range(nx):
                 xt[i] = x[i] + 0.5 * h * k1[i]
-            _input_at(U, k, am, ua)
-            rhs(t0 + 0.5 * h, xt, ua, p, FT, MT, k2)
+            _input_at(U, k, (s + 0.5) / n_sub, ua)
+            sim_rhs(t0 + 0.5 * h, xt, ua, q, FT, MT, k2)
             if with_energy:
                 energy(t0 + 0.5 * h, xt, ua, p, FT, MT, e2)
+            if method <= 2:
+                for i in range(nx):
+                    f_prev[i] = k1[i]
+                    x[i] += h * k2[i]
+                if with_energy:
+                    e_in += h * e2[1]
+                    e_loss += h * e2[2]
+                    e_prev[1] = e1[1]
+                    e_prev[2] = e1[2]
+                continue
             for i in range(nx):
                 xt[i] = x[i] + 0.5 * h * k2[i]
-            rhs(t0 + 0.5 * h, xt, ua, p, FT, MT, k3)
+            sim_rhs(t0 + 0.5 * h, xt, ua, q, FT, MT, k3)
             if with_energy:
                 energy(t0 + 0.5 * h, xt, ua, p, FT, MT, e3)
             for i in range(nx):
                 xt[i] = x[i] + h * k3[i]
-            _input_at(U, k, a1, ua)
-            rhs(t0 + h, xt, ua, p, FT, MT, k4)
+            _input_at(U, k, (s + 1.0) / n_sub, ua)
+            sim_rhs(t0 + h, xt, ua, q, FT, MT, k4)
             if with_energy:
                 energy(t0 + h, xt, ua, p, FT, MT, e4)
                 e_in += h / 6.0 * (e1[1] + 2.0 * e2[1] + 2.0 * e3[1] + e4[1])
@@ -298,8 +328,7 @@ def simulate(x0, U, dt, n_sub, p, FT, MT, with_energy, X, Y, E):
             for i in range(nx):
                 x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         t1 = (k + 1) * dt
-        rhs(t1, x, U[k + 1], p, FT, MT, dx)
-        outputs(t1, x, U[k + 1], p, FT, MT, dx, Y[k + 1])
+        sim_rhs_outputs(t1, x, U[k + 1], q, FT, MT, k1, Y[k + 1])
         X[k + 1, :] = x
         if with_energy:
             energy(t1, x, U[k + 1], p, FT, MT, e1)
@@ -321,8 +350,9 @@ def _inputs_at(U, k, a, out):
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def predict_state(x, U, k, dt, n_sub, q, FT, MT, out, k1, k2, k3, k4, xt, ua):
-    """RK4 over one sample interval [k, k+1] (inputs linear in between), as the twin integrates;
-    q = ekf_params(p)."""
+    """RK4 over one sample interval [k, k+1] (inputs linear in between, as the twin takes them);
+    q = ekf_params(p). The EKF keeps RK4 (not the twin's AB2): a one-step method needs no history,
+    so each prediction depends on the posterior alone, as the filter's equations assume."""
     h = dt / n_sub
     for i in range(NX):
         out[i] = x[i]
@@ -658,6 +688,36 @@ def _ekf_params(pr: _NumbaPrinter, derived: list, n_p: int) -> str:
     return "\n".join(lines + ["    return q", ""])
 
 
+def _simulation_functions(model: SymbolicModel, names: dict[str, str]) -> str:
+    """``sim_params(p)``, ``sim_rhs`` and ``sim_rhs_outputs``: what ``simulate`` calls.
+
+    As for the EKF, the parameter-only subexpressions are computed once per trip (into
+    ``q = sim_params(p)``); ``sim_rhs_outputs`` gives f and the outputs, with the state derivatives
+    substituted into the outputs, from one CSE, so a recorded sample costs little more than f.
+    """
+    subs = dict(zip(model.dx, model.f))
+    h = [sp.sympify(e).xreplace(subs) for e in model.outputs]
+    derived, (fq, hq) = _hoist_parameters([list(model.f), h], model.params)
+    n_p = len(model.params)
+    qnames = {**names, **{s.name: f"q[{i}]" for i, s in enumerate(model.params)},
+              **{s.name: f"q[{n_p + k}]" for k, s in enumerate(derived.values())}}
+    qpr = _EKFPrinter(qnames)
+    dec = '@njit(cache=True, error_model="numpy")'
+    lines = [f"SIM_NQ = {n_p + len(derived)}", "", "", dec, "def sim_params(p):",
+             '    """q of sim_rhs and sim_rhs_outputs: p, then its parameter-only subexpressions."""',
+             "    q = np.empty(SIM_NQ)", f"    q[:{n_p}] = p"]
+    if derived:
+        lines.append(_body(_NumbaPrinter(names), list(derived), [f"q[{n_p + k}]" for k in range(len(derived))]))
+    lines += ["    return q", "", "", dec, "def sim_rhs(t, x, u, q, FT, MT, dx):",
+              '    """f(x, u), q = sim_params(p)."""',
+              _body(qpr, fq, [f"dx[{i}]" for i in range(model.n_states)]), "", "", dec,
+              "def sim_rhs_outputs(t, x, u, q, FT, MT, dx, y):",
+              '    """f(x, u) into dx and the outputs into y, q = sim_params(p)."""',
+              _body(qpr, fq + hq, [f"dx[{i}]" for i in range(model.n_states)]
+                    + [f"y[{i}]" for i in range(len(hq))]), ""]
+    return "\n".join(lines)
+
+
 def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation: bool = False) -> str:
     """Python source of a numba module for ``model`` (see the module docstring)."""
     names: dict[str, str] = {}
@@ -689,7 +749,9 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
         "",
         dec,
         "def rhs(t, x, u, p, FT, MT, dx):",
-        _body(pr, list(model.f), [f"dx[{i}]" for i in range(model.n_states)]),
+        # a simulation module's f is sim_rhs; one copy of the body halves its compile time
+        (_body(pr, list(model.f), [f"dx[{i}]" for i in range(model.n_states)]) if estimation
+         else "    sim_rhs(t, x, u, sim_params(p), FT, MT, dx)"),
         "",
         dec,
         "def outputs(t, x, u, p, FT, MT, dx, y):",
@@ -757,7 +819,8 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
                       hjq, [f"v[{k}]" for k in range(len(hentries))]),
             _ekf_products(len(model.outputs)),
         ]
-    parts.append(_SIMULATE)
+    if not estimation:
+        parts += [_simulation_functions(model, names), _SIMULATE]
     if estimation:
         parts.append(_EKF)
     return "\n".join(parts) + "\n"

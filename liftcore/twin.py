@@ -5,9 +5,21 @@ compiled by :mod:`liftcore.codegen`. A trip starts from the static equilibrium a
 (holding torque from the speed loop's integrator, brake released) and is driven by the speed
 reference ``w_ref`` sampled at the log rate (linear between samples, as a drive's reference is).
 
-The internal step is chosen from the model's fastest mode at the start equilibrium:
-``h = min(1/2000 s, STEP_FACTOR / |lambda|max)``, rounded down to an integer number of steps per
-output sample.
+The integrator is fixed-step: the two-step Adams-Bashforth rule (AB2) by default, the explicit
+midpoint rule or RK4 on request (``method=``). The internal step is chosen from the model's modes
+at the start equilibrium: the largest ``h <= min(1/2000 s, STEP_FACTOR / |lambda|max)``, an
+integer fraction of the output interval, at which every eigenvalue lambda, enlarged by
+STABILITY_MARGIN, is inside the method's region of absolute stability (:func:`amplification`).
+
+Why AB2: the 2 kHz floor on the step already resolves every mode of the twin (h |lambda| <= 0.63
+on both presets), so the accuracy a higher order buys is unusable: on the benchmark trip RK4 is
+within 1e-8 of Radau, the midpoint rule 4e-6, AB2 1e-5, all far inside the 1e-3 the twin's
+comparisons need (tests, ``benchmarks/run.py twin``). AB2 is second order at one right-hand side
+per step (the midpoint rule needs two, RK4 four), which is why real-time simulators use it. What it
+gives up is stability region: on the real axis only -1 < h lambda < 0, and, like the midpoint
+rule's, it excludes the imaginary axis. Hence the step check above is on the whole spectrum, not its
+radius: a faster or lightly damped mode (a stiffer installation) gets a smaller step, not a
+divergence.
 """
 
 from __future__ import annotations
@@ -25,10 +37,15 @@ from .params import G as GRAVITY
 from .params import LiftParams
 from .rails import Fault, RailSet
 
-# |lambda|max * h. RK4 is stable to 2.78; at 1.0 the fastest mode (the well-damped current loop) is
-# resolved to ~2 % per step and hardly excited, so outputs match Radau to ~1e-8 (tests, benchmark).
+# Upper bound on |lambda|max * h, whatever the method's stability: at 1.0 the fastest mode (the
+# well-damped current loop) is resolved to a few per cent per step and hardly excited.
 STEP_FACTOR = 1.0
 MIN_INTERNAL_RATE = 2000.0  # Hz
+METHOD = "ab2"  # the default integrator (module docstring)
+# The spectrum is taken at the start equilibrium; along a trip the rope lengths, the contact
+# stiffnesses and the operating point move it. Each eigenvalue is enlarged by this factor before
+# the stability check, so the chosen step keeps a margin for that drift.
+STABILITY_MARGIN = 1.5
 
 
 def compiled_twin() -> ModuleType:
@@ -146,18 +163,62 @@ def equilibrium(module: ModuleType, p: np.ndarray, FT: np.ndarray, MT: np.ndarra
     return x
 
 
-def fastest_mode(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: np.ndarray) -> float:
-    """|lambda|max of the Jacobian at x (rad/s)."""
+def modes(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the Jacobian at x, zero speed reference (rad/s)."""
     n = x.size
     J = np.empty((n, n))
     module.jac(0.0, x, np.zeros(len(module.INPUT_NAMES)), p, FT, MT, J)
-    return float(np.max(np.abs(np.linalg.eigvals(J))))
+    return np.linalg.eigvals(J)
+
+
+def fastest_mode(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: np.ndarray) -> float:
+    """|lambda|max of the Jacobian at x (rad/s)."""
+    return float(np.max(np.abs(modes(module, x, p, FT, MT))))
+
+
+METHODS = {"ab2": 1, "midpoint": 2, "rk4": 4}  # name -> the code ``simulate`` takes
+_STAGES = {"ab2": 1, "midpoint": 2, "rk4": 4}  # right-hand sides per step
+
+
+def amplification(method: str, z: np.ndarray) -> np.ndarray:
+    """Largest |root| of the method's linear-test recursion at z = h lambda (<= 1: stable).
+
+    One-step methods: |R(z)|, R the sum of z^k/k! up to the order (midpoint 2, RK4 4). AB2:
+    x[n+1] = x[n] + z (3/2 x[n] - 1/2 x[n-1]), whose roots solve r^2 - (1 + 3z/2) r + z/2 = 0.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown integration method {method!r}; choose one of {sorted(METHODS)}")
+    z = np.asarray(z, dtype=complex)
+    if method == "ab2":
+        b = 1.0 + 1.5 * z
+        disc = np.sqrt(b * b - 2.0 * z)
+        return np.maximum(np.abs(0.5 * (b + disc)), np.abs(0.5 * (b - disc)))
+    term, total = np.ones_like(z), np.ones_like(z)
+    for k in range(1, METHODS[method] + 1):
+        term = term * z / k
+        total = total + term
+    return np.abs(total)
 
 
 def substeps(rate_hz: float, lam_max: float, step_factor: float = STEP_FACTOR) -> int:
     """Internal steps per output sample: h <= min(1/2000 s, step_factor/|lambda|max)."""
     h_max = min(1.0 / MIN_INTERNAL_RATE, step_factor / lam_max)
     return max(1, int(math.ceil((1.0 / rate_hz) / h_max - 1e-9)))
+
+
+def twin_substeps(rate_hz: float, eigenvalues: np.ndarray, method: str = METHOD,
+                  step_factor: float = STEP_FACTOR, margin: float = STABILITY_MARGIN) -> int:
+    """Internal steps per output sample for the twin's integrator ``method``: the fewest at
+    which h obeys :func:`substeps` and every ``margin * lambda * h`` is in the stability region."""
+    lam = np.asarray(eigenvalues, dtype=complex)
+    n_sub = substeps(rate_hz, float(np.max(np.abs(lam))), step_factor)
+    for _ in range(10_000):
+        h = 1.0 / (rate_hz * n_sub)
+        if np.all(amplification(method, margin * lam * h) <= 1.0):
+            return n_sub
+        n_sub += 1
+    raise RuntimeError("no stable internal step found: the model has a growing mode "
+                       f"(largest Re lambda {float(np.max(lam.real)):.3g} 1/s)")
 
 
 # --- simulation ---------------------------------------------------------------------------------------
@@ -210,18 +271,22 @@ def _prepare(params, w_ref, rate_hz, start_height, load_kg, load_offset, rails):
 def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
         load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
         rails: RailSet | None = None, with_energy: bool = False,
-        step_factor: float = STEP_FACTOR) -> TwinResult:
-    """Run the twin with a sampled speed reference (rad/s of the sheave) from ``start_height``."""
+        step_factor: float = STEP_FACTOR, method: str = METHOD) -> TwinResult:
+    """Run the twin with a sampled speed reference (rad/s of the sheave) from ``start_height``.
+
+    ``method`` is the integrator (see the module docstring): "ab2" (default), "midpoint", "rk4".
+    """
     w_ref, rails, module, p, FT, MT, x0 = _prepare(params, w_ref, rate_hz, start_height, load_kg,
                                                    load_offset, rails)
-    lam = fastest_mode(module, x0, p, FT, MT)
-    n_sub = substeps(rate_hz, lam, step_factor)
+    eigenvalues = modes(module, x0, p, FT, MT)
+    lam = float(np.max(np.abs(eigenvalues)))
+    n_sub = twin_substeps(rate_hz, eigenvalues, method, step_factor)
     n = w_ref.size
     U = w_ref.reshape(n, 1)
     X = np.empty((n, x0.size))
     Y = np.empty((n, len(module.OUTPUT_NAMES)))
     E = np.empty((n, 3)) if with_energy else np.empty((1, 3))
-    module.simulate(x0, U, 1.0 / rate_hz, n_sub, p, FT, MT, with_energy, X, Y, E)
+    module.simulate(x0, U, 1.0 / rate_hz, n_sub, METHODS[method], p, FT, MT, with_energy, X, Y, E)
     if not np.all(np.isfinite(X)):
         raise FloatingPointError("twin simulation diverged (non-finite states)")
     return TwinResult(
@@ -229,7 +294,11 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
         outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
         load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
-        energy=E if with_energy else None, info={"lambda_max": lam, "x0": x0, "n_sub": n_sub})
+        energy=E if with_energy else None,
+        info={"lambda_max": lam, "x0": x0, "n_sub": n_sub, "method": method,
+              # one f per stage, the first stage of each sample's first step
+              # being the f computed with that sample's outputs
+              "rhs_calls": (n - 1) * (n_sub * _STAGES[method] - 1) + n})
 
 
 def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,
@@ -275,6 +344,7 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
     n = w_ref.size
     t_eval = np.arange(n) / rate_hz
     u = np.empty(1)
+    q = module.sim_params(p)  # the f that simulate integrates, called from Python
 
     def wref_at(t):
         return np.interp(t, t_eval, w_ref)
@@ -282,7 +352,7 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
     def f(t, x):
         u[0] = wref_at(t)
         dx = np.empty_like(x)
-        module.rhs(t, x, u, p, FT, MT, dx)
+        module.sim_rhs(t, x, u, q, FT, MT, dx)
         return dx
 
     def jac(t, x):
@@ -301,8 +371,7 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
     dx = np.empty(x0.size)
     for k in range(n):
         u[0] = w_ref[k]
-        module.rhs(t_eval[k], X[k], u, p, FT, MT, dx)
-        module.outputs(t_eval[k], X[k], u, p, FT, MT, dx, Y[k])
+        module.sim_rhs_outputs(t_eval[k], X[k], u, q, FT, MT, dx, Y[k])
     return TwinResult(
         t=t_eval, w_ref=w_ref, states=X,
         outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},

@@ -123,15 +123,60 @@ def test_energy_balance_closes(name, h0, h1, load, offset):
     assert abs(residual) < 0.02 * (abs(e_in) + abs(d_stored) + e_loss) / 2
 
 
-def test_compiled_simulator_matches_scipy_radau(bench):
+@pytest.fixture(scope="module")
+def radau_reference(bench):
     rails = RailSet.for_lift(bench, [JointMisalignment(1.25, 1.0)])
     w_ref = twin.speed_reference(bench, 0.4, 2.1, 1000.0, 0.3, 0.3)
-    fast = twin.run(bench, w_ref, 1000.0, 0.4, load_kg=10.0, load_offset=(0.05, 0.0), rails=rails)
-    ref = twin.run_scipy(bench, w_ref, 1000.0, 0.4, load_kg=10.0, load_offset=(0.05, 0.0),
-                         rails=rails, method="Radau", rtol=1e-9, atol=1e-9)
+    kw = {"load_kg": 10.0, "load_offset": (0.05, 0.0), "rails": rails}
+    ref = twin.run_scipy(bench, w_ref, 1000.0, 0.4, method="Radau", rtol=1e-9, atol=1e-9, **kw)
+    return w_ref, kw, ref
+
+
+@pytest.mark.parametrize("method,limit", [("ab2", 1e-3), ("midpoint", 1e-3), ("rk4", 1e-3)])
+def test_compiled_simulator_matches_scipy_radau(bench, radau_reference, method, limit):
+    w_ref, kw, ref = radau_reference
+    fast = twin.run(bench, w_ref, 1000.0, 0.4, method=method, **kw)
     assert fast.internal_rate_hz >= 2000.0
+    assert fast.info["method"] == method
     for name in ("f_rope_cabin", "a_cabin", "f_fric_cabin"):
-        assert rrms(fast.outputs[name], ref.outputs[name]) < 1e-3, name
+        assert rrms(fast.outputs[name], ref.outputs[name]) < limit, name
+
+
+def test_second_order_integrators_converge_at_their_order(bench, radau_reference):
+    """From the 2 kHz floor to 4 kHz the error of AB2 and the midpoint rule falls by about 2**2:
+    they are the second-order methods they claim to be (the reference: RK4 at 8 kHz)."""
+    w_ref, kw, _ = radau_reference
+    fine = _simulate(bench, w_ref, kw, "rk4", 8)
+    for method in ("ab2", "midpoint"):
+        coarse, finer = (rrms(_simulate(bench, w_ref, kw, method, n), fine) for n in (2, 4))
+        assert 4 / 1.6 < coarse / finer < 4 * 1.6, (method, coarse, finer)
+
+
+def _simulate(bench, w_ref, kw, method, n_sub):
+    """f_rope_cabin of the trip by ``method`` at ``n_sub`` steps per 1 kHz sample."""
+    _, _, module, p, FT, MT, x0 = twin._prepare(bench, w_ref, 1000.0, 0.4, kw["load_kg"],
+                                               kw["load_offset"], kw["rails"])
+    n = w_ref.size
+    X, Y, E = np.empty((n, x0.size)), np.empty((n, len(module.OUTPUT_NAMES))), np.empty((1, 3))
+    module.simulate(x0, w_ref.reshape(n, 1), 1e-3, n_sub, twin.METHODS[method], p, FT, MT, False,
+                    X, Y, E)
+    return Y[:, module.OUTPUT_NAMES.index("f_rope_cabin")]
+
+
+def test_amplification_matches_the_known_stability_limits():
+    # real-axis limits: AB2 -1, midpoint -2, RK4 -2.785 (Hairer & Wanner, Solving ODEs II)
+    assert twin.amplification("ab2", -0.999) < 1.0 < twin.amplification("ab2", -1.001)
+    assert twin.amplification("midpoint", -1.999) < 1.0 < twin.amplification("midpoint", -2.001)
+    assert twin.amplification("rk4", -2.78) < 1.0 < twin.amplification("rk4", -2.79)
+    # RK4 contains part of the imaginary axis (to 2.83), the two second-order methods none of it
+    assert twin.amplification("rk4", 2.0j) <= 1.0
+    assert twin.amplification("midpoint", 0.1j) > 1.0
+    assert twin.amplification("ab2", 0.1j) > 1.0
+    # AB2's recursion is second order: its principal root matches exp(z) to O(z^3)
+    z = 0.01
+    assert abs(twin.amplification("ab2", z) - np.exp(z)) < 1e-6
+    with pytest.raises(ValueError, match="unknown integration method"):
+        twin.amplification("euler", -0.1)
 
 
 def test_internal_step_follows_the_fastest_mode(bench):
@@ -142,6 +187,20 @@ def test_internal_step_follows_the_fastest_mode(bench):
     assert 1000 < lam < 2000
     assert twin.substeps(1000.0, 1e5) > twin.substeps(1000.0, 1e3)
     assert twin.substeps(500.0, 10.0) == 4  # never below 2 kHz
+
+
+def test_internal_step_keeps_every_mode_stable():
+    well_damped = np.array([-1250.0, -50 + 300j, -50 - 300j])
+    assert twin.twin_substeps(1000.0, well_damped, "ab2") == 2  # the 2 kHz floor
+    # a lightly damped 1 kHz mode: inside |lambda| h <= 1 at 2 kHz, but outside AB2's region
+    light = np.array([-2 + 1000j, -2 - 1000j])
+    n_sub = twin.twin_substeps(1000.0, light, "ab2")
+    assert n_sub > 2
+    h = 1e-3 / n_sub
+    assert np.all(twin.amplification("ab2", twin.STABILITY_MARGIN * light * h) <= 1.0)
+    assert twin.twin_substeps(1000.0, light, "rk4") == 2  # RK4's region holds it at the floor
+    with pytest.raises(RuntimeError, match="no stable internal step"):  # a mode that grows
+        twin.twin_substeps(1000.0, np.array([5.0, -1250.0]), "ab2")
 
 
 def test_generated_jacobian_matches_finite_differences(bench):

@@ -1,4 +1,4 @@
-"""``liftmon`` command line: the domain commands (simulate, warmup).
+"""``liftmon`` command line: the domain commands (simulate, estimate, study, fmu, warmup).
 
 The service commands (serve, worker, upload, ...) live in ``app.cli``, which composes these with its
 own; ``liftcore`` never imports ``app``. Wrong arguments exit with status 2 and a message naming
@@ -275,6 +275,27 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fmu(args: argparse.Namespace) -> int:
+    from .fmu import FMUError, export_fmu
+
+    if not args.output.endswith(".fmu"):
+        raise CommandError(f"-o/--output must end in .fmu, got {args.output!r}")
+    try:
+        res = export_fmu(args.output, model=args.model, preset_name=args.preset,
+                         start_height=args.start_height, load_kg=args.load, load_offset=args.load_offset,
+                         faults=list(args.fault or []))
+    except FMUError as exc:  # the environment (compiler, headers, platform), not the arguments
+        print(f"liftmon fmu: error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    print(f"wrote {res.path}: FMI 2.0 Model Exchange FMU {res.identifier} ({res.n_states} states, "
+          f"{res.n_parameters} model parameters), at rest at {res.start_height:g} m")
+    print(f"  inputs   {', '.join(res.inputs) or '-'}")
+    print(f"  outputs  {', '.join(res.outputs)}")
+    return 0
+
+
 def cmd_warmup(args: argparse.Namespace) -> int:
     import time
 
@@ -341,6 +362,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
                          "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
     st.set_defaults(func=cmd_study)
+
+    f = sub.add_parser("fmu", help="export the twin (or a family model) as an FMI 2.0 Model Exchange FMU",
+                       description="Generate C code from the model's equations, compile it with the "
+                                   "system C compiler and write an FMI 2.0 Model Exchange FMU whose "
+                                   "states start at rest at the start height.")
+    f.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    f.add_argument("--model", default="twin",
+                   help="twin (default), a catalogue model with groups a and e (x1, x5, x5np) or groups, e.g. abefg")
+    f.add_argument("--start-height", type=float, metavar="H",
+                   help="cabin height of the start equilibrium (m; default: the bottom landing)")
+    f.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
+    f.add_argument("--load-offset", type=_load_offset, default=(0.0, 0.0), metavar="X,Y",
+                   help="load position on the car floor from its centre (m)")
+    f.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
+                   help="rail fault (start values of the FMU's fault table), repeatable; as for simulate")
+    f.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.fmu")
+    f.set_defaults(func=cmd_fmu)
 
     w = sub.add_parser("warmup", help="generate and compile the twin and the default estimation model (numba cache)")
     w.set_defaults(func=cmd_warmup)

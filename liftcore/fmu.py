@@ -542,7 +542,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[], size
     State *st;
     if (size != sizeof(State)) { logmsg((Instance *)c, fmi2Error, "deserialize: size %lu, expected %lu",
                                         (unsigned long)size, (unsigned long)sizeof(State)); return fmi2Error; }
-    st = (State *)malloc(sizeof(State));
+    st = *s ? (State *)*s : (State *)malloc(sizeof(State));  /* a given state is reused */
     if (!st) return fmi2Error;
     memcpy(st, bytes, sizeof(State));
     *s = st;

@@ -148,6 +148,18 @@ def test_fmu_starts_at_rest(twin_fmu, tmp_path):
     model.getDerivatives(dx.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), dx.size)
     vr = {v.name: v.valueReference for v in md.modelVariables}
     z, f_rope = model.getReal([vr["z_cabin"], vr["f_rope_cabin"]])
+    # FMU state: serialize, perturb, restore
+    state = model.getFMUstate()
+    blob = model.serializeFMUstate(state)
+    model.setReal([vr["state.z_c"]], [H0 + 0.1])
+    assert model.getReal([vr["z_cabin"]])[0] == pytest.approx(H0 + 0.1)
+    restored = model.deSerializeFMUstate(blob)
+    model.setFMUstate(restored)
+    assert model.getReal([vr["z_cabin"]])[0] == z
+    model.setFMUstate(model.deSerializeFMUstate(blob, state))  # into an existing state
+    assert model.getReal([vr["z_cabin"]])[0] == z
+    model.freeFMUstate(state)
+    model.freeFMUstate(restored)
     model.terminate()
     model.freeInstance()
     assert np.max(np.abs(dx)) < 1e-7

@@ -107,8 +107,9 @@ double {P}_rail_offset(const double *FT, int rail, int axis, int der, double h)
     double total = 0.0;
     for (int i = 0; i < {P}_FT_ROWS; ++i) {{
         const double *row = FT + 7 * i;
-        if ((int)row[0] != rail || (int)row[1] != axis) continue;
+        if (row[0] != rail || row[1] != axis) continue;
         const double h0 = row[3], h1 = row[4], mag = row[5], w = row[6];
+        if (h <= h0 - w || h >= h1 + w) continue;  /* outside its support, as in rails.py */
         double scale = 1.0;
         for (int k = 0; k < der; ++k) scale /= w;
         if (row[2] == 0.0) {{  /* bell: joint misalignment, bump */

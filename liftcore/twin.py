@@ -8,7 +8,8 @@ reference ``w_ref`` sampled at the log rate (linear between samples, as a drive'
 The integrator is fixed-step: the two-step Adams-Bashforth rule (AB2) by default, the explicit
 midpoint rule or RK4 on request (``method=``). The internal step is chosen from the model's modes
 at the start equilibrium: the largest ``h <= min(1/2000 s, STEP_FACTOR / |lambda|max)``, an
-integer fraction of the output interval, at which every eigenvalue lambda, enlarged by
+integer fraction of the output interval, that resolves every oscillatory mode with at least ~25
+steps per period (OSCILLATION_RESOLUTION) and at which every eigenvalue lambda, enlarged by
 STABILITY_MARGIN, is inside the method's region of absolute stability (:func:`amplification`).
 
 Why AB2: the 2 kHz floor on the step already resolves every mode of the twin (h |lambda| <= 0.63
@@ -42,6 +43,11 @@ from .rails import Fault, RailSet
 STEP_FACTOR = 1.0
 MIN_INTERNAL_RATE = 2000.0  # Hz
 METHOD = "ab2"  # the default integrator (module docstring)
+# h |lambda| for the fastest oscillatory mode: 0.25 is 25 steps per period, where a second-order
+# method's phase error is ~1e-3 per period. The rail faults excite these modes (the rope and drive
+# modes of the stiff test bench at ~100 Hz); the well-damped real ones (the current loop) only
+# need to be stable. On the mid-rise lift the 2 kHz floor already gives 0.16.
+OSCILLATION_RESOLUTION = 0.25
 # The spectrum is taken at the start equilibrium; along a trip the rope lengths, the contact
 # stiffnesses and the operating point move it. Each eigenvalue is enlarged by this factor before
 # the stability check, so the chosen step keeps a margin for that drift.
@@ -207,11 +213,16 @@ def substeps(rate_hz: float, lam_max: float, step_factor: float = STEP_FACTOR) -
 
 
 def twin_substeps(rate_hz: float, eigenvalues: np.ndarray, method: str = METHOD,
-                  step_factor: float = STEP_FACTOR, margin: float = STABILITY_MARGIN) -> int:
-    """Internal steps per output sample for the twin's integrator ``method``: the fewest at
-    which h obeys :func:`substeps` and every ``margin * lambda * h`` is in the stability region."""
+                  step_factor: float = STEP_FACTOR, margin: float = STABILITY_MARGIN,
+                  resolution: float = OSCILLATION_RESOLUTION) -> int:
+    """Internal steps per output sample for the twin's integrator ``method``: the fewest at which
+    h obeys :func:`substeps`, ``h |lambda| <= resolution`` for every oscillatory mode
+    (|Im lambda| > |Re lambda|) and every ``margin * lambda * h`` is in the stability region."""
     lam = np.asarray(eigenvalues, dtype=complex)
     n_sub = substeps(rate_hz, float(np.max(np.abs(lam))), step_factor)
+    oscillatory = np.abs(lam[np.abs(lam.imag) > np.abs(lam.real)])
+    if oscillatory.size:
+        n_sub = max(n_sub, int(math.ceil(float(np.max(oscillatory)) / (rate_hz * resolution) - 1e-9)))
     for _ in range(10_000):
         h = 1.0 / (rate_hz * n_sub)
         if np.all(amplification(method, margin * lam * h) <= 1.0):
@@ -295,7 +306,7 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
         load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
         energy=E if with_energy else None,
-        info={"lambda_max": lam, "x0": x0, "n_sub": n_sub, "method": method,
+        info={"lambda_max": lam, "eigenvalues": eigenvalues, "x0": x0, "n_sub": n_sub, "method": method,
               # one f per stage, the first stage of each sample's first step
               # being the f computed with that sample's outputs
               "rhs_calls": (n - 1) * (n_sub * _STAGES[method] - 1) + n})

@@ -189,16 +189,26 @@ def test_internal_step_follows_the_fastest_mode(bench):
     assert twin.substeps(500.0, 10.0) == 4  # never below 2 kHz
 
 
+def test_internal_step_resolves_the_oscillatory_modes(bench):
+    r = twin.run(bench, np.zeros(10), 1000.0, 1.0)
+    lam = r.info["eigenvalues"]
+    oscillatory = lam[np.abs(lam.imag) > np.abs(lam.real)]
+    assert oscillatory.size  # rope, shoe and drive modes
+    assert np.max(np.abs(oscillatory)) / r.internal_rate_hz <= twin.OSCILLATION_RESOLUTION + 1e-12
+
+
 def test_internal_step_keeps_every_mode_stable():
     well_damped = np.array([-1250.0, -50 + 300j, -50 - 300j])
     assert twin.twin_substeps(1000.0, well_damped, "ab2") == 2  # the 2 kHz floor
-    # a lightly damped 1 kHz mode: inside |lambda| h <= 1 at 2 kHz, but outside AB2's region
-    light = np.array([-2 + 1000j, -2 - 1000j])
+    # a lightly damped ~1000 rad/s mode: inside |lambda| h <= 1 at 2 kHz, but outside AB2's region
+    light = np.array([-2 + 990j, -2 - 990j])
     n_sub = twin.twin_substeps(1000.0, light, "ab2")
     assert n_sub > 2
     h = 1e-3 / n_sub
     assert np.all(twin.amplification("ab2", twin.STABILITY_MARGIN * light * h) <= 1.0)
-    assert twin.twin_substeps(1000.0, light, "rk4") == 2  # RK4's region holds it at the floor
+    # RK4's region holds it where the resolution rule (25 steps per period) puts the step
+    assert twin.twin_substeps(1000.0, light, "rk4") == 4
+    assert n_sub > 4
     with pytest.raises(RuntimeError, match="no stable internal step"):  # a mode that grows
         twin.twin_substeps(1000.0, np.array([5.0, -1250.0]), "ab2")
 

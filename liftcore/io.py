@@ -578,6 +578,9 @@ def validate(log: TripLog) -> None:
 
     for name, values in log.columns.items():
         spec = channel_spec(name)
+        if len(values) and np.isfinite(values).all():  # the common case, in three passes
+            if spec is None or (spec.plausible[0] <= values.min() and values.max() <= spec.plausible[1]):
+                continue
         k = _first(np.isnan(values))
         if k is not None:
             problems.append(Problem(name, k, "value is NaN"))
@@ -694,7 +697,9 @@ def _encode_parquet(log: TripLog, fh: IO[bytes]) -> None:
 
 def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None) -> TripLog:
     try:
-        table = pq.read_table(source)
+        # One file, read on this thread: the service parses uploads on its own thread pool, and
+        # pq.read_table's dataset machinery and worker threads cost more than they save here.
+        table = pq.ParquetFile(source).read(use_threads=False)
     except (pa.ArrowException, OSError) as e:
         if isinstance(e, (FileNotFoundError, PermissionError, IsADirectoryError)):
             raise
@@ -713,7 +718,9 @@ def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None) -> T
         typ = col.type
         if pa.types.is_floating(typ) or pa.types.is_integer(typ) or pa.types.is_null(typ):
             # Nulls become NaN so that validate() reports them as missing values.
-            columns[name] = col.cast(pa.float64()).to_numpy(zero_copy_only=False)
+            if typ != pa.float64() or col.null_count:
+                col = col.cast(pa.float64())
+            columns[name] = col.to_numpy(zero_copy_only=False)
         else:
             raise TripLogError.single(name, f"column has Arrow type {typ}, expected numbers (float64)")
     return TripLog(_coerce_meta(meta), columns)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Request, Security
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -14,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.errors import Forbidden, ServiceError
 from app.jobs.queue import Queue
 from app.metrics import Metrics
-from app.services.tenants import Principal, authenticate
+from app.services.tenants import KeyCache, Principal, authenticate
 from app.settings import Settings
 
 
@@ -25,13 +26,14 @@ class AppState:
     sessions: sessionmaker[Session]
     queue: Queue
     metrics: Metrics
+    keys: KeyCache
 
 
 class Unauthorized(ServiceError):
     status_code = 401
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:  # async: no thread-pool hop
     return request.app.state.liftmon
 
 
@@ -55,15 +57,26 @@ _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="liftmon
 _bearer = HTTPBearer(auto_error=False, description="liftmon API key as a bearer token")
 
 
-def get_principal(state: StateDep, api_key: Annotated[str | None, Security(_api_key)],
-                  bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]) -> Principal:
+async def get_principal(state: StateDep, api_key: Annotated[str | None, Security(_api_key)],
+                        bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]) -> Principal:
+    """The caller, from a key verified within the last ``api_key_cache_ttl_s`` (no database access) or
+    looked up now (in the thread pool)."""
     key = api_key or (bearer.credentials if bearer else None)
     if not key:
         raise Unauthorized("missing API key: send 'X-API-Key: <key>' or 'Authorization: Bearer <key>'")
-    with state.sessions() as s:
-        who = authenticate(s, key)
+    digest = state.keys.digest(key)
+    who = state.keys.get(digest)
+    if who is not None:
+        return who
+
+    def lookup() -> Principal | None:
+        with state.sessions() as s:
+            return authenticate(s, key)
+
+    who = await run_in_threadpool(lookup)
     if who is None:
         raise Unauthorized("invalid or revoked API key")
+    state.keys.put(digest, who)
     return who
 
 
@@ -71,7 +84,7 @@ Caller = Annotated[Principal, Depends(get_principal)]
 
 
 def require(*roles: str):
-    def check(who: Caller) -> Principal:
+    async def check(who: Caller) -> Principal:  # async: no thread-pool hop for a comparison
         if who.role not in roles:
             raise Forbidden(f"this needs a key with role {' or '.join(roles)}; yours is {who.role}")
         return who

@@ -3,6 +3,11 @@
 A key reads ``lm_<key_id>_<secret>``: ``key_id`` (public, 12 hex) finds the row, and only the SHA-256 of
 the 256-bit random secret is stored (a slow password hash buys nothing for secrets of that entropy).
 The full key is returned once, by :func:`create_key`, and never logged.
+
+Verified keys may be remembered in process by a :class:`KeyCache` for a short TTL
+(``LIFTMON_API_KEY_CACHE_TTL_S``, default 5 s), so a device uploading many trips costs one lookup per TTL,
+not one per request. Revoking a key therefore takes effect within that TTL in every API process. The
+cache holds the SHA-256 of the presented key, never the key itself, and only keys that verified.
 """
 
 from __future__ import annotations
@@ -10,7 +15,11 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Callable
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -79,12 +88,58 @@ def authenticate(session: Session, key: str) -> Principal | None:
     if len(parts) != 3 or parts[0] != PREFIX:
         return None
     _, key_id, secret = parts
-    row = session.scalar(select(ApiKey).where(ApiKey.key_id == key_id))
+    row = session.execute(select(ApiKey.tenant_id, ApiKey.role, ApiKey.installation_id, ApiKey.secret_hash,
+                                 ApiKey.revoked_at).where(ApiKey.key_id == key_id)).first()
     if row is None or row.revoked_at is not None:
         return None
     if not hmac.compare_digest(row.secret_hash, _hash(secret)):
         return None
-    return Principal(tenant_id=row.tenant_id, role=row.role, key_id=row.key_id, installation_id=row.installation_id)
+    return Principal(tenant_id=row.tenant_id, role=row.role, key_id=key_id, installation_id=row.installation_id)
+
+
+class KeyCache:
+    """Keys verified in the last ``ttl_s`` seconds -> their principal (thread-safe, at most
+    ``max_entries``, least recently verified dropped first). ``ttl_s == 0`` disables it.
+
+    Entries are keyed by the SHA-256 of the whole presented key; a failed verification is never
+    cached (each one goes to the database), so random keys cannot fill it.
+    """
+
+    def __init__(self, ttl_s: float, max_entries: int = 10_000, clock: Callable[[], float] = time.monotonic):
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[bytes, tuple[float, Principal]] = OrderedDict()
+
+    @staticmethod
+    def digest(key: str) -> bytes:
+        return hashlib.sha256(key.encode()).digest()
+
+    def get(self, digest: bytes) -> Principal | None:
+        if self.ttl_s <= 0:
+            return None
+        with self._lock:
+            hit = self._entries.get(digest)
+            if hit is None:
+                return None
+            if self.clock() >= hit[0]:
+                del self._entries[digest]
+                return None
+            return hit[1]
+
+    def put(self, digest: bytes, who: Principal) -> None:
+        if self.ttl_s <= 0:
+            return
+        with self._lock:
+            self._entries[digest] = (self.clock() + self.ttl_s, who)
+            self._entries.move_to_end(digest)
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
 
 
 def revoke_key(session: Session, key_id: str) -> None:

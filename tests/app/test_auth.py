@@ -99,3 +99,56 @@ def test_cli_keys_create_prints_key_once(settings, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "app.cli", "keys", "create", "--tenant", "acme", "--role", "root"],
                          capture_output=True, text=True, env=env, timeout=60)
     assert bad.returncode == 2 and "invalid choice: 'root'" in bad.stderr
+
+
+def test_verified_keys_are_cached_for_the_ttl_then_revocation_applies(client, sessions, keys):
+    """A key verified within ``api_key_cache_ttl_s`` is not looked up again, so a revocation takes
+    effect within that TTL (the clock is the cache's, so no test waits)."""
+    from app.services.tenants import revoke_key
+
+    cache = client.app.state.liftmon.keys
+    assert cache.ttl_s > 0
+    now = [1000.0]
+    cache.clock = lambda: now[0]
+    key = keys["a_viewer"]["X-API-Key"]
+    assert client.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 200
+    with session_scope(sessions) as s:
+        revoke_key(s, key.split("_")[1])
+    now[0] += cache.ttl_s * 0.9
+    assert client.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 200  # cached
+    now[0] += cache.ttl_s * 0.2
+    assert client.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 401  # TTL over
+
+
+def test_key_cache_keeps_no_plaintext_and_no_failures(client, keys):
+    cache = client.app.state.liftmon.keys
+    key = keys["a_viewer"]["X-API-Key"]
+    assert client.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 200
+    wrong = key[:-4] + ("AAAA" if not key.endswith("AAAA") else "BBBB")
+    assert client.get("/api/v1/installations", headers={"X-API-Key": wrong}).status_code == 401
+    entries = dict(cache._entries)
+    assert list(entries) == [cache.digest(key)]
+    assert key not in repr(entries) and key.split("_", 2)[2] not in repr(entries)
+
+
+def test_key_cache_ttl_zero_looks_up_every_request(settings, sessions, keys):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.services.tenants import revoke_key
+
+    with TestClient(create_app(settings.model_copy(update={"api_key_cache_ttl_s": 0.0}))) as c:
+        assert c.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 200
+        with session_scope(sessions) as s:
+            revoke_key(s, keys["a_viewer"]["X-API-Key"].split("_")[1])
+        assert c.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 401
+        assert not c.app.state.liftmon.keys._entries
+
+
+def test_key_cache_is_bounded():
+    from app.services.tenants import KeyCache, Principal
+
+    cache = KeyCache(60.0, max_entries=3)
+    for i in range(5):
+        cache.put(KeyCache.digest(f"k{i}"), Principal(1, "viewer", f"id{i}"))
+    assert [cache.get(KeyCache.digest(f"k{i}")) is not None for i in range(5)] == [False, False, True, True, True]

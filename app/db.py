@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,9 +37,23 @@ def make_engine(settings: Settings, url: str | None = None) -> Engine:
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.close()
 
+        _WRITE_LOCKS[engine] = threading.Lock()
         return engine
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, pool_timeout=5,
                          connect_args={"connect_timeout": 5} if url.startswith("postgresql") else {})
+
+
+_WRITE_LOCKS: weakref.WeakKeyDictionary[Engine, threading.Lock] = weakref.WeakKeyDictionary()
+_NO_LOCK = contextlib.nullcontext()
+
+
+def write_lock(engine: Engine):
+    """A lock serialising this process's write transactions on a SQLite engine (a no-op context
+    elsewhere). SQLite admits one writer at a time anyway; threads that queue on a lock are woken
+    as soon as it is free, whereas threads that meet SQLite's lock sleep in its busy handler (in
+    steps of up to 100 ms), which shows up as tail latency. Other processes still meet SQLite's
+    lock and its busy timeout."""
+    return _WRITE_LOCKS.get(engine, _NO_LOCK)
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

@@ -112,39 +112,42 @@ async def upload_trip(
     t0 = time.perf_counter()
     m = state.metrics
     fmt = _format(request, format)
+    cap = state.settings.max_upload_bytes
+    declared = request.headers.get("content-length")
 
     def lookup():  # 404 for other tenants' (or other devices') installations, before reading the body
         with state.sessions() as s:
-            inst = installations.get(s, who, installation_id)
-            s.expunge(inst)
-            return inst
+            installations.check_visible(s, who, installation_id)
 
-    inst = await run_in_threadpool(lookup)
-    cap = state.settings.max_upload_bytes
-    declared = request.headers.get("content-length")
+    await run_in_threadpool(lookup)
     if declared is not None and declared.isdigit() and int(declared) > cap:
         m.uploads.labels("too_large").inc()
         raise PayloadTooLarge(f"trip upload of {declared} bytes exceeds the limit of {cap} bytes")
-    upload = await run_in_threadpool(Upload, state.settings.tmp_dir, cap)
+    overrides = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time, "load_kg": load_kg,
+                                   "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
+    if start_height_m is not None:
+        overrides["extra"] = {"start_height_m": start_height_m}
+    # Received in the event loop: hashed and written (page cache) chunk by chunk; everything that
+    # blocks (fsync, parsing, the transaction, dispatch) runs below in one thread-pool call.
+    upload = Upload(state.settings.tmp_dir, cap)
     try:
         async for chunk in request.stream():
             upload.write(chunk)  # raises PayloadTooLarge as soon as the cap is passed
         if upload.size == 0:
             raise Invalid("empty body: send the trip log as the request body",
                           [{"channel": None, "row": None, "message": "empty body"}])
-        await run_in_threadpool(upload.finish)
     except BaseException as exc:
         upload.discard()
         if isinstance(exc, PayloadTooLarge):
             m.uploads.labels("too_large").inc()
         raise
-    overrides = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time, "load_kg": load_kg,
-                                   "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
-    if start_height_m is not None:
-        overrides["extra"] = {"start_height_m": start_height_m}
+
+    def store() -> tuple[trips.Accepted, bool]:
+        acc = trips.ingest(state.sessions, state.settings, who, installation_id, upload, fmt, overrides)
+        return acc, acc.created and dispatch_new(state.sessions, state.queue, acc.job_id)
+
     try:
-        acc = await run_in_threadpool(trips.ingest, state.sessions, state.settings, who, inst, upload, fmt,
-                                      overrides)
+        acc, dispatched = await run_in_threadpool(store)
     except Invalid:
         m.uploads.labels("invalid").inc()
         raise
@@ -154,7 +157,7 @@ async def upload_trip(
     if acc.created:
         m.uploads.labels("accepted").inc()
         m.upload_bytes.inc(upload.size)
-        if not await run_in_threadpool(dispatch_new, state.sessions, state.queue, acc.job_id):
+        if not dispatched:
             m.dispatch_failures.inc()
     else:
         m.uploads.labels("duplicate").inc()

@@ -69,6 +69,14 @@ def get(session: Session, who: Principal, installation_id: int) -> Installation:
     return inst
 
 
+def check_visible(session: Session, who: Principal, installation_id: int) -> None:
+    """Like :func:`get` without loading the row: NotFound unless the caller may see it."""
+    found = session.execute(select(Installation.id).where(Installation.id == installation_id,
+                                                          Installation.tenant_id == who.tenant_id)).first()
+    if found is None or not who.can_see_installation(installation_id):
+        raise NotFound(f"installation {installation_id} not found")
+
+
 def create(session: Session, who: Principal, body: schemas.InstallationCreate) -> Installation:
     lift_params(body.preset, body.overrides)
     bins = body.bins or default_bins(body.preset, body.overrides)

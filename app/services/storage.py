@@ -1,49 +1,86 @@
-"""Durable raw-file storage: temp file, fsync, rename into a content-addressed path, fsync the dir."""
+"""Durable raw-file storage: temp file, fsync, rename into place, fsync the directory.
+
+Each accepted upload owns its file, ``<sha256>-<random>.<ext>``: nothing else ever refers to it, so
+when the database commit that would reference it fails, removing it can never take a file from
+another trip (two trips may carry identical bytes, e.g. under different query ``trip_id`` s).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import os
+import secrets
 import tempfile
 from pathlib import Path
 
 from app.errors import PayloadTooLarge
 
+#: Bodies up to this size are also kept in memory while they are written, so parsing them does not
+#: read the file back; larger ones are read from the (fsynced) temp file.
+KEEP_IN_MEMORY = 8 * 1024 * 1024
+
 
 class Upload:
-    """A body being received into a temp file under ``tmp_dir``, hashed on the way, capped at ``cap``."""
+    """A body being received into a temp file under ``tmp_dir``, hashed on the way, capped at ``cap``.
+
+    The file is created at the first chunk (an empty body creates none)."""
 
     def __init__(self, tmp_dir: Path, cap: int):
-        tmp_dir.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(dir=tmp_dir, prefix="upload-", suffix=".part")
-        self.fh = os.fdopen(fd, "wb")
-        self.path = Path(name)
+        self.tmp_dir = tmp_dir
         self.cap = cap
         self.size = 0
+        self.fh = None
+        self.path: Path | None = None
         self._sha = hashlib.sha256()
+        self._chunks: list[bytes] | None = []
+
+    def _open(self) -> None:
+        try:
+            fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix="upload-", suffix=".part")
+        except FileNotFoundError:
+            self.tmp_dir.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix="upload-", suffix=".part")
+        self.fh = os.fdopen(fd, "wb", buffering=0)
+        self.path = Path(name)
 
     def write(self, chunk: bytes) -> None:
+        if not chunk:
+            return
         self.size += len(chunk)
         if self.size > self.cap:
             raise PayloadTooLarge(f"trip upload exceeds the limit of {self.cap} bytes")
+        if self.fh is None:
+            self._open()
         self._sha.update(chunk)
-        self.fh.write(chunk)
+        self.fh.write(chunk)  # unbuffered: one write(2) per received chunk, no second copy
+        if self._chunks is not None:
+            if self.size <= KEEP_IN_MEMORY:
+                self._chunks.append(chunk)
+            else:
+                self._chunks = None
 
     @property
     def sha256(self) -> str:
         return self._sha.hexdigest()
 
     def finish(self) -> None:
-        self.fh.flush()
+        """Make the temp file durable (fsync) and close it."""
+        if self.fh is None:
+            self._open()
         os.fsync(self.fh.fileno())
         self.fh.close()
 
     def discard(self) -> None:
-        if not self.fh.closed:
+        """Close and remove the temp file, if it is still there (a no-op after :func:`place`)."""
+        if self.fh is not None and not self.fh.closed:
             self.fh.close()
-        self.path.unlink(missing_ok=True)
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
+        self._chunks = None
 
     def read(self) -> bytes:
+        if self._chunks is not None:
+            return b"".join(self._chunks)
         return self.path.read_bytes()
 
 
@@ -58,15 +95,43 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-def commit(upload: Upload, root: Path, relpath: str) -> bool:
-    """Move the finished upload to ``root/relpath`` durably. Content-addressed paths make this
-    idempotent: when the file already exists it holds the same bytes and the upload is dropped.
-    Returns True when a new file was created."""
+def _mkdirs(d: Path, root: Path) -> None:
+    """Create ``d`` (under ``root``) and fsync the parent of every directory created, so that the
+    new directory entries survive a crash too."""
+    if d.is_dir():
+        return
+    missing = []
+    p = d
+    while not p.is_dir():
+        missing.append(p)
+        p = p.parent
+    for m in reversed(missing):
+        try:
+            m.mkdir()
+        except FileExistsError:
+            continue
+        _fsync_dir(m.parent)
+
+
+def relpath_for(tenant_id: int, installation_id: int, sha256: str, ext: str) -> str:
+    """A fresh storage path (relative to the trips dir) for one upload."""
+    return f"{tenant_id}/{installation_id}/{sha256}-{secrets.token_hex(6)}.{ext}"
+
+
+def place(upload: Upload, root: Path, relpath: str) -> Path:
+    """Move the finished (fsynced) upload to ``root/relpath`` and fsync the directory: after this
+    returns the file survives a crash. Returns the destination."""
     dest = root / relpath
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if dest.exists():
-        upload.discard()
-        return False
+    _mkdirs(dest.parent, root)
     os.replace(upload.path, dest)
     _fsync_dir(dest.parent)
-    return True
+    return dest
+
+
+def remove(path: Path) -> None:
+    """Remove a placed file whose database rows were not committed, durably."""
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        return
+    _fsync_dir(path.parent)

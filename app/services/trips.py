@@ -7,17 +7,19 @@ from __future__ import annotations
 import datetime as dt
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
+from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db import session_scope
+from app.db import write_lock
 from app.errors import Conflict, Invalid, NotFound
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
-from app.services import installations
-from app.services.storage import Upload, commit
+from app.models import Job, Trip, TripKpi, TripProfile, utcnow
+from app.services import installations, storage
+from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
 
 log = logging.getLogger(__name__)
@@ -69,72 +71,134 @@ def parse(data: bytes, fmt: str | None, overrides: dict[str, Any]):
     return log_
 
 
-def _existing(s: Session, installation_id: int, trip_uid: str) -> tuple[Trip, Job] | None:
-    trip = s.scalar(select(Trip).where(Trip.installation_id == installation_id, Trip.trip_uid == trip_uid))
+def _existing(conn: Connection, installation_id: int, trip_uid: str):
+    """(trip id, trip uid, sha256, latest job id) of a stored trip, or None."""
+    trip = conn.execute(select(Trip.id, Trip.trip_uid, Trip.sha256)
+                        .where(Trip.installation_id == installation_id, Trip.trip_uid == trip_uid)).first()
     if trip is None:
         return None
-    job = s.scalar(select(Job).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1))
-    return trip, job
+    job_id = conn.execute(select(Job.id).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1)).scalar()
+    return trip.id, trip.trip_uid, trip.sha256, job_id
 
 
-def _same_or_conflict(found: tuple[Trip, Job], sha: str) -> Accepted:
-    trip, job = found
-    if trip.sha256 != sha:
-        raise Conflict(f"trip {trip.trip_uid!r} was already uploaded with different content "
-                       f"(sha256 {trip.sha256[:12]}…, this upload {sha[:12]}…)")
-    return Accepted(trip.id, job.id, trip.trip_uid, sha, created=False)
+def _same_or_conflict(found, sha: str) -> Accepted:
+    trip_id, trip_uid, stored_sha, job_id = found
+    if stored_sha != sha:
+        raise Conflict(f"trip {trip_uid!r} was already uploaded with different content "
+                       f"(sha256 {stored_sha[:12]}…, this upload {sha[:12]}…)")
+    return Accepted(trip_id, job_id, trip_uid, sha, created=False)
 
 
-def ingest(sessions: sessionmaker[Session], settings, who: Principal, inst: Installation, upload: Upload,
+_TRIPS, _JOBS = Trip.__table__, Job.__table__
+_INSERT_JOB = insert(_JOBS).returning(_JOBS.c.id)
+_INSERT_TRIP: dict[str, Any] = {}
+
+
+def _insert_trip(dialect: str):
+    """INSERT of a trip row that does nothing when (installation, trip uid) exists: the unique
+    constraint is the idempotency check, no SELECT first. Core statements built once per dialect
+    (compiled once, then taken from SQLAlchemy's cache), executed with parameters."""
+    stmt = _INSERT_TRIP.get(dialect)
+    if stmt is None:
+        if dialect == "postgresql":
+            from sqlalchemy.dialects.postgresql import insert as insert_
+        elif dialect == "sqlite":
+            from sqlalchemy.dialects.sqlite import insert as insert_
+        else:  # pragma: no cover - other backends: a plain INSERT, the IntegrityError is the check
+            insert_ = None
+        stmt = (insert(_TRIPS) if insert_ is None else
+                insert_(_TRIPS).on_conflict_do_nothing(index_elements=["installation_id", "trip_uid"]))
+        stmt = _INSERT_TRIP.setdefault(dialect, stmt.returning(_TRIPS.c.id))
+    return stmt
+
+
+def ingest(sessions: sessionmaker[Session], settings, who: Principal, installation_id: int, upload: Upload,
            fmt: str | None, meta_overrides: dict[str, Any]) -> Accepted:
-    """Everything after the body has been received into ``upload`` (a finished temp file).
+    """Everything after the body has been received into ``upload`` (a temp file, not yet fsynced).
 
-    ``inst`` was looked up for ``who`` (tenant- and device-scoped) before the body was read. The new
-    job row is committed with ``dispatched_at`` set, as the caller dispatches right after the commit;
-    if that fails the caller clears it (:func:`app.jobs.reconciler.dispatch_new`).
+    The installation was checked for ``who`` (tenant- and device-scoped) before the body was read.
+    Order: validate (422 before any disk sync); fsync the temp file and rename it into place (fsync
+    the directory); then one transaction inserts the trip row (or finds the existing one: same
+    content -> the same ids, other content -> 409) and the job row. When that transaction does not
+    commit, the placed file is removed again (it is this upload's own file, see
+    :mod:`app.services.storage`), unless the commit's outcome is unknown and the trip turns out to be
+    stored. The job row is committed with ``dispatched_at`` set, as the caller dispatches right after
+    the commit; if that fails the caller clears it (:func:`app.jobs.reconciler.dispatch_new`).
     """
-    if inst.tenant_id != who.tenant_id or not who.can_see_installation(inst.id):  # defence in depth
-        raise NotFound(f"installation {inst.id} not found")
+    if not who.can_see_installation(installation_id):  # defence in depth
+        raise NotFound(f"installation {installation_id} not found")
     try:
-        log_ = parse(upload.read(), fmt, meta_overrides)
-        fmt_used = fmt or _sniffed(upload)
+        data = upload.read()
+        log_ = parse(data, fmt, meta_overrides)
+        fmt_used = fmt or _sniffed(data)
+        upload.finish()
         sha = upload.sha256
         meta = log_.meta
-        with sessions() as s:
-            found = _existing(s, inst.id, meta.trip_id)
-            if found is not None:
-                return _same_or_conflict(found, sha)
-        rel = f"{who.tenant_id}/{inst.id}/{sha}.{EXT[fmt_used]}"
-        commit(upload, settings.trips_dir, rel)
+        t = log_["t"]
+        rel = relpath_for(who.tenant_id, installation_id, sha, EXT[fmt_used])
+        dest = place(upload, settings.trips_dir, rel)
     finally:
         upload.discard()
-    t = log_["t"]
+    row = dict(tenant_id=who.tenant_id, installation_id=installation_id, trip_uid=meta.trip_id,
+               started_at=meta.start_time.astimezone(dt.timezone.utc), load_kg=meta.load_kg, mode=meta.mode,
+               fmt=fmt_used, sha256=sha, size_bytes=upload.size, storage_path=f"trips/{rel}",
+               n_samples=log_.n_rows, duration_s=float(t[-1] - t[0]), meta=meta.model_dump(mode="json"),
+               created_at=utcnow())
+    return _record(sessions.kw["bind"], settings, row, dest)
+
+
+def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accepted:
+    """Commit the trip and job rows in one transaction; on any failure remove ``dest`` unless a
+    committed trip row refers to it."""
+    keep = False
+    committing = False
     try:
-        with session_scope(sessions) as s:
-            trip = Trip(tenant_id=who.tenant_id, installation_id=inst.id, trip_uid=meta.trip_id,
-                        started_at=meta.start_time.astimezone(dt.timezone.utc), load_kg=meta.load_kg,
-                        mode=meta.mode, fmt=fmt_used, sha256=sha, size_bytes=upload.size,
-                        storage_path=f"trips/{rel}", n_samples=log_.n_rows, duration_s=float(t[-1] - t[0]),
-                        meta=meta.model_dump(mode="json"))
-            s.add(trip)
-            s.flush()
-            job = Job(tenant_id=who.tenant_id, trip_id=trip.id, kind="trip_analysis", status="queued",
-                      max_attempts=settings.job_max_attempts, dispatched_at=utcnow())
-            s.add(job)
-            s.flush()
-            accepted = Accepted(trip.id, job.id, trip.trip_uid, sha, created=True)
-    except IntegrityError:  # a concurrent upload of the same trip id won the race
-        with sessions() as s:
-            found = _existing(s, inst.id, meta.trip_id)
-        if found is None:
-            raise
-        return _same_or_conflict(found, sha)
-    return accepted
+        with write_lock(engine), engine.connect() as conn:
+            tx = conn.begin()
+            try:
+                trip_id = conn.execute(_insert_trip(engine.dialect.name), row).scalar()
+            except IntegrityError:  # pragma: no cover - backends without ON CONFLICT
+                trip_id = None
+            if trip_id is None:  # this trip id is already stored: idempotent re-upload or conflict
+                tx.rollback()
+                found = _existing(conn, row["installation_id"], row["trip_uid"])
+                if found is None:
+                    raise RuntimeError(f"trip {row['trip_uid']!r}: insert conflicted but no row was found")
+                return _same_or_conflict(found, row["sha256"])
+            now = row["created_at"]
+            job_id = conn.execute(_INSERT_JOB, dict(
+                tenant_id=row["tenant_id"], trip_id=trip_id, kind="trip_analysis", status="queued", attempts=0,
+                max_attempts=settings.job_max_attempts, dispatched_at=now, created_at=now, updated_at=now,
+            )).scalar_one()
+            committing = True
+            tx.commit()
+            keep = True
+            return Accepted(trip_id, job_id, row["trip_uid"], row["sha256"], created=True)
+    except BaseException:
+        if committing:  # the commit's outcome is unknown (e.g. the connection died during COMMIT)
+            keep = _stored(engine, row, dest)
+        raise
+    finally:
+        if not keep:
+            storage.remove(dest)
 
 
-def _sniffed(upload: Upload) -> str:
-    with open(upload.path, "rb") as fh:
-        head = fh.read(64)
+def _stored(engine: Engine, row: dict[str, Any], dest: Path) -> bool:
+    """Whether a committed trip row refers to this upload's file; True when that cannot be told
+    (keeping an unreferenced file is better than losing a stored trip's)."""
+    try:
+        with engine.connect() as conn:
+            path = conn.execute(select(Trip.storage_path).where(
+                Trip.installation_id == row["installation_id"], Trip.trip_uid == row["trip_uid"])).scalar()
+        return path == row["storage_path"]
+    except Exception as exc:  # noqa: BLE001 - the database is still unreachable
+        log.warning("could not tell whether trip %r was committed (%s); keeping its raw file %s",
+                    row["trip_uid"], type(exc).__name__, dest)
+        return True
+
+
+def _sniffed(data: bytes) -> str:
+    head = data[:64]
     if head.startswith(b"PAR1"):
         return "parquet"
     if head.lstrip()[:1] == b"{":

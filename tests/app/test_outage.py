@@ -54,6 +54,9 @@ def test_sqlite_locked_database_is_503(db_url, settings, keys, installation):
         try:
             _assert_503(c.post("/api/v1/installations", json={"name": "y"}, headers=keys["a_admin"]))
             _assert_503(upload(c, installation["id"], keys["a_uploader"]))
+            # the raw file was renamed into place before the transaction failed: it is gone again
+            assert not settings.trips_dir.exists() or not any(p.is_file() for p in settings.trips_dir.rglob("*"))
+            assert list(settings.tmp_dir.iterdir()) == []
         finally:
             blocker.execute("ROLLBACK")
             blocker.close()

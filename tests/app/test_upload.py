@@ -167,3 +167,58 @@ def test_bad_query_metadata_is_422_naming_field(client, keys, installation):
     r = upload(client, installation["id"], keys["a_uploader"], params={"trip_id": "bad id with spaces"})
     assert r.status_code == 422
     assert r.json()["problems"][0]["channel"] == "query.trip_id"
+
+
+def _raw_files(settings):
+    return sorted(p for p in settings.trips_dir.rglob("*") if p.is_file()) if settings.trips_dir.exists() else []
+
+
+def test_reupload_keeps_one_raw_file(client, keys, installation, settings):
+    upload(client, installation["id"], keys["a_uploader"])
+    assert upload(client, installation["id"], keys["a_uploader"]).status_code == 202
+    assert upload(client, installation["id"], keys["a_uploader"], seed=7).status_code == 409
+    assert len(_raw_files(settings)) == 1
+    assert list(settings.tmp_dir.iterdir()) == []
+
+
+def _failing_commit(monkeypatch, *, after: bool):
+    """Make the next transaction commit fail like a connection lost during COMMIT: before the
+    database committed (``after=False``) or after it did, the answer lost (``after=True``)."""
+    from sqlalchemy.engine.base import RootTransaction
+    from sqlalchemy.exc import OperationalError
+
+    real = RootTransaction.commit
+
+    def commit(self):
+        monkeypatch.setattr(RootTransaction, "commit", real)
+        if after:
+            real(self)
+        raise OperationalError("COMMIT", {}, ConnectionError("server closed the connection unexpectedly"))
+
+    monkeypatch.setattr(RootTransaction, "commit", commit)
+
+
+def test_failed_commit_leaves_no_raw_file(client, keys, installation, sessions, settings, monkeypatch):
+    _failing_commit(monkeypatch, after=False)
+    r = upload(client, installation["id"], keys["a_uploader"])
+    assert r.status_code == 503 and r.headers["retry-after"].isdigit()
+    assert _raw_files(settings) == [] and list(settings.tmp_dir.iterdir()) == []
+    with sessions() as s:
+        assert s.scalar(select(func.count()).select_from(Trip)) == 0
+        assert s.scalar(select(func.count()).select_from(Job)) == 0
+    r = upload(client, installation["id"], keys["a_uploader"])  # the client's retry
+    assert r.status_code == 202 and r.json()["created"] is True
+    assert len(_raw_files(settings)) == 1
+
+
+def test_commit_lost_after_success_keeps_the_stored_trips_file(client, keys, installation, sessions, settings,
+                                                               monkeypatch):
+    _failing_commit(monkeypatch, after=True)
+    r = upload(client, installation["id"], keys["a_uploader"])
+    assert r.status_code == 503  # the server cannot know the outcome; the client retries
+    with sessions() as s:
+        trip = s.scalars(select(Trip)).one()
+        assert (settings.data_dir / trip.storage_path).read_bytes() == trip_bytes()
+    again = upload(client, installation["id"], keys["a_uploader"])
+    assert again.status_code == 202 and again.json()["created"] is False and again.json()["trip_id"] == trip.id
+    assert _raw_files(settings) == [settings.data_dir / trip.storage_path]

@@ -49,6 +49,7 @@ UPLOAD_MAX_SECONDS = float(os.environ.get("LIFTMON_BENCH_SECONDS", "60"))
 UPLOAD_CONCURRENCY = tuple(int(c) for c in os.environ.get("LIFTMON_BENCH_CONCURRENCY", "4,8").split(","))
 UPLOAD_WARMUP = 40
 API_PROCESSES = int(os.environ.get("LIFTMON_BENCH_API_PROCESSES", "1"))  # `liftmon serve`'s default
+UPLOAD_CLIENT = os.environ.get("LIFTMON_BENCH_CLIENT", "raw")  # the load generator: raw (asyncio) or httpx
 HISTORY_TRIPS = 100_000
 HISTORY_QUERIES = int(os.environ.get("LIFTMON_BENCH_QUERIES", "200"))
 
@@ -274,6 +275,14 @@ class LoadResult:
 async def _load(url: str, key: str, installation: int, bodies: list[bytes], concurrency: int,
                 max_seconds: float) -> LoadResult:
     """POST each body once with ``concurrency`` requests in flight; no new request after ``max_seconds``."""
+    if UPLOAD_CLIENT == "httpx":
+        return await _load_httpx(url, key, installation, bodies, concurrency, max_seconds)
+    return await _load_raw(url, key, installation, bodies, concurrency, max_seconds)
+
+
+async def _load_httpx(url: str, key: str, installation: int, bodies: list[bytes], concurrency: int,
+                      max_seconds: float) -> LoadResult:
+    """The load generator on httpx.AsyncClient (``LIFTMON_BENCH_CLIENT=httpx``)."""
     import httpx
 
     lat: list[float] = []
@@ -307,6 +316,110 @@ async def _load(url: str, key: str, installation: int, bodies: list[bytes], conc
         await asyncio.gather(*(worker() for _ in range(concurrency)))
         elapsed = time.perf_counter() - t0
     return LoadResult(lat, accepted, errors, elapsed)
+
+
+class _HTTPConnection:
+    """A minimal HTTP/1.1 keep-alive client connection on asyncio streams: sends a complete request
+    (Content-Length body) and reads the complete response (status line, headers, Content-Length or
+    chunked body). Reconnects when the server closes. Enough for this benchmark and much cheaper per
+    request than a general client, so the client's share of the 2 CPUs is small."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            with contextlib.suppress(OSError, ConnectionError):
+                await self.writer.wait_closed()
+        self.reader = self.writer = None
+
+    async def request(self, method: str, target: str, headers: dict[str, str], body: bytes) -> tuple[int, bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        head = [f"{method} {target} HTTP/1.1", f"Host: {self.host}:{self.port}", f"Content-Length: {len(body)}"]
+        head += [f"{k}: {v}" for k, v in headers.items()]
+        self.writer.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1"))
+        self.writer.write(body)
+        await self.writer.drain()
+        reader = self.reader
+        status_line = await reader.readline()
+        if not status_line:
+            await self.close()
+            raise ConnectionError("server closed the connection")
+        status = int(status_line.split(None, 2)[1])
+        length, chunked, close = None, False, False
+        while True:
+            line = await reader.readline()
+            if line in (b"\r\n", b"\n", b""):
+                break
+            name, _, value = line.partition(b":")
+            name = name.strip().lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"transfer-encoding":
+                chunked = b"chunked" in value.lower()
+            elif name == b"connection":
+                close = b"close" in value.lower()
+        if chunked:
+            parts = []
+            while True:
+                size = int((await reader.readline()).split(b";")[0], 16)
+                data = await reader.readexactly(size + 2)
+                if size == 0:
+                    break
+                parts.append(data[:-2])
+            payload = b"".join(parts)
+        elif length is not None:
+            payload = await reader.readexactly(length)
+        else:  # body until close
+            payload, close = await reader.read(), True
+        if close:
+            await self.close()
+        return status, payload
+
+
+async def _load_raw(url: str, key: str, installation: int, bodies: list[bytes], concurrency: int,
+                    max_seconds: float) -> LoadResult:
+    """The load generator on :class:`_HTTPConnection`: one keep-alive connection per concurrent request."""
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    lat: list[float] = []
+    errors: dict[str, int] = {}
+    accepted = 0
+    it = iter(bodies)
+    target = f"/api/v1/installations/{installation}/trips"
+    headers = {"X-API-Key": key, "Content-Type": PARQUET}
+    t0 = time.perf_counter()
+    deadline = t0 + max_seconds
+
+    async def worker() -> None:
+        nonlocal accepted
+        conn = _HTTPConnection(u.hostname, u.port)
+        try:
+            for body in it:
+                if time.perf_counter() >= deadline:
+                    return
+                t = time.perf_counter()
+                try:
+                    status, _ = await conn.request("POST", target, headers, body)
+                except (OSError, ConnectionError, asyncio.IncompleteReadError, ValueError, IndexError) as exc:
+                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                    await conn.close()
+                    continue
+                lat.append(time.perf_counter() - t)
+                if status == 202:
+                    accepted += 1
+                else:
+                    errors[str(status)] = errors.get(str(status), 0) + 1
+        finally:
+            await conn.close()
+
+    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    return LoadResult(lat, accepted, errors, time.perf_counter() - t0)
 
 
 def _create_installation(url: str, key: str, name: str) -> int:

@@ -18,7 +18,7 @@ from app.db import is_db_unavailable, make_engine, make_sessionmaker, ping
 from app.errors import ServiceError
 from app.jobs.queue import Queue
 from app.metrics import Metrics
-from app.services.tenants import KeyCache
+from app.services.tenants import KeyCache, TTLCache
 from app.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sessions = make_sessionmaker(engine)
         queue = Queue(settings)
         app.state.liftmon = AppState(settings, engine, sessions, queue, Metrics(sessions),
-                                     KeyCache(settings.api_key_cache_ttl_s))
+                                     KeyCache(settings.api_key_cache_ttl_s), TTLCache(settings.api_key_cache_ttl_s))
         try:
             yield
         finally:

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.errors import Forbidden, ServiceError
 from app.jobs.queue import Queue
 from app.metrics import Metrics
-from app.services.tenants import KeyCache, Principal, authenticate
+from app.services.tenants import KeyCache, Principal, TTLCache, authenticate
 from app.settings import Settings
 
 
@@ -27,6 +27,9 @@ class AppState:
     queue: Queue
     metrics: Metrics
     keys: KeyCache
+    #: (tenant id, installation id) pairs found in the database within the TTL. Installations are
+    #: never deleted nor moved between tenants, so this only saves the upload's pre-body lookup.
+    installations_seen: TTLCache
 
 
 class Unauthorized(ServiceError):

@@ -119,7 +119,12 @@ async def upload_trip(
         with state.sessions() as s:
             installations.check_visible(s, who, installation_id)
 
-    await run_in_threadpool(lookup)
+    if not who.can_see_installation(installation_id):
+        raise NotFound(f"installation {installation_id} not found")
+    seen = (who.tenant_id, installation_id)
+    if state.installations_seen.get(seen) is None:
+        await run_in_threadpool(lookup)
+        state.installations_seen.put(seen, True)
     if declared is not None and declared.isdigit() and int(declared) > cap:
         m.uploads.labels("too_large").inc()
         raise PayloadTooLarge(f"trip upload of {declared} bytes exceeds the limit of {cap} bytes")
@@ -127,8 +132,9 @@ async def upload_trip(
                                    "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
     if start_height_m is not None:
         overrides["extra"] = {"start_height_m": start_height_m}
-    # Received in the event loop: hashed and written (page cache) chunk by chunk; everything that
-    # blocks (fsync, parsing, the transaction, dispatch) runs below in one thread-pool call.
+    # The event loop only collects the body (checking the cap); writing, hashing, fsync, parsing, the
+    # transaction and the dispatch run below in one thread-pool call, where they overlap with the
+    # other requests (file I/O, hashing, Parquet decoding and the database release the GIL).
     upload = Upload(state.settings.tmp_dir, cap)
     try:
         async for chunk in request.stream():

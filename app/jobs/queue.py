@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Callable
 
 from huey import RedisHuey, SqliteHuey
 from huey.api import Huey
+from huey.storage import SqliteStorage
 
 from app.settings import Settings
 
@@ -20,6 +21,17 @@ if TYPE_CHECKING:  # pragma: no cover
 log = logging.getLogger(__name__)
 
 TASK_NAME = "liftmon.run_job"
+
+
+class _SqliteQueueStorage(SqliteStorage):
+    """SqliteHuey's storage with ``synchronous=NORMAL`` (WAL): an enqueue is a commit without an
+    fsync. A power loss may drop the last messages, never corrupt the file; the reconciler
+    re-dispatches their jobs from the ``jobs`` table (the queue is only a doorbell)."""
+
+    def _create_connection(self):
+        conn = super()._create_connection()
+        conn.execute("pragma synchronous=NORMAL")
+        return conn
 
 
 def _make_huey(settings: Settings) -> Huey:
@@ -33,7 +45,7 @@ def _make_huey(settings: Settings) -> Huey:
         return RedisHuey(settings.queue_name, connection_pool=pool, results=False)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     return SqliteHuey(settings.queue_name, filename=str(settings.data_dir / "queue.db"), results=False,
-                      timeout=10)
+                      timeout=10, storage_class=_SqliteQueueStorage)
 
 
 class Queue:

@@ -15,24 +15,26 @@ from pathlib import Path
 
 from app.errors import PayloadTooLarge
 
-#: Bodies up to this size are also kept in memory while they are written, so parsing them does not
-#: read the file back; larger ones are read from the (fsynced) temp file.
+#: Bodies up to this size are received into memory and written to the temp file in one go by
+#: :meth:`Upload.finish` (on a worker thread, where the write, the hash and the fsync run outside the
+#: event loop); a larger body spills to the temp file as it arrives.
 KEEP_IN_MEMORY = 8 * 1024 * 1024
 
 
 class Upload:
-    """A body being received into a temp file under ``tmp_dir``, hashed on the way, capped at ``cap``.
+    """A body being received, capped at ``cap`` bytes (PayloadTooLarge as soon as it is passed),
+    then written to a temp file under ``tmp_dir``, hashed (SHA-256) and fsynced by :meth:`finish`."""
 
-    The file is created at the first chunk (an empty body creates none)."""
-
-    def __init__(self, tmp_dir: Path, cap: int):
+    def __init__(self, tmp_dir: Path, cap: int, keep_in_memory: int = KEEP_IN_MEMORY):
         self.tmp_dir = tmp_dir
         self.cap = cap
+        self.keep_in_memory = keep_in_memory
         self.size = 0
         self.fh = None
         self.path: Path | None = None
         self._sha = hashlib.sha256()
         self._chunks: list[bytes] | None = []
+        self._data: bytes | None = None
 
     def _open(self) -> None:
         try:
@@ -43,30 +45,43 @@ class Upload:
         self.fh = os.fdopen(fd, "wb", buffering=0)
         self.path = Path(name)
 
+    def _write_file(self, data: bytes) -> None:
+        self._sha.update(data)
+        view = memoryview(data)
+        while view:  # unbuffered file: write(2) may write less than asked
+            view = view[self.fh.write(view):]
+
     def write(self, chunk: bytes) -> None:
+        """Take the next chunk of the body (cheap: no disk access until the body is large)."""
         if not chunk:
             return
         self.size += len(chunk)
         if self.size > self.cap:
             raise PayloadTooLarge(f"trip upload exceeds the limit of {self.cap} bytes")
-        if self.fh is None:
-            self._open()
-        self._sha.update(chunk)
-        self.fh.write(chunk)  # unbuffered: one write(2) per received chunk, no second copy
         if self._chunks is not None:
-            if self.size <= KEEP_IN_MEMORY:
-                self._chunks.append(chunk)
-            else:
-                self._chunks = None
+            self._chunks.append(chunk)
+            if self.size <= self.keep_in_memory:
+                return
+            self._open()  # too large to keep: spill what came so far, write the rest as it comes
+            for c in self._chunks:
+                self._write_file(c)
+            self._chunks = None
+        else:
+            self._write_file(chunk)
 
     @property
     def sha256(self) -> str:
+        """The body's SHA-256 (hex); complete after :meth:`finish`."""
         return self._sha.hexdigest()
 
     def finish(self) -> None:
-        """Make the temp file durable (fsync) and close it."""
+        """Write what is held in memory to the temp file, hash it, fsync and close the file."""
         if self.fh is None:
             self._open()
+        if self._chunks is not None:
+            self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
+            self._chunks = None
+            self._write_file(self._data)
         os.fsync(self.fh.fileno())
         self.fh.close()
 
@@ -76,11 +91,16 @@ class Upload:
             self.fh.close()
         if self.path is not None:
             self.path.unlink(missing_ok=True)
-        self._chunks = None
+        self._chunks = self._data = None
 
     def read(self) -> bytes:
+        """The whole body (from memory, or from the temp file when it spilled)."""
+        if self._data is not None:
+            return self._data
         if self._chunks is not None:
-            return b"".join(self._chunks)
+            self._data = b"".join(self._chunks)
+            return self._data
+        self.fh.flush()
         return self.path.read_bytes()
 
 

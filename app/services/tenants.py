@@ -19,7 +19,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -97,49 +97,53 @@ def authenticate(session: Session, key: str) -> Principal | None:
     return Principal(tenant_id=row.tenant_id, role=row.role, key_id=key_id, installation_id=row.installation_id)
 
 
-class KeyCache:
-    """Keys verified in the last ``ttl_s`` seconds -> their principal (thread-safe, at most
-    ``max_entries``, least recently verified dropped first). ``ttl_s == 0`` disables it.
-
-    Entries are keyed by the SHA-256 of the whole presented key; a failed verification is never
-    cached (each one goes to the database), so random keys cannot fill it.
-    """
+class TTLCache:
+    """Values remembered for ``ttl_s`` seconds (thread-safe, at most ``max_entries``, the least
+    recently stored dropped first). ``ttl_s == 0`` disables it."""
 
     def __init__(self, ttl_s: float, max_entries: int = 10_000, clock: Callable[[], float] = time.monotonic):
         self.ttl_s = ttl_s
         self.max_entries = max_entries
         self.clock = clock
         self._lock = threading.Lock()
-        self._entries: OrderedDict[bytes, tuple[float, Principal]] = OrderedDict()
+        self._entries: OrderedDict[Any, tuple[float, Any]] = OrderedDict()
 
-    @staticmethod
-    def digest(key: str) -> bytes:
-        return hashlib.sha256(key.encode()).digest()
-
-    def get(self, digest: bytes) -> Principal | None:
+    def get(self, key: Any) -> Any | None:
         if self.ttl_s <= 0:
             return None
         with self._lock:
-            hit = self._entries.get(digest)
+            hit = self._entries.get(key)
             if hit is None:
                 return None
             if self.clock() >= hit[0]:
-                del self._entries[digest]
+                del self._entries[key]
                 return None
             return hit[1]
 
-    def put(self, digest: bytes, who: Principal) -> None:
+    def put(self, key: Any, value: Any) -> None:
         if self.ttl_s <= 0:
             return
         with self._lock:
-            self._entries[digest] = (self.clock() + self.ttl_s, who)
-            self._entries.move_to_end(digest)
+            self._entries[key] = (self.clock() + self.ttl_s, value)
+            self._entries.move_to_end(key)
             while len(self._entries) > self.max_entries:
                 self._entries.popitem(last=False)
 
     def clear(self) -> None:
         with self._lock:
             self._entries.clear()
+
+
+class KeyCache(TTLCache):
+    """Keys verified in the last ``ttl_s`` seconds -> their :class:`Principal`.
+
+    Entries are keyed by the SHA-256 of the whole presented key (:meth:`digest`); a failed
+    verification is never stored (each one goes to the database), so random keys cannot fill it.
+    """
+
+    @staticmethod
+    def digest(key: str) -> bytes:
+        return hashlib.sha256(key.encode()).digest()
 
 
 def revoke_key(session: Session, key_id: str) -> None:

@@ -114,7 +114,7 @@ def _insert_trip(dialect: str):
 
 def ingest(sessions: sessionmaker[Session], settings, who: Principal, installation_id: int, upload: Upload,
            fmt: str | None, meta_overrides: dict[str, Any]) -> Accepted:
-    """Everything after the body has been received into ``upload`` (a temp file, not yet fsynced).
+    """Everything after the body has been received into ``upload`` (not yet written and fsynced).
 
     The installation was checked for ``who`` (tenant- and device-scoped) before the body was read.
     Order: validate (422 before any disk sync); fsync the temp file and rename it into place (fsync
@@ -131,7 +131,7 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
         data = upload.read()
         log_ = parse(data, fmt, meta_overrides)
         fmt_used = fmt or _sniffed(data)
-        upload.finish()
+        upload.finish()  # write (if still in memory), hash, fsync
         sha = upload.sha256
         meta = log_.meta
         t = log_["t"]

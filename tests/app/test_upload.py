@@ -222,3 +222,20 @@ def test_commit_lost_after_success_keeps_the_stored_trips_file(client, keys, ins
     again = upload(client, installation["id"], keys["a_uploader"])
     assert again.status_code == 202 and again.json()["created"] is False and again.json()["trip_id"] == trip.id
     assert _raw_files(settings) == [settings.data_dir / trip.storage_path]
+
+
+@pytest.mark.parametrize("keep", [1 << 20, 100])  # held in memory until finish(), or spilled as it comes
+def test_upload_buffer_writes_hashes_and_fsyncs(tmp_path, keep):
+    from app.services.storage import Upload, place
+
+    body = bytes(range(256)) * 40
+    up = Upload(tmp_path / "tmp", cap=len(body), keep_in_memory=keep)
+    for k in range(0, len(body), 1000):
+        up.write(body[k:k + 1000])
+    assert up.read() == body
+    up.finish()
+    assert up.sha256 == hashlib.sha256(body).hexdigest() and up.size == len(body)
+    dest = place(up, tmp_path / "trips", "1/2/x.parquet")
+    assert dest.read_bytes() == body and list((tmp_path / "tmp").iterdir()) == []
+    with pytest.raises(Exception, match="exceeds the limit"):
+        Upload(tmp_path / "tmp", cap=10, keep_in_memory=keep).write(b"x" * 11)

@@ -50,6 +50,9 @@ UPLOAD_CONCURRENCY = tuple(int(c) for c in os.environ.get("LIFTMON_BENCH_CONCURR
 UPLOAD_WARMUP = 40
 API_PROCESSES = int(os.environ.get("LIFTMON_BENCH_API_PROCESSES", "1"))  # `liftmon serve`'s default
 UPLOAD_CLIENT = os.environ.get("LIFTMON_BENCH_CLIENT", "raw")  # the load generator: raw (asyncio) or httpx
+UPLOAD_BACKENDS = set(os.environ.get("LIFTMON_BENCH_BACKENDS", "sqlite,postgresql").split(","))
+# Another checkout (with its own .venv) whose server is measured alongside, e.g. /work/main
+BASELINE = Path(os.environ["LIFTMON_BENCH_BASELINE"]).resolve() if os.environ.get("LIFTMON_BENCH_BASELINE") else None
 HISTORY_TRIPS = 100_000
 HISTORY_QUERIES = int(os.environ.get("LIFTMON_BENCH_QUERIES", "200"))
 
@@ -127,12 +130,12 @@ def scratch_pg(admin: str, tag: str) -> Iterator[str]:
 
 
 @contextlib.contextmanager
-def redis_queue(url: str) -> Iterator[str | None]:
+def redis_queue(url: str, tag: str = "") -> Iterator[str | None]:
     """A queue name unique to this run on Redis at ``url`` (None if Redis is unreachable); its huey keys
     are deleted afterwards."""
     import redis
 
-    name = f"liftmonbench{os.getpid()}"
+    name = f"liftmonbench{os.getpid()}{tag}"
     try:
         r = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
         r.ping()
@@ -178,6 +181,7 @@ class Server:
     data_dir: Path
     env: dict[str, str]
     processes: int = 1
+    checkout: Path = ROOT
     port: int = 0
     proc: subprocess.Popen | None = None
     log_path: Path = field(init=False)
@@ -194,10 +198,10 @@ class Server:
             self.port = _free_port()
             log = self.log_path.open("ab")
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
+                [_python_of(self.checkout), "-m", "uvicorn", "app.main:create_app", "--factory", "--host", "127.0.0.1",
                  "--port", str(self.port), "--workers", str(self.processes), "--log-level", "warning",
                  "--no-access-log"],
-                cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                cwd=self.checkout, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             log.close()
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline and self.proc.poll() is None:
@@ -228,10 +232,11 @@ class Server:
             p.wait(5)
 
 
-def _service_env(data_dir: Path, database_url: str | None, redis_url: str | None, queue: str | None) -> dict[str, str]:
+def _service_env(data_dir: Path, database_url: str | None, redis_url: str | None, queue: str | None,
+                 checkout: Path = ROOT) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("LIFTMON_")}
     env.update({"LIFTMON_DATA_DIR": str(data_dir), "LIFTMON_LOG_LEVEL": "warning",
-                "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"})
+                "PYTHONPATH": str(checkout), "OPENBLAS_NUM_THREADS": "1"})
     if database_url:
         env["LIFTMON_DATABASE_URL"] = database_url
     if redis_url:
@@ -239,23 +244,6 @@ def _service_env(data_dir: Path, database_url: str | None, redis_url: str | None
     if queue:
         env["LIFTMON_QUEUE_NAME"] = queue
     return env
-
-
-def _prepare_db(data_dir: Path, database_url: str | None, role: str = "admin") -> tuple[str, Any]:
-    """Migrate the database and create a key; returns (key, settings)."""
-    from app.db import make_engine, make_sessionmaker, migrate, session_scope
-    from app.services.tenants import create_key
-    from app.settings import Settings
-
-    settings = Settings(data_dir=data_dir, database_url=database_url)
-    migrate(settings.effective_database_url)
-    engine = make_engine(settings)
-    try:
-        with session_scope(make_sessionmaker(engine)) as s:
-            _, key = create_key(s, "bench", role)
-    finally:
-        engine.dispose()
-    return key, settings
 
 
 # --- benchmark: upload -------------------------------------------------------------------------------
@@ -445,71 +433,136 @@ def _trip_bodies(n: int) -> tuple[list[bytes], dict[str, Any]]:
                     "mean_bytes": statistics.mean(len(b) for b in bodies)}
 
 
-def _upload_variant(report: Any, ctx: Any, label: str, bodies: list[bytes], database_url: str | None,
-                    redis_url: str | None, queue: str | None) -> dict[str, Any]:
-    data_dir = Path(tempfile.mkdtemp(prefix="liftmon-bench-upload-"))
-    server = Server(data_dir, _service_env(data_dir, database_url, redis_url, queue), processes=API_PROCESSES)
+@dataclass
+class _Subject:
+    """One server under test: this checkout, or the baseline checkout (``LIFTMON_BENCH_BASELINE``)."""
+
+    name: str
+    checkout: Path
+    server: Server
+    key: str = ""
+
+
+def _python_of(checkout: Path) -> str:
+    venv = checkout / ".venv" / "bin" / "python"
+    return str(venv) if checkout != ROOT and venv.exists() else sys.executable
+
+
+_PREPARE = """
+import sys
+from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.services.tenants import create_key
+from app.settings import Settings
+settings = Settings()
+migrate(settings.effective_database_url)
+engine = make_engine(settings)
+with session_scope(make_sessionmaker(engine)) as s:
+    _, key = create_key(s, "bench", "admin")
+engine.dispose()
+sys.stdout.write(key)
+"""
+
+
+def _prepare_subject(checkout: Path, env: dict[str, str]) -> str:
+    """Migrate the subject's database with its own code and create an admin key (printed once)."""
+    out = subprocess.run([_python_of(checkout), "-c", _PREPARE], cwd=checkout, env=env, capture_output=True,
+                         text=True, timeout=300)
+    if out.returncode != 0:
+        raise RuntimeError(f"preparing the database for {checkout} failed:\n{out.stderr[-2000:]}")
+    return out.stdout.strip()
+
+
+def _upload_variant(report: Any, ctx: Any, label: str, bodies: list[bytes], database_urls: list[str | None],
+                    redis_url: str | None, queues: list[str | None]) -> dict[str, Any]:
+    """Upload figures of this checkout's server and, with a baseline, of the baseline's, the two
+    measured in alternating rounds (same bodies, same machine state)."""
+    checkouts = [("this", ROOT)] + ([("baseline", BASELINE)] if BASELINE else [])
+    subjects: list[_Subject] = []
     out: dict[str, Any] = {}
     try:
-        key, _ = _prepare_db(data_dir, database_url)
-        t = time.perf_counter()
-        server.start()
-        startup = time.perf_counter() - t
-        # warm-up on its own installation: first requests (imports, pool connections, pyarrow) not timed
-        inst = _create_installation(server.url, key, f"{label}-warmup")
-        warm = asyncio.run(_load(server.url, key, inst, bodies[:UPLOAD_WARMUP], 4, UPLOAD_MAX_SECONDS))
-        report.rows.append(H.Row(f"{label}: server start + warm-up", H.Timing((startup,)),
-                                 {"warm-up uploads": warm.accepted, "warm-up /s": warm.rate,
-                                  "errors": sum(warm.errors.values())},
-                                 note=f"start = until /readyz answers; {UPLOAD_WARMUP} uploads at concurrency 4, "
-                                      "not counted"))
+        for (name, checkout), db_url, queue in zip(checkouts, database_urls, queues):
+            data_dir = Path(tempfile.mkdtemp(prefix=f"liftmon-bench-upload-{name}-"))
+            env = _service_env(data_dir, db_url, redis_url, queue, checkout)
+            subj = _Subject(name, checkout, Server(data_dir, env, processes=API_PROCESSES, checkout=checkout))
+            subjects.append(subj)
+            subj.key = _prepare_subject(checkout, env)
+            t = time.perf_counter()
+            subj.server.start()
+            startup = time.perf_counter() - t
+            # warm-up on its own installation: first requests (imports, pool connections, pyarrow) not timed
+            inst = _create_installation(subj.server.url, subj.key, f"{label}-warmup")
+            warm = asyncio.run(_load(subj.server.url, subj.key, inst, bodies[:UPLOAD_WARMUP], 4, UPLOAD_MAX_SECONDS))
+            report.rows.append(H.Row(f"{label} [{name}]: server start + warm-up", H.Timing((startup,)),
+                                     {"warm-up uploads": warm.accepted, "warm-up /s": warm.rate,
+                                      "errors": sum(warm.errors.values())},
+                                     note=f"{checkout}; start = until /readyz answers; {UPLOAD_WARMUP} uploads at "
+                                          "concurrency 4, not counted"))
         rounds = max(1, ctx.repeat)
         per_round = max(1, UPLOAD_MAX_COUNT // rounds)
         for conc in UPLOAD_CONCURRENCY:
             # a fresh installation per level, so the same bodies (trip ids) are new uploads, not re-uploads
-            inst = _create_installation(server.url, key, f"{label}-c{conc}")
-            results = []
-            cpu_client, cpu_server = time.process_time(), _proc_cpu(server.proc.pid)
+            insts = [_create_installation(sj.server.url, sj.key, f"{label}-c{conc}") for sj in subjects]
+            results: dict[str, list[LoadResult]] = {sj.name: [] for sj in subjects}
+            cpu = {sj.name: [0.0, 0.0] for sj in subjects}  # client, server
             for r_i in range(rounds):
                 chunk = bodies[r_i * per_round:(r_i + 1) * per_round]
-                results.append(asyncio.run(_load(server.url, key, inst, chunk, conc, UPLOAD_MAX_SECONDS / rounds)))
-            cpu_client = time.process_time() - cpu_client
-            cpu_server = _proc_cpu(server.proc.pid) - cpu_server
-            lat = [x for r in results for x in r.latencies]
-            errors: dict[str, int] = {}
-            for r in results:
-                for k, v in r.errors.items():
-                    errors[k] = errors.get(k, 0) + v
-            rates = [r.rate for r in results]
-            figures = {
-                "accepted/s (median)": statistics.median(rates),
-                "p50 ms": _pct(lat, 50), "p95 ms": _pct(lat, 95), "p99 ms": _pct(lat, 99),
-                "accepted": sum(r.accepted for r in results), "errors": sum(errors.values()),
-            }
-            wall = sum(r.elapsed for r in results)
-            n_acc = max(1, figures["accepted"])
-            figures["server CPU ms/upload"] = 1000.0 * cpu_server / n_acc
-            figures["client CPU ms/upload"] = 1000.0 * cpu_client / n_acc
-            note = (f"{rounds} round(s) of <= {per_round} uploads / {UPLOAD_MAX_SECONDS / rounds:g} s; "
-                    f"accepted/s [min..max] {min(rates):.1f}..{max(rates):.1f}; latency over all "
-                    f"{len(lat)} requests; {wall:.1f} s; load avg after {_loadavg()}")
-            if errors:
-                note += f"; errors {errors}"
-            report.rows.append(H.Row(f"{label}: concurrency {conc}", None, figures, note=note))
-            out[conc] = figures
-            report.targets += [
-                H.Target(f"{label}, concurrency {conc}: accepted uploads/s (median of rounds)",
-                         figures["accepted/s (median)"], ">=", UPLOAD_TARGET_RATE, "/s"),
-                H.Target(f"{label}, concurrency {conc}: p99 latency", figures["p99 ms"], "<=",
-                         UPLOAD_TARGET_P99_MS, " ms"),
-            ]
-            if errors:
-                report.targets.append(H.Target(f"{label}, concurrency {conc}: errors", float(sum(errors.values())),
-                                               "<=", 0.0))
-        out["data_dir_mb"] = sum(f.stat().st_size for f in data_dir.rglob("*") if f.is_file()) / 1e6
+                for sj, inst in zip(subjects if r_i % 2 == 0 else subjects[::-1],
+                                    insts if r_i % 2 == 0 else insts[::-1]):
+                    c0, s0 = time.process_time(), _proc_cpu(sj.server.proc.pid)
+                    results[sj.name].append(asyncio.run(_load(sj.server.url, sj.key, inst, chunk, conc,
+                                                              UPLOAD_MAX_SECONDS / rounds)))
+                    cpu[sj.name][0] += time.process_time() - c0
+                    cpu[sj.name][1] += _proc_cpu(sj.server.proc.pid) - s0
+            for sj in subjects:
+                res = results[sj.name]
+                lat = [x for r in res for x in r.latencies]
+                errors: dict[str, int] = {}
+                for r in res:
+                    for k, v in r.errors.items():
+                        errors[k] = errors.get(k, 0) + v
+                rates = [r.rate for r in res]
+                figures = {
+                    "accepted/s (median)": statistics.median(rates),
+                    "p50 ms": _pct(lat, 50), "p95 ms": _pct(lat, 95), "p99 ms": _pct(lat, 99),
+                    "accepted": sum(r.accepted for r in res), "errors": sum(errors.values()),
+                }
+                wall = sum(r.elapsed for r in res)
+                n_acc = max(1, figures["accepted"])
+                figures["server CPU ms/upload"] = 1000.0 * cpu[sj.name][1] / n_acc
+                figures["client CPU ms/upload"] = 1000.0 * cpu[sj.name][0] / n_acc
+                note = (f"{rounds} round(s) of <= {per_round} uploads / {UPLOAD_MAX_SECONDS / rounds:g} s; "
+                        f"accepted/s [min..max] {min(rates):.1f}..{max(rates):.1f}; latency over all "
+                        f"{len(lat)} requests; {wall:.1f} s; load avg after {_loadavg()}")
+                if errors:
+                    note += f"; errors {errors}"
+                tag = f"{label}" if sj.name == "this" else f"{label} [baseline {sj.checkout}]"
+                report.rows.append(H.Row(f"{tag}: concurrency {conc}", None, figures, note=note))
+                out.setdefault(sj.name, {})[conc] = figures
+                if sj.name != "this":
+                    continue
+                report.targets += [
+                    H.Target(f"{label}, concurrency {conc}: accepted uploads/s (median of rounds)",
+                             figures["accepted/s (median)"], ">=", UPLOAD_TARGET_RATE, "/s"),
+                    H.Target(f"{label}, concurrency {conc}: p99 latency", figures["p99 ms"], "<=",
+                             UPLOAD_TARGET_P99_MS, " ms"),
+                ]
+                if errors:
+                    report.targets.append(H.Target(f"{label}, concurrency {conc}: errors",
+                                                   float(sum(errors.values())), "<=", 0.0))
+            if BASELINE:
+                mine, base = out["this"][conc], out["baseline"][conc]
+                report.rows.append(H.Row(f"{label}: concurrency {conc}, this / baseline", None, {
+                    "accepted/s x": mine["accepted/s (median)"] / max(1e-9, base["accepted/s (median)"]),
+                    "p99 x": mine["p99 ms"] / base["p99 ms"],
+                    "server CPU/upload x": mine["server CPU ms/upload"] / max(1e-9, base["server CPU ms/upload"]),
+                }, note="ratios of the two rows above (rounds alternated between the servers)"))
+        for sj in subjects:
+            out.setdefault(sj.name, {})["data_dir_mb"] = sum(
+                f.stat().st_size for f in sj.server.data_dir.rglob("*") if f.is_file()) / 1e6
     finally:
-        server.stop()
-        shutil.rmtree(data_dir, ignore_errors=True)
+        for sj in subjects:
+            sj.server.stop()
+            shutil.rmtree(sj.server.data_dir, ignore_errors=True)
     return out
 
 
@@ -521,33 +574,46 @@ def bench_upload(ctx: Any) -> Any:
     gen = time.perf_counter() - t
     report = H.Report(f"upload: POST .../trips, {trip['duration_s']:.1f} s test-bench trips "
                       f"({trip['samples']} samples at 1 kHz, Parquet, {trip['mean_bytes'] / 1e3:.0f} kB), "
-                      f"uvicorn with {API_PROCESSES} process(es) on 127.0.0.1, load generator in this process")
+                      f"uvicorn with {API_PROCESSES} process(es) on 127.0.0.1, load generator ({UPLOAD_CLIENT}) "
+                      "in this process")
     report.rows.append(H.Row(f"input: {len(bodies)} distinct trip files (tests.app.factories.trip_bytes)",
                              H.Timing((gen,)), note="twin + sensors, one trip id and noise seed each; not a "
                                                     "measurement of the service"))
     report.notes += [
         f"load average at start {_loadavg()} (2 shared CPUs: the server and the load generator compete for them)",
-        "no worker process runs: an upload streams the body to a temp file (fsync, rename, sha256), validates it, "
-        "commits the trip and job rows and enqueues the job id; analysis cost is not in these figures",
+        "no worker process runs: an upload receives the body, writes it to a temp file (sha256, fsync, rename), "
+        "validates it, commits the trip and job rows and enqueues the job id; analysis cost is not in these figures",
         f"bounds per concurrency level: {UPLOAD_MAX_COUNT} uploads or {UPLOAD_MAX_SECONDS:g} s, whichever first, "
         f"split into --repeat rounds; accepted/s is the median over rounds, latency percentiles pool all requests",
+        "load generator: " + ("httpx.AsyncClient" if UPLOAD_CLIENT == "httpx" else
+                              "raw asyncio HTTP/1.1, one keep-alive connection per concurrent request"),
     ]
+    if BASELINE:
+        report.notes.append(f"baseline: the server of {BASELINE} (its own .venv and migrations), measured in rounds "
+                            "alternating with this checkout's; targets apply to this checkout")
     info: dict[str, Any] = {"trip": trip, "api_processes": API_PROCESSES, "concurrency": list(UPLOAD_CONCURRENCY),
-                            "max_count": UPLOAD_MAX_COUNT, "max_seconds": UPLOAD_MAX_SECONDS}
-    info["sqlite"] = _upload_variant(report, ctx, "SQLite + SqliteHuey", bodies, None, None, None)
+                            "max_count": UPLOAD_MAX_COUNT, "max_seconds": UPLOAD_MAX_SECONDS,
+                            "client": UPLOAD_CLIENT, "baseline": str(BASELINE) if BASELINE else None}
+    n = 2 if BASELINE else 1
+    if UPLOAD_BACKENDS & {"sqlite"}:
+        info["sqlite"] = _upload_variant(report, ctx, "SQLite + SqliteHuey", bodies, [None] * n, None, [None] * n)
 
     admin = _pg_admin_url()
     why = _pg_reachable(admin) if admin else "disabled (LIFTMON_BENCH_PG=0)"
-    if why:
+    if "postgresql" not in UPLOAD_BACKENDS:
+        pass
+    elif why:
         report.notes.append(f"PostgreSQL + Redis variant skipped: {why}")
     else:
         redis_url = os.environ.get("LIFTMON_BENCH_REDIS", REDIS_DEFAULT)
-        with scratch_pg(admin, "upload") as db_url, redis_queue(redis_url) as queue:
-            label = "PostgreSQL + Redis" if queue else "PostgreSQL + SqliteHuey"
-            if not queue:
+        with contextlib.ExitStack() as stack:
+            db_urls = [stack.enter_context(scratch_pg(admin, f"upload{i}")) for i in range(n)]
+            queues = [stack.enter_context(redis_queue(redis_url, f"{i}")) for i in range(n)]
+            label = "PostgreSQL + Redis" if queues[0] else "PostgreSQL + SqliteHuey"
+            if not queues[0]:
                 report.notes.append(f"Redis at {redis_url} unreachable: the PostgreSQL variant uses SqliteHuey")
-            info["postgresql"] = _upload_variant(report, ctx, label, bodies, db_url,
-                                                 redis_url if queue else None, queue)
+            info["postgresql"] = _upload_variant(report, ctx, label, bodies, db_urls,
+                                                 redis_url if queues[0] else None, queues)
     report.notes.append(f"load average at end {_loadavg()}")
     report.info.update(info)
     return report

@@ -91,7 +91,9 @@ def cmd_keys_revoke(args: argparse.Namespace) -> int:
         return 2
     finally:
         engine.dispose()
-    print(f"revoked key {args.key_id}", file=sys.stderr)
+    settings = _settings(args)
+    print(f"revoked key {args.key_id} (running API processes stop accepting it within "
+          f"{settings.api_key_cache_ttl_s:g} s, LIFTMON_API_KEY_CACHE_TTL_S)", file=sys.stderr)
     return 0
 
 
@@ -404,7 +406,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     kc.add_argument("--label", help="free text, e.g. the device's serial number")
     _service_options(kc)
     kc.set_defaults(func=cmd_keys_create)
-    kr = ksub.add_parser("revoke", help="revoke a key by its id (the part after 'lm_')")
+    kr = ksub.add_parser("revoke", help="revoke a key by its id (the part after 'lm_'); API processes may "
+                                         "still accept it for LIFTMON_API_KEY_CACHE_TTL_S (default 5 s)")
     kr.add_argument("key_id")
     _service_options(kr)
     kr.set_defaults(func=cmd_keys_revoke)

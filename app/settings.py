@@ -37,9 +37,10 @@ class Settings(BaseSettings):
         description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip.",
     )
     warmup: bool = Field(True, description="Workers compile/load the numba twin before taking work.")
-    api_key_cache_ttl_s: float = Field(5.0, ge=0, description="An API process remembers a verified API key for "
-                                       "this long, so revoking a key takes effect within this time; 0 = "
-                                       "look every request's key up in the database.")
+    api_key_cache_ttl_s: float = Field(5.0, ge=0, description="An API process remembers a verified API key (and "
+                                       "an installation an upload was checked against) for this long, so "
+                                       "revoking a key takes effect within this time; 0 = look every "
+                                       "request's key up in the database.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")
     sqlite_busy_timeout_s: float = Field(15.0, ge=0)
     host: str = "127.0.0.1"

@@ -699,7 +699,8 @@ def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None) -> T
     try:
         # One file, read on this thread: the service parses uploads on its own thread pool, and
         # pq.read_table's dataset machinery and worker threads cost more than they save here.
-        table = pq.ParquetFile(source).read(use_threads=False)
+        with pq.ParquetFile(source) as pf:
+            table = pf.read(use_threads=False)
     except (pa.ArrowException, OSError) as e:
         if isinstance(e, (FileNotFoundError, PermissionError, IsADirectoryError)):
             raise

@@ -51,8 +51,9 @@ def write_lock(engine: Engine):
     """A lock serialising this process's write transactions on a SQLite engine (a no-op context
     elsewhere). SQLite admits one writer at a time anyway; threads that queue on a lock are woken
     as soon as it is free, whereas threads that meet SQLite's lock sleep in its busy handler (in
-    steps of up to 100 ms), which shows up as tail latency. Other processes still meet SQLite's
-    lock and its busy timeout."""
+    steps of up to 100 ms). Used by the upload transaction: no throughput difference at 4-8
+    concurrent uploads, it guards the tail when more are in flight (one run at 16: p99 ~250 ms
+    with, 600 ms without). Other processes still meet SQLite's lock and its busy timeout."""
     return _WRITE_LOCKS.get(engine, _NO_LOCK)
 
 

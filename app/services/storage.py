@@ -1,49 +1,106 @@
-"""Durable raw-file storage: temp file, fsync, rename into a content-addressed path, fsync the dir."""
+"""Durable raw-file storage: temp file, fsync, rename into place, fsync the directory.
+
+Each accepted upload owns its file, ``<sha256>-<random>.<ext>``: nothing else ever refers to it, so
+when the database commit that would reference it fails, removing it can never take a file from
+another trip (two trips may carry identical bytes, e.g. under different query ``trip_id`` s).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import os
+import secrets
 import tempfile
 from pathlib import Path
 
 from app.errors import PayloadTooLarge
 
+#: Bodies up to this size are received into memory and written to the temp file in one go by
+#: :meth:`Upload.finish` (on a worker thread, where the write, the hash and the fsync run outside the
+#: event loop); a larger body spills to the temp file as it arrives.
+KEEP_IN_MEMORY = 8 * 1024 * 1024
+
 
 class Upload:
-    """A body being received into a temp file under ``tmp_dir``, hashed on the way, capped at ``cap``."""
+    """A body being received, capped at ``cap`` bytes (PayloadTooLarge as soon as it is passed),
+    then written to a temp file under ``tmp_dir``, hashed (SHA-256) and fsynced by :meth:`finish`."""
 
-    def __init__(self, tmp_dir: Path, cap: int):
-        tmp_dir.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(dir=tmp_dir, prefix="upload-", suffix=".part")
-        self.fh = os.fdopen(fd, "wb")
-        self.path = Path(name)
+    def __init__(self, tmp_dir: Path, cap: int, keep_in_memory: int = KEEP_IN_MEMORY):
+        self.tmp_dir = tmp_dir
         self.cap = cap
+        self.keep_in_memory = keep_in_memory
         self.size = 0
+        self.fh = None
+        self.path: Path | None = None
         self._sha = hashlib.sha256()
+        self._chunks: list[bytes] | None = []
+        self._data: bytes | None = None
+
+    def _open(self) -> None:
+        try:
+            fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix="upload-", suffix=".part")
+        except FileNotFoundError:
+            self.tmp_dir.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(dir=self.tmp_dir, prefix="upload-", suffix=".part")
+        self.fh = os.fdopen(fd, "wb", buffering=0)
+        self.path = Path(name)
+
+    def _write_file(self, data: bytes) -> None:
+        self._sha.update(data)
+        view = memoryview(data)
+        while view:  # unbuffered file: write(2) may write less than asked
+            view = view[self.fh.write(view):]
 
     def write(self, chunk: bytes) -> None:
+        """Take the next chunk of the body (cheap: no disk access until the body is large)."""
+        if not chunk:
+            return
         self.size += len(chunk)
         if self.size > self.cap:
             raise PayloadTooLarge(f"trip upload exceeds the limit of {self.cap} bytes")
-        self._sha.update(chunk)
-        self.fh.write(chunk)
+        if self._chunks is not None:
+            self._chunks.append(chunk)
+            if self.size <= self.keep_in_memory:
+                return
+            self._open()  # too large to keep: spill what came so far, write the rest as it comes
+            for c in self._chunks:
+                self._write_file(c)
+            self._chunks = None
+        else:
+            self._write_file(chunk)
 
     @property
     def sha256(self) -> str:
+        """The body's SHA-256 (hex); complete after :meth:`finish`."""
         return self._sha.hexdigest()
 
     def finish(self) -> None:
-        self.fh.flush()
+        """Write what is held in memory to the temp file, hash it, fsync and close the file."""
+        if self.fh is None:
+            self._open()
+        if self._chunks is not None:
+            self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
+            self._chunks = None
+            self._write_file(self._data)
         os.fsync(self.fh.fileno())
         self.fh.close()
 
     def discard(self) -> None:
-        if not self.fh.closed:
+        """Close and remove the temp file, if it is still there (a no-op after :func:`place`)."""
+        if self.fh is not None and not self.fh.closed:
             self.fh.close()
-        self.path.unlink(missing_ok=True)
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
+        self._chunks = self._data = None
 
     def read(self) -> bytes:
+        """The whole body (from memory, or from the temp file when it spilled)."""
+        if self._data is not None:
+            return self._data
+        if self._chunks is not None:
+            self._data = b"".join(self._chunks)
+            return self._data
+        self.fh.flush()
         return self.path.read_bytes()
 
 
@@ -58,15 +115,43 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-def commit(upload: Upload, root: Path, relpath: str) -> bool:
-    """Move the finished upload to ``root/relpath`` durably. Content-addressed paths make this
-    idempotent: when the file already exists it holds the same bytes and the upload is dropped.
-    Returns True when a new file was created."""
+def _mkdirs(d: Path, root: Path) -> None:
+    """Create ``d`` (under ``root``) and fsync the parent of every directory created, so that the
+    new directory entries survive a crash too."""
+    if d.is_dir():
+        return
+    missing = []
+    p = d
+    while not p.is_dir():
+        missing.append(p)
+        p = p.parent
+    for m in reversed(missing):
+        try:
+            m.mkdir()
+        except FileExistsError:
+            continue
+        _fsync_dir(m.parent)
+
+
+def relpath_for(tenant_id: int, installation_id: int, sha256: str, ext: str) -> str:
+    """A fresh storage path (relative to the trips dir) for one upload."""
+    return f"{tenant_id}/{installation_id}/{sha256}-{secrets.token_hex(6)}.{ext}"
+
+
+def place(upload: Upload, root: Path, relpath: str) -> Path:
+    """Move the finished (fsynced) upload to ``root/relpath`` and fsync the directory: after this
+    returns the file survives a crash. Returns the destination."""
     dest = root / relpath
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if dest.exists():
-        upload.discard()
-        return False
+    _mkdirs(dest.parent, root)
     os.replace(upload.path, dest)
     _fsync_dir(dest.parent)
-    return True
+    return dest
+
+
+def remove(path: Path) -> None:
+    """Remove a placed file whose database rows were not committed, durably."""
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        return
+    _fsync_dir(path.parent)

@@ -247,7 +247,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     from .models import ModelError
     from .progress import Progress
-    from .selection import run_study
+    from .mismatch import Mismatch
+    from .selection import StudyCondition, run_study
 
     bar: list[Progress] = []
 
@@ -260,7 +261,9 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     split = (lambda text: [v.strip() for v in text.split(",") if v.strip()] if text else None)
     try:
-        results = run_study(args.preset, args.out, models=split(args.models), sensors=split(args.sensors),
+        mismatch = Mismatch.parse(args.mismatch, seed=args.mismatch_seed, groups=args.mismatch_groups)
+        condition = StudyCondition(args.preset, frame=args.frame, mismatch=mismatch)
+        results = run_study(condition, args.out, models=split(args.models), sensors=split(args.sensors),
                             n_trips=args.trips, jobs=args.jobs, q0_basis=args.q0, progress=progress)
     except (ModelError, ValueError) as exc:
         raise CommandError(str(exc)) from None
@@ -268,10 +271,34 @@ def cmd_study(args: argparse.Namespace) -> int:
         if bar:
             bar[0].close()
     top = results["recommendation"][:3]
-    print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s: "
+    print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s ({condition.label}): "
           f"{args.out}/results.json, {args.out}/report.html")
     for r in top:
         print(f"  {r['rank']}. {r['model']} ({r['groups']}) + {r['sensors']}: {'; '.join(r['reasons'][:2])}")
+    return 0
+
+
+def cmd_study_compare(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .report import comparison_report
+    from .selection import compare_studies
+
+    studies = []
+    for d in args.studies:
+        f = Path(d) / "results.json"
+        if not f.exists():
+            raise CommandError(f"{d} has no results.json (run liftmon study --out {d} first)")
+        studies.append(json.loads(f.read_text()))
+    comparison = compare_studies(studies)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
+    (out / "comparison.html").write_text(comparison_report(comparison))
+    for f in comparison["findings"]:
+        print(f"({f['id']}) " + " | ".join(c["reproduced"] for c in f["conditions"]))
+    print(f"{out}/comparison.json, {out}/comparison.html")
     return 0
 
 
@@ -340,7 +367,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--q0", choices=("magnitude", "engineered"), default="engineered",
                     help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
                          "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
+    st.add_argument("--mismatch", default="none", metavar="none|nominal|SCALE",
+                    help="model mismatch: the synthetic lift's parameters and sensor calibration differ "
+                         "from the estimator's by seeded draws within documented tolerances "
+                         "(liftcore.mismatch; nominal = scale 1); none: the estimator is exact (default)")
+    st.add_argument("--mismatch-seed", type=int, default=1, metavar="N", help="seed of the mismatch draw (one lift)")
+    st.add_argument("--mismatch-groups", metavar="G,...",
+                    help="only these tolerance groups (masses, rope, support, drive, controller, sensors)")
+    st.add_argument("--frame", choices=("as-built", "stiff"), default="as-built",
+                    help="machine frame: the preset's, or 20x stiffer supports (same damping ratios)")
     st.set_defaults(func=cmd_study)
+
+    sc = sub.add_parser("study-compare", help="the paper's findings across several studies' conditions",
+                        description="Read DIR/results.json of several studies (e.g. without and with model "
+                                    "mismatch) and tabulate, per paper finding, whether each reproduces it.")
+    sc.add_argument("studies", nargs="+", metavar="DIR", help="study output directories")
+    sc.add_argument("--out", required=True, metavar="DIR", help="writes DIR/comparison.json and comparison.html")
+    sc.set_defaults(func=cmd_study_compare)
 
     w = sub.add_parser("warmup", help="generate and compile the twin and the default estimation model (numba cache)")
     w.set_defaults(func=cmd_warmup)

@@ -57,12 +57,37 @@ def study_report(results: dict) -> str:
         f"<li><b>{html.escape(x['model'])} ({x['groups']}) with {x['sensors']}</b>: "
         f"{html.escape('; '.join(x['reasons']))}</li>" for x in results["recommendation"][:8])
     trips = "".join(f"<li>{html.escape(str(t))}</li>" for t in results["trips"])
-    notes = "".join(f"<li>{html.escape(n)}</li>" for n in results.get("notes", []))
+    findings = results.get("findings")
+    if findings:
+        notes = ("<table class='f'><tr><th>#</th><th>The paper (section 4.2)</th><th>Reproduced here</th>"
+                 "<th>Measured</th></tr>" + "".join(
+                     f"<tr><td>{f['id']}</td><td>{html.escape(f['paper'])}</td>"
+                     f"<td class='r-{html.escape(f['reproduced'].replace(' ', '-'))}'><b>{html.escape(f['reproduced'])}</b></td>"
+                     f"<td>{html.escape(f['statement'])}</td></tr>" for f in findings) + "</table>")
+    else:  # results written before findings were structured
+        notes = "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in results.get("notes", [])) + "</ul>"
+    cond = results.get("condition") or {"label": results["preset"], "mismatch": {"draws": []}}
+    draws = cond["mismatch"].get("draws") or []
+    if draws:
+        rows = "".join(
+            f"<tr><td>{html.escape(d['group'])}</td><td>{html.escape(d['target'])}</td>"
+            f"<td>{'+-' + format(100 * d['tolerance'], '.3g') + ' %' if 'nominal' in d or d['target'].endswith('gain') else '+-' + format(d['tolerance'], '.3g')}</td>"
+            f"<td>{(format(100 * d['deviation'], '+.3g') + ' %') if 'nominal' in d or d['target'].endswith('gain') else format(d['deviation'], '+.3g')}</td>"
+            f"<td>{html.escape(d['reason'])}</td></tr>" for d in draws)
+        mismatch_html = ("<p>The synthetic trips come from a lift whose parameters and sensor calibration "
+                         "differ from the estimator's (and the digital twin's) model by these seeded draws "
+                         "(uniform within the tolerance):</p><table class='f'><tr><th>group</th><th>quantity</th>"
+                         "<th>tolerance</th><th>this lift</th><th>why this tolerance</th></tr>" + rows + "</table>")
+    else:
+        mismatch_html = ("<p>No model mismatch: the synthetic trips come from the very parameters the "
+                         "estimator uses, and the sensors have noise only (no calibration errors).</p>")
     return f"""<!doctype html><html><head><meta charset='utf-8'><title>liftmon model-sensor study</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}} table{{border-collapse:collapse;font-size:12px}}
 td,th{{border:1px solid #ccc;padding:3px 5px;text-align:center;min-width:38px}} td.ex{{background:#fff}}
-small{{color:#555;font-weight:normal}}</style></head><body>
+small{{color:#555;font-weight:normal}} table.f td{{text-align:left;max-width:700px}}
+td.r-yes{{background:#b7e4b0}} td.r-partly{{background:#f5e6a8}} td.r-no{{background:#f2b8b0}}</style></head><body>
 <h1>Model-sensor selection study ({html.escape(results['preset'])})</h1>
+<h2>Condition</h2><p><b>{html.escape(cond['label'])}</b>.</p>{mismatch_html}
 <p>Every applicable pair of estimation model (rows, with its groups of Table 2) and sensor set (columns,
 Table 3), tuned by the automatic Q procedure, run on {len(results['trips'])} synthetic trips of the twin.
 Blank cells: excluded by the rule that a sensor of a phenomenon the model neglects is not offered.
@@ -74,5 +99,22 @@ A * marks a pair judged not observable (PBH rank or covariance). Study time {res
           'Cabin friction where it is estimated, else the machine torque; RMS over all trips while moving.')}
 {_heatmap('Covariance: smallest variance of the augmented state over its initial variance', results, info, g, 1e-6, 1.0,
           'Near 1: the sensors never informed the unknown input (the view the paper left out for space).')}
-<h2>The paper's findings against this study</h2><ul>{notes}</ul>
+<h2>The paper's findings against this study</h2>{notes}
 <h2>Trips</h2><ul>{trips}</ul></body></html>"""
+
+
+def comparison_report(comparison: dict) -> str:
+    """The paper's findings across study conditions, one column per condition (self-contained)."""
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in comparison["conditions"])
+    rows = "".join(
+        f"<tr><td>{f['id']}</td><td>{html.escape(f['paper'])}</td>" + "".join(
+            f"<td class='r-{html.escape(c['reproduced'].replace(' ', '-'))}'><b>{html.escape(c['reproduced'])}</b>"
+            f"<br><small>{html.escape(c['figures'])}</small></td>" for c in f["conditions"]) + "</tr>"
+        for f in comparison["findings"])
+    return f"""<!doctype html><html><head><meta charset='utf-8'><title>liftmon study conditions</title>
+<style>body{{font-family:sans-serif;margin:2em}} table{{border-collapse:collapse;font-size:13px}}
+td,th{{border:1px solid #ccc;padding:4px 6px;text-align:left;vertical-align:top;max-width:420px}}
+td.r-yes{{background:#b7e4b0}} td.r-partly{{background:#f5e6a8}} td.r-no{{background:#f2b8b0}}</style></head><body>
+<h1>The paper's section 4.2 findings across study conditions</h1>
+<p>Each column is one study (its own results.json); figures are cabin-friction RMSE over the study's trips.</p>
+<table><tr><th>#</th><th>The paper</th>{head}</tr>{rows}</table></body></html>"""

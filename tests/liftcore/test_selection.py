@@ -1,12 +1,14 @@
 """The selection study on a subset of pairs: the paper's conclusions that our twin reproduces,
-resumability, and the report. (The full study is `liftmon study`; see the issue notes for where our
-twin disagrees with the paper and why.)"""
+under which condition (exact model, or the real lift differing from its model by the nominal
+tolerances of liftcore.mismatch), resumability, and the report. (The full study is `liftmon study`;
+see the issue notes for where our twin disagrees with the paper and why.)"""
 
 import json
 
 import pytest
 
 from liftcore import selection
+from liftcore.mismatch import Mismatch
 
 MODELS = ["x1", "x5", "x5np", "x13"]
 SENSORS = ["y1", "y2", "y3", "y4", "y5", "y6", "y16", "y17", "y18"]
@@ -82,3 +84,97 @@ def test_report_is_self_contained_with_both_heatmaps(study):
     assert "<script" not in html and "http" not in html.replace("http-equiv", "")
     # the paper's conclusions, checked against this run, are stated in the report
     assert "findings against this study" in html and "Adding the cabin position Z_c" in html
+
+
+# --- model mismatch: the real lift differs from its model ------------------------------------------
+
+MISMATCH_MODELS = ["x1", "x5", "x5np"]
+MISMATCH_SENSORS = ["y1", "y2", "y6", "y16", "y18"]
+
+
+@pytest.fixture(scope="module")
+def mismatched(tmp_path_factory):
+    cond = selection.StudyCondition("test-bench", mismatch=Mismatch(1.0, seed=1))
+    out = tmp_path_factory.mktemp("mismatch")
+    return out, selection.run_study(cond, out, models=MISMATCH_MODELS, sensors=MISMATCH_SENSORS,
+                                    n_trips=3, jobs=2)
+
+
+@pytest.fixture(scope="module")
+def ablated(tmp_path_factory):
+    """Only the controller, rope and machine-support tolerances (same seed, same draws)."""
+    cond = selection.StudyCondition("test-bench", mismatch=Mismatch(1.0, seed=1,
+                                                                    groups=("rope", "support", "controller")))
+    out = tmp_path_factory.mktemp("ablated")
+    return selection.run_study(cond, out, models=["x1", "x5np"], sensors=MISMATCH_SENSORS, n_trips=3, jobs=2)
+
+
+def test_the_condition_is_recorded_and_resuming_under_another_is_refused(mismatched):
+    out, results = mismatched
+    on_disk = json.loads((out / "results.json").read_text())
+    cond = on_disk["condition"]
+    assert cond["mismatch"]["scale"] == 1.0 and cond["mismatch"]["seed"] == 1 and cond["frame"] == "as-built"
+    assert {d["target"] for d in cond["mismatch"]["draws"]} >= {"rope.axial_stiffness", "sensor:f_support.gain"}
+    assert [f["id"] for f in on_disk["findings"]] == [1, 2, 3, 4, 5]
+    assert all(f["condition"] == cond["label"] for f in on_disk["findings"])
+    html = (out / "report.html").read_text()
+    assert "nominal tolerances, seed 1" in html and "rope.axial_stiffness" in html
+    with pytest.raises(ValueError, match="another configuration"):
+        selection.run_study(selection.StudyCondition("test-bench", mismatch=Mismatch(1.0, seed=2)), out,
+                            models=MISMATCH_MODELS, sensors=MISMATCH_SENSORS, n_trips=3, jobs=1)
+
+
+def test_support_force_joint_estimation_fails_only_when_the_lift_differs_from_its_model(study, mismatched, ablated):
+    _, exact, _ = study
+    _, real = mismatched
+    # exact model: the support force (A) separates the two frictions nearly as well as the rope tension (B)
+    assert pair(exact, "x1", "y1")["rmse"]["f_fric_c"] < 2 * pair(exact, "x1", "y2")["rmse"]["f_fric_c"]
+    # a real lift: A is inaccurate while PBH still calls it observable (the paper's finding), B stays accurate
+    a, b = pair(real, "x1", "y1"), pair(real, "x1", "y2")
+    assert a["verdict"] == "observable" and b["verdict"] == "observable"
+    assert a["rmse"]["f_fric_c"] > 3 * b["rmse"]["f_fric_c"]
+    assert a["rmse_relative"]["f_fric_c"] > 0.3 and b["rmse_relative"]["f_fric_c"] < 0.1
+    # the error is a bias the model error sets, not noise
+    assert selection._bias_share(a) > 0.5
+    assert real["findings"][0]["reproduced"] == "yes"
+    # rope and machine-support tolerances alone are enough: F_s ~ 1 kN carries the weights and rope forces
+    assert pair(ablated, "x1", "y1")["rmse"]["f_fric_c"] > 3 * pair(ablated, "x1", "y2")["rmse"]["f_fric_c"]
+
+
+def test_encoder_only_sets_rely_on_the_controller_model_yet_their_covariance_does_not_grow(study, ablated):
+    _, exact, _ = study
+    for s in ("y16", "y18"):
+        r = pair(ablated, "x5np", s)
+        # the estimate comes through the speed PI's integrator: a 5-10 % gain error degrades it ...
+        assert r["rmse"]["f_fric_c"] > 1.8 * pair(exact, "x5np", s)["rmse"]["f_fric_c"]
+        # ... but the EKF's covariance does not see model error: flagged by PBH, not by growth
+        assert r["verdict"] == "not detectable (PBH)"
+        assert r["covariance_growth"]["f_fric_c"] < selection.GROWTH_LIMIT
+    # with the measured currents and voltages the controller's gains do not matter
+    assert pair(ablated, "x5np", "y6")["rmse"]["f_fric_c"] < 1.1 * pair(exact, "x5np", "y6")["rmse"]["f_fric_c"]
+
+
+def test_pulley_states_help_an_exact_model_and_stop_mattering_for_a_real_lift(study, mismatched):
+    _, exact, _ = study
+    _, real = mismatched
+    assert pair(exact, "x5", "y6")["rmse"]["f_fric_c"] < 0.8 * pair(exact, "x5np", "y6")["rmse"]["f_fric_c"]
+    assert exact["recommendation"][0]["groups"] == "abdefg"
+    x5, x5np = pair(real, "x5", "y6")["rmse"]["f_fric_c"], pair(real, "x5np", "y6")["rmse"]["f_fric_c"]
+    assert abs(x5 - x5np) < selection.EQUAL_TOLERANCE * x5np
+    # equal accuracy, fewer states: the paper's recommendation, a,b,e,f,g with y6
+    top = real["recommendation"][0]
+    assert (top["groups"], top["sensors"]) == ("abefg", "y6")
+    assert real["findings"][4]["reproduced"] == "yes"
+
+
+def test_comparison_tabulates_each_finding_per_condition(study, mismatched):
+    from liftcore.report import comparison_report
+
+    _, exact, _ = study
+    _, real = mismatched
+    table = selection.compare_studies([exact, real])
+    assert len(table["conditions"]) == 2 and "mismatch: none" in table["conditions"][0]
+    first = table["findings"][0]["conditions"]
+    assert [c["reproduced"] for c in first] == ["partly", "yes"]  # A is accurate only for an exact model
+    html = comparison_report(table)
+    assert "<script" not in html and html.count("<tr>") == 1 + len(selection.PAPER_FINDINGS)

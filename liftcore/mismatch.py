@@ -1,0 +1,202 @@
+"""Model mismatch: a lift never matches its model exactly.
+
+The selection study's synthetic trips normally come from a twin whose parameters are exactly those
+the estimator uses. A real lift differs from its model by manufacturing tolerances, temperature,
+wear and sensor calibration. :class:`Mismatch` draws such a lift: every parameter of
+:data:`TOLERANCES` is multiplied by ``1 + u * tol * scale`` (offsets: ``u * tol * scale`` added),
+with ``u`` uniform on [-1, 1] from ``numpy.random.default_rng(seed)``. The draws are made in a
+fixed order for every tolerance, active or not, so the same seed is the same lift whichever groups
+are switched on (an ablation changes one group and keeps the others' draws).
+
+The perturbed parameters are the *real lift* (the twin that makes the synthetic trips); the
+estimator and the digital twin that supplies the virtual inputs keep the nominal model. Sensor
+gain and offset errors are applied to the logged channels.
+
+Left exact on purpose: the guide shoes and rail friction (the friction is what is estimated, and
+the paper's DT is calibrated for it, ref. [16]), the geometry of the shaft (heights, rope lengths),
+the cabin load (weights on the bench) and the encoder (it counts lines).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from .io import TripLog
+from .params import LiftParams
+
+#: Groups of tolerances, for ablations (``Mismatch(groups=...)``).
+GROUPS = ("masses", "rope", "support", "drive", "controller", "sensors")
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """One uncertain quantity: ``target`` is ``subsystem.field`` of :class:`LiftParams`, or
+    ``sensor:CHANNELS.gain`` / ``sensor:CHANNELS.offset`` (channels joined by ``+`` share one draw)."""
+
+    group: str
+    target: str
+    tol: float  # relative half-width (parameters, gains) or absolute half-width in SI (offsets)
+    reason: str
+
+    @property
+    def is_sensor(self) -> bool:
+        return self.target.startswith("sensor:")
+
+
+#: Half-widths of the uniform tolerance bands at ``scale = 1`` ("nominal"), with the reason for each.
+TOLERANCES: tuple[Tolerance, ...] = (
+    # masses and inertias
+    Tolerance("masses", "cabin.mass", 0.01, "car and frame weighed (or from drawings plus a balance test): +-1 %"),
+    Tolerance("masses", "counterweight.mass", 0.01, "filler plates weighed, balance checked by a current test: +-1 %"),
+    Tolerance("masses", "machine.mass", 0.05, "machine set from the data sheet and the bedplate drawing: +-5 %"),
+    Tolerance("masses", "machine.rotor_inertia", 0.05, "rotor from the data sheet, sheave from CAD, ropes referred: +-5 %"),
+    Tolerance("masses", "machine.rocking_inertia", 0.10, "machine set about its rocking axis, estimated: +-10 %"),
+    # rope
+    Tolerance("rope", "rope.axial_stiffness", 0.10, "stranded-rope modulus depends on construction, load range and bedding-in: +-10 %"),
+    Tolerance("rope", "rope.hitch_stiffness", 0.20, "rope-termination springs, catalogue tolerance and preload: +-20 %"),
+    Tolerance("rope", "rope.damping_ratio_time", 0.30, "rope damping is never known well: +-30 %"),
+    Tolerance("rope", "rope.sheave_radius", 0.002, "rope-centre radius: rope diameter tolerance and groove wear: +-0.2 %"),
+    # machine-set supports (the model group d)
+    Tolerance("support", "machine.support_stiffness", 0.20, "elastomer pads: hardness tolerance (+-5 Shore A) and temperature: +-20 %"),
+    Tolerance("support", "machine.support_damping", 0.30, "elastomer loss factor: +-30 %"),
+    Tolerance("support", "machine.rocking_stiffness", 0.20, "as the vertical pad stiffness: +-20 %"),
+    Tolerance("support", "machine.rocking_damping", 0.30, "as the vertical pad damping: +-30 %"),
+    Tolerance("support", "machine.sheave_offset", 0.05, "sheave centre to support centre, from drawings: +-3 mm"),
+    # drive: motor and bearings
+    Tolerance("drive", "motor.resistance", 0.10, "copper at +-25 K from the data sheet's temperature: +-10 %"),
+    Tolerance("drive", "motor.inductance_d", 0.10, "saturation and data-sheet tolerance: +-10 %"),
+    Tolerance("drive", "motor.inductance_q", 0.10, "saturation and data-sheet tolerance: +-10 %"),
+    Tolerance("drive", "motor.flux_linkage", 0.03, "magnet tolerance and temperature (NdFeB -0.1 %/K, +-20 K): +-3 %"),
+    Tolerance("drive", "machine.bearing_damping", 0.30, "bearing and seal losses vary with grease temperature: +-30 %"),
+    # the drive's speed and current controllers as implemented (discrete time, filters, per-unit scaling)
+    Tolerance("controller", "controller.speed_kp", 0.10, "effective speed-loop gain: inertia estimate and speed filter of the drive: +-10 %"),
+    Tolerance("controller", "controller.speed_ki", 0.10, "effective speed-loop integral gain: +-10 %"),
+    Tolerance("controller", "controller.current_kp", 0.10, "effective current-loop gain (sampling delay, DC-link scaling): +-10 %"),
+    Tolerance("controller", "controller.current_ki", 0.10, "effective current-loop integral gain: +-10 %"),
+    # sensor calibration (the encoder counts lines and is exact)
+    Tolerance("sensors", "sensor:i_q+i_d.gain", 0.01, "the drive's phase-current sensors (Hall): +-1 % gain"),
+    Tolerance("sensors", "sensor:v_q+v_d.gain", 0.02, "logged voltage = command; DC-link measurement error: +-2 %"),
+    Tolerance("sensors", "sensor:f_support.gain", 0.005, "machine-support load cell: +-0.5 % of reading"),
+    Tolerance("sensors", "sensor:f_support.offset", 2.0, "machine-support load cell zero drift: +-2 N (0.2 % of ~1 kN)"),
+    Tolerance("sensors", "sensor:f_rope_cabin.gain", 0.01, "clamp-on rope-tension cell: +-1 % of reading"),
+    Tolerance("sensors", "sensor:f_rope_cabin.offset", 0.5, "rope-tension cell zero: +-0.5 N"),
+    Tolerance("sensors", "sensor:a_cabin.gain", 0.01, "MEMS accelerometer scale factor: +-1 %"),
+    Tolerance("sensors", "sensor:a_cabin.offset", 0.02, "MEMS accelerometer bias (and mounting tilt): +-0.02 m/s²"),
+    Tolerance("sensors", "sensor:z_cabin.gain", 0.001, "draw-wire position sensor scale: +-0.1 %"),
+    Tolerance("sensors", "sensor:z_cabin.offset", 1e-3, "draw-wire zero against the landing: +-1 mm"),
+)
+
+PRESETS = {"none": 0.0, "nominal": 1.0}
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """A seeded draw of a real lift around its model. ``scale = 0`` is the exact model ("none")."""
+
+    scale: float = 0.0
+    seed: int = 1
+    groups: tuple[str, ...] = GROUPS
+
+    def __post_init__(self) -> None:
+        if not (self.scale >= 0 and np.isfinite(self.scale)):
+            raise ValueError(f"mismatch scale must be a finite number >= 0, got {self.scale!r}")
+        unknown = set(self.groups) - set(GROUPS)
+        if unknown:
+            raise ValueError(f"unknown mismatch group(s) {sorted(unknown)}; groups are {', '.join(GROUPS)}")
+        object.__setattr__(self, "groups", tuple(g for g in GROUPS if g in self.groups))
+
+    @classmethod
+    def parse(cls, text: str, seed: int = 1, groups: str | None = None) -> "Mismatch":
+        """``none``, ``nominal`` or a tolerance scale (``0.5``: half the nominal tolerances)."""
+        try:
+            scale = PRESETS[text] if text in PRESETS else float(text)
+        except ValueError:
+            raise ValueError(f"mismatch must be none, nominal or a tolerance scale, got {text!r}") from None
+        gs = tuple(g.strip() for g in groups.split(",") if g.strip()) if groups else GROUPS
+        return cls(scale=scale, seed=seed, groups=gs)
+
+    @property
+    def active(self) -> bool:
+        return self.scale > 0 and bool(self.groups)
+
+    @property
+    def label(self) -> str:
+        if not self.active:
+            return "none"
+        name = "nominal" if self.scale == 1.0 else f"{self.scale:g}x nominal"
+        part = "" if self.groups == GROUPS else f" ({'+'.join(self.groups)} only)"
+        return f"{name} tolerances{part}, seed {self.seed}"
+
+    def draws(self) -> list[tuple[Tolerance, float]]:
+        """Each tolerance with its drawn deviation (relative, or absolute for offsets); 0 if inactive."""
+        u = np.random.default_rng(self.seed).uniform(-1.0, 1.0, len(TOLERANCES))
+        return [(t, float(x) * t.tol * self.scale if self.active and t.group in self.groups else 0.0)
+                for t, x in zip(TOLERANCES, u)]
+
+    def lift(self, model: LiftParams) -> LiftParams:
+        """The real lift: ``model`` with the drawn parameter deviations."""
+        overrides: dict[str, dict[str, float]] = {}
+        for t, d in self.draws():
+            if t.is_sensor or d == 0.0:
+                continue
+            sub, name = t.target.split(".")
+            overrides.setdefault(sub, {})[name] = getattr(getattr(model, sub), name) * (1.0 + d)
+        return model.with_overrides(overrides) if overrides else model
+
+    def sensor_errors(self) -> dict[str, tuple[float, float]]:
+        """Channel -> (gain, offset) of the logged reading: ``reading = gain * value + offset``."""
+        out: dict[str, list[float]] = {}
+        for t, d in self.draws():
+            if not t.is_sensor:
+                continue
+            channels, kind = t.target[len("sensor:"):].rsplit(".", 1)
+            for ch in channels.split("+"):
+                g = out.setdefault(ch, [1.0, 0.0])
+                if kind == "gain":
+                    g[0] = 1.0 + d
+                else:
+                    g[1] = d
+        return {ch: (g, o) for ch, (g, o) in out.items() if (g, o) != (1.0, 0.0)}
+
+    def apply_to_log(self, log: TripLog) -> TripLog:
+        """The log as the real lift's miscalibrated sensors would record it (truth columns kept)."""
+        errors = self.sensor_errors()
+        if not errors:
+            return log
+        cols = {name: (errors[name][0] * np.asarray(v) + errors[name][1]) if name in errors else v
+                for name, v in log.columns.items()}
+        meta = log.meta.model_copy(update={"extra": {**log.meta.extra, "sensor_errors": {
+            ch: {"gain": g, "offset": o} for ch, (g, o) in errors.items() if ch in log.columns}}})
+        return TripLog(meta, cols)
+
+    def describe(self, model: LiftParams | None = None) -> dict:
+        """JSON-ready record: the spec and every drawn value (with the nominal where ``model`` given)."""
+        rows = []
+        for t, d in self.draws():
+            row = {"group": t.group, "target": t.target, "tolerance": t.tol * self.scale,
+                   "deviation": d, "reason": t.reason}
+            if model is not None and not t.is_sensor:
+                sub, name = t.target.split(".")
+                nominal = getattr(getattr(model, sub), name)
+                row.update(nominal=nominal, lift=nominal * (1.0 + d))
+            rows.append(row)
+        return {"label": self.label, "scale": self.scale, "seed": self.seed, "groups": list(self.groups),
+                "draws": rows if self.active else []}
+
+
+def stiff_frame(params: LiftParams, factor: float = 20.0) -> LiftParams:
+    """The lift with its machine set on a ``factor`` times stiffer frame (vertical and rocking).
+
+    Damping is scaled by sqrt(factor) so the supports' damping ratios stay those of the preset.
+    """
+    m = params.machine
+    root = float(np.sqrt(factor))
+    return params.replace(machine=dataclasses.replace(
+        m, support_stiffness=m.support_stiffness * factor, rocking_stiffness=m.rocking_stiffness * factor,
+        support_damping=m.support_damping * root, rocking_damping=m.rocking_damping * root))
+
+
+FRAMES = {"as-built": None, "stiff": stiff_frame}

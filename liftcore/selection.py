@@ -16,6 +16,11 @@ For every applicable (model, sensor set) pair (the exclusion rule of :meth:`Mode
    PBH test as well (a stable unobservable mode, such as the d-axis loop without an i_d sensor,
    breaks it but not the filter).
 
+The synthetic trips come from a :class:`StudyCondition`: the exact model (default), or a real lift
+drawn around it within documented tolerances (:mod:`liftcore.mismatch`), on the preset's machine
+frame or a stiff one. :func:`paper_findings` judges the paper's five section-4.2 conclusions against
+the study's own figures; :func:`compare_studies` tabulates them across conditions.
+
 Pairs run in worker processes; each finished pair is written to ``DIR/pairs/`` at once, so an
 interrupted study resumes where it stopped.
 """

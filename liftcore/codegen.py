@@ -30,6 +30,7 @@ sparsity patterns of A = df/dx and H = dh/dx (numba does not vectorize 12 x 12 l
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
@@ -58,14 +59,19 @@ def cache_dir() -> Path:
     return path
 
 
-def source_key(tag: str) -> str:
-    """Hash of the equation sources, sympy's version and the model tag."""
+@functools.cache
+def _sources_digest() -> bytes:
+    """Hash of the equation sources and sympy's version, read once per process."""
     h = hashlib.sha256()
     for name in _SOURCES:
         h.update((_HERE / name).read_bytes())
     h.update(sp.__version__.encode())
-    h.update(tag.encode())
-    return h.hexdigest()[:16]
+    return h.digest()
+
+
+def source_key(tag: str) -> str:
+    """Hash of the equation sources, sympy's version and the model tag."""
+    return hashlib.sha256(_sources_digest() + tag.encode()).hexdigest()[:16]
 
 
 class _NumbaPrinter(PythonCodePrinter):
@@ -251,6 +257,7 @@ def simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E):
 
     The derivative at each recorded sample is computed once, with the outputs
     (sim_rhs_outputs shares their subexpressions), and is also the first stage of the next step.
+    Returns the number of samples recorded: n, or fewer if the state stopped being finite.
     """
     q = sim_params(p)
     nx = x0.shape[0]
@@ -329,12 +336,18 @@ def simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E):
                 x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         t1 = (k + 1) * dt
         sim_rhs_outputs(t1, x, U[k + 1], q, FT, MT, k1, Y[k + 1])
-        X[k + 1, :] = x
+        total = 0.0
+        for i in range(nx):
+            X[k + 1, i] = x[i]
+            total += x[i]
         if with_energy:
             energy(t1, x, U[k + 1], p, FT, MT, e1)
             E[k + 1, 0] = e1[0]
             E[k + 1, 1] = e_in
             E[k + 1, 2] = e_loss
+        if not math.isfinite(total):  # a NaN or inf in any state makes the sum non-finite
+            return k + 2
+    return n
 '''
 
 

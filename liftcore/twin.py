@@ -279,6 +279,12 @@ def _prepare(params, w_ref, rate_hz, start_height, load_kg, load_offset, rails):
     return w_ref, rails, module, p, FT, MT, x0
 
 
+def _output_buffer(module: ModuleType, n: int) -> np.ndarray:
+    """(n, n_outputs) view of an (n_outputs, n) array: simulate writes a sample's outputs as a
+    row, and each output's series is a contiguous row of the base, handed out without a copy."""
+    return np.empty((len(module.OUTPUT_NAMES), n)).T
+
+
 def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: float, *,
         load_kg: float = 0.0, load_offset: tuple[float, float] = (0.0, 0.0),
         rails: RailSet | None = None, with_energy: bool = False,
@@ -295,14 +301,14 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
     n = w_ref.size
     U = w_ref.reshape(n, 1)
     X = np.empty((n, x0.size))
-    Y = np.empty((n, len(module.OUTPUT_NAMES)))
+    Y = _output_buffer(module, n)
     E = np.empty((n, 3)) if with_energy else np.empty((1, 3))
-    module.simulate(x0, U, 1.0 / rate_hz, n_sub, METHODS[method], p, FT, MT, with_energy, X, Y, E)
-    if not np.all(np.isfinite(X)):
-        raise FloatingPointError("twin simulation diverged (non-finite states)")
+    done = module.simulate(x0, U, 1.0 / rate_hz, n_sub, METHODS[method], p, FT, MT, with_energy, X, Y, E)
+    if done < n:
+        raise FloatingPointError(f"twin simulation diverged (non-finite states at t = {(done - 1) / rate_hz:.4g} s)")
     return TwinResult(
         t=np.arange(n) / rate_hz, w_ref=w_ref, states=X,
-        outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},
+        outputs=dict(zip(module.OUTPUT_NAMES, Y.T)),
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
         load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
         energy=E if with_energy else None,
@@ -378,14 +384,14 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
     if not sol.success:
         raise RuntimeError(f"solve_ivp failed: {sol.message}")
     X = sol.y.T.copy()
-    Y = np.empty((n, len(module.OUTPUT_NAMES)))
+    Y = _output_buffer(module, n)  # the layout simulate fills: the same compiled specialisation
     dx = np.empty(x0.size)
     for k in range(n):
         u[0] = w_ref[k]
         module.sim_rhs_outputs(t_eval[k], X[k], u, q, FT, MT, dx, Y[k])
     return TwinResult(
         t=t_eval, w_ref=w_ref, states=X,
-        outputs={name: Y[:, i].copy() for i, name in enumerate(module.OUTPUT_NAMES)},
+        outputs=dict(zip(module.OUTPUT_NAMES, Y.T)),
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
         load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=float("nan"),
         info={"nfev": sol.nfev, "njev": getattr(sol, "njev", 0), "method": method})

@@ -157,7 +157,7 @@ def _simulate(bench, w_ref, kw, method, n_sub):
     _, _, module, p, FT, MT, x0 = twin._prepare(bench, w_ref, 1000.0, 0.4, kw["load_kg"],
                                                kw["load_offset"], kw["rails"])
     n = w_ref.size
-    X, Y, E = np.empty((n, x0.size)), np.empty((n, len(module.OUTPUT_NAMES))), np.empty((1, 3))
+    X, Y, E = np.empty((n, x0.size)), twin._output_buffer(module, n), np.empty((1, 3))
     module.simulate(x0, w_ref.reshape(n, 1), 1e-3, n_sub, twin.METHODS[method], p, FT, MT, False,
                     X, Y, E)
     return Y[:, module.OUTPUT_NAMES.index("f_rope_cabin")]
@@ -276,3 +276,18 @@ def test_run_rejects_bad_input(bench):
         twin.run(bench, np.zeros(10), 1000.0, 1.0, load_kg=10, load_offset=(0.5, 0.0))
     with pytest.raises(ValueError, match="load must be"):
         twin.run(bench, np.zeros(10), 1000.0, 1.0, load_kg=-1)
+
+
+def test_simulate_stops_at_the_first_non_finite_state(bench):
+    """Far above the step twin_substeps picks (4 ms against 0.25 ms), AB2 is unstable on the
+    bench's drive modes (h lambda ~ -3): simulate must say where the states stopped being finite."""
+    rate = 250.0
+    w_ref = twin.speed_reference(bench, 0.4, 2.1, rate)
+    _, _, module, p, FT, MT, x0 = twin._prepare(bench, w_ref, rate, 0.4, 0.0, (0.0, 0.0), None)
+    n = w_ref.size
+    X, Y, E = np.empty((n, x0.size)), twin._output_buffer(module, n), np.empty((1, 3))
+    done = module.simulate(x0, w_ref.reshape(n, 1), 1.0 / rate, 1, twin.METHODS["ab2"], p, FT, MT, False,
+                           X, Y, E)
+    assert 1 < done < n
+    assert np.all(np.isfinite(X[:done - 1])) and not np.all(np.isfinite(X[done - 1]))
+    assert twin.twin_substeps(rate, twin.modes(module, x0, p, FT, MT), "ab2") > 4

@@ -34,7 +34,9 @@ def make_engine(settings: Settings, url: str | None = None) -> Engine:
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA foreign_keys=ON")
-            cur.execute("PRAGMA synchronous=NORMAL")
+            # FULL: a commit is on disk (WAL fsynced) before the 202 that follows it, as the raw
+            # file is; NORMAL survives a crash of the process but not of the machine
+            cur.execute("PRAGMA synchronous=FULL")
             cur.close()
 
         _WRITE_LOCKS[engine] = threading.Lock()

@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job before it is marked failed.")
     reconcile_interval_s: float = Field(15.0, gt=0)
     queued_redispatch_s: float = Field(30.0, gt=0, description="A queued job not claimed within this is dispatched again.")
+    orphan_age_s: float = Field(3600.0, gt=0, description="A raw trip file no trip row refers to, or an upload's "
+                                "temp file, older than this is removed (a crash between writing and committing).")
+    orphan_sweep_interval_s: float = Field(600.0, gt=0, description="How often the reconciler looks for such files.")
     worker_threads: int = Field(1, ge=1, description="Jobs run concurrently inside one worker process.")
     workers: int = Field(2, ge=0, description="Worker processes started by `liftmon serve`.")
     api_processes: int = Field(1, ge=1, description="API server processes started by `liftmon serve`.")

@@ -7,6 +7,9 @@ Every ``reconcile_interval_s`` it re-dispatches
 * ``running`` jobs whose lease expired (their worker died: SIGKILL, OOM, power). Those go back to
   ``queued``; after ``max_attempts`` claims they are marked ``failed`` with the reason.
 
+and every ``orphan_sweep_interval_s`` it removes files an interrupted upload left behind
+(:func:`sweep_orphan_files`).
+
 Several reconcilers (one per worker process) may run at once: every transition is a conditional
 UPDATE and a duplicate dispatch is dropped by :func:`app.jobs.runner.claim`.
 """
@@ -16,13 +19,15 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import threading
+import time
 
 from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
 from app.jobs.queue import Queue
-from app.models import Job, utcnow
+from app.models import Job, Trip, utcnow
+from app.services import storage
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -104,6 +109,40 @@ def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
     return counts
 
 
+def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now: float | None = None,
+                       batch: int = 500) -> dict[str, int]:
+    """Remove what a crash between writing an upload and committing its rows left behind: raw trip
+    files no trip row refers to, and upload temp files, once older than ``orphan_age_s`` (no upload
+    in flight is that old). Deleting is idempotent, so concurrent sweepers are harmless."""
+    cutoff = (now if now is not None else time.time()) - settings.orphan_age_s
+    counts = {"raw": 0, "temp": 0}
+    for part in settings.tmp_dir.glob("upload-*.part") if settings.tmp_dir.is_dir() else ():
+        if _older(part, cutoff):
+            storage.remove(part)
+            counts["temp"] += 1
+    root = settings.data_dir
+    old = [p for p in settings.trips_dir.glob("*/*/*") if p.is_file() and _older(p, cutoff)] \
+        if settings.trips_dir.is_dir() else []
+    for i in range(0, len(old), batch):
+        chunk = {p.relative_to(root).as_posix(): p for p in old[i:i + batch]}
+        with sessions() as s:
+            known = set(s.scalars(select(Trip.storage_path).where(Trip.storage_path.in_(list(chunk)))))
+        for rel, path in chunk.items():
+            if rel not in known:
+                storage.remove(path)
+                counts["raw"] += 1
+    if any(counts.values()):
+        log.warning("removed orphan files left by interrupted uploads: %s", counts)
+    return counts
+
+
+def _older(path, cutoff: float) -> bool:
+    try:
+        return path.stat().st_mtime < cutoff
+    except FileNotFoundError:  # removed meanwhile (another sweeper, or the upload finished)
+        return False
+
+
 class ReconcilerThread(threading.Thread):
     def __init__(self, sessions: sessionmaker[Session], queue: Queue, settings: Settings):
         super().__init__(daemon=True, name="reconciler")
@@ -111,9 +150,13 @@ class ReconcilerThread(threading.Thread):
         self.stop = threading.Event()
 
     def run(self) -> None:
+        next_sweep = 0.0
         while not self.stop.is_set():
             try:
                 reconcile(self.sessions, self.queue, self.settings)
+                if time.monotonic() >= next_sweep:
+                    sweep_orphan_files(self.sessions, self.settings)
+                    next_sweep = time.monotonic() + self.settings.orphan_sweep_interval_s
             except Exception:  # database or queue down: next round
                 log.warning("reconciler round failed", exc_info=True)
             self.stop.wait(self.settings.reconcile_interval_s)

@@ -1,6 +1,8 @@
 """The trip job end to end (in-process worker), result idempotency, failures, retries, reconciler."""
 
 import datetime as dt
+import os
+import time
 
 import numpy as np
 import pytest
@@ -8,8 +10,8 @@ from sqlalchemy import func, select, update
 
 from app.db import session_scope
 from app.jobs import runner
-from app.jobs.reconciler import reconcile
-from app.models import Job, TripKpi, TripProfile, utcnow
+from app.jobs.reconciler import reconcile, sweep_orphan_files
+from app.models import Job, Trip, TripKpi, TripProfile, utcnow
 from tests.app.factories import START, upload
 
 
@@ -265,3 +267,27 @@ def test_hung_job_stops_renewing_its_lease(client, keys, installation, worker, s
     assert job.status == "running" and job.lease_until < utcnow()  # lapsed: reconcilable
     assert _counts(sessions, acc["trip_id"]) == (0, 0)
     assert reconcile(sessions, worker, ctx.settings)["requeued"] == 1
+
+
+def test_sweep_removes_only_old_files_no_trip_refers_to(client, keys, installation, sessions, settings):
+    """A crash between placing an upload's file and committing its rows leaves an orphan: the sweep
+    removes it (and stale upload temp files) once older than orphan_age_s, never a committed trip's
+    file and never a file young enough to belong to an upload in flight."""
+    acc = upload(client, installation["id"], keys["a_uploader"]).json()
+    with sessions() as s:
+        kept = settings.data_dir / s.get(Trip, acc["trip_id"]).storage_path
+    orphan = kept.with_name("0" * 64 + "-abcdef.parquet")
+    young = kept.with_name("1" * 64 + "-abcdef.parquet")
+    settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+    part = settings.tmp_dir / "upload-x.part"
+    for f in (orphan, young, part):
+        f.write_bytes(b"left behind")
+    old = time.time() - settings.orphan_age_s - 60
+    for f in (kept, orphan, part):
+        os.utime(f, (old, old))
+    assert sweep_orphan_files(sessions, settings) == {"raw": 1, "temp": 1}
+    assert kept.exists() and young.exists()
+    assert not orphan.exists() and not part.exists()
+    assert sweep_orphan_files(sessions, settings) == {"raw": 0, "temp": 0}  # idempotent
+    assert client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
+                      headers=keys["a_admin"]).status_code == 200

@@ -735,8 +735,8 @@ def bench_history(ctx: Any) -> Any:
                     if target:
                         report.targets.append(H.Target(f"history '{label}': p95 latency", figures["p95 ms"], "<=",
                                                        HISTORY_TARGET_P95_MS, " ms"))
-            report.notes.append(_plan(db_url, iid, None))
-            report.notes.append(_plan(db_url, iid, deep))
+            report.notes.append(_plan(db_url, iid, None, key))
+            report.notes.append(_plan(db_url, iid, deep, key))
             server.stop()
     finally:
         if server is not None:
@@ -747,24 +747,25 @@ def bench_history(ctx: Any) -> Any:
     return report
 
 
-def _plan(db_url: str, iid: int, cursor: str | None) -> str:
-    """EXPLAIN ANALYZE of the SQL the endpoint sends (compiled from app.services.history's query)."""
-    from sqlalchemy import create_engine, select, text
+def _plan(db_url: str, iid: int, cursor: str | None, key: str) -> str:
+    """EXPLAIN ANALYZE of the SQL the endpoint sends: app.services.history.kpi_history is called and
+    its last statement, as sent with its parameters, is explained."""
+    from sqlalchemy import create_engine, event
+    from sqlalchemy.orm import Session
 
-    from app.models import TripKpi
-    from app.services.installations import decode_cursor
+    from app.services import history
+    from app.services.tenants import authenticate
 
-    q = select(TripKpi).where(TripKpi.installation_id == iid)
-    if cursor:
-        ts, rid = decode_cursor(cursor, 2)
-        c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
-        q = q.where((TripKpi.started_at < c_t) | ((TripKpi.started_at == c_t) & (TripKpi.id < c_id)))
-    q = q.order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(101)
+    sent: list[tuple[str, Any]] = []
     eng = create_engine(db_url)
+    event.listen(eng, "before_cursor_execute",
+                 lambda conn, cur, statement, params, context, many: sent.append((statement, params)))
     try:
+        with Session(eng) as s:
+            history.kpi_history(s, authenticate(s, key), iid, limit=100, cursor=cursor)
+        statement, params = sent[-1]
         with eng.connect() as c:
-            sql = q.compile(eng, compile_kwargs={"literal_binds": True})
-            plan = [r[0] for r in c.execute(text(f"EXPLAIN (ANALYZE, BUFFERS) {sql}"))]
+            plan = [r[0] for r in c.exec_driver_sql(f"EXPLAIN (ANALYZE, BUFFERS) {statement}", params)]
     finally:
         eng.dispose()
     scan = next((p.strip() for p in plan if "Scan" in p), plan[0].strip())

@@ -26,7 +26,9 @@ def kpi_history(s: Session, who: Principal, installation_id: int, *, since: dt.d
         q = q.where(TripKpi.started_at >= since)
     if until:
         q = q.where(TripKpi.started_at < until)
-    return installations.newest_first_page(s, q, TripKpi.started_at, TripKpi.id, limit, cursor)
+    # the equal columns leading ix_trip_kpis_history(_dir), for the cursor's index seek
+    prefix = [(TripKpi.installation_id, installation_id)] + ([(TripKpi.direction, direction)] if direction else [])
+    return installations.newest_first_page(s, q, TripKpi.started_at, TripKpi.id, limit, cursor, prefix)
 
 
 def _threshold(inst: Installation) -> float:

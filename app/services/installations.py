@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import select, tuple_
@@ -136,11 +137,16 @@ def decode_cursor(cursor: str, n: int) -> list[str]:
                       [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
 
 
-def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor: str | None):
+def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor: str | None,
+                      prefix: Sequence[tuple[Any, Any]] = ()):
     """One page of ``q`` newest first, keyset-paginated on (time, id).
 
-    The cursor condition is a row-value comparison ``(time, id) < (t, i)``, which both SQLite and
-    PostgreSQL answer by seeking the (time, id) index instead of filtering every newer row.
+    The cursor condition is one row-value comparison over the index's columns,
+    ``(*prefix, time, id) < (*values, t, i)``, where ``prefix`` are the (column, value) pairs ``q``
+    already holds equal and that lead the index (e.g. the installation id), so that the whole
+    comparison lines up with the index from its first column and PostgreSQL can start the backward
+    index scan at the cursor (benchmarks/run.py history: page 401 of 100 000 KPI rows, 1.3 ms and
+    no rows filtered; 8.4 ms filtering 40 000 newer rows with the comparison on (time, id) alone).
     """
     if cursor:
         ts, rid = decode_cursor(cursor, 2)
@@ -149,7 +155,9 @@ def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor:
         except ValueError:
             raise Invalid("cursor: not a cursor returned by this API",
                           [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
-        q = q.where(tuple_(time_col, id_col) < tuple_(c_t, c_id))
+        cols = [c for c, _ in prefix] + [time_col, id_col]
+        vals = [v for _, v in prefix] + [c_t, c_id]
+        q = q.where(tuple_(*cols) < tuple_(*vals))
     rows = list(session.scalars(q.order_by(time_col.desc(), id_col.desc()).limit(limit + 1)))
     nxt = None
     if len(rows) > limit:

@@ -228,7 +228,8 @@ def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 10
     """Newest first (keyset on started_at, id)."""
     installations.get(s, who, installation_id)
     q = select(Trip).where(Trip.installation_id == installation_id, Trip.tenant_id == who.tenant_id)
-    return installations.newest_first_page(s, q, Trip.started_at, Trip.id, limit, cursor)
+    return installations.newest_first_page(s, q, Trip.started_at, Trip.id, limit, cursor,
+                                           [(Trip.installation_id, installation_id)])
 
 
 def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int = 100,

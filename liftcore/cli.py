@@ -244,6 +244,30 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 # --- study ------------------------------------------------------------------------------------------
 
+#: The default condition of ``liftmon study`` (see DEFAULT_HELP for why).
+DEFAULT_MISMATCH = "none"
+DEFAULT_SEEDS: tuple[int, ...] = ()
+DEFAULT_HELP = "none, the exact model"
+
+
+def _seeds(text: str) -> list[int]:
+    """``N`` (seeds 1..N), ``K,L,...`` or ``K-L``."""
+    try:
+        text = text.strip()
+        if "," in text:
+            seeds = [int(v) for v in text.split(",") if v.strip()]
+        elif "-" in text[1:]:
+            a, b = text.split("-", 1)
+            seeds = list(range(int(a), int(b) + 1))
+        else:
+            seeds = list(range(1, int(text) + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N, K,L,... or K-L, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected distinct seeds, at least one, got {text!r}")
+    return seeds
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     from .models import ModelError
     from .progress import Progress
@@ -261,17 +285,28 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     split = (lambda text: [v.strip() for v in text.split(",") if v.strip()] if text else None)
     try:
-        mismatch = Mismatch.parse(args.mismatch, seed=args.mismatch_seed, groups=args.mismatch_groups)
+        spec = args.mismatch if args.mismatch is not None else DEFAULT_MISMATCH
+        mismatch = Mismatch.parse(spec, seed=args.mismatch_seed or 1, groups=args.mismatch_groups)
+        seeds = None
+        if args.mismatch_seeds is not None and args.mismatch_seed is not None:
+            raise ValueError("give --mismatch-seed (one lift) or --mismatch-seeds (several), not both")
+        if args.mismatch_seeds is not None:
+            if not mismatch.active:
+                raise ValueError("--mismatch-seeds needs a model mismatch (--mismatch nominal or a scale > 0)")
+            seeds = args.mismatch_seeds
+        elif args.mismatch_seed is None and args.mismatch is None and mismatch.active:
+            seeds = list(DEFAULT_SEEDS)  # the default: the median of several drawn lifts
         condition = StudyCondition(args.preset, frame=args.frame, mismatch=mismatch)
         results = run_study(condition, args.out, models=split(args.models), sensors=split(args.sensors),
-                            n_trips=args.trips, jobs=args.jobs, q0_basis=args.q0, progress=progress)
+                            n_trips=args.trips, jobs=args.jobs, q0_basis=args.q0, seeds=seeds,
+                            progress=progress)
     except (ModelError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     finally:
         if bar:
             bar[0].close()
     top = results["recommendation"][:3]
-    print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s ({condition.label}): "
+    print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s ({results['condition']['label']}): "
           f"{args.out}/results.json, {args.out}/report.html")
     for r in top:
         print(f"  {r['rank']}. {r['model']} ({r['groups']}) + {r['sensors']}: {'; '.join(r['reasons'][:2])}")
@@ -388,11 +423,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--q0", choices=("magnitude", "engineered"), default="engineered",
                     help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
                          "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
-    st.add_argument("--mismatch", default="none", metavar="none|nominal|SCALE",
+    st.add_argument("--mismatch", default=None, metavar="none|nominal|SCALE",
                     help="model mismatch: the synthetic lift's parameters and sensor calibration differ "
                          "from the estimator's by seeded draws within documented tolerances "
-                         "(liftcore.mismatch; nominal = scale 1); none: the estimator is exact (default)")
-    st.add_argument("--mismatch-seed", type=int, default=1, metavar="N", help="seed of the mismatch draw (one lift)")
+                         "(liftcore.mismatch; nominal = scale 1); none: the estimator is exact "
+                         f"(default: {DEFAULT_HELP})")
+    st.add_argument("--mismatch-seed", type=int, default=None, metavar="N",
+                    help="seed of the mismatch draw: one lift (an anecdote; see --mismatch-seeds)")
+    st.add_argument("--mismatch-seeds", type=_seeds, default=None, metavar="N|K,L,...|K-L",
+                    help="several drawn lifts: N (seeds 1..N), a list or a range; the study runs on each "
+                         "and reports per pair the median over the lifts (with min/max), a pair flagged "
+                         "if flagged on a majority; findings and recommendation from the median")
     st.add_argument("--mismatch-groups", metavar="G,...",
                     help="only these tolerance groups (masses, rope, support, drive, controller, sensors)")
     st.add_argument("--frame", choices=("as-built", "stiff"), default="as-built",

@@ -27,6 +27,7 @@ interrupted study resumes where it stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -144,6 +145,8 @@ def _trip_data(condition: StudyCondition, trips: tuple[StudyTrip, ...]):
     """
     key = (condition, trips)
     if key not in _TRIPS:
+        while len(_TRIPS) >= 2:  # an aggregated study visits its lifts in turn: keep the last two
+            _TRIPS.pop(next(iter(_TRIPS)))
         model_params, lift_params = condition.model_params(), condition.lift_params()
         exact = not condition.mismatch.active
         data = []
@@ -341,6 +344,8 @@ def _worst_rmse(r: dict, relative: bool = False) -> float:
 def _bias_share(r: dict, u: str = "f_fric_c") -> float:
     """RMS over trips of the mean error, over the RMSE: near 1 the error is a per-trip bias (a model
     error that the direction or load sets), near 0 it is noise or fast transients."""
+    if "bias_share" in r:  # an aggregated record: the median over its lifts
+        return r["bias_share"].get(u, math.nan)
     b = [x for x in r.get("trip_bias", {}).get(u, []) if math.isfinite(x)]
     return float(np.sqrt(np.mean(np.square(b))) / r["rmse"][u]) if b and r["rmse"][u] > 0 else math.nan
 
@@ -525,14 +530,119 @@ def _worker_init() -> None:
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
+def lift_conditions(condition: StudyCondition, seeds: Sequence[int]) -> list[StudyCondition]:
+    """One condition per drawn lift: ``condition`` with its mismatch drawn from each seed."""
+    if not condition.mismatch.active:
+        raise ValueError("several lifts need a model mismatch (--mismatch nominal or a scale > 0): "
+                         "with the exact model every lift is the same")
+    seeds = [int(k) for k in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"mismatch seeds must be distinct and at least one, got {seeds}")
+    return [StudyCondition(condition.preset, condition.frame, dataclasses.replace(condition.mismatch, seed=k))
+            for k in seeds]
+
+
+def aggregate_label(condition: StudyCondition, seeds: Sequence[int]) -> str:
+    name = condition.mismatch.label.rsplit(", seed", 1)[0]
+    return (f"{condition.preset}, {condition.frame} machine frame, mismatch: {name}, median of {len(seeds)} "
+            f"lifts (seeds {', '.join(str(k) for k in seeds)})")
+
+
+def _majority(flags: Sequence[bool]) -> bool:
+    return sum(bool(f) for f in flags) > len(flags) / 2
+
+
+def aggregate_records(lifts: Sequence[tuple[int, Sequence[dict]]]) -> list[dict]:
+    """One record per pair from the same pairs run on several drawn lifts (``(seed, records)``).
+
+    Figures (RMSE, relative RMSE, PBH condition, covariance indicators, epsilon, NIS) are the median
+    over the lifts, with ``rmse_spread`` (min, max and every lift's value) per unknown input. A pair is
+    flagged when it is flagged on a majority of the lifts: ``not observable (covariance)`` if the
+    covariance flags it on a majority, else ``not detectable (PBH)`` if PBH does, else (flagged on a
+    majority, by either) the more frequent of the two. ``trip_bias``/``trip_rmse`` hold every trip of
+    every lift; ``lifts`` keeps each lift's own figures and verdict.
+    """
+    seeds = [k for k, _ in lifts]
+    n = len(lifts)
+    out = []
+    for i, first in enumerate(lifts[0][1]):
+        recs = [rs[i] for _, rs in lifts]
+        if any((r["model"], r["sensors"]) != (first["model"], first["sensors"]) for r in recs):
+            raise ValueError("the lifts' studies do not hold the same pairs in the same order")
+        if first["verdict"] == "excluded":
+            out.append(dict(first))
+            continue
+
+        def med(values):
+            return float(np.median(np.asarray(values, dtype=float)))
+
+        agg = {k: first[k] for k in ("model", "groups", "sensors", "sensor_groups", "n_states", "channels",
+                                     "input_channels") if k in first}
+        for key in ("rmse", "rmse_relative", "covariance_growth", "covariance_information"):
+            agg[key] = {u: med([r[key][u] for r in recs]) for u in first[key]}
+        agg["rmse_spread"] = {u: {"min": float(min(r["rmse"][u] for r in recs)),
+                                  "max": float(max(r["rmse"][u] for r in recs)),
+                                  "lifts": [float(r["rmse"][u]) for r in recs]} for u in first["rmse"]}
+        for key in ("pbh_cond", "epsilon", "nis_mean"):
+            agg[key] = med([r[key] for r in recs])
+        agg["pbh_observable"] = _majority([r["pbh_observable"] for r in recs])
+        agg["pbh_detectable"] = not _majority([not r["pbh_detectable"] for r in recs])
+        weakest = [tuple(r["pbh_weakest_states"]) for r in recs]
+        agg["pbh_weakest_states"] = list(max(set(weakest), key=weakest.count))
+        w = next(r for r in recs if tuple(r["pbh_weakest_states"]) == tuple(agg["pbh_weakest_states"]))
+        agg["pbh_weakest_eigenvalue"] = w["pbh_weakest_eigenvalue"]
+        undet: dict[tuple, dict] = {}
+        for r in recs:
+            for mode in r.get("pbh_undetectable") or []:
+                undet.setdefault(tuple(mode["states"]), {**mode, "lifts": 0})["lifts"] += 1
+        agg["pbh_undetectable"] = [m for m in undet.values() if m["lifts"] > n / 2]
+        agg["trip_bias"] = {u: [x for r in recs for x in r["trip_bias"][u]] for u in first["trip_bias"]}
+        agg["trip_rmse"] = {u: [x for r in recs for x in r["trip_rmse"][u]] for u in first["trip_rmse"]}
+        agg["bias_share"] = {u: med([_bias_share(r, u) for r in recs]) for u in first["trip_bias"]}
+        agg["covariance_flagged"] = [u for u in first["rmse"]
+                                     if _majority([u in r["covariance_flagged"] for r in recs])]
+        votes = {v: sum(1 for r in recs if r["verdict"] == v)
+                 for v in ("observable", "not observable (covariance)", "not detectable (PBH)")}
+        if votes["not observable (covariance)"] > n / 2:
+            verdict = "not observable (covariance)"
+        elif votes["not detectable (PBH)"] > n / 2:
+            verdict = "not detectable (PBH)"
+        elif n - votes["observable"] > n / 2:
+            verdict = ("not observable (covariance)" if votes["not observable (covariance)"]
+                       >= votes["not detectable (PBH)"] else "not detectable (PBH)")
+        else:
+            verdict = "observable"
+        agg["verdict"] = verdict
+        agg["verdict_votes"] = votes
+        agg["lifts"] = [{"seed": k, "verdict": r["verdict"], "rmse": r["rmse"], "rmse_relative": r["rmse_relative"],
+                         "pbh_cond": r["pbh_cond"], "epsilon": r["epsilon"],
+                         "covariance_growth": r["covariance_growth"],
+                         "covariance_information": r["covariance_information"], "nis_mean": r["nis_mean"]}
+                        for k, r in zip(seeds, recs)]
+        agg["seconds"] = float(sum(r.get("seconds", 0.0) for r in recs))
+        out.append(agg)
+    return out
+
+
+def _check_config(out: Path, config: dict) -> None:
+    config_path = out / "config.json"
+    if config_path.exists() and json.loads(config_path.read_text()) != json.loads(json.dumps(config)):
+        raise ValueError(f"{out} holds a study with another configuration; use a new --out directory")
+    _atomic_json(config_path, config)
+
+
 def run_study(condition: StudyCondition | str, out: str | os.PathLike, *, models: Iterable[str] | None = None,
               sensors: Iterable[str] | None = None, n_trips: int = 4, jobs: int = 2,
-              q0_basis: str = "engineered",
+              q0_basis: str = "engineered", seeds: Sequence[int] | None = None,
               progress: Callable[[int, int, str], None] | None = None) -> dict:
     """Run (or resume) the study; writes ``out/results.json`` and ``out/report.html``.
 
     ``condition``: a :class:`StudyCondition` (frame, model mismatch) or a preset name (the exact
-    model, frame as built).
+    model, frame as built). ``seeds``: run the study on one drawn lift per seed (the condition's
+    mismatch drawn from each; its own seed is ignored) and aggregate per pair
+    (:func:`aggregate_records`): the findings and the recommendation are those of the median lift,
+    ``lifts`` in results.json and in each pair record give every lift's own figures. Each lift's
+    pairs are kept in ``out/lifts/seed-K/pairs/``; a later run with more seeds reuses them.
     """
     condition = as_condition(condition)
     preset_name = condition.preset
@@ -544,51 +654,86 @@ def run_study(condition: StudyCondition | str, out: str | os.PathLike, *, models
     for s in sensors:
         if s not in SENSOR_SETS:
             raise ModelError(f"unknown sensor set {s!r}; choose y1..y18")
+    lifts = lift_conditions(condition, seeds) if seeds is not None else None
     params = condition.model_params()
     trips = tuple(default_trips(params, n_trips))
     out = Path(out)
-    pair_dir = out / "pairs"
-    pair_dir.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    mismatch_spec = asdict(condition.mismatch)
+    if lifts is not None:
+        del mismatch_spec["seed"]  # the seeds are the lifts' directories: more seeds later reuse these
     config = {"preset": preset_name, "trips": [asdict(t) for t in trips], "q0_basis": q0_basis,
               "grid": list(GRIDS[q0_basis]),
-              "condition": {"frame": condition.frame, "mismatch": asdict(condition.mismatch)}}
-    config_path = out / "config.json"
-    if config_path.exists() and json.loads(config_path.read_text()) != json.loads(json.dumps(config)):
-        raise ValueError(f"{out} holds a study with another configuration; use a new --out directory")
-    _atomic_json(config_path, config)
+              "condition": {"frame": condition.frame, "mismatch": mismatch_spec}}
+    if lifts is not None:
+        config["aggregate"] = "median over drawn lifts"
+    _check_config(out, config)
     t0 = time.perf_counter()
     pairs = [(m, s) for m in models for s in sensors]
-    records: dict[tuple[str, str], dict] = {}
+    # units of work: (lift, pair); a single study is one lift whose pairs sit in out/pairs
+    units = ([(None, m, s) for m, s in pairs] if lifts is None
+             else [(c.mismatch.seed, m, s) for c in lifts for m, s in pairs])
+    cond_of = {None: condition} if lifts is None else {c.mismatch.seed: c for c in lifts}
+
+    def unit_file(k, m, s) -> Path:
+        d = out / "pairs" if k is None else out / "lifts" / f"seed-{k}" / "pairs"
+        return d / f"{m}_{s}.json"
+
+    records: dict[tuple, dict] = {}
     todo = []
-    for m, s in pairs:
-        f = pair_dir / f"{m}_{s}.json"
+    for u in units:
+        f = unit_file(*u)
         if f.exists():
-            records[(m, s)] = json.loads(f.read_text())
+            records[u] = json.loads(f.read_text())
         else:
-            todo.append((m, s))
-    done = len(pairs) - len(todo)
+            todo.append(u)
+    for k in cond_of:
+        unit_file(k, "x", "y").parent.mkdir(parents=True, exist_ok=True)
+    done = len(units) - len(todo)
+    noun = "pairs" if lifts is None else "(lift, pair) units"
     if progress:
-        progress(done, len(pairs), f"{done} pairs from an earlier run" if done else "")
+        progress(done, len(units), f"{done} {noun} from an earlier run" if done else "")
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, jobs), initializer=_worker_init) as pool:
-            futures = {pool.submit(evaluate_pair, condition, m, s, trips, q0_basis): (m, s) for m, s in todo}
+            futures = {pool.submit(evaluate_pair, cond_of[k], m, s, trips, q0_basis): (k, m, s) for k, m, s in todo}
             for fut in as_completed(futures):
-                m, s = futures[fut]
+                k, m, s = futures[fut]
                 rec = fut.result()
-                _atomic_json(pair_dir / f"{m}_{s}.json", rec)
-                records[(m, s)] = rec
+                _atomic_json(unit_file(k, m, s), rec)
+                records[(k, m, s)] = rec
                 done += 1
                 if progress:
-                    progress(done, len(pairs), f"{m}/{s}: {rec['verdict']}")
-    ordered = [records[p] for p in pairs]
-    findings = paper_findings(ordered, condition)
+                    progress(done, len(units), ("" if k is None else f"lift {k} ") + f"{m}/{s}: {rec['verdict']}")
+    if lifts is None:
+        ordered = [records[(None, m, s)] for m, s in pairs]
+        cond_dict, label, per_lift = condition.to_dict(), condition.label, None
+    else:
+        by_lift = [(c.mismatch.seed, [records[(c.mismatch.seed, m, s)] for m, s in pairs]) for c in lifts]
+        ordered = aggregate_records(by_lift)
+        label = aggregate_label(condition, seeds)
+        cond_dict = {"preset": preset_name, "frame": condition.frame, "label": label, "aggregate": "median",
+                     "mismatch": {"label": label.split("mismatch: ", 1)[1], "scale": condition.mismatch.scale,
+                                  "seeds": [c.mismatch.seed for c in lifts],
+                                  "groups": list(condition.mismatch.groups), "draws": []},
+                     "lifts": [c.to_dict() for c in lifts]}
+        per_lift = []
+        for c, (k, recs) in zip(lifts, by_lift):
+            found = paper_findings(recs, c)
+            rec = recommend(recs)
+            per_lift.append({"seed": k, "condition": c.label,
+                             "findings": [{"id": f["id"], "reproduced": f["reproduced"], "figures": _key_figure(f)}
+                                          for f in found],
+                             "recommendation": rec[:3]})
+    findings = paper_findings(ordered, label)
     results = {
-        "preset": preset_name, "condition": condition.to_dict(), "q0_basis": q0_basis,
+        "preset": preset_name, "condition": cond_dict, "q0_basis": q0_basis,
         "models": models, "sensors": sensors, "trips": config["trips"],
         "pairs": ordered, "recommendation": recommend(ordered), "findings": findings,
         "notes": [f["statement"] for f in findings],
         "seconds": time.perf_counter() - t0,
     }
+    if per_lift is not None:
+        results["lifts"] = per_lift
     _atomic_json(out / "results.json", results)
     from .report import study_report
     (out / "report.html").write_text(study_report(results))

@@ -19,7 +19,18 @@ def _color(value: float | None, lo: float, hi: float, reverse: bool = False) -> 
     return f"#{r:02x}{g:02x}60"
 
 
-def _heatmap(title: str, results: dict, value, fmt, lo: float, hi: float, note: str = "") -> str:
+def _tol(d: dict) -> str:
+    rel = "nominal" in d or d["target"].endswith("gain")
+    return format(100 * d["tolerance"], ".3g") + " %" if rel else format(d["tolerance"], ".3g")
+
+
+def _dev(d: dict) -> str:
+    rel = "nominal" in d or d["target"].endswith("gain")
+    return format(100 * d["deviation"], "+.3g") + " %" if rel else format(d["deviation"], "+.3g")
+
+
+def _heatmap(title: str, results: dict, value, fmt, lo: float, hi: float, note: str = "", spread=None) -> str:
+    """``spread(record) -> (min, max)`` over the lifts of an aggregated study, shown under the median."""
     pairs = {(r["model"], r["sensors"]): r for r in results["pairs"]}
     models = [m for m in CATALOGUE if m in results["models"]]
     sensors = [s for s in SENSOR_SETS if s in results["sensors"]]
@@ -34,8 +45,16 @@ def _heatmap(title: str, results: dict, value, fmt, lo: float, hi: float, note: 
                 continue
             v = value(r)
             mark = "" if r["verdict"] == "observable" else " *"
-            cells.append(f"<td style='background:{_color(v, lo, hi)}' title='{html.escape(r['verdict'])}'>"
-                         f"{fmt(v)}{mark}</td>")
+            title = r["verdict"]
+            extra = ""
+            if spread is not None and r.get("lifts"):
+                lo_v, hi_v = spread(r)
+                votes = ", ".join(f"{n} {k}" for k, n in r["verdict_votes"].items() if n)
+                title += f" (lifts: {votes})"
+                if lo_v is not None:
+                    extra = f"<br><small>{fmt(lo_v)}-{fmt(hi_v)}</small>"
+            cells.append(f"<td style='background:{_color(v, lo, hi)}' title='{html.escape(title)}'>"
+                         f"{fmt(v)}{mark}{extra}</td>")
         body.append(f"<tr><th>{m}<br><small>{CATALOGUE[m]}</small></th>{''.join(cells)}</tr>")
     return (f"<h2>{html.escape(title)}</h2><p>{note}</p><table><tr><th></th>{head}</tr>"
             + "".join(body) + "</table>")
@@ -45,6 +64,17 @@ def study_report(results: dict) -> str:
     def rmse(r):
         u = "f_fric_c" if "f_fric_c" in r["rmse"] else ("tau" if "tau" in r["rmse"] else None)
         return r["rmse_relative"].get(u) if u else None
+
+    def rmse_spread(r):
+        u = "f_fric_c" if "f_fric_c" in r["rmse"] else ("tau" if "tau" in r["rmse"] else None)
+        if u is None or not r.get("lifts"):
+            return None, None
+        vals = [x["rmse_relative"][u] for x in r["lifts"]]
+        return min(vals), max(vals)
+
+    def pbh_spread(r):
+        vals = [x["pbh_cond"] for x in r.get("lifts") or []]
+        return (min(vals), max(vals)) if vals else (None, None)
 
     def info(r):
         vals = list(r["covariance_information"].values())
@@ -78,9 +108,46 @@ def study_report(results: dict) -> str:
                          "differ from the estimator's (and the digital twin's) model by these seeded draws "
                          "(uniform within the tolerance):</p><table class='f'><tr><th>group</th><th>quantity</th>"
                          "<th>tolerance</th><th>this lift</th><th>why this tolerance</th></tr>" + rows + "</table>")
+    elif cond.get("lifts"):
+        lifts = cond["lifts"]
+        seeds = [c["mismatch"]["seed"] for c in lifts]
+        first = lifts[0]["mismatch"]["draws"]
+        rows = "".join(
+            f"<tr><td>{html.escape(d['group'])}</td><td>{html.escape(d['target'])}</td>"
+            f"<td>+-{_tol(d)}</td>" + "".join(f"<td>{_dev(c['mismatch']['draws'][i])}</td>" for c in lifts)
+            + "</tr>" for i, d in enumerate(first))
+        mismatch_html = (
+            f"<p>A real lift never matches its model, and one drawn lift is an anecdote: the study ran on "
+            f"{len(lifts)} lifts, each drawn around the model within the tolerances below (seeds "
+            f"{', '.join(map(str, seeds))}). Every figure of the heatmaps and the findings is the <b>median over "
+            f"the lifts</b> (min-max under it); a pair is flagged (*) if flagged on a majority of them. "
+            f"Each lift's own findings and first choice are tabulated further down.</p>"
+            "<table class='f'><tr><th>group</th><th>quantity</th><th>tolerance</th>"
+            + "".join(f"<th>lift {k}</th>" for k in seeds) + "</tr>" + rows + "</table>")
     else:
         mismatch_html = ("<p>No model mismatch: the synthetic trips come from the very parameters the "
                          "estimator uses, and the sensors have noise only (no calibration errors).</p>")
+    lifts_html = ""
+    if results.get("lifts"):
+        per = results["lifts"]
+        head = "".join(f"<th>lift {x['seed']}</th>" for x in per)
+        frows = "".join(
+            f"<tr><td>{f['id']}</td><td class='r-{html.escape(f['reproduced'].replace(' ', '-'))}'><b>"
+            f"{html.escape(f['reproduced'])}</b></td>" + "".join(
+                f"<td class='r-{html.escape(x['findings'][i]['reproduced'].replace(' ', '-'))}'><b>"
+                f"{html.escape(x['findings'][i]['reproduced'])}</b><br><small>"
+                f"{html.escape(x['findings'][i]['figures'])}</small></td>" for x in per) + "</tr>"
+            for i, f in enumerate(findings or []))
+        tops = "".join(f"<td>{html.escape(x['recommendation'][0]['model'])} + {html.escape(x['recommendation'][0]['sensors'])}"
+                       f"</td>" if x["recommendation"] else "<td>-</td>" for x in per)
+        agg_top = results["recommendation"][0] if results["recommendation"] else None
+        lifts_html = (
+            "<h2>Per-lift spread: the findings and the first choice of each drawn lift</h2>"
+            "<p>The same criteria applied to each lift's own pairs. Where the lifts disagree, the aggregate "
+            "rests on the median; compare the spread under each heatmap cell.</p>"
+            f"<table class='f'><tr><th>#</th><th>median of the lifts</th>{head}</tr>{frows}"
+            f"<tr><td>first choice</td><td>{html.escape(agg_top['model'] + ' + ' + agg_top['sensors']) if agg_top else '-'}"
+            f"</td>{tops}</tr></table>")
     return f"""<!doctype html><html><head><meta charset='utf-8'><title>liftmon model-sensor study</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}} table{{border-collapse:collapse;font-size:12px}}
 td,th{{border:1px solid #ccc;padding:3px 5px;text-align:center;min-width:38px}} td.ex{{background:#fff}}
@@ -94,12 +161,13 @@ Blank cells: excluded by the rule that a sensor of a phenomenon the model neglec
 A * marks a pair judged not observable (PBH rank or covariance). Study time {results['seconds']:.0f} s.</p>
 <h2>Recommendation for continuous monitoring (no rope-tension sensor)</h2><ol>{recs}</ol>
 {_heatmap('PBH worst condition number (Figure 6, left)', results, lambda r: r['pbh_cond'], g, 1e2, 1e14,
-          'Along the training trajectory, states and outputs scaled by their magnitudes.')}
+          'Along the training trajectory, states and outputs scaled by their magnitudes.', pbh_spread)}
 {_heatmap('RMSE of the estimated unknown input, relative to its RMS (Figure 6, right)', results, rmse, g, 1e-3, 1.0,
-          'Cabin friction where it is estimated, else the machine torque; RMS over all trips while moving.')}
+          'Cabin friction where it is estimated, else the machine torque; RMS over all trips while moving.', rmse_spread)}
 {_heatmap('Covariance: smallest variance of the augmented state over its initial variance', results, info, g, 1e-6, 1.0,
           'Near 1: the sensors never informed the unknown input (the view the paper left out for space).')}
 <h2>The paper's findings against this study</h2>{notes}
+{lifts_html}
 <h2>Trips</h2><ul>{trips}</ul></body></html>"""
 
 

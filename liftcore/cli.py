@@ -244,10 +244,15 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 # --- study ------------------------------------------------------------------------------------------
 
-#: The default condition of ``liftmon study`` (see DEFAULT_HELP for why).
+#: The default condition of ``liftmon study``. The realistic condition (a real lift never matches
+#: its model) aggregated over drawn lifts would be the better default if its findings did not depend
+#: on which lifts were drawn; measured, they do (README, "Study conditions"): seeds 1-3 and 4-6 disagree
+#: on findings 1, 2, 4 and 5 and on the first choice. So the default stays the exact-parameter study,
+#: deterministic and comparable run to run, and the lifts are asked for explicitly.
 DEFAULT_MISMATCH = "none"
 DEFAULT_SEEDS: tuple[int, ...] = ()
-DEFAULT_HELP = "none, the exact model"
+DEFAULT_HELP = ("none, the exact-parameter study: the median over drawn lifts still changes its findings "
+                "and first choice with the seed set, see README 'Study conditions'")
 
 
 def _seeds(text: str) -> list[int]:

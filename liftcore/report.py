@@ -126,7 +126,11 @@ def study_report(results: dict) -> str:
             + "".join(f"<th>lift {k}</th>" for k in seeds) + "</tr>" + rows + "</table>")
     else:
         mismatch_html = ("<p>No model mismatch: the synthetic trips come from the very parameters the "
-                         "estimator uses, and the sensors have noise only (no calibration errors).</p>")
+                         "estimator uses, and the sensors have noise only (no calibration errors). A real "
+                         "lift never matches its model: <code>--mismatch nominal --mismatch-seeds N</code> runs "
+                         "the study on N drawn lifts and reports the median; it is not the default because at "
+                         "three lifts its findings and first choice still change with the seeds (README, "
+                         "Study conditions).</p>")
     lifts_html = ""
     if results.get("lifts"):
         per = results["lifts"]

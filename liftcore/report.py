@@ -45,15 +45,15 @@ def _heatmap(title: str, results: dict, value, fmt, lo: float, hi: float, note: 
                 continue
             v = value(r)
             mark = "" if r["verdict"] == "observable" else " *"
-            title = r["verdict"]
+            tip = r["verdict"]
             extra = ""
             if spread is not None and r.get("lifts"):
                 lo_v, hi_v = spread(r)
                 votes = ", ".join(f"{n} {k}" for k, n in r["verdict_votes"].items() if n)
-                title += f" (lifts: {votes})"
+                tip += f" (lifts: {votes})"
                 if lo_v is not None:
                     extra = f"<br><small>{fmt(lo_v)}-{fmt(hi_v)}</small>"
-            cells.append(f"<td style='background:{_color(v, lo, hi)}' title='{html.escape(title)}'>"
+            cells.append(f"<td style='background:{_color(v, lo, hi)}' title='{html.escape(tip)}'>"
                          f"{fmt(v)}{mark}{extra}</td>")
         body.append(f"<tr><th>{m}<br><small>{CATALOGUE[m]}</small></th>{''.join(cells)}</tr>")
     return (f"<h2>{html.escape(title)}</h2><p>{note}</p><table><tr><th></th>{head}</tr>"

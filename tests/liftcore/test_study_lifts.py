@@ -157,6 +157,12 @@ def test_report_shows_the_median_and_each_lifts_spread(lifts):
     out, results, _ = lifts
     html = (out / "report.html").read_text()
     assert "median over the lifts" in html and "Per-lift spread" in html
+    assert "PBH worst condition number" in html and "RMSE of the estimated unknown input" in html
+    # each heatmap cell: the median, the lifts' min-max under it, the lifts' votes in its title
+    r = pair(results, "x1", "y1")
+    lo, hi = min(x["rmse_relative"]["f_fric_c"] for x in r["lifts"]), max(x["rmse_relative"]["f_fric_c"] for x in r["lifts"])
+    assert f"{r['rmse_relative']['f_fric_c']:.2g}<br><small>{lo:.2g}-{hi:.2g}</small>" in html
+    assert "(lifts: 3 observable)" in html
     assert all(f"<th>lift {k}</th>" in html for k in SEEDS)
     assert "<script" not in html and "http" not in html.replace("http-equiv", "")
     table = selection.compare_studies([results])

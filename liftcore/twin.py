@@ -177,13 +177,9 @@ def modes(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: 
     return np.linalg.eigvals(J)
 
 
-def fastest_mode(module: ModuleType, x: np.ndarray, p: np.ndarray, FT: np.ndarray, MT: np.ndarray) -> float:
-    """|lambda|max of the Jacobian at x (rad/s)."""
-    return float(np.max(np.abs(modes(module, x, p, FT, MT))))
-
-
-METHODS = {"ab2": 1, "midpoint": 2, "rk4": 4}  # name -> the code ``simulate`` takes
-_STAGES = {"ab2": 1, "midpoint": 2, "rk4": 4}  # right-hand sides per step
+# name -> the code simulate takes, which is also the right-hand sides per step (and, for the
+# one-step methods, the order)
+METHODS = {"ab2": 1, "midpoint": 2, "rk4": 4}
 
 
 def amplification(method: str, z: np.ndarray) -> np.ndarray:
@@ -315,7 +311,7 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
         info={"lambda_max": lam, "eigenvalues": eigenvalues, "x0": x0, "n_sub": n_sub, "method": method,
               # one f per stage, the first stage of each sample's first step
               # being the f computed with that sample's outputs
-              "rhs_calls": (n - 1) * (n_sub * _STAGES[method] - 1) + n})
+              "rhs_calls": (n - 1) * (n_sub * METHODS[method] - 1) + n})
 
 
 def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,

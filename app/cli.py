@@ -114,7 +114,7 @@ def warmup() -> None:
     slow. Each module's ``warmup`` is optional (guarded) and a failing one is logged, not fatal."""
     import importlib
 
-    for name in ("liftcore.twin", "liftcore.estimation"):
+    for name in ("liftcore.physics.twin", "liftcore.estimation.ekf"):
         try:
             mod = importlib.import_module(name)
         except ImportError:
@@ -337,7 +337,7 @@ def cmd_upload(args: argparse.Namespace) -> int:
 
 # -- demo -------------------------------------------------------------------------------------------------
 
-DEMO_FLEET = [  # name, faults (liftcore.rails.parse_fault specs)
+DEMO_FLEET = [  # name, faults (liftcore.physics.rails.parse_fault specs)
     ("bench-healthy", []),
     ("bench-joint-1.25", ["joint:1.25:1.0"]),
     ("bench-joint-0.625", ["joint:0.625:1.5"]),
@@ -352,7 +352,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     import httpx
 
-    from liftcore import io, params, rails, sensors, twin
+    from liftcore import io
+    from liftcore.physics import params
+    from liftcore.physics import rails
+    from liftcore.physics import sensors
+    from liftcore.physics import twin
 
     key = args.key or os.environ.get("LIFTMON_API_KEY")
     if not key:

@@ -77,7 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               "background analysis (digital twin + EKF), friction KPIs, fleet ranking and alarms.")
     _install_handlers(app, settings)
 
-    from app.api.routes import router
+    from app.api import router
 
     app.include_router(router)
 

@@ -79,9 +79,12 @@ NO_RAILS = (np.zeros((0, 7)), np.zeros((4, 5)))
 
 def problem() -> tuple[Problem, float]:
     """The trip and its EKF problem, and the seconds of the first ``run_ekf`` (the warm-up)."""
-    from liftcore import estimation, models, sensors, twin
-    from liftcore.params import preset
-    from liftcore.rails import JointMisalignment
+    from liftcore.estimation import ekf as estimation
+    from liftcore.estimation import family as models
+    from liftcore.physics import sensors
+    from liftcore.physics import twin
+    from liftcore.physics.params import preset
+    from liftcore.physics.rails import JointMisalignment
 
     params = preset("test-bench")
     load = 10.0

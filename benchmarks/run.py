@@ -174,7 +174,7 @@ TWIN_TARGET_WALL = 0.3  # s per 20 s trip, one core
 def _twin_cold_start(h0: float, h1: float) -> float:
     """Seconds for a fresh process with an empty code cache to run its first trip."""
     code = ("import time; t0 = time.perf_counter()\n"
-            "from liftcore import twin\nfrom liftcore.params import preset\n"
+            "from liftcore import twin\nfrom liftcore.physics.params import preset\n"
             "p = preset('mid-rise')\n"
             f"twin.run(p, twin.speed_reference(p, {h0}, {h1}, 1000.0), 1000.0, {h0})\n"
             "print(time.perf_counter() - t0)\n")
@@ -194,9 +194,9 @@ def bench_twin(ctx: Context) -> Report:
     The trip: the mid-rise lift from the bottom (1.5 m) to the top landing (21.5 m) with half the
     rated load off-centre and one misaligned joint, so the friction really varies along the trip.
     """
-    from liftcore import twin
-    from liftcore.params import preset
-    from liftcore.rails import JointMisalignment, RailSet
+    from liftcore.physics import twin
+    from liftcore.physics.params import preset
+    from liftcore.physics.rails import JointMisalignment, RailSet
 
     params = preset("mid-rise")
     rate, h0, h1 = 1000.0, 1.5, 21.5
@@ -225,7 +225,7 @@ def bench_twin(ctx: Context) -> Report:
 
     variants: list[tuple[str, Callable[[], Any], int | None, str]] = [
         ("compiled AB2 (twin.run, the default)", compiled(), None,
-         "the default method and step (module docstring of liftcore.twin)"),
+         "the default method and step (module docstring of liftcore.physics.twin)"),
         ("compiled midpoint rule", compiled(method="midpoint"), None, "same step"),
         ("compiled RK4", compiled(method="rk4"), None, "same step"),
         ("solve_ivp LSODA rtol 1e-6, exact Jacobian", scipy("LSODA", 1e-6, 1e-8, True), None, "atol 1e-8"),

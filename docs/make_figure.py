@@ -7,9 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from liftcore import estimation, sensors, twin
-from liftcore.params import preset
-from liftcore.rails import JointMisalignment
+from liftcore.estimation import ekf as estimation
+from liftcore.physics import sensors
+from liftcore.physics import twin
+from liftcore.physics.params import preset
+from liftcore.physics.rails import JointMisalignment
 
 
 def polyline(h, f, x0, y0, w, hgt, hr, fr, color, dash=""):

@@ -14,10 +14,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import estimation, kpi
-from .io import TripLog
-from .models import ModelError
-from .params import preset
+from liftcore.estimation import ekf as estimation
+from liftcore import kpi
+from liftcore.io import TripLog
+from liftcore.estimation.family import ModelError
+from liftcore.physics.params import preset
 
 #: the service's names for the counterweight-friction modes -> run_ekf's
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}

@@ -28,7 +28,7 @@ def _load_offset(text: str) -> tuple[float, float]:
 
 
 def _fault(text: str):
-    from .rails import parse_fault
+    from liftcore.physics.rails import parse_fault
     try:
         return parse_fault(text)
     except ValueError as exc:
@@ -113,10 +113,11 @@ def _print_summary(s: dict, out_path: str) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from . import sensors, twin
-    from .io import write_trip
-    from .params import preset
-    from .rails import RailSet
+    from liftcore.physics import sensors
+    from liftcore.physics import twin
+    from liftcore.io import write_trip
+    from liftcore.physics.params import preset
+    from liftcore.physics.rails import RailSet
 
     if not (args.output.endswith(".parquet") or args.output.endswith(".csv")):
         raise CommandError(f"-o/--output must end in .parquet or .csv, got {args.output!r}")
@@ -213,10 +214,10 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     import json
     import time
 
-    from . import estimation
-    from .io import TripLogError, load_trip, write_trip
-    from .models import ModelError
-    from .params import preset
+    from liftcore.estimation import ekf as estimation
+    from liftcore.io import TripLogError, load_trip, write_trip
+    from liftcore.estimation.family import ModelError
+    from liftcore.physics.params import preset
 
     try:
         log = load_trip(args.trip)
@@ -274,10 +275,10 @@ def _seeds(text: str) -> list[int]:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from .models import ModelError
-    from .progress import Progress
-    from .mismatch import Mismatch
-    from .selection import StudyCondition, run_study
+    from liftcore.estimation.family import ModelError
+    from liftcore.progress import Progress
+    from liftcore.physics.mismatch import Mismatch
+    from liftcore.study.selection import StudyCondition, run_study
 
     bar: list[Progress] = []
 
@@ -319,7 +320,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_fmu(args: argparse.Namespace) -> int:
-    from .fmu import FMUError, export_fmu
+    from liftcore.fmi.export import FMUError, export_fmu
 
     if not args.output.endswith(".fmu"):
         raise CommandError(f"-o/--output must end in .fmu, got {args.output!r}")
@@ -343,8 +344,8 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from .report import comparison_report
-    from .selection import compare_studies
+    from liftcore.study.report import comparison_report
+    from liftcore.study.selection import compare_studies
 
     studies = []
     for d in args.studies:
@@ -366,7 +367,7 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
 def cmd_warmup(args: argparse.Namespace) -> int:
     import time
 
-    from . import estimation
+    from liftcore.estimation import ekf as estimation
     t0 = time.perf_counter()
     estimation.warmup()
     print(f"twin and estimation model x5np ready in {time.perf_counter() - t0:.1f} s "
@@ -376,7 +377,7 @@ def cmd_warmup(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the domain commands to a ``liftmon`` sub-parser set."""
-    from .params import PRESETS
+    from liftcore.physics.params import PRESETS
 
     s = sub.add_parser("simulate", help="simulate one trip with the digital twin and write its log",
                        description="Simulate one trip and write a trip log with every sensor channel "
@@ -427,11 +428,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--out", required=True, metavar="DIR", help="output directory (resumes if it exists)")
     st.add_argument("--q0", choices=("magnitude", "engineered"), default="engineered",
                     help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
-                         "or the paper's 1 %% of each state's magnitude (see liftcore.tuning)")
+                         "or the paper's 1 %% of each state's magnitude (see liftcore.estimation.tuning)")
     st.add_argument("--mismatch", default=None, metavar="none|nominal|SCALE",
                     help="model mismatch: the synthetic lift's parameters and sensor calibration differ "
                          "from the estimator's by seeded draws within documented tolerances "
-                         "(liftcore.mismatch; nominal = scale 1); none: the estimator is exact "
+                         "(liftcore.physics.mismatch; nominal = scale 1); none: the estimator is exact "
                          f"(default: {DEFAULT_HELP})")
     st.add_argument("--mismatch-seed", type=int, default=None, metavar="N",
                     help="seed of the mismatch draw: one lift (an anecdote; see --mismatch-seeds)")

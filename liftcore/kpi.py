@@ -211,7 +211,7 @@ class TripAnalysis:
         return cls(edges, out, dict(d.get("meta") or {}))
 
 
-G = 9.80665  # m/s², standard gravity (as liftcore.params.G)
+G = 9.80665  # m/s², standard gravity (as liftcore.physics.params.G)
 
 
 def measured_friction(f_rope_cabin, a_cabin, mass_kg: float, g: float = G) -> np.ndarray:

@@ -1,0 +1,13 @@
+"""The HTTP API, version 1: one router per resource, each thin (parse, call a service, shape the answer).
+
+Queries and state changes live in ``app.services``; this package only wires them to HTTP.
+"""
+
+from fastapi import APIRouter
+
+from app.api import alarms, installations, jobs, kpis, trips
+from app.api.common import ERRORS
+
+router = APIRouter(prefix="/api/v1", responses=ERRORS)
+for _resource in (installations, trips, kpis, alarms, jobs):
+    router.include_router(_resource.router)

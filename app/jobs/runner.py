@@ -131,7 +131,8 @@ def _load(ctx: JobContext, job_id: int):
 
 def compute(ctx: JobContext, trip: Trip, inst: Installation):
     """Read the stored raw file and run the analysis; returns a :class:`liftcore.kpi.TripAnalysis`."""
-    from liftcore import io, kpi
+    from liftcore import io
+    from liftcore import kpi
 
     from app.services.installations import analysis_config
 

@@ -22,7 +22,7 @@ DEFAULT_BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}
 
 def lift_params(preset: str, overrides: dict[str, dict[str, float]]):
     """The liftcore parameter set, overrides applied; bad override names raise Invalid naming them."""
-    from liftcore import params
+    from liftcore.physics import params
 
     try:
         return params.preset(preset).with_overrides(overrides)

@@ -250,3 +250,26 @@ def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int 
     rows = list(s.scalars(q.order_by(Job.id.desc()).limit(limit + 1)))
     nxt = encode_cursor(rows[limit - 1].id) if len(rows) > limit else None
     return rows[:limit], nxt
+
+
+def get_job(s: Session, who: Principal, job_id: int) -> Job:
+    """The tenant's job (and, for a device key, only its installation's), or NotFound."""
+    job = s.scalar(select(Job).where(Job.id == job_id, Job.tenant_id == who.tenant_id))
+    if job is not None and who.installation_id is not None:
+        trip = s.get(Trip, job.trip_id)
+        if trip.installation_id != who.installation_id:
+            job = None
+    if job is None:
+        raise NotFound(f"job {job_id} not found")
+    return job
+
+
+def requeue_failed(s: Session, who: Principal, job_id: int) -> Job:
+    """Put a failed job back in the queue (the caller commits, then dispatches)."""
+    job = get_job(s, who, job_id)
+    if job.status != "failed":
+        raise Invalid(f"job {job_id} is {job.status}; only failed jobs can be retried")
+    # The last error stays on the row until the retry succeeds; attempts start over.
+    job.status, job.attempts, job.worker_id, job.lease_until, job.dispatched_at = "queued", 0, None, None, None
+    job.updated_at = utcnow()
+    return job

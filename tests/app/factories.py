@@ -1,4 +1,4 @@
-"""Trip logs for the service tests, simulated by the digital twin (liftcore.twin + liftcore.sensors):
+"""Trip logs for the service tests, simulated by the digital twin (liftcore.physics.twin + liftcore.physics.sensors):
 a ride on the test bench, optionally with a misaligned rail joint at ``fault_height``."""
 
 from __future__ import annotations
@@ -6,7 +6,11 @@ from __future__ import annotations
 import datetime as dt
 import functools
 
-from liftcore import io, params, rails, sensors, twin
+from liftcore import io
+from liftcore.physics import params
+from liftcore.physics import rails
+from liftcore.physics import sensors
+from liftcore.physics import twin
 
 START = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 LOW, HIGH = 0.40, 2.10

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from liftcore import codegen
-from liftcore.symbolic import ModelBuilder
+from liftcore.codegen import numba_code as codegen
+from liftcore.codegen.symbolic import ModelBuilder
 
 NO_RAILS = (np.zeros((0, 7)), np.zeros((4, 5)))
 

@@ -21,7 +21,7 @@ import pytest
 
 from liftcore.cli import main
 from liftcore.io import read_trip, validate
-from liftcore.sensors import COMMISSIONING_CHANNELS, SERVICE_CHANNELS, TRUTH
+from liftcore.physics.sensors import COMMISSIONING_CHANNELS, SERVICE_CHANNELS, TRUTH
 
 BENCH_TRIP = ["simulate", "--preset", "test-bench", "--from-height", "0.4", "--to-height", "2.1",
               "--load", "10", "--fault", "joint:1.25:1.0", "--seed", "1"]

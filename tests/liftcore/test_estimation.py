@@ -13,13 +13,17 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from liftcore import codegen, estimation, models, sensors, twin
-from liftcore.models import ModelError
-from liftcore.params import preset
-from liftcore.rails import JointMisalignment
+from liftcore.codegen import numba_code as codegen
+from liftcore.estimation import ekf as estimation
+from liftcore.estimation import family as models
+from liftcore.physics import sensors
+from liftcore.physics import twin
+from liftcore.estimation.family import ModelError
+from liftcore.physics.params import preset
+from liftcore.physics.rails import JointMisalignment
 
-from .filterpy_reference import run_filterpy
-from .linear_model import NO_RAILS, oscillator_module, parameters
+from liftcore.filterpy_reference import run_filterpy
+from liftcore.linear_model import NO_RAILS, oscillator_module, parameters
 
 
 @pytest.fixture(scope="module")

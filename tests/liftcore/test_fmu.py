@@ -16,9 +16,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from liftcore import ccode, fmu, twin
-from liftcore.params import preset
-from liftcore.rails import Bump, JointMisalignment, Narrowing, RailSet, rail_mu, rail_offset
+from liftcore.codegen import c_code as ccode
+from liftcore.fmi import export as fmu
+from liftcore.physics import twin
+from liftcore.physics.params import preset
+from liftcore.physics.rails import Bump, JointMisalignment, Narrowing, RailSet, rail_mu, rail_offset
 
 pytest.importorskip("fmpy")
 if shutil.which(os.environ.get("CC") or "gcc") is None:

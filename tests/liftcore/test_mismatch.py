@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from liftcore import mismatch as mm
-from liftcore.params import preset
-from liftcore.selection import StudyCondition
+from liftcore.physics import mismatch as mm
+from liftcore.physics.params import preset
+from liftcore.study.selection import StudyCondition
 
 
 def test_scale_zero_is_the_exact_model():
@@ -54,8 +54,8 @@ def test_an_ablation_keeps_the_other_groups_draws():
 
 
 def test_sensor_errors_apply_to_the_log_and_leave_the_truth():
-    from liftcore.sensors import trip_log
-    from liftcore.twin import simulate_trip
+    from liftcore.physics.sensors import trip_log
+    from liftcore.physics.twin import simulate_trip
 
     run = simulate_trip(preset("test-bench"), 0.4, 0.5, rate_hz=200.0, t_before=0.05, t_after=0.05)
     log = trip_log(run, trip_id="t", mode="commissioning", seed=1)

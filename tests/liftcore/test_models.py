@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from liftcore import models, twin
-from liftcore.models import CATALOGUE, ModelError, build_model
-from liftcore.params import preset
-from liftcore.sensors import SENSOR_SETS
+from liftcore.estimation import family as models
+from liftcore.physics import twin
+from liftcore.estimation.family import CATALOGUE, ModelError, build_model
+from liftcore.physics.params import preset
+from liftcore.physics.sensors import SENSOR_SETS
 
 # The paper's Table 2 (groups) and the states each group adds: a 3, b 2, c 1, d 2, e 4, f 2, g/h/i 1.
 TABLE2 = {

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from liftcore import models, twin
-from liftcore.observability import observability_rank, pbh, pbh_along
-from liftcore.params import preset
-from liftcore.tuning import reduced_truth
+from liftcore.estimation import family as models
+from liftcore.physics import twin
+from liftcore.estimation.observability import observability_rank, pbh, pbh_along
+from liftcore.physics.params import preset
+from liftcore.estimation.tuning import reduced_truth
 
 
 def test_double_integrator_with_position_is_observable():

@@ -1,4 +1,4 @@
-"""Lift parameter sets (liftcore.params): documented, validated, immutable, and plausible.
+"""Lift parameter sets (liftcore.physics.params): documented, validated, immutable, and plausible.
 
 * both presets build, and every field of every parameter group carries a unit and a doc;
 * ``with_overrides`` changes single fields and rejects unknown groups/fields by name;
@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from liftcore.params import (
+from liftcore.physics.params import (
     PRESETS,
     BodyParams,
     LiftParams,

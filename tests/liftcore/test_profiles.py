@@ -1,4 +1,4 @@
-"""Tests of the jerk-limited speed-reference profiles (liftcore.profiles)."""
+"""Tests of the jerk-limited speed-reference profiles (liftcore.physics.profiles)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from liftcore.profiles import JerkLimitedProfile, MotionLimits, jerk_limited_profile
+from liftcore.physics.profiles import JerkLimitedProfile, MotionLimits, jerk_limited_profile
 
 MID_RISE = MotionLimits(v_max=1.0, a_max=0.8, j_max=1.2)   # v j >= a²: a_max reachable
 BENCH = MotionLimits(v_max=0.5, a_max=0.5, j_max=2.0)

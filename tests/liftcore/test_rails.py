@@ -1,4 +1,4 @@
-"""Rails, faults as data and mu_eq(h) (liftcore.rails), against closed forms.
+"""Rails, faults as data and mu_eq(h) (liftcore.physics.rails), against closed forms.
 
 * the compiled kernels ``rail_offset``/``rail_mu`` equal the closed-form shapes: the cos² bell of a
   joint misalignment or bump, the plateau with cos² ramps of a narrowing, piecewise-constant mu_eq
@@ -16,8 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from liftcore.params import preset
-from liftcore.rails import (
+from liftcore.physics.params import preset
+from liftcore.physics.rails import (
     RAILS,
     Bump,
     JointMisalignment,

@@ -1,14 +1,14 @@
 """The selection study on a subset of pairs: the paper's conclusions that our twin reproduces,
 under which condition (exact model, or the real lift differing from its model by the nominal
-tolerances of liftcore.mismatch), resumability, and the report. (The full study is `liftmon study`;
+tolerances of liftcore.physics.mismatch), resumability, and the report. (The full study is `liftmon study`;
 see the issue notes for where our twin disagrees with the paper and why.)"""
 
 import json
 
 import pytest
 
-from liftcore import selection
-from liftcore.mismatch import Mismatch
+from liftcore.study import selection
+from liftcore.physics.mismatch import Mismatch
 
 MODELS = ["x1", "x5", "x5np", "x13"]
 SENSORS = ["y1", "y2", "y3", "y4", "y5", "y6", "y16", "y17", "y18"]
@@ -168,7 +168,7 @@ def test_pulley_states_help_an_exact_model_and_stop_mattering_for_a_real_lift(st
 
 
 def test_comparison_tabulates_each_finding_per_condition(study, mismatched):
-    from liftcore.report import comparison_report
+    from liftcore.study.report import comparison_report
 
     _, exact, _ = study
     _, real = mismatched

@@ -1,4 +1,4 @@
-"""Virtual sensors on the twin (liftcore.sensors) and the trip logs made from them.
+"""Virtual sensors on the twin (liftcore.physics.sensors) and the trip logs made from them.
 
 * the sensor groups and sets are those of the paper's Table 3 (checked against an independent
   copy of the table, in the paper's own symbols);
@@ -18,11 +18,12 @@ import math
 import numpy as np
 import pytest
 
-from liftcore import sensors, twin
+from liftcore.physics import sensors
+from liftcore.physics import twin
 from liftcore.io import REQUIRED_CHANNELS, TripLog, TripLogError, read_trip, validate, write_trip
-from liftcore.params import preset
-from liftcore.rails import JointMisalignment, RailSet
-from liftcore.sensors import (
+from liftcore.physics.params import preset
+from liftcore.physics.rails import JointMisalignment, RailSet
+from liftcore.physics.sensors import (
     COMMISSIONING_CHANNELS,
     SENSOR_GROUPS,
     SENSOR_SETS,

@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from liftcore import selection
+from liftcore.study import selection
 from liftcore.cli import _seeds
-from liftcore.mismatch import Mismatch
+from liftcore.physics.mismatch import Mismatch
 
 MODELS = ["x1", "x5", "x5np"]
 SENSORS = ["y1", "y2", "y5", "y6", "y16", "y18"]

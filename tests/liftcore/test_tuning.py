@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from liftcore import models, tuning
-from liftcore.tuning import covariance_mismatch, q0, sweep
+from liftcore.estimation import family as models
+from liftcore.estimation import tuning
+from liftcore.estimation.tuning import covariance_mismatch, q0, sweep
 
-from .linear_model import NO_RAILS, oscillator_module, parameters
+from liftcore.linear_model import NO_RAILS, oscillator_module, parameters
 
 
 class _Run:

@@ -11,9 +11,9 @@
 import numpy as np
 import pytest
 
-from liftcore import twin
-from liftcore.params import G, preset
-from liftcore.rails import JointMisalignment, RailSet
+from liftcore.physics import twin
+from liftcore.physics.params import G, preset
+from liftcore.physics.rails import JointMisalignment, RailSet
 
 
 @pytest.fixture(scope="module")

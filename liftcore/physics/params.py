@@ -3,7 +3,7 @@
 Every field carries its unit and a one-line doc in its metadata (``field_info``). Values are SI.
 Heights are metres along the rails above the bottom landing, measured at the body's *guide
 reference point*: the midpoint between its top and bottom guide shoes. A rail defect at height h
-therefore shows up in friction-versus-height centred on h (see ``liftcore.rails``).
+therefore shows up in friction-versus-height centred on h (see ``liftcore.physics.rails``).
 
 Two presets:
 

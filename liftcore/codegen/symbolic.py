@@ -2,7 +2,7 @@
 
 Components add *elements* to a :class:`ModelBuilder`; the builder assembles the equations of motion
 and the energy bookkeeping. From one assembled :class:`SymbolicModel` we generate the compiled
-simulator (``liftcore.codegen``), exact Jacobians, reduced models (groups switched off at build
+simulator (``liftcore.codegen.numba_code``), exact Jacobians, reduced models (groups switched off at build
 time), and later C code for FMUs.
 
 Mechanics is written in generalized coordinates q with a constant, diagonal mass matrix (rigid

@@ -1,6 +1,6 @@
 """Virtual sensors on the twin: the sensor groups of the paper's Table 3, with noise, and ground truth.
 
-A :class:`~liftcore.twin.TwinResult` holds the noise-free outputs; :func:`measure` turns them into
+A :class:`~liftcore.physics.twin.TwinResult` holds the noise-free outputs; :func:`measure` turns them into
 sensor readings with configurable noise from a seeded generator, and :func:`trip_log` packs them
 with the ground truth (``true_*`` columns) into a :class:`~liftcore.io.TripLog`.
 """
@@ -15,9 +15,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .io import TripLog, TripMeta
-from .rails import Fault
-from .twin import TwinResult
+from liftcore.io import TripLog, TripMeta
+from liftcore.physics.rails import Fault
+from liftcore.physics.twin import TwinResult
 
 #: Table 3: sensor groups and the log channels they provide.
 SENSOR_GROUPS: dict[str, tuple[str, ...]] = {

@@ -1,13 +1,13 @@
 """Extended Kalman filtering of trips with an estimation model (the paper's Algorithm 1).
 
 The filter itself is the compiled whole-trip kernel ``ekf_run`` generated for each model (see
-:mod:`liftcore.codegen`): one call runs a trip. This module prepares what it needs from a trip
+:mod:`liftcore.codegen.numba_code`): one call runs a trip. This module prepares what it needs from a trip
 log: the model inputs (speed reference, virtual inputs from the twin, drive voltages or torque where
 the model takes them), the measurements of the chosen sensor set, the initial state (the model's
 static equilibrium at the trip's start height) and the tuning (Q, R, P0), and wraps the result.
 
 The filter knows nothing of lifts: a model is data (its compiled functions and names), and the
-unknown-input augmentation is a transformation of the model (:func:`liftcore.models.augment`).
+unknown-input augmentation is a transformation of the model (:func:`liftcore.estimation.family.augment`).
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ from typing import Mapping
 
 import numpy as np
 
-from .io import TripLog
-from .models import Model, ModelError, build_model
-from .params import LiftParams
-from .sensors import SensorNoise, default_noise
-from .twin import TwinResult, parameter_values
-from . import twin as _twin
+from liftcore.io import TripLog
+from liftcore.estimation.family import Model, ModelError, build_model
+from liftcore.physics.params import LiftParams
+from liftcore.physics.sensors import SensorNoise, default_noise
+from liftcore.physics.twin import TwinResult, parameter_values
+from liftcore.physics import twin as _twin
 
 #: Default process noise per step (variance), by state name; unknown inputs are random walks.
 DEFAULT_Q: dict[str, float] = {

@@ -1,7 +1,7 @@
 """The high-fidelity digital twin: every Table 1 state, compiled fixed-step simulation.
 
-The equations are those of :mod:`liftcore.equations` with every component on (:data:`TWIN`),
-compiled by :mod:`liftcore.codegen`. A trip starts from the static equilibrium at its start height
+The equations are those of :mod:`liftcore.physics.equations` with every component on (:data:`TWIN`),
+compiled by :mod:`liftcore.codegen.numba_code`. A trip starts from the static equilibrium at its start height
 (holding torque from the speed loop's integrator, brake released) and is driven by the speed
 reference ``w_ref`` sampled at the log rate (linear between samples, as a drive's reference is).
 
@@ -32,11 +32,11 @@ from typing import Sequence
 
 import numpy as np
 
-from . import codegen
-from .equations import TWIN, lift_model
-from .params import G as GRAVITY
-from .params import LiftParams
-from .rails import Fault, RailSet
+from liftcore.codegen import numba_code as codegen
+from liftcore.physics.equations import TWIN, lift_model
+from liftcore.physics.params import G as GRAVITY
+from liftcore.physics.params import LiftParams
+from liftcore.physics.rails import Fault, RailSet
 
 # Upper bound on |lambda|max * h, whatever the method's stability: at 1.0 the fastest mode (the
 # well-damped current loop) is resolved to a few per cent per step and hardly excited.
@@ -61,7 +61,7 @@ def compiled_twin() -> ModuleType:
 
 def warmup() -> None:
     """Generate and compile the twin (and run a tiny simulation so numba's cache is populated)."""
-    from .params import preset
+    from liftcore.physics.params import preset
     simulate_trip(preset("test-bench"), 0.4, 0.45, rate_hz=200.0, t_before=0.05, t_after=0.05)
 
 
@@ -317,7 +317,7 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
 def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,
                     t_before: float = 0.5, t_after: float = 0.5) -> np.ndarray:
     """Sheave speed reference (rad/s) of a jerk-limited ride from h0 to h1, sampled at rate_hz."""
-    from .profiles import MotionLimits, jerk_limited_profile
+    from liftcore.physics.profiles import MotionLimits, jerk_limited_profile
 
     lo, hi = params.motion.lowest, params.motion.highest
     for name, h in (("from-height", h0), ("to-height", h1)):

@@ -35,7 +35,7 @@ from typing import Iterable, Union
 import numba as nb
 import numpy as np
 
-from .params import LiftParams, RailGeometry
+from liftcore.physics.params import LiftParams, RailGeometry
 
 RAILS = ("cabin-left", "cabin-right", "cw-left", "cw-right")
 AXES = ("x", "y")

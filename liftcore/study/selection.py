@@ -2,8 +2,8 @@
 
 For every applicable (model, sensor set) pair (the exclusion rule of :meth:`Model.sensor_rows`):
 
-1. tune Q automatically on a training trip (:mod:`liftcore.tuning`);
-2. PBH worst condition number along the training trajectory (:mod:`liftcore.observability`);
+1. tune Q automatically on a training trip (:mod:`liftcore.estimation.tuning`);
+2. PBH worst condition number along the training trajectory (:mod:`liftcore.estimation.observability`);
 3. RMSE of each estimated unknown input against the twin's truth over several synthetic trips
    (loads, both directions, a rail fault), the twin run on healthy rails supplying the virtual
    inputs, as the service does;
@@ -17,7 +17,7 @@ For every applicable (model, sensor set) pair (the exclusion rule of :meth:`Mode
    breaks it but not the filter).
 
 The synthetic trips come from a :class:`StudyCondition`: the exact model (default), or a real lift
-drawn around it within documented tolerances (:mod:`liftcore.mismatch`), on the preset's machine
+drawn around it within documented tolerances (:mod:`liftcore.physics.mismatch`), on the preset's machine
 frame or a stiff one. :func:`paper_findings` judges the paper's five section-4.2 conclusions against
 the study's own figures; :func:`compare_studies` tabulates them across conditions.
 
@@ -40,17 +40,17 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from .estimation import run_ekf
-from .mismatch import FRAMES, Mismatch
-from .models import CATALOGUE, ModelError, build_model
-from .observability import pbh_along
-from .params import PRESETS, LiftParams, preset
-from .rails import JointMisalignment
-from .sensors import SENSOR_SETS, trip_log
-from .rails import RailSet
-from .twin import parameter_values, speed_reference
-from .twin import run as run_twin
-from .tuning import GRIDS, moving_mask, reduced_truth, tune
+from liftcore.estimation.ekf import run_ekf
+from liftcore.physics.mismatch import FRAMES, Mismatch
+from liftcore.estimation.family import CATALOGUE, ModelError, build_model
+from liftcore.estimation.observability import pbh_along
+from liftcore.physics.params import PRESETS, LiftParams, preset
+from liftcore.physics.rails import JointMisalignment
+from liftcore.physics.sensors import SENSOR_SETS, trip_log
+from liftcore.physics.rails import RailSet
+from liftcore.physics.twin import parameter_values, speed_reference
+from liftcore.physics.twin import run as run_twin
+from liftcore.estimation.tuning import GRIDS, moving_mask, reduced_truth, tune
 
 #: Sensor cost for continuous monitoring: the drive's own signals are free, cabin sensors cost,
 #: the support load cell more, the rope-tension cell is not an option in service (it may clash
@@ -66,8 +66,8 @@ class StudyCondition:
     """What the synthetic trips come from, against what the estimator believes.
 
     ``frame``: the preset's machine frame as built, or ``stiff`` (supports 20x stiffer, the same
-    damping ratios; :func:`liftcore.mismatch.stiff_frame`). ``mismatch``: the real lift drawn
-    around the model (:class:`liftcore.mismatch.Mismatch`; scale 0 is the exact model). The
+    damping ratios; :func:`liftcore.physics.mismatch.stiff_frame`). ``mismatch``: the real lift drawn
+    around the model (:class:`liftcore.physics.mismatch.Mismatch`; scale 0 is the exact model). The
     estimator and the digital twin that supplies the virtual inputs use :meth:`model_params`; the
     synthetic trips come from :meth:`lift_params`, read by sensors with the drawn calibration errors.
     """
@@ -735,7 +735,7 @@ def run_study(condition: StudyCondition | str, out: str | os.PathLike, *, models
     if per_lift is not None:
         results["lifts"] = per_lift
     _atomic_json(out / "results.json", results)
-    from .report import study_report
+    from liftcore.study.report import study_report
     (out / "report.html").write_text(study_report(results))
     return results
 

@@ -1,4 +1,4 @@
-"""The HTTP API, version 1. Routes parse, call a service, shape the answer; nothing else."""
+"""Trips: upload a trip log, list and read trips, the trip's friction-vs-height figure."""
 
 from __future__ import annotations
 
@@ -7,25 +7,21 @@ import logging
 import time
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import select
 
 from app import schemas
-from app.api.deps import Admin, Reader, SessionDep, StateDep, Uploader, Viewer
+from app.api.common import Cursor, Id, Limit
+from app.api.deps import SessionDep, StateDep, Uploader, Viewer
 from app.errors import Invalid, NotFound, PayloadTooLarge
-from app.jobs.reconciler import dispatch, dispatch_new
-from app.models import Job, Trip, utcnow
-from app.services import alarms, history, installations, trips
+from app.jobs.reconciler import dispatch_new
+from app.services import history, installations, trips
 from app.services.storage import Upload
 
 log = logging.getLogger(__name__)
 
-ERRORS = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
-router = APIRouter(prefix="/api/v1", responses=ERRORS)
+router = APIRouter(tags=["trips"])
 
-Id = Annotated[int, Path(ge=1, le=2**31 - 1)]
-Limit = Annotated[int, Query(ge=1, le=1000)]
 
 CONTENT_TYPES = {
     "application/vnd.apache.parquet": "parquet", "application/x-parquet": "parquet", "application/parquet": "parquet",
@@ -49,36 +45,6 @@ UPLOAD_BODY = {
 }
 
 
-def _inst(i) -> schemas.InstallationPublic:
-    return installations.to_public(i)
-
-
-# -- installations -------------------------------------------------------------------------------
-
-@router.post("/installations", status_code=201, response_model=schemas.InstallationPublic, tags=["installations"])
-def create_installation(body: schemas.InstallationCreate, s: SessionDep, who: Admin):
-    inst = installations.create(s, who, body)
-    s.commit()
-    return _inst(inst)
-
-
-@router.get("/installations", response_model=schemas.InstallationList, tags=["installations"])
-def list_installations(s: SessionDep, who: Reader, limit: Limit = 100, cursor: str | None = Query(None, max_length=200)):
-    rows, nxt = installations.list_(s, who, limit, cursor)
-    return schemas.InstallationList(items=[_inst(i) for i in rows], next_cursor=nxt)
-
-
-@router.get("/installations/{installation_id}", response_model=schemas.InstallationPublic, tags=["installations"])
-def read_installation(installation_id: Id, s: SessionDep, who: Reader):
-    return _inst(installations.get(s, who, installation_id))
-
-
-@router.patch("/installations/{installation_id}", response_model=schemas.InstallationPublic, tags=["installations"])
-def update_installation(installation_id: Id, body: schemas.InstallationUpdate, s: SessionDep, who: Admin):
-    inst = installations.update(s, who, installation_id, body)
-    s.commit()
-    return _inst(inst)
-
 
 # -- trips ------------------------------------------------------------------------------------------
 
@@ -96,7 +62,7 @@ class _Unsupported(Invalid):
 
 
 @router.post("/installations/{installation_id}/trips", status_code=202, response_model=schemas.UploadAccepted,
-             tags=["trips"], openapi_extra=UPLOAD_BODY)
+             openapi_extra=UPLOAD_BODY)
 async def upload_trip(
     installation_id: Id, request: Request, state: StateDep, who: Uploader,
     trip_id: Annotated[str | None, Query(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:-]+$",
@@ -109,6 +75,7 @@ async def upload_trip(
                                                    "(metadata extra.start_height_m)")] = None,
     format: Literal["parquet", "csv", "json"] | None = Query(None, description="default: from Content-Type"),
 ):
+    """Upload one trip log; it is stored durably and analysed in the background (202 with the job)."""
     t0 = time.perf_counter()
     m = state.metrics
     fmt = _format(request, format)
@@ -180,15 +147,17 @@ def _profile(p) -> schemas.ProfilePublic:
                                  estimated=p.estimated, twin=p.twin, deviation=p.deviation, measured=p.measured)
 
 
-@router.get("/installations/{installation_id}/trips", response_model=schemas.TripPage, tags=["trips"])
+@router.get("/installations/{installation_id}/trips", response_model=schemas.TripPage)
 def list_trips(installation_id: Id, s: SessionDep, who: Viewer, limit: Limit = 100,
-               cursor: str | None = Query(None, max_length=200)):
+               cursor: Cursor = None):
+    """List an installation's trips, newest first, paginated."""
     rows, nxt = trips.list_trips(s, who, installation_id, limit, cursor)
     return schemas.TripPage(items=[schemas.TripSummary.model_validate(t) for t in rows], next_cursor=nxt)
 
 
-@router.get("/installations/{installation_id}/trips/{trip_id}", response_model=schemas.TripPublic, tags=["trips"])
+@router.get("/installations/{installation_id}/trips/{trip_id}", response_model=schemas.TripPublic)
 def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
+    """One trip with its job, KPIs and friction-vs-height profiles."""
     trip = trips.get_trip(s, who, installation_id, trip_id)
     d = trips.trip_details(s, trip)
     return schemas.TripPublic(
@@ -199,95 +168,11 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         profiles=[_profile(p) for p in d["profiles"]])
 
 
-@router.get("/installations/{installation_id}/trips/{trip_id}/plot", response_model=schemas.Figure, tags=["plots"])
+@router.get("/installations/{installation_id}/trips/{trip_id}/plot", response_model=schemas.Figure)
 def plot_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
+    """The trip's friction-vs-height profiles as a Plotly figure."""
     trip = trips.get_trip(s, who, installation_id, trip_id)
     d = trips.trip_details(s, trip)
     return history.trip_figure(d["profiles"], f"trip {trip.trip_uid}")
 
 
-# -- KPIs, fleet, alarms ---------------------------------------------------------------------------------
-
-@router.get("/installations/{installation_id}/kpis", response_model=schemas.KpiPage, tags=["kpis"])
-def kpi_history(installation_id: Id, s: SessionDep, who: Viewer, since: dt.datetime | None = None,
-                until: dt.datetime | None = None, direction: schemas.Direction | None = None, limit: Limit = 100,
-                cursor: str | None = Query(None, max_length=200)):
-    rows, nxt = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction,
-                                    limit=limit, cursor=cursor)
-    return schemas.KpiPage(items=[schemas.KpiPublic.model_validate(r) for r in rows], next_cursor=nxt)
-
-
-@router.get("/installations/{installation_id}/kpis/plot", response_model=schemas.Figure, tags=["plots"])
-def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: dt.datetime | None = None,
-              until: dt.datetime | None = None, direction: schemas.Direction | None = None, limit: Limit = 1000):
-    inst = installations.get(s, who, installation_id)
-    rows, _ = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction, limit=limit)
-    return history.history_figure(rows, f"{inst.name}: deviation KPIs")
-
-
-@router.get("/fleet", response_model=schemas.Fleet, tags=["fleet"])
-def fleet(s: SessionDep, who: Viewer):
-    entries = history.fleet(s, who)
-    return schemas.Fleet(items=[schemas.FleetEntry(
-        installation=_inst(e["installation"]), condition=e["condition"],
-        latest=[schemas.KpiPublic.model_validate(k) for k in e["latest"]],
-        open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e["open_alarms"]]) for e in entries])
-
-
-@router.get("/alarms", response_model=list[schemas.AlarmPublic], tags=["alarms"])
-def list_alarms(s: SessionDep, who: Viewer, installation_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
-                status: schemas.AlarmStatus | None = None, limit: Limit = 100):
-    return [schemas.AlarmPublic.model_validate(a) for a in alarms.list_(s, who, installation_id, status, limit)]
-
-
-@router.post("/alarms/{alarm_id}/acknowledge", response_model=schemas.AlarmPublic, tags=["alarms"])
-def acknowledge_alarm(alarm_id: Id, s: SessionDep, who: Viewer):
-    a = alarms.transition(s, who, alarm_id, "acknowledge")
-    s.commit()
-    return schemas.AlarmPublic.model_validate(a)
-
-
-@router.post("/alarms/{alarm_id}/resolve", response_model=schemas.AlarmPublic, tags=["alarms"])
-def resolve_alarm(alarm_id: Id, s: SessionDep, who: Viewer):
-    a = alarms.transition(s, who, alarm_id, "resolve")
-    s.commit()
-    return schemas.AlarmPublic.model_validate(a)
-
-
-# -- jobs -------------------------------------------------------------------------------------------------
-
-def _get_job(s, who, job_id: int) -> Job:
-    job = s.scalar(select(Job).where(Job.id == job_id, Job.tenant_id == who.tenant_id))
-    if job is not None and who.installation_id is not None:
-        trip = s.get(Trip, job.trip_id)
-        if trip.installation_id != who.installation_id:
-            job = None
-    if job is None:
-        raise NotFound(f"job {job_id} not found")
-    return job
-
-
-@router.get("/jobs", response_model=schemas.JobPage, tags=["jobs"])
-def list_jobs(s: SessionDep, who: Reader, status: schemas.JobStatus | None = None, limit: Limit = 100,
-              cursor: str | None = Query(None, max_length=200)):
-    rows, nxt = trips.list_jobs(s, who, status, limit, cursor)
-    return schemas.JobPage(items=[_job(j) for j in rows], next_cursor=nxt)
-
-
-@router.get("/jobs/{job_id}", response_model=schemas.JobPublic, tags=["jobs"])
-def read_job(job_id: Id, s: SessionDep, who: Reader):
-    return _job(_get_job(s, who, job_id))
-
-
-@router.post("/jobs/{job_id}/retry", status_code=202, response_model=schemas.JobPublic, tags=["jobs"])
-def retry_job(job_id: Id, s: SessionDep, state: StateDep, who: Admin):
-    job = _get_job(s, who, job_id)
-    if job.status != "failed":
-        raise Invalid(f"job {job_id} is {job.status}; only failed jobs can be retried")
-    # The last error stays on the row until the retry succeeds; attempts start over.
-    job.status, job.attempts, job.worker_id, job.lease_until, job.dispatched_at = "queued", 0, None, None, None
-    job.updated_at = utcnow()
-    s.commit()
-    dispatch(state.sessions, state.queue, [job.id])
-    s.refresh(job)
-    return _job(job)

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .io import TripLog
-from .params import LiftParams
+from liftcore.io import TripLog
+from liftcore.physics.params import LiftParams
 
 #: Groups of tolerances, for ablations (``Mismatch(groups=...)``).
 GROUPS = ("masses", "rope", "support", "drive", "controller", "sensors")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import html
 import math
 
-from .models import CATALOGUE
-from .sensors import SENSOR_SETS
+from liftcore.estimation.family import CATALOGUE
+from liftcore.physics.sensors import SENSOR_SETS
 
 
 def _color(value: float | None, lo: float, hi: float, reverse: bool = False) -> str:

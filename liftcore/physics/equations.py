@@ -24,7 +24,7 @@ from typing import Literal
 
 import sympy as sp
 
-from .symbolic import (ModelBuilder, RailMu, RailOffset, SymbolicModel, smooth_contact, smooth_max0,
+from liftcore.codegen.symbolic import (ModelBuilder, RailMu, RailOffset, SymbolicModel, smooth_contact, smooth_max0,
                        smooth_max0_energy)
 
 GRAVITY = 9.80665
@@ -39,7 +39,7 @@ class LiftModelConfig:
     The paper's groups (Table 2) map onto these switches: a ``controller``; b ``motor="dq"``;
     c ``motor="q"``; d ``machine_set="vertical"``; e ``vertical``; f the sheave (always present);
     g/h cabin/counterweight friction as inputs (augmented to unknown inputs by
-    ``liftcore.models``); i ``torque_input``. The twin has everything on, with lateral 6-DOF bodies
+    ``liftcore.estimation.family``); i ``torque_input``. The twin has everything on, with lateral 6-DOF bodies
     whose friction emerges from shoe contact.
     """
 

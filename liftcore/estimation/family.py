@@ -1,7 +1,7 @@
 """The estimation model family, generated from the twin's own component equations.
 
 Groups (the paper's Table 2) are switched on and off when a model is built
-(:func:`build_model`); the equations come from :func:`liftcore.equations.lift_model`, so there is
+(:func:`build_model`); the equations come from :func:`liftcore.physics.equations.lift_model`, so there is
 no second hand-written copy of the physics. A switched-off group gets an explicit substitute:
 
 ==========  =============================================  =========================================
@@ -34,10 +34,10 @@ from typing import Iterable
 import numpy as np
 import sympy as sp
 
-from . import codegen
-from .equations import LiftModelConfig, lift_model
-from .sensors import SENSOR_GROUPS, SENSOR_SETS
-from .symbolic import SymbolicModel
+from liftcore.codegen import numba_code as codegen
+from liftcore.physics.equations import LiftModelConfig, lift_model
+from liftcore.physics.sensors import SENSOR_GROUPS, SENSOR_SETS
+from liftcore.codegen.symbolic import SymbolicModel
 
 GROUPS: dict[str, str] = {
     "a": "control (x_s, x_q, x_d)",
@@ -240,7 +240,7 @@ class Model:
         return out if sensor_set is None else out[self.sensor_rows(sensor_set).rows]
 
     def parameters(self, values: dict[str, float]) -> np.ndarray:
-        """The parameter vector from a name -> value map (``liftcore.twin.parameter_values``)."""
+        """The parameter vector from a name -> value map (``liftcore.physics.twin.parameter_values``)."""
         missing = [n for n in self.param_names if n not in values]
         if missing:
             raise ModelError(f"no value for parameter(s) {missing} of model {self.name}")

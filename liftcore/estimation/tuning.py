@@ -3,7 +3,7 @@
 1. Q0 is diagonal. ``basis="magnitude"`` is the paper's rule: each state's standard deviation per
    step 1 % of that state's magnitude along the true trajectory (we read "covariance ... 1 % of the
    magnitude" as a standard deviation, which keeps Q0 in the states' units squared).
-   ``basis="engineered"`` starts instead from :data:`liftcore.estimation.DEFAULT_Q`, which puts the
+   ``basis="engineered"`` starts instead from :data:`liftcore.estimation.ekf.DEFAULT_Q`, which puts the
    process noise on the unknown inputs (random walks) and almost none on states the reduced model
    predicts well. On our twin the paper's rule gives the sheave angle (~40 rad) and the friction
    (~30 N) comparable noise and leaves every friction estimate sluggish (see the study notes).
@@ -11,7 +11,7 @@
 3. The chosen epsilon minimises the mismatch between the filter's estimated variances and the real
    error variances (from the synthetic truth): the mean over states of |log10(P_est / P_real)|.
 
-R comes from the sensors' noise alone (:func:`liftcore.estimation.measurement_variance`).
+R comes from the sensors' noise alone (:func:`liftcore.estimation.ekf.measurement_variance`).
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .estimation import EKFResult, Tuning, run_ekf
-from .io import TripLog
-from .models import Model
-from .params import LiftParams
-from .twin import TwinResult, parameter_values
+from liftcore.estimation.ekf import EKFResult, Tuning, run_ekf
+from liftcore.io import TripLog
+from liftcore.estimation.family import Model
+from liftcore.physics.params import LiftParams
+from liftcore.physics.twin import TwinResult, parameter_values
 
 DEFAULT_GRID = tuple(float(e) for e in np.logspace(-6, 2, 9))
 
@@ -57,7 +57,7 @@ def reduced_truth(model: Model, result: TwinResult) -> np.ndarray:
 def q0(model: Model, truth: np.ndarray, basis: str = "magnitude", floor: float = 1e-9) -> dict[str, float]:
     """Q0 per step: ``magnitude`` (1 % of each state's largest magnitude)², or ``engineered``."""
     if basis == "engineered":
-        from .estimation import DEFAULT_Q
+        from liftcore.estimation.ekf import DEFAULT_Q
         return {s: DEFAULT_Q[s] for s in model.state_names}
     if basis != "magnitude":
         raise ValueError(f"Q0 basis must be 'magnitude' or 'engineered', got {basis!r}")

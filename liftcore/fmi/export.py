@@ -2,15 +2,15 @@
 
 :func:`export_fmu` builds one ``.fmu``:
 
-* the model's C code from :mod:`liftcore.ccode` (the equations of :mod:`liftcore.equations`,
+* the model's C code from :mod:`liftcore.codegen.c_code` (the equations of :mod:`liftcore.physics.equations`,
   the CSE and the rail functions of the numba simulator), wrapped in the fmi2 functions below;
 * ``modelDescription.xml``: the states (``state.<name>``, start values = the static equilibrium
-  at the start height, :func:`liftcore.twin.equilibrium`, so the FMU starts at rest) and their
+  at the start height, :func:`liftcore.physics.twin.equilibrium`, so the FMU starts at rest) and their
   derivatives; the inputs (``w_ref``, the sheave speed reference in rad/s, for the twin); every
   output of the model (``f_rope_cabin``, ``a_cabin``, ``f_fric_cabin``, ``z_cabin``, ``i_q``, ...);
   every model parameter with its value for the preset and load
-  (:func:`liftcore.twin.parameter_values`), and the rail tables of
-  :meth:`liftcore.rails.RailSet.tables` as parameters (``rail.fault[k].*``: ``FAULT_ROWS`` rows,
+  (:func:`liftcore.physics.twin.parameter_values`), and the rail tables of
+  :meth:`liftcore.physics.rails.RailSet.tables` as parameters (``rail.fault[k].*``: ``FAULT_ROWS`` rows,
   unused rows have ``rail = -1``; ``rail.<rail>.mu[k]``, ... per rail);
 * ``binaries/linux64/<id>.so`` compiled with the system C compiler (``$CC`` or ``gcc``) against the
   FMI 2.0 headers that FMPy ships (``fmpy/c-code``; or ``$LIFTMON_FMI2_HEADERS``), and the
@@ -20,7 +20,7 @@ Start values belong to the preset, load and faults the FMU was exported with: se
 faults and the states no longer start in equilibrium (export again instead). Parameters are
 ``fixed`` (set before initialization). No event indicators, no directional derivatives.
 
-``--model`` other than ``twin``: a catalogue entry of :mod:`liftcore.models` (``x5np``, ``x1``, ...)
+``--model`` other than ``twin``: a catalogue entry of :mod:`liftcore.estimation.family` (``x5np``, ``x1``, ...)
 or a group string, built *without* the unknown-input augmentation: the friction (and torque)
 inputs of those models are FMU inputs. The start equilibrium needs groups a and e (control and
 vertical dynamics).
@@ -47,11 +47,13 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from . import ccode, codegen, twin
-from .equations import TWIN, lift_model
-from .params import preset
-from .rails import RAILS, Fault, RailSet
-from .symbolic import SymbolicModel
+from liftcore.codegen import c_code as ccode
+from liftcore.codegen import numba_code as codegen
+from liftcore.physics import twin
+from liftcore.physics.equations import TWIN, lift_model
+from liftcore.physics.params import preset
+from liftcore.physics.rails import RAILS, Fault, RailSet
+from liftcore.codegen.symbolic import SymbolicModel
 
 FMI_PLATFORM = "linux64"
 FAULT_ROWS = 8  # rail faults an FMU can hold (rows of the fault table)
@@ -110,7 +112,7 @@ def model_for(name: str) -> tuple[SymbolicModel, ModuleType]:
     """The symbolic model and its compiled (numba) module: ``twin``, a catalogue name or groups."""
     if name == "twin":
         return lift_model(TWIN), twin.compiled_twin()
-    from . import models
+    from liftcore.estimation import family as models
 
     groups = models.CATALOGUE.get(name, name)
     gs = models._parse_groups(groups)
@@ -239,12 +241,12 @@ def variables(em: ExportedModel, ft_rows: int = FAULT_ROWS) -> tuple[Layout, lis
         out.append(Variable(n, lay.off_y + i, "output", "continuous", description=OUTPUT_DOCS.get(n, "output")))
     for i, n in enumerate(em.module.PARAM_NAMES):
         out.append(Variable(n, lay.off_p + i, "parameter", "fixed", "exact", float(em.p[i]),
-                            description="model parameter (liftcore.twin.parameter_values)"))
+                            description="model parameter (liftcore.physics.twin.parameter_values)"))
     for k in range(ft_rows):
         for j, f in enumerate(FAULT_FIELDS):
             out.append(Variable(f"rail.fault[{k + 1}].{f}", lay.off_ft + ccode.FAULT_COLUMNS * k + j,
                                 "parameter", "fixed", "exact", float(FT[k, j]),
-                                description=("rail fault table row (liftcore.rails.RailSet.tables); "
+                                description=("rail fault table row (liftcore.physics.rails.RailSet.tables); "
                                              "rail -1 = unused") if j == 0 else ""))
     for r, rail in enumerate(RAILS):
         rid = rail.replace("-", "_")
@@ -270,7 +272,7 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
         "fmiVersion": "2.0", "modelName": identifier, "guid": guid,
         "description": (f"liftmon {em.name} on preset {em.info['preset']}, load {em.info['load_kg']:g} kg, "
                         f"starting at rest at {em.start_height:g} m"),
-        "generationTool": "liftmon (liftcore.fmu)", "variableNamingConvention": "structured",
+        "generationTool": "liftmon (liftcore.fmi.export)", "variableNamingConvention": "structured",
         "numberOfEventIndicators": "0"})
     me = ET.SubElement(root, "ModelExchange", {
         "modelIdentifier": identifier, "needsExecutionTool": "false",
@@ -319,7 +321,7 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
 # --- the fmi2 functions in C ----------------------------------------------------------------------
 
 _FMI2_C = r"""
-/* ---- FMI 2.0 Model Exchange interface (liftcore.fmu) ---------------------------------------- */
+/* ---- FMI 2.0 Model Exchange interface (liftcore.fmi.export) ---------------------------------------- */
 #include <stdlib.h>
 #include <string.h>
 #include <stdio.h>

@@ -1,0 +1,9 @@
+"""Estimation: the reduced model family, the EKF, observability and tuning.
+
+``family`` (the models x1-x13 and x5np of Table 2, generated from the twin's equations by switching
+groups off, with the unknown-input augmentation), ``ekf`` (Algorithm 1 over a whole trip, compiled),
+``observability`` (the PBH test along a trajectory) and ``tuning`` (the Figure 4 procedure for Q).
+
+May import ``liftcore.codegen``, ``liftcore.physics`` and ``liftcore.io``; never study, fmi or the
+service.
+"""

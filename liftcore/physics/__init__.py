@@ -1,0 +1,9 @@
+"""The lift itself: parameters, rides, rails, the equations written once, and the digital twin.
+
+``params`` (presets ``test-bench``, ``mid-rise``), ``profiles`` (jerk-limited rides), ``rails``
+(segments, joints, faults, mu_eq(h)), ``equations`` (the lift's component equations, written once),
+``twin`` (the compiled high-fidelity simulator), ``sensors`` (Table 3's sensor groups and their
+noise) and ``mismatch`` (real lifts drawn around a preset within tolerances).
+
+May import ``liftcore.codegen`` and ``liftcore.io``; never estimation, study, fmi or the service.
+"""

@@ -8,7 +8,7 @@ covariance prediction and the update are filterpy's own.
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from liftcore.linear_model import NO_RAILS
+from .linear_model import NO_RAILS
 
 
 def run_filterpy(model, sensor_set, x0, P0, Q, R, U, Z, p, dt, n_sub, n):

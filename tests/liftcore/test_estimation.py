@@ -22,8 +22,8 @@ from liftcore.estimation.family import ModelError
 from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment
 
-from liftcore.filterpy_reference import run_filterpy
-from liftcore.linear_model import NO_RAILS, oscillator_module, parameters
+from .filterpy_reference import run_filterpy
+from .linear_model import NO_RAILS, oscillator_module, parameters
 
 
 @pytest.fixture(scope="module")

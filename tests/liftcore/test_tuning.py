@@ -8,7 +8,7 @@ from liftcore.estimation import family as models
 from liftcore.estimation import tuning
 from liftcore.estimation.tuning import covariance_mismatch, q0, sweep
 
-from liftcore.linear_model import NO_RAILS, oscillator_module, parameters
+from .linear_model import NO_RAILS, oscillator_module, parameters
 
 
 class _Run:

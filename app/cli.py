@@ -10,8 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -31,6 +29,8 @@ def _settings(args: argparse.Namespace):
         over["database_url"] = args.database_url
     if getattr(args, "redis_url", None):
         over["redis_url"] = args.redis_url
+    if getattr(args, "shutdown_timeout", None) is not None:
+        over["shutdown_timeout_s"] = args.shutdown_timeout
     return get_settings(**over)
 
 
@@ -40,13 +40,19 @@ def _service_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--redis-url", help="dispatch through Redis (default: $LIFTMON_REDIS_URL, else SqliteHuey)")
 
 
+def _shutdown_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--shutdown-timeout", type=float, metavar="SECONDS",
+                   help="on SIGTERM/SIGINT, running jobs finish or are handed back and the process exits within "
+                        "this; then what is left is killed (default $LIFTMON_SHUTDOWN_TIMEOUT_S or 30)")
+
+
 def _export_env(args: argparse.Namespace) -> None:
     """Hand command-line service options to child processes (workers) through the environment."""
     for opt, env in (("data_dir", "LIFTMON_DATA_DIR"), ("database_url", "LIFTMON_DATABASE_URL"),
-                     ("redis_url", "LIFTMON_REDIS_URL")):
+                     ("redis_url", "LIFTMON_REDIS_URL"), ("shutdown_timeout", "LIFTMON_SHUTDOWN_TIMEOUT_S")):
         v = getattr(args, opt, None)
         if v:
-            os.environ[env] = str(Path(v).resolve()) if opt == "data_dir" else v
+            os.environ[env] = str(Path(v).resolve()) if opt == "data_dir" else str(v)
 
 
 def _logging(level: str = "INFO") -> None:
@@ -109,99 +115,24 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 
 # -- worker -----------------------------------------------------------------------------------------------
 
-def warmup() -> None:
-    """Compile/load the numba code (twin, then estimator) before taking work, so the first job is not
-    slow. Each module's ``warmup`` is optional (guarded) and a failing one is logged, not fatal."""
-    import importlib
-
-    for name in ("liftcore.physics.twin", "liftcore.estimation.ekf"):
-        try:
-            mod = importlib.import_module(name)
-        except ImportError:
-            continue
-        if not hasattr(mod, "warmup"):
-            continue
-        t0 = time.perf_counter()
-        try:
-            mod.warmup()
-        except Exception:  # a broken model must not keep the worker from recording jobs' errors
-            log.exception("%s.warmup failed", name)
-            continue
-        log.info("%s warmed up in %.1f s", name, time.perf_counter() - t0)
-
-
-def run_worker(settings, threads: int) -> int:
-    from app.jobs.queue import Queue
-    from app.jobs.reconciler import ReconcilerThread
-    from app.jobs.runner import JobContext
-
-    if settings.warmup:
-        warmup()
-    ctx = JobContext.create(settings)
-    queue = Queue(settings)
-    queue.context = ctx
-    log.info("worker %s: queue %s, analysis %s, %d thread(s)", ctx.worker_id, queue.backend, ctx.analysis_name,
-             threads)
-    rec = ReconcilerThread(ctx.sessions, queue, settings)
-    rec.start()
-    consumer = queue.huey.create_consumer(workers=threads, worker_type="thread", periodic=False,
-                                          initial_delay=0.05, max_delay=1.0, backoff=1.5)
-    try:
-        consumer.run()
-    finally:
-        rec.stop.set()
-        ctx.engine.dispose()
-    return 0
-
-
 def cmd_worker(args: argparse.Namespace) -> int:
+    from app.jobs.worker import run_worker
+
     # Small matrices get ~30x slower with threaded BLAS; the variable must be set before numpy loads,
     # so re-exec once with it when we were started without it.
     if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
         os.environ["OPENBLAS_NUM_THREADS"] = "1"
         _export_env(args)
         argv = [sys.executable, "-m", "app.cli", "worker"] + (["--threads", str(args.threads)] if args.threads else [])
+        argv += ["--supervisor-pid", str(args.supervisor_pid)] if args.supervisor_pid else []
         os.execv(sys.executable, argv)
     _export_env(args)
     _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
     settings = _settings(args)
-    return run_worker(settings, args.threads or settings.worker_threads)
+    return run_worker(settings, args.threads or settings.worker_threads, supervisor_pid=args.supervisor_pid)
 
 
 # -- serve ------------------------------------------------------------------------------------------------
-
-class _Workers(threading.Thread):
-    """Starts N worker processes and restarts any that exits until stopped."""
-
-    def __init__(self, n: int, env: dict[str, str]):
-        super().__init__(daemon=True, name="worker-supervisor")
-        self.n, self.env = n, env
-        self.procs: list[subprocess.Popen] = []
-        self.stopping = threading.Event()
-
-    def _spawn(self) -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], env=self.env)
-
-    def run(self) -> None:
-        self.procs = [self._spawn() for _ in range(self.n)]
-        while not self.stopping.wait(1.0):
-            for i, p in enumerate(self.procs):
-                if p.poll() is not None and not self.stopping.is_set():
-                    log.warning("worker pid %s exited with %s; restarting", p.pid, p.returncode)
-                    self.procs[i] = self._spawn()
-
-    def stop(self) -> None:
-        self.stopping.set()
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)  # huey: finish the running task, then exit
-        deadline = time.monotonic() + 20
-        for p in self.procs:
-            try:
-                p.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-
 
 def _seed_demo(settings, args: argparse.Namespace) -> None:
     """For `serve --demo`: once the API answers, create an admin key for tenant 'demo' (printed once)
@@ -236,9 +167,8 @@ def _seed_demo(settings, args: argparse.Namespace) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from app.db import migrate
+    from app.jobs import supervisor
 
     _export_env(args)
     _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
@@ -248,19 +178,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         migrate(url)
     n = settings.workers if args.workers is None else args.workers
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "LIFTMON_DATA_DIR": str(settings.data_dir)}
-    sup = _Workers(n, env)
-    sup.start()
     if args.demo:
         threading.Thread(target=_seed_demo, args=(settings, args), daemon=True, name="demo").start()
+    host, port = args.host or settings.host, args.port or settings.port
     log.info("liftmon: API on http://%s:%s (docs at /docs), %d worker process(es), data in %s",
-             args.host or settings.host, args.port or settings.port, n, settings.data_dir)
-    try:
-        uvicorn.run("app.main:create_app", factory=True, host=args.host or settings.host,
-                    port=args.port or settings.port, log_level=settings.log_level,
-                    workers=args.api_processes or settings.api_processes)
-    finally:
-        sup.stop()
-    return 0
+             host, port, n, settings.data_dir)
+    return supervisor.serve(settings, host=host, port=port, workers=n,
+                            api_processes=args.api_processes or settings.api_processes,
+                            shutdown_timeout_s=settings.shutdown_timeout_s, env=env)
 
 
 # -- upload -----------------------------------------------------------------------------------------------
@@ -423,6 +348,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     w = sub.add_parser("worker", help="run a job worker (any number, on any machine)")
     w.add_argument("--threads", type=int, help="concurrent jobs in this process (default $LIFTMON_WORKER_THREADS or 1)")
+    _shutdown_option(w)
+    w.add_argument("--supervisor-pid", type=int, help=argparse.SUPPRESS)  # set by `serve`: exit when it dies
     _service_options(w)
     w.set_defaults(func=cmd_worker)
 
@@ -435,6 +362,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--demo", action="store_true",
                    help="also seed a demo fleet (some installations with rail faults) through the API")
     s.add_argument("--demo-trips", type=int, default=6, metavar="N", help="trips per demo installation")
+    _shutdown_option(s)
     _service_options(s)
     s.set_defaults(func=cmd_serve)
 

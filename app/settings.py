@@ -35,6 +35,9 @@ class Settings(BaseSettings):
     worker_threads: int = Field(1, ge=1, description="Jobs run concurrently inside one worker process.")
     workers: int = Field(2, ge=0, description="Worker processes started by `liftmon serve`.")
     api_processes: int = Field(1, ge=1, description="API server processes started by `liftmon serve`.")
+    shutdown_timeout_s: float = Field(30.0, gt=0, description="On SIGTERM/SIGINT, `liftmon serve` and "
+                                      "`liftmon worker` exit within this: running jobs finish or are handed "
+                                      "back to the queue, then processes still alive are killed.")
     analysis: str | None = Field(
         None,
         description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip.",

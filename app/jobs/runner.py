@@ -5,8 +5,10 @@ State machine of ``jobs.status``::
 
     queued --claim--> running --results+done (one transaction)--> done
                          |--exception--> failed --(API retry)--> queued
-                         '--lease expired (worker died)--> queued by the reconciler (or failed
-                            after max_attempts claims)
+                         |--lease expired (worker died)--> queued by the reconciler (or failed
+                         |   after max_attempts claims)
+                         '--worker shutting down--> queued again at once (hand_back; the attempt
+                             is not counted)
 """
 
 from __future__ import annotations
@@ -55,7 +57,13 @@ class JobContext:
     worker_id: str
     analysis: AnalysisFn
     analysis_name: str
+    #: set when the worker shuts down: no new claims from then on (see :func:`hand_back`)
     stop: threading.Event = field(default_factory=threading.Event)
+    #: jobs this process holds (or is about to claim): job id -> the worker id the lease is under
+    running: dict[int, str] = field(default_factory=dict)
+    #: job ids dequeued after ``stop`` and so not claimed; the shutdown dispatches them again
+    declined: list[int] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
     @classmethod
     def create(cls, settings: Settings, engine: Engine | None = None) -> "JobContext":
@@ -201,10 +209,42 @@ def _fail(ctx: JobContext, job_id: int, worker_id: str, error: str) -> None:
                   .execution_options(synchronize_session=False))
 
 
+def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
+    """Give a running job back (the worker is shutting down): ``running`` -> ``queued`` under the same
+    condition as every other transition (we still hold it), with the claim's attempt not counted (the
+    job did not fail, we stopped it). Results computed later by this process are then discarded by
+    :func:`_finish`'s condition, so the job is done once, by whoever claims it next. False when the
+    job is no longer ours (it finished, or its lease was taken over)."""
+    now = utcnow()
+    with session_scope(ctx.sessions) as s:
+        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                        .values(status="queued", attempts=Job.attempts - 1, worker_id=None, lease_until=None,
+                                heartbeat_at=None, dispatched_at=None, started_at=None, updated_at=now,
+                                error=f"handed back by worker {worker_id} at shutdown; re-dispatched")
+                        .execution_options(synchronize_session=False))
+        return res.rowcount == 1
+
+
 def run_job(ctx: JobContext, job_id: int) -> str:
     """Run job ``job_id`` if we can claim it. Returns 'done', 'failed', 'skipped' (not claimable:
-    done, failed, or held by a live worker) or 'lost' (our lease was taken over meanwhile)."""
+    done, failed, or held by a live worker; or this worker is stopping) or 'lost' (our lease was taken
+    over meanwhile, or the job was handed back at shutdown)."""
     worker_id = f"{ctx.worker_id}:{threading.get_ident() % 100000}"
+    # Registered before the claim, under the lock the shutdown takes: a job is either declined here
+    # or visible to the shutdown's hand-back, never neither.
+    with ctx.lock:
+        if ctx.stop.is_set():
+            ctx.declined.append(job_id)
+            return "skipped"
+        ctx.running[job_id] = worker_id
+    try:
+        return _run_claimed(ctx, job_id, worker_id)
+    finally:
+        with ctx.lock:
+            ctx.running.pop(job_id, None)
+
+
+def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     if not claim(ctx, job_id, worker_id):
         return "skipped"
     hb = _Heartbeat(ctx, job_id, worker_id)
@@ -219,7 +259,8 @@ def run_job(ctx: JobContext, job_id: int) -> str:
             _fail(ctx, job_id, worker_id, f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
             return "failed"
         if hb.lost or not _finish(ctx, job_id, worker_id, trip, inst, analysis):
-            log.warning("job %s: lease lost to another worker; results discarded", job_id)
+            log.warning("job %s: %s; results discarded", job_id,
+                        "handed back at shutdown" if ctx.stop.is_set() else "lease lost to another worker")
             return "lost"
         log.info("job %s done in %.3f s", job_id, time.perf_counter() - t0)
         return "done"

@@ -1,0 +1,169 @@
+"""A worker process (``liftmon worker``): huey consumer threads running jobs, a reconciler, and the
+shutdown that never loses or doubles a job.
+
+On SIGTERM or SIGINT (systemd, Docker, Kubernetes, the ``serve`` supervisor, Ctrl+C) the worker
+
+1. takes no new job (the consumer stops dequeuing; a message dequeued meanwhile is declined);
+2. lets its running jobs finish until ``shutdown_timeout_s`` minus a reserve for the next steps;
+3. hands back the jobs still running (:func:`app.jobs.runner.hand_back`: ``queued`` again, the
+   attempt not counted) and dispatches them, so another worker or the next start claims them;
+   whatever this process computes for them afterwards is discarded by the lease condition;
+4. exits 0.
+
+A second signal skips step 2. Started by ``serve`` (``--supervisor-pid``), the worker also stops when
+the supervisor dies, however it dies (parent-death signal plus a liveness check each second), and
+then skips step 2 as well: nobody supervises it any more. A hang in step 3 (database unreachable) is
+ended by an alarm whose default action kills the process; the leases then expire as after SIGKILL.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import math
+import os
+import signal
+import threading
+import time
+
+from huey.consumer import Consumer
+
+from app.settings import Settings
+
+log = logging.getLogger("liftmon.worker")
+
+#: share of the shutdown bound (at most this many seconds) kept for handing back and exiting
+HAND_BACK_RESERVE_S = 5.0
+
+
+def warmup() -> None:
+    """Compile/load the numba code (twin, then estimator) before taking work, so the first job is not
+    slow. Each module's ``warmup`` is optional (guarded) and a failing one is logged, not fatal."""
+    for name in ("liftcore.physics.twin", "liftcore.estimation.ekf"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        if not hasattr(mod, "warmup"):
+            continue
+        t0 = time.perf_counter()
+        try:
+            mod.warmup()
+        except Exception:  # a broken model must not keep the worker from recording jobs' errors
+            log.exception("%s.warmup failed", name)
+            continue
+        log.info("%s warmed up in %.1f s", name, time.perf_counter() - t0)
+
+
+class _Consumer(Consumer):
+    """huey's consumer without its signal handlers: this process's shutdown is :func:`run_worker`'s."""
+
+    def _set_signal_handlers(self) -> None:
+        pass
+
+
+class _StopRequest:
+    """SIGTERM/SIGINT recorded for the main thread; a second one makes the stop urgent."""
+
+    def __init__(self) -> None:
+        self.requested = threading.Event()
+        self.urgent = threading.Event()
+        self.reason = ""
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.requested.is_set():
+            self.urgent.set()
+        self.reason = self.reason or signal.Signals(signum).name
+        self.requested.set()
+
+
+def drain_deadline(start: float, shutdown_timeout_s: float) -> float:
+    """Until when running jobs may finish: the bound less a reserve for handing back and exiting."""
+    return start + shutdown_timeout_s - min(HAND_BACK_RESERVE_S, 0.25 * shutdown_timeout_s)
+
+
+def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = None) -> int:
+    from app.jobs.queue import Queue
+    from app.jobs.reconciler import ReconcilerThread, dispatch
+    from app.jobs.runner import JobContext, hand_back
+    from app.jobs.supervisor import attach_to_supervisor
+
+    stop = _StopRequest()
+    parent = attach_to_supervisor(supervisor_pid)
+
+    def orphaned() -> bool:
+        return parent is not None and parent.orphaned()
+
+    if orphaned():
+        log.warning("supervisor (pid %s) already gone; not starting", supervisor_pid)
+        return 0
+    if settings.warmup:
+        warmup()
+    if stop.requested.is_set() or orphaned():
+        return 0
+    ctx = JobContext.create(settings)
+    queue = Queue(settings)
+    queue.context = ctx
+    log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s", ctx.worker_id, queue.backend,
+             ctx.analysis_name, threads, settings.shutdown_timeout_s)
+    rec = ReconcilerThread(ctx.sessions, queue, settings)
+    rec.start()
+    consumer = _Consumer(queue.huey, workers=threads, worker_type="thread", periodic=False,
+                         initial_delay=0.05, max_delay=1.0, backoff=1.5)
+    consumer.start()
+    next_health = time.monotonic() + 10
+    while not stop.requested.wait(1.0):  # the 1 s poll is also the parent-liveness check
+        if orphaned():
+            stop.reason = f"supervisor pid {supervisor_pid} died"
+            stop.urgent.set()
+            break
+        if time.monotonic() >= next_health:
+            consumer.check_worker_health()
+            next_health = time.monotonic() + 10
+    if orphaned():
+        stop.urgent.set()
+
+    # -- shutdown ---------------------------------------------------------------------------------------
+    t0 = time.monotonic()
+    # the kernel ends us if anything below hangs (SIGALRM's default action, no Python code needed)
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.alarm(max(1, math.ceil(settings.shutdown_timeout_s)))
+    with ctx.lock:
+        ctx.stop.set()
+        busy = list(ctx.running)
+    consumer.stop_flag.set()
+    log.info("worker stopping (%s): %s", stop.reason,
+             f"job(s) {busy} running, finishing or handing back" if busy else "no job running")
+    until = t0 if stop.urgent.is_set() else drain_deadline(t0, settings.shutdown_timeout_s)
+    huey_threads = [t for _, t in consumer.worker_threads]
+    while time.monotonic() < until and not stop.urgent.is_set() and not orphaned():
+        if not any(t.is_alive() for t in huey_threads):
+            break
+        time.sleep(0.05)
+    with ctx.lock:
+        held = dict(ctx.running)
+        declined = list(ctx.declined)
+    handed = []
+    for job_id, worker_id in held.items():
+        try:
+            if hand_back(ctx, job_id, worker_id):
+                handed.append(job_id)
+        except Exception:  # database down: the lease expires and the reconciler requeues it
+            log.warning("could not hand back job %s; its lease will expire", job_id, exc_info=True)
+    again = handed + [j for j in declined if j not in handed]
+    if again:
+        dispatch(ctx.sessions, queue, again)
+    rec.stop.set()
+    log.info("worker stopped in %.2f s; handed back %s%s", time.monotonic() - t0, handed or "none",
+             f", re-dispatched declined {declined}" if declined else "")
+    busy_threads = any(t.is_alive() for t in huey_threads)
+    ctx.engine.dispose()
+    queue.close()
+    if busy_threads:
+        # a job thread is still computing what we handed back: end the process without waiting for it
+        logging.shutdown()
+        os._exit(0)
+    signal.alarm(0)
+    return 0

@@ -116,6 +116,7 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 # -- worker -----------------------------------------------------------------------------------------------
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    from app.jobs.supervisor import exit_process
     from app.jobs.worker import run_worker
 
     # Small matrices get ~30x slower with threaded BLAS; the variable must be set before numpy loads,
@@ -129,7 +130,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     _export_env(args)
     _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
     settings = _settings(args)
-    return run_worker(settings, args.threads or settings.worker_threads, supervisor_pid=args.supervisor_pid)
+    exit_process(run_worker(settings, args.threads or settings.worker_threads, supervisor_pid=args.supervisor_pid))
 
 
 # -- serve ------------------------------------------------------------------------------------------------
@@ -183,9 +184,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     host, port = args.host or settings.host, args.port or settings.port
     log.info("liftmon: API on http://%s:%s (docs at /docs), %d worker process(es), data in %s",
              host, port, n, settings.data_dir)
-    return supervisor.serve(settings, host=host, port=port, workers=n,
-                            api_processes=args.api_processes or settings.api_processes,
-                            shutdown_timeout_s=settings.shutdown_timeout_s, env=env)
+    supervisor.exit_process(supervisor.serve(settings, host=host, port=port, workers=n,
+                                             api_processes=args.api_processes or settings.api_processes,
+                                             shutdown_timeout_s=settings.shutdown_timeout_s, env=env))
 
 
 # -- upload -----------------------------------------------------------------------------------------------

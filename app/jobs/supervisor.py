@@ -37,6 +37,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 from app.settings import Settings
 
@@ -97,6 +98,19 @@ def attach_to_supervisor(supervisor_pid: int | None) -> ParentWatch | None:
         return None
     die_with_parent()
     return ParentWatch(supervisor_pid)
+
+
+def exit_process(status: int) -> NoReturn:
+    """End a service process once its shutdown is done: flush the logs and leave without the
+    interpreter's teardown, which for a process that loaded numba/llvmlite and numpy takes seconds
+    on a loaded machine (measured 1-6 s on 2 busy cores) and would eat into the shutdown bound."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
 
 
 # -- the supervisor's side --------------------------------------------------------------------------------

@@ -21,7 +21,6 @@ from __future__ import annotations
 import importlib
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -158,12 +157,9 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     rec.stop.set()
     log.info("worker stopped in %.2f s; handed back %s%s", time.monotonic() - t0, handed or "none",
              f", re-dispatched declined {declined}" if declined else "")
-    busy_threads = any(t.is_alive() for t in huey_threads)
     ctx.engine.dispose()
     queue.close()
-    if busy_threads:
-        # a job thread is still computing what we handed back: end the process without waiting for it
-        logging.shutdown()
-        os._exit(0)
     signal.alarm(0)
+    # a job thread may still be computing what we handed back: the caller ends the process
+    # (supervisor.exit_process) without waiting for it
     return 0

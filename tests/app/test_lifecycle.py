@@ -21,13 +21,16 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import func, select
 
 from app.db import make_engine, make_sessionmaker, session_scope
+from app.jobs.runner import JobContext, _finish, _load, claim, compute, hand_back, run_job
 from app.main import create_app
-from app.models import Job
+from app.models import Job, TripKpi
 from app.services.tenants import create_key
 from app.settings import Settings
 from tests.app.factories import trip_bytes, upload
+from tests.app.processes import kill_all, service_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 SLOW = "tests.app.slow_analysis:analyse_trip"
@@ -50,38 +53,6 @@ def _wait(pred, timeout, what):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def _proc_stat(pid: str) -> tuple[int, int] | None:
-    """(ppid, session id) of a process, from /proc/<pid>/stat (the command may contain spaces)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = stat[stat.rindex(")") + 2:].split()
-    if fields[0] == "Z":  # a zombie has exited; only its parent's wait is missing
-        return None
-    return int(fields[1]), int(fields[3])
-
-
-def service_processes(session_id: int, marker: str) -> list[int]:
-    """Live processes of the service: in the session the test started it in, or carrying the
-    test's data directory in their environment (a child that left the session would be found)."""
-    found = []
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        st = _proc_stat(pid)
-        if st is None or int(pid) == os.getpid():
-            continue
-        if st[1] == session_id:
-            found.append(int(pid))
-            continue
-        try:
-            env = Path(f"/proc/{pid}/environ").read_bytes()
-        except OSError:
-            continue
-        if marker.encode() in env.split(b"\0"):
-            found.append(int(pid))
-    return found
-
-
 def _base_env(data_dir: Path, log: Path, **extra) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("LIFTMON_")}
     env.update({"LIFTMON_DATA_DIR": str(data_dir), "LIFTMON_ANALYSIS": SLOW, "LIFTMON_TEST_ANALYSIS_LOG": str(log),
@@ -100,7 +71,8 @@ def analyses(log: Path, trip: str) -> tuple[int, int]:
 class Served:
     """One `liftmon serve` process (its own session, so its session id finds every process it starts)."""
 
-    def __init__(self, data_dir: Path, log: Path, *, timeout_s: float, sleep_s: float, workers: int = 2):
+    def __init__(self, data_dir: Path, log: Path, *, timeout_s: float, sleep_s: float, workers: int = 2,
+                 api_processes: int = 1):
         self.data_dir, self.log, self.timeout_s = data_dir, log, timeout_s
         self.marker = f"LIFTMON_DATA_DIR={data_dir}"
         self.port = _free_port()
@@ -108,7 +80,8 @@ class Served:
         self.out = data_dir.parent / f"serve-{self.port}.log"
         env = _base_env(data_dir, log, LIFTMON_TEST_ANALYSIS_SLEEP_S=str(sleep_s))
         self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(self.port),
-                                      "--workers", str(workers), "--shutdown-timeout", str(timeout_s)],
+                                      "--workers", str(workers), "--api-processes", str(api_processes),
+                                      "--shutdown-timeout", str(timeout_s)],
                                      cwd=ROOT, env=env, stdout=self.out.open("wb"), stderr=subprocess.STDOUT,
                                      start_new_session=True)
         self.workers = workers
@@ -138,17 +111,12 @@ class Served:
                 return time.monotonic() - t0
             time.sleep(0.05)
         left = self.processes()
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
+        kill_all(left)
         raise AssertionError(f"{signal.Signals(sig).name}: processes {left} still running "
                              f"{bound_s + SLACK_S:.0f} s later\n{self.out.read_text()[-3000:]}")
 
     def kill_all(self) -> None:
-        for pid in self.processes():
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_all(self.processes())
         if self.proc.poll() is None:
             self.proc.wait(10)
 
@@ -163,6 +131,37 @@ def _upload(url: str, key: str, inst_id: int, trip: str) -> int:
                    headers={"X-API-Key": key, "Content-Type": "application/vnd.apache.parquet"}, timeout=30)
     assert r.status_code == 202, r.text
     return r.json()["job_id"]
+
+
+def test_hand_back_requeues_the_job_and_discards_late_results(client, keys, installation, settings, sessions):
+    """The race a shutdown opens: the analysis finishes after its job was handed back. Its results
+    must be dropped (the job is still queued, for whoever claims it next), and the next run stores once."""
+    first = upload(client, installation["id"], keys["a_uploader"], trip_id="h1").json()
+    second = upload(client, installation["id"], keys["a_uploader"], trip_id="h2").json()
+    ctx = JobContext.create(settings)
+    try:
+        jid, wid = first["job_id"], "test:1:1"
+        assert claim(ctx, jid, wid)
+        _, trip, inst = _load(ctx, jid)
+        analysis = compute(ctx, trip, inst)
+        assert hand_back(ctx, jid, wid)
+        job = _job(sessions, jid)
+        assert (job.status, job.worker_id, job.lease_until, job.attempts) == ("queued", None, None, 0)
+        assert not _finish(ctx, jid, wid, trip, inst, analysis)  # too late: not ours any more
+        assert not hand_back(ctx, jid, wid)
+
+        def kpis():
+            with sessions() as s:
+                return s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == first["trip_id"]))
+        assert kpis() == 0
+        assert run_job(ctx, jid) == "done"
+        assert _job(sessions, jid).attempts == 1 and kpis() == 1
+        # once stopping, a dequeued job is declined (for the shutdown to dispatch again), not claimed
+        ctx.stop.set()
+        assert run_job(ctx, second["job_id"]) == "skipped" and ctx.declined == [second["job_id"]]
+        assert _job(sessions, second["job_id"]).status == "queued" and not ctx.running
+    finally:
+        ctx.engine.dispose()
 
 
 def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
@@ -194,7 +193,7 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         assert analyses(log, "t1") == (1, 0)
 
         # -- 2. restart: the handed-back job is done once; SIGINT while a short job runs -> it finishes
-        b = Served(data, log, timeout_s=30, sleep_s=4)
+        b = Served(data, log, timeout_s=30, sleep_s=4, workers=1)
         started.append(b)
         b.wait_ready()
         done = _wait(lambda: (j := _job(sessions, j1)).status == "done" and j, 60, "t1 to be done after restart")
@@ -217,8 +216,8 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         job = _job(sessions, j3)
         assert (job.status, job.worker_id, job.attempts) == ("queued", None, 0), (job.status, job.error)
 
-        # -- 4. restart once more: t3 is done once, the earlier trips stay as they were
-        d = Served(data, log, timeout_s=30, sleep_s=0)
+        # -- 4. restart once more, the API in two processes: t3 is done once, the earlier trips stay
+        d = Served(data, log, timeout_s=30, sleep_s=0, workers=1, api_processes=2)
         started.append(d)
         d.wait_ready()
         done = _wait(lambda: (j := _job(sessions, j3)).status == "done" and j, 60, "t3 to be done after restart")
@@ -226,7 +225,7 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         trips = httpx.get(f"{d.url}/api/v1/installations/{inst['id']}/trips", headers={"X-API-Key": key},
                           timeout=30).json()["items"]
         assert len(trips) == 3
-        measured["serve SIGTERM (idle), bound 30 s"] = d.stop(signal.SIGTERM, d.timeout_s)
+        measured["serve --api-processes 2 SIGTERM (idle), bound 30 s"] = d.stop(signal.SIGTERM, d.timeout_s)
         assert analyses(log, "t1") == (2, 1) and analyses(log, "t2") == (1, 1)
     finally:
         for sv in started:

@@ -14,6 +14,7 @@ import pytest
 
 from app.cli import upload_file
 from tests.app.factories import trip_bytes
+from tests.app.processes import kill_all, service_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 CAP = 1024 * 1024
@@ -57,10 +58,13 @@ def served(tmp_path):
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             try:
-                proc.wait(30)
+                proc.wait(40)
             except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+                pass
+        # every process of the service (its own session; workers run in their own process groups)
+        kill_all(service_processes(proc.pid, f"LIFTMON_DATA_DIR={env['LIFTMON_DATA_DIR']}"))
+        if proc.poll() is None:
+            proc.wait(10)
 
 
 def test_serve_demo_fleet_upload_cap_and_shutdown(served, tmp_path):
@@ -133,9 +137,10 @@ def test_serve_demo_fleet_upload_cap_and_shutdown(served, tmp_path):
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert sent < 4 * CAP, f"server read {sent} bytes before answering"
 
-    # shutdown: SIGINT stops the API and its worker processes
+    # shutdown: SIGINT stops the API and its worker processes (test_lifecycle.py has the details)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(30) == 0
+    assert not service_processes(proc.pid, f"LIFTMON_DATA_DIR={env['LIFTMON_DATA_DIR']}")
 
 
 def test_upload_client_retries_then_succeeds(tmp_path):

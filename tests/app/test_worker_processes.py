@@ -56,9 +56,9 @@ def _job(sessions, jid):
 
 def _stop(p: subprocess.Popen):
     if p.poll() is None:
-        p.send_signal(signal.SIGINT)
+        p.send_signal(signal.SIGTERM)  # finish or hand back, then exit (test_lifecycle.py)
         try:
-            p.wait(10)
+            p.wait(40)
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()

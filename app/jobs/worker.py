@@ -3,7 +3,8 @@ shutdown that never loses or doubles a job.
 
 On SIGTERM or SIGINT (systemd, Docker, Kubernetes, the ``serve`` supervisor, Ctrl+C) the worker
 
-1. takes no new job (the consumer stops dequeuing; a message dequeued meanwhile is declined);
+1. takes no new job (the consumer stops dequeuing; a message dequeued meanwhile is declined, and
+   dispatched again in step 3);
 2. lets its running jobs finish until ``shutdown_timeout_s`` minus a reserve for the next steps;
 3. hands back the jobs still running (:func:`app.jobs.runner.hand_back`: ``queued`` again, the
    attempt not counted) and dispatches them, so another worker or the next start claims them;
@@ -12,8 +13,9 @@ On SIGTERM or SIGINT (systemd, Docker, Kubernetes, the ``serve`` supervisor, Ctr
 
 A second signal skips step 2. Started by ``serve`` (``--supervisor-pid``), the worker also stops when
 the supervisor dies, however it dies (parent-death signal plus a liveness check each second), and
-then skips step 2 as well: nobody supervises it any more. A hang in step 3 (database unreachable) is
-ended by an alarm whose default action kills the process; the leases then expire as after SIGKILL.
+then skips step 2 as well: nobody supervises it any more. Whatever hangs (a warm-up, a database that
+does not answer in step 3) is ended at the bound by an alarm whose default action kills the process;
+the leases then expire as after SIGKILL and the reconciler re-dispatches the jobs.
 """
 
 from __future__ import annotations
@@ -62,18 +64,25 @@ class _Consumer(Consumer):
 
 
 class _StopRequest:
-    """SIGTERM/SIGINT recorded for the main thread; a second one makes the stop urgent."""
+    """SIGTERM/SIGINT recorded for the main thread; a second one makes the stop urgent.
 
-    def __init__(self) -> None:
+    The first signal also arms an alarm at the bound whose default action ends the process in the
+    kernel, so the bound holds whatever the process is doing then (warming up, a database hang)."""
+
+    def __init__(self, bound_s: float) -> None:
+        self.bound_s = bound_s
         self.requested = threading.Event()
         self.urgent = threading.Event()
         self.reason = ""
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
         for s in (signal.SIGTERM, signal.SIGINT):
             signal.signal(s, self._on_signal)
 
     def _on_signal(self, signum, frame) -> None:
         if self.requested.is_set():
             self.urgent.set()
+        else:
+            signal.alarm(max(1, math.ceil(self.bound_s)))
         self.reason = self.reason or signal.Signals(signum).name
         self.requested.set()
 
@@ -89,7 +98,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     from app.jobs.runner import JobContext, hand_back
     from app.jobs.supervisor import attach_to_supervisor
 
-    stop = _StopRequest()
+    stop = _StopRequest(settings.shutdown_timeout_s)
     parent = attach_to_supervisor(supervisor_pid)
 
     def orphaned() -> bool:
@@ -126,9 +135,8 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
 
     # -- shutdown ---------------------------------------------------------------------------------------
     t0 = time.monotonic()
-    # the kernel ends us if anything below hangs (SIGALRM's default action, no Python code needed)
-    signal.signal(signal.SIGALRM, signal.SIG_DFL)
-    signal.alarm(max(1, math.ceil(settings.shutdown_timeout_s)))
+    if not stop.requested.is_set():  # orphaned, noticed by the poll: the same kernel backstop
+        signal.alarm(max(1, math.ceil(settings.shutdown_timeout_s)))
     with ctx.lock:
         ctx.stop.set()
         busy = list(ctx.running)

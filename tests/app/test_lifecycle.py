@@ -328,3 +328,41 @@ def test_worker_sigterm_hands_back_or_finishes_on_postgresql_redis(pg_redis_sett
         engine.dispose()
     for what, secs in measured.items():
         print(f"shutdown time ({backend} + redis): {what}: {secs:.2f} s")
+
+
+# -- each of the two ways a child notices its supervisor's death, on its own -----------------------------
+
+_PRCTL_CHILD = ("import time; from app.jobs.supervisor import die_with_parent; assert die_with_parent()\n"
+                "print('ready', flush=True); time.sleep(120)")
+_POLL_CHILD = ("import os, sys, time; from app.jobs.supervisor import ParentWatch; w = ParentWatch(os.getppid())\n"
+               "print('ready', flush=True)\nwhile not w.orphaned(): time.sleep(0.2)\nsys.exit(0)")
+_PARENT = ("import subprocess, sys, time\n"
+           "kids = [subprocess.Popen([sys.executable, '-c', c]) for c in sys.argv[1:]]\n"
+           "print(*(k.pid for k in kids), flush=True)\ntime.sleep(120)")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_parent_death_signal_and_liveness_check_each_end_an_orphan(tmp_path):
+    """A parent (standing in for the supervisor) starts one child that relies on PR_SET_PDEATHSIG
+    alone and one that relies on the getppid poll alone; SIGKILL of the parent ends both."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _PRCTL_CHILD, _POLL_CHILD], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, text=True, start_new_session=True)
+    kids = [int(p) for p in parent.stdout.readline().split()]
+    try:
+        assert len(kids) == 2
+        assert [parent.stdout.readline().strip() for _ in kids] == ["ready", "ready"]  # both set up
+        assert all(_alive(k) for k in kids), "a child exited while its parent was alive"
+        t0 = time.monotonic()
+        parent.kill()
+        parent.wait()
+        _wait(lambda: not any(_alive(k) for k in kids), 10, f"the orphans {kids} to exit")
+        print(f"orphans gone {time.monotonic() - t0:.2f} s after SIGKILL of their parent")
+    finally:
+        kill_all([k for k in kids if _alive(k)])

@@ -5,20 +5,30 @@
 2. run the installation's estimator (model, sensor set, counterweight-friction mode) over the trip;
 3. bin friction against the estimated cabin height per direction: estimated, twin-predicted and,
    on commissioning trips, measured (rope tension minus inertia and weight); the deviation
-   estimated - twin is the KPI (:mod:`liftcore.kpi`).
+   estimated - twin is the KPI (:mod:`liftcore.kpi`);
+4. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.kpi.map_to_rail`),
+   group the bins over the alarm threshold into defects and size each by fitting the twin's own
+   response to a joint misalignment there (:mod:`liftcore.defects`).
+
+Steps 3-4 (:func:`analyse_friction`) take any cabin-friction series: the estimator's, or a trip's
+true friction when the mapping is checked on its own.
 """
 
 from __future__ import annotations
 
 from typing import Any, Mapping
 
+import dataclasses
+
 import numpy as np
 
 from liftcore.estimation import ekf as estimation
+from liftcore import defects as _defects
 from liftcore import kpi
 from liftcore.io import TripLog
 from liftcore.estimation.family import ModelError
 from liftcore.physics.params import preset
+from liftcore.physics.twin import TwinResult
 
 #: the service's names for the counterweight-friction modes -> run_ekf's
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}
@@ -53,5 +63,45 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     meta = {"analysis": "liftcore.analysis:analyse_trip", "model": res.model.name,
             "groups": "".join(sorted(res.model.groups)), "sensors": sensors, "cw_friction": cw,
             "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None}
-    return kpi.analyse_profiles(z, v, res.estimate("f_fric_c"), twin_result.outputs["f_fric_cabin"],
-                                np.asarray(installation_config["bin_edges"], float), measured, meta=meta)
+    return analyse_friction(z, v, res.estimate("f_fric_c"), twin_result,
+                            np.asarray(installation_config["bin_edges"], float), measured=measured,
+                            threshold_n=defect_threshold(installation_config), meta=meta)
+
+
+DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold
+
+
+def defect_threshold(installation_config: Mapping[str, Any]) -> float:
+    """The per-trip defect threshold: the installation's alarm threshold (N)."""
+    return float((installation_config.get("alarms") or {}).get("threshold_n") or DEFAULT_DEFECT_THRESHOLD_N)
+
+
+def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=None,
+                     threshold_n: float = DEFAULT_DEFECT_THRESHOLD_N, fit: bool = True,
+                     meta: Mapping[str, Any] | None = None) -> kpi.TripAnalysis:
+    """Car-height profiles, the rail-height deviation and the trip's defects from a cabin-friction
+    series ``f_cabin`` (per sample, the twin's sign convention) and the healthy twin's run.
+
+    ``z``/``v`` are the per-sample cabin height and velocity the friction is binned with. A rail bin
+    whose |deviation| exceeds ``threshold_n`` is part of a defect; with ``fit`` each defect is sized
+    by the twin's response (:func:`liftcore.defects.fit_defects`).
+    """
+    if not (threshold_n > 0 and np.isfinite(threshold_n)):
+        raise ValueError(f"analyse_friction: threshold_n must be a positive number of N, got {threshold_n!r}")
+    params = twin_result.params
+    offsets = _defects.cabin_shoe_offsets(params)
+    layout = _defects.rail_layout(params)
+    edges = np.asarray(edges, float)
+    meta = {**(meta or {}), "shoe_offsets": list(offsets), "defect_threshold_n": float(threshold_n)}
+    a = kpi.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta)
+    masks = kpi.direction_masks(np.asarray(v, float))
+    out = {}
+    for name, p in a.directions.items():
+        rail = kpi.map_to_rail(edges, p.deviation, offsets)
+        alarming = np.abs(np.nan_to_num(rail.deviation)) > threshold_n
+        found = kpi.find_defects(rail.bin_edges, rail.deviation, alarming, layout, name)
+        if fit and found:
+            found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
+                                         car_edges=edges, car_deviation=p.deviation, layout=layout)
+        out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
+    return kpi.TripAnalysis(a.bin_edges, out, a.meta)

@@ -139,6 +139,8 @@ class DirectionProfiles:
     twin: np.ndarray
     measured: np.ndarray | None
     kpis: ScalarKpis
+    rail: "RailProfile | None" = None  # the deviation against rail height (None: not mapped)
+    defects: tuple["Defect", ...] = ()  # this trip's defects in this direction (on rail height)
 
     @property
     def deviation(self) -> np.ndarray:
@@ -146,25 +148,31 @@ class DirectionProfiles:
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "height_basis": "car",
             "count": [int(c) for c in self.count],
             "estimated": _nan_to_none(self.estimated),
             "twin": _nan_to_none(self.twin),
             "deviation": _nan_to_none(self.deviation),
             "measured": None if self.measured is None else _nan_to_none(self.measured),
             "kpis": self.kpis.to_dict(),
+            "rail": None if self.rail is None else self.rail.to_dict(),
+            "defects": [d.to_dict() for d in self.defects],
         }
 
 
 @dataclass(frozen=True)
 class TripAnalysis:
-    """What a trip job stores: profiles per direction on ``bin_edges`` plus scalar KPIs.
+    """What a trip job stores: profiles per direction on ``bin_edges`` (car height) plus scalar KPIs,
+    and per direction the deviation on rail height with the trip's defects.
 
     ``to_dict()`` is the JSON-able structure ``liftcore.analysis.analyse_trip`` returns (either this
     object or that dict is accepted by the service)::
 
-        {"bin_edges": [...],
-         "directions": {"up": {"count": [...], "estimated": [...], "twin": [...], "deviation": [...],
-                               "measured": [...] | None, "kpis": {ScalarKpis fields}},
+        {"bin_edges": [...],                     # car height (the cabin's guide reference point)
+         "directions": {"up": {"height_basis": "car", "count": [...], "estimated": [...], "twin": [...],
+                               "deviation": [...], "measured": [...] | None, "kpis": {ScalarKpis fields},
+                               "rail": {RailProfile.to_dict()} | None,   # optional
+                               "defects": [{Defect.to_dict()}, ...]},    # optional
                         "down": {...}},          # a direction without samples is absent
          "meta": {...}}                          # free-form: model, sensors, runtimes, versions
     """
@@ -205,9 +213,13 @@ class TripAnalysis:
             meas_a = None if meas is None else _none_to_nan(meas)
             if meas_a is not None and meas_a.shape != (nb,):
                 raise ValueError(f"trip analysis: directions.{name}.measured has {meas_a.size} values for {nb} bins")
+            if p.get("height_basis", "car") != "car":
+                raise ValueError(f"trip analysis: directions.{name} must be binned on car height")
             count = arrays["count"].astype(np.int64)
             k = scalar_kpis(edges, count, arrays["estimated"], arrays["twin"], meas_a)
-            out[name] = DirectionProfiles(name, count, arrays["estimated"], arrays["twin"], meas_a, k)
+            rail = None if p.get("rail") is None else RailProfile.from_dict(p["rail"])
+            defects = tuple(Defect.from_dict(x) for x in p.get("defects") or ())
+            out[name] = DirectionProfiles(name, count, arrays["estimated"], arrays["twin"], meas_a, k, rail, defects)
         return cls(edges, out, dict(d.get("meta") or {}))
 
 
@@ -343,3 +355,400 @@ def evaluate_alarms(deviations, edges, *, threshold: float, k: int, n: int,
             out.append(BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
                                 latest(i), float(max(sp[i], sn[i]))))
     return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# The deviation against rail height.
+#
+# The friction a car feels is the sum over its shoe levels (top and bottom shoes, at offsets ±s from
+# the guide reference point) of what each level's pads see of the rail where they are: a level at
+# car height z rides on the rail at z + o_l. A rail defect at height h therefore shows in the
+# deviation-vs-car-height profile once per level, at z = h - o_l: on the mid-rise lift (s = 1.4 m,
+# a joint's kink ±1.25 m) a joint at 10 m gives two humps, at 8.6 m and 11.4 m, and nothing at 10 m.
+#
+# Why the levels add, each with the same gain (the physics the mapping rests on): at one shoe level
+# the two rails' head pads hold the car between them. A rail head standing in by d at that level
+# moves the car by d/2 at that level (the car's lateral translation and rotation are two unknowns,
+# set by the two levels' balances), so both pads there are compressed by d/2 and the level's total
+# normal force grows by k_head d, whatever the other level does; friction mu_eq sum(N) follows. The
+# levels are identical shoes, so the deviation over car height z is
+#
+#     dev(z) = sum_l r(z + o_l),
+#
+# with r(h) the friction change one shoe level feels at rail height h (N): the rail's own profile.
+# (The twin confirms it: a 2 mm joint on mid-rise gives 150 N at each of the two humps, 75 N/mm =
+# mu_eq k_head, linear in size for a rail standing in; a rail standing away saturates at pad
+# lift-off, 2 mu_eq N0, which the misalignment fit checks for.)
+#
+# Mapping dev back to r is a deconvolution with two shifted deltas, and it is not unique: a pattern
+# +a at h, -a at h + (o_top - o_bottom), +a at h + 2 (o_top - o_bottom), ... reaching past both ends
+# of the travel gives no deviation anywhere the car goes (each car height sees one +a and one -a).
+# The rail bins form such chains every 2 s apart, one more unknown than equations per chain. Plain
+# least squares picks the minimum-norm member of that family, which smears a joint into "ghosts" of
+# about 1/(chain length) of its size at every 2 s along the rail, of alternating sign. What selects
+# the physical answer is that a rail is healthy almost everywhere: of all rail profiles that explain
+# the deviation, the one with the least total |r| (an L1 penalty) puts one joint at one height, with
+# no ghosts. So r solves
+#
+#     min_r  1/2 |A r - dev|^2 + l1 |r|_1 + 1/2 l2 |r|^2
+#
+# over the rail bins the shoes passed, with A the shifted-shoe design matrix (each populated car bin a
+# row, linear interpolation onto rail-bin centres, one term per level), every car bin weighted alike
+# (as the scalar KPIs do). ``l1`` (N) is small: it shrinks an isolated bin by about l1/2 N and is there
+# to choose among the exact fits, not to denoise; ``l2`` keeps the problem strictly convex.
+
+HEIGHT_BASES = ("car", "rail")
+RAIL_L1_N = 0.5  # N: the L1 weight of the rail-height mapping (see above)
+RAIL_L2 = 1e-3  # the ridge weight, relative to a car bin's weight of 1
+
+
+def _uniform_width(edges: np.ndarray, what: str) -> float:
+    w = np.diff(edges)
+    if not np.allclose(w, w[0], rtol=1e-6, atol=1e-12):
+        raise ValueError(f"{what}: the rail-height mapping needs bins of one width")
+    return float(w[0])
+
+
+def _check_offsets(shoe_offsets) -> np.ndarray:
+    o = np.asarray(shoe_offsets, dtype=float).reshape(-1)
+    if o.size == 0 or not np.all(np.isfinite(o)):
+        raise ValueError(f"shoe_offsets must be one or more finite heights (m), got {shoe_offsets!r}")
+    return o
+
+
+def rail_bin_edges(car_edges, shoe_offsets) -> np.ndarray:
+    """Rail-height bins of the car bins' width covering every rail height a shoe level sees.
+
+    The car bins are extended by whole bins below (the lowest shoe below the lowest car height) and
+    above, so a rail bin and a car bin at the same index offset share their edges.
+    """
+    e = _as_1d("car_edges", car_edges)
+    if e.size < 2 or np.any(np.diff(e) <= 0):
+        raise ValueError("car_edges must be increasing, at least 2")
+    w = _uniform_width(e, "rail_bin_edges")
+    o = _check_offsets(shoe_offsets)
+    below = math.ceil(max(0.0, -float(o.min())) / w - 1e-9)
+    above = math.ceil(max(0.0, float(o.max())) / w - 1e-9)
+    n = e.size - 1 + below + above
+    return e[0] - below * w + w * np.arange(n + 1, dtype=float)
+
+
+def shoe_design_matrix(car_heights, shoe_offsets, rail_edges):
+    """Sparse (car heights x rail bins) matrix: row k interpolates, for each shoe level, the rail
+    profile at ``car_heights[k] + offset`` linearly between rail-bin centres, and sums the levels.
+
+    A rail height beyond the outermost centre (but inside the edges) goes wholly to the outer bin;
+    one outside the edges contributes nothing.
+    """
+    from scipy import sparse
+
+    z = _as_1d("car_heights", car_heights)
+    o = _check_offsets(shoe_offsets)
+    edges = _as_1d("rail_edges", rail_edges)
+    w = _uniform_width(edges, "shoe_design_matrix")
+    nb = edges.size - 1
+    c0 = edges[0] + 0.5 * w
+    rows, cols, vals = [], [], []
+    k = np.arange(z.size)
+    for off in o:
+        h = z + off
+        inside = (h >= edges[0]) & (h <= edges[-1])
+        u = np.clip((h - c0) / w, 0.0, nb - 1.0)
+        j = np.minimum(np.floor(u).astype(np.int64), max(nb - 2, 0))
+        frac = u - j if nb > 1 else np.zeros_like(u)
+        for col, val in ((j, 1.0 - frac), (np.minimum(j + 1, nb - 1), frac)):
+            keep = inside & (val > 0)
+            rows.append(k[keep])
+            cols.append(col[keep])
+            vals.append(val[keep])
+    return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(z.size, nb))
+
+
+@dataclass(frozen=True)
+class RailProfile:
+    """One direction's deviation mapped onto rail height (N per shoe level; NaN where no shoe passed).
+
+    ``coverage`` is, per rail bin, the summed design weight of the car bins that informed it (about 1
+    per shoe level that passed it; 0 = not seen). ``fit_rms`` is the RMS of ``A r - dev`` over the
+    populated car bins: how well the shifted-shoe model explains the car-height deviation.
+    """
+
+    bin_edges: np.ndarray
+    deviation: np.ndarray
+    coverage: np.ndarray
+    shoe_offsets: tuple[float, ...]
+    fit_rms: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"height_basis": "rail", "bin_edges": [float(e) for e in self.bin_edges],
+                "deviation": _nan_to_none(self.deviation), "coverage": [float(c) for c in self.coverage],
+                "shoe_offsets": list(self.shoe_offsets), "fit_rms": self.fit_rms}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RailProfile":
+        try:
+            edges = np.asarray(d["bin_edges"], dtype=float)
+            dev = _none_to_nan(d["deviation"])
+            cov = np.asarray(d["coverage"], dtype=float)
+            offsets = tuple(float(o) for o in d["shoe_offsets"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"rail profile: missing {exc}") from None
+        if d.get("height_basis", "rail") != "rail":
+            raise ValueError(f"rail profile: height_basis must be 'rail', got {d.get('height_basis')!r}")
+        if edges.ndim != 1 or edges.size < 2 or dev.shape != (edges.size - 1,) or cov.shape != dev.shape:
+            raise ValueError("rail profile: bin_edges, deviation and coverage do not match")
+        return cls(edges, dev, cov, offsets, d.get("fit_rms"))
+
+
+def _soft(x: np.ndarray, t: float) -> np.ndarray:
+    return np.sign(x) * np.maximum(np.abs(x) - t, 0.0)
+
+
+def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: float = RAIL_L1_N,
+                l2: float = RAIL_L2, max_iter: int = 20000, tol: float = 1e-7) -> RailProfile:
+    """The rail-height profile r of a car-height deviation profile (see the section comment above).
+
+    ``deviation`` is per car bin (NaN = not visited). Solved by FISTA (accelerated proximal gradient)
+    on the rail bins some shoe passed, until no bin moves by more than ``tol`` times the largest
+    |r| (or ``max_iter``); a rail bin no shoe passed is NaN.
+    """
+    car_edges = _as_1d("car_edges", car_edges)
+    dev = _as_1d("deviation", deviation, car_edges.size - 1)
+    if not (l1 >= 0 and l2 > 0 and math.isfinite(l1) and math.isfinite(l2)):
+        raise ValueError(f"map_to_rail: need l1 >= 0 and l2 > 0, got l1={l1}, l2={l2}")
+    offsets = _check_offsets(shoe_offsets)
+    edges = rail_bin_edges(car_edges, offsets) if rail_edges is None else _as_1d("rail_edges", rail_edges)
+    nb = edges.size - 1
+    ok = np.isfinite(dev)
+    out = np.full(nb, np.nan)
+    if not ok.any():
+        return RailProfile(edges, out, np.zeros(nb), tuple(map(float, offsets)), None)
+    A = shoe_design_matrix(bin_centres(car_edges)[ok], offsets, edges)
+    y = dev[ok]
+    coverage = np.asarray(A.sum(axis=0)).ravel()
+    seen = coverage > 0.25  # a bin only grazed by an interpolation tail is left out
+    A = A[:, seen].tocsr()
+    At = A.T.tocsr()
+    # Lipschitz constant of the gradient: |A^T A|_2 <= max row sum of |A^T A| (Gershgorin)
+    AtA = (At @ A).tocsr()
+    L = float(np.max(np.abs(AtA).sum(axis=1))) + l2
+    Aty = At @ y
+    r = np.zeros(A.shape[1])
+    x, t = r.copy(), 1.0
+    for _ in range(max_iter):
+        grad = AtA @ x - Aty + l2 * x
+        r_new = _soft(x - grad / L, l1 / L)
+        t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        x = r_new + ((t - 1.0) / t_new) * (r_new - r)
+        step = float(np.max(np.abs(r_new - r)))
+        r, t = r_new, t_new
+        if step <= tol * max(1.0, float(np.max(np.abs(r)))):
+            break
+    out[seen] = r
+    fit = float(np.sqrt(np.mean((A @ r - y) ** 2)))
+    return RailProfile(edges, out, coverage, tuple(map(float, offsets)), fit)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Defects: contiguous alarming rail bins, one defect per peak.
+
+#: multiply a deviation (estimated - twin, along +z) by this to get the change of the friction that
+#: resists the motion: positive = more friction, in either direction of travel
+RESISTANCE_SIGN = {"up": -1.0, "down": 1.0}
+#: a run of alarming bins is split between two peaks where |r| falls below this fraction of the
+#: smaller peak: two joints' kinks may touch (bench: joints 0.625 m apart, kinks ±0.31 m)
+VALLEY_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class RailLayout:
+    """Where a rail's joints are: segments of ``segment_length`` from ``bottom`` (as RailGeometry)."""
+
+    bottom: float
+    segment_length: float
+    n_segments: int
+
+    @property
+    def joints(self) -> tuple[float, ...]:
+        return tuple(self.bottom + self.segment_length * k for k in range(1, self.n_segments))
+
+    def segment(self, h: float) -> int:
+        """1-based index of the segment at height h, counted from the bottom (clamped to the rail)."""
+        return int(min(max(math.floor((h - self.bottom) / self.segment_length), 0), self.n_segments - 1)) + 1
+
+    def nearest_joint(self, h: float) -> float | None:
+        j = self.joints
+        return None if not j else float(min(j, key=lambda x: abs(x - h)))
+
+
+@dataclass(frozen=True)
+class Defect:
+    """One place on the rail where the deviation persists or exceeds the threshold.
+
+    ``height`` is the best estimate of where it is on the rail (the peak of the rail-height profile,
+    refined between bins; or the twin fit's height when a fit was made); ``size_n`` the change of the
+    resisting friction one shoe level feels there (N, positive = more friction); ``misalignment_mm``
+    (with ``misalignment_sd_mm``) the joint misalignment whose twin response fits the deviation, None
+    when not fitted or not measurable (``fit_note`` says why); ``rail_side`` the rail when the fit can
+    tell the two cabin rails apart, else None.
+    """
+
+    height: float
+    height_lo: float
+    height_hi: float
+    peak_bin: int
+    size_n: float
+    joint: float | None
+    segment: int
+    directions: tuple[str, ...]
+    rail_side: str | None = None
+    misalignment_mm: float | None = None
+    misalignment_sd_mm: float | None = None
+    peak_height: float | None = None
+    fit_note: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["directions"] = list(self.directions)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Defect":
+        try:
+            kw = {k: d[k] for k in ("height", "height_lo", "height_hi", "peak_bin", "size_n", "joint", "segment")}
+            kw["directions"] = tuple(d["directions"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"defect: missing {exc}") from None
+        for k in ("rail_side", "misalignment_mm", "misalignment_sd_mm", "peak_height", "fit_note"):
+            kw[k] = d.get(k)
+        return cls(**kw)
+
+
+def _peak_height(centres: np.ndarray, mag: np.ndarray, i: int, lo: int, hi: int) -> float:
+    """Peak position between bins: the vertex of the parabola through bins i-1, i, i+1 (inside the run)."""
+    if i - 1 < lo or i + 1 > hi or not np.all(np.isfinite(mag[i - 1:i + 2])):
+        return float(centres[i])
+    a, b, c = mag[i - 1], mag[i], mag[i + 1]
+    den = a - 2.0 * b + c
+    if den >= 0:
+        return float(centres[i])
+    w = centres[1] - centres[0]
+    return float(centres[i] + 0.5 * (a - c) / den * w)
+
+
+def _split_runs(mag: np.ndarray, alarming: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive index ranges of contiguous alarming bins, split at deep valleys between peaks."""
+    runs, i, n = [], 0, mag.size
+    while i < n:
+        if not alarming[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and alarming[j + 1]:
+            j += 1
+        runs.append((i, j))
+        i = j + 1
+    out = []
+    for lo, hi in runs:
+        start = lo
+        k = lo + 1
+        while k < hi:
+            left, right = np.nanmax(mag[start:k + 1]), np.nanmax(mag[k:hi + 1])
+            is_min = mag[k] <= mag[k - 1] and mag[k] <= mag[k + 1]
+            if is_min and mag[k] < VALLEY_FRACTION * min(left, right):
+                out.append((start, k - 1 if mag[k - 1] >= mag[k + 1] else k))
+                start = out[-1][1] + 1
+            k += 1
+        out.append((start, hi))
+    return out
+
+
+def find_defects(rail_edges, deviation, alarming, layout: RailLayout, direction: str) -> list[Defect]:
+    """Group alarming rail bins into defects (one per peak) of one direction's rail profile.
+
+    ``deviation`` is the rail-height profile (N, estimated - twin along +z), ``alarming`` a bool per
+    bin (the threshold exceeded on this trip, or an alarm rule fired over recent trips).
+    """
+    if direction not in RESISTANCE_SIGN:
+        raise ValueError(f"find_defects: unknown direction {direction!r}")
+    edges = _as_1d("rail_edges", rail_edges)
+    dev = _as_1d("deviation", deviation, edges.size - 1)
+    alarm = np.asarray(alarming, dtype=bool)
+    if alarm.shape != dev.shape:
+        raise ValueError(f"find_defects: alarming has {alarm.size} bins, deviation {dev.size}")
+    resist = RESISTANCE_SIGN[direction] * dev
+    mag = np.abs(np.nan_to_num(resist))
+    centres = bin_centres(edges)
+    out = []
+    for lo, hi in _split_runs(mag, alarm & np.isfinite(dev)):
+        i = lo + int(np.argmax(mag[lo:hi + 1]))
+        h = _peak_height(centres, mag, i, lo, hi)
+        out.append(Defect(height=h, height_lo=float(edges[lo]), height_hi=float(edges[hi + 1]), peak_bin=i,
+                          size_n=float(resist[i]), joint=layout.nearest_joint(h), segment=layout.segment(h),
+                          directions=(direction,), peak_height=h))
+    return out
+
+
+def _combine(values: list[float | None], sds: list[float | None]) -> tuple[float | None, float | None]:
+    """Inverse-variance mean of the estimates that have an uncertainty (else the plain mean)."""
+    pairs = [(v, s) for v, s in zip(values, sds) if v is not None]
+    if not pairs:
+        return None, None
+    if all(s is not None and s > 0 for _, s in pairs):
+        w = np.array([1.0 / s ** 2 for _, s in pairs])
+        v = np.array([v for v, _ in pairs])
+        return float(np.sum(w * v) / np.sum(w)), float(1.0 / math.sqrt(np.sum(w)))
+    return float(np.mean([v for v, _ in pairs])), None
+
+
+def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout) -> list[Defect]:
+    """One defect per place: an up and a down defect whose height ranges overlap and whose resisting
+    friction changes have the same sign are one defect (``directions == ("up", "down")``), its
+    height, size and misalignment the mean of both (the misalignment inverse-variance weighted).
+    Ordered by height."""
+    used, out = set(), []
+    for a in up:
+        match = None
+        for k, b in enumerate(down):
+            if k in used or math.copysign(1.0, a.size_n) != math.copysign(1.0, b.size_n):
+                continue
+            if a.height_lo < b.height_hi and b.height_lo < a.height_hi:
+                if match is None or abs(b.height - a.height) < abs(down[match].height - a.height):
+                    match = k
+        if match is None:
+            out.append(a)
+            continue
+        used.add(match)
+        b = down[match]
+        h = 0.5 * (a.height + b.height)
+        mm, sd = _combine([a.misalignment_mm, b.misalignment_mm], [a.misalignment_sd_mm, b.misalignment_sd_mm])
+        sides = {a.rail_side, b.rail_side} - {None}
+        notes = "; ".join(sorted({n for n in (a.fit_note, b.fit_note) if n}))
+        out.append(Defect(height=h, height_lo=min(a.height_lo, b.height_lo), height_hi=max(a.height_hi, b.height_hi),
+                          peak_bin=a.peak_bin if abs(a.size_n) >= abs(b.size_n) else b.peak_bin,
+                          size_n=0.5 * (a.size_n + b.size_n), joint=layout.nearest_joint(h), segment=layout.segment(h),
+                          directions=("up", "down"), rail_side=sides.pop() if len(sides) == 1 else None,
+                          misalignment_mm=mm, misalignment_sd_mm=sd,
+                          peak_height=0.5 * ((a.peak_height or a.height) + (b.peak_height or b.height)),
+                          fit_note=notes or None))
+    out += [b for k, b in enumerate(down) if k not in used]
+    return sorted(out, key=lambda d: d.height)
+
+
+def describe_defect(d: Defect) -> str:
+    """One line for people: where, which joint, how big (N and mm)."""
+    where = f"rail defect at {d.height:.2f} m"
+    if d.joint is not None:
+        where += f" (joint at {d.joint:.2f} m, {d.height - d.joint:+.2f} m; segment {d.segment})"
+    else:
+        where += f" (segment {d.segment})"
+    if d.rail_side:
+        where += f" on {d.rail_side}"
+    size = f"{d.size_n:+.1f} N of friction per shoe level"
+    if d.misalignment_mm is not None:
+        sd = f" ± {d.misalignment_sd_mm:.2f}" if d.misalignment_sd_mm is not None else ""
+        size += f", ≈ {d.misalignment_mm:.2f}{sd} mm joint misalignment"
+    elif d.fit_note:
+        size += f" ({d.fit_note})"
+    return f"{where}: {size}; {'/'.join(d.directions)}"

@@ -1,0 +1,174 @@
+"""How big a rail defect is: the twin's own response to a joint misalignment, fitted to the deviation.
+
+For each defect that :func:`liftcore.kpi.find_defects` found on a trip, the twin is run again with
+the trip's inputs (speed reference, load, start height) and a :class:`JointMisalignment` of
+``TEMPLATE_MM`` at the defect's height; its friction minus the healthy twin's is the *template*:
+what 1 mm there does to this trip's friction, shoe levels, car dynamics and speed profile included.
+Binned like the deviation (same heights, same direction mask), the template is fitted to the
+car-height deviation by least squares: size a (mm per template mm) jointly for every defect of the
+direction, then each defect's height refined by shifting its template along the car height (a
+joint a little higher is, over the constant-speed part of a trip, the same response a little
+later). The uncertainty is the least-squares one, from the residual over the fitted bins.
+
+Linear in size? For a rail head standing in towards the car the shoe pads are compressed further:
+the response is linear in size (mid-rise: 75.0 N at 1 mm, 150.0 N at 2 mm). A rail standing away
+unloads the pads until they lift off, and the friction change saturates (mid-rise: 18 N beyond
+-0.25 mm): no size can be read from it. So every fit is checked: the twin is run once more with
+the fitted sizes and at twice them, and the responses compared with the linear prediction and with
+each other; beyond ``NONLINEAR_LIMIT`` the size is withheld (``misalignment_mm`` None, ``fit_note`` says why).
+
+Which rail: the cabin is guided by two rails; with the car centred between them a misalignment on
+either gives the same friction (the equations are mirror-symmetric). The fit is made with a template
+on each rail; the side is named only when one fits clearly better (``SIDE_MARGIN``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from liftcore import kpi
+from liftcore.physics import twin as _twin
+from liftcore.physics.params import LiftParams
+from liftcore.physics.rails import JointMisalignment
+from liftcore.physics.twin import TwinResult
+
+TEMPLATE_MM = 1.0  # size of the template fault (small: the response is linear there)
+CABIN_RAILS = ("cabin-left", "cabin-right")
+NONLINEAR_LIMIT = 0.15  # relative misfit between the twin at the fitted size and the linear prediction
+SIDE_MARGIN = 0.2  # one rail's residual must be this much (relative) below the other's to name it
+SHIFT_STEPS = 41  # height refinement: shifts tried over +-2 bins
+SUPPORT_FRACTION = 0.02  # the fit uses the car bins where some template exceeds this share of its peak
+
+
+def cabin_shoe_offsets(params: LiftParams) -> tuple[float, float]:
+    """Heights of the cabin's shoe levels above its guide reference point (bottom, top)."""
+    s = params.cabin.shoe_half_spacing
+    return (-s, s)
+
+
+def rail_layout(params: LiftParams) -> kpi.RailLayout:
+    g = params.cabin_rails
+    return kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+
+
+def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) -> np.ndarray:
+    """The twin's cabin friction with ``faults`` added to its rails, minus the healthy run's (per sample)."""
+    rails = dataclasses.replace(healthy.rails, faults=tuple(healthy.rails.faults) + tuple(faults))
+    run = _twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, float(healthy.state("z_c")[0]),
+                    load_kg=healthy.load_kg, load_offset=healthy.load_offset, rails=rails)
+    return run.outputs["f_fric_cabin"] - healthy.outputs["f_fric_cabin"]
+
+
+def _on_rail(params: LiftParams, h: float) -> float:
+    g = params.cabin_rails
+    return float(min(max(h, g.bottom + 1e-6), g.top - 1e-6))
+
+
+def _binned(z, series, edges, mask) -> np.ndarray:
+    return np.nan_to_num(kpi.binned_mean(z, series, edges, mask)[0])
+
+
+def _lstsq(T: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sizes, their covariance and the residual sum of squares of y ~ T a.
+
+    Neighbouring bins' residuals are correlated (the estimator's error is smooth over many bins), so
+    the covariance is that of independent residuals inflated by (1 + rho) / (1 - rho), rho the
+    residuals' lag-one autocorrelation: the usual effective-sample-size correction of an AR(1) error.
+    """
+    a, *_ = np.linalg.lstsq(T, y, rcond=None)
+    res = y - T @ a
+    rss = float(res @ res)
+    dof = max(1, y.size - T.shape[1])
+    rho = 0.0
+    if res.size > 2 and rss > 0:
+        rho = float(np.clip(np.dot(res[1:], res[:-1]) / rss, 0.0, 0.95))
+    cov = (rss / dof) * (1.0 + rho) / (1.0 - rho) * np.linalg.pinv(T.T @ T)
+    return a, cov, rss
+
+
+def fit_defects(defects: list[kpi.Defect], *, healthy: TwinResult, z: np.ndarray, mask: np.ndarray,
+                car_edges: np.ndarray, car_deviation: np.ndarray, layout: kpi.RailLayout,
+                rails: tuple[str, ...] = CABIN_RAILS) -> list[kpi.Defect]:
+    """The defects of one direction with their misalignment (mm ± sd), refined height and rail side.
+
+    ``z``/``mask`` are the per-sample heights and the direction's samples the deviation was binned
+    with; ``car_deviation`` the binned deviation (N, NaN = bin not visited) on ``car_edges``.
+    """
+    if not defects:
+        return []
+    params = healthy.params
+    centres = kpi.bin_centres(car_edges)
+    w = float(car_edges[1] - car_edges[0])
+    dev = np.asarray(car_deviation, dtype=float)
+    visited = np.isfinite(dev)
+    heights = [_on_rail(params, d.height) for d in defects]
+    # one template per defect and rail: what TEMPLATE_MM there does to this trip's friction
+    templates = {rail: np.column_stack([
+        _binned(z, misalignment_response(healthy, [JointMisalignment(h, TEMPLATE_MM, rail)]), car_edges, mask)
+        for h in heights]) for rail in rails}
+    every = np.abs(np.column_stack(list(templates.values())))
+    support = visited & np.any(every > SUPPORT_FRACTION * np.maximum(np.max(every, axis=0), 1e-12), axis=1)
+    if support.sum() <= len(defects):
+        return [dataclasses.replace(d, fit_note="too few visited bins to fit") for d in defects]
+    y = dev[support]
+    fits = {}
+    for rail, T in templates.items():
+        shifts = np.zeros(len(defects))
+        T_fit = T.copy()
+        # each defect's template slid along the car height, the others held: the least residual wins
+        for k in range(len(defects)):
+            best = (math.inf, 0.0)
+            for s in np.linspace(-2.0 * w, 2.0 * w, SHIFT_STEPS):
+                col = np.interp(centres - s, centres, T[:, k], left=0.0, right=0.0)
+                trial = T_fit.copy()
+                trial[:, k] = col
+                rss = _lstsq(trial[support], y)[2]
+                if rss < best[0]:
+                    best = (rss, s)
+            shifts[k] = best[1]
+            T_fit[:, k] = np.interp(centres - best[1], centres, T[:, k], left=0.0, right=0.0)
+        a, cov, rss = _lstsq(T_fit[support], y)
+        fits[rail] = (a, cov, rss, shifts, T_fit)
+    order = sorted(fits, key=lambda r: fits[r][2])
+    best_rail = order[0]
+    side = None
+    if len(order) > 1 and fits[order[0]][2] < (1.0 - SIDE_MARGIN) * fits[order[1]][2]:
+        side = best_rail
+    a, cov, rss, shifts, T_fit = fits[best_rail]
+    sizes = a * TEMPLATE_MM
+    sds = np.sqrt(np.maximum(np.diag(cov), 0.0)) * TEMPLATE_MM
+    # linearity: the twin at the fitted sizes against the linear prediction, per defect's support
+    new_heights = [_on_rail(params, h + s) for h, s in zip(heights, shifts)]
+    # and at twice the fitted sizes against twice the response at them (a saturated response passes
+    # the first check, since it is only ever measured at the size where it saturates)
+    nonlinear = np.zeros(len(defects))
+    responses = []
+    for factor in (1.0, 2.0):
+        faults = [JointMisalignment(h, float(factor * m), best_rail) for h, m in zip(new_heights, sizes)
+                  if abs(m) > 1e-3]
+        responses.append(_binned(z, misalignment_response(healthy, faults), car_edges, mask) if faults else None)
+    if responses[0] is not None:
+        predicted = T_fit @ a
+        for k in range(len(defects)):
+            own = support & (np.abs(T_fit[:, k]) > SUPPORT_FRACTION * max(float(np.max(np.abs(T_fit[:, k]))), 1e-12))
+            for got, want in ((responses[0], predicted), (responses[1], 2.0 * responses[0])):
+                scale = float(np.linalg.norm(want[own]))
+                if scale > 0:
+                    nonlinear[k] = max(nonlinear[k], float(np.linalg.norm(got[own] - want[own])) / scale)
+    out = []
+    for k, d in enumerate(defects):
+        h = new_heights[k]
+        base = dict(height=h, joint=layout.nearest_joint(h), segment=layout.segment(h), rail_side=side)
+        if nonlinear[k] > NONLINEAR_LIMIT:
+            note = (f"the twin's response is not linear at {sizes[k]:+.2f} mm (off by {nonlinear[k]:.0%}): "
+                    + (f"the rail stands away from the car by at least {-sizes[k]:.2f} mm and the shoe pads "
+                       "lift off, so the size is not measurable from friction" if sizes[k] < 0
+                       else "size not measurable"))
+            out.append(dataclasses.replace(d, **base, fit_note=note))
+        else:
+            out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]),
+                                           misalignment_sd_mm=float(sds[k])))
+    return out

@@ -176,28 +176,47 @@ class TripKpi(Base):
     mean_f_measured: Mapped[float | None] = mapped_column(Float)
 
 
+HEIGHT_BASES = ("car", "rail")
+
+
 class TripProfile(Base):
-    """Friction-vs-height profiles of one trip and direction on the installation's fixed bins."""
+    """Profiles of one trip and direction on fixed height bins, one row per ``height_basis``.
+
+    ``car``: friction vs the cabin's guide reference height on the installation's bins (estimated,
+    twin, measured, deviation; ``counts`` samples per bin). ``rail``: the deviation mapped onto rail
+    height through the cabin's shoe levels (``liftcore.kpi.map_to_rail``) on the bins extended by the
+    shoe offsets; ``estimated``/``twin``/``measured`` are None (friction levels are the whole car's,
+    not a rail height's), ``counts`` the shoe-level passes that informed each bin, and ``defects`` the
+    trip's defects found on it (``liftcore.kpi.Defect.to_dict``).
+    """
 
     __tablename__ = "trip_profiles"
-    __table_args__ = (UniqueConstraint("trip_id", "direction", name="uq_trip_profiles_trip_direction"),)
+    __table_args__ = (UniqueConstraint("trip_id", "direction", "height_basis",
+                                       name="uq_trip_profiles_trip_direction_basis"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"), index=True)
     trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
     direction: Mapped[str] = mapped_column(String(8))
+    height_basis: Mapped[str] = mapped_column(String(8), default="car", server_default="car")
     started_at: Mapped[dt.datetime]
     bin_edges: Mapped[list[Any]]
     counts: Mapped[list[Any]]
-    estimated: Mapped[list[Any]]
-    twin: Mapped[list[Any]]
+    estimated: Mapped[list[Any] | None] = mapped_column(JSON)
+    twin: Mapped[list[Any] | None] = mapped_column(JSON)
     deviation: Mapped[list[Any]]
     measured: Mapped[list[Any] | None] = mapped_column(JSON)
+    defects: Mapped[list[Any] | None] = mapped_column(JSON)
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
 
 
 class Alarm(Base):
-    """A height bin whose deviation persisted over recent trips (k of n, or CUSUM)."""
+    """One rail defect whose deviation persisted over recent trips (k of n, or CUSUM): one alarm per
+    defect, not per bin; ``direction`` is ``both`` when the up and down trips agree on it.
+
+    ``height_basis`` says which height ``height_m``/``height_lo_m``/``height_hi_m`` are on: ``rail``
+    (raised since defects are located on the rail) or ``car`` (raised before, on the car's bins).
+    """
 
     __tablename__ = "alarms"
     __table_args__ = (Index("ix_alarms_installation_status", "installation_id", "status"),)
@@ -207,10 +226,16 @@ class Alarm(Base):
     direction: Mapped[str] = mapped_column(String(8))
     rule: Mapped[str] = mapped_column(String(16))
     bin_index: Mapped[int] = mapped_column(Integer)
+    height_basis: Mapped[str] = mapped_column(String(8), default="car", server_default="car")
     height_m: Mapped[float] = mapped_column(Float)
     height_lo_m: Mapped[float] = mapped_column(Float)
     height_hi_m: Mapped[float] = mapped_column(Float)
     deviation_n: Mapped[float] = mapped_column(Float)
+    joint_m: Mapped[float | None] = mapped_column(Float)
+    segment: Mapped[int | None] = mapped_column(Integer)
+    rail_side: Mapped[str | None] = mapped_column(String(16))
+    misalignment_mm: Mapped[float | None] = mapped_column(Float)
+    misalignment_sd_mm: Mapped[float | None] = mapped_column(Float)
     status: Mapped[str] = mapped_column(String(16), default="open")
     message: Mapped[str] = mapped_column(Text)
     raised_by_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))

@@ -12,6 +12,8 @@ SENSOR_SETS = tuple(f"y{i}" for i in range(1, 19))
 ModelName = Literal[MODELS]  # type: ignore[valid-type]
 SensorSet = Literal[SENSOR_SETS]  # type: ignore[valid-type]
 Direction = Literal["up", "down"]
+AlarmDirection = Literal["up", "down", "both"]
+HeightBasis = Literal["car", "rail"]
 JobStatus = Literal["queued", "running", "done", "failed"]
 AlarmStatus = Literal["open", "acknowledged", "resolved"]
 
@@ -160,14 +162,38 @@ class KpiPage(BaseModel):
     next_cursor: str | None = None
 
 
+class DefectPublic(BaseModel):
+    """A defect found on one trip's rail-height profile (``liftcore.kpi.Defect``)."""
+
+    height: float = Field(description="where it is on the rail, m")
+    height_lo: float
+    height_hi: float
+    peak_bin: int
+    size_n: float = Field(description="change of the friction resisting the motion one shoe level feels there, "
+                          "N (positive: more friction)")
+    joint: float | None = Field(description="height of the nearest rail joint, m")
+    segment: int = Field(description="rail segment at the defect's height, 1 = the bottom one")
+    directions: list[Direction]
+    rail_side: str | None = Field(None, description="cabin rail, when the fit can tell the two apart")
+    misalignment_mm: float | None = Field(None, description="joint misalignment whose twin response fits the "
+                                          "deviation; None when not measurable (see fit_note)")
+    misalignment_sd_mm: float | None = None
+    peak_height: float | None = None
+    fit_note: str | None = None
+
+
 class ProfilePublic(BaseModel):
     direction: Direction
+    height_basis: HeightBasis = Field(description="car: binned on the cabin's guide reference height (friction "
+                                      "levels and deviation); rail: the deviation mapped onto rail height through "
+                                      "the cabin's shoe levels (estimated/twin/measured are null)")
     bin_edges: list[float]
-    counts: list[int]
-    estimated: list[float | None]
-    twin: list[float | None]
+    counts: list[int] = Field(description="car: samples per bin; rail: shoe-level passes that informed the bin")
+    estimated: list[float | None] | None
+    twin: list[float | None] | None
     deviation: list[float | None]
     measured: list[float | None] | None
+    defects: list[DefectPublic] | None = Field(None, description="rail profiles: the trip's defects")
 
 
 class TripPublic(BaseModel):
@@ -210,16 +236,25 @@ class JobPage(BaseModel):
 
 
 class AlarmPublic(BaseModel):
+    """One alarm per rail defect (``both`` directions when up and down trips agree on it)."""
+
     model_config = ConfigDict(from_attributes=True)
     id: int
     installation_id: int
-    direction: Direction
+    direction: AlarmDirection
     rule: str
-    bin_index: int
+    bin_index: int = Field(description="the defect's peak bin on its height basis")
+    height_basis: HeightBasis = Field(description="rail: heights on the rail; car: raised on the car's height "
+                                      "bins before defects were located on the rail")
     height_m: float
     height_lo_m: float
     height_hi_m: float
-    deviation_n: float
+    deviation_n: float = Field(description="the defect's size: change of the resisting friction per shoe level, N")
+    joint_m: float | None = Field(None, description="nearest rail joint, m")
+    segment: int | None = Field(None, description="rail segment at the defect, 1 = the bottom one")
+    rail_side: str | None = None
+    misalignment_mm: float | None = Field(None, description="estimated joint misalignment, mm")
+    misalignment_sd_mm: float | None = Field(None, description="its standard uncertainty, mm")
     status: AlarmStatus
     message: str
     raised_at: dt.datetime

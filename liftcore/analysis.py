@@ -86,8 +86,6 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     whose |deviation| exceeds ``threshold_n`` is part of a defect; with ``fit`` each defect is sized
     by the twin's response (:func:`liftcore.defects.fit_defects`).
     """
-    if not (threshold_n > 0 and np.isfinite(threshold_n)):
-        raise ValueError(f"analyse_friction: threshold_n must be a positive number of N, got {threshold_n!r}")
     params = twin_result.params
     offsets = _defects.cabin_shoe_offsets(params)
     layout = _defects.rail_layout(params)
@@ -97,9 +95,7 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     masks = kpi.direction_masks(np.asarray(v, float))
     out = {}
     for name, p in a.directions.items():
-        rail = kpi.map_to_rail(edges, p.deviation, offsets)
-        alarming = np.abs(np.nan_to_num(rail.deviation)) > threshold_n
-        found = kpi.find_defects(rail.bin_edges, rail.deviation, alarming, layout, name)
+        rail, found = kpi.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
         if fit and found:
             found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
                                          car_edges=edges, car_deviation=p.deviation, layout=layout)

@@ -752,3 +752,15 @@ def describe_defect(d: Defect) -> str:
     elif d.fit_note:
         size += f" ({d.fit_note})"
     return f"{where}: {size}; {'/'.join(d.directions)}"
+
+
+def locate_on_rail(car_edges, deviation, shoe_offsets, layout: RailLayout, direction: str,
+                   threshold_n: float) -> tuple[RailProfile, list[Defect]]:
+    """One direction's car-height deviation mapped onto rail height, and its defects: the rail bins
+    whose |deviation| exceeds ``threshold_n`` (N), one defect per peak. Sizes in mm are not fitted
+    here (that needs the twin: :func:`liftcore.defects.fit_defects`)."""
+    if not (threshold_n > 0 and math.isfinite(threshold_n)):
+        raise ValueError(f"locate_on_rail: threshold_n must be a positive number of N, got {threshold_n!r}")
+    rail = map_to_rail(car_edges, deviation, shoe_offsets)
+    alarming = np.abs(np.nan_to_num(rail.deviation)) > threshold_n
+    return rail, find_defects(rail.bin_edges, rail.deviation, alarming, layout, direction)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as dt
 import importlib
 import logging
+import math
 import os
 import socket
 import threading
@@ -154,10 +155,14 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
     """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates) and update alarms."""
     from app.services import alarms
 
+    from liftcore import kpi
+
     s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))
     s.execute(delete(TripProfile).where(TripProfile.trip_id == trip.id))
     edges = [float(e) for e in analysis.bin_edges]
     meta = {"analysis": analysis_name, **analysis.meta}
+    offsets, layout = alarms.cabin_geometry(inst)
+    threshold = float(inst.alarm_config.get("threshold_n") or 10.0)
     for name, p in analysis.directions.items():
         d = p.to_dict()
         k = p.kpis
@@ -169,10 +174,22 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
                           estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], meta=meta))
+                          measured=d["measured"], meta=meta, height_basis="car"))
+        # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
+        # here through the installation's shoe levels, without the twin's size fit
+        if p.rail is not None:
+            rail, defects = p.rail, list(p.defects)
+        else:
+            rail, defects = kpi.locate_on_rail(analysis.bin_edges, p.deviation, offsets, layout, name, threshold)
+        r = rail.to_dict()
+        s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                          direction=name, started_at=trip.started_at, height_basis="rail",
+                          bin_edges=r["bin_edges"], counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]],
+                          estimated=None, twin=None, deviation=r["deviation"], measured=None,
+                          defects=[x.to_dict() for x in defects],
+                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]}))
     s.flush()
-    for name in analysis.directions:
-        alarms.evaluate(s, inst, name, trip.id)
+    alarms.evaluate(s, inst, trip.id)
 
 
 def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, analysis) -> bool:

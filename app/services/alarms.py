@@ -1,7 +1,25 @@
-"""Alarms: raised by the trip job (inside its results transaction) when a height bin's deviation
-persists over the recent trips of one direction; acknowledged and resolved by people."""
+"""Alarms: one per rail defect, raised by the trip job (inside its results transaction) when
+contiguous rail-height bins' deviation persists over the recent trips; acknowledged and resolved by
+people.
+
+Per direction, the alarm rules (k of n, CUSUM) run per bin over the rail-height profiles of the
+recent trips (``liftcore.kpi.evaluate_alarms``); the bins where any rule fires are grouped into
+defects, one per peak of the recent trips' mean profile (``liftcore.kpi.find_defects``); an up and a
+down defect at the same place with the same sign are one defect (``merge_directions``). Each defect
+is one alarm: raised once, then updated by later trips (height, size, misalignment) while it is open
+or acknowledged. The misalignment in mm is the median of the recent trips' own twin fits of that
+defect (stored with their rail profiles by ``liftcore.analysis``).
+
+Alarms raised before defects were located on the rail (``height_basis == "car"``: one per car bin)
+are taken over by the first rail defect whose rail heights their car heights' shoe levels could
+have seen; the others of a defect are resolved as superseded.
+"""
 
 from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
 
 import numpy as np
 from sqlalchemy import select
@@ -14,40 +32,136 @@ from app.services.tenants import Principal
 from liftcore import kpi
 
 CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only n)
+ACTIVE = ("open", "acknowledged")
 
 
-def evaluate(s: Session, inst: Installation, direction: str, trip_id: int) -> list[Alarm]:
-    cfg = inst.alarm_config
+def cabin_geometry(inst: Installation) -> tuple[tuple[float, float], kpi.RailLayout]:
+    """The cabin's shoe-level offsets and rail joints of an installation's parameters."""
+    from liftcore.physics.params import preset
+
+    params = preset(inst.preset).with_overrides(inst.overrides or {})
+    s = params.cabin.shoe_half_spacing
+    g = params.cabin_rails
+    return (-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+
+
+def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
+                       cfg: dict) -> list[tuple[kpi.Defect, str]]:
+    """The defects of one direction whose bins fire an alarm rule, each with the rules that fired."""
     window = max(int(cfg["n"]), CUSUM_WINDOW if cfg.get("cusum_limit_n") else 0)
-    rows = list(s.execute(select(TripProfile.deviation, TripProfile.bin_edges)
-                          .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction)
+    rows = list(s.execute(select(TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects)
+                          .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                                 TripProfile.height_basis == "rail")
                           .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(window)))
     if not rows:
         return []
     edges = np.asarray(rows[0].bin_edges, dtype=float)
     # Profiles computed on other bins (the installation's bins were changed) cannot be compared.
-    devs = [r.deviation for r in reversed(rows) if len(r.bin_edges) == edges.size]
-    d = np.array([[np.nan if x is None else x for x in dev] for dev in devs], dtype=float)
+    rows = [r for r in reversed(rows) if len(r.bin_edges) == edges.size]
+    d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows], dtype=float)
     active = kpi.evaluate_alarms(d, edges, threshold=cfg["threshold_n"], k=cfg["k"], n=cfg["n"],
                                  cusum_slack=cfg.get("cusum_slack_n"), cusum_limit=cfg.get("cusum_limit_n"))
-    out = []
+    if not active:
+        return []
+    firing = np.zeros(edges.size - 1, dtype=bool)
+    rules: dict[int, set[str]] = {}
     for a in active:
-        existing = s.scalar(select(Alarm).where(
-            Alarm.installation_id == inst.id, Alarm.direction == direction, Alarm.rule == a.rule,
-            Alarm.bin_index == a.bin_index, Alarm.status.in_(("open", "acknowledged"))))
-        dev = a.deviation if np.isfinite(a.deviation) else 0.0
-        if existing is not None:
-            existing.last_trip_id, existing.deviation_n = trip_id, dev
-            out.append(existing)
-            continue
-        what = (f"|deviation| over {cfg['threshold_n']:g} N in {int(a.statistic)} of the last {cfg['n']} trips"
-                if a.rule == "k_of_n" else f"CUSUM {a.statistic:.1f} N over limit {cfg['cusum_limit_n']:g} N")
-        alarm = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, direction=direction, rule=a.rule,
-                      bin_index=a.bin_index, height_m=a.height, height_lo_m=a.height_lo, height_hi_m=a.height_hi,
-                      deviation_n=dev, status="open", raised_by_trip_id=trip_id, last_trip_id=trip_id,
-                      message=f"{direction} at {a.height:.2f} m ({a.height_lo:.2f}-{a.height_hi:.2f} m): {what}; "
-                              f"latest deviation {dev:+.1f} N")
-        s.add(alarm)
+        firing[a.bin_index] = True
+        rules.setdefault(a.bin_index, set()).add(a.rule)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
+        recent = np.nanmean(d[-int(cfg["n"]):], axis=0)  # the profile the defects' peaks are read on
+    recent = np.where(np.isfinite(recent), recent, np.nan_to_num(d[-1]))
+    out = []
+    recent_fits = [kpi.Defect.from_dict(x) for r in rows[-int(cfg["n"]):] for x in (r.defects or ())]
+    for defect in kpi.find_defects(edges, recent, firing, layout, direction):
+        lo = int(np.searchsorted(edges, defect.height_lo + 1e-9)) - 1
+        hi = int(np.searchsorted(edges, defect.height_hi - 1e-9))
+        fired = set().union(*(rules.get(i, set()) for i in range(lo, hi)))
+        out.append((_with_trip_fits(defect, recent_fits, layout), "+".join(sorted(fired))))
+    return out
+
+
+def _with_trip_fits(defect: kpi.Defect, fits: list[kpi.Defect], layout: kpi.RailLayout) -> kpi.Defect:
+    """The defect with the recent trips' own fits of it: median height and misalignment (the sd
+    combines the fits' median uncertainty with their spread), the rail side if they agree."""
+    mine = [f for f in fits if f.height_lo < defect.height_hi and defect.height_lo < f.height_hi
+            and math.copysign(1.0, f.size_n) == math.copysign(1.0, defect.size_n)]
+    if not mine:
+        return defect
+    h = float(np.median([f.height for f in mine]))
+    mm = [f.misalignment_mm for f in mine if f.misalignment_mm is not None]
+    sd = [f.misalignment_sd_mm for f in mine if f.misalignment_sd_mm is not None]
+    sides = {f.rail_side for f in mine}
+    notes = sorted({f.fit_note for f in mine if f.fit_note})
+    est = float(np.median(mm)) if mm else None
+    unc = None
+    if mm:
+        spread = float(np.std(mm, ddof=1)) if len(mm) > 1 else 0.0
+        unc = math.hypot(float(np.median(sd)) if sd else 0.0, spread)
+    return dataclasses.replace(defect, height=h, joint=layout.nearest_joint(h), segment=layout.segment(h),
+                               misalignment_mm=est, misalignment_sd_mm=unc,
+                               rail_side=sides.pop() if len(sides) == 1 else None,
+                               fit_note=None if est is not None else (notes[0] if notes else None))
+
+
+def _rule_text(rule: str, cfg: dict) -> str:
+    parts = []
+    if "k_of_n" in rule:
+        parts.append(f"|deviation| over {cfg['threshold_n']:g} N in at least {cfg['k']} of the last {cfg['n']} trips")
+    if "cusum" in rule:
+        parts.append(f"CUSUM over limit {cfg['cusum_limit_n']:g} N")
+    return " and ".join(parts)
+
+
+def _seen_range(a: Alarm, offsets: tuple[float, float]) -> tuple[float, float]:
+    """The rail heights an alarm covers: its own on rail height; on car height, what its shoe levels saw."""
+    if a.height_basis == "rail":
+        return a.height_lo_m, a.height_hi_m
+    return a.height_lo_m + min(offsets), a.height_hi_m + max(offsets)
+
+
+def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
+    """Raise or update one alarm per rail defect of the installation after trip ``trip_id``."""
+    cfg = inst.alarm_config
+    offsets, layout = cabin_geometry(inst)
+    per_dir = {d: _direction_defects(s, inst, d, layout, cfg) for d in kpi.DIRECTIONS}
+    merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout)
+    existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
+                              .order_by(Alarm.raised_at, Alarm.id)))
+    taken: set[int] = set()
+    out = []
+    for defect in merged:
+        fired = {r for d in defect.directions for part, rule in per_dir[d]
+                 if part.height_lo < defect.height_hi and defect.height_lo < part.height_hi
+                 for r in rule.split("+")}
+        rule = "+".join(sorted(fired))
+        direction = "both" if len(defect.directions) > 1 else defect.directions[0]
+        overlapping = [a for a in existing if a.id not in taken
+                       and _seen_range(a, offsets)[0] < defect.height_hi and defect.height_lo < _seen_range(a, offsets)[1]]
+        rail_first = sorted(overlapping, key=lambda a: (a.height_basis != "rail", a.raised_at, a.id))
+        message = f"{kpi.describe_defect(defect)}: {_rule_text(rule, cfg)}"
+        fields = dict(direction=direction, rule=rule, bin_index=defect.peak_bin, height_basis="rail",
+                      height_m=defect.height, height_lo_m=defect.height_lo, height_hi_m=defect.height_hi,
+                      deviation_n=defect.size_n, joint_m=defect.joint, segment=defect.segment,
+                      rail_side=defect.rail_side, misalignment_mm=defect.misalignment_mm,
+                      misalignment_sd_mm=defect.misalignment_sd_mm, message=message, last_trip_id=trip_id)
+        if rail_first:
+            alarm = rail_first[0]
+            for k, v in fields.items():
+                setattr(alarm, k, v)
+            taken.add(alarm.id)
+            # per-bin alarms raised on car height before: this defect's alarm replaces them
+            for other in rail_first[1:]:
+                if other.height_basis == "car":
+                    other.status, other.resolved_at = "resolved", utcnow()
+                    other.message = f"{other.message} [superseded by alarm {alarm.id} on rail height]"
+                    taken.add(other.id)
+        else:
+            alarm = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, status="open",
+                          raised_by_trip_id=trip_id, **fields)
+            s.add(alarm)
+            s.flush()
         out.append(alarm)
     s.flush()
     return out

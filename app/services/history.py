@@ -75,22 +75,36 @@ def _figure(fig) -> dict[str, Any]:
 
 
 def trip_figure(profiles: list[TripProfile], title: str) -> dict[str, Any]:
-    """Friction vs height per direction (estimated, twin, measured) and the deviation (the KPI)."""
+    """Friction vs car height per direction (estimated, twin, measured), the deviation (the KPI) vs
+    car height, and the deviation on rail height with the trip's defects marked."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    fig = make_subplots(rows=1, cols=2, subplot_titles=("friction vs height", "deviation (estimated − twin)"),
+    fig = make_subplots(rows=1, cols=3, subplot_titles=("friction vs car height", "deviation (estimated − twin)",
+                                                        "deviation on rail height"),
                         shared_yaxes=True)
     for p in profiles:
         e = p.bin_edges
         z = [0.5 * (a + b) for a, b in zip(e[:-1], e[1:])]
+        if p.height_basis == "rail":
+            fig.add_trace(go.Scatter(x=p.deviation, y=z, name=f"{p.direction}: on the rail", mode="lines"), 1, 3)
+            found = p.defects or []
+            if found:
+                along_z = -1.0 if p.direction == "up" else 1.0  # a defect's size resists the motion
+                fig.add_trace(go.Scatter(
+                    x=[along_z * d["size_n"] for d in found], y=[d["height"] for d in found], mode="markers",
+                    name=f"{p.direction}: defects", marker={"symbol": "x", "size": 10},
+                    text=[f"{d['height']:.2f} m" + (f", {d['misalignment_mm']:.2f} mm" if d.get("misalignment_mm")
+                                                    is not None else "") for d in found]), 1, 3)
+            continue
         fig.add_trace(go.Scatter(x=p.estimated, y=z, name=f"{p.direction}: estimated", mode="lines"), 1, 1)
         fig.add_trace(go.Scatter(x=p.twin, y=z, name=f"{p.direction}: twin", mode="lines",
                                  line={"dash": "dash"}), 1, 1)
         if p.measured is not None:
             fig.add_trace(go.Scatter(x=p.measured, y=z, name=f"{p.direction}: measured", mode="markers"), 1, 1)
         fig.add_trace(go.Scatter(x=p.deviation, y=z, name=f"{p.direction}: deviation", mode="lines"), 1, 2)
-    fig.update_layout(title=title, yaxis_title="height (m)", xaxis_title="friction (N)", xaxis2_title="N")
+    fig.update_layout(title=title, yaxis_title="height (m)", xaxis_title="friction (N)", xaxis2_title="N",
+                      xaxis3_title="N")
     return _figure(fig)
 
 

@@ -37,13 +37,22 @@ def test_upload_job_kpis_end_to_end_peak_at_fault(client, keys, installation, wo
     assert job["status"] == "done" and job["attempts"] == 1 and job["duration_s"] > 0
     trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
                       headers=keys["a_viewer"]).json()
-    (prof,) = trip["profiles"]
-    assert prof["direction"] == "up"
-    dev = np.array([np.nan if x is None else x for x in prof["deviation"]])
-    edges = np.array(prof["bin_edges"])
-    centre = 0.5 * (edges[:-1] + edges[1:])
-    peak = centre[np.nanargmax(np.abs(dev))]
-    assert abs(peak - 1.25) <= 0.05, peak
+    prof, rail = trip["profiles"]
+    assert (prof["direction"], prof["height_basis"]) == ("up", "car")
+    assert (rail["direction"], rail["height_basis"]) == ("up", "rail")
+    assert rail["estimated"] is None and rail["twin"] is None
+    for p in (prof, rail):  # on the bench the shoes' kinks merge: both peak at the joint
+        dev = np.array([np.nan if x is None else x for x in p["deviation"]])
+        edges = np.array(p["bin_edges"])
+        centre = 0.5 * (edges[:-1] + edges[1:])
+        peak = centre[np.nanargmax(np.abs(dev))]
+        assert abs(peak - 1.25) <= 0.05, (p["height_basis"], peak)
+    # the rail bins extend the car bins by the shoe offset (0.12 m: 3 bins of 5 cm) at both ends
+    assert rail["bin_edges"][0] == pytest.approx(prof["bin_edges"][0] - 0.15)
+    assert len(rail["bin_edges"]) == len(prof["bin_edges"]) + 6
+    (defect,) = rail["defects"]  # 1 mm at 1.25 m, 10 kg
+    assert abs(defect["height"] - 1.25) <= 0.05 and defect["joint"] == 1.25
+    assert defect["misalignment_mm"] == pytest.approx(1.0, rel=0.3) and defect["size_n"] > 10
     (k,) = trip["kpis"]
     assert abs(k["max_deviation_height"] - 1.25) <= 0.05
     assert k["max_abs_deviation"] > 10.0
@@ -68,7 +77,7 @@ def test_rerun_is_harmless_one_result_set(client, keys, installation, worker, se
     with session_scope(sessions) as s:
         s.execute(update(Job).values(status="queued"))
     assert runner.run_job(worker.context, acc["job_id"]) == "done"
-    assert _counts(sessions, acc["trip_id"]) == (1, 1)
+    assert _counts(sessions, acc["trip_id"]) == (1, 2)  # one KPI row, a car and a rail profile
 
 
 def test_two_workers_racing_for_a_job_claim_it_once(client, keys, installation, worker, sessions):
@@ -215,7 +224,7 @@ def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, 
     assert worker.drain() == 1
     trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc.json()['trip_id']}",
                       headers=keys["a_viewer"]).json()
-    (prof,) = trip["profiles"]
+    prof, _rail = trip["profiles"]  # car height, then rail height
     dev = np.array([np.nan if x is None else x for x in prof["deviation"]])
     edges = np.array(prof["bin_edges"])
     peak = (0.5 * (edges[:-1] + edges[1:]))[np.nanargmax(np.abs(dev))]
@@ -239,7 +248,7 @@ def test_commissioning_trip_stores_measured_profile(client, keys, installation, 
     worker.drain()
     trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
                       headers=keys["a_viewer"]).json()
-    (prof,) = trip["profiles"]
+    prof, _rail = trip["profiles"]  # car height, then rail height
     assert prof["direction"] == "down"
     meas = np.array([np.nan if x is None else x for x in prof["measured"]])
     # against the ground truth binned the same way (independent of which analysis produced the estimate)

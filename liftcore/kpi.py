@@ -625,9 +625,9 @@ class Defect:
         return cls(**kw)
 
 
-def _peak_height(centres: np.ndarray, mag: np.ndarray, i: int, lo: int, hi: int) -> float:
-    """Peak position between bins: the vertex of the parabola through bins i-1, i, i+1 (inside the run)."""
-    if i - 1 < lo or i + 1 > hi or not np.all(np.isfinite(mag[i - 1:i + 2])):
+def _peak_height(centres: np.ndarray, mag: np.ndarray, i: int) -> float:
+    """Peak position between bins: the vertex of the parabola through bins i-1, i, i+1."""
+    if i - 1 < 0 or i + 1 >= mag.size or not np.all(np.isfinite(mag[i - 1:i + 2])):
         return float(centres[i])
     a, b, c = mag[i - 1], mag[i], mag[i + 1]
     den = a - 2.0 * b + c
@@ -683,7 +683,7 @@ def find_defects(rail_edges, deviation, alarming, layout: RailLayout, direction:
     out = []
     for lo, hi in _split_runs(mag, alarm & np.isfinite(dev)):
         i = lo + int(np.argmax(mag[lo:hi + 1]))
-        h = _peak_height(centres, mag, i, lo, hi)
+        h = _peak_height(centres, mag, i)
         out.append(Defect(height=h, height_lo=float(edges[lo]), height_hi=float(edges[hi + 1]), peak_bin=i,
                           size_n=float(resist[i]), joint=layout.nearest_joint(h), segment=layout.segment(h),
                           directions=(direction,), peak_height=h))

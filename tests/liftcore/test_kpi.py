@@ -145,3 +145,141 @@ def test_measured_friction_known_answer():
         kpi.measured_friction([1.0], [0.0], 0.0)
     with pytest.raises(ValueError, match="a_cabin has 2 samples, expected 1"):
         kpi.measured_friction([1.0], [0.0, 1.0], 1.0)
+
+
+# --- rail height --------------------------------------------------------------------------------------
+
+def _bell(h, centre, half_width):
+    """The cos² kink of a misaligned joint (as liftcore.physics.rails), unit height."""
+    u = (np.asarray(h, float) - centre) / half_width
+    return np.where(np.abs(u) < 1, np.cos(0.5 * np.pi * u) ** 2, 0.0)
+
+
+def test_rail_bin_edges_extend_by_whole_bins():
+    car = kpi.height_bins(1.5, 21.5, 0.25)
+    rail = kpi.rail_bin_edges(car, (-1.4, 1.4))  # 1.4 m = 5.6 bins -> 6 bins each side
+    assert rail.size == car.size + 12
+    np.testing.assert_allclose(rail[6:-6], car)
+    assert rail[0] == pytest.approx(1.5 - 1.5) and rail[-1] == pytest.approx(21.5 + 1.5)
+    with pytest.raises(ValueError, match="one width"):
+        kpi.rail_bin_edges([0.0, 1.0, 3.0], (-0.1, 0.1))
+    with pytest.raises(ValueError, match="shoe_offsets"):
+        kpi.rail_bin_edges(car, ())
+
+
+def test_shoe_design_matrix_known_answer():
+    rail = np.arange(0.0, 1.01, 0.1)  # centres 0.05 .. 0.95
+    # car height 0.5 with levels at -0.22 and +0.3: rail 0.28 (between centres 0.25 and 0.35: 0.7/0.3)
+    # and 0.8 (between 0.75 and 0.85: 0.5/0.5)
+    A = kpi.shoe_design_matrix([0.5], (-0.22, 0.3), rail).toarray()
+    want = np.zeros(10)
+    want[2], want[3], want[7], want[8] = 0.7, 0.3, 0.5, 0.5
+    np.testing.assert_allclose(A[0], want, atol=1e-12)
+    # a level outside the rail bins contributes nothing; beyond the last centre goes to the last bin
+    A = kpi.shoe_design_matrix([0.5, 0.97], (0.6, 0.0), rail).toarray()
+    np.testing.assert_allclose(A[0].sum(), 1.0)  # 1.1 is off the rail, 0.5 is on it
+    assert A[1, 9] == pytest.approx(1.0)  # 0.97 beyond the last centre 0.95; 1.57 off the rail
+
+
+@pytest.mark.parametrize("spacing, joint, width", [(1.4, 9.3, 0.25), (1.1, 14.6, 0.2), (0.12, 1.21, 0.05)])
+def test_map_to_rail_puts_one_joint_at_its_height_without_ghosts(spacing, joint, width):
+    """A rail profile r (one kink) seen through two shoe levels gives dev(z) = r(z - s) + r(z + s):
+    two humps 2 s apart when the kink is narrower than 2 s. The mapping returns one peak at the joint,
+    and nothing elsewhere; the minimum-norm least squares (l1 = 0) does not: it leaves ghosts of
+    alternating sign every 2 s, which is why the rail is taken to be healthy almost everywhere."""
+    half_width = 0.9 * spacing if spacing > 0.5 else 0.3125
+    lo, hi = (1.5, 21.5) if spacing > 0.5 else (0.35, 2.15)
+    car = kpi.height_bins(lo, hi, width)
+    zc = kpi.bin_centres(car)
+    size = 120.0
+    dev = size * (_bell(zc - spacing, joint, half_width) + _bell(zc + spacing, joint, half_width))
+    rail = kpi.map_to_rail(car, dev, (-spacing, spacing))
+    c = kpi.bin_centres(rail.bin_edges)
+    r = np.nan_to_num(rail.deviation)
+    i = int(np.argmax(np.abs(r)))
+    assert abs(c[i] - joint) <= width / 2 + 1e-9
+    assert r[i] == pytest.approx(size * _bell(c[i], joint, half_width), rel=0.03)
+    far = np.abs(c - joint) > half_width + width
+    assert np.max(np.abs(r[far])) < 0.01 * size
+    assert rail.fit_rms < 0.01 * size
+    if spacing > half_width:
+        plain = np.nan_to_num(kpi.map_to_rail(car, dev, (-spacing, spacing), l1=0.0).deviation)
+        assert np.max(np.abs(plain[far])) > 0.05 * size  # the ghosts
+
+
+def test_map_to_rail_empty_and_bad_input():
+    car = kpi.height_bins(0.0, 1.0, 0.1)
+    empty = kpi.map_to_rail(car, np.full(10, np.nan), (-0.1, 0.1))
+    assert np.all(np.isnan(empty.deviation)) and empty.fit_rms is None
+    with pytest.raises(ValueError, match="deviation has 3 samples, expected 10"):
+        kpi.map_to_rail(car, [1.0, 2.0, 3.0], (-0.1, 0.1))
+    with pytest.raises(ValueError, match="l1 >= 0 and l2 > 0"):
+        kpi.map_to_rail(car, np.zeros(10), (-0.1, 0.1), l2=0.0)
+
+
+LAYOUT = kpi.RailLayout(0.0, 5.0, 5)
+
+
+def test_rail_layout_joints_and_segments():
+    assert LAYOUT.joints == (5.0, 10.0, 15.0, 20.0)
+    assert LAYOUT.nearest_joint(12.6) == 15.0 and LAYOUT.nearest_joint(12.4) == 10.0
+    assert [LAYOUT.segment(h) for h in (0.1, 4.99, 5.01, 24.9, 30.0, -1.0)] == [1, 1, 2, 5, 5, 1]
+
+
+def test_find_defects_groups_contiguous_bins_and_splits_two_peaks():
+    edges = np.arange(0.0, 3.01, 0.25)  # 12 bins
+    # up trip: deviation along -z. A run of bins 2-4 (peak at bin 3) and a run 6-10 with two peaks
+    # (bins 7 and 9) and a valley (bin 8, still over the threshold) below half the smaller peak; the
+    # valley bin goes with the smaller peak
+    dev = -np.array([0, 1, 20, 40, 20, 0, 15, 60, 12, 30, 12, 0], float)
+    found = kpi.find_defects(edges, dev, np.abs(dev) > 10, LAYOUT, "up")
+    assert [(d.height_lo, d.height_hi, d.peak_bin) for d in found] == [(0.5, 1.25, 3), (1.5, 2.0, 7), (2.0, 2.75, 9)]
+    # symmetric neighbours: the peak at the bin centre; the size is the resisting friction (+ for more)
+    assert found[0].height == pytest.approx(0.875) and found[0].size_n == 40.0
+    # parabola through (1.625, 15), (1.875, 60), (2.125, 12): vertex at 1.875 + (15 - 12) / (15 - 120 + 12) / 2 bins
+    assert found[1].height == pytest.approx(1.875 + 0.5 * (15 - 12) / (15 - 120 + 12) * 0.25)
+    # a shallow dip (bin 8 at 25, over half of 30) does not split
+    dev[8] = -25.0
+    assert len(kpi.find_defects(edges, dev, np.abs(dev) > 10, LAYOUT, "up")) == 2
+    assert found[1].joint == 5.0 and found[1].segment == 1 and found[1].directions == ("up",)
+    # the same profile on a down trip is less friction, not more
+    assert kpi.find_defects(edges, dev, np.abs(dev) > 10, LAYOUT, "down")[0].size_n == -40.0
+
+
+def _defect(h, size, direction, mm=None, sd=None, lo=None, hi=None):
+    return kpi.Defect(height=h, height_lo=lo if lo is not None else h - 0.5, height_hi=hi if hi is not None else h + 0.5,
+                      peak_bin=int(h * 4), size_n=size, joint=LAYOUT.nearest_joint(h), segment=LAYOUT.segment(h),
+                      directions=(direction,), misalignment_mm=mm, misalignment_sd_mm=sd)
+
+
+def test_merge_directions_one_defect_where_up_and_down_agree():
+    up = [_defect(10.1, 150.0, "up", 2.1, 0.1), _defect(15.0, 50.0, "up")]
+    down = [_defect(9.9, 140.0, "down", 1.9, 0.2), _defect(15.1, -20.0, "down"), _defect(3.0, 30.0, "down")]
+    merged = kpi.merge_directions(up, down, LAYOUT)
+    assert [(d.height, d.directions) for d in merged] == [
+        (3.0, ("down",)), (pytest.approx(10.0), ("up", "down")), (15.0, ("up",)), (15.1, ("down",))]
+    both = merged[1]
+    assert both.size_n == 145.0 and both.joint == 10.0
+    # inverse-variance mean: weights 100 and 25
+    assert both.misalignment_mm == pytest.approx((100 * 2.1 + 25 * 1.9) / 125)
+    assert both.misalignment_sd_mm == pytest.approx(1 / math.sqrt(125))
+    text = kpi.describe_defect(both)
+    assert "10.00 m" in text and "joint at 10.00 m" in text and "+145.0 N" in text and "2.06" in text
+
+
+def test_trip_analysis_round_trip_keeps_rail_profile_and_defects():
+    edges = kpi.height_bins(0.35, 2.15, 0.05)
+    z, v, est, twin = _ride(0.4, 2.1, 4000)
+    a = kpi.analyse_profiles(z, v, est, twin, edges)
+    up = a.directions["up"]
+    rail, found = kpi.locate_on_rail(edges, up.deviation, (-0.12, 0.12), kpi.RailLayout(0.0, 0.625, 4), "up", 1.0)
+    import dataclasses
+    a = kpi.TripAnalysis(edges, {"up": dataclasses.replace(up, rail=rail, defects=tuple(found))})
+    back = kpi.TripAnalysis.from_dict(a.to_dict()).directions["up"]
+    assert found and back.defects == tuple(found)
+    np.testing.assert_array_equal(back.rail.bin_edges, rail.bin_edges)
+    np.testing.assert_array_equal(np.isnan(back.rail.deviation), np.isnan(rail.deviation))
+    with pytest.raises(ValueError, match="must be binned on car height"):
+        d = a.to_dict()
+        d["directions"]["up"]["height_basis"] = "rail"
+        kpi.TripAnalysis.from_dict(d)

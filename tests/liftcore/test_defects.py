@@ -1,0 +1,122 @@
+"""Defects located on the rail and sized by the twin's own response (liftcore.defects, analysis).
+
+Known answers: the trips are the twin's with JointMisalignment faults of known height and size, so a
+defect's height, joint and misalignment are checked against what was put on the rail. On the
+mid-rise lift the mapping and the fit are checked on the true friction channel (independently of
+the estimator); on the test bench through the real estimator (x5np + y6).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from liftcore import analysis, kpi
+from liftcore.estimation import ekf
+from liftcore.physics import params, rails, sensors, twin
+
+RATE_HZ = 500.0
+
+
+@functools.lru_cache(maxsize=None)
+def _log(preset: str, h0: float, h1: float, joints: tuple, load: float):
+    """A service trip log with JointMisalignment(height, mm, rail) faults."""
+    p = params.preset(preset)
+    faults = [rails.JointMisalignment(h, mm, rail) for h, mm, rail in joints]
+    res = twin.simulate_trip(p, h0, h1, load_kg=load, faults=faults, rate_hz=RATE_HZ)
+    return sensors.trip_log(res, trip_id="t", mode="service", seed=3, faults=faults)
+
+
+def _on_true_friction(preset, h0, h1, joints, load, threshold=10.0):
+    log = _log(preset, h0, h1, joints, load)
+    p = params.preset(preset)
+    healthy = ekf.twin_for_log(log, p)
+    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, 0.25 if preset == "mid-rise" else 0.05)
+    a = analysis.analyse_friction(np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"]),
+                                  np.asarray(log["true_f_fric_cabin"]), healthy, edges, threshold_n=threshold)
+    (direction, profiles), = a.directions.items()
+    return direction, profiles
+
+
+def _matches(defects, joints, tol_m):
+    """Each joint's defect (the nearest one), checked to be within tol_m."""
+    assert len(defects) == len(joints), [(d.height, d.size_n) for d in defects]
+    out = []
+    for h, mm, _ in joints:
+        d = min(defects, key=lambda d: abs(d.height - h))
+        assert abs(d.height - h) <= tol_m, (d.height, h)
+        out.append((d, mm))
+    return out
+
+
+def test_twin_response_is_linear_in_size_for_a_rail_standing_in_and_saturates_standing_away():
+    from liftcore.defects import misalignment_response
+
+    p = params.preset("mid-rise")
+    healthy = twin.simulate_trip(p, 3.0, 19.0, load_kg=200.0, rate_hz=200.0)
+    peak = {mm: float(np.max(np.abs(misalignment_response(healthy, [rails.JointMisalignment(15.0, mm)]))))
+            for mm in (0.5, 1.0, 2.0, 3.0, -1.0, -2.0)}
+    for mm in (0.5, 2.0, 3.0):  # standing in: the pads compress further, linearly
+        assert peak[mm] == pytest.approx(mm * peak[1.0], rel=0.02)
+    # mu_eq k_head = 0.15 * 5e5 N/m: 75 N per mm at each shoe level
+    assert peak[1.0] == pytest.approx(0.15 * 5e5 * 1e-3, rel=0.03)
+    # standing away: the pads unload until they lift off; 2 mm does what 1 mm does, about 2 mu N0
+    assert peak[-2.0] == pytest.approx(peak[-1.0], rel=0.05)
+    assert peak[-1.0] == pytest.approx(2 * 0.15 * 60.0, rel=0.1)
+
+
+MID_RISE = [  # (from, to, joints (height, mm, rail), load kg)
+    (2.0, 20.0, ((15.0, 1.5, "cabin-right"),), 200.0),
+    (20.0, 2.0, ((5.0, 2.5, "cabin-right"),), 0.0),
+    (3.0, 21.0, ((10.0, 3.0, "cabin-left"),), 500.0),
+    (21.0, 2.5, ((5.0, 1.0, "cabin-left"), (15.0, 3.0, "cabin-left")), 400.0),  # two joints on one rail
+    (2.0, 16.0, ((7.7, 2.0, "cabin-right"),), 630.0),  # a kink between joints, fully loaded
+]
+
+
+@pytest.mark.parametrize("h0, h1, joints, load", MID_RISE)
+def test_mid_rise_true_friction_one_defect_per_joint_at_its_height_and_size(h0, h1, joints, load):
+    direction, prof = _on_true_friction("mid-rise", h0, h1, joints, load)
+    assert direction == ("up" if h1 > h0 else "down")
+    # on car height a joint is two humps 2 x 1.4 m apart, nothing at the joint itself ...
+    centres = kpi.bin_centres(kpi.height_bins(1.5, 21.5, 0.25))
+    car_peak = centres[np.nanargmax(np.abs(prof.deviation))]
+    assert min(abs(car_peak - h) for h, _, _ in joints) > 1.0
+    # ... on rail height one defect per joint, within 0.3 m, its size within 30 %
+    for d, mm in _matches(prof.defects, joints, 0.3):
+        assert d.size_n > 0 and d.directions == (direction,)
+        assert d.misalignment_mm == pytest.approx(mm, rel=0.3)
+        assert d.misalignment_sd_mm is not None and d.misalignment_sd_mm < 0.3 * mm
+        assert d.rail_side is None  # a centred car: either cabin rail gives the same friction
+
+
+def test_mid_rise_rail_standing_away_is_located_but_its_size_withheld():
+    joints = ((10.0, -1.5, "cabin-right"),)
+    _, prof = _on_true_friction("mid-rise", 3.0, 18.0, joints, 300.0)
+    ((d, _),) = _matches(prof.defects, joints, 0.5)
+    assert d.size_n < 0  # less friction: the pads unload
+    assert d.misalignment_mm is None and "lift off" in d.fit_note
+
+
+BENCH = [
+    (0.4, 2.1, ((1.25, 1.0, "cabin-right"),), 10.0),
+    (2.1, 0.4, ((0.625, 2.5, "cabin-right"),), 0.0),
+    (0.4, 2.1, ((0.625, 1.5, "cabin-left"), (1.875, 3.0, "cabin-left")), 15.0),  # two joints on one rail
+    (2.1, 0.4, ((1.25, 2.0, "cabin-left"), (1.875, 1.2, "cabin-left")), 20.0),
+]
+
+
+@pytest.mark.parametrize("h0, h1, joints, load", BENCH)
+def test_bench_estimate_one_defect_per_joint_at_its_height_and_size(h0, h1, joints, load):
+    p = params.preset("test-bench")
+    log = _log("test-bench", h0, h1, joints, load)
+    cfg = {"preset": "test-bench", "alarms": {"threshold_n": 5.0},
+           "bin_edges": kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
+    a = analysis.analyse_trip(log, cfg)
+    (direction, prof), = a.directions.items()
+    for d, mm in _matches(prof.defects, joints, 0.10):
+        assert d.joint == min(p.cabin_rails.joints, key=lambda j: abs(j - d.height))
+        assert d.misalignment_mm == pytest.approx(mm, rel=0.3)
+    assert a.meta["shoe_offsets"] == [-0.12, 0.12]

@@ -1,0 +1,165 @@
+"""One defect, one alarm: through the trip job and the alarm service, and for alarms stored before
+(migration 0002). Trips are the twin's, with misaligned joints of known height and size."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from alembic import command
+
+from app.db import alembic_config
+from app.jobs import runner
+from tests.app.factories import START, upload
+
+
+@pytest.fixture
+def worker(app, client, settings):
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings)
+    yield queue
+    queue.context.engine.dispose()
+
+
+def _alarms(client, keys, iid, status=None):
+    params = {"installation_id": iid, **({"status": status} if status else {})}
+    return client.get("/api/v1/alarms", params=params, headers=keys["a_viewer"]).json()
+
+
+def test_one_alarm_per_defect_up_and_down_merged(client, keys, installation, worker):
+    """A 1 mm joint at 1.25 m, up and down trips (10 kg): one alarm, for both directions, at the joint,
+    naming its height, joint, size in N and misalignment in mm. Later trips update it, never add one."""
+    iid = installation["id"]  # threshold 3 N, k=2 of n=3
+    for k in range(3):
+        for up in (True, False):
+            upload(client, iid, keys["a_uploader"], trip_id=f"{'u' if up else 'd'}{k}", up=up, seed=k,
+                   start=START + dt.timedelta(hours=k, minutes=30 * (not up)), fault_height=1.25)
+    assert worker.drain() == 6
+    (alarm,) = _alarms(client, keys, iid)
+    assert alarm["direction"] == "both" and alarm["height_basis"] == "rail" and alarm["rule"] == "k_of_n"
+    assert abs(alarm["height_m"] - 1.25) <= 0.10 and alarm["joint_m"] == 1.25
+    assert alarm["misalignment_mm"] == pytest.approx(1.0, rel=0.3) and alarm["misalignment_sd_mm"] < 0.3
+    assert alarm["deviation_n"] > 10  # more friction: the rail stands in
+    msg = alarm["message"]
+    assert f"{alarm['height_m']:.2f} m" in msg and "joint at 1.25 m" in msg
+    assert f"{alarm['deviation_n']:+.1f} N" in msg and f"{alarm['misalignment_mm']:.2f}" in msg and "mm" in msg
+    # a fourth trip: the same alarm, updated
+    upload(client, iid, keys["a_uploader"], trip_id="u3", up=True, seed=7, start=START + dt.timedelta(hours=5),
+           fault_height=1.25)
+    worker.drain()
+    (again,) = _alarms(client, keys, iid)
+    assert again["id"] == alarm["id"] and abs(again["height_m"] - 1.25) <= 0.10
+    # the trip's rail profile carries its own defect
+    trip = client.get(f"/api/v1/installations/{iid}/trips", headers=keys["a_viewer"]).json()["items"][0]
+    profiles = client.get(f"/api/v1/installations/{iid}/trips/{trip['id']}", headers=keys["a_viewer"]).json()["profiles"]
+    assert [(p["direction"], p["height_basis"]) for p in profiles] == [("up", "car"), ("up", "rail")]
+    (defect,) = profiles[1]["defects"]
+    assert abs(defect["height"] - 1.25) <= 0.10 and defect["directions"] == ["up"]
+    fig = client.get(f"/api/v1/installations/{iid}/trips/{trip['id']}/plot", headers=keys["a_viewer"]).json()
+    assert any(t.get("name") == "up: defects" for t in fig["data"])
+
+
+def _two_joint_trip(trip_id: str, seed: int, up: bool):
+    from liftcore import io
+    from liftcore.physics import params, rails, sensors, twin
+
+    p = params.preset("test-bench")
+    faults = [rails.JointMisalignment(0.625, 2.0, "cabin-left"), rails.JointMisalignment(1.875, 1.2, "cabin-left")]
+    h0, h1 = (0.4, 2.1) if up else (2.1, 0.4)
+    res = twin.simulate_trip(p, h0, h1, load_kg=5.0, faults=faults, rate_hz=500.0)
+    log = sensors.trip_log(res, trip_id=trip_id, mode="service", seed=seed, faults=faults,
+                           start_time=START + dt.timedelta(hours=seed))
+    return io.write_trip_bytes(log, "parquet")
+
+
+def test_two_misaligned_joints_on_one_rail_two_alarms(client, keys, installation, worker):
+    iid = installation["id"]
+    for k, up in enumerate((True, False, True, False)):  # k=2 of n=3: two trips each way
+        acc = upload(client, iid, keys["a_uploader"], body=_two_joint_trip(f"two-{k}", k, up))
+        assert acc.status_code == 202, acc.text
+    assert worker.drain() == 4
+    alarms = sorted(_alarms(client, keys, iid), key=lambda a: a["height_m"])
+    assert [a["joint_m"] for a in alarms] == [0.625, 1.875], [a["message"] for a in alarms]
+    for a, mm in zip(alarms, (2.0, 1.2)):
+        assert abs(a["height_m"] - a["joint_m"]) <= 0.10
+        assert a["misalignment_mm"] == pytest.approx(mm, rel=0.3)
+        assert a["direction"] == "both"
+
+
+def _bell(h, centre, half_width):
+    u = (np.asarray(h, float) - centre) / half_width
+    return np.where(np.abs(u) < 1, np.cos(0.5 * np.pi * u) ** 2, 0.0)
+
+
+def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_takes_over(db_url):
+    """Data stored by revision 0001 (car-height profiles, one alarm per bin) upgraded: each profile
+    gets its rail-height row with the defect at the joint, the contiguous bin alarms become one, and
+    the next evaluation moves that alarm onto the rail defect instead of raising a second one."""
+    from sqlalchemy.orm import Session
+
+    from app.models import Alarm, Installation
+    from app.services import alarms as alarm_service
+    from liftcore import kpi
+
+    cfg = alembic_config(db_url)
+    command.downgrade(cfg, "0001")
+    engine = sa.create_engine(db_url)
+    md = sa.MetaData()
+    md.reflect(engine)
+    t = md.tables
+    now = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+    edges = kpi.height_bins(0.35, 2.15, 0.05)
+    zc = kpi.bin_centres(edges)
+    # an up trip's deviation: a 1 mm joint at 1.25 m seen by both shoe levels (+-0.12 m), 20 N each
+    dev = -20.0 * (_bell(zc + 0.12, 1.25, 0.3125) + _bell(zc - 0.12, 1.25, 0.3125))
+    with engine.begin() as c:
+        c.execute(t["tenants"].insert().values(id=1, name="A", created_at=now))
+        c.execute(t["installations"].insert().values(
+            id=1, tenant_id=1, name="bench", preset="test-bench", overrides={}, twin_version="1", estimator={},
+            alarm_config={"threshold_n": 3.0, "k": 1, "n": 1},
+            bins={"z_min": 0.35, "z_max": 2.15, "width_m": 0.05}, created_at=now, updated_at=now))
+        c.execute(t["trips"].insert().values(
+            id=1, tenant_id=1, installation_id=1, trip_uid="old", started_at=now, load_kg=10.0, mode="service",
+            fmt="parquet", sha256="0" * 64, size_bytes=1, storage_path="x", n_samples=1, duration_s=1.0,
+            meta={}, created_at=now))
+        c.execute(t["trip_profiles"].insert().values(
+            tenant_id=1, installation_id=1, trip_id=1, direction="up", started_at=now, bin_edges=edges.tolist(),
+            counts=[100] * zc.size, estimated=(dev - 24).tolist(), twin=[-24.0] * zc.size, deviation=dev.tolist(),
+            measured=None, meta={}))
+        hot = np.flatnonzero(np.abs(dev) > 3.0)
+        assert np.all(np.diff(hot) == 1) and hot.size > 5  # one contiguous run of bins
+        for i in hot:
+            c.execute(t["alarms"].insert().values(
+                tenant_id=1, installation_id=1, direction="up", rule="k_of_n", bin_index=int(i),
+                height_m=float(zc[i]), height_lo_m=float(edges[i]), height_hi_m=float(edges[i + 1]),
+                deviation_n=float(dev[i]), status="open", message=f"bin {i}", raised_by_trip_id=1,
+                last_trip_id=1, raised_at=now))
+        c.execute(t["alarms"].insert().values(  # resolved history stays as it was
+            tenant_id=1, installation_id=1, direction="down", rule="k_of_n", bin_index=3, height_m=0.525,
+            height_lo_m=0.5, height_hi_m=0.55, deviation_n=5.0, status="resolved", message="old",
+            raised_at=now))
+    engine.dispose()
+    command.upgrade(cfg, "head")
+
+    engine = sa.create_engine(db_url)
+    with Session(engine) as s:
+        rows = s.execute(sa.text("SELECT height_basis, defects, bin_edges FROM trip_profiles ORDER BY id")).all()
+        assert [r[0] for r in rows] == ["car", "rail"]
+        defects = rows[1][1] if isinstance(rows[1][1], list) else __import__("json").loads(rows[1][1])
+        (defect,) = defects
+        assert abs(defect["height"] - 1.25) <= 0.05 and defect["joint"] == 1.25
+        assert defect["misalignment_mm"] is None and "re-run" in defect["fit_note"]
+        active = list(s.scalars(sa.select(Alarm).where(Alarm.status == "open")))
+        assert len(active) == 1 and active[0].height_basis == "car"
+        assert active[0].height_lo_m == pytest.approx(edges[hot[0]]) and active[0].height_hi_m == pytest.approx(edges[hot[-1] + 1])
+        assert abs(active[0].deviation_n) == pytest.approx(np.max(np.abs(dev)))
+        assert s.scalar(sa.select(sa.func.count()).select_from(Alarm).where(Alarm.status == "resolved")) == 1
+        migrated_id = active[0].id
+        inst = s.get(Installation, 1)
+        (raised,) = alarm_service.evaluate(s, inst, 1)
+        s.commit()
+        assert raised.id == migrated_id and raised.height_basis == "rail"
+        assert abs(raised.height_m - 1.25) <= 0.05 and raised.joint_m == 1.25 and raised.direction == "up"
+    engine.dispose()

@@ -82,8 +82,8 @@ def test_worker_sigkill_mid_job_is_redispatched_once(client, keys, installation,
         assert done.attempts == 2 and done.worker_id != first.worker_id
         with sessions() as s:
             assert s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == acc["trip_id"])) == 1
-            assert s.scalar(select(func.count()).select_from(TripProfile)
-                            .where(TripProfile.trip_id == acc["trip_id"])) == 1
+            assert s.scalar(select(func.count()).select_from(TripProfile)  # car and rail height, once
+                            .where(TripProfile.trip_id == acc["trip_id"])) == 2
     finally:
         if slow.poll() is None:
             slow.kill()

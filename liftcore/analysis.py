@@ -16,17 +16,16 @@ true friction when the mapping is checked on its own.
 
 from __future__ import annotations
 
-from typing import Any, Mapping
-
 import dataclasses
+from typing import Any, Mapping
 
 import numpy as np
 
-from liftcore.estimation import ekf as estimation
 from liftcore import defects as _defects
 from liftcore import kpi
-from liftcore.io import TripLog
+from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError
+from liftcore.io import TripLog
 from liftcore.physics.params import preset
 from liftcore.physics.twin import TwinResult
 

@@ -139,8 +139,8 @@ class DirectionProfiles:
     twin: np.ndarray
     measured: np.ndarray | None
     kpis: ScalarKpis
-    rail: "RailProfile | None" = None  # the deviation against rail height (None: not mapped)
-    defects: tuple["Defect", ...] = ()  # this trip's defects in this direction (on rail height)
+    rail: RailProfile | None = None  # the deviation against rail height (None: not mapped)
+    defects: tuple[Defect, ...] = ()  # this trip's defects in this direction (on rail height)
 
     @property
     def deviation(self) -> np.ndarray:
@@ -187,7 +187,7 @@ class TripAnalysis:
                 "meta": dict(self.meta)}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TripAnalysis":
+    def from_dict(cls, d: dict[str, Any]) -> TripAnalysis:
         """Parse and check the structure (raises ValueError naming the offending key)."""
         try:
             edges = np.asarray(d["bin_edges"], dtype=float)
@@ -486,7 +486,7 @@ class RailProfile:
                 "shoe_offsets": list(self.shoe_offsets), "fit_rms": self.fit_rms}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RailProfile":
+    def from_dict(cls, d: dict[str, Any]) -> RailProfile:
         try:
             edges = np.asarray(d["bin_edges"], dtype=float)
             dev = _none_to_nan(d["deviation"])
@@ -614,7 +614,7 @@ class Defect:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Defect":
+    def from_dict(cls, d: dict[str, Any]) -> Defect:
         try:
             kw = {k: d[k] for k in ("height", "height_lo", "height_hi", "peak_bin", "size_n", "joint", "segment")}
             kw["directions"] = tuple(d["directions"])

@@ -20,7 +20,7 @@ from liftcore.physics import params, rails, sensors, twin
 RATE_HZ = 500.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _log(preset: str, h0: float, h1: float, joints: tuple, load: float):
     """A service trip log with JointMisalignment(height, mm, rail) faults."""
     p = params.preset(preset)
@@ -116,6 +116,7 @@ def test_bench_estimate_one_defect_per_joint_at_its_height_and_size(h0, h1, join
            "bin_edges": kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
     a = analysis.analyse_trip(log, cfg)
     (direction, prof), = a.directions.items()
+    assert direction == ("up" if h1 > h0 else "down")
     for d, mm in _matches(prof.defects, joints, 0.10):
         assert d.joint == min(p.cabin_rails.joints, key=lambda j: abs(j - d.height))
         assert d.misalignment_mm == pytest.approx(mm, rel=0.3)

@@ -398,8 +398,26 @@ def evaluate_alarms(deviations, edges, *, threshold: float, k: int, n: int,
 # to choose among the exact fits, not to denoise; ``l2`` keeps the problem strictly convex.
 
 HEIGHT_BASES = ("car", "rail")
-RAIL_L1_N = 0.5  # N: the L1 weight of the rail-height mapping (see above)
+RAIL_L1_N = 0.5  # N: the least L1 weight of the rail-height mapping (see above)
 RAIL_L2 = 1e-3  # the ridge weight, relative to a car bin's weight of 1
+# With more rail bins than car bins the exact fits include ones that explain the estimator's noise
+# by spikes on the rail (each near-null chain can absorb it). The L1 weight is therefore raised to
+# this many times the deviation's noise level (robustly from its second differences), which is the
+# level below which a lone rail bin's value is set to zero: noise stays off the rail, a defect's
+# peak loses about that much (its size in mm comes from the twin fit on car height, not from here).
+RAIL_NOISE_FACTOR = 3.0
+
+
+def deviation_noise(deviation) -> float:
+    """Robust noise level (N) of a binned profile: the MAD of its second differences over runs of
+    three visited bins, scaled to a standard deviation (white noise: std(d2) = sqrt(6) sigma). A
+    smooth defect barely moves it; 0.0 when there are no three neighbouring visited bins."""
+    d = _as_1d("deviation", deviation)
+    d2 = d[2:] - 2.0 * d[1:-1] + d[:-2]
+    d2 = d2[np.isfinite(d2)]
+    if d2.size == 0:
+        return 0.0
+    return float(np.median(np.abs(d2 - np.median(d2))) / 0.6745 / math.sqrt(6.0))
 
 
 def _uniform_width(edges: np.ndarray, what: str) -> float:
@@ -505,16 +523,20 @@ def _soft(x: np.ndarray, t: float) -> np.ndarray:
     return np.sign(x) * np.maximum(np.abs(x) - t, 0.0)
 
 
-def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: float = RAIL_L1_N,
-                l2: float = RAIL_L2, max_iter: int = 20000, tol: float = 1e-7) -> RailProfile:
+def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: float | None = None,
+                l2: float = RAIL_L2, max_iter: int = 20000, tol: float = 1e-6) -> RailProfile:
     """The rail-height profile r of a car-height deviation profile (see the section comment above).
 
-    ``deviation`` is per car bin (NaN = not visited). Solved by FISTA (accelerated proximal gradient)
-    on the rail bins some shoe passed, until no bin moves by more than ``tol`` times the largest
-    |r| (or ``max_iter``); a rail bin no shoe passed is NaN.
+    ``deviation`` is per car bin (NaN = not visited). ``l1`` (N) defaults to the larger of
+    ``RAIL_L1_N`` and ``RAIL_NOISE_FACTOR`` times :func:`deviation_noise`. Solved by FISTA
+    (accelerated proximal gradient, with the adaptive restart of O'Donoghue and Candès) on the rail
+    bins some shoe passed, until no bin moves by more
+    than ``tol`` times the largest |r| (or ``max_iter``); a rail bin no shoe passed is NaN.
     """
     car_edges = _as_1d("car_edges", car_edges)
     dev = _as_1d("deviation", deviation, car_edges.size - 1)
+    if l1 is None:
+        l1 = max(RAIL_L1_N, RAIL_NOISE_FACTOR * deviation_noise(dev))
     if not (l1 >= 0 and l2 > 0 and math.isfinite(l1) and math.isfinite(l2)):
         raise ValueError(f"map_to_rail: need l1 >= 0 and l2 > 0, got l1={l1}, l2={l2}")
     offsets = _check_offsets(shoe_offsets)
@@ -539,6 +561,8 @@ def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: floa
     for _ in range(max_iter):
         grad = AtA @ x - Aty + l2 * x
         r_new = _soft(x - grad / L, l1 / L)
+        if float(np.dot(x - r_new, r_new - r)) > 0.0:  # momentum against the descent: restart it
+            t = 1.0
         t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
         x = r_new + ((t - 1.0) / t_new) * (r_new - r)
         step = float(np.max(np.abs(r_new - r)))

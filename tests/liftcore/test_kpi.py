@@ -283,3 +283,27 @@ def test_trip_analysis_round_trip_keeps_rail_profile_and_defects():
         d = a.to_dict()
         d["directions"]["up"]["height_basis"] = "rail"
         kpi.TripAnalysis.from_dict(d)
+
+
+def test_deviation_noise_estimates_white_noise_under_a_defect():
+    rng = np.random.default_rng(4)
+    zc = kpi.bin_centres(kpi.height_bins(1.5, 21.5, 0.05))
+    noise = rng.normal(0.0, 2.0, zc.size)
+    kink = 150 * (_bell(zc - 1.4, 10.0, 1.25) + _bell(zc + 1.4, 10.0, 1.25))
+    assert kpi.deviation_noise(noise + kink) == pytest.approx(2.0, rel=0.15)
+    assert kpi.deviation_noise(kink) < 0.05  # a smooth kink alone is not noise
+    assert kpi.deviation_noise([1.0, np.nan, 2.0]) == 0.0
+
+
+@pytest.mark.parametrize("width", [0.25, 0.05, 0.01])
+def test_noisy_deviation_gives_one_defect_not_noise_spikes(width):
+    """With more rail bins than car bins an exact fit could explain noise by spikes on the rail; the
+    noise-scaled L1 weight keeps them under the threshold, and the joint's peak near its size."""
+    rng = np.random.default_rng(int(width * 100))
+    car = kpi.height_bins(1.5, 21.5, width)
+    zc = kpi.bin_centres(car)
+    dev = -120 * (_bell(zc - 1.4, 12.2, 1.25) + _bell(zc + 1.4, 12.2, 1.25)) + rng.normal(0, 3.0, zc.size)
+    rail, found = kpi.locate_on_rail(car, dev, (-1.4, 1.4), LAYOUT, "up", 10.0)
+    (d,) = found
+    assert abs(d.height - 12.2) <= 0.3 and d.size_n == pytest.approx(120, rel=0.1)
+    assert rail.fit_rms == pytest.approx(3.0, rel=0.5)  # the noise is left in the residual, not fitted

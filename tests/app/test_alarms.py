@@ -163,3 +163,46 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
         assert raised.id == migrated_id and raised.height_basis == "rail"
         assert abs(raised.height_m - 1.25) <= 0.05 and raised.joint_m == 1.25 and raised.direction == "up"
     engine.dispose()
+
+
+def _mid_rise_trip(trip_id: str, seed: int, up: bool, load: float):
+    from liftcore import io
+    from liftcore.physics import params, rails, sensors, twin
+
+    p = params.preset("mid-rise")
+    faults = [rails.JointMisalignment(15.0, 2.0, "cabin-right")]
+    h0, h1 = (3.0, 19.0) if up else (19.0, 3.0)
+    res = twin.simulate_trip(p, h0, h1, load_kg=load, faults=faults, rate_hz=200.0)
+    log = sensors.trip_log(res, trip_id=trip_id, mode="service", seed=seed, faults=faults,
+                           start_time=START + dt.timedelta(hours=seed))
+    return io.write_trip_bytes(log, "parquet")
+
+
+def test_mid_rise_one_alarm_at_the_joint_not_two_at_the_shoes(client, keys, settings, app):
+    """Mid-rise (shoe levels 2.8 m apart): a 2 mm joint at 15 m is two humps on car height, 13.6 m and
+    16.4 m; through the service it is one alarm at 15 m for both directions. The estimator is replaced
+    by the true friction here (tests/app/true_friction_analysis.py): the location is checked on its own."""
+    inst = client.post("/api/v1/installations", json={"name": "mr", "preset": "mid-rise",
+                                                      "alarms": {"threshold_n": 10.0, "k": 2, "n": 3}},
+                       headers=keys["a_admin"]).json()
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings.model_copy(
+        update={"analysis": "tests.app.true_friction_analysis:analyse_trip"}))
+    try:
+        for k, (up, load) in enumerate(((True, 100.0), (False, 450.0), (True, 0.0), (False, 630.0))):
+            acc = upload(client, inst["id"], keys["a_uploader"], body=_mid_rise_trip(f"mr-{k}", k, up, load))
+            assert acc.status_code == 202, acc.text
+        assert queue.drain() == 4
+    finally:
+        queue.context.engine.dispose()
+    (alarm,) = _alarms(client, keys, inst["id"])
+    assert alarm["direction"] == "both" and alarm["joint_m"] == 15.0
+    assert abs(alarm["height_m"] - 15.0) <= 0.3
+    assert alarm["misalignment_mm"] == pytest.approx(2.0, rel=0.3)
+    trip = client.get(f"/api/v1/installations/{inst['id']}/trips", headers=keys["a_viewer"]).json()["items"][0]
+    car, rail = client.get(f"/api/v1/installations/{inst['id']}/trips/{trip['id']}",
+                           headers=keys["a_viewer"]).json()["profiles"]
+    dev = np.array([np.nan if x is None else x for x in car["deviation"]])
+    centres = 0.5 * (np.array(car["bin_edges"][:-1]) + np.array(car["bin_edges"][1:]))
+    assert abs(abs(centres[np.nanargmax(np.abs(dev))] - 15.0) - 1.4) <= 0.3  # a shoe level's hump
+    assert [round(d["height"]) for d in rail["defects"]] == [15]

@@ -8,7 +8,8 @@ Binned like the deviation (same heights, same direction mask), the template is f
 car-height deviation by least squares: size a (mm per template mm) jointly for every defect of the
 direction, then each defect's height refined by shifting its template along the car height (a
 joint a little higher is, over the constant-speed part of a trip, the same response a little
-later). The uncertainty is the least-squares one, from the residual over the fitted bins.
+later). The uncertainty is the least-squares one, from the residual over the fitted bins (inflated
+for their correlation), combined with the linearisation's error found by the check below.
 
 Linear in size? For a rail head standing in towards the car the shoe pads are compressed further:
 the response is linear in size (mid-rise: 75.0 N at 1 mm, 150.0 N at 2 mm). A rail standing away
@@ -169,6 +170,8 @@ def fit_defects(defects: list[kpi.Defect], *, healthy: TwinResult, z: np.ndarray
                        else "size not measurable"))
             out.append(dataclasses.replace(d, **base, fit_note=note))
         else:
-            out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]),
-                                           misalignment_sd_mm=float(sds[k])))
+            # the linearisation's own error (twin at the fitted size against the linear prediction)
+            # is a model error the residual does not show: it is added to the statistical one
+            sd = math.hypot(float(sds[k]), nonlinear[k] * abs(float(sizes[k])))
+            out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]), misalignment_sd_mm=sd))
     return out

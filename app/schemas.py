@@ -33,9 +33,12 @@ class EstimatorConfig(Strict):
 
 
 class AlarmConfig(Strict):
-    """A bin alarms when its deviation |estimated - twin| exceeds ``threshold_n`` in ``k`` of the last
-    ``n`` trips of one direction, and/or (when both CUSUM values are set) when a two-sided CUSUM of the
-    bin's deviation with slack ``cusum_slack_n`` exceeds ``cusum_limit_n``."""
+    """A rail-height bin fires when its deviation |estimated - twin| (mapped onto rail height through the
+    cabin's shoe levels) exceeds ``threshold_n`` in ``k`` of the last ``n`` trips of one direction,
+    and/or (when both CUSUM values are set) when a two-sided CUSUM of the bin's deviation with slack
+    ``cusum_slack_n`` exceeds ``cusum_limit_n``. Contiguous firing bins are one defect, and one defect
+    (both directions merged where they agree) is one alarm. ``threshold_n`` is also the level above
+    which a single trip's rail profile reports a defect."""
 
     threshold_n: float = Field(10.0, gt=0, le=1e6, description="deviation threshold, N")
     k: int = Field(3, ge=1, le=100)

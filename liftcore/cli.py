@@ -327,14 +327,17 @@ def cmd_fmu(args: argparse.Namespace) -> int:
     try:
         res = export_fmu(args.output, model=args.model, preset_name=args.preset,
                          start_height=args.start_height, load_kg=args.load, load_offset=args.load_offset,
-                         faults=list(args.fault or []))
+                         faults=list(args.fault or []), kind=args.kind, rate_hz=args.rate)
     except FMUError as exc:  # the environment (compiler, headers, platform), not the arguments
         print(f"liftmon fmu: error: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    print(f"wrote {res.path}: FMI 2.0 Model Exchange FMU {res.identifier} ({res.n_states} states, "
+    kinds = " + ".join({"me": "Model Exchange", "cs": "Co-Simulation"}[k] for k in res.kinds)
+    print(f"wrote {res.path}: FMI 2.0 {kinds} FMU {res.identifier} ({res.n_states} states, "
           f"{res.n_parameters} model parameters), at rest at {res.start_height:g} m")
+    if "cs" in res.kinds:
+        print(f"  co-simulation: AB2 at an internal step of {res.cs_step * 1e3:.4g} ms (the twin's at {args.rate:g} Hz)")
     print(f"  inputs   {', '.join(res.inputs) or '-'}")
     print(f"  outputs  {', '.join(res.outputs)}")
     return 0
@@ -446,9 +449,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="machine frame: the preset's, or 20x stiffer supports (same damping ratios)")
     st.set_defaults(func=cmd_study)
 
-    f = sub.add_parser("fmu", help="export the twin (or a family model) as an FMI 2.0 Model Exchange FMU",
+    f = sub.add_parser("fmu", help="export the twin (or a family model) as an FMI 2.0 FMU (Model Exchange, Co-Simulation)",
                        description="Generate C code from the model's equations, compile it with the "
-                                   "system C compiler and write an FMI 2.0 Model Exchange FMU whose "
+                                   "system C compiler and write an FMI 2.0 FMU (Model Exchange and/or Co-Simulation) whose "
                                    "states start at rest at the start height.")
     f.add_argument("--preset", required=True, choices=sorted(PRESETS))
     f.add_argument("--model", default="twin",
@@ -460,6 +463,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="load position on the car floor from its centre (m)")
     f.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
                    help="rail fault (start values of the FMU's fault table), repeatable; as for simulate")
+    f.add_argument("--kind", choices=("me", "cs", "both"), default="both",
+                   help="FMI kind: Model Exchange, Co-Simulation or one FMU offering both (default)")
+    f.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ",
+                   help="communication rate the FMU is stepped at (the log rate); the Co-Simulation "
+                        "internal step is the twin's at this rate")
     f.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.fmu")
     f.set_defaults(func=cmd_fmu)
 

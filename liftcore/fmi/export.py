@@ -56,6 +56,7 @@ from liftcore.physics.equations import TWIN, lift_model
 from liftcore.physics.params import preset
 from liftcore.physics.rails import RAILS, Fault, RailSet
 from liftcore.codegen.symbolic import SymbolicModel
+from liftcore.fmi import structure
 
 FMI_PLATFORM = "linux64"
 FAULT_ROWS = 8  # rail faults an FMU can hold (rows of the fault table)
@@ -88,6 +89,19 @@ INPUT_DOCS = {
 }
 
 
+#: SI units of the inputs and outputs, as (name, exponents of kg, m, s, A, rad) for UnitDefinitions
+UNITS = {"N": (1, 1, -2, 0, 0), "m": (0, 1, 0, 0, 0), "m/s": (0, 1, -1, 0, 0), "m/s2": (0, 1, -2, 0, 0),
+         "rad": (0, 0, 0, 0, 1), "rad/s": (0, 0, -1, 0, 1), "rad/s2": (0, 0, -2, 0, 1), "A": (0, 0, 0, 1, 0),
+         "V": (1, 2, -3, -1, 0), "N.m": (1, 2, -2, 0, 0)}
+VARIABLE_UNITS = {
+    "w_ref": "rad/s", "f_fric_c": "N", "f_fric_cw": "N", "tau": "N.m", "v_q": "V", "v_d": "V",
+    "f_support": "N", "phi": "rad", "alpha": "rad/s2", "i_q": "A", "i_d": "A", "torque": "N.m",
+    "a_cabin": "m/s2", "z_cabin": "m", "v_cabin": "m/s", "f_rope_cabin": "N", "f_rope_cw": "N", "z_cw": "m",
+    "f_fric_cabin": "N", "f_coulomb_cabin": "N", "f_coulomb_cw": "N",
+}
+KINDS = {"me": ("me",), "cs": ("cs",), "both": ("me", "cs")}
+
+
 class FMUError(RuntimeError):
     """The FMU cannot be built here (no compiler, no FMI headers, unsupported platform)."""
 
@@ -110,10 +124,11 @@ class ExportedModel:
     info: dict = field(default_factory=dict)
 
 
-def model_for(name: str) -> tuple[SymbolicModel, ModuleType]:
-    """The symbolic model and its compiled (numba) module: ``twin``, a catalogue name or groups."""
+def model_for(name: str) -> tuple[SymbolicModel, ModuleType, str]:
+    """The symbolic model, its compiled (numba) module and a cache tag: ``twin``, a catalogue name
+    or groups."""
     if name == "twin":
-        return lift_model(TWIN), twin.compiled_twin()
+        return lift_model(TWIN), twin.compiled_twin(), "twin"
     from liftcore.estimation import family as models
 
     groups = models.CATALOGUE.get(name, name)
@@ -125,7 +140,7 @@ def model_for(name: str) -> tuple[SymbolicModel, ModuleType]:
 
     tag = "fmu-" + "".join(sorted(gs))
     module = codegen.compiled(tag, build, with_jacobian=True, key_extra=inspect.getsource(models.config_for))
-    return build(), module
+    return build(), module, tag
 
 
 def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_height: float | None = None,
@@ -133,7 +148,7 @@ def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_heigh
             faults: Sequence[Fault] = (), rails: RailSet | None = None) -> ExportedModel:
     """Parameters, rail tables and the start equilibrium of ``model`` on a preset."""
     params = preset(preset_name)
-    sym, module = model_for(model)
+    sym, module, tag = model_for(model)
     lo, hi = params.motion.lowest, params.motion.highest
     h = lo if start_height is None else float(start_height)
     if not (lo - 1e-9 <= h <= hi + 1e-9):
@@ -155,7 +170,7 @@ def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_heigh
     return ExportedModel(model, sym, module, values, p, FT, MT, x0, h,
                          info={"preset": params.name, "load_kg": float(load_kg),
                                "load_offset": tuple(map(float, load_offset)),
-                               "faults": [str(f) for f in rails.faults]})
+                               "faults": [str(f) for f in rails.faults], "tag": tag})
 
 
 # --- variables ------------------------------------------------------------------------------------
@@ -171,6 +186,7 @@ class Variable:
     derivative: int | None = None  # 1-based index of the state variable
     description: str = ""
     nominal: float | None = None
+    unit: str | None = None
 
 
 @dataclass(frozen=True)
@@ -238,9 +254,10 @@ def variables(em: ExportedModel, ft_rows: int = FAULT_ROWS) -> tuple[Layout, lis
                             description=f"time derivative of state {n}"))
     for i, n in enumerate(sym.input_names):
         out.append(Variable(n, lay.off_u + i, "input", "continuous", start=0.0,
-                            description=INPUT_DOCS.get(n, "input")))
+                            description=INPUT_DOCS.get(n, "input"), unit=VARIABLE_UNITS.get(n)))
     for i, n in enumerate(sym.output_names):
-        out.append(Variable(n, lay.off_y + i, "output", "continuous", description=OUTPUT_DOCS.get(n, "output")))
+        out.append(Variable(n, lay.off_y + i, "output", "continuous", description=OUTPUT_DOCS.get(n, "output"),
+                            unit=VARIABLE_UNITS.get(n)))
     for i, n in enumerate(em.module.PARAM_NAMES):
         out.append(Variable(n, lay.off_p + i, "parameter", "fixed", "exact", float(em.p[i]),
                             description="model parameter (liftcore.physics.twin.parameter_values)"))
@@ -268,24 +285,45 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+def _deps(indices) -> str:
+    return " ".join(str(i) for i in sorted(set(indices)))
+
+
 def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout,
-                      variables_: list[Variable], tolerance: float = 1e-6) -> str:
+                      variables_: list[Variable], st: structure.Structure, *, kinds: Sequence[str] = ("me", "cs"),
+                      cs_step: float, rate_hz: float, tolerance: float = 1e-6) -> str:
+    """modelDescription.xml; the ModelStructure's dependencies come from ``st`` (the symbolic
+    Jacobians' nonzero patterns): outputs and derivatives on states and inputs; initial unknowns
+    also on the parameters and rail-table entries their expressions read."""
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": identifier, "guid": guid,
         "description": (f"liftmon {em.name} on preset {em.info['preset']}, load {em.info['load_kg']:g} kg, "
-                        f"starting at rest at {em.start_height:g} m"),
+                        f"starting at rest at {em.start_height:g} m; Co-Simulation: AB2 at an internal step "
+                        f"of at most {cs_step:.6g} s (the twin's at {rate_hz:g} Hz)"),
         "generationTool": "liftmon (liftcore.fmi.export)", "variableNamingConvention": "structured",
         "numberOfEventIndicators": "0"})
-    me = ET.SubElement(root, "ModelExchange", {
-        "modelIdentifier": identifier, "needsExecutionTool": "false",
-        "completedIntegratorStepNotNeeded": "true", "canBeInstantiatedOnlyOncePerProcess": "false",
-        "canNotUseMemoryManagementFunctions": "true", "canGetAndSetFMUstate": "true",
-        "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
-    src = ET.SubElement(me, "SourceFiles")
-    ET.SubElement(src, "File", {"name": f"{identifier}.c"})
+    common = {"modelIdentifier": identifier, "needsExecutionTool": "false"}
+    tail = {"canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "true",
+            "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "true"}
+    for kind in kinds:
+        if kind == "me":
+            el = ET.SubElement(root, "ModelExchange", {**common, "completedIntegratorStepNotNeeded": "true", **tail})
+        else:
+            el = ET.SubElement(root, "CoSimulation", {
+                **common, "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "true",
+                "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false", **tail})
+        src = ET.SubElement(el, "SourceFiles")
+        ET.SubElement(src, "File", {"name": f"{identifier}.c"})
+    used_units = sorted({v.unit for v in variables_ if v.unit})
+    if used_units:
+        ud = ET.SubElement(root, "UnitDefinitions")
+        for u in used_units:
+            el = ET.SubElement(ud, "Unit", {"name": u})
+            ET.SubElement(el, "BaseUnit", {k: str(e) for k, e in zip(("kg", "m", "s", "A", "rad"), UNITS[u]) if e})
     cats = ET.SubElement(root, "LogCategories")
     ET.SubElement(cats, "Category", {"name": "logStatusError"})
-    ET.SubElement(root, "DefaultExperiment", {"startTime": "0", "stopTime": "5", "tolerance": _fmt(tolerance)})
+    ET.SubElement(root, "DefaultExperiment", {"startTime": "0", "stopTime": "5", "tolerance": _fmt(tolerance),
+                                              "stepSize": _fmt(1.0 / rate_hz)})
     mv = ET.SubElement(root, "ModelVariables")
     for v in variables_:
         attrs = {"name": v.name, "valueReference": str(v.vr)}
@@ -297,6 +335,8 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
             attrs["initial"] = v.initial
         sv = ET.SubElement(mv, "ScalarVariable", attrs)
         real = {}
+        if v.unit:
+            real["unit"] = v.unit
         if v.derivative is not None:
             real["derivative"] = str(v.derivative)
         if v.start is not None:
@@ -305,17 +345,42 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
             real["nominal"] = _fmt(v.nominal)
         ET.SubElement(sv, "Real", real)
     index = {v.name: i + 1 for i, v in enumerate(variables_)}
+    sym = em.symbolic
+    x_idx = [index[f"state.{n}"] for n in sym.state_names]
+    u_idx = [index[n] for n in sym.input_names]
+    p_idx = [index[n] for n in em.module.PARAM_NAMES]
+    ft_idx = [i + 1 for i, v in enumerate(variables_) if v.name.startswith("rail.fault[")]
+    mt_idx = {r: [index[v.name] for v in variables_ if v.name.startswith(f"rail.{rail.replace('-', '_')}.")]
+              for r, rail in enumerate(RAILS)}
+
+    def on_xu(xrow, urow):
+        return [x_idx[j] for j in np.flatnonzero(xrow)] + [u_idx[j] for j in np.flatnonzero(urow)]
+
+    def on_init(xrow, urow, reads):
+        # in Initialization Mode the knowns are the inputs, the states (initial exact) and the
+        # parameters; the rail tables are read whole (fault table) or per rail (mu rows)
+        deps = on_xu(xrow, urow) + [p_idx[k] for k in reads["params"]]
+        if reads["fault_table"]:
+            deps += ft_idx
+        for r in reads["mu_rails"]:
+            deps += mt_idx[r]
+        return deps
+
     ms = ET.SubElement(root, "ModelStructure")
     outputs = ET.SubElement(ms, "Outputs")
-    for n in em.symbolic.output_names:
-        ET.SubElement(outputs, "Unknown", {"index": str(index[n])})
+    for i, n in enumerate(sym.output_names):
+        ET.SubElement(outputs, "Unknown", {"index": str(index[n]),
+                                           "dependencies": _deps(on_xu(st.out_x[i], st.out_u[i]))})
     ders = ET.SubElement(ms, "Derivatives")
-    for n in em.symbolic.state_names:
-        ET.SubElement(ders, "Unknown", {"index": str(index[f"der(state.{n})"])})
+    for i, n in enumerate(sym.state_names):
+        ET.SubElement(ders, "Unknown", {"index": str(index[f"der(state.{n})"]),
+                                        "dependencies": _deps(on_xu(st.deriv_x[i], st.deriv_u[i]))})
     init = ET.SubElement(ms, "InitialUnknowns")
-    unknowns = [f"der(state.{n})" for n in em.symbolic.state_names] + list(em.symbolic.output_names)
-    for i in sorted(index[n] for n in unknowns):
-        ET.SubElement(init, "Unknown", {"index": str(i)})
+    unknowns = [(index[f"der(state.{n})"], on_init(st.deriv_x[i], st.deriv_u[i], st.deriv_reads[i]))
+                for i, n in enumerate(sym.state_names)]
+    unknowns += [(index[n], on_init(st.out_x[i], st.out_u[i], st.out_reads[i])) for i, n in enumerate(sym.output_names)]
+    for i, deps in sorted(unknowns):
+        ET.SubElement(init, "Unknown", {"index": str(i), "dependencies": _deps(deps)})
     ET.indent(root)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
@@ -331,8 +396,12 @@ def _c_array(values) -> str:
     return ", ".join(repr(float(v)) for v in values)
 
 
-def fmi2_source(cm: ccode.CModel, lay: Layout, vars_: list[Variable], guid: str, nominal: np.ndarray) -> str:
-    """The FMU's C file: the model (``ccode``) followed by the fmi2 functions."""
+def fmi2_source(cm: ccode.CModel, st: structure.Structure, lay: Layout, vars_: list[Variable], guid: str,
+                nominal: np.ndarray, *, kinds: Sequence[str], cs_step: float) -> str:
+    """The FMU's C file: the model (``ccode``), its partial derivatives (``structure``), then the
+    fmi2 functions of the templates ``fmi2_model.c.in`` (common, Model Exchange) and
+    ``fmi2_cosim.c.in`` (Co-Simulation); both kinds are compiled in, ``kinds`` says which
+    fmi2Instantiate accepts."""
     start = np.zeros(lay.n_real)
     for v in vars_:
         if v.start is not None:
@@ -340,8 +409,9 @@ def fmi2_source(cm: ccode.CModel, lay: Layout, vars_: list[Variable], guid: str,
     subs = {"GUID": guid, "NR": lay.n_real, "OFF_DX": lay.off_dx, "OFF_U": lay.off_u,
             "OFF_Y": lay.off_y, "OFF_P": lay.off_p, "OFF_FT": lay.off_ft,
             "OFF_MT": lay.off_mt, "START": _c_array(start), "NOMINAL": _c_array(nominal),
-            "P": cm.prefix}
-    return cm.source + "\n" + c_template("fmi2_model.c.in").substitute(subs)
+            "P": cm.prefix, "HAS_ME": int("me" in kinds), "HAS_CS": int("cs" in kinds), "CS_STEP": repr(float(cs_step))}
+    return "\n".join([cm.source, st.c_source, c_template("fmi2_model.c.in").substitute(subs),
+                      c_template("fmi2_cosim.c.in").substitute(subs)])
 
 
 # --- building -------------------------------------------------------------------------------------
@@ -423,26 +493,49 @@ class FMUResult:
     n_parameters: int
     start_height: float
     binary: Path  # the compiled library (in the cache)
+    kinds: tuple[str, ...] = ("me", "cs")
+    cs_step: float = float("nan")  # Co-Simulation internal step (s)
+
+
+def cosim_step(em: ExportedModel, rate_hz: float) -> float:
+    """The native twin's internal step at a log rate of ``rate_hz`` (:func:`liftcore.physics.twin.twin_substeps`
+    with its default AB2, on the spectrum at the start equilibrium): the Co-Simulation step."""
+    if not (rate_hz > 0 and np.isfinite(rate_hz)):
+        raise ValueError(f"rate must be > 0 Hz, got {rate_hz!r}")
+    eigenvalues = twin.modes(em.module, em.x0, em.p, em.FT, em.MT)
+    return 1.0 / (rate_hz * twin.twin_substeps(rate_hz, eigenvalues, twin.METHOD))
 
 
 def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = "test-bench", *,
                start_height: float | None = None, load_kg: float = 0.0,
                load_offset: tuple[float, float] = (0.0, 0.0), faults: Sequence[Fault] = (),
-               rails: RailSet | None = None, tolerance: float = 1e-6) -> FMUResult:
-    """Build the FMI 2.0 Model Exchange FMU of ``model`` on ``preset_name`` and write it to ``path``."""
+               rails: RailSet | None = None, tolerance: float = 1e-6, kind: str = "both",
+               rate_hz: float = 1000.0) -> FMUResult:
+    """Build the FMI 2.0 FMU of ``model`` on ``preset_name`` and write it to ``path``.
+
+    ``kind``: "me" (Model Exchange), "cs" (Co-Simulation) or "both" (one FMU offering both).
+    ``rate_hz``: the log rate the FMU is meant to be stepped at (DefaultExperiment stepSize); the
+    Co-Simulation internal step is the native twin's at that rate (:func:`cosim_step`).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
+    kinds = KINDS[kind]
     plat = fmi_platform()
     compiler()
     fmi2_headers()
     em = prepare(model, preset_name, start_height=start_height, load_kg=load_kg, load_offset=load_offset,
                  faults=faults, rails=rails)
+    step = cosim_step(em, rate_hz)
     identifier = "liftmon_" + "".join(ch if ch.isalnum() else "_" for ch in em.name)
     cm = ccode.generate_c(em.symbolic, ft_rows=FAULT_ROWS, mt_cols=em.MT.shape[1])
+    st = structure.structure(em.symbolic, em.info["tag"], cm.prefix)
     lay, vars_ = variables(em, FAULT_ROWS)
     # the GUID names this exact interface + model + start values
-    draft = model_description(em, identifier, "", lay, vars_, tolerance)
+    md = dict(kinds=kinds, cs_step=step, rate_hz=rate_hz, tolerance=tolerance)
+    draft = model_description(em, identifier, "", lay, vars_, st, **md)
     guid = "{" + str(uuid.UUID(hashlib.sha256((draft + cm.source).encode()).hexdigest()[:32])) + "}"
-    xml = model_description(em, identifier, guid, lay, vars_, tolerance)
-    source = fmi2_source(cm, lay, vars_, guid, state_nominals(em))
+    xml = model_description(em, identifier, guid, lay, vars_, st, **md)
+    source = fmi2_source(cm, st, lay, vars_, guid, state_nominals(em), kinds=kinds, cs_step=step)
     so = compile_shared(source, identifier)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -454,4 +547,5 @@ def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = 
     path.write_bytes(buf.getvalue())
     return FMUResult(path=path, identifier=identifier, guid=guid, n_states=em.symbolic.n_states,
                      inputs=tuple(em.symbolic.input_names), outputs=tuple(em.symbolic.output_names),
-                     n_parameters=len(em.p), start_height=em.start_height, binary=so)
+                     n_parameters=len(em.p), start_height=em.start_height, binary=so, kinds=kinds,
+                     cs_step=step)

@@ -205,8 +205,22 @@ def test_model_description_is_valid(twin_fmu, bench):
 
     assert validate_fmu(str(twin_fmu.path)) == []
     md = read_model_description(str(twin_fmu.path), validate=True)
-    assert md.fmiVersion == "2.0" and md.modelExchange is not None and md.coSimulation is None
-    assert md.modelExchange.modelIdentifier == twin_fmu.identifier
+    assert md.fmiVersion == "2.0" and md.modelExchange is not None and md.coSimulation is not None
+    assert md.modelExchange.modelIdentifier == md.coSimulation.modelIdentifier == twin_fmu.identifier
+    assert md.modelExchange.providesDirectionalDerivative and md.coSimulation.providesDirectionalDerivative
+    assert md.coSimulation.canInterpolateInputs
+    by = {v.name: v for v in md.modelVariables}
+    assert by["f_rope_cabin"].unit == "N" and by["w_ref"].unit == "rad/s" and by["a_cabin"].unit == "m/s2"
+    # dependencies: z_cabin is the cabin height (state z_c) alone; a_cabin is an acceleration, so
+    # it depends on what der(dz_c) depends on; nothing depends on the input but through the drive
+    deps = {u.variable.name: {d.name for d in u.dependencies} for u in md.outputs}
+    assert deps["z_cabin"] == {"state.z_c"}
+    der = {u.variable.name: {d.name for d in u.dependencies} for u in md.derivatives}
+    assert deps["a_cabin"] == der["der(state.dz_c)"] and "state.z_c" in deps["a_cabin"]
+    assert der["der(state.z_c)"] == {"state.dz_c"}
+    assert "w_ref" in set().union(*der.values()) and "w_ref" not in der["der(state.dz_c)"]
+    init = {u.variable.name: {d.name for d in u.dependencies} for u in md.initialUnknowns}
+    assert {"m_c", "state.dz_c"} <= init["der(state.dz_c)"] and "rail.fault[1].rail" in init["f_fric_cabin"]
     assert md.numberOfContinuousStates == 35 and md.numberOfEventIndicators == 0
     by = {v.name: v for v in md.modelVariables}
     assert [v.name for v in md.modelVariables if v.causality == "input"] == ["w_ref"]
@@ -241,7 +255,7 @@ def test_cli_fmu(tmp_path, capsys):
     out = tmp_path / "bench.fmu"
     assert main(["fmu", "--preset", "test-bench", "--start-height", "1.0", "--load", "5",
                  "--fault", "joint:1.25:0.5", "-o", str(out)]) == 0
-    assert "FMI 2.0 Model Exchange FMU liftmon_twin" in capsys.readouterr().out
+    assert "FMI 2.0 Model Exchange + Co-Simulation FMU liftmon_twin" in capsys.readouterr().out
     with zipfile.ZipFile(out) as zf:
         assert {"modelDescription.xml", "binaries/linux64/liftmon_twin.so", "sources/liftmon_twin.c"} <= set(zf.namelist())
     for argv, message in ((["-o", str(tmp_path / "a.zip")], "must end in .fmu"),

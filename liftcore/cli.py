@@ -123,12 +123,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise CommandError(f"-o/--output must end in .parquet or .csv, got {args.output!r}")
     params = preset(args.preset)
     faults = list(args.fault or [])
-    try:
-        rails = RailSet.for_lift(params, faults)
-        result = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
-                                    load_offset=args.load_offset, rails=rails, rate_hz=args.rate)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
+    if args.twin_fmu:
+        if faults:
+            raise CommandError("--fault cannot be combined with --twin-fmu: an FMU's rail faults are its own")
+        result = _fmu_trip(args, params)
+    else:
+        try:
+            rails = RailSet.for_lift(params, faults)
+            result = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
+                                        load_offset=args.load_offset, rails=rails, rate_hz=args.rate)
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
     healthy = None
     if faults:
         healthy = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
@@ -139,6 +144,47 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     write_trip(log, args.output)
     _print_summary(trip_summary(result, healthy), args.output)
     return 0
+
+
+def _open_twin_fmu(args, needed):
+    """``--twin-fmu FMU --mapping M`` opened, with the outputs ``needed`` mapped (else a usage error)."""
+    from liftcore.fmi.importer import FMUImportError, FMUTwin
+
+    try:
+        ft = FMUTwin(args.twin_fmu, args.mapping)
+    except FMUImportError as exc:
+        raise CommandError(f"--twin-fmu: {exc}") from None
+    missing = ft.missing_outputs(needed)
+    if missing:
+        ft.close()
+        raise CommandError(f"--twin-fmu: the FMU (with mapping {ft.mapping.source}) gives no {', '.join(missing)}; "
+                           f"map them in --mapping")
+    return ft
+
+
+def _fmu_trip(args, params):
+    """One trip of ``liftmon simulate`` with the FMU as the twin."""
+    from liftcore.fmi.importer import FMUImportError
+    from liftcore.physics import sensors
+    from liftcore.physics import twin
+
+    channels = sensors.SERVICE_CHANNELS + (sensors.COMMISSIONING_CHANNELS if args.mode == "commissioning" else ())
+    needed = tuple(dict.fromkeys((*channels, *sensors.TRUTH.values(), "v_cabin", "f_fric_cabin", "f_fric_cw")))
+    try:
+        w_ref = twin.speed_reference(params, args.from_height, args.to_height, args.rate)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    with _open_twin_fmu(args, needed) as ft:
+        try:
+            res = ft.run({"w_ref": w_ref}, args.rate, load_kg=args.load, start_height=args.from_height,
+                         params=params, load_offset=args.load_offset)
+        except (FMUImportError, ValueError) as exc:
+            raise CommandError(f"--twin-fmu: {exc}") from None
+    z0 = float(res.outputs["z_cabin"][0])
+    if abs(z0 - args.from_height) > 1e-3:
+        raise CommandError(f"--twin-fmu: the FMU starts at {z0:.4f} m, not at --from-height {args.from_height:g} m "
+                           f"(export it at that height, or map start_height_m to its start parameter)")
+    return res
 
 
 # --- estimate ---------------------------------------------------------------------------------------
@@ -225,7 +271,15 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         raise CommandError(f"cannot use trip log {args.trip!r}: {exc}") from None
     params = preset(args.preset)
     try:
-        twin_result = estimation.twin_for_log(log, params)
+        if args.twin_fmu:
+            from liftcore.fmi import importer
+            with _open_twin_fmu(args, importer.ANALYSIS_OUTPUTS) as ft:
+                try:
+                    twin_result = importer.twin_for_log(log, params, ft)
+                except importer.FMUImportError as exc:
+                    raise CommandError(f"--twin-fmu: {exc}") from None
+        else:
+            twin_result = estimation.twin_for_log(log, params)
         t0 = time.perf_counter()
         res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
                                  cw_friction=args.cw_friction)
@@ -319,9 +373,58 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fmu_check(args: argparse.Namespace) -> int:
+    """``liftmon fmu check FMU [--mapping M]``: validation, variables, smoke run, what is missing."""
+    from liftcore.fmi import importer
+
+    try:
+        ft = importer.FMUTwin(args.fmu, args.mapping, args.kind)
+    except importer.FMUImportError as exc:
+        print(f"liftmon fmu check: {exc}", file=sys.stderr)
+        return 1
+    with ft:
+        d = importer.describe(ft)
+    problems = importer.validate(args.fmu)
+    kinds = {"me": "Model Exchange", "cs": "Co-Simulation"}
+    print(f"{d['fmu']}: FMI 2.0 {' + '.join(kinds[k] for k in d['kinds'])}, model {d['model']!r} "
+          f"({d['generation_tool'] or 'unknown tool'}), {d['states']} states, {d['event_indicators']} event indicators")
+    print(f"  validation  {'no problems' if not problems else f'{len(problems)} problem(s)'}")
+    for p in problems[:10]:
+        print(f"    - {p}")
+    print("  variables (inputs, outputs, parameters):")
+    shown = [v for v in d["variables"] if v["causality"] != "parameter"]
+    params = [v for v in d["variables"] if v["causality"] == "parameter"]
+    for v in shown + params[:12]:
+        print(f"    {v['causality']:<10} {v['name']:<28} {v['unit'] or '-':<8} {v['variability']}")
+    if len(params) > 12:
+        print(f"    ... and {len(params) - 12} more parameters")
+    print(f"  mapping     {ft.mapping.source}")
+    for q, b in d["inputs"].items():
+        scale = "" if b["factor"] == 1 else f", x{b['factor']:g} to liftmon's unit"
+        print(f"    in  {q:<16} <- {b['variable']} ({b['causality']}{scale})")
+    for q, b in d["outputs"].items():
+        scale = "" if b["factor"] == 1 else f" (x{b['factor']:g} to liftmon's unit)"
+        print(f"    out {q:<16} <- {b['variable']}{scale}")
+    smoke = importer.smoke_run(args.fmu, args.mapping, d["kind"], timeout_s=args.timeout)
+    print(f"  smoke run   {'ok: ' if smoke.ok else 'FAILED: '}{smoke.message}")
+    missing = d["missing_for_analysis"]
+    if not d["needs_speed_reference"]:
+        print("  note        no input takes w_ref: the FMU is not driven by the trip's speed reference")
+    if missing:
+        print(f"  missing for use as a twin: outputs {', '.join(missing)} (map them in --mapping)")
+    else:
+        extra = [q for q in d["missing_for_twin"] if q not in missing]
+        print("  usable as the twin of a trip" + (f" (without {', '.join(extra)})" if extra else ""))
+    return 0 if (smoke.ok and not missing and not problems) else 1
+
+
 def cmd_fmu(args: argparse.Namespace) -> int:
     from liftcore.fmi.export import FMUError, export_fmu
 
+    if getattr(args, "fmu_action", None) == "check":
+        return cmd_fmu_check(args)
+    if args.preset is None or args.output is None:
+        raise CommandError("exporting an FMU needs --preset and -o/--output (or: liftmon fmu check FMU)")
     if not args.output.endswith(".fmu"):
         raise CommandError(f"-o/--output must end in .fmu, got {args.output!r}")
     try:
@@ -378,6 +481,12 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return 0
 
 
+def _twin_fmu_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--twin-fmu", metavar="FMU", help="an FMI 2.0 FMU (ME or CS, any tool's) as the twin instead "
+                                                     "of the native one (see liftmon fmu check)")
+    p.add_argument("--mapping", metavar="M", help="with --twin-fmu: mapping JSON of its variables to liftmon's")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the domain commands to a ``liftmon`` sub-parser set."""
     from liftcore.physics.params import PRESETS
@@ -404,6 +513,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="service logs carry only encoder and drive channels")
     s.add_argument("--trip-id", default="sim-0001", help="trip id recorded in the log's metadata")
     s.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.parquet or OUT.csv")
+    _twin_fmu_flags(s)
     s.set_defaults(func=cmd_simulate)
 
     e = sub.add_parser("estimate", help="estimate a trip's guide friction with the twin and an EKF",
@@ -417,6 +527,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--cw-friction", choices=("twin", "estimate", "zero"), default="twin",
                    help="counterweight friction: the twin's prediction (virtual input), estimated, or zero")
     e.add_argument("-o", "--output", metavar="OUT", help="write the log with est_* columns (.parquet/.csv)")
+    _twin_fmu_flags(e)
     e.set_defaults(func=cmd_estimate)
 
     st = sub.add_parser("study", help="model-sensor selection study (the paper's Figure 6)",
@@ -453,7 +564,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Generate C code from the model's equations, compile it with the "
                                    "system C compiler and write an FMI 2.0 FMU (Model Exchange and/or Co-Simulation) whose "
                                    "states start at rest at the start height.")
-    f.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    f.add_argument("--preset", choices=sorted(PRESETS), help="preset of the exported twin (required to export)")
     f.add_argument("--model", default="twin",
                    help="twin (default), a catalogue model with groups a and e (x1, x5, x5np) or groups, e.g. abefg")
     f.add_argument("--start-height", type=float, metavar="H",
@@ -468,8 +579,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ",
                    help="communication rate the FMU is stepped at (the log rate); the Co-Simulation "
                         "internal step is the twin's at this rate")
-    f.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.fmu")
+    f.add_argument("-o", "--output", metavar="OUT", help="OUT.fmu (required to export)")
     f.set_defaults(func=cmd_fmu)
+    fsub = f.add_subparsers(dest="fmu_action", metavar="check")
+    fc = fsub.add_parser("check", help="check an FMI 2.0 FMU (any tool's) for use as an installation's twin",
+                         description="Validate the FMU (fmpy), list its variables with causality and units, "
+                                     "bind the mapping, run a short smoke simulation in a child process with "
+                                     "a wall-time and memory limit, and say what is missing for use as a twin. "
+                                     "Exit status 0 if usable.")
+    fc.add_argument("fmu", metavar="FMU")
+    fc.add_argument("--mapping", metavar="M", help="mapping JSON (liftcore/fmi/mapping.schema.json); default: "
+                                                   "FMU names that are liftmon quantities")
+    fc.add_argument("--kind", choices=("me", "cs"), help="kind to check if the FMU offers both (default: cs)")
+    fc.add_argument("--timeout", type=_positive, default=60.0, metavar="S", help="smoke run wall-time limit (s)")
+    fc.set_defaults(func=cmd_fmu)
 
     sc = sub.add_parser("study-compare", help="the paper's findings across several studies' conditions",
                         description="Read DIR/results.json of several studies (e.g. without and with model "

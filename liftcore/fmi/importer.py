@@ -216,6 +216,14 @@ def open_fmu(path: str | os.PathLike) -> FMUPackage:
         raise FMUImportError(f"{path} is a damaged zip archive: member {bad} fails its CRC check")
     if "modelDescription.xml" not in names:
         raise FMUImportError(f"{path} is not an FMU: no modelDescription.xml in the archive")
+    try:  # the version first: fmpy parses other versions' descriptions differently, or not at all
+        from xml.etree import ElementTree as ET
+        with zipfile.ZipFile(path) as zf:
+            version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
+    except ET.ParseError as exc:
+        raise FMUImportError(f"{path}: modelDescription.xml is not well-formed XML: {exc}") from None
+    if version != "2.0":
+        raise FMUImportError(f"{path} is an FMI {version} FMU; liftmon imports FMI 2.0 only")
     try:
         md = read_model_description(str(path), validate=False)
     except Exception as exc:  # fmpy raises plain Exceptions for unparseable descriptions
@@ -777,7 +785,13 @@ def _smoke_main(argv: list[str]) -> int:
         # a gentle speed reference ramp: 0 -> 1 rad/s -> 0, the start of any ride
         w = np.interp(tt, [0.0, seconds / 3, 2 * seconds / 3, seconds], [0.0, 1.0, 1.0, 0.0])
         signals = {b.quantity: (w if b.quantity == "w_ref" else np.zeros(n)) for b in ft.inputs}
-        res = ft.run(signals, rate, load_kg=0.0, start_height=None)
+        # trip metadata an FMU parameter takes: the parameter's own start value
+        scalars = {q: None for q in TRIP_SCALARS}
+        for b in ft.inputs:
+            var = ft.pkg.variable(b.name)
+            if b.causality == "parameter" and var.start is not None:
+                scalars[b.quantity] = float(var.start) * b.factor
+        res = ft.run(signals, rate, load_kg=scalars["load_kg"], start_height=scalars["start_height_m"])
         out = {q: {"first": float(v[0]), "last": float(v[-1]), "finite": bool(np.all(np.isfinite(v)))}
                for q, v in res.outputs.items()}
         print(json.dumps({"ok": True, "outputs": out, "kind": ft.kind,

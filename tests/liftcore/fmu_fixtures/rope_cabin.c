@@ -24,7 +24,7 @@ typedef struct { double r[NR]; double t; double du; int cs; const fmi2CallbackFu
 static void fault(double t)
 {
 #if defined(FAULT_CRASH)
-    if (t > 0.05) { volatile int *p = NULL; *p = 1; }
+    if (t > 0.05) { volatile int *volatile p = NULL; *p = 1; }  /* a volatile pointer: the compiler cannot drop the store */
 #elif defined(FAULT_HANG)
     if (t > 0.05) { volatile int spin = 1; while (spin) { } }
 #else

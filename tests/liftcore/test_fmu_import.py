@@ -48,9 +48,13 @@ TRIPS = {  # preset: (start, end, load, faults): a faulted test-bench ride, one 
 }
 
 
-@pytest.fixture(scope="module", params=sorted(TRIPS))
-def round_trip(request, tmp_path_factory):
-    name = request.param
+_TRIPS_BUILT: dict = {}
+
+
+def _trip(name, tmp_path_factory):
+    """The exported FMU of a trip's lift and the native twin's run of it (built once per module)."""
+    if name in _TRIPS_BUILT:
+        return _TRIPS_BUILT[name]
     params = preset(name)
     h0, h1, load, faults = TRIPS[name]
     h0 = params.motion.lowest if h0 is None else h0
@@ -59,7 +63,18 @@ def round_trip(request, tmp_path_factory):
     res = fx.export_fmu(path, "twin", name, start_height=h0, load_kg=load, rails=rails, rate_hz=RATE)
     w_ref = twin.speed_reference(params, h0, h1, RATE, 0.2, 0.2)
     ref = twin.run(params, w_ref, RATE, h0, load_kg=load, rails=rails)
-    return name, res, w_ref, ref
+    _TRIPS_BUILT[name] = (name, res, w_ref, ref)
+    return _TRIPS_BUILT[name]
+
+
+@pytest.fixture(scope="module", params=sorted(TRIPS))
+def round_trip(request, tmp_path_factory):
+    return _trip(request.param, tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def bench_trip(tmp_path_factory):
+    return _trip("test-bench", tmp_path_factory)
 
 
 @pytest.mark.parametrize("kind", ["me", "cs"])
@@ -77,12 +92,10 @@ def test_round_trip_matches_native_twin(round_trip, kind):
         assert np.allclose(out.states, ref.states, rtol=1e-7, atol=1e-9)
 
 
-def test_held_inputs_are_worse_than_interpolated(round_trip):
+def test_held_inputs_are_worse_than_interpolated(bench_trip):
     """The reason the importer drives inputs itself: a Co-Simulation master that holds w_ref over
     each interval (no input derivatives) is visibly off on the cabin acceleration."""
-    name, res, w_ref, ref = round_trip
-    if name != "test-bench":
-        pytest.skip("one preset shows it")
+    name, res, w_ref, ref = bench_trip
     from fmpy import simulate_fmu
 
     t = np.arange(w_ref.size) / RATE
@@ -95,10 +108,8 @@ def test_held_inputs_are_worse_than_interpolated(round_trip):
 
 # --- directional derivatives -------------------------------------------------------------------------
 
-def test_directional_derivatives_match_differences(round_trip, tmp_path):
-    name, res, w_ref, ref = round_trip
-    if name != "test-bench":
-        pytest.skip("one preset: the same generated code on both")
+def test_directional_derivatives_match_differences(bench_trip, tmp_path):
+    name, res, w_ref, ref = bench_trip
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Model
 

@@ -538,7 +538,8 @@ class FMUTwin:
             raise self._fail(f"at t = {k * dt if n > 1 else 0.0:.4g} s (Co-Simulation)", exc) from None
         finally:
             self._free(fmu)
-        return Y, {"interpolated_inputs": interpolate, "internal_rate_hz": float("nan")}
+        # the FMU steps internally as it likes: what liftmon knows is its communication rate
+        return Y, {"interpolated_inputs": interpolate, "internal_rate_hz": rate_hz}
 
     def _jacobian(self, fmu, x, nx) -> np.ndarray:
         """df/dx at the FMU's current point: directional derivatives if provided, else differences."""

@@ -414,3 +414,42 @@ def test_smoke_run_survives_crash_and_hang(tmp_path, kind, fault, message):
     m.write_text(json.dumps(MAPPING))
     res = imp.smoke_run(bad, m, kind, timeout_s=20.0 if fault == "FAULT_HANG" else 120.0)
     assert not res.ok and message in res.message, res.message
+
+
+# --- the CLI with an FMU as the twin ----------------------------------------------------------------------
+
+def test_simulate_and_estimate_with_twin_fmu(tmp_path, capsys):
+    """``--twin-fmu``: the exported twin gives the same synthetic log and the same estimate KPIs as
+    the native twin (within 1 %; in fact to rounding)."""
+    from liftcore.cli import main
+    from liftcore.io import load_trip
+
+    fmu_path = tmp_path / "bench.fmu"
+    common = ["--preset", "test-bench", "--load", "20"]
+    assert main(["fmu", *common, "--start-height", "0.5", "-o", str(fmu_path)]) == 0
+    trip = ["simulate", *common, "--from-height", "0.5", "--to-height", "1.7", "--seed", "3"]
+    assert main([*trip, "-o", str(tmp_path / "native.parquet")]) == 0
+    assert main([*trip, "--twin-fmu", str(fmu_path), "-o", str(tmp_path / "fmu.parquet")]) == 0
+    native_log, fmu_log = load_trip(tmp_path / "native.parquet"), load_trip(tmp_path / "fmu.parquet")
+    for col in ("a_cabin", "f_rope_cabin", "i_q", "true_f_fric_cabin", "true_f_fric_cw"):
+        assert rrms(np.asarray(fmu_log[col]), np.asarray(native_log[col])) < 1e-6, col
+    capsys.readouterr()
+    summaries = []
+    for extra in ([], ["--twin-fmu", str(fmu_path)]):
+        assert main(["estimate", str(tmp_path / "native.parquet"), "--preset", "test-bench", *extra]) == 0
+        summaries.append(json.loads(capsys.readouterr().out))
+    native_kpi, fmu_kpi = summaries[0]["kpi"], summaries[1]["kpi"]
+    for k in ("rms_deviation_n", "max_deviation_n"):
+        assert fmu_kpi[k] == pytest.approx(native_kpi[k], rel=1e-2), k
+    assert fmu_kpi["max_deviation_height_m"] == pytest.approx(native_kpi["max_deviation_height_m"], abs=1e-3)
+    # usage errors name the problem
+    for argv, message in (([*trip, "--twin-fmu", str(tmp_path / "none.fmu"), "-o", str(tmp_path / "x.parquet")],
+                           "does not exist"),
+                          ([*trip[:-2], "--from-height", "0.9", "--twin-fmu", str(fmu_path), "-o",
+                            str(tmp_path / "x.parquet")], "starts at 0.5000 m, not at --from-height 0.9"),
+                          ([*trip, "--fault", "joint:1.0:0.5", "--twin-fmu", str(fmu_path), "-o",
+                            str(tmp_path / "x.parquet")], "cannot be combined with --twin-fmu")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err

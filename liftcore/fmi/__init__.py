@@ -1,5 +1,7 @@
-"""FMI 2.0: FMUs of the twin and of members of the model family.
+"""FMI 2.0 both ways: FMUs of the twin and of members of the model family, and any tool's FMU as a twin.
 
-``export`` builds Model Exchange FMUs from the C code of ``liftcore.codegen.c_code``. On top of
-physics and estimation (it exports family members); nothing in liftcore imports it but the CLI.
+``export`` builds Model Exchange / Co-Simulation FMUs from the C code of ``liftcore.codegen.c_code``,
+the C templates ``fmi2_model.c.in`` and ``fmi2_cosim.c.in`` and the partial derivatives of
+``structure``. ``importer`` runs any FMI 2.0 FMU as the twin of a trip (fmpy, the ``fmu`` extra).
+On top of physics and estimation; nothing in liftcore imports it but the CLI.
 """

@@ -1,9 +1,10 @@
-"""FMI 2.0 Model Exchange FMUs of the twin (and of the model family), from the same equations.
+"""FMI 2.0 FMUs (Model Exchange and/or Co-Simulation) of the twin and of the model family, from the same equations.
 
 :func:`export_fmu` builds one ``.fmu``:
 
 * the model's C code from :mod:`liftcore.codegen.c_code` (the equations of :mod:`liftcore.physics.equations`,
-  the CSE and the rail functions of the numba simulator), wrapped in the fmi2 functions below;
+  the CSE and the rail functions of the numba simulator), wrapped in the fmi2 functions of the C
+  templates ``fmi2_model.c.in`` and ``fmi2_cosim.c.in`` (next to this module);
 * ``modelDescription.xml``: the states (``state.<name>``, start values = the static equilibrium
   at the start height, :func:`liftcore.physics.twin.equilibrium`, so the FMU starts at rest) and their
   derivatives; the inputs (``w_ref``, the sheave speed reference in rad/s, for the twin); every
@@ -18,7 +19,9 @@
 
 Start values belong to the preset, load and faults the FMU was exported with: set other masses or
 faults and the states no longer start in equilibrium (export again instead). Parameters are
-``fixed`` (set before initialization). No event indicators, no directional derivatives.
+``fixed`` (set before initialization). No event indicators. Directional derivatives and the
+ModelStructure's dependencies come from the symbolic Jacobians (:mod:`liftcore.fmi.structure`);
+Co-Simulation runs the native twin's AB2 at its internal step (``fmi2_cosim.c.in``).
 
 ``--model`` other than ``twin``: a catalogue entry of :mod:`liftcore.estimation.family` (``x5np``, ``x1``, ...)
 or a group string, built *without* the unknown-input augmentation: the friction (and torque)

@@ -310,6 +310,13 @@ import bench_ekf  # noqa: E402
 bench_ekf.register(sys.modules[__name__])
 
 
+# --- benchmark: FMU twins (issue 15), in bench_fmu.py ----------------------------------------------------
+
+import bench_fmu  # noqa: E402
+
+bench_fmu.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

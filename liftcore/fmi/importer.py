@@ -371,6 +371,26 @@ def _vrs(vrs) -> ctypes.Array:
     return (ctypes.c_uint32 * max(1, len(vrs)))(*vrs)
 
 
+class _Raw:
+    """The FMU's fmi2 functions as ctypes calls with the status checked here: fmpy's wrappers
+    (logging hooks, per-call checks) cost more than the work in a small model's call."""
+
+    def __init__(self, fmu):
+        self._fmu = fmu
+
+    def __getattr__(self, name):
+        f = self._fmu._functions[name]
+
+        def call(*args):
+            status = f(*args)
+            if status > 1:  # worse than fmi2Warning
+                from fmpy.fmi1 import FMICallException
+                raise FMICallException(function=name, status=status)
+            return status
+        setattr(self, name, call)
+        return call
+
+
 class FMUTwin:
     """An FMU as the twin of a trip (module docstring). ``close()`` (or ``with``) frees the unpacked FMU."""
 
@@ -513,31 +533,36 @@ class FMUTwin:
         order = (ctypes.c_int32 * max(nu, 1))(*([1] * max(nu, 1)))
         interpolate = bool(self.md.coSimulation.canInterpolateInputs) and nu > 0
         c = fmu.component
+        fmu = _Raw(fmu)
         k = 0
+        pu, pdu, py = _ptr(u), _ptr(du), _ptr(y)
+        set_real, set_der, do_step, get_real = (fmu.fmi2SetReal, fmu.fmi2SetRealInputDerivatives, fmu.fmi2DoStep,
+                                                fmu.fmi2GetReal)
+        slopes = np.diff(U, axis=0) * rate_hz if nu else U
         try:
             if nu:
                 u[:nu] = U[0]
-                fmu.fmi2SetReal(c, in_vr, nu, _ptr(u))
+                set_real(c, in_vr, nu, pu)
             if ny:
-                fmu.fmi2GetReal(c, out_vr, ny, _ptr(y))
+                get_real(c, out_vr, ny, py)
             Y[0] = y[:ny]
             for k in range(n - 1):
                 if nu:
                     u[:nu] = U[k]
-                    fmu.fmi2SetReal(c, in_vr, nu, _ptr(u))
+                    set_real(c, in_vr, nu, pu)
                     if interpolate:
-                        du[:nu] = (U[k + 1] - U[k]) * rate_hz
-                        fmu.fmi2SetRealInputDerivatives(c, in_vr, nu, order, _ptr(du))
-                fmu.fmi2DoStep(c, k * dt, dt, 1)
+                        du[:nu] = slopes[k]
+                        set_der(c, in_vr, nu, order, pdu)
+                do_step(c, k * dt, dt, 1)
                 if ny:
-                    fmu.fmi2GetReal(c, out_vr, ny, _ptr(y))
+                    get_real(c, out_vr, ny, py)
                 Y[k + 1] = y[:ny]
         except FMUImportError:
             raise
         except Exception as exc:
             raise self._fail(f"at t = {k * dt if n > 1 else 0.0:.4g} s (Co-Simulation)", exc) from None
         finally:
-            self._free(fmu)
+            self._free(fmu._fmu)
         # the FMU steps internally as it likes: what liftmon knows is its communication rate
         return Y, {"interpolated_inputs": interpolate, "internal_rate_hz": rate_hz}
 
@@ -621,7 +646,7 @@ class FMUTwin:
         info_ev = fmi2EventInfo()
         enter_event = ctypes.c_int(0)
         terminate = ctypes.c_int(0)
-        x = np.empty(max(nx, 1))
+        x = np.empty(max(nx, 1))  # (one element if there are no states: C arrays are never empty)
         xt = np.empty_like(x)
         k1, k2, k3, k4, f_prev = (np.empty_like(x) for _ in range(5))
         u = np.empty(max(nu, 1))
@@ -649,11 +674,6 @@ class FMUTwin:
                 u[:nu] = U[kk] + (U[kk + 1] - U[kk]) * a if a else U[kk]
                 fmu.fmi2SetReal(c, in_vr, nu, _ptr(u))
 
-        def f(tt, xx, out):
-            fmu.fmi2SetTime(c, tt)
-            fmu.fmi2SetContinuousStates(c, _ptr(xx), nx)
-            fmu.fmi2GetDerivatives(c, _ptr(out), nx)
-
         k = 0
         try:
             set_u(0, 0.0)
@@ -662,6 +682,7 @@ class FMUTwin:
             if nx:
                 fmu.fmi2GetContinuousStates(c, _ptr(x), nx)
             method, n_sub, eig = self._me_steps(fmu, x[:nx].copy(), nx, rate_hz)
+            fmu = _Raw(fmu)
             stages = METHOD_STAGES[method]
             h = dt / n_sub
             if nz:
@@ -671,35 +692,54 @@ class FMUTwin:
             Y[0] = y[:ny]
             X[0] = x[:nx]
             first = True
+            # without event indicators, time events or a need for completedIntegratorStep, the
+            # end of a step is the start of the next (same time, input and states): the FMU is
+            # told so only when something reads it there (the outputs at a sample)
+            quiet = bool(md.modelExchange.completedIntegratorStepNotNeeded) and nz == 0
+            px, pxt, pk1, pk2, pk3, pk4 = (_ptr(a) for a in (x, xt, k1, k2, k3, k4))
+            set_time, set_x, get_dx = fmu.fmi2SetTime, fmu.fmi2SetContinuousStates, fmu.fmi2GetDerivatives
+
+            def f(tt, pin, pout):  # f(t, x) into pout, through prepared pointers
+                set_time(c, tt)
+                set_x(c, pin, nx)
+                get_dx(c, pout, nx)
+
             for k in range(n - 1):
                 for s in range(n_sub):
                     t0 = k * dt + s * h
                     if nx:
                         set_u(k, s / n_sub)
-                        f(t0, x[:nx], k1[:nx])
+                        f(t0, px, pk1)
                         if stages == 1 and not first:
-                            x[:nx] += h * (1.5 * k1[:nx] - 0.5 * f_prev[:nx])
-                            f_prev[:nx] = k1[:nx]
+                            x += h * (1.5 * k1 - 0.5 * f_prev)
+                            f_prev[:] = k1
                         else:
-                            xt[:nx] = x[:nx] + 0.5 * h * k1[:nx]
+                            np.multiply(k1, 0.5 * h, out=xt)
+                            xt += x
                             set_u(k, (s + 0.5) / n_sub)
-                            f(t0 + 0.5 * h, xt[:nx], k2[:nx])
+                            f(t0 + 0.5 * h, pxt, pk2)
                             if stages <= 2:
-                                f_prev[:nx] = k1[:nx]
-                                x[:nx] += h * k2[:nx]
+                                f_prev[:] = k1
+                                x += h * k2
                             else:
-                                xt[:nx] = x[:nx] + 0.5 * h * k2[:nx]
-                                f(t0 + 0.5 * h, xt[:nx], k3[:nx])
-                                xt[:nx] = x[:nx] + h * k3[:nx]
+                                np.multiply(k2, 0.5 * h, out=xt)
+                                xt += x
+                                f(t0 + 0.5 * h, pxt, pk3)
+                                np.multiply(k3, h, out=xt)
+                                xt += x
                                 set_u(k, (s + 1.0) / n_sub)
-                                f(t0 + h, xt[:nx], k4[:nx])
-                                x[:nx] += h / 6.0 * (k1[:nx] + 2.0 * k2[:nx] + 2.0 * k3[:nx] + k4[:nx])
+                                f(t0 + h, pxt, pk4)
+                                x += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
                         first = False
                     t1 = t0 + h
+                    if quiet and t1 < next_time - 1e-12 and s + 1 < n_sub:
+                        continue
                     fmu.fmi2SetTime(c, t1)
                     set_u(k, (s + 1.0) / n_sub) if s + 1 < n_sub else set_u(k + 1, 0.0)
                     if nx:
-                        fmu.fmi2SetContinuousStates(c, _ptr(x), nx)
+                        set_x(c, px, nx)
+                    if quiet and t1 < next_time - 1e-12:
+                        continue
                     fmu.fmi2CompletedIntegratorStep(c, fmi2True, ctypes.byref(enter_event), ctypes.byref(terminate))
                     if terminate.value:
                         raise FMUImportError(f"the FMU asked to terminate the simulation at t = {t1:.4g} s")
@@ -728,7 +768,7 @@ class FMUTwin:
         except Exception as exc:
             raise self._fail(f"at t = {k * dt:.4g} s (Model Exchange)", exc) from None
         finally:
-            self._free(fmu)
+            self._free(fmu._fmu if isinstance(fmu, _Raw) else fmu)
         names = tuple(d.variable.derivative.name for d in md.derivatives)
         return Y, {"method": method, "n_sub": n_sub, "internal_rate_hz": rate_hz * n_sub, "events": events,
                    "eigenvalues": eig, "state_names": names}, X

@@ -24,11 +24,31 @@ from liftcore.physics.params import preset
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}
 
 
+def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None):
+    """The native twin's run of the trip, or (``twin_fmu``: ``path``, ``mapping``, optional
+    ``timeout_s``, ``memory_mb``) the installation's own FMU's, in a child process with those limits."""
+    if not fmu_cfg:
+        return estimation.twin_for_log(log, params)
+    from liftcore.fmi import importer
+
+    try:
+        res = importer.twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
+                                             timeout_s=float(fmu_cfg.get("timeout_s", 300.0)),
+                                             memory_mb=int(fmu_cfg.get("memory_mb", 2048)))
+    except importer.FMUImportError as exc:
+        raise ModelError(f"the installation's twin FMU {fmu_cfg['path']}: {exc}") from None
+    missing = [n for n in importer.ANALYSIS_OUTPUTS + ("v_cabin",) if n not in res.outputs]
+    if missing:
+        raise ModelError(f"the installation's twin FMU {fmu_cfg['path']} gives no {', '.join(missing)} "
+                         f"(map them in its mapping)")
+    return res
+
+
 def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.TripAnalysis:
     """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
 
-    Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``)
-    and ``bin_edges``.
+    Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
+    ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`).
     """
     params = preset(installation_config["preset"]).with_overrides(installation_config.get("overrides") or {})
     est_cfg = dict(installation_config.get("estimator") or {})
@@ -38,7 +58,7 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
         cw = _CW_MODES[est_cfg.get("cw_friction", "twin")]
     except KeyError:
         raise ModelError(f"unknown counterweight-friction mode {est_cfg.get('cw_friction')!r}") from None
-    twin_result = estimation.twin_for_log(log, params)
+    twin_result = _twin(log, params, installation_config.get("twin_fmu"))
     res = estimation.run_ekf(model, sensors, log, params, twin_result=twin_result, cw_friction=cw)
     if "f_fric_c" not in res.model.state_names:
         raise ModelError(f"estimator model {res.model.name} does not estimate the cabin friction (group g)")

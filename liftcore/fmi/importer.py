@@ -848,20 +848,18 @@ class SmokeResult:
     info: dict = field(default_factory=dict)
 
 
-def smoke_run(path: str | os.PathLike, mapping: str | os.PathLike | None = None, kind: str | None = None, *,
-              seconds: float = 0.5, rate_hz: float = 1000.0, timeout_s: float = 60.0,
-              memory_mb: int = 2048) -> SmokeResult:
-    """Run the FMU for ``seconds`` in a child process limited to ``timeout_s`` wall time and
-    ``memory_mb`` of address space: a segfault, an abort, a hang or a leak ends the child, not the caller."""
+def _child(args: list[str], what: str, timeout_s: float, memory_mb: int) -> tuple[str | None, str]:
+    """Run ``python -m liftcore.fmi.importer ARGS`` in its own session with an address-space limit
+    and a wall-time limit. Returns (stdout, "") on success, else (None, a message naming the failure:
+    crash and signal, hang, memory, or the child's last error line)."""
     def limits():  # in the child, before exec
         import resource
         os.setsid()
         lim = int(memory_mb) * 1024 * 1024
         resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
 
-    cmd = [sys.executable, "-m", "liftcore.fmi.importer", "smoke", str(path), str(mapping or ""), str(kind or ""),
-           repr(float(seconds)), repr(float(rate_hz))]
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "liftcore.fmi.importer", *args]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             preexec_fn=limits if os.name == "posix" else None)
     try:
@@ -872,36 +870,107 @@ def smoke_run(path: str | os.PathLike, mapping: str | os.PathLike | None = None,
         except ProcessLookupError:
             pass
         proc.communicate()
-        return SmokeResult(False, f"the FMU did not finish a {seconds:g} s smoke run within {timeout_s:g} s "
-                                  f"of wall time (hung?); the run was killed")
+        return None, f"the FMU did not finish {what} within {timeout_s:g} s of wall time (hung?); the run was killed"
     if proc.returncode < 0:
         sig = signal.Signals(-proc.returncode).name
-        what = {"SIGSEGV": "crashed (segmentation fault)", "SIGABRT": "aborted", "SIGBUS": "crashed (bus error)",
-                "SIGFPE": "crashed (floating-point exception)", "SIGKILL": "was killed (memory limit?)"}
-        return SmokeResult(False, f"the FMU {what.get(sig, 'died of ' + sig)} in its smoke run ({sig})")
+        kinds = {"SIGSEGV": "crashed (segmentation fault)", "SIGABRT": "aborted", "SIGBUS": "crashed (bus error)",
+                 "SIGFPE": "crashed (floating-point exception)", "SIGKILL": "was killed (memory limit?)"}
+        return None, f"the FMU {kinds.get(sig, 'died of ' + sig)} in {what} ({sig})"
+    if proc.returncode != 0:
+        lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+        msg = lines[-1] if lines else f"exit status {proc.returncode}"
+        if "MemoryError" in err or "Cannot allocate memory" in err or "std::bad_alloc" in err:
+            msg = f"the FMU exceeded the {memory_mb} MB memory limit in {what} ({msg})"
+        return None, msg.removeprefix("liftcore.fmi.importer.FMUImportError: ")
+    return out, ""
+
+
+def smoke_run(path: str | os.PathLike, mapping: str | os.PathLike | None = None, kind: str | None = None, *,
+              seconds: float = 0.5, rate_hz: float = 1000.0, timeout_s: float = 60.0,
+              memory_mb: int = 2048) -> SmokeResult:
+    """Run the FMU for ``seconds`` in a child process limited to ``timeout_s`` wall time and
+    ``memory_mb`` of address space: a segfault, an abort, a hang or a leak ends the child, not the caller."""
+    out, problem = _child(["smoke", str(path), str(mapping or ""), str(kind or ""), repr(float(seconds)),
+                           repr(float(rate_hz))], f"a {seconds:g} s smoke run", timeout_s, memory_mb)
+    if out is None:
+        return SmokeResult(False, problem)
     last = out.strip().splitlines()[-1] if out.strip() else ""
     try:
         data = json.loads(last)
     except json.JSONDecodeError:
-        data = None
-    if proc.returncode != 0 or not data:
-        lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-        msg = lines[-1] if lines else f"exit status {proc.returncode}"
-        if "MemoryError" in err or "Cannot allocate memory" in err:
-            msg = f"the FMU exceeded the {memory_mb} MB memory limit in its smoke run ({msg})"
-        return SmokeResult(False, msg.removeprefix("liftcore.fmi.importer.FMUImportError: "))
+        return SmokeResult(False, f"the smoke run printed no result (last line {last!r})")
     bad = [q for q, v in data["outputs"].items() if not v["finite"]]
     if bad:
         return SmokeResult(False, f"the smoke run gave non-finite outputs: {', '.join(bad)}", data["outputs"], data["info"])
     return SmokeResult(True, f"{seconds:g} s smoke run ({data['kind']}) completed", data["outputs"], data["info"])
 
 
+def run_isolated(path: str | os.PathLike, mapping: str | os.PathLike | None, signals: TMapping[str, np.ndarray],
+                 rate_hz: float, *, load_kg: float | None = None, start_height: float | None = None,
+                 kind: str | None = None, params=None, timeout_s: float = 300.0,
+                 memory_mb: int = 2048) -> native.TwinResult:
+    """:meth:`FMUTwin.run` in a child process with a wall-time and memory limit (the service's way
+    to run a tenant's FMU: a crash, hang or leak fails this trip with a message, nothing else)."""
+    with tempfile.TemporaryDirectory(prefix="liftmon-fmu-run-") as tmp:
+        request = Path(tmp) / "in.npz"
+        reply = Path(tmp) / "out.npz"
+        args = {"path": str(path), "mapping": str(mapping) if mapping else None, "kind": kind, "rate_hz": rate_hz,
+                "load_kg": load_kg, "start_height": start_height}
+        np.savez(request, __args__=np.array(json.dumps(args)),
+                 **{f"in:{k}": np.asarray(v, float) for k, v in signals.items()})
+        out, problem = _child(["run", str(request), str(reply)], f"a {len(next(iter(signals.values())))}-sample "
+                              f"trip", timeout_s, memory_mb)
+        if out is None:
+            raise FMUImportError(problem)
+        with np.load(reply, allow_pickle=False) as z:
+            outputs = {k.removeprefix("out:"): z[k].copy() for k in z.files if k.startswith("out:")}
+            info = json.loads(str(z["__info__"]))
+            states = z["__states__"].copy()
+    n = next(iter(outputs.values())).size if outputs else len(next(iter(signals.values())))
+    return native.TwinResult(
+        t=np.arange(n) / rate_hz, w_ref=np.asarray(signals.get("w_ref", np.zeros(n)), float), states=states,
+        outputs=outputs, state_names=tuple(info.pop("state_names", ())), params=params, rails=None,
+        load_kg=float(load_kg or 0.0), load_offset=(0.0, 0.0), rate_hz=rate_hz,
+        internal_rate_hz=float(info.get("internal_rate_hz", rate_hz)), info=info)
+
+
+def _run_main(argv: list[str]) -> int:
+    """Child process of :func:`run_isolated`."""
+    request, reply = argv
+    with np.load(request, allow_pickle=False) as z:
+        args = json.loads(str(z["__args__"]))
+        signals = {k.removeprefix("in:"): z[k].copy() for k in z.files if k.startswith("in:")}
+    with FMUTwin(args["path"], args["mapping"], args["kind"]) as ft:
+        res = ft.run(signals, args["rate_hz"], load_kg=args["load_kg"], start_height=args["start_height"])
+    info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
+    info["state_names"] = list(res.state_names)
+    np.savez(reply, __info__=np.array(json.dumps(info)), __states__=res.states,
+             **{f"out:{k}": v for k, v in res.outputs.items()})
+    print("ok")
+    return 0
+
+
+def twin_for_log_isolated(log, params, path, mapping=None, **limits) -> native.TwinResult:
+    """:func:`twin_for_log` through :func:`run_isolated`."""
+    from liftcore.estimation.ekf import start_height
+
+    try:
+        h0 = start_height(log)
+    except Exception:
+        h0 = None
+    signals = {c: np.asarray(log[c], float) for c in log.columns}
+    return run_isolated(path, mapping, signals, log.meta.rate_hz, load_kg=log.meta.load_kg or 0.0,
+                        start_height=h0, params=params, **limits)
+
+
 if __name__ == "__main__":
-    if len(sys.argv) >= 2 and sys.argv[1] == "smoke":
+    commands = {"smoke": _smoke_main, "run": _run_main}
+    if len(sys.argv) >= 2 and sys.argv[1] in commands:
         try:
-            sys.exit(_smoke_main(sys.argv[2:]))
+            sys.exit(commands[sys.argv[1]](sys.argv[2:]))
         except FMUImportError as exc:
             print(f"liftcore.fmi.importer.FMUImportError: {exc}", file=sys.stderr)
             sys.exit(3)
-    print("usage: python -m liftcore.fmi.importer smoke FMU MAPPING KIND SECONDS RATE", file=sys.stderr)
+    print("usage: python -m liftcore.fmi.importer smoke FMU MAPPING KIND SECONDS RATE | run IN.npz OUT.npz",
+          file=sys.stderr)
     sys.exit(2)

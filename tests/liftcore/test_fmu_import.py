@@ -453,3 +453,35 @@ def test_simulate_and_estimate_with_twin_fmu(tmp_path, capsys):
             main(argv)
         assert exc.value.code == 2
         assert message in capsys.readouterr().err
+
+
+# --- the service's trip analysis with an installation's FMU ---------------------------------------------
+
+def test_trip_analysis_with_twin_fmu_matches_native(tmp_path):
+    """``liftcore.analysis.analyse_trip`` (what the service's worker runs per trip) with
+    ``twin_fmu`` in the installation config: the FMU runs in a limited child process and the KPIs
+    equal those of the native twin within 1 %; a crashing FMU fails the trip with a message naming it."""
+    from liftcore.analysis import analyse_trip
+    from liftcore.estimation.family import ModelError
+    from liftcore.physics import sensors
+
+    params = preset("test-bench")
+    rails = RailSet.for_lift(params, [JointMisalignment(1.25, 1.0)])
+    result = twin.simulate_trip(params, 0.4, 2.0, load_kg=15.0, rails=rails)
+    log = sensors.trip_log(result, trip_id="fmu-kpi", mode="service", seed=5)
+    # the installation's twin: the healthy lift (the native analysis also runs the fault-free twin)
+    fmu_path = fx.export_fmu(tmp_path / "inst.fmu", "twin", "test-bench", start_height=0.4, load_kg=15.0).path
+    config = {"preset": "test-bench", "estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
+              "bin_edges": list(np.linspace(0.3, 2.1, 10))}
+    native = analyse_trip(log, config).to_dict()
+    ours = analyse_trip(log, {**config, "twin_fmu": {"path": str(fmu_path), "timeout_s": 120}}).to_dict()
+    assert native["directions"].keys() == ours["directions"].keys() == {"up"}
+    k_native, k_ours = native["directions"]["up"]["kpis"], ours["directions"]["up"]["kpis"]
+    for key in ("rms_deviation", "max_abs_deviation", "mean_f_estimated", "mean_f_twin"):
+        assert k_ours[key] == pytest.approx(k_native[key], rel=1e-2), key
+    assert k_ours["max_deviation_height"] == pytest.approx(k_native["max_deviation_height"], abs=1e-3)
+    crash = build_rope_cabin(tmp_path / "crash.fmu", defines=["FAULT_CRASH"])
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps({**MAPPING, "outputs": {**MAPPING["outputs"], "f_fric_cw": "guide.F"}}))
+    with pytest.raises(ModelError, match=r"crash.fmu: the FMU crashed \(segmentation fault\)"):
+        analyse_trip(log, {**config, "twin_fmu": {"path": str(crash), "mapping": str(m), "timeout_s": 120}})

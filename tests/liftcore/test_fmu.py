@@ -249,6 +249,26 @@ def test_family_model_exports(tmp_path):
     assert worst_f < 1e-12 and worst_y < 1e-12
 
 
+@pytest.mark.parametrize("kind", ["me", "cs"])
+def test_single_kind_exports(tmp_path, kind):
+    """--kind me / cs: a valid FMU offering only that kind; the binary refuses the other."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Model, FMU2Slave
+    from fmpy.validation import validate_fmu
+
+    res = fmu.export_fmu(tmp_path / f"{kind}.fmu", "x5np", "test-bench", start_height=1.0, kind=kind)
+    assert validate_fmu(str(res.path)) == [] and res.kinds == (kind,)
+    md = read_model_description(str(res.path))
+    assert (md.modelExchange is not None) == (kind == "me") and (md.coSimulation is not None) == (kind == "cs")
+    other = FMU2Slave if kind == "me" else FMU2Model
+    wrong = other(guid=md.guid, unzipDirectory=extract(str(res.path), str(tmp_path / "x")),
+                  modelIdentifier=res.identifier, instanceName="wrong")
+    with pytest.raises(Exception, match="Failed to instantiate"):
+        wrong.instantiate()
+    with pytest.raises(ValueError, match="kind must be one of"):
+        fmu.export_fmu(tmp_path / "bad.fmu", "x5np", "test-bench", kind="mecs")
+
+
 def test_cli_fmu(tmp_path, capsys):
     from liftcore.cli import main
 

@@ -617,6 +617,8 @@ class FMUTwin:
                                  "(give solver.step in the mapping)")
         scale = max(1.0, float(np.max(np.abs(eig))))
         eig = np.where(np.abs(eig) < 1e-9 * scale, 0.0, eig)  # integrators (positions): exactly 0
+        if not np.any(eig):  # nothing but integrators: the twin's floor on the internal rate
+            return method or native.METHOD, native.substeps(rate_hz, 1e-300), eig
         if method is not None:
             candidates = [method]
         else:  # the native twin's AB2 if some step makes it stable; undamped modes need RK4

@@ -485,3 +485,63 @@ def test_trip_analysis_with_twin_fmu_matches_native(tmp_path):
     m.write_text(json.dumps({**MAPPING, "outputs": {**MAPPING["outputs"], "f_fric_cw": "guide.F"}}))
     with pytest.raises(ModelError, match=r"crash.fmu: the FMU crashed \(segmentation fault\)"):
         analyse_trip(log, {**config, "twin_fmu": {"path": str(crash), "mapping": str(m), "timeout_s": 120}})
+
+
+_BALL_MD = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="BouncingBall" guid="{a1b2c3d4-0000-4000-8000-000000000bb1}"
+  generationTool="hand-written C (liftmon test fixture)" numberOfEventIndicators="1">
+  <ModelExchange modelIdentifier="bouncing_ball"/>
+  <UnitDefinitions><Unit name="m"><BaseUnit m="1"/></Unit><Unit name="m/s"><BaseUnit m="1" s="-1"/></Unit></UnitDefinitions>
+  <ModelVariables>
+    <ScalarVariable name="h" valueReference="0" causality="local" variability="continuous" initial="calculated"><Real unit="m"/></ScalarVariable>
+    <ScalarVariable name="v" valueReference="1" causality="local" variability="continuous" initial="calculated"><Real unit="m/s"/></ScalarVariable>
+    <ScalarVariable name="der(h)" valueReference="2" causality="local" variability="continuous"><Real derivative="1"/></ScalarVariable>
+    <ScalarVariable name="der(v)" valueReference="3" causality="local" variability="continuous"><Real derivative="2"/></ScalarVariable>
+    <ScalarVariable name="ball.h" valueReference="4" causality="output" variability="continuous"><Real unit="m"/></ScalarVariable>
+    <ScalarVariable name="ball.v" valueReference="5" causality="output" variability="continuous"><Real unit="m/s"/></ScalarVariable>
+    <ScalarVariable name="g" valueReference="6" causality="parameter" variability="fixed" initial="exact"><Real start="9.81"/></ScalarVariable>
+    <ScalarVariable name="e" valueReference="7" causality="parameter" variability="fixed" initial="exact"><Real start="0.8"/></ScalarVariable>
+    <ScalarVariable name="h0" valueReference="8" causality="parameter" variability="fixed" initial="exact"><Real unit="m" start="1"/></ScalarVariable>
+  </ModelVariables>
+  <ModelStructure>
+    <Outputs><Unknown index="5"/><Unknown index="6"/></Outputs>
+    <Derivatives><Unknown index="3"/><Unknown index="4"/></Derivatives>
+    <InitialUnknowns><Unknown index="1"/><Unknown index="2"/><Unknown index="3"/><Unknown index="4"/><Unknown index="5"/><Unknown index="6"/></InitialUnknowns>
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def test_third_party_state_events(tmp_path):
+    """A Model Exchange FMU with a state event (the bouncing ball): the importer's integrator
+    detects the impacts through the event indicator and lets the FMU reflect the ball; impact
+    times and apex heights follow the closed form (events located to the end of a 0.5 ms step)."""
+    from fmpy import __file__ as fmpy_init
+
+    so = tmp_path / "bouncing_ball.so"
+    subprocess.run([os.environ.get("CC") or "gcc", "-std=c99", "-O1", "-fPIC", "-shared", "-I",
+                    str(Path(fmpy_init).parent / "c-code"), "-o", str(so), str(FIXTURES / "bouncing_ball.c"), "-lm"],
+                   check=True, capture_output=True)
+    path = tmp_path / "ball.fmu"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("modelDescription.xml", _BALL_MD)
+        zf.write(so, "binaries/linux64/bouncing_ball.so")
+    rate, n = 1000.0, 3001
+    with imp.FMUTwin(path, {"outputs": {"z_cabin": "ball.h", "v_cabin": "ball.v"}}) as ft:
+        assert ft.kind == "me"
+        res = ft.run({"w_ref": np.zeros(n)}, rate, start_height=1.0)
+    h, v = res.outputs["z_cabin"], res.outputs["v_cabin"]
+    g, e, h0 = 9.81, 0.8, 1.0
+    t1 = np.sqrt(2 * h0 / g)
+    impacts = t1 + np.concatenate([[0.0], np.cumsum(2 * t1 * e ** np.arange(1, 12))])
+    impacts = impacts[impacts < (n - 1) / rate - 0.05]  # 6 impacts in 3 s
+    up = np.flatnonzero((v[1:] > 0) & (v[:-1] <= 0)) + 1  # samples where the velocity turned upward
+    assert res.info["events"] == impacts.size == up.size
+    # located to the step's end (h = 0.5 ms), each impact is late by up to h, and the flight after
+    # it longer by up to 2 e h: the error grows by at most (1 + 2 e) h per impact, plus a sample
+    h_step = 1.0 / res.internal_rate_hz
+    bound = (1 + 2 * e) * h_step * np.arange(1, impacts.size + 1) + 1.0 / rate
+    assert np.all(np.abs(up / rate - impacts) <= bound), (up / rate - impacts, bound)
+    apex = [h[a:b].max() for a, b in zip(up, list(up[1:]) + [n])]
+    assert np.allclose(apex[:-1], h0 * e ** (2 * np.arange(1, len(apex))), rtol=2e-2), apex  # last: cut off
+    assert h.min() > -1e-2  # never far below the floor

@@ -180,11 +180,7 @@ def _fmu_trip(args, params):
                          params=params, load_offset=args.load_offset)
         except (FMUImportError, ValueError) as exc:
             raise CommandError(f"--twin-fmu: {exc}") from None
-    z0 = float(res.outputs["z_cabin"][0])
-    if abs(z0 - args.from_height) > 1e-3:
-        raise CommandError(f"--twin-fmu: the FMU starts at {z0:.4f} m, not at --from-height {args.from_height:g} m "
-                           f"(export it at that height, or map start_height_m to its start parameter)")
-    return res
+    return res  # (run() refuses an FMU whose cabin starts elsewhere than --from-height)
 
 
 # --- estimate ---------------------------------------------------------------------------------------

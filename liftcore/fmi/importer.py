@@ -80,6 +80,9 @@ UNITS = {
 }
 
 METHOD_STAGES = {"ab2": 1, "midpoint": 2, "rk4": 4}
+#: how far an FMU's start height may be from the trip's (m): an FMU that starts elsewhere
+#: predicts friction at the wrong heights
+START_HEIGHT_TOLERANCE = 0.01
 
 
 class FMUImportError(ValueError):
@@ -512,6 +515,12 @@ class FMUTwin:
             Y, info = self._run_cs(U, series, rate_hz, scalars)
             X = np.empty((n, 0))
         outputs = {b.quantity: Y[:, i] * b.factor for i, b in enumerate(self.outputs)}
+        takes_height = any(b.quantity == "start_height_m" for b in self.inputs)
+        if start_height is not None and not takes_height and "z_cabin" in outputs:
+            z0 = float(outputs["z_cabin"][0])
+            if abs(z0 - start_height) > START_HEIGHT_TOLERANCE:
+                raise FMUImportError(f"the FMU's cabin starts at {z0:.4f} m but the trip at {start_height:.4f} m: "
+                                     f"export it at that height, or map start_height_m to its start parameter")
         w_ref = np.asarray(signals["w_ref"], float) if "w_ref" in signals else np.zeros(n)
         info.update({"fmu": str(self.pkg.path), "kind": self.kind, "mapping": self.mapping.source})
         return native.TwinResult(

@@ -446,7 +446,7 @@ def test_simulate_and_estimate_with_twin_fmu(tmp_path, capsys):
     for argv, message in (([*trip, "--twin-fmu", str(tmp_path / "none.fmu"), "-o", str(tmp_path / "x.parquet")],
                            "does not exist"),
                           ([*trip[:-2], "--from-height", "0.9", "--twin-fmu", str(fmu_path), "-o",
-                            str(tmp_path / "x.parquet")], "starts at 0.5000 m, not at --from-height 0.9"),
+                            str(tmp_path / "x.parquet")], "the FMU's cabin starts at 0.5000 m but the trip at 0.9000 m"),
                           ([*trip, "--fault", "joint:1.0:0.5", "--twin-fmu", str(fmu_path), "-o",
                             str(tmp_path / "x.parquet")], "cannot be combined with --twin-fmu")):
         with pytest.raises(SystemExit) as exc:
@@ -545,3 +545,10 @@ def test_third_party_state_events(tmp_path):
     apex = [h[a:b].max() for a, b in zip(up, list(up[1:]) + [n])]
     assert np.allclose(apex[:-1], h0 * e ** (2 * np.arange(1, len(apex))), rtol=2e-2), apex  # last: cut off
     assert h.min() > -1e-2  # never far below the floor
+
+
+def test_fmu_starting_elsewhere_is_refused(bench_trip):
+    name, res, w_ref, ref = bench_trip
+    with imp.FMUTwin(res.path, kind="cs") as ft:
+        with pytest.raises(imp.FMUImportError, match=r"the FMU's cabin starts at 0.6000 m but the trip at 1.2000 m"):
+            ft.run({"w_ref": w_ref}, RATE, start_height=1.2)

@@ -25,7 +25,7 @@ _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "z
 
 
 def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None):
-    """The native twin's run of the trip, or (``twin_fmu``: ``path``, ``mapping``, optional
+    """The native twin's run of the trip, or (``twin_fmu``: ``path``, ``mapping``, optional ``kind``,
     ``timeout_s``, ``memory_mb``) the installation's own FMU's, in a child process with those limits."""
     if not fmu_cfg:
         return estimation.twin_for_log(log, params)
@@ -33,6 +33,7 @@ def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None):
 
     try:
         res = importer.twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
+                                             kind=fmu_cfg.get("kind"),
                                              timeout_s=float(fmu_cfg.get("timeout_s", 300.0)),
                                              memory_mb=int(fmu_cfg.get("memory_mb", 2048)))
     except importer.FMUImportError as exc:

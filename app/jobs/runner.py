@@ -134,11 +134,13 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation):
     from liftcore import io
     from liftcore import kpi
 
+    from app.services import twin_fmus
     from app.services.installations import analysis_config
 
     data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
     trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None)
     config = analysis_config(inst)
+    config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
     result = ctx.analysis(trip_log, config)
     if isinstance(result, dict):
         result = kpi.TripAnalysis.from_dict(result)

@@ -1,0 +1,71 @@
+"""PUT/GET/DELETE /installations/{id}/twin-fmu: an installation's own FMU as its twin (issue 15).
+
+Admin only; checked on upload (FMI 2.0 zip, platform binary, mapping, fmpy validation, the
+analysis' outputs, a smoke run in a limited child process); versioned; the worker's analysis
+config then carries it. On SQLite and PostgreSQL.
+"""
+
+import base64
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("fmpy")
+if shutil.which("gcc") is None:
+    pytest.skip("no C compiler (gcc)", allow_module_level=True)
+
+from tests.liftcore import test_fmu_import as fixtures  # noqa: E402  (the rope-and-cabin FMU built from C)
+
+from app.services import twin_fmus  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def twin_fmu_b64(tmp_path_factory):
+    from liftcore.fmi import export
+
+    path = tmp_path_factory.mktemp("fmu") / "bench.fmu"
+    export.export_fmu(path, "twin", "test-bench", start_height=0.35, kind="cs")
+    return base64.b64encode(path.read_bytes()).decode()
+
+
+@pytest.fixture(scope="module")
+def crash_b64(tmp_path_factory):
+    path = fixtures.build_rope_cabin(tmp_path_factory.mktemp("crash") / "crash.fmu", defines=["FAULT_CRASH"])
+    return base64.b64encode(path.read_bytes()).decode()
+
+
+def test_upload_version_read_revert(client, keys, installation, settings, twin_fmu_b64, crash_b64):
+    url = f"/api/v1/installations/{installation['id']}/twin-fmu"
+    assert client.get(url, headers=keys["a_viewer"]).status_code == 404  # native twin
+    body = {"fmu_base64": twin_fmu_b64}
+    assert client.put(url, json=body, headers=keys["a_viewer"]).status_code == 403
+    assert client.put(url, json=body, headers=keys["a_uploader"]).status_code == 403
+    assert client.put(url, json=body, headers=keys["b_admin"]).status_code == 404  # another tenant's
+    r = client.put(url, json=body, headers=keys["a_admin"])
+    assert r.status_code == 200, r.text
+    v1 = r.json()
+    assert v1["version"] == 1 and v1["kind"] == "cs" and "f_fric_cw" in v1["outputs"] and "completed" in v1["smoke"]
+    assert client.get(url, headers=keys["a_viewer"]).json()["sha256"] == v1["sha256"]
+    entry = twin_fmus.analysis_entry(settings, installation["id"])["twin_fmu"]
+    assert Path(entry["path"]).is_file() and entry["version"] == 1 and entry["mapping"] is None
+    # bad uploads leave version 1 current, each with a message naming the problem
+    for bad, message in (({"fmu_base64": "%%%"}, "not valid base64"),
+                         ({"fmu_base64": base64.b64encode(b"PK junk").decode()}, "not a zip archive"),
+                         ({"fmu_base64": crash_b64, "mapping": {**fixtures.MAPPING, "outputs": {
+                             **fixtures.MAPPING["outputs"], "f_fric_cw": "guide.F"}}},
+                          "smoke run: the FMU crashed (segmentation fault)"),
+                         ({"fmu_base64": crash_b64, "mapping": fixtures.MAPPING}, "gives no f_fric_cw"),
+                         ({"fmu_base64": twin_fmu_b64, "mapping": {"outputs": {"z_cabin": "nope"}}},
+                          "no such variable")):
+        r = client.put(url, json=bad, headers=keys["a_admin"])
+        assert r.status_code == 422, r.text
+        assert message in json.dumps(r.json()), r.json()
+    assert client.get(url, headers=keys["a_admin"]).json()["version"] == 1
+    r = client.put(url, json=body, headers=keys["a_admin"])
+    assert r.status_code == 200 and r.json()["version"] == 2
+    assert client.delete(url, headers=keys["a_viewer"]).status_code == 403
+    assert client.delete(url, headers=keys["a_admin"]).status_code == 204
+    assert client.get(url, headers=keys["a_admin"]).status_code == 404
+    assert twin_fmus.analysis_entry(settings, installation["id"]) == {}

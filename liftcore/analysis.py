@@ -45,6 +45,13 @@ def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None):
     return res
 
 
+def _twin_label(fmu_cfg: Mapping[str, Any] | None) -> str:
+    if not fmu_cfg:
+        return "native"
+    version = f" v{fmu_cfg['version']}" if fmu_cfg.get("version") is not None else ""
+    return f"fmu{version} {fmu_cfg.get('sha256', '')[:12] or fmu_cfg['path']}".strip()
+
+
 def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.TripAnalysis:
     """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
 
@@ -73,6 +80,7 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
         measured = kpi.measured_friction(np.asarray(log["f_rope_cabin"]), np.asarray(log["a_cabin"]), mass)
     meta = {"analysis": "liftcore.analysis:analyse_trip", "model": res.model.name,
             "groups": "".join(sorted(res.model.groups)), "sensors": sensors, "cw_friction": cw,
-            "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None}
+            "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
+            "twin": _twin_label(installation_config.get("twin_fmu"))}
     return kpi.analyse_profiles(z, v, res.estimate("f_fric_c"), twin_result.outputs["f_fric_cabin"],
                                 np.asarray(installation_config["bin_edges"], float), measured, meta=meta)

@@ -69,3 +69,47 @@ def test_upload_version_read_revert(client, keys, installation, settings, twin_f
     assert client.delete(url, headers=keys["a_admin"]).status_code == 204
     assert client.get(url, headers=keys["a_admin"]).status_code == 404
     assert twin_fmus.analysis_entry(settings, installation["id"]) == {}
+
+
+@pytest.fixture
+def worker(app, client, settings):
+    from app.jobs import runner
+
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings)
+    yield queue
+    queue.context.engine.dispose()
+
+
+def test_trip_kpis_with_the_twin_fmu_equal_native(client, keys, installation, worker, sessions, tmp_path):
+    """The same trip analysed by the worker with the native twin and with the installation's FMU
+    (liftmon's twin exported for this lift, load and start, as Co-Simulation at the log rate):
+    KPIs equal within 1 %."""
+    from sqlalchemy import select
+
+    from app.models import Trip, TripProfile
+    from liftcore.fmi import export
+    from tests.app.factories import LOW, upload
+
+    inst = installation["id"]
+    native = upload(client, inst, keys["a_uploader"], trip_id="native-1").json()
+    assert worker.drain() == 1
+    path = export.export_fmu(tmp_path / "inst.fmu", "twin", "test-bench", start_height=LOW, load_kg=10.0,
+                             kind="cs", rate_hz=500.0).path
+    r = client.put(f"/api/v1/installations/{inst}/twin-fmu",
+                   json={"fmu_base64": base64.b64encode(path.read_bytes()).decode()}, headers=keys["a_admin"])
+    assert r.status_code == 200, r.text
+    ours = upload(client, inst, keys["a_uploader"], trip_id="fmu-1").json()
+    assert worker.drain() == 1
+    kpis = {}
+    for acc in (native, ours):
+        trip = client.get(f"/api/v1/installations/{inst}/trips/{acc['trip_id']}", headers=keys["a_viewer"]).json()
+        (kpis[acc["trip_id"]],) = trip["kpis"]
+    a, b = kpis[native["trip_id"]], kpis[ours["trip_id"]]
+    with sessions() as s:  # which twin each analysis ran (the profiles' analysis metadata)
+        twins = {t.trip_uid: p.meta["twin"] for p, t in s.execute(
+            select(TripProfile, Trip).join(Trip, Trip.id == TripProfile.trip_id)).all()}
+    assert twins["native-1"] == "native" and twins["fmu-1"].startswith("fmu v1 ")
+    for key in ("rms_deviation", "max_abs_deviation", "mean_f_estimated", "mean_f_twin"):
+        assert b[key] == pytest.approx(a[key], rel=1e-2), key
+    assert b["max_deviation_height"] == pytest.approx(a["max_deviation_height"], abs=1e-3)

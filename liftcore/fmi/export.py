@@ -1,9 +1,10 @@
-"""FMI 2.0 Model Exchange FMUs of the twin (and of the model family), from the same equations.
+"""FMI 2.0 FMUs (Model Exchange and/or Co-Simulation) of the twin and of the model family, from the same equations.
 
 :func:`export_fmu` builds one ``.fmu``:
 
 * the model's C code from :mod:`liftcore.codegen.c_code` (the equations of :mod:`liftcore.physics.equations`,
-  the CSE and the rail functions of the numba simulator), wrapped in the fmi2 functions below;
+  the CSE and the rail functions of the numba simulator), wrapped in the fmi2 functions of the C
+  templates ``fmi2_model.c.in`` and ``fmi2_cosim.c.in`` (next to this module);
 * ``modelDescription.xml``: the states (``state.<name>``, start values = the static equilibrium
   at the start height, :func:`liftcore.physics.twin.equilibrium`, so the FMU starts at rest) and their
   derivatives; the inputs (``w_ref``, the sheave speed reference in rad/s, for the twin); every
@@ -18,7 +19,9 @@
 
 Start values belong to the preset, load and faults the FMU was exported with: set other masses or
 faults and the states no longer start in equilibrium (export again instead). Parameters are
-``fixed`` (set before initialization). No event indicators, no directional derivatives.
+``fixed`` (set before initialization). No event indicators. Directional derivatives and the
+ModelStructure's dependencies come from the symbolic Jacobians (:mod:`liftcore.fmi.structure`);
+Co-Simulation runs the native twin's AB2 at its internal step (``fmi2_cosim.c.in``).
 
 ``--model`` other than ``twin``: a catalogue entry of :mod:`liftcore.estimation.family` (``x5np``, ``x1``, ...)
 or a group string, built *without* the unknown-input augmentation: the friction (and torque)
@@ -34,11 +37,13 @@ import io
 import os
 import platform
 import shutil
+import string
 import subprocess
 import sys
 import tempfile
 import uuid
 import zipfile
+from importlib import resources
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -54,6 +59,7 @@ from liftcore.physics.equations import TWIN, lift_model
 from liftcore.physics.params import preset
 from liftcore.physics.rails import RAILS, Fault, RailSet
 from liftcore.codegen.symbolic import SymbolicModel
+from liftcore.fmi import structure
 
 FMI_PLATFORM = "linux64"
 FAULT_ROWS = 8  # rail faults an FMU can hold (rows of the fault table)
@@ -86,6 +92,19 @@ INPUT_DOCS = {
 }
 
 
+#: SI units of the inputs and outputs, as (name, exponents of kg, m, s, A, rad) for UnitDefinitions
+UNITS = {"N": (1, 1, -2, 0, 0), "m": (0, 1, 0, 0, 0), "m/s": (0, 1, -1, 0, 0), "m/s2": (0, 1, -2, 0, 0),
+         "rad": (0, 0, 0, 0, 1), "rad/s": (0, 0, -1, 0, 1), "rad/s2": (0, 0, -2, 0, 1), "A": (0, 0, 0, 1, 0),
+         "V": (1, 2, -3, -1, 0), "N.m": (1, 2, -2, 0, 0)}
+VARIABLE_UNITS = {
+    "w_ref": "rad/s", "f_fric_c": "N", "f_fric_cw": "N", "tau": "N.m", "v_q": "V", "v_d": "V",
+    "f_support": "N", "phi": "rad", "alpha": "rad/s2", "i_q": "A", "i_d": "A", "torque": "N.m",
+    "a_cabin": "m/s2", "z_cabin": "m", "v_cabin": "m/s", "f_rope_cabin": "N", "f_rope_cw": "N", "z_cw": "m",
+    "f_fric_cabin": "N", "f_coulomb_cabin": "N", "f_coulomb_cw": "N",
+}
+KINDS = {"me": ("me",), "cs": ("cs",), "both": ("me", "cs")}
+
+
 class FMUError(RuntimeError):
     """The FMU cannot be built here (no compiler, no FMI headers, unsupported platform)."""
 
@@ -108,10 +127,11 @@ class ExportedModel:
     info: dict = field(default_factory=dict)
 
 
-def model_for(name: str) -> tuple[SymbolicModel, ModuleType]:
-    """The symbolic model and its compiled (numba) module: ``twin``, a catalogue name or groups."""
+def model_for(name: str) -> tuple[SymbolicModel, ModuleType, str]:
+    """The symbolic model, its compiled (numba) module and a cache tag: ``twin``, a catalogue name
+    or groups."""
     if name == "twin":
-        return lift_model(TWIN), twin.compiled_twin()
+        return lift_model(TWIN), twin.compiled_twin(), "twin"
     from liftcore.estimation import family as models
 
     groups = models.CATALOGUE.get(name, name)
@@ -123,7 +143,7 @@ def model_for(name: str) -> tuple[SymbolicModel, ModuleType]:
 
     tag = "fmu-" + "".join(sorted(gs))
     module = codegen.compiled(tag, build, with_jacobian=True, key_extra=inspect.getsource(models.config_for))
-    return build(), module
+    return build(), module, tag
 
 
 def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_height: float | None = None,
@@ -131,7 +151,7 @@ def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_heigh
             faults: Sequence[Fault] = (), rails: RailSet | None = None) -> ExportedModel:
     """Parameters, rail tables and the start equilibrium of ``model`` on a preset."""
     params = preset(preset_name)
-    sym, module = model_for(model)
+    sym, module, tag = model_for(model)
     lo, hi = params.motion.lowest, params.motion.highest
     h = lo if start_height is None else float(start_height)
     if not (lo - 1e-9 <= h <= hi + 1e-9):
@@ -153,7 +173,7 @@ def prepare(model: str = "twin", preset_name: str = "test-bench", *, start_heigh
     return ExportedModel(model, sym, module, values, p, FT, MT, x0, h,
                          info={"preset": params.name, "load_kg": float(load_kg),
                                "load_offset": tuple(map(float, load_offset)),
-                               "faults": [str(f) for f in rails.faults]})
+                               "faults": [str(f) for f in rails.faults], "tag": tag})
 
 
 # --- variables ------------------------------------------------------------------------------------
@@ -169,6 +189,7 @@ class Variable:
     derivative: int | None = None  # 1-based index of the state variable
     description: str = ""
     nominal: float | None = None
+    unit: str | None = None
 
 
 @dataclass(frozen=True)
@@ -236,9 +257,10 @@ def variables(em: ExportedModel, ft_rows: int = FAULT_ROWS) -> tuple[Layout, lis
                             description=f"time derivative of state {n}"))
     for i, n in enumerate(sym.input_names):
         out.append(Variable(n, lay.off_u + i, "input", "continuous", start=0.0,
-                            description=INPUT_DOCS.get(n, "input")))
+                            description=INPUT_DOCS.get(n, "input"), unit=VARIABLE_UNITS.get(n)))
     for i, n in enumerate(sym.output_names):
-        out.append(Variable(n, lay.off_y + i, "output", "continuous", description=OUTPUT_DOCS.get(n, "output")))
+        out.append(Variable(n, lay.off_y + i, "output", "continuous", description=OUTPUT_DOCS.get(n, "output"),
+                            unit=VARIABLE_UNITS.get(n)))
     for i, n in enumerate(em.module.PARAM_NAMES):
         out.append(Variable(n, lay.off_p + i, "parameter", "fixed", "exact", float(em.p[i]),
                             description="model parameter (liftcore.physics.twin.parameter_values)"))
@@ -266,24 +288,45 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
+def _deps(indices) -> str:
+    return " ".join(str(i) for i in sorted(set(indices)))
+
+
 def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout,
-                      variables_: list[Variable], tolerance: float = 1e-6) -> str:
+                      variables_: list[Variable], st: structure.Structure, *, kinds: Sequence[str] = ("me", "cs"),
+                      cs_step: float, rate_hz: float, tolerance: float = 1e-6) -> str:
+    """modelDescription.xml; the ModelStructure's dependencies come from ``st`` (the symbolic
+    Jacobians' nonzero patterns): outputs and derivatives on states and inputs; initial unknowns
+    also on the parameters and rail-table entries their expressions read."""
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": identifier, "guid": guid,
         "description": (f"liftmon {em.name} on preset {em.info['preset']}, load {em.info['load_kg']:g} kg, "
-                        f"starting at rest at {em.start_height:g} m"),
+                        f"starting at rest at {em.start_height:g} m; Co-Simulation: AB2 at an internal step "
+                        f"of at most {cs_step:.6g} s (the twin's at {rate_hz:g} Hz)"),
         "generationTool": "liftmon (liftcore.fmi.export)", "variableNamingConvention": "structured",
         "numberOfEventIndicators": "0"})
-    me = ET.SubElement(root, "ModelExchange", {
-        "modelIdentifier": identifier, "needsExecutionTool": "false",
-        "completedIntegratorStepNotNeeded": "true", "canBeInstantiatedOnlyOncePerProcess": "false",
-        "canNotUseMemoryManagementFunctions": "true", "canGetAndSetFMUstate": "true",
-        "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
-    src = ET.SubElement(me, "SourceFiles")
-    ET.SubElement(src, "File", {"name": f"{identifier}.c"})
+    common = {"modelIdentifier": identifier, "needsExecutionTool": "false"}
+    tail = {"canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "true",
+            "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "true"}
+    for kind in kinds:
+        if kind == "me":
+            el = ET.SubElement(root, "ModelExchange", {**common, "completedIntegratorStepNotNeeded": "true", **tail})
+        else:
+            el = ET.SubElement(root, "CoSimulation", {
+                **common, "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "true",
+                "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false", **tail})
+        src = ET.SubElement(el, "SourceFiles")
+        ET.SubElement(src, "File", {"name": f"{identifier}.c"})
+    used_units = sorted({v.unit for v in variables_ if v.unit})
+    if used_units:
+        ud = ET.SubElement(root, "UnitDefinitions")
+        for u in used_units:
+            el = ET.SubElement(ud, "Unit", {"name": u})
+            ET.SubElement(el, "BaseUnit", {k: str(e) for k, e in zip(("kg", "m", "s", "A", "rad"), UNITS[u]) if e})
     cats = ET.SubElement(root, "LogCategories")
     ET.SubElement(cats, "Category", {"name": "logStatusError"})
-    ET.SubElement(root, "DefaultExperiment", {"startTime": "0", "stopTime": "5", "tolerance": _fmt(tolerance)})
+    ET.SubElement(root, "DefaultExperiment", {"startTime": "0", "stopTime": "5", "tolerance": _fmt(tolerance),
+                                              "stepSize": _fmt(1.0 / rate_hz)})
     mv = ET.SubElement(root, "ModelVariables")
     for v in variables_:
         attrs = {"name": v.name, "valueReference": str(v.vr)}
@@ -295,6 +338,8 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
             attrs["initial"] = v.initial
         sv = ET.SubElement(mv, "ScalarVariable", attrs)
         real = {}
+        if v.unit:
+            real["unit"] = v.unit
         if v.derivative is not None:
             real["derivative"] = str(v.derivative)
         if v.start is not None:
@@ -303,364 +348,73 @@ def model_description(em: ExportedModel, identifier: str, guid: str, lay: Layout
             real["nominal"] = _fmt(v.nominal)
         ET.SubElement(sv, "Real", real)
     index = {v.name: i + 1 for i, v in enumerate(variables_)}
+    sym = em.symbolic
+    x_idx = [index[f"state.{n}"] for n in sym.state_names]
+    u_idx = [index[n] for n in sym.input_names]
+    p_idx = [index[n] for n in em.module.PARAM_NAMES]
+    ft_idx = [i + 1 for i, v in enumerate(variables_) if v.name.startswith("rail.fault[")]
+    mt_idx = {r: [index[v.name] for v in variables_ if v.name.startswith(f"rail.{rail.replace('-', '_')}.")]
+              for r, rail in enumerate(RAILS)}
+
+    def on_xu(xrow, urow):
+        return [x_idx[j] for j in np.flatnonzero(xrow)] + [u_idx[j] for j in np.flatnonzero(urow)]
+
+    def on_init(xrow, urow, reads):
+        # in Initialization Mode the knowns are the inputs, the states (initial exact) and the
+        # parameters; the rail tables are read whole (fault table) or per rail (mu rows)
+        deps = on_xu(xrow, urow) + [p_idx[k] for k in reads["params"]]
+        if reads["fault_table"]:
+            deps += ft_idx
+        for r in reads["mu_rails"]:
+            deps += mt_idx[r]
+        return deps
+
     ms = ET.SubElement(root, "ModelStructure")
     outputs = ET.SubElement(ms, "Outputs")
-    for n in em.symbolic.output_names:
-        ET.SubElement(outputs, "Unknown", {"index": str(index[n])})
+    for i, n in enumerate(sym.output_names):
+        ET.SubElement(outputs, "Unknown", {"index": str(index[n]),
+                                           "dependencies": _deps(on_xu(st.out_x[i], st.out_u[i]))})
     ders = ET.SubElement(ms, "Derivatives")
-    for n in em.symbolic.state_names:
-        ET.SubElement(ders, "Unknown", {"index": str(index[f"der(state.{n})"])})
+    for i, n in enumerate(sym.state_names):
+        ET.SubElement(ders, "Unknown", {"index": str(index[f"der(state.{n})"]),
+                                        "dependencies": _deps(on_xu(st.deriv_x[i], st.deriv_u[i]))})
     init = ET.SubElement(ms, "InitialUnknowns")
-    unknowns = [f"der(state.{n})" for n in em.symbolic.state_names] + list(em.symbolic.output_names)
-    for i in sorted(index[n] for n in unknowns):
-        ET.SubElement(init, "Unknown", {"index": str(i)})
+    unknowns = [(index[f"der(state.{n})"], on_init(st.deriv_x[i], st.deriv_u[i], st.deriv_reads[i]))
+                for i, n in enumerate(sym.state_names)]
+    unknowns += [(index[n], on_init(st.out_x[i], st.out_u[i], st.out_reads[i])) for i, n in enumerate(sym.output_names)]
+    for i, deps in sorted(unknowns):
+        ET.SubElement(init, "Unknown", {"index": str(i), "dependencies": _deps(deps)})
     ET.indent(root)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
 # --- the fmi2 functions in C ----------------------------------------------------------------------
 
-_FMI2_C = r"""
-/* ---- FMI 2.0 Model Exchange interface (liftcore.fmi.export) ---------------------------------------- */
-#include <stdlib.h>
-#include <string.h>
-#include <stdio.h>
-#include <stdarg.h>
-#include "fmi2Functions.h"
-
-#define GUID "@GUID@"
-#define NR @NR@
-#define OFF_DX @OFF_DX@
-#define OFF_U @OFF_U@
-#define OFF_Y @OFF_Y@
-#define OFF_P @OFF_P@
-#define OFF_FT @OFF_FT@
-#define OFF_MT @OFF_MT@
-
-static const double START[NR] = {@START@};
-static const double NOMINAL[@P@_NX] = {@NOMINAL@};
-
-typedef struct {
-    double r[NR];
-    double time;
-    int dirty;
-    char *name;
-    const fmi2CallbackFunctions *cb;
-} Instance;
-
-static void logmsg(Instance *m, fmi2Status status, const char *fmt, ...)
-{
-    char buf[512];
-    va_list ap;
-    if (!m || !m->cb || !m->cb->logger) return;
-    va_start(ap, fmt);
-    vsnprintf(buf, sizeof buf, fmt, ap);
-    va_end(ap);
-    m->cb->logger(m->cb->componentEnvironment, m->name, status, "logStatusError", "%s", buf);
-}
-
-static void compute(Instance *m)
-{
-    if (!m->dirty) return;
-    @P@_rhs(m->time, m->r, m->r + OFF_U, m->r + OFF_P, m->r + OFF_FT, m->r + OFF_MT, m->r + OFF_DX);
-    @P@_outputs(m->time, m->r, m->r + OFF_U, m->r + OFF_P, m->r + OFF_FT, m->r + OFF_MT, m->r + OFF_DX,
-                m->r + OFF_Y);
-    m->dirty = 0;
-}
-
-/* a mu-table entry that would make rail_mu read outside its row, or divide by zero */
-static int bad_table_value(fmi2ValueReference vr, double v)
-{
-    int col;
-    if (vr < OFF_MT) return 0;
-    col = (int)((vr - OFF_MT) % @P@_MT_COLS);
-    if (col == 1 || col == 3) return !(v > 0.0);
-    if (col == 2) return !(v >= 1.0 && v <= @P@_MT_COLS - 4 && v == (double)(int)v);
-    return 0;
-}
-
-const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
-const char *fmi2GetVersion(void) { return fmi2Version; }
-
-fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n, const fmi2String cats[])
-{
-    (void)c; (void)on; (void)n; (void)cats;
-    return fmi2OK;
-}
-
-fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String resources,
-                              const fmi2CallbackFunctions *cb, fmi2Boolean visible, fmi2Boolean logging)
-{
-    Instance *m;
-    (void)resources; (void)visible; (void)logging;
-    if (!cb || !cb->logger) return NULL;
-    if (type != fmi2ModelExchange) {
-        cb->logger(cb->componentEnvironment, name, fmi2Error, "logStatusError",
-                   "this FMU supports Model Exchange only");
-        return NULL;
-    }
-    if (!guid || strcmp(guid, GUID) != 0) {
-        cb->logger(cb->componentEnvironment, name, fmi2Error, "logStatusError",
-                   "GUID %s does not match the binary's %s", guid ? guid : "(null)", GUID);
-        return NULL;
-    }
-    m = (Instance *)calloc(1, sizeof(Instance));
-    if (!m) return NULL;
-    m->name = (char *)malloc(strlen(name ? name : "") + 1);
-    if (!m->name) { free(m); return NULL; }
-    strcpy(m->name, name ? name : "");
-    m->cb = cb;
-    memcpy(m->r, START, sizeof START);
-    m->dirty = 1;
-    return m;
-}
-
-void fmi2FreeInstance(fmi2Component c)
-{
-    Instance *m = (Instance *)c;
-    if (!m) return;
-    free(m->name);
-    free(m);
-}
-
-fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDefined, fmi2Real tol, fmi2Real t0,
-                               fmi2Boolean stopDefined, fmi2Real t1)
-{
-    Instance *m = (Instance *)c;
-    (void)tolDefined; (void)tol; (void)stopDefined; (void)t1;
-    m->time = t0;
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-fmi2Status fmi2EnterInitializationMode(fmi2Component c) { (void)c; return fmi2OK; }
-fmi2Status fmi2ExitInitializationMode(fmi2Component c) { (void)c; return fmi2OK; }
-fmi2Status fmi2Terminate(fmi2Component c) { (void)c; return fmi2OK; }
-
-fmi2Status fmi2Reset(fmi2Component c)
-{
-    Instance *m = (Instance *)c;
-    memcpy(m->r, START, sizeof START);
-    m->time = 0.0;
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real value[])
-{
-    Instance *m = (Instance *)c;
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        if (vr[i] >= NR) { logmsg(m, fmi2Error, "no Real variable with value reference %u", vr[i]); return fmi2Error; }
-        if ((vr[i] >= OFF_DX && vr[i] < OFF_U) || (vr[i] >= OFF_Y && vr[i] < OFF_P)) compute(m);
-        value[i] = m->r[vr[i]];
-    }
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real value[])
-{
-    Instance *m = (Instance *)c;
-    size_t i;
-    for (i = 0; i < n; ++i) {
-        if (vr[i] >= NR) { logmsg(m, fmi2Error, "no Real variable with value reference %u", vr[i]); return fmi2Error; }
-        if ((vr[i] >= OFF_DX && vr[i] < OFF_U) || (vr[i] >= OFF_Y && vr[i] < OFF_P)) {
-            logmsg(m, fmi2Error, "variable %u is calculated and cannot be set", vr[i]);
-            return fmi2Error;
-        }
-        if (bad_table_value(vr[i], value[i])) {
-            logmsg(m, fmi2Error, "bad mu-table value %g for variable %u (lengths > 0, 1 <= n_segments <= %d)",
-                   value[i], vr[i], @P@_MT_COLS - 4);
-            return fmi2Error;
-        }
-        m->r[vr[i]] = value[i];
-    }
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-#define NO_VARIABLES(fn, T, q) \
-fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t n, q T value[]) \
-{ \
-    (void)vr; (void)value; \
-    if (n == 0) return fmi2OK; \
-    logmsg((Instance *)c, fmi2Error, "%s: this FMU has no such variables", #fn); \
-    return fmi2Error; \
-}
-NO_VARIABLES(fmi2GetInteger, fmi2Integer, )
-NO_VARIABLES(fmi2GetBoolean, fmi2Boolean, )
-NO_VARIABLES(fmi2GetString, fmi2String, )
-NO_VARIABLES(fmi2SetInteger, fmi2Integer, const)
-NO_VARIABLES(fmi2SetBoolean, fmi2Boolean, const)
-NO_VARIABLES(fmi2SetString, fmi2String, const)
-
-typedef struct { double r[NR]; double time; } State;
-
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s)
-{
-    Instance *m = (Instance *)c;
-    State *st = *s ? (State *)*s : (State *)malloc(sizeof(State));
-    if (!st) return fmi2Error;
-    memcpy(st->r, m->r, sizeof m->r);
-    st->time = m->time;
-    *s = st;
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s)
-{
-    Instance *m = (Instance *)c;
-    const State *st = (const State *)s;
-    if (!st) return fmi2Error;
-    memcpy(m->r, st->r, sizeof m->r);
-    m->time = st->time;
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s)
-{
-    (void)c;
-    if (s && *s) { free(*s); *s = NULL; }
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *size)
-{
-    (void)c; (void)s;
-    *size = sizeof(State);
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte bytes[], size_t size)
-{
-    if (size < sizeof(State) || !s) { logmsg((Instance *)c, fmi2Error, "serialize: bad state or size"); return fmi2Error; }
-    memcpy(bytes, s, sizeof(State));
-    return fmi2OK;
-}
-
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte bytes[], size_t size, fmi2FMUstate *s)
-{
-    State *st;
-    if (size != sizeof(State)) { logmsg((Instance *)c, fmi2Error, "deserialize: size %lu, expected %lu",
-                                        (unsigned long)size, (unsigned long)sizeof(State)); return fmi2Error; }
-    st = *s ? (State *)*s : (State *)malloc(sizeof(State));  /* a given state is reused */
-    if (!st) return fmi2Error;
-    memcpy(st, bytes, sizeof(State));
-    *s = st;
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
-                                        const fmi2ValueReference k[], size_t nk, const fmi2Real dk[],
-                                        fmi2Real du[])
-{
-    (void)u; (void)nu; (void)k; (void)nk; (void)dk; (void)du;
-    logmsg((Instance *)c, fmi2Error, "directional derivatives are not provided");
-    return fmi2Error;
-}
-
-fmi2Status fmi2EnterEventMode(fmi2Component c) { (void)c; return fmi2OK; }
-
-fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info)
-{
-    (void)c;
-    info->newDiscreteStatesNeeded = fmi2False;
-    info->terminateSimulation = fmi2False;
-    info->nominalsOfContinuousStatesChanged = fmi2False;
-    info->valuesOfContinuousStatesChanged = fmi2False;
-    info->nextEventTimeDefined = fmi2False;
-    info->nextEventTime = 0.0;
-    return fmi2OK;
-}
-
-fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) { (void)c; return fmi2OK; }
-
-fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noPrior, fmi2Boolean *enterEvent,
-                                       fmi2Boolean *terminate)
-{
-    (void)c; (void)noPrior;
-    *enterEvent = fmi2False;
-    *terminate = fmi2False;
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetTime(fmi2Component c, fmi2Real t)
-{
-    Instance *m = (Instance *)c;
-    m->time = t;
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx)
-{
-    Instance *m = (Instance *)c;
-    if (nx != @P@_NX) { logmsg(m, fmi2Error, "expected %d states, got %lu", @P@_NX, (unsigned long)nx); return fmi2Error; }
-    memcpy(m->r, x, sizeof(double) * @P@_NX);
-    m->dirty = 1;
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real dx[], size_t nx)
-{
-    Instance *m = (Instance *)c;
-    size_t i;
-    if (nx != @P@_NX) { logmsg(m, fmi2Error, "expected %d states, got %lu", @P@_NX, (unsigned long)nx); return fmi2Error; }
-    compute(m);
-    for (i = 0; i < nx; ++i) {
-        dx[i] = m->r[OFF_DX + i];
-        if (!isfinite(dx[i])) {
-            logmsg(m, fmi2Error, "derivative %lu is not finite at t = %g", (unsigned long)i, m->time);
-            return fmi2Error;
-        }
-    }
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real z[], size_t nz)
-{
-    (void)z;
-    if (nz == 0) return fmi2OK;
-    logmsg((Instance *)c, fmi2Error, "this FMU has no event indicators");
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx)
-{
-    Instance *m = (Instance *)c;
-    if (nx != @P@_NX) { logmsg(m, fmi2Error, "expected %d states, got %lu", @P@_NX, (unsigned long)nx); return fmi2Error; }
-    memcpy(x, m->r, sizeof(double) * @P@_NX);
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x[], size_t nx)
-{
-    if (nx != @P@_NX) { logmsg((Instance *)c, fmi2Error, "expected %d states", @P@_NX); return fmi2Error; }
-    memcpy(x, NOMINAL, sizeof NOMINAL);
-    return fmi2OK;
-}
-"""
+def c_template(name: str) -> string.Template:
+    """A C template of this package (``liftcore/fmi/<name>``), filled with ``string.Template``."""
+    return string.Template(resources.files(__package__).joinpath(name).read_text(encoding="utf-8"))
 
 
 def _c_array(values) -> str:
     return ", ".join(repr(float(v)) for v in values)
 
 
-def fmi2_source(cm: ccode.CModel, lay: Layout, vars_: list[Variable], guid: str, nominal: np.ndarray) -> str:
-    """The FMU's C file: the model (``ccode``) followed by the fmi2 functions."""
+def fmi2_source(cm: ccode.CModel, st: structure.Structure, lay: Layout, vars_: list[Variable], guid: str,
+                nominal: np.ndarray, *, kinds: Sequence[str], cs_step: float) -> str:
+    """The FMU's C file: the model (``ccode``), its partial derivatives (``structure``), then the
+    fmi2 functions of the templates ``fmi2_model.c.in`` (common, Model Exchange) and
+    ``fmi2_cosim.c.in`` (Co-Simulation); both kinds are compiled in, ``kinds`` says which
+    fmi2Instantiate accepts."""
     start = np.zeros(lay.n_real)
     for v in vars_:
         if v.start is not None:
             start[v.vr] = v.start
-    subs = {"@GUID@": guid, "@NR@": str(lay.n_real), "@OFF_DX@": str(lay.off_dx), "@OFF_U@": str(lay.off_u),
-            "@OFF_Y@": str(lay.off_y), "@OFF_P@": str(lay.off_p), "@OFF_FT@": str(lay.off_ft),
-            "@OFF_MT@": str(lay.off_mt), "@START@": _c_array(start), "@NOMINAL@": _c_array(nominal),
-            "@P@": cm.prefix}
-    text = _FMI2_C
-    for k, v in subs.items():
-        text = text.replace(k, v)
-    return cm.source + text
+    subs = {"GUID": guid, "NR": lay.n_real, "OFF_DX": lay.off_dx, "OFF_U": lay.off_u,
+            "OFF_Y": lay.off_y, "OFF_P": lay.off_p, "OFF_FT": lay.off_ft,
+            "OFF_MT": lay.off_mt, "START": _c_array(start), "NOMINAL": _c_array(nominal),
+            "P": cm.prefix, "HAS_ME": int("me" in kinds), "HAS_CS": int("cs" in kinds), "CS_STEP": repr(float(cs_step))}
+    return "\n".join([cm.source, st.c_source, c_template("fmi2_model.c.in").substitute(subs),
+                      c_template("fmi2_cosim.c.in").substitute(subs)])
 
 
 # --- building -------------------------------------------------------------------------------------
@@ -742,26 +496,49 @@ class FMUResult:
     n_parameters: int
     start_height: float
     binary: Path  # the compiled library (in the cache)
+    kinds: tuple[str, ...] = ("me", "cs")
+    cs_step: float = float("nan")  # Co-Simulation internal step (s)
+
+
+def cosim_step(em: ExportedModel, rate_hz: float) -> float:
+    """The native twin's internal step at a log rate of ``rate_hz`` (:func:`liftcore.physics.twin.twin_substeps`
+    with its default AB2, on the spectrum at the start equilibrium): the Co-Simulation step."""
+    if not (rate_hz > 0 and np.isfinite(rate_hz)):
+        raise ValueError(f"rate must be > 0 Hz, got {rate_hz!r}")
+    eigenvalues = twin.modes(em.module, em.x0, em.p, em.FT, em.MT)
+    return 1.0 / (rate_hz * twin.twin_substeps(rate_hz, eigenvalues, twin.METHOD))
 
 
 def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = "test-bench", *,
                start_height: float | None = None, load_kg: float = 0.0,
                load_offset: tuple[float, float] = (0.0, 0.0), faults: Sequence[Fault] = (),
-               rails: RailSet | None = None, tolerance: float = 1e-6) -> FMUResult:
-    """Build the FMI 2.0 Model Exchange FMU of ``model`` on ``preset_name`` and write it to ``path``."""
+               rails: RailSet | None = None, tolerance: float = 1e-6, kind: str = "both",
+               rate_hz: float = 1000.0) -> FMUResult:
+    """Build the FMI 2.0 FMU of ``model`` on ``preset_name`` and write it to ``path``.
+
+    ``kind``: "me" (Model Exchange), "cs" (Co-Simulation) or "both" (one FMU offering both).
+    ``rate_hz``: the log rate the FMU is meant to be stepped at (DefaultExperiment stepSize); the
+    Co-Simulation internal step is the native twin's at that rate (:func:`cosim_step`).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
+    kinds = KINDS[kind]
     plat = fmi_platform()
     compiler()
     fmi2_headers()
     em = prepare(model, preset_name, start_height=start_height, load_kg=load_kg, load_offset=load_offset,
                  faults=faults, rails=rails)
+    step = cosim_step(em, rate_hz)
     identifier = "liftmon_" + "".join(ch if ch.isalnum() else "_" for ch in em.name)
     cm = ccode.generate_c(em.symbolic, ft_rows=FAULT_ROWS, mt_cols=em.MT.shape[1])
+    st = structure.structure(em.symbolic, em.info["tag"], cm.prefix)
     lay, vars_ = variables(em, FAULT_ROWS)
     # the GUID names this exact interface + model + start values
-    draft = model_description(em, identifier, "", lay, vars_, tolerance)
+    md = dict(kinds=kinds, cs_step=step, rate_hz=rate_hz, tolerance=tolerance)
+    draft = model_description(em, identifier, "", lay, vars_, st, **md)
     guid = "{" + str(uuid.UUID(hashlib.sha256((draft + cm.source).encode()).hexdigest()[:32])) + "}"
-    xml = model_description(em, identifier, guid, lay, vars_, tolerance)
-    source = fmi2_source(cm, lay, vars_, guid, state_nominals(em))
+    xml = model_description(em, identifier, guid, lay, vars_, st, **md)
+    source = fmi2_source(cm, st, lay, vars_, guid, state_nominals(em), kinds=kinds, cs_step=step)
     so = compile_shared(source, identifier)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -773,4 +550,5 @@ def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = 
     path.write_bytes(buf.getvalue())
     return FMUResult(path=path, identifier=identifier, guid=guid, n_states=em.symbolic.n_states,
                      inputs=tuple(em.symbolic.input_names), outputs=tuple(em.symbolic.output_names),
-                     n_parameters=len(em.p), start_height=em.start_height, binary=so)
+                     n_parameters=len(em.p), start_height=em.start_height, binary=so, kinds=kinds,
+                     cs_step=step)

@@ -1,7 +1,10 @@
 """The model-sensor selection study (the paper's Figure 6) and its report.
 
-Evaluates every (model, sensor set) pair on synthetic twin trips (PBH condition number, RMSE,
-covariance growth), aggregates over drawn lifts, checks the paper's findings and recommends a pair.
+``condition`` (what the synthetic trips come from) -> ``evaluate`` (one pair: PBH condition number,
+RMSE, covariance indicators, verdict) -> ``aggregate`` (over drawn lifts) -> ``recommend`` and
+``findings`` (the paper's conclusions, one unit each) -> ``run`` (running, resuming, writing) ->
+``report`` (Jinja2 templates in ``templates/``). ``records`` holds the typed records they pass;
+``selection`` names the public pieces in one place.
 
 May import physics, estimation and io; nothing imports it but the CLI.
 """

@@ -32,125 +32,42 @@ import numpy as np
 import sympy as sp
 from sympy.printing.c import C99CodePrinter
 
+from liftcore.codegen.printing import SharedRules, cse
 from liftcore.codegen.symbolic import SymbolicModel
+from liftcore.codegen.templates import fill
 
 FAULT_COLUMNS = 7  # rail, axis, kind, h_start, h_end, magnitude, width (liftcore.physics.rails)
 N_RAILS = 4
 
 
-class _CPrinter(C99CodePrinter):
-    """sympy's C99 printer with the model's symbols mapped to array slots and the rail functions.
-
-    Powers are printed as :class:`liftcore.codegen.numba_code._NumbaPrinter` prints them and numba evaluates
-    them (small integer powers as products, a negative one as a reciprocal of the product), so the
-    two codes round alike.
+class _CPrinter(SharedRules, C99CodePrinter):
+    """sympy's C99 printer with the model's symbols mapped to array slots and the rail functions
+    (``liftmon_rail_offset``...), powers printed by the rules the numba code uses
+    (:mod:`liftcore.codegen.printing`), so the two codes round alike; square roots as ``sqrt``.
     """
 
+    reciprocal_products = True  # as numba evaluates x**-2 .. x**-4
+
     def __init__(self, names: dict[str, str], prefix: str):
-        super().__init__()
-        self._names = names
-        self._prefix = prefix
+        super().__init__(names, rail_prefix=f"{prefix}_")
 
-    def _print_Symbol(self, expr):  # noqa: N802 (sympy's naming)
-        return self._names.get(expr.name, expr.name)
-
-    def _print_RailOffset(self, expr):  # noqa: N802
-        rail, axis, der, h = expr.args
-        return f"{self._prefix}_rail_offset(FT, {int(rail)}, {int(axis)}, {int(der)}, {self._print(h)})"
-
-    def _print_RailMu(self, expr):  # noqa: N802
-        rail, der, h = expr.args
-        return f"{self._prefix}_rail_mu(MT, {int(rail)}, {int(der)}, {self._print(h)})"
-
-    def _print_Pow(self, expr, rational=False):  # noqa: N802
+    def _print_Pow(self, expr, **kwargs):  # noqa: N802
         base, e = expr.args
-        b = self.parenthesize(base, 100)
-        if e.is_Integer and 1 < int(e) <= 4:
-            return "(" + "*".join([b] * int(e)) + ")"
-        if e == -1:
-            return f"1.0/{b}"
-        if e.is_Integer and -4 <= int(e) <= -2:
-            return "(1.0/(" + "*".join([b] * -int(e)) + "))"
         if e == sp.Rational(1, 2):
             return f"sqrt({self._print(base)})"
         if e == sp.Rational(-1, 2):
             return f"(1.0/sqrt({self._print(base)}))"
-        return super()._print_Pow(expr, rational=rational)
+        return super()._print_Pow(expr, **kwargs)
 
 
 def _body(printer: _CPrinter, exprs: list[sp.Expr], targets: list[str], indent: str = "    ") -> str:
     """CSE (as :mod:`liftcore.codegen.numba_code` does it) and print ``const double c = ...; target = ...;``."""
-    replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("c_"), order="none")
+    replacements, reduced = cse(exprs)
     lines = [f"{indent}const double {printer.doprint(s)} = {printer.doprint(v)};" for s, v in replacements]
     lines += [f"{indent}{t} = {printer.doprint(e)};" for t, e in zip(targets, reduced)]
     return "\n".join(lines)
 
 
-# liftcore.physics.rails.rail_offset / rail_mu in C: same loops, same order of operations
-_RAILS_C = r"""
-static double {P}_cos2_bell(double u, int der)
-{{
-    /* cos^2(pi u / 2) on |u| < 1 (0 outside) and its first two derivatives in u */
-    if (u <= -1.0 || u >= 1.0) return 0.0;
-    const double a = 0.5 * M_PI;
-    if (der == 0) {{
-        const double c = cos(a * u);
-        return c * c;
-    }}
-    if (der == 1) return -a * sin(2.0 * a * u);
-    return -2.0 * a * a * cos(2.0 * a * u);
-}}
-
-double {P}_rail_offset(const double *FT, int rail, int axis, int der, double h)
-{{
-    /* deviation of a rail (der 0), its slope (1) or curvature (2); FT: {P}_FT_ROWS rows of 7 */
-    double total = 0.0;
-    for (int i = 0; i < {P}_FT_ROWS; ++i) {{
-        const double *row = FT + 7 * i;
-        if (row[0] != rail || row[1] != axis) continue;
-        const double h0 = row[3], h1 = row[4], mag = row[5], w = row[6];
-        if (h <= h0 - w || h >= h1 + w) continue;  /* outside its support, as in rails.py */
-        double scale = 1.0;
-        for (int k = 0; k < der; ++k) scale /= w;
-        if (row[2] == 0.0) {{  /* bell: joint misalignment, bump */
-            total += mag * scale * {P}_cos2_bell((h - h0) / w, der);
-        }} else {{  /* plateau: narrowing */
-            if (h < h0) total += mag * scale * {P}_cos2_bell((h - h0) / w, der);
-            else if (h > h1) total += mag * scale * {P}_cos2_bell((h - h1) / w, der);
-            else if (der == 0) total += mag;
-        }}
-    }}
-    return total;
-}}
-
-double {P}_rail_mu(const double *MT, int rail, int der, double h)
-{{
-    /* mu_eq of a rail (der 0) or its height derivative (1); MT: 4 rows of {P}_MT_COLS */
-    const double *row = MT + {P}_MT_COLS * rail;
-    const double bottom = row[0], length = row[1], blend = row[3];
-    const int n = (int)row[2];
-    const double s = (h - bottom) / length;
-    int k = (int)floor(s);
-    if (k < 0) k = 0;
-    if (k > n - 1) k = n - 1;
-    double value = row[4 + k];
-    double slope = 0.0;
-    /* nearest joint below and above: blend between neighbouring segments inside +-blend */
-    for (int j = k; j <= k + 1; ++j) {{
-        if (j < 1 || j > n - 1) continue;
-        const double hj = bottom + j * length;
-        const double d = h - hj;
-        if (-blend < d && d < blend) {{
-            const double lo = row[4 + j - 1], hi = row[4 + j];
-            const double x = 0.5 * (d / blend + 1.0);
-            const double step = x * x * (3.0 - 2.0 * x);
-            value = lo + (hi - lo) * step;
-            slope = (hi - lo) * 6.0 * x * (1.0 - x) * 0.5 / blend;
-        }}
-    }}
-    return der == 0 ? value : slope;
-}}
-"""
 
 
 @dataclass(frozen=True)
@@ -211,7 +128,8 @@ def generate_c(model: SymbolicModel, *, ft_rows: int, mt_cols: int, prefix: str 
         *listing("inputs u", model.input_names),
         *listing("parameters p", param_names),
         *listing("outputs y", model.output_names),
-        _RAILS_C.format(P=P),
+        "",
+        fill("rails.c.in", P=P),
         f"void {P}_rhs(double t, const double *x, const double *u, const double *p, const double *FT,",
         "        const double *MT, double *dx)",
         "{",

@@ -35,19 +35,22 @@ import hashlib
 import importlib.util
 import os
 import sys
-import tempfile
 from pathlib import Path
 from types import ModuleType
 
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
 
-from liftcore.codegen.symbolic import RailMu, RailOffset, SymbolicModel
+from liftcore.codegen.printing import SharedRules, cse
+from liftcore.codegen.symbolic import SymbolicModel
+from liftcore.codegen.templates import fill
+from liftcore.files import atomic_write_text
 
 _LIFTCORE = Path(__file__).resolve().parent.parent
 # Everything the generated code is made from or calls: numba's on-disk cache checks only the file
 # of the cached function itself, so a change to a callee (rails.py's kernels) must change the key.
-_SOURCES = ("codegen/symbolic.py", "physics/equations.py", "codegen/numba_code.py", "physics/rails.py")
+_SOURCES = ("codegen/symbolic.py", "physics/equations.py", "codegen/numba_code.py", "codegen/printing.py",
+            "codegen/templates.py", "codegen/simulate_kernel.py.in", "physics/rails.py")
 
 
 def cache_dir() -> Path:
@@ -74,47 +77,20 @@ def source_key(tag: str) -> str:
     return hashlib.sha256(_sources_digest() + tag.encode()).hexdigest()[:16]
 
 
-class _NumbaPrinter(PythonCodePrinter):
+class _NumbaPrinter(SharedRules, PythonCodePrinter):
     def __init__(self, names: dict[str, str]):
-        super().__init__({"standard": "python3"})
-        self._names = names
-
-    def _print_Symbol(self, expr):  # noqa: N802 (sympy's naming)
-        return self._names.get(expr.name, expr.name)
-
-    def _print_RailOffset(self, expr):  # noqa: N802
-        rail, axis, der, h = expr.args
-        return f"rail_offset(FT, {int(rail)}, {int(axis)}, {int(der)}, {self._print(h)})"
-
-    def _print_RailMu(self, expr):  # noqa: N802
-        rail, der, h = expr.args
-        return f"rail_mu(MT, {int(rail)}, {int(der)}, {self._print(h)})"
-
-    def _print_Pow(self, expr, rational=False):  # noqa: N802
-        base, e = expr.args
-        if e.is_Integer and 1 < int(e) <= 4:
-            # parenthesised as a whole: the Mul printer treats a Pow as one factor (y/x**2)
-            b = self.parenthesize(base, 100)
-            return "(" + "*".join([b] * int(e)) + ")"
-        if e == -1:
-            return f"1.0/{self.parenthesize(base, 100)}"
-        return super()._print_Pow(expr, rational=rational)
+        super().__init__(names, settings={"standard": "python3"})
 
 
 class _EKFPrinter(_NumbaPrinter):
     """For the EKF's functions: x**-2 .. x**-4 also as one division (instead of a power call)."""
 
-    def _print_Pow(self, expr, rational=False):  # noqa: N802
-        base, e = expr.args
-        if e.is_Integer and -4 <= int(e) <= -2:
-            b = self.parenthesize(base, 100)
-            return "(1.0/(" + "*".join([b] * -int(e)) + "))"
-        return super()._print_Pow(expr, rational=rational)
+    reciprocal_products = True
 
 
 def _body(printer: _NumbaPrinter, exprs: list[sp.Expr], targets: list[str], indent: str = "    ") -> str:
     """CSE a list of expressions and print assignments ``target = expr``."""
-    replacements, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("c_"), order="none")
+    replacements, reduced = cse(exprs)
     lines = [f"{indent}{printer.doprint(sym)} = {printer.doprint(val)}" for sym, val in replacements]
     lines += [f"{indent}{t} = {printer.doprint(e)}" for t, e in zip(targets, reduced)]
     return "\n".join(lines) if lines else f"{indent}pass"
@@ -242,113 +218,6 @@ def row_combination(n_cols: int, rows, *, widths=None, scale: bool = False, iden
     return intrinsic(combine)
 
 
-_SIMULATE = '''
-@njit(cache=True, error_model="numpy")
-def _input_at(U, k, a, out):
-    for j in range(U.shape[1]):
-        out[j] = U[k, j] + (U[k + 1, j] - U[k, j]) * a
-
-
-@njit(cache=True, error_model="numpy")
-def simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E):
-    """Fixed-step integration over a whole trip, n_sub steps per input sample, by ``method``:
-    1 the two-step Adams-Bashforth rule (AB2, one f per step; its first step is a midpoint
-    step), 2 the explicit midpoint rule, 4 the classical RK4.
-
-    The derivative at each recorded sample is computed once, with the outputs
-    (sim_rhs_outputs shares their subexpressions), and is also the first stage of the next step.
-    Returns the number of samples recorded: n, or fewer if the state stopped being finite.
-    """
-    q = sim_params(p)
-    nx = x0.shape[0]
-    n = U.shape[0]
-    x = x0.copy()
-    xt = np.empty(nx)
-    k1 = np.empty(nx)
-    k2 = np.empty(nx)
-    k3 = np.empty(nx)
-    k4 = np.empty(nx)
-    f_prev = np.empty(nx)
-    ua = np.empty(U.shape[1])
-    e1 = np.empty(3)
-    e2 = np.empty(3)
-    e3 = np.empty(3)
-    e4 = np.empty(3)
-    e_prev = np.zeros(3)
-    h = dt / n_sub
-    e_in = 0.0
-    e_loss = 0.0
-    sim_rhs_outputs(0.0, x, U[0], q, FT, MT, k1, Y[0])
-    X[0, :] = x
-    if with_energy:
-        energy(0.0, x, U[0], p, FT, MT, e1)
-        E[0, 0] = e1[0]
-        E[0, 1] = 0.0
-        E[0, 2] = 0.0
-    for k in range(n - 1):
-        for s in range(n_sub):
-            t0 = k * dt + s * h
-            _input_at(U, k, s / n_sub, ua)
-            if s > 0:
-                sim_rhs(t0, x, ua, q, FT, MT, k1)
-            if with_energy:
-                energy(t0, x, ua, p, FT, MT, e1)
-            if method == 1 and (k > 0 or s > 0):
-                for i in range(nx):
-                    x[i] += h * (1.5 * k1[i] - 0.5 * f_prev[i])
-                    f_prev[i] = k1[i]
-                if with_energy:
-                    e_in += h * (1.5 * e1[1] - 0.5 * e_prev[1])
-                    e_loss += h * (1.5 * e1[2] - 0.5 * e_prev[2])
-                    e_prev[1] = e1[1]
-                    e_prev[2] = e1[2]
-                continue
-            for i in range(nx):
-                xt[i] = x[i] + 0.5 * h * k1[i]
-            _input_at(U, k, (s + 0.5) / n_sub, ua)
-            sim_rhs(t0 + 0.5 * h, xt, ua, q, FT, MT, k2)
-            if with_energy:
-                energy(t0 + 0.5 * h, xt, ua, p, FT, MT, e2)
-            if method <= 2:
-                for i in range(nx):
-                    f_prev[i] = k1[i]
-                    x[i] += h * k2[i]
-                if with_energy:
-                    e_in += h * e2[1]
-                    e_loss += h * e2[2]
-                    e_prev[1] = e1[1]
-                    e_prev[2] = e1[2]
-                continue
-            for i in range(nx):
-                xt[i] = x[i] + 0.5 * h * k2[i]
-            sim_rhs(t0 + 0.5 * h, xt, ua, q, FT, MT, k3)
-            if with_energy:
-                energy(t0 + 0.5 * h, xt, ua, p, FT, MT, e3)
-            for i in range(nx):
-                xt[i] = x[i] + h * k3[i]
-            _input_at(U, k, (s + 1.0) / n_sub, ua)
-            sim_rhs(t0 + h, xt, ua, q, FT, MT, k4)
-            if with_energy:
-                energy(t0 + h, xt, ua, p, FT, MT, e4)
-                e_in += h / 6.0 * (e1[1] + 2.0 * e2[1] + 2.0 * e3[1] + e4[1])
-                e_loss += h / 6.0 * (e1[2] + 2.0 * e2[2] + 2.0 * e3[2] + e4[2])
-            for i in range(nx):
-                x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        t1 = (k + 1) * dt
-        sim_rhs_outputs(t1, x, U[k + 1], q, FT, MT, k1, Y[k + 1])
-        total = 0.0
-        for i in range(nx):
-            X[k + 1, i] = x[i]
-            total += x[i]
-        if with_energy:
-            energy(t1, x, U[k + 1], p, FT, MT, e1)
-            E[k + 1, 0] = e1[0]
-            E[k + 1, 1] = e_in
-            E[k + 1, 2] = e_loss
-        if not math.isfinite(total):  # a NaN or inf in any state makes the sum non-finite
-            return k + 2
-    return n
-'''
 
 
 # forceinline on the EKF's parts: an njit call that is not inlined passes each array as a struct of
@@ -833,7 +702,7 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
             _ekf_products(len(model.outputs)),
         ]
     if not estimation:
-        parts += [_simulation_functions(model, names), _SIMULATE]
+        parts += [_simulation_functions(model, names), fill("simulate_kernel.py.in")]
     if estimation:
         parts.append(_EKF)
     return "\n".join(parts) + "\n"
@@ -856,11 +725,7 @@ def compiled(tag: str, build, with_jacobian: bool = True, estimation: bool = Fal
     path = cache_dir() / f"{modname}.py"
     if not path.exists():
         source = generate_source(build(), with_jacobian=with_jacobian, estimation=estimation)
-        # atomic: a concurrent process never imports a half-written module
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(source)
-        os.replace(tmp, path)
+        atomic_write_text(path, source)  # a concurrent process never imports a half-written module
     spec = importlib.util.spec_from_file_location(modname, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[modname] = module

@@ -53,6 +53,8 @@ from typing import Any, Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from liftcore.files import atomic_write_text  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -382,7 +384,7 @@ def write_report(name: str, report: Report, ctx: Context, env: dict[str, Any]) -
         "targets": [{**asdict(t), "passed": t.passed} for t in report.targets],
         "notes": report.notes, "info": report.info,
     }
-    path.write_text(json.dumps(payload, indent=2, default=float) + "\n")
+    atomic_write_text(path, json.dumps(payload, indent=2, default=float) + "\n")
     return path
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from liftcore.estimation import ekf as estimation
+from liftcore.files import atomic_write_text
 from liftcore.physics import sensors
 from liftcore.physics import twin
 from liftcore.physics.params import preset
@@ -50,7 +51,7 @@ def main() -> None:
         parts.append(f'<line x1="{x0 + 12}" x2="{x0 + 40}" y1="{y0 + 18 + 18 * k}" y2="{y0 + 18 + 18 * k}" stroke="{color}" stroke-width="2" {dash}/>')
         parts.append(f'<text x="{x0 + 46}" y="{y0 + 22 + 18 * k}">{label}</text>')
     parts.append("</svg>")
-    Path(__file__).with_name("friction-vs-height.svg").write_text("\n".join(parts) + "\n")
+    atomic_write_text(Path(__file__).with_name("friction-vs-height.svg"), "\n".join(parts) + "\n")
 
 
 if __name__ == "__main__":

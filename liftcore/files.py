@@ -10,6 +10,7 @@ untouched and the temporary file removed.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -18,16 +19,17 @@ from typing import IO, Any, Callable
 
 
 def fsync_dir(directory: str | os.PathLike[str]) -> None:
-    """fsync a directory (makes a rename or a new entry in it durable); a no-op where the platform or
-    filesystem has no directory descriptors."""
+    """fsync a directory (makes a rename or a new entry in it durable); a no-op where the platform
+    has no directory descriptors or the filesystem does not sync directories. An I/O error raises."""
     try:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:
         return
     try:
         os.fsync(fd)
-    except OSError:
-        pass
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
     finally:
         os.close(fd)
 

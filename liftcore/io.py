@@ -36,7 +36,6 @@ import io as _io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +45,7 @@ from typing import IO, Annotated, Any, Literal
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from liftcore.files import atomic_write
 from pydantic import (
     AwareDatetime,
     BaseModel,
@@ -625,56 +625,6 @@ def _time_problems(t: np.ndarray, rate_hz: float) -> list[Problem]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Atomic writes
-# ----------------------------------------------------------------------------------------------
-
-
-def _fsync_dir(directory: Path) -> None:
-    # Makes the rename itself durable; not supported on every platform/filesystem.
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> None:
-    """Write ``path`` via ``write(fh)`` all-or-nothing.
-
-    The data goes to a temporary file in the same directory (so ``os.replace`` is an atomic rename
-    on the same filesystem), is flushed and fsynced, and then replaces ``path``. On any exception
-    the temporary file is removed and ``path`` is untouched. New files get mode 0o644 (the
-    temporary file is created 0o600); a replaced file keeps its mode.
-    """
-    target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
-    fd, tmp_name = tempfile.mkstemp(dir=directory, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        try:
-            mode = os.stat(target).st_mode & 0o7777
-        except FileNotFoundError:
-            mode = 0o644
-        os.chmod(tmp_name, mode)
-        os.replace(tmp_name, target)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(directory)
-
-
-# ----------------------------------------------------------------------------------------------
 # Parquet
 # ----------------------------------------------------------------------------------------------
 
@@ -729,7 +679,7 @@ def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None) -> T
 
 def write_parquet(log: TripLog, path: str | os.PathLike[str]) -> None:
     """Write a trip log as Parquet, atomically (metadata under :data:`META_KEY`)."""
-    _atomic_write(path, lambda fh: _encode_parquet(log, fh))
+    atomic_write(path, lambda fh: _encode_parquet(log, fh))
 
 
 def read_parquet(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
@@ -831,7 +781,7 @@ def _decode_csv(text: str, meta: TripMeta | Mapping[str, Any] | None) -> TripLog
 
 def write_csv(log: TripLog, path: str | os.PathLike[str]) -> None:
     """Write a trip log as CSV, atomically: meta line, header, rows (bit-exact floats)."""
-    _atomic_write(path, lambda fh: _encode_csv(log, fh))
+    atomic_write(path, lambda fh: _encode_csv(log, fh))
 
 
 def read_csv(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
@@ -876,7 +826,7 @@ def _decode_json(data: bytes, meta: TripMeta | Mapping[str, Any] | None) -> Trip
 
 def write_json(log: TripLog, path: str | os.PathLike[str]) -> None:
     """Write a trip log as JSON (:meth:`TripLog.to_dict`), atomically."""
-    _atomic_write(path, lambda fh: _encode_json(log, fh))
+    atomic_write(path, lambda fh: _encode_json(log, fh))
 
 
 def read_json(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
@@ -970,7 +920,7 @@ def read_trip(path_or_bytes: str | os.PathLike[str] | bytes, fmt: Format | None 
 def write_trip(log: TripLog, path: str | os.PathLike[str], fmt: Format | None = None) -> None:
     """Write a trip log atomically, in the format given by ``fmt`` or the path's extension."""
     fmt = _fmt_from_path(path) if fmt is None else _check_fmt(fmt)
-    _atomic_write(path, lambda fh: _ENCODERS[fmt](log, fh))
+    atomic_write(path, lambda fh: _ENCODERS[fmt](log, fh))
 
 
 def load_trip(path_or_bytes: str | os.PathLike[str] | bytes, fmt: Format | None = None,

@@ -1,5 +1,9 @@
 """Durable raw-file storage: temp file, fsync, rename into place, fsync the directory.
 
+An upload arrives in pieces, so it is written as it comes (not through
+:func:`liftcore.files.atomic_write`, which takes the whole content) and placed by :func:`place`; the
+directory fsync is :func:`liftcore.files.fsync_dir`.
+
 Each accepted upload owns its file, ``<sha256>-<random>.<ext>``: nothing else ever refers to it, so
 when the database commit that would reference it fails, removing it can never take a file from
 another trip (two trips may carry identical bytes, e.g. under different query ``trip_id`` s).
@@ -14,6 +18,7 @@ import tempfile
 from pathlib import Path
 
 from app.errors import PayloadTooLarge
+from liftcore.files import fsync_dir
 
 #: Bodies up to this size are received into memory and written to the temp file in one go by
 #: :meth:`Upload.finish` (on a worker thread, where the write, the hash and the fsync run outside the
@@ -104,17 +109,6 @@ class Upload:
         return self.path.read_bytes()
 
 
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _mkdirs(d: Path, root: Path) -> None:
     """Create ``d`` (under ``root``) and fsync the parent of every directory created, so that the
     new directory entries survive a crash too."""
@@ -130,7 +124,7 @@ def _mkdirs(d: Path, root: Path) -> None:
             m.mkdir()
         except FileExistsError:
             continue
-        _fsync_dir(m.parent)
+        fsync_dir(m.parent)
 
 
 def relpath_for(tenant_id: int, installation_id: int, sha256: str, ext: str) -> str:
@@ -144,7 +138,7 @@ def place(upload: Upload, root: Path, relpath: str) -> Path:
     dest = root / relpath
     _mkdirs(dest.parent, root)
     os.replace(upload.path, dest)
-    _fsync_dir(dest.parent)
+    fsync_dir(dest.parent)
     return dest
 
 
@@ -154,4 +148,4 @@ def remove(path: Path) -> None:
         path.unlink()
     except FileNotFoundError:
         return
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)

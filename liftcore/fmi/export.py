@@ -48,6 +48,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 
 from liftcore.codegen import c_code as ccode
+from liftcore.files import atomic_write_bytes
 from liftcore.codegen import numba_code as codegen
 from liftcore.physics import twin
 from liftcore.physics.equations import TWIN, lift_model
@@ -724,10 +725,7 @@ def compile_shared(source: str, identifier: str, *, cache: bool = True) -> Path:
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise FMUError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr[-4000:]}")
-        fd, tmp_out = tempfile.mkstemp(dir=out.parent, suffix=".tmp")
-        os.close(fd)
-        shutil.copyfile(so, tmp_out)
-        os.replace(tmp_out, out)  # atomic for concurrent builds
+        atomic_write_bytes(out, so.read_bytes())  # atomic for concurrent builds
     return out
 
 
@@ -770,7 +768,7 @@ def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = 
         zf.writestr("modelDescription.xml", xml)
         zf.write(so, f"binaries/{plat}/{identifier}.so")
         zf.writestr(f"sources/{identifier}.c", source)
-    path.write_bytes(buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return FMUResult(path=path, identifier=identifier, guid=guid, n_states=em.symbolic.n_states,
                      inputs=tuple(em.symbolic.input_names), outputs=tuple(em.symbolic.output_names),
                      n_parameters=len(em.p), start_height=em.start_height, binary=so)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 
-class Verdict(str, enum.Enum):
+class Verdict(enum.StrEnum):
     """A pair's observability verdict (the strings are results.json's)."""
 
     EXCLUDED = "excluded"
@@ -21,24 +21,18 @@ class Verdict(str, enum.Enum):
     NOT_OBSERVABLE_COVARIANCE = "not observable (covariance)"
     NOT_DETECTABLE_PBH = "not detectable (PBH)"
 
-    def __str__(self) -> str:
-        return self.value
-
     @property
     def flagged(self) -> bool:
         return self in (Verdict.NOT_OBSERVABLE_COVARIANCE, Verdict.NOT_DETECTABLE_PBH)
 
 
-class Reproduced(str, enum.Enum):
+class Reproduced(enum.StrEnum):
     """Whether a paper finding holds in a study."""
 
     YES = "yes"
     PARTLY = "partly"
     NO = "no"
     NOT_RUN = "not run"
-
-    def __str__(self) -> str:
-        return self.value
 
 
 #: Keys a pair file written by an older liftmon may lack; absent ones are left out again on writing.

@@ -1,23 +1,20 @@
-# liftmon scale-out: PostgreSQL + Redis (RedisHuey dispatch) + a one-shot install and migration +
-# the API + any number of workers:   docker compose up -d --scale worker=4
+# liftmon scale-out: PostgreSQL + Redis (RedisHuey dispatch) + a one-shot migration + the API + any
+# number of workers:   docker compose up -d --scale worker=4
 # The embedded alternative (SQLite + SqliteHuey, one command) is `liftmon serve`.
 #
-# No image is built: `install` puts liftmon and its dependencies into the `venv` volume from the
-# checked-out source (mounted read-only), the other services run from that volume.
+# One image, built from the Dockerfile (everything installed and the models compiled at build time);
+# the services differ only by their command.
 
 x-liftmon: &liftmon
-  image: python:3.11-slim
-  working_dir: /srv/liftmon
+  build: .
+  image: liftmon:latest
   environment:
     LIFTMON_DATABASE_URL: postgresql+psycopg://liftmon:liftmon@postgres:5432/liftmon
     LIFTMON_REDIS_URL: redis://redis:6379/0
     LIFTMON_DATA_DIR: /data
-    LIFTMON_CACHE_DIR: /opt/venv/liftmon-cache
+    LIFTMON_LOG_FORMAT: json
     OPENBLAS_NUM_THREADS: "1"
-    PATH: /opt/venv/bin:/usr/local/bin:/usr/bin:/bin
   volumes:
-    - .:/srv/liftmon
-    - venv:/opt/venv
     - trips:/data  # raw trip files: written by the API, read by the workers
 
 services:
@@ -44,24 +41,17 @@ services:
       timeout: 3s
       retries: 20
 
-  install:
-    <<: *liftmon
-    command: ["sh", "-c", "python -m venv /opt/venv && /opt/venv/bin/pip install --quiet /srv/liftmon && /opt/venv/bin/liftmon warmup"]
-    restart: "no"
-
   migrate:
     <<: *liftmon
-    command: ["python", "-m", "app.cli", "migrate"]
+    command: ["liftmon", "migrate"]
     restart: "no"
     depends_on:
-      install:
-        condition: service_completed_successfully
       postgres:
         condition: service_healthy
 
   api:
     <<: *liftmon
-    command: ["uvicorn", "app.main:create_app", "--factory", "--host", "0.0.0.0", "--port", "8000"]
+    command: ["liftmon", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0"]
     ports:
       - "8000:8000"
     restart: unless-stopped
@@ -78,7 +68,7 @@ services:
 
   worker:
     <<: *liftmon
-    command: ["python", "-m", "app.cli", "worker"]
+    command: ["liftmon", "worker"]
     restart: unless-stopped
     stop_signal: SIGINT  # huey finishes the running job, then exits
     deploy:
@@ -91,5 +81,4 @@ services:
 
 volumes:
   pgdata:
-  venv:
   trips:

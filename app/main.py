@@ -20,6 +20,7 @@ from app.jobs.queue import Queue
 from app.metrics import Metrics
 from app.services.tenants import KeyCache, TTLCache
 from app.settings import Settings, get_settings
+from liftcore import __version__
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             queue.close()
             engine.dispose()
 
-    app = FastAPI(title="liftmon", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="liftmon", version=__version__, lifespan=lifespan,
                   description="Guide-rail condition monitoring for fleets of traction lifts: trip ingest, "
                               "background analysis (digital twin + EKF), friction KPIs, fleet ranking and alarms.")
     _install_handlers(app, settings)

@@ -7,6 +7,7 @@ Nothing here runs at import time: the app factory, the worker and the CLI each b
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -18,16 +19,17 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="LIFTMON_", extra="ignore")
 
     data_dir: Path = Field(Path("data"), description="Raw trip files, the SQLite database and the SQLite queue live here.")
-    database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/liftmon.db.")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default SQLite at DATA_DIR/liftmon.db.")
     redis_url: str | None = Field(None, description="When set, jobs are dispatched through RedisHuey instead of SqliteHuey.")
-    queue_name: str = "liftmon"
+    queue_name: str = Field("liftmon", description="Name of the job queue (SqliteHuey file / Redis keys).")
 
     max_upload_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Trip uploads larger than this get 413.")
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
     job_timeout_s: float = Field(900.0, gt=0, description="A job still running after this stops renewing "
                                  "its lease, so a hung analysis is retried elsewhere and finally failed.")
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job before it is marked failed.")
-    reconcile_interval_s: float = Field(15.0, gt=0)
+    reconcile_interval_s: float = Field(15.0, gt=0, description="How often the reconciler looks for expired "
+                                        "leases and unclaimed jobs.")
     queued_redispatch_s: float = Field(30.0, gt=0, description="A queued job not claimed within this is dispatched again.")
     orphan_age_s: float = Field(3600.0, gt=0, description="A raw trip file no trip row refers to, or an upload's "
                                 "temp file, older than this is removed (a crash between writing and committing).")
@@ -45,10 +47,21 @@ class Settings(BaseSettings):
                                        "revoking a key takes effect within this time; 0 = look every "
                                        "request's key up in the database.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")
-    sqlite_busy_timeout_s: float = Field(15.0, ge=0)
-    host: str = "127.0.0.1"
-    port: int = 8000
-    log_level: str = "info"
+    sqlite_busy_timeout_s: float = Field(15.0, ge=0, description="SQLite waits this long for a lock before "
+                                         "an error.")
+    host: str = Field("127.0.0.1", description="Address `liftmon serve` binds.")
+    port: int = Field(8000, description="Port `liftmon serve` binds.")
+    log_level: str = Field("info", description="Level of the service's logs (debug, info, warning, error).")
+    log_format: Literal["text", "json"] = Field("text", description="Service logs as text lines or as one JSON "
+                                                "object per line (app.logs; uvicorn's logs too).")
+    api_key: str | None = Field(None, description="API key of the `liftmon upload` / `demo` client when --key "
+                                "is not given.")
+    # read by liftcore itself (the library never imports app); here so that every LIFTMON_* variable
+    # is named, typed and documented in one place
+    cache_dir: Path | None = Field(None, description="Generated and compiled model code (liftcore.codegen); "
+                                   "default ~/.cache/liftmon.")
+    fmi2_headers: Path | None = Field(None, description="Directory with fmi2Functions.h for `liftmon fmu` "
+                                      "(liftcore.fmi); default: FMPy's.")
 
     @field_validator("data_dir")
     @classmethod
@@ -66,6 +79,16 @@ class Settings(BaseSettings):
     @property
     def tmp_dir(self) -> Path:
         return self.data_dir / "tmp"
+
+
+def settings_table() -> str:
+    """The README's table of the ``LIFTMON_*`` variables, from :class:`Settings` (a test keeps the
+    README's copy current)."""
+    rows = ["| variable | default | what it sets |", "|---|---|---|"]
+    for name, f in Settings.model_fields.items():
+        default = "" if f.default is None else f"`{f.default}`"
+        rows.append(f"| `LIFTMON_{name.upper()}` | {default} | {f.description} |")
+    return "\n".join(rows)
 
 
 def get_settings(**overrides) -> Settings:

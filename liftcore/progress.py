@@ -1,53 +1,44 @@
-"""A small terminal progress bar for long CLI work (study, demo uploads)."""
+"""Progress bars of the commands that run longer than a few seconds (study, warmup, multi-file
+upload, demo), from tqdm, on stderr (stdout stays the command's result, e.g. its ``--json``).
+
+On a terminal the bar redraws in place; elsewhere (a log file, CI) tqdm writes a line at most every
+:data:`PIPE_INTERVAL_S`, so a long study leaves a readable trace without flooding the log.
+"""
 
 from __future__ import annotations
 
 import sys
-import time
 from typing import TextIO
 
+from tqdm import tqdm
 
-class Progress:
-    """``done/total`` with elapsed time and ETA on one line (``\\r`` on a terminal, else every 10 %)."""
+PIPE_INTERVAL_S = 30.0
 
-    def __init__(self, total: int, label: str, stream: TextIO | None = None):
-        self.total = max(total, 0)
-        self.label = label
-        self.done = 0
-        self.stream = stream or sys.stderr
-        self.start = time.monotonic()
-        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self._last_decile = -1
-        self._draw()
 
-    def advance(self, n: int = 1, note: str = "") -> None:
-        self.done = min(self.total, self.done + n)
-        self._draw(note)
+def progress_bar(total: int, desc: str, *, unit: str = "it", stream: TextIO | None = None,
+                 disable: bool = False) -> tqdm:
+    """A tqdm bar of ``total`` steps; ``bar.update(n)``, ``bar.set_postfix_str(note)``, ``bar.close()``."""
+    stream = stream or sys.stderr
+    tty = hasattr(stream, "isatty") and stream.isatty()
+    return tqdm(total=total, desc=desc, unit=unit, file=stream, dynamic_ncols=tty, disable=disable,
+                mininterval=0.1 if tty else PIPE_INTERVAL_S, ascii=not tty)
 
-    def close(self) -> None:
-        if self._tty:
-            self.stream.write("\n")
-            self.stream.flush()
 
-    @staticmethod
-    def _clock(seconds: float) -> str:
-        m, s = divmod(int(seconds), 60)
-        return f"{m}m{s:02d}s"
+def study_progress(desc: str = "study", **kwargs):
+    """A ``progress(done, total, note)`` callback for :func:`liftcore.study.run.run_study` and the bar
+    it draws (close it when the study ends)."""
+    state: dict = {}
 
-    def _draw(self, note: str = "") -> None:
-        elapsed = time.monotonic() - self.start
-        frac = self.done / self.total if self.total else 1.0
-        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
-        bar = "#" * int(30 * frac)
-        line = (f"{self.label} [{bar:<30}] {self.done}/{self.total} "
-                f"{self._clock(elapsed)} elapsed" + (f", ETA {self._clock(eta)}" if frac > 0 and frac < 1 else "")
-                + (f"  {note}" if note else ""))
-        if self._tty:
-            self.stream.write("\r" + line[:160].ljust(160))
-            self.stream.flush()
-        else:
-            decile = int(frac * 10)
-            if decile != self._last_decile or self.done == self.total:
-                self._last_decile = decile
-                self.stream.write(line + "\n")
-                self.stream.flush()
+    def progress(done: int, total: int, note: str) -> None:
+        bar = state.get("bar")
+        if bar is None:
+            bar = state["bar"] = progress_bar(total, desc, unit="pair", **kwargs)
+        bar.update(done - bar.n)
+        if note:
+            bar.set_postfix_str(note, refresh=False)
+
+    def close() -> None:
+        if "bar" in state:
+            state["bar"].close()
+
+    return progress, close

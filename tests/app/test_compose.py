@@ -45,3 +45,15 @@ def test_docker_compose_config_resolves_the_services():
     worker = services["worker"]
     assert "container_name" not in worker and "ports" not in worker  # so `--scale worker=N` works
     assert "migrate" in worker["depends_on"] and "migrate" in services["api"]["depends_on"]
+
+
+def test_services_run_the_image_the_dockerfile_builds_and_install_nothing_at_start():
+    cfg = _config()
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "pip install" in dockerfile and "liftmon warmup" in dockerfile  # installed and compiled at build
+    for name in ("migrate", "api", "worker"):
+        svc = cfg["services"][name]
+        assert Path(svc["build"]["context"]).resolve() == ROOT, name
+        command = " ".join(svc["command"]) if isinstance(svc["command"], list) else svc["command"]
+        assert "pip" not in command and command.startswith("liftmon "), (name, command)
+        assert "/srv/liftmon" not in str(svc.get("volumes", [])), "no source mount: the image holds the code"

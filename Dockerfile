@@ -1,0 +1,36 @@
+# liftmon service image: the API (`liftmon serve --workers 0`), the workers (`liftmon worker`) and the
+# migration step (`liftmon migrate`) all run from it; docker-compose.yml builds it. Everything is
+# installed and the twin and the default estimation model are compiled at build time, so a container
+# starts serving in seconds and nothing is installed when it starts.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    LIFTMON_CACHE_DIR=/opt/liftmon-cache \
+    LIFTMON_DATA_DIR=/data
+
+# gcc: `liftmon fmu` compiles the FMU's C code (numba itself needs no compiler)
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /srv/liftmon
+# dependencies first (a layer that changes only with pyproject.toml)
+COPY pyproject.toml README.md alembic.ini ./
+COPY liftcore liftcore
+COPY app app
+COPY migrations migrations
+# editable: app.db finds migrations/ next to app/ (until the migrations ship inside the package)
+RUN pip install -e '.[service]' \
+    && useradd --system --uid 10001 --home-dir /srv/liftmon liftmon \
+    && mkdir -p /data "$LIFTMON_CACHE_DIR" \
+    && liftmon warmup \
+    && chown -R liftmon /data "$LIFTMON_CACHE_DIR"
+
+USER liftmon
+VOLUME ["/data"]
+EXPOSE 8000
+CMD ["liftmon", "serve", "--host", "0.0.0.0", "--workers", "0"]

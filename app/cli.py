@@ -8,6 +8,7 @@ liftcore's domain commands (simulate, estimate, study, warmup).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -49,8 +50,11 @@ def _export_env(args: argparse.Namespace) -> None:
             os.environ[env] = str(Path(v).resolve()) if opt == "data_dir" else v
 
 
-def _logging(level: str = "INFO") -> None:
-    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+def _logging(settings) -> dict:
+    """The one logging configuration (app.logs), at the settings' level and format; returned for uvicorn."""
+    from app.logs import configure
+
+    return configure(settings.log_level, settings.log_format)
 
 
 # -- keys -------------------------------------------------------------------------------------------------
@@ -163,8 +167,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
         argv = [sys.executable, "-m", "app.cli", "worker"] + (["--threads", str(args.threads)] if args.threads else [])
         os.execv(sys.executable, argv)
     _export_env(args)
-    _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
     settings = _settings(args)
+    _logging(settings)
     return run_worker(settings, args.threads or settings.worker_threads)
 
 
@@ -206,31 +210,18 @@ class _Workers(threading.Thread):
 def _seed_demo(settings, args: argparse.Namespace) -> None:
     """For `serve --demo`: once the API answers, create an admin key for tenant 'demo' (printed once)
     and seed the demo fleet through the HTTP API, like `liftmon demo`."""
-    import httpx
-
-    from app.db import make_engine, make_sessionmaker, session_scope
-    from app.services.tenants import create_key
+    from app.demo import demo_admin_key, seed_demo, wait_until_up
 
     url = f"http://{args.host or settings.host}:{args.port or settings.port}"
-    for _ in range(300):
-        try:
-            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    engine = make_engine(settings)
     try:
-        with session_scope(make_sessionmaker(engine)) as s:
-            _, key = create_key(s, "demo", "admin", label="serve --demo")
-    finally:
-        engine.dispose()
-    print(f"\ndemo tenant admin key (shown once): {key}\nAPI docs: {url}/docs   fleet: {url}/api/v1/fleet\n",
-          flush=True)
-    ns = argparse.Namespace(url=url, key=key, installations=len(DEMO_FLEET), trips=args.demo_trips, rate=500.0,
-                            threshold=5.0)
-    try:
-        cmd_demo(ns)
+        wait_until_up(url, timeout_s=60)
+        key = demo_admin_key(settings)
+        print(f"\ndemo tenant admin key (shown once): {key}\nAPI docs: {url}/docs   fleet: {url}/api/v1/fleet\n",
+              flush=True)
+        n = 1000 if args.demo_installations is None else args.demo_installations
+        failed = [o for o in seed_demo(url, key, installations=n, trips=args.demo_trips) if not o.ok]
+        for o in failed:
+            log.warning("demo: %s", o.describe())
     except Exception:
         log.exception("seeding the demo fleet failed")
 
@@ -241,8 +232,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from app.db import migrate
 
     _export_env(args)
-    _logging(os.environ.get("LIFTMON_LOG_LEVEL", "INFO"))
     settings = _settings(args)
+    log_config = _logging(settings)
     url = settings.effective_database_url
     if url.startswith("sqlite") or args.migrate:
         migrate(url)
@@ -256,7 +247,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
              args.host or settings.host, args.port or settings.port, n, settings.data_dir)
     try:
         uvicorn.run("app.main:create_app", factory=True, host=args.host or settings.host,
-                    port=args.port or settings.port, log_level=settings.log_level,
+                    port=args.port or settings.port, log_level=settings.log_level, log_config=log_config,
                     workers=args.api_processes or settings.api_processes)
     finally:
         sup.stop()
@@ -265,139 +256,81 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 # -- upload -----------------------------------------------------------------------------------------------
 
-CONTENT_TYPE = {".parquet": "application/vnd.apache.parquet", ".csv": "text/csv", ".json": "application/json"}
-RETRY_STATUS = {429, 502, 503, 504}
-
-
-def upload_file(client, url: str, installation: int, path: Path, *, retries: int = 5, backoff: float = 0.5,
-                params: dict | None = None) -> tuple[int, dict]:
-    """POST one trip file; retries connection errors and 429/5xx with exponential backoff (honouring
-    Retry-After). Re-sending is safe: the server answers an identical re-upload with the same ids."""
-    import httpx
-
-    ctype = CONTENT_TYPE.get(path.suffix.lower())
-    if ctype is None:
-        raise ValueError(f"{path}: unknown extension {path.suffix!r}; use .parquet, .csv or .json")
-    data = path.read_bytes()
-    endpoint = f"{url.rstrip('/')}/api/v1/installations/{installation}/trips"
-    delay = backoff
-    for attempt in range(retries + 1):
-        try:
-            r = client.post(endpoint, content=data, headers={"Content-Type": ctype}, params=params or {})
-        except httpx.TransportError as exc:
-            if attempt == retries:
-                return 0, {"detail": f"{type(exc).__name__}: {exc}"}
-        else:
-            if r.status_code not in RETRY_STATUS or attempt == retries:
-                try:
-                    body = r.json()
-                except ValueError:
-                    body = {"detail": r.text[:500]}
-                return r.status_code, body
-            ra = r.headers.get("retry-after")
-            if ra and ra.isdigit():
-                delay = max(delay, float(ra))
-        time.sleep(delay)
-        delay = min(delay * 2, 30.0)
-    return 0, {"detail": "unreachable"}  # pragma: no cover
+def _client_key(args: argparse.Namespace, command: str, what: str) -> str | None:
+    key = args.key or _settings(argparse.Namespace()).api_key
+    if not key:
+        print(f"liftmon {command}: error: --key ({what}; or $LIFTMON_API_KEY) is required", file=sys.stderr)
+    return key
 
 
 def cmd_upload(args: argparse.Namespace) -> int:
-    import httpx
+    from app.client import upload_paths
+    from liftcore.progress import progress_bar
 
-    key = args.key or os.environ.get("LIFTMON_API_KEY")
+    key = _client_key(args, "upload", "an uploader or admin key")
     if not key:
-        print("liftmon upload: error: --key (or $LIFTMON_API_KEY) is required", file=sys.stderr)
         return 2
-    failed = 0
-    with httpx.Client(headers={"Authorization": f"Bearer {key}"}, timeout=args.timeout) as client:
-        for p in args.paths:
-            path = Path(p)
-            if not path.is_file():
-                print(f"{p}: error: no such file", file=sys.stderr)
-                failed += 1
-                continue
-            try:
-                status, body = upload_file(client, args.url, args.installation, path, retries=args.retries)
-            except ValueError as exc:
-                print(f"error: {exc}", file=sys.stderr)
-                failed += 1
-                continue
-            if status == 202:
-                what = "accepted" if body.get("created") else "already stored"
-                print(f"{p}: {what}: trip {body['trip_id']} ({body['trip_uid']}), job {body['job_id']}")
-            else:
-                failed += 1
-                print(f"{p}: failed ({status or 'no response'}): {body.get('detail')}", file=sys.stderr)
-                for prob in body.get("problems") or []:
-                    print(f"    channel {prob.get('channel')!s} row {prob.get('row')!s}: {prob.get('message')}",
-                          file=sys.stderr)
-    return 1 if failed else 0
+    with progress_bar(len(args.paths), "upload", unit="file", disable=len(args.paths) < 2) as bar:
+        def done(outcome) -> None:
+            bar.update(1)
+            if not args.json:
+                bar.write(outcome.describe(), file=sys.stdout if outcome.ok else sys.stderr)
+
+        outcomes = upload_paths(args.url, key, args.installation, args.paths, retries=args.retries,
+                                timeout=args.timeout, on_done=done)
+    if args.json:
+        json.dump([o.to_dict() for o in outcomes], sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    return 0 if all(o.ok for o in outcomes) else 1
 
 
 # -- demo -------------------------------------------------------------------------------------------------
 
-DEMO_FLEET = [  # name, faults (liftcore.physics.rails.parse_fault specs)
-    ("bench-healthy", []),
-    ("bench-joint-1.25", ["joint:1.25:1.0"]),
-    ("bench-joint-0.625", ["joint:0.625:1.5"]),
-    ("bench-healthy-2", []),
-]
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     """Seed a demo fleet through the HTTP API: installations (admin key) and simulated trips."""
-    import datetime as dt
-    import tempfile
+    from app.demo import DEMO_FLEET, seed_demo
+    from liftcore.progress import progress_bar
 
-    import httpx
-
-    from liftcore import io
-    from liftcore.physics import params
-    from liftcore.physics import rails
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
-
-    key = args.key or os.environ.get("LIFTMON_API_KEY")
+    key = _client_key(args, "demo", "an admin key; `liftmon keys create --role admin`")
     if not key:
-        print("liftmon demo: error: --key (an admin key; `liftmon keys create --role admin`) is required",
-              file=sys.stderr)
         return 2
-    p = params.preset("test-bench")
-    lo, hi = p.motion.lowest + 0.05, p.motion.highest - 0.05
-    start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(hours=args.trips)
-    failed = 0
-    with httpx.Client(headers={"Authorization": f"Bearer {key}"}, timeout=60) as client, \
-            tempfile.TemporaryDirectory() as tmp:
-        base = args.url.rstrip("/")
-        for name, specs in DEMO_FLEET[: args.installations]:
-            r = client.get(f"{base}/api/v1/installations", params={"limit": 1000})
-            r.raise_for_status()
-            found = [i for i in r.json()["items"] if i["name"] == f"demo-{name}"]
-            if found:
-                inst = found[0]
-            else:
-                r = client.post(f"{base}/api/v1/installations", json={
-                    "name": f"demo-{name}", "preset": "test-bench",
-                    "alarms": {"threshold_n": args.threshold, "k": 2, "n": 3}})
-                r.raise_for_status()
-                inst = r.json()
-            faults = [rails.parse_fault(s) for s in specs]
-            for k in range(args.trips):
-                h0, h1 = (lo, hi) if k % 2 == 0 else (hi, lo)
-                res = twin.simulate_trip(p, h0, h1, faults=faults, rate_hz=args.rate)
-                tl = sensors.trip_log(res, trip_id=f"demo-{name}-{k:04d}", mode="service", faults=faults, seed=k,
-                                      start_time=start + dt.timedelta(hours=k), installation=inst["name"])
-                path = Path(tmp) / f"{name}-{k}.parquet"
-                io.write_trip(tl, path)
-                status, body = upload_file(client, base, inst["id"], path)
-                ok = status == 202
-                failed += not ok
-                print(f"{inst['name']} trip {k}: {'ok' if ok else f'failed ({status}): ' + str(body.get('detail'))}")
-    return 1 if failed else 0
+    n = min(args.installations, len(DEMO_FLEET))
+    with progress_bar(n * args.trips, "demo", unit="trip") as bar:
+        def done(name, k, outcome) -> None:
+            bar.update(1)
+            if not args.json:
+                bar.write(f"{name} trip {k}: " + ("ok" if outcome.ok else
+                          f"failed ({outcome.status}): {outcome.body.get('detail')}"))
+
+        outcomes = seed_demo(args.url, key, installations=n, trips=args.trips, rate_hz=args.rate,
+                             threshold=args.threshold, on_trip=done)
+    if args.json:
+        json.dump([o.to_dict() for o in outcomes], sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    return 0 if all(o.ok for o in outcomes) else 1
 
 
 # -- registration -----------------------------------------------------------------------------------------
+
+#: What `pip install 'liftmon[service]'` adds; a service command without them says so instead of a traceback.
+SERVICE_MODULES = {"fastapi", "uvicorn", "sqlalchemy", "alembic", "huey", "psycopg", "redis", "prometheus_client",
+                   "plotly", "httpx", "pydantic_settings", "starlette"}
+
+
+def _needs_service(func):
+    """A service command: run it, or explain that the service extra is missing."""
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return func(args)
+        except ModuleNotFoundError as exc:
+            if (exc.name or "").split(".")[0] not in SERVICE_MODULES:
+                raise
+            print(f"liftmon {args.command}: error: this command needs the service's packages (missing "
+                  f"{exc.name!r}); install them with: pip install 'liftmon[service]'", file=sys.stderr)
+            return 3
+    run.__doc__ = func.__doc__
+    return run
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the service commands to a ``liftmon`` sub-parser set."""
@@ -405,56 +338,64 @@ def register(sub: argparse._SubParsersAction) -> None:
     ksub = k.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
     kc = ksub.add_parser("create", help="create a key and print it once on stdout")
     kc.add_argument("--tenant", required=True, help="tenant name (created if new)")
-    kc.add_argument("--role", required=True, choices=("uploader", "viewer", "admin"))
+    kc.add_argument("--role", required=True, choices=("uploader", "viewer", "admin"),
+                    help="uploader: sends trips (of its installation if bound); viewer: reads; admin: everything")
     kc.add_argument("--installation", type=int, help="bind an uploader key to one installation id (a device)")
     kc.add_argument("--label", help="free text, e.g. the device's serial number")
     _service_options(kc)
-    kc.set_defaults(func=cmd_keys_create)
+    kc.set_defaults(func=_needs_service(cmd_keys_create))
     kr = ksub.add_parser("revoke", help="revoke a key by its id (the part after 'lm_'); API processes may "
                                          "still accept it for LIFTMON_API_KEY_CACHE_TTL_S (default 5 s)")
-    kr.add_argument("key_id")
+    kr.add_argument("key_id", help="the key's id: the part after 'lm_' and before the first '.'")
     _service_options(kr)
-    kr.set_defaults(func=cmd_keys_revoke)
+    kr.set_defaults(func=_needs_service(cmd_keys_revoke))
 
     m = sub.add_parser("migrate", help="bring the database schema up to date (alembic upgrade)")
-    m.add_argument("--revision", default="head")
+    m.add_argument("--revision", default="head", help="alembic revision to upgrade to")
     _service_options(m)
-    m.set_defaults(func=cmd_migrate)
+    m.set_defaults(func=_needs_service(cmd_migrate))
 
     w = sub.add_parser("worker", help="run a job worker (any number, on any machine)")
     w.add_argument("--threads", type=int, help="concurrent jobs in this process (default $LIFTMON_WORKER_THREADS or 1)")
     _service_options(w)
-    w.set_defaults(func=cmd_worker)
+    w.set_defaults(func=_needs_service(cmd_worker))
 
     s = sub.add_parser("serve", help="migrate (SQLite), start the API and the worker processes")
-    s.add_argument("--host")
-    s.add_argument("--port", type=int)
+    s.add_argument("--host", help="address to bind (default $LIFTMON_HOST or 127.0.0.1)")
+    s.add_argument("--port", type=int, help="port to bind (default $LIFTMON_PORT or 8000)")
     s.add_argument("--workers", type=int, help="worker processes (default $LIFTMON_WORKERS or 2)")
     s.add_argument("--api-processes", type=int, help="API server processes (default $LIFTMON_API_PROCESSES or 1)")
     s.add_argument("--migrate", action="store_true", help="also migrate a non-SQLite database")
     s.add_argument("--demo", action="store_true",
                    help="also seed a demo fleet (some installations with rail faults) through the API")
     s.add_argument("--demo-trips", type=int, default=6, metavar="N", help="trips per demo installation")
+    s.add_argument("--demo-installations", type=int, default=None, metavar="N",
+                   help="seed only the first N demo installations (default: all; the test-bench ones come first)")
     _service_options(s)
-    s.set_defaults(func=cmd_serve)
+    s.set_defaults(func=_needs_service(cmd_serve))
 
     u = sub.add_parser("upload", help="upload trip files (retries; safe to re-run)")
-    u.add_argument("paths", nargs="+", metavar="PATH")
+    u.add_argument("paths", nargs="+", metavar="PATH", help="trip logs (.parquet, .csv or .json)")
     u.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
     u.add_argument("--key", help="uploader or admin key (default $LIFTMON_API_KEY)")
     u.add_argument("--installation", type=int, required=True, help="installation id")
-    u.add_argument("--retries", type=int, default=5)
-    u.add_argument("--timeout", type=float, default=60.0)
-    u.set_defaults(func=cmd_upload)
+    u.add_argument("--retries", type=int, default=5, help="retries per file on connection errors and 429/5xx")
+    u.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one answer")
+    u.add_argument("--json", action="store_true", help="print every file's outcome as JSON on stdout")
+    u.set_defaults(func=_needs_service(cmd_upload))
 
     d = sub.add_parser("demo", help="seed a demo fleet (some with rail faults) through the HTTP API")
-    d.add_argument("--url", default="http://127.0.0.1:8000")
+    d.add_argument("--url", default="http://127.0.0.1:8000", help="service base URL")
     d.add_argument("--key", help="admin key (default $LIFTMON_API_KEY)")
-    d.add_argument("--installations", type=int, default=len(DEMO_FLEET))
+    d.add_argument("--installations", type=int, default=1000, metavar="N",
+                   help="seed only the first N demo installations (default: all; the test-bench ones come first)")
     d.add_argument("--trips", type=int, default=6, help="trips per installation")
     d.add_argument("--rate", type=float, default=500.0, help="log rate (Hz)")
-    d.add_argument("--threshold", type=float, default=5.0, help="alarm threshold (N)")
-    d.set_defaults(func=cmd_demo)
+    d.add_argument("--threshold", type=float, default=None,
+                   help="alarm threshold (N) of every installation (default: each its own, 5 N on the test "
+                        "bench, 20 N on mid-rise lifts)")
+    d.add_argument("--json", action="store_true", help="print every trip's upload outcome as JSON on stdout")
+    d.set_defaults(func=_needs_service(cmd_demo))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

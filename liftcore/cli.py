@@ -8,15 +8,35 @@ the argument.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
-import numpy as np
+from liftcore import __version__
+from liftcore.summary import estimate_columns, estimate_summary, format_trip_summary, trip_summary
 
 
 class CommandError(Exception):
     """A usage error detected after parsing (bad value combination); exit status 2."""
+
+
+def _print_json(obj: Any) -> None:
+    """A command's result as JSON on stdout (``--json``); numpy scalars as numbers."""
+    json.dump(obj, sys.stdout, indent=2, default=float)
+    sys.stdout.write("\n")
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help with each option's default appended where the help does not already say it
+    (``None``/``False`` defaults mean "not given" and are not shown)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        given = not (action.default is None or action.default is False or action.default == argparse.SUPPRESS)
+        if given and action.option_strings and "default" not in text:
+            text += " (default: %(default)s)"
+        return text
 
 
 def _load_offset(text: str) -> tuple[float, float]:
@@ -57,61 +77,6 @@ def _non_negative(text: str) -> float:
 
 # --- simulate ---------------------------------------------------------------------------------------
 
-def _cruise(result, fraction: float = 0.9) -> np.ndarray:
-    v = np.abs(result.outputs["v_cabin"])
-    return v > fraction * v.max() if v.max() > 0 else np.zeros(v.size, bool)
-
-
-def trip_summary(result, healthy=None) -> dict:
-    """Duration, peak speed, friction ranges and where the cabin friction changes most.
-
-    With ``healthy`` (the same trip on fault-free rails) the change is measured against it; else
-    against the median friction at cruise speed.
-    """
-    o = result.outputs
-    fric = o["f_fric_cabin"]
-    moving = np.abs(o["v_cabin"]) > 0.2 * np.abs(o["v_cabin"]).max()
-    if healthy is not None:
-        change = fric - healthy.outputs["f_fric_cabin"]
-        reference = "fault-free twin"
-    else:
-        cruise = _cruise(result)
-        change = fric - (np.median(fric[cruise]) if cruise.any() else 0.0)
-        reference = "median at cruise speed"
-    k = int(np.argmax(np.abs(change) * moving))
-    return {
-        "preset": result.params.name,
-        "duration_s": float(result.t[-1]),
-        "samples": int(result.t.size),
-        "rate_hz": result.rate_hz,
-        "internal_rate_hz": result.internal_rate_hz,
-        "from_height_m": float(o["z_cabin"][0]),
-        "to_height_m": float(o["z_cabin"][-1]),
-        "peak_speed_m_s": float(np.abs(o["v_cabin"]).max()),
-        "cabin_friction_range_n": [float(fric[moving].min()), float(fric[moving].max())],
-        "cw_friction_range_n": [float(o["f_fric_cw"][moving].min()), float(o["f_fric_cw"][moving].max())],
-        "rope_tension_cabin_range_n": [float(o["f_rope_cabin"].min()), float(o["f_rope_cabin"].max())],
-        "largest_friction_change_n": float(change[k]),
-        "largest_friction_change_height_m": float(o["z_cabin"][k]),
-        "friction_change_reference": reference,
-    }
-
-
-def _print_summary(s: dict, out_path: str) -> None:
-    lines = [
-        f"trip on {s['preset']}: {s['from_height_m']:.3f} m -> {s['to_height_m']:.3f} m, written to {out_path}",
-        f"  duration            {s['duration_s']:.3f} s ({s['samples']} samples at {s['rate_hz']:g} Hz, "
-        f"internal {s['internal_rate_hz']:g} Hz)",
-        f"  peak speed          {s['peak_speed_m_s']:.3f} m/s",
-        f"  cabin friction      {s['cabin_friction_range_n'][0]:.2f} .. {s['cabin_friction_range_n'][1]:.2f} N (while moving)",
-        f"  cw friction         {s['cw_friction_range_n'][0]:.2f} .. {s['cw_friction_range_n'][1]:.2f} N (while moving)",
-        f"  cabin rope tension  {s['rope_tension_cabin_range_n'][0]:.1f} .. {s['rope_tension_cabin_range_n'][1]:.1f} N",
-        f"  largest friction change {s['largest_friction_change_n']:+.2f} N at height "
-        f"{s['largest_friction_change_height_m']:.3f} m (vs {s['friction_change_reference']})",
-    ]
-    print("\n".join(lines))
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from liftcore.physics import sensors
     from liftcore.physics import twin
@@ -137,78 +102,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     log = sensors.trip_log(result, trip_id=args.trip_id, mode=args.mode, noise=noise, seed=args.seed,
                            faults=faults)
     write_trip(log, args.output)
-    _print_summary(trip_summary(result, healthy), args.output)
+    summary = trip_summary(result, healthy)
+    if args.json:
+        _print_json({**summary, "output": args.output})
+    else:
+        print(format_trip_summary(summary, args.output))
     return 0
 
 
 # --- estimate ---------------------------------------------------------------------------------------
-
-#: est_* columns written by ``liftmon estimate``: column -> (source, name); source "state" or "output".
-ESTIMATE_COLUMNS = {
-    "est_f_fric_cabin": ("state", "f_fric_c"),
-    "est_f_fric_cw": ("state", "f_fric_cw"),
-    "est_torque": ("state", "tau"),
-    "est_z_cabin": ("state", "z_c"),
-    "est_v_cabin": ("state", "dz_c"),
-    "est_z_cw": ("state", "z_cw"),
-}
-#: est_* column -> the true_* column it is compared with
-TRUTH_OF = {
-    "est_f_fric_cabin": "true_f_fric_cabin", "est_f_fric_cw": "true_f_fric_cw",
-    "est_z_cabin": "true_z_cabin", "est_v_cabin": "true_v_cabin", "est_z_cw": "true_z_cw",
-}
-
-
-def estimate_columns(res, twin_result) -> dict[str, np.ndarray]:
-    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction)."""
-    cols: dict[str, np.ndarray] = {}
-    for col, (_, state) in ESTIMATE_COLUMNS.items():
-        if state in res.model.state_names:
-            cols[col] = res.estimate(state)
-            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(res.variance(state), 0.0))
-    if "est_f_fric_cw" not in cols and "f_fric_cw" in res.inputs:
-        cols["est_f_fric_cw"] = res.inputs["f_fric_cw"]  # the virtual input the filter used
-    if twin_result is not None:
-        cols["est_twin_f_fric_cabin"] = twin_result.outputs["f_fric_cabin"]
-        cols["est_twin_f_fric_cw"] = twin_result.outputs["f_fric_cw"]
-    return cols
-
-
-def estimate_summary(log, res, cols: dict[str, np.ndarray], runtime_s: float) -> dict:
-    v = cols.get("est_v_cabin")
-    moving = np.abs(v) > 0.05 * np.abs(v).max() if v is not None else np.ones(log.n_rows, bool)
-    summary: dict = {
-        "trip_id": log.meta.trip_id,
-        "model": res.model.name,
-        "groups": "".join(sorted(res.model.groups)),
-        "states": list(res.model.state_names),
-        "sensors": res.sensor_set,
-        "channels": list(res.channels),
-        "samples": log.n_rows,
-        "rate_hz": log.meta.rate_hz,
-        "ekf_seconds": runtime_s,
-        "us_per_step": 1e6 * runtime_s / max(1, log.n_rows - 1),
-        "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
-        "rmse": {},
-    }
-    for est, true in TRUTH_OF.items():
-        if est in cols and log.has(true):
-            err = cols[est][moving] - np.asarray(log[true])[moving]
-            truth = np.asarray(log[true])[moving]
-            summary["rmse"][est.removeprefix("est_")] = {
-                "rmse": float(np.sqrt(np.mean(err ** 2))),
-                "relative_to_peak_to_peak": float(np.sqrt(np.mean(err ** 2)) / max(np.ptp(truth), 1e-12)),
-            }
-    if "est_twin_f_fric_cabin" in cols and "est_f_fric_cabin" in cols and "est_z_cabin" in cols:
-        dev = (cols["est_f_fric_cabin"] - cols["est_twin_f_fric_cabin"]) * moving
-        k = int(np.argmax(np.abs(dev)))
-        summary["kpi"] = {
-            "rms_deviation_n": float(np.sqrt(np.mean(dev[moving] ** 2))),
-            "max_deviation_n": float(dev[k]),
-            "max_deviation_height_m": float(cols["est_z_cabin"][k]),
-        }
-    return summary
-
 
 def cmd_estimate(args: argparse.Namespace) -> int:
     import json
@@ -276,19 +178,12 @@ def _seeds(text: str) -> list[int]:
 
 def cmd_study(args: argparse.Namespace) -> int:
     from liftcore.estimation.family import ModelError
-    from liftcore.progress import Progress
     from liftcore.physics.mismatch import Mismatch
-    from liftcore.study.selection import StudyCondition, run_study
+    from liftcore.progress import study_progress
+    from liftcore.study.condition import StudyCondition
+    from liftcore.study.run import run_study
 
-    bar: list[Progress] = []
-
-    def progress(done: int, total: int, note: str) -> None:
-        if not bar:
-            bar.append(Progress(total, "study"))
-            bar[0].advance(done, note)
-        else:
-            bar[0].advance(done - bar[0].done, note)
-
+    progress, close_bar = study_progress()
     split = (lambda text: [v.strip() for v in text.split(",") if v.strip()] if text else None)
     try:
         spec = args.mismatch if args.mismatch is not None else DEFAULT_MISMATCH
@@ -309,9 +204,14 @@ def cmd_study(args: argparse.Namespace) -> int:
     except (ModelError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     finally:
-        if bar:
-            bar[0].close()
+        close_bar()
     top = results["recommendation"][:3]
+    if args.json:
+        _print_json({"condition": results["condition"]["label"], "pairs": len(results["pairs"]),
+                     "seconds": results["seconds"], "recommendation": top,
+                     "findings": [{"id": f["id"], "reproduced": f["reproduced"]} for f in results["findings"]],
+                     "results": f"{args.out}/results.json", "report": f"{args.out}/report.html"})
+        return 0
     print(f"study of {len(results['pairs'])} pairs in {results['seconds']:.0f} s ({results['condition']['label']}): "
           f"{args.out}/results.json, {args.out}/report.html")
     for r in top:
@@ -333,6 +233,11 @@ def cmd_fmu(args: argparse.Namespace) -> int:
         return 1
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    if args.json:
+        _print_json({"path": str(res.path), "identifier": res.identifier, "guid": res.guid,
+                     "n_states": res.n_states, "n_parameters": res.n_parameters,
+                     "start_height_m": res.start_height, "inputs": list(res.inputs), "outputs": list(res.outputs)})
+        return 0
     print(f"wrote {res.path}: FMI 2.0 Model Exchange FMU {res.identifier} ({res.n_states} states, "
           f"{res.n_parameters} model parameters), at rest at {res.start_height:g} m")
     print(f"  inputs   {', '.join(res.inputs) or '-'}")
@@ -344,8 +249,9 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    from liftcore.files import atomic_write_json, atomic_write_text
+    from liftcore.study.findings import compare_studies
     from liftcore.study.report import comparison_report
-    from liftcore.study.selection import compare_studies
 
     studies = []
     for d in args.studies:
@@ -356,8 +262,11 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
     comparison = compare_studies(studies)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "comparison.json").write_text(json.dumps(comparison, indent=1))
-    (out / "comparison.html").write_text(comparison_report(comparison))
+    atomic_write_json(out / "comparison.json", comparison)
+    atomic_write_text(out / "comparison.html", comparison_report(comparison))
+    if args.json:
+        _print_json(comparison)
+        return 0
     for f in comparison["findings"]:
         print(f"({f['id']}) " + " | ".join(c["reproduced"] for c in f["conditions"]))
     print(f"{out}/comparison.json, {out}/comparison.html")
@@ -367,12 +276,49 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
 def cmd_warmup(args: argparse.Namespace) -> int:
     import time
 
-    from liftcore.estimation import ekf as estimation
+    from liftcore.estimation.family import build_model
+    from liftcore.physics import twin
+    from liftcore.progress import progress_bar
+
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    steps = [("twin", twin.warmup)] + [(m, lambda m=m: build_model(m)) for m in models]
     t0 = time.perf_counter()
-    estimation.warmup()
-    print(f"twin and estimation model x5np ready in {time.perf_counter() - t0:.1f} s "
+    seconds = {}
+    with progress_bar(len(steps), "warmup", unit="model") as bar:
+        for name, step in steps:
+            bar.set_postfix_str(f"compiling {name}")
+            t = time.perf_counter()
+            step()
+            seconds[name] = time.perf_counter() - t
+            bar.update(1)
+    total = time.perf_counter() - t0
+    if args.json:
+        _print_json({"seconds": total, "models": seconds})
+        return 0
+    print(f"twin and estimation model{'s' if len(models) > 1 else ''} {', '.join(models)} ready in {total:.1f} s "
           f"(generated code and numba cache reused by later runs)")
     return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from liftcore.files import atomic_write_text
+    from liftcore.trip_schema import schema_text
+
+    text = schema_text()
+    if args.output:
+        atomic_write_text(args.output, text)
+        print(f"wrote {args.output}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _load_and_fault_options(p: argparse.ArgumentParser, fault_help: str) -> None:
+    """The load and rail-fault options simulate and fmu share."""
+    p.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
+    p.add_argument("--load-offset", type=_load_offset, default=(0.0, 0.0), metavar="X,Y",
+                   help="load position on the car floor from its centre (m)")
+    p.add_argument("--fault", type=_fault, action="append", metavar="SPEC", help=fault_help)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -382,17 +328,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("simulate", help="simulate one trip with the digital twin and write its log",
                        description="Simulate one trip and write a trip log with every sensor channel "
                                    "and the true_* ground truth; print a one-screen summary.")
-    s.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    s.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters")
     s.add_argument("--from-height", type=float, required=True, metavar="H0",
                    help="start height of the cabin guide reference point (m)")
     s.add_argument("--to-height", type=float, required=True, metavar="H1", help="end height (m)")
-    s.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
-    s.add_argument("--load-offset", type=_load_offset, default=(0.0, 0.0), metavar="X,Y",
-                   help="load position on the car floor from its centre (m)")
-    s.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
-                   help="rail fault, repeatable: joint:HEIGHT:OFFSET_MM[:RAIL], "
-                        "bump:HEIGHT:HEIGHT_MM[:RAIL], narrowing:START:END:DEPTH_MM[:RAIL]; "
-                        "RAIL is cabin-left, cabin-right (default), cw-left or cw-right")
+    _load_and_fault_options(s, "rail fault, repeatable: joint:HEIGHT:OFFSET_MM[:RAIL], "
+                               "bump:HEIGHT:HEIGHT_MM[:RAIL], narrowing:START:END:DEPTH_MM[:RAIL]; "
+                               "RAIL is cabin-left, cabin-right (default), cw-left or cw-right")
     s.add_argument("--rate", type=_positive, default=1000.0, metavar="HZ", help="log rate (Hz)")
     s.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the sensor noise")
     s.add_argument("--noise-scale", type=_non_negative, default=1.0, metavar="F",
@@ -401,6 +343,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="service logs carry only encoder and drive channels")
     s.add_argument("--trip-id", default="sim-0001", help="trip id recorded in the log's metadata")
     s.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.parquet or OUT.csv")
+    _json_option(s)
     s.set_defaults(func=cmd_simulate)
 
     e = sub.add_parser("estimate", help="estimate a trip's guide friction with the twin and an EKF",
@@ -408,23 +351,25 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "of an estimation model with a sensor set, write est_* columns and "
                                    "print a JSON summary (with RMSE against true_* columns if present).")
     e.add_argument("trip", metavar="TRIP", help="trip log (.parquet, .csv or .json)")
-    e.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    e.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters the twin and EKF use")
     e.add_argument("--model", default="x5np", help="catalogue model (x1..x13, x5np) or groups, e.g. abefg")
     e.add_argument("--sensors", default="y6", help="sensor set y1..y18")
     e.add_argument("--cw-friction", choices=("twin", "estimate", "zero"), default="twin",
                    help="counterweight friction: the twin's prediction (virtual input), estimated, or zero")
     e.add_argument("-o", "--output", metavar="OUT", help="write the log with est_* columns (.parquet/.csv)")
+    e.add_argument("--json", action="store_true", help="the summary is JSON in any case (accepted for uniformity)")
     e.set_defaults(func=cmd_estimate)
 
     st = sub.add_parser("study", help="model-sensor selection study (the paper's Figure 6)",
                         description="Evaluate every applicable (model, sensor set) pair on synthetic "
                                     "trips: PBH condition, RMSE of the unknown inputs, covariance "
                                     "growth; write DIR/results.json and DIR/report.html. Resumable.")
-    st.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    st.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters of the study")
     st.add_argument("--models", help="comma-separated catalogue models (default: all)")
     st.add_argument("--sensors", help="comma-separated sensor sets (default: y1..y18)")
     st.add_argument("--trips", type=int, default=4, metavar="N", help="synthetic trips per pair")
-    st.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N", help="worker processes")
+    st.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N",
+                    help="worker processes (default: the number of CPUs)")
     st.add_argument("--out", required=True, metavar="DIR", help="output directory (resumes if it exists)")
     st.add_argument("--q0", choices=("magnitude", "engineered"), default="engineered",
                     help="Q0 of the automatic tuning: process noise on the unknown inputs (default), "
@@ -444,23 +389,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="only these tolerance groups (masses, rope, support, drive, controller, sensors)")
     st.add_argument("--frame", choices=("as-built", "stiff"), default="as-built",
                     help="machine frame: the preset's, or 20x stiffer supports (same damping ratios)")
+    _json_option(st)
     st.set_defaults(func=cmd_study)
 
     f = sub.add_parser("fmu", help="export the twin (or a family model) as an FMI 2.0 Model Exchange FMU",
                        description="Generate C code from the model's equations, compile it with the "
                                    "system C compiler and write an FMI 2.0 Model Exchange FMU whose "
                                    "states start at rest at the start height.")
-    f.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    f.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters of the FMU")
     f.add_argument("--model", default="twin",
                    help="twin (default), a catalogue model with groups a and e (x1, x5, x5np) or groups, e.g. abefg")
     f.add_argument("--start-height", type=float, metavar="H",
                    help="cabin height of the start equilibrium (m; default: the bottom landing)")
-    f.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
-    f.add_argument("--load-offset", type=_load_offset, default=(0.0, 0.0), metavar="X,Y",
-                   help="load position on the car floor from its centre (m)")
-    f.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
-                   help="rail fault (start values of the FMU's fault table), repeatable; as for simulate")
+    _load_and_fault_options(f, "rail fault (start values of the FMU's fault table), repeatable; as for simulate")
     f.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.fmu")
+    _json_option(f)
     f.set_defaults(func=cmd_fmu)
 
     sc = sub.add_parser("study-compare", help="the paper's findings across several studies' conditions",
@@ -468,15 +411,41 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "mismatch) and tabulate, per paper finding, whether each reproduces it.")
     sc.add_argument("studies", nargs="+", metavar="DIR", help="study output directories")
     sc.add_argument("--out", required=True, metavar="DIR", help="writes DIR/comparison.json and comparison.html")
+    _json_option(sc)
     sc.set_defaults(func=cmd_study_compare)
 
     w = sub.add_parser("warmup", help="generate and compile the twin and the default estimation model (numba cache)")
+
+    w.add_argument("--models", default="x5np", metavar="M,...",
+                   help="estimation models to compile besides the twin (catalogue names or groups)")
+    _json_option(w)
     w.set_defaults(func=cmd_warmup)
+
+    sch = sub.add_parser("schema", help="print (or write) the JSON Schema of the trip-log format",
+                         description="The versioned JSON Schema of a trip log's JSON form, generated from "
+                                     "liftcore.io (docs/trip-log.schema.json is its published copy).")
+    sch.add_argument("-o", "--output", metavar="PATH", help="write it to PATH instead of stdout")
+    sch.set_defaults(func=cmd_schema)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every (sub)command's parser: options' defaults in their help."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def _json_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
 def build_parser(extra: Sequence[Callable[[argparse._SubParsersAction], None]] = ()) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="liftmon", description="Guide-rail condition monitoring for lift fleets.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = argparse.ArgumentParser(prog="liftmon", description="Guide-rail condition monitoring for lift fleets.",
+                                     formatter_class=HelpFormatter)
+    parser.add_argument("--version", action="version", version=f"liftmon {__version__}",
+                        help="print the installed version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     register(sub)
     for reg in extra:
         reg(sub)

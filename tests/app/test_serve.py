@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.cli import upload_file
+from app.client import upload_file
 from tests.app.factories import trip_bytes
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -38,7 +38,7 @@ def served(tmp_path):
                 "LIFTMON_RECONCILE_INTERVAL_S": "1", "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"})
     log = (tmp_path / "serve.log").open("wb")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--workers", "2",
-                             "--demo", "--demo-trips", "3"],
+                             "--demo", "--demo-trips", "3", "--demo-installations", "4"],
                             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:

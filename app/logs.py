@@ -41,7 +41,9 @@ def log_config(level: str = "info", fmt: str = "text") -> dict[str, Any]:
         "formatters": {"text": {"format": TEXT_FORMAT}, "json": {"()": "app.logs.JsonFormatter"}},
         "handlers": {"stderr": {"class": "logging.StreamHandler", "formatter": fmt, "stream": "ext://sys.stderr"}},
         "root": {"level": level, "handlers": ["stderr"]},
-        "loggers": {name: dict(passthrough) for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "huey")},
+        "loggers": {**{name: dict(passthrough) for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "huey")},
+                    # a line per request of the upload client and per alembic plugin is noise at info
+                    **{name: {"level": "WARNING"} for name in ("httpx", "httpcore", "alembic.runtime.plugins")}},
     }
 
 

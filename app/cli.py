@@ -210,11 +210,13 @@ class _Workers(threading.Thread):
 def _seed_demo(settings, args: argparse.Namespace) -> None:
     """For `serve --demo`: once the API answers, create an admin key for tenant 'demo' (printed once)
     and seed the demo fleet through the HTTP API, like `liftmon demo`."""
-    from app.demo import demo_admin_key, seed_demo, wait_until_up
+    from app.client import wait_until_ready
+    from app.demo import demo_admin_key, seed_demo
 
     url = f"http://{args.host or settings.host}:{args.port or settings.port}"
     try:
-        wait_until_up(url, timeout_s=60)
+        if not wait_until_ready(url, path="/healthz", timeout_s=60):
+            raise TimeoutError(f"the API at {url} did not answer within 60 s")
         key = demo_admin_key(settings)
         print(f"\ndemo tenant admin key (shown once): {key}\nAPI docs: {url}/docs   fleet: {url}/api/v1/fleet\n",
               flush=True)

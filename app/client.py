@@ -47,6 +47,24 @@ def upload_file(client: httpx.Client, url: str, installation: int, path: Path, *
     return 0, {"detail": "unreachable"}  # pragma: no cover
 
 
+def wait_until_ready(url: str, *, path: str = "/readyz", timeout_s: float = 60.0,
+                     alive: Callable[[], bool] | None = None, interval_s: float = 0.2) -> bool:
+    """Poll ``url + path`` until it answers 200: True then; False after ``timeout_s``, or as soon as
+    ``alive()`` (e.g. "the server process still runs") is False. The one readiness wait of the CLI,
+    the tests and the benchmarks."""
+    deadline = time.monotonic() + timeout_s
+    while alive is None or alive():
+        try:
+            if httpx.get(f"{url.rstrip('/')}{path}", timeout=2).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(interval_s)
+    return False
+
+
 @dataclass(frozen=True)
 class UploadOutcome:
     """One file's upload: ``status`` 202 when stored (``created`` False: it already was), 0 when the

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime as dt
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -34,20 +33,6 @@ DEMO_FLEET = (
     DemoInstallation("midrise-healthy", "mid-rise", threshold_n=20.0),
     DemoInstallation("midrise-joint-15", "mid-rise", ("joint:15.0:2.0",), threshold_n=20.0),
 )
-
-
-def wait_until_up(url: str, timeout_s: float = 60.0, path: str = "/healthz") -> None:
-    """Return once ``url + path`` answers 200; TimeoutError after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            if httpx.get(f"{url.rstrip('/')}{path}", timeout=2).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{url}{path} did not answer within {timeout_s:g} s")
-        time.sleep(0.2)
 
 
 def _installation(client: httpx.Client, base: str, inst: DemoInstallation, threshold: float | None) -> dict:

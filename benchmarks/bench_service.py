@@ -191,7 +191,7 @@ class Server:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout: float = 90.0) -> None:
-        import httpx
+        from app.client import wait_until_ready
 
         self.log_path = self.data_dir / "uvicorn.log"
         for _attempt in range(3):  # the ephemeral port may be taken between probe and bind
@@ -203,14 +203,8 @@ class Server:
                  "--no-access-log"],
                 cwd=self.checkout, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             log.close()
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline and self.proc.poll() is None:
-                try:
-                    if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
-                        return
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.2)
+            if wait_until_ready(self.url, timeout_s=timeout, alive=lambda: self.proc.poll() is None):
+                return
             tail = self.log_path.read_text(errors="replace")[-2000:]
             self.stop()
             if "address already in use" not in tail.lower():

@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.client import upload_file
+from app.client import upload_file, wait_until_ready
 from tests.app.factories import trip_bytes
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,16 +42,9 @@ def served(tmp_path):
                             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, (tmp_path / "serve.log").read_text()
-            assert time.monotonic() < deadline, "serve did not become ready"
-            time.sleep(0.3)
+        ready = wait_until_ready(url, timeout_s=90, alive=lambda: proc.poll() is None, interval_s=0.3)
+        assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+        assert ready, "serve did not become ready"
         yield url, env, proc, tmp_path / "serve.log"
     finally:
         if proc.poll() is None:

@@ -2,7 +2,8 @@
 
 ``register(subparsers)`` adds them to a parser; every command sets ``func`` and returns an exit
 status. :func:`main` (the ``liftmon`` console script, also ``python -m app.cli``) composes them with
-liftcore's domain commands (simulate, estimate, study, warmup).
+liftcore's domain commands (simulate, estimate, study, warmup). The commands parse and call: the
+upload client is :mod:`app.client`, the demo fleet :mod:`app.demo`, logging :mod:`app.logs`.
 """
 
 from __future__ import annotations

@@ -15,13 +15,28 @@ from tqdm import tqdm
 PIPE_INTERVAL_S = 30.0
 
 
+class _Lines:
+    """A stream for tqdm off a terminal: each redraw (``\\r`` + status) becomes one line of its own."""
+
+    def __init__(self, stream: TextIO):
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        text = text.replace("\r", "").rstrip("\n")
+        if text.strip():
+            self.stream.write(text + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
 def progress_bar(total: int, desc: str, *, unit: str = "it", stream: TextIO | None = None,
                  disable: bool = False) -> tqdm:
     """A tqdm bar of ``total`` steps; ``bar.update(n)``, ``bar.set_postfix_str(note)``, ``bar.close()``."""
     stream = stream or sys.stderr
     tty = hasattr(stream, "isatty") and stream.isatty()
-    return tqdm(total=total, desc=desc, unit=unit, file=stream, dynamic_ncols=tty, disable=disable,
-                mininterval=0.1 if tty else PIPE_INTERVAL_S, ascii=not tty)
+    return tqdm(total=total, desc=desc, unit=unit, file=stream if tty else _Lines(stream), dynamic_ncols=tty,
+                disable=disable, mininterval=0.1 if tty else PIPE_INTERVAL_S, ascii=not tty)
 
 
 def study_progress(desc: str = "study", **kwargs):

@@ -1,4 +1,5 @@
-"""``liftmon`` command line: the domain commands (simulate, estimate, study, fmu, warmup).
+"""``liftmon`` command line: the domain commands (simulate, estimate, study, study-compare, fmu, warmup,
+schema). They parse arguments and call the library (summaries: :mod:`liftcore.summary`).
 
 The service commands (serve, worker, upload, ...) live in ``app.cli``, which composes these with its
 own; ``liftcore`` never imports ``app``. Wrong arguments exit with status 2 and a message naming

@@ -99,11 +99,15 @@ class PairRecord:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PairRecord":
+        """A record from its JSON form; fields this version does not know (a results.json of another
+        version, read by ``study-compare``) are left out, a missing required one is an error."""
         names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"a study pair record has unknown fields {sorted(unknown)}")
-        return cls(**d)
+        required = {f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+        missing = required - set(d)
+        if missing:
+            raise ValueError(f"a study pair record lacks {', '.join(sorted(missing))}: {dict(list(d.items())[:4])}")
+        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 # liftmon service image: the API (`liftmon serve --workers 0`), the workers (`liftmon worker`) and the
 # migration step (`liftmon migrate`) all run from it; docker-compose.yml builds it. Everything is
 # installed and the twin and the default estimation model are compiled at build time, so a container
-# starts serving in seconds and nothing is installed when it starts.
+# starts serving in seconds and nothing is installed when it starts. Every compiled-code cache (ours and
+# numba's) is under /opt/liftmon-cache, writable by the unprivileged user the services run as.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -10,6 +11,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OPENBLAS_NUM_THREADS=1 \
     LIFTMON_CACHE_DIR=/opt/liftmon-cache \
+    NUMBA_CACHE_DIR=/opt/liftmon-cache/numba \
     LIFTMON_DATA_DIR=/data
 
 # gcc: `liftmon fmu` compiles the FMU's C code (numba itself needs no compiler)

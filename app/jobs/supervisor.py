@@ -156,6 +156,7 @@ class Supervisor:
         self.force = threading.Event()
         self.signal_name = ""
         self._server = None  # uvicorn.Server when the API runs in this process
+        self.log_config: dict | None = None  # app.logs' configuration, handed to uvicorn
         self._api_thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
 
@@ -180,7 +181,7 @@ class Supervisor:
 
         if self.api_processes == 1:
             config = uvicorn.Config("app.main:create_app", factory=True, host=self.host, port=self.port,
-                                    log_level=self.settings.log_level,
+                                    log_level=self.settings.log_level, log_config=self.log_config,
                                     timeout_graceful_shutdown=max(1, int(self.shutdown_timeout_s * 0.8)))
             self._server = uvicorn.Server(config)
             # not the main thread: uvicorn then leaves the signal handlers to us
@@ -273,9 +274,11 @@ class Supervisor:
 
 
 def serve(settings: Settings, *, host: str, port: int, workers: int, api_processes: int,
-          shutdown_timeout_s: float, env: dict[str, str]) -> int:
-    return Supervisor(settings, host=host, port=port, workers=workers, api_processes=api_processes,
-                      shutdown_timeout_s=shutdown_timeout_s, env=env).run()
+          shutdown_timeout_s: float, env: dict[str, str], log_config: dict | None = None) -> int:
+    sup = Supervisor(settings, host=host, port=port, workers=workers, api_processes=api_processes,
+                     shutdown_timeout_s=shutdown_timeout_s, env=env)
+    sup.log_config = log_config
+    return sup.run()
 
 
 # -- one API child process (--api-processes > 1) ----------------------------------------------------------
@@ -298,9 +301,12 @@ def _api_child(argv: Sequence[str] | None = None) -> int:
     watch = attach_to_supervisor(args.supervisor_pid)
     if watch.orphaned():
         return 0
+    from app.logs import configure
+
     settings = get_settings()
     server = uvicorn.Server(uvicorn.Config("app.main:create_app", factory=True, fd=args.fd,
                                            log_level=settings.log_level,
+                                           log_config=configure(settings.log_level, settings.log_format),
                                            timeout_graceful_shutdown=max(1, int(args.shutdown_timeout * 0.8))))
 
     def orphan() -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.cli import upload_file
+from app.client import upload_file, wait_until_ready
 from tests.app.factories import trip_bytes
 from tests.app.processes import kill_all, service_processes
 
@@ -39,20 +39,13 @@ def served(tmp_path):
                 "LIFTMON_RECONCILE_INTERVAL_S": "1", "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"})
     log = (tmp_path / "serve.log").open("wb")
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--workers", "2",
-                             "--demo", "--demo-trips", "3"],
+                             "--demo", "--demo-trips", "3", "--demo-installations", "4"],
                             cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, (tmp_path / "serve.log").read_text()
-            assert time.monotonic() < deadline, "serve did not become ready"
-            time.sleep(0.3)
+        ready = wait_until_ready(url, timeout_s=90, alive=lambda: proc.poll() is None, interval_s=0.3)
+        assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+        assert ready, "serve did not become ready"
         yield url, env, proc, tmp_path / "serve.log"
     finally:
         if proc.poll() is None:

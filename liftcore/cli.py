@@ -527,7 +527,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                      "bind the mapping, run a short smoke simulation in a child process with "
                                      "a wall-time and memory limit, and say what is missing for use as a twin. "
                                      "Exit status 0 if usable.")
-    fc.add_argument("fmu", metavar="FMU")
+    fc.add_argument("fmu", metavar="FMU", help="the FMU file (.fmu) to check")
     fc.add_argument("--mapping", metavar="M", help="mapping JSON (liftcore/fmi/mapping.schema.json); default: "
                                                    "FMU names that are liftmon quantities")
     fc.add_argument("--kind", choices=("me", "cs"), help="kind to check if the FMU offers both (default: cs)")

@@ -31,11 +31,13 @@ file format; in a CSV written by :func:`write_csv` row ``k`` is on line ``k + 3`
 
 from __future__ import annotations
 
+import array
 import csv
 import io as _io
 import json
 import math
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -69,6 +71,9 @@ __all__ = [
     "TripMeta",
     "TripLog",
     "Format",
+    "Limits",
+    "DEFAULT_LIMITS",
+    "detect_format",
     "channel_spec",
     "schema_markdown",
     "validate",
@@ -286,6 +291,70 @@ class TripLogError(ValueError):
         """Build an error holding one :class:`Problem`."""
         return cls([Problem(channel, row, message)])
 
+
+
+# ----------------------------------------------------------------------------------------------
+# Limits
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what a reader accepts, checked before the data is materialised.
+
+    The Parquet reader checks them from the file's footer (row count, columns, their types and
+    declared uncompressed sizes) before it decodes a page; the CSV reader checks them row by row
+    while it streams; the JSON reader counts separators before parsing. So the memory a read takes
+    is bounded by a small multiple of ``max_cells * 8`` bytes (the float64 table it returns),
+    whatever the input claims or contains.
+
+    Parameters
+    ----------
+    max_rows : int
+        Samples of one trip.
+    max_columns : int
+        Columns of one trip.
+    max_cells : int
+        ``rows * columns``: the float64 table of an accepted trip is at most ``8 * max_cells`` bytes.
+    max_cell_chars : int
+        Characters of one CSV cell (a float64 needs at most 24; the rest is slack for whitespace).
+    max_line_chars : int
+        Characters of one CSV line other than the metadata line.
+    max_meta_chars : int
+        Characters of the metadata (the CSV meta line, the Parquet schema metadata).
+    max_depth : int
+        Nesting of JSON objects and arrays (the trip body needs 3; ``meta.extra`` may nest further).
+    max_duration_s : float
+        ``rows / rate_hz``: a lift trip lasts minutes. A content limit, checked by :func:`validate`
+        (the readers bound memory by rows and values alone).
+    """
+
+    max_rows: int = 1_000_000
+    max_columns: int = 64
+    max_cells: int = 8_000_000
+    max_cell_chars: int = 64
+    max_line_chars: int = 8192
+    max_meta_chars: int = 65536
+    max_depth: int = 32
+    max_duration_s: float = 3600.0
+
+    def check_shape(self, n_rows: int, n_columns: int) -> None:
+        """Raise :class:`TripLogError` when a table of this shape exceeds a limit."""
+        if n_columns > self.max_columns:
+            raise TripLogError(f"trip log has {n_columns} columns; at most {self.max_columns} are accepted")
+        if n_rows > self.max_rows:
+            raise TripLogError(f"trip log has {n_rows} rows; at most {self.max_rows} are accepted")
+        if n_rows * n_columns > self.max_cells:
+            raise TripLogError(f"trip log has {n_rows} rows x {n_columns} columns = {n_rows * n_columns} values; "
+                               f"at most {self.max_cells} are accepted")
+
+    def max_rows_for(self, n_columns: int) -> int:
+        """The most rows a table of ``n_columns`` may have."""
+        return min(self.max_rows, self.max_cells // max(n_columns, 1))
+
+
+#: The limits the readers apply unless given others.
+DEFAULT_LIMITS = Limits()
 
 # ----------------------------------------------------------------------------------------------
 # Metadata
@@ -545,7 +614,7 @@ def _fmt(x: float) -> str:
     return repr(round(float(x), 3)) if abs(x) >= 1e-3 else f"{x:.3g}"
 
 
-def validate(log: TripLog) -> None:
+def validate(log: TripLog, limits: Limits = DEFAULT_LIMITS) -> None:
     """Check a trip log against the schema and its metadata; raise on any problem.
 
     Checks, each reported once per channel at its first offending row:
@@ -557,7 +626,8 @@ def validate(log: TripLog) -> None:
     * ``t`` strictly increasing;
     * the median time step matches ``1 / meta.rate_hz`` within 1 %;
     * no gaps: a step longer than ``1.5 / rate_hz`` is one. Gaps are not reported when the rate
-      already mismatches, since then every step would be one.
+      already mismatches, since then every step would be one;
+    * the trip lasts at most ``limits.max_duration_s`` (rows / rate_hz, and the span of ``t``).
 
     Raises
     ------
@@ -598,6 +668,14 @@ def validate(log: TripLog) -> None:
 
     if "t" in log.columns and n >= 2 and np.isfinite(log["t"]).all():
         problems.extend(_time_problems(log["t"], log.meta.rate_hz))
+        span = float(log["t"][-1] - log["t"][0])
+    else:
+        span = 0.0
+    duration = max(n / log.meta.rate_hz, span)
+    if duration > limits.max_duration_s:
+        problems.append(Problem("t", None, f"trip lasts {duration:.6g} s ({n} rows at rate_hz "
+                                           f"{_fmt(log.meta.rate_hz)}); at most {limits.max_duration_s:g} s "
+                                           "are accepted"))
     if problems:
         raise TripLogError(problems)
 
@@ -695,36 +773,93 @@ def _encode_parquet(log: TripLog, fh: IO[bytes]) -> None:
     pq.write_table(_to_table(log), fh, compression="zstd")
 
 
-def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None) -> TripLog:
+#: Footer check: a numeric column chunk decodes to about 8 bytes per row (PLAIN) or less
+#: (dictionary + indices); a chunk declaring more than this per row plus slack is not one.
+_PARQUET_BYTES_PER_ROW = 24
+_PARQUET_CHUNK_SLACK = 1 << 20
+
+
+def _parquet_meta(pf: pq.ParquetFile, limits: Limits) -> Any:
+    raw = (pf.schema_arrow.metadata or {}).get(META_KEY.encode())
+    if raw is not None and len(raw) > limits.max_meta_chars:
+        raise TripLogError(f"Parquet '{META_KEY}' metadata has {len(raw)} bytes; at most "
+                           f"{limits.max_meta_chars} are accepted")
+    return raw
+
+
+def _numeric_arrow(typ: pa.DataType) -> bool:
+    if pa.types.is_dictionary(typ):
+        typ = typ.value_type
+    return pa.types.is_floating(typ) or pa.types.is_integer(typ) or pa.types.is_null(typ)
+
+
+def _check_parquet_footer(pf: pq.ParquetFile, limits: Limits) -> list[str]:
+    """Check shape, types and declared sizes from the footer alone; returns the column names."""
+    md = pf.metadata
+    schema = pf.schema_arrow
+    names = list(schema.names)
+    limits.check_shape(md.num_rows, len(names))
+    if md.num_columns != len(names):  # nested columns have several leaves per field
+        nested = [f.name for f in schema if pa.types.is_nested(f.type)]
+        raise TripLogError([Problem(n, None, "column is nested; expected numbers (float64)") for n in nested]
+                           or "Parquet schema has nested columns; expected one float64 column per channel")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise TripLogError([Problem(n, None, "column appears more than once") for n in dup])
+    bad = [Problem(f.name, None, f"column has Arrow type {f.type}, expected numbers (float64)")
+           for f in schema if not _numeric_arrow(f.type)]
+    if bad:
+        raise TripLogError(bad)
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        for j in range(rg.num_columns):
+            declared = rg.column(j).total_uncompressed_size
+            if declared > _PARQUET_BYTES_PER_ROW * rg.num_rows + _PARQUET_CHUNK_SLACK:
+                raise TripLogError.single(names[j], (
+                    f"row group {g} declares {declared} bytes uncompressed for {rg.num_rows} rows; "
+                    f"a numeric column needs at most about {8 * rg.num_rows} (a compression bomb?)"))
+    return names
+
+
+def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None,
+                    limits: Limits = DEFAULT_LIMITS) -> TripLog:
     try:
         # One file, read on this thread: the service parses uploads on its own thread pool, and
         # pq.read_table's dataset machinery and worker threads cost more than they save here.
-        with pq.ParquetFile(source) as pf:
-            table = pf.read(use_threads=False)
+        pf = pq.ParquetFile(source)  # reads the footer only
     except (pa.ArrowException, OSError) as e:
         if isinstance(e, (FileNotFoundError, PermissionError, IsADirectoryError)):
             raise
         raise TripLogError(f"not a readable Parquet file: {e}") from None
-    if meta is None:
-        raw = (table.schema.metadata or {}).get(META_KEY.encode())
-        if raw is None:
-            raise TripLogError(f"Parquet file has no '{META_KEY}' schema metadata and no metadata was passed")
-        meta = raw
-    names = table.column_names
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise TripLogError([Problem(n, None, "column appears more than once") for n in dup])
-    columns: dict[str, np.ndarray] = {}
-    for name, col in zip(names, table.columns):
-        typ = col.type
-        if pa.types.is_floating(typ) or pa.types.is_integer(typ) or pa.types.is_null(typ):
-            # Nulls become NaN so that validate() reports them as missing values.
-            if typ != pa.float64() or col.null_count:
-                col = col.cast(pa.float64())
-            columns[name] = col.to_numpy(zero_copy_only=False)
-        else:
-            raise TripLogError.single(name, f"column has Arrow type {typ}, expected numbers (float64)")
-    return TripLog(_coerce_meta(meta), columns)
+    with pf:
+        if meta is None:
+            meta = _parquet_meta(pf, limits)
+            if meta is None:
+                raise TripLogError(f"Parquet file has no '{META_KEY}' schema metadata and no metadata was passed")
+        meta = _coerce_meta(meta)
+        names = _check_parquet_footer(pf, limits)
+        n = pf.metadata.num_rows
+        # Filled row group by row group: at most one decoded row group besides the result.
+        out = {name: np.empty(n, dtype=np.float64) for name in names}
+        at = 0
+        try:
+            for g in range(pf.metadata.num_row_groups):
+                table = pf.read_row_group(g, use_threads=False)
+                k = table.num_rows
+                if at + k > n:
+                    raise TripLogError(f"Parquet row group {g} holds more rows than the footer declares ({n})")
+                for name, col in zip(names, table.columns):
+                    # Nulls become NaN so that validate() reports them as missing values.
+                    if col.type != pa.float64() or col.null_count:
+                        col = col.cast(pa.float64())
+                    out[name][at:at + k] = col.to_numpy(zero_copy_only=False)
+                at += k
+                del table
+        except (pa.ArrowException, OSError) as e:
+            raise TripLogError(f"not a readable Parquet file: {e}") from None
+        if at != n:
+            raise TripLogError(f"Parquet file holds {at} rows, its footer declares {n}")
+    return TripLog(meta, out)
 
 
 def write_parquet(log: TripLog, path: str | os.PathLike[str]) -> None:
@@ -732,7 +867,8 @@ def write_parquet(log: TripLog, path: str | os.PathLike[str]) -> None:
     _atomic_write(path, lambda fh: _encode_parquet(log, fh))
 
 
-def read_parquet(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+def read_parquet(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None,
+                 limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a Parquet trip log (structure checked, content not validated).
 
     Parameters
@@ -745,9 +881,10 @@ def read_parquet(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any
     Raises
     ------
     TripLogError
-        If the file is not Parquet, has no usable metadata or a non-numeric column.
+        If the file is not Parquet, has no usable metadata, a non-numeric column or exceeds
+        ``limits`` (checked from the footer, before any page is decoded).
     """
-    return _decode_parquet(os.fspath(path), meta)
+    return _decode_parquet(os.fspath(path), meta, limits)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -778,55 +915,106 @@ def _encode_csv(log: TripLog, fh: IO[bytes]) -> None:
         fh.write(piece.encode("utf-8"))
 
 
-def _parse_csv_column(name: str, cells: Sequence[str]) -> np.ndarray:
-    raw = np.asarray(cells, dtype=np.str_)
-    raw = np.char.strip(raw)
-    empty = raw == ""
-    if empty.any():
-        # An empty cell is a missing value; validate() reports it as NaN.
-        raw = np.where(empty, "nan", raw)
+def _csv_cell(name: str, cell: str, row: int) -> float:
+    text = cell.strip()
+    if not text:  # an empty cell is a missing value; validate() reports it as NaN
+        return math.nan
     try:
-        return raw.astype(np.float64)
+        return float(text)
     except ValueError:
-        for k, s in enumerate(raw.tolist()):
-            try:
-                float(s)
-            except ValueError:
-                raise TripLogError.single(name, f"cannot parse {s!r} as a number", row=k) from None
-        raise  # pragma: no cover - numpy and float() disagree
+        shown = text if len(text) <= 40 else text[:40] + "..."
+        raise TripLogError.single(name, f"cannot parse {shown!r} as a number", row=row) from None
 
 
-def _decode_csv(text: str, meta: TripMeta | Mapping[str, Any] | None) -> TripLog:
-    # Only \n, \r\n and \r end a line; str.splitlines() would also split on U+2028 and others.
-    body = text
+def _checked_lines(stream: IO[str], limits: Limits) -> Iterator[str]:
+    """The lines of a text stream, each checked against ``max_line_chars`` before csv sees it.
+    ``readline`` reads at most one line more than allowed, so an endless line costs no memory."""
+    k = 0
+    while True:
+        line = stream.readline(limits.max_line_chars + 2)
+        if not line:
+            return
+        if len(line) > limits.max_line_chars and not line.endswith(("\n", "\r")):
+            raise TripLogError(f"CSV line {k + 1} of the table is longer than {limits.max_line_chars} characters")
+        k += 1
+        yield line
+
+
+def _decode_csv(data: bytes | str, meta: TripMeta | Mapping[str, Any] | None,
+                limits: Limits = DEFAULT_LIMITS) -> TripLog:
+    """Stream a CSV: the rows go into one float64 buffer as they are read, checked against
+    ``limits`` (line length, cell length, row count, values, duration) on the way."""
+    # newline="": only \n, \r\n and \r end a line (str.splitlines() would also split on U+2028).
+    if isinstance(data, str):
+        stream: IO[str] = _io.StringIO(data, newline="")
+    else:
+        stream = _io.TextIOWrapper(_io.BytesIO(data), encoding="utf-8-sig", newline="")
+    try:
+        return _stream_csv(stream, meta, limits)
+    except UnicodeDecodeError as e:
+        raise TripLogError(f"CSV is not UTF-8 text: {e}") from None
+    except csv.Error as e:
+        raise TripLogError(f"not a readable CSV table: {e}") from None
+
+
+def _stream_csv(stream: IO[str], meta: TripMeta | Mapping[str, Any] | None, limits: Limits) -> TripLog:
+    first = stream.readline(limits.max_meta_chars + len(CSV_META_PREFIX) + 2)
     file_meta: str | None = None
-    if text.startswith(CSV_META_PREFIX):
-        first, _, body = text.partition("\n")
+    pending: list[str] = []
+    if first.startswith(CSV_META_PREFIX):
+        if not first.endswith(("\n", "\r")) and len(first) > limits.max_meta_chars:
+            raise TripLogError(f"CSV metadata line is longer than {limits.max_meta_chars} characters")
         file_meta = first[len(CSV_META_PREFIX):].strip()
+    elif first:
+        if len(first) > limits.max_line_chars and not first.endswith(("\n", "\r")):
+            raise TripLogError(f"CSV line 1 of the table is longer than {limits.max_line_chars} characters")
+        pending.append(first)
     if meta is None:
         if file_meta is None:
             raise TripLogError(f"CSV has no '{CSV_META_PREFIX} {{...}}' first line and no metadata was passed")
         meta = file_meta
-    reader = csv.reader(_io.StringIO(body, newline=""))
+    meta = _coerce_meta(meta)
+
+    def lines() -> Iterator[str]:
+        yield from pending
+        yield from _checked_lines(stream, limits)
+
+    reader = csv.reader(lines())
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         raise TripLogError("CSV has no header row") from None
     if not all(header):
-        raise TripLogError(f"CSV header has an empty column name: {header!r}")
+        raise TripLogError(f"CSV header has an empty column name: {header[:limits.max_columns]!r}")
+    ncols = len(header)
+    limits.check_shape(0, ncols)
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise TripLogError([Problem(h, None, "column appears more than once") for h in dup])
-    rows = []
+    max_rows = limits.max_rows_for(ncols)
+    values = array.array("d")
+    n = 0
     for row in reader:
         if not row:  # blank line (e.g. a trailing one)
             continue
-        if len(row) != len(header):
-            raise TripLogError([Problem("", len(rows), f"has {len(row)} fields, the header has {len(header)}")])
-        rows.append(row)
-    by_col = list(zip(*rows)) if rows else [()] * len(header)
-    columns = {name: _parse_csv_column(name, cells) for name, cells in zip(header, by_col)}
-    return TripLog(_coerce_meta(meta), columns)
+        if len(row) != ncols:
+            raise TripLogError([Problem("", n, f"has {len(row)} fields, the header has {ncols}")])
+        if max(map(len, row)) > limits.max_cell_chars:
+            j = next(j for j, c in enumerate(row) if len(c) > limits.max_cell_chars)
+            raise TripLogError.single(header[j], f"cell of {len(row[j])} characters; at most "
+                                                 f"{limits.max_cell_chars} are accepted", row=n)
+        if n >= max_rows:
+            limits.check_shape(n + 1, ncols)  # raises, naming the limit
+        mark = len(values)
+        try:
+            values.extend(map(float, row))
+        except ValueError:  # an empty cell (NaN) or one that is not a number (named)
+            del values[mark:]
+            values.extend(_csv_cell(name, c, n) for name, c in zip(header, row))
+        n += 1
+    table = np.frombuffer(values, dtype=np.float64).reshape(n, ncols) if n else np.empty((0, ncols))
+    columns = {name: table[:, j] for j, name in enumerate(header)}
+    return TripLog(meta, columns)
 
 
 def write_csv(log: TripLog, path: str | os.PathLike[str]) -> None:
@@ -834,7 +1022,8 @@ def write_csv(log: TripLog, path: str | os.PathLike[str]) -> None:
     _atomic_write(path, lambda fh: _encode_csv(log, fh))
 
 
-def read_csv(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+def read_csv(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None,
+             limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a CSV trip log (structure checked, content not validated).
 
     A file without the ``# liftmon.meta:`` first line is a plain table (header + rows) and needs
@@ -843,11 +1032,12 @@ def read_csv(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | 
     Raises
     ------
     TripLogError
-        On missing metadata, ragged rows or a cell that is not a number (naming column and row).
+        On missing metadata, ragged rows, a cell that is not a number (naming column and row) or
+        a table beyond ``limits`` (checked while streaming).
     """
     with open(path, "rb") as fh:
         data = fh.read()
-    return _decode_csv(_decode_text(data, "CSV"), meta)
+    return _decode_csv(data, meta, limits)
 
 
 def _decode_text(data: bytes, what: str) -> str:
@@ -866,11 +1056,48 @@ def _encode_json(log: TripLog, fh: IO[bytes]) -> None:
     fh.write(json.dumps(log.to_dict(), separators=(",", ":")).encode("utf-8"))
 
 
-def _decode_json(data: bytes, meta: TripMeta | Mapping[str, Any] | None) -> TripLog:
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        dup = sorted({k for k, _ in pairs if k in seen or seen.add(k)})
+        raise TripLogError([Problem(k, None, "key appears more than once in a JSON object") for k in dup])
+    return out
+
+
+def _depth(value: Any, limit: int, depth: int = 1) -> int:
+    """Nesting depth of parsed JSON, stopping as soon as it passes ``limit``."""
+    if depth > limit:
+        return depth
+    if isinstance(value, dict):
+        return max((_depth(v, limit, depth + 1) for v in value.values() if isinstance(v, (dict, list))),
+                   default=depth)
+    if isinstance(value, list):
+        return max((_depth(v, limit, depth + 1) for v in value if isinstance(v, (dict, list))), default=depth)
+    return depth
+
+
+def _decode_json(data: bytes, meta: TripMeta | Mapping[str, Any] | None,
+                 limits: Limits = DEFAULT_LIMITS) -> TripLog:
+    # Every value of the table but the last of each column is followed by a comma: counting them
+    # (in C, no copy) bounds the table before any Python object is made.
+    if data.count(b",") > limits.max_cells + limits.max_columns + 10_000:
+        raise TripLogError(f"JSON holds more than {limits.max_cells} values; at most {limits.max_cells} "
+                           "are accepted")
     try:
-        obj = json.loads(_decode_text(data, "JSON"))
+        obj = json.loads(_decode_text(data, "JSON"), object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as e:
         raise TripLogError(f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise TripLogError(f"JSON is nested too deeply; at most {limits.max_depth} levels are accepted") from None
+    except ValueError as e:  # e.g. an integer literal beyond int_max_str_digits
+        raise TripLogError(f"not valid JSON: {e}") from None
+    if _depth(obj, limits.max_depth) > limits.max_depth:
+        raise TripLogError(f"JSON is nested more than {limits.max_depth} levels deep")
+    if isinstance(obj, Mapping) and isinstance(obj.get("columns"), Mapping):
+        cols = obj["columns"]
+        lengths = [len(v) for v in cols.values() if isinstance(v, list)]
+        limits.check_shape(max(lengths, default=0), len(cols))
     return TripLog.from_dict(obj, meta=meta)
 
 
@@ -879,10 +1106,11 @@ def write_json(log: TripLog, path: str | os.PathLike[str]) -> None:
     _atomic_write(path, lambda fh: _encode_json(log, fh))
 
 
-def read_json(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+def read_json(path: str | os.PathLike[str], meta: TripMeta | Mapping[str, Any] | None = None,
+              limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a JSON trip log (structure checked, content not validated); ``null`` reads as NaN."""
     with open(path, "rb") as fh:
-        return _decode_json(fh.read(), meta)
+        return _decode_json(fh.read(), meta, limits)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -910,17 +1138,23 @@ def _fmt_from_path(path: str | os.PathLike[str]) -> Format:
                            f"{ext!r}; use one of {sorted(_EXTENSIONS)} or pass fmt") from None
 
 
-def _sniff(data: bytes) -> Format:
-    """Guess the format of raw bytes: Parquet magic, a JSON object, otherwise CSV."""
+#: A UTF-8 byte-order mark and whitespace, which may precede a JSON object or a CSV.
+_LEAD = re.compile(rb"(?:\xef\xbb\xbf)?[ \t\r\n]*")
+
+
+def detect_format(data: bytes) -> Format:
+    """The format of raw bytes: Parquet magic, a JSON object (after an optional UTF-8 byte-order
+    mark and any whitespace), otherwise CSV. The one place that decides; the readers and the
+    service both use it, so what is stored as JSON is what parses as JSON."""
     if data[:4] == b"PAR1":
         return "parquet"
-    if data.lstrip(b"\xef\xbb\xbf \t\r\n")[:1] == b"{":
-        return "json"
-    return "csv"
+    start = _LEAD.match(data).end()  # no copy of the body, however much whitespace leads it
+    return "json" if data[start:start + 1] == b"{" else "csv"
 
 
 def read_trip_bytes(data: bytes, fmt: Format | None = None,
-                    meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+                    meta: TripMeta | Mapping[str, Any] | None = None,
+                    limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a trip log from bytes (e.g. an HTTP upload body); content is not validated.
 
     Parameters
@@ -928,17 +1162,19 @@ def read_trip_bytes(data: bytes, fmt: Format | None = None,
     data : bytes
         The file contents.
     fmt : {"parquet", "csv", "json"}, optional
-        Format; guessed from the content when omitted (Parquet magic, JSON object, else CSV).
+        Format; :func:`detect_format` when omitted.
     meta : TripMeta or mapping, optional
         Metadata taking precedence over the one in the data (required if the data has none).
+    limits : Limits
+        Bounds checked before the table is materialised (:class:`Limits`).
     """
     data = bytes(data)
-    fmt = _sniff(data) if fmt is None else _check_fmt(fmt)
+    fmt = detect_format(data) if fmt is None else _check_fmt(fmt)
     if fmt == "parquet":
-        return _decode_parquet(pa.BufferReader(data), meta)
+        return _decode_parquet(pa.BufferReader(data), meta, limits)
     if fmt == "csv":
-        return _decode_csv(_decode_text(data, "CSV"), meta)
-    return _decode_json(data, meta)
+        return _decode_csv(data, meta, limits)
+    return _decode_json(data, meta, limits)
 
 
 def write_trip_bytes(log: TripLog, fmt: Format) -> bytes:
@@ -949,7 +1185,7 @@ def write_trip_bytes(log: TripLog, fmt: Format) -> bytes:
 
 
 def read_trip(path_or_bytes: str | os.PathLike[str] | bytes, fmt: Format | None = None,
-              meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+              meta: TripMeta | Mapping[str, Any] | None = None, limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a trip log from a path (format from the extension unless ``fmt``) or from bytes.
 
     Only structure is checked; call :func:`validate` or use :func:`load_trip` to check content.
@@ -961,10 +1197,10 @@ def read_trip(path_or_bytes: str | os.PathLike[str] | bytes, fmt: Format | None 
         propagates unchanged.
     """
     if isinstance(path_or_bytes, (bytes, bytearray, memoryview)):
-        return read_trip_bytes(bytes(path_or_bytes), fmt, meta)
+        return read_trip_bytes(bytes(path_or_bytes), fmt, meta, limits)
     fmt = _fmt_from_path(path_or_bytes) if fmt is None else _check_fmt(fmt)
     reader = {"parquet": read_parquet, "csv": read_csv, "json": read_json}[fmt]
-    return reader(path_or_bytes, meta)
+    return reader(path_or_bytes, meta, limits)
 
 
 def write_trip(log: TripLog, path: str | os.PathLike[str], fmt: Format | None = None) -> None:
@@ -974,8 +1210,8 @@ def write_trip(log: TripLog, path: str | os.PathLike[str], fmt: Format | None = 
 
 
 def load_trip(path_or_bytes: str | os.PathLike[str] | bytes, fmt: Format | None = None,
-              meta: TripMeta | Mapping[str, Any] | None = None) -> TripLog:
+              meta: TripMeta | Mapping[str, Any] | None = None, limits: Limits = DEFAULT_LIMITS) -> TripLog:
     """Read a trip log and validate it: :func:`read_trip` followed by :func:`validate`."""
-    log = read_trip(path_or_bytes, fmt=fmt, meta=meta)
-    validate(log)
+    log = read_trip(path_or_bytes, fmt=fmt, meta=meta, limits=limits)
+    validate(log, limits)
     return log

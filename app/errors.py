@@ -36,3 +36,13 @@ class Invalid(ServiceError):
 
 class PayloadTooLarge(ServiceError):
     status_code = 413
+
+
+class TooManyRequests(ServiceError):
+    """A quota or throttle: the answer carries ``Retry-After`` (whole seconds)."""
+
+    status_code = 429
+
+    def __init__(self, message: str, retry_after_s: float):
+        super().__init__(message, retry_after=max(1, int(-(-retry_after_s // 1))))
+        self.retry_after = self.extra["retry_after"]

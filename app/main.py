@@ -11,14 +11,14 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import DataError, SQLAlchemyError, StatementError
 
 from app.api.deps import AppState
 from app.db import is_db_unavailable, make_engine, make_sessionmaker, ping
 from app.errors import ServiceError
 from app.jobs.queue import Queue
 from app.metrics import Metrics
-from app.services.tenants import KeyCache, TTLCache
+from app.services.tenants import KeyCache, RateLimiter, TTLCache
 from app.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -35,6 +35,8 @@ def _install_handlers(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(ServiceError)
     async def service_error(_req: Request, exc: ServiceError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status_code == 401 else None
+        if "retry_after" in exc.extra:
+            headers = {"Retry-After": str(exc.extra["retry_after"])}
         return _error(exc.status_code, exc.message, exc.extra.get("problems"), headers)
 
     @app.exception_handler(RequestValidationError)
@@ -50,6 +52,10 @@ def _install_handlers(app: FastAPI, settings: Settings) -> None:
             log.warning("database unavailable: %s", type(exc.orig if hasattr(exc, "orig") else exc).__name__)
             return _error(503, "database unavailable, try again later",
                           headers={"Retry-After": str(settings.db_retry_after_s)})
+        if isinstance(exc, DataError) or (isinstance(exc, StatementError) and isinstance(exc.orig, ValueError)):
+            # a value the database cannot hold (out of range, naive time): the request's fault
+            log.info("request rejected by the database: %s", exc)
+            return _error(422, "a value in the request is out of range for the database")
         log.exception("database error")
         return _error(500, "internal database error")
 
@@ -65,7 +71,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sessions = make_sessionmaker(engine)
         queue = Queue(settings)
         app.state.liftmon = AppState(settings, engine, sessions, queue, Metrics(sessions),
-                                     KeyCache(settings.api_key_cache_ttl_s), TTLCache(settings.api_key_cache_ttl_s))
+                                     KeyCache(settings.api_key_cache_ttl_s), TTLCache(settings.api_key_cache_ttl_s),
+                                     RateLimiter(settings.auth_failures_per_minute),
+                                     RateLimiter(settings.tenant_uploads_per_minute))
         try:
             yield
         finally:

@@ -19,6 +19,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -31,7 +32,8 @@ NAMING = {
 }
 
 JOB_STATES = ("queued", "running", "done", "failed")
-ROLES = ("uploader", "viewer", "admin")
+#: uploader: uploads trips; viewer: reads; operator: reads and acknowledges/resolves alarms; admin: all.
+ROLES = ("uploader", "viewer", "operator", "admin")
 ALARM_STATES = ("open", "acknowledged", "resolved")
 
 
@@ -132,7 +134,8 @@ class Job(Base):
     """The durable record of a background job; the queue only carries its id."""
 
     __tablename__ = "jobs"
-    __table_args__ = (Index("ix_jobs_status_lease", "status", "lease_until"),)
+    __table_args__ = (Index("ix_jobs_status_lease", "status", "lease_until"),
+                      Index("ix_jobs_tenant_status", "tenant_id", "status"))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
@@ -144,6 +147,8 @@ class Job(Base):
     lease_until: Mapped[dt.datetime | None]
     heartbeat_at: Mapped[dt.datetime | None]
     dispatched_at: Mapped[dt.datetime | None]
+    # A transient failure's back-off: the job is neither dispatched nor claimed before this.
+    not_before: Mapped[dt.datetime | None]
     started_at: Mapped[dt.datetime | None]
     finished_at: Mapped[dt.datetime | None]
     duration_s: Mapped[float | None] = mapped_column(Float)
@@ -200,7 +205,14 @@ class Alarm(Base):
     """A height bin whose deviation persisted over recent trips (k of n, or CUSUM)."""
 
     __tablename__ = "alarms"
-    __table_args__ = (Index("ix_alarms_installation_status", "installation_id", "status"),)
+    __table_args__ = (
+        Index("ix_alarms_installation_status", "installation_id", "status"),
+        # One unresolved alarm per bin, direction and rule: two trips finishing at once cannot
+        # both raise it (the loser's transaction fails and its job is retried, finding the alarm).
+        Index("uq_alarms_unresolved_bin", "installation_id", "direction", "rule", "bin_index", unique=True,
+              sqlite_where=text("status IN ('open', 'acknowledged')"),
+              postgresql_where=text("status IN ('open', 'acknowledged')")),
+    )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
@@ -218,3 +230,20 @@ class Alarm(Base):
     raised_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     acknowledged_at: Mapped[dt.datetime | None]
     resolved_at: Mapped[dt.datetime | None]
+
+
+class AuditEvent(Base):
+    """Who changed what: one row per change of an alarm, an installation or a twin, written in the
+    change's own transaction (:func:`app.services.audit.record`)."""
+
+    __tablename__ = "audit_events"
+    __table_args__ = (Index("ix_audit_events_object", "tenant_id", "object_type", "object_id", "id"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"))
+    at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    actor_key_id: Mapped[str] = mapped_column(String(32))
+    actor_role: Mapped[str] = mapped_column(String(16))
+    action: Mapped[str] = mapped_column(String(64))
+    object_type: Mapped[str] = mapped_column(String(32))
+    object_id: Mapped[int] = mapped_column(Integer)
+    details: Mapped[dict[str, Any]] = mapped_column(default=dict)

@@ -6,9 +6,10 @@ Nothing here runs at import time: the app factory, the worker and the CLI each b
 
 from __future__ import annotations
 
+import datetime as dt
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import AwareDatetime, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -29,8 +30,9 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job before it is marked failed.")
     reconcile_interval_s: float = Field(15.0, gt=0)
     queued_redispatch_s: float = Field(30.0, gt=0, description="A queued job not claimed within this is dispatched again.")
-    orphan_age_s: float = Field(3600.0, gt=0, description="A raw trip file no trip row refers to, or an upload's "
-                                "temp file, older than this is removed (a crash between writing and committing).")
+    orphan_age_s: float = Field(3600.0, gt=0, description="A raw trip file no trip row refers to, older than this, is "
+                                "moved to the quarantine folder (`liftmon reingest` brings it back); an upload's temp "
+                                "file older than this is removed (a crash between writing and committing).")
     orphan_sweep_interval_s: float = Field(600.0, gt=0, description="How often the reconciler looks for such files.")
     worker_threads: int = Field(1, ge=1, description="Jobs run concurrently inside one worker process.")
     workers: int = Field(2, ge=0, description="Worker processes started by `liftmon serve`.")
@@ -46,6 +48,29 @@ class Settings(BaseSettings):
                                        "request's key up in the database.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")
     sqlite_busy_timeout_s: float = Field(15.0, ge=0)
+    # -- hardening: limits, quotas, throttles, exposure ------------------------------------------------
+    max_trip_rows: int = Field(1_000_000, ge=2, description="Samples of one uploaded trip.")
+    max_trip_columns: int = Field(64, ge=8, description="Columns of one uploaded trip.")
+    max_trip_values: int = Field(8_000_000, ge=16, description="rows x columns of one uploaded trip "
+                                 "(its float64 table is at most 8 bytes times this).")
+    max_trip_duration_s: float = Field(3600.0, gt=0, description="rows / rate_hz of one uploaded trip.")
+    trip_start_min: AwareDatetime = Field(dt.datetime(2000, 1, 1, tzinfo=dt.timezone.utc),
+                                          description="Trips starting before this are refused (422).")
+    trip_start_ahead_s: float = Field(86_400.0, ge=0, description="Trips starting more than this after the "
+                                      "server's clock are refused (422): a wrong clock must not make a trip "
+                                      "the 'latest' for ever.")
+    tenant_uploads_per_minute: int = Field(1200, ge=1, description="Uploads one tenant may make per minute and "
+                                           "API process (more get 429 with Retry-After).")
+    tenant_max_queued_jobs: int = Field(20_000, ge=1, description="Queued jobs one tenant may have; uploads "
+                                        "beyond get 429 with Retry-After.")
+    job_retry_backoff_s: float = Field(10.0, gt=0, description="A job that failed for a transient reason (the "
+                                       "database or the file system) is retried after this, doubling per "
+                                       "attempt (at most 16x).")
+    auth_failures_per_minute: int = Field(30, ge=1, description="Failed key lookups one client address may make "
+                                          "per minute before it gets 429.")
+    metrics_token: SecretStr | None = Field(None, description="Bearer token for /metrics with every tenant's "
+                                            "figures (for the operator's Prometheus); without it /metrics "
+                                            "needs a tenant admin key and shows that tenant's jobs only.")
     host: str = "127.0.0.1"
     port: int = 8000
     log_level: str = "info"
@@ -66,6 +91,18 @@ class Settings(BaseSettings):
     @property
     def tmp_dir(self) -> Path:
         return self.data_dir / "tmp"
+
+    @property
+    def quarantine_dir(self) -> Path:
+        """Raw files no trip row refers to, moved here by the orphan sweep (never deleted)."""
+        return self.data_dir / "quarantine"
+
+    def trip_limits(self):
+        """The liftcore.io reader limits of an upload."""
+        from liftcore.io import Limits
+
+        return Limits(max_rows=self.max_trip_rows, max_columns=self.max_trip_columns,
+                      max_cells=self.max_trip_values, max_duration_s=self.max_trip_duration_s)
 
 
 def get_settings(**overrides) -> Settings:

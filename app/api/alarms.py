@@ -8,8 +8,8 @@ from fastapi import APIRouter, Query
 
 from app import schemas
 from app.api.common import Id, Limit
-from app.api.deps import SessionDep, Viewer
-from app.services import alarms
+from app.api.deps import Operator, SessionDep, Viewer
+from app.services import alarms, audit
 
 router = APIRouter(tags=["alarms"])
 
@@ -22,17 +22,19 @@ def list_alarms(s: SessionDep, who: Viewer, installation_id: Annotated[int | Non
 
 
 @router.post("/alarms/{alarm_id}/acknowledge", response_model=schemas.AlarmPublic)
-def acknowledge_alarm(alarm_id: Id, s: SessionDep, who: Viewer):
-    """Acknowledge an open alarm."""
+def acknowledge_alarm(alarm_id: Id, s: SessionDep, who: Operator):
+    """Acknowledge an open alarm (operator or admin)."""
     a = alarms.transition(s, who, alarm_id, "acknowledge")
+    audit.record(s, who, "acknowledge", "alarm", a.id, {"status": a.status})
     s.commit()
     return schemas.AlarmPublic.model_validate(a)
 
 
 @router.post("/alarms/{alarm_id}/resolve", response_model=schemas.AlarmPublic)
-def resolve_alarm(alarm_id: Id, s: SessionDep, who: Viewer):
-    """Resolve an alarm."""
+def resolve_alarm(alarm_id: Id, s: SessionDep, who: Operator):
+    """Resolve an alarm (operator or admin)."""
     a = alarms.transition(s, who, alarm_id, "resolve")
+    audit.record(s, who, "resolve", "alarm", a.id, {"status": a.status})
     s.commit()
     return schemas.AlarmPublic.model_validate(a)
 

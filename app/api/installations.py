@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Cursor, Id, Limit
 from app.api.deps import Admin, Reader, SessionDep
-from app.services import installations
+from app.services import audit, installations
 
 router = APIRouter(tags=["installations"])
 
@@ -22,6 +22,7 @@ def _inst(i) -> schemas.InstallationPublic:
 def create_installation(body: schemas.InstallationCreate, s: SessionDep, who: Admin):
     """Register an installation (admin)."""
     inst = installations.create(s, who, body)
+    audit.record(s, who, "create", "installation", inst.id, body.model_dump(mode="json"))
     s.commit()
     return _inst(inst)
 
@@ -43,6 +44,7 @@ def read_installation(installation_id: Id, s: SessionDep, who: Reader):
 def update_installation(installation_id: Id, body: schemas.InstallationUpdate, s: SessionDep, who: Admin):
     """Change an installation's configuration (admin)."""
     inst = installations.update(s, who, installation_id, body)
+    audit.record(s, who, "update", "installation", inst.id, body.model_dump(mode="json", exclude_unset=True))
     s.commit()
     return _inst(inst)
 

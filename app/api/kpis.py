@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import datetime as dt
-
 from fastapi import APIRouter
 
 from app import schemas
-from app.api.common import Cursor, Id, Limit
+from app.api.common import Cursor, Id, Instant, Limit
 from app.api.deps import SessionDep, Viewer
 from app.services import history, installations
 
@@ -15,8 +13,8 @@ router = APIRouter(tags=["kpis"])
 
 
 @router.get("/installations/{installation_id}/kpis", response_model=schemas.KpiPage)
-def kpi_history(installation_id: Id, s: SessionDep, who: Viewer, since: dt.datetime | None = None,
-                until: dt.datetime | None = None, direction: schemas.Direction | None = None, limit: Limit = 100,
+def kpi_history(installation_id: Id, s: SessionDep, who: Viewer, since: Instant | None = None,
+                until: Instant | None = None, direction: schemas.Direction | None = None, limit: Limit = 100,
                 cursor: Cursor = None):
     """An installation's KPI history, filtered by time and direction, paginated."""
     rows, nxt = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction,
@@ -25,8 +23,8 @@ def kpi_history(installation_id: Id, s: SessionDep, who: Viewer, since: dt.datet
 
 
 @router.get("/installations/{installation_id}/kpis/plot", response_model=schemas.Figure)
-def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: dt.datetime | None = None,
-              until: dt.datetime | None = None, direction: schemas.Direction | None = None, limit: Limit = 1000):
+def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: Instant | None = None,
+              until: Instant | None = None, direction: schemas.Direction | None = None, limit: Limit = 1000):
     """An installation's KPI history as a Plotly figure."""
     inst = installations.get(s, who, installation_id)
     rows, _ = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction, limit=limit)

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
 from app import schemas
-from app.api.common import Cursor, Id, Limit
+from app.api.common import Cursor, Id, Instant, Limit
 from app.api.deps import SessionDep, StateDep, Uploader, Viewer
 from app.errors import Invalid, NotFound, PayloadTooLarge
 from app.jobs.reconciler import dispatch_new
@@ -67,7 +67,7 @@ async def upload_trip(
     installation_id: Id, request: Request, state: StateDep, who: Uploader,
     trip_id: Annotated[str | None, Query(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:-]+$",
                                           description="overrides the file's meta.trip_id")] = None,
-    start_time: Annotated[dt.datetime | None, Query(description="timezone-aware ISO 8601")] = None,
+    start_time: Annotated[Instant | None, Query(description="timezone-aware ISO 8601")] = None,
     load_kg: Annotated[float | None, Query(ge=0, le=1e5)] = None,
     mode: Literal["service", "commissioning"] | None = None,
     rate_hz: Annotated[float | None, Query(gt=0, le=1e6)] = None,

@@ -7,8 +7,14 @@ Every ``reconcile_interval_s`` it re-dispatches
 * ``running`` jobs whose lease expired (their worker died: SIGKILL, OOM, power). Those go back to
   ``queued``; after ``max_attempts`` claims they are marked ``failed`` with the reason.
 
-and every ``orphan_sweep_interval_s`` it removes files an interrupted upload left behind
-(:func:`sweep_orphan_files`).
+and every ``orphan_sweep_interval_s`` it moves raw files no row refers to into the quarantine folder and
+removes upload temp files (:func:`sweep_orphan_files`). A raw file is never deleted: after a database
+restore from a backup, the files uploaded since are the only data their rows can be rebuilt from;
+``liftmon reingest`` (:func:`reingest_quarantined`) does that.
+
+Re-dispatch never multiplies queue messages: a dispatched job whose message may have been lost is
+dispatched again only as far as the queue holds fewer messages than there are dispatched queued jobs
+(:func:`reconcile`), so a backlog that workers are merely slow to drain is left alone.
 
 Several reconcilers (one per worker process) may run at once: every transition is a conditional
 UPDATE and a duplicate dispatch is dropped by :func:`app.jobs.runner.claim`.
@@ -21,7 +27,7 @@ import logging
 import threading
 import time
 
-from sqlalchemy import or_, select, update
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import session_scope
@@ -98,24 +104,51 @@ def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
                     error=f"attempt {attempts}: lease expired (worker died or hung); re-dispatched")
                     .execution_options(synchronize_session=False))
                 counts["requeued"] += res.rowcount
-    stale = now - dt.timedelta(seconds=settings.queued_redispatch_s)
+    due = or_(Job.not_before.is_(None), Job.not_before <= now)
     with sessions() as s:
-        ids = list(s.scalars(select(Job.id).where(
-            Job.status == "queued", or_(Job.dispatched_at.is_(None), Job.dispatched_at < stale))
-            .order_by(Job.id).limit(limit)))
+        # never dispatched (queue down at upload, or back from a transient failure): dispatch
+        ids = list(s.scalars(select(Job.id).where(Job.status == "queued", Job.dispatched_at.is_(None), due)
+                             .order_by(Job.id).limit(limit)))
+        stale = now - dt.timedelta(seconds=settings.queued_redispatch_s)
+        lost = _lost_messages(s, queue, stale, now) if len(ids) < limit else 0
+        if lost:
+            ids += list(s.scalars(select(Job.id).where(
+                Job.status == "queued", Job.dispatched_at < stale, due)
+                .order_by(Job.dispatched_at, Job.id).limit(min(lost, limit - len(ids)))))
     counts["dispatched"] = len(dispatch(sessions, queue, ids))
     if any(counts.values()):
         log.info("reconciler: %s", counts)
     return counts
 
 
+def _lost_messages(s: Session, queue: Queue, stale: dt.datetime, now: dt.datetime) -> int:
+    """How many dispatched queued jobs may have lost their message: dispatched jobs still queued
+    minus the messages the queue holds (0 when the queue cannot be asked: then nothing is
+    re-dispatched this round rather than everything). Messages waiting for a job whose back-off is
+    not over yet are not counted either way."""
+    stale_n = s.scalar(select(func.count()).select_from(Job).where(
+        Job.status == "queued", Job.dispatched_at < stale))
+    if not stale_n:
+        return 0
+    try:
+        pending = queue.ping()
+    except Exception as exc:  # queue down: dispatch would fail anyway
+        log.warning("reconciler: queue unreachable (%s); no re-dispatch this round", type(exc).__name__)
+        return 0
+    dispatched = s.scalar(select(func.count()).select_from(Job).where(
+        Job.status == "queued", Job.dispatched_at.is_not(None)))
+    return max(0, min(int(stale_n), int(dispatched) - pending))
+
+
 def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now: float | None = None,
                        batch: int = 500) -> dict[str, int]:
-    """Remove what a crash between writing an upload and committing its rows left behind: raw trip
-    files no trip row refers to, and upload temp files, once older than ``orphan_age_s`` (no upload
-    in flight is that old). Deleting is idempotent, so concurrent sweepers are harmless."""
+    """Clear up what a crash between writing an upload and committing its rows left behind, once
+    older than ``orphan_age_s`` (no upload in flight is that old): upload temp files are removed;
+    raw trip files no trip row refers to are *moved* to the quarantine folder, keeping their path
+    (``quarantine/<tenant>/<installation>/<file>``), never deleted. Idempotent, so concurrent
+    sweepers are harmless."""
     cutoff = (now if now is not None else time.time()) - settings.orphan_age_s
-    counts = {"raw": 0, "temp": 0}
+    counts = {"quarantined": 0, "temp": 0}
     for part in settings.tmp_dir.glob("upload-*.part") if settings.tmp_dir.is_dir() else ():
         if _older(part, cutoff):
             storage.remove(part)
@@ -128,11 +161,58 @@ def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now:
         with sessions() as s:
             known = set(s.scalars(select(Trip.storage_path).where(Trip.storage_path.in_(list(chunk)))))
         for rel, path in chunk.items():
-            if rel not in known:
-                storage.remove(path)
-                counts["raw"] += 1
-    if any(counts.values()):
-        log.warning("removed orphan files left by interrupted uploads: %s", counts)
+            if rel not in known and storage.quarantine(path, settings.trips_dir, settings.quarantine_dir):
+                counts["quarantined"] += 1
+    if counts["quarantined"]:
+        log.warning("moved %d raw trip file(s) no trip row refers to into %s (re-ingest them with "
+                    "`liftmon reingest`)", counts["quarantined"], settings.quarantine_dir)
+    if counts["temp"]:
+        log.warning("removed %d upload temp file(s) left by interrupted uploads", counts["temp"])
+    return counts
+
+
+def reingest_quarantined(sessions: sessionmaker[Session], queue: Queue | None, settings: Settings) -> dict[str, int]:
+    """Re-ingest every quarantined raw file: parse and validate it again, insert its trip and job
+    rows (as the upload did; tenant and installation from its path) and dispatch the job. A file
+    whose trip is stored again (the same trip id and content) is just put back; one that cannot be
+    ingested (its installation is gone, its content is invalid, another trip holds its id) stays
+    in quarantine and is reported. Returns counts by outcome."""
+    from app.services import trips as trip_service
+    from app.services.tenants import Principal
+
+    counts = {"reingested": 0, "already_stored": 0, "kept": 0}
+    qdir = settings.quarantine_dir
+    files = sorted(p for p in qdir.glob("*/*/*") if p.is_file()) if qdir.is_dir() else []
+    for path in files:
+        tenant, inst = path.parent.parent.name, path.parent.name
+        if not (tenant.isdigit() and inst.isdigit()):
+            log.warning("reingest: %s is not under <tenant>/<installation>/; kept", path)
+            counts["kept"] += 1
+            continue
+        who = Principal(tenant_id=int(tenant), role="admin", key_id="reingest")
+        try:
+            with sessions() as s:
+                from app.services import installations
+
+                installations.check_visible(s, who, int(inst))
+            up = storage.Upload(settings.tmp_dir, cap=max(settings.max_upload_bytes, path.stat().st_size))
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 20):
+                    up.write(chunk)
+            acc = trip_service.ingest(sessions, settings, who, int(inst), up, None, {})
+        except Exception as exc:  # noqa: BLE001 - report and keep the file
+            msg = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
+            log.warning("reingest: %s kept in quarantine: %s", path, msg)
+            counts["kept"] += 1
+            continue
+        path.unlink()  # its content is stored again under the trip's own file
+        if acc.created:
+            counts["reingested"] += 1
+            if queue is not None:
+                dispatch_new(sessions, queue, acc.job_id)
+        else:
+            counts["already_stored"] += 1
+        log.info("reingest: %s -> trip %s (%s), job %s", path, acc.trip_id, acc.trip_uid, acc.job_id)
     return counts
 
 

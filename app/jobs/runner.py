@@ -4,9 +4,17 @@ and ``done`` in one transaction. A job can run any number of times; results are 
 State machine of ``jobs.status``::
 
     queued --claim--> running --results+done (one transaction)--> done
-                         |--exception--> failed --(API retry)--> queued
+                         |--permanent error--> failed --(API retry)--> queued
+                         |--transient error--> queued again after a back-off (not_before), or
+                         |                     failed after max_attempts claims
                          '--lease expired (worker died)--> queued by the reconciler (or failed
                             after max_attempts claims)
+
+A *permanent* error is one that running the job again cannot change: the trip's data or the
+installation's configuration cannot be analysed (a value error of the analysis, an unreadable raw
+file). A *transient* one may pass: the database or the file system failed, a concurrent writer won
+a unique constraint, memory ran out. The job's ``error`` is one sentence for the client; the
+traceback goes to the worker's log only.
 """
 
 from __future__ import annotations
@@ -18,11 +26,11 @@ import os
 import socket
 import threading
 import time
-import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from sqlalchemy import delete, or_, update
+from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -78,7 +86,7 @@ def claim(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     with session_scope(ctx.sessions) as s:
         res = s.execute(
             update(Job)
-            .where(Job.id == job_id,
+            .where(Job.id == job_id, or_(Job.not_before.is_(None), Job.not_before <= now),
                    or_(Job.status == "queued",
                        (Job.status == "running") & (Job.lease_until < now) & (Job.attempts < Job.max_attempts)))
             .values(status="running", attempts=Job.attempts + 1, worker_id=worker_id, lease_until=_lease(ctx, now),
@@ -197,13 +205,62 @@ def _fail(ctx: JobContext, job_id: int, worker_id: str, error: str) -> None:
     now = utcnow()
     with session_scope(ctx.sessions) as s:
         s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                  .values(status="failed", error=error[-8000:], finished_at=now, lease_until=None, updated_at=now)
+                  .values(status="failed", error=error[:2000], finished_at=now, lease_until=None, updated_at=now)
                   .execution_options(synchronize_session=False))
 
 
+#: Errors that running the job again may not meet (see the module docstring).
+TRANSIENT = (OperationalError, IntegrityError, ConnectionError, TimeoutError, MemoryError, InterruptedError,
+             BlockingIOError)
+
+
+def is_transient(exc: BaseException) -> bool:
+    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
+        return False  # the raw file is gone or unreadable: nothing a retry changes
+    return isinstance(exc, TRANSIENT) or (isinstance(exc, OSError) and not isinstance(exc, ValueError)) \
+        or (isinstance(exc, SQLAlchemyError) and getattr(exc, "connection_invalidated", False))
+
+
+def client_error(exc: BaseException, transient: bool) -> str:
+    """One sentence for the client: what failed, never a path or a traceback."""
+    from liftcore.io import TripLogError
+
+    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
+        return "the trip's raw file could not be read; the operator has been told (see the worker log)."
+    if transient:
+        return f"the analysis hit a transient {type(exc).__name__} (database, file system or memory)."
+    if isinstance(exc, TripLogError):
+        return f"the stored trip log could not be read: {exc.problems[0]}."
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if len(text) > 300:
+        text = text[:300] + "…"
+    return f"the analysis failed: {type(exc).__name__}" + (f": {text}" if text else "") + "."
+
+
+def _retry_later(ctx: JobContext, job_id: int, worker_id: str, error: str) -> str:
+    """Put a job that failed transiently back in the queue after a back-off, or fail it once it
+    has had its attempts. Returns the new status."""
+    now = utcnow()
+    with session_scope(ctx.sessions) as s:
+        job = s.get(Job, job_id)
+        if job is None or job.worker_id != worker_id or job.status != "running":
+            return "lost"
+        if job.attempts >= job.max_attempts:
+            job.status, job.finished_at = "failed", now
+            job.error = f"gave up after {job.attempts} attempts; the last: {error}"[:2000]
+        else:
+            delay = ctx.settings.job_retry_backoff_s * min(2 ** (job.attempts - 1), 16)
+            job.status, job.worker_id, job.dispatched_at = "queued", None, None
+            job.not_before = now + dt.timedelta(seconds=delay)
+            job.error = f"attempt {job.attempts}: {error} Retried after {delay:g} s."[:2000]
+        job.lease_until, job.updated_at = None, now
+        return job.status
+
+
 def run_job(ctx: JobContext, job_id: int) -> str:
-    """Run job ``job_id`` if we can claim it. Returns 'done', 'failed', 'skipped' (not claimable:
-    done, failed, or held by a live worker) or 'lost' (our lease was taken over meanwhile)."""
+    """Run job ``job_id`` if we can claim it. Returns 'done', 'failed', 'retry' (a transient error:
+    queued again after a back-off), 'skipped' (not claimable: done, failed, backing off, or held by
+    a live worker) or 'lost' (our lease was taken over meanwhile)."""
     worker_id = f"{ctx.worker_id}:{threading.get_ident() % 100000}"
     if not claim(ctx, job_id, worker_id):
         return "skipped"
@@ -214,11 +271,17 @@ def run_job(ctx: JobContext, job_id: int) -> str:
         job, trip, inst = _load(ctx, job_id)
         try:
             analysis = compute(ctx, trip, inst)
+            finished = not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, analysis)
         except Exception as exc:
-            log.warning("job %s failed: %s", job_id, exc)
-            _fail(ctx, job_id, worker_id, f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}")
+            transient = is_transient(exc)
+            log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,
+                        exc_info=True)
+            error = client_error(exc, transient)
+            if transient:
+                return "retry" if _retry_later(ctx, job_id, worker_id, error) == "queued" else "failed"
+            _fail(ctx, job_id, worker_id, error)
             return "failed"
-        if hb.lost or not _finish(ctx, job_id, worker_id, trip, inst, analysis):
+        if not finished:
             log.warning("job %s: lease lost to another worker; results discarded", job_id)
             return "lost"
         log.info("job %s done in %.3f s", job_id, time.perf_counter() - t0)

@@ -137,6 +137,33 @@ def decode_cursor(cursor: str, n: int) -> list[str]:
                       [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
 
 
+_BAD_CURSOR = "cursor: not a cursor returned by this API"
+
+
+def _bad_cursor() -> Invalid:
+    return Invalid(_BAD_CURSOR, [{"channel": "cursor", "row": None, "message": "malformed cursor"}])
+
+
+def cursor_id(text: str) -> int:
+    """A row id from a cursor: ASCII digits only, inside the id range (so neither '²' nor a
+    23-digit number reaches int() or the database)."""
+    if not (0 < len(text) <= 10 and text.isascii() and text.isdigit()) or int(text) > 2**31 - 1:
+        raise _bad_cursor()
+    return int(text)
+
+
+def cursor_time(text: str) -> dt.datetime:
+    """A timezone-aware time from a cursor, inside the range every backend can store."""
+    try:
+        t = dt.datetime.fromisoformat(text)
+    except ValueError:
+        raise _bad_cursor() from None
+    if t.tzinfo is None or not (dt.datetime(1, 1, 2, tzinfo=dt.timezone.utc) <= t
+                                <= dt.datetime(9999, 12, 30, tzinfo=dt.timezone.utc)):
+        raise _bad_cursor()
+    return t
+
+
 def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor: str | None,
                       prefix: Sequence[tuple[Any, Any]] = ()):
     """One page of ``q`` newest first, keyset-paginated on (time, id).
@@ -150,11 +177,7 @@ def newest_first_page(session: Session, q, time_col, id_col, limit: int, cursor:
     """
     if cursor:
         ts, rid = decode_cursor(cursor, 2)
-        try:
-            c_t, c_id = dt.datetime.fromisoformat(ts), int(rid)
-        except ValueError:
-            raise Invalid("cursor: not a cursor returned by this API",
-                          [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
+        c_t, c_id = cursor_time(ts), cursor_id(rid)
         cols = [c for c, _ in prefix] + [time_col, id_col]
         vals = [v for _, v in prefix] + [c_t, c_id]
         q = q.where(tuple_(*cols) < tuple_(*vals))
@@ -172,10 +195,7 @@ def list_(session: Session, who: Principal, limit: int = 100, cursor: str | None
         q = q.where(Installation.id == who.installation_id)
     if cursor:
         (after,) = decode_cursor(cursor, 1)
-        try:
-            q = q.where(Installation.id > int(after))
-        except ValueError:
-            raise Invalid("cursor: malformed") from None
+        q = q.where(Installation.id > cursor_id(after))
     rows = list(session.scalars(q.order_by(Installation.id).limit(limit + 1)))
     nxt = encode_cursor(rows[limit - 1].id) if len(rows) > limit else None
     return rows[:limit], nxt

@@ -155,3 +155,22 @@ def remove(path: Path) -> None:
     except FileNotFoundError:
         return
     _fsync_dir(path.parent)
+
+
+def quarantine(path: Path, root: Path, quarantine_dir: Path) -> bool:
+    """Move a raw file under ``root`` to the same relative path under ``quarantine_dir`` (durably;
+    a file of that name already there is kept and this one gets a suffix). False when the file
+    went meanwhile (another sweeper moved it)."""
+    dest = quarantine_dir / path.relative_to(root)
+    _mkdirs(dest.parent, quarantine_dir)
+    k = 0
+    while dest.exists():
+        k += 1
+        dest = dest.with_name(f"{path.stem}.{k}{path.suffix}")
+    try:
+        os.replace(path, dest)
+    except FileNotFoundError:
+        return False
+    _fsync_dir(dest.parent)
+    _fsync_dir(path.parent)
+    return True

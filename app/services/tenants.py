@@ -151,3 +151,54 @@ def revoke_key(session: Session, key_id: str) -> None:
     if row is None:
         raise NotFound(f"key {key_id} not found")
     row.revoked_at = utcnow()
+
+
+class RateLimiter:
+    """At most ``limit`` events per key in a window of ``window_s`` seconds (a fixed window that
+    opens at the key's first event), thread-safe, in bounded memory: at most ``max_entries`` keys,
+    the least recently used dropped first (so a flood of new keys costs a bounded table, and at
+    worst forgets an old key's count).
+
+    ``take`` counts an event and tells how long to wait when the key is over its limit (0 when it
+    may go on); ``hit`` only counts, ``blocked_for`` only looks (for failures: count the failure,
+    refuse the next attempt)."""
+
+    def __init__(self, limit: int, window_s: float = 60.0, max_entries: int = 10_000,
+                 clock: Callable[[], float] = time.monotonic):
+        self.limit, self.window_s, self.max_entries, self.clock = limit, window_s, max_entries, clock
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[Any, list[float]] = OrderedDict()
+
+    def _entry(self, key: Any, now: float) -> list[float]:
+        e = self._entries.get(key)
+        if e is None or now >= e[0] + self.window_s:
+            e = [now, 0.0]
+            self._entries[key] = e
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+        self._entries.move_to_end(key)
+        return e
+
+    def take(self, key: Any) -> float:
+        with self._lock:
+            now = self.clock()
+            e = self._entry(key, now)
+            if e[1] >= self.limit:
+                return max(e[0] + self.window_s - now, 0.001)
+            e[1] += 1
+            return 0.0
+
+    def hit(self, key: Any) -> None:
+        with self._lock:
+            self._entry(key, self.clock())[1] += 1
+
+    def blocked_for(self, key: Any) -> float:
+        with self._lock:
+            e = self._entries.get(key)
+            now = self.clock()
+            if e is None or now >= e[0] + self.window_s or e[1] < self.limit:
+                return 0.0
+            return max(e[0] + self.window_s - now, 0.001)
+
+    def __len__(self) -> int:
+        return len(self._entries)

@@ -5,19 +5,21 @@ content under the same trip id is a conflict."""
 from __future__ import annotations
 
 import datetime as dt
+import functools
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import write_lock
-from app.errors import Conflict, Invalid, NotFound
-from app.models import Job, Trip, TripKpi, TripProfile, utcnow
+from app.errors import Conflict, Invalid, NotFound, TooManyRequests
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
 from app.services import installations, storage
 from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
@@ -40,52 +42,134 @@ def _problems(err) -> list[dict]:
     return [{"channel": p.channel or None, "row": p.row, "message": p.message} for p in err.problems]
 
 
-def parse(data: bytes, fmt: str | None, overrides: dict[str, Any]):
-    """Read and validate a trip log. Metadata: the file's own, with ``overrides`` (from the query)
+def _meta_problems(err) -> list[dict]:
+    errors = getattr(err, "errors", None)
+    if not callable(errors):
+        return [{"channel": None, "row": None, "message": str(err)}]
+    return [{"channel": None, "row": None,
+             "message": f"metadata field '{'.'.join(map(str, e['loc']))}': {e['msg']}"} for e in errors()]
+
+
+def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
+    """Read and validate a trip log; returns ``(log, format)``. The format is the one given, else
+    :func:`liftcore.io.detect_format`'s (the same function the reader uses, so what is stored as
+    JSON is what parses as JSON). Metadata: the file's own, with ``overrides`` (from the query)
     taking precedence field by field; a file without metadata needs all required fields in the query.
     Raises Invalid listing every problem (channel and row)."""
     from liftcore import io
 
+    limits = limits or io.DEFAULT_LIMITS
+    fmt = fmt or io.detect_format(data)
     try:
         try:
-            log_ = io.read_trip_bytes(data, fmt)
+            log_ = io.read_trip_bytes(data, fmt, limits=limits)
             if overrides:
                 base = log_.meta.model_dump()
                 merged = {**base, **overrides, "extra": {**base.get("extra", {}), **overrides.get("extra", {})}}
                 meta = io.TripMeta.model_validate(merged)
                 log_ = io.TripLog(meta, log_.columns)
-        except io.TripLogError:
-            if not overrides:
-                raise
+        except io.TripLogError as err:
             # The file may carry no metadata of its own (e.g. a device's CSV): the query's is all there is.
-            log_ = io.read_trip_bytes(data, fmt, meta=overrides)
-        io.validate(log_)
+            if not overrides or not _about_metadata(err):
+                raise
+            log_ = io.read_trip_bytes(data, fmt, meta=overrides, limits=limits)
+        io.validate(log_, limits)
     except io.TripLogError as err:
         raise Invalid("trip log rejected: " + "; ".join(str(p) for p in err.problems), _problems(err)) from None
+    except RecursionError:
+        raise Invalid("trip log rejected: nested too deeply",
+                      [{"channel": None, "row": None, "message": "nested too deeply"}]) from None
     except ValueError as err:  # pydantic ValidationError of the merged metadata
-        errors = getattr(err, "errors", None)
-        problems = ([{"channel": None, "row": None,
-                      "message": f"metadata field '{'.'.join(map(str, e['loc']))}': {e['msg']}"} for e in errors()]
-                    if callable(errors) else [{"channel": None, "row": None, "message": str(err)}])
+        problems = _meta_problems(err)
         raise Invalid("trip metadata rejected: " + "; ".join(p["message"] for p in problems), problems) from None
-    return log_
+    return log_, fmt
+
+
+def _about_metadata(err) -> bool:
+    """Whether a read failed on the file's metadata (missing or invalid), so that the query's
+    metadata alone may be tried; a table that is too large or malformed is not read twice."""
+    return all("metadata" in p.message for p in err.problems)
+
+
+def check_analysable(log_, travel: tuple[float, float] | None, settings) -> None:
+    """What the analysis needs beyond the schema, checked at upload so that an accepted trip can be
+    analysed: a start height (inside the installation's travel) and a plausible start time."""
+    problems = []
+    meta = log_.meta
+    h = meta.extra.get("start_height_m")
+    if h is None and log_.has("z_cabin"):
+        h = float(log_["z_cabin"][0])
+    if h is None:
+        problems.append({"channel": None, "row": None, "message": (
+            "no start height: set metadata extra.start_height_m (or the query's start_height_m) to the "
+            "cabin's height at departure, or include a z_cabin channel")})
+    elif isinstance(h, bool) or not isinstance(h, (int, float)) or h != h:
+        problems.append({"channel": None, "row": None,
+                         "message": f"metadata field 'extra.start_height_m': {h!r} is not a number"})
+    elif travel is not None and not (travel[0] - 1e-6 <= float(h) <= travel[1] + 1e-6):
+        problems.append({"channel": None, "row": None, "message": (
+            f"start height {float(h):g} m is outside the installation's travel {travel[0]:g}..{travel[1]:g} m")})
+    lo = settings.trip_start_min
+    hi = utcnow() + dt.timedelta(seconds=settings.trip_start_ahead_s)
+    # Compared as aware datetimes (no conversion, so 0001-01-01T00:00+05:00 cannot overflow).
+    if not (lo <= meta.start_time <= hi):
+        problems.append({"channel": None, "row": None, "message": (
+            f"metadata field 'start_time': {meta.start_time.isoformat()} is outside the plausible window "
+            f"{lo.isoformat()} .. {hi.replace(microsecond=0).isoformat()} (the server's clock "
+            f"+ {settings.trip_start_ahead_s:g} s)")})
+    if problems:
+        raise Invalid("trip log rejected: " + "; ".join(p["message"] for p in problems), problems)
+
+
+@functools.lru_cache(maxsize=256)
+def _travel(preset: str, overrides_json: str) -> tuple[float, float]:
+    lp = installations.lift_params(preset, json.loads(overrides_json))
+    return float(lp.motion.lowest), float(lp.motion.highest)
+
+
+def installation_travel(sessions: sessionmaker[Session], installation_id: int) -> tuple[float, float] | None:
+    """The cabin's travel (lowest, highest height) of an installation's lift, or None if unknown."""
+    with sessions() as s:
+        row = s.execute(select(Installation.preset, Installation.overrides)
+                        .where(Installation.id == installation_id)).first()
+    if row is None:
+        return None
+    try:
+        return _travel(row.preset, json.dumps(row.overrides or {}, sort_keys=True))
+    except Invalid:  # a configuration the analysis will report itself
+        return None
 
 
 def _existing(conn: Connection, installation_id: int, trip_uid: str):
-    """(trip id, trip uid, sha256, latest job id) of a stored trip, or None."""
-    trip = conn.execute(select(Trip.id, Trip.trip_uid, Trip.sha256)
+    """(trip id, trip uid, sha256, latest job id, metadata) of a stored trip, or None."""
+    trip = conn.execute(select(Trip.id, Trip.trip_uid, Trip.sha256, Trip.meta)
                         .where(Trip.installation_id == installation_id, Trip.trip_uid == trip_uid)).first()
     if trip is None:
         return None
     job_id = conn.execute(select(Job.id).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1)).scalar()
-    return trip.id, trip.trip_uid, trip.sha256, job_id
+    return trip.id, trip.trip_uid, trip.sha256, job_id, trip.meta
 
 
-def _same_or_conflict(found, sha: str) -> Accepted:
-    trip_id, trip_uid, stored_sha, job_id = found
+def _changed(stored: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    out = []
+    for key in sorted(set(stored) | set(new)):
+        if key == "extra":
+            a, b = stored.get(key) or {}, new.get(key) or {}
+            out += [f"extra.{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif stored.get(key) != new.get(key):
+            out.append(f"{key}: {stored.get(key)!r} -> {new.get(key)!r}")
+    return out
+
+
+def _same_or_conflict(found, sha: str, meta: dict[str, Any] | None = None) -> Accepted:
+    trip_id, trip_uid, stored_sha, job_id, stored_meta = found
     if stored_sha != sha:
         raise Conflict(f"trip {trip_uid!r} was already uploaded with different content "
                        f"(sha256 {stored_sha[:12]}…, this upload {sha[:12]}…)")
+    changed = _changed(stored_meta or {}, meta) if meta is not None else []
+    if changed:
+        raise Conflict(f"trip {trip_uid!r} was already uploaded with the same content but other metadata "
+                       f"({'; '.join(changed)}); a stored trip's metadata is not changed by a re-upload")
     return Accepted(trip_id, job_id, trip_uid, sha, created=False)
 
 
@@ -129,8 +213,9 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
         raise NotFound(f"installation {installation_id} not found")
     try:
         data = upload.read()
-        log_ = parse(data, fmt, meta_overrides)
-        fmt_used = fmt or _sniffed(data)
+        log_, fmt_used = parse(data, fmt, meta_overrides, settings.trip_limits())
+        del data
+        check_analysable(log_, installation_travel(sessions, installation_id), settings)
         upload.finish()  # write (if still in memory), hash, fsync
         sha = upload.sha256
         meta = log_.meta
@@ -155,6 +240,15 @@ def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accept
     try:
         with write_lock(engine), engine.connect() as conn:
             tx = conn.begin()
+            queued = _queued_jobs(conn, row["tenant_id"], settings.tenant_max_queued_jobs)
+            if queued >= settings.tenant_max_queued_jobs:
+                found = _existing(conn, row["installation_id"], row["trip_uid"])
+                tx.rollback()
+                if found is not None:  # an identical re-upload is answered whatever the backlog
+                    return _same_or_conflict(found, row["sha256"], row["meta"])
+                raise TooManyRequests(f"this tenant has {queued} analysis jobs queued, the limit is "
+                                      f"{settings.tenant_max_queued_jobs}; upload again once they are done",
+                                      retry_after_s=settings.queued_redispatch_s)
             try:
                 trip_id = conn.execute(_insert_trip(engine.dialect.name), row).scalar()
             except IntegrityError:  # pragma: no cover - backends without ON CONFLICT
@@ -164,7 +258,7 @@ def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accept
                 found = _existing(conn, row["installation_id"], row["trip_uid"])
                 if found is None:
                     raise RuntimeError(f"trip {row['trip_uid']!r}: insert conflicted but no row was found")
-                return _same_or_conflict(found, row["sha256"])
+                return _same_or_conflict(found, row["sha256"], row["meta"])
             now = row["created_at"]
             job_id = conn.execute(_INSERT_JOB, dict(
                 tenant_id=row["tenant_id"], trip_id=trip_id, kind="trip_analysis", status="queued", attempts=0,
@@ -197,13 +291,10 @@ def _stored(engine: Engine, row: dict[str, Any], dest: Path) -> bool:
         return True
 
 
-def _sniffed(data: bytes) -> str:
-    head = data[:64]
-    if head.startswith(b"PAR1"):
-        return "parquet"
-    if head.lstrip()[:1] == b"{":
-        return "json"
-    return "csv"
+def _queued_jobs(conn: Connection, tenant_id: int, cap: int) -> int:
+    """The tenant's queued jobs, counted up to ``cap`` (index ix_jobs_tenant_status: at most cap entries read)."""
+    sub = select(Job.id).where(Job.tenant_id == tenant_id, Job.status == "queued").limit(cap).subquery()
+    return int(conn.execute(select(func.count()).select_from(sub)).scalar_one())
 
 
 def get_trip(s: Session, who: Principal, installation_id: int, trip_id: int) -> Trip:
@@ -235,7 +326,7 @@ def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 10
 def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int = 100,
               cursor: str | None = None) -> tuple[list[Job], str | None]:
     """Newest first; a device key sees only its installation's jobs."""
-    from app.services.installations import decode_cursor, encode_cursor
+    from app.services.installations import cursor_id, decode_cursor, encode_cursor
 
     q = select(Job).where(Job.tenant_id == who.tenant_id)
     if who.installation_id is not None:
@@ -244,9 +335,7 @@ def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int 
         q = q.where(Job.status == status)
     if cursor:
         (after,) = decode_cursor(cursor, 1)
-        if not after.isdigit():
-            raise Invalid("cursor: not a cursor returned by this API")
-        q = q.where(Job.id < int(after))
+        q = q.where(Job.id < cursor_id(after))
     rows = list(s.scalars(q.order_by(Job.id.desc()).limit(limit + 1)))
     nxt = encode_cursor(rows[limit - 1].id) if len(rows) > limit else None
     return rows[:limit], nxt
@@ -271,5 +360,6 @@ def requeue_failed(s: Session, who: Principal, job_id: int) -> Job:
         raise Invalid(f"job {job_id} is {job.status}; only failed jobs can be retried")
     # The last error stays on the row until the retry succeeds; attempts start over.
     job.status, job.attempts, job.worker_id, job.lease_until, job.dispatched_at = "queued", 0, None, None, None
+    job.not_before = None
     job.updated_at = utcnow()
     return job

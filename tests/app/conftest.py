@@ -119,11 +119,12 @@ def sessions(settings):
 
 @pytest.fixture
 def keys(sessions) -> dict[str, dict[str, str]]:
-    """Header dicts: tenant A admin/viewer/uploader, tenant B admin."""
+    """Header dicts: tenant A admin/operator/viewer/uploader, tenant B admin."""
     out = {}
     with session_scope(sessions) as s:
-        for name, tenant, role in (("a_admin", "A", "admin"), ("a_viewer", "A", "viewer"),
-                                   ("a_uploader", "A", "uploader"), ("b_admin", "B", "admin")):
+        for name, tenant, role in (("a_admin", "A", "admin"), ("a_operator", "A", "operator"),
+                                   ("a_viewer", "A", "viewer"), ("a_uploader", "A", "uploader"),
+                                   ("b_admin", "B", "admin")):
             _, key = create_key(s, tenant, role)
             out[name] = {"X-API-Key": key}
     return out

@@ -134,7 +134,7 @@ def test_reconciler_dispatches_jobs_never_dispatched(client, keys, installation,
         assert s.get(Job, acc["job_id"]).status == "done"
 
 
-def test_alarms_k_of_n_fleet_ranking_and_ack_resolve(client, keys, installation, worker):
+def test_alarms_k_of_n_fleet_ranking_and_ack_resolve(client, keys, installation, worker, sessions):
     iid = installation["id"]  # threshold 3 N, k=2 of n=3
     healthy = client.post("/api/v1/installations", json={"name": "healthy"}, headers=keys["a_admin"]).json()
     for k in range(3):
@@ -157,10 +157,20 @@ def test_alarms_k_of_n_fleet_ranking_and_ack_resolve(client, keys, installation,
     assert fleet[0]["latest"][0]["trip_id"] is not None
     a = alarms[0]["id"]
     r = client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_viewer"])
+    assert r.status_code == 403 and "operator or admin" in r.json()["detail"]  # a read-only key cannot silence it
+    r = client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_operator"])
     assert r.status_code == 200 and r.json()["status"] == "acknowledged"
-    assert client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_viewer"]).status_code == 422
-    assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["a_viewer"]).json()["status"] == "resolved"
+    assert client.post(f"/api/v1/alarms/{a}/acknowledge", headers=keys["a_operator"]).status_code == 422
+    assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["a_viewer"]).status_code == 403
+    assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["a_admin"]).json()["status"] == "resolved"
     assert client.post(f"/api/v1/alarms/{a}/resolve", headers=keys["b_admin"]).status_code == 404
+    from app.services import audit
+    from app.services.tenants import authenticate
+
+    with sessions() as s:
+        op, adm = (authenticate(s, keys[k]["X-API-Key"]) for k in ("a_operator", "a_admin"))
+        trail = [(e.action, e.actor_key_id, e.actor_role, e.details["status"]) for e in audit.history(s, op, "alarm", a)]
+    assert trail == [("acknowledge", op.key_id, "operator", "acknowledged"), ("resolve", adm.key_id, "admin", "resolved")]
 
 
 def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
@@ -277,10 +287,11 @@ def test_hung_job_stops_renewing_its_lease(client, keys, installation, worker, s
     assert reconcile(sessions, worker, ctx.settings)["requeued"] == 1
 
 
-def test_sweep_removes_only_old_files_no_trip_refers_to(client, keys, installation, sessions, settings):
-    """A crash between placing an upload's file and committing its rows leaves an orphan: the sweep
-    removes it (and stale upload temp files) once older than orphan_age_s, never a committed trip's
-    file and never a file young enough to belong to an upload in flight."""
+def test_sweep_quarantines_only_old_files_no_trip_refers_to(client, keys, installation, sessions, settings):
+    """A crash between placing an upload's file and committing its rows leaves an orphan (so does a
+    database restored from a backup older than the file): the sweep moves it to the quarantine
+    folder (and removes stale upload temp files) once older than orphan_age_s, never a committed
+    trip's file and never a file young enough to belong to an upload in flight."""
     acc = upload(client, installation["id"], keys["a_uploader"]).json()
     with sessions() as s:
         kept = settings.data_dir / s.get(Trip, acc["trip_id"]).storage_path
@@ -293,9 +304,11 @@ def test_sweep_removes_only_old_files_no_trip_refers_to(client, keys, installati
     old = time.time() - settings.orphan_age_s - 60
     for f in (kept, orphan, part):
         os.utime(f, (old, old))
-    assert sweep_orphan_files(sessions, settings) == {"raw": 1, "temp": 1}
+    assert sweep_orphan_files(sessions, settings) == {"quarantined": 1, "temp": 1}
     assert kept.exists() and young.exists()
     assert not orphan.exists() and not part.exists()
-    assert sweep_orphan_files(sessions, settings) == {"raw": 0, "temp": 0}  # idempotent
+    moved = settings.quarantine_dir / orphan.relative_to(settings.trips_dir)
+    assert moved.read_bytes() == b"left behind"  # kept, same tenant/installation path
+    assert sweep_orphan_files(sessions, settings) == {"quarantined": 0, "temp": 0}  # idempotent
     assert client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
                       headers=keys["a_admin"]).status_code == 200

@@ -3,17 +3,24 @@ builds nothing (so tests can swap the database)."""
 
 from __future__ import annotations
 
+import hmac
 import logging
 from contextlib import asynccontextmanager
+from typing import Annotated
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy.exc import DataError, SQLAlchemyError, StatementError
 
-from app.api.deps import AppState
+from fastapi.security import HTTPAuthorizationCredentials
+
+from app.api.deps import AppState, _api_key, _bearer, get_principal
+from app.errors import Forbidden
+from app.metrics import tenant_registry
+from app.schemas import ErrorBody
 from app.db import is_db_unavailable, make_engine, make_sessionmaker, ping
 from app.errors import ServiceError
 from app.jobs.queue import Queue
@@ -60,6 +67,47 @@ def _install_handlers(app: FastAPI, settings: Settings) -> None:
         return _error(500, "internal database error")
 
 
+#: Sent with every answer. The API serves JSON only, so its pages may load nothing and be framed by
+#: nobody; the interactive docs (/docs, /redoc) load Swagger UI / ReDoc and keep a looser policy.
+SECURITY_HEADERS = [
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"cross-origin-resource-policy", b"same-origin"),
+    (b"strict-transport-security", b"max-age=31536000"),
+]
+API_CSP = (b"content-security-policy", b"default-src 'none'; frame-ancestors 'none'")
+DOCS_PATHS = ("/docs", "/redoc")
+
+
+class SecurityHeaders:
+    """Pure ASGI middleware adding :data:`SECURITY_HEADERS` (and, outside the docs, a CSP and
+    ``Cache-Control: no-store`` for the API's tenant data) to every response; it never touches
+    the body, so uploads and streaming answers are not buffered."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope.get("path", "")
+        extra = list(SECURITY_HEADERS)
+        if not path.startswith(DOCS_PATHS):
+            extra.append(API_CSP)
+        if path.startswith("/api/"):
+            extra.append((b"cache-control", b"no-store"))
+
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                have = {k.lower() for k, _ in message.get("headers", [])}
+                message = {**message, "headers": list(message.get("headers", []))
+                           + [(k, v) for k, v in extra if k not in have]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the API. Without ``settings`` they are read from the ``LIFTMON_*`` environment."""
     settings = settings or get_settings()
@@ -84,6 +132,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Guide-rail condition monitoring for fleets of traction lifts: trip ingest, "
                               "background analysis (digital twin + EKF), friction KPIs, fleet ranking and alarms.")
     _install_handlers(app, settings)
+    app.add_middleware(SecurityHeaders)
 
     from app.api import router
 
@@ -111,11 +160,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                             headers=None if ok else {"Retry-After": str(settings.db_retry_after_s)})
 
     @app.get("/metrics", tags=["ops"], response_class=Response,
-             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}}})
-    async def metrics(request: Request):
-        """Prometheus metrics: uploads, jobs by state, job duration."""
+             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}},
+                        401: {"model": ErrorBody}, 403: {"model": ErrorBody}, 429: {"model": ErrorBody}})
+    async def metrics(request: Request, api_key: Annotated[str | None, Security(_api_key)] = None,
+                      bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None):
+        """Prometheus metrics. With the operator's ``LIFTMON_METRICS_TOKEN`` as bearer token: every
+        tenant's figures and this process's counters; with a tenant admin key: that tenant's jobs only."""
         st: AppState = request.app.state.liftmon
-        body = await run_in_threadpool(generate_latest, st.metrics.registry)
+        token = settings.metrics_token.get_secret_value() if settings.metrics_token else None
+        if token and bearer is not None and hmac.compare_digest(bearer.credentials.encode(), token.encode()):
+            registry = st.metrics.registry
+        else:
+            who = await get_principal(request, st, api_key, bearer)
+            if who.role != "admin":
+                raise Forbidden(f"/metrics needs the operator's metrics token or an admin key; yours is {who.role}")
+            registry = tenant_registry(st.sessions, who.tenant_id)
+        body = await run_in_threadpool(generate_latest, registry)
         return Response(body, media_type=CONTENT_TYPE_LATEST)
 
     return app

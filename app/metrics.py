@@ -19,16 +19,21 @@ DURATION_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0
 
 
 class JobCollector:
-    def __init__(self, sessions: sessionmaker[Session]):
+    """Job gauges and durations from the ``jobs`` table: every tenant's, or one tenant's only
+    (``tenant_id``: what a tenant's own admin may see)."""
+
+    def __init__(self, sessions: sessionmaker[Session], tenant_id: int | None = None):
         self.sessions = sessions
+        self.tenant_id = tenant_id
 
     def collect(self):
+        scope = [] if self.tenant_id is None else [Job.tenant_id == self.tenant_id]
         try:
             with self.sessions() as s:
-                counts = dict(s.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+                counts = dict(s.execute(select(Job.status, func.count()).where(*scope).group_by(Job.status)).all())
                 cols = [func.sum(case((Job.duration_s <= b, 1), else_=0)) for b in DURATION_BUCKETS]
                 row = s.execute(select(func.count(Job.duration_s), func.coalesce(func.sum(Job.duration_s), 0.0),
-                                       *cols).where(Job.status == "done")).one()
+                                       *cols).where(Job.status == "done", *scope)).one()
         except Exception as exc:  # the database is down: say so instead of failing the scrape
             log.warning("metrics: job query failed: %s", type(exc).__name__)
             up = GaugeMetricFamily("liftmon_database_up", "1 if the jobs table could be read")
@@ -59,3 +64,10 @@ class Metrics:
         self.request_latency = Histogram("liftmon_upload_latency_seconds", "trip upload handling time",
                                          registry=self.registry)
         self.registry.register(JobCollector(sessions))
+
+
+def tenant_registry(sessions: sessionmaker[Session], tenant_id: int) -> CollectorRegistry:
+    """A registry with one tenant's job figures only (no process counters: they sum all tenants)."""
+    reg = CollectorRegistry()
+    reg.register(JobCollector(sessions, tenant_id))
+    return reg

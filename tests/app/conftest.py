@@ -27,6 +27,9 @@ from app.settings import Settings  # noqa: E402
 
 PG_URL = os.environ.get("LIFTMON_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 IN_CI = os.environ.get("CI", "").lower() == "true"
+#: The operator's /metrics bearer token in the tests' settings.
+METRICS_TOKEN = "operator-metrics-token"
+METRICS = {"Authorization": f"Bearer {METRICS_TOKEN}"}
 
 
 def _pg_admin():
@@ -96,7 +99,8 @@ def backend(db_url) -> str:
 @pytest.fixture
 def settings(db_url, tmp_path) -> Settings:
     return Settings(data_dir=tmp_path / "data", database_url=db_url, max_upload_bytes=4 * 1024 * 1024,
-                    job_lease_s=5.0, reconcile_interval_s=0.5, queued_redispatch_s=60.0)
+                    job_lease_s=5.0, reconcile_interval_s=0.5, queued_redispatch_s=60.0,
+                    metrics_token=METRICS_TOKEN)
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
 from app.main import create_app
+from tests.app.conftest import METRICS
 from tests.app.factories import upload
 from tests.app.proxy import Proxy
 
@@ -35,7 +36,7 @@ def test_postgresql_outage_is_503(db_url, settings, keys):
             r = c.get("/readyz")
             assert r.status_code == 503 and r.json()["checks"]["database"].startswith("unavailable")
             assert c.get("/healthz").status_code == 200
-            assert "liftmon_database_up 0.0" in c.get("/metrics").text
+            assert "liftmon_database_up 0.0" in c.get("/metrics", headers=METRICS).text
             proxy.restore()
             assert c.get("/api/v1/installations", headers=keys["a_viewer"]).status_code == 200
             assert upload(c, inst.json()["id"], keys["a_uploader"]).status_code == 202

@@ -14,6 +14,7 @@ from sqlalchemy import func, select
 
 from app.main import create_app
 from app.models import Job, TripKpi, TripProfile
+from tests.app.conftest import METRICS
 from tests.app.factories import upload
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -111,7 +112,7 @@ def test_queue_down_at_upload_job_completes_when_back(settings, keys, sessions, 
         r = upload(c, inst["id"], keys["a_uploader"])
         assert r.status_code == 202, r.text  # accepted although nothing can be dispatched
         jid = r.json()["job_id"]
-        assert 'liftmon_dispatch_failures_total 1.0' in c.get("/metrics").text
+        assert 'liftmon_dispatch_failures_total 1.0' in c.get("/metrics", headers=METRICS).text
     job = _job(sessions, jid)
     assert job.status == "queued" and job.dispatched_at is None
     redis = subprocess.Popen([redis_server, "--port", str(port), "--bind", "127.0.0.1", "--save", "",

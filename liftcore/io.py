@@ -324,6 +324,10 @@ class Limits:
         Characters of the metadata (the CSV meta line, the Parquet schema metadata).
     max_depth : int
         Nesting of JSON objects and arrays (the trip body needs 3; ``meta.extra`` may nest further).
+    max_json_bytes : int
+        Size of a JSON trip log. Parsed JSON costs about 32 bytes per number (a Python float and
+        its list slot) besides the text, four times what Parquet or CSV cost, so JSON is held to
+        less; large trips travel as Parquet.
     max_duration_s : float
         ``rows / rate_hz``: a lift trip lasts minutes. A content limit, checked by :func:`validate`
         (the readers bound memory by rows and values alone).
@@ -336,6 +340,7 @@ class Limits:
     max_line_chars: int = 8192
     max_meta_chars: int = 65536
     max_depth: int = 32
+    max_json_bytes: int = 16 * 1024 * 1024
     max_duration_s: float = 3600.0
 
     def check_shape(self, n_rows: int, n_columns: int) -> None:
@@ -514,6 +519,25 @@ class TripLog:
             raise TripLogError([Problem(n, None, f"column has {ln} rows but '{ref_name}' has {ref_len}")
                                 for n, ln in lengths.items() if ln != ref_len])
         object.__setattr__(self, "columns", MappingProxyType(cols))
+
+    @classmethod
+    def _adopt(cls, meta: TripMeta, columns: dict[str, np.ndarray]) -> TripLog:
+        """Build a log from float64 arrays a reader has just made and nobody else holds: they are
+        made read-only in place instead of copied (a copy would double a large upload's memory)."""
+        cols = {}
+        for name, a in columns.items():
+            if not (isinstance(name, str) and name and isinstance(a, np.ndarray) and a.dtype == np.float64
+                    and a.ndim == 1 and a.flags.c_contiguous and a.flags.owndata):
+                return cls(meta, columns)
+            a.flags.writeable = False
+            cols[name] = a
+        lengths = {len(a) for a in cols.values()}
+        if len(lengths) > 1:
+            return cls(meta, columns)  # raises, naming the columns
+        log = object.__new__(cls)
+        object.__setattr__(log, "meta", meta)
+        object.__setattr__(log, "columns", MappingProxyType(cols))
+        return log
 
     @property
     def n_rows(self) -> int:
@@ -844,22 +868,25 @@ def _decode_parquet(source: Any, meta: TripMeta | Mapping[str, Any] | None,
         at = 0
         try:
             for g in range(pf.metadata.num_row_groups):
-                table = pf.read_row_group(g, use_threads=False)
-                k = table.num_rows
+                k = pf.metadata.row_group(g).num_rows
                 if at + k > n:
                     raise TripLogError(f"Parquet row group {g} holds more rows than the footer declares ({n})")
-                for name, col in zip(names, table.columns):
+                for name in names:  # one column chunk decoded at a time
+                    col = pf.read_row_group(g, columns=[name], use_threads=False).column(0)
+                    if len(col) != k:
+                        raise TripLogError.single(name, f"row group {g} holds {len(col)} values, its footer "
+                                                        f"declares {k}")
                     # Nulls become NaN so that validate() reports them as missing values.
                     if col.type != pa.float64() or col.null_count:
                         col = col.cast(pa.float64())
                     out[name][at:at + k] = col.to_numpy(zero_copy_only=False)
+                    del col
                 at += k
-                del table
         except (pa.ArrowException, OSError) as e:
             raise TripLogError(f"not a readable Parquet file: {e}") from None
         if at != n:
             raise TripLogError(f"Parquet file holds {at} rows, its footer declares {n}")
-    return TripLog(meta, out)
+    return TripLog._adopt(meta, out)
 
 
 def write_parquet(log: TripLog, path: str | os.PathLike[str]) -> None:
@@ -953,7 +980,7 @@ def _decode_csv(data: bytes | str, meta: TripMeta | Mapping[str, Any] | None,
         return _stream_csv(stream, meta, limits)
     except UnicodeDecodeError as e:
         raise TripLogError(f"CSV is not UTF-8 text: {e}") from None
-    except csv.Error as e:
+    except csv.Error as e:  # e.g. "field larger than field limit (131072)"
         raise TripLogError(f"not a readable CSV table: {e}") from None
 
 
@@ -1013,8 +1040,10 @@ def _stream_csv(stream: IO[str], meta: TripMeta | Mapping[str, Any] | None, limi
             values.extend(_csv_cell(name, c, n) for name, c in zip(header, row))
         n += 1
     table = np.frombuffer(values, dtype=np.float64).reshape(n, ncols) if n else np.empty((0, ncols))
-    columns = {name: table[:, j] for j, name in enumerate(header)}
-    return TripLog(meta, columns)
+    columns = {name: np.ascontiguousarray(table[:, j]) if ncols > 1 else table[:, j].copy()
+               for j, name in enumerate(header)}
+    del table, values
+    return TripLog._adopt(meta, columns)
 
 
 def write_csv(log: TripLog, path: str | os.PathLike[str]) -> None:
@@ -1079,6 +1108,9 @@ def _depth(value: Any, limit: int, depth: int = 1) -> int:
 
 def _decode_json(data: bytes, meta: TripMeta | Mapping[str, Any] | None,
                  limits: Limits = DEFAULT_LIMITS) -> TripLog:
+    if len(data) > limits.max_json_bytes:
+        raise TripLogError(f"JSON trip log of {len(data)} bytes; JSON is accepted up to {limits.max_json_bytes} "
+                           "bytes (send larger trips as Parquet or CSV)")
     # Every value of the table but the last of each column is followed by a comma: counting them
     # (in C, no copy) bounds the table before any Python object is made.
     if data.count(b",") > limits.max_cells + limits.max_columns + 10_000:
@@ -1086,6 +1118,8 @@ def _decode_json(data: bytes, meta: TripMeta | Mapping[str, Any] | None,
                            "are accepted")
     try:
         obj = json.loads(_decode_text(data, "JSON"), object_pairs_hook=_unique_keys)
+    except TripLogError:  # from _unique_keys
+        raise
     except json.JSONDecodeError as e:
         raise TripLogError(f"not valid JSON: {e}") from None
     except RecursionError:

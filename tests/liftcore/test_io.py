@@ -637,3 +637,136 @@ def test_valid_synthetic_logs_stay_valid_through_files(n, rate, fmt, tmp_path_fa
     path = Path(tmp_path_factory.mktemp("rt")) / f"trip.{fmt}"
     write_trip(log, path)
     assert load_trip(path) == log
+
+
+# ----------------------------------------------------------------------------------------------
+# Bounded readers (issue 14): limits checked before the table is materialised
+# ----------------------------------------------------------------------------------------------
+
+import pyarrow as pa  # noqa: E402
+
+from liftcore.io import DEFAULT_LIMITS, Limits, detect_format, validate  # noqa: E402
+
+
+def _csv_with_cell(cell: str, n: int = 50) -> bytes:
+    lines = write_trip_bytes(make_log(n, extra=False), "csv").decode().split("\n")
+    head, rows = lines[:2], [r for r in lines[2:] if r]
+    row = rows[7].split(",")
+    row[3] = cell
+    rows[7] = ",".join(row)
+    return "\n".join(head + rows).encode() + b"\n"
+
+
+def test_csv_long_cell_is_rejected_naming_column_and_row():
+    # the 131,000-character zero-padded number that used to cost ~2 GB through numpy str arrays
+    with pytest.raises(TripLogError) as err:
+        read_trip_bytes(_csv_with_cell("0" * 131_000 + "1.5"), "csv")
+    assert "longer than 8192 characters" in str(err.value)
+    small = Limits(max_cell_chars=30)
+    with pytest.raises(TripLogError) as err:
+        read_trip_bytes(_csv_with_cell("0" * 40 + "1.5"), "csv", limits=small)
+    (p,) = err.value.problems
+    assert (p.channel, p.row) == ("alpha", 7) and "43 characters" in p.message
+
+
+def test_csv_field_beyond_the_csv_modules_limit_is_a_trip_log_error():
+    body = _csv_with_cell('"' + "9" * (200 * 1024) + '"')
+    with pytest.raises(TripLogError, match="longer than 8192 characters"):
+        read_trip_bytes(body, "csv")
+    with pytest.raises(TripLogError, match=r"field larger than field limit \(131072\)"):  # was a 500
+        read_trip_bytes(body, "csv", limits=Limits(max_line_chars=10**6, max_cell_chars=10**6))
+
+
+def test_csv_rows_and_values_limits_stop_the_stream():
+    body = write_trip_bytes(make_log(2000, extra=False), "csv")
+    with pytest.raises(TripLogError, match="1001 rows; at most 1000"):
+        read_trip_bytes(body, "csv", limits=Limits(max_rows=1000))
+    with pytest.raises(TripLogError, match="values; at most 8000"):
+        read_trip_bytes(body, "csv", limits=Limits(max_cells=8000))
+    assert read_trip_bytes(body, "csv", limits=Limits(max_rows=2000, max_cells=16_000)).n_rows == 2000
+
+
+def test_csv_empty_and_bad_cells_keep_their_meaning():
+    log = make_log(20, extra=False)
+    body = _csv_with_cell("  ")
+    assert np.isnan(read_trip_bytes(body, "csv")["alpha"][7])
+    with pytest.raises(TripLogError) as err:
+        read_trip_bytes(_csv_with_cell("abc"), "csv")
+    assert (err.value.problems[0].channel, err.value.problems[0].row) == ("alpha", 7)
+    assert read_trip_bytes(write_trip_bytes(log, "csv"), "csv") == log
+
+
+def _parquet(table: pa.Table, meta: TripMeta | None = None, **kw) -> bytes:
+    meta = meta or make_meta()
+    table = table.replace_schema_metadata({lio.META_KEY: meta.model_dump_json()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, **kw)
+    return sink.getvalue().to_pybytes()
+
+
+def test_parquet_limits_are_checked_from_the_footer():
+    n = 3_000_000  # constant: compresses to a few kB, would decode to 24 MB
+    body = _parquet(pa.table({"t": pa.array(np.zeros(n))}), compression="zstd")
+    assert len(body) < 100_000
+    with pytest.raises(TripLogError, match=f"{n} rows; at most 1000000"):
+        read_trip_bytes(body)
+    # a column of (highly compressible) strings is refused by its footer type, not decoded
+    strings = pa.table({"t": pa.array(["x" * 100_000] * 50)})
+    with pytest.raises(TripLogError) as err:
+        read_trip_bytes(_parquet(strings, compression="zstd"))
+    assert err.value.problems[0].channel == "t" and "Arrow type string" in str(err.value)
+    nested = pa.table({"t": pa.array([[1.0, 2.0]] * 10)})
+    with pytest.raises(TripLogError, match="expected numbers"):
+        read_trip_bytes(_parquet(nested))
+
+
+def test_parquet_is_read_row_group_by_row_group():
+    log = make_log(5000, extra=False)
+    table = pa.table(dict(log.columns))
+    body = _parquet(table, log.meta, row_group_size=1000)
+    assert pq.ParquetFile(pa.BufferReader(body)).metadata.num_row_groups == 5
+    assert read_trip_bytes(body) == log
+    dictionary = _parquet(table.cast(pa.schema([pa.field(n, pa.float64()) for n in table.column_names])),
+                          log.meta, use_dictionary=True)
+    assert read_trip_bytes(dictionary) == log
+
+
+def test_json_nesting_size_duplicates_and_huge_integers():
+    deep = b'{"meta": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    with pytest.raises(TripLogError, match="nested"):
+        read_trip_bytes(deep, "json")
+    extra_deep = json.dumps({"meta": {**make_meta().model_dump(mode="json"),
+                                      "extra": {"x": json.loads("[" * 40 + "]" * 40)}},
+                             "columns": {}}).encode()
+    with pytest.raises(TripLogError, match="more than 32 levels"):
+        read_trip_bytes(extra_deep, "json")
+    dup = b'{"meta": {}, "columns": {"t": [0, 1], "t": [2, 3]}}'
+    with pytest.raises(TripLogError) as err:
+        read_trip_bytes(dup, "json")
+    assert err.value.problems[0].channel == "t" and "more than once" in str(err.value)
+    huge = b'{"meta": {}, "columns": {"t": [1' + b"0" * 5000 + b']}}'
+    with pytest.raises(TripLogError, match="not valid JSON"):
+        read_trip_bytes(huge, "json")
+    with pytest.raises(TripLogError, match="values; at most 1000"):
+        read_trip_bytes(write_trip_bytes(make_log(2000, extra=False), "json"), limits=Limits(max_cells=1000))
+    with pytest.raises(TripLogError, match="send larger trips as Parquet or CSV"):
+        read_trip_bytes(b" " * 100 + b"{}", "json", limits=Limits(max_json_bytes=50))
+
+
+@pytest.mark.parametrize("lead", [b"", b"\xef\xbb\xbf", b"   \n", b"\xef\xbb\xbf" + b" " * 200 + b"\r\n\t"])
+def test_detect_format_strips_bom_and_whitespace(lead):
+    log = make_log(30, extra=False)
+    body = lead + write_trip_bytes(log, "json")
+    assert detect_format(body) == "json"
+    assert read_trip_bytes(body) == log  # and the reader agrees with it
+    assert detect_format(lead + b"t,phi\n") == "csv"
+    assert detect_format(write_trip_bytes(log, "parquet")) == "parquet"
+
+
+def test_validate_refuses_trips_longer_than_the_duration_limit():
+    log = make_log(2000, rate_hz=1000.0, extra=False)  # 2 s
+    validate(log)
+    with pytest.raises(TripLogError) as err:
+        validate(log, Limits(max_duration_s=1.5))
+    assert err.value.problems[-1].channel == "t" and "at most 1.5 s" in str(err.value)
+    assert DEFAULT_LIMITS.max_duration_s == 3600.0

@@ -51,7 +51,7 @@ class Settings(BaseSettings):
     # -- hardening: limits, quotas, throttles, exposure ------------------------------------------------
     max_trip_rows: int = Field(1_000_000, ge=2, description="Samples of one uploaded trip.")
     max_trip_columns: int = Field(64, ge=8, description="Columns of one uploaded trip.")
-    max_trip_values: int = Field(8_000_000, ge=16, description="rows x columns of one uploaded trip "
+    max_trip_values: int = Field(4_000_000, ge=16, description="rows x columns of one uploaded trip "
                                  "(its float64 table is at most 8 bytes times this).")
     max_trip_duration_s: float = Field(3600.0, gt=0, description="rows / rate_hz of one uploaded trip.")
     trip_start_min: AwareDatetime = Field(dt.datetime(2000, 1, 1, tzinfo=dt.timezone.utc),

@@ -335,7 +335,7 @@ class Limits:
 
     max_rows: int = 1_000_000
     max_columns: int = 64
-    max_cells: int = 8_000_000
+    max_cells: int = 4_000_000
     max_cell_chars: int = 64
     max_line_chars: int = 8192
     max_meta_chars: int = 65536

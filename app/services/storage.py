@@ -98,7 +98,9 @@ class Upload:
         if self._data is not None:
             return self._data
         if self._chunks is not None:
-            self._data = b"".join(self._chunks)
+            # one copy of the body, not two: the chunks are dropped once joined
+            self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
+            self._chunks = [self._data]
             return self._data
         self.fh.flush()
         return self.path.read_bytes()

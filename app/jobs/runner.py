@@ -145,7 +145,7 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation):
     from app.services.installations import analysis_config
 
     data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None)
+    trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
     config = analysis_config(inst)
     result = ctx.analysis(trip_log, config)
     if isinstance(result, dict):
@@ -217,7 +217,8 @@ TRANSIENT = (OperationalError, IntegrityError, ConnectionError, TimeoutError, Me
 def is_transient(exc: BaseException) -> bool:
     if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
         return False  # the raw file is gone or unreadable: nothing a retry changes
-    return isinstance(exc, TRANSIENT) or (isinstance(exc, OSError) and not isinstance(exc, ValueError)) \
+    # other OSErrors (EIO, ENOSPC, a network file system's hiccup) may pass too
+    return isinstance(exc, (*TRANSIENT, OSError)) \
         or (isinstance(exc, SQLAlchemyError) and getattr(exc, "connection_invalidated", False))
 
 

@@ -222,3 +222,29 @@ def test_quarantined_file_that_cannot_be_ingested_stays(sessions, settings, keys
     bad.write_bytes(b"PAR1 broken")
     counts = reingest_quarantined(sessions, None, settings)
     assert counts == {"reingested": 0, "already_stored": 0, "kept": 1} and bad.exists()
+
+
+def test_reingest_command(settings, sessions, keys):
+    import subprocess
+    import sys
+
+    from tests.app.factories import trip_bytes
+
+    with TestClient(create_app(settings)) as c:
+        iid = _inst(c, keys, "cli")
+    from app.models import Installation
+
+    with sessions() as s:
+        tenant = s.get(Installation, iid).tenant_id
+    f = settings.quarantine_dir / str(tenant) / str(iid) / ("a" * 64 + "-0123456789ab.parquet")
+    f.parent.mkdir(parents=True)
+    f.write_bytes(trip_bytes(trip_id="from-quarantine"))
+    env = {**os.environ, "LIFTMON_DATA_DIR": str(settings.data_dir),
+           "LIFTMON_DATABASE_URL": settings.effective_database_url}
+    r = subprocess.run([sys.executable, "-m", "app.jobs.reconciler", "reingest", "--no-dispatch"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "1 trip(s) re-ingested, 0 already stored, 0 kept" in r.stdout
+    with sessions() as s:
+        assert s.scalar(select(Trip.trip_uid).where(Trip.installation_id == iid)) == "from-quarantine"
+    assert not f.exists()

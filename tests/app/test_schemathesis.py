@@ -1,7 +1,10 @@
 """Property tests of the API against its own OpenAPI schema: no server errors, no response that
-breaks the schema, on SQLite and on PostgreSQL. Bounded (max_examples) so the module stays under a
-minute on this 2-core machine."""
+breaks the schema, on SQLite and on PostgreSQL. Bounded (max_examples) so the module stays within a
+few minutes on this 2-core machine; ``LIFTMON_SCHEMATHESIS_EXAMPLES=60`` gives a run of more than
+1,000 generated cases per backend (each run prints how many cases it made, by status class)."""
 
+import collections
+import os
 import shutil
 import tempfile
 import uuid
@@ -95,16 +98,33 @@ def pg_app(pg_template):
         admin.dispose()
 
 
-SETTINGS = hsettings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+EXAMPLES = int(os.environ.get("LIFTMON_SCHEMATHESIS_EXAMPLES", "15"))
+SETTINGS = hsettings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck),
+                     derandomize=True)
+#: backend -> status class ("2xx", "4xx", ...) -> generated cases answered with it
+CASES: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report_cases():
+    yield
+    for backend, counts in CASES.items():
+        print(f"\nschemathesis {backend}: {sum(counts.values())} generated cases, {dict(sorted(counts.items()))}")
+
+
+def _call(case, backend: str):
+    response = case.call(headers=_HEADERS[backend])
+    CASES[backend][f"{response.status_code // 100}xx"] += 1
+    case.validate_response(response, checks=CHECKS)
 
 
 @schema_sqlite.parametrize()
 @SETTINGS
 def test_api_conforms_to_its_schema_sqlite(case, sqlite_app):
-    case.call_and_validate(headers=_HEADERS["sqlite"], checks=CHECKS)
+    _call(case, "sqlite")
 
 
 @schema_pg.parametrize()
 @SETTINGS
 def test_api_conforms_to_its_schema_postgresql(case, pg_app):
-    case.call_and_validate(headers=_HEADERS["postgresql"], checks=CHECKS)
+    _call(case, "postgresql")

@@ -645,7 +645,7 @@ def test_valid_synthetic_logs_stay_valid_through_files(n, rate, fmt, tmp_path_fa
 
 import pyarrow as pa  # noqa: E402
 
-from liftcore.io import DEFAULT_LIMITS, Limits, detect_format, validate  # noqa: E402
+from liftcore.io import DEFAULT_LIMITS, Limits, detect_format  # noqa: E402
 
 
 def _csv_with_cell(cell: str, n: int = 50) -> bytes:

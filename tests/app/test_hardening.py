@@ -248,3 +248,29 @@ def test_reingest_command(settings, sessions, keys):
     with sessions() as s:
         assert s.scalar(select(Trip.trip_uid).where(Trip.installation_id == iid)) == "from-quarantine"
     assert not f.exists()
+
+
+def test_one_unresolved_alarm_per_bin_is_enforced_by_the_database(client, keys, installation, sessions):
+    """Two trips finishing at once must not both raise the alarm of one bin (PostgreSQL runs them
+    concurrently): a partial unique index refuses the second while the first is unresolved."""
+    from sqlalchemy.exc import IntegrityError
+
+    from app.models import Alarm, Installation
+
+    def alarm(status="open"):
+        with sessions() as s:
+            tenant = s.get(Installation, installation["id"]).tenant_id
+        return Alarm(tenant_id=tenant, installation_id=installation["id"], direction="up", rule="k_of_n",
+                     bin_index=7, height_m=1.0, height_lo_m=0.9, height_hi_m=1.1, deviation_n=5.0, status=status,
+                     message="x")
+
+    with session_scope(sessions) as s:
+        s.add(alarm())
+    with pytest.raises(IntegrityError):
+        with session_scope(sessions) as s:
+            s.add(alarm("acknowledged"))
+    with session_scope(sessions) as s:  # resolved ones are history: any number
+        s.add(alarm("resolved"))
+        s.add(alarm("resolved"))
+    with sessions() as s:
+        assert s.scalar(select(func.count()).select_from(Alarm)) == 3

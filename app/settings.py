@@ -63,6 +63,10 @@ class Settings(BaseSettings):
                                            "API process (more get 429 with Retry-After).")
     tenant_max_queued_jobs: int = Field(20_000, ge=1, description="Queued jobs one tenant may have; uploads "
                                         "beyond get 429 with Retry-After.")
+    large_upload_parsers: int = Field(1, ge=1, description="Uploads of 4 MiB or more parsed at once per API "
+                                      "process (each holds about twice its decoded table); others wait.")
+    large_upload_wait_s: float = Field(60.0, gt=0, description="How long a large upload waits for its turn "
+                                       "before it gets 429.")
     job_retry_backoff_s: float = Field(10.0, gt=0, description="A job that failed for a transient reason (the "
                                        "database or the file system) is retried after this, doubling per "
                                        "attempt (at most 16x).")

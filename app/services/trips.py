@@ -4,8 +4,10 @@ content under the same trip id is a conflict."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import functools
+import threading
 import json
 import logging
 from dataclasses import dataclass
@@ -27,6 +29,28 @@ from app.services.tenants import Principal
 log = logging.getLogger(__name__)
 
 EXT = {"parquet": "parquet", "csv": "csv", "json": "json"}
+
+
+#: Bodies at least this large are parsed at most ``large_upload_parsers`` at a time per API process:
+#: a parse holds about twice the decoded table, so N large uploads at once would hold N times that.
+LARGE_UPLOAD_BYTES = 4 * 1024 * 1024
+_LARGE_PARSES: dict[int, threading.BoundedSemaphore] = {}
+
+
+@contextlib.contextmanager
+def _parse_slot(size: int, settings):
+    if size < LARGE_UPLOAD_BYTES:
+        yield
+        return
+    sem = _LARGE_PARSES.setdefault(settings.large_upload_parsers,
+                                   threading.BoundedSemaphore(settings.large_upload_parsers))
+    if not sem.acquire(timeout=settings.large_upload_wait_s):
+        raise TooManyRequests("the server is parsing other large uploads; send this one again shortly",
+                              retry_after_s=5)
+    try:
+        yield
+    finally:
+        sem.release()
 
 
 @dataclass(frozen=True)
@@ -212,9 +236,10 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
     if not who.can_see_installation(installation_id):  # defence in depth
         raise NotFound(f"installation {installation_id} not found")
     try:
-        data = upload.read()
-        log_, fmt_used = parse(data, fmt, meta_overrides, settings.trip_limits())
-        del data
+        with _parse_slot(upload.size, settings):
+            data = upload.read()
+            log_, fmt_used = parse(data, fmt, meta_overrides, settings.trip_limits())
+            del data
         check_analysable(log_, installation_travel(sessions, installation_id), settings)
         upload.finish()  # write (if still in memory), hash, fsync
         sha = upload.sha256

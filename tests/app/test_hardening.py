@@ -274,3 +274,33 @@ def test_one_unresolved_alarm_per_bin_is_enforced_by_the_database(client, keys, 
         s.add(alarm("resolved"))
     with sessions() as s:
         assert s.scalar(select(func.count()).select_from(Alarm)) == 3
+
+
+def test_large_uploads_are_parsed_one_at_a_time(settings):
+    """N large uploads at once would hold N decoded tables: a second large parse waits for the first
+    (and gets 429 when its wait is over); small uploads never wait."""
+    import threading
+
+    from app.errors import TooManyRequests
+    from app.services import trips
+
+    st = settings.model_copy(update={"large_upload_wait_s": 0.2})
+    entered, release = threading.Event(), threading.Event()
+
+    def first():
+        with trips._parse_slot(trips.LARGE_UPLOAD_BYTES, st):
+            entered.set()
+            release.wait(10)
+
+    t = threading.Thread(target=first)
+    t.start()
+    assert entered.wait(10)
+    with pytest.raises(TooManyRequests):
+        with trips._parse_slot(trips.LARGE_UPLOAD_BYTES + 1, st):
+            pass
+    with trips._parse_slot(trips.LARGE_UPLOAD_BYTES - 1, st):  # small: no slot needed
+        pass
+    release.set()
+    t.join(10)
+    with trips._parse_slot(trips.LARGE_UPLOAD_BYTES, st):  # free again
+        pass

@@ -292,6 +292,24 @@ def test_hostile_upload_is_refused_naming_the_problem(server, make_body, ctype, 
     assert peak < PEAK_RSS_LIMIT_MB
 
 
+def test_concurrent_largest_uploads_stay_within_the_memory_bound(server):
+    """Four of the largest acceptable tables at once: they are parsed one after the other (a large
+    parse holds about twice its decoded table), so the peak is that of one."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    body = _dictionary_bomb()
+    url = f"/api/v1/installations/{server['inst']}/trips"
+
+    def send(_):
+        return server["client"].post(url, content=body, headers={**server["up"], "Content-Type": PARQUET})
+
+    with ThreadPoolExecutor(4) as pool:
+        answers = list(pool.map(send, range(4)))
+    assert [r.status_code for r in answers] == [422] * 4, [r.text[:300] for r in answers]
+    assert all("not strictly increasing" in r.json()["detail"] for r in answers)
+    assert _peak_rss_mb(server["pid"]) < PEAK_RSS_LIMIT_MB
+
+
 @pytest.mark.parametrize("path, params, expect", [
     ("kpis", {"since": "2026-01-01T00:00:00"}, "timezone"),
     ("kpis", {"until": "0001-01-01T00:00:00+05:00"}, "time outside"),

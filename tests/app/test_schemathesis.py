@@ -1,7 +1,8 @@
 """Property tests of the API against its own OpenAPI schema: no server errors, no response that
-breaks the schema, on SQLite and on PostgreSQL. Bounded (max_examples) so the module stays within a
-few minutes on this 2-core machine; ``LIFTMON_SCHEMATHESIS_EXAMPLES=60`` gives a run of more than
-1,000 generated cases per backend (each run prints how many cases it made, by status class)."""
+breaks the schema, on SQLite and on PostgreSQL. Bounded (max_examples 15 per operation: about 1,500
+generated cases per backend, 2 minutes for the module on this 2-core machine); more with
+``LIFTMON_SCHEMATHESIS_EXAMPLES`` (60: about 2,300 per backend, 5 minutes). Each run prints how many
+cases it made, by status class (run pytest with -s)."""
 
 import collections
 import os

@@ -108,9 +108,30 @@ class SecurityHeaders:
         await self.app(scope, receive, send_with_headers)
 
 
+_M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+
+
+def return_large_buffers_to_the_os(threshold: int = 1 << 20) -> bool:
+    """Have glibc serve allocations of ``threshold`` bytes or more by mmap, always.
+
+    By default glibc raises that threshold to the size of the largest block freed (up to 32 MiB),
+    so after one large upload the decoded columns of the next come from the heap of the thread
+    pool thread that parses it, and stay there when freed: with several threads the process keeps
+    a table's worth of memory per thread (measured: 4 concurrent 32 MB tables, 345 MB peak
+    instead of 250 MB). A fixed threshold turns that off. False where mallopt is not available."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, threshold))
+    except (OSError, AttributeError):
+        return False
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the API. Without ``settings`` they are read from the ``LIFTMON_*`` environment."""
     settings = settings or get_settings()
+    return_large_buffers_to_the_os()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

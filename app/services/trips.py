@@ -84,6 +84,7 @@ def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
 
     limits = limits or io.DEFAULT_LIMITS
     fmt = fmt or io.detect_format(data)
+    log_ = failure = None
     try:
         try:
             log_ = io.read_trip_bytes(data, fmt, limits=limits)
@@ -99,13 +100,18 @@ def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
             log_ = io.read_trip_bytes(data, fmt, meta=overrides, limits=limits)
         io.validate(log_, limits)
     except io.TripLogError as err:
-        raise Invalid("trip log rejected: " + "; ".join(str(p) for p in err.problems), _problems(err)) from None
+        failure = Invalid("trip log rejected: " + "; ".join(str(p) for p in err.problems), _problems(err))
     except RecursionError:
-        raise Invalid("trip log rejected: nested too deeply",
-                      [{"channel": None, "row": None, "message": "nested too deeply"}]) from None
+        failure = Invalid("trip log rejected: nested too deeply",
+                          [{"channel": None, "row": None, "message": "nested too deeply"}])
     except ValueError as err:  # pydantic ValidationError of the merged metadata
         problems = _meta_problems(err)
-        raise Invalid("trip metadata rejected: " + "; ".join(p["message"] for p in problems), problems) from None
+        failure = Invalid("trip metadata rejected: " + "; ".join(p["message"] for p in problems), problems)
+    if failure is not None:
+        # Raised here, outside the handlers, and without the table: the answer's exception must not
+        # keep the reader's frames (and the decoded table) alive while it travels to the client.
+        log_ = None
+        raise failure
     return log_, fmt
 
 
@@ -235,11 +241,14 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
     """
     if not who.can_see_installation(installation_id):  # defence in depth
         raise NotFound(f"installation {installation_id} not found")
+    data = None
     try:
         with _parse_slot(upload.size, settings):
             data = upload.read()
-            log_, fmt_used = parse(data, fmt, meta_overrides, settings.trip_limits())
-            del data
+            try:
+                log_, fmt_used = parse(data, fmt, meta_overrides, settings.trip_limits())
+            finally:
+                data = None  # the body: not kept by an exception's frames either
         check_analysable(log_, installation_travel(sessions, installation_id), settings)
         upload.finish()  # write (if still in memory), hash, fsync
         sha = upload.sha256

@@ -59,7 +59,7 @@ class Settings(BaseSettings):
     trip_start_ahead_s: float = Field(86_400.0, ge=0, description="Trips starting more than this after the "
                                       "server's clock are refused (422): a wrong clock must not make a trip "
                                       "the 'latest' for ever.")
-    tenant_uploads_per_minute: int = Field(1200, ge=1, description="Uploads one tenant may make per minute and "
+    tenant_uploads_per_minute: int = Field(12_000, ge=1, description="Uploads one tenant may make per minute and "
                                            "API process (more get 429 with Retry-After).")
     tenant_max_queued_jobs: int = Field(20_000, ge=1, description="Queued jobs one tenant may have; uploads "
                                         "beyond get 429 with Retry-After.")

@@ -103,7 +103,9 @@ class Upload:
         if self._data is not None:
             return self._data
         if self._chunks is not None:
-            self._data = b"".join(self._chunks)
+            # one copy of the body, not two: the chunks are dropped once joined
+            self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
+            self._chunks = [self._data]
             return self._data
         self.fh.flush()
         return self.path.read_bytes()
@@ -149,3 +151,22 @@ def remove(path: Path) -> None:
     except FileNotFoundError:
         return
     fsync_dir(path.parent)
+
+
+def quarantine(path: Path, root: Path, quarantine_dir: Path) -> bool:
+    """Move a raw file under ``root`` to the same relative path under ``quarantine_dir`` (durably;
+    a file of that name already there is kept and this one gets a suffix). False when the file
+    went meanwhile (another sweeper moved it)."""
+    dest = quarantine_dir / path.relative_to(root)
+    _mkdirs(dest.parent, quarantine_dir)
+    k = 0
+    while dest.exists():
+        k += 1
+        dest = dest.with_name(f"{path.stem}.{k}{path.suffix}")
+    try:
+        os.replace(path, dest)
+    except FileNotFoundError:
+        return False
+    fsync_dir(dest.parent)
+    fsync_dir(path.parent)
+    return True

@@ -27,6 +27,9 @@ from app.settings import Settings  # noqa: E402
 
 PG_URL = os.environ.get("LIFTMON_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 IN_CI = os.environ.get("CI", "").lower() == "true"
+#: The operator's /metrics bearer token in the tests' settings.
+METRICS_TOKEN = "operator-metrics-token"
+METRICS = {"Authorization": f"Bearer {METRICS_TOKEN}"}
 
 
 def _pg_admin():
@@ -96,7 +99,8 @@ def backend(db_url) -> str:
 @pytest.fixture
 def settings(db_url, tmp_path) -> Settings:
     return Settings(data_dir=tmp_path / "data", database_url=db_url, max_upload_bytes=4 * 1024 * 1024,
-                    job_lease_s=5.0, reconcile_interval_s=0.5, queued_redispatch_s=60.0)
+                    job_lease_s=5.0, reconcile_interval_s=0.5, queued_redispatch_s=60.0,
+                    metrics_token=METRICS_TOKEN)
 
 
 @pytest.fixture
@@ -119,11 +123,12 @@ def sessions(settings):
 
 @pytest.fixture
 def keys(sessions) -> dict[str, dict[str, str]]:
-    """Header dicts: tenant A admin/viewer/uploader, tenant B admin."""
+    """Header dicts: tenant A admin/operator/viewer/uploader, tenant B admin."""
     out = {}
     with session_scope(sessions) as s:
-        for name, tenant, role in (("a_admin", "A", "admin"), ("a_viewer", "A", "viewer"),
-                                   ("a_uploader", "A", "uploader"), ("b_admin", "B", "admin")):
+        for name, tenant, role in (("a_admin", "A", "admin"), ("a_operator", "A", "operator"),
+                                   ("a_viewer", "A", "viewer"), ("a_uploader", "A", "uploader"),
+                                   ("b_admin", "B", "admin")):
             _, key = create_key(s, tenant, role)
             out[name] = {"X-API-Key": key}
     return out

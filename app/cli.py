@@ -267,8 +267,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ksub = k.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
     kc = ksub.add_parser("create", help="create a key and print it once on stdout")
     kc.add_argument("--tenant", required=True, help="tenant name (created if new)")
-    kc.add_argument("--role", required=True, choices=("uploader", "viewer", "admin"),
-                    help="uploader: sends trips (of its installation if bound); viewer: reads; admin: everything")
+    kc.add_argument("--role", required=True, choices=("uploader", "viewer", "operator", "admin"),
+                    help="uploader: sends trips (of its installation if bound); viewer: reads; operator: reads "
+                         "and acknowledges/resolves alarms; admin: everything")
     kc.add_argument("--installation", type=int, help="bind an uploader key to one installation id (a device)")
     kc.add_argument("--label", help="free text, e.g. the device's serial number")
     _service_options(kc)
@@ -278,6 +279,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     kr.add_argument("key_id", help="the key's id: the part after 'lm_' and before the first '.'")
     _service_options(kr)
     kr.set_defaults(func=_needs_service(cmd_keys_revoke))
+
+    from app.jobs.reconciler import register_commands
+
+    register_commands(sub)  # reingest
 
     m = sub.add_parser("migrate", help="bring the database schema up to date (alembic upgrade)")
     m.add_argument("--revision", default="head", help="alembic revision to upgrade to")

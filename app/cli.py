@@ -132,6 +132,7 @@ def warmup() -> None:
 
 def run_worker(settings, threads: int) -> int:
     from app.jobs.queue import Queue
+    from app.jobs.deliverer import DelivererThread
     from app.jobs.reconciler import ReconcilerThread
     from app.jobs.runner import JobContext
 
@@ -144,12 +145,15 @@ def run_worker(settings, threads: int) -> int:
              threads)
     rec = ReconcilerThread(ctx.sessions, queue, settings)
     rec.start()
+    deliverer = DelivererThread(ctx.sessions, settings)
+    deliverer.start()
     consumer = queue.huey.create_consumer(workers=threads, worker_type="thread", periodic=False,
                                           initial_delay=0.05, max_delay=1.0, backoff=1.5)
     try:
         consumer.run()
     finally:
         rec.stop.set()
+        deliverer.stop.set()
         ctx.engine.dispose()
     return 0
 

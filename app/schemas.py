@@ -244,3 +244,43 @@ class Figure(BaseModel):
 
     data: list[dict[str, Any]]
     layout: dict[str, Any]
+
+
+WebhookEvent = Literal["alarm.raised", "alarm.updated", "alarm.resolved"]
+DeliveryStatus = Literal["pending", "sending", "delivered", "failed"]
+
+
+class WebhookCreate(Strict):
+    url: str = Field(max_length=2000, description="http(s) URL that receives signed POSTs of alarm events")
+    installation_id: int | None = Field(None, ge=1, le=2**31 - 1,
+                                        description="only this installation's events; default: the whole tenant")
+    events: list[WebhookEvent] | None = Field(None, min_length=1, description="default: every alarm event")
+    description: str | None = Field(None, max_length=200)
+
+
+class WebhookPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    url: str
+    installation_id: int | None
+    events: list[str]
+    description: str | None
+    created_at: dt.datetime
+
+
+class WebhookCreated(WebhookPublic):
+    secret: str = Field(description="HMAC-SHA256 key of the X-Liftmon-Signature header; shown only now")
+
+
+class DeliveryPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int = Field(description="the delivery id (X-Liftmon-Delivery); the same on every retry")
+    webhook_id: int
+    event_id: int
+    status: DeliveryStatus
+    attempts: int
+    next_attempt_at: dt.datetime
+    last_status_code: int | None
+    last_error: str | None
+    delivered_at: dt.datetime | None
+    created_at: dt.datetime

@@ -46,6 +46,14 @@ class Settings(BaseSettings):
                                        "request's key up in the database.")
     db_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the database is unreachable.")
     sqlite_busy_timeout_s: float = Field(15.0, ge=0)
+    webhook_allow_private: bool = Field(False, description="Allow webhooks to loopback and private addresses "
+                                        "(a receiver inside the plant network; tests).")
+    webhook_timeout_s: float = Field(10.0, gt=0, description="Time a webhook receiver has to answer one delivery.")
+    webhook_max_attempts: int = Field(12, ge=1, description="Attempts of one delivery before it is marked failed.")
+    webhook_backoff_s: float = Field(5.0, gt=0, description="First retry delay of a failed delivery; doubles "
+                                     "with each attempt (with jitter) up to webhook_backoff_max_s.")
+    webhook_backoff_max_s: float = Field(3600.0, gt=0, description="Longest delay between two attempts.")
+    webhook_poll_interval_s: float = Field(1.0, gt=0, description="How often each worker looks for due deliveries.")
     host: str = "127.0.0.1"
     port: int = 8000
     log_level: str = "info"

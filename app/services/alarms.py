@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import Invalid, NotFound
 from app.models import Alarm, Installation, TripProfile, utcnow
-from app.services import installations
+from app.services import installations, notifications
 from app.services.tenants import Principal
 from liftcore import kpi
 
@@ -38,6 +38,7 @@ def evaluate(s: Session, inst: Installation, direction: str, trip_id: int) -> li
         dev = a.deviation if np.isfinite(a.deviation) else 0.0
         if existing is not None:
             existing.last_trip_id, existing.deviation_n = trip_id, dev
+            notifications.emit_alarm_if_grown(s, existing)
             out.append(existing)
             continue
         what = (f"|deviation| over {cfg['threshold_n']:g} N in {int(a.statistic)} of the last {cfg['n']} trips"
@@ -48,6 +49,7 @@ def evaluate(s: Session, inst: Installation, direction: str, trip_id: int) -> li
                       message=f"{direction} at {a.height:.2f} m ({a.height_lo:.2f}-{a.height_hi:.2f} m): {what}; "
                               f"latest deviation {dev:+.1f} N")
         s.add(alarm)
+        notifications.emit_alarm(s, alarm, "raised")
         out.append(alarm)
     s.flush()
     return out
@@ -84,6 +86,7 @@ def transition(s: Session, who: Principal, alarm_id: int, action: str) -> Alarm:
         if a.status == "resolved":
             raise Invalid(f"alarm {alarm_id} is already resolved")
         a.status, a.resolved_at = "resolved", now
+        notifications.emit_alarm(s, a, "resolved")
     else:  # pragma: no cover - routes only pass the two
         raise Invalid(f"unknown alarm action {action!r}")
     s.flush()

@@ -1,0 +1,192 @@
+"""A learned baseline per installation, height bin and direction: what this lift's deviation normally is.
+
+Why. The deviation (estimated minus twin-predicted friction) of a real lift is never zero: its own
+friction, its joints and whatever calibration leaves give every bin a normal value and a normal
+trip-to-trip spread, different on every lift. An absolute newton threshold is therefore either too
+tight for one lift or too loose for another. Instead each bin learns its centre and spread from the
+installation's first healthy trips, and alarms fire on the *standardized* deviation
+``z = (deviation - centre) / spread``: a change relative to what this lift does.
+
+* Learning is robust: the centre is the median and the spread 1.4826 x the median absolute deviation
+  (the standard deviation for Gaussian scatter, insensitive to a few outlier trips), floored at
+  ``spread_floor_n`` so that a bin that happened to be very steady does not alarm on noise.
+* After learning, the baseline follows slow changes (seasons, rope stretch) by an exponentially
+  weighted update with a small weight, and only from bins that are within ``adapt_limit`` spreads:
+  a developing defect is not learned away, since its bins stop adapting as soon as they stand out.
+* The alarm rules then run on z, with the thresholds in spreads (:func:`liftcore.kpi.evaluate_alarms`:
+  k of the last n trips over ``z_threshold`` and a CUSUM for slow growth).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+MAD_TO_SIGMA = 1.4826  # the MAD of a normal distribution is 0.6745 sigma
+
+
+@dataclass(frozen=True)
+class BaselineRule:
+    """How a baseline is learned and kept, and when its standardized deviation alarms."""
+
+    learn_trips: int = 10
+    spread_floor_n: float = 0.5
+    adapt_weight: float = 0.02
+    adapt_limit: float = 3.0
+    z_threshold: float = 5.0
+    k: int = 3
+    n: int = 5
+    cusum_slack: float | None = 1.0
+    cusum_limit: float | None = 12.0
+
+    def problems(self) -> list[dict[str, str]]:
+        """What makes this rule unusable (it could never fire, or fires on anything); empty when fine."""
+        out = []
+
+        def bad(name: str, message: str) -> None:
+            out.append({"field": name, "message": message})
+
+        if self.learn_trips < 3:
+            bad("learn_trips", "learning needs at least 3 trips to estimate a spread")
+        if not self.spread_floor_n > 0:
+            bad("spread_floor_n", "a spread floor of 0 N makes any noise an infinite deviation")
+        if not 0 <= self.adapt_weight < 1:
+            bad("adapt_weight", "must be in [0, 1)")
+        if not self.adapt_limit > 0:
+            bad("adapt_limit", "must be > 0 spreads")
+        if not self.z_threshold > 0:
+            bad("z_threshold", "must be > 0 spreads")
+        if not 1 <= self.k <= self.n:
+            bad("k", f"k = {self.k} of n = {self.n} trips can never fire (need 1 <= k <= n)")
+        if (self.cusum_slack is None) != (self.cusum_limit is None):
+            bad("cusum_limit", "give both cusum_slack and cusum_limit, or neither")
+        elif self.cusum_limit is not None and not (self.cusum_limit > 0 and self.cusum_slack >= 0):
+            bad("cusum_limit", "the CUSUM needs slack >= 0 and limit > 0 (in spreads)")
+        return out
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """Centre and spread per bin (N) of one installation and direction.
+
+    Each bin learns on its own: trips cover different parts of the shaft, so a bin is learned once
+    ``learn_trips`` trips have travelled it (``count``); until then its centre and spread are NaN (no
+    alarm there yet) and its values wait in ``history`` (one row per trip since learning began,
+    bounded by ``max_history``)."""
+
+    edges: np.ndarray
+    centre: np.ndarray
+    spread: np.ndarray
+    count: np.ndarray
+    history: np.ndarray  # (trips, bins) of the trips not yet absorbed by every travelled bin
+
+    @property
+    def learned(self) -> np.ndarray:
+        return np.isfinite(self.centre)
+
+    @property
+    def learning(self) -> bool:
+        """Some bin that trips have travelled has not been learned yet (or nothing was travelled)."""
+        travelled = self.count > 0
+        return not travelled.any() or bool(np.any(travelled & ~self.learned))
+
+    def standardize(self, deviation) -> np.ndarray:
+        """z per bin; NaN where the trip or the baseline has no value."""
+        d = np.asarray(deviation, dtype=float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (d - self.centre) / self.spread
+
+    def to_dict(self) -> dict[str, Any]:
+        def clean(a):
+            return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=float)]
+
+        return {"edges": clean(self.edges), "centre": clean(self.centre), "spread": clean(self.spread),
+                "count": [int(c) for c in self.count], "history": [clean(h) for h in self.history],
+                "learning": self.learning, "learned_bins": int(self.learned.sum()),
+                "travelled_bins": int((self.count > 0).sum())}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Baseline":
+        def arr(a):
+            return np.array([np.nan if x is None else x for x in a], dtype=float)
+
+        n = len(d["edges"]) - 1
+        history = np.array([arr(h) for h in d.get("history", [])], dtype=float).reshape(-1, n)
+        return cls(arr(d["edges"]), arr(d["centre"]), arr(d["spread"]), np.asarray(d["count"], dtype=int), history)
+
+
+def empty(edges) -> Baseline:
+    edges = np.asarray(edges, dtype=float)
+    n = edges.size - 1
+    return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.empty((0, n)))
+
+
+def robust_centre_spread(values, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Median and 1.4826 x MAD per column (NaNs ignored), the spread floored."""
+    with np.errstate(invalid="ignore"), _quiet():
+        centre = np.nanmedian(values, axis=0)
+        mad = np.nanmedian(np.abs(values - centre), axis=0)
+    return centre, np.maximum(MAD_TO_SIGMA * mad, floor)
+
+
+def learn(deviations, edges, rule: BaselineRule) -> Baseline:
+    """A baseline from healthy trips' deviations at once (rows: trips, columns: bins; NaN where not
+    travelled): the same as feeding them one by one to :func:`update`."""
+    b = empty(edges)
+    for row in np.atleast_2d(np.asarray(deviations, dtype=float)):
+        b = update(b, row, rule)
+    return b
+
+
+def update(baseline: Baseline, deviation, rule: BaselineRule) -> Baseline:
+    """The baseline after one more trip that raised no alarm.
+
+    A bin still learning collects the value and, at ``learn_trips`` values, takes the robust centre
+    and spread of them. A learned bin adapts slowly (weight ``adapt_weight``), and only when the trip
+    is within ``adapt_limit`` spreads of it, so a growing defect is not absorbed."""
+    d = np.asarray(deviation, dtype=float)
+    b = baseline
+    if d.size != b.edges.size - 1:
+        raise ValueError(f"update: deviation has {d.size} bins, the baseline {b.edges.size - 1}")
+    seen = np.isfinite(d)
+    learned = b.learned
+    # learning bins
+    history = np.vstack([b.history, d[None, :]])
+    count = b.count + seen
+    ready = ~learned & (count >= rule.learn_trips)
+    centre, spread = b.centre.copy(), b.spread.copy()
+    if ready.any():
+        c, sp = robust_centre_spread(history[:, ready], rule.spread_floor_n)
+        centre[ready], spread[ready] = c, sp
+    # learned bins
+    z = b.standardize(d)
+    adapt = learned & seen & (np.abs(z) <= rule.adapt_limit)
+    w = rule.adapt_weight
+    resid = d - b.centre
+    centre[adapt] = b.centre[adapt] + w * resid[adapt]
+    spread[adapt] = np.maximum(np.sqrt((1 - w) * b.spread[adapt] ** 2 + w * resid[adapt] ** 2),
+                               rule.spread_floor_n)
+    # keep only the rows some still-learning bin needs (bounded: the oldest go first)
+    waiting = ~np.isfinite(centre)
+    if not waiting.any():
+        history = history[:0]
+    else:
+        history = history[-rule.learn_trips * MAX_HISTORY_FACTOR:]
+    return Baseline(b.edges, centre, spread, count, history)
+
+
+MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them
+class _quiet:
+    """np.nanmedian warns on all-NaN columns (bins no trip travelled): they are expected."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        return self._w.__exit__(*exc)

@@ -1,0 +1,101 @@
+"""The learned baseline: robust centre and spread per bin, slow adaptation that does not absorb a defect,
+and alarm rules in spreads (known answers on synthetic deviations with known statistics)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from liftcore import baseline, kpi
+from liftcore.baseline import BaselineRule
+
+EDGES = np.linspace(0.0, 2.0, 41)
+NB = EDGES.size - 1
+
+
+def _healthy(rng, n, centre, sigma):
+    return centre + sigma * rng.standard_normal((n, NB))
+
+
+def test_learns_median_and_sigma_robustly():
+    rng = np.random.default_rng(1)
+    centre = np.linspace(-5, 5, NB)
+    sigma = np.linspace(1.0, 3.0, NB)
+    d = _healthy(rng, 400, centre, sigma)
+    d[7] += 500.0  # one wild trip (a bad log) must not move a robust estimate
+    b = baseline.learn(d, EDGES, BaselineRule(learn_trips=400, spread_floor_n=0.01))
+    assert not b.learning
+    # the median's standard error is 1.2533 sigma / sqrt(n); 4 of them bound every bin
+    assert np.all(np.abs(b.centre - centre) < 4 * 1.2533 * sigma / np.sqrt(400))
+    np.testing.assert_allclose(b.spread, sigma, rtol=0.15)
+
+
+def test_spread_floor_and_bins_learn_on_their_own():
+    rule = BaselineRule(learn_trips=5, spread_floor_n=0.5)
+    b = baseline.empty(EDGES)
+    row = np.full(NB, 2.0)
+    row[NB // 2:] = np.nan  # these trips only travel the lower half
+    for _ in range(5):
+        b = baseline.update(b, row, rule)
+    assert b.learned[: NB // 2].all() and not b.learned[NB // 2:].any()
+    assert not b.learning  # every bin travelled so far is learned
+    np.testing.assert_allclose(b.spread[: NB // 2], 0.5)  # identical trips: the floor, not 0
+    full = np.full(NB, 2.0)
+    for i in range(4):
+        b = baseline.update(b, full, rule)
+        assert b.learning
+    b = baseline.update(b, full, rule)
+    assert not b.learning and b.learned.all()
+    restored = baseline.Baseline.from_dict(b.to_dict())
+    np.testing.assert_array_equal(restored.centre, b.centre)
+    np.testing.assert_array_equal(restored.count, b.count)
+
+
+def test_adapts_to_slow_drift_but_not_to_a_defect():
+    rng = np.random.default_rng(2)
+    rule = BaselineRule(learn_trips=10, spread_floor_n=0.1, adapt_weight=0.05)
+    b = baseline.learn(_healthy(rng, 10, 0.0, 1.0), EDGES, rule)
+    defect = np.zeros(NB)
+    defect[20:23] = 10.0  # 10 spreads at three bins
+    for t in range(200):
+        drift = 0.01 * t  # 2 spreads over 200 trips: seasons, rope stretch
+        b = baseline.update(b, drift + defect * (t >= 100) + rng.standard_normal(NB), rule)
+    healthy_bins = np.r_[0:20, 23:NB]
+    assert np.median(b.centre[healthy_bins]) == pytest.approx(2.0, abs=0.5)  # followed the drift
+    assert np.all(b.centre[20:23] < 1.5 + 0.5)  # the defect was not learned away
+    z = b.standardize(2.0 + defect + rng.standard_normal(NB))
+    assert np.all(z[20:23] > 5)
+
+
+def test_no_false_alarm_in_healthy_trips_and_a_step_found_within_five():
+    rng = np.random.default_rng(3)
+    rule = BaselineRule()
+    sigma = rng.uniform(0.5, 4.0, NB)
+    centre = rng.uniform(-20, 20, NB)  # each lift its own normal profile
+    b = baseline.learn(_healthy(rng, rule.learn_trips, centre, sigma), EDGES, rule)
+    zs = []
+    for _ in range(50):
+        d = centre + sigma * rng.standard_normal(NB)
+        zs.append(b.standardize(d))
+        alarms = kpi.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
+                                     cusum_slack=rule.cusum_slack, cusum_limit=rule.cusum_limit)
+        assert alarms == []
+        b = baseline.update(b, d, rule)
+    for t in range(5):
+        d = centre + sigma * rng.standard_normal(NB)
+        d[12] += 8 * sigma[12]
+        zs.append(b.standardize(d))
+        alarms = kpi.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
+                                     cusum_slack=rule.cusum_slack, cusum_limit=rule.cusum_limit)
+        if alarms:
+            break
+    assert alarms and {a.bin_index for a in alarms} == {12}
+
+
+@pytest.mark.parametrize("change,field", [
+    ({"k": 6, "n": 5}, "k"), ({"spread_floor_n": 0.0}, "spread_floor_n"), ({"z_threshold": 0}, "z_threshold"),
+    ({"learn_trips": 2}, "learn_trips"), ({"cusum_limit": None}, "cusum_limit"),
+])
+def test_rules_that_cannot_work_are_named(change, field):
+    assert field in {p["field"] for p in BaselineRule(**change).problems()}
+    assert BaselineRule().problems() == []

@@ -236,6 +236,9 @@ class Alarm(Base):
     rail_side: Mapped[str | None] = mapped_column(String(16))
     misalignment_mm: Mapped[float | None] = mapped_column(Float)
     misalignment_sd_mm: Mapped[float | None] = mapped_column(Float)
+    # the change in the installation's own baseline spreads (baseline mode), and the trips that showed it
+    deviation_spreads: Mapped[float | None] = mapped_column(Float)
+    trip_ids: Mapped[list[Any] | None] = mapped_column(JSON)
     status: Mapped[str] = mapped_column(String(16), default="open")
     message: Mapped[str] = mapped_column(Text)
     raised_by_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
@@ -303,3 +306,20 @@ class WebhookDelivery(Base):
     last_error: Mapped[str | None] = mapped_column(Text)
     delivered_at: Mapped[dt.datetime | None]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class DeviationBaseline(Base):
+    """An installation's learned deviation profile for one direction (``liftcore.baseline.Baseline``
+    as JSON), on its rail-height bins; deleted to relearn."""
+
+    __tablename__ = "deviation_baselines"
+    __table_args__ = (UniqueConstraint("installation_id", "direction", name="uq_deviation_baselines_installation_direction"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    direction: Mapped[str] = mapped_column(String(8))
+    trips: Mapped[int] = mapped_column(Integer, default=0)
+    last_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
+    state: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)

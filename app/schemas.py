@@ -33,26 +33,49 @@ class EstimatorConfig(Strict):
 
 
 class AlarmConfig(Strict):
-    """A rail-height bin fires when its deviation |estimated - twin| (mapped onto rail height through the
-    cabin's shoe levels) exceeds ``threshold_n`` in ``k`` of the last ``n`` trips of one direction,
-    and/or (when both CUSUM values are set) when a two-sided CUSUM of the bin's deviation with slack
-    ``cusum_slack_n`` exceeds ``cusum_limit_n``. Contiguous firing bins are one defect, and one defect
-    (both directions merged where they agree) is one alarm. ``threshold_n`` is also the level above
-    which a single trip's rail profile reports a defect."""
+    """When an installation raises alarms.
 
-    threshold_n: float = Field(10.0, gt=0, le=1e6, description="deviation threshold, N")
+    ``mode = "baseline"`` (default): each rail-height bin and direction learns the installation's own
+    normal deviation (centre and spread, ``liftcore.baseline``) from its first ``learn_trips`` trips and
+    keeps it current slowly; a bin fires when its deviation from that baseline exceeds ``z_threshold``
+    spreads in ``k`` of the last ``n`` trips, or when a CUSUM of it (slack ``cusum_slack_z``, limit
+    ``cusum_limit_z``, in spreads) catches slow growth. While a bin is still learning it cannot fire.
+    ``mode = "absolute"``: a bin fires when |deviation| exceeds ``threshold_n`` in k of n trips (and/or
+    the CUSUM in N). Either way, contiguous firing bins are one defect, and one defect (both directions
+    merged where they agree) is one alarm. ``threshold_n`` is also the level above which a single
+    trip's rail profile reports a defect."""
+
+    mode: Literal["baseline", "absolute"] = Field("baseline", description="learned baseline or absolute threshold")
+    threshold_n: float = Field(10.0, gt=0, le=1e6, description="deviation threshold, N (absolute mode; per-trip defects)")
     k: int = Field(3, ge=1, le=100)
     n: int = Field(5, ge=1, le=100)
     cusum_slack_n: float | None = Field(None, ge=0, le=1e6)
     cusum_limit_n: float | None = Field(None, gt=0, le=1e7)
+    learn_trips: int = Field(10, ge=3, le=1000, description="trips each bin learns its baseline from")
+    z_threshold: float = Field(5.0, gt=0, le=1e3, description="deviation from the baseline, in spreads")
+    spread_floor_n: float = Field(0.5, gt=0, le=1e4, description="smallest spread a bin may learn, N")
+    adapt_weight: float = Field(0.02, ge=0, lt=1, description="weight of each new trip in the slow update")
+    adapt_limit: float = Field(3.0, gt=0, le=1e3, description="a bin adapts only to trips within this many spreads")
+    cusum_slack_z: float | None = Field(1.0, ge=0, le=1e3)
+    cusum_limit_z: float | None = Field(12.0, gt=0, le=1e4)
 
     @model_validator(mode="after")
     def _k_le_n(self):
         if self.k > self.n:
-            raise ValueError(f"k ({self.k}) must not exceed n ({self.n})")
+            raise ValueError(f"k ({self.k}) must not exceed n ({self.n}): the rule could never fire")
         if (self.cusum_slack_n is None) != (self.cusum_limit_n is None):
             raise ValueError("set both cusum_slack_n and cusum_limit_n, or neither")
+        if (self.cusum_slack_z is None) != (self.cusum_limit_z is None):
+            raise ValueError("set both cusum_slack_z and cusum_limit_z, or neither")
         return self
+
+    def baseline_rule(self):
+        from liftcore.baseline import BaselineRule
+
+        return BaselineRule(learn_trips=self.learn_trips, spread_floor_n=self.spread_floor_n,
+                            adapt_weight=self.adapt_weight, adapt_limit=self.adapt_limit,
+                            z_threshold=self.z_threshold, k=self.k, n=self.n,
+                            cusum_slack=self.cusum_slack_z, cusum_limit=self.cusum_limit_z)
 
 
 class BinConfig(Strict):
@@ -258,6 +281,11 @@ class AlarmPublic(BaseModel):
     rail_side: str | None = None
     misalignment_mm: float | None = Field(None, description="estimated joint misalignment, mm")
     misalignment_sd_mm: float | None = Field(None, description="its standard uncertainty, mm")
+    deviation_spreads: float | None = Field(None, description="the change in the installation's own baseline "
+                                            "spreads (baseline mode)")
+    trip_ids: list[int] | None = Field(None, description="the recent trips that showed the change")
+    raised_by_trip_id: int | None = None
+    last_trip_id: int | None = None
     status: AlarmStatus
     message: str
     raised_at: dt.datetime
@@ -322,3 +350,29 @@ class DeliveryPublic(BaseModel):
     last_error: str | None
     delivered_at: dt.datetime | None
     created_at: dt.datetime
+
+
+class BaselineDirection(BaseModel):
+    direction: Direction
+    learning: bool = Field(description="some bin the trips travel has not learned its baseline yet")
+    learned_bins: int
+    travelled_bins: int
+    trips: int = Field(description="trips folded into this baseline")
+    learn_trips: int
+    bin_edges: list[float]
+    centre: list[float | None] = Field(description="normal deviation per bin, N")
+    spread: list[float | None] = Field(description="normal trip-to-trip spread per bin, N")
+    updated_at: dt.datetime | None
+
+
+class BaselinePublic(BaseModel):
+    installation_id: int
+    mode: Literal["baseline", "absolute"]
+    learning: bool = Field(description="the installation is still learning its baseline (alarms cannot fire yet "
+                                       "where a bin has not learned)")
+    directions: list[BaselineDirection]
+
+
+class RelearnRequest(Strict):
+    trips: int | None = Field(None, ge=3, le=1000, description="the latest this many trips per direction; "
+                                                              "default: the rule's learn_trips")

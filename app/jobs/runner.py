@@ -161,7 +161,7 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation):
 
 def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str) -> None:
     """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates) and update alarms."""
-    from app.services import alarms
+    from app.services import alarms, baselines
 
     from liftcore import kpi
 
@@ -197,7 +197,8 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                           defects=[x.to_dict() for x in defects],
                           meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]}))
     s.flush()
-    alarms.evaluate(s, inst, trip.id)
+    alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
+    baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
 
 
 def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, analysis) -> bool:

@@ -27,7 +27,8 @@ from sqlalchemy.orm import Session
 
 from app.errors import Invalid, NotFound
 from app.models import Alarm, Installation, TripProfile, utcnow
-from app.services import installations
+from app import schemas
+from app.services import baselines, installations, notifications
 from app.services.tenants import Principal
 from liftcore import kpi
 
@@ -45,11 +46,28 @@ def cabin_geometry(inst: Installation) -> tuple[tuple[float, float], kpi.RailLay
     return (-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
 
 
+@dataclasses.dataclass
+class Firing:
+    """What one direction's rules found at one defect: the rules, the change in baseline spreads
+    (baseline mode), and the recent trips whose deviation exceeded the rule's level there."""
+
+    rule: str
+    spreads: float | None
+    trip_ids: list[int]
+
+
 def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
-                       cfg: dict) -> list[tuple[kpi.Defect, str]]:
-    """The defects of one direction whose bins fire an alarm rule, each with the rules that fired."""
-    window = max(int(cfg["n"]), CUSUM_WINDOW if cfg.get("cusum_limit_n") else 0)
-    rows = list(s.execute(select(TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects)
+                       cfg: dict) -> list[tuple[kpi.Defect, Firing]]:
+    """The defects of one direction whose bins fire an alarm rule.
+
+    Baseline mode judges each trip's deviation against the installation's learned baseline: the rules
+    run on z = (deviation - centre) / spread, and the defect's size is read on the change
+    (deviation - centre), so a lift's own normal profile is neither an alarm nor part of one."""
+    config = schemas.AlarmConfig(**cfg)
+    by_baseline = config.mode == "baseline"
+    cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
+    window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
+    rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects)
                           .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
                                  TripProfile.height_basis == "rail")
                           .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(window)))
@@ -59,8 +77,19 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     # Profiles computed on other bins (the installation's bins were changed) cannot be compared.
     rows = [r for r in reversed(rows) if len(r.bin_edges) == edges.size]
     d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows], dtype=float)
-    active = kpi.evaluate_alarms(d, edges, threshold=cfg["threshold_n"], k=cfg["k"], n=cfg["n"],
-                                 cusum_slack=cfg.get("cusum_slack_n"), cusum_limit=cfg.get("cusum_limit_n"))
+    if by_baseline:
+        base = baselines.load(s, inst, direction, edges)
+        if not base.learned.any():
+            return []  # still learning: nothing to compare with
+        stat = base.standardize(d)
+        change = d - base.centre
+        level = config.z_threshold
+        active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n,
+                                     cusum_slack=config.cusum_slack_z, cusum_limit=config.cusum_limit_z)
+    else:
+        stat, change, level = d, d, config.threshold_n
+        active = kpi.evaluate_alarms(d, edges, threshold=level, k=config.k, n=config.n,
+                                     cusum_slack=config.cusum_slack_n, cusum_limit=config.cusum_limit_n)
     if not active:
         return []
     firing = np.zeros(edges.size - 1, dtype=bool)
@@ -68,17 +97,25 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     for a in active:
         firing[a.bin_index] = True
         rules.setdefault(a.bin_index, set()).add(a.rule)
+    recent_rows = slice(-config.n, None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
-        recent = np.nanmean(d[-int(cfg["n"]):], axis=0)  # the profile the defects' peaks are read on
-    recent = np.where(np.isfinite(recent), recent, np.nan_to_num(d[-1]))
+        recent = np.nanmean(change[recent_rows], axis=0)  # the profile the defects' peaks are read on
+        recent_stat = np.nanmean(stat[recent_rows], axis=0)
+    recent = np.where(np.isfinite(recent), recent, np.nan_to_num(change[-1]))
     out = []
-    recent_fits = [kpi.Defect.from_dict(x) for r in rows[-int(cfg["n"]):] for x in (r.defects or ())]
+    recent_fits = [kpi.Defect.from_dict(x) for r in rows[recent_rows] for x in (r.defects or ())]
+    trip_ids = [r.trip_id for r in rows]
     for defect in kpi.find_defects(edges, recent, firing, layout, direction):
         lo = int(np.searchsorted(edges, defect.height_lo + 1e-9)) - 1
         hi = int(np.searchsorted(edges, defect.height_hi - 1e-9))
         fired = set().union(*(rules.get(i, set()) for i in range(lo, hi)))
-        out.append((_with_trip_fits(defect, recent_fits, layout), "+".join(sorted(fired))))
+        span = slice(max(lo, 0), max(hi, lo + 1))
+        with np.errstate(invalid="ignore"):
+            shown = np.nanmax(np.abs(stat[recent_rows, span]), axis=1, initial=0.0) > level
+        spreads = float(np.nanmax(np.abs(recent_stat[span]), initial=0.0)) if by_baseline else None
+        shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
+        out.append((_with_trip_fits(defect, recent_fits, layout), Firing("+".join(sorted(fired)), spreads, shown_ids)))
     return out
 
 
@@ -106,11 +143,18 @@ def _with_trip_fits(defect: kpi.Defect, fits: list[kpi.Defect], layout: kpi.Rail
 
 
 def _rule_text(rule: str, cfg: dict) -> str:
+    config = schemas.AlarmConfig(**cfg)
     parts = []
+    if config.mode == "baseline":
+        if "k_of_n" in rule:
+            parts.append(f"over {config.z_threshold:g} baseline spreads in at least {config.k} of the last {config.n} trips")
+        if "cusum" in rule:
+            parts.append(f"CUSUM over {config.cusum_limit_z:g} spreads")
+        return " and ".join(parts)
     if "k_of_n" in rule:
-        parts.append(f"|deviation| over {cfg['threshold_n']:g} N in at least {cfg['k']} of the last {cfg['n']} trips")
+        parts.append(f"|deviation| over {config.threshold_n:g} N in at least {config.k} of the last {config.n} trips")
     if "cusum" in rule:
-        parts.append(f"CUSUM over limit {cfg['cusum_limit_n']:g} N")
+        parts.append(f"CUSUM over limit {config.cusum_limit_n:g} N")
     return " and ".join(parts)
 
 
@@ -122,7 +166,8 @@ def _seen_range(a: Alarm, offsets: tuple[float, float]) -> tuple[float, float]:
 
 
 def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
-    """Raise or update one alarm per rail defect of the installation after trip ``trip_id``."""
+    """Raise or update one alarm per rail defect of the installation after trip ``trip_id``; in
+    baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
     offsets, layout = cabin_geometry(inst)
     per_dir = {d: _direction_defects(s, inst, d, layout, cfg) for d in kpi.DIRECTIONS}
@@ -132,39 +177,76 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     taken: set[int] = set()
     out = []
     for defect in merged:
-        fired = {r for d in defect.directions for part, rule in per_dir[d]
-                 if part.height_lo < defect.height_hi and defect.height_lo < part.height_hi
-                 for r in rule.split("+")}
-        rule = "+".join(sorted(fired))
+        parts = [f for d in defect.directions for part, f in per_dir[d]
+                 if part.height_lo < defect.height_hi and defect.height_lo < part.height_hi]
+        rule = "+".join(sorted({r for f in parts for r in f.rule.split("+")}))
+        spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
+        shown = sorted({t for f in parts for t in f.trip_ids})
         direction = "both" if len(defect.directions) > 1 else defect.directions[0]
         overlapping = [a for a in existing if a.id not in taken
                        and _seen_range(a, offsets)[0] < defect.height_hi and defect.height_lo < _seen_range(a, offsets)[1]]
         rail_first = sorted(overlapping, key=lambda a: (a.height_basis != "rail", a.raised_at, a.id))
-        message = f"{kpi.describe_defect(defect)}: {_rule_text(rule, cfg)}"
+        message = f"{kpi.describe_defect(defect)}"
+        if spreads is not None:
+            message += f", {spreads:.1f} baseline spreads"
+        message += f": {_rule_text(rule, cfg)}"
         fields = dict(direction=direction, rule=rule, bin_index=defect.peak_bin, height_basis="rail",
                       height_m=defect.height, height_lo_m=defect.height_lo, height_hi_m=defect.height_hi,
                       deviation_n=defect.size_n, joint_m=defect.joint, segment=defect.segment,
                       rail_side=defect.rail_side, misalignment_mm=defect.misalignment_mm,
-                      misalignment_sd_mm=defect.misalignment_sd_mm, message=message, last_trip_id=trip_id)
+                      misalignment_sd_mm=defect.misalignment_sd_mm, deviation_spreads=spreads,
+                      trip_ids=shown, message=message, last_trip_id=trip_id)
         if rail_first:
             alarm = rail_first[0]
             for k, v in fields.items():
                 setattr(alarm, k, v)
             taken.add(alarm.id)
+            notifications.emit_alarm_if_grown(s, alarm)
             # per-bin alarms raised on car height before: this defect's alarm replaces them
             for other in rail_first[1:]:
                 if other.height_basis == "car":
                     other.status, other.resolved_at = "resolved", utcnow()
                     other.message = f"{other.message} [superseded by alarm {alarm.id} on rail height]"
                     taken.add(other.id)
+                    notifications.emit_alarm(s, other, "resolved")
         else:
             alarm = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, status="open",
                           raised_by_trip_id=trip_id, **fields)
             s.add(alarm)
             s.flush()
+            notifications.emit_alarm(s, alarm, "raised")
         out.append(alarm)
+    if cfg.get("mode", "baseline") == "baseline":
+        for alarm in existing:
+            if alarm.id not in taken and alarm.height_basis == "rail" and _gone(s, inst, alarm, cfg):
+                alarm.status, alarm.resolved_at = "resolved", utcnow()
+                alarm.message = f"{alarm.message} [resolved: back within the baseline in the last {cfg['n']} trips]"
+                notifications.emit_alarm(s, alarm, "resolved")
     s.flush()
     return out
+
+
+def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
+    """Every one of the last n trips of each direction the alarm covers is within the rule's level
+    over the alarm's heights (a repaired joint): the change is gone."""
+    config = schemas.AlarmConfig(**cfg)
+    directions = kpi.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
+    for direction in directions:
+        rows = list(s.execute(select(TripProfile.deviation, TripProfile.bin_edges)
+                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                                     TripProfile.height_basis == "rail")
+                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(config.n)))
+        if len(rows) < config.n:
+            return False
+        edges = np.asarray(rows[0].bin_edges, dtype=float)
+        base = baselines.load(s, inst, direction, edges)
+        lo = max(int(np.searchsorted(edges, alarm.height_lo_m + 1e-9)) - 1, 0)
+        hi = max(int(np.searchsorted(edges, alarm.height_hi_m - 1e-9)), lo + 1)
+        d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows if len(r.bin_edges) == edges.size])
+        z = base.standardize(d)[:, lo:hi]
+        if not np.isfinite(z).any() or np.nanmax(np.abs(z)) > config.z_threshold:
+            return False
+    return True
 
 
 def list_(s: Session, who: Principal, installation_id: int | None = None, status: str | None = None,
@@ -198,6 +280,7 @@ def transition(s: Session, who: Principal, alarm_id: int, action: str) -> Alarm:
         if a.status == "resolved":
             raise Invalid(f"alarm {alarm_id} is already resolved")
         a.status, a.resolved_at = "resolved", now
+        notifications.emit_alarm(s, a, "resolved")
     else:  # pragma: no cover - routes only pass the two
         raise Invalid(f"unknown alarm action {action!r}")
     s.flush()

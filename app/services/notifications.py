@@ -162,8 +162,11 @@ def list_deliveries(s: Session, who: Principal, webhook_id: int, limit: int = 10
 
 def alarm_payload(alarm: Alarm) -> dict[str, Any]:
     return {"id": alarm.id, "installation_id": alarm.installation_id, "direction": alarm.direction,
-            "rule": alarm.rule, "height_m": alarm.height_m, "height_lo_m": alarm.height_lo_m,
-            "height_hi_m": alarm.height_hi_m, "deviation_n": alarm.deviation_n, "status": alarm.status,
+            "rule": alarm.rule, "height_basis": alarm.height_basis, "height_m": alarm.height_m, "height_lo_m": alarm.height_lo_m,
+            "height_hi_m": alarm.height_hi_m, "deviation_n": alarm.deviation_n,
+            "deviation_spreads": alarm.deviation_spreads, "joint_m": alarm.joint_m, "segment": alarm.segment,
+            "misalignment_mm": alarm.misalignment_mm, "misalignment_sd_mm": alarm.misalignment_sd_mm,
+            "trip_ids": alarm.trip_ids, "status": alarm.status,
             "message": alarm.message, "raised_by_trip_id": alarm.raised_by_trip_id,
             "last_trip_id": alarm.last_trip_id,
             "raised_at": alarm.raised_at.isoformat() if alarm.raised_at else None,

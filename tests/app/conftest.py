@@ -132,7 +132,7 @@ def keys(sessions) -> dict[str, dict[str, str]]:
 @pytest.fixture
 def installation(client, keys) -> dict:
     r = client.post("/api/v1/installations", json={"name": "bench-1", "preset": "test-bench",
-                                                   "alarms": {"threshold_n": 3.0, "k": 2, "n": 3}},
+                                                   "alarms": {"mode": "absolute", "threshold_n": 3.0, "k": 2, "n": 3}},
                     headers=keys["a_admin"])
     assert r.status_code == 201, r.text
     return r.json()

@@ -183,7 +183,7 @@ def test_mid_rise_one_alarm_at_the_joint_not_two_at_the_shoes(client, keys, sett
     16.4 m; through the service it is one alarm at 15 m for both directions. The estimator is replaced
     by the true friction here (tests/app/true_friction_analysis.py): the location is checked on its own."""
     inst = client.post("/api/v1/installations", json={"name": "mr", "preset": "mid-rise",
-                                                      "alarms": {"threshold_n": 10.0, "k": 2, "n": 3}},
+                                                      "alarms": {"mode": "absolute", "threshold_n": 10.0, "k": 2, "n": 3}},
                        headers=keys["a_admin"]).json()
     queue = app.state.liftmon.queue
     queue.context = runner.JobContext.create(settings.model_copy(

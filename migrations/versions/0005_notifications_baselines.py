@@ -1,8 +1,8 @@
-"""webhooks: alarm notifications, outbox and deliveries
+"""alarm notifications (webhooks, outbox, deliveries) and learned deviation baselines
 
 Revision ID: 0005
-Revises: 0001
-Create Date: 2026-12-16 02:18:34.116447
+Revises: 0002
+Create Date: 2026-12-16 02:56:06.282153
 """
 
 from __future__ import annotations
@@ -11,9 +11,25 @@ import sqlalchemy as sa
 from alembic import op
 
 revision = '0005'
-down_revision = '0001'
+down_revision = '0002'
 branch_labels = None
 depends_on = None
+
+
+def _set_mode(default: str | None) -> None:
+    """Installations configured before the learned baseline keep the absolute rule they were given
+    (an admin switches them with PUT .../alarm-rule); new installations learn a baseline."""
+    inst = sa.table("installations", sa.column("id", sa.Integer), sa.column("alarm_config", sa.JSON))
+    conn = op.get_bind()
+    for row in conn.execute(sa.select(inst.c.id, inst.c.alarm_config)).all():
+        cfg = dict(row.alarm_config or {})
+        if default is None:
+            cfg.pop("mode", None)
+        elif "mode" not in cfg:
+            cfg["mode"] = default
+        else:
+            continue
+        conn.execute(inst.update().where(inst.c.id == row.id).values(alarm_config=cfg))
 
 
 def upgrade() -> None:
@@ -33,6 +49,25 @@ def upgrade() -> None:
     )
     with op.batch_alter_table('webhooks', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_webhooks_tenant_id'), ['tenant_id'], unique=False)
+
+    op.create_table('deviation_baselines',
+    sa.Column('id', sa.Integer(), nullable=False),
+    sa.Column('tenant_id', sa.Integer(), nullable=False),
+    sa.Column('installation_id', sa.Integer(), nullable=False),
+    sa.Column('direction', sa.String(length=8), nullable=False),
+    sa.Column('trips', sa.Integer(), nullable=False),
+    sa.Column('last_trip_id', sa.Integer(), nullable=True),
+    sa.Column('state', sa.JSON(), nullable=False),
+    sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
+    sa.Column('updated_at', sa.DateTime(timezone=True), nullable=False),
+    sa.ForeignKeyConstraint(['installation_id'], ['installations.id'], name=op.f('fk_deviation_baselines_installation_id_installations'), ondelete='CASCADE'),
+    sa.ForeignKeyConstraint(['last_trip_id'], ['trips.id'], name=op.f('fk_deviation_baselines_last_trip_id_trips'), ondelete='SET NULL'),
+    sa.ForeignKeyConstraint(['tenant_id'], ['tenants.id'], name=op.f('fk_deviation_baselines_tenant_id_tenants'), ondelete='CASCADE'),
+    sa.PrimaryKeyConstraint('id', name=op.f('pk_deviation_baselines')),
+    sa.UniqueConstraint('installation_id', 'direction', name='uq_deviation_baselines_installation_direction')
+    )
+    with op.batch_alter_table('deviation_baselines', schema=None) as batch_op:
+        batch_op.create_index(batch_op.f('ix_deviation_baselines_tenant_id'), ['tenant_id'], unique=False)
 
     op.create_table('notification_events',
     sa.Column('id', sa.Integer(), nullable=False),
@@ -75,9 +110,18 @@ def upgrade() -> None:
         batch_op.create_index(batch_op.f('ix_webhook_deliveries_tenant_id'), ['tenant_id'], unique=False)
         batch_op.create_index('ix_webhook_deliveries_webhook', ['webhook_id', 'id'], unique=False)
 
+    with op.batch_alter_table('alarms', schema=None) as batch_op:
+        batch_op.add_column(sa.Column('deviation_spreads', sa.Float(), nullable=True))
+        batch_op.add_column(sa.Column('trip_ids', sa.JSON(), nullable=True))
+    _set_mode("absolute")
 
 
 def downgrade() -> None:
+    _set_mode(None)
+    with op.batch_alter_table('alarms', schema=None) as batch_op:
+        batch_op.drop_column('trip_ids')
+        batch_op.drop_column('deviation_spreads')
+
     with op.batch_alter_table('webhook_deliveries', schema=None) as batch_op:
         batch_op.drop_index('ix_webhook_deliveries_webhook')
         batch_op.drop_index(batch_op.f('ix_webhook_deliveries_tenant_id'))
@@ -88,6 +132,10 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f('ix_notification_events_tenant_id'))
 
     op.drop_table('notification_events')
+    with op.batch_alter_table('deviation_baselines', schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f('ix_deviation_baselines_tenant_id'))
+
+    op.drop_table('deviation_baselines')
     with op.batch_alter_table('webhooks', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_webhooks_tenant_id'))
 

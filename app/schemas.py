@@ -52,12 +52,12 @@ class AlarmConfig(Strict):
     cusum_slack_n: float | None = Field(None, ge=0, le=1e6)
     cusum_limit_n: float | None = Field(None, gt=0, le=1e7)
     learn_trips: int = Field(10, ge=3, le=1000, description="trips each bin learns its baseline from")
-    z_threshold: float = Field(5.0, gt=0, le=1e3, description="deviation from the baseline, in spreads")
+    z_threshold: float = Field(7.0, gt=0, le=1e3, description="deviation from the baseline, in spreads")
     spread_floor_n: float = Field(0.5, gt=0, le=1e4, description="smallest spread a bin may learn, N")
     adapt_weight: float = Field(0.02, ge=0, lt=1, description="weight of each new trip in the slow update")
     adapt_limit: float = Field(3.0, gt=0, le=1e3, description="a bin adapts only to trips within this many spreads")
-    cusum_slack_z: float | None = Field(1.0, ge=0, le=1e3)
-    cusum_limit_z: float | None = Field(12.0, gt=0, le=1e4)
+    cusum_slack_z: float | None = Field(2.0, ge=0, le=1e3)
+    cusum_limit_z: float | None = Field(30.0, gt=0, le=1e4)
 
     @model_validator(mode="after")
     def _k_le_n(self):

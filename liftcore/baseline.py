@@ -35,11 +35,11 @@ class BaselineRule:
     spread_floor_n: float = 0.5
     adapt_weight: float = 0.02
     adapt_limit: float = 3.0
-    z_threshold: float = 5.0
+    z_threshold: float = 7.0
     k: int = 3
     n: int = 5
-    cusum_slack: float | None = 1.0
-    cusum_limit: float | None = 12.0
+    cusum_slack: float | None = 2.0
+    cusum_limit: float | None = 30.0
 
     def problems(self) -> list[dict[str, str]]:
         """What makes this rule unusable (it could never fire, or fires on anything); empty when fine."""
@@ -69,18 +69,33 @@ class BaselineRule:
 
 @dataclass(frozen=True)
 class Baseline:
-    """Centre and spread per bin (N) of one installation and direction.
+    """Centre, load slope and spread per bin (N) of one installation and direction.
+
+    The normal deviation of a bin depends on the load: the friction is a small residual of the drive
+    force that carries the load imbalance, so a drive parameter that differs from the model by a
+    little shows up in proportion to the imbalance. Each bin therefore learns ``centre + slope * (x -
+    0.5)`` with x the trip's load as a fraction of the rated load (when the learning trips' loads vary
+    enough to tell; else the slope is 0). A trip of unknown load is judged at x = 0.5.
 
     Each bin learns on its own: trips cover different parts of the shaft, so a bin is learned once
     ``learn_trips`` trips have travelled it (``count``); until then its centre and spread are NaN (no
-    alarm there yet) and its values wait in ``history`` (one row per trip since learning began,
-    bounded by ``max_history``)."""
+    alarm there yet) and its values wait in ``history`` (one row per trip since learning began, with
+    the trip's load in ``history_load``)."""
 
     edges: np.ndarray
     centre: np.ndarray
     spread: np.ndarray
     count: np.ndarray
     history: np.ndarray  # (trips, bins) of the trips not yet absorbed by every travelled bin
+    slope: np.ndarray | None = None
+    history_load: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = self.edges.size - 1
+        if self.slope is None:
+            object.__setattr__(self, "slope", np.zeros(n))
+        if self.history_load is None:
+            object.__setattr__(self, "history_load", np.full(len(self.history), 0.5))
 
     @property
     def learned(self) -> np.ndarray:
@@ -92,18 +107,25 @@ class Baseline:
         travelled = self.count > 0
         return not travelled.any() or bool(np.any(travelled & ~self.learned))
 
-    def standardize(self, deviation) -> np.ndarray:
-        """z per bin; NaN where the trip or the baseline has no value."""
+    def expected(self, load_fraction=None) -> np.ndarray:
+        """The normal deviation per bin at this load (a fraction of rated; one value, or one per row)."""
+        x = np.asarray(0.5 if load_fraction is None else load_fraction, dtype=float)
+        x = np.where(np.isfinite(x), x, 0.5)
+        return self.centre + self.slope * (x[..., None] - 0.5) if x.ndim else self.centre + self.slope * (x - 0.5)
+
+    def standardize(self, deviation, load_fraction=None) -> np.ndarray:
+        """z per bin (rows: trips when ``deviation`` is 2-D); NaN where the trip or the baseline has no value."""
         d = np.asarray(deviation, dtype=float)
         with np.errstate(invalid="ignore", divide="ignore"):
-            return (d - self.centre) / self.spread
+            return (d - self.expected(load_fraction)) / self.spread
 
     def to_dict(self) -> dict[str, Any]:
         def clean(a):
             return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=float)]
 
-        return {"edges": clean(self.edges), "centre": clean(self.centre), "spread": clean(self.spread),
-                "count": [int(c) for c in self.count], "history": [clean(h) for h in self.history],
+        return {"edges": clean(self.edges), "centre": clean(self.centre), "slope": clean(self.slope),
+                "spread": clean(self.spread), "count": [int(c) for c in self.count],
+                "history": [clean(h) for h in self.history], "history_load": clean(self.history_load),
                 "learning": self.learning, "learned_bins": int(self.learned.sum()),
                 "travelled_bins": int((self.count > 0).sum())}
 
@@ -114,67 +136,93 @@ class Baseline:
 
         n = len(d["edges"]) - 1
         history = np.array([arr(h) for h in d.get("history", [])], dtype=float).reshape(-1, n)
-        return cls(arr(d["edges"]), arr(d["centre"]), arr(d["spread"]), np.asarray(d["count"], dtype=int), history)
+        slope = arr(d["slope"]) if "slope" in d else np.zeros(n)
+        hl = arr(d["history_load"]) if "history_load" in d else np.full(len(history), 0.5)
+        return cls(arr(d["edges"]), arr(d["centre"]), arr(d["spread"]), np.asarray(d["count"], dtype=int), history,
+                   np.nan_to_num(slope), hl)
 
 
 def empty(edges) -> Baseline:
     edges = np.asarray(edges, dtype=float)
     n = edges.size - 1
-    return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.empty((0, n)))
+    return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.empty((0, n)),
+                    np.zeros(n), np.empty(0))
 
 
-def robust_centre_spread(values, floor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Median and 1.4826 x MAD per column (NaNs ignored), the spread floored."""
-    with np.errstate(invalid="ignore"), _quiet():
-        centre = np.nanmedian(values, axis=0)
-        mad = np.nanmedian(np.abs(values - centre), axis=0)
-    return centre, np.maximum(MAD_TO_SIGMA * mad, floor)
+MIN_LOAD_SPREAD = 0.15  # std of the learning trips' load fractions below which no slope is fitted
 
 
-def learn(deviations, edges, rule: BaselineRule) -> Baseline:
+def fit_bin(y, x, floor: float) -> tuple[float, float, float]:
+    """Centre (at x = 0.5), slope and spread of one bin from its values ``y`` at load fractions ``x``.
+
+    Least squares in two passes: values beyond 4 robust spreads of the first fit (a bad log) are
+    dropped before the second; the spread is 1.4826 x the residuals' MAD, scaled up for the degrees of
+    freedom the fit used (a spread from ten trips is itself uncertain), and floored."""
+    ok = np.isfinite(y) & np.isfinite(x)
+    y, x = y[ok], x[ok]
+    with_slope = y.size >= 5 and np.std(x) >= MIN_LOAD_SPREAD
+    keep = np.ones(y.size, dtype=bool)
+    for _ in range(2):
+        if with_slope:
+            A = np.c_[np.ones(keep.sum()), x[keep] - 0.5]
+            (c, m), *_ = np.linalg.lstsq(A, y[keep], rcond=None)
+        else:
+            c, m = float(np.median(y[keep])), 0.0
+        r = y - (c + m * (x - 0.5))
+        sd = MAD_TO_SIGMA * float(np.median(np.abs(r[keep] - np.median(r[keep]))))
+        keep = np.abs(r) <= 4 * max(sd, floor)
+    p = 2 if with_slope else 1
+    n = int(keep.sum())
+    sd *= np.sqrt(n / max(n - p, 1))
+    return float(c), float(m), max(sd, floor)
+
+
+def learn(deviations, edges, rule: BaselineRule, load_fractions=None) -> Baseline:
     """A baseline from healthy trips' deviations at once (rows: trips, columns: bins; NaN where not
     travelled): the same as feeding them one by one to :func:`update`."""
+    rows = np.atleast_2d(np.asarray(deviations, dtype=float))
+    loads = [None] * len(rows) if load_fractions is None else list(load_fractions)
     b = empty(edges)
-    for row in np.atleast_2d(np.asarray(deviations, dtype=float)):
-        b = update(b, row, rule)
+    for row, x in zip(rows, loads):
+        b = update(b, row, rule, x)
     return b
 
 
-def update(baseline: Baseline, deviation, rule: BaselineRule) -> Baseline:
+def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: float | None = None) -> Baseline:
     """The baseline after one more trip that raised no alarm.
 
-    A bin still learning collects the value and, at ``learn_trips`` values, takes the robust centre
-    and spread of them. A learned bin adapts slowly (weight ``adapt_weight``), and only when the trip
-    is within ``adapt_limit`` spreads of it, so a growing defect is not absorbed."""
+    A bin still learning collects the value and, at ``learn_trips`` values, fits its centre, load
+    slope and spread to them (:func:`fit_bin`). A learned bin adapts its centre and spread slowly
+    (weight ``adapt_weight``), and only when the trip is within ``adapt_limit`` spreads of it, so a
+    growing defect is not absorbed."""
     d = np.asarray(deviation, dtype=float)
     b = baseline
     if d.size != b.edges.size - 1:
         raise ValueError(f"update: deviation has {d.size} bins, the baseline {b.edges.size - 1}")
+    x = 0.5 if load_fraction is None or not np.isfinite(load_fraction) else float(load_fraction)
     seen = np.isfinite(d)
     learned = b.learned
-    # learning bins
     history = np.vstack([b.history, d[None, :]])
+    history_load = np.r_[b.history_load, x]
     count = b.count + seen
     ready = ~learned & (count >= rule.learn_trips)
-    centre, spread = b.centre.copy(), b.spread.copy()
-    if ready.any():
-        c, sp = robust_centre_spread(history[:, ready], rule.spread_floor_n)
-        centre[ready], spread[ready] = c, sp
-    # learned bins
-    z = b.standardize(d)
+    centre, spread, slope = b.centre.copy(), b.spread.copy(), b.slope.copy()
+    for i in np.flatnonzero(ready):
+        centre[i], slope[i], spread[i] = fit_bin(history[:, i], history_load, rule.spread_floor_n)
+    z = b.standardize(d, x)
     adapt = learned & seen & (np.abs(z) <= rule.adapt_limit)
     w = rule.adapt_weight
-    resid = d - b.centre
+    resid = d - b.expected(x)
     centre[adapt] = b.centre[adapt] + w * resid[adapt]
     spread[adapt] = np.maximum(np.sqrt((1 - w) * b.spread[adapt] ** 2 + w * resid[adapt] ** 2),
                                rule.spread_floor_n)
     # keep only the rows some still-learning bin needs (bounded: the oldest go first)
-    waiting = ~np.isfinite(centre)
-    if not waiting.any():
-        history = history[:0]
+    if not np.any(~np.isfinite(centre)):
+        history, history_load = history[:0], history_load[:0]
     else:
-        history = history[-rule.learn_trips * MAX_HISTORY_FACTOR:]
-    return Baseline(b.edges, centre, spread, count, history)
+        keep = rule.learn_trips * MAX_HISTORY_FACTOR
+        history, history_load = history[-keep:], history_load[-keep:]
+    return Baseline(b.edges, centre, spread, count, history, slope, history_load)
 
 
 MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them

@@ -26,7 +26,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.errors import Invalid, NotFound
-from app.models import Alarm, Installation, TripProfile, utcnow
+from app.models import Alarm, Installation, Trip, TripProfile, utcnow
 from app import schemas
 from app.services import baselines, installations, notifications
 from app.services.tenants import Principal
@@ -56,40 +56,94 @@ class Firing:
     trip_ids: list[int]
 
 
-def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
-                       cfg: dict) -> list[tuple[kpi.Defect, Firing]]:
-    """The defects of one direction whose bins fire an alarm rule.
-
-    Baseline mode judges each trip's deviation against the installation's learned baseline: the rules
-    run on z = (deviation - centre) / spread, and the defect's size is read on the change
-    (deviation - centre), so a lift's own normal profile is neither an alarm nor part of one."""
-    config = schemas.AlarmConfig(**cfg)
-    by_baseline = config.mode == "baseline"
-    cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
-    window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
-    rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects)
+def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit: int):
+    rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
+                                 Trip.load_kg)
+                          .join(Trip, Trip.id == TripProfile.trip_id)
                           .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                 TripProfile.height_basis == "rail")
-                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(window)))
+                                 TripProfile.height_basis == basis)
+                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
     if not rows:
-        return []
+        return [], None, None
     edges = np.asarray(rows[0].bin_edges, dtype=float)
     # Profiles computed on other bins (the installation's bins were changed) cannot be compared.
     rows = [r for r in reversed(rows) if len(r.bin_edges) == edges.size]
     d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows], dtype=float)
+    return rows, edges, d
+
+
+def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
+                       cfg: dict) -> list[tuple[kpi.Defect, Firing]]:
+    """The defects of one direction whose bins fire an alarm rule.
+
+    Absolute mode runs the rules on the rail-height profiles in N. Baseline mode runs them on the
+    car-height profiles, in spreads of the installation's learned baseline: z = (deviation -
+    expected) / spread. It learns on car height because that profile is linear in the data (each bin
+    an average of the estimate), so its trip-to-trip scatter is the estimator's and the lift's; the
+    rail-height mapping assumes the rail is healthy almost everywhere, which holds for a *change* but
+    not for a real lift's whole normal profile (its own mu_eq, its joints). So only the change, the
+    recent trips' mean of (deviation - expected), is mapped onto the rail to find where it is."""
+    config = schemas.AlarmConfig(**cfg)
+    by_baseline = config.mode == "baseline"
+    cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
+    window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
+    recent_rows = slice(-config.n, None)
     if by_baseline:
+        rows, edges, d = _profiles(s, inst, direction, "car", window)
+        if not rows:
+            return []
         base = baselines.load(s, inst, direction, edges)
         if not base.learned.any():
             return []  # still learning: nothing to compare with
-        stat = base.standardize(d)
-        change = d - base.centre
+        rated = baselines.rated_load(inst)
+        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
+        stat = base.standardize(d, x)
         level = config.z_threshold
         active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n,
                                      cusum_slack=config.cusum_slack_z, cusum_limit=config.cusum_limit_z)
-    else:
-        stat, change, level = d, d, config.threshold_n
-        active = kpi.evaluate_alarms(d, edges, threshold=level, k=config.k, n=config.n,
-                                     cusum_slack=config.cusum_slack_n, cusum_limit=config.cusum_limit_n)
+        if not active:
+            return []
+        firing = np.zeros(edges.size - 1, dtype=bool)
+        for a in active:
+            firing[a.bin_index] = True
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
+            change = np.nan_to_num(np.nanmean((d - base.expected(x))[recent_rows], axis=0))
+        # on the rail, a change counts where it reaches half the smallest change that fired a car bin
+        # (one joint's change splits over the two shoe levels' car heights and comes back whole)
+        fired_change = np.abs(change[firing])
+        threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else config.spread_floor_n,
+                        config.spread_floor_n)
+        offsets, _ = cabin_geometry(inst)
+        _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), offsets, layout, direction, threshold)
+        out = []
+        rail_rows, _, _ = _profiles(s, inst, direction, "rail", config.n)
+        recent_fits = [kpi.Defect.from_dict(f) for r in rail_rows for f in (r.defects or ())]
+        trip_ids = [r.trip_id for r in rows]
+        rules = {a.rule for a in active}
+        for defect in found:
+            # the car bins whose shoe levels see this part of the rail
+            seen = np.zeros(edges.size - 1, dtype=bool)
+            centres = kpi.bin_centres(edges)
+            for off in offsets:
+                seen |= (centres + off >= defect.height_lo - 0.5 * np.diff(edges)) & \
+                        (centres + off <= defect.height_hi + 0.5 * np.diff(edges))
+            span = seen & firing
+            if not span.any():
+                continue
+            with np.errstate(invalid="ignore"):
+                spreads = float(np.nanmax(np.abs(np.nanmean(stat[recent_rows][:, span], axis=0)), initial=0.0))
+                shown = np.nanmax(np.abs(stat[recent_rows][:, span]), axis=1, initial=0.0) > level
+            shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
+            fired = {a.rule for a in active if span[a.bin_index]} or rules
+            out.append((_with_trip_fits(defect, recent_fits, layout),
+                        Firing("+".join(sorted(fired)), spreads, shown_ids)))
+        return out
+    rows, edges, d = _profiles(s, inst, direction, "rail", window)
+    if not rows:
+        return []
+    active = kpi.evaluate_alarms(d, edges, threshold=config.threshold_n, k=config.k, n=config.n,
+                                 cusum_slack=config.cusum_slack_n, cusum_limit=config.cusum_limit_n)
     if not active:
         return []
     firing = np.zeros(edges.size - 1, dtype=bool)
@@ -97,12 +151,10 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     for a in active:
         firing[a.bin_index] = True
         rules.setdefault(a.bin_index, set()).add(a.rule)
-    recent_rows = slice(-config.n, None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
-        recent = np.nanmean(change[recent_rows], axis=0)  # the profile the defects' peaks are read on
-        recent_stat = np.nanmean(stat[recent_rows], axis=0)
-    recent = np.where(np.isfinite(recent), recent, np.nan_to_num(change[-1]))
+        recent = np.nanmean(d[recent_rows], axis=0)  # the profile the defects' peaks are read on
+    recent = np.where(np.isfinite(recent), recent, np.nan_to_num(d[-1]))
     out = []
     recent_fits = [kpi.Defect.from_dict(x) for r in rows[recent_rows] for x in (r.defects or ())]
     trip_ids = [r.trip_id for r in rows]
@@ -112,10 +164,9 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         fired = set().union(*(rules.get(i, set()) for i in range(lo, hi)))
         span = slice(max(lo, 0), max(hi, lo + 1))
         with np.errstate(invalid="ignore"):
-            shown = np.nanmax(np.abs(stat[recent_rows, span]), axis=1, initial=0.0) > level
-        spreads = float(np.nanmax(np.abs(recent_stat[span]), initial=0.0)) if by_baseline else None
+            shown = np.nanmax(np.abs(d[recent_rows, span]), axis=1, initial=0.0) > config.threshold_n
         shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
-        out.append((_with_trip_fits(defect, recent_fits, layout), Firing("+".join(sorted(fired)), spreads, shown_ids)))
+        out.append((_with_trip_fits(defect, recent_fits, layout), Firing("+".join(sorted(fired)), None, shown_ids)))
     return out
 
 
@@ -227,23 +278,22 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
 
 
 def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
-    """Every one of the last n trips of each direction the alarm covers is within the rule's level
-    over the alarm's heights (a repaired joint): the change is gone."""
+    """Every one of the last n trips of each direction the alarm covers is within the rule's level at
+    the car heights whose shoe levels see the alarm's rail heights (a repaired joint): the change is gone."""
     config = schemas.AlarmConfig(**cfg)
+    offsets, _ = cabin_geometry(inst)
     directions = kpi.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
-        rows = list(s.execute(select(TripProfile.deviation, TripProfile.bin_edges)
-                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                     TripProfile.height_basis == "rail")
-                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(config.n)))
+        rows, edges, d = _profiles(s, inst, direction, "car", config.n)
         if len(rows) < config.n:
             return False
-        edges = np.asarray(rows[0].bin_edges, dtype=float)
         base = baselines.load(s, inst, direction, edges)
-        lo = max(int(np.searchsorted(edges, alarm.height_lo_m + 1e-9)) - 1, 0)
-        hi = max(int(np.searchsorted(edges, alarm.height_hi_m - 1e-9)), lo + 1)
-        d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows if len(r.bin_edges) == edges.size])
-        z = base.standardize(d)[:, lo:hi]
+        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg) for r in rows])
+        centres = kpi.bin_centres(edges)
+        seen = np.zeros(edges.size - 1, dtype=bool)
+        for off in offsets:
+            seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)
+        z = base.standardize(d, x)[:, seen]
         if not np.isfinite(z).any() or np.nanmax(np.abs(z)) > config.z_threshold:
             return False
     return True

@@ -1,5 +1,5 @@
 """Each installation's learned deviation baseline per direction (``liftcore.baseline``), on the
-rail-height bins of its profiles: read by the alarm rules, updated by every trip job after the alarms
+car-height bins of its profiles (see ``app.services.alarms`` for why): read by the alarm rules, updated by every trip job after the alarms
 were evaluated (so a trip is judged against the baseline *before* it), reset or relearned by an admin.
 """
 
@@ -10,7 +10,7 @@ from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from app import schemas
-from app.models import DeviationBaseline, Installation, TripProfile, utcnow
+from app.models import DeviationBaseline, Installation, Trip, TripProfile, utcnow
 from app.services import installations
 from app.services.tenants import Principal
 from liftcore import baseline as lb
@@ -19,6 +19,19 @@ from liftcore import kpi
 
 def rule_of(inst: Installation) -> lb.BaselineRule:
     return schemas.AlarmConfig(**inst.alarm_config).baseline_rule()
+
+
+def rated_load(inst: Installation) -> float:
+    from liftcore.physics.params import preset
+
+    return float(preset(inst.preset).with_overrides(inst.overrides or {}).motion.rated_load)
+
+
+def load_fraction(inst: Installation, load_kg: float | None, rated: float | None = None) -> float | None:
+    """The trip's load as a fraction of rated (the baseline's load axis); None when not known."""
+    if load_kg is None:
+        return None
+    return float(load_kg) / (rated or rated_load(inst))
 
 
 def _row(s: Session, inst: Installation, direction: str) -> DeviationBaseline | None:
@@ -54,15 +67,16 @@ def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips
 def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
     """Fold the trip's rail-height deviation into each direction's baseline."""
     rule = rule_of(inst)
+    x = load_fraction(inst, s.scalar(select(Trip.load_kg).where(Trip.id == trip_id)))
     rows = s.execute(select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation)
-                     .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "rail"))
+                     .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car"))
     for direction, edges, deviation in rows:
         current = _row(s, inst, direction)
         if current is not None and current.last_trip_id == trip_id:
             continue  # the same trip analysed again (a retried job): learned once
         b = load(s, inst, direction, edges)
         trips = (current.trips if current is not None and b.count.any() else 0) + 1
-        _store(s, inst, direction, lb.update(b, _deviation(deviation), rule), trips, trip_id)
+        _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id)
     s.flush()
 
 
@@ -80,17 +94,19 @@ def relearn(s: Session, who: Principal, installation_id: int, trips: int | None 
     rule = rule_of(inst)
     n = int(trips or rule.learn_trips)
     for direction in kpi.DIRECTIONS:
-        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation)
+        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
+                              .join(Trip, Trip.id == TripProfile.trip_id)
                               .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                     TripProfile.height_basis == "rail")
+                                     TripProfile.height_basis == "car")
                               .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(n)))
         if not rows:
             continue
         edges = rows[0].bin_edges
         rows = [r for r in reversed(rows) if len(r.bin_edges) == len(edges)]
         b = lb.empty(edges)
+        rated = rated_load(inst)
         for r in rows:
-            b = lb.update(b, _deviation(r.deviation), rule)
+            b = lb.update(b, _deviation(r.deviation), rule, load_fraction(inst, r.load_kg, rated))
         _store(s, inst, direction, b, len(rows), rows[-1].trip_id)
     s.flush()
     return inst

@@ -249,6 +249,9 @@ class Alarm(Base):
     rail_side: Mapped[str | None] = mapped_column(String(16))
     misalignment_mm: Mapped[float | None] = mapped_column(Float)
     misalignment_sd_mm: Mapped[float | None] = mapped_column(Float)
+    # the change in the installation's own baseline spreads (baseline mode), and the trips that showed it
+    deviation_spreads: Mapped[float | None] = mapped_column(Float)
+    trip_ids: Mapped[list[Any] | None] = mapped_column(JSON)
     status: Mapped[str] = mapped_column(String(16), default="open")
     message: Mapped[str] = mapped_column(Text)
     raised_by_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
@@ -273,3 +276,80 @@ class AuditEvent(Base):
     object_type: Mapped[str] = mapped_column(String(32))
     object_id: Mapped[int] = mapped_column(Integer)
     details: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+WEBHOOK_EVENTS = ("alarm.raised", "alarm.updated", "alarm.resolved")
+DELIVERY_STATES = ("pending", "sending", "delivered", "failed")
+
+
+class Webhook(Base):
+    """A receiver of alarm events: the whole tenant's (``installation_id`` null) or one installation's.
+    ``secret`` signs each body (HMAC-SHA256); it is returned once at creation and never logged."""
+
+    __tablename__ = "webhooks"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int | None] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    url: Mapped[str] = mapped_column(String(2000))
+    secret: Mapped[str] = mapped_column(String(128))
+    events: Mapped[list[Any]]
+    description: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    deleted_at: Mapped[dt.datetime | None]
+
+
+class NotificationEvent(Base):
+    """The outbox: an alarm event, written in the transaction that changed the alarm, so an event
+    exists exactly when its change committed. Deliveries fan it out to the webhooks of that moment."""
+
+    __tablename__ = "notification_events"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int | None] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    alarm_id: Mapped[int | None] = mapped_column(ForeignKey("alarms.id", ondelete="SET NULL"))
+    kind: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class WebhookDelivery(Base):
+    """One event to one webhook. Its id is the delivery id the receiver de-duplicates on: retries
+    (after a timeout, a 5xx, or a worker that died mid-request) send the same id again."""
+
+    __tablename__ = "webhook_deliveries"
+    __table_args__ = (
+        UniqueConstraint("event_id", "webhook_id", name="uq_webhook_deliveries_event_webhook"),
+        Index("ix_webhook_deliveries_due", "status", "next_attempt_at"),
+        Index("ix_webhook_deliveries_webhook", "webhook_id", "id"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    webhook_id: Mapped[int] = mapped_column(ForeignKey("webhooks.id", ondelete="CASCADE"))
+    event_id: Mapped[int] = mapped_column(ForeignKey("notification_events.id", ondelete="CASCADE"))
+    # Deliveries of one alarm to one webhook go out in event order: a later one waits for the earlier.
+    order_key: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_attempt_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    lease_until: Mapped[dt.datetime | None]
+    last_status_code: Mapped[int | None] = mapped_column(Integer)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    delivered_at: Mapped[dt.datetime | None]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class DeviationBaseline(Base):
+    """An installation's learned deviation profile for one direction (``liftcore.baseline.Baseline``
+    as JSON), on its rail-height bins; deleted to relearn."""
+
+    __tablename__ = "deviation_baselines"
+    __table_args__ = (UniqueConstraint("installation_id", "direction", name="uq_deviation_baselines_installation_direction"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    direction: Mapped[str] = mapped_column(String(8))
+    trips: Mapped[int] = mapped_column(Integer, default=0)
+    last_trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"))
+    state: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)

@@ -81,6 +81,14 @@ class Settings(BaseSettings):
     metrics_token: SecretStr | None = Field(None, description="Bearer token for /metrics with every tenant's "
                                             "figures (for the operator's Prometheus); without it /metrics "
                                             "needs a tenant admin key and shows that tenant's jobs only.")
+    webhook_allow_private: bool = Field(False, description="Allow webhooks to loopback and private addresses "
+                                        "(a receiver inside the plant network; tests).")
+    webhook_timeout_s: float = Field(10.0, gt=0, description="Time a webhook receiver has to answer one delivery.")
+    webhook_max_attempts: int = Field(12, ge=1, description="Attempts of one delivery before it is marked failed.")
+    webhook_backoff_s: float = Field(5.0, gt=0, description="First retry delay of a failed delivery; doubles "
+                                     "with each attempt (with jitter) up to webhook_backoff_max_s.")
+    webhook_backoff_max_s: float = Field(3600.0, gt=0, description="Longest delay between two attempts.")
+    webhook_poll_interval_s: float = Field(1.0, gt=0, description="How often each worker looks for due deliveries.")
     host: str = Field("127.0.0.1", description="Address `liftmon serve` binds.")
     port: int = Field(8000, description="Port `liftmon serve` binds.")
     log_level: str = Field("info", description="Level of the service's logs (debug, info, warning, error).")

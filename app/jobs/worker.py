@@ -94,6 +94,7 @@ def drain_deadline(start: float, shutdown_timeout_s: float) -> float:
 
 def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = None) -> int:
     from app.jobs.queue import Queue
+    from app.jobs.deliverer import DelivererThread
     from app.jobs.reconciler import ReconcilerThread, dispatch
     from app.jobs.runner import JobContext, hand_back
     from app.jobs.supervisor import attach_to_supervisor
@@ -118,6 +119,8 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
              ctx.analysis_name, threads, settings.shutdown_timeout_s)
     rec = ReconcilerThread(ctx.sessions, queue, settings)
     rec.start()
+    deliverer = DelivererThread(ctx.sessions, settings)
+    deliverer.start()
     consumer = _Consumer(queue.huey, workers=threads, worker_type="thread", periodic=False,
                          initial_delay=0.05, max_delay=1.0, backoff=1.5)
     consumer.start()
@@ -163,6 +166,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     if again:
         dispatch(ctx.sessions, queue, again)
     rec.stop.set()
+    deliverer.stop.set()
     log.info("worker stopped in %.2f s; handed back %s%s", time.monotonic() - t0, handed or "none",
              f", re-dispatched declined {declined}" if declined else "")
     ctx.engine.dispose()

@@ -36,7 +36,25 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("GET", "/api/v1/jobs/{job_id}"): ALL,
     ("POST", "/api/v1/jobs/{job_id}/retry"): ("admin",),
     ("GET", "/metrics"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/baseline"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/baseline/reset"): ("admin",),
+    ("POST", "/api/v1/installations/{installation_id}/baseline/relearn"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/alarm-rule"): READ,
+    ("PUT", "/api/v1/installations/{installation_id}/alarm-rule"): ("admin",),
+    ("POST", "/api/v1/webhooks"): ("admin",),
+    ("GET", "/api/v1/webhooks"): ("admin",),
+    ("DELETE", "/api/v1/webhooks/{webhook_id}"): ("admin",),
+    ("POST", "/api/v1/webhooks/{webhook_id}/test"): ("admin",),
+    ("GET", "/api/v1/webhooks/{webhook_id}/deliveries"): ("admin",),
+    ("PUT", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/twin-fmu"): ALL,
+    ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
 }
+#: Routes whose object may not exist yet on a tenant's own installation (404 = "none").
+NONE_YET = {("GET", "/api/v1/installations/{installation_id}/twin-fmu"),
+            ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu")}
+#: Routes that delete what the probe made: called on the tenant's own objects last.
+DESTRUCTIVE = {("DELETE", "/api/v1/webhooks/{webhook_id}")}
 #: Routes anyone may call, without a key.
 PUBLIC = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/openapi.json"), ("GET", "/docs"),
           ("GET", "/docs/oauth2-redirect"), ("GET", "/redoc")}
@@ -59,7 +77,10 @@ def _objects(client, keys, sessions, tenant: str) -> dict[str, int]:
         s.add(alarm)
         s.flush()
         alarm_id = alarm.id
-    return {"installation_id": inst["id"], "trip_id": acc["trip_id"], "job_id": acc["job_id"], "alarm_id": alarm_id}
+    hook = client.post("/api/v1/webhooks", json={"url": "http://93.184.216.34/hook", "description": f"probe-{tenant}"},
+                       headers=admin).json()
+    return {"installation_id": inst["id"], "trip_id": acc["trip_id"], "job_id": acc["job_id"], "alarm_id": alarm_id,
+            "webhook_id": hook["id"]}
 
 
 def _tenant_id(s, installation_id: int) -> int:
@@ -77,6 +98,12 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.post(url, json={"name": f"probe-new-{role}"}, headers=headers)
     if method == "PATCH":
         return client.patch(url, json={"twin_version": f"v-{role}"}, headers=headers)
+    if method == "PUT" and path.endswith("/alarm-rule"):
+        return client.put(url, json={}, headers=headers)
+    if method == "PUT" and path.endswith("/twin-fmu"):
+        return client.put(url, json={"fmu_base64": "UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA==", "mapping": {}}, headers=headers)
+    if method == "POST" and path == "/api/v1/webhooks":
+        return client.post(url, json={"url": "http://93.184.216.34/hook"}, headers=headers)
     return client.request(method, url, headers=headers)
 
 
@@ -89,7 +116,7 @@ def test_tenant_a_roles_against_tenant_b_objects_and_their_own(client, keys, ses
     b = _objects(client, keys, sessions, "b")
     a = _objects(client, keys, sessions, "a")
     failures = []
-    for (method, path), may in sorted(MAY.items()):
+    for (method, path), may in sorted(MAY.items(), key=lambda kv: (kv[0] in DESTRUCTIVE, kv[0])):
         for role in ALL:
             h = keys[f"a_{role}"]
             has_ids = "{" in path
@@ -105,7 +132,8 @@ def test_tenant_a_roles_against_tenant_b_objects_and_their_own(client, keys, ses
             if role in may and not has_ids and method == "GET" and path != "/metrics":
                 assert "probe-b" not in r.text, (role, path)  # nothing of B's in A's lists
             r = _call(client, method, path, a, h, role)
-            bad = r.status_code != 403 if role not in may else r.status_code in (401, 403, 404)
+            own_ok = (401, 403) if (method, path) in NONE_YET else (401, 403, 404)
+            bad = r.status_code != 403 if role not in may else r.status_code in own_ok
             if bad:
                 failures.append((role, method, path, "A", r.status_code, r.text[:200]))
     assert not failures, "\n".join(map(str, failures))

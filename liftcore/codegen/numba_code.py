@@ -8,7 +8,9 @@ The generated module has, for one model:
 ``energy(t, x, u, p, FT, MT, e)``        stored energy, input power, loss power
 ``hx(t, x, u, p, FT, MT, y)``, ``hjac(t, x, u, p, FT, MT, H)``   (estimation models)
     outputs as explicit functions of (x, u) (derivatives substituted) and their Jacobian
-``ekf_run(...)``                          (estimation models) the whole-trip EKF, see ``_EKF``;
+``ekf_run(...)``, ``ekf_filter(...)``, ``rts_smooth(...)``   (estimation models) the whole-trip EKF and
+    its fixed-interval smoother: kernels the caller hands in as source (``kernels`` of
+    :func:`compiled`; the estimation package's templates, :mod:`liftcore.estimation.kernels`);
     its parts ``predict_state``, ``transition`` (F) and ``transition_transposed`` (F') take
     ``q = ekf_params(p)``, the parameters with every parameter-only subexpression of f, h and their
     Jacobians computed once (``rhs_q``, ``hx_q``, ``jac_nz``, ``hjac_nz`` use it; the last two give
@@ -47,7 +49,9 @@ from liftcore.codegen.symbolic import RailMu, RailOffset, SymbolicModel
 _LIFTCORE = Path(__file__).resolve().parent.parent
 # Everything the generated code is made from or calls: numba's on-disk cache checks only the file
 # of the cached function itself, so a change to a callee (rails.py's kernels) must change the key.
-_SOURCES = ("codegen/symbolic.py", "physics/equations.py", "codegen/numba_code.py", "physics/rails.py")
+# The estimation kernels' templates are appended to every estimation module (``kernels`` of compiled).
+_SOURCES = ("codegen/symbolic.py", "physics/equations.py", "codegen/numba_code.py", "physics/rails.py",
+            "estimation/ekf_kernel.py.in", "estimation/rts_kernel.py.in")
 
 
 def cache_dir() -> Path:
@@ -353,241 +357,6 @@ def simulate(x0, U, dt, n_sub, method, p, FT, MT, with_energy, X, Y, E):
 
 # forceinline on the EKF's parts: an njit call that is not inlined passes each array as a struct of
 # fields, which costs more than the work in these small functions
-_EKF = '''
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _inputs_at(U, k, a, out):
-    """The inputs a fraction a of the way from sample k to k+1 (``_input_at``, inlined)."""
-    for j in range(U.shape[1]):
-        out[j] = U[k, j] + (U[k + 1, j] - U[k, j]) * a
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def predict_state(x, U, k, dt, n_sub, q, FT, MT, out, k1, k2, k3, k4, xt, ua):
-    """RK4 over one sample interval [k, k+1] (inputs linear in between, as the twin takes them);
-    q = ekf_params(p). The EKF keeps RK4 (not the twin's AB2): a one-step method needs no history,
-    so each prediction depends on the posterior alone, as the filter's equations assume."""
-    h = dt / n_sub
-    for i in range(NX):
-        out[i] = x[i]
-    for s in range(n_sub):
-        t0 = k * dt + s * h
-        _inputs_at(U, k, s / n_sub, ua)
-        rhs_q(t0, out, ua, q, FT, MT, k1)
-        for i in range(NX):
-            xt[i] = out[i] + 0.5 * h * k1[i]
-        _inputs_at(U, k, (s + 0.5) / n_sub, ua)
-        rhs_q(t0 + 0.5 * h, xt, ua, q, FT, MT, k2)
-        for i in range(NX):
-            xt[i] = out[i] + 0.5 * h * k2[i]
-        rhs_q(t0 + 0.5 * h, xt, ua, q, FT, MT, k3)
-        for i in range(NX):
-            xt[i] = out[i] + h * k3[i]
-        _inputs_at(U, k, (s + 1.0) / n_sub, ua)
-        rhs_q(t0 + h, xt, ua, q, FT, MT, k4)
-        for i in range(NX):
-            out[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def transition_squarings(n_sub):
-    """s of ``transition``: the smallest s >= 0 with 2**s >= n_sub."""
-    s = 0
-    while (1 << s) < n_sub:
-        s += 1
-    return s
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _taylor4_t(a, h, X, Y):
-    """Y = T4(A h)' = I + Z' (I + Z'/2 (I + Z'/3 (I + Z'/4))), Z = A h, by Horner; X is workspace."""
-    _AT_STEP(a, _EYE, X, h / 4.0)
-    _AT_STEP(a, X, Y, h / 3.0)
-    _AT_STEP(a, Y, X, h / 2.0)
-    _AT_STEP(a, X, Y, h)
-
-
-@njit(cache=True, error_model="numpy")
-def transition(x, u, dt, n_sub, q, FT, MT, a, F, M):
-    """F ~ expm(A dt) with A = df/dx(x, u), by scaling and squaring: the 4th-order Taylor
-    polynomial T4(A h), h = dt / N, squared s times, N = 2**s the smallest power of two >= n_sub.
-
-    The substep h is thus no longer than the RK4 predictor's (dt / n_sub), and for n_sub = N,
-    T4(A h)^N is exactly the predictor's transition matrix on a linear model. F differs from
-    expm(A dt) by at most N ||A h||^5 / 120 e^(N ||A h||) in any submultiplicative norm and, for
-    A = V diag(lambda) V^-1, by at most cond(V) max (|lambda| dt)^5 / (120 N^4) e^(|lambda| dt).
-    q = ekf_params(p); A enters through its structural nonzeros (``jac_nz``), which ``a``
-    receives; M is workspace.
-    """
-    transition_transposed(x, u, dt, n_sub, q, FT, MT, a, M, F)
-    for i in range(NX):
-        for j in range(NX):
-            F[i, j] = M[j, i]
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def transition_transposed(x, u, dt, n_sub, q, FT, MT, a, Ft, M):
-    """F' of ``transition``, the form the EKF uses: the rows of F' (F's columns) are what the
-    products F P and (F P) F' read as vectors. Computed as T4(A' h)^N, which is (T4(A h)^N)'.
-    """
-    jac_nz(0.0, x, u, q, FT, MT, a)
-    s = transition_squarings(n_sub)
-    h = dt / (1 << s)
-    # T4 ends in Ft when there is nothing to square, else in M and the squarings alternate
-    # M -> Ft -> M ... (the result copied into Ft after an even number)
-    if s == 0:
-        _taylor4_t(a, h, M, Ft)
-    else:
-        _taylor4_t(a, h, Ft, M)
-    for r in range(s):
-        if r % 2 == 0:
-            _MFT(M, M, Ft)
-        else:
-            _MFT(Ft, Ft, M)
-    if s > 0 and s % 2 == 0:
-        for i in range(NX):
-            for j in range(NX):
-                Ft[i, j] = M[i, j]
-
-
-@njit(cache=True, error_model="numpy")
-def ekf_run(x0, P0, U, Z, sel, Q, R, dt, n_sub, p, FT, MT, X, Pd, NU, NIS):
-    """The EKF of the paper's Algorithm 1 over a whole trip.
-
-    Sample 0 holds the initial estimate (x0, P0); each later sample k predicts from k-1 (RK4 on f
-    with n_sub steps; P = F P F' + Q with F as in ``transition``, one triangle mirrored) and updates
-    with the measured outputs Z[k] of the output rows ``sel``: S = H P H' + R = L L' (Cholesky;
-    solve, never invert), W = L^-1 H P and w = L^-1 nu, so that with K = P H' S^-1 = W' L^-1
-
-        x += K nu = W' w,    P -= K S K' = W' W,    NIS = nu' S^-1 nu = |w|^2.
-
-    P - K S K' is the symmetrized update (for this optimal K it equals the Joseph form in exact
-    arithmetic); the entries of W' W are exactly symmetric, so P stays so. A and H enter through
-    their structural nonzeros (``jac_nz``, ``hjac_nz``), the matrix products through
-    ``row_combination`` (vector code), and f, h and the Jacobians through their forms in
-    q = ekf_params(p).
-    Records the posterior states X, diag(P) Pd, innovations NU and normalized innovation squared NIS.
-    """
-    n = U.shape[0]
-    m = sel.shape[0]
-    ny = len(OUTPUT_NAMES)
-    if x0.shape[0] != NX or P0.shape != (NX, NX) or Q.shape != (NX, NX):
-        raise ValueError("ekf_run: x0, P0 and Q must have the model's state dimension")
-    if m > ny or R.shape != (m, m) or Z.shape[1] != m or Z.shape[0] != n:
-        raise ValueError("ekf_run: sel, R and Z must agree on the measured outputs")
-    q = ekf_params(p)
-    x = x0.copy()
-    xp = np.empty(NX)
-    P = P0.copy()
-    a = np.empty(max(JAC_NNZ, 1))
-    Ft = np.empty((NX, NX))
-    M = np.empty((NX, NX))
-    T = np.empty((NX, NX))
-    k1 = np.empty(NX)
-    k2 = np.empty(NX)
-    k3 = np.empty(NX)
-    k4 = np.empty(NX)
-    xt = np.empty(NX)
-    ua = np.empty(U.shape[1])
-    yall = np.empty(ny)
-    hv = np.empty(max(HJAC_NNZ, 1))
-    HP = np.empty((ny, NX))
-    S = np.empty((m, m))
-    L = np.empty((m, m))
-    W = np.empty((m, NX))
-    nu = np.empty(m)
-    w = np.empty(m)
-    dinv = np.empty(m)
-    # the rows sel of dh/dx as compressed sparse rows: entry e of row b is hv[hidx[e]] at hcol[e]
-    hptr = np.zeros(m + 1, np.int64)
-    for b in range(m):
-        if sel[b] < 0 or sel[b] >= ny:
-            raise ValueError("ekf_run: sel holds an output row out of range")
-        hptr[b + 1] = hptr[b]
-        for e in range(HJAC_NNZ):
-            if HJAC_ROWS[e] == sel[b]:
-                hptr[b + 1] += 1
-    hidx = np.empty(max(hptr[m], 1), np.int64)
-    hcol = np.empty(max(hptr[m], 1), np.int64)
-    for b in range(m):
-        pos = hptr[b]
-        for e in range(HJAC_NNZ):
-            if HJAC_ROWS[e] == sel[b]:
-                hidx[pos] = e
-                hcol[pos] = HJAC_COLS[e]
-                pos += 1
-    for i in range(NX):
-        X[0, i] = x[i]
-        Pd[0, i] = P[i, i]
-    for j in range(m):
-        NU[0, j] = 0.0
-    NIS[0] = 0.0
-    for k in range(1, n):
-        # --- predict: x by RK4; P = Q + (F P) F' on and below the diagonal, mirrored
-        _inputs_at(U, k - 1, 0.0, ua)
-        transition_transposed(x, ua, dt, n_sub, q, FT, MT, a, Ft, M)
-        predict_state(x, U, k - 1, dt, n_sub, q, FT, MT, xp, k1, k2, k3, k4, xt, ua)
-        _FP(Ft, P, T)
-        _FPFT(T, Ft, P, Q)
-        for i in range(NX):
-            for j in range(i):
-                P[j, i] = P[i, j]
-        # --- update
-        t1 = k * dt
-        hx_q(t1, xp, U[k], q, FT, MT, yall)
-        hjac_nz(t1, xp, U[k], q, FT, MT, hv)
-        for b in range(m):
-            nu[b] = Z[k, b] - yall[sel[b]]
-        # HP = H P for every output (the transpose of P H', P being symmetric)
-        _HP(hv, P, HP)
-        # S = H P H' + R = L L' (lower triangles)
-        for b in range(m):
-            for c in range(b + 1):
-                acc = R[b, c]
-                for e in range(hptr[c], hptr[c + 1]):
-                    acc += HP[sel[b], hcol[e]] * hv[hidx[e]]
-                S[b, c] = acc
-        # Cholesky S = L L' (1/L[b, b] kept: the substitutions multiply by it)
-        for b in range(m):
-            for c in range(b + 1):
-                acc = S[b, c]
-                for l in range(c):
-                    acc -= L[b, l] * L[c, l]
-                if b == c:
-                    L[b, b] = math.sqrt(acc)
-                    dinv[b] = 1.0 / L[b, b]
-                else:
-                    L[b, c] = acc * dinv[c]
-        # forward substitution W = L^-1 H P, w = L^-1 nu; x = xp + W' w
-        nis = 0.0
-        for i in range(NX):
-            x[i] = xp[i]
-        for b in range(m):
-            acc = nu[b]
-            for l in range(b):
-                acc -= L[b, l] * w[l]
-            wb = acc * dinv[b]
-            w[b] = wb
-            nis += wb * wb
-            o = sel[b]
-            for j in range(NX):
-                acc = HP[o, j]
-                for l in range(b):
-                    acc -= L[b, l] * W[l, j]
-                acc *= dinv[b]
-                W[b, j] = acc
-                x[j] += acc * wb
-        # P -= W' W: (W'W)[i, j] and [j, i] are the same products summed in the same order, so P
-        # stays exactly symmetric
-        _subtract_wtw(m, W, P)
-        for i in range(NX):
-            X[k, i] = x[i]
-            Pd[k, i] = P[i, i]
-        for b in range(m):
-            NU[k, b] = nu[b]
-        NIS[k] = nis
-'''
-
-
 def sparse_rows(rows, cols, n_rows: int) -> list[list[tuple[int, int]]]:
     """The pattern of a sparse matrix, given by its nonzeros' (rows, cols), as ``row_combination``
     rows: for each row i the (column, index of the nonzero) pairs."""
@@ -731,8 +500,12 @@ def _simulation_functions(model: SymbolicModel, names: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
-def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation: bool = False) -> str:
-    """Python source of a numba module for ``model`` (see the module docstring)."""
+def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation: bool = False,
+                    kernels: str = "") -> str:
+    """Python source of a numba module for ``model`` (see the module docstring); an estimation
+    module ends with ``kernels``, the source of its filter and smoother."""
+    if estimation and not kernels.strip():
+        raise ValueError("an estimation module needs its kernels' source (liftcore.estimation.kernels)")
     names: dict[str, str] = {}
     for i, s in enumerate(model.states):
         names[s.name] = f"x[{i}]"
@@ -835,7 +608,7 @@ def generate_source(model: SymbolicModel, with_jacobian: bool = True, estimation
     if not estimation:
         parts += [_simulation_functions(model, names), _SIMULATE]
     if estimation:
-        parts.append(_EKF)
+        parts.append(kernels)
     return "\n".join(parts) + "\n"
 
 
@@ -843,19 +616,20 @@ _LOADED: dict[str, ModuleType] = {}
 
 
 def compiled(tag: str, build, with_jacobian: bool = True, estimation: bool = False,
-             key_extra: str = "") -> ModuleType:
+             key_extra: str = "", kernels: str = "") -> ModuleType:
     """Import (generating on first use) the compiled module of the model ``build()`` returns.
 
     ``tag`` identifies the model configuration; generated code is reused while the equation
-    sources (and ``key_extra``: the source of any transformation ``build`` applies) are unchanged.
+    sources (and ``key_extra``: the source of any transformation ``build`` applies, and ``kernels``)
+    are unchanged.
     """
-    key = f"{tag}-{source_key(tag + str(with_jacobian) + str(estimation) + key_extra)}"
+    key = f"{tag}-{source_key(tag + str(with_jacobian) + str(estimation) + key_extra + kernels)}"
     if key in _LOADED:
         return _LOADED[key]
     modname = "liftmon_gen_" + key.replace("-", "_")
     path = cache_dir() / f"{modname}.py"
     if not path.exists():
-        source = generate_source(build(), with_jacobian=with_jacobian, estimation=estimation)
+        source = generate_source(build(), with_jacobian=with_jacobian, estimation=estimation, kernels=kernels)
         # atomic: a concurrent process never imports a half-written module
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
         with os.fdopen(fd, "w") as fh:

@@ -58,6 +58,7 @@ class Tuning:
     p0: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_P0))
     r: Mapping[str, float] | None = None  # None: from the preset's sensor noise
     q_scale: float = 1.0
+    p0_from_twin: bool = True  # prior="twin": the unknown inputs' P0 is the twin's uncertainty
 
     def matrices(self, model: Model, channels: tuple[str, ...], noise: SensorNoise):
         try:
@@ -70,9 +71,24 @@ class Tuning:
         return Q, R, P0
 
 
+#: The twin's output that is the virtual sensor of each unknown input (its prior, ``prior="twin"``).
+TWIN_PRIOR = {"f_fric_c": "f_fric_cabin", "f_fric_cw": "f_fric_cw", "tau": "torque"}
+
+#: Relative uncertainty of the twin's friction prediction on a lift in service, a standard deviation:
+#: the rail's lubrication and the shoes' preload drift between calibrations (the mismatch study leaves
+#: them exact, liftcore.physics.mismatch); 25 % of the predicted friction while moving. It sets the
+#: initial variance of an unknown friction that starts at the twin's prediction.
+TWIN_FRICTION_UNCERTAINTY = 0.25
+#: The same for the drive torque (group i): the torque follows the measured currents closely.
+TWIN_TORQUE_UNCERTAINTY = 0.05
+
+SMOOTHERS = ("none", "states", "covariances")
+
+
 @dataclass(frozen=True)
 class EKFResult:
-    """Estimates of one trip: posterior states and variances, innovations and NIS per sample."""
+    """Estimates of one trip: posterior states and variances, innovations and NIS per sample; with a
+    smoother, also the smoothed states (and variances, ``smoother="covariances"``)."""
 
     t: np.ndarray
     states: np.ndarray
@@ -83,12 +99,26 @@ class EKFResult:
     sensor_set: str
     channels: tuple[str, ...]
     inputs: dict[str, np.ndarray]
+    smoothed_states: np.ndarray | None = None
+    smoothed_variances: np.ndarray | None = None
+    prior: str = "zero"
+    smoother_bytes: int = 0  # the records the backward pass read (gains, covariance parts, predictions)
 
     def estimate(self, state: str) -> np.ndarray:
         return self.states[:, self.model.index(state)]
 
     def variance(self, state: str) -> np.ndarray:
         return self.variances[:, self.model.index(state)]
+
+    def smoothed(self, state: str) -> np.ndarray:
+        if self.smoothed_states is None:
+            raise ModelError("this EKF run has no smoother (run_ekf(..., smoother='states'))")
+        return self.smoothed_states[:, self.model.index(state)]
+
+    def smoothed_variance(self, state: str) -> np.ndarray:
+        if self.smoothed_variances is None:
+            raise ModelError("this EKF run has no smoothed variances (run_ekf(..., smoother='covariances'))")
+        return self.smoothed_variances[:, self.model.index(state)]
 
     @property
     def height(self) -> np.ndarray:
@@ -193,15 +223,41 @@ def initial_state(model: Model, p: np.ndarray, height: float, u0: np.ndarray,
     return x
 
 
+def twin_prior(model: Model, twin_result: TwinResult) -> dict[str, np.ndarray]:
+    """The twin's prediction of each of the model's unknown inputs, over the trip."""
+    return {s: np.asarray(twin_result.outputs[TWIN_PRIOR[s]], float) for s in model.unknown_inputs}
+
+
+def twin_prior_variance(state: str, prediction: np.ndarray) -> float:
+    """Initial variance of an unknown input that starts at the twin's ``prediction``: the twin's
+    uncertainty (:data:`TWIN_FRICTION_UNCERTAINTY` of the largest predicted magnitude over the
+    trip; the friction at rest is zero whatever the rail, the uncertainty is the moving one's)."""
+    rel = TWIN_TORQUE_UNCERTAINTY if state == "tau" else TWIN_FRICTION_UNCERTAINTY
+    return float(max(rel * np.max(np.abs(prediction)), 1.0) ** 2)
+
+
 def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParams, *,
             twin_result: TwinResult | None = None, cw_friction: str = "twin",
             tuning: Tuning | None = None, noise: SensorNoise | None = None,
-            n_sub: int | None = None) -> EKFResult:
+            n_sub: int | None = None, prior: str = "zero", smoother: str = "none") -> EKFResult:
     """Run the EKF of ``model`` with ``sensor_set`` over a trip log.
 
     ``cw_friction``: ``twin`` (virtual input from the twin's run of the same trip), ``zero``, or
     ``estimate`` (the model is extended with group h, estimating it as an unknown input).
+
+    ``prior``: ``zero``, the paper's unknown inputs (eq. 2-3: random walks from zero, the variance
+    of ``tuning.p0``), or ``twin``: each unknown input starts at the twin's prediction with the
+    twin's uncertainty as its variance (:func:`twin_prior_variance`, unless ``tuning.p0_from_twin``
+    is off) and walks about it (the prediction's increments are the walk's known drift), so the
+    filter estimates the deviation from the healthy-rail twin, which is what the KPI is.
+
+    ``smoother``: ``none``; ``states``, the fixed-interval RTS smoother's states over the trip
+    (``smoothed_states``); ``covariances``, also their variances.
     """
+    if prior not in ("zero", "twin"):
+        raise ModelError(f"prior must be 'zero' or 'twin', got {prior!r}")
+    if smoother not in SMOOTHERS:
+        raise ModelError(f"smoother must be one of {', '.join(SMOOTHERS)}, got {smoother!r}")
     if isinstance(model, str):
         model = build_model(model)
     if cw_friction == "estimate" and "h" not in model.groups:
@@ -210,7 +266,8 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     for ch in rows.channels + rows.input_channels:
         _need_channel(log, ch, model)
     needs_twin = any(u in ("f_fric_cw", "f_fric_c") for u in model.input_names) and cw_friction == "twin"
-    if twin_result is None and (needs_twin or "f_fric_c" in model.input_names):
+    if twin_result is None and (needs_twin or "f_fric_c" in model.input_names
+                                or (prior == "twin" and model.unknown_inputs)):
         twin_result = twin_for_log(log, params)
     inputs = model_inputs(model, log, params, twin_result, cw_friction)
     U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names])
@@ -222,17 +279,43 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     Q, R, P0 = (tuning or Tuning()).matrices(model, rows.channels, noise)
     guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
     x0 = initial_state(model, p, start_height(log), U[0], guess)
+    n, nx, m = log.n_rows, model.n_states, len(rows.channels)
+    DI, DR = np.zeros(0, np.int64), np.zeros((0, 0))
+    if prior == "twin" and model.unknown_inputs:
+        pred = twin_prior(model, twin_result)
+        DI = np.array([model.index(s) for s in pred], np.int64)
+        DR = np.zeros((n, len(pred)))
+        for j, (s, y) in enumerate(pred.items()):
+            x0[DI[j]] = y[0]
+            DR[1:, j] = np.diff(y)
+            if tuning is None or tuning.p0_from_twin:
+                P0[DI[j], DI[j]] = twin_prior_variance(s, y)
     dt = 1.0 / log.meta.rate_hz
     if n_sub is None:
         lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
         n_sub = _twin.substeps(log.meta.rate_hz, lam)
-    n, nx, m = log.n_rows, model.n_states, len(rows.channels)
     X, Pd = np.empty((n, nx)), np.empty((n, nx))
     NU, NIS = np.empty((n, m)), np.empty(n)
     FT, MT = np.zeros((0, 7)), np.zeros((4, 5))
-    model.module.ekf_run(x0, P0, U, Z, rows.rows, Q, R, dt, n_sub, p, FT, MT, X, Pd, NU, NIS)
+    # the smoother's records (ekf_filter's docstring says why these): gains, predictions and, for
+    # smoothed variances, the packed covariance parts; none without a smoother
+    rec = n if smoother != "none" else 0
+    XP, G = np.empty((rec, nx)), np.empty((rec, nx, nx))
+    DL = np.empty((n if smoother == "covariances" else 0, nx * (nx + 1) // 2))
+    P_end = np.empty((nx, nx))
+    model.module.ekf_filter(x0, P0, U, Z, rows.rows, Q, R, dt, n_sub, p, FT, MT, DI, DR,
+                            X, Pd, NU, NIS, XP, G, DL, P_end)
+    XS = PS = None
+    if smoother != "none":
+        XS = np.empty((n, nx))
+        PS = np.empty((n if smoother == "covariances" else 0, nx))
+        model.module.rts_smooth(X, XP, G, DL, P_end, XS, PS)
+        if smoother != "covariances":
+            PS = None
     return EKFResult(t=np.asarray(log["t"], float), states=X, variances=Pd, innovations=NU, nis=NIS,
-                     model=model, sensor_set=sensor_set, channels=rows.channels, inputs=inputs)
+                     model=model, sensor_set=sensor_set, channels=rows.channels, inputs=inputs,
+                     smoothed_states=XS, smoothed_variances=PS, prior=prior,
+                     smoother_bytes=int(XP.nbytes + G.nbytes + DL.nbytes))
 
 
 def warmup(models_to_build: tuple[str, ...] = ("x5np",)) -> None:

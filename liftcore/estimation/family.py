@@ -35,6 +35,7 @@ import numpy as np
 import sympy as sp
 
 from liftcore.codegen import numba_code as codegen
+from liftcore.estimation.kernels import kernel_source
 from liftcore.physics.equations import LiftModelConfig, lift_model
 from liftcore.physics.sensors import SENSOR_GROUPS, SENSOR_SETS
 from liftcore.codegen.symbolic import SymbolicModel
@@ -278,7 +279,7 @@ def build_model(groups: str | Iterable[str], name: str | None = None) -> Model:
         return _BUILT[key]
     tag = "model-" + "".join(sorted(gs))
     module = codegen.compiled(tag, lambda: symbolic_model(gs, label), with_jacobian=True, estimation=True,
-                              key_extra=_TRANSFORM_SOURCE)
+                              key_extra=_TRANSFORM_SOURCE, kernels=kernel_source())
     model = Model(
         name=label, groups=gs, state_names=tuple(module.STATE_NAMES),
         input_names=tuple(module.INPUT_NAMES), output_names=tuple(module.OUTPUT_NAMES),

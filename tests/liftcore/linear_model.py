@@ -4,6 +4,7 @@ import numpy as np
 
 from liftcore.codegen import numba_code as codegen
 from liftcore.codegen.symbolic import ModelBuilder
+from liftcore.estimation.kernels import kernel_source
 
 NO_RAILS = (np.zeros((0, 7)), np.zeros((4, 5)))
 
@@ -20,7 +21,7 @@ def oscillator_model():
 
 
 def oscillator_module():
-    return codegen.compiled("test-linear-oscillator", oscillator_model, estimation=True)
+    return codegen.compiled("test-linear-oscillator", oscillator_model, estimation=True, kernels=kernel_source())
 
 
 def parameters(module, mass=2.0, k=50.0, c=1.5):

@@ -2,8 +2,11 @@
 
 1. run the twin with the trip's own inputs (speed reference, load) on the installation's
    parameters: the predicted friction and the counterweight friction as a virtual input;
-2. run the installation's estimator (model, sensor set, counterweight-friction mode) over the trip;
-3. bin friction against the estimated cabin height per direction: estimated, twin-predicted and,
+2. run the installation's estimator (model, sensor set, counterweight-friction mode) over the trip,
+   tuned for the installation's own parameters (:func:`liftcore.estimation.tuning.lift_tuning`),
+   its unknown inputs starting at the twin's prediction, then the fixed-interval RTS smoother over
+   the whole trip: the trip has ended, so the causal filter's lag need not be paid;
+3. bin the smoothed friction against the smoothed cabin height per direction: estimated, twin-predicted and,
    on commissioning trips, measured (rope tension minus inertia and weight); the deviation
    estimated - twin is the KPI (:mod:`liftcore.kpi`).
 """
@@ -15,9 +18,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from liftcore.estimation import ekf as estimation
+from liftcore.estimation.tuning import lift_tuning
 from liftcore import kpi
 from liftcore.io import TripLog
-from liftcore.estimation.family import ModelError
+from liftcore.estimation.family import ModelError, build_model
 from liftcore.physics.params import preset
 
 #: the service's names for the counterweight-friction modes -> run_ekf's
@@ -39,11 +43,9 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     except KeyError:
         raise ModelError(f"unknown counterweight-friction mode {est_cfg.get('cw_friction')!r}") from None
     twin_result = estimation.twin_for_log(log, params)
-    res = estimation.run_ekf(model, sensors, log, params, twin_result=twin_result, cw_friction=cw)
-    if "f_fric_c" not in res.model.state_names:
-        raise ModelError(f"estimator model {res.model.name} does not estimate the cabin friction (group g)")
+    res, tuned = run_estimator(log, params, model, sensors, cw, twin_result)
     if "z_c" in res.model.state_names:
-        z, v = res.estimate("z_c"), res.estimate("dz_c")
+        z, v = res.smoothed("z_c"), res.smoothed("dz_c")
     else:  # rigid models: the twin's height
         z, v = twin_result.outputs["z_cabin"], twin_result.outputs["v_cabin"]
     measured = None
@@ -52,6 +54,20 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
         measured = kpi.measured_friction(np.asarray(log["f_rope_cabin"]), np.asarray(log["a_cabin"]), mass)
     meta = {"analysis": "liftcore.analysis:analyse_trip", "model": res.model.name,
             "groups": "".join(sorted(res.model.groups)), "sensors": sensors, "cw_friction": cw,
-            "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None}
-    return kpi.analyse_profiles(z, v, res.estimate("f_fric_c"), twin_result.outputs["f_fric_cabin"],
+            "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
+            "smoothed": True, "tuning_key": tuned.key, "tuning_epsilon": tuned.epsilon,
+            "tuning_unknown_input_q": dict(tuned.unknown_input_q)}
+    return kpi.analyse_profiles(z, v, res.smoothed("f_fric_c"), twin_result.outputs["f_fric_cabin"],
                                 np.asarray(installation_config["bin_edges"], float), measured, meta=meta)
+
+
+def run_estimator(log: TripLog, params, model: str, sensors: str, cw_friction: str, twin_result):
+    """The installation's estimator over one trip: (the EKF run with its smoothed states, the lift's
+    tuning). The smoothed states are ``res.smoothed_states``; the filter's stay in ``res.states``."""
+    built = build_model(model)
+    if "f_fric_c" not in built.state_names:
+        raise ModelError(f"estimator model {built.name} does not estimate the cabin friction (group g)")
+    tuned = lift_tuning(params, model, sensors, cw_friction, log.meta.rate_hz)
+    res = estimation.run_ekf(built, sensors, log, params, twin_result=twin_result, cw_friction=cw_friction,
+                             tuning=tuned.tuning, prior="twin", smoother="states")
+    return res, tuned

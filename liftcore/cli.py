@@ -160,12 +160,18 @@ TRUTH_OF = {
 
 
 def estimate_columns(res, twin_result) -> dict[str, np.ndarray]:
-    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction)."""
+    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction): the
+    smoothed estimates when the run has a smoother (what the trip analysis uses), the filter's as
+    est_filtered_*."""
     cols: dict[str, np.ndarray] = {}
+    smoothed = res.smoothed_states is not None
     for col, (_, state) in ESTIMATE_COLUMNS.items():
         if state in res.model.state_names:
-            cols[col] = res.estimate(state)
-            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(res.variance(state), 0.0))
+            cols[col] = res.smoothed(state) if smoothed else res.estimate(state)
+            var = res.smoothed_variance(state) if res.smoothed_variances is not None else res.variance(state)
+            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(var, 0.0))
+            if smoothed:
+                cols[col.replace("est_", "est_filtered_", 1)] = res.estimate(state)
     if "est_f_fric_cw" not in cols and "f_fric_cw" in res.inputs:
         cols["est_f_fric_cw"] = res.inputs["f_fric_cw"]  # the virtual input the filter used
     if twin_result is not None:
@@ -199,6 +205,17 @@ def estimate_summary(log, res, cols: dict[str, np.ndarray], runtime_s: float) ->
                 "rmse": float(np.sqrt(np.mean(err ** 2))),
                 "relative_to_peak_to_peak": float(np.sqrt(np.mean(err ** 2)) / max(np.ptp(truth), 1e-12)),
             }
+    filtered = cols.get("est_filtered_f_fric_cabin")
+    if filtered is not None and log.has("true_f_fric_cabin"):
+        from liftcore.estimation.ekf import best_shift
+        truth = np.asarray(log["true_f_fric_cabin"])
+        ptp = max(np.ptp(truth[moving]), 1e-12)
+        summary["rmse"]["filtered_f_fric_cabin"] = {
+            "rmse": float(np.sqrt(np.mean((filtered - truth)[moving] ** 2))),
+            "relative_to_peak_to_peak": float(np.sqrt(np.mean((filtered - truth)[moving] ** 2)) / ptp)}
+        rate = log.meta.rate_hz
+        summary["lag_samples"] = {"smoothed": best_shift(cols["est_f_fric_cabin"], truth, moving),
+                                  "filtered": best_shift(filtered, truth, moving, int(2 * rate))}
     if "est_twin_f_fric_cabin" in cols and "est_f_fric_cabin" in cols and "est_z_cabin" in cols:
         dev = (cols["est_f_fric_cabin"] - cols["est_twin_f_fric_cabin"]) * moving
         k = int(np.argmax(np.abs(dev)))
@@ -223,12 +240,17 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         log = load_trip(args.trip)
     except (TripLogError, OSError) as exc:
         raise CommandError(f"cannot use trip log {args.trip!r}: {exc}") from None
+    from liftcore.estimation.tuning import lift_tuning
+
     params = preset(args.preset)
     try:
         twin_result = estimation.twin_for_log(log, params)
+        # the lift's own tuning (derived on its synthetic trips the first time, then cached)
+        tuned = lift_tuning(params, args.model, args.sensors, args.cw_friction, log.meta.rate_hz)
         t0 = time.perf_counter()
         res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
-                                 cw_friction=args.cw_friction)
+                                 cw_friction=args.cw_friction, tuning=tuned.tuning, prior="twin",
+                                 smoother="covariances")
         runtime = time.perf_counter() - t0
     except (ModelError, ValueError) as exc:
         raise CommandError(str(exc)) from None
@@ -236,6 +258,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.output:
         write_trip(log.with_columns(cols), args.output)
     summary = estimate_summary(log, res, cols, runtime)
+    summary["smoother"] = "rts"
+    summary["tuning"] = tuned.summary()
     if args.output:
         summary["output"] = args.output
     json.dump(summary, sys.stdout, indent=2)

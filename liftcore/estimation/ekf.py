@@ -318,6 +318,23 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
                      smoother_bytes=int(XP.nbytes + G.nbytes + DL.nbytes))
 
 
+def best_shift(estimate: np.ndarray, truth: np.ndarray, mask: np.ndarray, max_shift: int = 100) -> int:
+    """The shift (samples; positive: the estimate lags) that best aligns ``estimate`` with ``truth``
+    on ``mask``: least mean squared difference between estimate[k + s] and truth[k], |s| <= max_shift,
+    over the samples of ``mask`` whose shifted index stays inside the trip."""
+    estimate, truth = np.asarray(estimate, float), np.asarray(truth, float)
+    idx = np.nonzero(mask)[0]
+    best, best_s = np.inf, 0
+    for s in range(-max_shift, max_shift + 1):
+        k = idx[(idx + s >= 0) & (idx + s < len(estimate))]
+        if len(k) == 0:
+            continue
+        c = float(np.mean((estimate[k + s] - truth[k]) ** 2))
+        if c < best or (c == best and abs(s) < abs(best_s)):
+            best, best_s = c, s
+    return best_s
+
+
 def warmup(models_to_build: tuple[str, ...] = ("x5np",)) -> None:
     """Generate and compile the twin and the given estimation models (numba's on-disk cache)."""
     _twin.warmup()

@@ -16,7 +16,11 @@ R comes from the sensors' noise alone (:func:`liftcore.estimation.ekf.measuremen
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -114,7 +118,7 @@ class TuningResult:
 
 def tune(model: Model, sensor_set: str, log: TripLog, params: LiftParams, truth_run: TwinResult,
          virtual_run: TwinResult | None = None, grid=None, p0: dict | None = None,
-         basis: str = "magnitude") -> TuningResult:
+         basis: str = "magnitude", prior: str = "zero") -> TuningResult:
     """Pick epsilon for Q = epsilon * Q0 on one synthetic trip (``truth_run`` made ``log``).
 
     ``virtual_run`` is the twin as the service would run it (healthy rails): its friction forces
@@ -128,7 +132,229 @@ def tune(model: Model, sensor_set: str, log: TripLog, params: LiftParams, truth_
 
     def run(eps):
         return run_ekf(model, sensor_set, log, params, twin_result=virtual_run or truth_run,
-                       tuning=Tuning(q=base.q, p0=base.p0, q_scale=eps))
+                       tuning=Tuning(q=base.q, p0=base.p0, q_scale=eps), prior=prior)
 
     epsilon, scores, best = sweep(run, truth, mask, grid)
     return TuningResult(epsilon=epsilon, q=q, grid=tuple(grid), mismatch=tuple(scores), result=best)
+
+
+# --- tuning per lift ---------------------------------------------------------------------------------
+#
+# The service needs one tuning per lift (an installation's parameters, or a preset), derived on
+# synthetic trips of that lift, never a constant tuned on another. Two stages:
+#
+# 1. the Figure 4 procedure as above (Q = epsilon * Q0, Q0 the engineered basis, epsilon of least
+#    covariance mismatch over all states), on the lift's tuning trips;
+# 2. the process noise of each unknown input (its random walk about the twin's prediction) on its own
+#    grid, the other states at stage 1's Q. Scaling all of Q by one epsilon does not set it: the
+#    friction's bandwidth depends on its noise relative to that of the motion states, which epsilon
+#    keeps. Its score is the RMSE of the smoothed unknown input against the synthetic truth (the
+#    accuracy figure of the paper's section 3.2), not the covariance mismatch: a random walk is a
+#    model of a friction that changes at joints, and the covariance-consistent level is the slow one
+#    (measured on the mid-rise lift, x5np + y6: consistent at q = 1 N² per step, 20 % RMSE and 0.3 s
+#    of filter lag; the RMSE's minimum at q ~ 300, 2 %).
+#
+# The result is cached on disk by a hash of everything it depends on (parameters, model, sensors,
+# counterweight mode, rate, sensor noise, the code of this procedure and of the kernels).
+
+#: Unknown-input process noise grid of stage 2 (per-step variance, the input's units squared).
+UNKNOWN_INPUT_GRID = tuple(float(q) for q in np.logspace(-2, 5, 15))
+#: The tuning trips: travel between these fractions of the lift's travel, up and down.
+TUNING_SPAN = (0.1, 0.9)
+#: Joint misalignment of the tuning trips (mm), at alternate joints on the up and the down trip.
+TUNING_MISALIGNMENT_MM = 1.5
+TUNING_SEEDS = (9101, 9102)
+
+
+@dataclass(frozen=True)
+class LiftTuning:
+    """The tuning of one estimator on one lift, and how it was derived."""
+
+    key: str
+    lift: str
+    model: str
+    sensor_set: str
+    cw_friction: str
+    rate_hz: float
+    epsilon: float                       # stage 1
+    epsilon_grid: tuple[float, ...]
+    epsilon_mismatch: tuple[float, ...]
+    q: dict[str, float]                  # final per-step process variances (epsilon folded in)
+    unknown_input_q: dict[str, float]    # stage 2's choice per unknown input
+    unknown_input_grid: tuple[float, ...]
+    unknown_input_rmse: dict[str, tuple[float, ...]]
+    trips: tuple[str, ...]               # a description of each tuning trip
+    seconds: float = 0.0
+    cached: bool = False
+
+    @property
+    def tuning(self) -> Tuning:
+        return Tuning(q=dict(self.q))
+
+    def summary(self) -> dict:
+        """What ``liftmon estimate`` prints."""
+        return {"key": self.key, "lift": self.lift, "epsilon": self.epsilon,
+                "unknown_input_q": dict(self.unknown_input_q), "trips": list(self.trips),
+                "cached": self.cached, "seconds": round(self.seconds, 2)}
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("cached")
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LiftTuning":
+        d = dict(d)
+        for k in ("epsilon_grid", "epsilon_mismatch", "unknown_input_grid", "trips"):
+            d[k] = tuple(d[k])
+        d["unknown_input_rmse"] = {k: tuple(v) for k, v in d["unknown_input_rmse"].items()}
+        return cls(**d, cached=True)
+
+
+def tuning_trips(params: LiftParams) -> list[tuple[float, float, float, list]]:
+    """(start, end, load kg, faults) of the lift's tuning trips: up and down over the middle of the
+    travel, misaligned joints at alternate joints inside it, half and a quarter of the rated load."""
+    from liftcore.physics.rails import JointMisalignment
+
+    lo, hi = params.motion.lowest, params.motion.highest
+    a, b = lo + TUNING_SPAN[0] * (hi - lo), lo + TUNING_SPAN[1] * (hi - lo)
+    shoe = params.cabin.shoe_half_spacing
+    joints = [j for j in params.cabin_rails.joints if a + shoe < j < b - shoe] or \
+        [min(params.cabin_rails.joints, key=lambda j: abs(j - (a + b) / 2))]
+    up = [JointMisalignment(j, TUNING_MISALIGNMENT_MM) for j in joints[0::2]]
+    down = [JointMisalignment(j, TUNING_MISALIGNMENT_MM) for j in (joints[1::2] or joints[0::2])]
+    rated = params.motion.rated_load
+    return [(a, b, 0.5 * rated, up), (b, a, 0.25 * rated, down)]
+
+
+def tuning_key(params: LiftParams, model: str, sensor_set: str, cw_friction: str, rate_hz: float) -> str:
+    """Hash of everything a lift's tuning depends on."""
+    import inspect
+    import json
+
+    from liftcore.estimation import ekf as _ekf
+    from liftcore.estimation.kernels import kernel_source
+    from liftcore.physics.sensors import default_noise
+
+    h = hashlib.sha256()
+    h.update(json.dumps(params.to_dict(), sort_keys=True, default=repr).encode())
+    h.update(json.dumps([model, sensor_set, cw_friction, float(rate_hz)]).encode())
+    h.update(json.dumps(dataclasses.asdict(default_noise(params.name)), sort_keys=True).encode())
+    h.update(inspect.getsource(sys.modules[__name__]).encode())
+    h.update(inspect.getsource(_ekf).encode())
+    h.update(kernel_source().encode())
+    return h.hexdigest()[:20]
+
+
+def tuning_cache_dir() -> Path:
+    """``tuning/`` under the liftmon cache directory (beside the generated code)."""
+    from liftcore.codegen.numba_code import cache_dir
+
+    path = cache_dir().parent / "tuning"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+_MEMO: dict[str, LiftTuning] = {}
+
+
+def lift_tuning(params: LiftParams, model: str = "x5np", sensor_set: str = "y6", cw_friction: str = "twin",
+                rate_hz: float = 1000.0, *, use_cache: bool = True) -> LiftTuning:
+    """The estimator's tuning on the lift ``params`` describes (computed once, then from the cache)."""
+    key = tuning_key(params, model, sensor_set, cw_friction, rate_hz)
+    if use_cache and key in _MEMO:
+        return _MEMO[key]
+    path = tuning_cache_dir() / f"{key}.json"
+    if use_cache and path.exists():
+        import json
+        try:
+            result = LiftTuning.from_json(json.loads(path.read_text()))
+            _MEMO[key] = result
+            return result
+        except (ValueError, TypeError, KeyError):
+            pass  # unreadable (an older layout): computed again and replaced
+    result = derive_lift_tuning(params, model, sensor_set, cw_friction, rate_hz, key=key)
+    _write_atomic(path, result.to_json())
+    _MEMO[key] = result
+    return result
+
+
+def _write_atomic(path: Path, data: dict) -> None:
+    import json
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def derive_lift_tuning(params: LiftParams, model_name: str = "x5np", sensor_set: str = "y6",
+                       cw_friction: str = "twin", rate_hz: float = 1000.0, *, key: str = "") -> LiftTuning:
+    """Stages 1 and 2 (see above) on the lift's :func:`tuning_trips`; uncached."""
+    import time
+
+    from liftcore.estimation.family import build_model
+    from liftcore.physics import sensors as _sensors
+    from liftcore.physics import twin as _twin
+
+    t0 = time.perf_counter()
+    model = build_model(model_name)
+    if cw_friction == "estimate" and "h" not in model.groups:
+        model = build_model(model.groups | {"h"}, name=f"{model.name}+h")
+    if not model.unknown_inputs:
+        raise ValueError(f"model {model.name} has no unknown input to tune")
+    trips, described = [], []
+    for i, (h0, h1, load, faults) in enumerate(tuning_trips(params)):
+        truth_run = _twin.simulate_trip(params, h0, h1, load_kg=load, faults=faults, rate_hz=rate_hz)
+        healthy = _twin.simulate_trip(params, h0, h1, load_kg=load, rate_hz=rate_hz)
+        log = _sensors.trip_log(truth_run, trip_id=f"tuning-{i}", mode="service", seed=TUNING_SEEDS[i])
+        trips.append((log, healthy, reduced_truth(model, truth_run), moving_mask(truth_run)))
+        described.append(f"{h0:.2f}->{h1:.2f} m, {load:.0f} kg, joints "
+                         + ",".join(f"{f.height:g}" for f in faults) + f" m {TUNING_MISALIGNMENT_MM} mm")
+
+    def run_all(tuning: Tuning, smoother: str) -> list[EKFResult]:
+        return [run_ekf(model, sensor_set, log, params, twin_result=healthy, cw_friction=cw_friction,
+                        tuning=tuning, prior="twin", smoother=smoother) for log, healthy, _, _ in trips]
+
+    # stage 1: Figure 4, epsilon * Q0 (engineered), covariance mismatch over every state and trip
+    base_q = q0(model, trips[0][2], "engineered")
+    grid = GRIDS["engineered"]
+    mismatch = []
+    for eps in grid:
+        results = run_all(Tuning(q=base_q, q_scale=eps), "none")
+        if not all(np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.variances)) for r in results):
+            mismatch.append(float("inf"))
+            continue
+        stacked = _Stacked(np.vstack([r.states[m] for r, (_, _, _, m) in zip(results, trips)]),
+                           np.vstack([r.variances[m] for r, (_, _, _, m) in zip(results, trips)]))
+        truth = np.vstack([tr[m] for _, _, tr, m in trips])
+        mismatch.append(covariance_mismatch(stacked, truth, np.ones(len(truth), bool)))
+    epsilon = float(grid[int(np.argmin(mismatch))])
+    q = {s: base_q[s] * epsilon for s in model.state_names}
+    # stage 2: each unknown input's own process noise, smoothed RMSE against the truth
+    chosen, scores = {}, {}
+    for s in model.unknown_inputs:
+        i = model.index(s)
+        rmse = []
+        for qs in UNKNOWN_INPUT_GRID:
+            results = run_all(Tuning(q={**q, s: qs}), "states")
+            err = np.concatenate([(r.smoothed_states[m, i] - tr[m, i])
+                                  for r, (_, _, tr, m) in zip(results, trips)])
+            rmse.append(float(np.sqrt(np.mean(err ** 2))) if np.all(np.isfinite(err)) else float("inf"))
+        chosen[s] = float(UNKNOWN_INPUT_GRID[int(np.argmin(rmse))])
+        scores[s] = tuple(rmse)
+        q[s] = chosen[s]
+    return LiftTuning(key=key, lift=params.name, model=model.name, sensor_set=sensor_set,
+                      cw_friction=cw_friction, rate_hz=float(rate_hz), epsilon=epsilon,
+                      epsilon_grid=tuple(grid), epsilon_mismatch=tuple(mismatch), q=q,
+                      unknown_input_q=chosen, unknown_input_grid=UNKNOWN_INPUT_GRID,
+                      unknown_input_rmse=scores, trips=tuple(described),
+                      seconds=time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class _Stacked:
+    states: np.ndarray
+    variances: np.ndarray

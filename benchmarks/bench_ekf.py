@@ -19,6 +19,12 @@ too (it excludes the time the machine gave to other processes).
 The ratio is filterpy's time per step over the kernel's; the kernel and filterpy must agree to
 1e-8 relative (per state, relative to its largest magnitude) over the steps compared.
 
+Issue 10's smoother, in the same rounds: ``ekf_filter`` recording what the backward pass needs
+(gains C_k, predictions, and for smoothed variances the packed D_k; see the kernel's docstring),
+then ``rts_smooth``. Its cost per step is what it adds to the filter (the records plus the
+backward pass), shown beside the filter's and as a ratio (target at most 2x); its memory per trip
+beside the filter's own outputs and the textbook records (F, P_k|k and P_k+1|k whole per step).
+
 Registered in ``run.py`` as ``ekf`` (:func:`register`); also runs on its own::
 
     python benchmarks/bench_ekf.py [--repeat N]
@@ -117,6 +123,25 @@ def run_kernel(pb: Problem) -> np.ndarray:
     return X
 
 
+def run_smoother(pb: Problem, covariances: bool) -> tuple[float, float, int]:
+    """The filter with the smoother's records, then the backward pass: (CPU seconds of the forward
+    pass, CPU seconds of the backward pass, bytes of the records). CPU time, as the filter's CPU
+    figure it is compared with: on a shared machine wall time is mostly the other processes'."""
+    n, nx, m = pb.U.shape[0], pb.x0.size, pb.sel.size
+    X, Pd, NU, NIS = np.empty((n, nx)), np.empty((n, nx)), np.empty((n, m)), np.empty(n)
+    XP, G = np.empty((n, nx)), np.empty((n, nx, nx))
+    DL = np.empty((n if covariances else 0, nx * (nx + 1) // 2))
+    P_end, XS, PS = np.empty((nx, nx)), np.empty((n, nx)), np.empty((n if covariances else 0, nx))
+    mod = pb.model.module
+    t0 = time.thread_time()
+    mod.ekf_filter(pb.x0, pb.P0, pb.U, pb.Z, pb.sel, pb.Q, pb.R, pb.dt, pb.n_sub, pb.p, *NO_RAILS,
+                   np.zeros(0, np.int64), np.zeros((0, 0)), X, Pd, NU, NIS, XP, G, DL, P_end)
+    t1 = time.thread_time()
+    mod.rts_smooth(X, XP, G, DL, P_end, XS, PS)
+    t2 = time.thread_time()
+    return t1 - t0, t2 - t1, XP.nbytes + G.nbytes + DL.nbytes
+
+
 def run_filterpy(pb: Problem, n: int) -> np.ndarray:
     """filterpy's ExtendedKalmanFilter over samples 0..n-1, driven as the equality test drives it."""
     from tests.liftcore.filterpy_reference import run_filterpy as reference
@@ -158,6 +183,10 @@ def report(ctx, harness: ModuleType):
     kernel_times: list[float] = []
     fp_times: list[float] = []
     cpu_times: list[float] = []
+    smooth = {False: ([], []), True: ([], [])}  # covariances -> (forward times, backward times)
+    record_bytes = {}
+    for cov in (False, True):
+        run_smoother(pb, cov)  # compile / load
     for _round in range(ctx.repeat):
         t, X = ctx.time(lambda: run_kernel(pb), KERNEL_CALLS)
         kernel_times += t.times
@@ -165,6 +194,11 @@ def report(ctx, harness: ModuleType):
             c0 = time.thread_time()
             run_kernel(pb)
             cpu_times.append(time.thread_time() - c0)
+        for _ in range(KERNEL_CALLS):
+            for cov in (False, True):
+                fwd, bwd, record_bytes[cov] = run_smoother(pb, cov)
+                smooth[cov][0].append(fwd)
+                smooth[cov][1].append(bwd)
         t, X_fp = ctx.time(lambda: run_filterpy(pb, n_fp), 1)
         fp_times += t.times
     kernel, fp = Timing(tuple(kernel_times)), Timing(tuple(fp_times))
@@ -180,8 +214,31 @@ def report(ctx, harness: ModuleType):
                            figures={"us/step": us_fp, "max rel diff vs kernel": agreement},
                            note="one run per round; the same compiled f, F and model h, H"))
 
+    nx, n = pb.x0.size, pb.U.shape[0]
+    filter_bytes = 8 * n * (2 * nx + pb.sel.size + 1)  # X, Pd, NU, NIS
+    textbook_bytes = 8 * n * 3 * nx * nx
+    smoother_ratio = {}
+    for cov, label in ((False, "states"), (True, "states and variances")):
+        fwd, bwd = (float(np.median(v)) for v in smooth[cov])
+        added = 1e6 * (fwd + bwd) / pb.steps - us_cpu
+        smoother_ratio[cov] = added / us_cpu
+        report.rows.append(Row(f"RTS smoother, {label}: ekf_filter with records + rts_smooth",
+                               Timing(tuple(a + b for a, b in zip(*smooth[cov]))),
+                               figures={"CPU us/step forward with records": 1e6 * fwd / pb.steps,
+                                        "CPU us/step backward": 1e6 * bwd / pb.steps,
+                                        "CPU us/step added to the filter's": added,
+                                        "x filter's CPU time": smoother_ratio[cov],
+                                        "MB records/trip": record_bytes[cov] / 1e6,
+                                        "MB filter outputs/trip": filter_bytes / 1e6,
+                                        "MB textbook F,P,P_pred/trip": textbook_bytes / 1e6},
+                               note=f"CPU time, median of {len(smooth[cov][0])} runs; records {record_bytes[cov] // n} "
+                                    f"bytes/step (textbook {textbook_bytes // n})"))
+
     speedup = us_fp / us_kernel
     report.targets += [
+        Target("smoother (states): cost added per step over the filter's", smoother_ratio[False], "<=", 2.0, "x"),
+        Target("smoother (states and variances): cost added per step over the filter's",
+               smoother_ratio[True], "<=", 2.0, "x"),
         Target("kernel: wall time per EKF step (x5np + y6, 1 kHz, one core)", us_kernel, "<=",
                TARGET_US_PER_STEP, " us"),
         Target("kernel: speed-up vs filterpy's ExtendedKalmanFilter", speedup, ">=", TARGET_SPEEDUP, "x"),

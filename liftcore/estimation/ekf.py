@@ -111,9 +111,22 @@ class EKFResult:
         return self.variances[:, self.model.index(state)]
 
     def smoothed(self, state: str) -> np.ndarray:
+        """The smoothed estimate of ``state`` at the sample times.
+
+        An unknown input is held over each sample interval (the prediction from k to k+1 uses its
+        value at k), so its smoothed value at k is its mean over [k, k+1], centred half a sample
+        later; at the sample time it is the mean of the intervals on either side,
+        (x[k-1] + x[k]) / 2. Measured (mid-rise and test-bench, noise-free x5np + y6): the
+        least-squares shift against the true friction is -0.46..-0.51 samples raw, |0.08| this way.
+        """
         if self.smoothed_states is None:
             raise ModelError("this EKF run has no smoother (run_ekf(..., smoother='states'))")
-        return self.smoothed_states[:, self.model.index(state)]
+        x = self.smoothed_states[:, self.model.index(state)]
+        if state not in self.model.unknown_inputs:
+            return x
+        out = x.copy()
+        out[1:] = 0.5 * (x[1:] + x[:-1])
+        return out
 
     def smoothed_variance(self, state: str) -> np.ndarray:
         if self.smoothed_variances is None:

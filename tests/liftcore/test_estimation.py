@@ -222,3 +222,68 @@ def test_estimate_cw_friction_adds_group_h(bench):
     log = sensors.trip_log(result, trip_id="cw", mode="commissioning", seed=2)
     res = estimation.run_ekf("x5np", "y2", log, bench, cw_friction="estimate")
     assert "f_fric_cw" in res.model.state_names and "h" in res.model.groups
+
+
+# --- issue 10: the lift's own tuning, the twin prior and the RTS smoother -----------------------------
+
+def _smoothed_run(params, h0, h1, load, faults, seed, noise_scale=1.0):
+    from liftcore.analysis import run_estimator
+
+    truth = twin.simulate_trip(params, h0, h1, load_kg=load, faults=faults)
+    noise = sensors.default_noise(params.name).scaled(noise_scale)
+    log = sensors.trip_log(truth, trip_id="smoothed", mode="service", seed=seed, noise=noise)
+    res, tuned = run_estimator(log, params, "x5np", "y6", "twin", estimation.twin_for_log(log, params))
+    return truth, res, tuned
+
+
+def _errors(truth, est):
+    true, v, z = (truth.outputs[k] for k in ("f_fric_cabin", "v_cabin", "z_cabin"))
+    moving = np.abs(v) > 0.05 * np.abs(v).max()
+    first = moving & (np.abs(z - z[np.argmax(moving)]) < 1.0)  # the first metre of travel
+    ptp = np.ptp(true[moving])
+    return (np.sqrt(np.mean((est - true)[moving] ** 2)) / ptp, np.sqrt(np.mean((est - true)[first] ** 2)) / ptp,
+            estimation.best_shift(est, true, moving, 200))
+
+
+#: mid-rise trips (up and down, loads, joints, rails) unlike the lift's tuning trips
+MID_RISE_TRIPS = [
+    (2.0, 18.0, 300.0, [JointMisalignment(10.0, 2.0)]),
+    (19.0, 4.0, 500.0, [JointMisalignment(15.0, 1.5)]),
+    (6.0, 20.5, 100.0, [JointMisalignment(15.0, 2.5, rail="cabin-left")]),
+    (17.0, 2.5, 600.0, [JointMisalignment(5.0, 1.0), JointMisalignment(10.0, 2.0)]),
+]
+
+
+@pytest.mark.parametrize("h0, h1, load, faults", MID_RISE_TRIPS)
+def test_mid_rise_smoothed_friction_within_ten_percent_from_the_first_metre(h0, h1, load, faults):
+    params = preset("mid-rise")
+    truth, res, _ = _smoothed_run(params, h0, h1, load, faults, seed=int(h0 * 10 + h1))
+    rmse, rmse_first_metre, _ = _errors(truth, res.smoothed("f_fric_c"))
+    assert rmse < 0.10, rmse
+    assert rmse_first_metre < 0.10, rmse_first_metre
+    # the smoothed height is the one the KPI bins on: as good as the filter's
+    assert np.sqrt(np.mean((res.smoothed("z_c") - truth.outputs["z_cabin"]) ** 2)) < 5e-3
+
+
+@pytest.mark.parametrize("h0, h1, load, faults", [MID_RISE_TRIPS[0], MID_RISE_TRIPS[3]])
+def test_mid_rise_smoothed_friction_has_no_lag_the_filters_has(h0, h1, load, faults):
+    """Lag is systematic; with the sensors' noise the best-aligning shift of one trip scatters by
+    tens of samples either way (the flat minimum of a 3-7 % error), so it is measured noise-free
+    (the encoder still quantised): the smoother's best shift is 0 samples, the filter's is not."""
+    params = preset("mid-rise")
+    truth, res, _ = _smoothed_run(params, h0, h1, load, faults, seed=1, noise_scale=0.0)
+    _, _, shift = _errors(truth, res.smoothed("f_fric_c"))
+    assert shift == 0
+    _, _, filter_shift = _errors(truth, res.estimate("f_fric_c"))
+    assert filter_shift > 20  # the causal filter lags (200 samples is the search's edge)
+
+
+def test_bench_keeps_its_accuracy_with_the_lifts_tuning_and_the_smoother(bench):
+    truth, res, tuned = _smoothed_run(bench, 0.35, 2.15, 10.0, [JointMisalignment(1.25, 1.0)], seed=11)
+    assert tuned.lift == "test-bench"
+    rmse, rmse_first_metre, _ = _errors(truth, res.smoothed("f_fric_c"))
+    assert rmse < 0.05 and rmse_first_metre < 0.05, (rmse, rmse_first_metre)
+    healthy = twin.simulate_trip(bench, 0.35, 2.15, load_kg=10.0)
+    moving = np.abs(truth.outputs["v_cabin"]) > 0.05
+    deviation = np.abs(res.smoothed("f_fric_c") - healthy.outputs["f_fric_cabin"]) * moving
+    assert abs(res.smoothed("z_c")[int(np.argmax(deviation))] - 1.25) < 0.10

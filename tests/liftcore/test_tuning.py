@@ -71,3 +71,51 @@ def test_sweep_recovers_the_true_process_noise_of_a_linear_system():
     eps, scores, _ = sweep(run, X, mask, grid)
     assert 10 ** -2.5 <= eps <= 10 ** -1.5, (eps, scores)
     assert np.argmin(scores) == list(grid).index(eps)
+
+
+# --- tuning per lift -----------------------------------------------------------------------------------
+
+def test_lift_tuning_is_derived_per_parameter_set_and_cached(tmp_path, monkeypatch):
+    from liftcore.physics.params import preset
+
+    (tmp_path / "tuning").mkdir()
+    monkeypatch.setattr(tuning, "tuning_cache_dir", lambda: tmp_path / "tuning")  # not the code cache
+    monkeypatch.setattr(tuning, "_MEMO", {})
+    bench = preset("test-bench")
+    # the key follows every parameter (an installation's own twin) and the estimator's choice
+    key = tuning.tuning_key(bench, "x5np", "y6", "twin", 1000.0)
+    heavier = bench.with_overrides({"cabin": {"mass": bench.cabin.mass * 1.1}})
+    assert tuning.tuning_key(heavier, "x5np", "y6", "twin", 1000.0) != key
+    assert tuning.tuning_key(bench, "x5np", "y2", "twin", 1000.0) != key
+    assert tuning.tuning_key(bench, "x5np", "y6", "twin", 500.0) != key
+    assert tuning.tuning_key(preset("test-bench"), "x5np", "y6", "twin", 1000.0) == key
+
+    first = tuning.lift_tuning(bench)
+    assert first.key == key and not first.cached
+    stored = tmp_path / "tuning" / f"{key}.json"
+    assert stored.exists() and not list((tmp_path / "tuning").glob("*.tmp"))  # written atomically
+    # stage 1 is Figure 4's argmin; stage 2 each unknown input's RMSE argmin on its own grid
+    assert first.epsilon == first.epsilon_grid[int(np.argmin(first.epsilon_mismatch))]
+    scores = first.unknown_input_rmse["f_fric_c"]
+    assert first.unknown_input_q["f_fric_c"] == first.unknown_input_grid[int(np.argmin(scores))]
+    assert first.q["f_fric_c"] == first.unknown_input_q["f_fric_c"]
+    # an interior minimum: the grid brackets the choice (too little noise lags, too much is noisy)
+    assert 0 < int(np.argmin(scores)) < len(scores) - 1
+    monkeypatch.setattr(tuning, "_MEMO", {})
+    again = tuning.lift_tuning(bench)
+    assert again.cached and again.q == first.q and again.unknown_input_rmse == first.unknown_input_rmse
+    assert "f_fric_c" in again.summary()["unknown_input_q"]
+
+
+def test_lift_tuning_differs_between_presets():
+    """No constant tuned on one lift serves another: the presets' friction noise differs."""
+    from liftcore.physics.params import preset
+
+    bench, mid = tuning.lift_tuning(preset("test-bench")), tuning.lift_tuning(preset("mid-rise"))
+    assert bench.key != mid.key
+    ratio = mid.unknown_input_q["f_fric_c"] / bench.unknown_input_q["f_fric_c"]
+    assert ratio > 3.0, (bench.unknown_input_q, mid.unknown_input_q)
+    # the tuning trips are the lift's own: inside its travel, at its joints
+    for h0, h1, load, faults in tuning.tuning_trips(preset("mid-rise")):
+        assert 1.5 < min(h0, h1) < max(h0, h1) < 21.5 and faults
+        assert all(f.height in preset("mid-rise").cabin_rails.joints for f in faults)

@@ -11,8 +11,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 from .linear_model import NO_RAILS
 
 
-def run_filterpy(model, sensor_set, x0, P0, Q, R, U, Z, p, dt, n_sub, n):
-    """Posterior states of samples 0..n-1 (sample 0 is the initial estimate x0)."""
+def run_filterpy(model, sensor_set, x0, P0, Q, R, U, Z, p, dt, n_sub, n, drift=None):
+    """Posterior states of samples 0..n-1 (sample 0 is the initial estimate x0). ``drift`` (n x nx,
+    optional): a known increment added to the predicted state of each sample (the twin prior's)."""
     mod = model.module
     nx = x0.size
     ekf = ExtendedKalmanFilter(dim_x=nx, dim_z=Z.shape[1])
@@ -28,6 +29,8 @@ def run_filterpy(model, sensor_set, x0, P0, Q, R, U, Z, p, dt, n_sub, n):
         ekf.F = F.copy()
         prior = np.empty(nx)
         mod.predict_state(ekf.x, U, k - 1, dt, n_sub, q, *NO_RAILS, prior, *buf, ua)
+        if drift is not None:
+            prior += drift[k]
         ekf.predict_x = lambda u=0, prior=prior: setattr(ekf, "x", prior.copy())
         ekf.predict()
 

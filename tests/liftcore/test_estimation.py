@@ -181,6 +181,31 @@ def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip, n_sub):
     assert rel < 1e-8, rel
 
 
+def test_compiled_kernel_with_the_twin_prior_equals_filterpy(bench, faulty_trip):
+    """The production path (unknown input from the twin's prediction, walking about it, P0 the
+    twin's uncertainty) against filterpy with the same drift added to its prior."""
+    result, log = faulty_trip
+    model = models.build_model("x5np")
+    ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, prior="twin", n_sub=2)
+    rows = model.sensor_rows("y6")
+    inputs = estimation.model_inputs(model, log, bench, result)
+    U = np.column_stack([inputs[u] for u in model.input_names])
+    Z = np.column_stack([log[c] for c in rows.channels])
+    p = model.parameters(twin.parameter_values(bench, 10.0))
+    Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise("test-bench"))
+    i = model.index("f_fric_c")
+    pred = result.outputs["f_fric_cabin"]
+    P0[i, i] = estimation.twin_prior_variance("f_fric_c", pred)
+    drift = np.zeros((log.n_rows, model.n_states))
+    drift[1:, i] = np.diff(pred)
+    assert ours.states[0, i] == pred[0]
+    n = 1500
+    X = run_filterpy(model, "y6", ours.states[0], P0, Q, R, U, Z, p, 1.0 / log.meta.rate_hz, 2, n, drift)
+    scale = np.maximum(np.max(np.abs(X), axis=0), 1e-6)
+    rel = np.max(np.abs(ours.states[:n] - X) / scale)
+    assert rel < 1e-8, rel
+
+
 # --- the paper's finding: x5np + y6 with the twin's cw friction tracks the cabin friction ------------
 
 def test_x5np_y6_tracks_cabin_friction_and_locates_the_joint(bench, faulty_trip):

@@ -1,7 +1,9 @@
-"""Extended Kalman filtering of trips with an estimation model (the paper's Algorithm 1).
+"""Extended Kalman filtering and smoothing of trips with an estimation model (the paper's Algorithm 1).
 
-The filter itself is the compiled whole-trip kernel ``ekf_run`` generated for each model (see
-:mod:`liftcore.codegen.numba_code`): one call runs a trip. This module prepares what it needs from a trip
+The filter itself is the compiled whole-trip kernel ``ekf_filter`` (``ekf_run`` without its options)
+generated for each model from the template ``ekf_kernel.py.in`` (:mod:`liftcore.estimation.kernels`,
+:mod:`liftcore.codegen.numba_code`): one call runs a trip; ``rts_smooth`` (``rts_kernel.py.in``) is the
+fixed-interval RTS smoother over its records. This module prepares what they need from a trip
 log: the model inputs (speed reference, virtual inputs from the twin, drive voltages or torque where
 the model takes them), the measurements of the chosen sensor set, the initial state (the model's
 static equilibrium at the trip's start height) and the tuning (Q, R, P0), and wraps the result.

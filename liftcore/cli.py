@@ -168,6 +168,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         log = load_trip(args.trip)
     except (TripLogError, OSError) as exc:
         raise CommandError(f"cannot use trip log {args.trip!r}: {exc}") from None
+    from liftcore.estimation.tuning import lift_tuning
+
     params = preset(args.preset)
     try:
         if args.twin_fmu:
@@ -179,9 +181,12 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                     raise CommandError(f"--twin-fmu: {exc}") from None
         else:
             twin_result = estimation.twin_for_log(log, params)
+        # the lift's own tuning (derived on its synthetic trips the first time, then cached)
+        tuned = lift_tuning(params, args.model, args.sensors, args.cw_friction, log.meta.rate_hz)
         t0 = time.perf_counter()
         res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
-                                 cw_friction=args.cw_friction)
+                                 cw_friction=args.cw_friction, tuning=tuned.tuning, prior="twin",
+                                 smoother="covariances")
         runtime = time.perf_counter() - t0
     except (ModelError, ValueError) as exc:
         raise CommandError(str(exc)) from None
@@ -189,6 +194,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.output:
         write_trip(log.with_columns(cols), args.output)
     summary = estimate_summary(log, res, cols, runtime)
+    summary["smoother"] = "rts"
+    summary["tuning"] = tuned.summary()
     if args.output:
         summary["output"] = args.output
     json.dump(summary, sys.stdout, indent=2)

@@ -80,12 +80,18 @@ TRUTH_OF = {
 
 
 def estimate_columns(res, twin_result) -> dict[str, np.ndarray]:
-    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction)."""
+    """The est_* columns of an EKF run (and the twin's prediction of the cabin friction): the
+    smoothed estimates when the run has a smoother (what the trip analysis uses), the filter's as
+    est_filtered_*."""
     cols: dict[str, np.ndarray] = {}
+    smoothed = res.smoothed_states is not None
     for col, (_, state) in ESTIMATE_COLUMNS.items():
         if state in res.model.state_names:
-            cols[col] = res.estimate(state)
-            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(res.variance(state), 0.0))
+            cols[col] = res.smoothed(state) if smoothed else res.estimate(state)
+            var = res.smoothed_variance(state) if res.smoothed_variances is not None else res.variance(state)
+            cols[col.replace("est_", "est_std_", 1)] = np.sqrt(np.maximum(var, 0.0))
+            if smoothed:
+                cols[col.replace("est_", "est_filtered_", 1)] = res.estimate(state)
     if "est_f_fric_cw" not in cols and "f_fric_cw" in res.inputs:
         cols["est_f_fric_cw"] = res.inputs["f_fric_cw"]  # the virtual input the filter used
     if twin_result is not None:
@@ -119,6 +125,17 @@ def estimate_summary(log, res, cols: dict[str, np.ndarray], runtime_s: float) ->
                 "rmse": float(np.sqrt(np.mean(err ** 2))),
                 "relative_to_peak_to_peak": float(np.sqrt(np.mean(err ** 2)) / max(np.ptp(truth), 1e-12)),
             }
+    filtered = cols.get("est_filtered_f_fric_cabin")
+    if filtered is not None and log.has("true_f_fric_cabin"):
+        from liftcore.estimation.ekf import best_shift
+        truth = np.asarray(log["true_f_fric_cabin"])
+        ptp = max(np.ptp(truth[moving]), 1e-12)
+        summary["rmse"]["filtered_f_fric_cabin"] = {
+            "rmse": float(np.sqrt(np.mean((filtered - truth)[moving] ** 2))),
+            "relative_to_peak_to_peak": float(np.sqrt(np.mean((filtered - truth)[moving] ** 2)) / ptp)}
+        rate = log.meta.rate_hz
+        summary["lag_samples"] = {"smoothed": best_shift(cols["est_f_fric_cabin"], truth, moving),
+                                  "filtered": best_shift(filtered, truth, moving, int(2 * rate))}
     if "est_twin_f_fric_cabin" in cols and "est_f_fric_cabin" in cols and "est_z_cabin" in cols:
         dev = (cols["est_f_fric_cabin"] - cols["est_twin_f_fric_cabin"]) * moving
         k = int(np.argmax(np.abs(dev)))

@@ -42,9 +42,12 @@ def _installation(client: httpx.Client, base: str, inst: DemoInstallation, thres
     found = [i for i in r.json()["items"] if i["name"] == f"demo-{inst.name}"]
     if found:
         return found[0]
+    # The absolute rule: the demo's lifts are their presets exactly and a demo cannot wait for the
+    # learned baseline's 10 trips per direction (a real installation's default, alarms.mode=baseline).
     r = client.post(f"{base}/api/v1/installations", json={
         "name": f"demo-{inst.name}", "preset": inst.preset,
-        "alarms": {"threshold_n": inst.threshold_n if threshold is None else threshold, "k": 2, "n": 3}})
+        "alarms": {"mode": "absolute", "threshold_n": inst.threshold_n if threshold is None else threshold,
+                   "k": 2, "n": 3}})
     r.raise_for_status()
     return r.json()
 

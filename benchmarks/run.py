@@ -319,6 +319,13 @@ import bench_fmu  # noqa: E402
 bench_fmu.register(sys.modules[__name__])
 
 
+# --- benchmark: the learned baseline and the alarms (issue 12), in bench_alarms.py ------------------------
+
+import bench_alarms  # noqa: E402
+
+bench_alarms.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

@@ -89,11 +89,15 @@ class Baseline:
     history: np.ndarray  # (trips, bins) of the trips not yet absorbed by every travelled bin
     slope: np.ndarray | None = None
     history_load: np.ndarray | None = None
+    # the two-sided CUSUM of z per bin over the trips so far (recursive, so no history is re-read)
+    cusum_pos: np.ndarray | None = None
+    cusum_neg: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = self.edges.size - 1
-        if self.slope is None:
-            object.__setattr__(self, "slope", np.zeros(n))
+        for name in ("slope", "cusum_pos", "cusum_neg"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(n))
         if self.history_load is None:
             object.__setattr__(self, "history_load", np.full(len(self.history), 0.5))
 
@@ -124,6 +128,7 @@ class Baseline:
             return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=float)]
 
         return {"edges": clean(self.edges), "centre": clean(self.centre), "slope": clean(self.slope),
+                "cusum_pos": clean(self.cusum_pos), "cusum_neg": clean(self.cusum_neg),
                 "spread": clean(self.spread), "count": [int(c) for c in self.count],
                 "history": [clean(h) for h in self.history], "history_load": clean(self.history_load),
                 "learning": self.learning, "learned_bins": int(self.learned.sum()),
@@ -138,15 +143,17 @@ class Baseline:
         history = np.array([arr(h) for h in d.get("history", [])], dtype=float).reshape(-1, n)
         slope = arr(d["slope"]) if "slope" in d else np.zeros(n)
         hl = arr(d["history_load"]) if "history_load" in d else np.full(len(history), 0.5)
+        cp = np.nan_to_num(arr(d["cusum_pos"])) if "cusum_pos" in d else np.zeros(n)
+        cn = np.nan_to_num(arr(d["cusum_neg"])) if "cusum_neg" in d else np.zeros(n)
         return cls(arr(d["edges"]), arr(d["centre"]), arr(d["spread"]), np.asarray(d["count"], dtype=int), history,
-                   np.nan_to_num(slope), hl)
+                   np.nan_to_num(slope), hl, cp, cn)
 
 
 def empty(edges) -> Baseline:
     edges = np.asarray(edges, dtype=float)
     n = edges.size - 1
     return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.empty((0, n)),
-                    np.zeros(n), np.empty(0))
+                    np.zeros(n), np.empty(0), np.zeros(n), np.zeros(n))
 
 
 MIN_LOAD_SPREAD = 0.15  # std of the learning trips' load fractions below which no slope is fitted
@@ -222,7 +229,21 @@ def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: flo
     else:
         keep = rule.learn_trips * MAX_HISTORY_FACTOR
         history, history_load = history[-keep:], history_load[-keep:]
-    return Baseline(b.edges, centre, spread, count, history, slope, history_load)
+    if rule.cusum_slack is not None:
+        pos, neg = cusum_step(b, z, rule.cusum_slack)
+    else:
+        pos, neg = b.cusum_pos, b.cusum_neg
+    return Baseline(b.edges, centre, spread, count, history, slope, history_load, pos, neg)
+
+
+def cusum_step(b: Baseline, z, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """The CUSUM after one more trip's z: S+ = max(0, S+ + z - slack), S- = max(0, S- - z - slack);
+    bins the trip did not travel (or not learned yet) keep theirs."""
+    z = np.asarray(z, dtype=float)
+    ok = np.isfinite(z)
+    pos = np.where(ok, np.maximum(0.0, b.cusum_pos + np.where(ok, z, 0.0) - slack), b.cusum_pos)
+    neg = np.where(ok, np.maximum(0.0, b.cusum_neg - np.where(ok, z, 0.0) - slack), b.cusum_neg)
+    return pos, neg
 
 
 MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them

@@ -30,6 +30,7 @@ from app.models import Alarm, Installation, Trip, TripProfile, utcnow
 from app import schemas
 from app.services import baselines, installations, notifications
 from app.services.tenants import Principal
+from liftcore import baseline as lb
 from liftcore import kpi
 
 CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only n)
@@ -73,7 +74,7 @@ def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit:
 
 
 def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
-                       cfg: dict) -> list[tuple[kpi.Defect, Firing]]:
+                       cfg: dict, trip_id: int | None = None) -> list[tuple[kpi.Defect, Firing]]:
     """The defects of one direction whose bins fire an alarm rule.
 
     Absolute mode runs the rules on the rail-height profiles in N. Baseline mode runs them on the
@@ -86,10 +87,10 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     config = schemas.AlarmConfig(**cfg)
     by_baseline = config.mode == "baseline"
     cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
-    window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     recent_rows = slice(-config.n, None)
     if by_baseline:
-        rows, edges, d = _profiles(s, inst, direction, "car", window)
+        # k of n needs the last n trips; the CUSUM is kept recursively in the baseline (no history read)
+        rows, edges, d = _profiles(s, inst, direction, "car", config.n)
         if not rows:
             return []
         base = baselines.load(s, inst, direction, edges)
@@ -99,8 +100,15 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
         stat = base.standardize(d, x)
         level = config.z_threshold
-        active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n,
-                                     cusum_slack=config.cusum_slack_z, cusum_limit=config.cusum_limit_z)
+        active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n)
+        if cusum_on:
+            # this trip's step when it travelled this direction; otherwise the stored CUSUM as it is
+            pos, neg = (lb.cusum_step(base, stat[-1], config.cusum_slack_z) if rows[-1].trip_id == trip_id
+                        else (base.cusum_pos, base.cusum_neg))
+            centres = kpi.bin_centres(edges)
+            for i in np.flatnonzero(np.maximum(pos, neg) > config.cusum_limit_z):
+                active.append(kpi.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
+                                           float(d[-1, i]), float(max(pos[i], neg[i]))))
         if not active:
             return []
         firing = np.zeros(edges.size - 1, dtype=bool)
@@ -139,6 +147,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
             out.append((_with_trip_fits(defect, recent_fits, layout),
                         Firing("+".join(sorted(fired)), spreads, shown_ids)))
         return out
+    window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     rows, edges, d = _profiles(s, inst, direction, "rail", window)
     if not rows:
         return []
@@ -221,7 +230,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
     offsets, layout = cabin_geometry(inst)
-    per_dir = {d: _direction_defects(s, inst, d, layout, cfg) for d in kpi.DIRECTIONS}
+    per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
     merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
                               .order_by(Alarm.raised_at, Alarm.id)))

@@ -39,16 +39,20 @@ def _row(s: Session, inst: Installation, direction: str) -> DeviationBaseline | 
                                                     DeviationBaseline.direction == direction))
 
 
-def load(s: Session, inst: Installation, direction: str, edges) -> lb.Baseline:
-    """The direction's baseline on ``edges``; an empty one (learning) when there is none yet or the
-    installation's bins changed since."""
+def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[DeviationBaseline | None, lb.Baseline]:
     row = _row(s, inst, direction)
     edges = np.asarray(edges, dtype=float)
     if row is not None:
         b = lb.Baseline.from_dict(row.state)
         if b.edges.shape == edges.shape and np.allclose(b.edges, edges):
-            return b
-    return lb.empty(edges)
+            return row, b
+    return row, lb.empty(edges)
+
+
+def load(s: Session, inst: Installation, direction: str, edges) -> lb.Baseline:
+    """The direction's baseline on ``edges``; an empty one (learning) when there is none yet or the
+    installation's bins changed since."""
+    return _load_row(s, inst, direction, edges)[1]
 
 
 def _deviation(values) -> np.ndarray:
@@ -56,8 +60,7 @@ def _deviation(values) -> np.ndarray:
 
 
 def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips: int,
-           trip_id: int | None) -> None:
-    row = _row(s, inst, direction)
+           trip_id: int | None, row: DeviationBaseline | None = None) -> None:
     if row is None:
         row = DeviationBaseline(tenant_id=inst.tenant_id, installation_id=inst.id, direction=direction)
         s.add(row)
@@ -65,18 +68,18 @@ def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips
 
 
 def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
-    """Fold the trip's rail-height deviation into each direction's baseline."""
+    """Fold the trip's car-height deviation into each direction's baseline."""
     rule = rule_of(inst)
-    x = load_fraction(inst, s.scalar(select(Trip.load_kg).where(Trip.id == trip_id)))
-    rows = s.execute(select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation)
-                     .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car"))
-    for direction, edges, deviation in rows:
-        current = _row(s, inst, direction)
-        if current is not None and current.last_trip_id == trip_id:
-            continue  # the same trip analysed again (a retried job): learned once
-        b = load(s, inst, direction, edges)
-        trips = (current.trips if current is not None and b.count.any() else 0) + 1
-        _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id)
+    with s.no_autoflush:  # two reads, one write per direction: nothing to flush in between
+        x = load_fraction(inst, s.scalar(select(Trip.load_kg).where(Trip.id == trip_id)))
+        rows = list(s.execute(select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation)
+                              .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car")))
+        for direction, edges, deviation in rows:
+            current, b = _load_row(s, inst, direction, edges)
+            if current is not None and current.last_trip_id == trip_id:
+                continue  # the same trip analysed again (a retried job): learned once
+            trips = (current.trips if current is not None and b.count.any() else 0) + 1
+            _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id, current)
     s.flush()
 
 

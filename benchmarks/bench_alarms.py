@@ -1,0 +1,121 @@
+"""Issue 12's cost benchmark: what updating the learned baseline and the alarms adds to a trip job.
+
+A SQLite database with one test-bench installation and ``HISTORY`` trips already stored (profiles
+on car and rail height, up and down, deviations with the scatter of a real lift), then, per new
+trip, the part of the trip job's results transaction that issue 12 adds:
+
+* absolute rule: ``alarms.evaluate`` on the rail profiles (what a trip job did before);
+* learned baseline: ``alarms.evaluate`` against the baseline, then ``baselines.update_after_trip``.
+
+Both in the same run on the same data, inside a transaction that is rolled back (so every repeat
+sees the same history). Registered in ``run.py`` as ``alarms``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import tempfile
+from types import ModuleType
+
+import numpy as np
+
+HISTORY = 60  # stored trips per installation
+TARGET_MS = 5.0  # issue 12: the baseline and the alarms add under 5 ms to a trip job
+
+
+def register(harness: ModuleType) -> None:
+    def bench_alarms(ctx):
+        return report(ctx, harness)
+
+    harness.benchmark("alarms", "baseline update + alarm evaluation per trip job: learned baseline vs absolute rule")(
+        bench_alarms)
+
+
+def _setup(url: str, mode: str) -> int:
+    from app.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.models import Installation, Tenant, Trip, TripProfile
+    from app.services import baselines
+    from app.settings import Settings
+    from liftcore import kpi
+    from liftcore.physics.params import preset
+
+    migrate(url)
+    sessions = make_sessionmaker(make_engine(Settings(database_url=url)))
+    p = preset("test-bench")
+    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05)
+    offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
+    rng = np.random.default_rng(5)
+    normal = rng.uniform(-5, 5, edges.size - 1)
+    t0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+    with session_scope(sessions) as s:
+        s.add(Tenant(id=1, name="bench"))
+        s.flush()
+        inst = Installation(tenant_id=1, name=f"bench-{mode}", preset="test-bench", overrides={}, twin_version="1",
+                            estimator={}, bins={"z_min": p.motion.lowest, "z_max": p.motion.highest, "width_m": 0.05},
+                            alarm_config={"mode": mode, "threshold_n": 10.0, "k": 3, "n": 5})
+        s.add(inst)
+        s.flush()
+        for k in range(HISTORY):
+            trip = Trip(tenant_id=1, installation_id=inst.id, trip_uid=f"t{k}", started_at=t0 + dt.timedelta(hours=k),
+                        load_kg=float(rng.uniform(0, 20)), mode="service", fmt="parquet", sha256="0" * 64,
+                        size_bytes=1, storage_path=f"x{k}", n_samples=1, duration_s=1.0, meta={})
+            s.add(trip)
+            s.flush()
+            for direction in ("up", "down"):
+                dev = normal + rng.normal(0, 1.0, normal.size)
+                rail = kpi.map_to_rail(edges, dev, offsets)
+                s.add(TripProfile(tenant_id=1, installation_id=inst.id, trip_id=trip.id, direction=direction,
+                                  started_at=trip.started_at, height_basis="car", bin_edges=edges.tolist(),
+                                  counts=[100] * dev.size, estimated=dev.tolist(), twin=[0.0] * dev.size,
+                                  deviation=dev.tolist(), measured=None, meta={}))
+                s.add(TripProfile(tenant_id=1, installation_id=inst.id, trip_id=trip.id, direction=direction,
+                                  started_at=trip.started_at, height_basis="rail",
+                                  bin_edges=[float(e) for e in rail.bin_edges], counts=[100] * (len(rail.bin_edges) - 1),
+                                  estimated=None, twin=None,
+                                  deviation=[None if not np.isfinite(x) else float(x) for x in rail.deviation],
+                                  measured=None, defects=[], meta={}))
+            s.flush()
+            if mode == "baseline":
+                baselines.update_after_trip(s, inst, trip.id)
+        return sessions, inst.id, trip.id
+
+
+def report(ctx, harness: ModuleType):
+    import statistics
+    import time
+
+    from sqlalchemy import update
+
+    from app.models import DeviationBaseline, Installation
+    from app.services import alarms, baselines
+
+    Report, Row, Target, Timing = harness.Report, harness.Row, harness.Target, harness.Timing
+    rows, ms = [], {}
+    with tempfile.TemporaryDirectory(prefix="liftmon-bench-alarms-") as tmp:
+        for mode in ("absolute", "baseline"):
+            sessions, iid, trip_id = _setup(f"sqlite:///{tmp}/{mode}.db", mode)
+
+            def one_trip() -> float:
+                with sessions() as s:
+                    inst = s.get(Installation, iid)
+                    # the last trip is folded in once already; forget that, so the update runs as for a new trip
+                    s.execute(update(DeviationBaseline).values(last_trip_id=None))
+                    t0 = time.perf_counter()
+                    alarms.evaluate(s, inst, trip_id)
+                    if mode == "baseline":
+                        baselines.update_after_trip(s, inst, trip_id)
+                    s.flush()
+                    took = time.perf_counter() - t0
+                    s.rollback()
+                return took
+
+            one_trip()  # warm: imports, statement caches
+            timing = Timing(tuple(one_trip() for _ in range(max(ctx.repeat, 20))))
+            ms[mode] = 1e3 * statistics.median(timing.times)
+            rows.append(Row(f"{mode}: evaluate{' + baseline update' if mode == 'baseline' else ''}", timing,
+                            {"ms_per_trip": ms[mode]}))
+    return Report("alarm rules per trip job (SQLite, one installation, 60 stored trips, 36 bins per direction)",
+                  rows, [Target("added to a trip job: baseline update + alarms minus the absolute rule's evaluation "
+                                "it replaces", ms["baseline"] - ms["absolute"], "<=", TARGET_MS, "ms"),
+                         Target("baseline update + alarms per trip job, in all", ms["baseline"], "<=", 4 * TARGET_MS, "ms")],
+                  [f"learned baseline / absolute rule: {ms['baseline'] / ms['absolute']:.2f}x (same run, same data)"])

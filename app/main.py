@@ -72,7 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             queue.close()
             engine.dispose()
 
-    app = FastAPI(title="liftmon", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="liftmon", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Guide-rail condition monitoring for fleets of traction lifts: trip ingest, "
                               "background analysis (digital twin + EKF), friction KPIs, fleet ranking and alarms.")
     _install_handlers(app, settings)
@@ -80,6 +80,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from app.api import router
 
     app.include_router(router)
+
+    from app import web
+
+    web.mount(app)  # the dashboard pages, static assets and the offline /docs and /redoc
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:

@@ -5,9 +5,9 @@ Queries and state changes live in ``app.services``; this package only wires them
 
 from fastapi import APIRouter
 
-from app.api import alarms, installations, jobs, kpis, trips
+from app.api import alarms, exports, installations, jobs, kpis, trips
 from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
-for _resource in (installations, trips, kpis, alarms, jobs):
+for _resource in (installations, trips, kpis, alarms, jobs, exports):
     router.include_router(_resource.router)

@@ -1,0 +1,72 @@
+"""Exports: an installation's KPI history and friction profiles (CSV or Parquet), a trip's profiles
+and its raw file. Authenticated by API key, or by the dashboard's session cookie (downloads are GETs,
+so they change nothing and need no CSRF token)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query
+from fastapi.responses import FileResponse, Response
+
+from app import schemas
+from app.api.common import Id
+from app.api.deps import SessionDep, StateDep
+from app.errors import NotFound
+from app.services import exports
+from app.services.tenants import Principal
+from app.web.session import key_or_session_viewer
+
+router = APIRouter(tags=["exports"])
+
+Format = Annotated[Literal["csv", "parquet"], Query(description="csv or parquet")]
+Viewer = Annotated[Principal, Depends(key_or_session_viewer)]
+TABLE = {200: {"content": {"text/csv": {"schema": {"type": "string"}},
+                           "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary"}}}}}
+
+
+def _download(table, fmt: str, name: str) -> Response:
+    return Response(exports.encode(table, fmt), media_type=exports.FORMATS[fmt],
+                    headers={"Content-Disposition": f'attachment; filename="{name}.{fmt}"'})
+
+
+@router.get("/installations/{installation_id}/kpis/export", response_class=Response, responses=TABLE)
+def export_kpis(installation_id: Id, s: SessionDep, who: Viewer, format: Format = "csv",
+                direction: schemas.Direction | None = None, since: dt.datetime | None = None,
+                until: dt.datetime | None = None):
+    """An installation's KPI history (every trip and direction, oldest first) as CSV or Parquet."""
+    t = exports.kpi_table(s, who, installation_id, direction=direction, since=since, until=until)
+    return _download(t, format, f"installation-{installation_id}-kpis")
+
+
+@router.get("/installations/{installation_id}/profiles/export", response_class=Response, responses=TABLE)
+def export_profiles(installation_id: Id, s: SessionDep, who: Viewer, format: Format = "csv",
+                    direction: schemas.Direction | None = None, since: dt.datetime | None = None,
+                    until: dt.datetime | None = None):
+    """An installation's friction-vs-height profiles, one row per trip, direction and height bin."""
+    t = exports.profile_table(s, who, installation_id, direction=direction, since=since, until=until)
+    return _download(t, format, f"installation-{installation_id}-profiles")
+
+
+@router.get("/installations/{installation_id}/trips/{trip_id}/profiles/export", response_class=Response,
+            responses=TABLE)
+def export_trip_profiles(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer, format: Format = "csv"):
+    """One trip's friction-vs-height profiles (both directions) as CSV or Parquet."""
+    from app.services.trips import get_trip
+
+    get_trip(s, who, installation_id, trip_id)
+    t = exports.profile_table(s, who, installation_id, trip_id=trip_id)
+    return _download(t, format, f"trip-{trip_id}-profiles")
+
+
+@router.get("/installations/{installation_id}/trips/{trip_id}/raw", response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+def export_raw_trip(installation_id: Id, trip_id: Id, s: SessionDep, state: StateDep, who: Viewer):
+    """The trip log exactly as uploaded (Parquet, CSV or JSON)."""
+    trip, path = exports.raw_trip(s, who, installation_id, trip_id, state.settings.data_dir)
+    if not path.exists():
+        raise NotFound(f"the raw file of trip {trip_id} is missing from storage")
+    media = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
+    return FileResponse(path, media_type=media.get(trip.fmt, "application/octet-stream"),
+                        filename=f"{trip.trip_uid}.{trip.fmt}")

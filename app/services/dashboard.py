@@ -1,0 +1,209 @@
+"""Read queries of the dashboard pages: the ranked, filtered, keyset-paginated fleet; per-installation
+sparklines, last trips and open alarms of one page; the deviation heatmap of an installation.
+
+The fleet's rank is the API's condition score (:func:`app.services.history.fleet`): the latest max
+|deviation| over the directions divided by the alarm threshold, plus one per open or acknowledged
+alarm. It is computed in SQL for every installation of the filter (each latest KPI is one backward
+seek of ``ix_trip_kpis_history_dir``, each alarm count one of ``ix_alarms_installation_status``), so
+a page costs the same at any depth; pages are cut by the keyset ``(score, id)``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import and_, case, exists, func, or_, select
+from sqlalchemy.orm import Session
+
+from app.errors import Invalid
+from app.models import Alarm, Installation, Trip, TripKpi, TripProfile
+from app.services.installations import decode_cursor, encode_cursor
+from app.services.tenants import Principal
+
+ALARM_FILTERS = ("any", "open", "acknowledged", "none")
+ACTIVE = ("open", "acknowledged")
+SPARK_POINTS = 30
+
+
+@dataclass
+class FleetRow:
+    id: int
+    name: str
+    preset: str
+    condition: float | None
+    latest_up: float | None
+    latest_down: float | None
+    threshold_n: float
+    n_active_alarms: int
+    last_trip_at: dt.datetime | None = None
+    alarms: list[Alarm] | None = None
+    spark: list[float] | None = None
+
+
+def _latest_kpi(direction: str):
+    return (select(TripKpi.max_abs_deviation)
+            .where(TripKpi.installation_id == Installation.id, TripKpi.direction == direction)
+            .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(1)
+            .correlate(Installation).scalar_subquery())
+
+
+def _has_alarm(statuses):
+    return exists().where(Alarm.installation_id == Installation.id, Alarm.status.in_(statuses))
+
+
+def _filtered(who: Principal, name: str | None, preset: str | None, alarm: str):
+    conds = [Installation.tenant_id == who.tenant_id]
+    if who.installation_id is not None:
+        conds.append(Installation.id == who.installation_id)
+    if name:
+        like = "%" + name.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
+        conds.append(func.lower(Installation.name).like(like.lower(), escape="\\"))
+    if preset:
+        conds.append(Installation.preset == preset)
+    if alarm == "open":
+        conds.append(_has_alarm(("open",)))
+    elif alarm == "acknowledged":
+        conds.append(_has_alarm(("acknowledged",)))
+    elif alarm == "none":
+        conds.append(~_has_alarm(ACTIVE))
+    elif alarm != "any":
+        raise Invalid(f"alarm filter must be one of {', '.join(ALARM_FILTERS)}, not {alarm!r}",
+                      [{"channel": "alarm", "row": None, "message": "unknown alarm filter"}])
+    return conds
+
+
+def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: str | None = None,
+               alarm: str = "any", limit: int = 50, cursor: str | None = None
+               ) -> tuple[list[FleetRow], str | None, int]:
+    """One page of the fleet, worst first; (rows, next cursor, number of installations matching)."""
+    conds = _filtered(who, name, preset, alarm)
+    n_open = (select(func.count()).select_from(Alarm)
+              .where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
+              .correlate(Installation).scalar_subquery())
+    thr = func.coalesce(Installation.alarm_config["threshold_n"].as_float(), 1.0)
+    inner = select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
+                   _latest_kpi("up").label("up"), _latest_kpi("down").label("down"),
+                   n_open.label("n_open")).where(*conds).subquery()
+    up, down, n = inner.c.up, inner.c.down, inner.c.n_open
+    worst = case((up.is_(None), down), (down.is_(None), up), (up >= down, up), else_=down)
+    condition = case((worst.is_(None), case((n > 0, n * 1.0), else_=None)), else_=worst / inner.c.thr + n)
+    mid = select(inner, condition.label("condition"), func.coalesce(condition, -1.0).label("rank")).subquery()
+    q = select(mid)
+    if cursor:
+        r_s, i_s = decode_cursor(cursor, 2)
+        try:
+            r, i = float(r_s), int(i_s)
+        except ValueError:
+            raise Invalid("cursor: not a cursor returned by this page",
+                          [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
+        q = q.where(or_(mid.c.rank < r, and_(mid.c.rank == r, mid.c.id > i)))
+    rows = s.execute(q.order_by(mid.c.rank.desc(), mid.c.id).limit(limit + 1)).all()
+    nxt = encode_cursor(repr(float(rows[limit - 1].rank)), rows[limit - 1].id) if len(rows) > limit else None
+    total = s.scalar(select(func.count()).select_from(Installation).where(*conds))
+    out = [FleetRow(id=r.id, name=r.name, preset=r.preset, condition=r.condition, latest_up=r.up,
+                    latest_down=r.down, threshold_n=float(r.thr), n_active_alarms=int(r.n_open))
+           for r in rows[:limit]]
+    _decorate(s, who, out)
+    return out, nxt, int(total or 0)
+
+
+def _decorate(s: Session, who: Principal, rows: list[FleetRow]) -> None:
+    """Open alarms, last trip time and the recent max-|deviation| trend of the page's installations."""
+    ids = [r.id for r in rows]
+    if not ids:
+        return
+    by_id = {r.id: r for r in rows}
+    for r in rows:
+        r.alarms, r.spark = [], []
+    for a in s.scalars(select(Alarm).where(Alarm.tenant_id == who.tenant_id, Alarm.installation_id.in_(ids),
+                                           Alarm.status.in_(ACTIVE)).order_by(Alarm.height_m)):
+        by_id[a.installation_id].alarms.append(a)
+    for iid, last in s.execute(select(Trip.installation_id, func.max(Trip.started_at))
+                               .where(Trip.tenant_id == who.tenant_id, Trip.installation_id.in_(ids))
+                               .group_by(Trip.installation_id)):
+        if last is not None and last.tzinfo is None:  # SQLite's func.max returns the stored naive text
+            last = dt.datetime.fromisoformat(str(last)).replace(tzinfo=dt.timezone.utc)
+        elif isinstance(last, str):
+            last = dt.datetime.fromisoformat(last).replace(tzinfo=dt.timezone.utc)
+        by_id[iid].last_trip_at = last
+    rn = func.row_number().over(partition_by=TripKpi.installation_id,
+                                order_by=(TripKpi.started_at.desc(), TripKpi.id.desc())).label("rn")
+    sub = (select(TripKpi.installation_id, TripKpi.started_at, TripKpi.id, TripKpi.max_abs_deviation, rn)
+           .where(TripKpi.tenant_id == who.tenant_id, TripKpi.installation_id.in_(ids)).subquery())
+    for iid, v in s.execute(select(sub.c.installation_id, sub.c.max_abs_deviation).where(sub.c.rn <= SPARK_POINTS)
+                            .order_by(sub.c.installation_id, sub.c.started_at, sub.c.id)):
+        if v is not None:
+            by_id[iid].spark.append(float(v))
+
+
+def presets(s: Session, who: Principal) -> list[str]:
+    return list(s.scalars(select(Installation.preset).where(Installation.tenant_id == who.tenant_id)
+                          .group_by(Installation.preset).order_by(Installation.preset)))
+
+
+@dataclass
+class Heatmap:
+    direction: str
+    times: list[dt.datetime]      # start of each column (the first trip it averages)
+    trips_per_column: int
+    centres: list[float]          # bin centres, m
+    z: np.ndarray                 # (bins, columns) mean deviation, N; NaN where no sample
+    n_trips: int
+    skipped_other_bins: int
+
+
+def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000,
+                      max_columns: int = 600) -> list[Heatmap]:
+    """Deviation by height and trip time per direction, from the latest ``max_trips`` profiles of
+    each. Consecutive trips are averaged into at most ``max_columns`` columns (a rail defect's band
+    persists over trips; the page stays light). Profiles on other bins than the newest are skipped.
+    The caller has checked the installation is visible."""
+    out = []
+    for direction in ("up", "down"):
+        rows = s.execute(select(TripProfile.started_at, TripProfile.bin_edges, TripProfile.deviation)
+                         .where(TripProfile.installation_id == installation_id,
+                                TripProfile.direction == direction)
+                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(max_trips)).all()
+        if not rows:
+            continue
+        edges = rows[0].bin_edges
+        keep = [r for r in reversed(rows) if len(r.bin_edges) == len(edges)]
+        nb = len(edges) - 1
+        d = np.array([[np.nan if x is None else x for x in r.deviation] for r in keep], dtype=float).reshape(-1, nb)
+        per = max(1, -(-len(keep) // max_columns))
+        ncol = -(-len(keep) // per)
+        pad = ncol * per - len(keep)
+        if pad:
+            d = np.vstack([d, np.full((pad, nb), np.nan)])
+        with warnings.catch_warnings():  # all-NaN cells stay NaN (drawn empty), no warning
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z = np.nanmean(d.reshape(ncol, per, nb), axis=1).T
+        centres = [0.5 * (a + b) for a, b in zip(edges[:-1], edges[1:])]
+        out.append(Heatmap(direction, [keep[k * per].started_at for k in range(ncol)], per, centres, z,
+                           len(keep), len(rows) - len(keep)))
+    return out
+
+
+def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[TripKpi]:
+    """The latest ``limit`` KPI rows, oldest first (for the history plot)."""
+    rows = list(s.scalars(select(TripKpi).where(TripKpi.installation_id == installation_id)
+                          .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit)))
+    rows.reverse()
+    return rows
+
+
+def recent_trips(s: Session, installation_id: int, limit: int = 20) -> list[dict[str, Any]]:
+    from app.models import Job
+
+    trips = list(s.scalars(select(Trip).where(Trip.installation_id == installation_id)
+                           .order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit)))
+    ids = [t.id for t in trips]
+    jobs: dict[int, Any] = {}
+    if ids:
+        for j in s.scalars(select(Job).where(Job.trip_id.in_(ids)).order_by(Job.id)):
+            jobs[j.trip_id] = j  # the latest job per trip wins
+    return [{"trip": t, "job": jobs.get(t.id)} for t in trips]

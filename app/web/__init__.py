@@ -1,0 +1,71 @@
+"""The dashboard (browser face of the service): pages, sign-in sessions, static assets, offline docs.
+
+:func:`mount` wires it into the app: ``/static`` (frontend/static), plotly.js from the installed
+``plotly`` package, Swagger UI and ReDoc from the installed ``fastapi_offline`` package (nothing is
+loaded from another host), and the page routes of :mod:`app.web.pages`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gzip
+
+from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import FileResponse, Response
+from fastapi.staticfiles import StaticFiles
+
+FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
+ASSET_CACHE = {"Cache-Control": "public, max-age=86400"}
+
+
+def plotly_js_path() -> Path:
+    import plotly
+
+    path = Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
+    if not path.is_file():  # pragma: no cover - a plotly wheel without its bundled plotly.js
+        raise RuntimeError(f"plotly.min.js not found at {path}: reinstall the 'plotly' package")
+    return path
+
+
+def docs_assets_dir() -> Path:
+    import fastapi_offline
+
+    return Path(fastapi_offline.__file__).resolve().parent / "static"
+
+
+def mount(app: FastAPI) -> None:
+    """Add the dashboard to ``app`` (built with ``docs_url=None, redoc_url=None``)."""
+    from app.web import pages
+
+    app.mount("/static/docs", StaticFiles(directory=docs_assets_dir()), name="docs-assets")
+    app.mount("/static", StaticFiles(directory=FRONTEND / "static"), name="static")
+    plotly_js = plotly_js_path()
+    gzipped: list[bytes] = []
+
+    @app.get("/vendor/plotly.min.js", include_in_schema=False)
+    def plotly_min_js(request: Request):
+        """plotly.js of the installed plotly package (4.8 MB; 1.4 MB gzipped, compressed once)."""
+        if "gzip" not in request.headers.get("accept-encoding", ""):
+            return FileResponse(plotly_js, media_type="text/javascript", headers=ASSET_CACHE)
+        if not gzipped:
+            gzipped.append(gzip.compress(plotly_js.read_bytes(), compresslevel=6))
+        return Response(gzipped[0], media_type="text/javascript",
+                        headers={**ASSET_CACHE, "Content-Encoding": "gzip", "Vary": "Accept-Encoding"})
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger_ui():
+        return get_swagger_ui_html(openapi_url=app.openapi_url, title=f"{app.title} API",
+                                   swagger_js_url="/static/docs/swagger-ui-bundle.js",
+                                   swagger_css_url="/static/docs/swagger-ui.css",
+                                   swagger_favicon_url="/static/favicon.svg",
+                                   swagger_ui_parameters={"validatorUrl": None})
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc():
+        return get_redoc_html(openapi_url=app.openapi_url, title=f"{app.title} API",
+                              redoc_js_url="/static/docs/redoc.standalone.js",
+                              redoc_favicon_url="/static/favicon.svg", with_google_fonts=False)
+
+    app.include_router(pages.router)

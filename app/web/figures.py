@@ -1,0 +1,224 @@
+"""Plotly figures of the dashboard, as plain ``{"data", "layout"}`` dicts (rendered by plotly.js in the
+page; no Python plotly on the request path). Times are UTC ISO strings marked ``meta.utc``; the page
+shows them in the viewer's time zone with UTC on hover (frontend/static/app.js)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable
+
+import numpy as np
+
+UP, DOWN = "#1f5fa8", "#b04a00"  # blue / dark orange: distinct for colour-blind viewers, AA on white
+COLOURS = {"up": UP, "down": DOWN}
+FONT = {"family": "system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif", "size": 13, "color": "#1b1f24"}
+
+
+def _clean(values: Iterable[Any]) -> list[float | None]:
+    out = []
+    for v in values:
+        if v is None:
+            out.append(None)
+        else:
+            f = float(v)
+            out.append(f if math.isfinite(f) else None)
+    return out
+
+
+def _iso(t) -> str:
+    return t.isoformat().replace("+00:00", "Z")
+
+
+def _layout(**kw) -> dict[str, Any]:
+    base = {"font": FONT, "margin": {"l": 70, "r": 30, "t": 50, "b": 60}, "paper_bgcolor": "#ffffff",
+            "plot_bgcolor": "#ffffff", "hovermode": "closest",
+            "legend": {"orientation": "h", "y": -0.18, "x": 0}}
+    base.update(kw)
+    return base
+
+
+def _axis(title: str, **kw) -> dict[str, Any]:
+    return {"title": {"text": title}, "gridcolor": "#e3e6ea", "zerolinecolor": "#9aa3ad", "linecolor": "#6b7580",
+            "showline": True, "automargin": True, **kw}
+
+
+def history(rows, threshold_n: float | None, title: str) -> dict[str, Any]:
+    """Max |deviation| (and RMS) per trip over time, one colour per direction, the alarm threshold."""
+    data = []
+    for d in ("up", "down"):
+        rs = [r for r in rows if r.direction == d]
+        if not rs:
+            continue
+        t = [_iso(r.started_at) for r in rs]
+        data.append({"type": "scatter", "mode": "lines+markers", "name": f"{d}: max |deviation|", "x": t,
+                     "y": _clean(r.max_abs_deviation for r in rs), "line": {"color": COLOURS[d], "width": 2},
+                     "marker": {"size": 5}, "meta": {"utc": True},
+                     "customdata": _clean(r.max_deviation_height for r in rs),
+                     "hovertemplate": "%{y:.2f} N at %{customdata:.2f} m"})
+        data.append({"type": "scatter", "mode": "lines", "name": f"{d}: RMS deviation", "x": t,
+                     "y": _clean(r.rms_deviation for r in rs),
+                     "line": {"color": COLOURS[d], "width": 1.5, "dash": "dot"}, "meta": {"utc": True},
+                     "hovertemplate": "%{y:.2f} N"})
+    shapes = []
+    if threshold_n:
+        shapes.append({"type": "line", "xref": "paper", "x0": 0, "x1": 1, "y0": threshold_n, "y1": threshold_n,
+                       "line": {"color": "#b3261e", "width": 1.5, "dash": "dash"}})
+        data.append({"type": "scatter", "mode": "lines", "name": f"alarm threshold {threshold_n:g} N",
+                     "x": [None], "y": [None], "line": {"color": "#b3261e", "dash": "dash"}, "hoverinfo": "skip"})
+    return {"data": data, "layout": _layout(title={"text": title}, shapes=shapes,
+                                            xaxis=_axis("trip start (your local time)", type="date"),
+                                            yaxis=_axis("deviation (N)", rangemode="tozero"))}
+
+
+def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
+    """Deviation by height (y) and trip time (x), one panel per direction; rail joints marked."""
+    joints = list(joints)
+    n = len(maps)
+    data, shapes, annotations, layout = [], [], [], {}
+    vmax = 0.0
+    for m in maps:
+        finite = m.z[np.isfinite(m.z)]
+        if finite.size:
+            vmax = max(vmax, float(np.percentile(np.abs(finite), 99)))
+    vmax = vmax or 1.0
+    gap = 0.12
+    h = (1 - gap * (n - 1)) / max(n, 1)
+    for k, m in enumerate(maps):
+        ax = "" if k == 0 else str(k + 1)
+        top = 1 - k * (h + gap)
+        z = [[None if not math.isfinite(v) else round(float(v), 3) for v in row] for row in m.z]
+        what = "trip" if m.trips_per_column == 1 else f"mean of {m.trips_per_column} trips from"
+        data.append({"type": "heatmap", "name": f"{m.direction}: deviation", "x": [_iso(t) for t in m.times],
+                     "y": m.centres, "z": z, "xaxis": f"x{ax}", "yaxis": f"y{ax}", "meta": {"utc": True},
+                     "colorscale": "RdBu", "reversescale": True, "zmid": 0, "zmin": -vmax, "zmax": vmax,
+                     "showscale": k == 0, "hoverongaps": False,
+                     "colorbar": {"title": {"text": "deviation (N)", "side": "right"}, "len": 0.9, "x": 1.02},
+                     "hovertemplate": f"{what} %{{x}}<br>height %{{y:.2f}} m<br>deviation %{{z:.2f}} N"})
+        layout[f"xaxis{ax}"] = _axis("trip start (your local time)" if k == n - 1 else "", type="date",
+                                     anchor=f"y{ax}", showgrid=False)
+        layout[f"yaxis{ax}"] = _axis(f"{m.direction}: height (m)", domain=[max(0.0, top - h), top],
+                                     anchor=f"x{ax}", showgrid=False)
+        for j in joints:
+            shapes.append({"type": "line", "xref": f"x{ax} domain", "yref": f"y{ax}", "x0": 0, "x1": 1,
+                           "y0": j, "y1": j, "line": {"color": "#3c4650", "width": 1, "dash": "dot"}})
+            annotations.append({"xref": f"x{ax} domain", "yref": f"y{ax}", "x": 0, "y": j, "xanchor": "left",
+                                "yanchor": "bottom", "text": f"joint {j:g} m", "showarrow": False,
+                                "font": {"size": 11, "color": "#1b1f24"}, "bgcolor": "rgba(255,255,255,0.75)"})
+        annotations.append({"xref": f"x{ax} domain", "yref": f"y{ax} domain", "x": 1, "y": 1.0,
+                            "xanchor": "right", "yanchor": "bottom", "showarrow": False,
+                            "text": f"{m.direction}: {m.n_trips} trips", "font": {"size": 12}})
+    if joints:  # a legend entry saying what the dotted lines are
+        data.append({"type": "scatter", "mode": "lines", "name": "rail joint", "x": [None], "y": [None],
+                     "line": {"color": "#3c4650", "dash": "dot"}, "hoverinfo": "skip",
+                     "xaxis": "x", "yaxis": "y"})
+    return {"data": data, "layout": _layout(title={"text": title}, shapes=shapes, annotations=annotations,
+                                            height=260 + 220 * n, showlegend=bool(joints), **layout)}
+
+
+def trip_friction(profiles, joints: Iterable[float], title: str, detail: dict | None = None) -> dict[str, Any]:
+    """The paper's Figure 7: cabin friction vs height (estimated, twin, measured) per direction, and the
+    deviation; the counterweight's twin friction when the detail analysis is there."""
+    data = []
+    for p in profiles:
+        e = p.bin_edges
+        z = [0.5 * (a + b) for a, b in zip(e[:-1], e[1:])]
+        c = COLOURS.get(p.direction, "#333")
+        data.append({"type": "scatter", "mode": "lines", "name": f"{p.direction}: estimated (EKF)", "x": _clean(p.estimated),
+                     "y": z, "line": {"color": c, "width": 2.5}, "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
+        data.append({"type": "scatter", "mode": "lines", "name": f"{p.direction}: twin-predicted", "x": _clean(p.twin),
+                     "y": z, "line": {"color": c, "width": 2, "dash": "dash"}, "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
+        if p.measured is not None:
+            data.append({"type": "scatter", "mode": "markers", "name": f"{p.direction}: measured", "x": _clean(p.measured),
+                         "y": z, "marker": {"color": c, "symbol": "circle-open", "size": 7},
+                         "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
+        data.append({"type": "scatter", "mode": "lines+markers", "name": f"{p.direction}: deviation (estimated − twin)",
+                     "x": _clean(p.deviation), "y": z, "xaxis": "x2", "yaxis": "y",
+                     "line": {"color": c, "width": 2}, "marker": {"size": 4},
+                     "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
+    if detail and detail.get("cw"):
+        cw = detail["cw"]
+        data.append({"type": "scatter", "mode": "lines", "name": "counterweight: twin friction", "x": cw["f"],
+                     "y": cw["z"], "line": {"color": "#5b5f97", "width": 1.5}, "xaxis": "x3", "yaxis": "y3",
+                     "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
+    has_cw = bool(detail and detail.get("cw"))
+    shapes = [{"type": "line", "xref": "paper", "yref": "y", "x0": 0, "x1": 0.64 if has_cw else 1, "y0": j, "y1": j,
+               "line": {"color": "#3c4650", "width": 1, "dash": "dot"}} for j in joints]
+    lay = _layout(title={"text": title}, shapes=shapes, height=520,
+                  xaxis=_axis("cabin friction (N)", domain=[0, 0.36 if has_cw else 0.55]),
+                  xaxis2=_axis("deviation (N)", domain=[0.42 if has_cw else 0.62, 0.64 if has_cw else 1],
+                               zeroline=True),
+                  yaxis=_axis("cabin height (m)"),
+                  annotations=[{"xref": "paper", "yref": "y", "x": 0, "y": j, "xanchor": "left", "yanchor": "bottom",
+                                "text": f"joint {j:g} m", "showarrow": False, "font": {"size": 11}} for j in joints])
+    if has_cw:
+        lay["xaxis3"] = _axis("counterweight friction (N)", domain=[0.72, 1])
+        lay["yaxis3"] = _axis("counterweight height (m)", anchor="x3")
+    return {"data": data, "layout": lay}
+
+
+def trip_signals(detail: dict) -> dict[str, Any]:
+    """The paper's Figure 8: estimated vs measured rope tension and cabin acceleration over time, with
+    the percentage error (of the measured signal's RMS)."""
+    t = detail["t"]
+    data, lay = [], _layout(height=560, title={"text": "estimated vs measured (commissioning channels)"})
+    rows = [("f_rope", "rope tension at the cabin (N)"), ("a_cabin", "cabin acceleration (m/s²)")]
+    gap, h = 0.14, 0.43
+    for k, (key, label) in enumerate(rows):
+        s = detail[key]
+        ax = "" if k == 0 else str(k + 1)
+        data.append({"type": "scatter", "mode": "lines", "name": f"{label.split(' (')[0]}: measured", "x": t,
+                     "y": s["measured"], "xaxis": f"x{ax}", "yaxis": f"y{ax}",
+                     "line": {"color": "#6b7580", "width": 1}, "hovertemplate": "%{y:.3g} at %{x:.2f} s"})
+        data.append({"type": "scatter", "mode": "lines", "name": f"{label.split(' (')[0]}: estimated (EKF)", "x": t,
+                     "y": s["estimated"], "xaxis": f"x{ax}", "yaxis": f"y{ax}",
+                     "line": {"color": UP, "width": 1.5}, "hovertemplate": "%{y:.3g} at %{x:.2f} s"})
+        top = 1 - k * (h + gap)
+        lay[f"xaxis{ax}"] = _axis("time since departure (s)", anchor=f"y{ax}")
+        lay[f"yaxis{ax}"] = _axis(label, domain=[top - h, top], anchor=f"x{ax}")
+        lay.setdefault("annotations", []).append(
+            {"xref": f"x{ax} domain", "yref": f"y{ax} domain", "x": 1, "y": 1, "xanchor": "right", "yanchor": "bottom",
+             "showarrow": False, "text": f"error: {s['error_pct']:.2f} % of the measured RMS"})
+    return {"data": data, "layout": lay}
+
+
+def study_heatmap(results: dict, title: str, value, unit: str) -> dict[str, Any]:
+    """A Figure 6 heatmap of a selection study: models (y) by sensor sets (x)."""
+    from liftcore.estimation.family import CATALOGUE
+    from liftcore.physics.sensors import SENSOR_SETS
+
+    pairs = {(r["model"], r["sensors"]): r for r in results["pairs"]}
+    models = [m for m in CATALOGUE if m in results["models"]]
+    sensors = [s for s in SENSOR_SETS if s in results["sensors"]]
+    z, text = [], []
+    for m in models:
+        zr, tr = [], []
+        for s_ in sensors:
+            r = pairs.get((m, s_))
+            v = value(r) if r and r.get("verdict") != "excluded" else None
+            zr.append(None if v is None or not math.isfinite(v) else v)
+            tr.append("excluded" if not r or r.get("verdict") == "excluded" else r.get("verdict", ""))
+        z.append(zr)
+        text.append(tr)
+    data = [{"type": "heatmap", "x": sensors, "y": models, "z": z, "text": text, "colorscale": "Viridis",
+             "reversescale": True, "colorbar": {"title": {"text": unit}}, "name": title, "hoverongaps": False,
+             "hovertemplate": "%{y} with %{x}: %{z:.3g} " + unit + "<br>%{text}<extra></extra>"}]
+    return {"data": data, "layout": _layout(title={"text": title}, height=120 + 28 * len(models),
+                                            xaxis=_axis("sensor set", type="category"),
+                                            yaxis=_axis("estimation model", type="category", autorange="reversed"))}
+
+
+def sparkline_svg(values: list[float], threshold: float | None, width: int = 120, height: int = 28) -> str:
+    """A small inline SVG polyline of the recent max |deviation| (N), the threshold dashed."""
+    if len(values) < 2:
+        return ""
+    hi = max(max(values), threshold or 0.0) or 1.0
+    pts = " ".join(f"{2 + (width - 4) * i / (len(values) - 1):.1f},{height - 2 - (height - 4) * v / hi:.1f}"
+                   for i, v in enumerate(values))
+    thr = ""
+    if threshold:
+        y = height - 2 - (height - 4) * threshold / hi
+        thr = (f'<line x1="0" x2="{width}" y1="{y:.1f}" y2="{y:.1f}" stroke="#b3261e" stroke-width="1" '
+               f'stroke-dasharray="3 2"/>')
+    return (f'<svg class="spark" width="{width}" height="{height}" viewBox="0 0 {width} {height}" role="img" '
+            f'aria-label="last {len(values)} trips, max deviation {values[-1]:.1f} N now, peak {max(values):.1f} N">'
+            f'{thr}<polyline fill="none" stroke="{UP}" stroke-width="1.5" points="{pts}"/></svg>')

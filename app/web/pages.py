@@ -1,0 +1,538 @@
+"""The dashboard's pages: server-rendered HTML (Jinja2, ``frontend/templates``), one bookmarkable URL
+each, over the same services as the API and scoped by the same Principal.
+
+Errors on pages are shown in words on an error page with the right status (a stack trace never
+reaches the browser); a page asked for without a session redirects to the sign-in page and back.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import gzip
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any, Callable
+from urllib.parse import parse_qs, quote, urlencode
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from fastapi.routing import APIRoute
+from fastapi.templating import Jinja2Templates
+from pydantic import ValidationError
+from sqlalchemy import select
+
+from app import schemas
+from app.errors import Forbidden, Invalid, NotFound, ServiceError
+from app.models import Alarm, Installation
+from app.services import alarms as alarm_service
+from app.services import dashboard, installations, trips
+from app.web import figures
+from app.web.session import (
+    LoginRequired,
+    WebSession,
+    check_csrf,
+    check_origin,
+    clear_cookie,
+    current_session,
+    login,
+    refresh_cookie,
+    sessions_of,
+    set_cookie,
+    web_session,
+)
+
+log = logging.getLogger(__name__)
+
+FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
+templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
+CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
+       "font-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
+PAGE_SIZES = (25, 50, 100)
+VIEW_ROLES = ("viewer", "admin")
+
+
+def _fmt_n(v: float | None, digits: int = 1) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}f} N"
+
+
+def _iso(t: dt.datetime | None) -> str:
+    return "" if t is None else t.astimezone(dt.timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+def _utc_text(t: dt.datetime | None) -> str:
+    return "" if t is None else t.astimezone(dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+templates.env.filters["newtons"] = _fmt_n
+templates.env.filters["iso"] = _iso
+templates.env.filters["utc"] = _utc_text
+templates.env.globals["quote"] = quote
+
+
+def _safe_next(target: str | None, default: str = "/") -> str:
+    """Only same-site paths (no scheme, no host, no '//' or backslash tricks)."""
+    if not target or not target.startswith("/") or target.startswith("//") or "\\" in target:
+        return default
+    return target
+
+
+class PageRoute(APIRoute):
+    """Service errors become HTML error pages; a missing session redirects to the sign-in page."""
+
+    def get_route_handler(self) -> Callable:
+        handler = super().get_route_handler()
+
+        async def route(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except LoginRequired:
+                if request.method == "GET":
+                    nxt = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+                    return RedirectResponse(f"/login?next={quote(nxt)}", status_code=303)
+                return _error_page(request, 401, "Your session has ended: sign in again, then repeat the action.")
+            except ServiceError as exc:
+                return _error_page(request, exc.status_code, exc.message)
+            except ValidationError as exc:
+                return _error_page(request, 422, "; ".join(e["msg"] for e in exc.errors()))
+            except Exception:  # noqa: BLE001 - the page says so in words; the log has the trace
+                log.exception("dashboard page %s failed", request.url.path)
+                return _error_page(request, 500, "Something went wrong on the server while building this page. "
+                                                 "It has been logged; try again, or tell your administrator.")
+
+        return route
+
+
+router = APIRouter(route_class=PageRoute, include_in_schema=False)
+
+
+def render(request: Request, name: str, ws: WebSession | None, status: int = 200, **ctx: Any) -> HTMLResponse:
+    resp = templates.TemplateResponse(request, name, {"ws": ws, "who": ws.principal if ws else None,
+                                                      "path": request.url.path, **ctx}, status_code=status)
+    resp.headers["Content-Security-Policy"] = CSP
+    resp.headers["X-Content-Type-Options"] = "nosniff"
+    resp.headers["Referrer-Policy"] = "same-origin"
+    resp.headers["Cache-Control"] = "no-store"
+    if ws is not None:
+        refresh_cookie(resp, request, ws)
+    return gzip_if_accepted(request, resp)
+
+
+def gzip_if_accepted(request: Request, resp: Response) -> Response:
+    """Pages carry their plot data inline (a 5,000-trip heatmap is ~1 MB of JSON, ~150 kB gzipped)."""
+    if len(resp.body) > 4096 and "gzip" in request.headers.get("accept-encoding", ""):
+        resp.body = gzip.compress(resp.body, compresslevel=5)
+        resp.headers["Content-Encoding"] = "gzip"
+        resp.headers["Content-Length"] = str(len(resp.body))
+        resp.headers["Vary"] = "Accept-Encoding"
+    return resp
+
+
+TITLES = {400: "Bad request", 401: "Please sign in", 403: "Not allowed", 404: "Not found", 409: "Conflict",
+          413: "Too large", 415: "Unsupported format", 422: "Not accepted", 500: "Server error",
+          503: "Service unavailable"}
+
+
+def _error_page(request: Request, status: int, message: str) -> HTMLResponse:
+    ws = getattr(request.state, "web_session", None)
+    return render(request, "error.html", ws, status=status, title=TITLES.get(status, "Error"), message=message)
+
+
+def _need(ws: WebSession, roles=VIEW_ROLES) -> None:
+    if ws.principal.role not in roles:
+        raise Forbidden(f"this needs the role {' or '.join(roles)}; you are signed in as {ws.principal.role}")
+
+
+async def _form(request: Request) -> dict[str, list[str]]:
+    body = (await request.body()).decode("utf-8", "replace")
+    return parse_qs(body, keep_blank_values=True)
+
+
+def _one(form: dict[str, list[str]], name: str, default: str = "") -> str:
+    return (form.get(name) or [default])[0]
+
+
+def _db(request: Request):
+    return request.app.state.liftmon.sessions()
+
+
+# -- sign-in --------------------------------------------------------------------------------------
+
+@router.get("/login")
+async def login_page(request: Request, next: str = "/"):
+    ws = await current_session(request)
+    if ws is not None:
+        return RedirectResponse(_safe_next(next), status_code=303)
+    return render(request, "login.html", None, next=_safe_next(next))
+
+
+@router.post("/login")
+async def login_submit(request: Request):
+    check_origin(request)
+    form = await _form(request)
+    key, nxt = _one(form, "key").strip(), _safe_next(_one(form, "next", "/"))
+    found = await login(request, key) if key else None
+    if found is None:
+        msg = "Enter your API key." if not key else "That key is not valid (unknown, mistyped or revoked)."
+        return render(request, "login.html", None, status=401, next=nxt, error=msg)
+    who, tenant_name = found
+    if who.role == "uploader" and nxt == "/":
+        nxt = "/upload"
+    resp = RedirectResponse(nxt, status_code=303)
+    set_cookie(resp, request, sessions_of(request).issue(who, tenant_name))
+    return resp
+
+
+@router.post("/logout")
+async def logout(request: Request):
+    ws = await current_session(request)
+    if ws is not None:
+        check_csrf(request, ws, _one(await _form(request), "csrf"))
+    resp = RedirectResponse("/login", status_code=303)
+    clear_cookie(resp)
+    return resp
+
+
+# -- fleet ----------------------------------------------------------------------------------------
+
+@router.get("/")
+async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: str = "any", cursor: str = "",
+                     limit: int = 50, start: int = 1):
+    ws = await web_session(request)
+    if ws.principal.role == "uploader":
+        return RedirectResponse("/upload", status_code=303)
+    _need(ws)
+    limit = limit if limit in PAGE_SIZES else 50
+    if alarm not in dashboard.ALARM_FILTERS:
+        raise Invalid(f"the alarm filter must be one of {', '.join(dashboard.ALARM_FILTERS)}")
+    name = name.strip()[:200]
+
+    def load():
+        with _db(request) as s:
+            rows, nxt, total = dashboard.fleet_page(s, ws.principal, name=name or None, preset=preset or None,
+                                                    alarm=alarm, limit=limit, cursor=cursor or None)
+            return rows, nxt, total, dashboard.presets(s, ws.principal)
+
+    rows, nxt, total, presets = await run_in_threadpool(load)
+    filters = {"name": name, "preset": preset, "alarm": alarm, "limit": limit}
+    base = {k: v for k, v in filters.items() if v not in ("", "any", 50)}
+    next_url = "/?" + urlencode({**base, "cursor": nxt, "start": start + len(rows)}) if nxt else None
+    first_url = "/?" + urlencode(base) if cursor else None
+    for r in rows:
+        r.spark_svg = figures.sparkline_svg(r.spark or [], r.threshold_n)
+    return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
+                  next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
+                  filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS)
+
+
+@router.post("/installations/new")
+async def create_installation(request: Request):
+    ws = await web_session(request)
+    form = await _form(request)
+    check_csrf(request, ws, _one(form, "csrf"))
+    _need(ws, ("admin",))
+    try:
+        body = schemas.InstallationCreate(name=_one(form, "name").strip(), preset=_one(form, "preset", "test-bench"))
+    except ValidationError as exc:
+        raise Invalid("the installation was not created: " + "; ".join(
+            f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
+
+    def create():
+        with _db(request) as s:
+            inst = installations.create(s, ws.principal, body)
+            s.commit()
+            return inst.id
+
+    iid = await run_in_threadpool(create)
+    return RedirectResponse(f"/installations/{iid}", status_code=303)
+
+
+# -- installation ---------------------------------------------------------------------------------
+
+def _joints(inst: Installation) -> list[float]:
+    try:
+        lp = installations.lift_params(inst.preset, inst.overrides)
+        return [float(j) for j in lp.cabin_rails.joints]
+    except Exception:  # noqa: BLE001 - a preset without rail geometry: no marks
+        return []
+
+
+def _config_values(inst: Installation) -> dict[str, Any]:
+    a, e = inst.alarm_config, inst.estimator
+    return {"name": inst.name, "preset": inst.preset, "twin_version": inst.twin_version,
+            "estimator.model": e.get("model", "x5np"), "estimator.sensors": e.get("sensors", "y6"),
+            "estimator.cw_friction": e.get("cw_friction", "twin"),
+            "alarms.threshold_n": a.get("threshold_n"), "alarms.k": a.get("k"), "alarms.n": a.get("n"),
+            "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n")}
+
+
+CONFIG_CHOICES = {"preset": ("test-bench", "mid-rise"), "estimator.model": schemas.MODELS,
+                  "estimator.sensors": schemas.SENSOR_SETS, "estimator.cw_friction": ("twin", "estimated", "zero")}
+
+
+def _installation_context(request: Request, ws: WebSession, installation_id: int) -> dict[str, Any]:
+    with _db(request) as s:
+        inst = installations.get(s, ws.principal, installation_id)
+        kpis = dashboard.kpi_series(s, inst.id)
+        maps = dashboard.deviation_heatmap(s, inst.id)
+        act = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.tenant_id == ws.principal.tenant_id)
+                             .order_by((Alarm.status == "resolved"), Alarm.raised_at.desc(), Alarm.id.desc()).limit(50)))
+        recent = dashboard.recent_trips(s, inst.id)
+    joints = _joints(inst)
+    thr = float(inst.alarm_config.get("threshold_n") or 0) or None
+    figs = {}
+    if kpis:
+        figs["history"] = figures.history(kpis, thr, "KPI history: friction deviation per trip")
+    if maps:
+        figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
+    return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "recent": recent, "joints": joints,
+            "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
+
+
+@router.get("/installations/{installation_id}")
+async def installation_page(request: Request, installation_id: int):
+    ws = await web_session(request)
+    _need(ws)
+    ctx = await run_in_threadpool(_installation_context, request, ws, installation_id)
+    return render(request, "installation.html", ws, **ctx)
+
+
+def _num(v: str) -> float | int | str | None:
+    v = v.strip()
+    if v == "":
+        return None
+    try:
+        f = float(v)
+    except ValueError:
+        return v  # pydantic names the field and says it is not a number
+    return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
+
+
+@router.post("/installations/{installation_id}/config")
+async def update_config(request: Request, installation_id: int):
+    """Apply the configuration form through the API's schema and service; their messages are shown
+    next to the fields they concern."""
+    ws = await web_session(request)
+    form = await _form(request)
+    check_csrf(request, ws, _one(form, "csrf"))
+    _need(ws, ("admin",))
+    submitted = {k: _one(form, k) for k in _config_values(Installation(alarm_config={}, estimator={}))}
+    body = {"name": submitted["name"].strip(), "preset": submitted["preset"],
+            "twin_version": submitted["twin_version"].strip(),
+            "estimator": {"model": submitted["estimator.model"], "sensors": submitted["estimator.sensors"],
+                          "cw_friction": submitted["estimator.cw_friction"]},
+            "alarms": {k.split(".", 1)[1]: _num(submitted[k]) for k in submitted if k.startswith("alarms.")}}
+    body["alarms"] = {k: v for k, v in body["alarms"].items() if v is not None}
+    errors: dict[str, str] = {}
+    try:
+        upd = schemas.InstallationUpdate.model_validate(body)
+    except ValidationError as exc:
+        upd = None
+        for e in exc.errors():
+            loc = [str(x) for x in e["loc"]]
+            field = ".".join(loc) if loc else "form"
+            msg = e["msg"].removeprefix("Value error, ")
+            errors[field if field in submitted else (loc[0] if loc else "form")] = msg
+
+    def apply():
+        with _db(request) as s:
+            installations.update(s, ws.principal, installation_id, upd)
+            s.commit()
+
+    if upd is not None:
+        try:
+            await run_in_threadpool(apply)
+            return RedirectResponse(f"/installations/{installation_id}?saved=1#configuration", status_code=303)
+        except Invalid as exc:
+            for p in exc.problems or [{"channel": "form", "message": exc.message}]:
+                errors[p.get("channel") or "form"] = p["message"]
+            if not exc.problems:
+                errors["form"] = exc.message
+        except ServiceError as exc:  # e.g. Conflict on the name
+            errors["name" if exc.status_code == 409 else "form"] = exc.message
+    ctx = await run_in_threadpool(_installation_context, request, ws, installation_id)
+    ctx["config"] = submitted
+    ctx["errors"] = errors
+    return render(request, "installation.html", ws, status=422, **ctx)
+
+
+# -- trip -----------------------------------------------------------------------------------------
+
+@router.get("/installations/{installation_id}/trips/{trip_id}")
+async def trip_page(request: Request, installation_id: int, trip_id: int):
+    ws = await web_session(request)
+    _need(ws)
+
+    def load():
+        with _db(request) as s:
+            inst = installations.get(s, ws.principal, installation_id)
+            trip = trips.get_trip(s, ws.principal, installation_id, trip_id)
+            return inst, trip, trips.trip_details(s, trip)
+
+    inst, trip, d = await run_in_threadpool(load)
+    figs = {}
+    if d["profiles"]:
+        figs["friction"] = figures.trip_friction(d["profiles"], _joints(inst),
+                                                 f"Cabin friction vs height: trip {trip.trip_uid}")
+    has_commissioning = any(p.measured is not None for p in d["profiles"])
+    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d["job"], kpis=d["kpis"],
+                  profiles=d["profiles"], figs=figs, has_commissioning=has_commissioning)
+
+
+@router.get("/installations/{installation_id}/trips/{trip_id}/status.json")
+async def trip_status(request: Request, installation_id: int, trip_id: int):
+    """The trip's job status, polled by the trip page until the job has finished."""
+    ws = await current_session(request)
+    if ws is None or ws.principal.role not in VIEW_ROLES + ("uploader",):
+        return JSONResponse({"detail": "sign in first"}, status_code=401)
+
+    def load():
+        with _db(request) as s:
+            trip = trips.get_trip(s, ws.principal, installation_id, trip_id)
+            return trips.trip_details(s, trip)["job"]
+
+    try:
+        job = await run_in_threadpool(load)
+    except NotFound as exc:
+        return JSONResponse({"detail": exc.message}, status_code=404)
+    return JSONResponse({"status": job.status if job else None, "error": job.error if job else None,
+                         "duration_s": job.duration_s if job else None},
+                        headers={"Cache-Control": "no-store"})
+
+
+# -- alarms ---------------------------------------------------------------------------------------
+
+@router.get("/alarms")
+async def alarms_page(request: Request, status: str = "open"):
+    ws = await web_session(request)
+    _need(ws)
+    if status not in ("open", "acknowledged", "resolved", "all"):
+        raise Invalid("the status filter must be open, acknowledged, resolved or all")
+
+    def load():
+        with _db(request) as s:
+            rows = alarm_service.list_(s, ws.principal, None, None if status == "all" else status, limit=500)
+            names = dict(s.execute(select(Installation.id, Installation.name).where(
+                Installation.id.in_({a.installation_id for a in rows}))).all()) if rows else {}
+            return rows, names
+
+    rows, names = await run_in_threadpool(load)
+    return render(request, "alarms.html", ws, alarms=rows, names=names, status_filter=status,
+                  done=request.query_params.get("done"))
+
+
+@router.post("/alarms/bulk")
+async def alarms_bulk(request: Request):
+    """Acknowledge or resolve the ticked alarms (admin); one transaction, all or none."""
+    ws = await web_session(request)
+    form = await _form(request)
+    check_csrf(request, ws, _one(form, "csrf"))
+    _need(ws, ("admin",))
+    action = _one(form, "action")
+    if action not in ("acknowledge", "resolve"):
+        raise Invalid("choose acknowledge or resolve")
+    try:
+        ids = sorted({int(x) for x in form.get("alarm", [])})
+    except ValueError:
+        raise Invalid("alarm ids must be numbers") from None
+    if not ids:
+        raise Invalid("tick at least one alarm first")
+
+    def apply():
+        with _db(request) as s:
+            for i in ids:
+                alarm_service.transition(s, ws.principal, i, action)
+            s.commit()
+
+    await run_in_threadpool(apply)
+    nxt = _safe_next(_one(form, "next"), "/alarms")
+    sep = "&" if "?" in nxt else "?"
+    return RedirectResponse(f"{nxt}{sep}done={quote(f'{len(ids)} alarm(s) {action}d')}", status_code=303)
+
+
+# -- upload ---------------------------------------------------------------------------------------
+
+@router.get("/upload")
+async def upload_page(request: Request, installation: int | None = None):
+    ws = await web_session(request)
+    _need(ws, ("admin", "uploader"))
+
+    def load():
+        with _db(request) as s:
+            rows, _ = installations.list_(s, ws.principal, limit=1000)
+            return [(i.id, i.name) for i in rows]
+
+    insts = await run_in_threadpool(load)
+    return render(request, "upload.html", ws, installations=insts, selected=installation)
+
+
+EXT_FORMAT = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".json": "json"}
+
+
+@router.post("/upload/{installation_id}", include_in_schema=False)
+async def upload_file(request: Request, installation_id: int, filename: str = ""):
+    """The browser's upload of one file (the raw body, as the API takes it), with the session and its
+    CSRF header instead of an API key; answers JSON like the API (202, or the problems)."""
+    from app.api import trips as api_trips
+
+    ws = await web_session(request)
+    check_csrf(request, ws, None)
+    if ws.principal.role not in ("admin", "uploader"):
+        raise Forbidden(f"uploading needs the role uploader or admin; you are signed in as {ws.principal.role}")
+    fmt = EXT_FORMAT.get(Path(filename).suffix.lower())
+    if fmt is None:
+        raise Invalid(f"{filename or 'the file'}: not a trip log (.parquet, .csv or .json)",
+                      [{"channel": None, "row": None, "message": "file name must end in .parquet, .csv or .json"}])
+    acc = await api_trips.upload_trip(installation_id, request, request.app.state.liftmon, ws.principal,
+                                      trip_id=None, start_time=None, load_kg=None, mode=None, rate_hz=None,
+                                      start_height_m=None, format=fmt)
+    out = acc.model_dump()
+    out["trip_url"] = f"/installations/{installation_id}/trips/{acc.trip_id}"
+    return JSONResponse(out, status_code=202)
+
+
+# -- study ----------------------------------------------------------------------------------------
+
+def studies_dir(request: Request) -> Path:
+    return request.app.state.liftmon.settings.data_dir / "studies"
+
+
+@router.get("/study")
+async def study_list(request: Request):
+    ws = await web_session(request)
+    _need(ws)
+    root = studies_dir(request)
+    found = sorted(p.parent.name for p in root.glob("*/results.json")) if root.is_dir() else []
+    return render(request, "study_list.html", ws, studies=found, root=root)
+
+
+@router.get("/study/{name}")
+async def study_page(request: Request, name: str):
+    ws = await web_session(request)
+    _need(ws)
+    root = studies_dir(request)
+    path = root / name / "results.json"
+    if "/" in name or name.startswith(".") or not path.is_file():
+        raise NotFound(f"no study named {name!r} (a results.json under {root})")
+    try:
+        results = json.loads(path.read_text())
+        figs = _study_figures(results)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise Invalid(f"{path.name} of study {name!r} is not a selection study's results ({type(exc).__name__}: {exc})")
+    return render(request, "study.html", ws, name=name, results=results, figs=figs)
+
+
+def _study_figures(results: dict) -> dict[str, Any]:
+    def rmse(r):
+        u = "f_fric_c" if "f_fric_c" in r.get("rmse", {}) else ("tau" if "tau" in r.get("rmse", {}) else None)
+        return r["rmse_relative"].get(u) if u else None
+
+    def info(r):
+        vals = list((r.get("covariance_information") or {}).values())
+        return max(vals) if vals else None
+
+    return {"rmse": figures.study_heatmap(results, "Cabin friction RMSE (Figure 6)", rmse, "N"),
+            "pbh": figures.study_heatmap(results, "Observability: PBH condition number", lambda r: r.get("pbh_cond"), "cond"),
+            "cov": figures.study_heatmap(results, "Covariance view: max information growth", info, "ratio")}

@@ -54,6 +54,17 @@ def mount(app: FastAPI) -> None:
         return Response(gzipped[0], media_type="text/javascript",
                         headers={**ASSET_CACHE, "Content-Encoding": "gzip", "Vary": "Accept-Encoding"})
 
+    redoc_js: list[bytes] = []
+
+    @app.get("/vendor/redoc.standalone.js", include_in_schema=False)
+    def redoc_standalone_js():
+        """ReDoc of the installed fastapi_offline package, its one hard-coded request to another
+        host (the Redocly logo in the side menu) pointed at our own icon."""
+        if not redoc_js:
+            js = (docs_assets_dir() / "redoc.standalone.js").read_bytes()
+            redoc_js.append(js.replace(b"https://cdn.redoc.ly/redoc/logo-mini.svg", b"/static/favicon.svg"))
+        return Response(redoc_js[0], media_type="text/javascript", headers=ASSET_CACHE)
+
     @app.get("/docs", include_in_schema=False)
     def swagger_ui():
         return get_swagger_ui_html(openapi_url=app.openapi_url, title=f"{app.title} API",
@@ -65,7 +76,8 @@ def mount(app: FastAPI) -> None:
     @app.get("/redoc", include_in_schema=False)
     def redoc():
         return get_redoc_html(openapi_url=app.openapi_url, title=f"{app.title} API",
-                              redoc_js_url="/static/docs/redoc.standalone.js",
+                              redoc_js_url="/vendor/redoc.standalone.js",
                               redoc_favicon_url="/static/favicon.svg", with_google_fonts=False)
 
     app.include_router(pages.router)
+    app.include_router(pages.json_router)

@@ -72,6 +72,25 @@ templates.env.filters["utc"] = _utc_text
 templates.env.globals["quote"] = quote
 
 
+def alarm_ranges(alarms) -> list[dict[str, Any]]:
+    """Active alarms of one installation merged per direction into runs of adjacent height bins (a
+    misaligned joint bends the rail over +-the bracket span, so it raises several neighbouring
+    bins): the run's span, its peak (the bin of largest |deviation|) and whether any is still open."""
+    runs: list[dict[str, Any]] = []
+    for a in sorted(alarms, key=lambda a: (a.direction != "up", a.bin_index)):
+        r = runs[-1] if runs else None
+        if r is None or r["direction"] != a.direction or a.bin_index > r["last_bin"] + 1:
+            r = {"direction": a.direction, "lo": a.height_lo_m, "hi": a.height_hi_m, "n": 0, "open": False,
+                 "peak": a.height_m, "peak_dev": abs(a.deviation_n), "last_bin": a.bin_index, "messages": []}
+            runs.append(r)
+        r["hi"], r["last_bin"], r["n"] = a.height_hi_m, a.bin_index, r["n"] + 1
+        r["open"] |= a.status == "open"
+        r["messages"].append(a.message)
+        if abs(a.deviation_n) > r["peak_dev"]:
+            r["peak"], r["peak_dev"] = a.height_m, abs(a.deviation_n)
+    return runs
+
+
 def _safe_next(target: str | None, default: str = "/") -> str:
     """Only same-site paths (no scheme, no host, no '//' or backslash tricks)."""
     if not target or not target.startswith("/") or target.startswith("//") or "\\" in target:
@@ -106,10 +125,12 @@ class PageRoute(APIRoute):
 
 
 router = APIRouter(route_class=PageRoute, include_in_schema=False)
+#: the browser's JSON calls (upload, job status): errors as the API gives them (detail, problems)
+json_router = APIRouter(include_in_schema=False)
 
 
-def render(request: Request, name: str, ws: WebSession | None, status: int = 200, **ctx: Any) -> HTMLResponse:
-    resp = templates.TemplateResponse(request, name, {"ws": ws, "who": ws.principal if ws else None,
+def render(request: Request, template_name: str, ws: WebSession | None, status: int = 200, **ctx: Any) -> HTMLResponse:
+    resp = templates.TemplateResponse(request, template_name, {"ws": ws, "who": ws.principal if ws else None,
                                                       "path": request.url.path, **ctx}, status_code=status)
     resp.headers["Content-Security-Policy"] = CSP
     resp.headers["X-Content-Type-Options"] = "nosniff"
@@ -222,6 +243,7 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
     first_url = "/?" + urlencode(base) if cursor else None
     for r in rows:
         r.spark_svg = figures.sparkline_svg(r.spark or [], r.threshold_n)
+        r.alarm_runs = alarm_ranges(r.alarms or [])
     return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
                   next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
                   filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS)
@@ -381,7 +403,7 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
                   profiles=d["profiles"], figs=figs, has_commissioning=has_commissioning)
 
 
-@router.get("/installations/{installation_id}/trips/{trip_id}/status.json")
+@json_router.get("/installations/{installation_id}/trips/{trip_id}/status.json")
 async def trip_status(request: Request, installation_id: int, trip_id: int):
     """The trip's job status, polled by the trip page until the job has finished."""
     ws = await current_session(request)
@@ -471,7 +493,7 @@ async def upload_page(request: Request, installation: int | None = None):
 EXT_FORMAT = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".json": "json"}
 
 
-@router.post("/upload/{installation_id}", include_in_schema=False)
+@json_router.post("/upload/{installation_id}")
 async def upload_file(request: Request, installation_id: int, filename: str = ""):
     """The browser's upload of one file (the raw body, as the API takes it), with the session and its
     CSRF header instead of an API key; answers JSON like the API (202, or the problems)."""

@@ -1,0 +1,254 @@
+"""The dashboard in a real browser (Chromium via playwright): every page loads with no console error
+and no request to another host, plots carry the expected traces (read from the plotly graph objects
+in the page), sign-in, upload, roles and tenant isolation."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from tests.app.factories import trip_bytes
+
+from .conftest import FAULT_HEIGHT, sign_in
+
+
+def plot_data(page, div_id: str) -> list[dict]:
+    page.wait_for_function(f"document.getElementById('{div_id}') && document.getElementById('{div_id}').data")
+    return page.evaluate(f"""() => document.getElementById('{div_id}').data.map(t => ({{
+        name: t.name, type: t.type || 'scatter', x: Array.from(t.x || []), y: Array.from(t.y || []),
+        z: t.z ? t.z.map(r => Array.from(r)) : null}}))""")
+
+
+def layout(page, div_id: str) -> dict:
+    return page.evaluate(f"() => JSON.parse(JSON.stringify(document.getElementById('{div_id}').layout))")
+
+
+def test_sign_in_keeps_a_session_cookie_never_the_key(new_page, demo):
+    w = new_page(None)
+    w.page.goto(demo.url + "/installations/%d" % demo.joint)
+    assert "/login" in w.page.url  # a page without a session sends the browser to sign in, and back
+    sign_in(w.page, demo.url, demo.keys["a_viewer"], f"/installations/{demo.joint}")
+    assert w.page.url.endswith(f"/installations/{demo.joint}")
+    cookies = w.page.context.cookies()
+    [session] = [c for c in cookies if c["name"] == "liftmon_session"]
+    assert session["httpOnly"] and session["sameSite"] == "Strict"
+    key = demo.keys["a_viewer"]
+    secret = key.split("_", 2)[2]
+    assert secret not in session["value"] and secret not in w.page.url
+    assert w.page.evaluate("() => document.cookie").find("liftmon_session") == -1  # not readable by scripts
+    assert w.page.evaluate("() => JSON.stringify(localStorage) + JSON.stringify(sessionStorage)") == "{}{}"
+    w.clean()
+
+
+def test_a_wrong_key_is_refused_in_words(new_page, demo):
+    w = new_page(None)
+    w.page.goto(demo.url + "/login")
+    w.page.fill("#key", "lm_000000000000_not-a-key")
+    w.page.click("button[type=submit]")
+    assert "not valid" in w.page.inner_text("#key-error")
+    assert not [c for c in w.page.context.cookies() if c["name"] == "liftmon_session"]
+
+
+def test_every_page_loads_clean(new_page, demo):
+    w = new_page("a_admin")
+    trip = demo.commissioning
+    for path, heading in [("/", "Fleet"), (f"/installations/{demo.joint}", "bench-joint"),
+                          (f"/installations/{demo.joint}/trips/{trip}", "Trip joint-comm"),
+                          ("/alarms", "Alarms"), ("/upload", "Upload trips"), ("/study", "selection studies"),
+                          ("/study/demo", "Study demo")]:
+        w.page.goto(demo.url + path)
+        w.page.wait_for_load_state("networkidle")
+        assert heading in w.page.inner_text("h1"), path
+        for div in w.page.query_selector_all("[data-plot]"):
+            plot_data(w.page, div.get_attribute("id"))  # every plot rendered
+    for path, sel in [("/docs", ".swagger-ui .info"), ("/redoc", "redoc, .api-info, h1")]:
+        w.page.goto(demo.url + path)
+        w.page.wait_for_selector(sel, timeout=20000)
+    w.clean()
+
+
+def test_fleet_ranks_the_faulty_lift_first_with_its_alarm_height(new_page, demo):
+    w = new_page("a_viewer")
+    rows = w.page.query_selector_all("#fleet tbody tr")
+    names = [r.query_selector("td:nth-child(2) a").inner_text() for r in rows]
+    assert names == ["bench-joint", "bench-healthy"]  # tenant B's lift is not listed
+    chips = rows[0].query_selector_all(".alarm-chip")
+    assert {c.inner_text().split()[0] for c in chips} == {"up", "down"}
+    for c in chips:  # each direction's run of bins in alarm spans the joint and peaks at it
+        lo, hi = (float(x) for x in re.search(r"(\d+\.\d+)–(\d+\.\d+) m", c.inner_text()).groups())
+        assert lo < FAULT_HEIGHT < hi
+        assert abs(float(c.query_selector(".peak").inner_text()) - FAULT_HEIGHT) <= 0.15, c.inner_text()
+    assert "none" in rows[1].query_selector("td:nth-child(5)").inner_text()
+    # local time shown, UTC on hover
+    t = rows[0].query_selector("time")
+    assert t.get_attribute("title").endswith("UTC (hover: UTC)") and "UTC" not in t.inner_text()
+    # filter by name and by alarm state (bookmarkable URLs)
+    w.page.goto(demo.url + "/?name=HEALTHY")
+    assert [r.inner_text() for r in w.page.query_selector_all("#fleet tbody td:nth-child(2) a")] == ["bench-healthy"]
+    w.page.goto(demo.url + "/?alarm=open")
+    assert [r.inner_text() for r in w.page.query_selector_all("#fleet tbody td:nth-child(2) a")] == ["bench-joint"]
+    w.clean()
+
+
+def test_installation_heatmap_shows_the_joint_band_and_the_joints(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(f"{demo.url}/installations/{demo.joint}")
+    hist = plot_data(w.page, "plot-history")
+    assert {t["name"] for t in hist} >= {"up: max |deviation|", "down: max |deviation|", "up: RMS deviation"}
+    heat = plot_data(w.page, "plot-heatmap")
+    maps = [t for t in heat if t["type"] == "heatmap"]
+    assert [t["name"] for t in maps] == ["up: deviation", "down: deviation"]
+    for t in maps:
+        z = np.array([[np.nan if v is None else v for v in row] for row in t["z"]], dtype=float)
+        assert z.shape == (len(t["y"]), len(t["x"]))
+        band = np.nanmean(np.abs(z), axis=1)  # mean |deviation| per height over the trips
+        assert abs(t["y"][int(np.nanargmax(band))] - FAULT_HEIGHT) <= 0.15  # the band is at the joint
+    lay = layout(w.page, "plot-heatmap")
+    joint_lines = sorted({round(s["y0"], 3) for s in lay["shapes"]})
+    assert joint_lines == [0.625, 1.25, 1.875]  # test-bench rail joints marked on the height axis
+    assert lay["yaxis"]["title"]["text"] == "up: height (m)" and "local time" in lay["xaxis2"]["title"]["text"]
+    w.clean()
+
+
+def test_trip_page_figure_7_with_measured_friction(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(f"{demo.url}/installations/{demo.joint}/trips/{demo.commissioning}")
+    assert "done" in w.page.inner_text("#job-status")
+    data = plot_data(w.page, "plot-friction")
+    names = [t["name"] for t in data]
+    assert names == ["up: estimated (EKF)", "up: twin-predicted", "up: measured", "up: deviation (estimated − twin)"]
+    dev = data[3]
+    x = np.array([np.nan if v is None else v for v in dev["x"]], dtype=float)
+    assert abs(dev["y"][int(np.nanargmax(np.abs(x)))] - FAULT_HEIGHT) <= 0.15
+    lay = layout(w.page, "plot-friction")
+    assert lay["xaxis"]["title"]["text"] == "cabin friction (N)" and lay["yaxis"]["title"]["text"] == "cabin height (m)"
+    w.clean()
+
+
+def test_upload_of_a_good_file_ends_on_its_trip_page_done(new_page, demo, tmp_path):
+    path = tmp_path / "fresh.parquet"
+    path.write_bytes(trip_bytes(trip_id="browser-upload-1", fault_height=None, seed=3))
+    w = new_page("a_uploader")
+    assert w.page.url.endswith("/upload")  # an uploader key lands on the upload page
+    w.page.select_option("#u-inst", str(demo.healthy))
+    w.page.set_input_files("#files", str(path))
+    link = w.page.wait_for_selector(".upload-item.ok a.trip-link", timeout=30000)
+    assert w.page.evaluate("() => document.querySelector('.upload-item progress').value") == 100
+    w2 = new_page("a_viewer")  # the viewer who follows the link sees the job finish
+    w2.page.goto(demo.url + link.get_attribute("href"))
+    w2.page.wait_for_function("document.querySelector('#job-status').innerText.includes('done')", timeout=120000)
+    plot_data(w2.page, "plot-friction")
+    w.clean()
+    w2.clean()
+
+
+def test_upload_of_a_bad_file_shows_its_problem_beside_it(new_page, demo, tmp_path):
+    bad = tmp_path / "no-current.parquet"
+    bad.write_bytes(trip_bytes(trip_id="browser-bad", drop=("i_q",)))
+    good = tmp_path / "notes.txt"
+    good.write_text("not a trip")
+    w = new_page("a_admin")
+    w.page.goto(f"{demo.url}/upload?installation={demo.healthy}")
+    w.page.set_input_files("#files", [str(bad), str(good)])
+    w.page.wait_for_selector(".upload-item.failed >> nth=1", timeout=30000)
+    items = {i.query_selector(".file-name").inner_text(): i for i in w.page.query_selector_all(".upload-item")}
+    problems = items["no-current.parquet"].inner_text()
+    assert "i_q" in problems and "rejected (422)" in problems
+    assert ".parquet, .csv or .json" in items["notes.txt"].inner_text()
+    # the failed uploads are errors the page shows, not console errors of the page's own code
+    w.errors = [e for e in w.errors if "status of 422" not in e]
+    w.clean()
+
+
+def test_a_viewer_cannot_acknowledge_an_alarm(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(demo.url + "/alarms")
+    assert w.page.query_selector_all("#alarm-table tbody tr")
+    assert not w.page.query_selector_all("input[name=alarm]") and not w.page.query_selector_all("button[value=acknowledge]")
+    with demo.api("a_admin") as c:
+        alarm = c.get("/api/v1/alarms", params={"status": "open"}).json()[0]
+    # a forged post from the viewer's own signed-in page, with a valid CSRF token
+    csrf = w.page.get_attribute("input[name=csrf]", "value")
+    r = w.page.request.post(demo.url + "/alarms/bulk", form={"csrf": csrf, "alarm": str(alarm["id"]),
+                                                              "action": "acknowledge"})
+    assert r.status == 403 and "admin" in r.text()
+    with demo.api("a_admin") as c:
+        assert c.get("/api/v1/alarms", params={"status": "open"}).json()[0]["id"] == alarm["id"]
+
+
+def test_an_admin_acknowledges_in_bulk_and_needs_the_csrf_token(new_page, demo):
+    w = new_page("a_admin")
+    w.page.goto(demo.url + "/alarms?status=open")
+    n_open = len(w.page.query_selector_all("input.pick"))
+    assert n_open >= 1
+    csrf = w.page.get_attribute("input[name=csrf]", "value")
+    first = w.page.get_attribute("input.pick", "value")
+    r = w.page.request.post(demo.url + "/alarms/bulk", form={"alarm": first, "action": "acknowledge"})
+    assert r.status == 403  # no token
+    r = w.page.request.post(demo.url + "/alarms/bulk", form={"csrf": csrf, "alarm": first, "action": "acknowledge"},
+                            headers={"Origin": "https://evil.example"})
+    assert r.status == 403  # cross-site origin
+    w.page.check("#select-all")
+    w.page.click("button[value=acknowledge]")
+    assert f"{n_open} alarm(s) acknowledged" in w.page.inner_text(".notice")
+    w.page.goto(demo.url + "/alarms?status=acknowledged")
+    assert len(w.page.query_selector_all("#alarm-table tbody tr")) >= n_open
+    w.page.goto(demo.url + "/")
+    assert "(ack)" in w.page.inner_text("#fleet tbody tr:first-child")
+    w.clean()
+
+
+def test_configuration_errors_are_shown_next_to_their_field(new_page, demo):
+    w = new_page("a_admin")
+    w.page.goto(f"{demo.url}/installations/{demo.healthy}#configuration")
+    w.page.fill("#c-alarms-threshold_n", "-2")
+    w.page.click("text=Save configuration")
+    err = w.page.inner_text("#e-alarms-threshold_n")
+    assert "greater than 0" in err
+    w.page.fill("#c-alarms-threshold_n", "4")
+    w.page.fill("#c-alarms-k", "7")
+    w.page.click("text=Save configuration")
+    assert "k (7) must not exceed n" in w.page.inner_text("fieldset:has(legend:text('Alarm rule'))")
+    w.page.fill("#c-alarms-k", "2")
+    w.page.click("text=Save configuration")
+    assert "Configuration saved" in w.page.inner_text(".notice")
+    # the re-rendered forms answered 422 (the browser logs that status); nothing else went wrong
+    w.errors = [e for e in w.errors if "status of 422" not in e]
+    with demo.api("a_admin") as c:
+        assert c.get(f"/api/v1/installations/{demo.healthy}").json()["alarms"]["threshold_n"] == 4.0
+    v = new_page("a_viewer")
+    v.page.goto(f"{demo.url}/installations/{demo.healthy}")
+    assert v.page.is_disabled("#c-alarms-threshold_n") and not v.page.query_selector("text=Save configuration")
+    w.clean()
+    v.clean()
+
+
+@pytest.mark.parametrize("path", ["/installations/{b}", "/installations/{b}/trips/{bt}", "/upload?installation={b}",
+                                  "/api/v1/installations/{b}/kpis/export?format=csv",
+                                  "/api/v1/installations/{b}/trips/{bt}/raw"])
+def test_tenant_a_cannot_reach_tenant_b_by_editing_urls(new_page, demo, path):
+    w = new_page("a_admin")
+    url = demo.url + path.format(b=demo.b_inst, bt=demo.b_trip)
+    r = w.page.goto(url)
+    body = w.page.inner_text("body")
+    assert "b-lift" not in body and "b-0" not in body
+    if "upload" in path:
+        assert str(demo.b_inst) not in w.page.inner_html("#u-inst")
+    else:
+        assert r.status == 404
+    # and tenant A's trip under tenant B's installation id is not found either
+    r = w.page.goto(f"{demo.url}/installations/{demo.b_inst}/trips/{demo.commissioning}")
+    assert r.status == 404 and "not found" in w.page.inner_text(".error-text")
+
+
+def test_tablet_width_keeps_the_page_usable(new_page, demo):
+    w = new_page("a_viewer", width=800, height=1100)
+    w.page.goto(f"{demo.url}/installations/{demo.joint}")
+    plot_data(w.page, "plot-heatmap")
+    # nothing wider than the viewport but the scrollable tables
+    assert w.page.evaluate("() => document.documentElement.scrollWidth") <= 800
+    w.page.keyboard.press("Tab")
+    assert w.page.evaluate("() => document.activeElement.className") == "skip"
+    w.clean()

@@ -17,7 +17,7 @@ from urllib.parse import urlparse
 import httpx
 import pytest
 
-from tests.app.conftest import backend, db_url, pg_template, sessions, settings, sqlite_template  # noqa: F401
+from tests.app.conftest import app, backend, client, db_url, installation, keys, pg_template, sessions, settings, sqlite_template  # noqa: F401
 from tests.app.factories import CTYPE, START, trip_bytes
 
 from .server import LiveService

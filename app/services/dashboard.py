@@ -87,7 +87,11 @@ def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: s
     thr = func.coalesce(Installation.alarm_config["threshold_n"].as_float(), 1.0)
     inner = select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
                    _latest_kpi("up").label("up"), _latest_kpi("down").label("down"),
-                   n_open.label("n_open")).where(*conds).subquery()
+                   n_open.label("n_open")).where(*conds)
+    # OFFSET 0 keeps PostgreSQL from flattening the subquery into the outer one, where each of the
+    # many references to up/down/n_open below would run its correlated subquery again (10 s, not
+    # 0.1 s, for 10,000 installations)
+    inner = inner.offset(0).subquery()
     up, down, n = inner.c.up, inner.c.down, inner.c.n_open
     worst = case((up.is_(None), down), (down.is_(None), up), (up >= down, up), else_=down)
     condition = case((worst.is_(None), case((n > 0, n * 1.0), else_=None)), else_=worst / inner.c.thr + n)
@@ -164,16 +168,18 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
     The caller has checked the installation is visible."""
     out = []
     for direction in ("up", "down"):
-        rows = s.execute(select(TripProfile.started_at, TripProfile.bin_edges, TripProfile.deviation)
-                         .where(TripProfile.installation_id == installation_id,
-                                TripProfile.direction == direction)
-                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(max_trips)).all()
-        if not rows:
+        mine = (TripProfile.installation_id == installation_id, TripProfile.direction == direction)
+        edges = s.scalar(select(TripProfile.bin_edges).where(*mine)
+                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(1))
+        if edges is None:
             continue
-        edges = rows[0].bin_edges
-        keep = [r for r in reversed(rows) if len(r.bin_edges) == len(edges)]
+        # the edges' length, not the edges: 5,000 JSON arrays fewer to decode
+        rows = s.execute(select(TripProfile.started_at, TripProfile.deviation,
+                                func.json_array_length(TripProfile.bin_edges).label("n_edges")).where(*mine)
+                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(max_trips)).all()
+        keep = [r for r in reversed(rows) if r.n_edges == len(edges)]
         nb = len(edges) - 1
-        d = np.array([[np.nan if x is None else x for x in r.deviation] for r in keep], dtype=float).reshape(-1, nb)
+        d = np.array([r.deviation for r in keep], dtype=float).reshape(-1, nb)  # None -> NaN
         per = max(1, -(-len(keep) // max_columns))
         ncol = -(-len(keep) // per)
         pad = ncol * per - len(keep)
@@ -188,10 +194,12 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
     return out
 
 
-def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[TripKpi]:
-    """The latest ``limit`` KPI rows, oldest first (for the history plot)."""
-    rows = list(s.scalars(select(TripKpi).where(TripKpi.installation_id == installation_id)
-                          .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit)))
+def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[Any]:
+    """The latest ``limit`` KPI rows, oldest first (for the history plot): plain rows with the
+    columns the plot reads, not ORM objects (a tenth of the time for 5,000 rows)."""
+    rows = s.execute(select(TripKpi.direction, TripKpi.started_at, TripKpi.max_abs_deviation, TripKpi.rms_deviation,
+                            TripKpi.max_deviation_height).where(TripKpi.installation_id == installation_id)
+                     .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit)).all()
     rows.reverse()
     return rows
 

@@ -1,0 +1,222 @@
+"""Dashboard server times on PostgreSQL (issue 13): ``python benchmarks/bench_dashboard.py``.
+
+Builds a scratch database with 10,000 installations, 500,000 trips and 1,000,000 KPI rows (100 per
+installation, both directions), open alarms on 1 % of them, and one more installation with 5,000
+trips and their 10,000 friction profiles (34 height bins), all with INSERT ... SELECT
+generate_series. Then times, through the ASGI app in process (server time: request in, response
+out, no network), with a signed-in session:
+
+- the fleet page (first page, a deep page by its keyset cursor, a filtered page), target < 300 ms;
+- the installation page with its 5,000-trip heatmap, target < 500 ms; the heatmap query alone;
+- page weight: HTML as sent (gzip) and raw, plus the static assets a first visit loads;
+- reference, in the same run: the API's JSON ``/api/v1/fleet`` (which ranks at most 1,000
+  installations in Python) and a ``SELECT 1`` round trip.
+
+Median of ``--repeat`` (default 15) after one warm-up request, [min..max]. The scratch database is
+dropped at the end. PostgreSQL: ``$LIFTMON_BENCH_PG_URL`` (default the local server, database test
+for the admin connection).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import os
+import statistics
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from sqlalchemy import create_engine, text  # noqa: E402
+from sqlalchemy.engine import make_url  # noqa: E402
+
+PG_URL = os.environ.get("LIFTMON_BENCH_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+N_INST, TRIPS_PER_INST, HEAT_TRIPS, N_BINS = 10_000, 50, 5_000, 34
+
+SEED_SQL = [
+    "INSERT INTO tenants (id, name, created_at) VALUES (1, 'bench', now())",
+    f"""INSERT INTO installations (tenant_id, name, preset, overrides, twin_version, estimator, alarm_config, bins,
+            created_at, updated_at)
+        SELECT 1, 'lift-' || lpad(g::text, 5, '0'), CASE WHEN g % 3 = 0 THEN 'mid-rise' ELSE 'test-bench' END,
+               '{{}}', '1', '{{}}', '{{"threshold_n": 5.0, "k": 2, "n": 3}}',
+               '{{"z_min": 0.4, "z_max": 2.1, "width_m": 0.05}}', now(), now()
+        FROM generate_series(1, {N_INST}) g""",
+    f"""INSERT INTO trips (tenant_id, installation_id, trip_uid, started_at, load_kg, mode, fmt, sha256, size_bytes,
+            storage_path, n_samples, duration_s, meta, created_at)
+        SELECT 1, i.id, 't' || k, timestamptz '2026-01-01' + k * interval '6 hours' + (i.id % 360) * interval '1 minute',
+               0, 'service', 'parquet', repeat('0', 64), 1, 'x', 3000, 6.0, '{{}}', now()
+        FROM installations i CROSS JOIN generate_series(1, {TRIPS_PER_INST}) k""",
+    """INSERT INTO trip_kpis (tenant_id, installation_id, trip_id, direction, started_at, n_samples, rms_deviation,
+            max_abs_deviation, max_deviation_height, mean_f_estimated, mean_f_twin, mean_f_measured)
+        SELECT 1, t.installation_id, t.id, d.d, t.started_at, 1500, random() * 2,
+               random() * 4 + CASE WHEN t.installation_id % 100 = 0 THEN 8 ELSE 0 END, 0.4 + random() * 1.7,
+               40 + random(), 40, NULL
+        FROM trips t CROSS JOIN (VALUES ('up'), ('down')) AS d(d)""",
+    """INSERT INTO alarms (tenant_id, installation_id, direction, rule, bin_index, height_m, height_lo_m, height_hi_m,
+            deviation_n, status, message, raised_at)
+        SELECT 1, i.id, 'up', 'k_of_n', b, 0.4 + 0.05 * b + 0.025, 0.4 + 0.05 * b, 0.45 + 0.05 * b, 9.0,
+               CASE WHEN b = 17 THEN 'acknowledged' ELSE 'open' END, 'bench alarm', now()
+        FROM installations i CROSS JOIN generate_series(16, 18) b WHERE i.id % 100 = 0""",
+    # the heatmap's installation: 5,000 trips, KPIs and profiles with a band at bins 16-18 (1.2-1.35 m)
+    f"""INSERT INTO installations (tenant_id, name, preset, overrides, twin_version, estimator, alarm_config, bins,
+            created_at, updated_at)
+        VALUES (1, 'heatmap-lift', 'test-bench', '{{}}', '1', '{{}}', '{{"threshold_n": 5.0, "k": 2, "n": 3}}',
+                '{{"z_min": 0.4, "z_max": 2.1, "width_m": 0.05}}', now(), now())""",
+    f"""INSERT INTO trips (tenant_id, installation_id, trip_uid, started_at, load_kg, mode, fmt, sha256, size_bytes,
+            storage_path, n_samples, duration_s, meta, created_at)
+        SELECT 1, (SELECT id FROM installations WHERE name = 'heatmap-lift'), 'h' || k,
+               timestamptz '2025-01-01' + k * interval '2 hours', 0, 'service', 'parquet', repeat('0', 64), 1, 'x',
+               3000, 6.0, '{{}}', now()
+        FROM generate_series(1, {HEAT_TRIPS}) k""",
+    """INSERT INTO trip_kpis (tenant_id, installation_id, trip_id, direction, started_at, n_samples, rms_deviation,
+            max_abs_deviation, max_deviation_height, mean_f_estimated, mean_f_twin, mean_f_measured)
+        SELECT 1, t.installation_id, t.id, d.d, t.started_at, 1500, random() * 2, random() * 6, 1.27, 40, 40, NULL
+        FROM trips t CROSS JOIN (VALUES ('up'), ('down')) AS d(d)
+        WHERE t.installation_id = (SELECT id FROM installations WHERE name = 'heatmap-lift')""",
+    f"""INSERT INTO trip_profiles (tenant_id, installation_id, trip_id, direction, started_at, bin_edges, counts,
+            estimated, twin, deviation, measured, meta)
+        SELECT 1, t.installation_id, t.id, d.d, t.started_at,
+               (SELECT json_agg(round((0.4 + 0.05 * b)::numeric, 2)) FROM generate_series(0, {N_BINS}) b),
+               (SELECT json_agg(40) FROM generate_series(1, {N_BINS}) b),
+               (SELECT json_agg(40) FROM generate_series(1, {N_BINS}) b),
+               (SELECT json_agg(40) FROM generate_series(1, {N_BINS}) b),
+               (SELECT json_agg(round((random() * 2 - 1 + 0 * t.id
+                        + CASE WHEN b BETWEEN 16 AND 18 THEN 6.0 * t.id / {HEAT_TRIPS} ELSE 0 END)::numeric, 3))
+                FROM generate_series(0, {N_BINS - 1}) b),
+               NULL, '{{}}'
+        FROM trips t CROSS JOIN (VALUES ('up'), ('down')) AS d(d)
+        WHERE t.installation_id = (SELECT id FROM installations WHERE name = 'heatmap-lift')""",
+    "ANALYZE",
+]
+
+
+def timed(fn, repeat: int) -> tuple[float, float, float, object]:
+    out = fn()  # warm-up: first-request caches (templates, statements)
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), min(ts), max(ts), out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--keep", action="store_true", help="keep the scratch database (prints its name)")
+    args = ap.parse_args()
+
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*httpx2.*")
+    from fastapi.testclient import TestClient
+
+    from app.db import migrate, session_scope
+    from app.main import create_app
+    from app.services import dashboard
+    from app.services.tenants import Principal, create_key
+    from app.settings import Settings
+
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    name = f"liftmon_bench_dash_{uuid.uuid4().hex[:8]}"
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
+    try:
+        migrate(url)
+        eng = create_engine(url)
+        t0 = time.perf_counter()
+        with eng.begin() as c:
+            for sql in SEED_SQL:
+                c.execute(text(sql))
+        with eng.connect() as c:
+            n_kpi = c.scalar(text("SELECT count(*) FROM trip_kpis"))
+            n_inst = c.scalar(text("SELECT count(*) FROM installations"))
+            n_prof = c.scalar(text("SELECT count(*) FROM trip_profiles"))
+            heat_id = c.scalar(text("SELECT id FROM installations WHERE name = 'heatmap-lift'"))
+        print(f"seeded {n_inst:,} installations, {n_kpi:,} KPI rows, {n_prof:,} profiles in "
+              f"{time.perf_counter() - t0:.1f} s")
+        with tempfile.TemporaryDirectory() as tmp:
+            settings = Settings(data_dir=Path(tmp), database_url=url)
+            app = create_app(settings)
+            with TestClient(app) as client:
+                with session_scope(app.state.liftmon.sessions) as s:
+                    _, key = create_key(s, "bench", "admin")
+                r = client.post("/login", data={"key": key}, follow_redirects=False)
+                assert r.status_code == 303, r.text
+                who = Principal(tenant_id=1, role="admin", key_id="bench")
+                first = client.get("/")
+                import re
+
+                nxt = re.search(r'href="(/\?[^"]*cursor=[^"]+)"', first.text).group(1).replace("&amp;", "&")
+                with app.state.liftmon.sessions() as s:  # a deep page: the cursor after 9,000 installations
+                    _, deep, _ = dashboard.fleet_page(s, who, limit=9000)
+                rows = []
+
+                def page(path, headers=None):
+                    def go():
+                        r = client.get(path, headers=headers or {})
+                        assert r.status_code == 200, (path, r.status_code, r.text[:300])
+                        return r
+                    return go
+
+                def svc(fn):
+                    def go():
+                        with app.state.liftmon.sessions() as s:
+                            return fn(s)
+                    return go
+
+                cases = [
+                    ("fleet page 1 (50 of 10,000, ranked)", page("/"), 0.300),
+                    ("fleet page 2 (by its cursor)", page(nxt), 0.300),
+                    ("fleet page after 9,000 (cursor)", page(f"/?cursor={deep}&start=9001"), 0.300),
+                    ("fleet filtered: open alarms", page("/?alarm=open"), 0.300),
+                    ("fleet filtered: name contains '12'", page("/?name=12"), 0.300),
+                    ("  fleet query alone (service)", svc(lambda s: dashboard.fleet_page(s, who, limit=50)), None),
+                    (f"installation page, heatmap of {HEAT_TRIPS:,} trips", page(f"/installations/{heat_id}"), 0.500),
+                    ("  heatmap query + binning alone", svc(lambda s: dashboard.deviation_heatmap(s, heat_id)), None),
+                    ("reference: API /api/v1/fleet (JSON, 1,000 installations)",
+                     page("/api/v1/fleet", {"X-API-Key": key}), None),
+                    ("reference: SELECT 1 round trip", svc(lambda s: s.execute(text("SELECT 1")).scalar()), None),
+                ]
+                print(f"\n{'case':62s} {'median':>9s} {'[min..max]':>19s}  target")
+                for label, fn, target in cases:
+                    med, lo, hi, out = timed(fn, args.repeat)
+                    verdict = "" if target is None else (f"< {target * 1000:.0f} ms "
+                                                         f"{'PASS' if med < target else 'FAIL'}")
+                    print(f"{label:62s} {med * 1000:7.1f} ms [{lo * 1000:6.1f}..{hi * 1000:6.1f}]  {verdict}")
+                    rows.append((label, out))
+                print("\npage weight (what the browser downloads):")
+                for label, path in [("fleet page HTML", "/"), ("installation page HTML (heatmap inline)",
+                                                                  f"/installations/{heat_id}")]:
+                    r = client.get(path)
+                    sent = int(r.headers.get("content-length", len(r.content)))
+                    print(f"  {label:44s} {len(r.content) / 1024:8.1f} kB raw, {sent / 1024:7.1f} kB sent "
+                          f"({r.headers.get('content-encoding', 'identity')})")
+                total = 0
+                for asset in ("/vendor/plotly.min.js", "/static/app.js", "/static/app.css"):
+                    r = client.get(asset)
+                    sent = len(gzip.compress(r.content)) if r.headers.get("content-encoding") != "gzip" else \
+                        int(r.headers.get("content-length", 0))
+                    total += sent
+                    print(f"  {asset:44s} {len(r.content) / 1024:8.1f} kB raw, {sent / 1024:7.1f} kB sent "
+                          f"(cached a day after the first visit)")
+                print(f"  static assets of a first visit: {total / 1024:.0f} kB")
+        eng.dispose()
+    finally:
+        if not args.keep:
+            with admin.connect() as c:
+                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        else:
+            print("kept database", name)
+        admin.dispose()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

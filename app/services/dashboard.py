@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import and_, case, exists, func, or_, select
+from sqlalchemy import Text, and_, case, cast, exists, func, or_, select, text
 from sqlalchemy.orm import Session
 
 from app.errors import Invalid
@@ -105,6 +105,10 @@ def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: s
             raise Invalid("cursor: not a cursor returned by this page",
                           [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
         q = q.where(or_(mid.c.rank < r, and_(mid.c.rank == r, mid.c.id > i)))
+    if s.get_bind().dialect.name == "postgresql":
+        # the ranking's cost estimate (10,000 correlated seeks) crosses jit_above_cost, and compiling
+        # it costs ~50 ms of a ~100 ms query; ends with the transaction
+        s.execute(text("SET LOCAL jit = off"))
     rows = s.execute(q.order_by(mid.c.rank.desc(), mid.c.id).limit(limit + 1)).all()
     nxt = encode_cursor(repr(float(rows[limit - 1].rank)), rows[limit - 1].id) if len(rows) > limit else None
     total = s.scalar(select(func.count()).select_from(Installation).where(*conds))
@@ -173,13 +177,20 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(1))
         if edges is None:
             continue
-        # the edges' length, not the edges: 5,000 JSON arrays fewer to decode
-        rows = s.execute(select(TripProfile.started_at, TripProfile.deviation,
-                                func.json_array_length(TripProfile.bin_edges).label("n_edges")).where(*mine)
-                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(max_trips)).all()
+        # Core rows (no ORM), the edges' length rather than the edges, and the deviations as JSON
+        # text decoded in one call: 0.15 s instead of 1.2 s for 5,000 trips per direction
+        rows = s.connection().execute(
+            select(TripProfile.started_at, cast(TripProfile.deviation, Text).label("dev"),
+                   func.json_array_length(TripProfile.bin_edges).label("n_edges")).where(*mine)
+            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(max_trips)).all()
         keep = [r for r in reversed(rows) if r.n_edges == len(edges)]
         nb = len(edges) - 1
-        d = np.array([r.deviation for r in keep], dtype=float).reshape(-1, nb)  # None -> NaN
+        flat = ",".join(r.dev for r in keep).replace("[", "").replace("]", "").replace("null", "nan")
+        d = np.fromstring(flat, dtype=float, sep=",")  # numpy's C parser: 4x json.loads here
+        if d.size != len(keep) * nb:
+            raise ValueError(f"installation {installation_id}: a {direction} profile's deviation does not "
+                             f"have one value per height bin ({nb})")
+        d = d.reshape(-1, nb)
         per = max(1, -(-len(keep) // max_columns))
         ncol = -(-len(keep) // per)
         pad = ncol * per - len(keep)
@@ -197,7 +208,7 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
 def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[Any]:
     """The latest ``limit`` KPI rows, oldest first (for the history plot): plain rows with the
     columns the plot reads, not ORM objects (a tenth of the time for 5,000 rows)."""
-    rows = s.execute(select(TripKpi.direction, TripKpi.started_at, TripKpi.max_abs_deviation, TripKpi.rms_deviation,
+    rows = s.connection().execute(select(TripKpi.direction, TripKpi.started_at, TripKpi.max_abs_deviation, TripKpi.rms_deviation,
                             TripKpi.max_deviation_height).where(TripKpi.installation_id == installation_id)
                      .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit)).all()
     rows.reverse()

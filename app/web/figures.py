@@ -30,9 +30,10 @@ def _iso(t) -> str:
 
 
 def _layout(**kw) -> dict[str, Any]:
-    base = {"font": FONT, "margin": {"l": 70, "r": 30, "t": 50, "b": 60}, "paper_bgcolor": "#ffffff",
+    base = {"font": FONT, "margin": {"l": 70, "r": 30, "t": 50, "b": 40}, "paper_bgcolor": "#ffffff",
             "plot_bgcolor": "#ffffff", "hovermode": "closest",
-            "legend": {"orientation": "h", "y": -0.18, "x": 0}}
+            # the legend below the axis titles, never over them
+            "legend": {"orientation": "h", "x": 0, "y": 0, "yref": "container", "yanchor": "bottom"}}
     base.update(kw)
     return base
 
@@ -65,13 +66,22 @@ def history(rows, threshold_n: float | None, title: str) -> dict[str, Any]:
                        "line": {"color": "#b3261e", "width": 1.5, "dash": "dash"}})
         data.append({"type": "scatter", "mode": "lines", "name": f"alarm threshold {threshold_n:g} N",
                      "x": [None], "y": [None], "line": {"color": "#b3261e", "dash": "dash"}, "hoverinfo": "skip"})
-    return {"data": data, "layout": _layout(title={"text": title}, shapes=shapes,
+    return {"data": data, "layout": _layout(title={"text": title}, shapes=shapes, height=420,
+                                            margin={"l": 70, "r": 30, "t": 50, "b": 90},
                                             xaxis=_axis("trip start (your local time)", type="date"),
                                             yaxis=_axis("deviation (N)", rangemode="tozero"))}
 
 
+#: blue (less friction than the twin predicts) - white - red (more)
+DIVERGING = [[0.0, "#2166ac"], [0.25, "#67a9cf"], [0.5, "#f7f7f7"], [0.75, "#ef8a62"], [1.0, "#b2182b"]]
+#: friction opposes the motion: negative going up, positive going down (along z). The heatmap shows
+#: the deviation signed so that positive is *more* friction than the twin predicts, in both directions.
+EXCESS_SIGN = {"up": -1.0, "down": 1.0}
+
+
 def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
-    """Deviation by height (y) and trip time (x), one panel per direction; rail joints marked."""
+    """Deviation by height (y) and trip time (x), one panel per direction, as excess friction
+    (|estimated| - |twin|: the deviation with the sign of the motion); rail joints marked."""
     joints = list(joints)
     n = len(maps)
     data, shapes, annotations, layout = [], [], [], {}
@@ -86,14 +96,15 @@ def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
     for k, m in enumerate(maps):
         ax = "" if k == 0 else str(k + 1)
         top = 1 - k * (h + gap)
-        z = [[None if not math.isfinite(v) else round(float(v), 3) for v in row] for row in m.z]
+        sign = EXCESS_SIGN.get(m.direction, 1.0)
+        z = [[None if not math.isfinite(v) else round(sign * float(v), 3) for v in row] for row in m.z]
         what = "trip" if m.trips_per_column == 1 else f"mean of {m.trips_per_column} trips from"
         data.append({"type": "heatmap", "name": f"{m.direction}: deviation", "x": [_iso(t) for t in m.times],
                      "y": m.centres, "z": z, "xaxis": f"x{ax}", "yaxis": f"y{ax}", "meta": {"utc": True},
-                     "colorscale": "RdBu", "reversescale": True, "zmid": 0, "zmin": -vmax, "zmax": vmax,
+                     "colorscale": DIVERGING, "zmid": 0, "zmin": -vmax, "zmax": vmax,
                      "showscale": k == 0, "hoverongaps": False,
-                     "colorbar": {"title": {"text": "deviation (N)", "side": "right"}, "len": 0.9, "x": 1.02},
-                     "hovertemplate": f"{what} %{{x}}<br>height %{{y:.2f}} m<br>deviation %{{z:.2f}} N"})
+                     "colorbar": {"title": {"text": "excess friction (N)", "side": "right"}, "len": 0.9, "x": 1.02},
+                     "hovertemplate": f"{what} %{{x}}<br>height %{{y:.2f}} m<br>excess friction %{{z:.2f}} N"})
         layout[f"xaxis{ax}"] = _axis("trip start (your local time)" if k == n - 1 else "", type="date",
                                      anchor=f"y{ax}", showgrid=False)
         layout[f"yaxis{ax}"] = _axis(f"{m.direction}: height (m)", domain=[max(0.0, top - h), top],

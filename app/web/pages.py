@@ -77,15 +77,22 @@ def alarm_ranges(alarms) -> list[dict[str, Any]]:
     misaligned joint bends the rail over +-the bracket span, so it raises several neighbouring
     bins): the run's span, its peak (the bin of largest |deviation|) and whether any is still open."""
     runs: list[dict[str, Any]] = []
-    for a in sorted(alarms, key=lambda a: (a.direction != "up", a.bin_index)):
+    rank = {"open": 0, "acknowledged": 1, "resolved": 2}
+    for a in sorted(alarms, key=lambda a: (a.status == "resolved", a.direction != "up", a.bin_index)):
         r = runs[-1] if runs else None
-        if r is None or r["direction"] != a.direction or a.bin_index > r["last_bin"] + 1:
+        if (r is None or r["direction"] != a.direction or a.bin_index > r["last_bin"] + 1
+                or (r["status"] == "resolved") != (a.status == "resolved")):
             r = {"direction": a.direction, "lo": a.height_lo_m, "hi": a.height_hi_m, "n": 0, "open": False,
-                 "peak": a.height_m, "peak_dev": abs(a.deviation_n), "last_bin": a.bin_index, "messages": []}
+                 "peak": a.height_m, "peak_dev": abs(a.deviation_n), "last_bin": a.bin_index, "messages": [],
+                 "ids": [], "status": a.status, "raised_at": a.raised_at}
             runs.append(r)
         r["hi"], r["last_bin"], r["n"] = a.height_hi_m, a.bin_index, r["n"] + 1
         r["open"] |= a.status == "open"
+        r["ids"].append(a.id)
         r["messages"].append(a.message)
+        if rank[a.status] < rank[r["status"]]:
+            r["status"] = a.status
+        r["raised_at"] = min(r["raised_at"], a.raised_at)
         if abs(a.deviation_n) > r["peak_dev"]:
             r["peak"], r["peak_dev"] = a.height_m, abs(a.deviation_n)
     return runs
@@ -309,7 +316,8 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         figs["history"] = figures.history(kpis, thr, "KPI history: friction deviation per trip")
     if maps:
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
-    return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "recent": recent, "joints": joints,
+    return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
+            "recent": recent, "joints": joints,
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
 
 
@@ -455,8 +463,8 @@ async def alarms_bulk(request: Request):
     action = _one(form, "action")
     if action not in ("acknowledge", "resolve"):
         raise Invalid("choose acknowledge or resolve")
-    try:
-        ids = sorted({int(x) for x in form.get("alarm", [])})
+    try:  # a box may stand for a run of adjacent bins: "12,13,14"
+        ids = sorted({int(x) for v in form.get("alarm", []) for x in v.split(",") if x.strip()})
     except ValueError:
         raise Invalid("alarm ids must be numbers") from None
     if not ids:
@@ -465,6 +473,9 @@ async def alarms_bulk(request: Request):
     def apply():
         with _db(request) as s:
             for i in ids:
+                a = alarm_service.get(s, ws.principal, i)
+                if action == "acknowledge" and a.status == "acknowledged" and len(ids) > 1:
+                    continue  # part of a run some of whose bins were acknowledged already
                 alarm_service.transition(s, ws.principal, i, action)
             s.commit()
 
@@ -547,14 +558,21 @@ async def study_page(request: Request, name: str):
 
 
 def _study_figures(results: dict) -> dict[str, Any]:
+    """Figure 6 as heatmaps: the cabin-friction RMSE (N), the PBH condition number (log10) and the
+    covariance view (largest growth of an unknown input's variance over the trips)."""
     def rmse(r):
         u = "f_fric_c" if "f_fric_c" in r.get("rmse", {}) else ("tau" if "tau" in r.get("rmse", {}) else None)
-        return r["rmse_relative"].get(u) if u else None
+        return r["rmse"].get(u) if u else None
 
-    def info(r):
-        vals = list((r.get("covariance_information") or {}).values())
+    def pbh(r):
+        c = r.get("pbh_cond")
+        return math.log10(c) if c and c > 0 and math.isfinite(c) else None
+
+    def growth(r):
+        vals = list((r.get("covariance_growth") or {}).values())
         return max(vals) if vals else None
 
     return {"rmse": figures.study_heatmap(results, "Cabin friction RMSE (Figure 6)", rmse, "N"),
-            "pbh": figures.study_heatmap(results, "Observability: PBH condition number", lambda r: r.get("pbh_cond"), "cond"),
-            "cov": figures.study_heatmap(results, "Covariance view: max information growth", info, "ratio")}
+            "pbh": figures.study_heatmap(results, "Observability: PBH condition number (log10)", pbh, "log10"),
+            "cov": figures.study_heatmap(results, "Covariance view: largest variance growth of an unknown input",
+                                         growth, "ratio")}

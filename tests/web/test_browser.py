@@ -252,3 +252,16 @@ def test_tablet_width_keeps_the_page_usable(new_page, demo):
     w.page.keyboard.press("Tab")
     assert w.page.evaluate("() => document.activeElement.className") == "skip"
     w.clean()
+
+
+def test_study_page_renders_results_json(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(demo.url + "/study/demo")
+    [rmse] = plot_data(w.page, "plot-rmse")
+    assert rmse["type"] == "heatmap" and rmse["x"] == ["y5", "y6"] and rmse["y"] == ["x1", "x5np"]
+    assert rmse["z"] == [[2.0, 9.0], [None, 1.5]]  # the excluded pair is an empty cell
+    [pbh] = plot_data(w.page, "plot-pbh")
+    assert pbh["z"][0] == pytest.approx([np.log10(12.0), np.log10(30.0)])
+    assert "x5np (abefg) with y6" in w.page.inner_text(".recs")
+    assert "yes" in w.page.inner_text("#findings")
+    w.clean()

@@ -449,7 +449,11 @@ async def alarms_page(request: Request, status: str = "open"):
             return rows, names
 
     rows, names = await run_in_threadpool(load)
-    return render(request, "alarms.html", ws, alarms=rows, names=names, status_filter=status,
+    by_inst: dict[int, list[Alarm]] = {}
+    for a in rows:  # newest first: installations in the order of their latest alarm
+        by_inst.setdefault(a.installation_id, []).append(a)
+    runs = [dict(r, installation_id=iid) for iid, alarms in by_inst.items() for r in alarm_ranges(alarms)]
+    return render(request, "alarms.html", ws, alarms=rows, runs=runs, names=names, status_filter=status,
                   done=request.query_params.get("done"))
 
 

@@ -181,8 +181,11 @@ def test_a_viewer_cannot_acknowledge_an_alarm(new_page, demo):
 def test_an_admin_acknowledges_in_bulk_and_needs_the_csrf_token(new_page, demo):
     w = new_page("a_admin")
     w.page.goto(demo.url + "/alarms?status=open")
-    n_open = len(w.page.query_selector_all("input.pick"))
-    assert n_open >= 1
+    boxes = [b.get_attribute("value") for b in w.page.query_selector_all("input.pick")]
+    assert len(boxes) == 2  # bench-joint's two runs (up and down) of adjacent bins in alarm
+    n_open = sum(len(v.split(",")) for v in boxes)  # each box stands for the bins of its run
+    with demo.api("a_admin") as c:
+        assert n_open == len(c.get("/api/v1/alarms", params={"status": "open"}).json())
     csrf = w.page.get_attribute("input[name=csrf]", "value")
     first = w.page.get_attribute("input.pick", "value")
     r = w.page.request.post(demo.url + "/alarms/bulk", form={"alarm": first, "action": "acknowledge"})
@@ -193,8 +196,9 @@ def test_an_admin_acknowledges_in_bulk_and_needs_the_csrf_token(new_page, demo):
     w.page.check("#select-all")
     w.page.click("button[value=acknowledge]")
     assert f"{n_open} alarm(s) acknowledged" in w.page.inner_text(".notice")
-    w.page.goto(demo.url + "/alarms?status=acknowledged")
-    assert len(w.page.query_selector_all("#alarm-table tbody tr")) >= n_open
+    with demo.api("a_admin") as c:
+        assert len(c.get("/api/v1/alarms", params={"status": "acknowledged"}).json()) == n_open
+        assert c.get("/api/v1/alarms", params={"status": "open"}).json() == []
     w.page.goto(demo.url + "/")
     assert "(ack)" in w.page.inner_text("#fleet tbody tr:first-child")
     w.clean()

@@ -61,7 +61,8 @@ def export_trip_profiles(installation_id: Id, trip_id: Id, s: SessionDep, who: V
 
 
 @router.get("/installations/{installation_id}/trips/{trip_id}/raw", response_class=FileResponse,
-            responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+            responses={200: {"content": {t: {"schema": {"type": "string", "format": "binary"}} for t in (
+                "application/vnd.apache.parquet", "text/csv", "application/json", "application/octet-stream")}}})
 def export_raw_trip(installation_id: Id, trip_id: Id, s: SessionDep, state: StateDep, who: Viewer):
     """The trip log exactly as uploaded (Parquet, CSV or JSON)."""
     trip, path = exports.raw_trip(s, who, installation_id, trip_id, state.settings.data_dir)

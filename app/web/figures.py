@@ -97,7 +97,8 @@ def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
         ax = "" if k == 0 else str(k + 1)
         top = 1 - k * (h + gap)
         sign = EXCESS_SIGN.get(m.direction, 1.0)
-        z = [[None if not math.isfinite(v) else round(sign * float(v), 3) for v in row] for row in m.z]
+        zz = np.round(sign * m.z, 3)
+        z = np.where(np.isfinite(zz), zz, None).tolist()  # NaN -> null: an empty cell
         what = "trip" if m.trips_per_column == 1 else f"mean of {m.trips_per_column} trips from"
         data.append({"type": "heatmap", "name": f"{m.direction}: deviation", "x": [_iso(t) for t in m.times],
                      "y": m.centres, "z": z, "xaxis": f"x{ax}", "yaxis": f"y{ax}", "meta": {"utc": True},
@@ -192,8 +193,10 @@ def trip_signals(detail: dict) -> dict[str, Any]:
     return {"data": data, "layout": lay}
 
 
-def study_heatmap(results: dict, title: str, value, unit: str) -> dict[str, Any]:
-    """A Figure 6 heatmap of a selection study: models (y) by sensor sets (x)."""
+def study_heatmap(results: dict, title: str, value, unit: str, saturate_above: float | None = None) -> dict[str, Any]:
+    """A Figure 6 heatmap of a selection study: models (y) by sensor sets (x). With
+    ``saturate_above`` (a percentile), the colours stop there so that a few failed pairs (hundreds of
+    N) do not wash out the differences between the good ones (the hover keeps the true value)."""
     from liftcore.estimation.family import CATALOGUE
     from liftcore.physics.sensors import SENSOR_SETS
 
@@ -210,8 +213,20 @@ def study_heatmap(results: dict, title: str, value, unit: str) -> dict[str, Any]
             tr.append("excluded" if not r or r.get("verdict") == "excluded" else r.get("verdict", ""))
         z.append(zr)
         text.append(tr)
+    scale: dict[str, Any] = {}
+    finite = [v for row in z for v in row if v is not None]
+    if saturate_above is not None and finite:
+        top = float(np.percentile(finite, saturate_above))
+        if top < max(finite):
+            scale = {"zmin": min(finite), "zmax": top}
+            unit_title = f"{unit} (≥ {top:.3g}: darkest)"
+        else:
+            unit_title = unit
+    else:
+        unit_title = unit
     data = [{"type": "heatmap", "x": sensors, "y": models, "z": z, "text": text, "colorscale": "Viridis",
-             "reversescale": True, "colorbar": {"title": {"text": unit}}, "name": title, "hoverongaps": False,
+             "reversescale": True, "colorbar": {"title": {"text": unit_title}}, "name": title, "hoverongaps": False,
+             **scale,
              "hovertemplate": "%{y} with %{x}: %{z:.3g} " + unit + "<br>%{text}<extra></extra>"}]
     return {"data": data, "layout": _layout(title={"text": title}, height=120 + 28 * len(models),
                                             xaxis=_axis("sensor set", type="category"),

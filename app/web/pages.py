@@ -576,7 +576,7 @@ def _study_figures(results: dict) -> dict[str, Any]:
         vals = list((r.get("covariance_growth") or {}).values())
         return max(vals) if vals else None
 
-    return {"rmse": figures.study_heatmap(results, "Cabin friction RMSE (Figure 6)", rmse, "N"),
+    return {"rmse": figures.study_heatmap(results, "Cabin friction RMSE (Figure 6)", rmse, "N", saturate_above=80),
             "pbh": figures.study_heatmap(results, "Observability: PBH condition number (log10)", pbh, "log10"),
             "cov": figures.study_heatmap(results, "Covariance view: largest variance growth of an unknown input",
                                          growth, "ratio")}

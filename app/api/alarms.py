@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from app import schemas
 from app.api.common import Id, Limit
 from app.api.deps import Operator, SessionDep, Viewer
-from app.services import alarms, audit
+from app.services import alarms
 
 router = APIRouter(tags=["alarms"])
 
@@ -25,7 +25,6 @@ def list_alarms(s: SessionDep, who: Viewer, installation_id: Annotated[int | Non
 def acknowledge_alarm(alarm_id: Id, s: SessionDep, who: Operator):
     """Acknowledge an open alarm (operator or admin)."""
     a = alarms.transition(s, who, alarm_id, "acknowledge")
-    audit.record(s, who, "acknowledge", "alarm", a.id, {"status": a.status})
     s.commit()
     return schemas.AlarmPublic.model_validate(a)
 
@@ -34,7 +33,6 @@ def acknowledge_alarm(alarm_id: Id, s: SessionDep, who: Operator):
 def resolve_alarm(alarm_id: Id, s: SessionDep, who: Operator):
     """Resolve an alarm (operator or admin)."""
     a = alarms.transition(s, who, alarm_id, "resolve")
-    audit.record(s, who, "resolve", "alarm", a.id, {"status": a.status})
     s.commit()
     return schemas.AlarmPublic.model_validate(a)
 

@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from app.errors import Invalid, NotFound
 from app.models import Alarm, Installation, Trip, TripProfile, utcnow
 from app import schemas
-from app.services import baselines, installations, notifications
+from app.services import audit, baselines, installations, notifications
 from app.services.tenants import Principal
 from liftcore import baseline as lb
 from liftcore import kpi
@@ -342,5 +342,6 @@ def transition(s: Session, who: Principal, alarm_id: int, action: str) -> Alarm:
         notifications.emit_alarm(s, a, "resolved")
     else:  # pragma: no cover - routes only pass the two
         raise Invalid(f"unknown alarm action {action!r}")
+    audit.record(s, who, action, "alarm", a.id, {"status": a.status})  # the API's and the dashboard's alike
     s.flush()
     return a

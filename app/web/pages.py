@@ -51,7 +51,7 @@ templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
        "font-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
 PAGE_SIZES = (25, 50, 100)
-VIEW_ROLES = ("viewer", "admin")
+VIEW_ROLES = ("viewer", "operator", "admin")
 
 
 def _fmt_n(v: float | None, digits: int = 1) -> str:
@@ -463,7 +463,7 @@ async def alarms_bulk(request: Request):
     ws = await web_session(request)
     form = await _form(request)
     check_csrf(request, ws, _one(form, "csrf"))
-    _need(ws, ("admin",))
+    _need(ws, ("admin", "operator"))
     action = _one(form, "action")
     if action not in ("acknowledge", "resolve"):
         raise Invalid("choose acknowledge or resolve")

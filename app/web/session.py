@@ -255,6 +255,6 @@ async def key_or_session_viewer(request: Request) -> Principal:
             raise Unauthorized("missing API key: send 'X-API-Key: <key>' or 'Authorization: Bearer <key>', "
                                "or sign in to the dashboard")
         who = ws.principal
-    if who.role not in ("viewer", "admin"):
+    if who.role not in ("viewer", "operator", "admin"):
         raise Forbidden(f"this needs a key with role viewer or admin; yours is {who.role}")
     return who

@@ -246,7 +246,7 @@ async def key_or_session_viewer(request: Request) -> Principal:
 
         bearer = HTTPAuthorizationCredentials(scheme=scheme, credentials=cred)
     if key or bearer:
-        who = await get_principal(request.app.state.liftmon, key, bearer)
+        who = await get_principal(request, request.app.state.liftmon, key, bearer)
     else:
         ws = await current_session(request)
         if ws is None:

@@ -21,11 +21,12 @@ RUN apt-get update \
 
 WORKDIR /srv/liftmon
 # dependencies first (a layer that changes only with pyproject.toml)
-COPY pyproject.toml README.md alembic.ini ./
+COPY pyproject.toml README.md ./
 COPY liftcore liftcore
 COPY app app
-COPY migrations migrations
-# editable: app.db finds migrations/ next to app/ (until the migrations ship inside the package)
+COPY frontend frontend
+# editable: the dashboard's templates and assets are read from frontend/ beside app/ (the migrations
+# ship inside the package, app/migrations, so a wheel install can migrate)
 RUN pip install -e '.[service]' \
     && useradd --system --uid 10001 --home-dir /srv/liftmon liftmon \
     && mkdir -p /data "$LIFTMON_CACHE_DIR" \

@@ -54,6 +54,7 @@ services:
     command: ["liftmon", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0"]
     ports:
       - "8000:8000"
+    stop_grace_period: 35s  # serve drains requests within LIFTMON_SHUTDOWN_TIMEOUT_S (30 s)
     restart: unless-stopped
     depends_on:
       migrate:
@@ -70,7 +71,8 @@ services:
     <<: *liftmon
     command: ["liftmon", "worker"]
     restart: unless-stopped
-    stop_signal: SIGINT  # huey finishes the running job, then exits
+    stop_signal: SIGTERM  # the worker finishes or hands back its running job, then exits
+    stop_grace_period: 35s  # LIFTMON_SHUTDOWN_TIMEOUT_S (30 s) plus margin, before Docker kills
     deploy:
       replicas: 2
     depends_on:

@@ -17,7 +17,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.settings import Settings
 
 ROOT = Path(__file__).resolve().parent.parent
-MIGRATIONS_DIR = ROOT / "migrations"
+# Shipped inside the package (package data), so an installed wheel can migrate its database.
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 
 
 def make_engine(settings: Settings, url: str | None = None) -> Engine:

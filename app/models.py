@@ -1,5 +1,5 @@
 """Database models (SQLAlchemy 2). Every row below ``tenants`` carries ``tenant_id`` so every query can
-be scoped by it; the migrations in ``migrations/`` create exactly these tables (``alembic check``)."""
+be scoped by it; the migrations in ``app/migrations/`` create exactly these tables (``alembic check``)."""
 
 from __future__ import annotations
 

@@ -74,7 +74,8 @@ def private_client(settings):
 
 def _alarm(s, inst_id: int, height: float = 1.25) -> Alarm:
     inst = s.get(Installation, inst_id)
-    a = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, direction="up", rule="k_of_n", bin_index=3,
+    a = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, direction="up", rule="k_of_n",
+              bin_index=int(round(height / 0.05)),  # one unresolved alarm per bin (a unique index)
               height_m=height, height_lo_m=height - 0.05, height_hi_m=height + 0.05, deviation_n=12.0,
               status="open", message="test alarm")
     s.add(a)

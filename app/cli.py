@@ -109,6 +109,13 @@ def cmd_keys_revoke(args: argparse.Namespace) -> int:
 
 # -- migrate ----------------------------------------------------------------------------------------------
 
+def cmd_reingest(args: argparse.Namespace) -> int:
+    from app.jobs.reconciler import cmd_reingest as reingest
+
+    _export_env(args)
+    return reingest(args)
+
+
 def cmd_migrate(args: argparse.Namespace) -> int:
     from app.db import migrate
 
@@ -280,9 +287,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     _service_options(kr)
     kr.set_defaults(func=_needs_service(cmd_keys_revoke))
 
-    from app.jobs.reconciler import register_commands
-
-    register_commands(sub)  # reingest
+    ri = sub.add_parser("reingest", help="re-ingest raw trip files the orphan sweep moved to the quarantine folder "
+                                          "(e.g. after a database restore): trips, jobs, dispatch")
+    ri.add_argument("--no-dispatch", action="store_true", help="insert the jobs, leave dispatching to the reconciler")
+    _service_options(ri)
+    ri.set_defaults(func=_needs_service(cmd_reingest))
 
     m = sub.add_parser("migrate", help="bring the database schema up to date (alembic upgrade)")
     m.add_argument("--revision", default="head", help="alembic revision to upgrade to")

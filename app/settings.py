@@ -78,6 +78,9 @@ class Settings(BaseSettings):
                                        "attempt (at most 16x).")
     auth_failures_per_minute: int = Field(30, ge=1, description="Failed key lookups one client address may make "
                                           "per minute before it gets 429.")
+    session_secret: SecretStr | None = Field(None, description="Key that signs the dashboard's session cookies "
+                                             "(the same on every API process); default: a random one kept "
+                                             "in <data_dir>/session.key.")
     metrics_token: SecretStr | None = Field(None, description="Bearer token for /metrics with every tenant's "
                                             "figures (for the operator's Prometheus); without it /metrics "
                                             "needs a tenant admin key and shows that tenant's jobs only.")

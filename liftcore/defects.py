@@ -33,7 +33,7 @@ import numpy as np
 from liftcore import kpi
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
-from liftcore.physics.rails import JointMisalignment
+from liftcore.physics.rails import JointMisalignment, RailSet
 from liftcore.physics.twin import TwinResult
 
 TEMPLATE_MM = 1.0  # size of the template fault (small: the response is linear there)
@@ -56,11 +56,20 @@ def rail_layout(params: LiftParams) -> kpi.RailLayout:
 
 
 def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) -> np.ndarray:
-    """The twin's cabin friction with ``faults`` added to its rails, minus the healthy run's (per sample)."""
-    rails = dataclasses.replace(healthy.rails, faults=tuple(healthy.rails.faults) + tuple(faults))
-    run = _twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, float(healthy.state("z_c")[0]),
-                    load_kg=healthy.load_kg, load_offset=healthy.load_offset, rails=rails)
-    return run.outputs["f_fric_cabin"] - healthy.outputs["f_fric_cabin"]
+    """The twin's cabin friction with ``faults`` added to its rails, minus the healthy run's (per sample).
+
+    A twin that cannot be re-run with faults (an installation's own FMU: ``rails`` is None) is stood
+    in for by the native twin of the same parameters, on both sides of the difference, so the
+    response is the native model's and never a difference between two models."""
+    base = healthy
+    start = float(healthy.state("z_c")[0]) if healthy.rails is not None else float(healthy.outputs["z_cabin"][0])
+    if healthy.rails is None:
+        base = _twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, start, load_kg=healthy.load_kg,
+                         load_offset=healthy.load_offset, rails=RailSet.for_lift(healthy.params))
+    rails = dataclasses.replace(base.rails, faults=tuple(base.rails.faults) + tuple(faults))
+    run = _twin.run(base.params, base.w_ref, base.rate_hz, start,
+                    load_kg=base.load_kg, load_offset=base.load_offset, rails=rails)
+    return run.outputs["f_fric_cabin"] - base.outputs["f_fric_cabin"]
 
 
 def _on_rail(params: LiftParams, h: float) -> float:

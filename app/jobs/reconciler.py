@@ -264,25 +264,3 @@ def cmd_reingest(args) -> int:
     print(f"reingest: {counts['reingested']} trip(s) re-ingested, {counts['already_stored']} already stored, "
           f"{counts['kept']} kept in {settings.quarantine_dir} (see the log for why)")
     return 1 if counts["kept"] else 0
-
-
-def register_commands(sub) -> None:
-    """Add ``reingest`` to a ``liftmon`` sub-parser set (wired in :mod:`app.cli`)."""
-    p = sub.add_parser("reingest", help="re-ingest raw trip files the orphan sweep moved to the quarantine folder "
-                                        "(e.g. after a database restore): trips, jobs, dispatch")
-    p.add_argument("--data-dir", help="data directory (default: $LIFTMON_DATA_DIR or ./data)")
-    p.add_argument("--database-url", help="SQLAlchemy URL (default: $LIFTMON_DATABASE_URL or SQLite in the data dir)")
-    p.add_argument("--redis-url", help="dispatch through Redis (default: $LIFTMON_REDIS_URL, else SqliteHuey)")
-    p.add_argument("--no-dispatch", action="store_true", help="insert the jobs, leave dispatching to the reconciler")
-    p.set_defaults(func=cmd_reingest)
-
-
-if __name__ == "__main__":  # `python -m app.jobs.reconciler reingest ...` until app.cli wires it
-    import argparse
-    import sys
-
-    logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="liftmon")
-    register_commands(parser.add_subparsers(dest="command", required=True))
-    ns = parser.parse_args()
-    sys.exit(ns.func(ns))

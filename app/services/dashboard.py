@@ -172,7 +172,9 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
     The caller has checked the installation is visible."""
     out = []
     for direction in ("up", "down"):
-        mine = (TripProfile.installation_id == installation_id, TripProfile.direction == direction)
+        # on rail height: a rail defect is a band at its own height (not at its shoe levels' car heights)
+        mine = (TripProfile.installation_id == installation_id, TripProfile.direction == direction,
+                TripProfile.height_basis == "rail")
         edges = s.scalar(select(TripProfile.bin_edges).where(*mine)
                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(1))
         if edges is None:

@@ -25,16 +25,16 @@ FORMATS = {"csv": "text/csv; charset=utf-8", "parquet": "application/vnd.apache.
 
 KPI_COLUMNS = ("trip_id", "trip_uid", "direction", "started_at", "n_samples", "rms_deviation", "max_abs_deviation",
                "max_deviation_height", "mean_f_estimated", "mean_f_twin", "mean_f_measured")
-PROFILE_COLUMNS = ("trip_id", "trip_uid", "direction", "started_at", "bin_lo_m", "bin_hi_m", "height_m", "count",
-                   "estimated_n", "twin_n", "deviation_n", "measured_n")
+PROFILE_COLUMNS = ("trip_id", "trip_uid", "direction", "height_basis", "started_at", "bin_lo_m", "bin_hi_m",
+                   "height_m", "count", "estimated_n", "twin_n", "deviation_n", "measured_n")
 _TS = pa.timestamp("us", tz="UTC")
 KPI_SCHEMA = pa.schema([("trip_id", pa.int64()), ("trip_uid", pa.string()), ("direction", pa.string()),
                         ("started_at", _TS), ("n_samples", pa.int64())]
                        + [(c, pa.float64()) for c in KPI_COLUMNS[5:]])
 PROFILE_SCHEMA = pa.schema([("trip_id", pa.int64()), ("trip_uid", pa.string()), ("direction", pa.string()),
-                            ("started_at", _TS), ("bin_lo_m", pa.float64()), ("bin_hi_m", pa.float64()),
-                            ("height_m", pa.float64()), ("count", pa.int64())]
-                           + [(c, pa.float64()) for c in PROFILE_COLUMNS[8:]])
+                            ("height_basis", pa.string()), ("started_at", _TS), ("bin_lo_m", pa.float64()),
+                            ("bin_hi_m", pa.float64()), ("height_m", pa.float64()), ("count", pa.int64())]
+                           + [(c, pa.float64()) for c in PROFILE_COLUMNS[9:]])
 
 
 def check_format(fmt: str) -> str:
@@ -83,16 +83,18 @@ def profile_table(s: Session, who: Principal, installation_id: int, *, trip_id: 
         e = p.bin_edges
         nb = len(e) - 1
         meas = p.measured or [None] * nb
+        none = [None] * nb  # a rail-height row has only the deviation (estimated and twin are on car height)
         cols["trip_id"] += [p.trip_id] * nb
         cols["trip_uid"] += [uid] * nb
         cols["direction"] += [p.direction] * nb
+        cols["height_basis"] += [p.height_basis] * nb
         cols["started_at"] += [p.started_at] * nb
         cols["bin_lo_m"] += e[:-1]
         cols["bin_hi_m"] += e[1:]
         cols["height_m"] += [0.5 * (a + b) for a, b in zip(e[:-1], e[1:])]
         cols["count"] += list(p.counts)
-        cols["estimated_n"] += list(p.estimated)
-        cols["twin_n"] += list(p.twin)
+        cols["estimated_n"] += list(p.estimated) if p.estimated is not None else none
+        cols["twin_n"] += list(p.twin) if p.twin is not None else none
         cols["deviation_n"] += list(p.deviation)
         cols["measured_n"] += list(meas)
     return pa.table(cols, schema=PROFILE_SCHEMA)

@@ -403,12 +403,13 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
 
     inst, trip, d = await run_in_threadpool(load)
     figs = {}
-    if d["profiles"]:
-        figs["friction"] = figures.trip_friction(d["profiles"], _joints(inst),
+    car = [p for p in d["profiles"] if p.height_basis == "car"]  # Figure 7 is friction on the car's height
+    if car:
+        figs["friction"] = figures.trip_friction(car, _joints(inst),
                                                  f"Cabin friction vs height: trip {trip.trip_uid}")
-    has_commissioning = any(p.measured is not None for p in d["profiles"])
+    has_commissioning = any(p.measured is not None for p in car)
     return render(request, "trip.html", ws, inst=inst, trip=trip, job=d["job"], kpis=d["kpis"],
-                  profiles=d["profiles"], figs=figs, has_commissioning=has_commissioning)
+                  profiles=car, figs=figs, has_commissioning=has_commissioning)
 
 
 @json_router.get("/installations/{installation_id}/trips/{trip_id}/status.json")

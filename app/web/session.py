@@ -47,10 +47,11 @@ class CsrfFailed(Forbidden):
     pass
 
 
-def load_secret(data_dir: Path) -> bytes:
-    env = os.environ.get("LIFTMON_SESSION_SECRET")
-    if env:
-        return hashlib.sha256(env.encode()).digest()
+def load_secret(data_dir: Path, configured: str | None = None) -> bytes:
+    """The session-signing key: ``LIFTMON_SESSION_SECRET`` (Settings.session_secret) when set, else a
+    random one created once in the data directory."""
+    if configured:
+        return hashlib.sha256(configured.encode()).digest()
     path = data_dir / "session.key"
     try:
         return bytes.fromhex(path.read_text().strip())
@@ -134,7 +135,8 @@ def sessions_of(request: Request) -> Sessions:
     sess = getattr(request.app.state, "liftmon_web", None)
     if sess is None:
         st = request.app.state.liftmon
-        sess = request.app.state.liftmon_web = Sessions(load_secret(st.settings.data_dir),
+        configured = st.settings.session_secret.get_secret_value() if st.settings.session_secret else None
+        sess = request.app.state.liftmon_web = Sessions(load_secret(st.settings.data_dir, configured),
                                                         st.settings.api_key_cache_ttl_s)
     return sess
 

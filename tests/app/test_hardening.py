@@ -241,7 +241,7 @@ def test_reingest_command(settings, sessions, keys):
     f.write_bytes(trip_bytes(trip_id="from-quarantine"))
     env = {**os.environ, "LIFTMON_DATA_DIR": str(settings.data_dir),
            "LIFTMON_DATABASE_URL": settings.effective_database_url}
-    r = subprocess.run([sys.executable, "-m", "app.jobs.reconciler", "reingest", "--no-dispatch"],
+    r = subprocess.run([sys.executable, "-m", "app.cli", "reingest", "--no-dispatch"],
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "1 trip(s) re-ingested, 0 already stored, 0 kept" in r.stdout

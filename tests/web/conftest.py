@@ -74,7 +74,7 @@ def demo(tmp_path_factory):
     svc = LiveService(tmp_path_factory.mktemp("web") / "data").start()
     d = Demo(svc)
     with d.api("a_admin") as c:
-        rule = {"threshold_n": 3.0, "k": 2, "n": 3}
+        rule = {"mode": "absolute", "threshold_n": 3.0, "k": 2, "n": 3}  # 4 trips: too few to learn a baseline
         d.joint = c.post("/api/v1/installations", json={"name": "bench-joint", "alarms": rule}).json()["id"]
         d.healthy = c.post("/api/v1/installations", json={"name": "bench-healthy", "alarms": rule}).json()["id"]
     with d.api("b_admin") as c:

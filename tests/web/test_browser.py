@@ -75,8 +75,9 @@ def test_fleet_ranks_the_faulty_lift_first_with_its_alarm_height(new_page, demo)
     names = [r.query_selector("td:nth-child(2) a").inner_text() for r in rows]
     assert names == ["bench-joint", "bench-healthy"]  # tenant B's lift is not listed
     chips = rows[0].query_selector_all(".alarm-chip")
-    assert {c.inner_text().split()[0] for c in chips} == {"up", "down"}
-    for c in chips:  # each direction's run of bins in alarm spans the joint and peaks at it
+    # one alarm per defect: up and down trips agree on the joint, so it is one alarm for both
+    assert [c.inner_text().split()[0] for c in chips] == ["both"]
+    for c in chips:  # the defect's heights span the joint and it peaks at it
         lo, hi = (float(x) for x in re.search(r"(\d+\.\d+)–(\d+\.\d+) m", c.inner_text()).groups())
         assert lo < FAULT_HEIGHT < hi
         assert abs(float(c.query_selector(".peak").inner_text()) - FAULT_HEIGHT) <= 0.15, c.inner_text()

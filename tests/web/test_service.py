@@ -43,8 +43,8 @@ def _seed_fleet(sessions, tenant_id: int, n: int, seed: int = 1) -> None:
                     dev = rng.choice([None, 1.0, 4.0, rng.uniform(0, 20)])  # repeated values make ties
                     s.add(TripKpi(tenant_id=tenant_id, installation_id=inst.id, trip_id=t.id, direction=d,
                                   started_at=t.started_at, n_samples=1, max_abs_deviation=dev, rms_deviation=dev))
-            for _ in range(rng.choice([0, 0, 1, 2])):
-                s.add(Alarm(tenant_id=tenant_id, installation_id=inst.id, direction="up", rule="k_of_n", bin_index=1,
+            for j in range(rng.choice([0, 0, 1, 2])):
+                s.add(Alarm(tenant_id=tenant_id, installation_id=inst.id, direction="up", rule="k_of_n", bin_index=1 + j,
                             height_m=0.75, height_lo_m=0.5, height_hi_m=1.0, deviation_n=5.0,
                             status=rng.choice(["open", "acknowledged", "resolved"]), message="m"))
 
@@ -155,7 +155,8 @@ def test_exports_match_the_kpi_api(client, keys, installation, sessions, app, se
     p = pq.read_table(io.BytesIO(r.content))
     trip = client.get(f"/api/v1/installations/{iid}/trips/{api[0]['trip_id']}", headers=keys["a_viewer"]).json()
     prof = trip["profiles"][0]
-    rows = [x for x in p.to_pylist() if x["trip_id"] == trip["id"] and x["direction"] == prof["direction"]]
+    rows = [x for x in p.to_pylist() if x["trip_id"] == trip["id"] and x["direction"] == prof["direction"]
+            and x["height_basis"] == prof["height_basis"]]
     assert [x["deviation_n"] for x in rows] == pytest.approx(prof["deviation"], nan_ok=True)
     assert [x["bin_lo_m"] for x in rows] == prof["bin_edges"][:-1]
     raw = client.get(f"/api/v1/installations/{iid}/trips/{trip['id']}/raw", headers=keys["a_viewer"])

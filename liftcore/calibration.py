@@ -1,0 +1,777 @@
+"""Each installation's own twin: mu_eq per rail segment and the drive, from commissioning trips.
+
+The paper keeps its twin true by calibrating it (section 4.3, its ref. [16]): with the commissioning
+sensors (cabin rope tension, cabin acceleration and position) the equivalent friction coefficient
+of every rail segment is estimated and written into the twin. This module does that, and
+calibrates the drive the friction estimate rests on, by linear least squares over the twin's own
+shoe forces.
+
+The regressors come from the twin, not from a second copy of its equations
+----------------------------------------------------------------------------
+In the twin, a shoe's Coulomb force is ``-mu_eq(h_shoe) N_shoe tanh(v_shoe / v_s)``: linear in
+the mu_eq table. The twin is run once per trip with the trip's inputs (the prior twin); at each
+fitted sample its compiled output function is evaluated on the recorded state with *indicator* mu
+tables (1 on one rail segment, 0 elsewhere). Its ``f_coulomb_cabin`` output is then the friction
+that segment would give per unit mu_eq, ``phi_j(t)``, with exactly the twin's normal forces, shoe
+heights, sliding velocities and blends. The normal forces depend on mu only through the small
+moments friction puts on the bodies, so the fit is repeated once with the twin re-run on the
+fitted table (a fixed-point iteration; the second pass moves mu by well under 0.1 %).
+
+Cabin: the force balance with the tension sensor (``fit_cabin``)
+----------------------------------------------------------------
+``T_meas = g_T [(m_c + L)(g + a) - F_fric] + o_T``: a tension cell of gain g_T and offset o_T,
+the cabin's own mass m_c (known to +-1 %), the commissioning load L (test weights: known) and the
+guide force ``F_fric = sum_j mu_j phi_j + F_nc`` (F_nc: the twin's non-Coulomb guide forces, the
+shoe springs' vertical components on a bent rail). Written for least squares:
+
+    T_meas = g_T (g L - F_nc) + c0 + d_i a - sum_j (g_T mu_j) phi_j
+
+with ``c0 = g_T m_c g + o_T`` and one ``d_i`` per trip absorbing the inertia ``g_T g_a (m_c + L)``
+(g_a: the accelerometer's gain; its bias is the mean reading at standstill, removed first). The
+gain g_T is taken from the weight of the loads only, not from the acceleration phases, where it
+would be confounded with the accelerometer's gain (+-1 %). Why each unknown is identifiable, and
+when it is not:
+
+* ``mu_j`` against ``c0``: friction changes sign with the travel direction, ``c0`` does not. On
+  trips in *one direction only* the sum of the phi_j is nearly the constant sliding friction and is
+  confounded with c0 (and with the +-1 % cabin mass: 70 N on the mid-rise lift, as large as its
+  friction). Standstill samples are not used to pin c0: a held car's static friction is
+  indeterminate (anything within +-mu N), so only sliding samples enter the fit.
+* ``g_T`` against ``c0`` and the friction: only the load changes ``g L``, and a change of load
+  between an up and a down ride is confounded with the friction's change of sign, so some
+  direction must be travelled at two loads. With *loads all alike* (in every direction) the gain
+  of the tension cell is not separable from the cabin mass; it scales the friction by g_T (+-1 %)
+  and it is the reference of the torque scale below, where 1 % of the load imbalance is as large as
+  the friction. A commissioning trip is therefore best a round trip (bottom to top and back) at a
+  known load, two of them at different loads.
+* one segment's mu against the others': the shoes must slide over the segment. With *too little
+  travel* a segment's column is (nearly) zero and its mu is not identified; it keeps the prior
+  twin's value and is reported as not passed.
+* left against right rail of the same segment: with both pads of a shoe pair in contact, a
+  lateral displacement compresses one rail's pad as much as it relieves the other's, so the two
+  rails' normal forces stay nearly equal and only their sum (the segment's mu, mean of the two)
+  shows in the cabin's friction. The difference is fitted too (column phi_left - phi_right) and kept
+  only where the data determine it (an eccentric load, shoes on different segments); otherwise both
+  rails get the segment's mean, reported as ``separable: false``. The friction the twin predicts
+  depends on the difference only through ``N_left - N_right``, which is what the data lacked.
+
+Drive: the sheave's torque balance with the same tension sensor (``fit_drive``)
+------------------------------------------------------------------------------
+``k_tau i_meas = r T_c - r m_cw (g - r alpha) + J_r alpha + b omega + r F_cw + tau_0`` (i_d = 0
+under field orientation, so the reluctance torque vanishes). As least squares in the tension
+corrected by the g_T found above:
+
+    r T_meas / g_T = k_tau i_meas + C - J_tot alpha - b omega - r sum_j mu_cw,j phi_cw,j
+
+* ``k_tau`` is the torque per *logged* ampere, 1.5 p psi / g_i: the flux linkage psi and the
+  current-sensor gain g_i only ever appear as this product in the torque, and the friction estimate
+  needs nothing else (the current is measured, so the EKF never has to predict it from the
+  voltages, where psi and g_i would enter apart). It is separated from C by the load: *loads all
+  alike* leave it confounded with the constant torque.
+* ``C = r m_cw g - k_tau o_i`` is one constant torque: the counterweight's weight and the
+  current-sensor offset o_i (and the tension cell's offset) can only be told apart with the drive
+  disabled (zero current), which a ride's log does not contain; the friction estimate needs only C,
+  which goes into the twin as the counterweight's effective mass.
+* ``J_tot = J_r + m_cw r²`` from the acceleration phases; ``b`` (bearing and seal losses) against
+  the counterweight's Coulomb friction from the speed ramps: both change sign with direction, only
+  b follows the speed; ``mu_cw,j`` (mean of the two counterweight rails) from the height
+  dependence at cruise. The counterweight rails' left/right split is never identifiable here.
+
+Everything is relative to the tension cell, whose gain is fitted from the known loads; the sheave
+radius (+-0.2 %) is a systematic scale of every torque that the model shares, added to the
+reported uncertainties.
+
+Uncertainty and verdict
+-----------------------
+Standard errors are least-squares ones with the residual variance, inflated by the residuals'
+correlation time (the fit's samples are not independent: rope oscillations, joint bumps),
+``tau_c = 1 + 2 sum rho_k`` up to the first negative autocorrelation. A calibration is *activated*
+only if every check of :func:`verdict` passes (two or more trips, both directions, different loads,
+enough travel, every identified mu to 5 %, the torque scale to a quarter of its tolerance);
+otherwise the fit is reported with its reasons and not activated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from liftcore.io import TripLog
+from liftcore.physics import twin as _twin
+from liftcore.physics.params import G, LiftParams, preset
+from liftcore.physics.rails import RAILS, Fault, RailSet
+
+TWIN_FORMAT = "liftmon-twin"
+TWIN_FORMAT_VERSION = 1
+
+#: channels a calibration trip needs: the drive's inputs and outputs ...
+SERVICE_NEEDED = ("t", "w_ref", "phi", "alpha", "i_q")
+#: ... and the commissioning sensors of the paper's section 4.3
+COMMISSIONING_NEEDED = ("f_rope_cabin", "a_cabin", "z_cabin")
+
+MIN_TRIPS = 2
+MIN_SLIDING_S = 1.0  # per direction
+#: the loads must span this fraction of the rated load to separate gains from constants
+MIN_LOAD_SPREAD = 0.25
+#: a segment is passed when its shoes slide over this fraction of its length (per all trips)
+MIN_SEGMENT_COVER = 0.25
+MU_REL_STD_MAX = 0.05
+#: the torque scale must be known to this fraction of its tolerance (flux linkage +-3 %, current
+#: gain +-1 %: liftcore.physics.mismatch)
+TORQUE_SCALE_TOLERANCE = math.hypot(0.03, 0.01)
+TORQUE_SCALE_STD_MAX = TORQUE_SCALE_TOLERANCE / 4
+#: a left-right difference of a segment's mu is kept when known to this fraction of its mean
+SPLIT_STD_MAX = 0.05
+#: a difference column below this fraction of its mean column's norm is not fitted
+SPLIT_MIN_COLUMN = 0.02
+#: singular values of the scaled design matrix below this fraction of the largest are unresolved
+RANK_TOLERANCE = 1e-7
+UNRESOLVED_VARIANCE = 1e300  # finite, so that zero sensitivities propagate as zeros
+#: relative uncertainty of every fitted mu_eq from the twin's normal forces, added in quadrature to
+#: the statistical one: the normal forces come from the model lift (masses, inertias and rope within
+#: their tolerances), not the real one. Measured on drawn mid-rise and bench lifts (nominal
+#: tolerances): errors up to 0.3 % where the statistical std was 0.1-0.15 %.
+MU_MODEL_REL_STD = 0.005
+#: the tension cell's zero (+-0.5 N, uniform) is confounded with the cabin's weight
+TENSION_OFFSET_TOLERANCE_N = 0.5
+SHEAVE_RADIUS_TOLERANCE = 0.002
+TENSION_GAIN_TOLERANCE = 0.01  # liftcore.physics.mismatch, uniform: std = tol / sqrt(3)
+#: sliding samples: |v| above this fraction of the rated speed (the tanh of the twin's Coulomb
+#: friction is saturated there, and the car is sliding, not sticking)
+V_MIN_FRACTION = 0.1
+FIT_RATE_HZ = 200.0  # samples are averaged into blocks at this rate before fitting
+
+
+class CalibrationError(ValueError):
+    """A calibration that cannot be computed (missing channels, unusable trips)."""
+
+
+# --- the installation's twin ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Twin:
+    """An installation's twin: a preset, parameter overrides and mu_eq per rail segment.
+
+    ``calibration`` is the record of the fit that produced it (``None`` for the plain preset).
+    """
+
+    preset: str
+    overrides: dict[str, dict[str, float]] = field(default_factory=dict)
+    mu: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    calibration: dict[str, Any] | None = None
+
+    def params(self) -> LiftParams:
+        return preset(self.preset).with_overrides(self.overrides)
+
+    def rails(self, faults: Iterable[Fault] = ()) -> RailSet:
+        return RailSet.for_lift(self.params(), faults, {k: tuple(v) for k, v in self.mu.items()})
+
+    @property
+    def active(self) -> bool:
+        return self.calibration is None or bool(self.calibration.get("verdict", {}).get("activate"))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": TWIN_FORMAT, "version": TWIN_FORMAT_VERSION, "preset": self.preset,
+                "overrides": self.overrides, "mu": {k: list(v) for k, v in self.mu.items()},
+                "calibration": self.calibration}
+
+    @classmethod
+    def from_dict(cls, obj: Mapping[str, Any], where: str = "twin") -> "Twin":
+        if not isinstance(obj, Mapping) or obj.get("format") != TWIN_FORMAT:
+            raise CalibrationError(f"{where}: not a liftmon twin file (expected \"format\": \"{TWIN_FORMAT}\")")
+        if obj.get("version") != TWIN_FORMAT_VERSION:
+            raise CalibrationError(f"{where}: twin file version {obj.get('version')!r} is not "
+                                   f"{TWIN_FORMAT_VERSION}")
+        try:
+            twin = cls(preset=str(obj["preset"]), overrides=dict(obj.get("overrides") or {}),
+                       mu={str(k): tuple(float(m) for m in v) for k, v in (obj.get("mu") or {}).items()},
+                       calibration=obj.get("calibration"))
+            twin.rails()  # validates preset, overrides and the mu tables
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{where}: {exc}") from None
+        return twin
+
+    def save(self, path: str) -> None:
+        import os
+        import tempfile
+        directory = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(self.to_dict(), fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str) -> "Twin":
+        try:
+            with open(path) as fh:
+                obj = json.load(fh)
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CalibrationError(f"cannot read twin file {path!r}: {exc}") from None
+        return cls.from_dict(obj, where=path)
+
+
+def nominal_twin(preset_name: str) -> Twin:
+    preset(preset_name)  # unknown names raise here
+    return Twin(preset_name)
+
+
+# --- input checks -------------------------------------------------------------------------------------
+
+def check_commissioning(log: TripLog) -> None:
+    """Refuse a trip that lacks the channels a calibration needs, naming them."""
+    missing = [c for c in SERVICE_NEEDED + COMMISSIONING_NEEDED if not log.has(c)]
+    if missing:
+        kind = ("commissioning channel(s) " if set(missing) & set(COMMISSIONING_NEEDED) else "channel(s) ")
+        raise CalibrationError(
+            f"trip {log.meta.trip_id!r} cannot calibrate the twin: missing {kind}{', '.join(missing)} "
+            f"(a calibration trip needs {', '.join(SERVICE_NEEDED + COMMISSIONING_NEEDED)})")
+    if log.meta.load_kg is None:
+        raise CalibrationError(f"trip {log.meta.trip_id!r} has no load_kg: commissioning trips need "
+                               "their known test load")
+
+
+# --- per-trip preparation -----------------------------------------------------------------------------
+
+def _indicator_tables(MT: np.ndarray, rails: Sequence[int]) -> list[tuple[int, int, np.ndarray]]:
+    out = []
+    for k in rails:
+        n = int(MT[k, 2])
+        for j in range(n):
+            t = MT.copy()
+            t[:, 4:] = 0.0
+            t[k, 4 + j] = 1.0
+            out.append((k, j, t))
+    return out
+
+
+@dataclass
+class _TripData:
+    trip_id: str
+    load: float
+    # block means over sliding samples
+    tension: np.ndarray
+    accel: np.ndarray  # cabin acceleration, bias removed
+    current: np.ndarray
+    alpha: np.ndarray
+    omega: np.ndarray
+    v: np.ndarray
+    z: np.ndarray
+    phi_c: np.ndarray  # (n, 2 * n_seg_c): cabin-left segments, then cabin-right
+    phi_cw: np.ndarray  # (n, 2 * n_seg_cw)
+    fnc_c: np.ndarray
+    fnc_cw: np.ndarray
+    cover_c: np.ndarray  # sliding distance of shoes per (rail, segment), m (sum over shoes / 2)
+    cover_cw: np.ndarray
+    hold_current: float
+    hold_samples: int
+    travel: float  # sliding distance, m
+    directions: str
+
+
+def _block_mean(x: np.ndarray, block: int) -> np.ndarray:
+    n = (x.shape[0] // block) * block
+    return x[:n].reshape(n // block, block, *x.shape[1:]).mean(axis=1)
+
+
+def _prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) -> _TripData:
+    check_commissioning(log)
+    from liftcore.estimation.ekf import start_height
+
+    rate = log.meta.rate_hz
+    load = float(log.meta.load_kg)
+    offset = tuple(log.meta.extra.get("load_offset") or (0.0, 0.0))
+    res = _twin.run(params, np.asarray(log["w_ref"], float), rate, start_height(log), load_kg=load,
+                    load_offset=(float(offset[0]), float(offset[1])), rails=rails)
+    r = params.rope.sheave_radius
+    t = np.asarray(log["t"], float)
+    phi = np.asarray(log["phi"], float)
+    omega = np.gradient(phi, t)
+    v = r * omega
+    a_meas = np.asarray(log["a_cabin"], float)
+    w_ref = np.asarray(log["w_ref"], float)
+    moving_ref = np.abs(w_ref) > 0
+    first_move = int(np.argmax(moving_ref)) if moving_ref.any() else w_ref.size
+    # at standstill before the ride the car is held still: the accelerometer reads its bias
+    still = np.zeros(w_ref.size, bool)
+    still[:first_move] = True
+    if still.sum() >= 10:
+        bias = float(np.mean(a_meas[still]))
+        hold_current = float(np.mean(np.asarray(log["i_q"], float)[still]))
+    else:
+        bias, hold_current = 0.0, float("nan")
+    v_min = V_MIN_FRACTION * params.motion.rated_speed
+    sliding = (np.abs(v) > v_min) & (np.abs(res.outputs["v_cabin"]) > v_min)
+    block = max(1, int(round(rate / FIT_RATE_HZ)))
+    # runs of sliding samples, cut into whole blocks
+    idx = np.flatnonzero(sliding)
+    if idx.size:
+        starts = np.r_[0, np.flatnonzero(np.diff(idx) > 1) + 1]
+        ends = np.r_[starts[1:], idx.size]
+        keep = np.concatenate([idx[s:s + ((e - s) // block) * block] for s, e in zip(starts, ends)])
+    else:
+        keep = idx
+    module = _twin.compiled_twin()
+    values = _twin.parameter_values(params, load, res.load_offset)
+    q = module.sim_params(_twin.parameter_vector(module, values))
+    FT, MT = rails.tables()
+    ind_c = _indicator_tables(MT, (0, 1))
+    ind_cw = _indicator_tables(MT, (2, 3))
+    names = module.OUTPUT_NAMES
+    i_cc, i_ccw = names.index("f_coulomb_cabin"), names.index("f_coulomb_cw")
+    # regressors at each block's middle sample (they vary slowly: normal forces, segment heights)
+    mids = keep.reshape(-1, block)[:, block // 2] if keep.size else keep
+    phi_c = np.empty((mids.size, len(ind_c)))
+    phi_cw = np.empty((mids.size, len(ind_cw)))
+    dx = np.empty(len(module.STATE_NAMES))
+    y = np.empty(len(names))
+    u = np.zeros(1)
+    X = res.states
+    for row, s in enumerate(mids):
+        u[0] = w_ref[s]
+        xs = X[s]
+        for col, (_, _, tab) in enumerate(ind_c):
+            module.sim_rhs_outputs(0.0, xs, u, q, FT, tab, dx, y)
+            phi_c[row, col] = y[i_cc]
+        for col, (_, _, tab) in enumerate(ind_cw):
+            module.sim_rhs_outputs(0.0, xs, u, q, FT, tab, dx, y)
+            phi_cw[row, col] = y[i_ccw]
+    o = res.outputs
+    fnc_c = o["f_fric_cabin"] - o["f_coulomb_cabin"]
+    fnc_cw = o["f_fric_cw"] - o["f_coulomb_cw"]
+
+    def bm(x):
+        return _block_mean(np.asarray(x, float)[keep], block)
+
+    vb = bm(v)
+    dt_block = block / rate
+    # sliding distance per segment column: |phi| / (normal force) is the share of the shoes on it
+    def cover(phi_cols):
+        tot = np.abs(phi_cols).sum(axis=1, keepdims=True)
+        share = np.divide(np.abs(phi_cols), tot, out=np.zeros_like(phi_cols), where=tot > 0)
+        # share sums to 1 over columns: times 2 rails -> distance a rail's shoes slid on the segment
+        return 2.0 * (share * (np.abs(vb) * dt_block)[:, None]).sum(axis=0)
+
+    z_meas = np.asarray(log["z_cabin"], float)
+    directions = "+".join(d for d, sign in (("up", 1), ("down", -1)) if np.any(np.sign(vb) == sign))
+    return _TripData(
+        trip_id=log.meta.trip_id, load=load, tension=bm(log["f_rope_cabin"]), accel=bm(a_meas) - bias,
+        current=bm(log["i_q"]), alpha=bm(log["alpha"]), omega=bm(omega), v=vb, z=bm(z_meas),
+        phi_c=phi_c, phi_cw=phi_cw, fnc_c=bm(fnc_c), fnc_cw=bm(fnc_cw),
+        cover_c=cover(phi_c), cover_cw=cover(phi_cw),
+        hold_current=hold_current, hold_samples=int(still.sum()),
+        travel=float(np.sum(np.abs(vb)) * dt_block), directions=directions or "none")
+
+
+def _fmt_std(est: Mapping[str, Any]) -> str:
+    return "(not identified)" if est.get("std") is None else f"{est['std']:.2g}"
+
+
+def _load_spread(trips: Sequence[_TripData]) -> float:
+    """The largest load difference among trips sliding in the same direction (kg)."""
+    spread = 0.0
+    for sign in (+1, -1):
+        loads = [t.load for t in trips if np.sum(np.sign(t.v) == sign) * (1.0 / FIT_RATE_HZ) >= MIN_SLIDING_S]
+        if len(loads) > 1:
+            spread = max(spread, max(loads) - min(loads))
+    return spread
+
+
+# --- least squares --------------------------------------------------------------------------------------
+
+def _correlation_time(e: np.ndarray, max_lag: int = 400) -> float:
+    """1 + 2 sum of the residuals' autocorrelation up to its first negative value."""
+    e = e - e.mean()
+    var = float(e @ e)
+    if var <= 0 or e.size < 4:
+        return 1.0
+    tau = 1.0
+    for k in range(1, min(max_lag, e.size // 2)):
+        rho = float(e[:-k] @ e[k:]) / var
+        if rho <= 0:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+@dataclass
+class _LSQ:
+    theta: np.ndarray
+    cov: np.ndarray
+    rms: float
+    r2: float
+    tau_c: float
+    residuals: list[np.ndarray]
+    condition: float
+
+
+def _lstsq(blocks: list[tuple[np.ndarray, np.ndarray]]) -> _LSQ:
+    """Least squares over stacked (A_i, y_i) blocks (one per trip), correlated-residual covariance."""
+    A = np.vstack([a for a, _ in blocks])
+    y = np.concatenate([b for _, b in blocks])
+    scale = np.sqrt((A * A).sum(axis=0))
+    scale[scale == 0] = 1.0
+    As = A / scale
+    U, sv, Vt = np.linalg.svd(As, full_matrices=False)
+    keep = sv > RANK_TOLERANCE * sv[0]
+    theta_s = Vt[keep].T @ ((U[:, keep].T @ y) / sv[keep])
+    theta = theta_s / scale
+    e = y - A @ theta
+    residuals, k = [], 0
+    for a, _ in blocks:
+        residuals.append(e[k:k + a.shape[0]])
+        k += a.shape[0]
+    n, p = A.shape
+    sigma2 = float(e @ e) / max(1, n - p)
+    tau = max(_correlation_time(r) for r in residuals if r.size) if residuals else 1.0
+    inv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
+    cov = sigma2 * tau * inv / np.outer(scale, scale)
+    # a parameter with a component along an unresolved direction is not identified: infinite std
+    if not keep.all():
+        unresolved = np.any(np.abs(Vt[~keep]) > 1e-6, axis=0)
+        cov[unresolved, :] = 0.0
+        cov[:, unresolved] = 0.0
+        cov[np.flatnonzero(unresolved), np.flatnonzero(unresolved)] = UNRESOLVED_VARIANCE
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    ss = float(((y - y.mean()) ** 2).sum())
+    return _LSQ(theta, cov, math.sqrt(float(e @ e) / n), 1.0 - float(e @ e) / ss if ss > 0 else 1.0,
+                tau, residuals, cond)
+
+
+def _est(value: float, std: float | None) -> dict[str, Any]:
+    """A value with its standard deviation; ``std`` None: not identified by the data."""
+    ok = std is not None and math.isfinite(std) and std < 1e100
+    return {"value": float(value), "std": float(std) if ok else None}
+
+
+def _precise(est: Mapping[str, Any] | None, rel: float) -> bool:
+    return bool(est) and est.get("std") is not None and est["std"] <= rel * abs(est["value"])
+
+
+# --- the fits ---------------------------------------------------------------------------------------------
+
+def fit_cabin(trips: Sequence[_TripData], n_seg: int, prior_mu: dict[str, tuple[float, ...]],
+              segment_length: float) -> dict[str, Any]:
+    """mu_eq per cabin rail segment, the tension cell's gain and the cabin's mass (module docstring)."""
+    cover = sum(t.cover_c for t in trips)
+    cover_seg = 0.5 * (cover[:n_seg] + cover[n_seg:])
+    passed = [j for j in range(n_seg) if cover_seg[j] >= MIN_SEGMENT_COVER * segment_length]
+    fit_gain = _load_spread(trips) > 0
+    # a left-right difference column that is (nearly) zero carries no information: with a centred
+    # load the two rails' normal forces are equal and only the segment's mean is seen
+    split = []
+    for j in passed:
+        mean_norm = math.sqrt(sum(float(np.sum((t.phi_c[:, j] + t.phi_c[:, n_seg + j]) ** 2)) for t in trips))
+        diff_norm = math.sqrt(sum(float(np.sum((t.phi_c[:, j] - t.phi_c[:, n_seg + j]) ** 2)) for t in trips))
+        if diff_norm > SPLIT_MIN_COLUMN * mean_norm:
+            split.append(j)
+
+    def design(split_segs):
+        blocks = []
+        for t in trips:
+            cols = []
+            if fit_gain:
+                cols.append(G * t.load - t.fnc_c)
+            cols.append(np.ones_like(t.accel))
+            for other in trips:  # one inertia coefficient per trip
+                cols.append(t.accel if other is t else np.zeros_like(t.accel))
+            for j in passed:
+                cols.append(-(t.phi_c[:, j] + t.phi_c[:, n_seg + j]))
+            for j in split_segs:
+                cols.append(-(t.phi_c[:, j] - t.phi_c[:, n_seg + j]))
+            y = t.tension - (0.0 if fit_gain else G * t.load - t.fnc_c)
+            blocks.append((np.column_stack(cols), y))
+        return blocks
+
+    if not passed:
+        return {"passed": [], "fit": None}
+    for _ in range(n_seg + 1):
+        lsq = _lstsq(design(split))
+        off = (1 if fit_gain else 0) + 1 + len(trips)
+        g_t = lsq.theta[0] if fit_gain else 1.0
+        mean = lsq.theta[off:off + len(passed)] / g_t
+        diff = lsq.theta[off + len(passed):] / g_t
+        dstd = np.sqrt(np.maximum(np.diag(lsq.cov)[off + len(passed):], 0.0)) / g_t
+        bad = [j for j, s in zip(split, dstd) if s > SPLIT_STD_MAX * max(mean[passed.index(j)], 1e-9)]
+        if not bad:
+            break
+        split = [j for j in split if j not in bad]
+    p = lsq.theta.size
+    # mu = nu / g_T: first-order propagation of the joint covariance
+    J = np.zeros((len(passed) + len(split), p))
+    for i in range(len(passed) + len(split)):
+        J[i, off + i] = 1.0 / g_t
+        if fit_gain:
+            J[i, 0] = -lsq.theta[off + i] / g_t ** 2
+    cov_mu = J @ lsq.cov @ J.T
+    n_mean = len(passed)
+    values = np.r_[mean, np.zeros(len(split))]
+    mean_of = np.r_[mean, [mean[passed.index(j)] for j in split]]
+    # the model floor acts on each rail's mu alike: on the mean fully, not on the difference
+    cov_mu = cov_mu + np.diag((MU_MODEL_REL_STD * np.where(np.arange(values.size) < n_mean, mean_of, 0.0)) ** 2)
+    std = np.sqrt(np.maximum(np.diag(cov_mu), 0.0))
+    segments = []
+    mu_out = {rail: list(prior_mu[rail]) for rail in ("cabin-left", "cabin-right")}
+    std_out = {rail: [None] * n_seg for rail in ("cabin-left", "cabin-right")}
+    for j in range(n_seg):
+        row: dict[str, Any] = {"segment": j, "cover_m": float(cover_seg[j]), "passed": j in passed}
+        if j in passed:
+            i = passed.index(j)
+            m, s = float(mean[i]), float(std[i])
+            row["mean"] = _est(m, s)
+            if j in split:
+                k = len(passed) + split.index(j)
+                d, ds = float(lsq.theta[off + k] / g_t), float(std[k])
+                c = float(cov_mu[i, k])
+                sl, sr = math.sqrt(max(s * s + ds * ds + 2 * c, 0)), math.sqrt(max(s * s + ds * ds - 2 * c, 0))
+                vals = {"cabin-left": (m + d, sl), "cabin-right": (m - d, sr)}
+                row["separable"] = True
+            else:
+                vals = {"cabin-left": (m, s), "cabin-right": (m, s)}
+                row["separable"] = False
+            for rail, (vv, ss) in vals.items():
+                if _est(vv, ss)["std"] is not None:  # an unidentified value keeps the prior
+                    mu_out[rail][j] = vv
+                std_out[rail][j] = ss
+                row[rail] = _est(vv, ss)
+        segments.append(row)
+    c0 = lsq.theta[1 if fit_gain else 0]
+    g_std = math.sqrt(lsq.cov[0, 0]) if fit_gain else None
+    mass = c0 / (g_t * G)
+    i_c0 = 1 if fit_gain else 0
+    mass_std = math.sqrt((mass * math.sqrt(lsq.cov[i_c0, i_c0]) / abs(c0)) ** 2
+                         + (mass * (g_std or 0.0) / g_t) ** 2
+                         + (TENSION_OFFSET_TOLERANCE_N / math.sqrt(3) / G) ** 2)
+    return {"passed": passed, "segments": segments, "mu": mu_out, "mu_std": std_out,
+            "tension_gain": _est(g_t, g_std) if fit_gain else None,
+            "cabin_mass": _est(mass, mass_std) if fit_gain else None,
+            "fit": {"rms_N": lsq.rms, "r2": lsq.r2, "correlation_time_blocks": lsq.tau_c,
+                    "condition": lsq.condition, "samples": int(sum(r.size for r in lsq.residuals)),
+                    "rms_per_trip_N": [float(np.sqrt(np.mean(r * r))) if r.size else None
+                                       for r in lsq.residuals]}}
+
+
+def fit_drive(trips: Sequence[_TripData], params: LiftParams, tension_gain: float, tension_gain_std: float,
+              n_seg: int, segment_length: float) -> dict[str, Any]:
+    """Torque per logged ampere, constant torque, inertia, bearing losses, counterweight mu_eq."""
+    r = params.rope.sheave_radius
+    cover = sum(t.cover_cw for t in trips)
+    cover_seg = 0.5 * (cover[:n_seg] + cover[n_seg:])
+    passed = [j for j in range(n_seg) if cover_seg[j] >= MIN_SEGMENT_COVER * segment_length]
+    fit_scale = _load_spread(trips) > 0
+    kt_prior = 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
+    blocks = []
+    for t in trips:
+        y = r * t.tension / tension_gain + r * t.fnc_cw
+        cols = [np.ones_like(y), -t.alpha, -t.omega] + [-r * (t.phi_cw[:, j] + t.phi_cw[:, n_seg + j])
+                                                        for j in passed]
+        if fit_scale:
+            cols.insert(0, t.current)
+        else:  # the torque scale cannot be told from the constant: keep the prior's, flag it
+            y = y - kt_prior * t.current
+        blocks.append((np.column_stack(cols), y))
+    lsq = _lstsq(blocks)
+    theta, cov = lsq.theta.copy(), lsq.cov.copy()
+    # every identified torque is in units of the tension cell times the nominal radius: the gain's
+    # uncertainty scales them all, the radius tolerance is a systematic scale of the same kind
+    rel_sys = (tension_gain_std / tension_gain) ** 2 + (SHEAVE_RADIUS_TOLERANCE / math.sqrt(3)) ** 2
+    cov_total = cov + rel_sys * np.outer(theta, theta)
+    sd = np.sqrt(np.diag(cov_total))
+    k = 0
+    out: dict[str, Any] = {}
+    if fit_scale:
+        out["torque_per_logged_ampere"] = _est(theta[0], sd[0])
+        k = 1
+    else:
+        out["torque_per_logged_ampere"] = {"value": kt_prior, "std": None}
+    C, Jt, b = theta[k], theta[k + 1], theta[k + 2]
+    m_cw = C / (r * G)
+    out["constant_torque"] = _est(C, sd[k])
+    out["counterweight_effective_mass"] = _est(m_cw, sd[k] / (r * G))
+    out["total_inertia"] = _est(Jt, sd[k + 1])
+    out["rotor_inertia"] = _est(Jt - m_cw * r * r, sd[k + 1])
+    out["bearing_damping"] = _est(b, sd[k + 2])
+    mu_cw = []
+    for i, j in enumerate(passed):
+        mu_cw.append({"segment": j, "mean": _est(theta[k + 3 + i], sd[k + 3 + i]), "separable": False})
+    out["cw_segments"] = mu_cw
+    out["cw_passed"] = passed
+    out["fit"] = {"rms_Nm": lsq.rms, "r2": lsq.r2, "correlation_time_blocks": lsq.tau_c,
+                  "condition": lsq.condition}
+    return out
+
+
+# --- verdict ------------------------------------------------------------------------------------------------
+
+def verdict(trips: Sequence[_TripData], params: LiftParams, cabin: dict, drive: dict) -> dict[str, Any]:
+    """Whether the fit may be activated, with the reasons it may not (module docstring)."""
+    reasons: list[str] = []
+    if len(trips) < MIN_TRIPS:
+        reasons.append(f"too few trips: {len(trips)} (at least {MIN_TRIPS}, in both directions)")
+    dur = {+1: 0.0, -1: 0.0}
+    for t in trips:
+        dt = 1.0 / FIT_RATE_HZ
+        dur[+1] += float(np.sum(t.v > 0)) * dt
+        dur[-1] += float(np.sum(t.v < 0)) * dt
+    for d, name in ((+1, "up"), (-1, "down")):
+        if dur[d] < MIN_SLIDING_S:
+            reasons.append(f"one direction only: {dur[d]:.1f} s sliding {name} (at least {MIN_SLIDING_S:g} s "
+                           "needed: friction is told from constant forces by its change of sign)")
+    loads = [t.load for t in trips]
+    rated = params.motion.rated_load
+    if _load_spread(trips) < MIN_LOAD_SPREAD * rated:
+        reasons.append(f"loads all alike: {min(loads):g}..{max(loads):g} kg, at most "
+                       f"{_load_spread(trips):g} kg apart in one direction (a spread of at least "
+                       f"{MIN_LOAD_SPREAD * rated:g} kg, {MIN_LOAD_SPREAD:.0%} of rated, in the same "
+                       "direction separates the tension cell's gain and the torque scale from constant "
+                       "forces and from friction)")
+    if not cabin.get("passed"):
+        seg = params.cabin_rails.segment_length
+        reasons.append(f"too little travel: no cabin rail segment slid over for "
+                       f"{MIN_SEGMENT_COVER * seg:g} m ({MIN_SEGMENT_COVER:.0%} of a segment); travel per "
+                       f"trip {', '.join(f'{t.travel:.2f}' for t in trips)} m")
+    for row in cabin.get("segments") or []:
+        if row.get("passed"):
+            m = row["mean"]
+            if not _precise(m, MU_REL_STD_MAX):
+                reasons.append(f"ill-conditioned: cabin segment {row['segment']} mu_eq {m['value']:.4f} "
+                               f"+- {_fmt_std(m)} (more than {MU_REL_STD_MAX:.0%})")
+    kt = drive.get("torque_per_logged_ampere")
+    if kt and not _precise(kt, TORQUE_SCALE_STD_MAX):
+        reasons.append(f"ill-conditioned: torque per logged ampere {kt['value']:.5g} +- {_fmt_std(kt)} "
+                       f"(more than a quarter of its {TORQUE_SCALE_TOLERANCE:.1%} tolerance)")
+    b = drive.get("bearing_damping")
+    if b and not (_precise(b, 0.5) and b["value"] > 0):
+        reasons.append(f"ill-conditioned: bearing damping {b['value']:.4g} +- {_fmt_std(b)} N m s/rad")
+    return {"activate": not reasons, "reasons": reasons}
+
+
+# --- the calibration ---------------------------------------------------------------------------------------
+
+def calibrate(logs: Sequence[TripLog], preset_name: str | None = None, prior: Twin | None = None,
+              iterations: int = 2) -> Twin:
+    """The installation's twin from its commissioning trips; its ``calibration`` holds the fit.
+
+    ``prior`` (default: the preset) supplies the normal forces of the first pass and every value
+    the trips do not identify. The returned twin carries the verdict; an inactive one must not
+    replace the installation's twin.
+    """
+    if not logs:
+        raise CalibrationError("no trips to calibrate from")
+    for log in logs:
+        check_commissioning(log)
+    if prior is None:
+        name = preset_name or logs[0].meta.preset
+        if not name:
+            raise CalibrationError("no preset: pass one (--preset) or a prior twin")
+        prior = nominal_twin(name)
+    elif preset_name and preset_name != prior.preset:
+        raise CalibrationError(f"the prior twin is of preset {prior.preset!r}, not {preset_name!r}")
+    base = prior.params()
+    rails0 = prior.rails()
+    geo_c, geo_cw = base.cabin_rails, base.counterweight_rails
+    n_c, n_cw = int(geo_c.n_segments), int(geo_cw.n_segments)
+    prior_mu = {rail: rails0.segment_mu(rail) for rail in RAILS}
+    params, mu = base, dict(prior_mu)
+    overrides = {g: dict(v) for g, v in prior.overrides.items()}
+    history = []
+    for it in range(max(1, iterations)):
+        rails = RailSet.for_lift(params, (), mu)
+        trips = [_prepare_trip(log, prior, params, rails) for log in logs]
+        cabin = fit_cabin(trips, n_c, prior_mu, geo_c.segment_length)
+        if cabin.get("fit") is None:
+            drive = {}
+            break
+        g_t = cabin["tension_gain"]
+        if not g_t or g_t["std"] is None:  # not identified: the cell's own tolerance (+-1 %)
+            g_t = {"value": 1.0, "std": TENSION_GAIN_TOLERANCE / math.sqrt(3)}
+        drive = fit_drive(trips, params, g_t["value"], g_t["std"], n_cw, geo_cw.segment_length)
+        mu = {**mu, "cabin-left": tuple(cabin["mu"]["cabin-left"]),
+              "cabin-right": tuple(cabin["mu"]["cabin-right"])}
+        cw_mu = list(prior_mu["cw-left"])
+        for row in drive["cw_segments"]:
+            if row["mean"]["std"] is not None:
+                cw_mu[row["segment"]] = min(max(row["mean"]["value"], 0.0), 1.99)
+        mu["cw-left"] = mu["cw-right"] = tuple(cw_mu)
+        new = _drive_overrides(base, cabin, drive)
+        for g, vals in new.items():
+            overrides.setdefault(g, {}).update(vals)
+        params = preset(prior.preset).with_overrides(overrides)
+        history.append({"iteration": it, "mu_cabin_mean": [row.get("mean", {}).get("value")
+                                                           for row in cabin["segments"]]})
+    ver = verdict(trips, base, cabin, drive)
+    mu_std = dict(cabin.get("mu_std") or {})
+    cw_std: list[float | None] = [None] * n_cw
+    for row in drive.get("cw_segments", []):
+        cw_std[row["segment"]] = row["mean"]["std"]
+    mu_std["cw-left"] = mu_std["cw-right"] = cw_std
+    record = {
+        "created": datetime.now(timezone.utc).isoformat(),
+        "source_trips": [{"trip_id": t.trip_id, "load_kg": t.load, "travel_m": t.travel,
+                          "directions": t.directions} for t in trips],
+        "cabin": {k: v for k, v in cabin.items() if k not in ("mu", "mu_std")},
+        "drive": drive, "mu_std": mu_std, "iterations": history, "verdict": ver,
+    }
+    for rail in RAILS:
+        mu[rail] = tuple(min(max(float(m), 0.0), 1.99) for m in mu[rail])
+    return Twin(prior.preset, overrides, {k: tuple(v) for k, v in mu.items()}, record)
+
+
+def _drive_overrides(base: LiftParams, cabin: dict, drive: dict) -> dict[str, dict[str, float]]:
+    """Parameter overrides of the identified quantities (see the module docstring for what each
+    absorbs: flux linkage per logged ampere, counterweight mass with the constant torque)."""
+    out: dict[str, dict[str, float]] = {}
+    def identified(est):
+        return bool(est) and est.get("std") is not None and est["value"] > 0
+
+    kt = drive.get("torque_per_logged_ampere")
+    if identified(kt):
+        out.setdefault("motor", {})["flux_linkage"] = kt["value"] / (1.5 * base.motor.pole_pairs)
+    if identified(drive.get("counterweight_effective_mass")):
+        out.setdefault("counterweight", {})["mass"] = drive["counterweight_effective_mass"]["value"]
+    if identified(drive.get("rotor_inertia")):
+        out.setdefault("machine", {})["rotor_inertia"] = drive["rotor_inertia"]["value"]
+    if identified(drive.get("bearing_damping")):
+        out.setdefault("machine", {})["bearing_damping"] = drive["bearing_damping"]["value"]
+    if identified(cabin.get("cabin_mass")):
+        out.setdefault("cabin", {})["mass"] = cabin["cabin_mass"]["value"]
+    return out
+
+
+# --- synthetic commissioning trips ------------------------------------------------------------------------
+
+def round_trip_reference(params: LiftParams, rate_hz: float, low: float | None = None,
+                         high: float | None = None, pause_s: float = 1.0, t_before: float = 0.5,
+                         t_after: float = 0.5) -> np.ndarray:
+    """Sheave speed reference of a commissioning round trip: ``low`` to ``high``, a stop of
+    ``pause_s``, and back (both directions in one log, at one load)."""
+    lo = params.motion.lowest if low is None else low
+    hi = params.motion.highest if high is None else high
+    up = _twin.speed_reference(params, lo, hi, rate_hz, t_before, pause_s / 2)
+    down = _twin.speed_reference(params, hi, lo, rate_hz, pause_s / 2, t_after)
+    return np.concatenate([up, down[1:]])
+
+
+def simulate_commissioning(real: LiftParams, rails: RailSet, load_kg: float, *, trip_id: str,
+                           rate_hz: float = 1000.0, w_ref: np.ndarray | None = None,
+                           start_height: float | None = None, mismatch=None, seed: int = 0,
+                           installation: str | None = None) -> TripLog:
+    """A synthetic commissioning trip of the lift ``real`` on ``rails`` (default: a round trip),
+    logged through the miscalibrated sensors of ``mismatch`` (a :class:`~liftcore.physics.mismatch.Mismatch`),
+    with the preset's sensor noise."""
+    from liftcore.physics.sensors import trip_log
+
+    if w_ref is None:
+        w_ref = round_trip_reference(real, rate_hz)
+        start_height = real.motion.lowest
+    h0 = real.motion.lowest if start_height is None else start_height
+    res = _twin.run(real, w_ref, rate_hz, h0, load_kg=load_kg, rails=rails)
+    log = trip_log(res, trip_id=trip_id, mode="commissioning", seed=seed, faults=rails.faults,
+                   installation=installation)
+    return mismatch.apply_to_log(log) if mismatch is not None else log

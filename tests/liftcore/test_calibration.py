@@ -1,0 +1,202 @@
+"""Calibration of an installation's twin from commissioning trips (liftcore.calibration).
+
+Known answers: synthetic commissioning round trips of a *drawn* lift (every parameter and sensor
+within liftcore.physics.mismatch's tolerances) on rails whose true mu_eq differs on every segment
+and rail, one segment degraded. The fit must recover what the data identify (each segment's mu_eq,
+the mean of its two rails when their normal forces are equal; the force per logged ampere; the
+tension cell's gain) within 5 % / a quarter of the torque tolerance, with uncertainties that cover
+the error (|error| <= 2 std), and must refuse what they do not identify.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from liftcore import calibration as cal
+from liftcore.physics import twin as _twin
+from liftcore.physics.mismatch import Mismatch
+from liftcore.physics.params import preset
+from liftcore.physics.rails import RailSet
+
+RAILS = ("cabin-left", "cabin-right", "cw-left", "cw-right")
+
+
+def drawn_installation(name: str, seed: int, degraded: tuple[str, int] = ("cabin-right", 1)):
+    """A drawn real lift, its sensors, and true mu_eq: +-25 % per segment and rail, one segment +60 %."""
+    model = preset(name)
+    mismatch = Mismatch(1.0, seed=seed)
+    real = mismatch.lift(model)
+    rng = np.random.default_rng(100 + seed)
+    n = int(model.cabin_rails.n_segments)
+    mu0 = model.cabin_rails.mu_nominal
+    mu = {r: list(mu0 * (1 + rng.uniform(-0.25, 0.25, n))) for r in RAILS}
+    mu[degraded[0]][degraded[1]] = 1.6 * mu0
+    rails = RailSet.for_lift(real, (), {r: tuple(v) for r, v in mu.items()})
+    return model, real, mismatch, rails
+
+
+def commissioning(real, rails, mismatch, loads, **kw):
+    return [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k, **kw)
+            for k, load in enumerate(loads)]
+
+
+@pytest.fixture(scope="module", params=[("test-bench", 4), ("mid-rise", 3)], ids=lambda p: p[0])
+def calibrated(request):
+    name, seed = request.param
+    model, real, mismatch, rails = drawn_installation(name, seed)
+    logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load])
+    return model, real, mismatch, rails, cal.calibrate(logs, name)
+
+
+def test_recovers_every_passed_segments_mu_within_5_percent(calibrated):
+    model, real, mismatch, rails, twin = calibrated
+    rec = twin.calibration
+    assert rec["verdict"] == {"activate": True, "reasons": []}
+    segments = rec["cabin"]["segments"]
+    assert all(row["passed"] for row in segments)  # a full round trip passes every segment
+    for row in segments:
+        j = row["segment"]
+        # centred loads: left and right normal forces equal, the segment's mean is what is seen
+        assert row["separable"] is False
+        truth = 0.5 * (rails.segment_mu("cabin-left")[j] + rails.segment_mu("cabin-right")[j])
+        est = row["mean"]
+        assert abs(est["value"] / truth - 1) < 0.05, (j, est, truth)
+        assert abs(est["value"] - truth) <= 2 * est["std"], (j, est, truth)
+        assert twin.mu["cabin-left"][j] == twin.mu["cabin-right"][j] == pytest.approx(est["value"])
+    # the counterweight's rails from the drive's torque balance
+    for row in rec["drive"]["cw_segments"]:
+        j = row["segment"]
+        truth = 0.5 * (rails.segment_mu("cw-left")[j] + rails.segment_mu("cw-right")[j])
+        assert abs(row["mean"]["value"] / truth - 1) < 0.05, (j, row, truth)
+        assert abs(row["mean"]["value"] - truth) <= 2 * row["mean"]["std"]
+
+
+def test_recovers_the_torque_scale_within_a_quarter_of_its_tolerance(calibrated):
+    model, real, mismatch, rails, twin = calibrated
+    drive = twin.calibration["drive"]
+    current_gain = mismatch.sensor_errors()["i_q"][0]
+    # what the data identify: torque per logged ampere, in units of the model's sheave radius
+    # (the friction estimate needs the force per ampere, k_tau / r)
+    true_force_per_ampere = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain / real.rope.sheave_radius
+    kt = drive["torque_per_logged_ampere"]
+    est_force_per_ampere = kt["value"] / model.rope.sheave_radius
+    assert abs(est_force_per_ampere / true_force_per_ampere - 1) < cal.TORQUE_SCALE_TOLERANCE / 4
+    # the preset was wrong by more than that (else the test proves nothing)
+    nominal = 1.5 * model.motor.pole_pairs * model.motor.flux_linkage / model.rope.sheave_radius
+    assert abs(nominal / true_force_per_ampere - 1) > 2 * abs(est_force_per_ampere / true_force_per_ampere - 1)
+    # the reported torque scale against the true torque constant over the current gain, within 2 std
+    true_kt = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain
+    assert abs(kt["value"] - true_kt) <= 2 * kt["std"]
+    # the tension cell's gain and the bearing losses
+    g_t = twin.calibration["cabin"]["tension_gain"]
+    assert abs(g_t["value"] - mismatch.sensor_errors()["f_rope_cabin"][0]) <= max(2 * g_t["std"], 2e-4)
+    b = drive["bearing_damping"]
+    assert abs(b["value"] - real.machine.bearing_damping) <= 2 * b["std"]
+    assert b["std"] < 0.1 * real.machine.bearing_damping
+    assert twin.overrides["motor"]["flux_linkage"] == pytest.approx(kt["value"] / (1.5 * model.motor.pole_pairs))
+
+
+def test_calibrated_twin_predicts_the_real_lifts_friction_on_a_new_trip(calibrated):
+    """The point of it: on a service trip at another load the calibrated twin's friction is the
+    real lift's, where the preset's is off by the mu_eq differences (the degraded segment above all)."""
+    model, real, mismatch, rails, twin = calibrated
+    load = 0.4 * model.motion.rated_load
+    lo, hi = model.motion.lowest, model.motion.highest
+    w = _twin.speed_reference(model, hi, lo, 500.0)
+    truth = _twin.run(real, w, 500.0, hi, load_kg=load, rails=rails).outputs
+    moving = np.abs(truth["v_cabin"]) > 0.2 * model.motion.rated_speed
+    err = {}
+    for label, tw in (("preset", cal.nominal_twin(model.name)), ("calibrated", twin)):
+        pred = _twin.run(tw.params(), w, 500.0, hi, load_kg=load, rails=tw.rails()).outputs
+        err[label] = float(np.sqrt(np.mean((pred["f_fric_cabin"] - truth["f_fric_cabin"])[moving] ** 2)))
+    mean_friction = float(np.mean(np.abs(truth["f_fric_cabin"][moving])))
+    assert err["calibrated"] < 0.02 * mean_friction, (err, mean_friction)
+    assert err["preset"] > 5 * err["calibrated"]
+
+
+def test_twin_file_round_trip(tmp_path, calibrated):
+    twin = calibrated[-1]
+    path = tmp_path / "twin.json"
+    twin.save(str(path))
+    again = cal.Twin.load(str(path))
+    assert again.mu == twin.mu and again.overrides == twin.overrides and again.preset == twin.preset
+    assert again.rails().tables()[1].tolist() == twin.rails().tables()[1].tolist()
+    path.write_text('{"format": "something-else"}')
+    with pytest.raises(cal.CalibrationError, match="not a liftmon twin file"):
+        cal.Twin.load(str(path))
+
+
+# --- bad input and ill-conditioned fits: test bench, short trips -------------------------------------------
+
+@pytest.fixture(scope="module")
+def bench():
+    return drawn_installation("test-bench", 6)
+
+
+def test_a_trip_without_commissioning_channels_is_refused_naming_them(bench):
+    model, real, mismatch, rails = bench
+    log = commissioning(real, rails, mismatch, [0.0])[0]
+    service = type(log)(log.meta, {k: v for k, v in log.columns.items()
+                                   if k not in ("f_rope_cabin", "a_cabin", "z_cabin", "f_support")})
+    with pytest.raises(cal.CalibrationError) as info:
+        cal.calibrate([service, log], "test-bench")
+    msg = str(info.value)
+    for name in ("f_rope_cabin", "a_cabin", "z_cabin"):
+        assert name in msg
+    assert "c0" in msg and "commissioning" in msg
+
+
+def _reasons(twin):
+    assert twin.calibration["verdict"]["activate"] is False
+    assert not twin.active
+    return " | ".join(twin.calibration["verdict"]["reasons"])
+
+
+def test_one_direction_only_is_reported_and_not_activated(bench):
+    model, real, mismatch, rails = bench
+    lo, hi = model.motion.lowest, model.motion.highest
+    w = _twin.speed_reference(real, lo, hi, 1000.0)
+    logs = commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=lo)
+    assert "one direction only" in _reasons(cal.calibrate(logs, "test-bench"))
+
+
+def test_loads_all_alike_are_reported_and_not_activated(bench):
+    model, real, mismatch, rails = bench
+    logs = commissioning(real, rails, mismatch, [10.0, 10.0])
+    reasons = _reasons(cal.calibrate(logs, "test-bench"))
+    assert "loads all alike" in reasons
+    # an up ride at one load and a down ride at another: the load change is confounded with the
+    # friction's change of sign, so this is alike too
+    lo, hi = model.motion.lowest, model.motion.highest
+    up = cal.simulate_commissioning(real, rails, 0.0, trip_id="u", mismatch=mismatch,
+                                    w_ref=_twin.speed_reference(real, lo, hi, 1000.0), start_height=lo)
+    down = cal.simulate_commissioning(real, rails, 20.0, trip_id="d", mismatch=mismatch,
+                                      w_ref=_twin.speed_reference(real, hi, lo, 1000.0), start_height=hi)
+    assert "loads all alike" in _reasons(cal.calibrate([up, down], "test-bench"))
+
+
+def test_too_little_travel_is_reported_and_segments_not_passed_keep_the_prior(bench):
+    model, real, mismatch, rails = bench
+    # round trips of 5 cm: no segment is slid over for a quarter of its length
+    w = cal.round_trip_reference(real, 1000.0, low=0.40, high=0.45)
+    logs = commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=0.40)
+    twin = cal.calibrate(logs, "test-bench")
+    assert "too little travel" in _reasons(twin)
+    # round trips over the lower half: the upper segments are not passed and keep the preset's mu
+    w = cal.round_trip_reference(real, 1000.0, low=0.35, high=1.0)
+    twin = cal.calibrate(commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=0.35),
+                         "test-bench")
+    rows = {row["segment"]: row for row in twin.calibration["cabin"]["segments"]}
+    assert rows[0]["passed"] and not rows[3]["passed"]
+    assert twin.mu["cabin-left"][3] == model.cabin_rails.mu_nominal
+    truth0 = 0.5 * (rails.segment_mu("cabin-left")[0] + rails.segment_mu("cabin-right")[0])
+    assert abs(rows[0]["mean"]["value"] / truth0 - 1) < 0.05
+
+
+def test_too_few_trips_is_reported(bench):
+    model, real, mismatch, rails = bench
+    reasons = _reasons(cal.calibrate(commissioning(real, rails, mismatch, [10.0]), "test-bench"))
+    assert "too few trips" in reasons

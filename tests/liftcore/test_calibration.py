@@ -200,3 +200,58 @@ def test_too_few_trips_is_reported(bench):
     model, real, mismatch, rails = bench
     reasons = _reasons(cal.calibrate(commissioning(real, rails, mismatch, [10.0]), "test-bench"))
     assert "too few trips" in reasons
+
+
+# --- the load from the holding torque -------------------------------------------------------------------------
+
+def _service_trip(real, rails, mismatch, load, up=True, **meta_update):
+    from liftcore.physics.sensors import trip_log
+    lo, hi = real.motion.lowest, real.motion.highest
+    h0, h1 = (lo, hi) if up else (hi, lo)
+    res = _twin.run(real, _twin.speed_reference(real, h0, h1, 1000.0), 1000.0, h0, load_kg=load, rails=rails)
+    log = mismatch.apply_to_log(trip_log(res, trip_id="s1", mode="service", seed=11))
+    if "extra" in meta_update:
+        meta_update["extra"] = {**log.meta.extra, **meta_update["extra"]}
+    return type(log)(log.meta.model_copy(update=meta_update), dict(log.columns))
+
+
+def test_load_from_the_holding_torque(calibrated):
+    model, real, mismatch, rails, twin = calibrated
+    true_load = 0.37 * model.motion.rated_load
+    log = _service_trip(real, rails, mismatch, true_load, up=False, load_kg=None)
+    assert cal.load_needs_estimate(log)
+    est = cal.estimate_load(log, twin)
+    assert est.source == "holding-torque" and est.consistent
+    # the twin holds the car without static friction, so the value is the drive's arithmetic; the
+    # uncertainty carries the real lift's indeterminate static friction (+- the sliding friction)
+    assert abs(est.value - true_load) < 0.005 * model.motion.rated_load
+    assert abs(est.value - true_load) <= 2 * est.std
+    bound = est.holding["static_friction_bound_N"]
+    assert est.std >= math.hypot(bound["cabin"], bound["counterweight"]) / math.sqrt(3) / 9.80665
+    assert abs(est.cruise["value"] - true_load) <= 2 * est.cruise["std"]
+    # the preset's drive and masses miss it by more (mid-rise: the counterweight's and cabin's
+    # masses and the torque constant)
+    preset_est = cal.estimate_load(log, cal.nominal_twin(model.name))
+    assert abs(preset_est.value - true_load) > abs(est.value - true_load)
+    stored = cal.with_estimated_load(log, est)
+    assert stored.meta.load_kg == pytest.approx(est.value)
+    assert stored.meta.extra["load_estimate"]["std"] == pytest.approx(est.std)
+
+
+def test_load_from_a_weighing_device_is_combined_with_the_holding_torque(calibrated):
+    model, real, mismatch, rails, twin = calibrated
+    true_load = 0.6 * model.motion.rated_load
+    tol = 0.02 * model.motion.rated_load
+    reported = true_load * 1.02
+    log = _service_trip(real, rails, mismatch, true_load, load_kg=reported,
+                        extra={"load_source": "weighing-device", "load_tolerance_kg": tol})
+    assert cal.load_needs_estimate(log)
+    est = cal.estimate_load(log, twin)
+    assert est.source == "holding-torque+device"
+    device_std = tol / math.sqrt(3)
+    assert est.std < min(device_std, est.holding["std"])
+    w_h, w_d = est.holding["std"] ** -2, device_std ** -2
+    assert est.value == pytest.approx((w_h * est.holding["value"] + w_d * reported) / (w_h + w_d))
+    bad = _service_trip(real, rails, mismatch, true_load, load_kg=reported, extra={"load_source": "weighing-device"})
+    with pytest.raises(cal.CalibrationError, match="load_tolerance_kg"):
+        cal.estimate_load(bad, twin)

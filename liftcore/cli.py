@@ -1,4 +1,5 @@
-"""``liftmon`` command line: the domain commands (simulate, estimate, study, fmu, warmup).
+"""``liftmon`` command line: the domain commands (simulate, estimate, study, fmu, calibrate, whatif,
+warmup).
 
 The service commands (serve, worker, upload, ...) live in ``app.cli``, which composes these with its
 own; ``liftcore`` never imports ``app``. Wrong arguments exit with status 2 and a message naming
@@ -224,8 +225,12 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     except (TripLogError, OSError) as exc:
         raise CommandError(f"cannot use trip log {args.trip!r}: {exc}") from None
     params = preset(args.preset)
+    twin_info = None
     try:
-        twin_result = estimation.twin_for_log(log, params)
+        if getattr(args, "twin", None):
+            params, log, twin_result, twin_info = _installation_twin_run(args.twin, args.preset, log)
+        else:
+            twin_result = estimation.twin_for_log(log, params)
         t0 = time.perf_counter()
         res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
                                  cw_friction=args.cw_friction)
@@ -236,6 +241,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.output:
         write_trip(log.with_columns(cols), args.output)
     summary = estimate_summary(log, res, cols, runtime)
+    if twin_info is not None:
+        summary["twin"] = twin_info
     if args.output:
         summary["output"] = args.output
     json.dump(summary, sys.stdout, indent=2)
@@ -375,6 +382,177 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- calibration, the installation's twin, what-if --------------------------------------------------
+
+def _installation_twin_run(path: str, preset_name: str, log):
+    """(params, log, twin run, summary) of a trip against the installation's twin in ``path``: a
+    missing or weighing-device load is replaced by the holding-torque estimate first."""
+    from liftcore import calibration as cal
+    from liftcore.estimation.ekf import start_height
+    from liftcore.physics import twin as _twin
+
+    try:
+        twin = cal.Twin.load(path)
+    except cal.CalibrationError as exc:
+        raise CommandError(str(exc)) from None
+    if twin.preset != preset_name:
+        raise CommandError(f"--twin {path} is a twin of preset {twin.preset!r}, not --preset {preset_name!r}")
+    if not twin.active:
+        raise CommandError(f"--twin {path}: its calibration was not activated ("
+                           + "; ".join(twin.calibration["verdict"]["reasons"]) + ")")
+    info: dict = {"file": path, "created": (twin.calibration or {}).get("created")}
+    if cal.load_needs_estimate(log):
+        try:
+            est = cal.estimate_load(log, twin)
+        except cal.CalibrationError as exc:
+            raise CommandError(str(exc)) from None
+        log = cal.with_estimated_load(log, est)
+        info["load_estimate"] = est.to_dict()
+    params = twin.params()
+    offset = tuple(log.meta.extra.get("load_offset") or (0.0, 0.0))
+    result = _twin.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, start_height(log),
+                       load_kg=log.meta.load_kg or 0.0, load_offset=(float(offset[0]), float(offset[1])),
+                       rails=twin.rails())
+    return params, log, result, info
+
+
+def calibration_text(twin) -> str:
+    """The fit of ``liftmon calibrate`` as text: mu_eq per rail and segment, the drive, fit, verdict."""
+    rec = twin.calibration
+    cab, drive = rec["cabin"], rec["drive"]
+
+    def pm(est, fmt=".4f"):
+        if not est:
+            return "-"
+        std = est.get("std")
+        return f"{est['value']:{fmt}} +- {std:{fmt}}" if std is not None else f"{est['value']:{fmt}} (not identified)"
+
+    lines = [f"calibration of a {twin.preset} twin from {len(rec['source_trips'])} trip(s): "
+             + ", ".join(f"{t['trip_id']} ({t['load_kg']:g} kg, {t['directions']}, {t['travel_m']:.2f} m)"
+                         for t in rec["source_trips"])]
+    lines.append("cabin rails, mu_eq per segment (bottom first):")
+    for row in cab.get("segments") or []:
+        if not row["passed"]:
+            lines.append(f"  segment {row['segment']}: not passed (slid {row['cover_m']:.2f} m), keeps "
+                         f"{twin.mu['cabin-left'][row['segment']]:.4f}")
+            continue
+        split = "" if row["separable"] else "  (left/right not separable: both get the mean)"
+        lines.append(f"  segment {row['segment']}: cabin-left {pm(row['cabin-left'])}  "
+                     f"cabin-right {pm(row['cabin-right'])}{split}")
+    lines.append("counterweight rails, mu_eq per segment (mean of cw-left and cw-right):")
+    for row in drive.get("cw_segments") or []:
+        lines.append(f"  segment {row['segment']}: {pm(row['mean'])}")
+    lines.append("drive and masses:")
+    for key, label, fmt in (("torque_per_logged_ampere", "torque per logged ampere (N m/A)", ".5g"),
+                            ("bearing_damping", "bearing damping (N m s/rad)", ".4g"),
+                            ("total_inertia", "inertia at the sheave J_r + m_cw r^2 (kg m^2)", ".4g"),
+                            ("rotor_inertia", "rotor inertia (kg m^2)", ".4g"),
+                            ("counterweight_effective_mass", "counterweight effective mass (kg)", ".5g"),
+                            ("constant_torque", "constant torque C (N m)", ".5g")):
+        lines.append(f"  {label}: {pm(drive.get(key), fmt)}")
+    lines.append(f"  tension cell gain: {pm(cab.get('tension_gain'), '.5f')}")
+    lines.append(f"  cabin mass (kg): {pm(cab.get('cabin_mass'), '.5g')}")
+    fit = cab.get("fit") or {}
+    if fit:
+        lines.append(f"fit: cabin force balance rms {fit['rms_N']:.3g} N (R^2 {fit['r2']:.6f}, "
+                     f"{fit['samples']} samples); sheave torque balance rms {drive['fit']['rms_Nm']:.3g} N m "
+                     f"(R^2 {drive['fit']['r2']:.6f})")
+    ver = rec["verdict"]
+    lines.append("verdict: " + ("activated" if ver["activate"] else "NOT activated"))
+    lines += [f"  - {r}" for r in ver["reasons"]]
+    return "\n".join(lines)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import json
+
+    from liftcore import calibration as cal
+    from liftcore.io import TripLogError, load_trip
+
+    logs = []
+    for path in args.trips:
+        try:
+            logs.append(load_trip(path))
+        except (TripLogError, OSError) as exc:
+            raise CommandError(f"cannot use trip log {path!r}: {exc}") from None
+    try:
+        prior = cal.Twin.load(args.twin) if args.twin else None
+        twin = cal.calibrate(logs, args.preset, prior=prior)
+    except cal.CalibrationError as exc:
+        raise CommandError(str(exc)) from None
+    active = twin.calibration["verdict"]["activate"]
+    if active:
+        twin.save(args.output)
+    if args.json:
+        json.dump({**twin.to_dict(), "output": args.output if active else None}, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(calibration_text(twin))
+        print(f"wrote {args.output}" if active else f"{args.output} not written: the fit is not activated")
+    return 0 if active else 1
+
+
+def cmd_whatif(args: argparse.Namespace) -> int:
+    import json
+
+    from liftcore import calibration as cal
+
+    try:
+        twin = cal.Twin.load(args.twin)
+        actions = [cal.parse_action(a) for a in args.action]
+        result = cal.whatif(twin, actions, extra_faults=args.fault or (), load_kg=args.load)
+    except (cal.CalibrationError, ValueError) as exc:
+        raise CommandError(str(exc)) from None
+    if args.json:
+        json.dump(result, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    edges = result["bin_edges_m"]
+    print(f"what-if on the {twin.preset} twin at {args.load:g} kg: " + ", ".join(args.action))
+    for direction, d in result["directions"].items():
+        print(f"{direction}: predicted cabin friction (N) per height bin, before -> after (change)")
+        for k, (b, a, c) in enumerate(zip(d["before_N"], d["after_N"], d["change_N"])):
+            if b is None:
+                continue
+            print(f"  {edges[k]:7.2f}-{edges[k + 1]:<7.2f} m  {b:9.2f} -> {a:9.2f}  ({c:+.2f})")
+        if d["max_change_N"] is not None:
+            print(f"  largest change {d['max_change_N']:+.2f} N at {d['max_change_height_m']:.2f} m, "
+                  f"rms {d['rms_change_N']:.2f} N")
+    return 0
+
+
+def register_calibration(sub: argparse._SubParsersAction) -> None:
+    """``liftmon calibrate`` and ``liftmon whatif``."""
+    from liftcore.physics.params import PRESETS
+
+    c = sub.add_parser("calibrate", help="calibrate an installation's twin from commissioning trips",
+                       description="Fit mu_eq per rail segment, the drive's torque scale and losses, the "
+                                   "tension cell's gain and the masses from commissioning trips (rope "
+                                   "tension, cabin acceleration and position; known loads; both "
+                                   "directions). Prints the fit with uncertainties and a verdict; writes "
+                                   "the twin only when the fit is activated (exit status 1 otherwise).")
+    c.add_argument("trips", nargs="+", metavar="TRIPS", help="commissioning trip logs (.parquet, .csv, .json)")
+    c.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    c.add_argument("--twin", metavar="TWIN.json", help="prior twin (default: the preset)")
+    c.add_argument("-o", "--output", required=True, metavar="TWIN.json", help="the calibrated twin")
+    c.add_argument("--json", action="store_true", help="print the twin and its fit as JSON")
+    c.set_defaults(func=cmd_calibrate)
+
+    w = sub.add_parser("whatif", help="predict a maintenance action's effect on the friction profile",
+                       description="Simulate maintenance actions on the installation's twin and print "
+                                   "the predicted cabin friction against height, before and after, per "
+                                   "direction.")
+    w.add_argument("--twin", required=True, metavar="TWIN.json", help="the installation's twin")
+    w.add_argument("--action", required=True, action="append", metavar="ACTION",
+                   help="repeatable: realign:HEIGHT[:RAIL] (remove the misalignment of that joint) or "
+                        "mu:RAIL:SEGMENT:VALUE (a segment's new mu_eq; segment 0 is the bottom one)")
+    w.add_argument("--fault", type=_fault, action="append", metavar="SPEC",
+                   help="a fault the twin does not hold yet (e.g. the KPI's diagnosis), as for simulate")
+    w.add_argument("--load", type=_non_negative, default=0.0, metavar="KG", help="cabin load (kg)")
+    w.add_argument("--json", action="store_true", help="print the result as JSON")
+    w.set_defaults(func=cmd_whatif)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the domain commands to a ``liftmon`` sub-parser set."""
     from liftcore.physics.params import PRESETS
@@ -414,6 +592,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--cw-friction", choices=("twin", "estimate", "zero"), default="twin",
                    help="counterweight friction: the twin's prediction (virtual input), estimated, or zero")
     e.add_argument("-o", "--output", metavar="OUT", help="write the log with est_* columns (.parquet/.csv)")
+    e.add_argument("--twin", metavar="TWIN.json",
+                   help="the installation's calibrated twin (liftmon calibrate) instead of the bare preset")
     e.set_defaults(func=cmd_estimate)
 
     st = sub.add_parser("study", help="model-sensor selection study (the paper's Figure 6)",
@@ -469,6 +649,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sc.add_argument("studies", nargs="+", metavar="DIR", help="study output directories")
     sc.add_argument("--out", required=True, metavar="DIR", help="writes DIR/comparison.json and comparison.html")
     sc.set_defaults(func=cmd_study_compare)
+
+    register_calibration(sub)
 
     w = sub.add_parser("warmup", help="generate and compile the twin and the default estimation model (numba cache)")
     w.set_defaults(func=cmd_warmup)

@@ -255,3 +255,107 @@ def test_load_from_a_weighing_device_is_combined_with_the_holding_torque(calibra
     bad = _service_trip(real, rails, mismatch, true_load, load_kg=reported, extra={"load_source": "weighing-device"})
     with pytest.raises(cal.CalibrationError, match="load_tolerance_kg"):
         cal.estimate_load(bad, twin)
+
+
+# --- the command line ---------------------------------------------------------------------------------------
+
+def _run_cli(argv):
+    import contextlib
+    import io
+
+    from liftcore.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            status = main(argv)
+        except SystemExit as exc:
+            status = exc.code
+    return status, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def bench_files(tmp_path_factory, bench):
+    from liftcore.io import write_trip
+    model, real, mismatch, rails = bench
+    d = tmp_path_factory.mktemp("cal")
+    paths = []
+    for log in commissioning(real, rails, mismatch, [0.0, 20.0]):
+        paths.append(str(d / f"{log.meta.trip_id}.parquet"))
+        write_trip(log, paths[-1])
+    service = _service_trip(real, rails, mismatch, 12.0, load_kg=None)
+    write_trip(service, str(d / "service.parquet"))
+    return d, paths, str(d / "service.parquet")
+
+
+def test_cli_calibrate_writes_the_twin_and_prints_the_fit(bench_files, bench):
+    import json
+    d, paths, _ = bench_files
+    out_path = str(d / "twin.json")
+    status, out, err = _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", out_path])
+    assert status == 0, err
+    assert "verdict: activated" in out and "segment 3: cabin-left" in out
+    assert "torque per logged ampere" in out and "+-" in out
+    twin = cal.Twin.load(out_path)
+    assert twin.active and twin.calibration["verdict"]["activate"]
+    status, out, _ = _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", out_path, "--json"])
+    assert status == 0 and json.loads(out)["calibration"]["verdict"]["activate"] is True
+
+
+def test_cli_calibrate_refuses_bad_and_ill_conditioned_input(bench_files):
+    d, paths, service = bench_files
+    out_path = str(d / "refused.json")
+    status, _, err = _run_cli(["calibrate", service, paths[0], "--preset", "test-bench", "-o", out_path])
+    assert status == 2 and "f_rope_cabin" in err and "a_cabin" in err and "z_cabin" in err
+    status, out, _ = _run_cli(["calibrate", paths[0], "--preset", "test-bench", "-o", out_path])
+    assert status == 1 and "NOT activated" in out and "too few trips" in out
+    import os
+    assert not os.path.exists(out_path)
+
+
+def test_cli_estimate_with_the_twin_estimates_a_missing_load(bench_files):
+    import json
+    d, paths, service = bench_files
+    twin_path = str(d / "twin-e.json")
+    assert _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", twin_path])[0] == 0
+    status, out, err = _run_cli(["estimate", service, "--preset", "test-bench", "--twin", twin_path])
+    assert status == 0, err
+    summary = json.loads(out)
+    est = summary["twin"]["load_estimate"]
+    assert abs(est["value"] - 12.0) < 0.3 and est["source"] == "holding-torque"
+    status, _, err = _run_cli(["estimate", service, "--preset", "mid-rise", "--twin", twin_path])
+    assert status == 2 and "not --preset 'mid-rise'" in err
+
+
+def test_cli_whatif_predicts_the_friction_change(bench_files):
+    import json
+    d, paths, _ = bench_files
+    twin_path = str(d / "twin-w.json")
+    assert _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", twin_path])[0] == 0
+    twin = cal.Twin.load(twin_path)
+    # a new mu_eq on segment 1 (0.625-1.25 m) of the right rail changes friction there only
+    new = twin.mu["cabin-right"][1] * 0.5
+    status, out, err = _run_cli(["whatif", "--twin", twin_path, "--action", f"mu:cabin-right:1:{new}", "--json"])
+    assert status == 0, err
+    res = json.loads(out)
+    edges = np.array(res["bin_edges_m"])
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    for d_ in res["directions"].values():
+        change = np.array([np.nan if c is None else c for c in d_["change_N"]])
+        # the shoes sit 0.12 m above and below the reference point, the bins are 0.1 m wide
+        inside = (centres > 0.625 + 0.2) & (centres < 1.25 - 0.2)  # both shoes on segment 1
+        outside = (centres < 0.625 - 0.2) | (centres > 1.25 + 0.2)
+        assert np.all(np.abs(change[inside]) > 2.0)
+        assert np.nanmax(np.abs(change[outside])) < 0.2
+    # realigning a diagnosed 1 mm misalignment at 1.25 m removes a peak centred there
+    status, out, _ = _run_cli(["whatif", "--twin", twin_path, "--fault", "joint:1.25:1.0",
+                               "--action", "realign:1.25", "--json"])
+    assert status == 0
+    for d_ in json.loads(out)["directions"].values():
+        assert abs(d_["max_change_height_m"] - 1.25) < 0.15
+        k = int(np.argmin(np.abs(centres - d_["max_change_height_m"])))
+        # friction is signed along +z (negative going up): realigning reduces its magnitude
+        assert abs(d_["after_N"][k]) < abs(d_["before_N"][k]) - 5.0
+    status, _, err = _run_cli(["whatif", "--twin", twin_path, "--action", "realign:1.25"])
+    assert status == 2 and "no misaligned joint near 1.25 m" in err
+    status, _, err = _run_cli(["whatif", "--twin", twin_path, "--action", "mu:cabin-middle:1:0.2"])
+    assert status == 2 and "cabin-middle" in err

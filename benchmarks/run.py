@@ -310,6 +310,13 @@ import bench_ekf  # noqa: E402
 bench_ekf.register(sys.modules[__name__])
 
 
+# --- benchmark: the calibration (issue 11), in bench_calibration.py ---------------------------------------
+
+import bench_calibration  # noqa: E402
+
+bench_calibration.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

@@ -28,8 +28,13 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
 
     Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``)
-    and ``bin_edges``.
+    and ``bin_edges``; optionally ``mu`` (rail -> mu_eq per segment, bottom first: a calibrated
+    twin's tables, ``liftcore.calibration.Twin.installation_config``) and ``channel_gains``
+    (channel -> gain applied to the log first: the calibrated voltage scale).
     """
+    if installation_config.get("channel_gains"):
+        from liftcore.calibration import apply_channel_gains
+        log = apply_channel_gains(log, installation_config["channel_gains"])
     params = preset(installation_config["preset"]).with_overrides(installation_config.get("overrides") or {})
     est_cfg = dict(installation_config.get("estimator") or {})
     model = est_cfg.get("model", "x5np")
@@ -38,7 +43,14 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
         cw = _CW_MODES[est_cfg.get("cw_friction", "twin")]
     except KeyError:
         raise ModelError(f"unknown counterweight-friction mode {est_cfg.get('cw_friction')!r}") from None
-    twin_result = estimation.twin_for_log(log, params)
+    if installation_config.get("mu"):
+        from liftcore.physics import twin as _twin
+        from liftcore.physics.rails import RailSet
+        rails = RailSet.for_lift(params, (), {k: tuple(v) for k, v in installation_config["mu"].items()})
+        twin_result = _twin.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, estimation.start_height(log),
+                                load_kg=log.meta.load_kg or 0.0, rails=rails)
+    else:
+        twin_result = estimation.twin_for_log(log, params)
     res = estimation.run_ekf(model, sensors, log, params, twin_result=twin_result, cw_friction=cw)
     if "f_fric_c" not in res.model.state_names:
         raise ModelError(f"estimator model {res.model.name} does not estimate the cabin friction (group g)")

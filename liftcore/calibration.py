@@ -172,6 +172,13 @@ class Twin:
     #: known rail faults of the installation (``liftcore.physics.rails.parse_fault`` specs), e.g. a
     #: diagnosed misalignment a what-if may realign
     faults: tuple[str, ...] = ()
+    #: logged channel -> gain to apply before the twin and the estimator use it (the voltage scale
+    #: of :func:`fit_voltage`)
+    channel_gains: dict[str, float] = field(default_factory=dict)
+
+    def corrected(self, log: TripLog) -> TripLog:
+        """The log with the twin's channel gains applied (unchanged without any)."""
+        return apply_channel_gains(log, self.channel_gains)
 
     def params(self) -> LiftParams:
         return preset(self.preset).with_overrides(self.overrides)
@@ -185,6 +192,12 @@ class Twin:
         return RailSet.for_lift(self.params(), [*self.fault_list(), *faults],
                                 {k: tuple(v) for k, v in self.mu.items()})
 
+    def installation_config(self, **config: Any) -> dict[str, Any]:
+        """The keys of ``liftcore.analysis.analyse_trip``'s configuration this twin sets (preset,
+        overrides, mu), merged into ``config``."""
+        return {**config, "preset": self.preset, "overrides": self.overrides,
+                "mu": {k: list(v) for k, v in self.mu.items()}, "channel_gains": dict(self.channel_gains)}
+
     @property
     def active(self) -> bool:
         return self.calibration is None or bool(self.calibration.get("verdict", {}).get("activate"))
@@ -192,7 +205,8 @@ class Twin:
     def to_dict(self) -> dict[str, Any]:
         return {"format": TWIN_FORMAT, "version": TWIN_FORMAT_VERSION, "preset": self.preset,
                 "overrides": self.overrides, "mu": {k: list(v) for k, v in self.mu.items()},
-                "faults": list(self.faults), "calibration": self.calibration}
+                "faults": list(self.faults), "channel_gains": dict(self.channel_gains),
+                "calibration": self.calibration}
 
     @classmethod
     def from_dict(cls, obj: Mapping[str, Any], where: str = "twin") -> "Twin":
@@ -205,7 +219,8 @@ class Twin:
             twin = cls(preset=str(obj["preset"]), overrides=dict(obj.get("overrides") or {}),
                        mu={str(k): tuple(float(m) for m in v) for k, v in (obj.get("mu") or {}).items()},
                        calibration=obj.get("calibration"),
-                       faults=tuple(str(f) for f in (obj.get("faults") or ())))
+                       faults=tuple(str(f) for f in (obj.get("faults") or ())),
+                       channel_gains={str(k): float(v) for k, v in (obj.get("channel_gains") or {}).items()})
             twin.rails()  # validates preset, overrides and the mu tables
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{where}: {exc}") from None
@@ -229,6 +244,12 @@ class Twin:
         except (OSError, json.JSONDecodeError) as exc:
             raise CalibrationError(f"cannot read twin file {path!r}: {exc}") from None
         return cls.from_dict(obj, where=path)
+
+
+def apply_channel_gains(log: TripLog, gains: Mapping[str, float]) -> TripLog:
+    """``log`` with each named channel multiplied by its gain (channels it lacks are skipped)."""
+    cols = {ch: float(g) * np.asarray(log[ch], float) for ch, g in gains.items() if log.has(ch)}
+    return log.with_columns(cols) if cols else log
 
 
 def nominal_twin(preset_name: str) -> Twin:
@@ -287,6 +308,9 @@ class _TripData:
     hold_samples: int
     travel: float  # sliding distance, m
     directions: str
+    # the machine's dq voltage equations: block means over sliding and standstill samples
+    volt_rows_q: np.ndarray | None = None  # columns i_q, p*omega, di_q/dt, p*omega*i_d, v_q
+    volt_rows_d: np.ndarray | None = None  # columns i_d, p*omega*i_q, di_d/dt, v_d
 
 
 def _block_mean(x: np.ndarray, block: int) -> np.ndarray:
@@ -372,6 +396,19 @@ def _prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) 
         # share sums to 1 over columns: times 2 rails -> distance a rail's shoes slid on the segment
         return 2.0 * (share * (np.abs(vb) * dt_block)[:, None]).sum(axis=0)
 
+    volt_q = volt_d = None
+    if all(log.has(c) for c in ("v_q", "v_d", "i_d")):
+        pw = params.motor.pole_pairs * omega
+        iq, id_ = np.asarray(log["i_q"], float), np.asarray(log["i_d"], float)
+        vq, vd = np.asarray(log["v_q"], float), np.asarray(log["v_d"], float)
+        diq, did = np.gradient(iq, t), np.gradient(id_, t)
+        rows = np.flatnonzero(sliding | still)
+        rows = rows[: (rows.size // block) * block]
+
+        def vb_(x):
+            return _block_mean(x[rows], block)
+        volt_q = np.column_stack([vb_(iq), vb_(pw), vb_(diq), vb_(pw * id_), vb_(vq)])
+        volt_d = np.column_stack([vb_(id_), vb_(pw * iq), vb_(did), vb_(vd)])
     z_meas = np.asarray(log["z_cabin"], float)
     directions = "+".join(d for d, sign in (("up", 1), ("down", -1)) if np.any(np.sign(vb) == sign))
     return _TripData(
@@ -379,7 +416,7 @@ def _prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) 
         current=bm(log["i_q"]), alpha=bm(log["alpha"]), omega=bm(omega), v=vb, z=bm(z_meas),
         phi_c=phi_c, phi_cw=phi_cw, fnc_c=bm(fnc_c), fnc_cw=bm(fnc_cw),
         cover_c=cover(phi_c), cover_cw=cover(phi_cw),
-        hold_current=hold_current, hold_samples=int(still.sum()),
+        hold_current=hold_current, hold_samples=int(still.sum()), volt_rows_q=volt_q, volt_rows_d=volt_d,
         travel=float(np.sum(np.abs(vb)) * dt_block), directions=directions or "none")
 
 
@@ -621,6 +658,51 @@ def fit_drive(trips: Sequence[_TripData], params: LiftParams, tension_gain: floa
     return out
 
 
+def fit_voltage(trips: Sequence[_TripData], params: LiftParams, torque_per_ampere: float | None) -> dict[str, Any]:
+    """The machine's resistance and inductances, and the scale of the logged voltages.
+
+    In logged units (``i_log = g_i i``, ``v_log = g_v v``) the dq voltage equations are those of a
+    PMSM with ``R' = g_v R / g_i``, ``L' = g_v L / g_i`` and back-EMF constant ``psi' = g_v psi``:
+
+        v_q = R' i_q + L_q' di_q/dt + p omega (L_d' i_d + psi'),   v_d = R' i_d + L_d' di_d/dt - p omega L_q' i_q
+
+    linear in (R', psi', L_q', L_d'), fitted jointly; R' is seen at standstill (the holding current)
+    and in the load changes, psi' in the speed. The torque balance gives the torque per logged ampere,
+    ``1.5 p psi_T`` with ``psi_T = psi / g_i``: one flux linkage cannot be both (they differ by
+    ``g_v g_i``, +-3 % within the tolerances). Scaling the logged voltages by ``s_v = psi_T / psi'`` (=
+    ``1 / (g_v g_i)``) makes the machine in (logged amperes, scaled volts) an exact PMSM with flux
+    linkage psi_T, resistance ``s_v R'`` and inductances ``s_v L'``, with the power of the real
+    one: that is what the twin and the estimator get (the voltage scale as a channel gain).
+    """
+    rows_q = [t.volt_rows_q for t in trips if t.volt_rows_q is not None]
+    rows_d = [t.volt_rows_d for t in trips if t.volt_rows_d is not None]
+    if not rows_q:
+        return {}
+    blocks = []
+    for q, d in zip(rows_q, rows_d):
+        zeros = np.zeros(d.shape[0])
+        A = np.vstack([np.column_stack([q[:, 0], q[:, 1], q[:, 2], q[:, 3]]),
+                       np.column_stack([d[:, 0], zeros, -d[:, 1], d[:, 2]])])
+        # columns: R', psi', L_q', L_d' (the q rows' di_q/dt and the d rows' omega*i_q carry L_q')
+        A = np.column_stack([A[:, 0], A[:, 1], np.r_[q[:, 2], -d[:, 1]], np.r_[q[:, 3], d[:, 2]]])
+        blocks.append((A, np.r_[q[:, 4], d[:, 3]]))
+    lsq = _lstsq(blocks)
+    sd = np.sqrt(np.maximum(np.diag(lsq.cov), 0.0))
+    R_, psi_, Lq_, Ld_ = lsq.theta
+    out: dict[str, Any] = {"resistance_logged": _est(R_, sd[0]), "emf_flux_logged": _est(psi_, sd[1]),
+                           "inductance_q_logged": _est(Lq_, sd[2]), "inductance_d_logged": _est(Ld_, sd[3]),
+                           "fit": {"rms_V": lsq.rms, "r2": lsq.r2}}
+    if torque_per_ampere is not None and psi_ > 0:
+        psi_t = torque_per_ampere / (1.5 * params.motor.pole_pairs)
+        s_v = psi_t / psi_
+        rel = float(np.hypot(sd[1] / psi_, 0.0))
+        out["voltage_scale"] = _est(s_v, s_v * rel)
+        out["resistance"] = _est(s_v * R_, s_v * sd[0])
+        out["inductance_q"] = _est(s_v * Lq_, s_v * sd[2])
+        out["inductance_d"] = _est(s_v * Ld_, s_v * sd[3])
+    return out
+
+
 # --- verdict ------------------------------------------------------------------------------------------------
 
 def verdict(trips: Sequence[_TripData], params: LiftParams, cabin: dict, drive: dict) -> dict[str, Any]:
@@ -706,6 +788,8 @@ def calibrate(logs: Sequence[TripLog], preset_name: str | None = None, prior: Tw
         if not g_t or g_t["std"] is None:  # not identified: the cell's own tolerance (+-1 %)
             g_t = {"value": 1.0, "std": TENSION_GAIN_TOLERANCE / math.sqrt(3)}
         drive = fit_drive(trips, params, g_t["value"], g_t["std"], n_cw, geo_cw.segment_length)
+        kt = drive.get("torque_per_logged_ampere") or {}
+        drive["voltage"] = fit_voltage(trips, params, kt.get("value") if kt.get("std") is not None else None)
         mu = {**mu, "cabin-left": tuple(cabin["mu"]["cabin-left"]),
               "cabin-right": tuple(cabin["mu"]["cabin-right"])}
         cw_mu = list(prior_mu["cw-left"])
@@ -734,7 +818,11 @@ def calibrate(logs: Sequence[TripLog], preset_name: str | None = None, prior: Tw
     }
     for rail in RAILS:
         mu[rail] = tuple(min(max(float(m), 0.0), 1.99) for m in mu[rail])
-    return Twin(prior.preset, overrides, {k: tuple(v) for k, v in mu.items()}, record, prior.faults)
+    gains = dict(prior.channel_gains)
+    scale = (drive.get("voltage") or {}).get("voltage_scale")
+    if scale and scale.get("std") is not None:
+        gains.update({"v_q": scale["value"], "v_d": scale["value"]})
+    return Twin(prior.preset, overrides, {k: tuple(v) for k, v in mu.items()}, record, prior.faults, gains)
 
 
 def _drive_overrides(base: LiftParams, cabin: dict, drive: dict) -> dict[str, dict[str, float]]:
@@ -755,6 +843,12 @@ def _drive_overrides(base: LiftParams, cabin: dict, drive: dict) -> dict[str, di
         out.setdefault("machine", {})["bearing_damping"] = drive["bearing_damping"]["value"]
     if identified(cabin.get("cabin_mass")):
         out.setdefault("cabin", {})["mass"] = cabin["cabin_mass"]["value"]
+    volt = drive.get("voltage") or {}
+    if identified(volt.get("voltage_scale")):
+        for key, name in (("resistance", "resistance"), ("inductance_q", "inductance_q"),
+                          ("inductance_d", "inductance_d")):
+            if identified(volt.get(key)):
+                out.setdefault("motor", {})[name] = volt[key]["value"]
     return out
 
 

@@ -400,7 +400,9 @@ def _installation_twin_run(path: str, preset_name: str, log):
     if not twin.active:
         raise CommandError(f"--twin {path}: its calibration was not activated ("
                            + "; ".join(twin.calibration["verdict"]["reasons"]) + ")")
-    info: dict = {"file": path, "created": (twin.calibration or {}).get("created")}
+    info: dict = {"file": path, "created": (twin.calibration or {}).get("created"),
+                  "channel_gains": dict(twin.channel_gains)}
+    log = twin.corrected(log)
     if cal.load_needs_estimate(log):
         try:
             est = cal.estimate_load(log, twin)

@@ -1,0 +1,137 @@
+"""Issue 11's friction error budget per source of mismatch, before and after calibration.
+
+Not a timing benchmark: the figures the issue's table asks for, measured with the service's own
+trip analysis (``liftcore.analysis.analyse_trip``, x5np + y6, counterweight friction from the twin)
+on ten service trips up the full travel of one drawn lift, loads evenly from empty to rated (known
+exactly), one source of mismatch at a time, then all together:
+
+* before: the installation's twin is its preset;
+* after: the twin calibrated (``liftcore.calibration.calibrate``) from two commissioning round trips
+  of the same lift (empty and rated), synthetic, through the same miscalibrated sensors.
+
+Per-bin deviation (EKF minus twin, 25 cm bins on the mid-rise lift, 10 cm on the bench, up trips):
+*spread* is the median over bins of its standard deviation from trip to trip, *offset* the RMS over
+bins of its mean over the trips. The sources (liftcore.physics.mismatch groups at nominal
+tolerances, seed ``--seed``): own mu_eq per segment and rail (+-25 %, one segment +60 %), background
+joint misalignments (+-0.2 mm at every joint of every rail), masses+rope+supports+controller, drive,
+sensors, the magnet's temperature (+-10 K over the service trips, -0.1 %/K of the flux linkage;
+commissioning at the reference temperature), and all of them together.
+
+    python benchmarks/calibration_budget.py --preset mid-rise --seed 3 [--sources drive,sensors]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+SOURCES = ("none", "mu", "roughness", "masses+rope+support+controller", "drive", "sensors",
+           "temperature", "all")
+RAILS = ("cabin-left", "cabin-right", "cw-left", "cw-right")
+
+
+def installation(name: str, seed: int, source: str):
+    """(model, real lift, mismatch, rails, per-trip flux factor function) of one source."""
+    from liftcore.physics.mismatch import GROUPS, Mismatch
+    from liftcore.physics.params import preset
+    from liftcore.physics.rails import JointMisalignment, RailSet
+
+    model = preset(name)
+    groups = {"masses+rope+support+controller": ("masses", "rope", "support", "controller"),
+              "drive": ("drive",), "sensors": ("sensors",), "all": GROUPS}.get(source, ())
+    mismatch = Mismatch(1.0, seed=seed, groups=groups) if groups else Mismatch(0.0)
+    real = mismatch.lift(model)
+    rng = np.random.default_rng(1000 + seed)
+    mu = {}
+    if source in ("mu", "all"):
+        n = int(model.cabin_rails.n_segments)
+        mu = {r: list(model.cabin_rails.mu_nominal * (1 + rng.uniform(-0.25, 0.25, n))) for r in RAILS}
+        mu["cabin-right"][1] = 1.6 * model.cabin_rails.mu_nominal
+        mu = {r: tuple(v) for r, v in mu.items()}
+    faults = []
+    if source in ("roughness", "all"):
+        for rail in RAILS:
+            geo = model.cabin_rails if rail.startswith("cabin") else model.counterweight_rails
+            for h in geo.joints:
+                faults.append(JointMisalignment(h, float(rng.uniform(-0.2, 0.2)), rail))
+    temps = rng.uniform(-10, 10, 64) if source in ("temperature", "all") else np.zeros(64)
+    return model, real, mismatch, RailSet.for_lift(real, faults, mu), temps
+
+
+def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
+    from liftcore import calibration as cal
+    from liftcore import kpi
+    from liftcore.analysis import analyse_trip
+    from liftcore.physics import twin as _twin
+    from liftcore.physics.sensors import trip_log
+
+    model, real, mismatch, rails, temps = installation(name, seed, source)
+    rated = model.motion.rated_load
+    t0 = time.perf_counter()
+    logs = [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
+            for k, load in enumerate((0.0, rated))]
+    twin = cal.calibrate(logs, name)
+    t_cal = time.perf_counter() - t0
+    lo, hi = model.motion.lowest, model.motion.highest
+    width = 0.25 if hi - lo > 5 else 0.1
+    edges = kpi.height_bins(lo, hi, width)
+    base = {"estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"}, "bin_edges": edges.tolist()}
+    configs = {"before": {**base, "preset": name}, "after": twin.installation_config(**base)}
+    loads = np.linspace(0.0, rated, n_trips)
+    devs = {k: [] for k in configs}
+    w = _twin.speed_reference(model, lo, hi, 1000.0)
+    for k, load in enumerate(loads):
+        trip_real = real.with_overrides({"motor": {"flux_linkage": real.motor.flux_linkage * (1 - 1e-3 * temps[k])}})
+        res = _twin.run(trip_real, w, 1000.0, lo, load_kg=float(load), rails=rails)
+        log = mismatch.apply_to_log(trip_log(res, trip_id=f"s{k}", mode="service", seed=100 + k))
+        for label, cfg in configs.items():
+            up = analyse_trip(log, cfg).directions["up"]
+            devs[label].append(up.deviation)
+    out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"]}
+    for label, rows in devs.items():
+        D = np.array(rows)
+        full = np.all(np.isfinite(D), axis=0)
+        out[label] = {"spread_N": float(np.median(np.std(D[:, full], axis=0, ddof=1))),
+                      "offset_N": float(np.sqrt(np.mean(np.mean(D[:, full], axis=0) ** 2)))}
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="mid-rise")
+    parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--trips", type=int, default=10)
+    parser.add_argument("--sources", default=",".join(SOURCES))
+    parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    args = parser.parse_args(argv)
+    rows = []
+    print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated")
+    print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s}  verdict")
+    for source in args.sources.split(","):
+        r = measure(args.preset, args.seed, source, args.trips)
+        rows.append(r)
+        b, a = r["before"], r["after"]
+        print(f"{source:34s} {b['spread_N']:11.2f} N / {b['offset_N']:6.2f} N {a['spread_N']:11.2f} N / "
+              f"{a['offset_N']:6.2f} N  {'activated' if r['verdict']['activate'] else 'NOT: ' + '; '.join(r['verdict']['reasons'])}",
+              flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"preset": args.preset, "seed": args.seed, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -145,7 +145,9 @@ MU_MODEL_REL_STD = 0.005
 #: the tension cell's zero (+-0.5 N, uniform) is confounded with the cabin's weight
 TENSION_OFFSET_TOLERANCE_N = 0.5
 SHEAVE_RADIUS_TOLERANCE = 0.002
-TENSION_GAIN_TOLERANCE = 0.01  # liftcore.physics.mismatch, uniform: std = tol / sqrt(3)
+TENSION_GAIN_TOLERANCE = 0.01
+BEARING_PRIOR_TOLERANCE = 0.3  # liftcore.physics.mismatch: bearing and seal losses +-30 %
+MU_PRIOR_TOLERANCE = 0.25  # an installation's own mu_eq within +-25 % of the preset's  # liftcore.physics.mismatch, uniform: std = tol / sqrt(3)
 #: sliding samples: |v| above this fraction of the rated speed (the tanh of the twin's Coulomb
 #: friction is saturated there, and the car is sliding, not sticking)
 V_MIN_FRACTION = 0.1
@@ -462,8 +464,32 @@ class _LSQ:
     condition: float
 
 
-def _lstsq(blocks: list[tuple[np.ndarray, np.ndarray]]) -> _LSQ:
-    """Least squares over stacked (A_i, y_i) blocks (one per trip), correlated-residual covariance."""
+def _lstsq(blocks: list[tuple[np.ndarray, np.ndarray]],
+           priors: Sequence[tuple[int, float, float]] = ()) -> _LSQ:
+    """Least squares over stacked (A_i, y_i) blocks (one per trip), correlated-residual covariance.
+
+    ``priors``: (column, value, std) pseudo-observations of single parameters (what the data sheet
+    says), weighted against the data by the first pass's effective residual variance.
+    """
+    if priors:
+        first = _lstsq(blocks)
+        n_rows = sum(a.shape[0] for a, _ in blocks)
+        p = blocks[0][0].shape[1]
+        sigma_eff = math.sqrt(first.rms ** 2 * n_rows / max(1, n_rows - p) * first.tau_c)
+        rows = np.zeros((len(priors), p))
+        ys = np.zeros(len(priors))
+        for i, (col, value, std) in enumerate(priors):
+            w = sigma_eff / std
+            rows[i, col], ys[i] = w, w * value
+        # the prior rows scale with the effective (correlation-inflated) residual, so the plain
+        # residual variance of the augmented fit must not be inflated a second time
+        out = _lstsq_core(blocks + [(rows, ys)], n_prior=len(priors), tau_fixed=first.tau_c)
+        return out
+    return _lstsq_core(blocks)
+
+
+def _lstsq_core(blocks: list[tuple[np.ndarray, np.ndarray]], n_prior: int = 0,
+                tau_fixed: float | None = None) -> _LSQ:
     A = np.vstack([a for a, _ in blocks])
     y = np.concatenate([b for _, b in blocks])
     scale = np.sqrt((A * A).sum(axis=0))
@@ -475,12 +501,15 @@ def _lstsq(blocks: list[tuple[np.ndarray, np.ndarray]]) -> _LSQ:
     theta = theta_s / scale
     e = y - A @ theta
     residuals, k = [], 0
-    for a, _ in blocks:
+    for a, _ in blocks[:len(blocks) - (1 if n_prior else 0)]:
         residuals.append(e[k:k + a.shape[0]])
         k += a.shape[0]
     n, p = A.shape
-    sigma2 = float(e @ e) / max(1, n - p)
-    tau = max(_correlation_time(r) for r in residuals if r.size) if residuals else 1.0
+    n -= n_prior
+    e_data = e[:n]
+    sigma2 = float(e_data @ e_data) / max(1, n - p)
+    tau = tau_fixed if tau_fixed is not None else (
+        max(_correlation_time(r) for r in residuals if r.size) if residuals else 1.0)
     inv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
     cov = sigma2 * tau * inv / np.outer(scale, scale)
     # a parameter with a component along an unresolved direction is not identified: infinite std
@@ -490,9 +519,10 @@ def _lstsq(blocks: list[tuple[np.ndarray, np.ndarray]]) -> _LSQ:
         cov[:, unresolved] = 0.0
         cov[np.flatnonzero(unresolved), np.flatnonzero(unresolved)] = UNRESOLVED_VARIANCE
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    ss = float(((y - y.mean()) ** 2).sum())
-    return _LSQ(theta, cov, math.sqrt(float(e @ e) / n), 1.0 - float(e @ e) / ss if ss > 0 else 1.0,
-                tau, residuals, cond)
+    yd = y[:n]
+    ss = float(((yd - yd.mean()) ** 2).sum())
+    return _LSQ(theta, cov, math.sqrt(float(e_data @ e_data) / n),
+                1.0 - float(e_data @ e_data) / ss if ss > 0 else 1.0, tau, residuals, cond)
 
 
 def _est(value: float, std: float | None) -> dict[str, Any]:
@@ -627,7 +657,16 @@ def fit_drive(trips: Sequence[_TripData], params: LiftParams, tension_gain: floa
         else:  # the torque scale cannot be told from the constant: keep the prior's, flag it
             y = y - kt_prior * t.current
         blocks.append((np.column_stack(cols), y))
-    lsq = _lstsq(blocks)
+    # what is known before the data: the bearing losses to +-30 % and the counterweight rails'
+    # mu_eq to +-25 % (uniform); the counterweight's friction has no sensor of its own, and
+    # unmodelled bumps on its rails (joints out of line) leak into b and mu_cw through the torque
+    # residual, so the data sheet keeps them in bounds when the data cannot
+    k0 = 1 if fit_scale else 0
+    b_nom = params.machine.bearing_damping
+    mu_nom = params.counterweight_rails.mu_nominal
+    priors = [(k0 + 2, b_nom, BEARING_PRIOR_TOLERANCE * b_nom / math.sqrt(3))]
+    priors += [(k0 + 3 + i, mu_nom, MU_PRIOR_TOLERANCE * mu_nom / math.sqrt(3)) for i in range(len(passed))]
+    lsq = _lstsq(blocks, priors)
     theta, cov = lsq.theta.copy(), lsq.cov.copy()
     # every identified torque is in units of the tension cell times the nominal radius: the gain's
     # uncertainty scales them all, the radius tolerance is a systematic scale of the same kind
@@ -743,8 +782,9 @@ def verdict(trips: Sequence[_TripData], params: LiftParams, cabin: dict, drive: 
         reasons.append(f"ill-conditioned: torque per logged ampere {kt['value']:.5g} +- {_fmt_std(kt)} "
                        f"(more than a quarter of its {TORQUE_SCALE_TOLERANCE:.1%} tolerance)")
     b = drive.get("bearing_damping")
-    if b and not (_precise(b, 0.5) and b["value"] > 0):
-        reasons.append(f"ill-conditioned: bearing damping {b['value']:.4g} +- {_fmt_std(b)} N m s/rad")
+    if b and not (b["value"] > 0 and _precise(b, BEARING_PRIOR_TOLERANCE / math.sqrt(3))):
+        reasons.append(f"ill-conditioned: bearing damping {b['value']:.4g} +- {_fmt_std(b)} N m s/rad "
+                       "(not better known than from the data sheet)")
     return {"activate": not reasons, "reasons": reasons}
 
 

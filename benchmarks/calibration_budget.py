@@ -11,7 +11,11 @@ exactly), one source of mismatch at a time, then all together:
 
 Per-bin deviation (EKF minus twin, 25 cm bins on the mid-rise lift, 10 cm on the bench, up trips):
 *spread* is the median over bins of its standard deviation from trip to trip, *offset* the RMS over
-bins of its mean over the trips. The sources (liftcore.physics.mismatch groups at nominal
+bins of its mean over the trips, *shape spread* the spread after removing each trip's mean deviation
+(what a KPI insensitive to a per-trip constant force would see). With ``loads`` the service trips'
+loads are reported by a weighing device with +-2 % error; after calibration they are replaced by the
+holding-torque estimate (the synthetic twin holds the car without static friction, so that estimate
+is better here than on a real lift: see ``liftcore.calibration.estimate_load``). The sources (liftcore.physics.mismatch groups at nominal
 tolerances, seed ``--seed``): own mu_eq per segment and rail (+-25 %, one segment +60 %), background
 joint misalignments (+-0.2 mm at every joint of every rail), masses+rope+supports+controller, drive,
 sensors, the magnet's temperature (+-10 K over the service trips, -0.1 %/K of the flux linkage;
@@ -40,7 +44,7 @@ if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
 SOURCES = ("none", "mu", "roughness", "masses+rope+support+controller", "drive", "sensors",
-           "temperature", "all")
+           "temperature", "loads", "all", "all+loads")
 RAILS = ("cabin-left", "cabin-right", "cw-left", "cw-right")
 
 
@@ -52,24 +56,25 @@ def installation(name: str, seed: int, source: str):
 
     model = preset(name)
     groups = {"masses+rope+support+controller": ("masses", "rope", "support", "controller"),
-              "drive": ("drive",), "sensors": ("sensors",), "all": GROUPS}.get(source, ())
+              "drive": ("drive",), "sensors": ("sensors",), "all": GROUPS, "all+loads": GROUPS}.get(source, ())
     mismatch = Mismatch(1.0, seed=seed, groups=groups) if groups else Mismatch(0.0)
     real = mismatch.lift(model)
     rng = np.random.default_rng(1000 + seed)
     mu = {}
-    if source in ("mu", "all"):
+    if source in ("mu", "all", "all+loads"):
         n = int(model.cabin_rails.n_segments)
         mu = {r: list(model.cabin_rails.mu_nominal * (1 + rng.uniform(-0.25, 0.25, n))) for r in RAILS}
         mu["cabin-right"][1] = 1.6 * model.cabin_rails.mu_nominal
         mu = {r: tuple(v) for r, v in mu.items()}
     faults = []
-    if source in ("roughness", "all"):
+    if source in ("roughness", "all", "all+loads"):
         for rail in RAILS:
             geo = model.cabin_rails if rail.startswith("cabin") else model.counterweight_rails
             for h in geo.joints:
                 faults.append(JointMisalignment(h, float(rng.uniform(-0.2, 0.2)), rail))
-    temps = rng.uniform(-10, 10, 64) if source in ("temperature", "all") else np.zeros(64)
-    return model, real, mismatch, RailSet.for_lift(real, faults, mu), temps
+    temps = rng.uniform(-10, 10, 64) if source in ("temperature", "all", "all+loads") else np.zeros(64)
+    load_errors = rng.uniform(-0.02, 0.02, 64) if source in ("loads", "all+loads") else np.zeros(64)
+    return model, real, mismatch, RailSet.for_lift(real, faults, mu), temps, load_errors
 
 
 def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
@@ -79,7 +84,7 @@ def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
     from liftcore.physics import twin as _twin
     from liftcore.physics.sensors import trip_log
 
-    model, real, mismatch, rails, temps = installation(name, seed, source)
+    model, real, mismatch, rails, temps, load_errors = installation(name, seed, source)
     rated = model.motion.rated_load
     t0 = time.perf_counter()
     logs = [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
@@ -98,15 +103,25 @@ def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
         trip_real = real.with_overrides({"motor": {"flux_linkage": real.motor.flux_linkage * (1 - 1e-3 * temps[k])}})
         res = _twin.run(trip_real, w, 1000.0, lo, load_kg=float(load), rails=rails)
         log = mismatch.apply_to_log(trip_log(res, trip_id=f"s{k}", mode="service", seed=100 + k))
+        if load_errors[k]:  # reported by the load-weighing device, +-2 %
+            log = type(log)(log.meta.model_copy(update={"load_kg": float(load) * (1 + load_errors[k]), "extra": {
+                **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE,
+                cal.LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
         for label, cfg in configs.items():
-            up = analyse_trip(log, cfg).directions["up"]
+            trip = log
+            if label == "after" and cal.load_needs_estimate(log):  # the holding torque's estimate
+                trip = cal.with_estimated_load(log, cal.estimate_load(twin.corrected(log), twin))
+            up = analyse_trip(trip, cfg).directions["up"]
             devs[label].append(up.deviation)
     out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"]}
     for label, rows in devs.items():
         D = np.array(rows)
         full = np.all(np.isfinite(D), axis=0)
-        out[label] = {"spread_N": float(np.median(np.std(D[:, full], axis=0, ddof=1))),
-                      "offset_N": float(np.sqrt(np.mean(np.mean(D[:, full], axis=0) ** 2)))}
+        F = D[:, full]
+        shape = F - F.mean(axis=1, keepdims=True)  # each trip's own level removed
+        out[label] = {"spread_N": float(np.median(np.std(F, axis=0, ddof=1))),
+                      "offset_N": float(np.sqrt(np.mean(np.mean(F, axis=0) ** 2))),
+                      "shape_spread_N": float(np.median(np.std(shape, axis=0, ddof=1)))}
     return out
 
 
@@ -120,13 +135,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rows = []
     print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated")
-    print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s}  verdict")
+    print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s} "
+          f"{'shape spread b/a':>18s}  verdict")
     for source in args.sources.split(","):
         r = measure(args.preset, args.seed, source, args.trips)
         rows.append(r)
         b, a = r["before"], r["after"]
         print(f"{source:34s} {b['spread_N']:11.2f} N / {b['offset_N']:6.2f} N {a['spread_N']:11.2f} N / "
-              f"{a['offset_N']:6.2f} N  {'activated' if r['verdict']['activate'] else 'NOT: ' + '; '.join(r['verdict']['reasons'])}",
+              f"{a['offset_N']:6.2f} N {b['shape_spread_N']:7.2f} /{a['shape_spread_N']:6.2f} N  {'activated' if r['verdict']['activate'] else 'NOT: ' + '; '.join(r['verdict']['reasons'])}",
               flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"preset": args.preset, "seed": args.seed, "rows": rows}, indent=2))

@@ -697,7 +697,8 @@ def fit_drive(trips: Sequence[_TripData], params: LiftParams, tension_gain: floa
     return out
 
 
-def fit_voltage(trips: Sequence[_TripData], params: LiftParams, torque_per_ampere: float | None) -> dict[str, Any]:
+def fit_voltage(trips: Sequence[_TripData], params: LiftParams,
+                torque_per_ampere: Mapping[str, Any] | None) -> dict[str, Any]:
     """The machine's resistance and inductances, and the scale of the logged voltages.
 
     In logged units (``i_log = g_i i``, ``v_log = g_v v``) the dq voltage equations are those of a
@@ -731,14 +732,15 @@ def fit_voltage(trips: Sequence[_TripData], params: LiftParams, torque_per_amper
     out: dict[str, Any] = {"resistance_logged": _est(R_, sd[0]), "emf_flux_logged": _est(psi_, sd[1]),
                            "inductance_q_logged": _est(Lq_, sd[2]), "inductance_d_logged": _est(Ld_, sd[3]),
                            "fit": {"rms_V": lsq.rms, "r2": lsq.r2}}
-    if torque_per_ampere is not None and psi_ > 0:
-        psi_t = torque_per_ampere / (1.5 * params.motor.pole_pairs)
+    if torque_per_ampere and torque_per_ampere.get("std") is not None and psi_ > 0:
+        psi_t = torque_per_ampere["value"] / (1.5 * params.motor.pole_pairs)
         s_v = psi_t / psi_
-        rel = float(np.hypot(sd[1] / psi_, 0.0))
+        rel = float(np.hypot(sd[1] / psi_, torque_per_ampere["std"] / torque_per_ampere["value"]))
         out["voltage_scale"] = _est(s_v, s_v * rel)
-        out["resistance"] = _est(s_v * R_, s_v * sd[0])
-        out["inductance_q"] = _est(s_v * Lq_, s_v * sd[2])
-        out["inductance_d"] = _est(s_v * Ld_, s_v * sd[3])
+        # the scale's uncertainty (the torque scale's, mostly) carries into every scaled value
+        out["resistance"] = _est(s_v * R_, s_v * math.hypot(sd[0], rel * R_))
+        out["inductance_q"] = _est(s_v * Lq_, s_v * math.hypot(sd[2], rel * Lq_))
+        out["inductance_d"] = _est(s_v * Ld_, s_v * math.hypot(sd[3], rel * Ld_))
     return out
 
 
@@ -829,7 +831,7 @@ def calibrate(logs: Sequence[TripLog], preset_name: str | None = None, prior: Tw
             g_t = {"value": 1.0, "std": TENSION_GAIN_TOLERANCE / math.sqrt(3)}
         drive = fit_drive(trips, params, g_t["value"], g_t["std"], n_cw, geo_cw.segment_length)
         kt = drive.get("torque_per_logged_ampere") or {}
-        drive["voltage"] = fit_voltage(trips, params, kt.get("value") if kt.get("std") is not None else None)
+        drive["voltage"] = fit_voltage(trips, params, kt)
         mu = {**mu, "cabin-left": tuple(cabin["mu"]["cabin-left"]),
               "cabin-right": tuple(cabin["mu"]["cabin-right"])}
         cw_mu = list(prior_mu["cw-left"])

@@ -359,3 +359,22 @@ def test_cli_whatif_predicts_the_friction_change(bench_files):
     assert status == 2 and "no misaligned joint near 1.25 m" in err
     status, _, err = _run_cli(["whatif", "--twin", twin_path, "--action", "mu:cabin-middle:1:0.2"])
     assert status == 2 and "cabin-middle" in err
+
+
+def test_identifies_the_machines_voltage_equation_in_logged_units(calibrated):
+    """v_log = g_v v and i_log = g_i i: the machine in (logged amperes, volts scaled by
+    1 / (g_v g_i)) is a PMSM with flux linkage psi / g_i, resistance R / g_i² and inductances
+    L / g_i² (liftcore.calibration.fit_voltage)."""
+    model, real, mismatch, rails, twin = calibrated
+    errors = mismatch.sensor_errors()
+    g_i, g_v = errors["i_q"][0], errors["v_q"][0]
+    volt = twin.calibration["drive"]["voltage"]
+    s = volt["voltage_scale"]
+    assert abs(s["value"] * g_v * g_i - 1) < 0.003 and abs(s["value"] - 1 / (g_v * g_i)) <= 2 * s["std"]
+    assert twin.channel_gains == {"v_q": s["value"], "v_d": s["value"]}
+    r = volt["resistance"]
+    assert abs(r["value"] / (real.motor.resistance / g_i ** 2) - 1) < 0.01
+    assert abs(r["value"] - real.motor.resistance / g_i ** 2) <= 2 * r["std"] + 1e-3 * r["value"]
+    lq = volt["inductance_q"]
+    assert abs(lq["value"] / (real.motor.inductance_q / g_i ** 2) - 1) < 0.03
+    assert twin.overrides["motor"]["resistance"] == pytest.approx(r["value"])

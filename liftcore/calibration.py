@@ -304,6 +304,7 @@ class _TripData:
     phi_cw: np.ndarray  # (n, 2 * n_seg_cw)
     fnc_c: np.ndarray
     fnc_cw: np.ndarray
+    torque_model_error: np.ndarray  # the twin's own torque balance residual (see _prepare_trip)
     cover_c: np.ndarray  # sliding distance of shoes per (rail, segment), m (sum over shoes / 2)
     cover_cw: np.ndarray
     hold_current: float
@@ -385,6 +386,16 @@ def _prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) 
     o = res.outputs
     fnc_c = o["f_fric_cabin"] - o["f_coulomb_cabin"]
     fnc_cw = o["f_fric_cw"] - o["f_coulomb_cw"]
+    # the sheave balance of fit_drive is exact only for rigid supports and a cw moving as -r*phi;
+    # the twin has the rope's stretch and the machine set's rocking. Its own residual of that
+    # balance, with its own parameters, is the structure error; subtracted from the measured one it
+    # leaves the parameter errors (on the exact mid-rise lift: torque scale -0.07 % -> see tests)
+    pm, mw = params.motor, params.counterweight.mass
+    om_tw = np.gradient(o["phi"], t)
+    torque_model_error = (r * o["f_rope_cabin"]
+                          - (1.5 * pm.pole_pairs * pm.flux_linkage * o["i_q"] + r * mw * G
+                             - (params.machine.rotor_inertia + mw * r * r) * o["alpha"]
+                             - params.machine.bearing_damping * om_tw - r * o["f_fric_cw"]))
 
     def bm(x):
         return _block_mean(np.asarray(x, float)[keep], block)
@@ -417,6 +428,7 @@ def _prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) 
         trip_id=log.meta.trip_id, load=load, tension=bm(log["f_rope_cabin"]), accel=bm(a_meas) - bias,
         current=bm(log["i_q"]), alpha=bm(log["alpha"]), omega=bm(omega), v=vb, z=bm(z_meas),
         phi_c=phi_c, phi_cw=phi_cw, fnc_c=bm(fnc_c), fnc_cw=bm(fnc_cw),
+        torque_model_error=bm(torque_model_error),
         cover_c=cover(phi_c), cover_cw=cover(phi_cw),
         hold_current=hold_current, hold_samples=int(still.sum()), volt_rows_q=volt_q, volt_rows_d=volt_d,
         travel=float(np.sum(np.abs(vb)) * dt_block), directions=directions or "none")
@@ -649,7 +661,7 @@ def fit_drive(trips: Sequence[_TripData], params: LiftParams, tension_gain: floa
     kt_prior = 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
     blocks = []
     for t in trips:
-        y = r * t.tension / tension_gain + r * t.fnc_cw
+        y = r * t.tension / tension_gain + r * t.fnc_cw - t.torque_model_error
         cols = [np.ones_like(y), -t.alpha, -t.omega] + [-r * (t.phi_cw[:, j] + t.phi_cw[:, n_seg + j])
                                                         for j in passed]
         if fit_scale:

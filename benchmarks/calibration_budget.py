@@ -77,7 +77,7 @@ def installation(name: str, seed: int, source: str):
     return model, real, mismatch, RailSet.for_lift(real, faults, mu), temps, load_errors
 
 
-def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
+def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False) -> dict:
     from liftcore import calibration as cal
     from liftcore import kpi
     from liftcore.analysis import analyse_trip
@@ -109,7 +109,10 @@ def measure(name: str, seed: int, source: str, n_trips: int) -> dict:
                 cal.LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
         for label, cfg in configs.items():
             trip = log
-            if label == "after" and cal.load_needs_estimate(log):  # the holding torque's estimate
+            if label == "after" and load_from_holding:  # design 1: the holding torque alone sets the load
+                bare = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
+                trip = cal.with_estimated_load(log, cal.estimate_load(twin.corrected(bare), twin))
+            elif label == "after" and cal.load_needs_estimate(log):  # the holding torque's estimate
                 trip = cal.with_estimated_load(log, cal.estimate_load(twin.corrected(log), twin))
             up = analyse_trip(trip, cfg).directions["up"]
             devs[label].append(up.deviation)
@@ -132,13 +135,17 @@ def main(argv=None) -> int:
     parser.add_argument("--trips", type=int, default=10)
     parser.add_argument("--sources", default=",".join(SOURCES))
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    parser.add_argument("--load-from-holding", action="store_true",
+                        help="after calibration, every trip's load from its holding torque alone (the "
+                             "known or reported load ignored): the holding-torque reference of design 1")
     args = parser.parse_args(argv)
     rows = []
-    print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated")
+    print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated"
+          + (", after calibration every load from the holding torque" if args.load_from_holding else ""))
     print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s} "
           f"{'shape spread b/a':>18s}  verdict")
     for source in args.sources.split(","):
-        r = measure(args.preset, args.seed, source, args.trips)
+        r = measure(args.preset, args.seed, source, args.trips, args.load_from_holding)
         rows.append(r)
         b, a = r["before"], r["after"]
         print(f"{source:34s} {b['spread_N']:11.2f} N / {b['offset_N']:6.2f} N {a['spread_N']:11.2f} N / "

@@ -1191,3 +1191,55 @@ def whatif(twin: Twin, actions: Sequence[Realign | SetMu], *, extra_faults: Sequ
             "rms_change_N": float(np.sqrt(np.nanmean(change ** 2))),
         }
     return out
+
+
+# --- the drive-side friction at cruise: absolute torque or referenced to the holding torque ---------------
+
+def cruise_friction(log: TripLog, twin: Twin, reference: str = "absolute") -> dict[str, float]:
+    """The cabin's friction over the constant-speed phase from the drive alone (no EKF), the
+    quantity both of the issue's physics designs are about. Per sample of the cruise,
+
+        F_c = (m_c + L)(g + a) - T_c,  r T_c = tau - J alpha - b omega - r F_cw + r m_cw (g + a_cw)
+
+    with ``tau = k_tau i`` (``absolute``) or ``tau = k_tau (i - i_hold) + r (m_c + L - m_cw) g``
+    (``holding``): the torque measured against the same trip's standstill holding torque, which at
+    rest carries exactly the load imbalance if the car is held without static friction. Then a
+    torque-scale error (the magnet's temperature, the current gain) multiplies only
+    ``i - i_hold`` (friction, inertia and losses) instead of the whole imbalance, and the load enters
+    only through the inertia, which is zero at cruise: neither the torque scale nor the load need
+    be known well. The price: the static friction holding the car before the ride (indeterminate,
+    anywhere within +- the sliding friction of both bodies) enters the estimate one to one; the
+    twin holds its car with none, so synthetic trips do not show it.
+    Returns the mean over the cruise samples (N, signed along +z) and their count.
+    """
+    if reference not in ("absolute", "holding"):
+        raise ValueError(f"reference must be 'absolute' or 'holding', got {reference!r}")
+    from liftcore.estimation.ekf import start_height
+    log = twin.corrected(log)
+    params = twin.params()
+    r = params.rope.sheave_radius
+    kt = 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
+    m_c, m_cw = params.cabin.mass + (log.meta.load_kg or 0.0), params.counterweight.mass
+    J, b = params.machine.rotor_inertia, params.machine.bearing_damping
+    t = np.asarray(log["t"], float)
+    w_ref = np.asarray(log["w_ref"], float)
+    i_q = np.asarray(log["i_q"], float)
+    omega = np.gradient(np.asarray(log["phi"], float), t)
+    alpha = np.asarray(log["alpha"], float)
+    res = _twin.run(params, w_ref, log.meta.rate_hz, start_height(log), load_kg=log.meta.load_kg or 0.0,
+                    rails=twin.rails())
+    cruise = np.abs(res.outputs["v_cabin"]) > 0.9 * params.motion.rated_speed
+    if cruise.sum() < 10:
+        raise CalibrationError(f"trip {log.meta.trip_id!r} has no constant-speed phase")
+    if reference == "absolute":
+        tau = kt * i_q
+    else:
+        moving = np.abs(w_ref) > 0
+        n_hold = int(np.argmax(moving)) if moving.any() else 0
+        if n_hold < 10:
+            raise CalibrationError(f"trip {log.meta.trip_id!r}: no standstill before the ride")
+        tau = kt * (i_q - float(np.mean(i_q[:n_hold]))) + r * (m_c - m_cw) * G
+    a = r * alpha
+    tension = (tau - J * alpha - b * omega - r * res.outputs["f_fric_cw"] + r * m_cw * (G - a)) / r
+    f = m_c * (G + a) - tension
+    return {"friction_N": float(np.mean(f[cruise])), "samples": int(cruise.sum())}

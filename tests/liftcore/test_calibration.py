@@ -378,3 +378,32 @@ def test_identifies_the_machines_voltage_equation_in_logged_units(calibrated):
     lq = volt["inductance_q"]
     assert abs(lq["value"] / (real.motor.inductance_q / g_i ** 2) - 1) < 0.03
     assert twin.overrides["motor"]["resistance"] == pytest.approx(r["value"])
+
+
+def test_holding_torque_reference_removes_the_torque_scale_from_the_load_imbalance():
+    """Design 1 of the issue: with the flux linkage 3 % off, the absolute-torque cruise friction is
+    off by ~3 % of the force the motor carries (load imbalance plus friction); referenced to the
+    holding torque only by ~3 % of the friction and losses (the synthetic car is held without
+    static friction)."""
+    model = preset("test-bench")
+    real = model.with_overrides({"motor": {"flux_linkage": model.motor.flux_linkage * 1.03}})
+    rails = RailSet.for_lift(real)
+    from liftcore.physics.sensors import trip_log
+    lo, hi = model.motion.lowest, model.motion.highest
+    res = _twin.run(real, _twin.speed_reference(real, lo, hi, 1000.0), 1000.0, lo, load_kg=0.0, rails=rails)
+    log = trip_log(res, trip_id="s", mode="service", seed=3)
+    cruise = np.abs(res.outputs["v_cabin"]) > 0.9 * model.motion.rated_speed
+    truth = float(np.mean(res.outputs["f_fric_cabin"][cruise]))
+    preset_twin = cal.nominal_twin("test-bench")
+    absolute = cal.cruise_friction(log, preset_twin, "absolute")["friction_N"] - truth
+    holding = cal.cruise_friction(log, preset_twin, "holding")["friction_N"] - truth
+    # the scale error times the force the motor carries at cruise (imbalance, frictions, losses)
+    force = float(np.mean(res.outputs["torque"][cruise])) / model.rope.sheave_radius
+    hold = float(np.mean(res.outputs["torque"][:400])) / model.rope.sheave_radius  # before the ride
+    assert abs(absolute) == pytest.approx((1 - 1 / 1.03) * abs(force), rel=0.1)
+    # referenced: only what the motor carries beyond the holding force (friction and losses)
+    assert abs(holding) == pytest.approx((1 - 1 / 1.03) * abs(force - hold), rel=0.15)
+    # the exact twin: both are the true friction
+    exact = cal.cruise_friction(trip_log(_twin.run(model, res.w_ref, 1000.0, lo, rails=RailSet.for_lift(model)),
+                                         trip_id="e", mode="service", seed=3), preset_twin, "absolute")
+    assert abs(exact["friction_N"] - truth) < 0.5

@@ -427,7 +427,9 @@ def calibration_text(twin) -> str:
         if not est:
             return "-"
         std = est.get("std")
-        return f"{est['value']:{fmt}} +- {std:{fmt}}" if std is not None else f"{est['value']:{fmt}} (not identified)"
+        std_fmt = fmt if fmt == ".4f" else ".2g"
+        return (f"{est['value']:{fmt}} +- {std:{std_fmt}}" if std is not None
+                else f"{est['value']:{fmt}} (not identified)")
 
     lines = [f"calibration of a {twin.preset} twin from {len(rec['source_trips'])} trip(s): "
              + ", ".join(f"{t['trip_id']} ({t['load_kg']:g} kg, {t['directions']}, {t['travel_m']:.2f} m)"
@@ -452,6 +454,12 @@ def calibration_text(twin) -> str:
                             ("counterweight_effective_mass", "counterweight effective mass (kg)", ".5g"),
                             ("constant_torque", "constant torque C (N m)", ".5g")):
         lines.append(f"  {label}: {pm(drive.get(key), fmt)}")
+    volt = drive.get("voltage") or {}
+    for key, label, fmt in (("resistance", "stator resistance, logged amperes (Ohm)", ".4g"),
+                            ("inductance_q", "q inductance, logged amperes (H)", ".4g"),
+                            ("voltage_scale", "scale of the logged voltages", ".5f")):
+        if volt.get(key):
+            lines.append(f"  {label}: {pm(volt.get(key), fmt)}")
     lines.append(f"  tension cell gain: {pm(cab.get('tension_gain'), '.5f')}")
     lines.append(f"  cabin mass (kg): {pm(cab.get('cabin_mass'), '.5g')}")
     fit = cab.get("fit") or {}

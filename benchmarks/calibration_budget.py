@@ -77,7 +77,8 @@ def installation(name: str, seed: int, source: str):
     return model, real, mismatch, RailSet.for_lift(real, faults, mu), temps, load_errors
 
 
-def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False) -> dict:
+def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
+            track_flux: bool = False) -> dict:
     from liftcore import calibration as cal
     from liftcore import kpi
     from liftcore.analysis import analyse_trip
@@ -108,12 +109,15 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
                 **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE,
                 cal.LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
         for label, cfg in configs.items():
-            trip = log
+            trip, tw = log, twin
+            if label == "after" and track_flux:  # the magnet's temperature from this trip's back-EMF
+                tw = cal.trip_twin(log, twin)[0]
+                cfg = tw.installation_config(**base)
             if label == "after" and load_from_holding:  # design 1: the holding torque alone sets the load
                 bare = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
-                trip = cal.with_estimated_load(log, cal.estimate_load(twin.corrected(bare), twin))
+                trip = cal.with_estimated_load(log, cal.estimate_load(tw.corrected(bare), tw))
             elif label == "after" and cal.load_needs_estimate(log):  # the holding torque's estimate
-                trip = cal.with_estimated_load(log, cal.estimate_load(twin.corrected(log), twin))
+                trip = cal.with_estimated_load(log, cal.estimate_load(tw.corrected(log), tw))
             up = analyse_trip(trip, cfg).directions["up"]
             devs[label].append(up.deviation)
     out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"]}
@@ -138,14 +142,18 @@ def main(argv=None) -> int:
     parser.add_argument("--load-from-holding", action="store_true",
                         help="after calibration, every trip's load from its holding torque alone (the "
                              "known or reported load ignored): the holding-torque reference of design 1")
+    parser.add_argument("--track-flux", action="store_true",
+                        help="after calibration, each trip's flux linkage from its own back-EMF "
+                             "(liftcore.calibration.trip_twin)")
     args = parser.parse_args(argv)
     rows = []
     print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated"
-          + (", after calibration every load from the holding torque" if args.load_from_holding else ""))
+          + (", after calibration every load from the holding torque" if args.load_from_holding else "")
+          + (", flux linkage tracked per trip" if args.track_flux else ""))
     print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s} "
           f"{'shape spread b/a':>18s}  verdict")
     for source in args.sources.split(","):
-        r = measure(args.preset, args.seed, source, args.trips, args.load_from_holding)
+        r = measure(args.preset, args.seed, source, args.trips, args.load_from_holding, args.track_flux)
         rows.append(r)
         b, a = r["before"], r["after"]
         print(f"{source:34s} {b['spread_N']:11.2f} N / {b['offset_N']:6.2f} N {a['spread_N']:11.2f} N / "

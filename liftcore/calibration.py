@@ -1243,3 +1243,40 @@ def cruise_friction(log: TripLog, twin: Twin, reference: str = "absolute") -> di
     tension = (tau - J * alpha - b * omega - r * res.outputs["f_fric_cw"] + r * m_cw * (G - a)) / r
     f = m_c * (G + a) - tension
     return {"friction_N": float(np.mean(f[cruise])), "samples": int(cruise.sum())}
+
+
+# --- in service: the magnet's temperature from the trip's own back-EMF ------------------------------------
+
+def trip_twin(log: TripLog, twin: Twin) -> tuple[Twin, dict[str, float]]:
+    """The twin for one service trip with its flux linkage scaled to the trip's back-EMF.
+
+    The magnet's flux linkage drifts with its temperature (NdFeB about -0.1 %/K); it is both the
+    torque per ampere and the back-EMF constant. At cruise the q-axis voltage is mostly back-EMF,
+    ``v_q = R i_q + L_q di_q/dt + p omega (L_d i_d + psi)``, which gives psi for this trip from the
+    (scaled) logged voltage, the encoder and the calibrated R and L, with neither the load nor the
+    friction entering: unlike the holding torque, no static friction, no load error. The twin's
+    flux linkage is multiplied by the ratio of this trip's psi to the calibrated one (the copper
+    resistance's own drift is left: R i_q is a few per cent of v_q at cruise).
+    """
+    for ch in ("v_q", "i_q", "phi"):
+        if not log.has(ch):
+            raise CalibrationError(f"trip {log.meta.trip_id!r}: tracking the flux linkage needs channel {ch}")
+    corrected = twin.corrected(log)
+    params = twin.params()
+    mo = params.motor
+    t = np.asarray(corrected["t"], float)
+    omega = np.gradient(np.asarray(corrected["phi"], float), t)
+    cruise = np.abs(omega * params.rope.sheave_radius) > 0.9 * params.motion.rated_speed
+    if cruise.sum() < 10:
+        raise CalibrationError(f"trip {log.meta.trip_id!r} has no constant-speed phase")
+    iq = np.asarray(corrected["i_q"], float)
+    id_ = np.asarray(corrected["i_d"], float) if corrected.has("i_d") else np.zeros_like(iq)
+    vq = np.asarray(corrected["v_q"], float)
+    we = mo.pole_pairs * omega
+    emf = vq - mo.resistance * iq - mo.inductance_q * np.gradient(iq, t) - we * mo.inductance_d * id_
+    psi_trip = float(np.sum(emf[cruise] * we[cruise]) / np.sum(we[cruise] ** 2))
+    ratio = psi_trip / mo.flux_linkage
+    overrides = {g: dict(v) for g, v in twin.overrides.items()}
+    overrides.setdefault("motor", {})["flux_linkage"] = mo.flux_linkage * ratio
+    return (dataclasses.replace(twin, overrides=overrides),
+            {"flux_ratio": ratio, "cruise_samples": int(cruise.sum())})

@@ -407,3 +407,17 @@ def test_holding_torque_reference_removes_the_torque_scale_from_the_load_imbalan
     exact = cal.cruise_friction(trip_log(_twin.run(model, res.w_ref, 1000.0, lo, rails=RailSet.for_lift(model)),
                                          trip_id="e", mode="service", seed=3), preset_twin, "absolute")
     assert abs(exact["friction_N"] - truth) < 0.5
+
+
+def test_trip_twin_follows_the_magnets_temperature_from_the_back_emf(calibrated):
+    """A trip 10 K warmer (flux linkage -1 %): the trip's twin gets the flux linkage 1 % lower,
+    from the back-EMF alone (load and friction do not enter)."""
+    model, real, mismatch, rails, twin = calibrated
+    warm = real.with_overrides({"motor": {"flux_linkage": real.motor.flux_linkage * 0.99}})
+    for load in (0.0, model.motion.rated_load):
+        log = _service_trip(warm, rails, mismatch, load, up=load == 0.0)
+        trip, info = cal.trip_twin(log, twin)
+        assert info["flux_ratio"] == pytest.approx(0.99, abs=1e-3)
+        assert trip.overrides["motor"]["flux_linkage"] == pytest.approx(
+            twin.overrides["motor"]["flux_linkage"] * info["flux_ratio"])
+        assert trip.mu == twin.mu and trip.channel_gains == twin.channel_gains

@@ -901,7 +901,9 @@ def _drive_overrides(base: LiftParams, cabin: dict, drive: dict) -> dict[str, di
     if identified(volt.get("voltage_scale")):
         for key, name in (("resistance", "resistance"), ("inductance_q", "inductance_q"),
                           ("inductance_d", "inductance_d")):
-            if identified(volt.get(key)):
+            # i_d stays near zero under field orientation, so L_d is seen barely or not at all; a
+            # value not known to 5 % would make the twin's current loop arbitrarily stiff
+            if identified(volt.get(key)) and _precise(volt.get(key), 0.05):
                 out.setdefault("motor", {})[name] = volt[key]["value"]
     return out
 

@@ -326,6 +326,13 @@ import bench_alarms  # noqa: E402
 bench_alarms.register(sys.modules[__name__])
 
 
+# --- benchmark: the calibration (issue 11), in bench_calibration.py ---------------------------------------
+
+import bench_calibration  # noqa: E402
+
+bench_calibration.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

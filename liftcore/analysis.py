@@ -37,11 +37,19 @@ from liftcore.physics.twin import TwinResult
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}
 
 
-def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None):
-    """The native twin's run of the trip, or (``twin_fmu``: ``path``, ``mapping``, optional ``kind``,
-    ``timeout_s``, ``memory_mb``) the installation's own FMU's, in a child process with those limits."""
+def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None, mu: Mapping[str, Any] | None = None):
+    """The native twin's run of the trip (on a calibrated twin's ``mu`` tables when given), or
+    (``twin_fmu``: ``path``, ``mapping``, optional ``kind``, ``timeout_s``, ``memory_mb``) the
+    installation's own FMU's, in a child process with those limits."""
     if not fmu_cfg:
-        return estimation.twin_for_log(log, params)
+        if not mu:
+            return estimation.twin_for_log(log, params)
+        from liftcore.physics import twin as native
+        from liftcore.physics.rails import RailSet
+
+        rails = RailSet.for_lift(params, (), {k: tuple(v) for k, v in mu.items()})
+        return native.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, estimation.start_height(log),
+                          load_kg=log.meta.load_kg or 0.0, rails=rails)
     from liftcore.fmi import importer
 
     try:
@@ -69,8 +77,14 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
 
     Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
-    ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`).
+    ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`);
+    optionally ``mu`` (rail -> mu_eq per segment, bottom first: a calibrated twin's tables,
+    ``liftcore.calibration.Twin.installation_config``) and ``channel_gains`` (channel -> gain applied
+    to the log first: the calibrated voltage scale).
     """
+    if installation_config.get("channel_gains"):
+        from liftcore.calibration import apply_channel_gains
+        log = apply_channel_gains(log, installation_config["channel_gains"])
     params = preset(installation_config["preset"]).with_overrides(installation_config.get("overrides") or {})
     est_cfg = dict(installation_config.get("estimator") or {})
     model = est_cfg.get("model", "x5np")
@@ -79,7 +93,7 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
         cw = _CW_MODES[est_cfg.get("cw_friction", "twin")]
     except KeyError:
         raise ModelError(f"unknown counterweight-friction mode {est_cfg.get('cw_friction')!r}") from None
-    twin_result = _twin(log, params, installation_config.get("twin_fmu"))
+    twin_result = _twin(log, params, installation_config.get("twin_fmu"), installation_config.get("mu"))
     res, tuned = run_estimator(log, params, model, sensors, cw, twin_result)
     if "z_c" in res.model.state_names:
         z, v = res.smoothed("z_c"), res.smoothed("dz_c")

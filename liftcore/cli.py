@@ -606,7 +606,7 @@ def register_calibration(sub: argparse._SubParsersAction) -> None:
                                    "directions). Prints the fit with uncertainties and a verdict; writes "
                                    "the twin only when the fit is activated (exit status 1 otherwise).")
     c.add_argument("trips", nargs="+", metavar="TRIPS", help="commissioning trip logs (.parquet, .csv, .json)")
-    c.add_argument("--preset", required=True, choices=sorted(PRESETS))
+    c.add_argument("--preset", required=True, choices=sorted(PRESETS), help="the installation's preset (its nominal lift)")
     c.add_argument("--twin", metavar="TWIN.json", help="prior twin (default: the preset)")
     c.add_argument("-o", "--output", required=True, metavar="TWIN.json", help="the calibrated twin")
     c.add_argument("--json", action="store_true", help="print the twin and its fit as JSON")

@@ -172,11 +172,16 @@ def deviation_heatmap(s: Session, installation_id: int, *, max_trips: int = 5000
     The caller has checked the installation is visible."""
     out = []
     for direction in ("up", "down"):
-        # on rail height: a rail defect is a band at its own height (not at its shoe levels' car heights)
-        mine = (TripProfile.installation_id == installation_id, TripProfile.direction == direction,
-                TripProfile.height_basis == "rail")
-        edges = s.scalar(select(TripProfile.bin_edges).where(*mine)
-                         .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(1))
+        # on rail height where the trips have it: a rail defect is a band at its own height (not at
+        # its shoe levels' car heights); profiles stored with car height only are shown on car height
+        edges = None
+        for basis in ("rail", "car"):
+            mine = (TripProfile.installation_id == installation_id, TripProfile.direction == direction,
+                    TripProfile.height_basis == basis)
+            edges = s.scalar(select(TripProfile.bin_edges).where(*mine)
+                             .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(1))
+            if edges is not None:
+                break
         if edges is None:
             continue
         # Core rows (no ORM), the edges' length rather than the edges, and the deviations as JSON

@@ -93,16 +93,16 @@ def check_url(url: str, allow_private: bool) -> str:
     parts = urlsplit(url)
     if parts.scheme not in ("http", "https"):
         raise Invalid(f"webhook url must be http or https, got {parts.scheme or 'no'} scheme",
-                      [{"field": "url", "message": "scheme must be http or https"}])
+                      [{"channel": "url", "row": None, "message": "scheme must be http or https"}])
     if not parts.hostname:
-        raise Invalid("webhook url has no host", [{"field": "url", "message": "no host"}])
+        raise Invalid("webhook url has no host", [{"channel": "url", "row": None, "message": "no host"}])
     if parts.username or parts.password:
         raise Invalid("webhook url must not carry credentials; the body is signed instead",
-                      [{"field": "url", "message": "credentials in the url"}])
+                      [{"channel": "url", "row": None, "message": "credentials in the url"}])
     if not allow_private and _is_private(parts.hostname):
         raise Invalid(f"webhook host {parts.hostname!r} is loopback or private; an administrator can allow "
                       "such targets with LIFTMON_WEBHOOK_ALLOW_PRIVATE=true",
-                      [{"field": "url", "message": "loopback or private target"}])
+                      [{"channel": "url", "row": None, "message": "loopback or private target"}])
     return url
 
 
@@ -121,7 +121,7 @@ def create_webhook(s: Session, who: Principal, url: str, *, installation_id: int
     unknown = sorted(set(events) - set(WEBHOOK_EVENTS))
     if unknown or not events:
         raise Invalid(f"unknown webhook events {unknown}; choose from {list(WEBHOOK_EVENTS)}",
-                      [{"field": "events", "message": f"unknown: {', '.join(unknown)}"}])
+                      [{"channel": "events", "row": None, "message": f"unknown: {', '.join(unknown)}"}])
     secret = secrets.token_hex(32)
     hook = Webhook(tenant_id=who.tenant_id, installation_id=installation_id, url=check_url(url, allow_private),
                    secret=secret, events=events, description=description)

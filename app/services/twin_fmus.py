@@ -76,7 +76,7 @@ def check(fmu_path: Path, mapping_path: Path | None, kind: str | None) -> dict[s
     if problems:
         raise Invalid(f"the FMU's modelDescription has {len(problems)} problem(s) (fmpy validation): "
                       + "; ".join(problems[:5]),
-                      problems=[{"field": "modelDescription.xml", "row": None, "message": p} for p in problems[:50]])
+                      problems=[{"channel": "modelDescription.xml", "row": None, "message": p} for p in problems[:50]])
     if d["missing_for_analysis"]:
         raise Invalid(f"the FMU (with its mapping) gives no {', '.join(d['missing_for_analysis'])}, which the "
                       f"trip analysis needs: map them")

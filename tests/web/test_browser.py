@@ -183,7 +183,7 @@ def test_an_admin_acknowledges_in_bulk_and_needs_the_csrf_token(new_page, demo):
     w = new_page("a_admin")
     w.page.goto(demo.url + "/alarms?status=open")
     boxes = [b.get_attribute("value") for b in w.page.query_selector_all("input.pick")]
-    assert len(boxes) == 2  # bench-joint's two runs (up and down) of adjacent bins in alarm
+    assert len(boxes) == 1  # bench-joint's one defect: one alarm, for up and down trips alike
     n_open = sum(len(v.split(",")) for v in boxes)  # each box stands for the bins of its run
     with demo.api("a_admin") as c:
         assert n_open == len(c.get("/api/v1/alarms", params={"status": "open"}).json())

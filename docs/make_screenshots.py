@@ -47,7 +47,7 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
             tempfile.TemporaryDirectory() as tmp:
         for name, fault, n in FLEET:
             r = c.post("/api/v1/installations", json={"name": name, "preset": "test-bench",
-                                                     "alarms": {"threshold_n": 5.0, "k": 2, "n": 3}})
+                                                     "alarms": {"mode": "absolute", "threshold_n": 5.0, "k": 2, "n": 3}})
             r.raise_for_status()
             ids[name] = r.json()["id"]
             for k in range(n):

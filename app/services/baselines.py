@@ -40,12 +40,18 @@ def _row(s: Session, inst: Installation, direction: str) -> DeviationBaseline | 
 
 
 def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[DeviationBaseline | None, lb.Baseline]:
-    row = _row(s, inst, direction)
+    # The alarm rules and the update read the same baseline in one transaction: read and decode it once.
+    cache = s.info.setdefault("liftmon_baselines", {})
+    key = (inst.id, direction)
+    if key in cache:
+        row, b = cache[key]
+    else:
+        row = _row(s, inst, direction)
+        b = lb.Baseline.from_dict(row.state) if row is not None else None
+        cache[key] = (row, b)
     edges = np.asarray(edges, dtype=float)
-    if row is not None:
-        b = lb.Baseline.from_dict(row.state)
-        if b.edges.shape == edges.shape and np.allclose(b.edges, edges):
-            return row, b
+    if b is not None and b.edges.shape == edges.shape and np.allclose(b.edges, edges):
+        return row, b
     return row, lb.empty(edges)
 
 
@@ -65,6 +71,7 @@ def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips
         row = DeviationBaseline(tenant_id=inst.tenant_id, installation_id=inst.id, direction=direction)
         s.add(row)
     row.state, row.trips, row.last_trip_id, row.updated_at = b.to_dict(), trips, trip_id, utcnow()
+    s.info.setdefault("liftmon_baselines", {})[(inst.id, direction)] = (row, b)
 
 
 def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
@@ -81,12 +88,14 @@ def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
             trips = (current.trips if current is not None and b.count.any() else 0) + 1
             _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id, current)
     s.flush()
+    s.info.pop("liftmon_baselines", None)  # the cache serves one trip's evaluation and update only
 
 
 def reset(s: Session, who: Principal, installation_id: int) -> Installation:
     """Forget the baselines: the installation learns again from its next trips."""
     inst = installations.get(s, who, installation_id)
     s.execute(delete(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))
+    s.info.pop("liftmon_baselines", None)
     return inst
 
 

@@ -30,7 +30,7 @@ from app.models import Job, TripKpi
 from app.services.tenants import create_key
 from app.settings import Settings
 from tests.app.factories import trip_bytes, upload
-from tests.app.processes import kill_all, service_processes
+from tests.app.processes import kill_all, service_processes, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SLOW = "tests.app.slow_analysis:analyse_trip"
@@ -41,16 +41,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _base_env(data_dir: Path, log: Path, **extra) -> dict[str, str]:
@@ -93,9 +83,9 @@ class Served:
                 return httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200
             except httpx.TransportError:
                 return False
-        _wait(ready, 90, "serve to answer /readyz")
+        wait_for(ready, 90, "serve to answer /readyz")
         # every worker is up (it logs its queue before taking work)
-        _wait(lambda: self.out.read_text().count(": queue sqlite,") >= self.workers, 60, "the workers to start")
+        wait_for(lambda: self.out.read_text().count(": queue sqlite,") >= self.workers, 60, "the workers to start")
 
     def processes(self) -> list[int]:
         return service_processes(self.proc.pid, self.marker)
@@ -183,7 +173,7 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         inst = httpx.post(f"{a.url}/api/v1/installations", json={"name": "bench-1", "preset": "test-bench"},
                           headers={"X-API-Key": key}, timeout=30).json()
         j1 = _upload(a.url, key, inst["id"], "t1")
-        _wait(lambda: analyses(log, "t1")[0] == 1, 60, "a worker to start analysing t1")
+        wait_for(lambda: analyses(log, "t1")[0] == 1, 60, "a worker to start analysing t1")
         assert _job(sessions, j1).status == "running"
         measured["serve SIGTERM (job handed back), bound 3 s"] = a.stop(signal.SIGTERM, a.timeout_s)
         assert a.proc.returncode == 0, a.out.read_text()[-2000:]
@@ -196,11 +186,11 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         b = Served(data, log, timeout_s=30, sleep_s=4, workers=1)
         started.append(b)
         b.wait_ready()
-        done = _wait(lambda: (j := _job(sessions, j1)).status == "done" and j, 60, "t1 to be done after restart")
+        done = wait_for(lambda: (j := _job(sessions, j1)).status == "done" and j, 60, "t1 to be done after restart")
         assert done.attempts == 1
         assert analyses(log, "t1") == (2, 1)  # the interrupted start, then one complete analysis
         j2 = _upload(b.url, key, inst["id"], "t2")
-        _wait(lambda: analyses(log, "t2")[0] == 1, 60, "a worker to start analysing t2")
+        wait_for(lambda: analyses(log, "t2")[0] == 1, 60, "a worker to start analysing t2")
         measured["serve SIGINT (job finishes), bound 30 s"] = b.stop(signal.SIGINT, b.timeout_s)
         assert b.proc.returncode == 0
         job = _job(sessions, j2)
@@ -211,7 +201,7 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         started.append(c)
         c.wait_ready()
         j3 = _upload(c.url, key, inst["id"], "t3")
-        _wait(lambda: analyses(log, "t3")[0] == 1, 60, "a worker to start analysing t3")
+        wait_for(lambda: analyses(log, "t3")[0] == 1, 60, "a worker to start analysing t3")
         measured["serve SIGKILL (orphans hand back), no bound but 'a few seconds': 5 s"] = c.stop(signal.SIGKILL, 5)
         job = _job(sessions, j3)
         assert (job.status, job.worker_id, job.attempts) == ("queued", None, 0), (job.status, job.error)
@@ -220,7 +210,7 @@ def test_serve_stops_its_workers_on_sigterm_sigint_and_sigkill(tmp_path):
         d = Served(data, log, timeout_s=30, sleep_s=0, workers=1, api_processes=2)
         started.append(d)
         d.wait_ready()
-        done = _wait(lambda: (j := _job(sessions, j3)).status == "done" and j, 60, "t3 to be done after restart")
+        done = wait_for(lambda: (j := _job(sessions, j3)).status == "done" and j, 60, "t3 to be done after restart")
         assert done.attempts == 1 and analyses(log, "t3") == (2, 1)
         trips = httpx.get(f"{d.url}/api/v1/installations/{inst['id']}/trips", headers={"X-API-Key": key},
                           timeout=30).json()["items"]
@@ -304,19 +294,19 @@ def test_worker_sigterm_hands_back_or_finishes_on_postgresql_redis(pg_redis_sett
             # a long job and a 3 s bound: handed back, and a second worker does it once
             slow = _worker(settings, log, tmp_path / "slow.log", sleep_s=600, timeout_s=3)
             procs.append(slow)
-            _wait(lambda: analyses(log, "w1")[0] == 1, 60, "the worker to start analysing w1")
+            wait_for(lambda: analyses(log, "w1")[0] == 1, 60, "the worker to start analysing w1")
             measured["worker SIGTERM (job handed back), bound 3 s"] = _sigterm(slow, 3, marker)
             assert slow.returncode == 0
             job = _job(sessions, j1)
             assert (job.status, job.worker_id, job.attempts) == ("queued", None, 0), (job.status, job.error)
             fast = _worker(settings, log, tmp_path / "fast.log", sleep_s=4, timeout_s=30)
             procs.append(fast)
-            done = _wait(lambda: (j := _job(sessions, j1)).status == "done" and j, 60, "w1 to be done")
+            done = wait_for(lambda: (j := _job(sessions, j1)).status == "done" and j, 60, "w1 to be done")
             assert done.attempts == 1 and analyses(log, "w1") == (2, 1)
             # a short job and a 30 s bound: it finishes before the worker exits
             r = upload(c, inst["id"], {"X-API-Key": uploader}, trip_id="w2")
             j2 = r.json()["job_id"]
-            _wait(lambda: analyses(log, "w2")[0] == 1, 60, "the worker to start analysing w2")
+            wait_for(lambda: analyses(log, "w2")[0] == 1, 60, "the worker to start analysing w2")
             measured["worker SIGTERM (job finishes), bound 30 s"] = _sigterm(fast, 30, marker)
             job = _job(sessions, j2)
             assert (job.status, job.attempts) == ("done", 1) and analyses(log, "w2") == (1, 1)
@@ -362,7 +352,7 @@ def test_parent_death_signal_and_liveness_check_each_end_an_orphan(tmp_path):
         t0 = time.monotonic()
         parent.kill()
         parent.wait()
-        _wait(lambda: not any(_alive(k) for k in kids), 10, f"the orphans {kids} to exit")
+        wait_for(lambda: not any(_alive(k) for k in kids), 10, f"the orphans {kids} to exit")
         print(f"orphans gone {time.monotonic() - t0:.2f} s after SIGKILL of their parent")
     finally:
         kill_all([k for k in kids if _alive(k)])

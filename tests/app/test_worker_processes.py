@@ -5,7 +5,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,6 +15,7 @@ from app.main import create_app
 from app.models import Job, TripKpi, TripProfile
 from tests.app.conftest import METRICS
 from tests.app.factories import upload
+from tests.app.processes import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -38,16 +38,6 @@ def _env(settings, **extra):
 def _worker(settings, log_path: Path, **extra) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "app.cli", "worker"], cwd=ROOT, env=_env(settings, **extra),
                             stdout=log_path.open("ab"), stderr=subprocess.STDOUT)
-
-
-def _wait(pred, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _job(sessions, jid):
@@ -73,13 +63,13 @@ def test_worker_sigkill_mid_job_is_redispatched_once(client, keys, installation,
                    LIFTMON_TEST_ANALYSIS_SLEEP_S="60")
     fast = None
     try:
-        _wait(lambda: _job(sessions, jid).status == "running", 60, "the slow worker to claim the job")
+        wait_for(lambda: _job(sessions, jid).status == "running", 60, "the slow worker to claim the job")
         first = _job(sessions, jid)
         assert first.attempts == 1
         os.kill(slow.pid, signal.SIGKILL)
         slow.wait(10)
         fast = _worker(settings, tmp_path / "fast.log")
-        done = _wait(lambda: (j := _job(sessions, jid)).status == "done" and j, 60, "the job to complete")
+        done = wait_for(lambda: (j := _job(sessions, jid)).status == "done" and j, 60, "the job to complete")
         assert done.attempts == 2 and done.worker_id != first.worker_id
         with sessions() as s:
             assert s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == acc["trip_id"])) == 1
@@ -120,7 +110,7 @@ def test_queue_down_at_upload_job_completes_when_back(settings, keys, sessions, 
     worker = None
     try:
         worker = _worker(settings, tmp_path / "worker.log")
-        done = _wait(lambda: (j := _job(sessions, jid)).status == "done" and j, 60, "the job to complete")
+        done = wait_for(lambda: (j := _job(sessions, jid)).status == "done" and j, 60, "the job to complete")
         assert done.attempts == 1
     finally:
         if worker is not None:

@@ -138,7 +138,8 @@ class Job(Base):
                       Index("ix_jobs_tenant_status", "tenant_id", "status"))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
-    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
+    #: the trip a ``trip_analysis`` job analyses; None for jobs of no trip (``study``)
+    trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(32), default="trip_analysis")
     status: Mapped[str] = mapped_column(String(16), default="queued")
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -153,6 +154,12 @@ class Job(Base):
     finished_at: Mapped[dt.datetime | None]
     duration_s: Mapped[float | None] = mapped_column(Float)
     error: Mapped[str | None] = mapped_column(Text)
+    #: what a job of no trip runs (a study: name, preset, models, sensors, trips)
+    params: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: while it runs: ``done``, ``total`` units of work and a ``note`` (written by the job's runner)
+    progress: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: what it produced (a study: where its results.json is, its recommendation's first pair)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
@@ -212,7 +219,31 @@ class TripProfile(Base):
     deviation: Mapped[list[Any]]
     measured: Mapped[list[Any] | None] = mapped_column(JSON)
     defects: Mapped[list[Any] | None] = mapped_column(JSON)
+    #: car rows: the twin's counterweight guide friction (N) on the same car-height bins
+    cw_twin: Mapped[list[Any] | None] = mapped_column(JSON)
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class TripSignal(Base):
+    """A commissioning channel of one trip against the estimator's prediction of it (the model's output
+    equation on the smoothed state): ``t`` (s since departure), ``measured`` and ``estimated``
+    downsampled for plotting; ``rms_error`` and ``error_pct`` (of the measured RMS) over every sample
+    (``liftcore.kpi.SignalComparison``)."""
+
+    __tablename__ = "trip_signals"
+    __table_args__ = (UniqueConstraint("trip_id", "channel", name="uq_trip_signals_trip_channel"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"), index=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
+    channel: Mapped[str] = mapped_column(String(32))
+    unit: Mapped[str] = mapped_column(String(16))
+    t: Mapped[list[Any]]
+    measured: Mapped[list[Any]]
+    estimated: Mapped[list[Any]]
+    rms_error: Mapped[float] = mapped_column(Float)
+    error_pct: Mapped[float | None] = mapped_column(Float)
+    n_samples: Mapped[int] = mapped_column(Integer)
 
 
 class Alarm(Base):

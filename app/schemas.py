@@ -220,6 +220,22 @@ class ProfilePublic(BaseModel):
     deviation: list[float | None]
     measured: list[float | None] | None
     defects: list[DefectPublic] | None = Field(None, description="rail profiles: the trip's defects")
+    cw_twin: list[float | None] | None = Field(None, description="car profiles: the twin's counterweight guide "
+                                               "friction (N) on the same car-height bins")
+
+
+class SignalPublic(BaseModel):
+    """A commissioning channel against the estimator's prediction of it (the paper's Figure 8)."""
+
+    model_config = ConfigDict(from_attributes=True)
+    channel: str = Field(description="f_rope_cabin (rope tension at the cabin) or a_cabin (cabin acceleration)")
+    unit: str
+    t: list[float] = Field(description="s since departure (downsampled)")
+    measured: list[float | None]
+    estimated: list[float | None] = Field(description="the model's output equation on the smoothed state")
+    rms_error: float = Field(description="RMS of estimated - measured over every sample, in the channel's unit")
+    error_pct: float | None = Field(description="rms_error as % of the measured signal's RMS")
+    n_samples: int
 
 
 class TripPublic(BaseModel):
@@ -238,6 +254,8 @@ class TripPublic(BaseModel):
     job: JobPublic | None
     kpis: list[KpiPublic]
     profiles: list[ProfilePublic]
+    signals: list[SignalPublic] = Field(default_factory=list, description="commissioning trips: rope tension "
+                                        "and cabin acceleration, estimated against measured")
 
 
 class TripSummary(BaseModel):

@@ -8,7 +8,10 @@
    the whole trip: the trip has ended, so the causal filter's lag need not be paid;
 3. bin the smoothed friction against the smoothed cabin height per direction: estimated, twin-predicted and,
    on commissioning trips, measured (rope tension minus inertia and weight); the deviation
-   estimated - twin is the KPI (:mod:`liftcore.kpi`);
+   estimated - twin is the KPI (:mod:`liftcore.kpi`); the twin's counterweight friction on the same bins;
+   on commissioning trips also the estimator's prediction of the rope tension and cabin acceleration
+   (the model's output equations on the smoothed states) against their measurement (the paper's
+   Figure 8, :func:`predicted_signals`);
 4. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.kpi.map_to_rail`),
    group the bins over the alarm threshold into defects and size each by fitting the twin's own
    response to a joint misalignment there (:mod:`liftcore.defects`).
@@ -31,7 +34,7 @@ from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
 from liftcore.io import TripLog
 from liftcore.physics.params import preset
-from liftcore.physics.twin import TwinResult
+from liftcore.physics.twin import TwinResult, parameter_values
 
 #: the service's names for the counterweight-friction modes -> run_ekf's
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}
@@ -109,9 +112,31 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
             "twin": _twin_label(installation_config.get("twin_fmu")),
             "smoothed": True, "tuning_key": tuned.key, "tuning_epsilon": tuned.epsilon,
             "tuning_unknown_input_q": dict(tuned.unknown_input_q)}
-    return analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result,
-                            np.asarray(installation_config["bin_edges"], float), measured=measured,
-                            threshold_n=defect_threshold(installation_config), meta=meta)
+    out = analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result,
+                           np.asarray(installation_config["bin_edges"], float), measured=measured,
+                           threshold_n=defect_threshold(installation_config), meta=meta)
+    return dataclasses.replace(out, signals=predicted_signals(log, res, params))
+
+
+def predicted_signals(log: TripLog, res, params) -> dict[str, kpi.SignalComparison]:
+    """The commissioning channels the trip carries (rope tension at the cabin, cabin acceleration)
+    against the estimator's prediction of them: the model's output function h(x, u, p) on the
+    smoothed state at each sample. The sensor set need not read these channels (y6 does not): the
+    prediction is the model's, so it checks the estimated state, friction included, against
+    independent sensors."""
+    model = res.model
+    wanted = [c for c in kpi.SIGNAL_UNITS if log.has(c) and c in model.output_names]
+    if not wanted or res.smoothed_states is None:
+        return {}
+    p = model.parameters(parameter_values(params, log.meta.load_kg or 0.0))
+    U = (np.column_stack([res.inputs[u] for u in model.input_names]) if model.input_names
+         else np.zeros((log.n_rows, 0)))
+    rows = [model.output_names.index(c) for c in wanted]
+    Y = np.empty((log.n_rows, len(rows)))
+    for k, x in enumerate(res.smoothed_states):
+        Y[k] = model.h(x, U[k], p)[rows]
+    t = np.asarray(log["t"], float)
+    return {c: kpi.compare_signal(c, t - t[0], np.asarray(log[c], float), Y[:, j]) for j, c in enumerate(wanted)}
 
 
 DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold
@@ -137,7 +162,8 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     layout = _defects.rail_layout(params)
     edges = np.asarray(edges, float)
     meta = {**(meta or {}), "shoe_offsets": list(offsets), "defect_threshold_n": float(threshold_n)}
-    a = kpi.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta)
+    a = kpi.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta,
+                             f_cw_twin=twin_result.outputs.get("f_fric_cw"))
     masks = kpi.direction_masks(np.asarray(v, float))
     out = {}
     for name, p in a.directions.items():

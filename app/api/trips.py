@@ -144,7 +144,7 @@ def _job(j) -> schemas.JobPublic:
 def _profile(p) -> schemas.ProfilePublic:
     return schemas.ProfilePublic(direction=p.direction, height_basis=p.height_basis, bin_edges=p.bin_edges,
                                  counts=p.counts, estimated=p.estimated, twin=p.twin, deviation=p.deviation,
-                                 measured=p.measured, defects=p.defects)
+                                 measured=p.measured, defects=p.defects, cw_twin=p.cw_twin)
 
 
 def _profile_order(p) -> tuple:
@@ -170,7 +170,8 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         load_kg=trip.load_kg, mode=trip.mode, fmt=trip.fmt, sha256=trip.sha256, size_bytes=trip.size_bytes,
         n_samples=trip.n_samples, duration_s=trip.duration_s, created_at=trip.created_at,
         job=_job(d["job"]) if d["job"] else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d["kpis"]],
-        profiles=[_profile(p) for p in sorted(d["profiles"], key=_profile_order)])
+        profiles=[_profile(p) for p in sorted(d["profiles"], key=_profile_order)],
+        signals=[schemas.SignalPublic.model_validate(x) for x in d["signals"]])
 
 
 @router.get("/installations/{installation_id}/trips/{trip_id}/plot", response_model=schemas.Figure)

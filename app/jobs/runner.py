@@ -38,7 +38,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -177,6 +177,7 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
 
     s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))
     s.execute(delete(TripProfile).where(TripProfile.trip_id == trip.id))
+    s.execute(delete(TripSignal).where(TripSignal.trip_id == trip.id))
     edges = [float(e) for e in analysis.bin_edges]
     meta = {"analysis": analysis_name, **analysis.meta}
     offsets, layout = alarms.cabin_geometry(inst)
@@ -192,7 +193,7 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
                           estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], meta=meta, height_basis="car"))
+                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car"))
         # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
         # here through the installation's shoe levels, without the twin's size fit
         if p.rail is not None:
@@ -206,6 +207,11 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                           estimated=None, twin=None, deviation=r["deviation"], measured=None,
                           defects=[x.to_dict() for x in defects],
                           meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]}))
+    for channel, sc in analysis.signals.items():
+        d = sc.to_dict()
+        s.add(TripSignal(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                         channel=channel, unit=d["unit"], t=d["t"], measured=d["measured"], estimated=d["estimated"],
+                         rms_error=d["rms_error"], error_pct=d["error_pct"], n_samples=d["n_samples"]))
     s.flush()
     alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
     baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it

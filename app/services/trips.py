@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import write_lock
 from app.errors import Conflict, Invalid, NotFound, TooManyRequests
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
 from app.services import installations, storage
 from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
@@ -345,7 +345,8 @@ def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
     kpis = list(s.scalars(select(TripKpi).where(TripKpi.trip_id == trip.id).order_by(TripKpi.direction.desc())))
     profiles = list(s.scalars(select(TripProfile).where(TripProfile.trip_id == trip.id)
                               .order_by(TripProfile.direction.desc())))
-    return {"trip": trip, "job": job, "kpis": kpis, "profiles": profiles}
+    signals = list(s.scalars(select(TripSignal).where(TripSignal.trip_id == trip.id).order_by(TripSignal.channel.desc())))
+    return {"trip": trip, "job": job, "kpis": kpis, "profiles": profiles, "signals": signals}
 
 
 def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 100,

@@ -127,10 +127,11 @@ def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
                                             height=260 + 220 * n, showlegend=bool(joints), **layout)}
 
 
-def trip_friction(profiles, joints: Iterable[float], title: str, detail: dict | None = None) -> dict[str, Any]:
-    """The paper's Figure 7: cabin friction vs height (estimated, twin, measured) per direction, and the
-    deviation; the counterweight's twin friction when the detail analysis is there."""
+def trip_friction(profiles, joints: Iterable[float], title: str) -> dict[str, Any]:
+    """The paper's Figure 7: cabin friction vs height (estimated, twin, measured) per direction, the
+    deviation, and the twin's counterweight friction on the same car-height bins when stored."""
     data = []
+    has_cw = any(getattr(p, "cw_twin", None) is not None for p in profiles)
     for p in profiles:
         e = p.bin_edges
         z = [0.5 * (a + b) for a, b in zip(e[:-1], e[1:])]
@@ -147,49 +148,59 @@ def trip_friction(profiles, joints: Iterable[float], title: str, detail: dict | 
                      "x": _clean(p.deviation), "y": z, "xaxis": "x2", "yaxis": "y",
                      "line": {"color": c, "width": 2}, "marker": {"size": 4},
                      "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
-    if detail and detail.get("cw"):
-        cw = detail["cw"]
-        data.append({"type": "scatter", "mode": "lines", "name": "counterweight: twin friction", "x": cw["f"],
-                     "y": cw["z"], "line": {"color": "#5b5f97", "width": 1.5}, "xaxis": "x3", "yaxis": "y3",
-                     "hovertemplate": "%{x:.2f} N at %{y:.2f} m"})
-    has_cw = bool(detail and detail.get("cw"))
-    shapes = [{"type": "line", "xref": "paper", "yref": "y", "x0": 0, "x1": 0.64 if has_cw else 1, "y0": j, "y1": j,
+        if getattr(p, "cw_twin", None) is not None:
+            data.append({"type": "scatter", "mode": "lines", "name": f"{p.direction}: counterweight, twin friction",
+                         "x": _clean(p.cw_twin), "y": z, "xaxis": "x3", "yaxis": "y",
+                         "line": {"color": c, "width": 2, "dash": "dashdot"},
+                         "hovertemplate": "%{x:.2f} N with the cabin at %{y:.2f} m"})
+    shapes = [{"type": "line", "xref": "paper", "yref": "y", "x0": 0, "x1": 1, "y0": j, "y1": j,
                "line": {"color": "#3c4650", "width": 1, "dash": "dot"}} for j in joints]
-    lay = _layout(title={"text": title}, shapes=shapes, height=520,
-                  xaxis=_axis("cabin friction (N)", domain=[0, 0.36 if has_cw else 0.55]),
-                  xaxis2=_axis("deviation (N)", domain=[0.42 if has_cw else 0.62, 0.64 if has_cw else 1],
-                               zeroline=True),
+    domains = ([0, 0.38], [0.45, 0.68], [0.76, 1]) if has_cw else ([0, 0.55], [0.62, 1], None)
+    lay = _layout(title={"text": title}, shapes=shapes, height=560, margin={"l": 70, "r": 30, "t": 50, "b": 130},
+                  xaxis=_axis("cabin friction (N)", domain=domains[0]),
+                  xaxis2=_axis("deviation (N)", domain=domains[1], zeroline=True),
                   yaxis=_axis("cabin height (m)"),
                   annotations=[{"xref": "paper", "yref": "y", "x": 0, "y": j, "xanchor": "left", "yanchor": "bottom",
                                 "text": f"joint {j:g} m", "showarrow": False, "font": {"size": 11}} for j in joints])
     if has_cw:
-        lay["xaxis3"] = _axis("counterweight friction (N)", domain=[0.72, 1])
-        lay["yaxis3"] = _axis("counterweight height (m)", anchor="x3")
+        lay["xaxis3"] = _axis("counterweight friction, twin (N)", domain=domains[2], zeroline=True)
     return {"data": data, "layout": lay}
 
 
-def trip_signals(detail: dict) -> dict[str, Any]:
-    """The paper's Figure 8: estimated vs measured rope tension and cabin acceleration over time, with
-    the percentage error (of the measured signal's RMS)."""
-    t = detail["t"]
-    data, lay = [], _layout(height=560, title={"text": "estimated vs measured (commissioning channels)"})
-    rows = [("f_rope", "rope tension at the cabin (N)"), ("a_cabin", "cabin acceleration (m/s²)")]
-    gap, h = 0.14, 0.43
-    for k, (key, label) in enumerate(rows):
-        s = detail[key]
+SIGNAL_LABELS = {"f_rope_cabin": "rope tension at the cabin", "a_cabin": "cabin acceleration"}
+
+
+def trip_signals(signals) -> dict[str, Any]:
+    """The paper's Figure 8: the estimator's prediction of the commissioning channels (rope tension at
+    the cabin, cabin acceleration) against their measurement over the trip, one panel each, with
+    the error (RMS of estimated - measured, % of the measured RMS) over every sample."""
+    signals = list(signals)
+    n = len(signals)
+    gap = 0.16
+    h = (1 - gap * (n - 1)) / max(n, 1)
+    data, lay = [], _layout(height=260 + 230 * n, margin={"l": 80, "r": 30, "t": 50, "b": 90},
+                            title={"text": "Estimated vs measured: commissioning channels"})
+    annotations = []
+    for k, sig in enumerate(signals):
+        label = SIGNAL_LABELS.get(sig.channel, sig.channel)
         ax = "" if k == 0 else str(k + 1)
-        data.append({"type": "scatter", "mode": "lines", "name": f"{label.split(' (')[0]}: measured", "x": t,
-                     "y": s["measured"], "xaxis": f"x{ax}", "yaxis": f"y{ax}",
-                     "line": {"color": "#6b7580", "width": 1}, "hovertemplate": "%{y:.3g} at %{x:.2f} s"})
-        data.append({"type": "scatter", "mode": "lines", "name": f"{label.split(' (')[0]}: estimated (EKF)", "x": t,
-                     "y": s["estimated"], "xaxis": f"x{ax}", "yaxis": f"y{ax}",
-                     "line": {"color": UP, "width": 1.5}, "hovertemplate": "%{y:.3g} at %{x:.2f} s"})
+        fmt = ".4g" if sig.unit == "N" else ".3f"
+        data.append({"type": "scatter", "mode": "lines", "name": f"{label}: measured", "x": sig.t,
+                     "y": _clean(sig.measured), "xaxis": f"x{ax}", "yaxis": f"y{ax}",
+                     "line": {"color": "#6b7580", "width": 1},
+                     "hovertemplate": f"measured %{{y:{fmt}}} {sig.unit} at %{{x:.2f}} s<extra></extra>"})
+        data.append({"type": "scatter", "mode": "lines", "name": f"{label}: estimated (EKF)", "x": sig.t,
+                     "y": _clean(sig.estimated), "xaxis": f"x{ax}", "yaxis": f"y{ax}",
+                     "line": {"color": UP if k == 0 else DOWN, "width": 2},
+                     "hovertemplate": f"estimated %{{y:{fmt}}} {sig.unit} at %{{x:.2f}} s<extra></extra>"})
         top = 1 - k * (h + gap)
         lay[f"xaxis{ax}"] = _axis("time since departure (s)", anchor=f"y{ax}")
-        lay[f"yaxis{ax}"] = _axis(label, domain=[top - h, top], anchor=f"x{ax}")
-        lay.setdefault("annotations", []).append(
-            {"xref": f"x{ax} domain", "yref": f"y{ax} domain", "x": 1, "y": 1, "xanchor": "right", "yanchor": "bottom",
-             "showarrow": False, "text": f"error: {s['error_pct']:.2f} % of the measured RMS"})
+        lay[f"yaxis{ax}"] = _axis(f"{label} ({sig.unit})", domain=[max(0.0, top - h), top], anchor=f"x{ax}")
+        err = "–" if sig.error_pct is None else f"{sig.error_pct:.2f} %"
+        annotations.append({"xref": f"x{ax} domain", "yref": f"y{ax} domain", "x": 1, "y": 1, "xanchor": "right",
+                            "yanchor": "bottom", "showarrow": False, "font": {"size": 12},
+                            "text": f"error {err} of the measured RMS ({sig.rms_error:.3g} {sig.unit} RMS)"})
+    lay["annotations"] = annotations
     return {"data": data, "layout": lay}
 
 

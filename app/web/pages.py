@@ -407,9 +407,12 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
     if car:
         figs["friction"] = figures.trip_friction(car, _joints(inst),
                                                  f"Cabin friction vs height: trip {trip.trip_uid}")
+    if d["signals"]:
+        figs["signals"] = figures.trip_signals(d["signals"])
     has_commissioning = any(p.measured is not None for p in car)
     return render(request, "trip.html", ws, inst=inst, trip=trip, job=d["job"], kpis=d["kpis"],
-                  profiles=car, figs=figs, has_commissioning=has_commissioning)
+                  profiles=car, figs=figs, has_commissioning=has_commissioning, signals=d["signals"],
+                  signal_labels=figures.SIGNAL_LABELS)
 
 
 @json_router.get("/installations/{installation_id}/trips/{trip_id}/status.json")

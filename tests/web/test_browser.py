@@ -119,12 +119,53 @@ def test_trip_page_figure_7_with_measured_friction(new_page, demo):
     assert "done" in w.page.inner_text("#job-status")
     data = plot_data(w.page, "plot-friction")
     names = [t["name"] for t in data]
-    assert names == ["up: estimated (EKF)", "up: twin-predicted", "up: measured", "up: deviation (estimated − twin)"]
+    assert names == ["up: estimated (EKF)", "up: twin-predicted", "up: measured", "up: deviation (estimated − twin)",
+                     "up: counterweight, twin friction"]
     dev = data[3]
     x = np.array([np.nan if v is None else v for v in dev["x"]], dtype=float)
     assert abs(dev["y"][int(np.nanargmax(np.abs(x)))] - FAULT_HEIGHT) <= 0.15
+    # the cabin goes up, so the counterweight goes down: its guide friction acts upwards (> 0), of
+    # the order of the cabin's (the twin's rails: the same friction coefficients, a lighter shoe load)
+    cw = np.array([np.nan if v is None else v for v in data[4]["x"]], dtype=float)
+    cab = np.array([np.nan if v is None else v for v in data[1]["x"]], dtype=float)
+    assert np.nanmedian(cw) > 0 and 0.1 < np.nanmedian(cw) / abs(np.nanmedian(cab)) < 10
     lay = layout(w.page, "plot-friction")
     assert lay["xaxis"]["title"]["text"] == "cabin friction (N)" and lay["yaxis"]["title"]["text"] == "cabin height (m)"
+    assert lay["xaxis3"]["title"]["text"] == "counterweight friction, twin (N)"
+    w.clean()
+
+
+def test_trip_page_figure_8_estimated_against_measured(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(f"{demo.url}/installations/{demo.joint}/trips/{demo.commissioning}")
+    data = {t["name"]: t for t in plot_data(w.page, "plot-signals")}
+    assert set(data) == {"rope tension at the cabin: measured", "rope tension at the cabin: estimated (EKF)",
+                         "cabin acceleration: measured", "cabin acceleration: estimated (EKF)"}
+    for label, tol in (("rope tension at the cabin", 0.01), ("cabin acceleration", 0.15)):
+        m = np.array(data[f"{label}: measured"]["y"], float)
+        e = np.array(data[f"{label}: estimated (EKF)"]["y"], float)
+        assert 50 <= m.size <= 500 and m.size == e.size  # downsampled for the page
+        # the smoothed state's prediction follows the sensor the estimator never read (y6: encoder and drive)
+        assert np.sqrt(np.mean((e - m) ** 2)) < tol * np.sqrt(np.mean(m ** 2)), label
+    assert data["cabin acceleration: measured"]["x"][-1] > 1.0  # seconds since departure
+    lay = layout(w.page, "plot-signals")
+    assert lay["yaxis"]["title"]["text"] == "rope tension at the cabin (N)"
+    assert lay["yaxis2"]["title"]["text"] == "cabin acceleration (m/s²)"
+    assert lay["xaxis"]["title"]["text"] == "time since departure (s)"
+    rows = [r.inner_text() for r in w.page.query_selector_all("#signal-errors tbody tr")]
+    assert len(rows) == 2 and all(re.search(r"\d+\.\d\d %", r) for r in rows)
+    w.clean()
+
+
+def test_a_service_trip_has_no_figure_8(new_page, demo):
+    w = new_page("a_viewer")
+    with demo.api("a_viewer") as c:
+        trip = c.get(f"/api/v1/installations/{demo.healthy}/trips").json()["items"][0]
+        body = c.get(f"/api/v1/installations/{demo.healthy}/trips/{trip['id']}").json()
+    assert body["signals"] == [] and body["profiles"][0]["cw_twin"]
+    w.page.goto(f"{demo.url}/installations/{demo.healthy}/trips/{trip['id']}")
+    plot_data(w.page, "plot-friction")
+    assert w.page.query_selector("#plot-signals") is None
     w.clean()
 
 

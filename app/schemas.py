@@ -157,8 +157,8 @@ class ErrorBody(BaseModel):
 class JobPublic(BaseModel):
     model_config = ConfigDict(from_attributes=True)
     id: int
-    trip_id: int
-    kind: str
+    trip_id: int | None = Field(description="the trip a trip_analysis job analyses; null for a study job")
+    kind: str = Field(description="trip_analysis or study")
     status: JobStatus
     attempts: int
     max_attempts: int
@@ -167,6 +167,43 @@ class JobPublic(BaseModel):
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     duration_s: float | None
+
+
+STUDY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"
+
+
+class StudyCreate(BaseModel):
+    """A model-sensor selection study (the paper's Figure 6) to run as a background job; the same
+    study as ``liftmon study --preset P --models M --sensors S --trips N`` (exact parameters)."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(pattern=STUDY_NAME, description="the study's name: its page is /study/NAME")
+    preset: Literal["test-bench", "mid-rise"] = "test-bench"
+    models: list[ModelName] | None = Field(None, min_length=1, description="catalogue models (default: all)")
+    sensors: list[SensorSet] | None = Field(None, min_length=1, description="sensor sets (default: y1..y18)")
+    trips: int = Field(4, ge=1, le=8, description="synthetic trips per pair")
+
+
+class StudyProgress(BaseModel):
+    done: int
+    total: int
+    note: str = ""
+
+
+class StudyJobPublic(BaseModel):
+    """A study job: its status, its progress while it runs, and where its results are when done."""
+
+    job_id: int
+    name: str
+    status: JobStatus
+    params: dict
+    progress: StudyProgress | None
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    duration_s: float | None
+    result: dict | None = Field(description="when done: pairs, the first recommendation, the page's URL")
 
 
 class KpiPublic(BaseModel):

@@ -120,10 +120,11 @@ class _Heartbeat(threading.Thread):
         self.ctx, self.job_id, self.worker_id = ctx, job_id, worker_id
         self.done = threading.Event()
         self.lost = False
+        self.timeout_s = ctx.settings.job_timeout_s  # a study job sets its own (see _run_claimed)
 
     def run(self) -> None:
         period = max(0.2, self.ctx.settings.job_lease_s / 3)
-        deadline = time.monotonic() + self.ctx.settings.job_timeout_s
+        deadline = time.monotonic() + self.timeout_s
         while not self.done.wait(period):
             if time.monotonic() > deadline:  # hung: let the lease lapse; the reconciler takes it from here
                 log.warning("job %s exceeded job_timeout_s; no longer renewing its lease", self.job_id)
@@ -138,10 +139,11 @@ class _Heartbeat(threading.Thread):
 
 
 def _load(ctx: JobContext, job_id: int):
+    """The job with its trip and installation (None, None for a job of no trip: a study)."""
     with ctx.sessions() as s:
         job = s.get(Job, job_id)
-        trip = s.get(Trip, job.trip_id)  # FK: a job always has its trip
-        inst = s.get(Installation, trip.installation_id)
+        trip = s.get(Trip, job.trip_id) if job.trip_id is not None else None  # FK: the trip exists
+        inst = s.get(Installation, trip.installation_id) if trip is not None else None
         s.expunge_all()
         return job, trip, inst
 
@@ -217,17 +219,22 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
     baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
 
 
-def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, analysis) -> bool:
-    """Results and ``done`` in one transaction, only if we still hold the job."""
+def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip | None, inst: Installation | None,
+            analysis, result: dict | None = None) -> bool:
+    """Results and ``done`` in one transaction, only if we still hold the job: a trip's analysis
+    (``trip``, ``inst``, ``analysis``), or a job of no trip's ``result``."""
     now = utcnow()
     with session_scope(ctx.sessions) as s:
         job = s.get(Job, job_id)
-        trip = s.get(Trip, trip.id)
-        inst = s.get(Installation, inst.id)
-        store_results(s, trip, inst, analysis, ctx.analysis_name)
+        if trip is not None:
+            trip = s.get(Trip, trip.id)
+            inst = s.get(Installation, inst.id)
+            store_results(s, trip, inst, analysis, ctx.analysis_name)
+        values = {"result": result} if result is not None else {}
         res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
                         .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
-                                duration_s=(now - job.started_at).total_seconds() if job.started_at else None)
+                                duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
+                                **values)
                         .execution_options(synchronize_session=False))
         if res.rowcount != 1:
             s.rollback()
@@ -331,14 +338,22 @@ def run_job(ctx: JobContext, job_id: int) -> str:
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     if not claim(ctx, job_id, worker_id):
         return "skipped"
+    from app.jobs import study_job
+
+    job, trip, inst = _load(ctx, job_id)
     hb = _Heartbeat(ctx, job_id, worker_id)
+    if job.kind == study_job.studies.KIND:
+        hb.timeout_s = study_job.TIMEOUT_S
     hb.start()
     t0 = time.perf_counter()
     try:
-        job, trip, inst = _load(ctx, job_id)
         try:
-            analysis = compute(ctx, trip, inst)
-            finished = not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, analysis)
+            if job.kind == study_job.studies.KIND:
+                result = study_job.run(ctx, job, worker_id)
+                finished = not hb.lost and _finish(ctx, job_id, worker_id, None, None, None, result)
+            else:
+                analysis = compute(ctx, trip, inst)
+                finished = not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, analysis)
         except Exception as exc:
             transient = is_transient(exc)
             log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,

@@ -53,6 +53,8 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("PUT", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
     ("GET", "/api/v1/installations/{installation_id}/twin-fmu"): ALL,
     ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
+    ("POST", "/api/v1/studies"): ("admin",),
+    ("GET", "/api/v1/studies/{study_job_id}"): READ,
 }
 #: Routes whose object may not exist yet on a tenant's own installation (404 = "none").
 NONE_YET = {("GET", "/api/v1/installations/{installation_id}/twin-fmu"),
@@ -83,8 +85,10 @@ def _objects(client, keys, sessions, tenant: str) -> dict[str, int]:
         alarm_id = alarm.id
     hook = client.post("/api/v1/webhooks", json={"url": "http://93.184.216.34/hook", "description": f"probe-{tenant}"},
                        headers=admin).json()
+    study = client.post("/api/v1/studies", json={"name": f"probe-{tenant}", "models": ["x5np"], "sensors": ["y6"],
+                                                 "trips": 1}, headers=admin).json()
     return {"installation_id": inst["id"], "trip_id": acc["trip_id"], "job_id": acc["job_id"], "alarm_id": alarm_id,
-            "webhook_id": hook["id"]}
+            "webhook_id": hook["id"], "study_job_id": study["job_id"]}
 
 
 def _tenant_id(s, installation_id: int) -> int:
@@ -106,6 +110,9 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.put(url, json={}, headers=headers)
     if method == "PUT" and path.endswith("/twin-fmu"):
         return client.put(url, json={"fmu_base64": "UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA==", "mapping": {}}, headers=headers)
+    if method == "POST" and path == "/api/v1/studies":
+        return client.post(url, json={"name": f"probe-{role}-{ids['installation_id']}", "models": ["x5np"],
+                                      "sensors": ["y6"], "trips": 1}, headers=headers)
     if method == "POST" and path == "/api/v1/webhooks":
         return client.post(url, json={"url": "http://93.184.216.34/hook"}, headers=headers)
     return client.request(method, url, headers=headers)

@@ -26,9 +26,10 @@ from sqlalchemy import select
 
 from app import schemas
 from app.errors import Forbidden, Invalid, NotFound, ServiceError
-from app.models import Alarm, Installation
+from app.jobs.reconciler import dispatch
+from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import dashboard, installations, trips
+from app.services import dashboard, installations, studies, trips
 from app.web import figures
 from app.web.session import (
     LoginRequired,
@@ -536,33 +537,104 @@ async def upload_file(request: Request, installation_id: int, filename: str = ""
 
 # -- study ----------------------------------------------------------------------------------------
 
-def studies_dir(request: Request) -> Path:
-    return request.app.state.liftmon.settings.data_dir / "studies"
+STUDY_FORM_DEFAULTS = {"name": "", "preset": "test-bench", "models": "x1,x5,x5np", "sensors": "y5,y6", "trips": "2"}
+
+
+def _study_list_context(request: Request, ws: WebSession) -> dict[str, Any]:
+    data_dir = request.app.state.liftmon.settings.data_dir
+    with _db(request) as s:
+        jobs = list(s.scalars(select(Job).where(Job.tenant_id == ws.principal.tenant_id, Job.kind == studies.KIND)
+                              .order_by(Job.id.desc()).limit(20)))
+    return {"studies": studies.names(data_dir, ws.principal.tenant_id), "jobs": jobs,
+            "root": studies.tenant_dir(data_dir, ws.principal.tenant_id), "form": dict(STUDY_FORM_DEFAULTS),
+            "errors": {}, "presets": CONFIG_CHOICES["preset"]}
 
 
 @router.get("/study")
 async def study_list(request: Request):
     ws = await web_session(request)
     _need(ws)
-    root = studies_dir(request)
-    found = sorted(p.parent.name for p in root.glob("*/results.json")) if root.is_dir() else []
-    return render(request, "study_list.html", ws, studies=found, root=root)
+    ctx = await run_in_threadpool(_study_list_context, request, ws)
+    return render(request, "study_list.html", ws, **ctx)
+
+
+def _split(v: str) -> list[str] | None:
+    items = [x.strip() for x in v.replace(" ", ",").split(",") if x.strip()]
+    return items or None
+
+
+@router.post("/study/start")
+async def study_start(request: Request):
+    """Start a study job from the form (admin); the API's validation messages go next to the fields."""
+    ws = await web_session(request)
+    form = await _form(request)
+    check_csrf(request, ws, _one(form, "csrf"))
+    _need(ws, ("admin",))
+    submitted = {k: _one(form, k, v).strip() for k, v in STUDY_FORM_DEFAULTS.items()}
+    errors: dict[str, str] = {}
+    body = None
+    try:
+        body = schemas.StudyCreate(name=submitted["name"], preset=submitted["preset"], models=_split(submitted["models"]),
+                                   sensors=_split(submitted["sensors"]), trips=_num(submitted["trips"]) or 0)
+    except ValidationError as exc:
+        for e in exc.errors():
+            field = str(e["loc"][0]) if e["loc"] else "form"
+            errors.setdefault(field if field in submitted else "form", e["msg"].removeprefix("Value error, "))
+    state = request.app.state.liftmon
+
+    def start():
+        with _db(request) as s:
+            job = studies.start(s, ws.principal, body, state.settings.data_dir)
+            s.commit()
+            return job.id
+
+    if body is not None:
+        try:
+            job_id = await run_in_threadpool(start)
+            await run_in_threadpool(dispatch, state.sessions, state.queue, [job_id])
+            return RedirectResponse(f"/study/{quote(body.name)}", status_code=303)
+        except ServiceError as exc:
+            errors["name" if exc.status_code == 409 else "form"] = exc.message
+    ctx = await run_in_threadpool(_study_list_context, request, ws)
+    ctx.update(form=submitted, errors=errors)
+    return render(request, "study_list.html", ws, status=422, **ctx)
+
+
+def _study_state(request: Request, ws: WebSession, name: str):
+    """(results.json path or None, the tenant's latest job of this name or None)."""
+    path = studies.results_path(request.app.state.liftmon.settings.data_dir, ws.principal.tenant_id, name)
+    with _db(request) as s:
+        job = studies.latest(s, ws.principal, name)
+    return path, job
 
 
 @router.get("/study/{name}")
 async def study_page(request: Request, name: str):
     ws = await web_session(request)
     _need(ws)
-    root = studies_dir(request)
-    path = root / name / "results.json"
-    if "/" in name or name.startswith(".") or not path.is_file():
-        raise NotFound(f"no study named {name!r} (a results.json under {root})")
+    path, job = await run_in_threadpool(_study_state, request, ws, name)
+    if path is None and job is None:
+        raise NotFound(f"no study named {name!r}")
+    if path is None or (job is not None and job.status in ("queued", "running")):
+        return render(request, "study_job.html", ws, name=name, job=job)
     try:
         results = json.loads(path.read_text())
         figs = _study_figures(results)
     except (ValueError, KeyError, TypeError) as exc:
         raise Invalid(f"{path.name} of study {name!r} is not a selection study's results ({type(exc).__name__}: {exc})")
-    return render(request, "study.html", ws, name=name, results=results, figs=figs)
+    return render(request, "study.html", ws, name=name, results=results, figs=figs, job=job)
+
+
+@json_router.get("/study/{name}/status.json")
+async def study_status(request: Request, name: str):
+    """The study job's status and progress, polled by the study page while it runs."""
+    ws = await current_session(request)
+    if ws is None or ws.principal.role not in VIEW_ROLES:
+        return JSONResponse({"detail": "sign in first"}, status_code=401)
+    _, job = await run_in_threadpool(_study_state, request, ws, name)
+    if job is None:
+        return JSONResponse({"detail": f"no study job named {name!r}"}, status_code=404)
+    return JSONResponse(studies.public(job).model_dump(mode="json"), headers={"Cache-Control": "no-store"})
 
 
 def _study_figures(results: dict) -> dict[str, Any]:

@@ -70,6 +70,37 @@ function pollJob() {
   }, 1500);
 }
 
+/* study page: show the study job's progress until it has finished, then reload for the results */
+function pollStudy() {
+  var box = document.getElementById("study-job");
+  if (!box) return;
+  var status = box.getAttribute("data-status");
+  if (status !== "queued" && status !== "running") return;
+  var url = box.getAttribute("data-status-url");
+  var bar = document.getElementById("study-progress");
+  var count = document.getElementById("study-count");
+  var note = document.getElementById("study-note");
+  var badge = document.querySelector("#study-status .badge");
+  var timer = setInterval(function () {
+    fetch(url, {credentials: "same-origin", cache: "no-store"}).then(function (r) {
+      return r.ok ? r.json() : null;
+    }).then(function (j) {
+      if (!j) return;
+      if (j.progress) {
+        bar.max = Math.max(1, j.progress.total);
+        bar.value = j.progress.done;
+        count.textContent = j.progress.done + " of " + j.progress.total;
+        note.textContent = j.progress.note || "";
+      }
+      if (badge && j.status) { badge.textContent = j.status; badge.className = "badge badge-" + j.status; }
+      if (j.status === "done" || j.status === "failed") {
+        clearInterval(timer);
+        window.location.reload();
+      }
+    }).catch(function () { /* network blip: try again on the next tick */ });
+  }, 1000);
+}
+
 /* alarms: the header checkbox ticks every row */
 function selectAll() {
   var all = document.getElementById("select-all");
@@ -168,6 +199,7 @@ document.addEventListener("DOMContentLoaded", function () {
   localizeTimes(document);
   drawPlots();
   pollJob();
+  pollStudy();
   selectAll();
   setupUpload();
 });

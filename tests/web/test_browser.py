@@ -15,6 +15,9 @@ from .conftest import FAULT_HEIGHT, sign_in
 
 
 def plot_data(page, div_id: str) -> list[dict]:
+    # the plots are drawn on DOMContentLoaded; a poll of wait_for_function after that would be an
+    # eval, which the pages' Content-Security-Policy refuses
+    page.wait_for_load_state("load")
     page.wait_for_function(f"document.getElementById('{div_id}') && document.getElementById('{div_id}').data")
     return page.evaluate(f"""() => document.getElementById('{div_id}').data.map(t => ({{
         name: t.name, type: t.type || 'scatter', x: Array.from(t.x || []), y: Array.from(t.y || []),
@@ -310,4 +313,48 @@ def test_study_page_renders_results_json(new_page, demo):
     assert pbh["z"][0] == pytest.approx([np.log10(12.0), np.log10(30.0)])
     assert "x5np (abefg) with y6" in w.page.inner_text(".recs")
     assert "yes" in w.page.inner_text("#findings")
+    w.clean()
+
+
+def test_an_admin_starts_a_study_and_watches_it_finish(new_page, demo):
+    """A one-pair study on one synthetic trip: the form starts a job, the page shows its progress and
+    then the results (read from the study's results.json)."""
+    w = new_page("a_admin")
+    w.page.goto(demo.url + "/study")
+    w.page.fill("#s-name", "bad name!")
+    w.page.click("text=Start the study")
+    assert "should match pattern" in w.page.inner_text(".field.invalid")  # the API's message at the field
+    w.errors = [e for e in w.errors if "status of 422" not in e]
+    w.page.fill("#s-name", "browser-tiny")
+    w.page.fill("#s-models", "x5np")
+    w.page.fill("#s-sensors", "y6")
+    w.page.fill("#s-trips", "1")
+    w.page.click("text=Start the study")
+    assert w.page.url.endswith("/study/browser-tiny")
+    if w.page.query_selector("#study-job"):  # still queued or running: the progress is shown
+        assert w.page.query_selector("#study-progress") is not None
+        assert w.page.get_attribute("#study-job", "data-status") in ("queued", "running")
+    w.page.wait_for_selector("#plot-rmse", timeout=180000)  # reloaded with the results when the job is done
+    rmse = plot_data(w.page, "plot-rmse")
+    assert rmse[0]["x"] == ["y6"] and rmse[0]["y"] == ["x5np"] and 0 < rmse[0]["z"][0][0] < 10  # N
+    assert "x5np" in w.page.inner_text(".recs")
+    with demo.api("a_viewer") as c:
+        jobs = [j for j in c.get("/api/v1/jobs").json()["items"] if j["kind"] == "study"]
+        got = c.get(f"/api/v1/studies/{jobs[0]['id']}").json()
+    assert got["status"] == "done" and got["progress"] == {"done": 1, "total": 1, "note": got["progress"]["note"]}
+    w.page.goto(demo.url + "/study")
+    assert "browser-tiny" in w.page.inner_text("#study-jobs") and "1 of 1 pairs" in w.page.inner_text("#study-jobs")
+    w.clean()
+
+
+def test_a_viewer_cannot_start_a_study(new_page, demo):
+    w = new_page("a_viewer")
+    w.page.goto(demo.url + "/study")
+    assert w.page.query_selector("#s-name") is None
+    csrf = w.page.get_attribute("form[action='/logout'] input[name=csrf]", "value")
+    r = w.page.request.post(demo.url + "/study/start", form={"csrf": csrf, "name": "viewer-study", "models": "x5np",
+                                                              "sensors": "y6", "trips": "1"})
+    assert r.status == 403 and "admin" in r.text()
+    assert w.page.goto(demo.url + "/study/viewer-study").status == 404
+    w.errors = [e for e in w.errors if "status of 404" not in e]  # the browser logs the page's 404
     w.clean()

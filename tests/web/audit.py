@@ -89,7 +89,9 @@ FOCUSED_JS = r"""
   const st = getComputedStyle(e);
   const outline = st.outlineStyle !== "none" && parseFloat(st.outlineWidth) >= 2;
   const shadow = st.boxShadow && st.boxShadow !== "none";
-  return {html: e.outerHTML.slice(0, 80), visible: outline || shadow,
+  let shown = 1;  // an element in a faded-out toolbar is focused unseen
+  for (let x = e; x; x = x.parentElement) shown *= Number(getComputedStyle(x).opacity);
+  return {html: e.outerHTML.slice(0, 80), visible: (outline || shadow) && shown > 0.5, opacity: shown,
           matches: e.matches(":focus-visible"), outline: st.outlineStyle + " " + st.outlineWidth + " " + st.outlineColor};
 }
 """

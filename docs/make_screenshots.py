@@ -2,8 +2,9 @@
 
 Starts the service (SQLite, in-process worker, the real analysis) in a temporary directory, seeds a
 demo fleet through the HTTP API (simulated trips of the test bench: healthy lifts, misaligned rail
-joints, one joint that worsens over the trips), runs a small selection study, and photographs each
-page with Debian's Chromium (playwright) into docs/screenshots/*.png (palette PNGs, small).
+joints, one joint that worsens over the trips), starts a small selection study as a study job (as an
+admin does on the study page), and photographs each page with Debian's Chromium (playwright) into
+docs/screenshots/*.png (palette PNGs, small), the study once while it runs and once done.
 
 Options: ``--study DIR`` shows an existing study directory (its results.json) instead of running the
 small one; ``--out DIR`` writes the PNGs elsewhere. Needs /usr/bin/chromium (apt-get install chromium).
@@ -14,9 +15,9 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import shutil
-import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,12 +69,22 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
     return ids
 
 
-def small_study(out: Path) -> Path:
-    cmd = [sys.executable, "-m", "liftcore.cli", "study", "--preset", "test-bench", "--models", "x1,x2,x3,x5,x5np,x12",
-           "--sensors", "y5,y6,y13,y16,y18", "--jobs", "2", "--out", str(out)]
-    print("running a small selection study:", " ".join(cmd[2:]))
-    subprocess.run(cmd, check=True, cwd=ROOT)
-    return out
+SMALL_STUDY = {"name": "test-bench", "preset": "test-bench", "models": ["x1", "x2", "x3", "x5", "x5np", "x12"],
+               "sensors": ["y5", "y6", "y13", "y16", "y18"], "trips": 2}
+
+
+def start_small_study(url: str, key: str) -> int:
+    """The study job an admin starts on the study page (POST /api/v1/studies); its job id."""
+    r = httpx.post(url + "/api/v1/studies", json=SMALL_STUDY, headers={"X-API-Key": key}, timeout=30)
+    r.raise_for_status()
+    print("started a small selection study:", SMALL_STUDY)
+    return r.json()["job_id"]
+
+
+def study_progress(url: str, key: str, job_id: int) -> dict:
+    r = httpx.get(f"{url}/api/v1/studies/{job_id}", headers={"X-API-Key": key}, timeout=30)
+    r.raise_for_status()
+    return r.json()
 
 
 def shrink(path: Path) -> None:
@@ -102,17 +113,19 @@ def main() -> int:
             empty_admin = svc.key("new-customer", "admin")
             start = (dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=7)).replace(minute=0, second=0, microsecond=0)
             ids = seed(svc, admin, start)
-            study_src = args.study or small_study(Path(tmp) / "study")
-            dest = svc.settings.data_dir / "studies" / "test-bench"
-            dest.mkdir(parents=True)
-            shutil.copy(study_src / "results.json", dest / "results.json")
-            svc.wait_jobs(600)
+            study_job = None
+            if args.study:
+                dest = svc.settings.data_dir / "studies" / "test-bench"
+                dest.mkdir(parents=True)
+                shutil.copy(args.study / "results.json", dest / "results.json")
+            else:
+                study_job = start_small_study(svc.url, admin)
             with httpx.Client(base_url=svc.url, headers={"X-API-Key": admin}) as c:
                 comm = [t for t in c.get(f"/api/v1/installations/{ids['tower-a-lift-2']}/trips",
                                          params={"limit": 100}).json()["items"] if t["mode"] == "commissioning"][0]
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-                shots(browser, svc.url, admin, empty_admin, ids, comm["id"], args.out)
+                shots(browser, svc, admin, empty_admin, ids, comm["id"], study_job, args.out)
                 browser.close()
         finally:
             svc.stop()
@@ -136,9 +149,22 @@ def _shot(page, out: Path, name: str, full: bool = True) -> None:
     shrink(path)
 
 
-def shots(browser, url: str, admin: str, empty_admin: str, ids: dict[str, int], comm_trip: int, out: Path) -> None:
+def shots(browser, svc: LiveService, admin: str, empty_admin: str, ids: dict[str, int], comm_trip: int,
+          study_job: int | None, out: Path) -> None:
+    url = svc.url
     ctx = browser.new_context(viewport={"width": 1280, "height": 800}, timezone_id="Europe/Berlin")
     page = ctx.new_page()
+    _sign_in(page, url, admin)
+    if study_job is not None:  # the study job runs after the trips' jobs: photograph it part-way
+        t0 = time.monotonic()
+        while (study_progress(url, admin, study_job).get("progress") or {}).get("done", 0) < 8:
+            if time.monotonic() - t0 > 1800:
+                raise TimeoutError("the study job did not progress")
+            time.sleep(2)
+        page.goto(url + "/study/test-bench")
+        _shot(page, out, "study-progress", full=False)
+    svc.wait_jobs(1800)
+    ctx.clear_cookies()
     page.goto(url + "/login")
     _shot(page, out, "login", full=False)
     _sign_in(page, url, admin)

@@ -26,7 +26,7 @@ FORMATS = {"csv": "text/csv; charset=utf-8", "parquet": "application/vnd.apache.
 KPI_COLUMNS = ("trip_id", "trip_uid", "direction", "started_at", "n_samples", "rms_deviation", "max_abs_deviation",
                "max_deviation_height", "mean_f_estimated", "mean_f_twin", "mean_f_measured")
 PROFILE_COLUMNS = ("trip_id", "trip_uid", "direction", "height_basis", "started_at", "bin_lo_m", "bin_hi_m",
-                   "height_m", "count", "estimated_n", "twin_n", "deviation_n", "measured_n")
+                   "height_m", "count", "estimated_n", "twin_n", "deviation_n", "measured_n", "cw_twin_n")
 _TS = pa.timestamp("us", tz="UTC")
 KPI_SCHEMA = pa.schema([("trip_id", pa.int64()), ("trip_uid", pa.string()), ("direction", pa.string()),
                         ("started_at", _TS), ("n_samples", pa.int64())]
@@ -97,6 +97,7 @@ def profile_table(s: Session, who: Principal, installation_id: int, *, trip_id: 
         cols["twin_n"] += list(p.twin) if p.twin is not None else none
         cols["deviation_n"] += list(p.deviation)
         cols["measured_n"] += list(meas)
+        cols["cw_twin_n"] += list(p.cw_twin) if p.cw_twin is not None else none
     return pa.table(cols, schema=PROFILE_SCHEMA)
 
 

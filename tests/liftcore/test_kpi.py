@@ -307,3 +307,31 @@ def test_noisy_deviation_gives_one_defect_not_noise_spikes(width):
     (d,) = found
     assert abs(d.height - 12.2) <= 0.3 and d.size_n == pytest.approx(120, rel=0.1)
     assert rail.fit_rms == pytest.approx(3.0, rel=0.5)  # the noise is left in the residual, not fitted
+
+
+def test_compare_signal_error_is_of_the_measured_rms_and_the_copy_is_downsampled():
+    t = np.arange(10_000) / 500.0
+    meas = 2.0 * np.sin(2 * np.pi * t)
+    c = kpi.compare_signal("a_cabin", t, meas, 1.05 * meas, max_points=400)
+    assert c.error_pct == pytest.approx(5.0, rel=1e-9) and c.rms_error == pytest.approx(0.05 * np.sqrt(2.0), rel=1e-3)
+    assert c.t.size == 400 and c.n_samples == 10_000 and c.unit == "m/s²"
+    back = kpi.SignalComparison.from_dict("a_cabin", c.to_dict())
+    assert back.error_pct == c.error_pct and np.allclose(back.measured, c.measured)
+    with pytest.raises(ValueError, match="signals.a_cabin"):
+        kpi.SignalComparison.from_dict("a_cabin", {**c.to_dict(), "t": [0.0]})
+
+
+def test_trip_analysis_round_trips_counterweight_friction_and_signals():
+    edges = kpi.height_bins(0.0, 1.0, 0.25)
+    z = np.linspace(0.01, 0.99, 200)
+    a = kpi.analyse_profiles(z, np.full(200, 0.5), -np.full(200, 20.0), -np.full(200, 18.0), edges,
+                             f_cw_twin=np.full(200, 7.0))
+    assert np.allclose(a.directions["up"].cw_twin, 7.0)
+    sig = kpi.compare_signal("f_rope_cabin", np.arange(200.0), np.full(200, 100.0), np.full(200, 101.0))
+    d = kpi.TripAnalysis(a.bin_edges, a.directions, {}, {"f_rope_cabin": sig}).to_dict()
+    back = kpi.TripAnalysis.from_dict(d)
+    assert np.allclose(back.directions["up"].cw_twin, 7.0)
+    assert back.signals["f_rope_cabin"].error_pct == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="cw_twin has 3 values for 4 bins"):
+        d["directions"]["up"]["cw_twin"] = [1.0, 2.0, 3.0]
+        kpi.TripAnalysis.from_dict(d)

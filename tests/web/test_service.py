@@ -158,6 +158,7 @@ def test_exports_match_the_kpi_api(client, keys, installation, sessions, app, se
     rows = [x for x in p.to_pylist() if x["trip_id"] == trip["id"] and x["direction"] == prof["direction"]
             and x["height_basis"] == prof["height_basis"]]
     assert [x["deviation_n"] for x in rows] == pytest.approx(prof["deviation"], nan_ok=True)
+    assert [x["cw_twin_n"] for x in rows] == pytest.approx(prof["cw_twin"], nan_ok=True)  # the counterweight's too
     assert [x["bin_lo_m"] for x in rows] == prof["bin_edges"][:-1]
     raw = client.get(f"/api/v1/installations/{iid}/trips/{trip['id']}/raw", headers=keys["a_viewer"])
     assert raw.status_code == 200 and raw.content[:4] == b"PAR1"

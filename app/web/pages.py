@@ -179,6 +179,16 @@ async def _form(request: Request) -> dict[str, list[str]]:
     return parse_qs(body, keep_blank_values=True)
 
 
+async def _checked_form(request: Request, roles: tuple[str, ...]) -> tuple[WebSession, dict[str, list[str]]]:
+    """A state-changing form post: the session, its CSRF token, then the role (in that order, so a
+    forged post is refused before anything says what the role may do)."""
+    ws = await web_session(request)
+    form = await _form(request)
+    check_csrf(request, ws, _one(form, "csrf"))
+    _need(ws, roles)
+    return ws, form
+
+
 def _one(form: dict[str, list[str]], name: str, default: str = "") -> str:
     return (form.get(name) or [default])[0]
 
@@ -259,10 +269,7 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
 
 @router.post("/installations/new")
 async def create_installation(request: Request):
-    ws = await web_session(request)
-    form = await _form(request)
-    check_csrf(request, ws, _one(form, "csrf"))
-    _need(ws, ("admin",))
+    ws, form = await _checked_form(request, ("admin",))
     try:
         body = schemas.InstallationCreate(name=_one(form, "name").strip(), preset=_one(form, "preset", "test-bench"))
     except ValidationError as exc:
@@ -345,10 +352,7 @@ def _num(v: str) -> float | int | str | None:
 async def update_config(request: Request, installation_id: int):
     """Apply the configuration form through the API's schema and service; their messages are shown
     next to the fields they concern."""
-    ws = await web_session(request)
-    form = await _form(request)
-    check_csrf(request, ws, _one(form, "csrf"))
-    _need(ws, ("admin",))
+    ws, form = await _checked_form(request, ("admin",))
     submitted = {k: _one(form, k) for k in _config_values(Installation(alarm_config={}, estimator={}))}
     body = {"name": submitted["name"].strip(), "preset": submitted["preset"],
             "twin_version": submitted["twin_version"].strip(),
@@ -465,10 +469,7 @@ async def alarms_page(request: Request, status: str = "open"):
 @router.post("/alarms/bulk")
 async def alarms_bulk(request: Request):
     """Acknowledge or resolve the ticked alarms (admin); one transaction, all or none."""
-    ws = await web_session(request)
-    form = await _form(request)
-    check_csrf(request, ws, _one(form, "csrf"))
-    _need(ws, ("admin", "operator"))
+    ws, form = await _checked_form(request, ("admin", "operator"))
     action = _one(form, "action")
     if action not in ("acknowledge", "resolve"):
         raise Invalid("choose acknowledge or resolve")
@@ -566,10 +567,7 @@ def _split(v: str) -> list[str] | None:
 @router.post("/study/start")
 async def study_start(request: Request):
     """Start a study job from the form (admin); the API's validation messages go next to the fields."""
-    ws = await web_session(request)
-    form = await _form(request)
-    check_csrf(request, ws, _one(form, "csrf"))
-    _need(ws, ("admin",))
+    ws, form = await _checked_form(request, ("admin",))
     submitted = {k: _one(form, k, v).strip() for k, v in STUDY_FORM_DEFAULTS.items()}
     errors: dict[str, str] = {}
     body = None

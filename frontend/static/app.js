@@ -57,17 +57,21 @@ function pollJob() {
   if (!el) return;
   var status = el.getAttribute("data-status");
   if (status !== "queued" && status !== "running") return;
-  var url = el.getAttribute("data-status-url");
+  poll(el.getAttribute("data-status-url"), 1500, function (j) {
+    if (j.status && j.status !== status) { window.location.reload(); return true; }
+    return false;
+  });
+}
+
+/* fetch url's JSON every `every` ms and hand it to onJson until that returns true */
+function poll(url, every, onJson) {
   var timer = setInterval(function () {
     fetch(url, {credentials: "same-origin", cache: "no-store"}).then(function (r) {
       return r.ok ? r.json() : null;
     }).then(function (j) {
-      if (j && j.status && j.status !== status) {
-        clearInterval(timer);
-        window.location.reload();
-      }
+      if (j && onJson(j)) clearInterval(timer);
     }).catch(function () { /* network blip: try again on the next tick */ });
-  }, 1500);
+  }, every);
 }
 
 /* study page: show the study job's progress until it has finished, then reload for the results */
@@ -81,24 +85,17 @@ function pollStudy() {
   var count = document.getElementById("study-count");
   var note = document.getElementById("study-note");
   var badge = document.querySelector("#study-status .badge");
-  var timer = setInterval(function () {
-    fetch(url, {credentials: "same-origin", cache: "no-store"}).then(function (r) {
-      return r.ok ? r.json() : null;
-    }).then(function (j) {
-      if (!j) return;
-      if (j.progress) {
-        bar.max = Math.max(1, j.progress.total);
-        bar.value = j.progress.done;
-        count.textContent = j.progress.done + " of " + j.progress.total;
-        note.textContent = j.progress.note || "";
-      }
-      if (badge && j.status) { badge.textContent = j.status; badge.className = "badge badge-" + j.status; }
-      if (j.status === "done" || j.status === "failed") {
-        clearInterval(timer);
-        window.location.reload();
-      }
-    }).catch(function () { /* network blip: try again on the next tick */ });
-  }, 1000);
+  poll(url, 1000, function (j) {
+    if (j.progress) {
+      bar.max = Math.max(1, j.progress.total);
+      bar.value = j.progress.done;
+      count.textContent = j.progress.done + " of " + j.progress.total;
+      note.textContent = j.progress.note || "–";
+    }
+    if (badge && j.status) { badge.textContent = j.status; badge.className = "badge badge-" + j.status; }
+    if (j.status === "done" || j.status === "failed") { window.location.reload(); return true; }
+    return false;
+  });
 }
 
 /* alarms: the header checkbox ticks every row */

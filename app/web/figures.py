@@ -163,7 +163,9 @@ def trip_friction(profiles, joints: Iterable[float], title: str) -> dict[str, An
                   annotations=[{"xref": "paper", "yref": "y", "x": 0, "y": j, "xanchor": "left", "yanchor": "bottom",
                                 "text": f"joint {j:g} m", "showarrow": False, "font": {"size": 11}} for j in joints])
     if has_cw:
-        lay["xaxis3"] = _axis("counterweight friction, twin (N)", domain=domains[2], zeroline=True)
+        # from zero: the twin's counterweight friction is often constant, and an autorange about a
+        # constant zooms into its rounding error
+        lay["xaxis3"] = _axis("counterweight friction, twin (N)", domain=domains[2], zeroline=True, rangemode="tozero")
     return {"data": data, "layout": lay}
 
 
@@ -185,13 +187,14 @@ def trip_signals(signals) -> dict[str, Any]:
         label = SIGNAL_LABELS.get(sig.channel, sig.channel)
         ax = "" if k == 0 else str(k + 1)
         fmt = ".4g" if sig.unit == "N" else ".3f"
+        # the measurement wide and light under the estimate: where they differ, the grey shows
         data.append({"type": "scatter", "mode": "lines", "name": f"{label}: measured", "x": sig.t,
                      "y": _clean(sig.measured), "xaxis": f"x{ax}", "yaxis": f"y{ax}",
-                     "line": {"color": "#6b7580", "width": 1},
+                     "line": {"color": "#a7afb8", "width": 4},
                      "hovertemplate": f"measured %{{y:{fmt}}} {sig.unit} at %{{x:.2f}} s<extra></extra>"})
         data.append({"type": "scatter", "mode": "lines", "name": f"{label}: estimated (EKF)", "x": sig.t,
                      "y": _clean(sig.estimated), "xaxis": f"x{ax}", "yaxis": f"y{ax}",
-                     "line": {"color": UP if k == 0 else DOWN, "width": 2},
+                     "line": {"color": UP if k == 0 else DOWN, "width": 1.5},
                      "hovertemplate": f"estimated %{{y:{fmt}}} {sig.unit} at %{{x:.2f}} s<extra></extra>"})
         top = 1 - k * (h + gap)
         lay[f"xaxis{ax}"] = _axis("time since departure (s)", anchor=f"y{ax}")
@@ -239,7 +242,8 @@ def study_heatmap(results: dict, title: str, value, unit: str, saturate_above: f
              "reversescale": True, "colorbar": {"title": {"text": unit_title}}, "name": title, "hoverongaps": False,
              **scale,
              "hovertemplate": "%{y} with %{x}: %{z:.3g} " + unit + "<br>%{text}<extra></extra>"}]
-    return {"data": data, "layout": _layout(title={"text": title}, height=120 + 28 * len(models),
+    # at least the plot area's CSS min-height (360 px): a shorter figure leaves a blank band below it
+    return {"data": data, "layout": _layout(title={"text": title}, height=max(360, 140 + 30 * len(models)),
                                             xaxis=_axis("sensor set", type="category"),
                                             yaxis=_axis("estimation model", type="category", autorange="reversed"))}
 

@@ -279,20 +279,21 @@ def is_transient(exc: BaseException) -> bool:
         or (isinstance(exc, SQLAlchemyError) and getattr(exc, "connection_invalidated", False))
 
 
-def client_error(exc: BaseException, transient: bool) -> str:
-    """One sentence for the client: what failed, never a path or a traceback."""
+def client_error(exc: BaseException, transient: bool, what: str = "the analysis") -> str:
+    """One sentence for the client: what failed (``what``: the analysis, the study), never a path or
+    a traceback."""
     from liftcore.io import TripLogError
 
     if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
         return "the trip's raw file could not be read; the operator has been told (see the worker log)."
     if transient:
-        return f"the analysis hit a transient {type(exc).__name__} (database, file system or memory)."
+        return f"{what} hit a transient {type(exc).__name__} (database, file system or memory)."
     if isinstance(exc, TripLogError):
         return f"the stored trip log could not be read: {exc.problems[0]}."
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     if len(text) > 300:
         text = text[:300] + "…"
-    return f"the analysis failed: {type(exc).__name__}" + (f": {text}" if text else "") + "."
+    return f"{what} failed: {type(exc).__name__}" + (f": {text}" if text else "") + "."
 
 
 def _retry_later(ctx: JobContext, job_id: int, worker_id: str, error: str) -> str:
@@ -358,7 +359,7 @@ def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
             transient = is_transient(exc)
             log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,
                         exc_info=True)
-            error = client_error(exc, transient)
+            error = client_error(exc, transient, "the study" if job.kind == study_job.studies.KIND else "the analysis")
             if transient:
                 return "retry" if _retry_later(ctx, job_id, worker_id, error) == "queued" else "failed"
             _fail(ctx, job_id, worker_id, error)

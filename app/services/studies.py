@@ -54,13 +54,14 @@ def names(data_dir: Path, tenant_id: int) -> list[str]:
 def start(s: Session, who: Principal, body: schemas.StudyCreate, data_dir: Path) -> Job:
     """Queue a study job (the caller commits, then dispatches). 409 when the name is taken: a study
     of this tenant with this name is queued or running, or its results exist."""
+    prior = latest(s, who, body.name)
+    if prior is not None and prior.status in ("queued", "running"):
+        raise Conflict(f"study {body.name!r} is already queued or running (job {prior.id})")
+    if prior is not None and prior.status == "failed":
+        raise Conflict(f"study {body.name!r} failed (job {prior.id}); retry that job (POST /api/v1/jobs/{prior.id}/retry) "
+                       f"to resume it from its finished pairs, or choose another name")
     if results_path(data_dir, who.tenant_id, body.name) is not None or (tenant_dir(data_dir, who.tenant_id) / body.name).exists():
         raise Conflict(f"a study named {body.name!r} exists already; choose another name")
-    busy = s.scalar(select(Job.id).where(Job.tenant_id == who.tenant_id, Job.kind == KIND,
-                                         Job.status.in_(("queued", "running")),
-                                         Job.params["name"].as_string() == body.name).limit(1))
-    if busy is not None:
-        raise Conflict(f"study {body.name!r} is already queued or running (job {busy})")
     now = utcnow()
     job = Job(tenant_id=who.tenant_id, trip_id=None, kind=KIND, status="queued", attempts=0,
               params=body.model_dump(), progress=None, created_at=now, updated_at=now)

@@ -70,3 +70,25 @@ def test_bad_study_requests_are_refused_naming_the_field(client, keys):
     assert client.post("/api/v1/studies", json=TINY, headers=keys["a_admin"]).status_code == 202
     r = client.post("/api/v1/studies", json=TINY, headers=keys["a_admin"])
     assert r.status_code == 409 and "already queued or running" in r.text
+
+
+def test_a_failed_study_says_why_and_its_retry_resumes_it(client, keys, ctx, monkeypatch):
+    from liftcore.study import run as study_run
+
+    jid = client.post("/api/v1/studies", json={**TINY, "name": "flaky"}, headers=keys["a_admin"]).json()["job_id"]
+    real = study_run.run_study
+
+    def broken(*a, **kw):
+        raise ValueError("the synthetic trip left the travel")
+
+    monkeypatch.setattr(study_run, "run_study", broken)
+    assert runner.run_job(ctx, jid) == "failed"
+    got = client.get(f"/api/v1/studies/{jid}", headers=keys["a_viewer"]).json()
+    assert got["status"] == "failed" and got["error"].startswith("the study failed: ValueError: the synthetic trip left the travel")
+    r = client.post("/api/v1/studies", json={**TINY, "name": "flaky"}, headers=keys["a_admin"])
+    assert r.status_code == 409 and f"/api/v1/jobs/{jid}/retry" in r.text
+    monkeypatch.setattr(study_run, "run_study", real)
+    assert client.post(f"/api/v1/jobs/{jid}/retry", headers=keys["a_admin"]).status_code == 202
+    assert runner.run_job(ctx, jid) == "done"
+    got = client.get(f"/api/v1/studies/{jid}", headers=keys["a_viewer"]).json()
+    assert got["status"] == "done" and got["error"] is None and got["result"]["pairs"] == 1

@@ -70,7 +70,7 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
 
 
 SMALL_STUDY = {"name": "test-bench", "preset": "test-bench", "models": ["x1", "x2", "x3", "x5", "x5np", "x12"],
-               "sensors": ["y5", "y6", "y13", "y16", "y18"], "trips": 2}
+               "sensors": ["y5", "y6", "y13", "y16", "y18"], "trips": 4}
 
 
 def start_small_study(url: str, key: str) -> int:
@@ -157,12 +157,18 @@ def shots(browser, svc: LiveService, admin: str, empty_admin: str, ids: dict[str
     _sign_in(page, url, admin)
     if study_job is not None:  # the study job runs after the trips' jobs: photograph it part-way
         t0 = time.monotonic()
-        while (study_progress(url, admin, study_job).get("progress") or {}).get("done", 0) < 8:
+        while (study_progress(url, admin, study_job).get("progress") or {}).get("done", 0) < 6:
             if time.monotonic() - t0 > 1800:
                 raise TimeoutError("the study job did not progress")
-            time.sleep(2)
+            time.sleep(0.25)
         page.goto(url + "/study/test-bench")
-        _shot(page, out, "study-progress", full=False)
+        if page.query_selector("#study-job") is None:  # pairs can be quick when their tunings are cached
+            print("warning: the study finished before its progress page was photographed; study-progress.png not updated")
+        else:
+            page.wait_for_timeout(300)
+            path = out / "study-progress.png"
+            page.screenshot(path=str(path))
+            shrink(path)
     svc.wait_jobs(1800)
     ctx.clear_cookies()
     page.goto(url + "/login")

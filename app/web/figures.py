@@ -163,9 +163,13 @@ def trip_friction(profiles, joints: Iterable[float], title: str) -> dict[str, An
                   annotations=[{"xref": "paper", "yref": "y", "x": 0, "y": j, "xanchor": "left", "yanchor": "bottom",
                                 "text": f"joint {j:g} m", "showarrow": False, "font": {"size": 11}} for j in joints])
     if has_cw:
-        # from zero: the twin's counterweight friction is often constant, and an autorange about a
-        # constant zooms into its rounding error
-        lay["xaxis3"] = _axis("counterweight friction, twin (N)", domain=domains[2], zeroline=True, rangemode="tozero")
+        # from zero with a margin: the twin's counterweight friction is often constant, and an
+        # autorange about a constant zooms into its rounding error (or puts it on the axis' edge)
+        cw = [v for p in profiles if getattr(p, "cw_twin", None) is not None for v in _clean(p.cw_twin) if v is not None]
+        lo, hi = (min(0.0, min(cw)), max(0.0, max(cw))) if cw else (0.0, 1.0)
+        pad = 0.15 * ((hi - lo) or 1.0)
+        lay["xaxis3"] = _axis("counterweight friction, twin (N)", domain=domains[2], zeroline=True,
+                              range=[lo - (pad if lo < 0 else 0), hi + (pad if hi > 0 else 0)])
     return {"data": data, "layout": lay}
 
 

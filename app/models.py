@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
@@ -98,12 +99,61 @@ class Installation(Base):
     name: Mapped[str] = mapped_column(String(200))
     preset: Mapped[str] = mapped_column(String(64))
     overrides: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: the active twin version's number (a row of ``twin_versions``), kept as text for the API's
+    #: ``twin_version`` field; changed only by activating or rolling back a version
     twin_version: Mapped[str] = mapped_column(String(64))
     estimator: Mapped[dict[str, Any]] = mapped_column(default=dict)
     alarm_config: Mapped[dict[str, Any]] = mapped_column(default=dict)
     bins: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: when an uploaded commissioning trip starts a calibration (``schemas.CalibrationConfig``)
+    calibration_config: Mapped[dict[str, Any]] = mapped_column(default=dict, server_default="{}")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+TWIN_SOURCES = ("preset", "configuration", "calibration", "file")
+
+
+class TwinVersion(Base):
+    """One version of an installation's twin (``liftcore.calibration.Twin``): its parameters, mu_eq
+    tables and channel gains, and for a calibration the fit (uncertainties, quality) and verdict.
+
+    ``source``: ``preset`` (version 1 of an installation: its preset and overrides), ``configuration``
+    (a change of preset or overrides), ``calibration`` (a calibration job's fit) or ``file`` (a twin
+    file made by ``liftmon calibrate``). A version whose verdict refuses it (``activatable`` false)
+    is kept as a record of the fit and can never become active. Versions are never changed except for
+    their activation and roll-back times.
+    """
+
+    __tablename__ = "twin_versions"
+    __table_args__ = (UniqueConstraint("installation_id", "version", name="uq_twin_versions_installation_version"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    version: Mapped[int] = mapped_column(Integer)
+    source: Mapped[str] = mapped_column(String(16))
+    #: the free-text twin version the installation carried before versions existed (migration 0006)
+    label: Mapped[str | None] = mapped_column(String(64))
+    preset: Mapped[str] = mapped_column(String(64))
+    overrides: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    mu: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    channel_gains: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    faults: Mapped[list[Any]] = mapped_column(default=list)
+    #: the fit's record (``Twin.calibration``: cabin and drive estimates with uncertainties, fit
+    #: quality, verdict); None for the preset
+    calibration: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    activatable: Mapped[bool] = mapped_column(Boolean)
+    #: why it may not be activated (the verdict's reasons); empty when it may
+    refusal: Mapped[list[Any]] = mapped_column(default=list)
+    source_trip_ids: Mapped[list[Any]] = mapped_column(default=list)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
+    #: who made it: the API key's public id and role (never its secret); None for the migration's
+    created_by_key_id: Mapped[str | None] = mapped_column(String(32))
+    created_by_role: Mapped[str | None] = mapped_column(String(16))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    #: when it last became active, and when it was last rolled back (cleared when activated again)
+    activated_at: Mapped[dt.datetime | None]
+    rolled_back_at: Mapped[dt.datetime | None]
 
 
 class Trip(Base):
@@ -127,7 +177,12 @@ class Trip(Base):
     duration_s: Mapped[float] = mapped_column(Float)
     # The effective trip-log metadata (file meta with the upload's query overrides), to re-read the file.
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: the log has the commissioning channels (f_rope_cabin, a_cabin, z_cabin) and a known load
+    commissioning: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+JOB_KINDS = ("trip_analysis", "calibration", "reanalysis")
 
 
 class Job(Base):
@@ -138,8 +193,15 @@ class Job(Base):
                       Index("ix_jobs_tenant_status", "tenant_id", "status"))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
-    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
+    #: a trip analysis' trip; None for the installation-wide kinds (calibration, reanalysis)
+    trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(32), default="trip_analysis")
+    installation_id: Mapped[int | None] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"),
+                                                        index=True)
+    #: what a calibration or reanalysis works on (trip ids, the twin version)
+    params: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: a reanalysis' progress (trips done, written in each trip's own transaction)
+    progress: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     status: Mapped[str] = mapped_column(String(16), default="queued")
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
@@ -179,6 +241,8 @@ class TripKpi(Base):
     mean_f_estimated: Mapped[float | None] = mapped_column(Float)
     mean_f_twin: Mapped[float | None] = mapped_column(Float)
     mean_f_measured: Mapped[float | None] = mapped_column(Float)
+    #: the twin version the row was computed against
+    twin_version_id: Mapped[int | None] = mapped_column(ForeignKey("twin_versions.id", ondelete="SET NULL"))
 
 
 HEIGHT_BASES = ("car", "rail")
@@ -213,6 +277,7 @@ class TripProfile(Base):
     measured: Mapped[list[Any] | None] = mapped_column(JSON)
     defects: Mapped[list[Any] | None] = mapped_column(JSON)
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    twin_version_id: Mapped[int | None] = mapped_column(ForeignKey("twin_versions.id", ondelete="SET NULL"))
 
 
 class Alarm(Base):

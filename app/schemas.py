@@ -97,15 +97,30 @@ class BinConfig(Strict):
 
 Overrides = dict[str, dict[str, float]]
 
+TWIN_VERSION_FIELD = ("the number of the installation's active twin version (GET .../twins), as text. Read-only "
+                      "in effect: a new installation starts at \"1\" (its preset and overrides); a PATCH may "
+                      "only name an existing version, which activates it as POST .../twins/{version}/activate "
+                      "does. Changing preset or overrides makes and activates a new version.")
+
+
+class CalibrationConfig(Strict):
+    """What an uploaded commissioning trip (one with f_rope_cabin, a_cabin, z_cabin and its load) does:
+    with ``auto``, a calibration job starts once ``min_trips`` commissioning trips have arrived since
+    the last calibration; without, the upload's answer offers one (``calibration_url``)."""
+
+    auto: bool = False
+    min_trips: int = Field(2, ge=1, le=50)
+
 
 class InstallationBase(Strict):
     name: str = Field(min_length=1, max_length=200)
     preset: Literal["test-bench", "mid-rise"] = "test-bench"
     overrides: Overrides = Field(default_factory=dict, description='per-group parameter overrides, '
                                  'e.g. {"motor": {"resistance": 0.6}}')
-    twin_version: str = Field("1", min_length=1, max_length=64)
+    twin_version: str = Field("1", min_length=1, max_length=64, description=TWIN_VERSION_FIELD)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     alarms: AlarmConfig = Field(default_factory=AlarmConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
 
 
 class InstallationCreate(InstallationBase):
@@ -116,10 +131,11 @@ class InstallationUpdate(Strict):
     name: str | None = Field(None, min_length=1, max_length=200)
     preset: Literal["test-bench", "mid-rise"] | None = None
     overrides: Overrides | None = None
-    twin_version: str | None = Field(None, min_length=1, max_length=64)
+    twin_version: str | None = Field(None, min_length=1, max_length=64, description=TWIN_VERSION_FIELD)
     estimator: EstimatorConfig | None = None
     alarms: AlarmConfig | None = None
     bins: BinConfig | None = None
+    calibration: CalibrationConfig | None = None
 
 
 class InstallationPublic(InstallationBase):
@@ -141,6 +157,12 @@ class UploadAccepted(BaseModel):
     trip_uid: str
     sha256: str
     created: bool = Field(description="false when this was an identical re-upload of a stored trip")
+    commissioning: bool = Field(False, description="the trip has the commissioning channels (f_rope_cabin, "
+                                "a_cabin, z_cabin) and its load: it can calibrate the installation's twin")
+    calibration_url: str | None = Field(None, description="commissioning trips: where to POST a calibration "
+                                        "({\"trip_ids\": [...]})")
+    calibration_job_id: int | None = Field(None, description="the calibration job this upload started "
+                                           "(installation setting calibration.auto)")
 
 
 class Problem(BaseModel):
@@ -157,8 +179,10 @@ class ErrorBody(BaseModel):
 class JobPublic(BaseModel):
     model_config = ConfigDict(from_attributes=True)
     id: int
-    trip_id: int
-    kind: str
+    trip_id: int | None = Field(description="the analysed trip (trip_analysis); null for a calibration or "
+                                "reanalysis of the installation")
+    installation_id: int | None = None
+    kind: Literal["trip_analysis", "calibration", "reanalysis"]
     status: JobStatus
     attempts: int
     max_attempts: int
@@ -181,11 +205,29 @@ class KpiPublic(BaseModel):
     mean_f_estimated: float | None
     mean_f_twin: float | None
     mean_f_measured: float | None
+    twin_version_id: int | None = Field(None, description="the twin version (GET .../twins) the row was "
+                                        "computed against")
+
+
+class TwinEventPublic(BaseModel):
+    """A calibration event of an installation: a twin version made, activated or rolled back."""
+
+    at: dt.datetime
+    kind: Literal["created", "activated", "rolled_back"] = Field(
+        description="created: a version was made (by a calibration, a twin file or a configuration change); "
+        "activated: it became the active twin; rolled_back: an admin rolled back to it")
+    version: int
+    twin_version_id: int
+    source: str
+    activatable: bool
+    actor_key_id: str | None = None
 
 
 class KpiPage(BaseModel):
     items: list[KpiPublic]
     next_cursor: str | None = None
+    twin_events: list[TwinEventPublic] = Field(default_factory=list, description=(
+        "the installation's calibration events within since/until (all of them without), oldest first"))
 
 
 class DefectPublic(BaseModel):
@@ -235,6 +277,8 @@ class TripPublic(BaseModel):
     n_samples: int
     duration_s: float
     created_at: dt.datetime
+    commissioning: bool = Field(False, description="the trip has the commissioning channels and its load")
+    calibration_url: str | None = Field(None, description="commissioning trips: where to POST a calibration")
     job: JobPublic | None
     kpis: list[KpiPublic]
     profiles: list[ProfilePublic]
@@ -246,6 +290,7 @@ class TripSummary(BaseModel):
     trip_uid: str
     started_at: dt.datetime
     mode: str
+    commissioning: bool = False
     n_samples: int
     duration_s: float
     created_at: dt.datetime
@@ -376,3 +421,97 @@ class BaselinePublic(BaseModel):
 class RelearnRequest(Strict):
     trips: int | None = Field(None, ge=3, le=1000, description="the latest this many trips per direction; "
                                                               "default: the rule's learn_trips")
+
+
+# -- twins, calibrations, reanalyses, what-if ------------------------------------------------------
+
+class TwinVersionSummary(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    version: int
+    source: Literal["preset", "configuration", "calibration", "file"]
+    label: str | None = Field(None, description="the free-text twin version of before versioned twins (version 1)")
+    preset: str
+    activatable: bool = Field(description="false when the calibration's verdict refused the fit (see refusal)")
+    refusal: list[str] = Field(description="why the fit may not be activated (ill-conditioned: one direction "
+                               "only, loads all alike, too little travel, ...)")
+    source_trip_ids: list[int]
+    job_id: int | None
+    created_by_key_id: str | None = Field(None, description="the public id of the key that made it")
+    created_by_role: str | None = None
+    created_at: dt.datetime
+    activated_at: dt.datetime | None
+    rolled_back_at: dt.datetime | None
+    active: bool = False
+
+
+class TwinVersionPublic(TwinVersionSummary):
+    overrides: dict[str, dict[str, float]] = Field(description="parameter overrides of the preset (drive, "
+                                                   "masses, losses from a calibration)")
+    mu: dict[str, list[float]] = Field(description="mu_eq per rail and segment (empty: the preset's)")
+    channel_gains: dict[str, float]
+    faults: list[str]
+    calibration: dict[str, Any] | None = Field(description="the fit: mu_eq and drive estimates with their "
+                                               "uncertainties, fit quality and verdict")
+
+
+class TwinVersionList(BaseModel):
+    items: list[TwinVersionSummary]
+    active_version: int
+
+
+class CalibrationCreate(Strict):
+    trip_ids: list[int] = Field(min_length=1, max_length=20, description="the installation's commissioning "
+                                "trips (ids as returned by the upload)")
+
+
+class CalibrationPublic(BaseModel):
+    """A calibration job and, when done, the twin version it made."""
+
+    id: int = Field(description="the calibration's job id")
+    installation_id: int
+    trip_ids: list[int]
+    job: JobPublic
+    twin_version: TwinVersionSummary | None = None
+
+
+class CalibrationList(BaseModel):
+    items: list[CalibrationPublic]
+
+
+class ReanalysisCreate(Strict):
+    version: int | None = Field(None, ge=1, description="the twin version to analyse against (default: the active one)")
+    trip_ids: list[int] | None = Field(None, max_length=100000, description="default: every trip of the installation")
+
+
+class ReanalysisPublic(BaseModel):
+    id: int = Field(description="the reanalysis' job id")
+    installation_id: int
+    version: int
+    twin_version_id: int
+    total: int
+    done: int
+    failed: dict[str, str] = Field(description="trip id -> why it kept its previous results")
+    job: JobPublic
+
+
+class ReanalysisList(BaseModel):
+    items: list[ReanalysisPublic]
+
+
+class WhatIfRequest(Strict):
+    actions: list[str] = Field(min_length=1, max_length=50, description="realign:HEIGHT[:RAIL] (remove that "
+                               "joint's misalignment) or mu:RAIL:SEGMENT:VALUE (a segment's new mu_eq), as for "
+                               "liftmon whatif --action")
+    faults: list[str] = Field(default_factory=list, max_length=50, description="faults the twin does not hold yet "
+                              "(e.g. the KPI's diagnosis: joint:HEIGHT:MM[:RAIL])")
+    load_kg: float = Field(0.0, ge=0, le=1e5)
+    version: int | None = Field(None, ge=1, description="the twin version (default: the active one)")
+
+
+class WhatIfPublic(BaseModel):
+    version: int
+    prediction: dict[str, Any] = Field(description="liftcore.calibration.whatif: per direction, predicted friction "
+                                       "per height bin before and after the actions and the change")
+    current: dict[str, Any] = Field(description="per direction, the installation's latest stored trip profile "
+                                    "(estimated and twin friction on its bins), null without trips")

@@ -13,8 +13,8 @@ from app import schemas
 from app.api.common import Cursor, Id, Instant, Limit
 from app.api.deps import SessionDep, StateDep, Uploader, Viewer
 from app.errors import Invalid, NotFound, PayloadTooLarge
-from app.jobs.reconciler import dispatch_new
-from app.services import history, installations, trips
+from app.jobs.reconciler import dispatch, dispatch_new
+from app.services import calibrations, history, installations, trips
 from app.services.storage import Upload
 
 log = logging.getLogger(__name__)
@@ -114,12 +114,21 @@ async def upload_trip(
             m.uploads.labels("too_large").inc()
         raise
 
-    def store() -> tuple[trips.Accepted, bool]:
+    def store() -> tuple[trips.Accepted, bool, int | None]:
         acc = trips.ingest(state.sessions, state.settings, who, installation_id, upload, fmt, overrides)
-        return acc, acc.created and dispatch_new(state.sessions, state.queue, acc.job_id)
+        dispatched = acc.created and dispatch_new(state.sessions, state.queue, acc.job_id)
+        calibration_job = None
+        if acc.created and acc.commissioning:
+            try:
+                calibration_job = trips.auto_calibration(state.sessions, state.settings, installation_id)
+            except Exception:  # the trip is stored; the next commissioning upload tries again
+                log.warning("automatic calibration of installation %s not started", installation_id, exc_info=True)
+            if calibration_job is not None:
+                dispatch(state.sessions, state.queue, [calibration_job])
+        return acc, dispatched, calibration_job
 
     try:
-        acc, dispatched = await run_in_threadpool(store)
+        acc, dispatched, calibration_job = await run_in_threadpool(store)
     except Invalid:
         m.uploads.labels("invalid").inc()
         raise
@@ -134,7 +143,9 @@ async def upload_trip(
     else:
         m.uploads.labels("duplicate").inc()
     m.request_latency.observe(time.perf_counter() - t0)
-    return schemas.UploadAccepted(**acc.__dict__)
+    return schemas.UploadAccepted(**acc.__dict__, calibration_job_id=calibration_job,
+                                  calibration_url=calibrations.calibration_url(installation_id) if acc.commissioning
+                                  else None)
 
 
 def _job(j) -> schemas.JobPublic:
@@ -169,6 +180,8 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         id=trip.id, installation_id=trip.installation_id, trip_uid=trip.trip_uid, started_at=trip.started_at,
         load_kg=trip.load_kg, mode=trip.mode, fmt=trip.fmt, sha256=trip.sha256, size_bytes=trip.size_bytes,
         n_samples=trip.n_samples, duration_s=trip.duration_s, created_at=trip.created_at,
+        commissioning=trip.commissioning,
+        calibration_url=calibrations.calibration_url(trip.installation_id) if trip.commissioning else None,
         job=_job(d["job"]) if d["job"] else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d["kpis"]],
         profiles=[_profile(p) for p in sorted(d["profiles"], key=_profile_order)])
 

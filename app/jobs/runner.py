@@ -38,7 +38,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TwinVersion, utcnow
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -138,25 +138,36 @@ class _Heartbeat(threading.Thread):
 
 
 def _load(ctx: JobContext, job_id: int):
+    """The job, its trip, the trip's installation and that installation's active twin version."""
+    from app.services import twins
+
     with ctx.sessions() as s:
         job = s.get(Job, job_id)
-        trip = s.get(Trip, job.trip_id)  # FK: a job always has its trip
+        trip = s.get(Trip, job.trip_id)  # FK: a trip analysis always has its trip
         inst = s.get(Installation, trip.installation_id)
+        twin = twins.active(s, inst)
         s.expunge_all()
-        return job, trip, inst
+        return job, trip, inst, twin
 
 
-def compute(ctx: JobContext, trip: Trip, inst: Installation):
-    """Read the stored raw file and run the analysis; returns a :class:`liftcore.kpi.TripAnalysis`."""
+def read_log(ctx: JobContext, trip: Trip):
+    """The stored raw file of ``trip`` as a :class:`liftcore.io.TripLog`."""
     from liftcore import io
+
+    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
+    return io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
+
+
+def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
+    """Read the stored raw file and run the analysis against the twin version ``twin``; returns a
+    :class:`liftcore.kpi.TripAnalysis`."""
     from liftcore import kpi
 
     from app.services import twin_fmus
     from app.services.installations import analysis_config
 
-    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
-    config = analysis_config(inst)
+    trip_log = read_log(ctx, trip)
+    config = analysis_config(inst, twin)
     config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
     result = ctx.analysis(trip_log, config)
     if isinstance(result, dict):
@@ -169,8 +180,12 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation):
     return result
 
 
-def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str) -> None:
-    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates) and update alarms."""
+def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str, twin_version_id: int,
+                  evaluate_alarms: bool = True) -> None:
+    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates), recording the twin
+    version they were computed against, and update alarms and the baseline (a new trip's analysis;
+    a reanalysis of stored trips leaves both alone: the alarms were raised on what was known then,
+    and the baseline has learnt from these trips already)."""
     from app.services import alarms, baselines
 
     from liftcore import kpi
@@ -188,11 +203,11 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                       direction=name, started_at=trip.started_at, n_samples=k.n_samples,
                       rms_deviation=k.rms_deviation, max_abs_deviation=k.max_abs_deviation,
                       max_deviation_height=k.max_deviation_height, mean_f_estimated=k.mean_f_estimated,
-                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured))
+                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured, twin_version_id=twin_version_id))
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
                           estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], meta=meta, height_basis="car"))
+                          measured=d["measured"], meta=meta, height_basis="car", twin_version_id=twin_version_id))
         # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
         # here through the installation's shoe levels, without the twin's size fit
         if p.rail is not None:
@@ -205,25 +220,35 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                           bin_edges=r["bin_edges"], counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]],
                           estimated=None, twin=None, deviation=r["deviation"], measured=None,
                           defects=[x.to_dict() for x in defects],
-                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]}))
+                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]},
+                          twin_version_id=twin_version_id))
     s.flush()
+    if not evaluate_alarms:
+        return
     alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
     baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
 
 
-def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, analysis) -> bool:
-    """Results and ``done`` in one transaction, only if we still hold the job."""
+def mark_done(s: Session, job_id: int, worker_id: str, values: dict[str, Any] | None = None) -> bool:
+    """In the caller's transaction: ``done``, only if we still hold the job (False: roll back)."""
     now = utcnow()
+    job = s.get(Job, job_id)
+    res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                    .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
+                            duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
+                            **(values or {}))
+                    .execution_options(synchronize_session=False))
+    return res.rowcount == 1
+
+
+def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, twin: TwinVersion,
+            analysis) -> bool:
+    """Results and ``done`` in one transaction, only if we still hold the job."""
     with session_scope(ctx.sessions) as s:
-        job = s.get(Job, job_id)
         trip = s.get(Trip, trip.id)
         inst = s.get(Installation, inst.id)
-        store_results(s, trip, inst, analysis, ctx.analysis_name)
-        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                        .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
-                                duration_s=(now - job.started_at).total_seconds() if job.started_at else None)
-                        .execution_options(synchronize_session=False))
-        if res.rowcount != 1:
+        store_results(s, trip, inst, analysis, ctx.analysis_name, twin.id)
+        if not mark_done(s, job_id, worker_id):
             s.rollback()
             return False
     return True
@@ -322,6 +347,19 @@ def run_job(ctx: JobContext, job_id: int) -> str:
             ctx.running.pop(job_id, None)
 
 
+def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat) -> bool:
+    """Compute the claimed job and store its results; False when they were discarded (lease lost)."""
+    with ctx.sessions() as s:
+        kind = s.get(Job, job_id).kind
+    if kind == "trip_analysis":
+        job, trip, inst, twin = _load(ctx, job_id)
+        analysis = compute(ctx, trip, inst, twin)
+        return not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
+    from app.jobs import twin_jobs
+
+    return twin_jobs.run(ctx, kind, job_id, worker_id, lambda: hb.lost)
+
+
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     if not claim(ctx, job_id, worker_id):
         return "skipped"
@@ -329,10 +367,8 @@ def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     hb.start()
     t0 = time.perf_counter()
     try:
-        job, trip, inst = _load(ctx, job_id)
         try:
-            analysis = compute(ctx, trip, inst)
-            finished = not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, analysis)
+            finished = _work(ctx, job_id, worker_id, hb)
         except Exception as exc:
             transient = is_transient(exc)
             log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,

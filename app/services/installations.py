@@ -42,19 +42,22 @@ def to_public(inst: Installation) -> schemas.InstallationPublic:
         id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
         twin_version=inst.twin_version, estimator=schemas.EstimatorConfig(**inst.estimator),
         alarms=schemas.AlarmConfig(**inst.alarm_config), bins=schemas.BinConfig(**inst.bins),
-        created_at=inst.created_at, updated_at=inst.updated_at)
+        calibration=schemas.CalibrationConfig(**(inst.calibration_config or {})), created_at=inst.created_at, updated_at=inst.updated_at)
 
 
-def analysis_config(inst: Installation) -> dict[str, Any]:
-    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.trip_job)."""
+def analysis_config(inst: Installation, twin) -> dict[str, Any]:
+    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.runner.compute): the
+    installation's estimator, bins and alarm rule, and the twin version ``twin``'s
+    ``Twin.installation_config`` (preset, overrides, mu_eq tables, channel gains)."""
     from liftcore import kpi
 
+    from app.services import twins
+
     b = inst.bins
-    return {
+    return twins.installation_config(inst, twin) | {
         "installation_id": inst.id,
-        "preset": inst.preset,
-        "overrides": inst.overrides,
-        "twin_version": inst.twin_version,
+        "twin_version": str(twin.version),
+        "twin_version_id": twin.id,
         "estimator": dict(inst.estimator),
         "bin_edges": kpi.height_bins(b["z_min"], b["z_max"], b["width_m"]).tolist(),
         "alarms": dict(inst.alarm_config),
@@ -78,33 +81,60 @@ def check_visible(session: Session, who: Principal, installation_id: int) -> Non
         raise NotFound(f"installation {installation_id} not found")
 
 
+def _twin_version_problem(msg: str) -> Invalid:
+    return Invalid(f"twin_version: {msg}", [{"channel": "twin_version", "row": None, "message": msg}])
+
+
 def create(session: Session, who: Principal, body: schemas.InstallationCreate) -> Installation:
+    from app.services import twins
+
     lift_params(body.preset, body.overrides)
+    if body.twin_version != "1":
+        raise _twin_version_problem(f"a new installation's twin is version 1 (its preset and overrides), not "
+                                    f"{body.twin_version!r}; later versions come from calibrations")
     bins = body.bins or default_bins(body.preset, body.overrides)
     inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=body.preset, overrides=body.overrides,
-                        twin_version=body.twin_version, estimator=body.estimator.model_dump(),
-                        alarm_config=body.alarms.model_dump(), bins=bins.model_dump())
+                        twin_version="1", estimator=body.estimator.model_dump(),
+                        alarm_config=body.alarms.model_dump(), bins=bins.model_dump(),
+                        calibration_config=body.calibration.model_dump(), created_at=dt.datetime.now(dt.timezone.utc))
     session.add(inst)
     try:
         session.flush()
     except IntegrityError:
         session.rollback()
         raise Conflict(f"an installation named {body.name!r} already exists") from None
+    twins.first_version(session, who, inst)
     return inst
 
 
 def update(session: Session, who: Principal, installation_id: int, body: schemas.InstallationUpdate) -> Installation:
+    from app.services import twins
+
     inst = get(session, who, installation_id)
     changes = body.model_dump(exclude_unset=True, exclude_none=True)
     preset = changes.get("preset", inst.preset)
     overrides = changes.get("overrides", inst.overrides)
-    if "preset" in changes or "overrides" in changes:
+    reconfigured = (preset, overrides) != (inst.preset, inst.overrides)
+    if reconfigured:
         lift_params(preset, overrides)
+    wanted = changes.get("twin_version")
+    if wanted is not None and reconfigured:
+        raise _twin_version_problem("set either twin_version or preset/overrides (which make a new version), "
+                                    "not both")
+    if wanted is not None and wanted != inst.twin_version:
+        if not (wanted.isascii() and wanted.isdigit() and 0 < len(wanted) <= 9):
+            raise _twin_version_problem(f"{wanted!r} is not a version number (GET .../twins lists them)")
+        try:
+            twins.activate(session, who, inst, int(wanted))
+        except NotFound as exc:
+            raise _twin_version_problem(exc.message) from None
     if "name" in changes:
         inst.name = changes["name"]
     inst.preset, inst.overrides = preset, overrides
-    if "twin_version" in changes:
-        inst.twin_version = changes["twin_version"]
+    if reconfigured:
+        twins.configuration_changed(session, who, inst)
+    if body.calibration is not None:
+        inst.calibration_config = body.calibration.model_dump()
     if body.estimator is not None:
         inst.estimator = body.estimator.model_dump()
     if body.alarms is not None:

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db import write_lock
 from app.errors import Conflict, Invalid, NotFound, TooManyRequests
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
-from app.services import installations, storage
+from app.services import calibrations, installations, storage
 from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
 
@@ -60,6 +60,8 @@ class Accepted:
     trip_uid: str
     sha256: str
     created: bool
+    #: the trip can calibrate the installation's twin (app.services.calibrations.is_commissioning)
+    commissioning: bool = False
 
 
 def _problems(err) -> list[dict]:
@@ -171,13 +173,13 @@ def installation_travel(sessions: sessionmaker[Session], installation_id: int) -
 
 
 def _existing(conn: Connection, installation_id: int, trip_uid: str):
-    """(trip id, trip uid, sha256, latest job id, metadata) of a stored trip, or None."""
-    trip = conn.execute(select(Trip.id, Trip.trip_uid, Trip.sha256, Trip.meta)
+    """(trip id, trip uid, sha256, latest job id, metadata, commissioning) of a stored trip, or None."""
+    trip = conn.execute(select(Trip.id, Trip.trip_uid, Trip.sha256, Trip.meta, Trip.commissioning)
                         .where(Trip.installation_id == installation_id, Trip.trip_uid == trip_uid)).first()
     if trip is None:
         return None
     job_id = conn.execute(select(Job.id).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1)).scalar()
-    return trip.id, trip.trip_uid, trip.sha256, job_id, trip.meta
+    return trip.id, trip.trip_uid, trip.sha256, job_id, trip.meta, trip.commissioning
 
 
 def _changed(stored: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -192,7 +194,7 @@ def _changed(stored: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
 
 def _same_or_conflict(found, sha: str, meta: dict[str, Any] | None = None) -> Accepted:
-    trip_id, trip_uid, stored_sha, job_id, stored_meta = found
+    trip_id, trip_uid, stored_sha, job_id, stored_meta, commissioning = found
     if stored_sha != sha:
         raise Conflict(f"trip {trip_uid!r} was already uploaded with different content "
                        f"(sha256 {stored_sha[:12]}…, this upload {sha[:12]}…)")
@@ -200,7 +202,7 @@ def _same_or_conflict(found, sha: str, meta: dict[str, Any] | None = None) -> Ac
     if changed:
         raise Conflict(f"trip {trip_uid!r} was already uploaded with the same content but other metadata "
                        f"({'; '.join(changed)}); a stored trip's metadata is not changed by a re-upload")
-    return Accepted(trip_id, job_id, trip_uid, sha, created=False)
+    return Accepted(trip_id, job_id, trip_uid, sha, created=False, commissioning=bool(commissioning))
 
 
 _TRIPS, _JOBS = Trip.__table__, Job.__table__
@@ -262,7 +264,7 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
                started_at=meta.start_time.astimezone(dt.timezone.utc), load_kg=meta.load_kg, mode=meta.mode,
                fmt=fmt_used, sha256=sha, size_bytes=upload.size, storage_path=f"trips/{rel}",
                n_samples=log_.n_rows, duration_s=float(t[-1] - t[0]), meta=meta.model_dump(mode="json"),
-               created_at=utcnow())
+               commissioning=calibrations.is_commissioning(log_), created_at=utcnow())
     return _record(sessions.kw["bind"], settings, row, dest)
 
 
@@ -295,13 +297,15 @@ def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accept
                 return _same_or_conflict(found, row["sha256"], row["meta"])
             now = row["created_at"]
             job_id = conn.execute(_INSERT_JOB, dict(
-                tenant_id=row["tenant_id"], trip_id=trip_id, kind="trip_analysis", status="queued", attempts=0,
+                tenant_id=row["tenant_id"], trip_id=trip_id, installation_id=row["installation_id"],
+                kind="trip_analysis", status="queued", attempts=0,
                 max_attempts=settings.job_max_attempts, dispatched_at=now, created_at=now, updated_at=now,
             )).scalar_one()
             committing = True
             tx.commit()
             keep = True
-            return Accepted(trip_id, job_id, row["trip_uid"], row["sha256"], created=True)
+            return Accepted(trip_id, job_id, row["trip_uid"], row["sha256"], created=True,
+                            commissioning=row["commissioning"])
     except BaseException:
         if committing:  # the commit's outcome is unknown (e.g. the connection died during COMMIT)
             keep = _stored(engine, row, dest)
@@ -340,6 +344,18 @@ def get_trip(s: Session, who: Principal, installation_id: int, trip_id: int) -> 
     return trip
 
 
+def auto_calibration(sessions: sessionmaker[Session], settings, installation_id: int) -> int | None:
+    """After a commissioning trip was stored: the calibration job the installation's setting starts
+    (committed, not yet dispatched), if any."""
+    with sessions() as s:
+        inst = s.get(Installation, installation_id)
+        job = calibrations.after_upload(s, settings, inst)
+        if job is None:
+            return None
+        s.commit()
+        return job.id
+
+
 def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
     job = s.scalar(select(Job).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1))
     kpis = list(s.scalars(select(TripKpi).where(TripKpi.trip_id == trip.id).order_by(TripKpi.direction.desc())))
@@ -364,7 +380,7 @@ def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int 
 
     q = select(Job).where(Job.tenant_id == who.tenant_id)
     if who.installation_id is not None:
-        q = q.join(Trip, Trip.id == Job.trip_id).where(Trip.installation_id == who.installation_id)
+        q = q.where(Job.installation_id == who.installation_id)
     if status:
         q = q.where(Job.status == status)
     if cursor:
@@ -378,10 +394,8 @@ def list_jobs(s: Session, who: Principal, status: str | None = None, limit: int 
 def get_job(s: Session, who: Principal, job_id: int) -> Job:
     """The tenant's job (and, for a device key, only its installation's), or NotFound."""
     job = s.scalar(select(Job).where(Job.id == job_id, Job.tenant_id == who.tenant_id))
-    if job is not None and who.installation_id is not None:
-        trip = s.get(Trip, job.trip_id)
-        if trip.installation_id != who.installation_id:
-            job = None
+    if job is not None and who.installation_id is not None and job.installation_id != who.installation_id:
+        job = None
     if job is None:
         raise NotFound(f"job {job_id} not found")
     return job

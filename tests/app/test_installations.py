@@ -38,11 +38,17 @@ def test_invalid_bodies_name_the_field(client, keys):
 
 def test_update_and_name_conflict(client, keys, installation):
     iid = installation["id"]
-    r = client.patch(f"/api/v1/installations/{iid}", json={"twin_version": "2", "estimator": {"model": "x7",
-                     "sensors": "y13"}, "alarms": {"threshold_n": 5, "k": 1, "n": 1}}, headers=keys["a_admin"])
+    # twin_version names the active twin version: new overrides make (and activate) version 2
+    r = client.patch(f"/api/v1/installations/{iid}", json={"overrides": {"motor": {"resistance": 0.6}}, "estimator": {
+                     "model": "x7", "sensors": "y13"}, "alarms": {"threshold_n": 5, "k": 1, "n": 1}},
+                     headers=keys["a_admin"])
     assert r.status_code == 200, r.text
     assert r.json()["twin_version"] == "2" and r.json()["estimator"]["model"] == "x7"
     assert r.json()["alarms"]["k"] == 1
+    r = client.patch(f"/api/v1/installations/{iid}", json={"twin_version": "1"}, headers=keys["a_admin"])
+    assert r.status_code == 200 and r.json()["twin_version"] == "1"  # activates version 1 again
+    r = client.patch(f"/api/v1/installations/{iid}", json={"twin_version": "7"}, headers=keys["a_admin"])
+    assert r.status_code == 422 and "no twin version 7" in r.json()["detail"]
     client.post("/api/v1/installations", json={"name": "other"}, headers=keys["a_admin"])
     r = client.patch(f"/api/v1/installations/{iid}", json={"name": "other"}, headers=keys["a_admin"])
     assert r.status_code == 409

@@ -132,12 +132,12 @@ def test_hand_back_requeues_the_job_and_discards_late_results(client, keys, inst
     try:
         jid, wid = first["job_id"], "test:1:1"
         assert claim(ctx, jid, wid)
-        _, trip, inst = _load(ctx, jid)
-        analysis = compute(ctx, trip, inst)
+        _, trip, inst, twin = _load(ctx, jid)
+        analysis = compute(ctx, trip, inst, twin)
         assert hand_back(ctx, jid, wid)
         job = _job(sessions, jid)
         assert (job.status, job.worker_id, job.lease_until, job.attempts) == ("queued", None, None, 0)
-        assert not _finish(ctx, jid, wid, trip, inst, analysis)  # too late: not ours any more
+        assert not _finish(ctx, jid, wid, trip, inst, twin, analysis)  # too late: not ours any more
         assert not hand_back(ctx, jid, wid)
 
         def kpis():

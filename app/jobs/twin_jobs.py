@@ -1,0 +1,126 @@
+"""The installation-wide jobs: a calibration (commissioning trips -> a new twin version) and a
+reanalysis (stored trips -> their KPI rows against a chosen twin version).
+
+Both run under the same claim, lease and heartbeat as a trip analysis (:mod:`app.jobs.runner`), and
+write under the same condition (the job is still ours). A calibration writes its twin version and
+``done`` in one transaction. A reanalysis writes each trip's new rows together with the job's
+progress in one transaction per trip: a crash or a lost lease leaves every trip either with its
+old rows or with its new ones, never half, and the next attempt resumes after the trips recorded
+as done. A trip whose analysis fails permanently keeps its old rows and is named in the progress.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+from sqlalchemy import update
+
+from app.db import session_scope
+from app.models import Installation, Job, Trip, TwinVersion, utcnow
+
+log = logging.getLogger(__name__)
+
+
+def run(ctx, kind: str, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+    if kind == "calibration":
+        return run_calibration(ctx, job_id, worker_id, lost)
+    if kind == "reanalysis":
+        return run_reanalysis(ctx, job_id, worker_id, lost)
+    raise ValueError(f"unknown job kind {kind!r}")
+
+
+def _job_and_installation(ctx, job_id: int) -> tuple[Job, Installation]:
+    with ctx.sessions() as s:
+        job = s.get(Job, job_id)
+        inst = s.get(Installation, job.installation_id)
+        s.expunge_all()
+        return job, inst
+
+
+def run_calibration(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+    """Fit the twin from the job's commissioning trips (prior: the installation's configured preset
+    and overrides) and store it as the next twin version, refused or not, with ``done``."""
+    from liftcore import calibration as cal
+
+    from app.jobs.runner import mark_done, read_log
+    from app.services import twins
+    from app.services.tenants import Principal
+
+    job, inst = _job_and_installation(ctx, job_id)
+    trip_ids = [int(t) for t in job.params["trip_ids"]]
+    with ctx.sessions() as s:
+        trips = [s.get(Trip, t) for t in trip_ids]
+        s.expunge_all()
+    logs = [read_log(ctx, t) for t in trips]
+    twin = cal.calibrate(logs, inst.preset, prior=twins.configuration_twin(inst))
+    if lost():
+        return False
+    creator = job.params.get("created_by") or {}
+    who = Principal(tenant_id=inst.tenant_id, key_id=creator.get("key_id") or "", role=creator.get("role") or "",
+                    installation_id=None) if creator else None
+    with session_scope(ctx.sessions) as s:
+        inst = s.get(Installation, inst.id)
+        tv = twins.add_version(s, who, inst, twin, "calibration", trip_ids=trip_ids, job_id=job_id)
+        if not mark_done(s, job_id, worker_id, {"progress": {"twin_version_id": tv.id, "version": tv.version}}):
+            s.rollback()
+            return False
+    return True
+
+
+def _progress(job: Job) -> dict:
+    p = dict(job.progress or {})
+    p.setdefault("done", [])
+    p.setdefault("failed", {})
+    p.setdefault("total", len(job.params["trip_ids"]))
+    return p
+
+
+def run_reanalysis(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+    """Analyse each of the job's trips against its twin version; each trip's rows replace the old
+    ones in one transaction with the progress (see the module docstring)."""
+    from app.jobs.runner import compute, is_transient, client_error, mark_done, store_results
+
+    job, inst = _job_and_installation(ctx, job_id)
+    progress = _progress(job)
+    with ctx.sessions() as s:
+        twin = s.get(TwinVersion, int(job.params["twin_version_id"]))
+        s.expunge_all()
+    finished = {int(t) for t in progress["done"]} | {int(t) for t in progress["failed"]}
+    for trip_id in (int(t) for t in job.params["trip_ids"]):
+        if trip_id in finished:
+            continue
+        if lost() or ctx.stop.is_set():
+            return False
+        with ctx.sessions() as s:
+            trip = s.get(Trip, trip_id)
+            s.expunge_all()
+        analysis = failure = None
+        if trip is None or trip.installation_id != inst.id:
+            failure = "the trip is no longer stored"
+        else:
+            try:
+                analysis = compute(ctx, trip, inst, twin)
+            except Exception as exc:
+                if is_transient(exc):
+                    raise  # the whole job is retried and resumes here
+                log.warning("reanalysis job %s: trip %s failed: %s", job_id, trip_id, exc, exc_info=True)
+                failure = client_error(exc, False)
+        with session_scope(ctx.sessions) as s:
+            if analysis is not None:
+                store_results(s, s.get(Trip, trip_id), s.get(Installation, inst.id), analysis, ctx.analysis_name,
+                              twin.id, evaluate_alarms=False)
+                progress["done"] = [*progress["done"], trip_id]
+            else:
+                progress["failed"] = {**progress["failed"], str(trip_id): failure}
+            res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                            .values(progress=progress, updated_at=utcnow())
+                            .execution_options(synchronize_session=False))
+            if res.rowcount != 1:
+                s.rollback()
+                return False
+    with session_scope(ctx.sessions) as s:
+        if not mark_done(s, job_id, worker_id):
+            s.rollback()
+            return False
+    return True

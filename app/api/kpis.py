@@ -19,7 +19,9 @@ def kpi_history(installation_id: Id, s: SessionDep, who: Viewer, since: Instant 
     """An installation's KPI history, filtered by time and direction, paginated."""
     rows, nxt = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction,
                                     limit=limit, cursor=cursor)
-    return schemas.KpiPage(items=[schemas.KpiPublic.model_validate(r) for r in rows], next_cursor=nxt)
+    events = history.twin_events(s, who, installation_id, since=since, until=until)
+    return schemas.KpiPage(items=[schemas.KpiPublic.model_validate(r) for r in rows], next_cursor=nxt,
+                           twin_events=[schemas.TwinEventPublic(**e) for e in events])
 
 
 @router.get("/installations/{installation_id}/kpis/plot", response_model=schemas.Figure)
@@ -28,7 +30,8 @@ def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: Instant | 
     """An installation's KPI history as a Plotly figure."""
     inst = installations.get(s, who, installation_id)
     rows, _ = history.kpi_history(s, who, installation_id, since=since, until=until, direction=direction, limit=limit)
-    return history.history_figure(rows, f"{inst.name}: deviation KPIs")
+    events = history.twin_events(s, who, installation_id, since=since, until=until)
+    return history.history_figure(rows, f"{inst.name}: deviation KPIs", events)
 
 
 @router.get("/fleet", response_model=schemas.Fleet, tags=["fleet"])

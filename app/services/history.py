@@ -31,6 +31,17 @@ def kpi_history(s: Session, who: Principal, installation_id: int, *, since: dt.d
     return installations.newest_first_page(s, q, TripKpi.started_at, TripKpi.id, limit, cursor, prefix)
 
 
+def twin_events(s: Session, who: Principal, installation_id: int, *, since: dt.datetime | None = None,
+                until: dt.datetime | None = None) -> list[dict[str, Any]]:
+    """The installation's calibration events (twin versions made, activated, rolled back) within
+    [since, until), oldest first (:func:`app.services.twins.events`)."""
+    from app.services import twins
+
+    inst = installations.get(s, who, installation_id)
+    return [e for e in twins.events(s, who, inst)
+            if (since is None or e["at"] >= since) and (until is None or e["at"] < until)]
+
+
 def _threshold(inst: Installation) -> float:
     return float(inst.alarm_config.get("threshold_n") or 1.0)
 
@@ -108,10 +119,25 @@ def trip_figure(profiles: list[TripProfile], title: str) -> dict[str, Any]:
     return _figure(fig)
 
 
-def history_figure(rows: list[TripKpi], title: str) -> dict[str, Any]:
+EVENT_LABEL = {"created": "twin v{version} made ({source})", "activated": "twin v{version} activated",
+               "rolled_back": "rolled back to twin v{version}"}
+
+
+def history_figure(rows: list[TripKpi], title: str, events: list[dict[str, Any]] = ()) -> dict[str, Any]:
+    """The KPIs over trip time per direction, with the calibration events as marked vertical lines
+    (activations and roll-backs solid: the twin the later KPIs rest on changed there)."""
     import plotly.graph_objects as go
 
     fig = go.Figure()
+    for e in events:
+        if e["kind"] == "created" and e["source"] == "preset":
+            continue  # version 1 is the installation's start, not an event on its history
+        fig.add_vline(x=e["at"].isoformat(), line_dash="solid" if e["kind"] != "created" else "dot",
+                      line_color="#7a5195" if e["kind"] != "created" else "#aaaaaa", line_width=1)
+        fig.add_trace(go.Scatter(x=[e["at"].isoformat()], y=[0], mode="markers", showlegend=False,
+                                 marker={"symbol": "triangle-up", "size": 10, "color": "#7a5195"},
+                                 name="calibration", hovertext=EVENT_LABEL[e["kind"]].format(**e),
+                                 hoverinfo="text+x"))
     for d in ("up", "down"):
         rs = sorted((r for r in rows if r.direction == d), key=lambda r: (r.started_at, r.id))
         if not rs:

@@ -1,0 +1,167 @@
+"""Each installation's own twin through the API: calibration jobs, versions, activation, roll-back,
+reanalysis, what-if and the calibration events of the KPI history.
+
+Known answers: synthetic commissioning round trips (empty and rated load) of a drawn test-bench
+lift whose true mu_eq differs on every segment and rail (tests.liftcore.test_calibration); the
+version the calibration job makes must hold each segment's mu_eq within 5 % of the truth (the mean
+of its two rails, which is what centred loads identify).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+from sqlalchemy import select
+
+from app.jobs import runner
+from app.models import TripKpi, TripProfile
+from liftcore import io
+from liftcore.physics import twin as _twin
+from tests.app.factories import CTYPE, upload
+from tests.liftcore.test_calibration import commissioning, drawn_installation
+
+
+@functools.lru_cache(maxsize=None)
+def _lift():
+    return drawn_installation("test-bench", 4)
+
+
+@functools.lru_cache(maxsize=None)
+def _commissioning_bytes(kind: str) -> tuple[bytes, ...]:
+    """Two commissioning trips: round trips at 0 and rated load, or (``one-way``) rides up only."""
+    model, real, mismatch, rails = _lift()
+    if kind == "round":
+        logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load])
+    else:
+        lo, hi = model.motion.lowest, model.motion.highest
+        logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load],
+                             w_ref=_twin.speed_reference(real, lo, hi, 1000.0), start_height=lo)
+    return tuple(io.write_trip_bytes(log, "parquet") for log in logs)
+
+
+@pytest.fixture
+def worker(app, client, settings):
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings)
+    yield queue
+    queue.context.engine.dispose()
+
+
+def _upload_commissioning(client, iid, headers, kind: str, prefix: str) -> list[int]:
+    ids = []
+    for k, body in enumerate(_commissioning_bytes(kind)):
+        r = client.post(f"/api/v1/installations/{iid}/trips", content=body, params={"trip_id": f"{prefix}{k}"},
+                        headers={**headers, "Content-Type": CTYPE["parquet"]})
+        assert r.status_code == 202, r.text
+        acc = r.json()
+        assert acc["commissioning"] is True
+        assert acc["calibration_url"] == f"/api/v1/installations/{iid}/calibrations"
+        ids.append(acc["trip_id"])
+    return ids
+
+
+def _kpi_versions(sessions, trip_id: int) -> set:
+    with sessions() as s:
+        kpis = set(s.scalars(select(TripKpi.twin_version_id).where(TripKpi.trip_id == trip_id)))
+        profiles = set(s.scalars(select(TripProfile.twin_version_id).where(TripProfile.trip_id == trip_id)))
+    assert kpis == profiles
+    return kpis
+
+
+def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, worker, sessions):
+    iid, admin = installation["id"], keys["a_admin"]
+    base = f"/api/v1/installations/{iid}"
+    v1 = client.get(f"{base}/twins", headers=keys["a_viewer"]).json()
+    assert v1["active_version"] == 1 and [v["source"] for v in v1["items"]] == ["preset"]
+
+    # a service trip cannot calibrate: 422 naming the channels it lacks
+    service = upload(client, iid, keys["a_uploader"], trip_id="s0").json()
+    assert service["commissioning"] is False and service["calibration_url"] is None
+    r = client.post(f"{base}/calibrations", json={"trip_ids": [service["trip_id"]]}, headers=admin)
+    assert r.status_code == 422
+    assert "f_rope_cabin" in r.json()["detail"] and "a_cabin" in r.json()["detail"], r.text
+
+    trips = _upload_commissioning(client, iid, keys["a_uploader"], "round", "c")
+    r = client.post(f"{base}/calibrations", json={"trip_ids": trips}, headers=keys["a_viewer"])
+    assert r.status_code == 403
+    r = client.post(f"{base}/calibrations", json={"trip_ids": trips}, headers=admin)
+    assert r.status_code == 202, r.text
+    cid = r.json()["id"]
+    assert r.json()["job"]["kind"] == "calibration" and r.json()["twin_version"] is None
+    worker.drain()
+    cal = client.get(f"{base}/calibrations/{cid}", headers=keys["a_viewer"]).json()
+    assert cal["job"]["status"] == "done", cal
+    made = cal["twin_version"]
+    assert (made["version"], made["source"], made["activatable"], made["active"]) == (2, "calibration", True, False)
+    assert made["source_trip_ids"] == trips and made["refusal"] == []
+    assert made["created_by_key_id"] and made["created_by_key_id"] in admin["X-API-Key"]
+
+    # the fit: every segment's mu_eq within 5 % of the drawn lift's
+    _, _, _, rails = _lift()
+    v2 = client.get(f"{base}/twins/2", headers=keys["a_viewer"]).json()
+    assert v2["calibration"]["verdict"]["activate"] is True
+    for j, mu in enumerate(v2["mu"]["cabin-left"]):
+        truth = 0.5 * (rails.segment_mu("cabin-left")[j] + rails.segment_mu("cabin-right")[j])
+        assert abs(mu / truth - 1) < 0.05, (j, mu, truth)
+    assert v2["overrides"]  # the drive's calibration (torque scale, losses) is part of the version
+
+    # activation: admin only; other tenants do not see the installation
+    assert client.post(f"{base}/twins/2/activate", headers=keys["a_viewer"]).status_code == 403
+    assert client.post(f"{base}/twins/2/activate", headers=keys["a_operator"]).status_code == 403
+    assert client.post(f"{base}/twins/2/activate", headers=keys["b_admin"]).status_code == 404
+    assert client.get(f"{base}/calibrations/{cid}", headers=keys["b_admin"]).status_code == 404
+    r = client.post(f"{base}/twins/2/activate", headers=admin)
+    assert r.status_code == 200 and r.json()["active"] is True
+    assert client.get(base, headers=keys["a_viewer"]).json()["twin_version"] == "2"
+    v2_id = r.json()["id"]
+    v1_id = v1["items"][0]["id"]
+
+    # new trips are analysed against version 2; the earlier ones stay on version 1
+    after = upload(client, iid, keys["a_uploader"], trip_id="s1").json()
+    worker.drain()
+    assert _kpi_versions(sessions, after["trip_id"]) == {v2_id}
+    assert _kpi_versions(sessions, service["trip_id"]) == {v1_id}
+    kpis = client.get(f"{base}/kpis", headers=keys["a_viewer"]).json()
+    assert {k["twin_version_id"] for k in kpis["items"] if k["trip_id"] == after["trip_id"]} == {v2_id}
+    assert [(e["kind"], e["version"]) for e in kpis["twin_events"]] == [("created", 1), ("created", 2),
+                                                                        ("activated", 2)]
+
+    # roll back: version 1 again (audited); nothing older to roll back to after that
+    r = client.post(f"{base}/twins/rollback", headers=admin)
+    assert r.status_code == 200 and r.json()["version"] == 1
+    listed = client.get(f"{base}/twins", headers=keys["a_viewer"]).json()
+    assert listed["active_version"] == 1
+    assert next(v for v in listed["items"] if v["version"] == 2)["rolled_back_at"] is not None
+    assert client.post(f"{base}/twins/rollback", headers=admin).status_code == 409
+    events = client.get(f"{base}/kpis", headers=keys["a_viewer"]).json()["twin_events"]
+    assert [e["kind"] for e in events if e["version"] == 2] == ["created", "activated"]
+    assert events[-1]["kind"] == "rolled_back" and events[-1]["version"] == 1
+
+    # reanalysis of the stored trips against version 2, with its progress
+    r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_viewer"])
+    assert r.status_code == 403
+    r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=admin)
+    assert r.status_code == 202, r.text
+    rid, total = r.json()["id"], r.json()["total"]
+    assert total == 4 and r.json()["done"] == 0
+    worker.drain()
+    done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
+    assert (done["job"]["status"], done["done"], done["failed"]) == ("done", total, {}), done
+    for t in (service["trip_id"], after["trip_id"], *trips):
+        assert _kpi_versions(sessions, t) == {v2_id}
+    assert client.get(f"{base}/reanalyses/{rid}", headers=keys["b_admin"]).status_code == 404
+
+
+def test_an_ill_conditioned_calibration_is_refused_activation(client, keys, installation, worker):
+    iid, admin = installation["id"], keys["a_admin"]
+    base = f"/api/v1/installations/{iid}"
+    trips = _upload_commissioning(client, iid, keys["a_uploader"], "one-way", "u")
+    cid = client.post(f"{base}/calibrations", json={"trip_ids": trips}, headers=admin).json()["id"]
+    worker.drain()
+    made = client.get(f"{base}/calibrations/{cid}", headers=keys["a_viewer"]).json()["twin_version"]
+    assert made["activatable"] is False
+    assert any("one direction only" in reason for reason in made["refusal"]), made
+    r = client.post(f"{base}/twins/{made['version']}/activate", headers=admin)
+    assert r.status_code == 409 and "one direction only" in r.json()["detail"]
+    assert client.get(base, headers=admin).json()["twin_version"] == "1"

@@ -53,10 +53,23 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("PUT", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
     ("GET", "/api/v1/installations/{installation_id}/twin-fmu"): ALL,
     ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/twins"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/twins"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/twins/{version}"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/twins/{version}/activate"): ("admin",),
+    ("POST", "/api/v1/installations/{installation_id}/twins/rollback"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/calibrations"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/calibrations"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/calibrations/{calibration_id}"): READ,
+    ("GET", "/api/v1/installations/{installation_id}/reanalyses"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/reanalyses"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/reanalyses/{reanalysis_id}"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/whatif"): READ,
 }
 #: Routes whose object may not exist yet on a tenant's own installation (404 = "none").
 NONE_YET = {("GET", "/api/v1/installations/{installation_id}/twin-fmu"),
-            ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu")}
+            ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"),
+            ("GET", "/api/v1/installations/{installation_id}/calibrations/{calibration_id}")}
 #: Routes that delete what the probe made: called on the tenant's own objects last.
 DESTRUCTIVE = {("DELETE", "/api/v1/webhooks/{webhook_id}")}
 #: Routes anyone may call, without a key.
@@ -83,8 +96,9 @@ def _objects(client, keys, sessions, tenant: str) -> dict[str, int]:
         alarm_id = alarm.id
     hook = client.post("/api/v1/webhooks", json={"url": "http://93.184.216.34/hook", "description": f"probe-{tenant}"},
                        headers=admin).json()
+    reanalysis = client.post(f"/api/v1/installations/{inst['id']}/reanalyses", json={}, headers=admin).json()
     return {"installation_id": inst["id"], "trip_id": acc["trip_id"], "job_id": acc["job_id"], "alarm_id": alarm_id,
-            "webhook_id": hook["id"]}
+            "webhook_id": hook["id"], "version": 1, "calibration_id": acc["job_id"], "reanalysis_id": reanalysis["id"]}
 
 
 def _tenant_id(s, installation_id: int) -> int:
@@ -106,6 +120,14 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.put(url, json={}, headers=headers)
     if method == "PUT" and path.endswith("/twin-fmu"):
         return client.put(url, json={"fmu_base64": "UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA==", "mapping": {}}, headers=headers)
+    if method == "POST" and path.endswith("/calibrations"):
+        return client.post(url, json={"trip_ids": [ids["trip_id"]]}, headers=headers)
+    if method == "POST" and path.endswith("/reanalyses"):
+        return client.post(url, json={}, headers=headers)
+    if method == "POST" and path.endswith("/twins"):
+        return client.post(url, json={"format": "not a twin"}, headers=headers)
+    if method == "POST" and path.endswith("/whatif"):  # a segment the bench does not have: 422 before any run
+        return client.post(url, json={"actions": ["mu:cabin-left:99:0.3"]}, headers=headers)
     if method == "POST" and path == "/api/v1/webhooks":
         return client.post(url, json={"url": "http://93.184.216.34/hook"}, headers=headers)
     return client.request(method, url, headers=headers)

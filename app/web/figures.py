@@ -43,8 +43,14 @@ def _axis(title: str, **kw) -> dict[str, Any]:
             "showline": True, "automargin": True, **kw}
 
 
-def history(rows, threshold_n: float | None, title: str) -> dict[str, Any]:
-    """Max |deviation| (and RMS) per trip over time, one colour per direction, the alarm threshold."""
+#: calibration events on the KPI history: activations and roll-backs change the twin the KPIs rest on
+EVENT_TEXT = {"created": "twin v{version} made ({source})", "activated": "twin v{version} activated",
+              "rolled_back": "rolled back to twin v{version}"}
+
+
+def history(rows, threshold_n: float | None, title: str, events=()) -> dict[str, Any]:
+    """Max |deviation| (and RMS) per trip over time, one colour per direction, the alarm threshold,
+    and the calibration events (``app.services.twins.events``) as vertical lines with a marker."""
     data = []
     for d in ("up", "down"):
         rs = [r for r in rows if r.direction == d]
@@ -61,6 +67,17 @@ def history(rows, threshold_n: float | None, title: str) -> dict[str, Any]:
                      "line": {"color": COLOURS[d], "width": 1.5, "dash": "dot"}, "meta": {"utc": True},
                      "hovertemplate": "%{y:.2f} N"})
     shapes = []
+    marks = [e for e in events if not (e["kind"] == "created" and e["source"] == "preset")]
+    for e in marks:
+        changed = e["kind"] != "created"
+        shapes.append({"type": "line", "yref": "paper", "y0": 0, "y1": 1, "x0": _iso(e["at"]), "x1": _iso(e["at"]),
+                       "line": {"color": "#7a5195" if changed else "#9e9e9e", "width": 1.5,
+                                "dash": "solid" if changed else "dot"}})
+    if marks:
+        data.append({"type": "scatter", "mode": "markers", "name": "calibration events",
+                     "x": [_iso(e["at"]) for e in marks], "y": [0.0] * len(marks), "meta": {"utc": True},
+                     "marker": {"symbol": "triangle-up", "size": 11, "color": "#7a5195"},
+                     "text": [EVENT_TEXT[e["kind"]].format(**e) for e in marks], "hovertemplate": "%{text}"})
     if threshold_n:
         shapes.append({"type": "line", "xref": "paper", "x0": 0, "x1": 1, "y0": threshold_n, "y1": threshold_n,
                        "line": {"color": "#b3261e", "width": 1.5, "dash": "dash"}})

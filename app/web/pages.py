@@ -28,7 +28,7 @@ from app import schemas
 from app.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.models import Alarm, Installation
 from app.services import alarms as alarm_service
-from app.services import dashboard, installations, trips
+from app.services import dashboard, installations, trips, twins
 from app.web import figures
 from app.web.session import (
     LoginRequired,
@@ -309,15 +309,18 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         act = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.tenant_id == ws.principal.tenant_id)
                              .order_by((Alarm.status == "resolved"), Alarm.raised_at.desc(), Alarm.id.desc()).limit(50)))
         recent = dashboard.recent_trips(s, inst.id)
+        events = twins.events(s, ws.principal, inst)
+        active_twin = next((tv for tv in twins.list_(s, inst) if str(tv.version) == inst.twin_version), None)
     joints = _joints(inst)
     thr = float(inst.alarm_config.get("threshold_n") or 0) or None
     figs = {}
     if kpis:
-        figs["history"] = figures.history(kpis, thr, "KPI history: friction deviation per trip")
+        figs["history"] = figures.history(kpis, thr, "KPI history: friction deviation per trip", events)
     if maps:
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
     return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
-            "recent": recent, "joints": joints,
+            "recent": recent, "joints": joints, "active_twin": active_twin,
+            "twin_events": [e for e in events if e["kind"] != "created" or e["source"] != "preset"],
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
 
 

@@ -137,6 +137,12 @@ def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, 
     events = client.get(f"{base}/kpis", headers=keys["a_viewer"]).json()["twin_events"]
     assert [e["kind"] for e in events if e["version"] == 2] == ["created", "activated"]
     assert events[-1]["kind"] == "rolled_back" and events[-1]["version"] == 1
+    # the installation page shows the active version and marks the events on the KPI history
+    assert client.post("/login", data={"key": keys["a_viewer"]["X-API-Key"]}, follow_redirects=False).status_code == 303
+    page = client.get(f"/installations/{iid}").text
+    assert "Active twin: version 1 (preset" in page and "v2 activated" in page and "rolled back to v1" in page
+    assert "calibration events" in page and "twin v2 activated" in page  # the plot's marker trace
+    client.cookies.clear()
 
     # reanalysis of the stored trips against version 2, with its progress
     r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_viewer"])

@@ -152,7 +152,7 @@ def load_file(s: Session, who: Principal, inst: Installation, body: dict[str, An
 
     try:
         twin = Twin.from_dict(body, where="twin file")
-    except CalibrationError as exc:
+    except (CalibrationError, AttributeError, TypeError, ValueError) as exc:  # e.g. an override group not a dict
         raise Invalid(str(exc), [{"channel": "body", "row": None, "message": str(exc)}]) from None
     if twin.preset != inst.preset:
         msg = f"the twin file is of preset {twin.preset!r}, installation {inst.id} is {inst.preset!r}"

@@ -171,3 +171,112 @@ def test_an_ill_conditioned_calibration_is_refused_activation(client, keys, inst
     r = client.post(f"{base}/twins/{made['version']}/activate", headers=admin)
     assert r.status_code == 409 and "one direction only" in r.json()["detail"]
     assert client.get(base, headers=admin).json()["twin_version"] == "1"
+
+
+def test_commissioning_uploads_start_a_calibration_per_the_installation_setting(client, keys, worker):
+    r = client.post("/api/v1/installations", json={"name": "auto", "calibration": {"auto": True, "min_trips": 2}},
+                    headers=keys["a_admin"])
+    assert r.status_code == 201 and r.json()["calibration"] == {"auto": True, "min_trips": 2}
+    iid = r.json()["id"]
+    started = []
+    for k, body in enumerate(_commissioning_bytes("round")):
+        acc = client.post(f"/api/v1/installations/{iid}/trips", content=body, params={"trip_id": f"a{k}"},
+                          headers={**keys["a_uploader"], "Content-Type": CTYPE["parquet"]}).json()
+        started.append(acc["calibration_job_id"])
+    assert started[0] is None and started[1] is not None  # the second commissioning trip completes the pair
+    worker.drain()
+    (cal,) = client.get(f"/api/v1/installations/{iid}/calibrations", headers=keys["a_viewer"]).json()["items"]
+    assert cal["id"] == started[1] and cal["job"]["status"] == "done"
+    assert cal["twin_version"]["activatable"] and not cal["twin_version"]["active"]  # an admin activates it
+    assert cal["twin_version"]["created_by_key_id"] is None  # made by the installation's setting
+
+
+def test_a_twin_file_calibrated_offline_becomes_a_version(client, keys, installation):
+    from liftcore.calibration import Twin
+
+    base = f"/api/v1/installations/{installation['id']}"
+    mu = {rail: [0.21, 0.22, 0.23, 0.24] for rail in ("cabin-left", "cabin-right", "cw-left", "cw-right")}
+    twin = Twin("test-bench", {"motor": {"flux_linkage": 0.5}}, mu).to_dict()
+    assert client.post(f"{base}/twins", json=twin, headers=keys["a_viewer"]).status_code == 403
+    r = client.post(f"{base}/twins", json={**twin, "preset": "mid-rise", "mu": {}}, headers=keys["a_admin"])
+    assert r.status_code == 422 and "of preset 'mid-rise'" in r.json()["detail"]
+    r = client.post(f"{base}/twins", json={"format": "something else"}, headers=keys["a_admin"])
+    assert r.status_code == 422 and "not a liftmon twin file" in r.json()["detail"]
+    r = client.post(f"{base}/twins", json=twin, headers=keys["a_admin"])
+    assert r.status_code == 201, r.text
+    v = r.json()
+    assert (v["version"], v["source"], v["activatable"], v["active"]) == (2, "file", True, False)
+    assert v["mu"] == mu and v["overrides"] == {"motor": {"flux_linkage": 0.5}}
+    refused = {**twin, "calibration": {"verdict": {"activate": False, "reasons": ["loads all alike: 10..10 kg"]}}}
+    v3 = client.post(f"{base}/twins", json=refused, headers=keys["a_admin"]).json()
+    assert v3["activatable"] is False and v3["refusal"] == ["loads all alike: 10..10 kg"]
+    r = client.post(f"{base}/twins/3/activate", headers=keys["a_admin"])
+    assert r.status_code == 409 and "loads all alike" in r.json()["detail"]
+    assert client.post(f"{base}/twins/2/activate", headers=keys["a_admin"]).json()["active"] is True
+
+
+def test_whatif_predicts_a_segments_new_mu_beside_the_current_estimate(client, keys, installation, worker):
+    base = f"/api/v1/installations/{installation['id']}"
+    upload(client, installation["id"], keys["a_uploader"], trip_id="w0")
+    worker.drain()
+    r = client.post(f"{base}/whatif", json={"actions": ["mu:cabin-left:0:0.3"]}, headers=keys["a_viewer"])
+    assert r.status_code == 200, r.text
+    out = r.json()
+    up = out["prediction"]["directions"]["up"]
+    # the bottom segment (0.35..0.975 m on the bench) of one rail from 0.2 to 0.3: more friction there
+    # (negative along z going up), none above the segment and the shoes' reach
+    assert out["version"] == 1 and up["max_change_N"] < -3 and up["max_change_height_m"] < 0.975
+    assert all(abs(c) < 1e-6 for c in up["change_N"][-5:])
+    assert out["current"]["up"]["trip_id"] and len(out["current"]["up"]["estimated_N"]) > 0
+    r = client.post(f"{base}/whatif", json={"actions": ["realign:1.25"]}, headers=keys["a_viewer"])
+    assert r.status_code == 422 and "no misaligned joint near 1.25 m" in r.json()["detail"]
+    r = client.post(f"{base}/whatif", json={"actions": ["grease:everything"]}, headers=keys["a_viewer"])
+    assert r.status_code == 422 and r.json()["problems"][0]["channel"] == "actions"
+
+
+def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, keys, installation, worker, sessions,
+                                                                       monkeypatch):
+    """The second trip's transaction fails after its rows were written: it keeps its old rows whole,
+    the first keeps its new ones, and the retried job resumes with the second."""
+    from sqlalchemy.exc import OperationalError
+
+    from app.jobs import runner as runner_module
+
+    base = f"/api/v1/installations/{installation['id']}"
+    ids = [upload(client, installation["id"], keys["a_uploader"], trip_id=f"r{k}", seed=k).json()["trip_id"]
+           for k in range(2)]
+    worker.drain()
+    v2 = client.post(f"{base}/twins", json={"format": "liftmon-twin", "version": 1, "preset": "test-bench",
+                                            "mu": {"cabin-left": [0.25] * 4, "cabin-right": [0.25] * 4}},
+                     headers=keys["a_admin"]).json()
+    v1_id = client.get(f"{base}/twins/1", headers=keys["a_viewer"]).json()["id"]
+    with sessions() as s:
+        old = {t: sorted(s.scalars(select(TripKpi.id).where(TripKpi.trip_id == t))) for t in ids}
+    real_store = runner_module.store_results
+    calls = []
+
+    def store_then_fail(s, trip, *a, **kw):
+        real_store(s, trip, *a, **kw)
+        calls.append(trip.id)
+        if len(calls) == 2:
+            s.flush()  # the new rows are written in the transaction ...
+            raise OperationalError("INSERT", {}, Exception("disk I/O error"))  # ... which then fails
+
+    monkeypatch.setattr(runner_module, "store_results", store_then_fail)
+    rid = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_admin"]).json()["id"]
+    worker.drain()
+    mid = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
+    assert (mid["job"]["status"], mid["done"]) == ("queued", 1)  # a transient error: retried later
+    assert _kpi_versions(sessions, ids[0]) == {v2["id"]} and _kpi_versions(sessions, ids[1]) == {v1_id}
+    with sessions() as s:
+        assert sorted(s.scalars(select(TripKpi.id).where(TripKpi.trip_id == ids[1]))) == old[ids[1]]
+    monkeypatch.setattr(runner_module, "store_results", real_store)
+    with sessions() as s:  # the back-off is over
+        from app.models import Job
+
+        s.get(Job, rid).not_before = None
+        s.commit()
+    runner_module.run_job(worker.context, rid)
+    done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
+    assert (done["job"]["status"], done["done"], done["total"]) == ("done", 2, 2)
+    assert _kpi_versions(sessions, ids[0]) == _kpi_versions(sessions, ids[1]) == {v2["id"]}

@@ -332,6 +332,10 @@ import bench_calibration  # noqa: E402
 
 bench_calibration.register(sys.modules[__name__])
 
+import bench_calibration_job  # noqa: E402
+
+bench_calibration_job.register(sys.modules[__name__])
+
 
 # --- the runner -----------------------------------------------------------------------------------------
 

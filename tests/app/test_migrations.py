@@ -18,3 +18,51 @@ def test_downgrade_and_upgrade_again(db_url):
     engine.dispose()
     command.upgrade(cfg, "head")
     command.check(cfg)
+
+
+def test_0006_gives_every_installation_its_version_1_and_every_stored_row_that_version(db_url):
+    """Data of revision 0005 upgraded: the installation's twin (preset + overrides) becomes version 1,
+    its free-text twin_version the version's label and "1" the active number; stored KPI and profile
+    rows were computed against it; jobs name their installation. Downgrading brings the label back."""
+    import datetime as dt
+
+    import sqlalchemy as sa
+    from alembic import command
+
+    cfg = alembic_config(db_url)
+    command.downgrade(cfg, "0005")
+    engine = create_engine(db_url)
+    md = sa.MetaData()
+    md.reflect(engine)
+    t = md.tables
+    now = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+    with engine.begin() as c:
+        c.execute(t["tenants"].insert().values(id=1, name="A", created_at=now))
+        c.execute(t["installations"].insert().values(
+            id=7, tenant_id=1, name="bench", preset="test-bench", overrides={"motor": {"resistance": 0.6}},
+            twin_version="commissioned-2025", estimator={}, alarm_config={}, bins={}, created_at=now, updated_at=now))
+        c.execute(t["trips"].insert().values(
+            id=3, tenant_id=1, installation_id=7, trip_uid="old", started_at=now, load_kg=10.0, mode="service",
+            fmt="parquet", sha256="0" * 64, size_bytes=1, storage_path="x", n_samples=1, duration_s=1.0,
+            meta={}, created_at=now))
+        c.execute(t["jobs"].insert().values(id=5, tenant_id=1, trip_id=3, kind="trip_analysis", status="done",
+                                            attempts=1, max_attempts=3, created_at=now, updated_at=now))
+        c.execute(t["trip_kpis"].insert().values(tenant_id=1, installation_id=7, trip_id=3, direction="up",
+                                                 started_at=now, n_samples=1))
+    engine.dispose()
+    command.upgrade(cfg, "head")
+    engine = create_engine(db_url)
+    with engine.connect() as c:
+        tv = c.execute(sa.text("SELECT id, version, source, label, preset, overrides, activatable FROM twin_versions "
+                               "WHERE installation_id = 7")).one()
+        assert tuple(tv[1:5]) == (1, "preset", "commissioned-2025", "test-bench") and tv[6]
+        assert c.execute(sa.text("SELECT twin_version FROM installations WHERE id = 7")).scalar() == "1"
+        assert c.execute(sa.text("SELECT twin_version_id FROM trip_kpis")).scalar() == tv[0]
+        assert c.execute(sa.text("SELECT installation_id FROM jobs WHERE id = 5")).scalar() == 7
+    engine.dispose()
+    command.downgrade(cfg, "0005")
+    engine = create_engine(db_url)
+    with engine.connect() as c:
+        assert c.execute(sa.text("SELECT twin_version FROM installations WHERE id = 7")).scalar() == "commissioned-2025"
+    engine.dispose()
+    command.upgrade(cfg, "head")

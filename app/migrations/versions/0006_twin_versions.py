@@ -26,10 +26,11 @@ def _first_versions() -> None:
     inst = sa.table("installations", sa.column("id", sa.Integer), sa.column("tenant_id", sa.Integer),
                     sa.column("preset", sa.String), sa.column("overrides", sa.JSON),
                     sa.column("twin_version", sa.String), sa.column("created_at", sa.DateTime(timezone=True)))
+    json_cols = ("overrides", "mu", "channel_gains", "faults", "calibration", "refusal", "source_trip_ids")
     tv = sa.table("twin_versions", *(sa.column(c) for c in (
-        "id", "tenant_id", "installation_id", "version", "source", "label", "preset", "overrides", "mu",
-        "channel_gains", "faults", "calibration", "activatable", "refusal", "source_trip_ids", "created_at",
-        "activated_at")))
+        "tenant_id", "installation_id", "version", "source", "label", "preset")),
+        *(sa.column(c, sa.JSON) for c in json_cols), sa.column("activatable", sa.Boolean),
+        sa.column("created_at", sa.DateTime(timezone=True)), sa.column("activated_at", sa.DateTime(timezone=True)))
     for row in conn.execute(sa.select(inst)).all():
         conn.execute(tv.insert().values(
             tenant_id=row.tenant_id, installation_id=row.id, version=1, source="preset", label=row.twin_version,

@@ -36,7 +36,7 @@ if str(HERE.parent) not in sys.path:
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-TARGET_S = 10.0  # issue 11: a calibration from two commissioning trips in under 10 s on one core
+from bench_calibration import TARGET_S  # noqa: E402  (issue 11: under 10 s on one core)
 
 
 def register(harness: ModuleType) -> None:

@@ -141,3 +141,14 @@ def installation(client, keys) -> dict:
                     headers=keys["a_admin"])
     assert r.status_code == 201, r.text
     return r.json()
+
+
+@pytest.fixture
+def worker(app, client, settings):
+    """The app's queue with a job context: ``worker.drain()`` runs the dispatched jobs in this process."""
+    from app.jobs import runner
+
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(settings)
+    yield queue
+    queue.context.engine.dispose()

@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import functools
 
-import pytest
 from sqlalchemy import select
 
-from app.jobs import runner
 from app.models import TripKpi, TripProfile
 from liftcore import io
 from liftcore.physics import twin as _twin
@@ -38,14 +36,6 @@ def _commissioning_bytes(kind: str) -> tuple[bytes, ...]:
         logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load],
                              w_ref=_twin.speed_reference(real, lo, hi, 1000.0), start_height=lo)
     return tuple(io.write_trip_bytes(log, "parquet") for log in logs)
-
-
-@pytest.fixture
-def worker(app, client, settings):
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
 
 
 def _upload_commissioning(client, iid, headers, kind: str, prefix: str) -> list[int]:

@@ -38,6 +38,25 @@ def _commissioning_bytes(kind: str) -> tuple[bytes, ...]:
     return tuple(io.write_trip_bytes(log, "parquet") for log in logs)
 
 
+@functools.lru_cache(maxsize=None)
+def _service_bytes(up: bool) -> bytes:
+    """A healthy service ride of the drawn lift (its sensors' errors, its own mu_eq), half rated load."""
+    from liftcore.physics import sensors
+
+    model, real, mismatch, rails = _lift()
+    m = model.motion
+    h0, h1 = (m.lowest, m.highest) if up else (m.highest, m.lowest)
+    res = _twin.simulate_trip(real, h0, h1, load_kg=0.5 * m.rated_load, rate_hz=500.0, rails=rails)
+    log = mismatch.apply_to_log(sensors.trip_log(res, trip_id=f"drawn-{'up' if up else 'down'}", mode="service",
+                                                 seed=int(up)))
+    return io.write_trip_bytes(log, "parquet")
+
+
+def _rms_deviation(client, headers, base: str, trip_ids) -> dict[int, float]:
+    items = client.get(f"{base}/kpis", headers=headers, params={"limit": 1000}).json()["items"]
+    return {k["trip_id"]: k["rms_deviation"] for k in items if k["trip_id"] in trip_ids}
+
+
 def _upload_commissioning(client, iid, headers, kind: str, prefix: str) -> list[int]:
     ids = []
     for k, body in enumerate(_commissioning_bytes(kind)):
@@ -109,8 +128,13 @@ def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, 
 
     # new trips are analysed against version 2; the earlier ones stay on version 1
     after = upload(client, iid, keys["a_uploader"], trip_id="s1").json()
+    drawn = [client.post(f"{base}/trips", content=_service_bytes(up), headers={**keys["a_uploader"],
+                         "Content-Type": CTYPE["parquet"]}).json()["trip_id"] for up in (True, False)]
     worker.drain()
     assert _kpi_versions(sessions, after["trip_id"]) == {v2_id}
+    # the drawn lift's healthy rides against its own twin: the deviation is what the model leaves (< 1 N)
+    calibrated = _rms_deviation(client, keys["a_viewer"], base, drawn)
+    assert len(calibrated) == 2 and max(calibrated.values()) < 1.0, calibrated
     assert _kpi_versions(sessions, service["trip_id"]) == {v1_id}
     kpis = client.get(f"{base}/kpis", headers=keys["a_viewer"]).json()
     assert {k["twin_version_id"] for k in kpis["items"] if k["trip_id"] == after["trip_id"]} == {v2_id}
@@ -134,18 +158,26 @@ def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, 
     assert "calibration events" in page and "twin v2 activated" in page  # the plot's marker trace
     client.cookies.clear()
 
-    # reanalysis of the stored trips against version 2, with its progress
+    # the same rides against the preset (version 1): its own mu_eq and drive show as deviation
+    r = client.post(f"{base}/reanalyses", json={"version": 1, "trip_ids": drawn}, headers=admin)
+    assert r.status_code == 202 and r.json()["total"] == 2, r.text
+    worker.drain()
+    preset = _rms_deviation(client, keys["a_viewer"], base, drawn)
+    assert all(preset[t] > 10 * calibrated[t] and preset[t] > 3.0 for t in drawn), (preset, calibrated)
+
+    # reanalysis of every stored trip against version 2, with its progress
     r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_viewer"])
     assert r.status_code == 403
     r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=admin)
     assert r.status_code == 202, r.text
     rid, total = r.json()["id"], r.json()["total"]
-    assert total == 4 and r.json()["done"] == 0
+    assert total == 6 and r.json()["done"] == 0
     worker.drain()
     done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
     assert (done["job"]["status"], done["done"], done["failed"]) == ("done", total, {}), done
-    for t in (service["trip_id"], after["trip_id"], *trips):
+    for t in (service["trip_id"], after["trip_id"], *trips, *drawn):
         assert _kpi_versions(sessions, t) == {v2_id}
+    assert _rms_deviation(client, keys["a_viewer"], base, drawn) == calibrated  # the same rows again
     assert client.get(f"{base}/reanalyses/{rid}", headers=keys["b_admin"]).status_code == 404
 
 

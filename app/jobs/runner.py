@@ -120,12 +120,16 @@ class _Heartbeat(threading.Thread):
         self.ctx, self.job_id, self.worker_id = ctx, job_id, worker_id
         self.done = threading.Event()
         self.lost = False
+        self.deadline = time.monotonic() + ctx.settings.job_timeout_s
+
+    def progressed(self) -> None:
+        """A job of many steps (a reanalysis) finished one: ``job_timeout_s`` counts from here."""
+        self.deadline = time.monotonic() + self.ctx.settings.job_timeout_s
 
     def run(self) -> None:
         period = max(0.2, self.ctx.settings.job_lease_s / 3)
-        deadline = time.monotonic() + self.ctx.settings.job_timeout_s
         while not self.done.wait(period):
-            if time.monotonic() > deadline:  # hung: let the lease lapse; the reconciler takes it from here
+            if time.monotonic() > self.deadline:  # hung: let the lease lapse; the reconciler takes it from here
                 log.warning("job %s exceeded job_timeout_s; no longer renewing its lease", self.job_id)
                 self.lost = True
                 return
@@ -357,7 +361,7 @@ def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat) -> bool:
         return not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
     from app.jobs import twin_jobs
 
-    return twin_jobs.run(ctx, kind, job_id, worker_id, lambda: hb.lost)
+    return twin_jobs.run(ctx, kind, job_id, worker_id, hb)
 
 
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:

@@ -12,8 +12,6 @@ as done. A trip whose analysis fails permanently keeps its old rows and is named
 from __future__ import annotations
 
 import logging
-from typing import Callable
-
 from sqlalchemy import update
 
 from app.db import session_scope
@@ -22,11 +20,13 @@ from app.models import Installation, Job, Trip, TwinVersion, utcnow
 log = logging.getLogger(__name__)
 
 
-def run(ctx, kind: str, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+def run(ctx, kind: str, job_id: int, worker_id: str, hb) -> bool:
+    """Run a claimed job of ``kind`` under the heartbeat ``hb`` (``app.jobs.runner._Heartbeat``);
+    False when its results were discarded (the lease was lost)."""
     if kind == "calibration":
-        return run_calibration(ctx, job_id, worker_id, lost)
+        return run_calibration(ctx, job_id, worker_id, hb)
     if kind == "reanalysis":
-        return run_reanalysis(ctx, job_id, worker_id, lost)
+        return run_reanalysis(ctx, job_id, worker_id, hb)
     raise ValueError(f"unknown job kind {kind!r}")
 
 
@@ -38,7 +38,7 @@ def _job_and_installation(ctx, job_id: int) -> tuple[Job, Installation]:
         return job, inst
 
 
-def run_calibration(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Fit the twin from the job's commissioning trips (prior: the installation's configured preset
     and overrides) and store it as the next twin version, refused or not, with ``done``."""
     from liftcore import calibration as cal
@@ -54,7 +54,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) 
         s.expunge_all()
     logs = [read_log(ctx, t) for t in trips]
     twin = cal.calibrate(logs, inst.preset, prior=twins.configuration_twin(inst))
-    if lost():
+    if hb.lost:
         return False
     creator = job.params.get("created_by") or {}
     who = Principal(tenant_id=inst.tenant_id, key_id=creator.get("key_id") or "", role=creator.get("role") or "",
@@ -76,9 +76,10 @@ def _progress(job: Job) -> dict:
     return p
 
 
-def run_reanalysis(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -> bool:
+def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Analyse each of the job's trips against its twin version; each trip's rows replace the old
-    ones in one transaction with the progress (see the module docstring)."""
+    ones in one transaction with the progress (see the module docstring). ``job_timeout_s`` bounds
+    each trip, not the whole job (however many trips it has)."""
     from app.jobs.runner import compute, is_transient, client_error, mark_done, store_results
 
     job, inst = _job_and_installation(ctx, job_id)
@@ -90,7 +91,7 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -
     for trip_id in (int(t) for t in job.params["trip_ids"]):
         if trip_id in finished:
             continue
-        if lost() or ctx.stop.is_set():
+        if hb.lost or ctx.stop.is_set():
             return False
         with ctx.sessions() as s:
             trip = s.get(Trip, trip_id)
@@ -119,6 +120,7 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, lost: Callable[[], bool]) -
             if res.rowcount != 1:
                 s.rollback()
                 return False
+        hb.progressed()
     with session_scope(ctx.sessions) as s:
         if not mark_done(s, job_id, worker_id):
             s.rollback()

@@ -118,7 +118,7 @@ def update(session: Session, who: Principal, installation_id: int, body: schemas
     if reconfigured:
         lift_params(preset, overrides)
     wanted = changes.get("twin_version")
-    if wanted is not None and reconfigured:
+    if wanted is not None and wanted != inst.twin_version and reconfigured:
         raise _twin_version_problem("set either twin_version or preset/overrides (which make a new version), "
                                     "not both")
     if wanted is not None and wanted != inst.twin_version:

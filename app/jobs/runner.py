@@ -162,6 +162,33 @@ def read_log(ctx: JobContext, trip: Trip):
     return io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
 
 
+def for_this_trip(trip_log, twin: TwinVersion):
+    """The trip log and the twin's analysis keys for this trip, as ``liftmon estimate --twin`` does
+    with a calibrated twin: the magnet's flux linkage (its temperature) from this trip's own back-EMF
+    (``calibration.trip_twin``), and a load that is missing or from the weighing device estimated from
+    the holding torque (``calibration.estimate_load``). A preset version is used as it is; a trip
+    that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
+    config keys, what was done)``."""
+    from liftcore import calibration as cal
+
+    from app.services import twins
+
+    info: dict[str, Any] = {"twin_version": twin.version}
+    if twin.calibration is None:
+        return trip_log, {}, info
+    model = twins.to_twin(twin)
+    try:
+        model, flux = cal.trip_twin(trip_log, model)
+        info["flux_ratio"] = flux["flux_ratio"]
+    except cal.CalibrationError as exc:
+        info["flux_ratio_not_tracked"] = str(exc)
+    if cal.load_needs_estimate(trip_log):
+        estimate = cal.estimate_load(model.corrected(trip_log), model)
+        trip_log = cal.with_estimated_load(trip_log, estimate)
+        info["load_estimate"] = estimate.to_dict()
+    return trip_log, model.installation_config(), info
+
+
 def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
     """Read the stored raw file and run the analysis against the twin version ``twin``; returns a
     :class:`liftcore.kpi.TripAnalysis`."""
@@ -170,12 +197,14 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
     from app.services import twin_fmus
     from app.services.installations import analysis_config
 
-    trip_log = read_log(ctx, trip)
-    config = analysis_config(inst, twin)
+    trip_log, twin_config, twin_info = for_this_trip(read_log(ctx, trip), twin)
+    config = analysis_config(inst, twin) | twin_config
     config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
     result = ctx.analysis(trip_log, config)
     if isinstance(result, dict):
         result = kpi.TripAnalysis.from_dict(result)
+    if isinstance(result, kpi.TripAnalysis):
+        result.meta.update(twin_info)  # stored with the trip's profiles
     if not isinstance(result, kpi.TripAnalysis):
         raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
     if len(result.bin_edges) != len(config["bin_edges"]):

@@ -40,7 +40,8 @@ def _commissioning_bytes(kind: str) -> tuple[bytes, ...]:
 
 @functools.lru_cache(maxsize=None)
 def _service_bytes(up: bool) -> bytes:
-    """A healthy service ride of the drawn lift (its sensors' errors, its own mu_eq), half rated load."""
+    """A healthy service ride of the drawn lift (its sensors' errors, its own mu_eq), half rated load;
+    the ride down does not log its load."""
     from liftcore.physics import sensors
 
     model, real, mismatch, rails = _lift()
@@ -49,7 +50,15 @@ def _service_bytes(up: bool) -> bytes:
     res = _twin.simulate_trip(real, h0, h1, load_kg=0.5 * m.rated_load, rate_hz=500.0, rails=rails)
     log = mismatch.apply_to_log(sensors.trip_log(res, trip_id=f"drawn-{'up' if up else 'down'}", mode="service",
                                                  seed=int(up)))
+    if not up:
+        log = io.TripLog(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
     return io.write_trip_bytes(log, "parquet")
+
+
+def _profile_meta(sessions, trip_id: int) -> dict:
+    with sessions() as s:
+        return s.scalars(select(TripProfile.meta).where(TripProfile.trip_id == trip_id,
+                                                        TripProfile.height_basis == "car")).first()
 
 
 def _rms_deviation(client, headers, base: str, trip_ids) -> dict[int, float]:
@@ -135,6 +144,11 @@ def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, 
     # the drawn lift's healthy rides against its own twin: the deviation is what the model leaves (< 1 N)
     calibrated = _rms_deviation(client, keys["a_viewer"], base, drawn)
     assert len(calibrated) == 2 and max(calibrated.values()) < 1.0, calibrated
+    # as with `liftmon estimate --twin`: the magnet's flux from each trip's back-EMF, and the ride
+    # without a load gets it from the holding torque (10 kg, half the bench's rated load)
+    up_meta, down_meta = (_profile_meta(sessions, t) for t in drawn)
+    assert up_meta["twin_version"] == 2 and abs(up_meta["flux_ratio"] - 1) < 0.01 and "load_estimate" not in up_meta
+    assert abs(down_meta["load_estimate"]["value"] - 10.0) < 0.1, down_meta["load_estimate"]
     assert _kpi_versions(sessions, service["trip_id"]) == {v1_id}
     kpis = client.get(f"{base}/kpis", headers=keys["a_viewer"]).json()
     assert {k["twin_version_id"] for k in kpis["items"] if k["trip_id"] == after["trip_id"]} == {v2_id}

@@ -6,6 +6,7 @@ analysis (:mod:`app.jobs.twin_jobs`); the routes only check the request and queu
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from sqlalchemy import func, select
@@ -149,6 +150,16 @@ def reanalysis(s: Session, inst: Installation, job_id: int) -> Job:
     return _job(s, inst, "reanalysis", job_id)
 
 
+def _finite(obj) -> bool:
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return all(_finite(v) for v in obj)
+    return True
+
+
 def whatif(s: Session, inst: Installation, actions: list[str], faults: list[str], load_kg: float,
            version: int | None) -> dict[str, Any]:
     """``liftcore.calibration.whatif`` on a twin version, beside the latest stored profile per direction."""
@@ -168,6 +179,9 @@ def whatif(s: Session, inst: Installation, actions: list[str], faults: list[str]
         prediction = cal.whatif(twins.to_twin(tv), parsed, extra_faults=extra, load_kg=load_kg)
     except cal.CalibrationError as exc:
         raise Invalid(f"actions: {exc}", [{"channel": "actions", "row": None, "message": str(exc)}]) from None
+    if not _finite(prediction):  # e.g. a fault of metres or a load of tonnes on the bench
+        msg = "the twin's prediction with these faults and this load is not finite; use sizes the lift can have"
+        raise Invalid(msg, [{"channel": "faults", "row": None, "message": msg}])
     current: dict[str, Any] = {}
     for direction in ("up", "down"):
         p = s.scalar(select(TripProfile).where(TripProfile.installation_id == inst.id,

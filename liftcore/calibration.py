@@ -106,6 +106,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+# what a commissioning trip must carry, and its check: in a module of its own that a service can
+# import without the twin (re-exported here)
+from liftcore.commissioning import COMMISSIONING_NEEDED, SERVICE_NEEDED, CalibrationError, check_commissioning  # noqa: F401
 from liftcore.io import TripLog
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import G, LiftParams, preset
@@ -113,11 +116,6 @@ from liftcore.physics.rails import RAILS, Fault, RailSet
 
 TWIN_FORMAT = "liftmon-twin"
 TWIN_FORMAT_VERSION = 1
-
-#: channels a calibration trip needs: the drive's inputs and outputs ...
-SERVICE_NEEDED = ("t", "w_ref", "phi", "alpha", "i_q")
-#: ... and the commissioning sensors of the paper's section 4.3
-COMMISSIONING_NEEDED = ("f_rope_cabin", "a_cabin", "z_cabin")
 
 MIN_TRIPS = 2
 MIN_SLIDING_S = 1.0  # per direction
@@ -152,10 +150,6 @@ MU_PRIOR_TOLERANCE = 0.25  # an installation's own mu_eq within +-25 % of the pr
 #: friction is saturated there, and the car is sliding, not sticking)
 V_MIN_FRACTION = 0.1
 FIT_RATE_HZ = 200.0  # samples are averaged into blocks at this rate before fitting
-
-
-class CalibrationError(ValueError):
-    """A calibration that cannot be computed (missing channels, unusable trips)."""
 
 
 # --- the installation's twin ------------------------------------------------------------------------
@@ -257,21 +251,6 @@ def apply_channel_gains(log: TripLog, gains: Mapping[str, float]) -> TripLog:
 def nominal_twin(preset_name: str) -> Twin:
     preset(preset_name)  # unknown names raise here
     return Twin(preset_name)
-
-
-# --- input checks -------------------------------------------------------------------------------------
-
-def check_commissioning(log: TripLog) -> None:
-    """Refuse a trip that lacks the channels a calibration needs, naming them."""
-    missing = [c for c in SERVICE_NEEDED + COMMISSIONING_NEEDED if not log.has(c)]
-    if missing:
-        kind = ("commissioning channel(s) " if set(missing) & set(COMMISSIONING_NEEDED) else "channel(s) ")
-        raise CalibrationError(
-            f"trip {log.meta.trip_id!r} cannot calibrate the twin: missing {kind}{', '.join(missing)} "
-            f"(a calibration trip needs {', '.join(SERVICE_NEEDED + COMMISSIONING_NEEDED)})")
-    if log.meta.load_kg is None:
-        raise CalibrationError(f"trip {log.meta.trip_id!r} has no load_kg: commissioning trips need "
-                               "their known test load")
 
 
 # --- per-trip preparation -----------------------------------------------------------------------------

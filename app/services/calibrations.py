@@ -20,12 +20,13 @@ from app.settings import Settings
 
 
 def is_commissioning(log) -> bool:
-    """Whether a trip log can calibrate a twin: the commissioning channels and a known load."""
-    from liftcore import calibration as cal
+    """Whether a trip log can calibrate a twin: the commissioning channels and a known load
+    (``liftcore.commissioning``: the API process checks uploads without loading the twin)."""
+    from liftcore import commissioning
 
     try:
-        cal.check_commissioning(log)
-    except cal.CalibrationError:
+        commissioning.check_commissioning(log)
+    except commissioning.CalibrationError:
         return False
     return True
 
@@ -60,7 +61,7 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     """Queue a calibration from the installation's commissioning trips (the caller commits, then
     dispatches). Each trip is read here: one without the commissioning channels or its load is
     refused (422) naming what it lacks, before any job exists."""
-    from liftcore import calibration as cal
+    from liftcore import commissioning as cal
 
     from app.jobs.runner import read_log
 

@@ -44,27 +44,37 @@ def configuration_twin(inst: Installation):
 
 
 def add_version(s: Session, who: Principal | None, inst: Installation, twin, source: str, *,
-                trip_ids: list[int] | None = None, job_id: int | None = None, label: str | None = None,
-                now: dt.datetime | None = None) -> TwinVersion:
-    """Append the next version of ``inst``'s twin (not activated). A twin whose calibration verdict
-    refuses it is stored as not activatable, with the verdict's reasons."""
-    number = (s.scalar(select(func.max(TwinVersion.version)).where(TwinVersion.installation_id == inst.id)) or 0) + 1
+                trip_ids: list[int] | None = None, job_id: int | None = None) -> TwinVersion:
+    """Append the next version of ``inst``'s twin (a ``liftcore.calibration.Twin``), not activated.
+    A twin whose calibration verdict refuses it is stored as not activatable, with the reasons."""
     verdict = (twin.calibration or {}).get("verdict") if twin.calibration else None
     d = twin.to_dict()
-    tv = TwinVersion(tenant_id=inst.tenant_id, installation_id=inst.id, version=number, source=source, label=label,
-                     preset=twin.preset, overrides=d["overrides"], mu=d["mu"], channel_gains=d["channel_gains"],
-                     faults=d["faults"], calibration=twin.calibration, activatable=bool(twin.active),
-                     refusal=list((verdict or {}).get("reasons") or []), source_trip_ids=list(trip_ids or []),
-                     job_id=job_id, created_by_key_id=who.key_id if who else None,
-                     created_by_role=who.role if who else None, created_at=now or utcnow())
+    return _add(s, who, inst, source, preset=twin.preset, overrides=d["overrides"], mu=d["mu"],
+                channel_gains=d["channel_gains"], faults=d["faults"], calibration=twin.calibration,
+                activatable=bool(twin.active), refusal=list((verdict or {}).get("reasons") or []),
+                source_trip_ids=list(trip_ids or []), job_id=job_id)
+
+
+def _add(s: Session, who: Principal | None, inst: Installation, source: str, **fields: Any) -> TwinVersion:
+    number = (s.scalar(select(func.max(TwinVersion.version)).where(TwinVersion.installation_id == inst.id)) or 0) + 1
+    tv = TwinVersion(tenant_id=inst.tenant_id, installation_id=inst.id, version=number, source=source,
+                     created_by_key_id=who.key_id if who else None, created_by_role=who.role if who else None,
+                     created_at=utcnow(), **fields)
     s.add(tv)
     s.flush()
     return tv
 
 
+def _configuration_version(s: Session, who: Principal, inst: Installation, source: str) -> TwinVersion:
+    """A version of the installation's preset and overrides, built without importing the twin (the
+    API process creates installations; liftcore.calibration would load numba into it)."""
+    return _add(s, who, inst, source, preset=inst.preset, overrides={g: dict(v) for g, v in (inst.overrides or {}).items()},
+                mu={}, channel_gains={}, faults=[], calibration=None, activatable=True, refusal=[], source_trip_ids=[])
+
+
 def first_version(s: Session, who: Principal, inst: Installation) -> TwinVersion:
     """Version 1 of a new installation (its preset and overrides), active."""
-    tv = add_version(s, who, inst, configuration_twin(inst), "preset")
+    tv = _configuration_version(s, who, inst, "preset")
     tv.activated_at = inst.created_at or utcnow()
     inst.twin_version = str(tv.version)
     return tv
@@ -139,7 +149,7 @@ def rollback(s: Session, who: Principal, inst: Installation) -> TwinVersion:
 def configuration_changed(s: Session, who: Principal, inst: Installation) -> TwinVersion:
     """A new preset or overrides: a ``configuration`` version of them, active at once (the twin an
     installation was analysed against before versions existed, and still the meaning of a PATCH)."""
-    tv = add_version(s, who, inst, configuration_twin(inst), "configuration")
+    tv = _configuration_version(s, who, inst, "configuration")
     _make_active(s, inst, tv, utcnow())
     audit.record(s, who, "activate", "twin", tv.id, {"installation_id": inst.id, "version": tv.version,
                                                      "reason": "preset or overrides changed"})

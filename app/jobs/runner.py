@@ -38,7 +38,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion, utcnow
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -121,12 +121,17 @@ class _Heartbeat(threading.Thread):
         self.done = threading.Event()
         self.lost = False
         self.timeout_s = ctx.settings.job_timeout_s  # a study job sets its own (see _run_claimed)
+        self.deadline = time.monotonic() + self.timeout_s
+
+    def progressed(self) -> None:
+        """A job of many steps (a reanalysis) finished one: its time limit counts from here."""
+        self.deadline = time.monotonic() + self.timeout_s
 
     def run(self) -> None:
         period = max(0.2, self.ctx.settings.job_lease_s / 3)
-        deadline = time.monotonic() + self.timeout_s
+        self.deadline = time.monotonic() + self.timeout_s
         while not self.done.wait(period):
-            if time.monotonic() > deadline:  # hung: let the lease lapse; the reconciler takes it from here
+            if time.monotonic() > self.deadline:  # hung: let the lease lapse; the reconciler takes it from here
                 log.warning("job %s exceeded job_timeout_s; no longer renewing its lease", self.job_id)
                 self.lost = True
                 return
@@ -139,30 +144,69 @@ class _Heartbeat(threading.Thread):
 
 
 def _load(ctx: JobContext, job_id: int):
-    """The job with its trip and installation (None, None for a job of no trip: a study)."""
+    """The job, its trip, the trip's installation and that installation's active twin version."""
+    from app.services import twins
+
     with ctx.sessions() as s:
         job = s.get(Job, job_id)
-        trip = s.get(Trip, job.trip_id) if job.trip_id is not None else None  # FK: the trip exists
-        inst = s.get(Installation, trip.installation_id) if trip is not None else None
+        trip = s.get(Trip, job.trip_id)  # FK: a trip analysis always has its trip
+        inst = s.get(Installation, trip.installation_id)
+        twin = twins.active(s, inst)
         s.expunge_all()
-        return job, trip, inst
+        return job, trip, inst, twin
 
 
-def compute(ctx: JobContext, trip: Trip, inst: Installation):
-    """Read the stored raw file and run the analysis; returns a :class:`liftcore.kpi.TripAnalysis`."""
+def read_log(ctx: JobContext, trip: Trip):
+    """The stored raw file of ``trip`` as a :class:`liftcore.io.TripLog`."""
     from liftcore import io
+
+    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
+    return io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
+
+
+def for_this_trip(trip_log, twin: TwinVersion):
+    """The trip log and the twin's analysis keys for this trip, as ``liftmon estimate --twin`` does
+    with a calibrated twin: the magnet's flux linkage (its temperature) from this trip's own back-EMF
+    (``calibration.trip_twin``), and a load that is missing or from the weighing device estimated from
+    the holding torque (``calibration.estimate_load``). A preset version is used as it is; a trip
+    that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
+    config keys, what was done)``."""
+    from liftcore import calibration as cal
+
+    from app.services import twins
+
+    info: dict[str, Any] = {"twin_version": twin.version}
+    if twin.calibration is None:
+        return trip_log, {}, info
+    model = twins.to_twin(twin)
+    try:
+        model, flux = cal.trip_twin(trip_log, model)
+        info["flux_ratio"] = flux["flux_ratio"]
+    except cal.CalibrationError as exc:
+        info["flux_ratio_not_tracked"] = str(exc)
+    if cal.load_needs_estimate(trip_log):
+        estimate = cal.estimate_load(model.corrected(trip_log), model)
+        trip_log = cal.with_estimated_load(trip_log, estimate)
+        info["load_estimate"] = estimate.to_dict()
+    return trip_log, model.installation_config(), info
+
+
+def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
+    """Read the stored raw file and run the analysis against the twin version ``twin``; returns a
+    :class:`liftcore.kpi.TripAnalysis`."""
     from liftcore import kpi
 
     from app.services import twin_fmus
     from app.services.installations import analysis_config
 
-    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
-    config = analysis_config(inst)
+    trip_log, twin_config, twin_info = for_this_trip(read_log(ctx, trip), twin)
+    config = analysis_config(inst, twin) | twin_config
     config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
     result = ctx.analysis(trip_log, config)
     if isinstance(result, dict):
         result = kpi.TripAnalysis.from_dict(result)
+    if isinstance(result, kpi.TripAnalysis):
+        result.meta.update(twin_info)  # stored with the trip's profiles
     if not isinstance(result, kpi.TripAnalysis):
         raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
     if len(result.bin_edges) != len(config["bin_edges"]):
@@ -171,8 +215,12 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation):
     return result
 
 
-def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str) -> None:
-    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates) and update alarms."""
+def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str, twin_version_id: int,
+                  evaluate_alarms: bool = True) -> None:
+    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates), recording the twin
+    version they were computed against, and update alarms and the baseline (a new trip's analysis;
+    a reanalysis of stored trips leaves both alone: the alarms were raised on what was known then,
+    and the baseline has learnt from these trips already)."""
     from app.services import alarms, baselines
 
     from liftcore import kpi
@@ -191,11 +239,12 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                       direction=name, started_at=trip.started_at, n_samples=k.n_samples,
                       rms_deviation=k.rms_deviation, max_abs_deviation=k.max_abs_deviation,
                       max_deviation_height=k.max_deviation_height, mean_f_estimated=k.mean_f_estimated,
-                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured))
+                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured, twin_version_id=twin_version_id))
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
                           estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car"))
+                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car",
+                          twin_version_id=twin_version_id))
         # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
         # here through the installation's shoe levels, without the twin's size fit
         if p.rail is not None:
@@ -208,35 +257,40 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
                           bin_edges=r["bin_edges"], counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]],
                           estimated=None, twin=None, deviation=r["deviation"], measured=None,
                           defects=[x.to_dict() for x in defects],
-                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]}))
+                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]},
+                          twin_version_id=twin_version_id))
     for channel, sc in analysis.signals.items():
         d = sc.to_dict()
         s.add(TripSignal(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                          channel=channel, unit=d["unit"], t=d["t"], measured=d["measured"], estimated=d["estimated"],
                          rms_error=d["rms_error"], error_pct=d["error_pct"], n_samples=d["n_samples"]))
     s.flush()
+    if not evaluate_alarms:
+        return
     alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
     baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
 
 
-def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip | None, inst: Installation | None,
-            analysis, result: dict | None = None) -> bool:
-    """Results and ``done`` in one transaction, only if we still hold the job: a trip's analysis
-    (``trip``, ``inst``, ``analysis``), or a job of no trip's ``result``."""
+def mark_done(s: Session, job_id: int, worker_id: str, values: dict[str, Any] | None = None) -> bool:
+    """In the caller's transaction: ``done``, only if we still hold the job (False: roll back)."""
     now = utcnow()
+    job = s.get(Job, job_id)
+    res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                    .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
+                            duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
+                            **(values or {}))
+                    .execution_options(synchronize_session=False))
+    return res.rowcount == 1
+
+
+def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, twin: TwinVersion,
+            analysis) -> bool:
+    """Results and ``done`` in one transaction, only if we still hold the job."""
     with session_scope(ctx.sessions) as s:
-        job = s.get(Job, job_id)
-        if trip is not None:
-            trip = s.get(Trip, trip.id)
-            inst = s.get(Installation, inst.id)
-            store_results(s, trip, inst, analysis, ctx.analysis_name)
-        values = {"result": result} if result is not None else {}
-        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                        .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
-                                duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
-                                **values)
-                        .execution_options(synchronize_session=False))
-        if res.rowcount != 1:
+        trip = s.get(Trip, trip.id)
+        inst = s.get(Installation, inst.id)
+        store_results(s, trip, inst, analysis, ctx.analysis_name, twin.id)
+        if not mark_done(s, job_id, worker_id):
             s.rollback()
             return False
     return True
@@ -336,30 +390,50 @@ def run_job(ctx: JobContext, job_id: int) -> str:
             ctx.running.pop(job_id, None)
 
 
+def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: str) -> bool:
+    """Compute the claimed job and store its results; False when they were discarded (lease lost)."""
+    from app.jobs import study_job, twin_jobs
+
+    if kind == "trip_analysis":
+        job, trip, inst, twin = _load(ctx, job_id)
+        analysis = compute(ctx, trip, inst, twin)
+        return not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
+    if kind == study_job.studies.KIND:
+        with ctx.sessions() as s:
+            job = s.get(Job, job_id)
+            s.expunge(job)
+        result = study_job.run(ctx, job, worker_id)
+        if hb.lost:
+            return False
+        with session_scope(ctx.sessions) as s:
+            if not mark_done(s, job_id, worker_id, {"result": result}):
+                s.rollback()
+                return False
+        return True
+
+    return twin_jobs.run(ctx, kind, job_id, worker_id, hb)
+
+
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     if not claim(ctx, job_id, worker_id):
         return "skipped"
     from app.jobs import study_job
 
-    job, trip, inst = _load(ctx, job_id)
+    with ctx.sessions() as s:
+        kind = s.get(Job, job_id).kind
     hb = _Heartbeat(ctx, job_id, worker_id)
-    if job.kind == study_job.studies.KIND:
+    if kind == study_job.studies.KIND:
         hb.timeout_s = study_job.TIMEOUT_S
     hb.start()
     t0 = time.perf_counter()
     try:
         try:
-            if job.kind == study_job.studies.KIND:
-                result = study_job.run(ctx, job, worker_id)
-                finished = not hb.lost and _finish(ctx, job_id, worker_id, None, None, None, result)
-            else:
-                analysis = compute(ctx, trip, inst)
-                finished = not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, analysis)
+            finished = _work(ctx, job_id, worker_id, hb, kind)
         except Exception as exc:
             transient = is_transient(exc)
             log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,
                         exc_info=True)
-            error = client_error(exc, transient, "the study" if job.kind == study_job.studies.KIND else "the analysis")
+            error = client_error(exc, transient, "the study" if kind == study_job.studies.KIND else "the analysis")
             if transient:
                 return "retry" if _retry_later(ctx, job_id, worker_id, error) == "queued" else "failed"
             _fail(ctx, job_id, worker_id, error)

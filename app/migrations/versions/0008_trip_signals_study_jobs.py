@@ -4,11 +4,11 @@
 * ``trip_signals``: per trip and commissioning channel (rope tension at the cabin, cabin
   acceleration) the measurement against the estimator's prediction, downsampled, with the error
   over every sample (the paper's Figure 8);
-* ``jobs``: a job need not belong to a trip (``kind`` ``study``: a selection study); ``params``
-  (what to run), ``progress`` (done / total / note while it runs) and ``result`` (what it produced).
+* ``jobs.result``: what a job of no trip produced (``kind`` ``study``: a selection study; 0006 made
+  ``trip_id`` nullable and added ``params`` and ``progress``).
 
 Revision ID: 0008
-Revises: 0005
+Revises: 0006
 Create Date: 2026-12-16 05:00:00
 """
 
@@ -18,7 +18,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision = '0008'
-down_revision = '0005'
+down_revision = '0006'
 branch_labels = None
 depends_on = None
 
@@ -49,19 +49,13 @@ def upgrade() -> None:
         batch_op.create_index(batch_op.f('ix_trip_signals_tenant_id'), ['tenant_id'], unique=False)
         batch_op.create_index(batch_op.f('ix_trip_signals_installation_id'), ['installation_id'], unique=False)
     with op.batch_alter_table('jobs', schema=None) as batch_op:
-        batch_op.alter_column('trip_id', existing_type=sa.Integer(), nullable=True)
-        batch_op.add_column(sa.Column('params', sa.JSON(), nullable=True))
-        batch_op.add_column(sa.Column('progress', sa.JSON(), nullable=True))
         batch_op.add_column(sa.Column('result', sa.JSON(), nullable=True))
 
 
 def downgrade() -> None:
-    op.execute(sa.text("DELETE FROM jobs WHERE trip_id IS NULL"))  # study jobs have no place in 0005's table
+    op.execute(sa.text("DELETE FROM jobs WHERE kind = 'study'"))  # study jobs have no place in 0006's table
     with op.batch_alter_table('jobs', schema=None) as batch_op:
         batch_op.drop_column('result')
-        batch_op.drop_column('progress')
-        batch_op.drop_column('params')
-        batch_op.alter_column('trip_id', existing_type=sa.Integer(), nullable=False)
     with op.batch_alter_table('trip_signals', schema=None) as batch_op:
         batch_op.drop_index(batch_op.f('ix_trip_signals_installation_id'))
         batch_op.drop_index(batch_op.f('ix_trip_signals_tenant_id'))

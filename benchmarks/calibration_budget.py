@@ -78,7 +78,7 @@ def installation(name: str, seed: int, source: str):
 
 
 def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
-            track_flux: bool = False) -> dict:
+            track_flux: bool = True, kept: bool = False) -> dict:
     from liftcore import calibration as cal
     from liftcore import kpi
     from liftcore.analysis import analyse_trip
@@ -96,9 +96,10 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
     width = 0.25 if hi - lo > 5 else 0.1
     edges = kpi.height_bins(lo, hi, width)
     base = {"estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"}, "bin_edges": edges.tolist()}
-    configs = {"before": {**base, "preset": name}, "after": twin.installation_config(**base)}
+    labels = ("before", "after", "after_level_kept") if kept else ("before", "after")
     loads = np.linspace(0.0, rated, n_trips)
-    devs = {k: [] for k in configs}
+    devs = {k: [] for k in labels}
+    load_err = []
     w = _twin.speed_reference(model, lo, hi, 1000.0)
     for k, load in enumerate(loads):
         trip_real = real.with_overrides({"motor": {"flux_linkage": real.motor.flux_linkage * (1 - 1e-3 * temps[k])}})
@@ -108,28 +109,35 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
             log = type(log)(log.meta.model_copy(update={"load_kg": float(load) * (1 + load_errors[k]), "extra": {
                 **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE,
                 cal.LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
-        for label, cfg in configs.items():
-            trip, tw = log, twin
-            if label == "after" and track_flux:  # the magnet's temperature from this trip's back-EMF
-                tw = cal.trip_twin(log, twin)[0]
-                cfg = tw.installation_config(**base)
-            if label == "after" and load_from_holding:  # design 1: the holding torque alone sets the load
-                bare = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
-                trip = cal.with_estimated_load(log, cal.estimate_load(tw.corrected(bare), tw))
-            elif label == "after" and cal.load_needs_estimate(log):  # the holding torque's estimate
-                trip = cal.with_estimated_load(log, cal.estimate_load(tw.corrected(log), tw))
-            up = analyse_trip(trip, cfg).directions["up"]
-            devs[label].append(up.deviation)
-    out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"]}
+        # before: the preset, the load as logged, the deviation as it is (the service before issue 11)
+        devs["before"].append(analyse_trip(log, {**base, "preset": name, "load_level": "keep"}).directions["up"].deviation)
+        # after: the calibrated twin with this trip's flux linkage and load estimate, the load level out
+        if load_from_holding:  # the holding torque alone sets the load (the device's reading ignored)
+            log = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
+        trip, tw, info = cal.prepare_service_trip(log, twin, track_flux=track_flux)
+        if "load_estimate" in info:
+            load_err.append(info["load_estimate"]["value"] - float(load))
+        cfg = tw.installation_config(**base)
+        devs["after"].append(analyse_trip(trip, {**cfg, "load_level": "project"}).directions["up"].deviation)
+        if kept:  # the old design: the load estimate's error left in the level
+            devs["after_level_kept"].append(analyse_trip(trip, {**cfg, "load_level": "keep"}).directions["up"].deviation)
+    out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"],
+           "load_error_kg": {"rms": float(np.sqrt(np.mean(np.square(load_err)))) if load_err else None,
+                             "max": float(np.max(np.abs(load_err))) if load_err else None}}
     for label, rows in devs.items():
-        D = np.array(rows)
-        full = np.all(np.isfinite(D), axis=0)
-        F = D[:, full]
-        shape = F - F.mean(axis=1, keepdims=True)  # each trip's own level removed
-        out[label] = {"spread_N": float(np.median(np.std(F, axis=0, ddof=1))),
-                      "offset_N": float(np.sqrt(np.mean(np.mean(F, axis=0) ** 2))),
-                      "shape_spread_N": float(np.median(np.std(shape, axis=0, ddof=1)))}
+        out[label] = spread_and_offset(np.array(rows))
     return out
+
+
+def spread_and_offset(D: np.ndarray) -> dict:
+    """Per-bin deviation over trips (rows): median over bins of the trip-to-trip std, RMS over bins of
+    the mean, and the std after removing each trip's mean (the shape)."""
+    full = np.all(np.isfinite(D), axis=0)
+    F = D[:, full]
+    shape = F - F.mean(axis=1, keepdims=True)  # each trip's own level removed
+    return {"spread_N": float(np.median(np.std(F, axis=0, ddof=1))),
+            "offset_N": float(np.sqrt(np.mean(np.mean(F, axis=0) ** 2))),
+            "shape_spread_N": float(np.median(np.std(shape, axis=0, ddof=1)))}
 
 
 def main(argv=None) -> int:
@@ -142,25 +150,43 @@ def main(argv=None) -> int:
     parser.add_argument("--load-from-holding", action="store_true",
                         help="after calibration, every trip's load from its holding torque alone (the "
                              "known or reported load ignored): the holding-torque reference of design 1")
-    parser.add_argument("--track-flux", action="store_true",
-                        help="after calibration, each trip's flux linkage from its own back-EMF "
-                             "(liftcore.calibration.trip_twin)")
+    parser.add_argument("--no-track-flux", action="store_true",
+                        help="after calibration, keep the commissioning flux linkage (do not follow the "
+                             "magnet's temperature from each trip's back-EMF, liftcore.calibration.trip_twin)")
+    parser.add_argument("--kept", action="store_true",
+                        help="also show 'after' with the load level kept in the deviation (the design "
+                             "before liftcore.analysis took it out)")
+    parser.add_argument("--seeds", help="several drawn lifts (comma-separated; overrides --seed)")
     args = parser.parse_args(argv)
     rows = []
-    print(f"{args.preset}, drawn lift seed {args.seed}, {args.trips} up trips, loads 0..rated"
-          + (", after calibration every load from the holding torque" if args.load_from_holding else "")
-          + (", flux linkage tracked per trip" if args.track_flux else ""))
-    print(f"{'source':34s} {'before: spread / offset':>26s} {'after: spread / offset':>26s} "
-          f"{'shape spread b/a':>18s}  verdict")
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [args.seed]
+    print(f"{args.preset}, drawn lift seed(s) {', '.join(map(str, seeds))}, {args.trips} up trips, loads 0..rated; "
+          "before: preset, deviation as it is; after: calibrated from two commissioning round trips"
+          + ("" if args.no_track_flux else ", flux linkage from each trip's back-EMF")
+          + (", every load from the holding torque alone" if args.load_from_holding else
+             ", a device's load combined with the holding torque")
+          + ", the load level taken out (liftcore.analysis, step 4)")
+    print("per-bin deviation: trip-to-trip spread / mean offset (N)")
+    head = f"{'source':34s} {'seed':>4s} {'before':>17s} {'after':>17s}"
+    if args.kept:
+        head += f" {'after, level kept':>19s}"
+    print(head + f" {'load err rms':>12s}  verdict")
     for source in args.sources.split(","):
-        r = measure(args.preset, args.seed, source, args.trips, args.load_from_holding, args.track_flux)
-        rows.append(r)
-        b, a = r["before"], r["after"]
-        print(f"{source:34s} {b['spread_N']:11.2f} N / {b['offset_N']:6.2f} N {a['spread_N']:11.2f} N / "
-              f"{a['offset_N']:6.2f} N {b['shape_spread_N']:7.2f} /{a['shape_spread_N']:6.2f} N  {'activated' if r['verdict']['activate'] else 'NOT: ' + '; '.join(r['verdict']['reasons'])}",
-              flush=True)
+        for seed in seeds:
+            r = measure(args.preset, seed, source, args.trips, args.load_from_holding, not args.no_track_flux,
+                        args.kept)
+            r["seed"] = seed
+            rows.append(r)
+            line = f"{source:34s} {seed:4d}"
+            for label in ("before", "after") + (("after_level_kept",) if args.kept else ()):
+                x = r[label]
+                line += f" {x['spread_N']:7.2f} / {x['offset_N']:6.2f}"
+            le = r["load_error_kg"]["rms"]
+            line += f" {'' if le is None else f'{le:9.2f} kg':>12s}"
+            print(line + "  " + ("activated" if r["verdict"]["activate"] else "NOT: " + "; ".join(r["verdict"]["reasons"])),
+                  flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps({"preset": args.preset, "seed": args.seed, "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"preset": args.preset, "seeds": seeds, "rows": rows}, indent=2))
     return 0
 
 

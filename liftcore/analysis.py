@@ -9,9 +9,27 @@
 3. bin the smoothed friction against the smoothed cabin height per direction: estimated, twin-predicted and,
    on commissioning trips, measured (rope tension minus inertia and weight); the deviation
    estimated - twin is the KPI (:mod:`liftcore.kpi`);
-4. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.kpi.map_to_rail`),
+4. when the trip's load is not known exactly (a load-weighing device's reading, an estimate, or
+   none), take the trip's *load level* out of each direction's deviation (:func:`load_level`);
+5. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.kpi.map_to_rail`),
    group the bins over the alarm threshold into defects and size each by fitting the twin's own
    response to a joint misalignment there (:mod:`liftcore.defects`).
+
+Why step 4. The cabin's balance ``F_fric = (m_c + L)(g + a) - T_rope`` makes the estimated friction
+follow any error dL of the load the estimator is given as ``dL (g + a(t))``: a known function of the
+trip, up to one number per trip. On the mid-rise lift a +-2 % weighing device is +-20 kg, up to 200 N
+against about 108 N of friction, and it changes from trip to trip; the holding torque before the
+ride does not pin it either on a real lift, because the car may be held partly by the shoes' static
+friction (indeterminate within +- the sliding friction of both bodies, about 8 kg there). Within one
+trip in one direction nothing else tells dL from a uniform change of the friction, so the per-bin
+KPI is made insensitive to it: per direction, the component of the deviation along the binned
+``g + a`` is estimated by least squares (an augmented load state with a flat prior: a prior as
+wide as the device's tolerance would keep less than 0.1 N of it, see :func:`load_level`) and
+removed, and the estimated friction is reported as if the trip's load were corrected by it. What
+remains is the deviation's *shape*: a joint, a segment whose mu changed relative to the others;
+the removed level is kept in ``meta["load_level"]`` per direction (kg and N). A uniform friction
+change is not lost: it changes sign with the travel direction and a load error does not, so it is
+the mean over trips of (up level - down level) / 2, which the per-trip levels keep.
 
 Steps 3-4 (:func:`analyse_friction`) take any cabin-friction series: the estimator's, or a trip's
 true friction when the mapping is checked on its own.
@@ -79,8 +97,10 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
     ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`);
     optionally ``mu`` (rail -> mu_eq per segment, bottom first: a calibrated twin's tables,
-    ``liftcore.calibration.Twin.installation_config``) and ``channel_gains`` (channel -> gain applied
-    to the log first: the calibrated voltage scale).
+    ``liftcore.calibration.Twin.installation_config``), ``channel_gains`` (channel -> gain applied
+    to the log first: the calibrated voltage scale) and ``load_level`` (``auto``, the default: take
+    the load level out when the trip's load is not exactly known, :func:`load_uncertain`;
+    ``project``: always; ``keep``: never).
     """
     if installation_config.get("channel_gains"):
         from liftcore.calibration import apply_channel_gains
@@ -109,9 +129,49 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
             "twin": _twin_label(installation_config.get("twin_fmu")),
             "smoothed": True, "tuning_key": tuned.key, "tuning_epsilon": tuned.epsilon,
             "tuning_unknown_input_q": dict(tuned.unknown_input_q)}
+    mode = installation_config.get("load_level") or "auto"
+    if mode not in LOAD_LEVEL_MODES:
+        raise ModelError(f"load_level must be one of {', '.join(LOAD_LEVEL_MODES)}, not {mode!r}")
+    project = mode == "project" or (mode == "auto" and load_uncertain(log))
+    sensitivity = load_sensitivity(twin_result) if project else None
     return analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result,
                             np.asarray(installation_config["bin_edges"], float), measured=measured,
-                            threshold_n=defect_threshold(installation_config), meta=meta)
+                            threshold_n=defect_threshold(installation_config), meta=meta,
+                            load_sensitivity=sensitivity)
+
+
+LOAD_LEVEL_MODES = ("auto", "project", "keep")
+
+
+def load_uncertain(log: TripLog) -> bool:
+    """The trip's load is not known exactly: missing, read from a load-weighing device, or an
+    estimate (``liftcore.calibration.with_estimated_load``). Commissioning test weights are known."""
+    from liftcore.calibration import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY
+    extra = log.meta.extra or {}
+    return (log.meta.load_kg is None or extra.get(LOAD_SOURCE_KEY) == LOAD_SOURCE_DEVICE
+            or "load_estimate" in extra)
+
+
+def load_sensitivity(twin_result: TwinResult) -> np.ndarray:
+    """Per sample, the estimated cabin friction's response to 1 kg more load than the estimator was
+    given: ``g + a_cabin`` (N/kg; the twin's cabin acceleration, which the trip's follows)."""
+    from liftcore.physics.params import G
+    return G + np.asarray(twin_result.outputs["a_cabin"], float)
+
+
+def load_level(deviation, sensitivity) -> float:
+    """The load error (kg) whose ``dL x sensitivity`` best explains one direction's deviation (least
+    squares over the travelled bins, each bin weighted alike as the KPI weights them).
+
+    Why no prior on dL: with a prior of std ``s_L`` (kg) and a per-bin scatter ``s_d`` (N) the
+    estimate is ``sum(s d) / (sum(s^2) + s_d^2 / s_L^2)``; ``sum(s^2)`` is about 100 N^2/kg^2 per bin
+    (``g`` squared) times tens to hundreds of bins, while ``s_d^2 / s_L^2`` is below 1 for any load
+    known no better than to 1 kg: the prior would keep less than 1 % of the level."""
+    d = np.asarray(deviation, float)
+    s = np.asarray(sensitivity, float)
+    ok = np.isfinite(d) & np.isfinite(s)
+    den = float(s[ok] @ s[ok])
+    return float(s[ok] @ d[ok]) / den if den > 0 else 0.0
 
 
 DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold
@@ -124,13 +184,15 @@ def defect_threshold(installation_config: Mapping[str, Any]) -> float:
 
 def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=None,
                      threshold_n: float = DEFAULT_DEFECT_THRESHOLD_N, fit: bool = True,
-                     meta: Mapping[str, Any] | None = None) -> kpi.TripAnalysis:
+                     meta: Mapping[str, Any] | None = None, load_sensitivity=None) -> kpi.TripAnalysis:
     """Car-height profiles, the rail-height deviation and the trip's defects from a cabin-friction
     series ``f_cabin`` (per sample, the twin's sign convention) and the healthy twin's run.
 
     ``z``/``v`` are the per-sample cabin height and velocity the friction is binned with. A rail bin
     whose |deviation| exceeds ``threshold_n`` is part of a defect; with ``fit`` each defect is sized
-    by the twin's response (:func:`liftcore.defects.fit_defects`).
+    by the twin's response (:func:`liftcore.defects.fit_defects`). With ``load_sensitivity`` (per
+    sample, :func:`load_sensitivity`) each direction's load level is taken out first (module
+    docstring, step 4): its estimated profile becomes ``estimated - dL x binned sensitivity``.
     """
     params = twin_result.params
     offsets = _defects.cabin_shoe_offsets(params)
@@ -140,12 +202,21 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     a = kpi.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta)
     masks = kpi.direction_masks(np.asarray(v, float))
     out = {}
+    levels = {}
     for name, p in a.directions.items():
+        if load_sensitivity is not None:
+            s_bins, _ = kpi.binned_mean(z, load_sensitivity, edges, masks[name])
+            dl = load_level(p.deviation, s_bins)
+            est = p.estimated - dl * s_bins
+            p = dataclasses.replace(p, estimated=est, kpis=kpi.scalar_kpis(edges, p.count, est, p.twin, p.measured))
+            levels[name] = {"kg": dl, "N": dl * float(np.nanmean(s_bins))}
         rail, found = kpi.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
         if fit and found:
             found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
                                          car_edges=edges, car_deviation=p.deviation, layout=layout)
         out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
+    if load_sensitivity is not None:
+        a.meta["load_level"] = levels
     return kpi.TripAnalysis(a.bin_edges, out, a.meta)
 
 

@@ -1282,3 +1282,24 @@ def trip_twin(log: TripLog, twin: Twin) -> tuple[Twin, dict[str, float]]:
     overrides.setdefault("motor", {})["flux_linkage"] = mo.flux_linkage * ratio
     return (dataclasses.replace(twin, overrides=overrides),
             {"flux_ratio": ratio, "cruise_samples": int(cruise.sum())})
+
+
+def prepare_service_trip(log: TripLog, twin: Twin, *, track_flux: bool = True) -> tuple[TripLog, Twin, dict[str, Any]]:
+    """A service trip and the twin to analyse it against, with what changes from trip to trip that a
+    commissioning calibration cannot know: the magnet's temperature (the flux linkage from this
+    trip's back-EMF, :func:`trip_twin`) and, when the load is missing or from the weighing device,
+    the load (:func:`estimate_load`, on the trip's twin, stored in ``extra.load_estimate``).
+
+    The load estimate is still uncertain by the static friction holding the car (kg, not grams), so
+    ``liftcore.analysis.analyse_trip`` then takes the trip's load level out of the deviation (its
+    module docstring, step 4): the load is needed for the twin's normal forces and the inertia, not
+    for the KPI's level. Returns (log, twin, info) with the flux ratio and the load estimate."""
+    info: dict[str, Any] = {}
+    tw = twin
+    if track_flux and all(log.has(ch) for ch in ("v_q", "i_q", "phi")):
+        tw, info["flux"] = trip_twin(log, twin)
+    if load_needs_estimate(log):
+        est = estimate_load(tw.corrected(log), tw)
+        log = with_estimated_load(log, est)
+        info["load_estimate"] = est.to_dict()
+    return log, tw, info

@@ -122,10 +122,20 @@ class InstallationUpdate(Strict):
     bins: BinConfig | None = None
 
 
+class LearningStatus(BaseModel):
+    """Whether an installation's alarms rest on a learned baseline yet (``liftcore.baseline``)."""
+
+    learning: bool = Field(description="still learning its deviation baseline: alarms cannot fire where a bin "
+                                       "has not learned (always false under the absolute rule, which learns nothing)")
+    trips_learned: int = Field(description="trips folded into the baseline, the fewer of the two directions")
+    trips_needed: int = Field(description="trips per direction a bin learns from before it can alarm (learn_trips)")
+
+
 class InstallationPublic(InstallationBase):
     model_config = ConfigDict(extra="forbid", from_attributes=True)
     id: int
     bins: BinConfig
+    baseline: LearningStatus
     created_at: dt.datetime
     updated_at: dt.datetime
 

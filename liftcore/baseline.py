@@ -124,8 +124,8 @@ class Baseline:
             return (d - self.expected(load_fraction)) / self.spread
 
     def to_dict(self) -> dict[str, Any]:
-        def clean(a):
-            return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, dtype=float)]
+        def clean(a):  # JSON has no NaN: None (tolist, then a comparison per element: x != x is NaN)
+            return [None if x != x or x in (np.inf, -np.inf) else x for x in np.asarray(a, dtype=float).tolist()]
 
         return {"edges": clean(self.edges), "centre": clean(self.centre), "slope": clean(self.slope),
                 "cusum_pos": clean(self.cusum_pos), "cusum_neg": clean(self.cusum_neg),
@@ -137,10 +137,10 @@ class Baseline:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Baseline":
         def arr(a):
-            return np.array([np.nan if x is None else x for x in a], dtype=float)
+            return np.array(a, dtype=float)  # None -> NaN
 
         n = len(d["edges"]) - 1
-        history = np.array([arr(h) for h in d.get("history", [])], dtype=float).reshape(-1, n)
+        history = np.array(d.get("history") or [], dtype=float).reshape(-1, n)
         slope = arr(d["slope"]) if "slope" in d else np.zeros(n)
         hl = arr(d["history_load"]) if "history_load" in d else np.full(len(history), 0.5)
         cp = np.nan_to_num(arr(d["cusum_pos"])) if "cusum_pos" in d else np.zeros(n)

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Cursor, Id, Limit
 from app.api.deps import Admin, Reader, SessionDep
-from app.services import audit, installations
+from app.services import audit, baselines, installations
 
 router = APIRouter(tags=["installations"])
 
@@ -31,7 +31,8 @@ def create_installation(body: schemas.InstallationCreate, s: SessionDep, who: Ad
 def list_installations(s: SessionDep, who: Reader, limit: Limit = 100, cursor: Cursor = None):
     """List the tenant's installations, paginated."""
     rows, nxt = installations.list_(s, who, limit, cursor)
-    return schemas.InstallationList(items=[_inst(i) for i in rows], next_cursor=nxt)
+    status = baselines.learning_status(s, rows)
+    return schemas.InstallationList(items=[installations.to_public(i, status[i.id]) for i in rows], next_cursor=nxt)
 
 
 @router.get("/installations/{installation_id}", response_model=schemas.InstallationPublic)

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Cursor, Id, Instant, Limit
 from app.api.deps import SessionDep, Viewer
-from app.services import history, installations
+from app.services import baselines, history, installations
 
 router = APIRouter(tags=["kpis"])
 
@@ -35,8 +35,9 @@ def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: Instant | 
 def fleet(s: SessionDep, who: Viewer):
     """Every installation ranked by rail condition, worst first, with its latest KPIs and open alarms."""
     entries = history.fleet(s, who)
+    status = baselines.learning_status(s, [e["installation"] for e in entries])
     return schemas.Fleet(items=[schemas.FleetEntry(
-        installation=installations.to_public(e["installation"]), condition=e["condition"],
+        installation=installations.to_public(e["installation"], status[e["installation"].id]), condition=e["condition"],
         latest=[schemas.KpiPublic.model_validate(k) for k in e["latest"]],
         open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e["open_alarms"]]) for e in entries])
 

@@ -37,14 +37,19 @@ CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only
 ACTIVE = ("open", "acknowledged")
 
 
-def cabin_geometry(inst: Installation) -> tuple[tuple[float, float], kpi.RailLayout]:
-    """The cabin's shoe-level offsets and rail joints of an installation's parameters."""
+def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[tuple[float, float], kpi.RailLayout]:
+    """The cabin's shoe-level offsets and rail joints of an installation's parameters (kept for the
+    trip job in ``session``'s trip cache when given)."""
     from liftcore.physics.params import preset
 
-    params = preset(inst.preset).with_overrides(inst.overrides or {})
-    s = params.cabin.shoe_half_spacing
-    g = params.cabin_rails
-    return (-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    cache = baselines.trip_cache(session) if session is not None else {}
+    key = ("geometry", inst.id)
+    if key not in cache:
+        params = preset(inst.preset).with_overrides(inst.overrides or {})
+        s = params.cabin.shoe_half_spacing
+        g = params.cabin_rails
+        cache[key] = ((-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))
+    return cache[key]
 
 
 @dataclasses.dataclass
@@ -58,18 +63,21 @@ class Firing:
 
 
 def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit: int):
-    rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
-                                 Trip.load_kg)
-                          .join(Trip, Trip.id == TripProfile.trip_id)
-                          .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                 TripProfile.height_basis == basis)
-                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
+    if basis == "car":  # read once per trip job: the baseline update needs this trip's row too
+        rows = baselines.recent_car_profiles(s, inst, direction, limit)
+    else:
+        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges,
+                                     TripProfile.defects, Trip.load_kg)
+                              .join(Trip, Trip.id == TripProfile.trip_id)
+                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                                     TripProfile.height_basis == basis)
+                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
     if not rows:
         return [], None, None
     edges = np.asarray(rows[0].bin_edges, dtype=float)
     # Profiles computed on other bins (the installation's bins were changed) cannot be compared.
     rows = [r for r in reversed(rows) if len(r.bin_edges) == edges.size]
-    d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows], dtype=float)
+    d = np.array([r.deviation for r in rows], dtype=float)  # None (a bin not travelled) -> NaN
     return rows, edges, d
 
 
@@ -96,7 +104,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         base = baselines.load(s, inst, direction, edges)
         if not base.learned.any():
             return []  # still learning: nothing to compare with
-        rated = baselines.rated_load(inst)
+        rated = baselines.rated_load(inst, s)
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
         stat = base.standardize(d, x)
         level = config.z_threshold
@@ -122,7 +130,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         fired_change = np.abs(change[firing])
         threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else config.spread_floor_n,
                         config.spread_floor_n)
-        offsets, _ = cabin_geometry(inst)
+        offsets, _ = cabin_geometry(inst, s)
         _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), offsets, layout, direction, threshold)
         out = []
         rail_rows, _, _ = _profiles(s, inst, direction, "rail", config.n)
@@ -229,7 +237,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     """Raise or update one alarm per rail defect of the installation after trip ``trip_id``; in
     baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
-    offsets, layout = cabin_geometry(inst)
+    offsets, layout = cabin_geometry(inst, s)
     per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
     merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
@@ -290,14 +298,15 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
     """Every one of the last n trips of each direction the alarm covers is within the rule's level at
     the car heights whose shoe levels see the alarm's rail heights (a repaired joint): the change is gone."""
     config = schemas.AlarmConfig(**cfg)
-    offsets, _ = cabin_geometry(inst)
+    offsets, _ = cabin_geometry(inst, s)
     directions = kpi.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
         rows, edges, d = _profiles(s, inst, direction, "car", config.n)
         if len(rows) < config.n:
             return False
         base = baselines.load(s, inst, direction, edges)
-        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg) for r in rows])
+        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, baselines.rated_load(inst, s))
+                      for r in rows])
         centres = kpi.bin_centres(edges)
         seen = np.zeros(edges.size - 1, dtype=bool)
         for off in offsets:

@@ -17,14 +17,34 @@ from liftcore import baseline as lb
 from liftcore import kpi
 
 
+#: ``Session.info`` key of what one trip's alarm evaluation and baseline update share (see
+#: :func:`trip_cache`): the decoded baselines, the recent car profiles, the installation's geometry
+TRIP_CACHE = "liftmon_trip"
+
+
+def trip_cache(s: Session) -> dict:
+    """What the alarm rules and the baseline update of one trip job read: each is read and decoded
+    once per trip (a trip job's share of the cost is its SQL statements and JSON decoding, not the
+    arithmetic), and forgotten when the update is done (:func:`forget`)."""
+    return s.info.setdefault(TRIP_CACHE, {})
+
+
+def forget(s: Session) -> None:
+    s.info.pop(TRIP_CACHE, None)
+
+
 def rule_of(inst: Installation) -> lb.BaselineRule:
     return schemas.AlarmConfig(**inst.alarm_config).baseline_rule()
 
 
-def rated_load(inst: Installation) -> float:
+def rated_load(inst: Installation, s: Session | None = None) -> float:
     from liftcore.physics.params import preset
 
-    return float(preset(inst.preset).with_overrides(inst.overrides or {}).motion.rated_load)
+    cache = trip_cache(s) if s is not None else {}
+    key = ("rated", inst.id)
+    if key not in cache:
+        cache[key] = float(preset(inst.preset).with_overrides(inst.overrides or {}).motion.rated_load)
+    return cache[key]
 
 
 def load_fraction(inst: Installation, load_kg: float | None, rated: float | None = None) -> float | None:
@@ -40,18 +60,20 @@ def _row(s: Session, inst: Installation, direction: str) -> DeviationBaseline | 
 
 
 def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[DeviationBaseline | None, lb.Baseline]:
-    # The alarm rules and the update read the same baseline in one transaction: read and decode it once.
-    cache = s.info.setdefault("liftmon_baselines", {})
-    key = (inst.id, direction)
-    if key in cache:
-        row, b = cache[key]
-    else:
-        row = _row(s, inst, direction)
-        b = lb.Baseline.from_dict(row.state) if row is not None else None
-        cache[key] = (row, b)
+    # The alarm rules and the update read the same baselines in one transaction: both directions in
+    # one statement, each decoded once.
+    cache = trip_cache(s)
+    key = ("baseline", inst.id, direction)
+    if key not in cache:
+        found = {row.direction: row for row in
+                 s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))}
+        for d in kpi.DIRECTIONS:
+            row = found.get(d)
+            cache[("baseline", inst.id, d)] = (row, lb.Baseline.from_dict(row.state) if row is not None else None)
+    row, b = cache[key]
     edges = np.asarray(edges, dtype=float)
-    if b is not None and b.edges.shape == edges.shape and np.allclose(b.edges, edges):
-        return row, b
+    if b is not None and b.edges.shape == edges.shape and np.array_equal(b.edges, edges):
+        return row, b  # bins are stored as given, so the same installation bins compare equal
     return row, lb.empty(edges)
 
 
@@ -62,7 +84,52 @@ def load(s: Session, inst: Installation, direction: str, edges) -> lb.Baseline:
 
 
 def _deviation(values) -> np.ndarray:
-    return np.array([np.nan if x is None else x for x in values], dtype=float)
+    return np.array(values, dtype=float)  # None -> NaN
+
+
+def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: int) -> list:
+    """The last ``limit`` car-height profiles of one direction, newest first (trip_id, deviation,
+    bin_edges, defects, load_kg, started_at), read once per trip job."""
+    cache = trip_cache(s)
+    key = ("recent", inst.id, direction, limit)
+    if key not in cache:
+        cache[key] = list(s.execute(
+            select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects, Trip.load_kg,
+                   TripProfile.started_at)
+            .join(Trip, Trip.id == TripProfile.trip_id)
+            .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                   TripProfile.height_basis == "car")
+            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
+    return cache[key]
+
+
+def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tuple]:
+    """(direction, bin_edges, deviation, load_kg) of the trip's car profiles: from the recent
+    profiles the alarm rules read when those tell (the trip is among them, or it is newer than the
+    oldest of them and so would be), else from the database."""
+    cache = trip_cache(s)
+    out = []
+    for direction in kpi.DIRECTIONS:
+        read = [(key[3], rows) for key, rows in cache.items()
+                if key[:3] == ("recent", inst.id, direction)]
+        if not read:
+            break
+        limit, rows = max(read, key=lambda kr: kr[0])
+        mine = [r for r in rows if r.trip_id == trip_id]
+        if mine:
+            out.append((direction, mine[0].bin_edges, mine[0].deviation, mine[0].load_kg))
+            continue
+        if len(rows) < limit:
+            continue  # every profile of this direction was read: the trip has none
+        trip = s.get(Trip, trip_id)  # in the identity map during a trip job
+        if trip is None or trip.started_at <= rows[-1].started_at:
+            break
+    else:
+        return out
+    return [tuple(r) for r in s.execute(
+        select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
+        .join(Trip, Trip.id == TripProfile.trip_id)
+        .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car"))]
 
 
 def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips: int,
@@ -71,31 +138,30 @@ def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips
         row = DeviationBaseline(tenant_id=inst.tenant_id, installation_id=inst.id, direction=direction)
         s.add(row)
     row.state, row.trips, row.last_trip_id, row.updated_at = b.to_dict(), trips, trip_id, utcnow()
-    s.info.setdefault("liftmon_baselines", {})[(inst.id, direction)] = (row, b)
+    trip_cache(s)[("baseline", inst.id, direction)] = (row, b)
 
 
 def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
     """Fold the trip's car-height deviation into each direction's baseline."""
     rule = rule_of(inst)
-    with s.no_autoflush:  # two reads, one write per direction: nothing to flush in between
-        x = load_fraction(inst, s.scalar(select(Trip.load_kg).where(Trip.id == trip_id)))
-        rows = list(s.execute(select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation)
-                              .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car")))
-        for direction, edges, deviation in rows:
+    with s.no_autoflush:  # reads, then one write per direction: nothing to flush in between
+        rows = _trip_car_profiles(s, inst, trip_id)
+        for direction, edges, deviation, load_kg in rows:
+            x = load_fraction(inst, load_kg, rated_load(inst, s))
             current, b = _load_row(s, inst, direction, edges)
             if current is not None and current.last_trip_id == trip_id:
                 continue  # the same trip analysed again (a retried job): learned once
             trips = (current.trips if current is not None and b.count.any() else 0) + 1
             _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id, current)
     s.flush()
-    s.info.pop("liftmon_baselines", None)  # the cache serves one trip's evaluation and update only
+    forget(s)  # the cache serves one trip's evaluation and update only
 
 
 def reset(s: Session, who: Principal, installation_id: int) -> Installation:
     """Forget the baselines: the installation learns again from its next trips."""
     inst = installations.get(s, who, installation_id)
     s.execute(delete(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))
-    s.info.pop("liftmon_baselines", None)
+    forget(s)
     return inst
 
 
@@ -128,6 +194,28 @@ def learning(s: Session, inst: Installation) -> bool:
     """Whether the installation is still learning (no baseline yet, or a travelled bin not learned)."""
     states = list(s.scalars(select(DeviationBaseline.state).where(DeviationBaseline.installation_id == inst.id)))
     return not states or any(st.get("learning", True) for st in states)
+
+
+def learning_status(s: Session, insts) -> dict[int, schemas.LearningStatus]:
+    """Each installation's learning status, from one statement for all of them (only each stored
+    baseline's ``learning`` flag and trip count are read, not its state arrays)."""
+    insts = list(insts)
+    per: dict[int, dict[str, tuple[bool, int]]] = {i.id: {} for i in insts}
+    if insts:
+        flag = DeviationBaseline.state["learning"].as_boolean()
+        for iid, direction, learning_, trips in s.execute(
+                select(DeviationBaseline.installation_id, DeviationBaseline.direction, flag, DeviationBaseline.trips)
+                .where(DeviationBaseline.installation_id.in_(list(per)))):
+            per[iid][direction] = (bool(learning_) if learning_ is not None else True, int(trips or 0))
+    out = {}
+    for inst in insts:
+        rule = rule_of(inst)
+        rows = per[inst.id]
+        learned = min((rows.get(d, (True, 0))[1] for d in kpi.DIRECTIONS), default=0)
+        still = inst.alarm_config.get("mode", "baseline") == "baseline" and (
+            not rows or any(flag_ for flag_, _ in rows.values()))
+        out[inst.id] = schemas.LearningStatus(learning=still, trips_learned=learned, trips_needed=rule.learn_trips)
+    return out
 
 
 def show(s: Session, who: Principal, installation_id: int) -> schemas.BaselinePublic:

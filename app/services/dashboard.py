@@ -42,6 +42,7 @@ class FleetRow:
     last_trip_at: dt.datetime | None = None
     alarms: list[Alarm] | None = None
     spark: list[float] | None = None
+    baseline: Any = None  # app.schemas.LearningStatus: whether its alarms rest on a learned baseline yet
 
 
 def _latest_kpi(direction: str):
@@ -120,11 +121,17 @@ def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: s
 
 
 def _decorate(s: Session, who: Principal, rows: list[FleetRow]) -> None:
-    """Open alarms, last trip time and the recent max-|deviation| trend of the page's installations."""
+    """Open alarms, last trip time, the recent max-|deviation| trend and the learning status of the
+    page's installations."""
+    from app.services import baselines
+
     ids = [r.id for r in rows]
     if not ids:
         return
     by_id = {r.id: r for r in rows}
+    configs = list(s.execute(select(Installation.id, Installation.alarm_config).where(Installation.id.in_(ids))))
+    for iid, status in baselines.learning_status(s, configs).items():
+        by_id[iid].baseline = status
     for r in rows:
         r.alarms, r.spark = [], []
     for a in s.scalars(select(Alarm).where(Alarm.tenant_id == who.tenant_id, Alarm.installation_id.in_(ids),

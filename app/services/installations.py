@@ -37,12 +37,19 @@ def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas
                              width_m=DEFAULT_BIN_WIDTH.get(preset, 0.1))
 
 
-def to_public(inst: Installation) -> schemas.InstallationPublic:
+def to_public(inst: Installation, status: schemas.LearningStatus | None = None) -> schemas.InstallationPublic:
+    """The installation as the API shows it; ``status`` (its baseline's learning status) is read
+    from the installation's session when not given (lists pass it, read for all at once)."""
+    if status is None:
+        from sqlalchemy.orm import object_session
+
+        from app.services import baselines
+        status = baselines.learning_status(object_session(inst), [inst])[inst.id]
     return schemas.InstallationPublic(
         id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
         twin_version=inst.twin_version, estimator=schemas.EstimatorConfig(**inst.estimator),
         alarms=schemas.AlarmConfig(**inst.alarm_config), bins=schemas.BinConfig(**inst.bins),
-        created_at=inst.created_at, updated_at=inst.updated_at)
+        baseline=status, created_at=inst.created_at, updated_at=inst.updated_at)
 
 
 def analysis_config(inst: Installation) -> dict[str, Any]:

@@ -28,7 +28,7 @@ from app import schemas
 from app.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.models import Alarm, Installation
 from app.services import alarms as alarm_service
-from app.services import dashboard, installations, trips
+from app.services import baselines, dashboard, installations, trips
 from app.web import figures
 from app.web.session import (
     LoginRequired,
@@ -309,6 +309,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         act = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.tenant_id == ws.principal.tenant_id)
                              .order_by((Alarm.status == "resolved"), Alarm.raised_at.desc(), Alarm.id.desc()).limit(50)))
         recent = dashboard.recent_trips(s, inst.id)
+        learning = baselines.learning_status(s, [inst])[inst.id]
     joints = _joints(inst)
     thr = float(inst.alarm_config.get("threshold_n") or 0) or None
     figs = {}
@@ -317,7 +318,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
     if maps:
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
     return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
-            "recent": recent, "joints": joints,
+            "recent": recent, "joints": joints, "learning": learning,
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
 
 

@@ -206,3 +206,42 @@ def test_pages_answer_errors_in_words(client, keys):
     assert r.status_code == 422 and "alarm filter must be one of" in r.text
     r = client.get("/?cursor=bm90LWEtY3Vyc29y")
     assert r.status_code == 422 and "cursor" in r.text
+
+
+def test_learning_is_said_by_the_api_and_the_pages(client, keys, sessions):
+    from app.models import DeviationBaseline
+    from liftcore import baseline as lb
+
+    learned = client.post("/api/v1/installations", json={"name": "learns", "preset": "test-bench"},
+                          headers=keys["a_admin"]).json()
+    absolute = client.post("/api/v1/installations", json={"name": "absolute", "preset": "test-bench",
+                                                           "alarms": {"mode": "absolute"}}, headers=keys["a_admin"]).json()
+    assert learned["baseline"] == {"learning": True, "trips_learned": 0, "trips_needed": 10}
+    assert absolute["baseline"]["learning"] is False  # the absolute rule learns nothing
+    edges = [0.0, 0.5, 1.0]
+    rule = lb.BaselineRule()
+    done = lb.learn([[1.0, 2.0]] * 10, edges, rule)  # every bin learned from 10 trips
+    half = lb.learn([[1.0, 2.0]] * 7, edges, rule)  # 7 of 10: still learning
+    assert not done.learning and half.learning
+    with session_scope(sessions) as s:
+        tenant_id = s.get(Installation, learned["id"]).tenant_id
+        for direction, b, n in (("up", done, 10), ("down", half, 7)):
+            s.add(DeviationBaseline(tenant_id=tenant_id, installation_id=learned["id"], direction=direction, trips=n,
+                                    state=b.to_dict()))
+    seen = client.get(f"/api/v1/installations/{learned['id']}", headers=keys["a_viewer"]).json()["baseline"]
+    assert seen == {"learning": True, "trips_learned": 7, "trips_needed": 10}
+    listed = {i["id"]: i["baseline"] for i in client.get("/api/v1/installations", headers=keys["a_viewer"]).json()["items"]}
+    fleet = {e["installation"]["id"]: e["installation"]["baseline"]
+             for e in client.get("/api/v1/fleet", headers=keys["a_viewer"]).json()["items"]}
+    assert listed[learned["id"]] == fleet[learned["id"]] == seen
+    assert client.post("/login", data={"key": keys["a_admin"]["X-API-Key"]}, follow_redirects=False).status_code == 303
+    assert "learning 7/10" in client.get("/").text
+    page = client.get(f"/installations/{learned['id']}").text
+    assert 'id="learning"' in page and "7 of 10 trips" in page
+    assert 'id="learning"' not in client.get(f"/installations/{absolute['id']}").text
+    with session_scope(sessions) as s:  # the down direction learns its last three trips
+        row = s.query(DeviationBaseline).filter_by(installation_id=learned["id"], direction="down").one()
+        row.state, row.trips = done.to_dict(), 10
+    seen = client.get(f"/api/v1/installations/{learned['id']}", headers=keys["a_viewer"]).json()["baseline"]
+    assert seen == {"learning": False, "trips_learned": 10, "trips_needed": 10}
+    assert 'id="learning"' not in client.get(f"/installations/{learned['id']}").text

@@ -247,6 +247,79 @@ def cusum_step(b: Baseline, z, slack: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One defect the baseline rule finds in one direction: where on the rail (a
+    :class:`liftcore.kpi.Defect` without a mm fit), the rules that fired there, the change in
+    baseline spreads, and which of the recent trips (rows) showed it over the rule's level."""
+
+    defect: Any
+    rules: tuple[str, ...]
+    spreads: float
+    shown: np.ndarray
+
+
+def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule, shoe_offsets, layout,
+                 direction: str, cusum: tuple[np.ndarray, np.ndarray] | None = None) -> list[Finding]:
+    """The baseline rule over one direction's recent trips: the defects whose car bins fire.
+
+    ``deviations`` are the last ``rule.n`` trips' car-height deviations (rows, oldest first) with
+    their load fractions; ``cusum`` the CUSUM after the newest trip (default: the baseline's own).
+    The rules run per car bin on z = (deviation - expected) / spread: k of the last n over
+    ``z_threshold``, or the CUSUM over ``cusum_limit``. Only the *change*, the recent trips' mean of
+    (deviation - expected), is mapped onto the rail to find where it is (the rail mapping assumes a
+    rail healthy almost everywhere: true of a change, not of a real lift's whole normal profile), and
+    a rail bin counts where it reaches half the smallest change that fired a car bin (one joint's
+    change splits over the two shoe levels' car heights and comes back whole). This is the service's
+    rule (``app.services.alarms``) without its database."""
+    from liftcore import kpi
+
+    edges = base.edges
+    d = np.atleast_2d(np.asarray(deviations, dtype=float))
+    if not base.learned.any() or d.size == 0:
+        return []
+    x = np.asarray(load_fractions, dtype=float)
+    stat = base.standardize(d, x)
+    active = kpi.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
+    if rule.cusum_limit is not None:
+        pos, neg = cusum if cusum is not None else (base.cusum_pos, base.cusum_neg)
+        centres = kpi.bin_centres(edges)
+        for i in np.flatnonzero(np.maximum(pos, neg) > rule.cusum_limit):
+            active.append(kpi.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
+                                       float(d[-1, i]), float(max(pos[i], neg[i]))))
+    if not active:
+        return []
+    firing = np.zeros(edges.size - 1, dtype=bool)
+    for a in active:
+        firing[a.bin_index] = True
+    recent = slice(-rule.n, None)
+    with _quiet():  # a bin no recent trip visited: NaN
+        change = np.nan_to_num(np.nanmean((d - base.expected(x))[recent], axis=0))
+    fired_change = np.abs(change[firing])
+    threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else rule.spread_floor_n,
+                    rule.spread_floor_n)
+    _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), shoe_offsets, layout, direction,
+                                  threshold)
+    centres = kpi.bin_centres(edges)
+    half = 0.5 * np.diff(edges)
+    out = []
+    for defect in found:
+        seen = np.zeros(edges.size - 1, dtype=bool)  # the car bins whose shoe levels see this part of the rail
+        for off in shoe_offsets:
+            seen |= (centres + off >= defect.height_lo - half) & (centres + off <= defect.height_hi + half)
+        span = seen & firing
+        if not span.any():
+            continue
+        with np.errstate(invalid="ignore"), _quiet():
+            spreads = float(np.nanmax(np.abs(np.nanmean(stat[recent][:, span], axis=0)), initial=0.0))
+            shown = np.nanmax(np.abs(stat[recent][:, span]), axis=1, initial=0.0) > rule.z_threshold
+        rules = tuple(sorted({a.rule for a in active if span[a.bin_index]} or {a.rule for a in active}))
+        out.append(Finding(defect, rules, spreads, shown))
+    return out
+
+
 class _quiet:
     """np.nanmedian warns on all-NaN columns (bins no trip travelled): they are expected."""
 

@@ -106,54 +106,21 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
             return []  # still learning: nothing to compare with
         rated = baselines.rated_load(inst, s)
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
-        stat = base.standardize(d, x)
-        level = config.z_threshold
-        active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n)
-        if cusum_on:
-            # this trip's step when it travelled this direction; otherwise the stored CUSUM as it is
-            pos, neg = (lb.cusum_step(base, stat[-1], config.cusum_slack_z) if rows[-1].trip_id == trip_id
-                        else (base.cusum_pos, base.cusum_neg))
-            centres = kpi.bin_centres(edges)
-            for i in np.flatnonzero(np.maximum(pos, neg) > config.cusum_limit_z):
-                active.append(kpi.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
-                                           float(d[-1, i]), float(max(pos[i], neg[i]))))
-        if not active:
-            return []
-        firing = np.zeros(edges.size - 1, dtype=bool)
-        for a in active:
-            firing[a.bin_index] = True
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
-            change = np.nan_to_num(np.nanmean((d - base.expected(x))[recent_rows], axis=0))
-        # on the rail, a change counts where it reaches half the smallest change that fired a car bin
-        # (one joint's change splits over the two shoe levels' car heights and comes back whole)
-        fired_change = np.abs(change[firing])
-        threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else config.spread_floor_n,
-                        config.spread_floor_n)
+        rule = config.baseline_rule()
+        # this trip's CUSUM step when it travelled this direction; otherwise the stored CUSUM as it is
+        cusum = (lb.cusum_step(base, base.standardize(d[-1], x[-1]), config.cusum_slack_z)
+                 if cusum_on and rows[-1].trip_id == trip_id else None)
         offsets, _ = cabin_geometry(inst, s)
-        _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), offsets, layout, direction, threshold)
-        out = []
+        findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
+        if not findings:
+            return []
         rail_rows, _, _ = _profiles(s, inst, direction, "rail", config.n)
         recent_fits = [kpi.Defect.from_dict(f) for r in rail_rows for f in (r.defects or ())]
-        trip_ids = [r.trip_id for r in rows]
-        rules = {a.rule for a in active}
-        for defect in found:
-            # the car bins whose shoe levels see this part of the rail
-            seen = np.zeros(edges.size - 1, dtype=bool)
-            centres = kpi.bin_centres(edges)
-            for off in offsets:
-                seen |= (centres + off >= defect.height_lo - 0.5 * np.diff(edges)) & \
-                        (centres + off <= defect.height_hi + 0.5 * np.diff(edges))
-            span = seen & firing
-            if not span.any():
-                continue
-            with np.errstate(invalid="ignore"):
-                spreads = float(np.nanmax(np.abs(np.nanmean(stat[recent_rows][:, span], axis=0)), initial=0.0))
-                shown = np.nanmax(np.abs(stat[recent_rows][:, span]), axis=1, initial=0.0) > level
-            shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
-            fired = {a.rule for a in active if span[a.bin_index]} or rules
-            out.append((_with_trip_fits(defect, recent_fits, layout),
-                        Firing("+".join(sorted(fired)), spreads, shown_ids)))
+        trip_ids = [r.trip_id for r in rows][recent_rows]
+        out = []
+        for f in findings:
+            shown_ids = [t for t, hit in zip(trip_ids, f.shown) if hit]
+            out.append((_with_trip_fits(f.defect, recent_fits, layout), Firing("+".join(f.rules), f.spreads, shown_ids)))
         return out
     window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     rows, edges, d = _profiles(s, inst, direction, "rail", window)

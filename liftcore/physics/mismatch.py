@@ -200,3 +200,75 @@ def stiff_frame(params: LiftParams, factor: float = 20.0) -> LiftParams:
 
 
 FRAMES = {"as-built": None, "stiff": stiff_frame}
+
+
+FLUX_PER_KELVIN = -1e-3  # NdFeB remanence: the flux linkage falls about 0.1 % per K
+
+
+@dataclass
+class DrawnLift:
+    """A real lift drawn around its preset the way no lift matches its model (issues 11 and 12):
+    parameters and sensors within :data:`TOLERANCES` (:class:`Mismatch` at nominal scale), its own
+    mu_eq on every segment of every rail (+-25 %), a background misalignment of up to 0.2 mm at
+    every joint, loads from empty to rated reported with a +-2 % error, and a magnet temperature
+    that drifts by +-10 K over the trips. Every draw is seeded."""
+
+    preset: str
+    seed: int
+    params: LiftParams
+    mismatch: Mismatch
+    mu: dict[str, tuple[float, ...]]
+    background: tuple  # liftcore.physics.rails.JointMisalignment, one per joint and rail
+    rng: np.random.Generator
+
+    @classmethod
+    def draw(cls, preset: str, seed: int) -> "DrawnLift":
+        from liftcore.physics import params as lift_params
+        from liftcore.physics.rails import RAILS, JointMisalignment
+
+        model = lift_params.preset(preset)
+        mismatch = Mismatch(scale=1.0, seed=seed)
+        real = mismatch.lift(model)
+        rng = np.random.default_rng(10_000 + seed)
+        mu, background = {}, []
+        for rail in RAILS:
+            geo = real.cabin_rails if rail.startswith("cabin") else real.counterweight_rails
+            n = int(geo.n_segments)
+            mu[rail] = tuple(float(m) for m in geo.mu_nominal * (1 + rng.uniform(-0.25, 0.25, n)))
+            background += [JointMisalignment(h, float(rng.uniform(-0.2, 0.2)), rail) for h in geo.joints]
+        return cls(preset, seed, real, mismatch, mu, tuple(background), rng)
+
+    def rails(self, faults=()):
+        from liftcore.physics.rails import RailSet
+        return RailSet.for_lift(self.params, (*self.background, *faults), self.mu)
+
+    def commissioning(self, loads=None, rate_hz: float = 1000.0) -> list[TripLog]:
+        """Round trips (bottom-top-bottom) at known test loads (default: empty and rated), logged
+        through the lift's sensors, commissioning channels included."""
+        from liftcore.calibration import simulate_commissioning
+        rated = self.params.motion.rated_load
+        return [simulate_commissioning(self.params, self.rails(), float(load), trip_id=f"{self.preset}-{self.seed}-c{k}",
+                                       rate_hz=rate_hz, mismatch=self.mismatch, seed=900_000 + 10 * self.seed + k)
+                for k, load in enumerate((0.0, rated) if loads is None else loads)]
+
+    def trip(self, k: int, *, up: bool, faults=(), rate_hz: float = 500.0) -> tuple[TripLog, dict]:
+        """Service trip ``k``: the full travel up or down with a random load; the log as the lift
+        records it and the upload query (load as a weighing device reports it, +-2 %)."""
+        import datetime as dt
+
+        from liftcore.physics import sensors, twin
+
+        m = self.params.motion
+        load = float(self.rng.uniform(0.0, m.rated_load))
+        kelvin = 10.0 * np.sin(2 * np.pi * k / 37.0)  # seasons of the machine room, +-10 K
+        p = self.params.with_overrides({"motor": {"flux_linkage": self.params.motor.flux_linkage
+                                                  * (1 + FLUX_PER_KELVIN * kelvin)}})
+        h0, h1 = (m.lowest, m.highest) if up else (m.highest, m.lowest)
+        rails = self.rails(faults)
+        res = twin.simulate_trip(p, h0, h1, load_kg=load, rate_hz=rate_hz, rails=rails)
+        start = dt.datetime(2026, 3, 1, tzinfo=dt.timezone.utc) + dt.timedelta(hours=k)
+        log = sensors.trip_log(res, trip_id=f"{self.preset}-{self.seed}-{k:04d}", seed=1000 * self.seed + k,
+                               faults=tuple(faults), start_time=start)
+        log = self.mismatch.apply_to_log(log)
+        reported = load * (1 + float(self.rng.uniform(-0.02, 0.02)))
+        return log, {"load_kg": round(reported, 3)}

@@ -1,0 +1,268 @@
+"""Issue 12's "real lifts" figures at library level: a learned baseline on drawn lifts, no alarm over
+their healthy trips, one alarm at a joint that moves, and the old absolute rule beside it.
+
+Not a timing benchmark. Per drawn lift (``liftcore.physics.mismatch.DrawnLift``: parameters and
+sensors within the tolerances, own mu_eq per segment +-25 %, background misalignments up to 0.2 mm
+at every joint, loads 0..rated reported by a weighing device with +-2 %, magnet temperature +-10 K):
+
+1. calibrate its twin from two commissioning round trips (empty and rated,
+   ``liftcore.calibration.calibrate``);
+2. service trips alternate up and down over the full travel; each is analysed as the service would
+   with the calibrated twin: ``liftcore.calibration.prepare_service_trip`` (flux linkage from the
+   trip's back-EMF, load from the holding torque combined with the device's reading) then
+   ``liftcore.analysis.analyse_trip`` (the load level taken out, its module docstring, step 4);
+3. the first ``--learn`` trips (10 per direction by default) learn each direction's baseline
+   (``liftcore.baseline.update``, the service's default rule); every later trip is judged by the
+   service's rule without its database (``liftcore.baseline.find_changes``: k of n over z spreads
+   and the CUSUM, the change mapped onto the rail, directions merged with
+   ``liftcore.kpi.merge_directions``) *before* it is learned from, as the trip job does;
+4. ``--healthy`` healthy trips: every alarm raised is a false alarm. The old absolute rule (10 N in
+   3 of the last 5 trips on the rail-height deviation, ``mode: absolute``) runs on the same trips'
+   analyses beside it;
+5. from the state after the healthy trips, for each size of ``--sizes`` (mm), a misalignment of
+   that size at one joint of the cabin's right rail, up to ``--faulty`` trips: found when an alarm
+   is raised within ``--tolerance`` (0.1 m bench, 0.5 m mid-rise) of the joint.
+
+An alarm here is what the service keeps: one per place, raised when a defect appears that no open
+alarm covers, kept (not re-raised) while a defect overlaps it. Trips with any finding are counted too.
+
+    python benchmarks/real_lifts.py --preset mid-rise --seeds 6,7,8      # ~10 min per mid-rise lift
+    python benchmarks/real_lifts.py --quick                               # one bench lift, ~1 min
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import copy  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}  # the service's default bins (app.services.installations)
+TOLERANCE_M = {"test-bench": 0.10, "mid-rise": 0.50}  # issue 12: where one alarm must be
+ABSOLUTE = {"threshold_n": 10.0, "k": 3, "n": 5}  # the old rule's defaults (app.schemas.AlarmConfig)
+DEVICE_TOLERANCE = 0.02  # the load-weighing device: +-2 % of rated
+
+
+@dataclass
+class Alarms:
+    """One alarm per place: a defect overlapping an open alarm updates it, any other raises one."""
+
+    open: list[tuple[float, float, float]] = field(default_factory=list)  # (lo, hi, height) on the rail
+    raised: list[tuple[int, float]] = field(default_factory=list)  # (trip, height)
+
+    def see(self, trip: int, defects) -> list[float]:
+        new = []
+        for d in defects:
+            hit = [i for i, (lo, hi, _) in enumerate(self.open) if lo < d.height_hi and d.height_lo < hi]
+            if hit:
+                self.open[hit[0]] = (d.height_lo, d.height_hi, d.height)
+            else:
+                self.open.append((d.height_lo, d.height_hi, d.height))
+                self.raised.append((trip, d.height))
+                new.append(d.height)
+        return new
+
+
+@dataclass
+class State:
+    """Per direction: the baseline, the last n trips' car deviations and load fractions, the last n
+    rail deviations (for the absolute rule); and both rules' alarms."""
+
+    base: dict
+    recent: dict
+    rail: dict
+    learned_alarms: Alarms = field(default_factory=Alarms)
+    absolute_alarms: Alarms = field(default_factory=Alarms)
+    findings_trips: int = 0
+
+
+def analyse(lift, twin, k: int, up: bool, faults=()):
+    """Trip ``k`` as the service analyses it against the calibrated twin: (direction, car deviation,
+    load fraction, rail edges, rail deviation, seconds)."""
+    from liftcore import calibration as cal
+    from liftcore import kpi
+    from liftcore.analysis import analyse_trip
+
+    t0 = time.perf_counter()
+    rated = lift.params.motion.rated_load
+    log, query = lift.trip(k, up=up, faults=faults)
+    meta = log.meta.model_copy(update={"load_kg": query["load_kg"], "extra": {
+        **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE, cal.LOAD_TOLERANCE_KEY: DEVICE_TOLERANCE * rated}})
+    log = type(log)(meta, dict(log.columns))
+    log, tw, _ = cal.prepare_service_trip(log, twin)
+    lo, hi = lift.params.motion.lowest, lift.params.motion.highest
+    cfg = tw.installation_config(estimator={"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
+                                 bin_edges=kpi.height_bins(lo, hi, BIN_WIDTH[lift.preset]).tolist())
+    a = analyse_trip(log, cfg)
+    direction = "up" if up else "down"
+    p = a.directions[direction]
+    return (direction, p.deviation, log.meta.load_kg / rated, np.asarray(p.rail.bin_edges), np.asarray(p.rail.deviation),
+            time.perf_counter() - t0)
+
+
+def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout) -> tuple[list, list]:
+    """Both rules after one more trip, then the baseline learns from it (as the trip job does).
+    Returns the new alarms' heights (learned baseline, absolute rule)."""
+    from liftcore import baseline as lb
+    from liftcore import kpi
+
+    n = rule.n
+    state.recent[direction] = (state.recent[direction] + [(dev, x)])[-n:]
+    state.rail[direction] = (state.rail[direction] + [rail_dev])[-n:]
+    found = {}
+    for d in kpi.DIRECTIONS:
+        b = state.base[d]
+        rows = state.recent[d]
+        if not rows or not b.learned.any():
+            found[d] = []
+            continue
+        D = np.array([r[0] for r in rows])
+        X = np.array([r[1] for r in rows])
+        cusum = lb.cusum_step(b, b.standardize(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
+        found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
+    merged = kpi.merge_directions(found["up"], found["down"], layout)
+    state.findings_trips += bool(merged)
+    new_learned = state.learned_alarms.see(trip, merged)
+    # the absolute rule on the rail-height deviation (N), as app.services.alarms in absolute mode
+    abs_found = {}
+    for d in kpi.DIRECTIONS:
+        R = np.array(state.rail[d]) if state.rail[d] else None
+        if R is None:
+            abs_found[d] = []
+            continue
+        active = kpi.evaluate_alarms(R, rail_edges, threshold=ABSOLUTE["threshold_n"], k=ABSOLUTE["k"], n=ABSOLUTE["n"])
+        firing = np.zeros(rail_edges.size - 1, dtype=bool)
+        for a in active:
+            firing[a.bin_index] = True
+        with np.errstate(invalid="ignore"), lb._quiet():
+            recent = np.nanmean(R, axis=0)
+        recent = np.where(np.isfinite(recent), recent, np.nan_to_num(R[-1]))
+        abs_found[d] = kpi.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
+    new_abs = state.absolute_alarms.see(trip, kpi.merge_directions(abs_found["up"], abs_found["down"], layout))
+    state.base[direction] = lb.update(state.base[direction], dev, rule, x)
+    return new_learned, new_abs
+
+
+def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print) -> dict:
+    from liftcore import baseline as lb
+    from liftcore import calibration as cal
+    from liftcore import kpi
+    from liftcore.physics.mismatch import DrawnLift
+    from liftcore.physics.rails import JointMisalignment
+
+    rule = lb.BaselineRule()
+    lift = DrawnLift.draw(preset, seed)
+    t0 = time.perf_counter()
+    twin = cal.calibrate(lift.commissioning(), preset)
+    verdict = twin.calibration["verdict"]
+    p = lift.params
+    offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
+    g = p.cabin_rails
+    layout = kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, BIN_WIDTH[preset])
+    state = State({d: lb.empty(edges) for d in kpi.DIRECTIONS}, {d: [] for d in kpi.DIRECTIONS},
+                  {d: [] for d in kpi.DIRECTIONS})
+    out = {"preset": preset, "seed": seed, "activated": bool(verdict["activate"]), "reasons": verdict["reasons"],
+           "calibration_s": time.perf_counter() - t0}
+    k, seconds = 0, []
+    learn_raised = 0
+    for phase, n_trips in (("learn", learn), ("healthy", healthy)):
+        for _ in range(n_trips):
+            direction, dev, x, rail_edges, rail_dev, sec = analyse(lift, twin, k, up=k % 2 == 0)
+            seconds.append(sec)
+            new_l, new_a = judge(state, k, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout)
+            if phase == "learn":
+                learn_raised += len(new_l)
+            k += 1
+        if phase == "learn":
+            still = [d for d in kpi.DIRECTIONS if state.base[d].learning]
+            out["learning_after_learn_trips"] = still
+            start_abs = len(state.absolute_alarms.raised)
+            state.findings_trips = 0
+    out["false_alarms"] = {"learned_baseline": len(state.learned_alarms.raised) - learn_raised,
+                           "learned_baseline_trips_with_a_finding": state.findings_trips,
+                           "absolute_rule": len(state.absolute_alarms.raised) - start_abs,
+                           "absolute_rule_during_learning": start_abs,
+                           "heights_m": [round(h, 3) for _, h in state.learned_alarms.raised]}
+    log(f"  {preset} seed {seed}: calibration {'activated' if out['activated'] else 'NOT activated'}; "
+        f"{healthy} healthy trips: learned baseline {out['false_alarms']['learned_baseline']} alarms "
+        f"({state.findings_trips} trips with a finding), absolute rule {out['false_alarms']['absolute_rule']} "
+        f"(+{start_abs} during the {learn} learning trips); {np.median(seconds):.1f} s per trip")
+    joints = g.joints
+    joint = float(joints[seed % len(joints)])
+    tol = TOLERANCE_M[preset]
+    out["joint_m"] = joint
+    out["faults"] = []
+    for size in sizes:
+        s = copy.deepcopy(state)
+        before = len(s.learned_alarms.raised)
+        fault = JointMisalignment(joint, float(size), "cabin-right")
+        found = None
+        for j in range(faulty):
+            kk = k + j
+            direction, dev, x, rail_edges, rail_dev, _ = analyse(lift, twin, kk, up=kk % 2 == 0, faults=(fault,))
+            judge(s, kk, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout)
+            new = [h for _, h in s.learned_alarms.raised[before:]]
+            if any(abs(h - joint) <= tol for h in new):
+                found = j + 1
+                break
+        new = [h for _, h in s.learned_alarms.raised[before:]]
+        row = {"size_mm": size, "found_after_trips": found, "alarms_raised": len(new),
+               "heights_m": [round(h, 3) for h in new],
+               "height_error_m": min((abs(h - joint) for h in new), default=None)}
+        out["faults"].append(row)
+        log(f"    {size:g} mm at {joint:g} m: " + (f"one alarm after {found} trip(s) at {row['heights_m']}"
+                                                    if found and len(new) == 1 else
+                                                    f"found after {found} trips, alarms at {row['heights_m']}" if found
+                                                    else f"not found in {faulty} trips (alarms at {row['heights_m']})"))
+    found_sizes = [r["size_mm"] for r in out["faults"] if r["found_after_trips"] is not None and r["alarms_raised"] == 1]
+    out["smallest_found_mm"] = min(found_sizes) if found_sizes else None
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="test-bench", choices=("test-bench", "mid-rise"))
+    parser.add_argument("--seeds", default="6,7,8", help="drawn lifts (comma-separated seeds)")
+    parser.add_argument("--learn", type=int, default=20, help="learning trips (alternating up and down)")
+    parser.add_argument("--healthy", type=int, default=50, help="healthy trips judged after learning")
+    parser.add_argument("--faulty", type=int, default=5, help="trips with the misalignment, at most")
+    parser.add_argument("--sizes", default="1.0,0.5,0.3,0.2", help="misalignments to try, mm")
+    parser.add_argument("--quick", action="store_true", help="one bench lift, 10 healthy trips, 1 mm only")
+    parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.preset, args.seeds, args.healthy, args.sizes = "test-bench", args.seeds.split(",")[0], 10, "1.0"
+    seeds = [int(x) for x in str(args.seeds).split(",")]
+    sizes = [float(x) for x in args.sizes.split(",")]
+    print(f"{args.preset}: drawn lifts {', '.join(map(str, seeds))}; {args.learn} learning + {args.healthy} healthy "
+          f"trips, then up to {args.faulty} with a misalignment of {', '.join(f'{s:g}' for s in sizes)} mm", flush=True)
+    rows = [evaluate_lift(args.preset, seed, args.learn, args.healthy, args.faulty, sizes,
+                          log=lambda m: print(m, flush=True)) for seed in seeds]
+    print(f"\n{'seed':>4s} {'false alarms: learned / absolute':>33s} {'1 mm found after':>17s} {'smallest found':>15s}")
+    for r in rows:
+        one = next((f for f in r["faults"] if f["size_mm"] == 1.0), None)
+        print(f"{r['seed']:4d} {r['false_alarms']['learned_baseline']:>20d} / {r['false_alarms']['absolute_rule']:<10d} "
+              f"{'' if one is None else (str(one['found_after_trips']) + ' trips' if one['found_after_trips'] else 'not found'):>17s} "
+              f"{'' if r['smallest_found_mm'] is None else format(r['smallest_found_mm'], 'g') + ' mm':>15s}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"preset": args.preset, "rows": rows}, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -23,9 +23,9 @@ ride does not pin it either on a real lift, because the car may be held partly b
 friction (indeterminate within +- the sliding friction of both bodies, about 8 kg there). Within one
 trip in one direction nothing else tells dL from a uniform change of the friction, so the per-bin
 KPI is made insensitive to it: per direction, the component of the deviation along the binned
-``g + a`` is estimated by least squares (an augmented load state with a flat prior: a prior as
-wide as the device's tolerance would keep less than 0.1 N of it, see :func:`load_level`) and
-removed, and the estimated friction is reported as if the trip's load were corrected by it. What
+``g + a`` is estimated by robust least squares (an augmented load state with a flat prior: a prior
+as wide as the device's tolerance would keep less than 0.1 N of it; robust, so that a joint's local
+excursion stays in the deviation, see :func:`load_level`) and removed, and the estimated friction is reported as if the trip's load were corrected by it. What
 remains is the deviation's *shape*: a joint, a segment whose mu changed relative to the others;
 the removed level is kept in ``meta["load_level"]`` per direction (kg and N). A uniform friction
 change is not lost: it changes sign with the travel direction and a load error does not, so it is
@@ -159,9 +159,19 @@ def load_sensitivity(twin_result: TwinResult) -> np.ndarray:
     return G + np.asarray(twin_result.outputs["a_cabin"], float)
 
 
+#: Huber's constant (in robust spreads of the residual) of :func:`load_level`'s fit
+LEVEL_HUBER = 2.0
+
+
 def load_level(deviation, sensitivity) -> float:
-    """The load error (kg) whose ``dL x sensitivity`` best explains one direction's deviation (least
-    squares over the travelled bins, each bin weighted alike as the KPI weights them).
+    """The load error (kg) whose ``dL x sensitivity`` best explains one direction's deviation: a
+    robust (Huber) least-squares fit over the travelled bins.
+
+    Robust, because what must survive is local: a joint out of line is a few bins' excursion, and
+    in plain least squares its mean over the travel would go with the level (on the bench, 34 bins,
+    a 1 mm joint lost a quarter of its peak that way). Bins whose residual exceeds ``LEVEL_HUBER``
+    robust spreads (1.4826 x MAD) get the weight ``LEVEL_HUBER x spread / |residual|``: continuous
+    in the data, so the level does not jump from trip to trip where a bin sits near that limit.
 
     Why no prior on dL: with a prior of std ``s_L`` (kg) and a per-bin scatter ``s_d`` (N) the
     estimate is ``sum(s d) / (sum(s^2) + s_d^2 / s_L^2)``; ``sum(s^2)`` is about 100 N^2/kg^2 per bin
@@ -169,9 +179,23 @@ def load_level(deviation, sensitivity) -> float:
     known no better than to 1 kg: the prior would keep less than 1 % of the level."""
     d = np.asarray(deviation, float)
     s = np.asarray(sensitivity, float)
-    ok = np.isfinite(d) & np.isfinite(s)
-    den = float(s[ok] @ s[ok])
-    return float(s[ok] @ d[ok]) / den if den > 0 else 0.0
+    ok = np.isfinite(d) & np.isfinite(s) & (s != 0)
+    if not ok.any():
+        return 0.0
+    d, s = d[ok], s[ok]
+    level = float(np.median(d / s))
+    for _ in range(10):
+        r = d - level * s
+        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        if not scale > 0:
+            break
+        w = np.minimum(1.0, LEVEL_HUBER * scale / np.maximum(np.abs(r), 1e-300))
+        new = float(np.sum(w * s * d) / np.sum(w * s * s))
+        if abs(new - level) < 1e-6:
+            level = new
+            break
+        level = new
+    return level
 
 
 DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold

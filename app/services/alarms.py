@@ -40,12 +40,10 @@ ACTIVE = ("open", "acknowledged")
 def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[tuple[float, float], kpi.RailLayout]:
     """The cabin's shoe-level offsets and rail joints of an installation's parameters (kept for the
     trip job in ``session``'s trip cache when given)."""
-    from liftcore.physics.params import preset
-
     cache = baselines.trip_cache(session) if session is not None else {}
     key = ("geometry", inst.id)
     if key not in cache:
-        params = preset(inst.preset).with_overrides(inst.overrides or {})
+        params = baselines.lift_params(inst, session)
         s = params.cabin.shoe_half_spacing
         g = params.cabin_rails
         cache[key] = ((-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))

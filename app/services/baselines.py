@@ -6,7 +6,7 @@ were evaluated (so a trip is judged against the baseline *before* it), reset or 
 from __future__ import annotations
 
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import delete, select, union_all
 from sqlalchemy.orm import Session
 
 from app import schemas
@@ -38,13 +38,7 @@ def rule_of(inst: Installation) -> lb.BaselineRule:
 
 
 def rated_load(inst: Installation, s: Session | None = None) -> float:
-    from liftcore.physics.params import preset
-
-    cache = trip_cache(s) if s is not None else {}
-    key = ("rated", inst.id)
-    if key not in cache:
-        cache[key] = float(preset(inst.preset).with_overrides(inst.overrides or {}).motion.rated_load)
-    return cache[key]
+    return float(lift_params(inst, s).motion.rated_load)
 
 
 def load_fraction(inst: Installation, load_kg: float | None, rated: float | None = None) -> float | None:
@@ -89,17 +83,34 @@ def _deviation(values) -> np.ndarray:
 
 def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: int) -> list:
     """The last ``limit`` car-height profiles of one direction, newest first (trip_id, deviation,
-    bin_edges, defects, load_kg, started_at), read once per trip job."""
+    bin_edges, defects, load_kg, started_at), read once per trip job: both directions in one
+    statement (each its own LIMIT), since the alarm rules look at both after every trip."""
     cache = trip_cache(s)
     key = ("recent", inst.id, direction, limit)
     if key not in cache:
-        cache[key] = list(s.execute(
-            select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects, Trip.load_kg,
-                   TripProfile.started_at)
-            .join(Trip, Trip.id == TripProfile.trip_id)
-            .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                   TripProfile.height_basis == "car")
-            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
+        parts = [select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
+                        Trip.load_kg, TripProfile.started_at, TripProfile.id, TripProfile.direction)
+                 .join(Trip, Trip.id == TripProfile.trip_id)
+                 .where(TripProfile.installation_id == inst.id, TripProfile.direction == d,
+                        TripProfile.height_basis == "car")
+                 .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit).subquery()
+                 for d in kpi.DIRECTIONS]
+        rows = list(s.execute(union_all(*(select(p) for p in parts))))
+        for d in kpi.DIRECTIONS:
+            mine = [r for r in rows if r.direction == d]
+            mine.sort(key=lambda r: (r.started_at, r.id), reverse=True)
+            cache[("recent", inst.id, d, limit)] = mine
+    return cache[key]
+
+
+def lift_params(inst: Installation, s: Session | None = None):
+    """The installation's parameters (preset + overrides), built once per trip job."""
+    from liftcore.physics.params import preset
+
+    cache = trip_cache(s) if s is not None else {}
+    key = ("params", inst.id)
+    if key not in cache:
+        cache[key] = preset(inst.preset).with_overrides(inst.overrides or {})
     return cache[key]
 
 

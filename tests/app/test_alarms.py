@@ -206,3 +206,62 @@ def test_mid_rise_one_alarm_at_the_joint_not_two_at_the_shoes(client, keys, sett
     centres = 0.5 * (np.array(car["bin_edges"][:-1]) + np.array(car["bin_edges"][1:]))
     assert abs(abs(centres[np.nanargmax(np.abs(dev))] - 15.0) - 1.4) <= 0.3  # a shoe level's hump
     assert [round(d["height"]) for d in rail["defects"]] == [15]
+
+
+def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(sessions, keys, client):
+    """The trip job's alarm rules and baseline update share what they read (app.services.baselines'
+    trip cache): one direction per trip, a trip stored out of order, a retried trip; the stored
+    baselines are those of liftcore.baseline fed each trip once, in the order the jobs ran."""
+    from app.db import session_scope
+    from app.models import DeviationBaseline, Installation, Trip, TripProfile
+    from app.services import alarms, baselines
+    from liftcore import baseline as lb
+    from liftcore import kpi
+
+    iid = client.post("/api/v1/installations", json={"name": "cache", "preset": "test-bench"},
+                      headers=keys["a_admin"]).json()["id"]
+    rng = np.random.default_rng(3)
+    with session_scope(sessions) as s:
+        inst = s.get(Installation, iid)
+        b = inst.bins
+        edges = kpi.height_bins(b["z_min"], b["z_max"], b["width_m"])
+        rated = baselines.rated_load(inst)
+        normal = rng.uniform(-5, 5, edges.size - 1)
+    fed = {"up": [], "down": []}
+    # hours: in order, then one trip that started long before the last five of its direction (a late upload)
+    hours = [*range(24), 2.5, 24, 25]
+    for k, h in enumerate(hours):
+        direction = "up" if k % 2 == 0 else "down"
+        dev = normal + rng.normal(0, 1.0, normal.size)
+        dev[:2] = np.nan  # bins this trip did not reach
+        load = float(rng.uniform(0, rated))
+        with session_scope(sessions) as s:
+            inst = s.get(Installation, iid)
+            trip = Trip(tenant_id=inst.tenant_id, installation_id=iid, trip_uid=f"t{k}",
+                        started_at=START + dt.timedelta(hours=h), load_kg=load, mode="service", fmt="parquet",
+                        sha256="0" * 64, size_bytes=1, storage_path=f"x{k}", n_samples=1, duration_s=1.0, meta={})
+            s.add(trip)
+            s.flush()
+            values = [None if not np.isfinite(x) else float(x) for x in dev]
+            for basis in ("car", "rail"):
+                s.add(TripProfile(tenant_id=inst.tenant_id, installation_id=iid, trip_id=trip.id, direction=direction,
+                                  started_at=trip.started_at, height_basis=basis, bin_edges=edges.tolist(),
+                                  counts=[100] * dev.size, estimated=values, twin=[0.0] * dev.size,
+                                  deviation=values, measured=None, defects=[], meta={}))
+            s.flush()
+            for _ in range(2 if k == 10 else 1):  # trip 10's job runs twice (a retry): learned once
+                alarms.evaluate(s, inst, trip.id)
+                baselines.update_after_trip(s, inst, trip.id)
+        fed[direction].append((dev, load / rated))
+    rule = lb.BaselineRule()
+    with sessions() as s:
+        stored = {r.direction: (r.trips, lb.Baseline.from_dict(r.state))
+                  for r in s.query(DeviationBaseline).filter_by(installation_id=iid)}
+    for direction, rows in fed.items():
+        expected = lb.learn([d for d, _ in rows], edges, rule, [x for _, x in rows])
+        trips, got = stored[direction]
+        assert trips == len(rows)
+        for name in ("centre", "spread", "slope", "cusum_pos", "cusum_neg"):
+            np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
+                                       err_msg=f"{direction} {name}")
+        assert not got.learning and got.count.tolist() == expected.count.tolist()

@@ -5,6 +5,8 @@ were evaluated (so a trip is judged against the baseline *before* it), reset or 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from sqlalchemy import delete, select, union_all
 from sqlalchemy.orm import Session
@@ -104,14 +106,20 @@ def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: i
 
 
 def lift_params(inst: Installation, s: Session | None = None):
-    """The installation's parameters (preset + overrides), built once per trip job."""
+    """The installation's parameters (preset + overrides): immutable, so built once per preset and
+    overrides in the process (a trip job would otherwise build them twice, ~0.5 ms)."""
+    import json
+
+    return _lift_params(inst.preset, json.dumps(inst.overrides or {}, sort_keys=True))
+
+
+@functools.lru_cache(maxsize=256)
+def _lift_params(preset_name: str, overrides_json: str):
+    import json
+
     from liftcore.physics.params import preset
 
-    cache = trip_cache(s) if s is not None else {}
-    key = ("params", inst.id)
-    if key not in cache:
-        cache[key] = preset(inst.preset).with_overrides(inst.overrides or {})
-    return cache[key]
+    return preset(preset_name).with_overrides(json.loads(overrides_json))
 
 
 def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tuple]:

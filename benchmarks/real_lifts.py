@@ -6,7 +6,8 @@ sensors within the tolerances, own mu_eq per segment +-25 %, background misalign
 at every joint, loads 0..rated reported by a weighing device with +-2 %, magnet temperature +-10 K):
 
 1. calibrate its twin from two commissioning round trips (empty and rated,
-   ``liftcore.calibration.calibrate``);
+   ``liftcore.calibration.calibrate``); a calibration that is not activated (its verdict) is not
+   used: the lift then runs on its preset, as in the service;
 2. service trips alternate up and down over the full travel; each is analysed as the service would
    with the calibrated twin: ``liftcore.calibration.prepare_service_trip`` (flux linkage from the
    trip's back-EMF, load from the holding torque combined with the device's reading) then
@@ -169,6 +170,8 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     t0 = time.perf_counter()
     twin = cal.calibrate(lift.commissioning(), preset)
     verdict = twin.calibration["verdict"]
+    if not verdict["activate"]:  # as the service: an inactive calibration never replaces the twin
+        twin = cal.nominal_twin(preset)
     p = lift.params
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     g = p.cabin_rails
@@ -198,7 +201,7 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
                            "absolute_rule": len(state.absolute_alarms.raised) - start_abs,
                            "absolute_rule_during_learning": start_abs,
                            "heights_m": [round(h, 3) for _, h in state.learned_alarms.raised]}
-    log(f"  {preset} seed {seed}: calibration {'activated' if out['activated'] else 'NOT activated'}; "
+    log(f"  {preset} seed {seed}: calibration {'activated' if out['activated'] else 'NOT activated, the preset used (' + '; '.join(out['reasons']) + ')'}; "
         f"{healthy} healthy trips: learned baseline {out['false_alarms']['learned_baseline']} alarms "
         f"({state.findings_trips} trips with a finding), absolute rule {out['false_alarms']['absolute_rule']} "
         f"(+{start_abs} during the {learn} learning trips); {np.median(seconds):.1f} s per trip")

@@ -7,8 +7,8 @@ trip, the part of the trip job's results transaction that issue 12 adds:
 * absolute rule: ``alarms.evaluate`` on the rail profiles (what a trip job did before);
 * learned baseline: ``alarms.evaluate`` against the baseline, then ``baselines.update_after_trip``.
 
-Both in the same run on the same data, inside a transaction that is rolled back (so every repeat
-sees the same history). Registered in ``run.py`` as ``alarms``.
+Both in the same run on the same data, interleaved repeat by repeat, inside a transaction that is
+rolled back (so every repeat sees the same history). Registered in ``run.py`` as ``alarms``.
 """
 
 from __future__ import annotations
@@ -92,30 +92,46 @@ def report(ctx, harness: ModuleType):
     Report, Row, Target, Timing = harness.Report, harness.Row, harness.Target, harness.Timing
     rows, ms = [], {}
     with tempfile.TemporaryDirectory(prefix="liftmon-bench-alarms-") as tmp:
-        for mode in ("absolute", "baseline"):
-            sessions, iid, trip_id = _setup(f"sqlite:///{tmp}/{mode}.db", mode)
+        setups = {mode: _setup(f"sqlite:///{tmp}/{mode}.db", mode) for mode in ("absolute", "baseline")}
 
-            def one_trip() -> float:
-                with sessions() as s:
-                    inst = s.get(Installation, iid)
-                    # the last trip is folded in once already; forget that, so the update runs as for a new trip
-                    s.execute(update(DeviationBaseline).values(last_trip_id=None))
-                    t0 = time.perf_counter()
-                    alarms.evaluate(s, inst, trip_id)
-                    if mode == "baseline":
-                        baselines.update_after_trip(s, inst, trip_id)
-                    s.flush()
-                    took = time.perf_counter() - t0
-                    s.rollback()
-                return took
+        cpu: dict[str, list[float]] = {mode: [] for mode in setups}
 
-            one_trip()  # warm: imports, statement caches
-            timing = Timing(tuple(one_trip() for _ in range(max(ctx.repeat, 20))))
+        def one_trip(mode: str) -> float:
+            sessions, iid, trip_id = setups[mode]
+            with sessions() as s:
+                inst = s.get(Installation, iid)
+                # the last trip is folded in once already; forget that, so the update runs as for a new trip
+                s.execute(update(DeviationBaseline).values(last_trip_id=None))
+                t0, c0 = time.perf_counter(), time.process_time()
+                alarms.evaluate(s, inst, trip_id)
+                if mode == "baseline":
+                    baselines.update_after_trip(s, inst, trip_id)
+                s.flush()
+                took = time.perf_counter() - t0
+                cpu[mode].append(time.process_time() - c0)
+                s.rollback()
+            return took
+
+        for mode in setups:
+            one_trip(mode)  # warm: imports, statement caches
+        # the two modes interleaved, so that both see the same machine state (a shared machine's load
+        # moves in seconds; one mode's repeats after the other's would compare two moments)
+        times: dict[str, list[float]] = {mode: [] for mode in setups}
+        for _ in range(max(ctx.repeat, 40)):
+            for mode in setups:
+                times[mode].append(one_trip(mode))
+        for mode in setups:
+            timing = Timing(tuple(times[mode]))
             ms[mode] = 1e3 * statistics.median(timing.times)
+            # CPU time of the process beside the wall time: on a loaded machine the wall time of a few
+            # milliseconds of work is mostly waiting for a CPU
+            ms["cpu_" + mode] = 1e3 * statistics.median(cpu[mode][-len(times[mode]):])
             rows.append(Row(f"{mode}: evaluate{' + baseline update' if mode == 'baseline' else ''}", timing,
-                            {"ms_per_trip": ms[mode]}))
+                            {"ms_per_trip": ms[mode], "cpu_ms_per_trip": ms["cpu_" + mode]}))
     return Report("alarm rules per trip job (SQLite, one installation, 60 stored trips, 36 bins per direction)",
                   rows, [Target("added to a trip job: baseline update + alarms minus the absolute rule's evaluation "
                                 "it replaces", ms["baseline"] - ms["absolute"], "<=", TARGET_MS, "ms"),
                          Target("baseline update + alarms per trip job, in all", ms["baseline"], "<=", 4 * TARGET_MS, "ms")],
-                  [f"learned baseline / absolute rule: {ms['baseline'] / ms['absolute']:.2f}x (same run, same data)"])
+                  [f"learned baseline / absolute rule: {ms['baseline'] / ms['absolute']:.2f}x (same run, same data)",
+                   f"CPU time per trip job: absolute {ms['cpu_absolute']:.2f} ms, baseline {ms['cpu_baseline']:.2f} ms, "
+                   f"added {ms['cpu_baseline'] - ms['cpu_absolute']:.2f} ms"])

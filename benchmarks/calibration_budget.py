@@ -5,22 +5,26 @@ trip analysis (``liftcore.analysis.analyse_trip``, x5np + y6, counterweight fric
 on ten service trips up the full travel of one drawn lift, loads evenly from empty to rated (known
 exactly), one source of mismatch at a time, then all together:
 
-* before: the installation's twin is its preset;
+* before: the installation's twin is its preset, the deviation as it is (the service before issue 11);
 * after: the twin calibrated (``liftcore.calibration.calibrate``) from two commissioning round trips
-  of the same lift (empty and rated), synthetic, through the same miscalibrated sensors.
+  of the same lift (empty and rated), synthetic, through the same miscalibrated sensors; each
+  service trip through ``liftcore.calibration.prepare_service_trip`` (its flux linkage from its
+  back-EMF, a weighing device's load combined with the holding torque) and analysed with the load
+  level taken out (``liftcore.analysis``, step 4; forced here also where the load is known, which is
+  what the service does with any load it cannot know exactly);
+* ``--kept``: also the after with the load level kept (the design before).
 
 Per-bin deviation (EKF minus twin, 25 cm bins on the mid-rise lift, 10 cm on the bench, up trips):
 *spread* is the median over bins of its standard deviation from trip to trip, *offset* the RMS over
-bins of its mean over the trips, *shape spread* the spread after removing each trip's mean deviation
-(what a KPI insensitive to a per-trip constant force would see). With ``loads`` the service trips'
-loads are reported by a weighing device with +-2 % error; after calibration they are replaced by the
-holding-torque estimate (the synthetic twin holds the car without static friction, so that estimate
-is better here than on a real lift: see ``liftcore.calibration.estimate_load``). The sources (liftcore.physics.mismatch groups at nominal
-tolerances, seed ``--seed``): own mu_eq per segment and rail (+-25 %, one segment +60 %), background
-joint misalignments (+-0.2 mm at every joint of every rail), masses+rope+supports+controller, drive,
-sensors, the magnet's temperature (+-10 K over the service trips, -0.1 %/K of the flux linkage;
-commissioning at the reference temperature), and all of them together.
+bins of its mean over the trips. With ``loads`` the service trips' loads are reported by a weighing
+device with +-2 % error (``load err rms``: the estimate's error against the truth). The sources
+(liftcore.physics.mismatch groups at nominal tolerances, seed ``--seed`` or ``--seeds``): own mu_eq
+per segment and rail (+-25 %, one segment +60 %), background joint misalignments (+-0.2 mm at every
+joint of every rail), masses+rope+supports+controller, drive, sensors, the magnet's temperature
+(+-10 K over the service trips, -0.1 %/K of the flux linkage; commissioning at the reference
+temperature), and all of them together (``all+loads`` with the device's loads).
 
+    python benchmarks/calibration_budget.py --preset mid-rise --seeds 6,7,8 --sources all+loads --kept
     python benchmarks/calibration_budget.py --preset mid-rise --seed 3 [--sources drive,sensors]
 """
 

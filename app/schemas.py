@@ -30,6 +30,12 @@ class EstimatorConfig(Strict):
     cw_friction: Literal["twin", "estimated", "zero"] = Field(
         "twin", description="Counterweight friction: the twin's prediction as virtual input (default), "
         "estimated as a second unknown input, or neglected.")
+    load_level: Literal["auto", "project", "keep"] = Field(
+        "auto", description="A trip's load level (the part of its deviation that a load error explains, "
+        "dL x (g + a)): 'auto' takes it out where the load is not known exactly (load_kg missing, or marked in "
+        "the trip's meta.extra as a weighing-device reading, load_source 'weighing-device' with "
+        "load_tolerance_kg, or as an estimate) and keeps it where the load is known (test weights); 'project' "
+        "always takes it out; 'keep' never. Taking it out removes a trip's uniform friction change with it.")
 
 
 class AlarmConfig(Strict):
@@ -138,10 +144,20 @@ class InstallationUpdate(Strict):
     calibration: CalibrationConfig | None = None
 
 
+class LearningStatus(BaseModel):
+    """Whether an installation's alarms rest on a learned baseline yet (``liftcore.baseline``)."""
+
+    learning: bool = Field(description="still learning its deviation baseline: alarms cannot fire where a bin "
+                                       "has not learned (always false under the absolute rule, which learns nothing)")
+    trips_learned: int = Field(description="trips folded into the baseline, the fewer of the two directions")
+    trips_needed: int = Field(description="trips per direction a bin learns from before it can alarm (learn_trips)")
+
+
 class InstallationPublic(InstallationBase):
     model_config = ConfigDict(extra="forbid", from_attributes=True)
     id: int
     bins: BinConfig
+    baseline: LearningStatus
     created_at: dt.datetime
     updated_at: dt.datetime
 

@@ -37,14 +37,17 @@ CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only
 ACTIVE = ("open", "acknowledged")
 
 
-def cabin_geometry(inst: Installation) -> tuple[tuple[float, float], kpi.RailLayout]:
-    """The cabin's shoe-level offsets and rail joints of an installation's parameters."""
-    from liftcore.physics.params import preset
-
-    params = preset(inst.preset).with_overrides(inst.overrides or {})
-    s = params.cabin.shoe_half_spacing
-    g = params.cabin_rails
-    return (-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[tuple[float, float], kpi.RailLayout]:
+    """The cabin's shoe-level offsets and rail joints of an installation's parameters (kept for the
+    trip job in ``session``'s trip cache when given)."""
+    cache = baselines.trip_cache(session) if session is not None else {}
+    key = ("geometry", inst.id)
+    if key not in cache:
+        params = baselines.lift_params(inst, session)
+        s = params.cabin.shoe_half_spacing
+        g = params.cabin_rails
+        cache[key] = ((-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))
+    return cache[key]
 
 
 @dataclasses.dataclass
@@ -58,18 +61,21 @@ class Firing:
 
 
 def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit: int):
-    rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
-                                 Trip.load_kg)
-                          .join(Trip, Trip.id == TripProfile.trip_id)
-                          .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                 TripProfile.height_basis == basis)
-                          .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
+    if basis == "car":  # read once per trip job: the baseline update needs this trip's row too
+        rows = baselines.recent_car_profiles(s, inst, direction, limit)
+    else:
+        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges,
+                                     TripProfile.defects, Trip.load_kg)
+                              .join(Trip, Trip.id == TripProfile.trip_id)
+                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                                     TripProfile.height_basis == basis)
+                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
     if not rows:
         return [], None, None
     edges = np.asarray(rows[0].bin_edges, dtype=float)
     # Profiles computed on other bins (the installation's bins were changed) cannot be compared.
     rows = [r for r in reversed(rows) if len(r.bin_edges) == edges.size]
-    d = np.array([[np.nan if x is None else x for x in r.deviation] for r in rows], dtype=float)
+    d = np.array([r.deviation for r in rows], dtype=float)  # None (a bin not travelled) -> NaN
     return rows, edges, d
 
 
@@ -96,56 +102,23 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         base = baselines.load(s, inst, direction, edges)
         if not base.learned.any():
             return []  # still learning: nothing to compare with
-        rated = baselines.rated_load(inst)
+        rated = baselines.rated_load(inst, s)
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
-        stat = base.standardize(d, x)
-        level = config.z_threshold
-        active = kpi.evaluate_alarms(stat, edges, threshold=level, k=config.k, n=config.n)
-        if cusum_on:
-            # this trip's step when it travelled this direction; otherwise the stored CUSUM as it is
-            pos, neg = (lb.cusum_step(base, stat[-1], config.cusum_slack_z) if rows[-1].trip_id == trip_id
-                        else (base.cusum_pos, base.cusum_neg))
-            centres = kpi.bin_centres(edges)
-            for i in np.flatnonzero(np.maximum(pos, neg) > config.cusum_limit_z):
-                active.append(kpi.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
-                                           float(d[-1, i]), float(max(pos[i], neg[i]))))
-        if not active:
+        rule = config.baseline_rule()
+        # this trip's CUSUM step when it travelled this direction; otherwise the stored CUSUM as it is
+        cusum = (lb.cusum_step(base, base.standardize(d[-1], x[-1]), config.cusum_slack_z)
+                 if cusum_on and rows[-1].trip_id == trip_id else None)
+        offsets, _ = cabin_geometry(inst, s)
+        findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
+        if not findings:
             return []
-        firing = np.zeros(edges.size - 1, dtype=bool)
-        for a in active:
-            firing[a.bin_index] = True
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # a bin no recent trip visited: NaN
-            change = np.nan_to_num(np.nanmean((d - base.expected(x))[recent_rows], axis=0))
-        # on the rail, a change counts where it reaches half the smallest change that fired a car bin
-        # (one joint's change splits over the two shoe levels' car heights and comes back whole)
-        fired_change = np.abs(change[firing])
-        threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else config.spread_floor_n,
-                        config.spread_floor_n)
-        offsets, _ = cabin_geometry(inst)
-        _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), offsets, layout, direction, threshold)
-        out = []
         rail_rows, _, _ = _profiles(s, inst, direction, "rail", config.n)
         recent_fits = [kpi.Defect.from_dict(f) for r in rail_rows for f in (r.defects or ())]
-        trip_ids = [r.trip_id for r in rows]
-        rules = {a.rule for a in active}
-        for defect in found:
-            # the car bins whose shoe levels see this part of the rail
-            seen = np.zeros(edges.size - 1, dtype=bool)
-            centres = kpi.bin_centres(edges)
-            for off in offsets:
-                seen |= (centres + off >= defect.height_lo - 0.5 * np.diff(edges)) & \
-                        (centres + off <= defect.height_hi + 0.5 * np.diff(edges))
-            span = seen & firing
-            if not span.any():
-                continue
-            with np.errstate(invalid="ignore"):
-                spreads = float(np.nanmax(np.abs(np.nanmean(stat[recent_rows][:, span], axis=0)), initial=0.0))
-                shown = np.nanmax(np.abs(stat[recent_rows][:, span]), axis=1, initial=0.0) > level
-            shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
-            fired = {a.rule for a in active if span[a.bin_index]} or rules
-            out.append((_with_trip_fits(defect, recent_fits, layout),
-                        Firing("+".join(sorted(fired)), spreads, shown_ids)))
+        trip_ids = [r.trip_id for r in rows][recent_rows]
+        out = []
+        for f in findings:
+            shown_ids = [t for t, hit in zip(trip_ids, f.shown) if hit]
+            out.append((_with_trip_fits(f.defect, recent_fits, layout), Firing("+".join(f.rules), f.spreads, shown_ids)))
         return out
     window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     rows, edges, d = _profiles(s, inst, direction, "rail", window)
@@ -229,7 +202,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     """Raise or update one alarm per rail defect of the installation after trip ``trip_id``; in
     baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
-    offsets, layout = cabin_geometry(inst)
+    offsets, layout = cabin_geometry(inst, s)
     per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
     merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
@@ -290,14 +263,15 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
     """Every one of the last n trips of each direction the alarm covers is within the rule's level at
     the car heights whose shoe levels see the alarm's rail heights (a repaired joint): the change is gone."""
     config = schemas.AlarmConfig(**cfg)
-    offsets, _ = cabin_geometry(inst)
+    offsets, _ = cabin_geometry(inst, s)
     directions = kpi.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
         rows, edges, d = _profiles(s, inst, direction, "car", config.n)
         if len(rows) < config.n:
             return False
         base = baselines.load(s, inst, direction, edges)
-        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg) for r in rows])
+        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, baselines.rated_load(inst, s))
+                      for r in rows])
         centres = kpi.bin_centres(edges)
         seen = np.zeros(edges.size - 1, dtype=bool)
         for off in offsets:

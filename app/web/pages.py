@@ -29,7 +29,7 @@ from app.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.jobs.reconciler import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import dashboard, installations, studies, trips, twins
+from app.services import baselines, dashboard, installations, studies, trips, twins
 from app.web import figures
 from app.web.session import (
     LoginRequired,
@@ -319,6 +319,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         recent = dashboard.recent_trips(s, inst.id)
         events = twins.events(s, ws.principal, inst)
         active_twin = next((tv for tv in twins.list_(s, inst) if str(tv.version) == inst.twin_version), None)
+        learning = baselines.learning_status(s, [inst])[inst.id]
     joints = _joints(inst)
     thr = float(inst.alarm_config.get("threshold_n") or 0) or None
     figs = {}
@@ -327,7 +328,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
     if maps:
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
     return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
-            "recent": recent, "joints": joints, "active_twin": active_twin,
+            "recent": recent, "joints": joints, "active_twin": active_twin, "learning": learning,
             "twin_events": [e for e in events if e["kind"] != "created" or e["source"] != "preset"],
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
 

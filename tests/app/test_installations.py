@@ -5,7 +5,8 @@ def test_create_defaults(client, keys):
     r = client.post("/api/v1/installations", json={"name": "lift-7", "preset": "mid-rise"}, headers=keys["a_admin"])
     assert r.status_code == 201, r.text
     inst = r.json()
-    assert inst["estimator"] == {"model": "x5np", "sensors": "y6", "cw_friction": "twin"}
+    assert inst["estimator"] == {"model": "x5np", "sensors": "y6", "cw_friction": "twin",
+                                 "load_level": "auto"}
     assert inst["bins"] == {"z_min": 1.5, "z_max": 21.5, "width_m": 0.25}
     assert inst["alarms"]["threshold_n"] == 10.0 and inst["twin_version"] == "1"
     assert client.get(f"/api/v1/installations/{inst['id']}", headers=keys["a_viewer"]).json() == inst

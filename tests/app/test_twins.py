@@ -177,7 +177,9 @@ def test_calibrate_activate_roll_back_and_reanalyse(client, keys, installation, 
     assert r.status_code == 202 and r.json()["total"] == 2, r.text
     worker.drain()
     preset = _rms_deviation(client, keys["a_viewer"], base, drawn)
-    assert all(preset[t] > 10 * calibrated[t] and preset[t] > 3.0 for t in drawn), (preset, calibrated)
+    # (a ride of unknown load has its load level taken out, and with it the preset's uniform part: what
+    # stays is the shape of the preset's mismatch along the rail, still ten times the calibrated one)
+    assert all(preset[t] > 10 * calibrated[t] and preset[t] > 1.0 for t in drawn), (preset, calibrated)
 
     # reanalysis of every stored trip against version 2, with its progress
     r = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_viewer"])

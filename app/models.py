@@ -135,7 +135,9 @@ class Job(Base):
 
     __tablename__ = "jobs"
     __table_args__ = (Index("ix_jobs_status_lease", "status", "lease_until"),
-                      Index("ix_jobs_tenant_status", "tenant_id", "status"))
+                      Index("ix_jobs_tenant_status", "tenant_id", "status"),
+                      # the fair claim's "whose latest job started longest ago" (app.jobs.runner.next_fair_job)
+                      Index("ix_jobs_tenant_started", "tenant_id", "started_at"))
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"), index=True)

@@ -26,8 +26,15 @@ class Settings(BaseSettings):
 
     max_upload_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Trip uploads larger than this get 413.")
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
-    job_timeout_s: float = Field(900.0, gt=0, description="A job still running after this stops renewing "
-                                 "its lease, so a hung analysis is retried elsewhere and finally failed.")
+    job_timeout_s: float = Field(900.0, gt=0, description="An analysis still running after this is stopped "
+                                 "(its process gets SIGTERM, then SIGKILL after a grace) and the job is retried "
+                                 "after a back-off, failed after job_max_attempts.")
+    job_memory_mb: int = Field(4096, ge=256, description="Address space (RLIMIT_AS) of the process an analysis "
+                               "runs in; an analysis that needs more fails for good with that reason. A normal "
+                               "analysis' process peaks at about 1 GB of address space (numba and numpy included).")
+    job_subprocess: bool = Field(True, description="Run each analysis in a child process of the worker, held to "
+                                 "job_memory_mb and killed at job_timeout_s; false runs it in the worker's own "
+                                 "thread, unbounded (debugging).")
     job_max_attempts: int = Field(3, ge=1, description="Claims of a job before it is marked failed.")
     reconcile_interval_s: float = Field(15.0, gt=0, description="How often the reconciler looks for expired "
                                         "leases and unclaimed jobs.")

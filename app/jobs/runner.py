@@ -1,6 +1,16 @@
 """Running one job: claim the row atomically, heartbeat its lease, compute, and write every result
 and ``done`` in one transaction. A job can run any number of times; results are stored once.
 
+Queue messages are wake-up calls, not assignments: a worker that gets one claims the job it is
+fairest to run next (:func:`claim_next`: of the tenants with a job waiting, the one with the fewest
+jobs running, then the one served longest ago; its oldest job), so a tenant's backlog of a thousand
+jobs delays another tenant's single upload by at most the jobs already running. One message per
+dispatched job still keeps the count of messages equal to the count of waiting jobs, which the
+reconciler's re-dispatch relies on.
+
+Each analysis runs in a child process held to a memory limit and stopped at its time limit
+(:mod:`app.jobs.analysis_process`); the results are written here, by the worker, in one transaction.
+
 State machine of ``jobs.status``::
 
     queued --claim--> running --results+done (one transaction)--> done
@@ -15,7 +25,9 @@ State machine of ``jobs.status``::
 A *permanent* error is one that running the job again cannot change: the trip's data or the
 installation's configuration cannot be analysed (a value error of the analysis, an unreadable raw
 file). A *transient* one may pass: the database or the file system failed, a concurrent writer won
-a unique constraint, memory ran out. The job's ``error`` is one sentence for the client; the
+a unique constraint, the analysis ran past its time limit (the machine may be loaded). Running out
+of the job's memory limit is permanent (the same analysis of the same trip needs the same memory).
+The job's ``error`` is one sentence for the client; the
 traceback goes to the worker's log only.
 """
 
@@ -32,12 +44,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from sqlalchemy import delete, or_, update
+from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.engine import Engine
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from app.db import make_engine, make_sessionmaker, session_scope
+from app.jobs.analysis_process import (AnalysisOutOfMemory, AnalysisPool, AnalysisProcessDied, AnalysisStopped,
+                                       analyse_request)
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, utcnow
 from app.settings import Settings
 
@@ -73,13 +87,22 @@ class JobContext:
     #: job ids dequeued after ``stop`` and so not claimed; the shutdown dispatches them again
     declined: list[int] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    #: the child processes analyses run in (``job_subprocess``); None: in the calling thread
+    pool: AnalysisPool | None = None
 
     @classmethod
     def create(cls, settings: Settings, engine: Engine | None = None) -> "JobContext":
         engine = engine or make_engine(settings)
         fn, name = resolve_analysis(settings.analysis)
         wid = f"{socket.gethostname()}:{os.getpid()}:{threading.get_ident() % 100000}"
-        return cls(settings, engine, make_sessionmaker(engine), wid, fn, name)
+        pool = AnalysisPool(settings.analysis, settings.job_memory_mb, settings.warmup) \
+            if settings.job_subprocess else None
+        return cls(settings, engine, make_sessionmaker(engine), wid, fn, name, pool=pool)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+        self.engine.dispose()
 
 
 def _lease(ctx: JobContext, now: dt.datetime) -> dt.datetime:
@@ -104,6 +127,37 @@ def claim(ctx: JobContext, job_id: int, worker_id: str) -> bool:
         return res.rowcount == 1
 
 
+def next_fair_job(s: Session, now: dt.datetime) -> int | None:
+    """The job to run next: of the tenants with a due queued job, the one with the fewest jobs
+    running, then the one whose latest job started longest ago (never first), then the lowest
+    tenant id; that tenant's oldest due queued job. Each subquery is an index lookup
+    (``ix_jobs_tenant_status``, ``ix_jobs_tenant_started``), the same SQL on SQLite and PostgreSQL."""
+    due = (Job.status == "queued") & or_(Job.not_before.is_(None), Job.not_before <= now)
+    waiting = select(Job.tenant_id).where(due).distinct().subquery()
+    other = aliased(Job)
+    running = (select(func.count()).select_from(other)
+               .where(other.tenant_id == waiting.c.tenant_id, other.status == "running").scalar_subquery())
+    last_start = select(func.max(other.started_at)).where(other.tenant_id == waiting.c.tenant_id).scalar_subquery()
+    tenant = s.scalar(select(waiting.c.tenant_id)
+                      .order_by(running, last_start.asc().nulls_first(), waiting.c.tenant_id).limit(1))
+    if tenant is None:
+        return None
+    return s.scalar(select(Job.id).where(due, Job.tenant_id == tenant).order_by(Job.id).limit(1))
+
+
+def claim_next(ctx: JobContext, worker_id: str, tries: int = 8) -> int | None:
+    """Claim the fairest job (:func:`next_fair_job`); None when none is waiting. Workers racing for
+    the same job: the loser of :func:`claim`'s conditional UPDATE picks again."""
+    for _ in range(tries):
+        with ctx.sessions() as s:
+            job_id = next_fair_job(s, utcnow())
+        if job_id is None:
+            return None
+        if claim(ctx, job_id, worker_id):
+            return job_id
+    return None
+
+
 def heartbeat(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     """Extend the lease; False when the job is no longer ours (lease lost to another worker)."""
     now = utcnow()
@@ -112,6 +166,10 @@ def heartbeat(ctx: JobContext, job_id: int, worker_id: str) -> bool:
                         .values(lease_until=_lease(ctx, now), heartbeat_at=now)
                         .execution_options(synchronize_session=False))
         return res.rowcount == 1
+
+
+#: with analyses in child processes, how long past job_timeout_s the lease is still renewed
+HEARTBEAT_SLACK_S = 30.0
 
 
 class _Heartbeat(threading.Thread):
@@ -123,7 +181,9 @@ class _Heartbeat(threading.Thread):
 
     def run(self) -> None:
         period = max(0.2, self.ctx.settings.job_lease_s / 3)
-        deadline = time.monotonic() + self.ctx.settings.job_timeout_s
+        # a child process is killed at job_timeout_s: the lease lapses only if this worker is stuck
+        slack = HEARTBEAT_SLACK_S if self.ctx.pool is not None else 0.0
+        deadline = time.monotonic() + self.ctx.settings.job_timeout_s + slack
         while not self.done.wait(period):
             if time.monotonic() > deadline:  # hung: let the lease lapse; the reconciler takes it from here
                 log.warning("job %s exceeded job_timeout_s; no longer renewing its lease", self.job_id)
@@ -146,19 +206,29 @@ def _load(ctx: JobContext, job_id: int):
         return job, trip, inst
 
 
-def compute(ctx: JobContext, trip: Trip, inst: Installation):
-    """Read the stored raw file and run the analysis; returns a :class:`liftcore.kpi.TripAnalysis`."""
-    from liftcore import io
-    from liftcore import kpi
-
+def analysis_request(ctx: JobContext, trip: Trip, inst: Installation) -> dict[str, Any]:
+    """What the analysis needs (picklable, for the child process): the raw file, how to read it,
+    and the installation's configuration."""
     from app.services import twin_fmus
     from app.services.installations import analysis_config
 
-    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    trip_log = io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
     config = analysis_config(inst)
     config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
-    result = ctx.analysis(trip_log, config)
+    return {"path": str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
+            "limits": ctx.settings.trip_limits(), "config": config}
+
+
+def compute(ctx: JobContext, trip: Trip, inst: Installation):
+    """Read the stored raw file and run the analysis (in a child process held to the job's limits
+    when ``ctx.pool`` is set); returns a :class:`liftcore.kpi.TripAnalysis`."""
+    from liftcore import kpi
+
+    request = analysis_request(ctx, trip, inst)
+    config = request["config"]
+    if ctx.pool is not None:
+        result = ctx.pool.run(request, ctx.settings.job_timeout_s)
+    else:
+        result = analyse_request(ctx.analysis, request)
     if isinstance(result, dict):
         result = kpi.TripAnalysis.from_dict(result)
     if not isinstance(result, kpi.TripAnalysis):
@@ -255,11 +325,11 @@ def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
 
 #: Errors that running the job again may not meet (see the module docstring).
 TRANSIENT = (OperationalError, IntegrityError, ConnectionError, TimeoutError, MemoryError, InterruptedError,
-             BlockingIOError)
+             BlockingIOError, AnalysisProcessDied)
 
 
 def is_transient(exc: BaseException) -> bool:
-    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
+    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, AnalysisOutOfMemory)):
         return False  # the raw file is gone or unreadable: nothing a retry changes
     # other OSErrors (EIO, ENOSPC, a network file system's hiccup) may pass too
     return isinstance(exc, (*TRANSIENT, OSError)) \
@@ -270,6 +340,8 @@ def client_error(exc: BaseException, transient: bool) -> str:
     """One sentence for the client: what failed, never a path or a traceback."""
     from liftcore.io import TripLogError
 
+    if isinstance(exc, AnalysisStopped):  # already the sentence (time or memory limit, died)
+        return str(exc)
     if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
         return "the trip's raw file could not be read; the operator has been told (see the worker log)."
     if transient:
@@ -303,28 +375,45 @@ def _retry_later(ctx: JobContext, job_id: int, worker_id: str, error: str) -> st
 
 
 def run_job(ctx: JobContext, job_id: int) -> str:
-    """Run job ``job_id`` if we can claim it. Returns 'done', 'failed', 'retry' (a transient error:
-    queued again after a back-off), 'skipped' (not claimable: done, failed, backing off, or held by
-    a live worker; or this worker is stopping) or 'lost' (our lease was taken over meanwhile, or the
-    job was handed back at shutdown)."""
+    """A queue message for ``job_id`` arrived: claim the fairest waiting job (:func:`claim_next`,
+    usually another tenant's when this one has a backlog) and run it. Returns 'done', 'failed',
+    'retry' (a transient error: queued again after a back-off), 'skipped' (nothing claimable: all
+    done, failed, backing off, or held by live workers; or this worker is stopping) or 'lost' (our
+    lease was taken over meanwhile, or the job was handed back at shutdown)."""
     worker_id = f"{ctx.worker_id}:{threading.get_ident() % 100000}"
-    # Registered before the claim, under the lock the shutdown takes: a job is either declined here
-    # or visible to the shutdown's hand-back, never neither.
+    # Registered before the claim, under the lock the shutdown takes: a message is either declined
+    # here or its claimed job visible to the shutdown's hand-back, never neither. The key is this
+    # thread's until the claim names the job.
+    slot = -threading.get_ident()
     with ctx.lock:
         if ctx.stop.is_set():
             ctx.declined.append(job_id)
             return "skipped"
-        ctx.running[job_id] = worker_id
+        ctx.running[slot] = worker_id
+    claimed = None
     try:
-        return _run_claimed(ctx, job_id, worker_id)
+        claimed = claim_next(ctx, worker_id)
+        with ctx.lock:
+            del ctx.running[slot]
+            late = claimed is not None and ctx.stop.is_set()
+            if claimed is not None and not late:
+                ctx.running[claimed] = worker_id
+        if late:  # claimed while the shutdown began: give it back at once, for the shutdown to dispatch
+            hand_back(ctx, claimed, worker_id)
+            with ctx.lock:
+                ctx.declined.append(claimed)
+            return "skipped"
+        if claimed is None:
+            return "skipped"
+        return _run_claimed(ctx, claimed, worker_id)
     finally:
         with ctx.lock:
-            ctx.running.pop(job_id, None)
+            ctx.running.pop(slot, None)
+            if claimed is not None:
+                ctx.running.pop(claimed, None)
 
 
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
-    if not claim(ctx, job_id, worker_id):
-        return "skipped"
     hb = _Heartbeat(ctx, job_id, worker_id)
     hb.start()
     t0 = time.perf_counter()

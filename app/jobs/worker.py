@@ -108,15 +108,19 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     if orphaned():
         log.warning("supervisor (pid %s) already gone; not starting", supervisor_pid)
         return 0
-    if settings.warmup:
+    if settings.warmup and not settings.job_subprocess:  # else each analysis process warms up itself
         warmup()
     if stop.requested.is_set() or orphaned():
         return 0
     ctx = JobContext.create(settings)
+    if ctx.pool is not None:
+        ctx.pool.prestart(threads)  # they import the analysis and warm up while the rest starts
     queue = Queue(settings)
     queue.context = ctx
-    log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s", ctx.worker_id, queue.backend,
-             ctx.analysis_name, threads, settings.shutdown_timeout_s)
+    log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s; %s", ctx.worker_id,
+             queue.backend, ctx.analysis_name, threads, settings.shutdown_timeout_s,
+             f"each analysis in a child process, at most {settings.job_memory_mb} MB and {settings.job_timeout_s:g} s"
+             if ctx.pool is not None else "analyses in the worker's threads, unbounded")
     rec = ReconcilerThread(ctx.sessions, queue, settings)
     rec.start()
     deliverer = DelivererThread(ctx.sessions, settings)
@@ -142,7 +146,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
         signal.alarm(max(1, math.ceil(settings.shutdown_timeout_s)))
     with ctx.lock:
         ctx.stop.set()
-        busy = list(ctx.running)
+        busy = [j for j in ctx.running if j > 0]  # (a negative key: a thread still claiming)
     consumer.stop_flag.set()
     log.info("worker stopping (%s): %s", stop.reason,
              f"job(s) {busy} running, finishing or handing back" if busy else "no job running")
@@ -153,7 +157,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
             break
         time.sleep(0.05)
     with ctx.lock:
-        held = dict(ctx.running)
+        held = {j: w for j, w in ctx.running.items() if j > 0}
         declined = list(ctx.declined)
     handed = []
     for job_id, worker_id in held.items():

@@ -100,7 +100,10 @@ def backend(db_url) -> str:
 def settings(db_url, tmp_path) -> Settings:
     return Settings(data_dir=tmp_path / "data", database_url=db_url, max_upload_bytes=4 * 1024 * 1024,
                     job_lease_s=5.0, reconcile_interval_s=0.5, queued_redispatch_s=60.0,
-                    metrics_token=METRICS_TOKEN)
+                    metrics_token=METRICS_TOKEN,
+                    # in-process jobs run the analysis in the test's thread (tests swap ctx.analysis for
+                    # closures); the child process and its limits: test_job_limits.py, real workers
+                    job_subprocess=False)
 
 
 @pytest.fixture

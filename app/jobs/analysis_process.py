@@ -1,0 +1,226 @@
+"""The process an analysis runs in: a child of the worker, held to ``job_memory_mb`` of address space
+(``RLIMIT_AS``) and stopped at ``job_timeout_s`` (SIGTERM, then SIGKILL after :data:`KILL_GRACE_S`).
+
+Each worker thread borrows one long-lived child from an :class:`AnalysisPool` per job and gives it back
+afterwards, so a job costs a round trip over a pipe (the request: a path and the configuration; the
+reply: the pickled :class:`liftcore.kpi.TripAnalysis`), not a process start: the child imports the
+analysis and loads the numba code once (``warmup``), when it starts. A child that was killed (time
+limit), ran out of memory, or died is not given back; the next job starts a fresh one.
+
+The child only computes. It reads the raw file and parses it itself (the parser's memory is held to the
+limit too) and returns the result; the worker writes the results, once, in one transaction
+(:func:`app.jobs.runner._finish`). A child dies with its worker however the worker dies (parent-death
+signal SIGKILL; it holds nothing worth a shutdown), and it shares the worker's process group, so the
+supervisor's kill of the group takes it too.
+
+Which failures are permanent (see :mod:`app.jobs.runner`): running out of the memory limit is, because
+the address space an analysis needs depends on the trip and the configuration only, so the same job
+needs it again. A time-out is retried (after the back-off, until ``job_max_attempts``): the time an
+analysis takes also depends on how loaded the machine is. A child that died otherwise (killed from
+outside, e.g. by the kernel's out-of-memory killer) is retried too.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import pickle
+import resource
+import signal
+import threading
+import time
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: between SIGTERM and SIGKILL of a child past its time limit
+KILL_GRACE_S = 2.0
+#: how long a new child may take to import the analysis and warm up before the job counts as failed
+START_TIMEOUT_S = 600.0
+
+_MP = multiprocessing.get_context("spawn")  # fork is unsafe in the worker (threads, DB connections)
+
+
+class AnalysisStopped(Exception):
+    """The analysis' process was stopped or died; ``str()`` is the client's sentence."""
+
+
+class AnalysisTimedOut(AnalysisStopped, TimeoutError):
+    """Past ``job_timeout_s`` (a TimeoutError: transient, retried)."""
+
+
+class AnalysisOutOfMemory(AnalysisStopped):
+    """Needed more than ``job_memory_mb`` (permanent)."""
+
+
+class AnalysisProcessDied(AnalysisStopped, ChildProcessError):
+    """The child died without an answer (transient)."""
+
+
+def analyse_request(fn, request: dict[str, Any]):
+    """Read and parse the trip named by ``request`` (see :func:`app.jobs.runner.analysis_request`)
+    and run ``fn`` on it: what the child does per job (and a worker thread, without a child)."""
+    from liftcore import io
+
+    with open(request["path"], "rb") as fh:
+        data = fh.read()
+    trip_log = io.read_trip_bytes(data, request["fmt"], meta=request["meta"], limits=request["limits"])
+    del data
+    return fn(trip_log, request["config"])
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """``exc`` if it survives pickling, else a RuntimeError with its type and message."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001 - any unpicklable exception
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+def _child_main(conn, spec: str | None, memory_mb: int, warmup: bool, parent_pid: int) -> None:
+    from app.jobs.supervisor import die_with_parent
+
+    die_with_parent(signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the worker died before prctl
+        os._exit(0)
+    limit = int(memory_mb) * 1024 * 1024
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    from app.jobs.runner import resolve_analysis
+
+    fn, _ = resolve_analysis(spec)
+    if warmup:
+        from app.jobs.worker import warmup as _warmup
+
+        _warmup()
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):  # the worker closed its end: nothing more to do
+            os._exit(0)
+        try:
+            reply = ("ok", analyse_request(fn, request))
+        except MemoryError:
+            reply = ("memory", None)
+        except BaseException as exc:  # noqa: BLE001 - everything goes back to the worker
+            reply = ("error", _portable(exc))
+        try:
+            conn.send(reply)
+        except MemoryError:
+            reply = ("memory", None)
+            conn.send(reply)
+        if reply[0] == "memory":  # its heap may be fragmented or half-freed: start afresh next time
+            os._exit(0)
+
+
+class AnalysisProcess:
+    """One child (see the module docstring); used by one thread at a time."""
+
+    def __init__(self, spec: str | None, memory_mb: int, warmup: bool):
+        self.memory_mb = memory_mb
+        self.conn, child_conn = _MP.Pipe()
+        self.proc = _MP.Process(target=_child_main, args=(child_conn, spec, memory_mb, warmup, os.getpid()),
+                                daemon=True, name="liftmon-analysis")
+        self.proc.start()
+        child_conn.close()
+        self.ready = False
+        self.usable = True
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid
+
+    def _died(self, when: str) -> AnalysisProcessDied:
+        self.usable = False
+        self.proc.join(5)
+        code = self.proc.exitcode
+        how = f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0 \
+            else f"exited with status {code}"
+        hint = " (possibly the kernel's out-of-memory killer)" if code == -signal.SIGKILL else ""
+        return AnalysisProcessDied(f"the analysis process {how}{hint} {when}.")
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        if self.ready:
+            return
+        if not self.conn.poll(timeout_s):
+            self.stop()
+            raise AnalysisProcessDied(f"the analysis process did not start within {timeout_s:g} s.")
+        try:
+            kind, _ = self.conn.recv()
+        except (EOFError, OSError):
+            raise self._died("while starting (is LIFTMON_JOB_MEMORY_MB too small for the analysis' "
+                             "imports?)") from None
+        self.ready = kind == "ready"
+
+    def run(self, request: dict[str, Any], timeout_s: float):
+        """The analysis' result; raises what the analysis raised, or an :class:`AnalysisStopped`."""
+        self.wait_ready()
+        self.conn.send(request)
+        if not self.conn.poll(timeout_s):
+            self.stop()
+            raise AnalysisTimedOut(f"the analysis ran past its time limit (LIFTMON_JOB_TIMEOUT_S = {timeout_s:g} s) "
+                                   "and was stopped.")
+        try:
+            kind, payload = self.conn.recv()
+        except (EOFError, OSError):
+            raise self._died("during the analysis") from None
+        if kind == "memory":
+            self.usable = False
+            self.proc.join(5)
+            raise AnalysisOutOfMemory(f"the analysis needed more memory than its limit (LIFTMON_JOB_MEMORY_MB = "
+                                      f"{self.memory_mb}) and was stopped.")
+        if kind == "error":
+            raise payload
+        return payload
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after the grace; returns once the child is gone."""
+        self.usable = False
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(KILL_GRACE_S)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(5)
+        self.conn.close()
+
+
+class AnalysisPool:
+    """Idle children, one per worker thread at most; a thread borrows one per job."""
+
+    def __init__(self, spec: str | None, memory_mb: int, warmup: bool):
+        self.spec, self.memory_mb, self.warmup = spec, memory_mb, warmup
+        self._idle: list[AnalysisProcess] = []
+        self._lock = threading.Lock()
+        self.started = 0  # children started so far (a test and the log read it)
+
+    def _new(self) -> AnalysisProcess:
+        self.started += 1
+        return AnalysisProcess(self.spec, self.memory_mb, self.warmup)
+
+    def prestart(self, n: int) -> None:
+        """Start ``n`` children now (they warm up in parallel while the worker starts)."""
+        with self._lock:
+            self._idle.extend(self._new() for _ in range(n - len(self._idle)))
+
+    def run(self, request: dict[str, Any], timeout_s: float):
+        with self._lock:
+            child = self._idle.pop() if self._idle else self._new()
+        t0 = time.monotonic()
+        try:
+            return child.run(request, timeout_s)
+        finally:
+            if child.usable and child.proc.is_alive():
+                with self._lock:
+                    self._idle.append(child)
+            else:
+                log.info("analysis process pid %s retired after %.1f s", child.pid, time.monotonic() - t0)
+                child.stop()
+
+    def close(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for child in idle:
+            child.stop()

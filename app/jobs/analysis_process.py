@@ -10,8 +10,10 @@ limit), ran out of memory, or died is not given back; the next job starts a fres
 The child only computes. It reads the raw file and parses it itself (the parser's memory is held to the
 limit too) and returns the result; the worker writes the results, once, in one transaction
 (:func:`app.jobs.runner._finish`). A child dies with its worker however the worker dies (parent-death
-signal SIGKILL; it holds nothing worth a shutdown), and it shares the worker's process group, so the
-supervisor's kill of the group takes it too.
+signal SIGKILL; it holds nothing worth a shutdown). It runs in a process group of its own, so signals
+to the worker's group (the supervisor's SIGTERM, Ctrl+C) leave the analysis running for the worker's
+shutdown to let it finish or hand its job back; the supervisor's SIGKILL of the group kills the worker,
+and the parent-death signal then the child.
 
 Which failures are permanent (see :mod:`app.jobs.runner`): running out of the memory limit is, because
 the address space an analysis needs depends on the trip and the configuration only, so the same job
@@ -22,14 +24,18 @@ outside, e.g. by the kernel's out-of-memory killer) is retried too.
 
 from __future__ import annotations
 
+import argparse
 import logging
-import multiprocessing
 import os
 import pickle
 import resource
 import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -38,8 +44,6 @@ log = logging.getLogger(__name__)
 KILL_GRACE_S = 2.0
 #: how long a new child may take to import the analysis and warm up before the job counts as failed
 START_TIMEOUT_S = 600.0
-
-_MP = multiprocessing.get_context("spawn")  # fork is unsafe in the worker (threads, DB connections)
 
 
 class AnalysisStopped(Exception):
@@ -79,18 +83,27 @@ def _portable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _child_main(conn, spec: str | None, memory_mb: int, warmup: bool, parent_pid: int) -> None:
+def _child_main(argv: list[str] | None = None) -> None:
+    """``python -m app.jobs.analysis_process --fd N ...``: serve analyses over the socket ``N``."""
     from app.jobs.supervisor import die_with_parent
 
+    p = argparse.ArgumentParser(prog="python -m app.jobs.analysis_process")
+    p.add_argument("--fd", type=int, required=True)
+    p.add_argument("--parent-pid", type=int, required=True)
+    p.add_argument("--memory-mb", type=int, required=True)
+    p.add_argument("--analysis", default=None)
+    p.add_argument("--warmup", action="store_true")
+    args = p.parse_args(argv)
+    conn = Connection(args.fd)
     die_with_parent(signal.SIGKILL)
-    if os.getppid() != parent_pid:  # the worker died before prctl
+    if os.getppid() != args.parent_pid:  # the worker died before prctl
         os._exit(0)
-    limit = int(memory_mb) * 1024 * 1024
+    limit = args.memory_mb * 1024 * 1024
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     from app.jobs.runner import resolve_analysis
 
-    fn, _ = resolve_analysis(spec)
-    if warmup:
+    fn, _ = resolve_analysis(args.analysis)
+    if args.warmup:
         from app.jobs.worker import warmup as _warmup
 
         _warmup()
@@ -119,12 +132,20 @@ class AnalysisProcess:
     """One child (see the module docstring); used by one thread at a time."""
 
     def __init__(self, spec: str | None, memory_mb: int, warmup: bool):
+        from app.jobs.supervisor import spawn
+
         self.memory_mb = memory_mb
-        self.conn, child_conn = _MP.Pipe()
-        self.proc = _MP.Process(target=_child_main, args=(child_conn, spec, memory_mb, warmup, os.getpid()),
-                                daemon=True, name="liftmon-analysis")
-        self.proc.start()
-        child_conn.close()
+        ours, theirs = socket.socketpair()
+        argv = [sys.executable, "-m", "app.jobs.analysis_process", "--fd", str(theirs.fileno()),
+                "--parent-pid", str(os.getpid()), "--memory-mb", str(memory_mb)]
+        argv += ["--analysis", spec] if spec else []
+        argv += ["--warmup"] if warmup else []
+        # A plain subprocess (not multiprocessing: no resource-tracker process to outlive the worker),
+        # in a process group of its own (spawn): a signal to the worker's group (the supervisor's
+        # SIGTERM, a terminal's Ctrl+C) is the worker's to act on (finish or hand back).
+        self.proc = spawn(argv, dict(os.environ), pass_fds=[theirs.fileno()])
+        theirs.close()
+        self.conn = Connection(ours.detach())
         self.ready = False
         self.usable = True
 
@@ -134,8 +155,7 @@ class AnalysisProcess:
 
     def _died(self, when: str) -> AnalysisProcessDied:
         self.usable = False
-        self.proc.join(5)
-        code = self.proc.exitcode
+        code = self._reap()
         how = f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0 \
             else f"exited with status {code}"
         hint = " (possibly the kernel's out-of-memory killer)" if code == -signal.SIGKILL else ""
@@ -168,23 +188,36 @@ class AnalysisProcess:
             raise self._died("during the analysis") from None
         if kind == "memory":
             self.usable = False
-            self.proc.join(5)
+            self._reap()
             raise AnalysisOutOfMemory(f"the analysis needed more memory than its limit (LIFTMON_JOB_MEMORY_MB = "
                                       f"{self.memory_mb}) and was stopped.")
         if kind == "error":
             raise payload
         return payload
 
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def _reap(self, timeout_s: float = 5.0) -> int | None:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
     def stop(self) -> None:
         """SIGTERM, then SIGKILL after the grace; returns once the child is gone."""
         self.usable = False
-        if self.proc.is_alive():
+        if self.alive():
             self.proc.terminate()
-            self.proc.join(KILL_GRACE_S)
-            if self.proc.is_alive():
-                self.proc.kill()
-                self.proc.join(5)
+            self._reap(KILL_GRACE_S)
         self.conn.close()
+
+    def kill(self) -> None:
+        self.usable = False
+        if self.alive():
+            self.proc.kill()
+        self._reap()
 
 
 class AnalysisPool:
@@ -193,12 +226,15 @@ class AnalysisPool:
     def __init__(self, spec: str | None, memory_mb: int, warmup: bool):
         self.spec, self.memory_mb, self.warmup = spec, memory_mb, warmup
         self._idle: list[AnalysisProcess] = []
+        self._all: set[AnalysisProcess] = set()  # idle and lent out
         self._lock = threading.Lock()
         self.started = 0  # children started so far (a test and the log read it)
 
     def _new(self) -> AnalysisProcess:
         self.started += 1
-        return AnalysisProcess(self.spec, self.memory_mb, self.warmup)
+        child = AnalysisProcess(self.spec, self.memory_mb, self.warmup)
+        self._all.add(child)
+        return child
 
     def prestart(self, n: int) -> None:
         """Start ``n`` children now (they warm up in parallel while the worker starts)."""
@@ -212,15 +248,30 @@ class AnalysisPool:
         try:
             return child.run(request, timeout_s)
         finally:
-            if child.usable and child.proc.is_alive():
+            if child.usable and child.alive():
                 with self._lock:
                     self._idle.append(child)
             else:
                 log.info("analysis process pid %s retired after %.1f s", child.pid, time.monotonic() - t0)
                 child.stop()
+                with self._lock:
+                    self._all.discard(child)
 
     def close(self) -> None:
         with self._lock:
             idle, self._idle = self._idle, []
         for child in idle:
             child.stop()
+            self._all.discard(child)
+
+    def kill_all(self) -> None:
+        """SIGKILL every child, busy ones included, and reap them (the worker's shutdown, once its jobs
+        are handed back: what they compute would be discarded anyway)."""
+        with self._lock:
+            children, self._idle = list(self._all), []
+        for child in children:
+            child.kill()
+
+
+if __name__ == "__main__":
+    _child_main()

@@ -19,9 +19,10 @@ once and exits, so the restarted service (or another worker) claims them: done o
 
 Every child runs in its own process group, so a terminal's Ctrl+C reaches only the supervisor (which
 then stops the children in order), and killing a child's group also takes anything it started.
-Any other process the service starts (e.g. analysis subprocesses) should do the same: start through
-:func:`spawn` with ``supervisor_pid`` in its arguments and call :func:`die_with_parent` and
-:class:`ParentWatch` first thing.
+Any other process the service starts should do the same: start through :func:`spawn` with
+``supervisor_pid`` in its arguments and call :func:`die_with_parent` and :class:`ParentWatch` first
+thing. A worker's analysis processes (:mod:`app.jobs.analysis_process`) are the worker's children, each
+in a group of its own, and end with their worker (parent-death SIGKILL).
 """
 
 from __future__ import annotations

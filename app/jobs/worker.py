@@ -166,6 +166,8 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
                 handed.append(job_id)
         except Exception:  # database down: the lease expires and the reconciler requeues it
             log.warning("could not hand back job %s; its lease will expire", job_id, exc_info=True)
+    if ctx.pool is not None:  # after the hand-back: a killed analysis cannot count as a failed attempt
+        ctx.pool.kill_all()
     again = handed + [j for j in declined if j not in handed]
     if again:
         dispatch(ctx.sessions, queue, again)

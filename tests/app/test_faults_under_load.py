@@ -198,10 +198,11 @@ def test_trips_uploaded_while_workers_are_killed_and_the_api_restarts(queue_sett
         kpis = Counter(s.scalars(select(TripKpi.trip_id)))
         profiles = Counter(s.execute(select(TripProfile.trip_id, TripProfile.direction, TripProfile.height_basis)).all())
         n_dirs = Counter(r[0] for r in profiles)
+        durations = sorted(s.scalars(select(Job.duration_s)))
         assert s.scalar(select(func.count()).select_from(Installation)) == 1
     print(f"faults under load ({backend}{' + redis' if settings.redis_url else ''}): {len(accepted)} trips accepted, "
           f"{fleet.kills} worker SIGKILLs, {fleet.restarts} API restarts, uploads {uploaded_s:.1f} s, all done "
-          f"{took:.1f} s; jobs {dict(status)}, attempts {dict(sorted(attempts.items()))}, "
+          f"{took:.1f} s (median job {durations[len(durations) // 2] * 1000:.0f} ms); jobs {dict(status)}, attempts {dict(sorted(attempts.items()))}, "
           f"{sum(kpis.values())} KPI rows, {sum(profiles.values())} profile rows")
     assert fleet.kills == KILLS and fleet.restarts == min(RESTARTS, KILLS)
     assert set(accepted) == set(uids) and set(trips) == set(accepted)

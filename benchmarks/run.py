@@ -333,6 +333,13 @@ import bench_calibration  # noqa: E402
 bench_calibration.register(sys.modules[__name__])
 
 
+# --- benchmark: the analysis' child process (issue 14), in bench_jobs.py -----------------------------------
+
+import bench_jobs  # noqa: E402
+
+bench_jobs.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

@@ -177,7 +177,10 @@ class AnalysisProcess:
     def run(self, request: dict[str, Any], timeout_s: float):
         """The analysis' result; raises what the analysis raised, or an :class:`AnalysisStopped`."""
         self.wait_ready()
-        self.conn.send(request)
+        try:
+            self.conn.send(request)
+        except OSError:  # it died while idle
+            raise self._died("before the analysis") from None
         if not self.conn.poll(timeout_s):
             self.stop()
             raise AnalysisTimedOut(f"the analysis ran past its time limit (LIFTMON_JOB_TIMEOUT_S = {timeout_s:g} s) "
@@ -243,6 +246,8 @@ class AnalysisPool:
 
     def run(self, request: dict[str, Any], timeout_s: float):
         with self._lock:
+            while self._idle and not self._idle[-1].alive():  # died while idle (killed from outside)
+                self._all.discard(self._idle.pop())
             child = self._idle.pop() if self._idle else self._new()
         t0 = time.monotonic()
         try:

@@ -244,6 +244,20 @@ class AnalysisPool:
         with self._lock:
             self._idle.extend(self._new() for _ in range(n - len(self._idle)))
 
+    def wait_ready(self) -> None:
+        """Until every idle child has started and warmed up; one that cannot start is dropped (the
+        next job starts another and, should that fail too, fails with the reason)."""
+        with self._lock:
+            idle = list(self._idle)
+        for child in idle:
+            try:
+                child.wait_ready()
+            except AnalysisProcessDied as exc:
+                log.error("analysis process pid %s: %s", child.pid, exc)
+                with self._lock:
+                    self._idle.remove(child)
+                    self._all.discard(child)
+
     def run(self, request: dict[str, Any], timeout_s: float):
         with self._lock:
             while self._idle and not self._idle[-1].alive():  # died while idle (killed from outside)

@@ -114,7 +114,14 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
         return 0
     ctx = JobContext.create(settings)
     if ctx.pool is not None:
-        ctx.pool.prestart(threads)  # they import the analysis and warm up while the rest starts
+        # Take work only once the analysis can run at once (as after the warm-up without children): a
+        # job claimed while its child still starts would hold a lease the whole start, and a worker
+        # killed again and again while starting would spend the attempts of the oldest job.
+        ctx.pool.prestart(threads)
+        ctx.pool.wait_ready()
+        if stop.requested.is_set() or orphaned():
+            ctx.pool.kill_all()
+            return 0
     queue = Queue(settings)
     queue.context = ctx
     log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s; %s", ctx.worker_id,

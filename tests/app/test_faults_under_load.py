@@ -198,7 +198,8 @@ def test_trips_uploaded_while_workers_are_killed_and_the_api_restarts(queue_sett
         kpis = Counter(s.scalars(select(TripKpi.trip_id)))
         profiles = Counter(s.execute(select(TripProfile.trip_id, TripProfile.direction, TripProfile.height_basis)).all())
         n_dirs = Counter(r[0] for r in profiles)
-        durations = sorted(s.scalars(select(Job.duration_s)))
+        durations = sorted(d for d in s.scalars(select(Job.duration_s)) if d is not None) or [float("nan")]
+        failed = list(s.execute(select(Job.id, Job.attempts, Job.error).where(Job.status != "done")).all())
         assert s.scalar(select(func.count()).select_from(Installation)) == 1
     print(f"faults under load ({backend}{' + redis' if settings.redis_url else ''}): {len(accepted)} trips accepted, "
           f"{fleet.kills} worker SIGKILLs, {fleet.restarts} API restarts, uploads {uploaded_s:.1f} s, all done "
@@ -207,7 +208,7 @@ def test_trips_uploaded_while_workers_are_killed_and_the_api_restarts(queue_sett
     assert fleet.kills == KILLS and fleet.restarts == min(RESTARTS, KILLS)
     assert set(accepted) == set(uids) and set(trips) == set(accepted)
     assert {accepted[u] for u in accepted} == {t.id for t in trips.values()}
-    assert status == {"done": len(trips)}  # none queued, running or failed
+    assert status == {"done": len(trips)}, failed[:5]  # none queued, running or failed
     assert all(jobs[t.id] == 1 for t in trips.values())  # a re-sent upload made no second job
     # exactly one set of results per trip: one KPI row per direction, one car and one rail profile each
     assert all(kpis[t.id] == 1 for t in trips.values()), Counter(kpis.values())

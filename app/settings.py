@@ -28,7 +28,8 @@ class Settings(BaseSettings):
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
     job_timeout_s: float = Field(900.0, gt=0, description="An analysis still running after this is stopped "
                                  "(its process gets SIGTERM, then SIGKILL after a grace) and the job is retried "
-                                 "after a back-off, failed after job_max_attempts.")
+                                 "after a back-off, failed after job_max_attempts (without job_subprocess the "
+                                 "worker stops renewing its lease instead).")
     job_memory_mb: int = Field(4096, ge=256, description="Address space (RLIMIT_AS) of the process an analysis "
                                "runs in; an analysis that needs more fails for good with that reason. A normal "
                                "analysis' process peaks at about 1 GB of address space (numba and numpy included).")

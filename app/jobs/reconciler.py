@@ -48,7 +48,17 @@ def mark_dispatched(sessions: sessionmaker[Session], job_ids: list[int]) -> None
 
 
 def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) -> list[int]:
-    """Dispatch the jobs; returns the ids that reached the queue (the others stay queued)."""
+    """Dispatch the jobs; returns the ids that reached the queue (the others stay queued).
+
+    ``dispatched_at`` is set before the messages are sent (a worker claims only dispatched jobs, and
+    may get the message at once) and cleared again for those that could not be sent."""
+    if not job_ids:
+        return []
+    try:
+        mark_dispatched(sessions, job_ids)
+    except Exception as exc:  # database down: nothing is sent, the next round tries again
+        log.warning("could not record dispatch of jobs %s (%s); not sent", job_ids, type(exc).__name__)
+        return []
     sent = []
     for jid in job_ids:
         try:
@@ -57,10 +67,14 @@ def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) 
             log.warning("dispatch of job %s failed (%s: %s); it stays queued", jid, type(exc).__name__, exc)
             break
         sent.append(jid)
-    try:
-        mark_dispatched(sessions, sent)
-    except Exception as exc:  # the job is in the queue; a later reconcile may dispatch it again (harmless)
-        log.warning("could not record dispatch of jobs %s (%s)", sent, type(exc).__name__)
+    unsent = job_ids[len(sent):]
+    if unsent:
+        try:
+            with session_scope(sessions) as s:
+                s.execute(update(Job).where(Job.id.in_(unsent)).values(dispatched_at=None)
+                          .execution_options(synchronize_session=False))
+        except Exception as exc:  # then they wait for queued_redispatch_s instead
+            log.warning("could not clear dispatched_at of jobs %s (%s)", unsent, type(exc).__name__)
     return sent
 
 

@@ -128,11 +128,16 @@ def claim(ctx: JobContext, job_id: int, worker_id: str) -> bool:
 
 
 def next_fair_job(s: Session, now: dt.datetime) -> int | None:
-    """The job to run next: of the tenants with a due queued job, the one with the fewest jobs
-    running, then the one whose latest job started longest ago (never first), then the lowest
-    tenant id; that tenant's oldest due queued job. Each subquery is an index lookup
-    (``ix_jobs_tenant_status``, ``ix_jobs_tenant_started``), the same SQL on SQLite and PostgreSQL."""
-    due = (Job.status == "queued") & or_(Job.not_before.is_(None), Job.not_before <= now)
+    """The job to run next: of the tenants with a due, dispatched queued job, the one with the fewest
+    jobs running, then the one whose latest job started longest ago (never first), then the lowest
+    tenant id; that tenant's oldest such job. Each subquery is an index lookup
+    (``ix_jobs_tenant_status``, ``ix_jobs_tenant_started``), the same SQL on SQLite and PostgreSQL.
+
+    Only dispatched jobs: each has a message on its way, so a message never takes the place of a job
+    still without one (back from a back-off, handed back, its lease expired; the reconciler or the
+    shutdown dispatches those), and the messages stay as many as the jobs they can claim."""
+    due = (Job.status == "queued") & Job.dispatched_at.is_not(None) \
+        & or_(Job.not_before.is_(None), Job.not_before <= now)
     waiting = select(Job.tenant_id).where(due).distinct().subquery()
     other = aliased(Job)
     running = (select(func.count()).select_from(other)

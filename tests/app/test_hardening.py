@@ -154,8 +154,8 @@ def test_transient_failures_give_up_after_max_attempts(client, keys, installatio
     jid = upload(client, installation["id"], keys["a_uploader"]).json()["job_id"]
     ctx.analysis = lambda log, config: (_ for _ in ()).throw(TimeoutError("timed out"))
     for attempt in range(settings.job_max_attempts):
-        with session_scope(sessions) as s:
-            s.execute(update(Job).where(Job.id == jid).values(not_before=None))
+        with session_scope(sessions) as s:  # the back-off is over and the reconciler dispatched it
+            s.execute(update(Job).where(Job.id == jid).values(not_before=None, dispatched_at=utcnow()))
         want = "retry" if attempt < settings.job_max_attempts - 1 else "failed"
         assert runner.run_job(ctx, jid) == want
     job = _job(sessions, jid)

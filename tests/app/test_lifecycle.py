@@ -24,6 +24,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from app.db import make_engine, make_sessionmaker, session_scope
+from app.jobs.reconciler import mark_dispatched
 from app.jobs.runner import JobContext, _finish, _load, claim, compute, hand_back, run_job
 from app.main import create_app
 from app.models import Job, TripKpi
@@ -144,6 +145,7 @@ def test_hand_back_requeues_the_job_and_discards_late_results(client, keys, inst
             with sessions() as s:
                 return s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == first["trip_id"]))
         assert kpis() == 0
+        mark_dispatched(ctx.sessions, [jid])  # a handed-back job is claimed once dispatched again (the shutdown does)
         assert run_job(ctx, jid) == "done"
         assert _job(sessions, jid).attempts == 1 and kpis() == 1
         # once stopping, a dequeued job is declined (for the shutdown to dispatch again), not claimed

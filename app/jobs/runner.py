@@ -2,8 +2,8 @@
 and ``done`` in one transaction. A job can run any number of times; results are stored once.
 
 Queue messages are wake-up calls, not assignments: a worker that gets one claims the job it is
-fairest to run next (:func:`claim_next`: of the tenants with a job waiting, the one with the fewest
-jobs running, then the one served longest ago; its oldest job), so a tenant's backlog of a thousand
+fairest to run next (:func:`claim_next`: of the tenants with a dispatched job waiting, the one with
+the fewest jobs running, then the one served longest ago; its oldest such job), so a tenant's backlog of a thousand
 jobs delays another tenant's single upload by at most the jobs already running. One message per
 dispatched job still keeps the count of messages equal to the count of waiting jobs, which the
 reconciler's re-dispatch relies on.

@@ -50,6 +50,10 @@ def _env(settings) -> dict[str, str]:
                 # a killed worker's job is taken over within seconds, a lost message re-sent within seconds
                 "LIFTMON_JOB_LEASE_S": "2", "LIFTMON_RECONCILE_INTERVAL_S": "0.5", "LIFTMON_QUEUED_REDISPATCH_S": "2",
                 "LIFTMON_JOB_RETRY_BACKOFF_S": "0.5", "LIFTMON_SHUTDOWN_TIMEOUT_S": "5",
+                # a job taken over after a kill is the oldest, so claimed next, and may be the one running
+                # at the next kill too: giving up after max attempts is correct (test_hardening.py checks
+                # it) but not what this test is about, so kills alone must not exhaust a job's attempts
+                "LIFTMON_JOB_MAX_ATTEMPTS": "8",
                 "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"})
     if settings.redis_url:
         env["LIFTMON_REDIS_URL"] = settings.redis_url

@@ -108,15 +108,26 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     if orphaned():
         log.warning("supervisor (pid %s) already gone; not starting", supervisor_pid)
         return 0
-    if settings.warmup:
+    if settings.warmup and not settings.job_subprocess:  # else each analysis process warms up itself
         warmup()
     if stop.requested.is_set() or orphaned():
         return 0
     ctx = JobContext.create(settings)
+    if ctx.pool is not None:
+        # Take work only once the analysis can run at once (as after the warm-up without children): a
+        # job claimed while its child still starts would hold a lease the whole start, and a worker
+        # killed again and again while starting would spend the attempts of the oldest job.
+        ctx.pool.prestart(threads)
+        ctx.pool.wait_ready()
+        if stop.requested.is_set() or orphaned():
+            ctx.pool.kill_all()
+            return 0
     queue = Queue(settings)
     queue.context = ctx
-    log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s", ctx.worker_id, queue.backend,
-             ctx.analysis_name, threads, settings.shutdown_timeout_s)
+    log.info("worker %s: queue %s, analysis %s, %d thread(s), stops within %.0f s; %s", ctx.worker_id,
+             queue.backend, ctx.analysis_name, threads, settings.shutdown_timeout_s,
+             f"each analysis in a child process, at most {settings.job_memory_mb} MB and {settings.job_timeout_s:g} s"
+             if ctx.pool is not None else "analyses in the worker's threads, unbounded")
     rec = ReconcilerThread(ctx.sessions, queue, settings)
     rec.start()
     deliverer = DelivererThread(ctx.sessions, settings)
@@ -142,7 +153,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
         signal.alarm(max(1, math.ceil(settings.shutdown_timeout_s)))
     with ctx.lock:
         ctx.stop.set()
-        busy = list(ctx.running)
+        busy = [j for j in ctx.running if j > 0]  # (a negative key: a thread still claiming)
     consumer.stop_flag.set()
     log.info("worker stopping (%s): %s", stop.reason,
              f"job(s) {busy} running, finishing or handing back" if busy else "no job running")
@@ -153,7 +164,7 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
             break
         time.sleep(0.05)
     with ctx.lock:
-        held = dict(ctx.running)
+        held = {j: w for j, w in ctx.running.items() if j > 0}
         declined = list(ctx.declined)
     handed = []
     for job_id, worker_id in held.items():
@@ -162,6 +173,8 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
                 handed.append(job_id)
         except Exception:  # database down: the lease expires and the reconciler requeues it
             log.warning("could not hand back job %s; its lease will expire", job_id, exc_info=True)
+    if ctx.pool is not None:  # after the hand-back: a killed analysis cannot count as a failed attempt
+        ctx.pool.kill_all()
     again = handed + [j for j in declined if j not in handed]
     if again:
         dispatch(ctx.sessions, queue, again)

@@ -309,10 +309,11 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     with sessions() as s:
         assert sorted(s.scalars(select(TripKpi.id).where(TripKpi.trip_id == ids[1]))) == old[ids[1]]
     monkeypatch.setattr(runner_module, "store_results", real_store)
-    with sessions() as s:  # the back-off is over
-        from app.models import Job
+    with sessions() as s:  # the back-off is over, and the reconciler has dispatched it again
+        from app.models import Job, utcnow
 
-        s.get(Job, rid).not_before = None
+        job = s.get(Job, rid)
+        job.not_before, job.dispatched_at = None, utcnow()
         s.commit()
     runner_module.run_job(worker.context, rid)
     done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()

@@ -1,7 +1,7 @@
 """hardening: audit trail, operator role, job back-off, one unresolved alarm per bin, tenant job index
 
 Revision ID: 0003
-Revises: 0001
+Revises: 0002
 Create Date: 2026-12-16 02:50:00
 
 The operator role needs no schema change (api_keys.role is a string). Before the unique index is

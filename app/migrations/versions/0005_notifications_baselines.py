@@ -1,7 +1,7 @@
 """alarm notifications (webhooks, outbox, deliveries) and learned deviation baselines
 
 Revision ID: 0005
-Revises: 0002
+Revises: 0003
 Create Date: 2026-12-16 02:56:06.282153
 """
 

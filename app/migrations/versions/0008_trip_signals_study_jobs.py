@@ -8,7 +8,7 @@
   ``trip_id`` nullable and added ``params`` and ``progress``).
 
 Revision ID: 0008
-Revises: 0006
+Revises: 0007
 Create Date: 2026-12-16 05:00:00
 """
 
@@ -18,7 +18,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision = '0008'
-down_revision = '0006'
+down_revision = '0007'
 branch_labels = None
 depends_on = None
 
@@ -53,7 +53,7 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    op.execute(sa.text("DELETE FROM jobs WHERE kind = 'study'"))  # study jobs have no place in 0006's table
+    op.execute(sa.text("DELETE FROM jobs WHERE kind = 'study'"))  # study jobs have no place in 0007's table
     with op.batch_alter_table('jobs', schema=None) as batch_op:
         batch_op.drop_column('result')
     with op.batch_alter_table('trip_signals', schema=None) as batch_op:

@@ -20,14 +20,14 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /srv/liftmon
-# dependencies first (a layer that changes only with pyproject.toml)
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY liftcore liftcore
 COPY app app
 COPY frontend frontend
-# editable: the dashboard's templates and assets are read from frontend/ beside app/ (the migrations
-# ship inside the package, app/migrations, so a wheel install can migrate)
-RUN pip install -e '.[service]' \
+# a normal install: the wheel carries the migrations (app/migrations) and the dashboard's templates
+# and assets (frontend/, installed as app/frontend); the source tree is removed after it
+RUN pip install '.[service]' \
+    && rm -rf /srv/liftmon/* \
     && useradd --system --uid 10001 --home-dir /srv/liftmon liftmon \
     && mkdir -p /data "$LIFTMON_CACHE_DIR" \
     && liftmon warmup \

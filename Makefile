@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 
 .PHONY: setup run test bench clean
 
-$(BIN)/liftmon: pyproject.toml
+$(BIN)/liftmon: pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'

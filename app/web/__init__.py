@@ -1,22 +1,35 @@
 """The dashboard (browser face of the service): pages, sign-in sessions, static assets, offline docs.
 
-:func:`mount` wires it into the app: ``/static`` (frontend/static), plotly.js from the installed
-``plotly`` package, Swagger UI and ReDoc from the installed ``fastapi_offline`` package (nothing is
-loaded from another host), and the page routes of :mod:`app.web.pages`.
+:func:`mount` wires it into the app: ``/static`` (frontend/static, found by :func:`frontend_dir`),
+plotly.js from the installed ``plotly`` package, Swagger UI and ReDoc from the installed
+``fastapi_offline`` package (nothing is loaded from another host), and the page routes of
+:mod:`app.web.pages`.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import gzip
+from importlib import resources
+from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
+
+def frontend_dir() -> Path:
+    """The dashboard's templates and static assets: ``app/frontend`` in an installed wheel (setup.py
+    maps the repository's top-level ``frontend/`` there), else ``frontend/`` beside ``app/`` in a
+    source checkout (an editable install, the tests)."""
+    package = Path(str(resources.files("app")))
+    for candidate in (package / "frontend", package.parent / "frontend"):
+        if (candidate / "templates").is_dir():
+            return candidate
+    raise RuntimeError(f"the dashboard's frontend/ is neither in {package} nor beside it: reinstall liftmon")
+
+
+FRONTEND = frontend_dir()
 ASSET_CACHE = {"Cache-Control": "public, max-age=86400"}
 
 

@@ -29,7 +29,7 @@ from app.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.models import Alarm, Installation
 from app.services import alarms as alarm_service
 from app.services import dashboard, installations, trips
-from app.web import figures
+from app.web import FRONTEND, figures
 from app.web.session import (
     LoginRequired,
     WebSession,
@@ -46,7 +46,6 @@ from app.web.session import (
 
 log = logging.getLogger(__name__)
 
-FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
 templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
        "font-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'")

@@ -36,7 +36,7 @@ def fleet(s: SessionDep, who: Viewer):
     """Every installation ranked by rail condition, worst first, with its latest KPIs and open alarms."""
     entries = history.fleet(s, who)
     return schemas.Fleet(items=[schemas.FleetEntry(
-        installation=installations.to_public(e["installation"]), condition=e["condition"],
-        latest=[schemas.KpiPublic.model_validate(k) for k in e["latest"]],
-        open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e["open_alarms"]]) for e in entries])
+        installation=installations.to_public(e.installation), condition=e.condition,
+        latest=[schemas.KpiPublic.model_validate(k) for k in e.latest],
+        open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e.open_alarms]) for e in entries])
 

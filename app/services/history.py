@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import func, select
@@ -35,7 +36,17 @@ def _threshold(inst: Installation) -> float:
     return float(inst.alarm_config.get("threshold_n") or 1.0)
 
 
-def fleet(s: Session, who: Principal, limit: int = 1000) -> list[dict[str, Any]]:
+@dataclass(frozen=True, slots=True)
+class FleetStanding:
+    """One installation's place in the fleet ranking."""
+
+    installation: Installation
+    condition: float | None  # latest max |deviation| / threshold over the directions + one per open alarm
+    latest: tuple[TripKpi, ...]  # the newest KPI row per direction, "up" first
+    open_alarms: tuple[Alarm, ...]  # open and acknowledged, newest first
+
+
+def fleet(s: Session, who: Principal, limit: int = 1000) -> list[FleetStanding]:
     """Installations ranked by condition (worst first): latest max |deviation| / threshold over the
     directions, plus one per open or acknowledged alarm. Installations without KPIs come last."""
     q = select(Installation).where(Installation.tenant_id == who.tenant_id)
@@ -53,24 +64,27 @@ def fleet(s: Session, who: Principal, limit: int = 1000) -> list[dict[str, Any]]
     alarms = list(s.scalars(select(Alarm).where(Alarm.tenant_id == who.tenant_id, Alarm.installation_id.in_(ids),
                                                 Alarm.status.in_(("open", "acknowledged")))
                             .order_by(Alarm.raised_at.desc())))
-    by_inst: dict[int, dict[str, Any]] = {i.id: {"installation": i, "latest": [], "open_alarms": []} for i in insts}
+    latest_of: dict[int, list[TripKpi]] = {i: [] for i in ids}
+    alarms_of: dict[int, list[Alarm]] = {i: [] for i in ids}
     for k in latest:
-        by_inst[k.installation_id]["latest"].append(k)
+        latest_of[k.installation_id].append(k)
     for a in alarms:
-        by_inst[a.installation_id]["open_alarms"].append(a)
+        alarms_of[a.installation_id].append(a)
     out = []
     for inst in insts:
-        e = by_inst[inst.id]
-        devs = [k.max_abs_deviation for k in e["latest"] if k.max_abs_deviation is not None]
-        e["condition"] = (max(devs) / _threshold(inst) + len(e["open_alarms"])) if devs else (
-            float(len(e["open_alarms"])) if e["open_alarms"] else None)
-        e["latest"].sort(key=lambda k: k.direction, reverse=True)
-        out.append(e)
-    out.sort(key=lambda e: (e["condition"] is None, -(e["condition"] or 0.0), e["installation"].id))
+        kpis, open_alarms = latest_of[inst.id], alarms_of[inst.id]
+        devs = [k.max_abs_deviation for k in kpis if k.max_abs_deviation is not None]
+        condition = (max(devs) / _threshold(inst) + len(open_alarms)) if devs else (
+            float(len(open_alarms)) if open_alarms else None)
+        kpis.sort(key=lambda k: k.direction, reverse=True)
+        out.append(FleetStanding(inst, condition, tuple(kpis), tuple(open_alarms)))
+    out.sort(key=lambda e: (e.condition is None, -(e.condition or 0.0), e.installation.id))
     return out
 
 
 def _figure(fig) -> dict[str, Any]:
+    # a Plotly figure is a JSON document already (the API returns it, the pages embed it): a dict, not
+    # a dataclass
     return json.loads(fig.to_json())
 
 

@@ -63,7 +63,7 @@ def tenant(sessions, keys):
 
 def test_fleet_pages_follow_the_api_ranking_and_cover_every_installation_once(sessions, tenant):
     with sessions() as s:
-        expected = [(e["installation"].id, e["condition"]) for e in history.fleet(s, tenant)]  # the API's ranking
+        expected = [(e.installation.id, e.condition) for e in history.fleet(s, tenant)]  # the API's ranking
         got, cursor, pages = [], None, 0
         while True:
             rows, cursor, total = dashboard.fleet_page(s, tenant, limit=10, cursor=cursor)
@@ -79,13 +79,13 @@ def test_fleet_pages_follow_the_api_ranking_and_cover_every_installation_once(se
 
 def test_fleet_filters(sessions, tenant):
     with sessions() as s:
-        everyone = {e["installation"].id: e for e in history.fleet(s, tenant)}
+        everyone = {e.installation.id: e for e in history.fleet(s, tenant)}
         rows, _, total = dashboard.fleet_page(s, tenant, preset="mid-rise", limit=1000)
-        assert {r.id for r in rows} == {i for i, e in everyone.items() if e["installation"].preset == "mid-rise"}
+        assert {r.id for r in rows} == {i for i, e in everyone.items() if e.installation.preset == "mid-rise"}
         rows, _, _ = dashboard.fleet_page(s, tenant, alarm="none", limit=1000)
-        assert {r.id for r in rows} == {i for i, e in everyone.items() if not e["open_alarms"]}
+        assert {r.id for r in rows} == {i for i, e in everyone.items() if not e.open_alarms}
         rows, _, _ = dashboard.fleet_page(s, tenant, alarm="open", limit=1000)
-        assert {r.id for r in rows} == {i for i, e in everyone.items() if any(a.status == "open" for a in e["open_alarms"])}
+        assert {r.id for r in rows} == {i for i, e in everyone.items() if any(a.status == "open" for a in e.open_alarms)}
         rows, _, total = dashboard.fleet_page(s, tenant, name="LIFT-00", limit=1000)
         assert total == 10 and all(r.name.startswith("lift-00") for r in rows)
         rows, _, total = dashboard.fleet_page(s, tenant, name="%", limit=1000)  # LIKE wildcards are literal

@@ -50,14 +50,14 @@ def upload_twin_fmu(installation_id: Id, body: TwinFmuUpload, s: SessionDep, sta
     # (a sync endpoint: FastAPI runs it on a worker thread, so the smoke run's child process does
     # not block the event loop)
     meta = twin_fmus.upload(s, state.settings, who, installation_id, data, body.mapping, body.kind)
-    return TwinFmuPublic(**{k: meta[k] for k in TwinFmuPublic.model_fields if k in meta})
+    return TwinFmuPublic.model_validate(meta, from_attributes=True)
 
 
 @router.get("/installations/{installation_id}/twin-fmu", response_model=TwinFmuPublic)
 def read_twin_fmu(installation_id: Id, s: SessionDep, state: StateDep, who: Reader):
     """The installation's current twin FMU (404: it uses the native twin)."""
     meta = twin_fmus.current(s, state.settings, who, installation_id)
-    return TwinFmuPublic(**{k: meta[k] for k in TwinFmuPublic.model_fields if k in meta})
+    return TwinFmuPublic.model_validate(meta, from_attributes=True)
 
 
 @router.delete("/installations/{installation_id}/twin-fmu", status_code=204)

@@ -15,12 +15,14 @@ FMU as their twin, in a limited child process per trip (``liftcore.analysis``, `
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
 import json
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,50 @@ MAX_FMU_BYTES = 64 * 1024 * 1024
 SMOKE_TIMEOUT_S = 60.0
 TRIP_TIMEOUT_S = 300.0
 MEMORY_MB = 2048
+
+
+@dataclass(frozen=True, slots=True)
+class FmuCheck:
+    """What an FMU that passed :func:`check` offers: its kind(s), variables and the smoke run's verdict."""
+
+    kind: str  # the FMI kind trips will run ("cs" or "me")
+    kinds: tuple[str, ...]  # every kind the FMU offers
+    model: str | None
+    generation_tool: str | None
+    states: int
+    outputs: tuple[str, ...]  # liftmon quantities, sorted
+    inputs: tuple[str, ...]
+    smoke: str
+
+
+@dataclass(frozen=True, slots=True)
+class TwinFmuVersion:
+    """One stored version of an installation's twin FMU: its ``meta.json`` (the fields in file order)."""
+
+    installation_id: int
+    sha256: str
+    size: int
+    uploaded_at: str  # ISO 8601, UTC
+    uploaded_by_tenant: int
+    has_mapping: bool
+    requested_kind: str | None
+    kind: str
+    kinds: tuple[str, ...]
+    model: str | None
+    generation_tool: str | None
+    states: int
+    outputs: tuple[str, ...]
+    inputs: tuple[str, ...]
+    smoke: str
+    version: int
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TwinFmuVersion:
+        return cls(**{f.name: tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name]
+                      for f in dataclasses.fields(cls)})
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
 
 
 def _root(settings: Settings, installation_id: int) -> Path:
@@ -58,11 +104,12 @@ def _current_version(settings: Settings, installation_id: int) -> int | None:
     return json.loads(f.read_text()).get("version")
 
 
-def _meta(settings: Settings, installation_id: int, version: int) -> dict[str, Any]:
-    return json.loads((_root(settings, installation_id) / f"v{version}" / "meta.json").read_text())
+def _meta(settings: Settings, installation_id: int, version: int) -> TwinFmuVersion:
+    meta = json.loads((_root(settings, installation_id) / f"v{version}" / "meta.json").read_text())
+    return TwinFmuVersion.from_json(meta)
 
 
-def check(fmu_path: Path, mapping_path: Path | None, kind: str | None) -> dict[str, Any]:
+def check(fmu_path: Path, mapping_path: Path | None, kind: str | None) -> FmuCheck:
     """Everything an upload must pass (module docstring); Invalid names the first failure."""
     from liftcore.fmi import importer
 
@@ -83,13 +130,13 @@ def check(fmu_path: Path, mapping_path: Path | None, kind: str | None) -> dict[s
     smoke = importer.smoke_run(fmu_path, mapping_path, d["kind"], timeout_s=SMOKE_TIMEOUT_S, memory_mb=MEMORY_MB)
     if not smoke.ok:
         raise Invalid(f"the FMU failed its smoke run: {smoke.message}")
-    return {"kind": d["kind"], "kinds": d["kinds"], "model": d["model"], "generation_tool": d["generation_tool"],
-            "states": d["states"], "outputs": sorted(d["outputs"]), "inputs": sorted(d["inputs"]),
-            "smoke": smoke.message}
+    return FmuCheck(kind=d["kind"], kinds=tuple(d["kinds"]), model=d["model"], generation_tool=d["generation_tool"],
+                    states=d["states"], outputs=tuple(sorted(d["outputs"])), inputs=tuple(sorted(d["inputs"])),
+                    smoke=smoke.message)
 
 
 def upload(session: Session, settings: Settings, who: Principal, installation_id: int, fmu: bytes,
-           mapping: dict | None, kind: str | None) -> dict[str, Any]:
+           mapping: dict | None, kind: str | None) -> TwinFmuVersion:
     """Check the FMU and its mapping and make them the installation's twin, as a new version."""
     installations.get(session, who, installation_id)  # NotFound for other tenants' installations
     if len(fmu) > MAX_FMU_BYTES:
@@ -105,18 +152,17 @@ def upload(session: Session, settings: Settings, who: Principal, installation_id
             mapping_path.write_text(json.dumps(mapping, indent=1))
         result = check(staging / "twin.fmu", mapping_path, kind)
         version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()] + [0]) + 1
-        meta = {"installation_id": int(installation_id), "sha256": hashlib.sha256(fmu).hexdigest(),
-                "size": len(fmu), "uploaded_at": dt.datetime.now(dt.timezone.utc).isoformat(),
-                "uploaded_by_tenant": who.tenant_id, "has_mapping": mapping is not None,
-                "requested_kind": kind, **result}
         while True:  # a concurrent upload may take the number: take the next
             try:
                 (root / f"v{version}").mkdir()
                 break
             except FileExistsError:
                 version += 1
-        meta["version"] = version
-        (staging / "meta.json").write_text(json.dumps(meta, indent=1))
+        meta = TwinFmuVersion(installation_id=int(installation_id), sha256=hashlib.sha256(fmu).hexdigest(),
+                              size=len(fmu), uploaded_at=dt.datetime.now(dt.timezone.utc).isoformat(),
+                              uploaded_by_tenant=who.tenant_id, has_mapping=mapping is not None,
+                              requested_kind=kind, **dataclasses.asdict(result), version=version)
+        (staging / "meta.json").write_text(meta.to_json())
         final = root / f"v{version}"
         for f in staging.iterdir():
             os.replace(f, final / f.name)
@@ -126,7 +172,7 @@ def upload(session: Session, settings: Settings, who: Principal, installation_id
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def current(session: Session, settings: Settings, who: Principal, installation_id: int) -> dict[str, Any]:
+def current(session: Session, settings: Settings, who: Principal, installation_id: int) -> TwinFmuVersion:
     installations.get(session, who, installation_id)
     version = _current_version(settings, installation_id)
     if version is None:
@@ -141,7 +187,8 @@ def revert(session: Session, settings: Settings, who: Principal, installation_id
 
 
 def analysis_entry(settings: Settings, installation_id: int) -> dict[str, Any]:
-    """``{"twin_fmu": {...}}`` for the analysis config of an installation with a current twin FMU, else {}."""
+    """``{"twin_fmu": {...}}`` for the analysis config of an installation with a current twin FMU, else {}
+    (a fragment of the job's analysis config, a JSON document that liftcore.analysis reads: a dict)."""
     version = _current_version(settings, installation_id)
     if version is None:
         return {}
@@ -149,5 +196,5 @@ def analysis_entry(settings: Settings, installation_id: int) -> dict[str, Any]:
     meta = _meta(settings, installation_id, version)
     mapping = d / "mapping.json"
     return {"twin_fmu": {"path": str(d / "twin.fmu"), "mapping": str(mapping) if mapping.exists() else None,
-                         "kind": meta.get("kind"), "version": version, "sha256": meta["sha256"],
+                         "kind": meta.kind, "version": version, "sha256": meta.sha256,
                          "timeout_s": TRIP_TIMEOUT_S, "memory_mb": MEMORY_MB}}

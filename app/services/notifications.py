@@ -161,6 +161,7 @@ def list_deliveries(s: Session, who: Principal, webhook_id: int, limit: int = 10
 # -- events ---------------------------------------------------------------------------------------------
 
 def alarm_payload(alarm: Alarm) -> dict[str, Any]:
+    """The alarm as webhooks see it: the event's JSON payload (stored in the outbox, sent as the body)."""
     return {"id": alarm.id, "installation_id": alarm.installation_id, "direction": alarm.direction,
             "rule": alarm.rule, "height_basis": alarm.height_basis, "height_m": alarm.height_m, "height_lo_m": alarm.height_lo_m,
             "height_hi_m": alarm.height_hi_m, "deviation_n": alarm.deviation_n,
@@ -327,11 +328,23 @@ def deliver_one(sessions: sessionmaker[Session], delivery_id: int, client, polic
     return "pending"
 
 
+@dataclass(frozen=True, slots=True)
+class DeliveryRound:
+    """What one :func:`deliver_due` did: deliveries by the status they reached (claimed ones only)."""
+
+    delivered: int = 0
+    pending: int = 0  # failed this time, retried after the backoff
+    failed: int = 0  # gave up (attempts used up, or the webhook was deleted)
+
+    def __bool__(self) -> bool:
+        return bool(self.delivered or self.pending or self.failed)
+
+
 def deliver_due(sessions: sessionmaker[Session], client, policy: DeliveryPolicy, limit: int = 100,
-                max_passes: int = 10) -> dict[str, int]:
+                max_passes: int = 10) -> DeliveryRound:
     """Send every due delivery, in id order. A delivery that waited behind an earlier event of its
     alarm becomes due when that one is delivered, so passes repeat while they deliver something."""
-    counts: dict[str, int] = {}
+    counts = {"delivered": 0, "pending": 0, "failed": 0}
     for _ in range(max_passes):
         with sessions() as s:
             due = [(d.id, d.webhook_id, d.order_key) for d in s.execute(
@@ -344,13 +357,14 @@ def deliver_due(sessions: sessionmaker[Session], client, policy: DeliveryPolicy,
                 continue
             status = deliver_one(sessions, did, client, policy)
             if status is not None:
-                counts[status] = counts.get(status, 0) + 1
+                counts[status] += 1
             if status == "delivered":
                 delivered += 1
             else:
                 blocked.add((webhook_id, order_key))
         if not delivered:
             break
-    if counts:
-        log.info("webhook deliveries: %s", counts)
-    return counts
+    done = DeliveryRound(**counts)
+    if done:
+        log.info("webhook deliveries: %s", {k: v for k, v in counts.items() if v})
+    return done

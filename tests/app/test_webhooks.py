@@ -17,7 +17,7 @@ from app.db import session_scope
 from app.main import create_app
 from app.models import Alarm, Installation, WebhookDelivery, utcnow
 from app.services import notifications
-from app.services.notifications import DeliveryPolicy, deliver_due, sign, verify_signature
+from app.services.notifications import DeliveryPolicy, DeliveryRound, deliver_due, sign, verify_signature
 from fastapi.testclient import TestClient
 
 FAST = DeliveryPolicy(timeout_s=2.0, max_attempts=50, backoff_s=0.01, backoff_max_s=0.05, lease_s=30.0,
@@ -184,12 +184,12 @@ def test_deliverer_dying_mid_request_loses_nothing(private_client, keys, install
     now = utcnow()
     assert notifications._claim(sessions, first, now, FAST)  # ... and the process is killed here
     with httpx.Client() as http:
-        assert deliver_due(sessions, http, FAST) == {}  # leased, and the resolved event waits behind it
+        assert deliver_due(sessions, http, FAST) == DeliveryRound()  # leased, and the resolved event waits behind it
         assert receiver.received == []
         with session_scope(sessions) as s:  # the lease lapses
             s.execute(update(WebhookDelivery).where(WebhookDelivery.id == first)
                       .values(lease_until=now - dt.timedelta(seconds=1)))
-        assert deliver_due(sessions, http, FAST) == {"delivered": 2}
+        assert deliver_due(sessions, http, FAST) == DeliveryRound(delivered=2)
     bodies = [json.loads(r["body"]) for r in receiver.received]
     assert [(b["delivery_id"], b["type"]) for b in bodies] == [(first, "alarm.raised"), (second, "alarm.resolved")]
 
@@ -203,6 +203,6 @@ def test_test_event_and_resolving_through_the_api_notify(private_client, keys, i
         alarm_id = _alarm(s, installation["id"]).id
     assert private_client.post(f"/api/v1/alarms/{alarm_id}/resolve", headers=keys["a_admin"]).status_code == 200
     with httpx.Client() as http:
-        assert deliver_due(sessions, http, FAST) == {"delivered": 2}
+        assert deliver_due(sessions, http, FAST) == DeliveryRound(delivered=2)
     kinds = [json.loads(r["body"])["type"] for r in receiver.received]
     assert kinds == ["ping", "alarm.resolved"]

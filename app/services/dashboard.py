@@ -20,7 +20,7 @@ from sqlalchemy import Text, and_, case, cast, exists, func, or_, select, text
 from sqlalchemy.orm import Session
 
 from app.errors import Invalid
-from app.models import Alarm, Installation, Trip, TripKpi, TripProfile
+from app.models import Alarm, Installation, Job, Trip, TripKpi, TripProfile
 from app.services.installations import decode_cursor, encode_cursor
 from app.services.tenants import Principal
 
@@ -222,9 +222,14 @@ def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[Any]
     return rows
 
 
-def recent_trips(s: Session, installation_id: int, limit: int = 20) -> list[dict[str, Any]]:
-    from app.models import Job
+@dataclass(frozen=True, slots=True)
+class RecentTrip:
+    trip: Trip
+    job: Job | None  # the trip's latest analysis job
 
+
+def recent_trips(s: Session, installation_id: int, limit: int = 20) -> list[RecentTrip]:
+    """The installation's newest trips, each with its latest job."""
     trips = list(s.scalars(select(Trip).where(Trip.installation_id == installation_id)
                            .order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit)))
     ids = [t.id for t in trips]
@@ -232,4 +237,4 @@ def recent_trips(s: Session, installation_id: int, limit: int = 20) -> list[dict
     if ids:
         for j in s.scalars(select(Job).where(Job.trip_id.in_(ids)).order_by(Job.id)):
             jobs[j.trip_id] = j  # the latest job per trip wins
-    return [{"trip": t, "job": jobs.get(t.id)} for t in trips]
+    return [RecentTrip(t, jobs.get(t.id)) for t in trips]

@@ -20,21 +20,13 @@ Registered in ``run.py`` as ``calibration``; also runs on its own::
 
 from __future__ import annotations
 
-import os
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ[_var] = "1"
+import sys
+import time
+from types import ModuleType
 
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import ModuleType  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-if str(HERE.parent) not in sys.path:
-    sys.path.insert(0, str(HERE.parent))
+import numpy as np
 
 TARGET_S = 10.0  # issue 11: a calibration from two commissioning trips in under 10 s on one core
 
@@ -107,16 +99,9 @@ def report(ctx, harness: ModuleType):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
     import run as harness
 
-    parser = argparse.ArgumentParser(description="Issue 11: calibration from two commissioning trips")
-    parser.add_argument("--repeat", type=int, default=5, metavar="N", help="timed repeats (medians)")
-    args = parser.parse_args(argv)
-    ctx = harness.Context(repeat=args.repeat)
-    harness.print_report(report(ctx, harness), ctx.repeat)
-    return 0
+    return harness.run_alone(report, "Issue 11: calibration from two commissioning trips", argv)
 
 
 if __name__ == "__main__":

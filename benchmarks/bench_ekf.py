@@ -32,23 +32,14 @@ Registered in ``run.py`` as ``ekf`` (:func:`register`); also runs on its own::
 
 from __future__ import annotations
 
-import os
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
-# Single core, set before numpy is imported (as run.py does).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ[_var] = "1"
+import sys
+import time
+from dataclasses import dataclass
+from types import ModuleType
 
-import sys  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import ModuleType  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-HERE = Path(__file__).resolve().parent
-if str(HERE.parent) not in sys.path:  # runnable from a checkout
-    sys.path.insert(0, str(HERE.parent))
+import numpy as np
 
 TARGET_US_PER_STEP = 3.0  # issue 3: at most 3 us per EKF step on one core ...
 TARGET_SPEEDUP = 30.0  # ... and at least 30x faster than filterpy's ExtendedKalmanFilter
@@ -257,17 +248,10 @@ def report(ctx, harness: ModuleType):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
     import run as harness  # the registry's classes and printer (benchmarks/run.py)
 
-    parser = argparse.ArgumentParser(description="Issue 3: the EKF kernel against filterpy")
-    parser.add_argument("--repeat", type=int, default=5, metavar="N",
-                        help=f"rounds: {KERNEL_CALLS} kernel calls and one filterpy run each (medians)")
-    args = parser.parse_args(argv)
-    ctx = harness.Context(repeat=args.repeat)
-    harness.print_report(report(ctx, harness), ctx.repeat)
-    return 0
+    return harness.run_alone(report, "Issue 3: the EKF kernel against filterpy", argv,
+                             f"rounds: {KERNEL_CALLS} kernel calls and one filterpy run each (medians)")
 
 
 if __name__ == "__main__":

@@ -29,17 +29,13 @@ absolute times grow, ratios measured in the same run much less.
 
 from __future__ import annotations
 
-import os
-
-# Single core. These must be set before numpy/scipy/numba are imported: their thread pools read
-# them once, at import.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-    os.environ[_var] = "1"
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
+import os  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
@@ -58,8 +54,6 @@ from liftcore.files import atomic_write_text  # noqa: E402
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
-if str(ROOT) not in sys.path:  # runnable from a checkout as ``python benchmarks/run.py``
-    sys.path.insert(0, str(ROOT))
 
 
 # --- the harness ------------------------------------------------------------------------------------
@@ -367,6 +361,18 @@ def _fmt(value: float) -> str:
     if value == 0 or (1e-2 <= abs(value) < 1e5):
         return f"{value:.4g}"
     return f"{value:.2e}"
+
+
+def run_alone(report: Callable[[Context, Any], Report], description: str, argv: list[str] | None = None,
+              repeat_help: str = "timed repeats (medians)") -> int:
+    """``main`` of a benchmark module run on its own (``python benchmarks/bench_NAME.py --repeat N``):
+    ``report(ctx, harness)`` with this module as the harness, printed as the runner prints it."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--repeat", type=int, default=5, metavar="N", help=repeat_help)
+    args = parser.parse_args(argv)
+    ctx = Context(repeat=args.repeat)
+    print_report(report(ctx, sys.modules[__name__]), ctx.repeat)
+    return 0
 
 
 def print_report(report: Report, repeat: int) -> None:

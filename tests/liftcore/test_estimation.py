@@ -23,7 +23,7 @@ from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment
 
 from .filterpy_reference import run_filterpy
-from .linear_model import NO_RAILS, oscillator_module, parameters
+from .linear_model import NO_RAILS, oscillator_run
 
 
 @pytest.fixture(scope="module")
@@ -34,42 +34,20 @@ def bench():
 # --- linear model: EKF == Kalman filter --------------------------------------------------------------
 
 def test_ekf_on_a_linear_model_equals_the_kalman_filter():
-    module = oscillator_module()
-    mass, k, c = 2.0, 50.0, 1.5  # omega = 5 rad/s: |A| Ts = 5e-3, far inside T4's accuracy
-    p = parameters(module, mass, k, c)
-    dt, n = 1e-3, 3000
-    rng = np.random.default_rng(7)
-    t = np.arange(n) * dt
-    force = 3.0 * np.sin(2.0 * t) + 0.5 * np.sign(np.sin(7.0 * t))
-    A = np.array([[0.0, 1.0], [-k / mass, -c / mass]])
-    B = np.array([[0.0], [1.0 / mass]])
-    C = np.array([[1.0, 0.0], [-k / mass, -c / mass]])
-    D = np.array([[0.0], [1.0 / mass]])
-    # truth: exact first-order-hold discretisation (the input is linear between samples)
-    aug = np.zeros((4, 4))
-    aug[:2, :2], aug[:2, 2:3], aug[2:3, 3:4] = A * dt, B * dt, np.eye(1)
-    E = scipy.linalg.expm(aug)
-    Phi, G1, G2 = E[:2, :2], E[:2, 2:3], E[:2, 3:4]
-    Gamma0, Gamma1 = G1 - G2, G2  # x+ = Phi x + Gamma0 u_k + Gamma1 u_k+1
-    x = np.array([0.1, 0.0])
-    ys = []
-    for i in range(n):
-        ys.append(C @ x + D[:, 0] * force[i] + rng.normal(0, [1e-3, 5e-2]))
-        if i < n - 1:
-            x = Phi @ x + Gamma0[:, 0] * force[i] + Gamma1[:, 0] * force[i + 1]
-    Z = np.array(ys) - 0.0
-    Q = np.diag([1e-10, 1e-6])
-    R = np.diag([1e-6, 2.5e-3])
+    run = oscillator_run(n=3000, seed=7, Q=np.diag([1e-10, 1e-6]), process_noise=False)
+    module, p, dt, force, Z, Q, R = run.module, run.p, run.dt, run.force, run.Z, run.Q, run.R
+    Phi, Gamma0, Gamma1, C, D = run.Phi, run.Gamma0, run.Gamma1, run.C, run.D
+    n = len(Z)
     x0, P0 = np.array([0.0, 0.0]), np.diag([1e-2, 1e-2])
     # plain Kalman filter
     xk, Pk = x0.copy(), P0.copy()
     ref = [xk.copy()]
     for i in range(1, n):
-        xk = Phi @ xk + Gamma0[:, 0] * force[i - 1] + Gamma1[:, 0] * force[i]
+        xk = Phi @ xk + Gamma0 * force[i - 1] + Gamma1 * force[i]
         Pk = Phi @ Pk @ Phi.T + Q
         S = C @ Pk @ C.T + R
         K = np.linalg.solve(S, C @ Pk).T
-        xk = xk + K @ (Z[i] - C @ xk - D[:, 0] * force[i])
+        xk = xk + K @ (Z[i] - C @ xk - D * force[i])
         Pk = (np.eye(2) - K @ C) @ Pk @ (np.eye(2) - K @ C).T + K @ R @ K.T
         ref.append(xk.copy())
     ref = np.array(ref)
@@ -162,18 +140,25 @@ def faulty_trip(bench):
     return result, sensors.trip_log(result, trip_id="joint-1mm", mode="service", seed=11)
 
 
-@pytest.mark.parametrize("n_sub", [1, 2, 3])  # F with 0, 1 and 2 squarings (see transition)
-def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip, n_sub):
-    result, log = faulty_trip
-    model = models.build_model("x5np")
-    ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, n_sub=n_sub)
-    # drive filterpy with the same model functions, step by step
+def _filterpy_problem(model, log, bench, result):
+    """What filterpy is driven with for x5np + y6 on the faulty trip: inputs, measurements, parameters
+    and run_ekf's default tuning."""
     rows = model.sensor_rows("y6")
     inputs = estimation.model_inputs(model, log, bench, result)
     U = np.column_stack([inputs[u] for u in model.input_names])
     Z = np.column_stack([log[c] for c in rows.channels])
     p = model.parameters(twin.parameter_values(bench, 10.0))
     Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise("test-bench"))
+    return U, Z, p, Q, R, P0
+
+
+@pytest.mark.parametrize("n_sub", [1, 2, 3])  # F with 0, 1 and 2 squarings (see transition)
+def test_compiled_kernel_equals_filterpy_on_x5np_y6(bench, faulty_trip, n_sub):
+    result, log = faulty_trip
+    model = models.build_model("x5np")
+    ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, n_sub=n_sub)
+    # drive filterpy with the same model functions, step by step
+    U, Z, p, Q, R, P0 = _filterpy_problem(model, log, bench, result)
     n = 1500  # 1.5 s: standstill, jerk, acceleration and cruise
     X = run_filterpy(model, "y6", ours.states[0], P0, Q, R, U, Z, p, 1.0 / log.meta.rate_hz, n_sub, n)
     scale = np.maximum(np.max(np.abs(X), axis=0), 1e-6)
@@ -187,12 +172,7 @@ def test_compiled_kernel_with_the_twin_prior_equals_filterpy(bench, faulty_trip)
     result, log = faulty_trip
     model = models.build_model("x5np")
     ours = estimation.run_ekf(model, "y6", log, bench, twin_result=result, prior="twin", n_sub=2)
-    rows = model.sensor_rows("y6")
-    inputs = estimation.model_inputs(model, log, bench, result)
-    U = np.column_stack([inputs[u] for u in model.input_names])
-    Z = np.column_stack([log[c] for c in rows.channels])
-    p = model.parameters(twin.parameter_values(bench, 10.0))
-    Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise("test-bench"))
+    U, Z, p, Q, R, P0 = _filterpy_problem(model, log, bench, result)
     i = model.index("f_fric_c")
     pred = result.outputs["f_fric_cabin"]
     P0[i, i] = estimation.twin_prior_variance("f_fric_c", pred)

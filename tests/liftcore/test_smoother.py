@@ -9,41 +9,13 @@
 
 import numpy as np
 import pytest
-import scipy.linalg
 
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError
 from liftcore.physics import sensors, twin
 from liftcore.physics.params import preset
 
-from .linear_model import NO_RAILS, oscillator_module, parameters
-
-
-def _oscillator_problem(n=3000, dt=1e-3, seed=5):
-    module = oscillator_module()
-    mass, k, c = 2.0, 50.0, 1.5
-    p = parameters(module, mass, k, c)
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) * dt
-    force = 3.0 * np.sin(2.0 * t) + 0.5 * np.sign(np.sin(7.0 * t))
-    A = np.array([[0.0, 1.0], [-k / mass, -c / mass]])
-    B = np.array([[0.0], [1.0 / mass]])
-    C = np.array([[1.0, 0.0], [-k / mass, -c / mass]])
-    D = np.array([[0.0], [1.0 / mass]])
-    aug = np.zeros((4, 4))
-    aug[:2, :2], aug[:2, 2:3], aug[2:3, 3:4] = A * dt, B * dt, np.eye(1)
-    E = scipy.linalg.expm(aug)
-    Phi, G1, G2 = E[:2, :2], E[:2, 2:3], E[:2, 3:4]
-    Gamma0, Gamma1 = (G1 - G2)[:, 0], G2[:, 0]
-    Q = np.diag([1e-9, 1e-5])
-    R = np.diag([1e-6, 2.5e-3])
-    x = np.array([0.1, 0.0])
-    ys = []
-    for i in range(n):
-        ys.append(C @ x + D[:, 0] * force[i] + rng.normal(0, np.sqrt(np.diag(R))))
-        if i < n - 1:
-            x = Phi @ x + Gamma0 * force[i] + Gamma1 * force[i + 1] + rng.normal(0, np.sqrt(np.diag(Q)))
-    return module, p, dt, force, np.array(ys), Phi, Gamma0, Gamma1, C, D[:, 0], Q, R
+from .linear_model import NO_RAILS, oscillator_run
 
 
 def _numpy_rts(x0, P0, Phi, Gamma0, Gamma1, C, D, Q, R, force, Z, drift):
@@ -73,7 +45,8 @@ def _numpy_rts(x0, P0, Phi, Gamma0, Gamma1, C, D, Q, R, force, Z, drift):
 
 @pytest.mark.parametrize("with_drift", [False, True])
 def test_smoother_on_a_linear_model_equals_a_plain_rts_smoother(with_drift):
-    module, p, dt, force, Z, Phi, Gamma0, Gamma1, C, D, Q, R = _oscillator_problem()
+    run = oscillator_run()
+    module, p, dt, force, Z, Q, R = run.module, run.p, run.dt, run.force, run.Z, run.Q, run.R
     n = len(Z)
     x0, P0 = np.array([0.0, 0.0]), np.diag([1e-2, 1e-2])
     drift = np.zeros((n, 2))
@@ -81,7 +54,7 @@ def test_smoother_on_a_linear_model_equals_a_plain_rts_smoother(with_drift):
     if with_drift:  # a known push on the velocity, as the twin's increments push an unknown input
         drift[1:, 1] = 2e-4 * np.cos(np.arange(1, n) * dt * 3.0)
         DI, DR = np.array([1], np.int64), np.ascontiguousarray(drift[:, 1:2])
-    ref_f, ref_s, ref_ps = _numpy_rts(x0, P0, Phi, Gamma0, Gamma1, C, D, Q, R, force, Z, drift)
+    ref_f, ref_s, ref_ps = _numpy_rts(x0, P0, run.Phi, run.Gamma0, run.Gamma1, run.C, run.D, Q, R, force, Z, drift)
     X, Pd, NU, NIS = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty(n)
     XP, G, DL, P_end = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 3)), np.empty((2, 2))
     U = force.reshape(n, 1).copy()
@@ -98,7 +71,8 @@ def test_smoother_on_a_linear_model_equals_a_plain_rts_smoother(with_drift):
 
 
 def test_filter_with_records_is_the_filter_bit_for_bit():
-    module, p, dt, force, Z, *_, Q, R = _oscillator_problem(n=500)
+    run = oscillator_run(n=500)
+    module, p, dt, force, Z, Q, R = run.module, run.p, run.dt, run.force, run.Z, run.Q, run.R
     n = len(Z)
     x0, P0 = np.array([0.0, 0.0]), np.diag([1e-2, 1e-2])
     U, Z = force.reshape(n, 1).copy(), np.ascontiguousarray(Z)

@@ -15,14 +15,6 @@ from app.jobs import runner
 from tests.app.factories import START, upload
 
 
-@pytest.fixture
-def worker(app, client, settings):
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
-
-
 def _alarms(client, keys, iid, status=None):
     params = {"installation_id": iid, **({"status": status} if status else {})}
     return client.get("/api/v1/alarms", params=params, headers=keys["a_viewer"]).json()

@@ -8,20 +8,11 @@ from __future__ import annotations
 
 import pytest
 
-from app.jobs import runner
 from liftcore.physics.rails import JointMisalignment
 from tests.app.factories import CTYPE
 from tests.app.real_lifts import RealLift
 
 LEARN, HEALTHY, FAULTY = 20, 50, 5  # trips: learning (10 per direction), healthy, after the fault
-
-
-@pytest.fixture
-def worker(app, client, settings):
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
 
 
 def _installation(client, keys, name, alarms):

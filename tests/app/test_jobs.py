@@ -15,15 +15,6 @@ from app.models import Job, Trip, TripKpi, TripProfile, utcnow
 from tests.app.factories import START, upload
 
 
-@pytest.fixture
-def worker(app, client, settings):
-    """Run queued jobs in this process through the real queue (huey dequeue/execute)."""
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
-
-
 def _counts(sessions, trip_id):
     with sessions() as s:
         return (s.scalar(select(func.count()).select_from(TripKpi).where(TripKpi.trip_id == trip_id)),

@@ -71,16 +71,6 @@ def test_upload_version_read_revert(client, keys, installation, settings, twin_f
     assert twin_fmus.analysis_entry(settings, installation["id"]) == {}
 
 
-@pytest.fixture
-def worker(app, client, settings):
-    from app.jobs import runner
-
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
-
-
 def test_trip_kpis_with_the_twin_fmu_equal_native(client, keys, installation, worker, sessions, tmp_path):
     """The same trip analysed by the worker with the native twin and with the installation's FMU
     (liftmon's twin exported for this lift, load and start, as Co-Simulation at the log rate):

@@ -169,8 +169,8 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         id=trip.id, installation_id=trip.installation_id, trip_uid=trip.trip_uid, started_at=trip.started_at,
         load_kg=trip.load_kg, mode=trip.mode, fmt=trip.fmt, sha256=trip.sha256, size_bytes=trip.size_bytes,
         n_samples=trip.n_samples, duration_s=trip.duration_s, created_at=trip.created_at,
-        job=_job(d["job"]) if d["job"] else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d["kpis"]],
-        profiles=[_profile(p) for p in sorted(d["profiles"], key=_profile_order)])
+        job=_job(d.job) if d.job else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d.kpis],
+        profiles=[_profile(p) for p in sorted(d.profiles, key=_profile_order)])
 
 
 @router.get("/installations/{installation_id}/trips/{trip_id}/plot", response_model=schemas.Figure)
@@ -178,6 +178,6 @@ def plot_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
     """The trip's friction-vs-height profiles as a Plotly figure."""
     trip = trips.get_trip(s, who, installation_id, trip_id)
     d = trips.trip_details(s, trip)
-    return history.trip_figure(d["profiles"], f"trip {trip.trip_uid}")
+    return history.trip_figure(d.profiles, f"trip {trip.trip_uid}")
 
 

@@ -340,12 +340,22 @@ def get_trip(s: Session, who: Principal, installation_id: int, trip_id: int) -> 
     return trip
 
 
-def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
+@dataclass(frozen=True, slots=True)
+class TripDetails:
+    """A trip with its latest job and what the analysis stored: KPIs and profiles, "up" first."""
+
+    trip: Trip
+    job: Job | None
+    kpis: list[TripKpi]
+    profiles: list[TripProfile]
+
+
+def trip_details(s: Session, trip: Trip) -> TripDetails:
     job = s.scalar(select(Job).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1))
     kpis = list(s.scalars(select(TripKpi).where(TripKpi.trip_id == trip.id).order_by(TripKpi.direction.desc())))
     profiles = list(s.scalars(select(TripProfile).where(TripProfile.trip_id == trip.id)
                               .order_by(TripProfile.direction.desc())))
-    return {"trip": trip, "job": job, "kpis": kpis, "profiles": profiles}
+    return TripDetails(trip, job, kpis, profiles)
 
 
 def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 100,

@@ -402,12 +402,12 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
 
     inst, trip, d = await run_in_threadpool(load)
     figs = {}
-    car = [p for p in d["profiles"] if p.height_basis == "car"]  # Figure 7 is friction on the car's height
+    car = [p for p in d.profiles if p.height_basis == "car"]  # Figure 7 is friction on the car's height
     if car:
         figs["friction"] = figures.trip_friction(car, _joints(inst),
                                                  f"Cabin friction vs height: trip {trip.trip_uid}")
     has_commissioning = any(p.measured is not None for p in car)
-    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d["job"], kpis=d["kpis"],
+    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d.job, kpis=d.kpis,
                   profiles=car, figs=figs, has_commissioning=has_commissioning)
 
 
@@ -421,7 +421,7 @@ async def trip_status(request: Request, installation_id: int, trip_id: int):
     def load():
         with _db(request) as s:
             trip = trips.get_trip(s, ws.principal, installation_id, trip_id)
-            return trips.trip_details(s, trip)["job"]
+            return trips.trip_details(s, trip).job
 
     try:
         job = await run_in_threadpool(load)

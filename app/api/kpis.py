@@ -38,9 +38,9 @@ def plot_kpis(installation_id: Id, s: SessionDep, who: Viewer, since: Instant | 
 def fleet(s: SessionDep, who: Viewer):
     """Every installation ranked by rail condition, worst first, with its latest KPIs and open alarms."""
     entries = history.fleet(s, who)
-    status = baselines.learning_status(s, [e["installation"] for e in entries])
+    status = baselines.learning_status(s, [e.installation for e in entries])
     return schemas.Fleet(items=[schemas.FleetEntry(
-        installation=installations.to_public(e["installation"], status[e["installation"].id]), condition=e["condition"],
-        latest=[schemas.KpiPublic.model_validate(k) for k in e["latest"]],
-        open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e["open_alarms"]]) for e in entries])
+        installation=installations.to_public(e.installation, status[e.installation.id]), condition=e.condition,
+        latest=[schemas.KpiPublic.model_validate(k) for k in e.latest],
+        open_alarms=[schemas.AlarmPublic.model_validate(a) for a in e.open_alarms]) for e in entries])
 

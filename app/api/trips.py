@@ -182,9 +182,9 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         n_samples=trip.n_samples, duration_s=trip.duration_s, created_at=trip.created_at,
         commissioning=trip.commissioning,
         calibration_url=calibrations.calibration_url(trip.installation_id) if trip.commissioning else None,
-        job=_job(d["job"]) if d["job"] else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d["kpis"]],
-        profiles=[_profile(p) for p in sorted(d["profiles"], key=_profile_order)],
-        signals=[schemas.SignalPublic.model_validate(x) for x in d["signals"]])
+        job=_job(d.job) if d.job else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d.kpis],
+        profiles=[_profile(p) for p in sorted(d.profiles, key=_profile_order)],
+        signals=[schemas.SignalPublic.model_validate(x) for x in d.signals])
 
 
 @router.get("/installations/{installation_id}/trips/{trip_id}/plot", response_model=schemas.Figure)
@@ -192,6 +192,6 @@ def plot_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
     """The trip's friction-vs-height profiles as a Plotly figure."""
     trip = trips.get_trip(s, who, installation_id, trip_id)
     d = trips.trip_details(s, trip)
-    return history.trip_figure(d["profiles"], f"trip {trip.trip_uid}")
+    return history.trip_figure(d.profiles, f"trip {trip.trip_uid}")
 
 

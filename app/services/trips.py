@@ -356,13 +356,25 @@ def auto_calibration(sessions: sessionmaker[Session], settings, installation_id:
         return job.id
 
 
-def trip_details(s: Session, trip: Trip) -> dict[str, Any]:
+@dataclass(frozen=True, slots=True)
+class TripDetails:
+    """A trip with its latest job and what the analysis stored: KPIs, profiles ("up" first) and the
+    commissioning channels against their prediction."""
+
+    trip: Trip
+    job: Job | None
+    kpis: list[TripKpi]
+    profiles: list[TripProfile]
+    signals: list[TripSignal]
+
+
+def trip_details(s: Session, trip: Trip) -> TripDetails:
     job = s.scalar(select(Job).where(Job.trip_id == trip.id).order_by(Job.id.desc()).limit(1))
     kpis = list(s.scalars(select(TripKpi).where(TripKpi.trip_id == trip.id).order_by(TripKpi.direction.desc())))
     profiles = list(s.scalars(select(TripProfile).where(TripProfile.trip_id == trip.id)
                               .order_by(TripProfile.direction.desc())))
     signals = list(s.scalars(select(TripSignal).where(TripSignal.trip_id == trip.id).order_by(TripSignal.channel.desc())))
-    return {"trip": trip, "job": job, "kpis": kpis, "profiles": profiles, "signals": signals}
+    return TripDetails(trip, job, kpis, profiles, signals)
 
 
 def list_trips(s: Session, who: Principal, installation_id: int, limit: int = 100,

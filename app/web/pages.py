@@ -30,7 +30,7 @@ from app.jobs.reconciler import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
 from app.services import baselines, dashboard, installations, studies, trips, twins
-from app.web import figures
+from app.web import FRONTEND, figures
 from app.web.session import (
     LoginRequired,
     WebSession,
@@ -47,7 +47,6 @@ from app.web.session import (
 
 log = logging.getLogger(__name__)
 
-FRONTEND = Path(__file__).resolve().parent.parent.parent / "frontend"
 templates = Jinja2Templates(directory=str(FRONTEND / "templates"))
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
        "font-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
@@ -301,12 +300,14 @@ def _config_values(inst: Installation) -> dict[str, Any]:
     return {"name": inst.name, "preset": inst.preset, "twin_version": inst.twin_version,
             "estimator.model": e.get("model", "x5np"), "estimator.sensors": e.get("sensors", "y6"),
             "estimator.cw_friction": e.get("cw_friction", "twin"),
+            "estimator.load_level": e.get("load_level", "auto"),
             "alarms.threshold_n": a.get("threshold_n"), "alarms.k": a.get("k"), "alarms.n": a.get("n"),
             "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n")}
 
 
 CONFIG_CHOICES = {"preset": ("test-bench", "mid-rise"), "estimator.model": schemas.MODELS,
-                  "estimator.sensors": schemas.SENSOR_SETS, "estimator.cw_friction": ("twin", "estimated", "zero")}
+                  "estimator.sensors": schemas.SENSOR_SETS, "estimator.cw_friction": ("twin", "estimated", "zero"),
+                  "estimator.load_level": ("auto", "project", "keep")}
 
 
 def _installation_context(request: Request, ws: WebSession, installation_id: int) -> dict[str, Any]:
@@ -361,7 +362,8 @@ async def update_config(request: Request, installation_id: int):
     body = {"name": submitted["name"].strip(), "preset": submitted["preset"],
             "twin_version": submitted["twin_version"].strip(),
             "estimator": {"model": submitted["estimator.model"], "sensors": submitted["estimator.sensors"],
-                          "cw_friction": submitted["estimator.cw_friction"]},
+                          "cw_friction": submitted["estimator.cw_friction"],
+                          "load_level": submitted["estimator.load_level"]},
             "alarms": {k.split(".", 1)[1]: _num(submitted[k]) for k in submitted if k.startswith("alarms.")}}
     body["alarms"] = {k: v for k, v in body["alarms"].items() if v is not None}
     errors: dict[str, str] = {}
@@ -412,15 +414,15 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
 
     inst, trip, d = await run_in_threadpool(load)
     figs = {}
-    car = [p for p in d["profiles"] if p.height_basis == "car"]  # Figure 7 is friction on the car's height
+    car = [p for p in d.profiles if p.height_basis == "car"]  # Figure 7 is friction on the car's height
     if car:
         figs["friction"] = figures.trip_friction(car, _joints(inst),
                                                  f"Cabin friction vs height: trip {trip.trip_uid}")
-    if d["signals"]:
-        figs["signals"] = figures.trip_signals(d["signals"])
+    if d.signals:
+        figs["signals"] = figures.trip_signals(d.signals)
     has_commissioning = any(p.measured is not None for p in car)
-    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d["job"], kpis=d["kpis"],
-                  profiles=car, figs=figs, has_commissioning=has_commissioning, signals=d["signals"],
+    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d.job, kpis=d.kpis,
+                  profiles=car, figs=figs, has_commissioning=has_commissioning, signals=d.signals,
                   signal_labels=figures.SIGNAL_LABELS)
 
 
@@ -434,7 +436,7 @@ async def trip_status(request: Request, installation_id: int, trip_id: int):
     def load():
         with _db(request) as s:
             trip = trips.get_trip(s, ws.principal, installation_id, trip_id)
-            return trips.trip_details(s, trip)["job"]
+            return trips.trip_details(s, trip).job
 
     try:
         job = await run_in_threadpool(load)

@@ -118,17 +118,6 @@ def client(app):
 
 
 @pytest.fixture
-def worker(app, client, settings):
-    """Run queued jobs in this process through the real queue (huey dequeue/execute)."""
-    from app.jobs import runner
-
-    queue = app.state.liftmon.queue
-    queue.context = runner.JobContext.create(settings)
-    yield queue
-    queue.context.engine.dispose()
-
-
-@pytest.fixture
 def sessions(settings):
     engine = make_engine(settings)
     yield make_sessionmaker(engine)

@@ -301,13 +301,14 @@ def _config_values(inst: Installation) -> dict[str, Any]:
             "estimator.model": e.get("model", "x5np"), "estimator.sensors": e.get("sensors", "y6"),
             "estimator.cw_friction": e.get("cw_friction", "twin"),
             "estimator.load_level": e.get("load_level", "auto"),
+            "alarms.mode": a.get("mode", "baseline"),
             "alarms.threshold_n": a.get("threshold_n"), "alarms.k": a.get("k"), "alarms.n": a.get("n"),
             "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n")}
 
 
 CONFIG_CHOICES = {"preset": ("test-bench", "mid-rise"), "estimator.model": schemas.MODELS,
                   "estimator.sensors": schemas.SENSOR_SETS, "estimator.cw_friction": ("twin", "estimated", "zero"),
-                  "estimator.load_level": ("auto", "project", "keep")}
+                  "estimator.load_level": ("auto", "project", "keep"), "alarms.mode": ("baseline", "absolute")}
 
 
 def _installation_context(request: Request, ws: WebSession, installation_id: int) -> dict[str, Any]:
@@ -365,7 +366,15 @@ async def update_config(request: Request, installation_id: int):
                           "cw_friction": submitted["estimator.cw_friction"],
                           "load_level": submitted["estimator.load_level"]},
             "alarms": {k.split(".", 1)[1]: _num(submitted[k]) for k in submitted if k.startswith("alarms.")}}
-    body["alarms"] = {k: v for k, v in body["alarms"].items() if v is not None}
+
+    def stored_alarms() -> dict[str, Any]:
+        with _db(request) as s:
+            return dict(installations.get(s, ws.principal, installation_id).alarm_config or {})
+
+    # the form shows only part of the rule (the baseline's constants are set through the API): what it
+    # does not show, or leaves empty, stays as stored instead of falling back to the schema's defaults
+    body["alarms"] = {**await run_in_threadpool(stored_alarms),
+                      **{k: v for k, v in body["alarms"].items() if v is not None}}
     errors: dict[str, str] = {}
     try:
         upd = schemas.InstallationUpdate.model_validate(body)

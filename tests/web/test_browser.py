@@ -266,7 +266,10 @@ def test_configuration_errors_are_shown_next_to_their_field(new_page, demo):
     # the re-rendered forms answered 422 (the browser logs that status); nothing else went wrong
     w.errors = [e for e in w.errors if "status of 422" not in e]
     with demo.api("a_admin") as c:
-        assert c.get(f"/api/v1/installations/{demo.healthy}").json()["alarms"]["threshold_n"] == 4.0
+        rule = c.get(f"/api/v1/installations/{demo.healthy}").json()["alarms"]
+        # what the form changed, and nothing else: the rule stays absolute (the form once reset it to
+        # the schema's default, a learned baseline, behind the user's back)
+        assert (rule["threshold_n"], rule["k"], rule["mode"]) == (4.0, 2, "absolute")
     v = new_page("a_viewer")
     v.page.goto(f"{demo.url}/installations/{demo.healthy}")
     assert v.page.is_disabled("#c-alarms-threshold_n") and not v.page.query_selector("text=Save configuration")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, insert, select
+from sqlalchemy import bindparam, func, insert, select
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -159,11 +159,17 @@ def _travel(preset: str, overrides_json: str) -> tuple[float, float]:
     return float(lp.motion.lowest), float(lp.motion.highest)
 
 
+#: Built once, like the upload's other statements: building a select per upload (and computing its
+#: cache key) costs more CPU than running it.
+_TRAVEL_OF = (select(Installation.preset, Installation.overrides)
+              .where(Installation.id == bindparam("installation_id")))
+
+
 def installation_travel(sessions: sessionmaker[Session], installation_id: int) -> tuple[float, float] | None:
     """The cabin's travel (lowest, highest height) of an installation's lift, or None if unknown."""
-    with sessions() as s:
-        row = s.execute(select(Installation.preset, Installation.overrides)
-                        .where(Installation.id == installation_id)).first()
+    # A plain connection: an ORM session around one read of two columns is pure overhead.
+    with sessions.kw["bind"].connect() as conn:
+        row = conn.execute(_TRAVEL_OF, {"installation_id": installation_id}).first()
     if row is None:
         return None
     try:
@@ -329,10 +335,17 @@ def _stored(engine: Engine, row: dict[str, Any], dest: Path) -> bool:
         return True
 
 
+@functools.lru_cache(maxsize=8)
+def _queued_jobs_of(cap: int):
+    """The count of one tenant's queued jobs up to ``cap``, built once per cap (see _TRAVEL_OF)."""
+    sub = (select(Job.id).where(Job.tenant_id == bindparam("tenant_id"), Job.status == "queued")
+           .limit(cap).subquery())
+    return select(func.count()).select_from(sub)
+
+
 def _queued_jobs(conn: Connection, tenant_id: int, cap: int) -> int:
     """The tenant's queued jobs, counted up to ``cap`` (index ix_jobs_tenant_status: at most cap entries read)."""
-    sub = select(Job.id).where(Job.tenant_id == tenant_id, Job.status == "queued").limit(cap).subquery()
-    return int(conn.execute(select(func.count()).select_from(sub)).scalar_one())
+    return int(conn.execute(_queued_jobs_of(cap), {"tenant_id": tenant_id}).scalar_one())
 
 
 def get_trip(s: Session, who: Principal, installation_id: int, trip_id: int) -> Trip:

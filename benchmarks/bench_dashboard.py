@@ -9,8 +9,16 @@ out, no network), with a signed-in session:
 - the fleet page (first page, a deep page by its keyset cursor, a filtered page), target < 300 ms;
 - the installation page with its 5,000-trip heatmap, target < 500 ms; the heatmap query alone;
 - page weight: HTML as sent (gzip) and raw, plus the static assets a first visit loads;
+- the trip page of a commissioning trip (Figure 7 with the counterweight's twin friction, Figure 8's
+  two channels of 400 points), and its weight;
 - reference, in the same run: the API's JSON ``/api/v1/fleet`` (which ranks at most 1,000
   installations in Python) and a ``SELECT 1`` round trip.
+
+What the pages read besides the KPIs is seeded too, at realistic sizes: every installation's twin
+version 1 and a learned (or, for one in five, still learning) deviation baseline per direction with
+its 10-trip history, as ``liftcore.baseline.Baseline.to_dict`` stores it (the fleet page reads each
+one's learning flag); the heatmap installation has 8 calibration versions of ~10 kB of fit record
+each, with their activations in the audit trail (the installation page's twin events).
 
 Median of ``--repeat`` (default 15) after one warm-up request, [min..max]. The scratch database is
 dropped at the end. PostgreSQL: ``$LIFTMON_BENCH_PG_URL`` (default the local server, database test
@@ -91,8 +99,87 @@ SEED_SQL = [
                NULL, '{{}}'
         FROM trips t CROSS JOIN (VALUES ('up'), ('down')) AS d(d)
         WHERE t.installation_id = (SELECT id FROM installations WHERE name = 'heatmap-lift')""",
+    # twin version 1 of every installation (as installations.create and migration 0006 make it)
+    """INSERT INTO twin_versions (tenant_id, installation_id, version, source, preset, overrides, mu, channel_gains,
+            faults, calibration, activatable, refusal, source_trip_ids, created_at, activated_at)
+        SELECT 1, i.id, 1, 'preset', i.preset, '{}', '{}', '{}', '[]', NULL, true, '[]', '[]',
+               timestamptz '2025-01-01', timestamptz '2025-01-01'
+        FROM installations i""",
+    # the heatmap installation: 8 calibrations (fit records of ~10 kB), activated in turn; v9 active
+    f"""INSERT INTO twin_versions (tenant_id, installation_id, version, source, preset, overrides, mu, channel_gains,
+            faults, calibration, activatable, refusal, source_trip_ids, created_at, activated_at)
+        SELECT 1, i.id, v, 'calibration', i.preset, '{{}}',
+               json_build_object('cabin', (SELECT json_agg(0.1 + random() * 0.01) FROM generate_series(1, 8))),
+               '{{}}', '[]',
+               json_build_object('iterations', (SELECT json_agg(random()) FROM generate_series(1, 500)),
+                                 'verdict', json_build_object('activate', true, 'reasons', '[]'::json)),
+               true, '[]', '[1, 2]', timestamptz '2025-01-01' + v * interval '50 days',
+               timestamptz '2025-01-01' + v * interval '50 days' + interval '1 hour'
+        FROM installations i CROSS JOIN generate_series(2, 9) v WHERE i.name = 'heatmap-lift'""",
+    """INSERT INTO audit_events (tenant_id, at, actor_key_id, actor_role, action, object_type, object_id, details)
+        SELECT 1, tv.activated_at, 'bench', 'admin', 'activate', 'twin', tv.id, '{}'
+        FROM twin_versions tv JOIN installations i ON i.id = tv.installation_id
+        WHERE i.name = 'heatmap-lift' AND tv.version > 1""",
+    "UPDATE installations SET twin_version = '9' WHERE name = 'heatmap-lift'",
+    # a baseline per installation and direction, one in five still learning
+    ("""INSERT INTO deviation_baselines (tenant_id, installation_id, direction, trips, state, created_at, updated_at)
+        SELECT 1, i.id, d.d, CASE WHEN i.id % 5 = 0 THEN 4 ELSE 50 END,
+               CAST(CASE WHEN i.id % 5 = 0 THEN :learning ELSE :learned END AS json), now(), now()
+        FROM installations i CROSS JOIN (VALUES ('up'), ('down')) AS d(d)""", "baselines"),
+    # a commissioning trip of the heatmap installation: its car profile (no rail row, so the heatmap
+    # stays on the 5,000 trips' car height) and Figure 8's signals
+    """INSERT INTO trips (tenant_id, installation_id, trip_uid, started_at, load_kg, mode, fmt, sha256, size_bytes,
+            storage_path, n_samples, duration_s, meta, created_at, commissioning)
+        SELECT 1, id, 'commissioning-1', timestamptz '2026-06-01', 20, 'commissioning', 'parquet', repeat('0', 64),
+               1, 'x', 3000, 6.0, '{}', now(), true FROM installations WHERE name = 'heatmap-lift'""",
+    f"""INSERT INTO trip_profiles (tenant_id, installation_id, trip_id, direction, height_basis, started_at, bin_edges,
+            counts, estimated, twin, deviation, measured, cw_twin, defects, meta)
+        SELECT 1, t.installation_id, t.id, 'up', b.basis, t.started_at,
+               (SELECT json_agg(round((0.4 + 0.05 * k)::numeric, 2)) FROM generate_series(0, {N_BINS}) k),
+               (SELECT json_agg(40) FROM generate_series(1, {N_BINS})),
+               CASE WHEN b.basis = 'car' THEN (SELECT json_agg(-24 - random()) FROM generate_series(1, {N_BINS})) END,
+               CASE WHEN b.basis = 'car' THEN (SELECT json_agg(-24.0) FROM generate_series(1, {N_BINS})) END,
+               (SELECT json_agg(random() - 0.5) FROM generate_series(1, {N_BINS})),
+               CASE WHEN b.basis = 'car' THEN (SELECT json_agg(-24 - random()) FROM generate_series(1, {N_BINS})) END,
+               CASE WHEN b.basis = 'car' THEN (SELECT json_agg(14.5) FROM generate_series(1, {N_BINS})) END,
+               CASE WHEN b.basis = 'rail' THEN '[]'::json END, '{{}}'
+        FROM trips t CROSS JOIN (VALUES ('car')) AS b(basis) WHERE t.trip_uid = 'commissioning-1'""",
+    """INSERT INTO trip_kpis (tenant_id, installation_id, trip_id, direction, started_at, n_samples, rms_deviation,
+            max_abs_deviation, max_deviation_height, mean_f_estimated, mean_f_twin, mean_f_measured)
+        SELECT 1, installation_id, id, 'up', started_at, 1500, 0.3, 0.5, 1.2, -24.5, -24, -24.5
+        FROM trips WHERE trip_uid = 'commissioning-1'""",
+    """INSERT INTO trip_signals (tenant_id, installation_id, trip_id, channel, unit, t, measured, estimated, rms_error,
+            error_pct, n_samples)
+        SELECT 1, t.installation_id, t.id, c.ch, c.unit,
+               (SELECT json_agg(k * 0.015) FROM generate_series(0, 399) k),
+               (SELECT json_agg(c.lvl + random() + 0 * k) FROM generate_series(0, 399) k),
+               (SELECT json_agg(c.lvl + random() + 0 * k) FROM generate_series(0, 399) k), 0.8, 0.2, 2951
+        FROM trips t CROSS JOIN (VALUES ('f_rope_cabin', 'N', 500.0), ('a_cabin', 'm/s²', 0.0)) AS c(ch, unit, lvl)
+        WHERE t.trip_uid = 'commissioning-1'""",
     "ANALYZE",
 ]
+
+
+def baseline_states() -> dict[str, str]:
+    """The JSON a stored baseline carries (``liftcore.baseline.Baseline.to_dict``) on the bench's 34
+    bins: learned, and still learning (its 10-trip history not yet absorbed)."""
+    import json
+
+    import numpy as np
+
+    rng = np.random.default_rng(13)
+    edges = np.round(0.4 + 0.05 * np.arange(N_BINS + 1), 2)
+
+    def state(learning: bool) -> str:
+        return json.dumps({"edges": edges.tolist(), "centre": rng.normal(0, 0.3, N_BINS).tolist(),
+                           "slope": rng.normal(0, 0.01, N_BINS).tolist(), "cusum_pos": [0.0] * N_BINS,
+                           "cusum_neg": [0.0] * N_BINS, "spread": rng.uniform(0.5, 1.5, N_BINS).tolist(),
+                           "count": [4 if learning else 10] * N_BINS,
+                           "history": rng.normal(0, 0.5, (10, N_BINS)).tolist(), "history_load": [0.5] * 10,
+                           "learning": learning, "learned_bins": 0 if learning else N_BINS,
+                           "travelled_bins": N_BINS})
+
+    return {"learning": state(True), "learned": state(False)}
 
 
 def timed(fn, repeat: int) -> tuple[float, float, float, object]:
@@ -132,13 +219,16 @@ def main() -> int:
         eng = create_engine(url)
         t0 = time.perf_counter()
         with eng.begin() as c:
+            params = {"baselines": baseline_states()}
             for sql in SEED_SQL:
-                c.execute(text(sql))
+                sql, bind = sql if isinstance(sql, tuple) else (sql, None)
+                c.execute(text(sql), params[bind] if bind else {})
         with eng.connect() as c:
             n_kpi = c.scalar(text("SELECT count(*) FROM trip_kpis"))
             n_inst = c.scalar(text("SELECT count(*) FROM installations"))
             n_prof = c.scalar(text("SELECT count(*) FROM trip_profiles"))
             heat_id = c.scalar(text("SELECT id FROM installations WHERE name = 'heatmap-lift'"))
+            comm_id = c.scalar(text("SELECT id FROM trips WHERE trip_uid = 'commissioning-1'"))
         print(f"seeded {n_inst:,} installations, {n_kpi:,} KPI rows, {n_prof:,} profiles in "
               f"{time.perf_counter() - t0:.1f} s")
         with tempfile.TemporaryDirectory() as tmp:
@@ -180,6 +270,8 @@ def main() -> int:
                     ("  fleet query alone (service)", svc(lambda s: dashboard.fleet_page(s, who, limit=50)), None),
                     (f"installation page, heatmap of {HEAT_TRIPS:,} trips", page(f"/installations/{heat_id}"), 0.500),
                     ("  heatmap query + binning alone", svc(lambda s: dashboard.deviation_heatmap(s, heat_id)), None),
+                    ("trip page (commissioning: Figures 7 and 8)", page(f"/installations/{heat_id}/trips/{comm_id}"),
+                     None),
                     ("reference: API /api/v1/fleet (JSON, 1,000 installations)",
                      page("/api/v1/fleet", {"X-API-Key": key}), None),
                     ("reference: SELECT 1 round trip", svc(lambda s: s.execute(text("SELECT 1")).scalar()), None),
@@ -192,8 +284,9 @@ def main() -> int:
                     print(f"{label:62s} {med * 1000:7.1f} ms [{lo * 1000:6.1f}..{hi * 1000:6.1f}]  {verdict}")
                     rows.append((label, out))
                 print("\npage weight (what the browser downloads):")
-                for label, path in [("fleet page HTML", "/"), ("installation page HTML (heatmap inline)",
-                                                                  f"/installations/{heat_id}")]:
+                for label, path in [("fleet page HTML", "/"),
+                                    ("installation page HTML (heatmap inline)", f"/installations/{heat_id}"),
+                                    ("trip page HTML (commissioning)", f"/installations/{heat_id}/trips/{comm_id}")]:
                     r = client.get(path)
                     sent = int(r.headers.get("content-length", len(r.content)))
                     print(f"  {label:44s} {len(r.content) / 1024:8.1f} kB raw, {sent / 1024:7.1f} kB sent "

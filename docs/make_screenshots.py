@@ -2,7 +2,9 @@
 
 Starts the service (SQLite, in-process worker, the real analysis) in a temporary directory, seeds a
 demo fleet through the HTTP API (simulated trips of the test bench: healthy lifts, misaligned rail
-joints, one joint that worsens over the trips), starts a small selection study as a study job (as an
+joints, one joint that worsens over the trips; one lift still learning its baseline), calibrates the
+worsening lift's twin from its two commissioning round trips (a calibration job, activated if its verdict
+allows), starts a small selection study as a study job (as an
 admin does on the study page), and photographs each page with Debian's Chromium (playwright) into
 docs/screenshots/*.png (palette PNGs, small), the study once while it runs and once done.
 
@@ -25,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
 
-from liftcore import io  # noqa: E402
+from liftcore import calibration, io  # noqa: E402
 from liftcore.physics import params, rails, sensors, twin  # noqa: E402
 from tests.web.conftest import ARGS, CHROMIUM  # noqa: E402
 from tests.web.server import LiveService  # noqa: E402
@@ -47,10 +49,21 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
     with httpx.Client(base_url=svc.url, headers={"X-API-Key": key}, timeout=120) as c, \
             tempfile.TemporaryDirectory() as tmp:
         for name, fault, n in FLEET:
+            # annex-lift keeps the default alarm mode (against its learned baseline): with 6 trips it is
+            # still learning it (the fleet's learning badge, the installation page's notice)
+            alarm_mode = {} if name == LEARNING else {"mode": "absolute"}
             r = c.post("/api/v1/installations", json={"name": name, "preset": "test-bench",
-                                                     "alarms": {"mode": "absolute", "threshold_n": 5.0, "k": 2, "n": 3}})
+                                                     "alarms": {**alarm_mode, "threshold_n": 5.0, "k": 2, "n": 3}})
             r.raise_for_status()
             ids[name] = r.json()["id"]
+            if name == CALIBRATED:
+                for k, load in enumerate((0.0, p.motion.rated_load)):
+                    log = calibration.simulate_commissioning(p, rails.RailSet.for_lift(p), load, trip_id=f"{name}-c{k}",
+                                                             seed=50 + k, installation=name)
+                    log = io.TripLog(log.meta.model_copy(update={"start_time": start - dt.timedelta(hours=24 - k)}),
+                                     log.columns)
+                    c.post(f"/api/v1/installations/{ids[name]}/trips", content=io.write_trip_bytes(log, "parquet"),
+                           headers={"Content-Type": "application/vnd.apache.parquet"}).raise_for_status()
             for k in range(n):
                 spec = fault(k, n)
                 faults = [rails.parse_fault(spec)] if spec else []
@@ -67,6 +80,29 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
                 print(f"{name}: trip {k + 1}/{n}", end="\r", flush=True)
         print()
     return ids
+
+
+LEARNING = "annex-lift"
+CALIBRATED = "tower-b-lift-1"  # commissioned with two round trips (empty, rated load) a day before service
+
+
+def calibrate(svc: LiveService, key: str, iid: int) -> None:
+    """A calibration job from the installation's commissioning trips, as an admin starts one, and its
+    twin version activated if the verdict allows it (the installation page's twin events)."""
+    with httpx.Client(base_url=svc.url, headers={"X-API-Key": key}, timeout=120) as c:
+        trips = [t["id"] for t in c.get(f"/api/v1/installations/{iid}/trips", params={"limit": 100}).json()["items"]
+                 if t["mode"] == "commissioning"]
+        r = c.post(f"/api/v1/installations/{iid}/calibrations", json={"trip_ids": trips})
+        r.raise_for_status()
+        svc.wait_jobs(600)
+        cal = c.get(f"/api/v1/installations/{iid}/calibrations/{r.json()['id']}").json()
+        tv = cal["twin_version"]
+        if tv is None:
+            raise RuntimeError(f"the calibration job did not make a twin version: {cal['job']}")
+        if tv["activatable"]:
+            c.post(f"/api/v1/installations/{iid}/twins/{tv['version']}/activate").raise_for_status()
+        print(f"calibrated {CALIBRATED} from trips {trips}: twin version {tv['version']}",
+              "activated" if tv["activatable"] else f"refused ({'; '.join(tv['refusal'])})")
 
 
 SMALL_STUDY = {"name": "test-bench", "preset": "test-bench", "models": ["x1", "x2", "x3", "x5", "x5np", "x12"],
@@ -88,11 +124,21 @@ def study_progress(url: str, key: str, job_id: int) -> dict:
 
 
 def shrink(path: Path) -> None:
-    """Palette PNG (256 colours): a page screenshot drops to a fraction of its size, text stays crisp."""
+    """Palette PNG (256 colours): a page screenshot drops to a fraction of its size, text stays crisp.
+    A palette that moves some pixel's colour far (median cut merged the purple calibration line of
+    the KPI history into the axes' grey) is not used: the better of median cut and octree, else RGB."""
+    import numpy as np
     from PIL import Image
 
     img = Image.open(path).convert("RGB")
-    img.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(path, optimize=True)
+    rgb = np.asarray(img, dtype=np.int16)
+    best, err = None, None
+    for method in (Image.Quantize.MEDIANCUT, Image.Quantize.FASTOCTREE):
+        q = img.quantize(colors=256, method=method, dither=Image.Dither.NONE)
+        e = int(np.abs(np.asarray(q.convert("RGB"), dtype=np.int16) - rgb).max(axis=2).max())
+        if err is None or e < err:
+            best, err = q, e
+    (best if err <= 40 else img).save(path, optimize=True)
 
 
 def main() -> int:
@@ -113,6 +159,7 @@ def main() -> int:
             empty_admin = svc.key("new-customer", "admin")
             start = (dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=7)).replace(minute=0, second=0, microsecond=0)
             ids = seed(svc, admin, start)
+            calibrate(svc, admin, ids[CALIBRATED])
             study_job = None
             if args.study:
                 dest = svc.settings.data_dir / "studies" / "test-bench"
@@ -130,7 +177,7 @@ def main() -> int:
         finally:
             svc.stop()
     for png in sorted(args.out.glob("*.png")):
-        print(f"{png.relative_to(ROOT)}: {png.stat().st_size // 1024} kB")
+        print(f"{png}: {png.stat().st_size // 1024} kB")
     return 0
 
 

@@ -262,7 +262,7 @@ def test_configuration_errors_are_shown_next_to_their_field(new_page, demo):
     assert "k (7) must not exceed n" in w.page.inner_text("fieldset:has(legend:text('Alarm rule'))")
     w.page.fill("#c-alarms-k", "2")
     w.page.click("text=Save configuration")
-    assert "Configuration saved" in w.page.inner_text(".notice")
+    assert "Configuration saved" in w.page.inner_text("#saved")  # not the learning notice above it
     # the re-rendered forms answered 422 (the browser logs that status); nothing else went wrong
     w.errors = [e for e in w.errors if "status of 422" not in e]
     with demo.api("a_admin") as c:

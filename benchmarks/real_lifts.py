@@ -29,6 +29,15 @@ alarm covers, kept (not re-raised) while a defect overlaps it. Trips with any fi
 
     python benchmarks/real_lifts.py --preset mid-rise --seeds 6,7,8      # ~10 min per mid-rise lift
     python benchmarks/real_lifts.py --quick                               # one bench lift, ~1 min
+
+``--http``: the same protocol through the service's HTTP API, in this process on a temporary
+SQLite database (``tests.app.real_lifts.run_lift``, which the suite's test uses too): per lift an
+installation in baseline mode and one with the absolute rule, each calibrated from the two
+commissioning trips through ``POST .../calibrations`` and the version activated, the service trips
+uploaded with their device-read loads, alarms counted through ``GET /api/v1/alarms``; each
+misalignment size starts from a copy of the service after the healthy trips.
+
+    python benchmarks/real_lifts.py --http --preset test-bench --seeds 9,10,11
 """
 
 from __future__ import annotations
@@ -100,10 +109,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
 
     t0 = time.perf_counter()
     rated = lift.params.motion.rated_load
-    log, query = lift.trip(k, up=up, faults=faults)
-    meta = log.meta.model_copy(update={"load_kg": query["load_kg"], "extra": {
-        **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE, cal.LOAD_TOLERANCE_KEY: DEVICE_TOLERANCE * rated}})
-    log = type(log)(meta, dict(log.columns))
+    log = lift.service_trip(k, up=up, faults=faults, device_tolerance=DEVICE_TOLERANCE)
     log, tw, _ = cal.prepare_service_trip(log, twin)
     lo, hi = lift.params.motion.lowest, lift.params.motion.highest
     cfg = tw.installation_config(estimator={"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
@@ -247,7 +253,11 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", default="1.0,0.5,0.3,0.2", help="misalignments to try, mm")
     parser.add_argument("--quick", action="store_true", help="one bench lift, 10 healthy trips, 1 mm only")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    parser.add_argument("--http", action="store_true",
+                        help="through the service's HTTP API (in-process, temporary SQLite database)")
     args = parser.parse_args(argv)
+    if args.http:
+        return main_http(args)
     if args.quick:
         args.preset, args.seeds, args.healthy, args.sizes = "test-bench", args.seeds.split(",")[0], 10, "1.0"
     seeds = [int(x) for x in str(args.seeds).split(",")]
@@ -264,6 +274,48 @@ def main(argv=None) -> int:
               f"{'' if r['smallest_found_mm'] is None else format(r['smallest_found_mm'], 'g') + ' mm':>15s}")
     if args.json:
         Path(args.json).write_text(json.dumps({"preset": args.preset, "rows": rows}, indent=2, default=float))
+    return 0
+
+
+def main_http(args) -> int:
+    from tests.app.real_lifts import Service, run_lift
+
+    if args.quick:
+        args.preset, args.seeds, args.healthy, args.sizes = "test-bench", str(args.seeds).split(",")[0], 10, "1.0"
+    seeds = [int(x) for x in str(args.seeds).split(",")]
+    sizes = [float(x) for x in args.sizes.split(",")]
+    print(f"{args.preset} through the HTTP API: drawn lifts {', '.join(map(str, seeds))}; {args.learn} learning + "
+          f"{args.healthy} healthy trips, then up to {args.faulty} with a misalignment of "
+          f"{', '.join(f'{s:g}' for s in sizes)} mm", flush=True)
+    rows = []
+    for seed in seeds:
+        service, forks = Service(), []
+
+        def fork():
+            forks.append(service.fork())
+            return forks[-1].api
+
+        t0 = time.perf_counter()
+        try:
+            run = run_lift(service.api, args.preset, seed, learn=args.learn, healthy=args.healthy, faulty=args.faulty,
+                           sizes=sizes, fork=fork, log=lambda m: print(m, flush=True))
+        finally:
+            for f in forks:
+                f.close()
+            service.close()
+        rows.append({**run.to_dict(), "seconds": time.perf_counter() - t0})
+        if args.json:  # after each lift: a run cut short keeps what finished
+            Path(args.json).write_text(json.dumps({"preset": args.preset, "http": True, "rows": rows}, indent=2,
+                                                  default=float))
+    print(f"\n{'seed':>4s} {'false alarms: learned / absolute':>33s} {'1 mm: trips, alarms, error':>27s} "
+          f"{'smallest found (one alarm)':>27s}")
+    for r in rows:
+        one = next((f for f in r["faults"] if f["size_mm"] == 1.0), None)
+        fa = r["false_alarms"]
+        one_s = "" if one is None else (f"{one['found_after_trips']}, {one['alarms_raised']}, {one['height_error_m']} m"
+                                        if one["found_after_trips"] else "not found")
+        print(f"{r['seed']:4d} {fa['learned_baseline']:>20d} / {fa.get('absolute_rule', '-')!s:<10s} {one_s:>27s} "
+              f"{'' if r['smallest_found_mm'] is None else format(r['smallest_found_mm'], 'g') + ' mm':>27s}")
     return 0
 
 

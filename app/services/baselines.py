@@ -176,11 +176,16 @@ def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
     forget(s)  # the cache serves one trip's evaluation and update only
 
 
+def forget_learned(s: Session, inst: Installation) -> None:
+    """Delete the installation's baselines (it learns again from its next trips)."""
+    s.execute(delete(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))
+    forget(s)
+
+
 def reset(s: Session, who: Principal, installation_id: int) -> Installation:
     """Forget the baselines: the installation learns again from its next trips."""
     inst = installations.get(s, who, installation_id)
-    s.execute(delete(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))
-    forget(s)
+    forget_learned(s, inst)
     return inst
 
 

@@ -109,8 +109,14 @@ def list_(s: Session, inst: Installation) -> list[TwinVersion]:
 
 
 def _make_active(s: Session, inst: Installation, tv: TwinVersion, now: dt.datetime) -> None:
+    from app.services import baselines
+
     tv.activated_at, tv.rolled_back_at = now, None
     inst.twin_version = str(tv.version)
+    # The deviation is measured against the twin: under another version each bin's normal value
+    # is another, so the baseline learnt under the old one would judge the new one's trips wrongly
+    # (a calibration that removes a 30 N offset would look like a 30 N change). Learn afresh.
+    baselines.forget_learned(s, inst)
     s.flush()
 
 

@@ -272,3 +272,14 @@ class DrawnLift:
         log = self.mismatch.apply_to_log(log)
         reported = load * (1 + float(self.rng.uniform(-0.02, 0.02)))
         return log, {"load_kg": round(reported, 3)}
+
+    def service_trip(self, k: int, *, up: bool, faults=(), device_tolerance: float = 0.02) -> TripLog:
+        """Service trip ``k`` as a real lift's controller reports it: :meth:`trip`, with the load
+        in the log's metadata marked as read from the load-weighing device and its tolerance
+        (``device_tolerance`` of rated, a half-width), so the analysis knows the load is uncertain."""
+        from liftcore.calibration import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
+
+        log, query = self.trip(k, up=up, faults=faults)
+        extra = {**log.meta.extra, LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE,
+                 LOAD_TOLERANCE_KEY: device_tolerance * self.params.motion.rated_load}
+        return type(log)(log.meta.model_copy(update={"load_kg": query["load_kg"], "extra": extra}), dict(log.columns))

@@ -20,6 +20,7 @@ the cabin load (weights on the bench) and the encoder (it counts lines).
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,6 +203,9 @@ def stiff_frame(params: LiftParams, factor: float = 20.0) -> LiftParams:
 FRAMES = {"as-built": None, "stiff": stiff_frame}
 
 
+#: when a drawn lift's first service trip starts (trip k an hour after trip k-1)
+SERVICE_START = dt.datetime(2026, 3, 1, tzinfo=dt.timezone.utc)
+
 FLUX_PER_KELVIN = -1e-3  # NdFeB remanence: the flux linkage falls about 0.1 % per K
 
 
@@ -244,18 +248,20 @@ class DrawnLift:
 
     def commissioning(self, loads=None, rate_hz: float = 1000.0) -> list[TripLog]:
         """Round trips (bottom-top-bottom) at known test loads (default: empty and rated), logged
-        through the lift's sensors, commissioning channels included."""
+        through the lift's sensors, commissioning channels included; dated the day before the first
+        service trip (:meth:`trip`), as commissioning precedes service (the service orders a lift's
+        trips by their start time)."""
         from liftcore.calibration import simulate_commissioning
         rated = self.params.motion.rated_load
-        return [simulate_commissioning(self.params, self.rails(), float(load), trip_id=f"{self.preset}-{self.seed}-c{k}",
+        logs = [simulate_commissioning(self.params, self.rails(), float(load), trip_id=f"{self.preset}-{self.seed}-c{k}",
                                        rate_hz=rate_hz, mismatch=self.mismatch, seed=900_000 + 10 * self.seed + k)
                 for k, load in enumerate((0.0, rated) if loads is None else loads)]
+        return [type(log)(log.meta.model_copy(update={"start_time": SERVICE_START - dt.timedelta(days=1, hours=-k)}),
+                          dict(log.columns)) for k, log in enumerate(logs)]
 
     def trip(self, k: int, *, up: bool, faults=(), rate_hz: float = 500.0) -> tuple[TripLog, dict]:
         """Service trip ``k``: the full travel up or down with a random load; the log as the lift
         records it and the upload query (load as a weighing device reports it, +-2 %)."""
-        import datetime as dt
-
         from liftcore.physics import sensors, twin
 
         m = self.params.motion
@@ -266,7 +272,7 @@ class DrawnLift:
         h0, h1 = (m.lowest, m.highest) if up else (m.highest, m.lowest)
         rails = self.rails(faults)
         res = twin.simulate_trip(p, h0, h1, load_kg=load, rate_hz=rate_hz, rails=rails)
-        start = dt.datetime(2026, 3, 1, tzinfo=dt.timezone.utc) + dt.timedelta(hours=k)
+        start = SERVICE_START + dt.timedelta(hours=k)
         log = sensors.trip_log(res, trip_id=f"{self.preset}-{self.seed}-{k:04d}", seed=1000 * self.seed + k,
                                faults=tuple(faults), start_time=start)
         log = self.mismatch.apply_to_log(log)

@@ -319,3 +319,31 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
     assert (done["job"]["status"], done["done"], done["total"]) == ("done", 2, 2)
     assert _kpi_versions(sessions, ids[0]) == _kpi_versions(sessions, ids[1]) == {v2["id"]}
+
+
+def test_activating_or_rolling_back_a_version_starts_a_fresh_baseline(client, keys, installation, worker):
+    # the deviation is measured against the twin: a baseline learnt under one version would judge
+    # the next version's trips by the wrong normal, so a version change forgets it
+    from liftcore.calibration import nominal_twin
+
+    iid, admin = installation["id"], keys["a_admin"]
+    base = f"/api/v1/installations/{iid}"
+    for k in range(2):
+        assert upload(client, iid, keys["a_uploader"], trip_id=f"b{k}").status_code == 202
+    worker.drain()
+
+    def learnt() -> list:
+        return client.get(f"{base}/baseline", headers=keys["a_viewer"]).json()["directions"]
+
+    assert learnt() and all(d["trips"] >= 1 for d in learnt())
+    r = client.post(f"{base}/twins", json=nominal_twin("test-bench").to_dict(), headers=admin)
+    assert r.status_code == 201, r.text
+    assert learnt(), "loading a version without activating it keeps the baseline"
+    assert client.post(f"{base}/twins/{r.json()['version']}/activate", headers=admin).status_code == 200
+    assert learnt() == []
+    assert client.get(f"{base}/baseline", headers=keys["a_viewer"]).json()["learning"] is True
+    assert upload(client, iid, keys["a_uploader"], trip_id="b2").status_code == 202
+    worker.drain()
+    assert [d["trips"] for d in learnt()] and all(d["trips"] == 1 for d in learnt())
+    assert client.post(f"{base}/twins/rollback", headers=admin).status_code == 200
+    assert learnt() == []

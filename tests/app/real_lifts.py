@@ -177,8 +177,8 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
     iids = {name: api.create(f"{preset}-{seed}-{name}", preset, rule) for name, rule in names.items()}
     commissioning = lift.commissioning()
     activated = {name: bool(api.calibrate(iid, commissioning)["active"]) for name, iid in iids.items()}
-    for name, iid in iids.items():
-        assert api.baseline(iid)["directions"] == [], f"{name}: activation did not start a fresh baseline"
+    for name, iid in iids.items():  # an activated version starts a fresh baseline (commissioning trips not in it)
+        assert not activated[name] or api.baseline(iid)["directions"] == [], f"{name}: the baseline was kept"
     k, seconds = 0, []
     abs_during_learning = 0
     learned_before = 0

@@ -155,6 +155,7 @@ class LiftRun:
     joint_m: float
     faults: list[dict] = field(default_factory=list)
     seconds_per_trip: float = 0.0
+    refusal: list = field(default_factory=list)  # why a calibration was not activated (the preset kept)
 
     @property
     def smallest_found_mm(self) -> float | None:
@@ -176,7 +177,8 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
     names = {"learned": {}, **({"absolute": ABSOLUTE_RULE} if absolute else {})}
     iids = {name: api.create(f"{preset}-{seed}-{name}", preset, rule) for name, rule in names.items()}
     commissioning = lift.commissioning()
-    activated = {name: bool(api.calibrate(iid, commissioning)["active"]) for name, iid in iids.items()}
+    versions = {name: api.calibrate(iid, commissioning) for name, iid in iids.items()}
+    activated = {name: bool(v["active"]) for name, v in versions.items()}
     for name, iid in iids.items():  # an activated version starts a fresh baseline (commissioning trips not in it)
         assert not activated[name] or api.baseline(iid)["directions"] == [], f"{name}: the baseline was kept"
     k, seconds = 0, []
@@ -205,8 +207,11 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
         false["absolute_rule"] = len(api.alarms(iids["absolute"])) - abs_during_learning
         false["absolute_rule_during_learning"] = abs_during_learning
     seconds.sort()
-    run = LiftRun(preset, seed, activated, learning, false, 0.0, seconds_per_trip=seconds[len(seconds) // 2])
-    log(f"  {preset} seed {seed}: calibration activated {activated}; baseline learning after {learn} trips: "
+    refusal = sorted({r for v in versions.values() for r in v["refusal"]})
+    run = LiftRun(preset, seed, activated, learning, false, 0.0, seconds_per_trip=seconds[len(seconds) // 2],
+                  refusal=refusal)
+    log(f"  {preset} seed {seed}: calibration activated {activated}"
+        + (f" (refused: {'; '.join(refusal)})" if refusal else "") + f"; baseline learning after {learn} trips: "
         f"{learning}; {healthy} healthy trips: learned baseline {false['learned_baseline']} alarms"
         + (f", absolute rule {false['absolute_rule']} (+{abs_during_learning} during learning)" if absolute else "")
         + f"; {run.seconds_per_trip:.1f} s per trip (all installations)")

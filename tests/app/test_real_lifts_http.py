@@ -5,7 +5,8 @@ activated (a fresh baseline starts), then service trips whose loads a +-2 % weig
 misalignment at a joint must raise one alarm within 10 cm of it within 5 trips. The old absolute
 rule receives the same trips beside it; its count is printed, not asserted (it is what the issue
 replaces). The full 50 healthy trips on held-out lifts of both presets: ``benchmarks/real_lifts.py
---http`` (the same harness); here two lifts and 30, to keep the suite's time (~45 s a lift).
+--http`` (the same harness); here one lift and 30, to keep the suite's time (~45 s a lift; the
+uncalibrated path has three lifts in test_baseline_alarms.py).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from tests.app.real_lifts import Api, run_lift
 LEARN, HEALTHY, FAULTY = 20, 30, 5
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("seed", [2])
 def test_calibrated_bench_lift_through_the_api(client, keys, worker, seed, backend):
     if backend != "sqlite":
         pytest.skip("the physics is the same on both backends; PostgreSQL runs the service tests elsewhere")

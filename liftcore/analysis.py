@@ -184,19 +184,27 @@ def load_sensitivity(twin_result: TwinResult) -> np.ndarray:
     return G + np.asarray(twin_result.outputs["a_cabin"], float)
 
 
-#: Huber's constant (in robust spreads of the residual) of :func:`load_level`'s fit
+#: Huber's constant (in robust spreads of the residual) of :func:`load_level`'s first fit
 LEVEL_HUBER = 2.0
+#: Tukey's biweight constant (in the same spreads) of its second fit: bins beyond get no weight
+LEVEL_TUKEY = 3.0
 
 
 def load_level(deviation, sensitivity) -> float:
     """The load error (kg) whose ``dL x sensitivity`` best explains one direction's deviation: a
-    robust (Huber) least-squares fit over the travelled bins.
+    robust fit over the travelled bins, Huber's then Tukey's biweight (an MM-type estimate).
 
-    Robust, because what must survive is local: a joint out of line is a few bins' excursion, and
-    in plain least squares its mean over the travel would go with the level (on the bench, 34 bins,
-    a 1 mm joint lost a quarter of its peak that way). Bins whose residual exceeds ``LEVEL_HUBER``
-    robust spreads (1.4826 x MAD) get the weight ``LEVEL_HUBER x spread / |residual|``: continuous
-    in the data, so the level does not jump from trip to trip where a bin sits near that limit.
+    Robust, because what must survive is local: a joint out of line is an excursion over some bins,
+    and in plain least squares its mean over the travel would go with the level (on the bench, 34
+    bins, a 1 mm joint lost a quarter of its peak that way). Huber's weights (``LEVEL_HUBER x
+    spread / |residual|`` beyond ``LEVEL_HUBER`` robust spreads, 1.4826 x MAD) bound each bin's
+    pull but do not remove it, and "local" is not few: a bench joint's response spans 0.6 m of the
+    1.8 m travel, and a real lift's normal profile (its joints, its segments' friction) makes the
+    spread a few N, so the excursion's bins still moved the level by a fifth of the peak (a 1 mm
+    joint, 27 N, shifted every other bin by 4.7 N: alarms all along the rail). Tukey's biweight
+    from Huber's solution, with the spread held, gives a bin beyond ``LEVEL_TUKEY`` spreads no
+    weight at all (the same joint: 0.3 N); its weight falls to zero smoothly, so the level does not
+    jump from trip to trip where a bin sits near that limit.
 
     Why no prior on dL: with a prior of std ``s_L`` (kg) and a per-bin scatter ``s_d`` (N) the
     estimate is ``sum(s d) / (sum(s^2) + s_d^2 / s_L^2)``; ``sum(s^2)`` is about 100 N^2/kg^2 per bin
@@ -209,18 +217,36 @@ def load_level(deviation, sensitivity) -> float:
         return 0.0
     d, s = d[ok], s[ok]
     level = float(np.median(d / s))
+    scale = 0.0
     for _ in range(10):
         r = d - level * s
-        scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        scale = _robust_spread(r)
         if not scale > 0:
-            break
+            return level
         w = np.minimum(1.0, LEVEL_HUBER * scale / np.maximum(np.abs(r), 1e-300))
         new = float(np.sum(w * s * d) / np.sum(w * s * s))
         if abs(new - level) < 1e-6:
             level = new
             break
         level = new
+    scale = _robust_spread(d - level * s)
+    if not scale > 0:
+        return level
+    for _ in range(30):
+        u = (d - level * s) / (LEVEL_TUKEY * scale)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if not np.sum(w * s * s) > 0:
+            break
+        new = float(np.sum(w * s * d) / np.sum(w * s * s))
+        if abs(new - level) < 1e-7:
+            level = new
+            break
+        level = new
     return level
+
+
+def _robust_spread(r: np.ndarray) -> float:
+    return 1.4826 * float(np.median(np.abs(r - np.median(r))))
 
 
 DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold
@@ -261,6 +287,7 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
             p = dataclasses.replace(p, estimated=est, kpis=kpi.scalar_kpis(edges, p.count, est, p.twin, p.measured))
             levels[name] = {"kg": dl, "N": dl * float(np.nanmean(s_bins))}
         rail, found = kpi.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
+        found = kpi.merge_nearby(found, max(offsets) - min(offsets), layout)  # a joint's lobes: one defect
         if fit and found:
             found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
                                          car_edges=edges, car_deviation=p.deviation, layout=layout)

@@ -48,6 +48,22 @@ def test_load_level_is_a_robust_fit_of_the_sensitivity():
     assert load_level(np.full(s.size, np.nan), s) == 0.0
 
 
+def test_a_wide_excursion_on_a_structured_profile_does_not_move_the_level():
+    # a real lift's normal profile has structure of a few N (its joints, its segments' friction),
+    # and a bench joint's response spans a third of the travel: bounded (Huber) weights alone let
+    # those bins pull the level by a fifth of the peak; the biweight gives them none
+    rng = np.random.default_rng(2)
+    n = 40
+    s = 9.81 + np.r_[np.linspace(0, 1, 5), np.zeros(n - 10), -np.linspace(1, 0, 5)]
+    structure = 2.0 * np.sin(np.arange(n) * 1.3) + rng.normal(0, 0.3, n)
+    d = 3.0 * s + structure
+    healthy = load_level(d, s)
+    x = np.arange(n)
+    d[12:26] += 27.0 * np.exp(-0.5 * ((x[12:26] - 19) / 3.0) ** 2)  # 14 bins, peak 27 N
+    # Huber alone: 5.0 N (18 % of the peak); the biweight keeps the flanks under 3 spreads only
+    assert abs(load_level(d, s) - healthy) * 9.81 < 1.0  # N: under 4 % of the peak
+
+
 def test_only_an_uncertain_load_is_taken_out(config):
     log = _trip(LOAD)
     assert not load_uncertain(_reported(log, LOAD, device=False))

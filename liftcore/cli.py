@@ -398,7 +398,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     from liftcore.progress import progress_bar
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
-    steps = [("twin", twin.warmup)] + [(m, lambda m=m: build_model(m)) for m in models]
+    from liftcore import rail_fista
+
+    steps = ([("twin", twin.warmup)] + [(m, lambda m=m: build_model(m)) for m in models]
+             + [("rail mapping", rail_fista.warmup)])
     t0 = time.perf_counter()
     seconds = {}
     with progress_bar(len(steps), "warmup", unit="model") as bar:

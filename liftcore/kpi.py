@@ -18,6 +18,7 @@ Conventions
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -536,6 +537,12 @@ def shoe_design_matrix(car_heights, shoe_offsets, rail_edges):
     """
     from scipy import sparse
 
+    (rows, cols, vals), shape = _shoe_weights(car_heights, shoe_offsets, rail_edges)
+    return sparse.csr_matrix((vals, (rows, cols)), shape=shape)
+
+
+def _shoe_weights(car_heights, shoe_offsets, rail_edges):
+    """:func:`shoe_design_matrix`'s entries (rows, columns, values; duplicates add) and its shape."""
     z = _as_1d("car_heights", car_heights)
     o = _check_offsets(shoe_offsets)
     edges = _as_1d("rail_edges", rail_edges)
@@ -555,8 +562,7 @@ def shoe_design_matrix(car_heights, shoe_offsets, rail_edges):
             rows.append(k[keep])
             cols.append(col[keep])
             vals.append(val[keep])
-    return sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(z.size, nb))
+    return (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)), (z.size, nb)
 
 
 @dataclass(frozen=True)
@@ -595,6 +601,9 @@ class RailProfile:
         return cls(edges, dev, cov, offsets, d.get("fit_rms"))
 
 
+DENSE_RAIL_BINS = 1000  # up to this many rail bins FISTA iterates on a dense A^T A (8 MB at most)
+
+
 def _soft(x: np.ndarray, t: float) -> np.ndarray:
     return np.sign(x) * np.maximum(np.abs(x) - t, 0.0)
 
@@ -622,16 +631,34 @@ def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: floa
     out = np.full(nb, np.nan)
     if not ok.any():
         return RailProfile(edges, out, np.zeros(nb), tuple(map(float, offsets)), None)
-    A = shoe_design_matrix(bin_centres(car_edges)[ok], offsets, edges)
     y = dev[ok]
-    coverage = np.asarray(A.sum(axis=0)).ravel()
-    seen = coverage > 0.25  # a bin only grazed by an interpolation tail is left out
-    A = A[:, seen].tocsr()
-    At = A.T.tocsr()
+    if nb <= DENSE_RAIL_BINS:  # a few hundred bins: dense products cost less than sparse bookkeeping
+        (rows, cols, vals), shape = _shoe_weights(bin_centres(car_edges)[ok], offsets, edges)
+        A = np.zeros(shape)
+        np.add.at(A, (rows, cols), vals)
+        coverage = A.sum(axis=0)
+        seen = coverage > 0.25  # a bin only grazed by an interpolation tail is left out
+        A = A[:, seen]
+        At = A.T
+        AtA = At @ A
+    else:
+        A = shoe_design_matrix(bin_centres(car_edges)[ok], offsets, edges)
+        coverage = np.asarray(A.sum(axis=0)).ravel()
+        seen = coverage > 0.25
+        A = A[:, seen].tocsr()
+        At = A.T.tocsr()
+        AtA = (At @ A).tocsr()
     # Lipschitz constant of the gradient: |A^T A|_2 <= max row sum of |A^T A| (Gershgorin)
-    AtA = (At @ A).tocsr()
     L = float(np.max(np.abs(AtA).sum(axis=1))) + l2
     Aty = At @ y
+    if isinstance(AtA, np.ndarray):
+        from liftcore.rail_fista import fista
+
+        r = fista(np.ascontiguousarray(AtA, dtype=float), np.asarray(Aty, dtype=float), L, float(l1), float(l2),
+                  int(max_iter), float(tol))
+        out[seen] = r
+        fit = float(np.sqrt(np.mean((A @ r - y) ** 2)))
+        return RailProfile(edges, out, coverage, tuple(map(float, offsets)), fit)
     r = np.zeros(A.shape[1])
     x, t = r.copy(), 1.0
     for _ in range(max_iter):
@@ -802,18 +829,60 @@ def _combine(values: list[float | None], sds: list[float | None]) -> tuple[float
     return float(np.mean([v for v, _ in pairs])), None
 
 
-def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout) -> list[Defect]:
-    """One defect per place: an up and a down defect whose height ranges overlap and whose resisting
-    friction changes have the same sign are one defect (``directions == ("up", "down")``), its
-    height, size and misalignment the mean of both (the misalignment inverse-variance weighted).
-    Ordered by height."""
+def _same_sign(a: Defect, b: Defect) -> bool:
+    return math.copysign(1.0, a.size_n) == math.copysign(1.0, b.size_n)
+
+
+def _near(a: Defect, b: Defect, resolution: float) -> bool:
+    """Height ranges that overlap, or peaks closer than ``resolution`` (m)."""
+    return (a.height_lo < b.height_hi and b.height_lo < a.height_hi) or abs(a.height - b.height) < resolution
+
+
+def _absorb(main: Defect, other: Defect, layout: RailLayout) -> Defect:
+    """``main`` (the larger change) over both height ranges: ``other`` is part of the same defect."""
+    directions = tuple(d for d in DIRECTIONS if d in main.directions or d in other.directions)
+    return dataclasses.replace(main, height_lo=min(main.height_lo, other.height_lo),
+                               height_hi=max(main.height_hi, other.height_hi), directions=directions,
+                               joint=layout.nearest_joint(main.height), segment=layout.segment(main.height))
+
+
+def merge_nearby(defects: list[Defect], resolution: float, layout: RailLayout) -> list[Defect]:
+    """One defect per place within one list: defects of the same sign whose ranges overlap or whose
+    peaks are closer than ``resolution`` (m) are one, at the larger one's height and size.
+
+    The resolution to use is the spacing of the shoe levels. Each rail height is seen by both shoe
+    levels, at two car heights one spacing apart, and mapping the car-height profile back onto the
+    rail splits it between them; where the estimate lags (a change ends up a little later in the
+    trip than the joint) that split is not exact and leaves a smaller lobe of the same sign within a
+    spacing of the real one, the "ghost" of the same joint. Two real defects that close (joints are
+    a rail segment apart, several spacings) cannot be told apart by the mapping anyway."""
+    out: list[Defect] = []
+    for d in sorted(defects, key=lambda d: -abs(d.size_n)):  # the largest first: it names the place
+        for k, kept in enumerate(out):
+            if _same_sign(kept, d) and _near(kept, d, resolution):
+                out[k] = _absorb(kept, d, layout)
+                break
+        else:
+            out.append(d)
+    return sorted(out, key=lambda d: d.height)
+
+
+def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout,
+                     resolution: float = 0.0) -> list[Defect]:
+    """One defect per place: an up and a down defect whose height ranges overlap (or whose peaks are
+    closer than ``resolution``, m: see :func:`merge_nearby`) and whose resisting friction changes
+    have the same sign are one defect (``directions == ("up", "down")``), its height, size and
+    misalignment the mean of both (the misalignment inverse-variance weighted); what is left within
+    ``resolution`` of a defect of the same sign is part of it. Ordered by height."""
+    if resolution > 0:
+        up, down = merge_nearby(up, resolution, layout), merge_nearby(down, resolution, layout)
     used, out = set(), []
     for a in up:
         match = None
         for k, b in enumerate(down):
-            if k in used or math.copysign(1.0, a.size_n) != math.copysign(1.0, b.size_n):
+            if k in used or not _same_sign(a, b):
                 continue
-            if a.height_lo < b.height_hi and b.height_lo < a.height_hi:
+            if _near(a, b, resolution):
                 if match is None or abs(b.height - a.height) < abs(down[match].height - a.height):
                     match = k
         if match is None:
@@ -833,6 +902,8 @@ def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout) -
                           peak_height=0.5 * ((a.peak_height or a.height) + (b.peak_height or b.height)),
                           fit_note=notes or None))
     out += [b for k, b in enumerate(down) if k not in used]
+    if resolution > 0:
+        out = merge_nearby(out, resolution, layout)
     return sorted(out, key=lambda d: d.height)
 
 

@@ -5,10 +5,11 @@ people.
 Per direction, the alarm rules (k of n, CUSUM) run per bin over the rail-height profiles of the
 recent trips (``liftcore.kpi.evaluate_alarms``); the bins where any rule fires are grouped into
 defects, one per peak of the recent trips' mean profile (``liftcore.kpi.find_defects``); an up and a
-down defect at the same place with the same sign are one defect (``merge_directions``). Each defect
-is one alarm: raised once, then updated by later trips (height, size, misalignment) while it is open
-or acknowledged. The misalignment in mm is the median of the recent trips' own twin fits of that
-defect (stored with their rail profiles by ``liftcore.analysis``).
+down defect at the same place with the same sign are one defect, and so is what lies within a shoe
+spacing of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes). Each defect is one
+alarm: raised once, then updated by later trips (height, size, misalignment) while it is open or
+acknowledged. The misalignment in mm is the median of the own twin fits of that defect (stored with
+their rail profiles by ``liftcore.analysis``) of the recent trips that showed it.
 
 Alarms raised before defects were located on the rail (``height_basis == "car"``: one per car bin)
 are taken over by the first rail defect whose rail heights their car heights' shoe levels could
@@ -18,11 +19,12 @@ have seen; the others of a defect are resolved as superseded.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from app.errors import Invalid, NotFound
@@ -60,16 +62,32 @@ class Firing:
     trip_ids: list[int]
 
 
+@functools.cache
+def _recent_profiles_statement():
+    """Built once, with bound parameters (building it cost as much as running it)."""
+    return (select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
+                   Trip.load_kg)
+            .join(Trip, Trip.id == TripProfile.trip_id)
+            .where(TripProfile.installation_id == bindparam("installation_id"),
+                   TripProfile.direction == bindparam("direction"), TripProfile.height_basis == bindparam("basis"))
+            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")))
+
+
+@functools.cache
+def _recent_fits_statement():
+    """The recent trips' own defect fits (their rail profiles' ``defects``), and nothing else of them."""
+    return (select(TripProfile.trip_id, TripProfile.defects)
+            .where(TripProfile.installation_id == bindparam("installation_id"),
+                   TripProfile.direction == bindparam("direction"), TripProfile.height_basis == "rail")
+            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")))
+
+
 def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit: int):
     if basis == "car":  # read once per trip job: the baseline update needs this trip's row too
         rows = baselines.recent_car_profiles(s, inst, direction, limit)
     else:
-        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges,
-                                     TripProfile.defects, Trip.load_kg)
-                              .join(Trip, Trip.id == TripProfile.trip_id)
-                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                     TripProfile.height_basis == basis)
-                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit)))
+        rows = list(s.execute(_recent_profiles_statement(), {"installation_id": inst.id, "direction": direction,
+                                                             "basis": basis, "limit": limit}))
     if not rows:
         return [], None, None
     edges = np.asarray(rows[0].bin_edges, dtype=float)
@@ -112,13 +130,16 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
         if not findings:
             return []
-        rail_rows, _, _ = _profiles(s, inst, direction, "rail", config.n)
-        recent_fits = [kpi.Defect.from_dict(f) for r in rail_rows for f in (r.defects or ())]
+        recent_fits = [(trip_id, kpi.Defect.from_dict(f)) for trip_id, fits in s.execute(
+            _recent_fits_statement(), {"installation_id": inst.id, "direction": direction, "limit": config.n})
+            for f in (fits or ())]
         trip_ids = [r.trip_id for r in rows][recent_rows]
         out = []
         for f in findings:
             shown_ids = [t for t, hit in zip(trip_ids, f.shown) if hit]
-            out.append((_with_trip_fits(f.defect, recent_fits, layout), Firing("+".join(f.rules), f.spreads, shown_ids)))
+            # a CUSUM of slow growth may fire with no trip over the level: the newest trip's fit then
+            out.append((_with_trip_fits(f.defect, recent_fits, shown_ids or trip_ids[-1:], layout),
+                        Firing("+".join(f.rules), f.spreads, shown_ids)))
         return out
     window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     rows, edges, d = _profiles(s, inst, direction, "rail", window)
@@ -138,7 +159,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         recent = np.nanmean(d[recent_rows], axis=0)  # the profile the defects' peaks are read on
     recent = np.where(np.isfinite(recent), recent, np.nan_to_num(d[-1]))
     out = []
-    recent_fits = [kpi.Defect.from_dict(x) for r in rows[recent_rows] for x in (r.defects or ())]
+    recent_fits = [(r.trip_id, kpi.Defect.from_dict(x)) for r in rows[recent_rows] for x in (r.defects or ())]
     trip_ids = [r.trip_id for r in rows]
     for defect in kpi.find_defects(edges, recent, firing, layout, direction):
         lo = int(np.searchsorted(edges, defect.height_lo + 1e-9)) - 1
@@ -148,14 +169,20 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         with np.errstate(invalid="ignore"):
             shown = np.nanmax(np.abs(d[recent_rows, span]), axis=1, initial=0.0) > config.threshold_n
         shown_ids = [t for t, hit in zip(trip_ids[recent_rows], shown) if hit]
-        out.append((_with_trip_fits(defect, recent_fits, layout), Firing("+".join(sorted(fired)), None, shown_ids)))
+        out.append((_with_trip_fits(defect, recent_fits, shown_ids or [trip_ids[-1]], layout),
+                    Firing("+".join(sorted(fired)), None, shown_ids)))
     return out
 
 
-def _with_trip_fits(defect: kpi.Defect, fits: list[kpi.Defect], layout: kpi.RailLayout) -> kpi.Defect:
-    """The defect with the recent trips' own fits of it: median height and misalignment (the sd
-    combines the fits' median uncertainty with their spread), the rail side if they agree."""
-    mine = [f for f in fits if f.height_lo < defect.height_hi and defect.height_lo < f.height_hi
+def _with_trip_fits(defect: kpi.Defect, fits: list[tuple[int, kpi.Defect]], shown_ids: list[int],
+                    layout: kpi.RailLayout) -> kpi.Defect:
+    """The defect with the own fits of it of the recent trips that showed it: median height and
+    misalignment (the sd combines the fits' median uncertainty with their spread), the rail side if
+    they agree. Only those trips: the trips before a joint moved fit what the joint was (a lift's
+    background misalignment, within a fraction of a mm), and would pull the median back to it."""
+    shown = set(shown_ids)
+    mine = [f for trip_id, f in fits if trip_id in shown
+            and f.height_lo < defect.height_hi and defect.height_lo < f.height_hi
             and math.copysign(1.0, f.size_n) == math.copysign(1.0, defect.size_n)]
     if not mine:
         return defect
@@ -198,13 +225,23 @@ def _seen_range(a: Alarm, offsets: tuple[float, float]) -> tuple[float, float]:
     return a.height_lo_m + min(offsets), a.height_hi_m + max(offsets)
 
 
+def _covers(a: Alarm, defect: kpi.Defect, offsets: tuple[float, float], spacing: float) -> bool:
+    """Whether the defect is the one an alarm is about: their rail heights overlap, or (an alarm on
+    rail height) the defect's peak is within a shoe spacing of the alarm's (``kpi.merge_nearby``)."""
+    lo, hi = _seen_range(a, offsets)
+    if lo < defect.height_hi and defect.height_lo < hi:
+        return True
+    return a.height_basis == "rail" and a.height_m is not None and abs(a.height_m - defect.height) < spacing
+
+
 def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     """Raise or update one alarm per rail defect of the installation after trip ``trip_id``; in
     baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
     offsets, layout = cabin_geometry(inst, s)
     per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
-    merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout)
+    spacing = lb.shoe_spacing(offsets)
+    merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout, spacing)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
                               .order_by(Alarm.raised_at, Alarm.id)))
     taken: set[int] = set()
@@ -216,8 +253,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
         spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
         shown = sorted({t for f in parts for t in f.trip_ids})
         direction = "both" if len(defect.directions) > 1 else defect.directions[0]
-        overlapping = [a for a in existing if a.id not in taken
-                       and _seen_range(a, offsets)[0] < defect.height_hi and defect.height_lo < _seen_range(a, offsets)[1]]
+        overlapping = [a for a in existing if a.id not in taken and _covers(a, defect, offsets, spacing)]
         rail_first = sorted(overlapping, key=lambda a: (a.height_basis != "rail", a.raised_at, a.id))
         message = f"{kpi.describe_defect(defect)}"
         if spreads is not None:

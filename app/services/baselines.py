@@ -8,7 +8,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from sqlalchemy import delete, select, union_all
+from sqlalchemy import bindparam, delete, select, union_all
 from sqlalchemy.orm import Session
 
 from app import schemas
@@ -90,19 +90,26 @@ def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: i
     cache = trip_cache(s)
     key = ("recent", inst.id, direction, limit)
     if key not in cache:
-        parts = [select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
-                        Trip.load_kg, TripProfile.started_at, TripProfile.id, TripProfile.direction)
-                 .join(Trip, Trip.id == TripProfile.trip_id)
-                 .where(TripProfile.installation_id == inst.id, TripProfile.direction == d,
-                        TripProfile.height_basis == "car")
-                 .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(limit).subquery()
-                 for d in kpi.DIRECTIONS]
-        rows = list(s.execute(union_all(*(select(p) for p in parts))))
+        rows = list(s.execute(_recent_car_profiles_statement(), {"installation_id": inst.id, "limit": limit}))
         for d in kpi.DIRECTIONS:
             mine = [r for r in rows if r.direction == d]
             mine.sort(key=lambda r: (r.started_at, r.id), reverse=True)
             cache[("recent", inst.id, d, limit)] = mine
     return cache[key]
+
+
+@functools.cache
+def _recent_car_profiles_statement():
+    """Built once, with bound parameters: building the union of two limited subqueries took about as
+    long as running it (~1.5 ms of a trip job's alarm work)."""
+    parts = [select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
+                    Trip.load_kg, TripProfile.started_at, TripProfile.id, TripProfile.direction)
+             .join(Trip, Trip.id == TripProfile.trip_id)
+             .where(TripProfile.installation_id == bindparam("installation_id"), TripProfile.direction == d,
+                    TripProfile.height_basis == "car")
+             .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")).subquery()
+             for d in kpi.DIRECTIONS]
+    return union_all(*(select(p) for p in parts))
 
 
 def lift_params(inst: Installation, s: Session | None = None):

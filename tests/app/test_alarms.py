@@ -257,3 +257,27 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
             np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
                                        err_msg=f"{direction} {name}")
         assert not got.learning and got.count.tolist() == expected.count.tolist()
+
+
+def test_an_alarms_size_comes_from_the_trips_that_showed_it():
+    """The misalignment in mm is the median of the own fits of the trips that showed the change: the
+    trips before the joint moved fit what it was (a lift's background misalignment, a fraction of a
+    mm) and, being the majority of the last n right after the change, pulled the median back to it
+    (0.17 mm reported for a 1 mm joint on a drawn mid-rise lift)."""
+    from app.services.alarms import _with_trip_fits
+    from liftcore import kpi
+
+    layout = kpi.RailLayout(0.0, 5.0, 5)
+
+    def fit(mm, size=70.0):
+        return kpi.Defect(height=10.0, height_lo=9.5, height_hi=10.5, peak_bin=40, size_n=size, joint=10.0,
+                          segment=3, directions=("up",), misalignment_mm=mm, misalignment_sd_mm=0.05)
+
+    change = kpi.Defect(height=10.1, height_lo=9.25, height_hi=10.75, peak_bin=40, size_n=60.0, joint=10.0,
+                        segment=3, directions=("up",))
+    fits = [(1, fit(0.17, 12.0)), (2, fit(0.16, 11.0)), (3, fit(0.18, 12.5)), (4, fit(0.17, 12.0)), (5, fit(1.02))]
+    assert _with_trip_fits(change, fits, [5], layout).misalignment_mm == pytest.approx(1.02)
+    two = _with_trip_fits(change, fits + [(6, fit(0.98))], [5, 6], layout)
+    assert two.misalignment_mm == pytest.approx(1.0) and two.height == 10.0 and two.joint == 10.0
+    # no trip of the fits showed it: no size (rather than the healthy trips' one)
+    assert _with_trip_fits(change, fits[:4], [5], layout).misalignment_mm is None

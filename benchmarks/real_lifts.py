@@ -21,8 +21,9 @@ at every joint, loads 0..rated reported by a weighing device with +-2 %, magnet 
    3 of the last 5 trips on the rail-height deviation, ``mode: absolute``) runs on the same trips'
    analyses beside it;
 5. from the state after the healthy trips, for each size of ``--sizes`` (mm), a misalignment of
-   that size at one joint of the cabin's right rail, up to ``--faulty`` trips: found when an alarm
-   is raised within ``--tolerance`` (0.1 m bench, 0.5 m mid-rise) of the joint.
+   that size at one joint of the cabin's right rail, ``--faulty`` trips: found when an alarm is
+   raised within the tolerance (0.1 m bench, 0.5 m mid-rise) of the joint; the alarms raised are
+   counted over all of those trips (one defect must stay one alarm).
 
 An alarm here is what the service keeps: one per place, raised when a defect appears that no open
 alarm covers, kept (not re-raised) while a defect overlaps it. Trips with any finding are counted too.
@@ -74,10 +75,11 @@ class Alarms:
     open: list[tuple[float, float, float]] = field(default_factory=list)  # (lo, hi, height) on the rail
     raised: list[tuple[int, float]] = field(default_factory=list)  # (trip, height)
 
-    def see(self, trip: int, defects) -> list[float]:
+    def see(self, trip: int, defects, resolution: float = 0.0) -> list[float]:
         new = []
-        for d in defects:
-            hit = [i for i, (lo, hi, _) in enumerate(self.open) if lo < d.height_hi and d.height_lo < hi]
+        for d in defects:  # as app.services.alarms._covers: overlapping, or within a shoe spacing
+            hit = [i for i, (lo, hi, h) in enumerate(self.open)
+                   if (lo < d.height_hi and d.height_lo < hi) or abs(h - d.height) < resolution]
             if hit:
                 self.open[hit[0]] = (d.height_lo, d.height_hi, d.height)
             else:
@@ -141,9 +143,9 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         X = np.array([r[1] for r in rows])
         cusum = lb.cusum_step(b, b.standardize(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
         found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
-    merged = kpi.merge_directions(found["up"], found["down"], layout)
+    merged = kpi.merge_directions(found["up"], found["down"], layout, lb.shoe_spacing(offsets))
     state.findings_trips += bool(merged)
-    new_learned = state.learned_alarms.see(trip, merged)
+    new_learned = state.learned_alarms.see(trip, merged, lb.shoe_spacing(offsets))
     # the absolute rule on the rail-height deviation (N), as app.services.alarms in absolute mode
     abs_found = {}
     for d in kpi.DIRECTIONS:
@@ -159,7 +161,8 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
             recent = np.nanmean(R, axis=0)
         recent = np.where(np.isfinite(recent), recent, np.nan_to_num(R[-1]))
         abs_found[d] = kpi.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
-    new_abs = state.absolute_alarms.see(trip, kpi.merge_directions(abs_found["up"], abs_found["down"], layout))
+    new_abs = state.absolute_alarms.see(trip, kpi.merge_directions(abs_found["up"], abs_found["down"], layout,
+                                                                   lb.shoe_spacing(offsets)), lb.shoe_spacing(offsets))
     state.base[direction] = lb.update(state.base[direction], dev, rule, x)
     return new_learned, new_abs
 
@@ -226,9 +229,8 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
             direction, dev, x, rail_edges, rail_dev, _ = analyse(lift, twin, kk, up=kk % 2 == 0, faults=(fault,))
             judge(s, kk, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout)
             new = [h for _, h in s.learned_alarms.raised[before:]]
-            if any(abs(h - joint) <= tol for h in new):
-                found = j + 1
-                break
+            if found is None and any(abs(h - joint) <= tol for h in new):
+                found = j + 1  # and on: the one alarm must stay one over all ``faulty`` trips
         new = [h for _, h in s.learned_alarms.raised[before:]]
         row = {"size_mm": size, "found_after_trips": found, "alarms_raised": len(new),
                "heights_m": [round(h, 3) for h in new],

@@ -12,8 +12,8 @@ travel, loads 0..rated read by a +-2 % weighing device, reported as a controller
 ``DrawnLift.service_trip``): ``learn`` trips, during which the baseline learns, and ``healthy``
 trips, during which every alarm raised is a false alarm. Then, on the baseline installation only
 (or a fork of the service per size, see :class:`Service`), a misalignment at one joint of the
-cabin's right rail for up to ``faulty`` trips: found when an alarm is open within ``tolerance_m``
-of the joint.
+cabin's right rail for ``faulty`` trips: found when an alarm is open within ``tolerance_m``
+of the joint; the alarms raised are counted over all of those trips.
 """
 
 from __future__ import annotations
@@ -228,14 +228,15 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
         before = {a["id"] for a in target.alarms(iid)}
         fault = JointMisalignment(joint, float(size), "cabin-right")
         found, new = None, []
+        # all ``faulty`` trips, not only until found: the one alarm must stay one while both
+        # directions see the defect
         for j in range(faulty):
             kk = k + j
             target.upload(iid, lift.service_trip(kk, up=kk % 2 == 0, faults=(fault,), device_tolerance=DEVICE_TOLERANCE))
             assert target.drain() == 1
             new = [a for a in target.alarms(iid) if a["id"] not in before]
-            if any(abs(a["height_m"] - joint) <= tol for a in new):
+            if found is None and any(abs(a["height_m"] - joint) <= tol for a in new):
                 found = j + 1
-                break
         row = {"size_mm": float(size), "joint_m": joint, "found_after_trips": found, "alarms_raised": len(new),
                "heights_m": [round(a["height_m"], 3) for a in new],
                "height_error_m": min((round(abs(a["height_m"] - joint), 3) for a in new), default=None),

@@ -52,9 +52,9 @@ def _setup(url: str, mode: str) -> int:
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     rng = np.random.default_rng(5)
     normal = rng.uniform(-5, 5, edges.size - 1)
-    # a 1 mm joint at 1.25 m as the car-height deviation sees it: a dip at each shoe level's crossing
+    # a 1 mm joint at 1.25 m as the car-height deviation sees it: a bump at each shoe level's crossing
     centres = kpi.bin_centres(edges)
-    joint = sum(-20.0 * np.exp(-0.5 * ((centres - 1.25 - off) / 0.04) ** 2) for off in offsets)
+    joint = sum(20.0 * np.exp(-0.5 * ((centres - 1.25 - off) / 0.04) ** 2) for off in offsets)
     t0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
     with session_scope(sessions) as s:
         s.add(Tenant(id=1, name="bench"))
@@ -74,7 +74,8 @@ def _setup(url: str, mode: str) -> int:
             for direction in ("up", "down"):
                 dev = normal + rng.normal(0, 1.0, normal.size)
                 if mode.endswith("firing") and k >= HISTORY - FIRING_TRIPS:
-                    dev = dev + joint
+                    # more friction either way: the deviation (along +z) has the travel's sign flipped
+                    dev = dev - kpi.RESISTANCE_SIGN[direction] * joint
                 rail = kpi.map_to_rail(edges, dev, offsets)
                 s.add(TripProfile(tenant_id=1, installation_id=inst.id, trip_id=trip.id, direction=direction,
                                   started_at=trip.started_at, height_basis="car", bin_edges=edges.tolist(),

@@ -267,17 +267,24 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
                       trip_ids=shown, message=message, last_trip_id=trip_id)
         if rail_first:
             alarm = rail_first[0]
+            # The defect's other alarms are the same defect: per-bin alarms raised on car height
+            # before, or two raised apart before their places were known to be one (a lobe within
+            # a shoe spacing, up and down apart). And one holding the key the alarm takes now
+            # (the unresolved-alarm index: direction, rule, peak bin) would fail the update. Resolved
+            # first, flushed (emit_alarm does), so the index sees them resolved.
+            key = ("rail", direction, rule, defect.peak_bin)
+            holder = [a for a in existing if a.id not in taken and a is not alarm and a not in rail_first
+                      and (a.height_basis, a.direction, a.rule, a.bin_index) == key]
+            for other in rail_first[1:] + holder:
+                other.status, other.resolved_at = "resolved", utcnow()
+                why = "on rail height" if other.height_basis == "car" else "for the same defect"
+                other.message = f"{other.message} [superseded by alarm {alarm.id} {why}]"
+                taken.add(other.id)
+                notifications.emit_alarm(s, other, "resolved")
             for k, v in fields.items():
                 setattr(alarm, k, v)
             taken.add(alarm.id)
             notifications.emit_alarm_if_grown(s, alarm)
-            # per-bin alarms raised on car height before: this defect's alarm replaces them
-            for other in rail_first[1:]:
-                if other.height_basis == "car":
-                    other.status, other.resolved_at = "resolved", utcnow()
-                    other.message = f"{other.message} [superseded by alarm {alarm.id} on rail height]"
-                    taken.add(other.id)
-                    notifications.emit_alarm(s, other, "resolved")
         else:
             alarm = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, status="open",
                           raised_by_trip_id=trip_id, **fields)

@@ -281,3 +281,38 @@ def test_an_alarms_size_comes_from_the_trips_that_showed_it():
     assert two.misalignment_mm == pytest.approx(1.0) and two.height == 10.0 and two.joint == 10.0
     # no trip of the fits showed it: no size (rather than the healthy trips' one)
     assert _with_trip_fits(change, fits[:4], [5], layout).misalignment_mm is None
+
+
+def test_two_alarms_found_to_be_one_defect_become_one(client, keys, installation, worker, sessions):
+    """Two open alarms that a later trip's defect covers (raised apart before their places were known
+    to be one: a lobe within a shoe spacing, up and down pulled apart) are one defect: the older
+    takes the defect, the other is resolved as superseded. The older one taking the key of the
+    other (direction, rule, peak bin: one unresolved alarm each) used to fail the trip job on the
+    unique index, and every retry with it."""
+    from app.db import session_scope
+    from app.models import Alarm
+
+    iid = installation["id"]
+    for k in range(3):
+        for up in (True, False):
+            upload(client, iid, keys["a_uploader"], trip_id=f"{'u' if up else 'd'}{k}", up=up, seed=k,
+                   start=START + dt.timedelta(hours=k, minutes=30 * (not up)), fault_height=1.25)
+    assert worker.drain() == 6
+    (first,) = _alarms(client, keys, iid)
+    with session_scope(sessions) as s:  # an alarm raised earlier, 5 cm above, by the up trips alone
+        older = Alarm(tenant_id=1, installation_id=iid, status="open", direction="up", rule="k_of_n",
+                      bin_index=first["bin_index"] + 1, height_basis="rail", height_m=1.30, height_lo_m=1.28,
+                      height_hi_m=1.33, deviation_n=5.0, segment=3, message="rail defect at 1.30 m",
+                      raised_at=dt.datetime(2020, 1, 1, tzinfo=dt.timezone.utc))
+        s.add(older)
+        s.flush()
+        older_id = older.id
+    r = upload(client, iid, keys["a_uploader"], trip_id="u3", up=True, seed=7, start=START + dt.timedelta(hours=5),
+               fault_height=1.25)
+    worker.drain()
+    job = client.get(f"/api/v1/jobs/{r.json()['job_id']}", headers=keys["a_viewer"]).json()
+    assert job["status"] == "done" and job["attempts"] == 1, job
+    (active,) = _alarms(client, keys, iid, "open")
+    assert active["id"] == older_id and abs(active["height_m"] - 1.25) <= 0.10 and active["direction"] == "both"
+    (gone,) = [a for a in _alarms(client, keys, iid) if a["id"] == first["id"]]
+    assert gone["status"] == "resolved" and f"superseded by alarm {older_id} for the same defect" in gone["message"]

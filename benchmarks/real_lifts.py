@@ -143,9 +143,10 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         X = np.array([r[1] for r in rows])
         cusum = lb.cusum_step(b, b.standardize(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
         found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
-    merged = kpi.merge_directions(found["up"], found["down"], layout, lb.shoe_spacing(offsets))
+    resolution = kpi.mapping_resolution(offsets, state.base[direction].edges)
+    merged = kpi.merge_directions(found["up"], found["down"], layout, resolution)
     state.findings_trips += bool(merged)
-    new_learned = state.learned_alarms.see(trip, merged, lb.shoe_spacing(offsets))
+    new_learned = state.learned_alarms.see(trip, merged, resolution)
     # the absolute rule on the rail-height deviation (N), as app.services.alarms in absolute mode
     abs_found = {}
     for d in kpi.DIRECTIONS:
@@ -162,7 +163,7 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         recent = np.where(np.isfinite(recent), recent, np.nan_to_num(R[-1]))
         abs_found[d] = kpi.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
     new_abs = state.absolute_alarms.see(trip, kpi.merge_directions(abs_found["up"], abs_found["down"], layout,
-                                                                   lb.shoe_spacing(offsets)), lb.shoe_spacing(offsets))
+                                                                   resolution), resolution)
     state.base[direction] = lb.update(state.base[direction], dev, rule, x)
     return new_learned, new_abs
 

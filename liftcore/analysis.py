@@ -287,7 +287,7 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
             p = dataclasses.replace(p, estimated=est, kpis=kpi.scalar_kpis(edges, p.count, est, p.twin, p.measured))
             levels[name] = {"kg": dl, "N": dl * float(np.nanmean(s_bins))}
         rail, found = kpi.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
-        found = kpi.merge_nearby(found, max(offsets) - min(offsets), layout)  # a joint's lobes: one defect
+        found = kpi.merge_nearby(found, kpi.mapping_resolution(offsets, edges), layout)  # a joint's lobes: one
         if fit and found:
             found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
                                          car_edges=edges, car_deviation=p.deviation, layout=layout)

@@ -302,7 +302,8 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
                     rule.spread_floor_n)
     _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), shoe_offsets, layout, direction,
                                   threshold)
-    found = kpi.merge_nearby(found, shoe_spacing(shoe_offsets), layout)  # one joint's lobes are one defect
+    # one joint's lobes are one defect
+    found = kpi.merge_nearby(found, kpi.mapping_resolution(shoe_offsets, edges), layout)
     centres = kpi.bin_centres(edges)
     half = 0.5 * np.diff(edges)
     out = []
@@ -319,11 +320,6 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
         rules = tuple(sorted({a.rule for a in active if span[a.bin_index]} or {a.rule for a in active}))
         out.append(Finding(defect, rules, spreads, shown))
     return out
-
-
-def shoe_spacing(shoe_offsets) -> float:
-    """How far apart the shoe levels are (m): the rail mapping's resolution (``kpi.merge_nearby``)."""
-    return float(max(shoe_offsets) - min(shoe_offsets))
 
 
 class _quiet:

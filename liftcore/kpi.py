@@ -846,16 +846,30 @@ def _absorb(main: Defect, other: Defect, layout: RailLayout) -> Defect:
                                joint=layout.nearest_joint(main.height), segment=layout.segment(main.height))
 
 
+def mapping_resolution(shoe_offsets, bins) -> float:
+    """How close two changes on the rail can be and still be told apart by the rail mapping (m):
+    the spacing of the shoe levels plus one car bin (``bins``: the car bins' edges, or their width).
+    A change the mapping puts on the wrong shoe level lands one spacing away, give or take the bin
+    its peak is read on (see :func:`merge_nearby`)."""
+    b = np.atleast_1d(np.asarray(bins, dtype=float))
+    width = float(b[1] - b[0]) if b.size > 1 else float(b[0])
+    o = _check_offsets(shoe_offsets)
+    return float(np.max(o) - np.min(o)) + width
+
+
 def merge_nearby(defects: list[Defect], resolution: float, layout: RailLayout) -> list[Defect]:
     """One defect per place within one list: defects of the same sign whose ranges overlap or whose
     peaks are closer than ``resolution`` (m) are one, at the larger one's height and size.
 
-    The resolution to use is the spacing of the shoe levels. Each rail height is seen by both shoe
-    levels, at two car heights one spacing apart, and mapping the car-height profile back onto the
-    rail splits it between them; where the estimate lags (a change ends up a little later in the
-    trip than the joint) that split is not exact and leaves a smaller lobe of the same sign within a
-    spacing of the real one, the "ghost" of the same joint. Two real defects that close (joints are
-    a rail segment apart, several spacings) cannot be told apart by the mapping anyway."""
+    The resolution to use is :func:`mapping_resolution`: the spacing of the shoe levels and a bin.
+    Each rail height is seen by both shoe levels, at two car heights one spacing apart, and mapping
+    the car-height profile back onto the rail splits it between them; where the estimate lags (a
+    change ends up a little later in the trip than the joint) that split is not exact and leaves a
+    smaller lobe of the same sign within a spacing of the real one, and near an end of the travel,
+    where one shoe level alone sees the joint, the lobe can be a whole spacing away (the other shoe
+    level's reading of the same car heights): the "ghost" of the same joint. Two real defects that
+    close (joints are a rail segment apart, several spacings) cannot be told apart by the mapping
+    anyway."""
     out: list[Defect] = []
     for d in sorted(defects, key=lambda d: -abs(d.size_n)):  # the largest first: it names the place
         for k, kept in enumerate(out):

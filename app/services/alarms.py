@@ -227,7 +227,8 @@ def _seen_range(a: Alarm, offsets: tuple[float, float]) -> tuple[float, float]:
 
 def _covers(a: Alarm, defect: kpi.Defect, offsets: tuple[float, float], spacing: float) -> bool:
     """Whether the defect is the one an alarm is about: their rail heights overlap, or (an alarm on
-    rail height) the defect's peak is within a shoe spacing of the alarm's (``kpi.merge_nearby``)."""
+    rail height) the defect's peak is within the rail mapping's resolution of the alarm's
+    (``kpi.mapping_resolution``, ``kpi.merge_nearby``)."""
     lo, hi = _seen_range(a, offsets)
     if lo < defect.height_hi and defect.height_lo < hi:
         return True
@@ -240,7 +241,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     cfg = inst.alarm_config
     offsets, layout = cabin_geometry(inst, s)
     per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
-    spacing = lb.shoe_spacing(offsets)
+    spacing = kpi.mapping_resolution(offsets, float(inst.bins["width_m"]))
     merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout, spacing)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
                               .order_by(Alarm.raised_at, Alarm.id)))

@@ -281,6 +281,10 @@ def test_merge_nearby_takes_a_joints_lobe_into_its_defect_and_keeps_separate_one
     assert (one.height_lo, one.height_hi, one.misalignment_mm, one.joint) == (7.9, 10.5, 1.0, 10.0)
     # resolution 0: only overlapping ranges merge (none of these)
     assert len(kpi.merge_nearby([lobe, main], 0.0, LAYOUT)) == 2
+    # the resolution: the shoe spacing and a car bin (a ghost near the end of the travel lies a
+    # whole spacing away, give or take the bin its peak is read on)
+    assert kpi.mapping_resolution((-1.4, 1.4), 0.25) == pytest.approx(3.05)
+    assert kpi.mapping_resolution((-0.12, 0.12), np.arange(0.35, 2.16, 0.05)) == pytest.approx(0.29)
 
 
 def test_merge_directions_with_a_resolution_joins_directions_the_lag_pulls_apart():

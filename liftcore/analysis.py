@@ -27,8 +27,8 @@ friction (indeterminate within +- the sliding friction of both bodies, about 8 k
 trip in one direction nothing else tells dL from a uniform change of the friction, so the per-bin
 KPI is made insensitive to it: per direction, the component of the deviation along the binned
 ``g + a`` is estimated by robust least squares (an augmented load state with a flat prior: a prior
-as wide as the device's tolerance would keep less than 0.1 N of it; robust, so that a joint's local
-excursion stays in the deviation, see :func:`load_level`) and removed, and the estimated friction is reported as if the trip's load were corrected by it. What
+as wide as the device's tolerance would keep less than 0.1 N of it; robust, so that a joint's
+excursion stays in the deviation, however wide, see :func:`load_level`) and removed, and the estimated friction is reported as if the trip's load were corrected by it. What
 remains is the deviation's *shape*: a joint, a segment whose mu changed relative to the others;
 the removed level is kept in ``meta["load_level"]`` per direction (kg and N). A uniform friction
 change is not lost: it changes sign with the travel direction and a load error does not, so it is

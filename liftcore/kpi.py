@@ -839,11 +839,11 @@ def _near(a: Defect, b: Defect, resolution: float) -> bool:
 
 
 def _absorb(main: Defect, other: Defect, layout: RailLayout) -> Defect:
-    """``main`` (the larger change) over both height ranges: ``other`` is part of the same defect."""
+    """``main`` (the larger change) with ``other``'s directions: ``other`` is part of the same
+    defect. The height range stays main's: where the change is, not where its ghost fell."""
     directions = tuple(d for d in DIRECTIONS if d in main.directions or d in other.directions)
-    return dataclasses.replace(main, height_lo=min(main.height_lo, other.height_lo),
-                               height_hi=max(main.height_hi, other.height_hi), directions=directions,
-                               joint=layout.nearest_joint(main.height), segment=layout.segment(main.height))
+    return dataclasses.replace(main, directions=directions, joint=layout.nearest_joint(main.height),
+                               segment=layout.segment(main.height))
 
 
 def mapping_resolution(shoe_offsets, bins) -> float:
@@ -858,8 +858,8 @@ def mapping_resolution(shoe_offsets, bins) -> float:
 
 
 def merge_nearby(defects: list[Defect], resolution: float, layout: RailLayout) -> list[Defect]:
-    """One defect per place within one list: defects of the same sign whose ranges overlap or whose
-    peaks are closer than ``resolution`` (m) are one, at the larger one's height and size.
+    """One defect per place within one list: defects whose ranges overlap or whose peaks are closer
+    than ``resolution`` (m) are one, at the larger one's height and size, whatever their signs.
 
     The resolution to use is :func:`mapping_resolution`: the spacing of the shoe levels and a bin.
     Each rail height is seen by both shoe levels, at two car heights one spacing apart, and mapping
@@ -867,13 +867,15 @@ def merge_nearby(defects: list[Defect], resolution: float, layout: RailLayout) -
     change ends up a little later in the trip than the joint) that split is not exact and leaves a
     smaller lobe of the same sign within a spacing of the real one, and near an end of the travel,
     where one shoe level alone sees the joint, the lobe can be a whole spacing away (the other shoe
-    level's reading of the same car heights): the "ghost" of the same joint. Two real defects that
-    close (joints are a rail segment apart, several spacings) cannot be told apart by the mapping
-    anyway."""
+    level's reading of the same car heights): the "ghost" of the same joint, of either sign (the
+    mapping fits the car-height profile's shape, overshoot included: mid-rise, a +62 N joint at 20 m
+    and a -33 N ghost at 22.9 m, the top rail bin, seen only from the last car bin of the travel).
+    Two real defects that close (joints are a rail segment apart, several resolutions) cannot be
+    told apart by the mapping anyway."""
     out: list[Defect] = []
     for d in sorted(defects, key=lambda d: -abs(d.size_n)):  # the largest first: it names the place
         for k, kept in enumerate(out):
-            if _same_sign(kept, d) and _near(kept, d, resolution):
+            if _near(kept, d, resolution):
                 out[k] = _absorb(kept, d, layout)
                 break
         else:
@@ -887,7 +889,7 @@ def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout,
     closer than ``resolution``, m: see :func:`merge_nearby`) and whose resisting friction changes
     have the same sign are one defect (``directions == ("up", "down")``), its height, size and
     misalignment the mean of both (the misalignment inverse-variance weighted); what is left within
-    ``resolution`` of a defect of the same sign is part of it. Ordered by height."""
+    ``resolution`` of a larger defect is part of it. Ordered by height."""
     if resolution > 0:
         up, down = merge_nearby(up, resolution, layout), merge_nearby(down, resolution, layout)
     used, out = set(), []

@@ -5,8 +5,8 @@ people.
 Per direction, the alarm rules (k of n, CUSUM) run per bin over the rail-height profiles of the
 recent trips (``liftcore.kpi.evaluate_alarms``); the bins where any rule fires are grouped into
 defects, one per peak of the recent trips' mean profile (``liftcore.kpi.find_defects``); an up and a
-down defect at the same place with the same sign are one defect, and so is what lies within a shoe
-spacing of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes). Each defect is one
+down defect at the same place with the same sign are one defect, and so is what lies within the rail
+mapping's resolution of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes and ghosts). Each defect is one
 alarm: raised once, then updated by later trips (height, size, misalignment) while it is open or
 acknowledged. The misalignment in mm is the median of the own twin fits of that defect (stored with
 their rail profiles by ``liftcore.analysis``) of the recent trips that showed it.
@@ -249,7 +249,8 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     out = []
     for defect in merged:
         parts = [f for d in defect.directions for part, f in per_dir[d]
-                 if part.height_lo < defect.height_hi and defect.height_lo < part.height_hi]
+                 if (part.height_lo < defect.height_hi and defect.height_lo < part.height_hi)
+                 or abs(part.height - defect.height) < spacing]
         rule = "+".join(sorted({r for f in parts for r in f.rule.split("+")}))
         spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
         shown = sorted({t for f in parts for t in f.trip_ids})

@@ -268,17 +268,17 @@ def test_merge_directions_one_defect_where_up_and_down_agree():
 
 
 def test_merge_nearby_takes_a_joints_lobe_into_its_defect_and_keeps_separate_ones():
-    # a lagging estimate splits one joint's change into a main peak and a smaller lobe of the same sign
-    # within a shoe spacing (2.8 m here): one defect at the main peak over both ranges. A change of
-    # the other sign, and one more than a spacing away, stay their own.
+    # a lagging estimate splits one joint's change into a main peak and a smaller lobe within a shoe
+    # spacing (2.8 m here), and the mapping can leave a ghost of the other sign a spacing away: one
+    # defect at the main peak over all their ranges. One more than the resolution away stays its own.
     main = _defect(10.1, 60.0, "up", 1.0, 0.1, lo=9.5, hi=10.5)
     lobe = _defect(8.2, 25.0, "up", 0.3, 0.1, lo=7.9, hi=8.4)
-    other_sign = _defect(8.9, -30.0, "up", lo=8.6, hi=9.2)
-    far = _defect(14.9, 20.0, "up", lo=14.6, hi=15.2)
-    merged = kpi.merge_nearby([lobe, far, main, other_sign], 2.8, LAYOUT)
-    assert [(d.height, d.size_n) for d in merged] == [(8.9, -30.0), (10.1, 60.0), (14.9, 20.0)]
-    one = merged[1]
-    assert (one.height_lo, one.height_hi, one.misalignment_mm, one.joint) == (7.9, 10.5, 1.0, 10.0)
+    ghost = _defect(12.85, -30.0, "up", lo=12.75, hi=13.0)
+    far = _defect(15.2, 20.0, "up", lo=15.0, hi=15.4)
+    merged = kpi.merge_nearby([lobe, far, ghost, main], 2.8, LAYOUT)
+    assert [(d.height, d.size_n) for d in merged] == [(10.1, 60.0), (15.2, 20.0)]
+    one = merged[0]
+    assert (one.height_lo, one.height_hi, one.misalignment_mm, one.joint) == (9.5, 10.5, 1.0, 10.0)
     # resolution 0: only overlapping ranges merge (none of these)
     assert len(kpi.merge_nearby([lobe, main], 0.0, LAYOUT)) == 2
     # the resolution: the shoe spacing and a car bin (a ghost near the end of the travel lies a
@@ -296,7 +296,7 @@ def test_merge_directions_with_a_resolution_joins_directions_the_lag_pulls_apart
     assert len(kpi.merge_directions(up, down, LAYOUT)) == 3
     (one,) = kpi.merge_directions(up, down, LAYOUT, resolution=2.8)
     assert one.directions == ("up", "down") and one.height == pytest.approx(10.0)
-    assert (one.height_lo, one.height_hi) == (9.0, 10.45) and one.misalignment_mm == pytest.approx(1.0)
+    assert (one.height_lo, one.height_hi) == (9.55, 10.45) and one.misalignment_mm == pytest.approx(1.0)
 
 
 def test_trip_analysis_round_trip_keeps_rail_profile_and_defects():

@@ -168,7 +168,8 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
     return new_learned, new_abs
 
 
-def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print) -> dict:
+def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print,
+                  rail: str = "cabin-right", joint_index: int | None = None) -> dict:
     from liftcore import baseline as lb
     from liftcore import calibration as cal
     from liftcore import kpi
@@ -216,14 +217,14 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
         f"({state.findings_trips} trips with a finding), absolute rule {out['false_alarms']['absolute_rule']} "
         f"(+{start_abs} during the {learn} learning trips); {np.median(seconds):.1f} s per trip")
     joints = g.joints
-    joint = float(joints[seed % len(joints)])
+    joint = float(joints[(seed if joint_index is None else joint_index) % len(joints)])
     tol = TOLERANCE_M[preset]
     out["joint_m"] = joint
     out["faults"] = []
     for size in sizes:
         s = copy.deepcopy(state)
         before = len(s.learned_alarms.raised)
-        fault = JointMisalignment(joint, float(size), "cabin-right")
+        fault = JointMisalignment(joint, float(size), rail)
         found = None
         for j in range(faulty):
             kk = k + j
@@ -253,7 +254,12 @@ def main(argv=None) -> int:
     parser.add_argument("--learn", type=int, default=20, help="learning trips (alternating up and down)")
     parser.add_argument("--healthy", type=int, default=50, help="healthy trips judged after learning")
     parser.add_argument("--faulty", type=int, default=5, help="trips with the misalignment, at most")
-    parser.add_argument("--sizes", default="1.0,0.5,0.3,0.2", help="misalignments to try, mm")
+    parser.add_argument("--sizes", default="1.0,0.5,0.3,0.2",
+                        help="misalignments to try, mm (negative: the rail stands away from the car)")
+    parser.add_argument("--rail", default="cabin-right", choices=("cabin-right", "cabin-left"),
+                        help="the rail whose joint moves")
+    parser.add_argument("--joint", type=int, default=None,
+                        help="which joint moves (index from the bottom; default: the seed's)")
     parser.add_argument("--quick", action="store_true", help="one bench lift, 10 healthy trips, 1 mm only")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
     parser.add_argument("--http", action="store_true",
@@ -268,7 +274,8 @@ def main(argv=None) -> int:
     print(f"{args.preset}: drawn lifts {', '.join(map(str, seeds))}; {args.learn} learning + {args.healthy} healthy "
           f"trips, then up to {args.faulty} with a misalignment of {', '.join(f'{s:g}' for s in sizes)} mm", flush=True)
     rows = [evaluate_lift(args.preset, seed, args.learn, args.healthy, args.faulty, sizes,
-                          log=lambda m: print(m, flush=True)) for seed in seeds]
+                          log=lambda m: print(m, flush=True), rail=args.rail, joint_index=args.joint)
+            for seed in seeds]
     print(f"\n{'seed':>4s} {'false alarms: learned / absolute':>33s} {'1 mm found after':>17s} {'smallest found':>15s}")
     for r in rows:
         one = next((f for f in r["faults"] if f["size_mm"] == 1.0), None)
@@ -301,6 +308,7 @@ def main_http(args) -> int:
         t0 = time.perf_counter()
         try:
             run = run_lift(service.api, args.preset, seed, learn=args.learn, healthy=args.healthy, faulty=args.faulty,
+                           rail=args.rail, joint_index=args.joint,
                            sizes=sizes, fork=fork, log=lambda m: print(m, flush=True))
         finally:
             for f in forks:

@@ -168,6 +168,7 @@ class LiftRun:
 
 def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int = 50, faulty: int = 5,
              sizes=(1.0,), fork: Callable[[], Api] | None = None, absolute: bool = True,
+             rail: str = "cabin-right", joint_index: int | None = None,
              on_trip: Callable[[str, int, int], None] | None = None, log=print) -> LiftRun:
     """Issue 12's protocol for one drawn lift through ``api`` (module docstring). ``fork``: an Api on
     a copy of the service after the healthy trips, one per size (without it the sizes run one after
@@ -219,14 +220,14 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
     from liftcore.physics.rails import JointMisalignment
 
     joints = [float(j) for j in lift.params.cabin_rails.joints]
-    run.joint_m = joints[seed % len(joints)]
+    run.joint_m = joints[(seed if joint_index is None else joint_index) % len(joints)]
     tol = TOLERANCE_M[preset]
     for i, size in enumerate(sizes):
         target = fork() if fork is not None else api
         joint = run.joint_m if fork is not None else joints[(seed + i) % len(joints)]
         iid = iids["learned"]
         before = {a["id"] for a in target.alarms(iid)}
-        fault = JointMisalignment(joint, float(size), "cabin-right")
+        fault = JointMisalignment(joint, float(size), rail)
         found, new = None, []
         # all ``faulty`` trips, not only until found: the one alarm must stay one while both
         # directions see the defect

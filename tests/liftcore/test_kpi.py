@@ -367,3 +367,19 @@ def test_trip_analysis_round_trips_counterweight_friction_and_signals():
     with pytest.raises(ValueError, match="cw_twin has 3 values for 4 bins"):
         d["directions"]["up"]["cw_twin"] = [1.0, 2.0, 3.0]
         kpi.TripAnalysis.from_dict(d)
+
+
+def test_rail_mapping_compiled_dense_loop_matches_the_sparse_one(monkeypatch):
+    # up to DENSE_RAIL_BINS the FISTA loop runs compiled on a dense A^T A (liftcore.rail_fista);
+    # beyond, in numpy on sparse matrices: the same iterations, so the same answer
+    edges = kpi.height_bins(0.35, 2.15, 0.05)
+    c = kpi.bin_centres(edges)
+    rng = np.random.default_rng(3)
+    dev = sum(20.0 * np.exp(-0.5 * ((c - 1.25 - o) / 0.04) ** 2) for o in (-0.12, 0.12)) + rng.normal(0, 1, c.size)
+    dev[5] = np.nan
+    dense = kpi.map_to_rail(edges, dev, (-0.12, 0.12))
+    monkeypatch.setattr(kpi, "DENSE_RAIL_BINS", 0)
+    sparse = kpi.map_to_rail(edges, dev, (-0.12, 0.12))
+    np.testing.assert_allclose(dense.deviation, sparse.deviation, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(dense.coverage, sparse.coverage)
+    assert dense.fit_rms == pytest.approx(sparse.fit_rms, rel=1e-9)

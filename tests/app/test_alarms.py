@@ -20,15 +20,20 @@ def _alarms(client, keys, iid, status=None):
     return client.get("/api/v1/alarms", params=params, headers=keys["a_viewer"]).json()
 
 
+def _faulty_round_trips(client, keys, iid, worker, n: int = 3) -> None:
+    """``n`` up and down trips with a 1 mm joint at 1.25 m, analysed."""
+    for k in range(n):
+        for up in (True, False):
+            upload(client, iid, keys["a_uploader"], trip_id=f"{'u' if up else 'd'}{k}", up=up, seed=k,
+                   start=START + dt.timedelta(hours=k, minutes=30 * (not up)), fault_height=1.25)
+    assert worker.drain() == 2 * n
+
+
 def test_one_alarm_per_defect_up_and_down_merged(client, keys, installation, worker):
     """A 1 mm joint at 1.25 m, up and down trips (10 kg): one alarm, for both directions, at the joint,
     naming its height, joint, size in N and misalignment in mm. Later trips update it, never add one."""
     iid = installation["id"]  # threshold 3 N, k=2 of n=3
-    for k in range(3):
-        for up in (True, False):
-            upload(client, iid, keys["a_uploader"], trip_id=f"{'u' if up else 'd'}{k}", up=up, seed=k,
-                   start=START + dt.timedelta(hours=k, minutes=30 * (not up)), fault_height=1.25)
-    assert worker.drain() == 6
+    _faulty_round_trips(client, keys, iid, worker)
     (alarm,) = _alarms(client, keys, iid)
     assert alarm["direction"] == "both" and alarm["height_basis"] == "rail" and alarm["rule"] == "k_of_n"
     assert abs(alarm["height_m"] - 1.25) <= 0.10 and alarm["joint_m"] == 1.25
@@ -293,11 +298,7 @@ def test_two_alarms_found_to_be_one_defect_become_one(client, keys, installation
     from app.models import Alarm
 
     iid = installation["id"]
-    for k in range(3):
-        for up in (True, False):
-            upload(client, iid, keys["a_uploader"], trip_id=f"{'u' if up else 'd'}{k}", up=up, seed=k,
-                   start=START + dt.timedelta(hours=k, minutes=30 * (not up)), fault_height=1.25)
-    assert worker.drain() == 6
+    _faulty_round_trips(client, keys, iid, worker)
     (first,) = _alarms(client, keys, iid)
     with session_scope(sessions) as s:  # an alarm raised earlier, 5 cm above, by the up trips alone
         older = Alarm(tenant_id=1, installation_id=iid, status="open", direction="up", rule="k_of_n",

@@ -141,7 +141,7 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
             continue
         D = np.array([r[0] for r in rows])
         X = np.array([r[1] for r in rows])
-        cusum = lb.cusum_step(b, b.standardize(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
+        cusum = lb.cusum_step(b, b.z(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
         found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
     resolution = kpi.mapping_resolution(offsets, state.base[direction].edges)
     merged = kpi.merge_directions(found["up"], found["down"], layout, resolution)

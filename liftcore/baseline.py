@@ -14,7 +14,15 @@ installation's first healthy trips, and alarms fire on the *standardized* deviat
   weighted update with a small weight, and only from bins that are within ``adapt_limit`` spreads:
   a developing defect is not learned away, since its bins stop adapting as soon as they stand out.
 * The alarm rules then run on z, with the thresholds in spreads (:func:`liftcore.kpi.evaluate_alarms`:
-  k of the last n trips over ``z_threshold`` and a CUSUM for slow growth).
+  k of the last n trips over ``z_threshold`` and a CUSUM for slow growth), after the trip's own
+  uniform offset from the baseline is taken out (:meth:`Baseline.level`). The analysis already
+  takes each trip's load level out of its profile (``liftcore.analysis.load_level``), but on its
+  own: against zero, with a lift's normal profile (a few N of structure) as the scatter, so a wide
+  defect still pulls it (a bench joint's response spans a third of the travel: -3.4 N on every
+  other bin of one drawn lift, 7 spreads there). Against the baseline the healthy bins scatter by
+  their spreads only, and a defect's bins get no weight: the offset is the level's error alone,
+  and what remains is local, which is what an alarm is about. (A uniform change of the friction
+  is a KPI's business, not a rail defect's: the fleet ranks by it.)
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ from typing import Any
 import numpy as np
 
 MAD_TO_SIGMA = 1.4826  # the MAD of a normal distribution is 0.6745 sigma
+LEVEL_BIWEIGHT = 4.685  # Tukey's constant for a trip's level against the baseline, in spreads (95 % efficient)
+LEVEL_MIN_BINS = 5  # fewer learned bins travelled than this: no level is taken out
 
 
 @dataclass(frozen=True)
@@ -122,6 +132,41 @@ class Baseline:
         d = np.asarray(deviation, dtype=float)
         with np.errstate(invalid="ignore", divide="ignore"):
             return (d - self.expected(load_fraction)) / self.spread
+
+    def level(self, deviation, load_fraction=None) -> np.ndarray:
+        """Each trip's (row's) uniform offset (N) from the expected deviation: a robust mean of
+        ``deviation - expected`` over the learned bins it travelled, Tukey's biweight in units of
+        each bin's spread (``LEVEL_BIWEIGHT``), from the median; 0 with fewer than
+        ``LEVEL_MIN_BINS`` bins. A 1-D deviation gives a 0-d array."""
+        d = np.asarray(deviation, dtype=float)
+        r = np.atleast_2d(d - self.expected(load_fraction))
+        sp = self.spread
+        out = np.zeros(len(r))
+        for i, row in enumerate(r):
+            ok = np.isfinite(row) & np.isfinite(sp)
+            if ok.sum() < LEVEL_MIN_BINS:
+                continue
+            y, s = row[ok], sp[ok]
+            c = float(np.median(y))
+            for _ in range(30):
+                u = (y - c) / (LEVEL_BIWEIGHT * s)
+                w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0) / (s * s)
+                if not w.sum() > 0:
+                    break
+                new = float(np.sum(w * y) / np.sum(w))
+                if abs(new - c) < 1e-9 * max(1.0, abs(c)):
+                    c = new
+                    break
+                c = new
+            out[i] = c
+        return out if d.ndim > 1 else out.reshape(())
+
+    def z(self, deviation, load_fraction=None) -> np.ndarray:
+        """What the alarm rules read: :meth:`standardize` after the trip's :meth:`level` is taken out."""
+        d = np.asarray(deviation, dtype=float)
+        level = self.level(d, load_fraction)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (d - self.expected(load_fraction) - (level[:, None] if d.ndim > 1 else level)) / self.spread
 
     def to_dict(self) -> dict[str, Any]:
         def clean(a):  # JSON has no NaN: None (tolist, then a comparison per element: x != x is NaN)
@@ -230,7 +275,7 @@ def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: flo
         keep = rule.learn_trips * MAX_HISTORY_FACTOR
         history, history_load = history[-keep:], history_load[-keep:]
     if rule.cusum_slack is not None:
-        pos, neg = cusum_step(b, z, rule.cusum_slack)
+        pos, neg = cusum_step(b, b.z(d, x), rule.cusum_slack)  # as the rules read it: the level out
     else:
         pos, neg = b.cusum_pos, b.cusum_neg
     return Baseline(b.edges, centre, spread, count, history, slope, history_load, pos, neg)
@@ -267,9 +312,9 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
 
     ``deviations`` are the last ``rule.n`` trips' car-height deviations (rows, oldest first) with
     their load fractions; ``cusum`` the CUSUM after the newest trip (default: the baseline's own).
-    The rules run per car bin on z = (deviation - expected) / spread: k of the last n over
-    ``z_threshold``, or the CUSUM over ``cusum_limit``. Only the *change*, the recent trips' mean of
-    (deviation - expected), is mapped onto the rail to find where it is (the rail mapping assumes a
+    The rules run per car bin on z = (deviation - expected - the trip's level) / spread
+    (:meth:`Baseline.z`): k of the last n over ``z_threshold``, or the CUSUM over ``cusum_limit``.
+    Only the *change*, the recent trips' mean of (deviation - expected - level), is mapped onto the rail to find where it is (the rail mapping assumes a
     rail healthy almost everywhere: true of a change, not of a real lift's whole normal profile), and
     a rail bin counts where it reaches half the smallest change that fired a car bin (one joint's
     change splits over the two shoe levels' car heights and comes back whole). This is the service's
@@ -281,7 +326,7 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
     if not base.learned.any() or d.size == 0:
         return []
     x = np.asarray(load_fractions, dtype=float)
-    stat = base.standardize(d, x)
+    stat = base.z(d, x)
     active = kpi.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
     if rule.cusum_limit is not None:
         pos, neg = cusum if cusum is not None else (base.cusum_pos, base.cusum_neg)
@@ -296,7 +341,7 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
         firing[a.bin_index] = True
     recent = slice(-rule.n, None)
     with _quiet():  # a bin no recent trip visited: NaN
-        change = np.nan_to_num(np.nanmean((d - base.expected(x))[recent], axis=0))
+        change = np.nan_to_num(np.nanmean((stat * base.spread)[recent], axis=0))
     fired_change = np.abs(change[firing])
     threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else rule.spread_floor_n,
                     rule.spread_floor_n)

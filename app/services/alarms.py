@@ -124,7 +124,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
         rule = config.baseline_rule()
         # this trip's CUSUM step when it travelled this direction; otherwise the stored CUSUM as it is
-        cusum = (lb.cusum_step(base, base.standardize(d[-1], x[-1]), config.cusum_slack_z)
+        cusum = (lb.cusum_step(base, base.z(d[-1], x[-1]), config.cusum_slack_z)
                  if cusum_on and rows[-1].trip_id == trip_id else None)
         offsets, _ = cabin_geometry(inst, s)
         findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
@@ -321,7 +321,7 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
         seen = np.zeros(edges.size - 1, dtype=bool)
         for off in offsets:
             seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)
-        z = base.standardize(d, x)[:, seen]
+        z = base.z(d, x)[:, seen]
         if not np.isfinite(z).any() or np.nanmax(np.abs(z)) > config.z_threshold:
             return False
     return True

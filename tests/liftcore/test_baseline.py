@@ -99,3 +99,25 @@ def test_no_false_alarm_in_healthy_trips_and_a_step_found_within_five():
 def test_rules_that_cannot_work_are_named(change, field):
     assert field in {p["field"] for p in BaselineRule(**change).problems()}
     assert BaselineRule().problems() == []
+
+
+def test_a_trips_level_is_taken_out_against_the_baseline_and_a_wide_defect_stays():
+    # the analysis's own load level, fitted against zero on a structured profile, leaves a wide
+    # defect's pull on every other bin (-3.4 N on a drawn bench lift: 7 spreads at the floor); the
+    # level against the baseline gives the defect's bins no weight, so only the defect stands out
+    rng = np.random.default_rng(4)
+    rule = BaselineRule()
+    centre = rng.uniform(-5, 5, NB)
+    sigma = np.full(NB, 0.3)
+    b = baseline.learn(_healthy(rng, rule.learn_trips, centre, sigma), EDGES, rule)
+    defect = np.zeros(NB)
+    defect[10:24] = 27.0 * np.exp(-0.5 * ((np.arange(10, 24) - 17) / 3.0) ** 2)  # 14 of the bins
+    d = centre + defect - 3.4 + sigma * rng.standard_normal(NB)
+    assert b.level(d) == pytest.approx(-3.4, abs=0.2)
+    z = b.z(d)
+    outside = np.r_[0:10, 24:NB]
+    assert np.max(np.abs(z[outside])) < 4 and z[17] > 40
+    assert np.max(np.abs(b.standardize(d)[outside])) > rule.z_threshold  # what the rules read before
+    # rows: one level per trip; a healthy trip's is its noise
+    both = b.level(np.vstack([d, centre + sigma * rng.standard_normal(NB)]))
+    assert both.shape == (2,) and abs(both[1]) < 0.2

@@ -138,27 +138,11 @@ class Baseline:
         ``deviation - expected`` over the learned bins it travelled, Tukey's biweight in units of
         each bin's spread (``LEVEL_BIWEIGHT``), from the median; 0 with fewer than
         ``LEVEL_MIN_BINS`` bins. A 1-D deviation gives a 0-d array."""
+        from liftcore.kpi_kernels import biweight_levels
+
         d = np.asarray(deviation, dtype=float)
-        r = np.atleast_2d(d - self.expected(load_fraction))
-        sp = self.spread
-        out = np.zeros(len(r))
-        for i, row in enumerate(r):
-            ok = np.isfinite(row) & np.isfinite(sp)
-            if ok.sum() < LEVEL_MIN_BINS:
-                continue
-            y, s = row[ok], sp[ok]
-            c = float(np.median(y))
-            for _ in range(30):
-                u = (y - c) / (LEVEL_BIWEIGHT * s)
-                w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0) / (s * s)
-                if not w.sum() > 0:
-                    break
-                new = float(np.sum(w * y) / np.sum(w))
-                if abs(new - c) < 1e-9 * max(1.0, abs(c)):
-                    c = new
-                    break
-                c = new
-            out[i] = c
+        r = np.ascontiguousarray(np.atleast_2d(d - self.expected(load_fraction)))
+        out = biweight_levels(r, np.ascontiguousarray(self.spread, dtype=float), LEVEL_BIWEIGHT, LEVEL_MIN_BINS, 50)
         return out if d.ndim > 1 else out.reshape(())
 
     def z(self, deviation, load_fraction=None) -> np.ndarray:

@@ -398,10 +398,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     from liftcore.progress import progress_bar
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
-    from liftcore import rail_fista
+    from liftcore import kpi_kernels
 
     steps = ([("twin", twin.warmup)] + [(m, lambda m=m: build_model(m)) for m in models]
-             + [("rail mapping", rail_fista.warmup)])
+             + [("KPI kernels", kpi_kernels.warmup)])
     t0 = time.perf_counter()
     seconds = {}
     with progress_bar(len(steps), "warmup", unit="model") as bar:

@@ -652,7 +652,7 @@ def map_to_rail(car_edges, deviation, shoe_offsets, rail_edges=None, *, l1: floa
     L = float(np.max(np.abs(AtA).sum(axis=1))) + l2
     Aty = At @ y
     if isinstance(AtA, np.ndarray):
-        from liftcore.rail_fista import fista
+        from liftcore.kpi_kernels import fista
 
         r = fista(np.ascontiguousarray(AtA, dtype=float), np.asarray(Aty, dtype=float), L, float(l1), float(l2),
                   int(max_iter), float(tol))

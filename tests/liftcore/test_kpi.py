@@ -370,7 +370,7 @@ def test_trip_analysis_round_trips_counterweight_friction_and_signals():
 
 
 def test_rail_mapping_compiled_dense_loop_matches_the_sparse_one(monkeypatch):
-    # up to DENSE_RAIL_BINS the FISTA loop runs compiled on a dense A^T A (liftcore.rail_fista);
+    # up to DENSE_RAIL_BINS the FISTA loop runs compiled on a dense A^T A (liftcore.kpi_kernels);
     # beyond, in numpy on sparse matrices: the same iterations, so the same answer
     edges = kpi.height_bins(0.35, 2.15, 0.05)
     c = kpi.bin_centres(edges)

@@ -44,7 +44,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     from liftcore import calibration as cal
 
     from app.jobs.runner import mark_done, read_log
-    from app.services import twins
+    from app.services import baselines, twins
     from app.services.tenants import Principal
 
     job, inst = _job_and_installation(ctx, job_id)
@@ -62,6 +62,9 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     with session_scope(ctx.sessions) as s:
         inst = s.get(Installation, inst.id)
         tv = twins.add_version(s, who, inst, twin, "calibration", trip_ids=trip_ids, job_id=job_id)
+        # the commissioning trips (test weights, known loads) are not service trips: whatever the
+        # verdict, the baseline does not learn from them (activating a version starts a fresh one)
+        baselines.without_trips(s, inst, trip_ids)
         if not mark_done(s, job_id, worker_id, {"progress": {"twin_version_id": tv.id, "version": tv.version}}):
             s.rollback()
             return False

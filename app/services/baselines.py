@@ -200,14 +200,38 @@ def relearn(s: Session, who: Principal, installation_id: int, trips: int | None 
     """Learn each direction's baseline now from its latest stored trips (after a calibration, or once
     a known defect was repaired and its trips are healthy again)."""
     inst = reset(s, who, installation_id)
+    _learn_from_stored(s, inst, int(trips or rule_of(inst).learn_trips))
+    return inst
+
+
+def without_trips(s: Session, inst: Installation, trip_ids) -> None:
+    """The baseline learned again without ``trip_ids`` (a calibration's commissioning trips: test
+    weights, not service), from the stored trips a baseline keeps in view, when it had folded any
+    of them; else left as it is."""
+    ids = {int(t) for t in trip_ids}
+    states = list(s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id)))
+    if not states:
+        return
     rule = rule_of(inst)
-    n = int(trips or rule.learn_trips)
+    window = rule.learn_trips * lb.MAX_HISTORY_FACTOR
+    folded = set(s.scalars(select(TripProfile.trip_id).where(
+        TripProfile.installation_id == inst.id, TripProfile.height_basis == "car", TripProfile.trip_id.in_(ids))))
+    if not folded:
+        return
+    forget_learned(s, inst)
+    _learn_from_stored(s, inst, window, exclude=ids)
+
+
+def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: set[int] = frozenset()) -> None:
+    rule = rule_of(inst)
     for direction in kpi.DIRECTIONS:
-        rows = list(s.execute(select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
-                              .join(Trip, Trip.id == TripProfile.trip_id)
-                              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
-                                     TripProfile.height_basis == "car")
-                              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(n)))
+        q = (select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
+             .join(Trip, Trip.id == TripProfile.trip_id)
+             .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
+                    TripProfile.height_basis == "car"))
+        if exclude:
+            q = q.where(TripProfile.trip_id.not_in(list(exclude)))
+        rows = list(s.execute(q.order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(n)))
         if not rows:
             continue
         edges = rows[0].bin_edges
@@ -218,7 +242,6 @@ def relearn(s: Session, who: Principal, installation_id: int, trips: int | None 
             b = lb.update(b, _deviation(r.deviation), rule, load_fraction(inst, r.load_kg, rated))
         _store(s, inst, direction, b, len(rows), rows[-1].trip_id)
     s.flush()
-    return inst
 
 
 def learning(s: Session, inst: Installation) -> bool:

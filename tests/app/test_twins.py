@@ -347,3 +347,25 @@ def test_activating_or_rolling_back_a_version_starts_a_fresh_baseline(client, ke
     assert [d["trips"] for d in learnt()] and all(d["trips"] == 1 for d in learnt())
     assert client.post(f"{base}/twins/rollback", headers=admin).status_code == 200
     assert learnt() == []
+
+
+def test_a_calibrations_commissioning_trips_leave_the_baseline_whatever_its_verdict(client, keys, installation,
+                                                                                     worker):
+    # commissioning trips carry test weights, known exactly, and their load level is kept, while a
+    # service trip's is taken out: learnt together they gave a drawn bench lift whose calibration
+    # was refused three alarms right after learning. A service trip uploaded before stays learnt.
+    iid, admin = installation["id"], keys["a_admin"]
+    base = f"/api/v1/installations/{iid}"
+    assert upload(client, iid, keys["a_uploader"], trip_id="s0").status_code == 202
+    trips = _upload_commissioning(client, iid, keys["a_uploader"], "one-way", "u")
+    worker.drain()
+
+    def trips_learnt() -> dict:
+        return {d["direction"]: d["trips"] for d in
+                client.get(f"{base}/baseline", headers=keys["a_viewer"]).json()["directions"]}
+
+    assert sum(trips_learnt().values()) == 1 + len(trips)
+    cid = client.post(f"{base}/calibrations", json={"trip_ids": trips}, headers=admin).json()["id"]
+    worker.drain()
+    assert client.get(f"{base}/calibrations/{cid}", headers=keys["a_viewer"]).json()["twin_version"]["activatable"] is False
+    assert trips_learnt() == {"up": 1}  # the service trip (up) alone

@@ -6,10 +6,11 @@ Per direction, the alarm rules (k of n, CUSUM) run per bin over the rail-height 
 recent trips (``liftcore.kpi.evaluate_alarms``); the bins where any rule fires are grouped into
 defects, one per peak of the recent trips' mean profile (``liftcore.kpi.find_defects``); an up and a
 down defect at the same place with the same sign are one defect, and so is what lies within the rail
-mapping's resolution of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes and ghosts). Each defect is one
-alarm: raised once, then updated by later trips (height, size, misalignment) while it is open or
-acknowledged. The misalignment in mm is the median of the own twin fits of that defect (stored with
-their rail profiles by ``liftcore.analysis``) of the recent trips that showed it.
+mapping's resolution of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes and
+ghosts). Each defect is one alarm: raised once, then updated by later trips (height, size,
+misalignment) while it is open or acknowledged. The misalignment in mm is the median of the own twin
+fits of that defect (stored with their rail profiles by ``liftcore.analysis``) of the recent trips
+that showed it.
 
 Alarms raised before defects were located on the rail (``height_basis == "car"``: one per car bin)
 are taken over by the first rail defect whose rail heights their car heights' shoe levels could

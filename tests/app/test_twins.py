@@ -367,5 +367,6 @@ def test_a_calibrations_commissioning_trips_leave_the_baseline_whatever_its_verd
     assert sum(trips_learnt().values()) == 1 + len(trips)
     cid = client.post(f"{base}/calibrations", json={"trip_ids": trips}, headers=admin).json()["id"]
     worker.drain()
-    assert client.get(f"{base}/calibrations/{cid}", headers=keys["a_viewer"]).json()["twin_version"]["activatable"] is False
+    made = client.get(f"{base}/calibrations/{cid}", headers=keys["a_viewer"]).json()["twin_version"]
+    assert made["activatable"] is False
     assert trips_learnt() == {"up": 1}  # the service trip (up) alone

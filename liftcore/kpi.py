@@ -833,7 +833,7 @@ def _same_sign(a: Defect, b: Defect) -> bool:
     return math.copysign(1.0, a.size_n) == math.copysign(1.0, b.size_n)
 
 
-def _near(a: Defect, b: Defect, resolution: float) -> bool:
+def near(a: Defect, b: Defect, resolution: float) -> bool:
     """Height ranges that overlap, or peaks closer than ``resolution`` (m)."""
     return (a.height_lo < b.height_hi and b.height_lo < a.height_hi) or abs(a.height - b.height) < resolution
 
@@ -875,7 +875,7 @@ def merge_nearby(defects: list[Defect], resolution: float, layout: RailLayout) -
     out: list[Defect] = []
     for d in sorted(defects, key=lambda d: -abs(d.size_n)):  # the largest first: it names the place
         for k, kept in enumerate(out):
-            if _near(kept, d, resolution):
+            if near(kept, d, resolution):
                 out[k] = _absorb(kept, d, layout)
                 break
         else:
@@ -898,7 +898,7 @@ def merge_directions(up: list[Defect], down: list[Defect], layout: RailLayout,
         for k, b in enumerate(down):
             if k in used or not _same_sign(a, b):
                 continue
-            if _near(a, b, resolution):
+            if near(a, b, resolution):
                 if match is None or abs(b.height - a.height) < abs(down[match].height - a.height):
                     match = k
         if match is None:

@@ -249,9 +249,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     taken: set[int] = set()
     out = []
     for defect in merged:
-        parts = [f for d in defect.directions for part, f in per_dir[d]
-                 if (part.height_lo < defect.height_hi and defect.height_lo < part.height_hi)
-                 or abs(part.height - defect.height) < spacing]
+        parts = [f for d in defect.directions for part, f in per_dir[d] if kpi.near(part, defect, spacing)]
         rule = "+".join(sorted({r for f in parts for r in f.rule.split("+")}))
         spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
         shown = sorted({t for f in parts for t in f.trip_ids})

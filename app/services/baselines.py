@@ -209,11 +209,9 @@ def without_trips(s: Session, inst: Installation, trip_ids) -> None:
     weights, not service), from the stored trips a baseline keeps in view, when it had folded any
     of them; else left as it is."""
     ids = {int(t) for t in trip_ids}
-    states = list(s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id)))
-    if not states:
+    if s.scalar(select(DeviationBaseline.id).where(DeviationBaseline.installation_id == inst.id).limit(1)) is None:
         return
-    rule = rule_of(inst)
-    window = rule.learn_trips * lb.MAX_HISTORY_FACTOR
+    window = rule_of(inst).learn_trips * lb.MAX_HISTORY_FACTOR
     folded = set(s.scalars(select(TripProfile.trip_id).where(
         TripProfile.installation_id == inst.id, TripProfile.height_basis == "car", TripProfile.trip_id.in_(ids))))
     if not folded:

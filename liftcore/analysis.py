@@ -60,8 +60,10 @@ _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "z
 
 def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None, mu: Mapping[str, Any] | None = None):
     """The native twin's run of the trip (on a calibrated twin's ``mu`` tables when given), or
-    (``twin_fmu``: ``path``, ``mapping``, optional ``kind``, ``timeout_s``, ``memory_mb``) the
-    installation's own FMU's, in a child process with those limits."""
+    (``twin_fmu``: ``path``, ``mapping``, optional ``kind``, ``timeout_s``, ``memory_mb``,
+    ``unsandboxed``) the installation's own FMU's, in the FMU sandbox with those limits
+    (:mod:`liftcore.fmi.sandbox`; it raises SandboxUnavailable where the sandbox cannot start,
+    unless the operator allowed unsandboxed runs)."""
     if not fmu_cfg:
         if not mu:
             return estimation.twin_for_log(log, params)
@@ -77,7 +79,8 @@ def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None, mu: Mapping[s
         res = importer.twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
                                              kind=fmu_cfg.get("kind"),
                                              timeout_s=float(fmu_cfg.get("timeout_s", 300.0)),
-                                             memory_mb=int(fmu_cfg.get("memory_mb", 2048)))
+                                             memory_mb=int(fmu_cfg.get("memory_mb", 2048)),
+                                             unsandboxed=bool(fmu_cfg.get("unsandboxed")))
     except importer.FMUImportError as exc:
         raise ModelError(f"the installation's twin FMU {fmu_cfg['path']}: {exc}") from None
     missing = [n for n in importer.ANALYSIS_OUTPUTS + ("v_cabin",) if n not in res.outputs]

@@ -215,14 +215,16 @@ MAPPING = {
 }
 
 
-def build_rope_cabin(out: Path, *, defines=(), version="2.0", platform="linux64", md=None) -> Path:
-    """Compile the fixture's C with gcc against fmpy's FMI 2.0 headers and zip it as an FMU."""
+def build_rope_cabin(out: Path, *, defines=(), version="2.0", platform="linux64", md=None, extra=()) -> Path:
+    """Compile the fixture's C (with the ``extra`` fixture sources) with gcc against fmpy's FMI 2.0
+    headers and zip it as an FMU."""
     from fmpy import __file__ as fmpy_init
 
     headers = Path(fmpy_init).parent / "c-code"
     so = out.with_suffix(".so")
-    cmd = [os.environ.get("CC") or "gcc", "-std=c99", "-O1", "-fPIC", "-shared", *[f"-D{d}" for d in defines],
-           "-I", str(headers), "-o", str(so), str(FIXTURES / "rope_cabin.c"), "-lm"]
+    cmd = [os.environ.get("CC") or "gcc", "-std=gnu99", "-O1", "-fPIC", "-shared", *[f"-D{d}" for d in defines],
+           "-I", str(headers), "-o", str(so), str(FIXTURES / "rope_cabin.c"), *[str(FIXTURES / e) for e in extra],
+           "-lm"]
     subprocess.run(cmd, check=True, capture_output=True)
     with zipfile.ZipFile(out, "w") as zf:
         zf.writestr("modelDescription.xml", md or _MD.format(version=version))

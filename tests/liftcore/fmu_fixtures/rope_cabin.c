@@ -9,7 +9,9 @@
    outputs: cabin.z = z0 + y (m), cabin.v (m/s), cabin.a (m/s2),
             rope.F = m g + k (s - y) + c (r w - v) (kN), guide.F = b v (N).
 
-   -DFAULT_CRASH: dereferences NULL once t > 0.05 s; -DFAULT_HANG: never returns once t > 0.05 s. */
+   -DFAULT_CRASH: dereferences NULL once t > 0.05 s; -DFAULT_HANG: never returns once t > 0.05 s.
+   -DHOSTILE (with hostile.c linked in): fmi2Instantiate first runs liftmon_hostile(), the attacks a
+   hostile tenant would add to an ordinary model, then goes on as the well-behaved model. */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
@@ -58,6 +60,10 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean o, size_t n, const f
 fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String res,
                               const fmi2CallbackFunctions *cb, fmi2Boolean vis, fmi2Boolean log)
 {
+#ifdef HOSTILE
+    extern void liftmon_hostile(void);
+    liftmon_hostile();
+#endif
     M *m = calloc(1, sizeof(M));
     (void)name; (void)guid; (void)res; (void)vis; (void)log;
     memcpy(m->r, START, sizeof START);

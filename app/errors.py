@@ -46,3 +46,10 @@ class TooManyRequests(ServiceError):
     def __init__(self, message: str, retry_after_s: float):
         super().__init__(message, retry_after=max(1, int(-(-retry_after_s // 1))))
         self.retry_after = self.extra["retry_after"]
+
+
+class SandboxMissing(ServiceError):
+    """A tenant's FMU cannot run: the FMU sandbox does not start on this host (the message says
+    why and what to enable). Not the client's fault, and not passing: no Retry-After."""
+
+    status_code = 503

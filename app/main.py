@@ -187,7 +187,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/metrics", tags=["ops"], response_class=Response,
              responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {"schema": {"type": "string"}}}},
-                        401: {"model": ErrorBody}, 403: {"model": ErrorBody}, 429: {"model": ErrorBody}})
+                        401: {"model": ErrorBody}, 403: {"model": ErrorBody},
+                        429: {"model": ErrorBody, "description": "too many failed key lookups from this address",
+                              "headers": {"Retry-After": {"description": "whole seconds to wait",
+                                                          "schema": {"type": "integer", "minimum": 1}}}}})
     async def metrics(request: Request, api_key: Annotated[str | None, Security(_api_key)] = None,
                       bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None):
         """Prometheus metrics. With the operator's ``LIFTMON_METRICS_TOKEN`` as bearer token: every

@@ -198,7 +198,7 @@ class JobPublic(BaseModel):
     trip_id: int | None = Field(description="the analysed trip (trip_analysis); null for a calibration or "
                                 "reanalysis of the installation, or a study")
     installation_id: int | None = None
-    kind: Literal["trip_analysis", "calibration", "reanalysis", "study"]
+    kind: Literal["trip_analysis", "calibration", "reanalysis", "study", "twin_fmu_check"]
     status: JobStatus
     attempts: int
     max_attempts: int

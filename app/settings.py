@@ -107,6 +107,11 @@ class Settings(BaseSettings):
                                                 "object per line (app.logs; uvicorn's logs too).")
     api_key: str | None = Field(None, description="API key of the `liftmon upload` / `demo` client when --key "
                                 "is not given.")
+    fmu_allow_unsandboxed: bool = Field(False, description="Run tenants' FMUs without the sandbox where it cannot "
+                                        "start (no bubblewrap, no user namespaces). Only on a host whose every "
+                                        "tenant you trust: their FMUs' native code then runs as the service. Off: "
+                                        "FMU twins are refused there (503, with what to enable).")
+
     # read by liftcore itself (the library never imports app); here so that every LIFTMON_* variable
     # is named, typed and documented in one place
     cache_dir: Path | None = Field(None, description="Generated and compiled model code (liftcore.codegen); "

@@ -10,7 +10,15 @@ from pydantic import AfterValidator, AwareDatetime
 
 from app import schemas
 
-ERRORS = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+_RETRY_AFTER = {"Retry-After": {"description": "whole seconds to wait before trying again",
+                                "schema": {"type": "integer", "minimum": 1}}}
+ERRORS: dict[int | str, dict] = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422)}
+# every authenticated operation: after repeated failed key lookups from an address (or over a
+# tenant's quota) the answer is 429 with Retry-After; 503 with Retry-After while the database is down
+ERRORS[429] = {"model": schemas.ErrorBody, "headers": _RETRY_AFTER,
+               "description": "too many failed API key lookups from this address, or over a quota"}
+ERRORS[503] = {"model": schemas.ErrorBody, "headers": _RETRY_AFTER,
+               "description": "the database is unreachable (Retry-After), or a feature cannot run on this host"}
 
 Id = Annotated[int, Path(ge=1, le=2**31 - 1)]
 Limit = Annotated[int, Query(ge=1, le=1000)]

@@ -27,6 +27,8 @@ def run(ctx, kind: str, job_id: int, worker_id: str, hb) -> bool:
         return run_calibration(ctx, job_id, worker_id, hb)
     if kind == "reanalysis":
         return run_reanalysis(ctx, job_id, worker_id, hb)
+    if kind == "twin_fmu_check":
+        return run_twin_fmu_check(ctx, job_id, worker_id, hb)
     raise ValueError(f"unknown job kind {kind!r}")
 
 
@@ -68,6 +70,30 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
         if not mark_done(s, job_id, worker_id, {"progress": {"twin_version_id": tv.id, "version": tv.version}}):
             s.rollback()
             return False
+    return True
+
+
+def run_twin_fmu_check(ctx, job_id: int, worker_id: str, hb) -> bool:
+    """Check an uploaded FMU in the sandbox; passed, it becomes the installation's twin (a new
+    version); the verdict and its reasons are the job's progress (``app.services.twin_fmus.run_check``)."""
+    from app.jobs.runner import mark_done
+    from app.services import twin_fmus
+
+    with ctx.sessions() as s:
+        job = s.get(Job, job_id)
+        s.expunge(job)
+    with session_scope(ctx.sessions) as s:
+        s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                  .values(progress={"stage": "checking in the sandbox"}, updated_at=utcnow())
+                  .execution_options(synchronize_session=False))
+    progress = twin_fmus.run_check(ctx.settings, job)
+    if hb.lost:
+        return False  # a version it made is found by the next attempt, not made twice
+    with session_scope(ctx.sessions) as s:
+        if not mark_done(s, job_id, worker_id, {"progress": progress}):
+            s.rollback()
+            return False
+    log.info("twin FMU check job %s: %s", job_id, progress["verdict"])
     return True
 
 

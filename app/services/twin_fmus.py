@@ -5,12 +5,14 @@ Stored on the data volume next to the raw trips, one directory per version::
     <data_dir>/twin_fmus/<installation_id>/v<N>/{twin.fmu, mapping.json, meta.json}
     <data_dir>/twin_fmus/<installation_id>/current.json   -> {"version": N} or {"version": null}
 
-(versions are never overwritten; ``current.json`` is replaced atomically). On upload the FMU is
-checked before it becomes current: it opens as FMI 2.0 with a binary for this platform and the
-mapping binds (``liftcore.fmi.importer``, XML and Python only), fmpy's validation finds no problem,
-the analysis' outputs are mapped, and a smoke run passes in a child process with a wall-time and
-memory limit (native code never runs in the API process). Trips of the installation then run the
-FMU as their twin, in a limited child process per trip (``liftcore.analysis``, ``twin_fmu``).
+(versions are never overwritten; ``current.json`` is replaced atomically). An upload is staged
+(``.staging-*``, after the checks that need no unpacking: size, zip, modelDescription.xml) and
+queues a check job (``twin_fmu_check``); the worker runs every check in the FMU sandbox
+(``liftcore.fmi.sandbox``: it opens as FMI 2.0 with a binary for this platform, the mapping binds,
+fmpy's validation finds no problem, the analysis' outputs are mapped, a smoke run passes) and only
+then makes it the next version and the current one. The service never unpacks or loads a tenant's
+FMU outside the sandbox. Trips of the installation then run the FMU as their twin, in the sandbox,
+once per trip (``liftcore.analysis``, ``twin_fmu``).
 """
 
 from __future__ import annotations
@@ -18,17 +20,21 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import hashlib
+import io
 import json
 import os
 import shutil
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid, NotFound, PayloadTooLarge
+from app.errors import Invalid, NotFound, PayloadTooLarge, SandboxMissing
+from app.models import Job, utcnow
 from app.services import installations
 from app.services.tenants import Principal
 from app.settings import Settings
@@ -37,20 +43,8 @@ MAX_FMU_BYTES = 64 * 1024 * 1024
 SMOKE_TIMEOUT_S = 60.0
 TRIP_TIMEOUT_S = 300.0
 MEMORY_MB = 2048
-
-
-@dataclass(frozen=True, slots=True)
-class FmuCheck:
-    """What an FMU that passed :func:`check` offers: its kind(s), variables and the smoke run's verdict."""
-
-    kind: str  # the FMI kind trips will run ("cs" or "me")
-    kinds: tuple[str, ...]  # every kind the FMU offers
-    model: str | None
-    generation_tool: str | None
-    states: int
-    outputs: tuple[str, ...]  # liftmon quantities, sorted
-    inputs: tuple[str, ...]
-    smoke: str
+#: the job that checks an uploaded FMU in the sandbox before it becomes the twin
+CHECK_KIND = "twin_fmu_check"
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,11 +67,12 @@ class TwinFmuVersion:
     inputs: tuple[str, ...]
     smoke: str
     version: int
+    job_id: int | None = None  # the check job that made it (None: made before checks were jobs)
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TwinFmuVersion:
         return cls(**{f.name: tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name]
-                      for f in dataclasses.fields(cls)})
+                      for f in dataclasses.fields(cls) if f.name in d})
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -90,6 +85,9 @@ def _root(settings: Settings, installation_id: int) -> Path:
 def _write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+    # readable by the FMU sandbox's own uid (under a root service); the data directory (0700)
+    # keeps everyone else out
+    os.fchmod(fd, 0o644)
     with os.fdopen(fd, "wb") as fh:
         fh.write(data)
         fh.flush()
@@ -109,67 +107,140 @@ def _meta(settings: Settings, installation_id: int, version: int) -> TwinFmuVers
     return TwinFmuVersion.from_json(meta)
 
 
-def check(fmu_path: Path, mapping_path: Path | None, kind: str | None) -> FmuCheck:
-    """Everything an upload must pass (module docstring); Invalid names the first failure."""
-    from liftcore.fmi import importer
+def _structure(fmu: bytes) -> None:
+    """The checks that need no unpacking and no code of the FMU (the rest is the check job's)."""
+    if len(fmu) > MAX_FMU_BYTES:
+        raise PayloadTooLarge(f"FMU upload exceeds the limit of {MAX_FMU_BYTES} bytes")
+    try:
+        with zipfile.ZipFile(io.BytesIO(fmu)) as zf:
+            names = set(zf.namelist())
+    except zipfile.BadZipFile:
+        raise Invalid("the FMU cannot be used: it is not a zip archive (an FMU is a zip file)") from None
+    if "modelDescription.xml" not in names:
+        raise Invalid("the FMU cannot be used: the archive has no modelDescription.xml")
+
+
+def require_sandbox(settings: Settings) -> None:
+    """:class:`SandboxMissing` (503) where the FMU sandbox cannot start and the operator has not
+    allowed unsandboxed runs: a tenant's FMU never runs without it by default."""
+    from liftcore.fmi import sandbox
 
     try:
-        ft = importer.FMUTwin(fmu_path, mapping_path, kind)
-    except importer.FMUImportError as exc:
-        raise Invalid(f"the FMU cannot be used: {exc}") from None
-    with ft:
-        d = importer.describe(ft)
-    problems = importer.validate(fmu_path)
-    if problems:
-        raise Invalid(f"the FMU's modelDescription has {len(problems)} problem(s) (fmpy validation): "
-                      + "; ".join(problems[:5]),
-                      problems=[{"channel": "modelDescription.xml", "row": None, "message": p} for p in problems[:50]])
-    if d["missing_for_analysis"]:
-        raise Invalid(f"the FMU (with its mapping) gives no {', '.join(d['missing_for_analysis'])}, which the "
-                      f"trip analysis needs: map them")
-    smoke = importer.smoke_run(fmu_path, mapping_path, d["kind"], timeout_s=SMOKE_TIMEOUT_S, memory_mb=MEMORY_MB)
-    if not smoke.ok:
-        raise Invalid(f"the FMU failed its smoke run: {smoke.message}")
-    return FmuCheck(kind=d["kind"], kinds=tuple(d["kinds"]), model=d["model"], generation_tool=d["generation_tool"],
-                    states=d["states"], outputs=tuple(sorted(d["outputs"])), inputs=tuple(sorted(d["inputs"])),
-                    smoke=smoke.message)
+        sandbox.require(settings.fmu_allow_unsandboxed)
+    except sandbox.SandboxUnavailable as exc:
+        raise SandboxMissing(str(exc)) from None
 
 
 def upload(session: Session, settings: Settings, who: Principal, installation_id: int, fmu: bytes,
-           mapping: dict | None, kind: str | None) -> TwinFmuVersion:
-    """Check the FMU and its mapping and make them the installation's twin, as a new version."""
-    installations.get(session, who, installation_id)  # NotFound for other tenants' installations
-    if len(fmu) > MAX_FMU_BYTES:
-        raise PayloadTooLarge(f"FMU upload exceeds the limit of {MAX_FMU_BYTES} bytes")
+           mapping: dict | None, kind: str | None) -> Job:
+    """Stage the FMU and its mapping and queue its check (a job of kind ``twin_fmu_check``): the
+    FMU becomes the installation's twin only when the check passed (:func:`run_check`). The caller
+    commits, then dispatches; ``discard_staged`` undoes the staging if the commit fails."""
+    inst = installations.get(session, who, installation_id)  # NotFound for other tenants' installations
+    _structure(fmu)
+    require_sandbox(settings)
     root = _root(settings, installation_id)
     root.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root, prefix=".staging-"))
     try:
-        (staging / "twin.fmu").write_bytes(fmu)
-        mapping_path = None
+        _write_atomic(staging / "twin.fmu", fmu)
         if mapping is not None:
-            mapping_path = staging / "mapping.json"
-            mapping_path.write_text(json.dumps(mapping, indent=1))
-        result = check(staging / "twin.fmu", mapping_path, kind)
-        version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()] + [0]) + 1
-        while True:  # a concurrent upload may take the number: take the next
-            try:
-                (root / f"v{version}").mkdir()
-                break
-            except FileExistsError:
-                version += 1
-        meta = TwinFmuVersion(installation_id=int(installation_id), sha256=hashlib.sha256(fmu).hexdigest(),
-                              size=len(fmu), uploaded_at=dt.datetime.now(dt.timezone.utc).isoformat(),
-                              uploaded_by_tenant=who.tenant_id, has_mapping=mapping is not None,
-                              requested_kind=kind, **dataclasses.asdict(result), version=version)
-        (staging / "meta.json").write_text(meta.to_json())
-        final = root / f"v{version}"
-        for f in staging.iterdir():
-            os.replace(f, final / f.name)
-        _write_atomic(root / "current.json", json.dumps({"version": version}).encode())
-        return meta
-    finally:
+            _write_atomic(staging / "mapping.json", json.dumps(mapping, indent=1).encode())
+        now = utcnow()
+        job = Job(tenant_id=inst.tenant_id, installation_id=inst.id, trip_id=None, kind=CHECK_KIND, status="queued",
+                  attempts=0, max_attempts=settings.job_max_attempts, created_at=now, updated_at=now,
+                  params={"staging": staging.name, "sha256": hashlib.sha256(fmu).hexdigest(), "size": len(fmu),
+                          "uploaded_at": dt.datetime.now(dt.timezone.utc).isoformat(),
+                          "uploaded_by_tenant": who.tenant_id, "has_mapping": mapping is not None,
+                          "requested_kind": kind, "created_by": {"key_id": who.key_id, "role": who.role}},
+                  progress={"stage": "queued"})
+        session.add(job)
+        session.flush()
+    except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return job
+
+
+def discard_staged(settings: Settings, job: Job) -> None:
+    shutil.rmtree(_root(settings, job.installation_id) / job.params["staging"], ignore_errors=True)
+
+
+def _version_of_job(settings: Settings, installation_id: int, job_id: int) -> int | None:
+    """The version a check job already made (it promoted, then lost its lease before ``done``)."""
+    for d in _root(settings, installation_id).glob("v*"):
+        meta = d / "meta.json"
+        if d.name[1:].isdigit() and meta.exists() and json.loads(meta.read_text()).get("job_id") == job_id:
+            return int(d.name[1:])
+    return None
+
+
+def run_check(settings: Settings, job: Job) -> dict[str, Any]:
+    """The check job's work: every check of the staged FMU in the sandbox (liftcore.fmi.importer.check),
+    then, if it passed, the FMU as the next version and the current one. Returns the job's progress:
+    ``verdict`` ("passed" with ``version``, or "refused" with ``reasons``), ``checks``. Safe to run
+    again after a crash: a version this job made is found, not made twice."""
+    from liftcore.fmi import importer, sandbox
+
+    root = _root(settings, job.installation_id)
+    done = _version_of_job(settings, job.installation_id, job.id)
+    if done is not None:
+        shutil.rmtree(root / job.params["staging"], ignore_errors=True)
+        return {"stage": "done", "verdict": "passed", "version": done, "reasons": []}
+    staging = root / job.params["staging"]
+    if not (staging / "twin.fmu").exists():
+        return {"stage": "done", "verdict": "refused", "reasons": ["the uploaded FMU is no longer staged"]}
+    mapping_path = staging / "mapping.json" if job.params["has_mapping"] else None
+    try:
+        result = importer.check(staging / "twin.fmu", mapping_path, job.params["requested_kind"],
+                                timeout_s=SMOKE_TIMEOUT_S, memory_mb=MEMORY_MB,
+                                unsandboxed=settings.fmu_allow_unsandboxed)
+    except sandbox.SandboxUnavailable as exc:
+        raise SandboxMissing(str(exc)) from None
+    d = result.description
+    checks = {"opened": result.error is None, "validation": list(result.problems),
+              "missing_outputs": d.get("missing_for_analysis", []),
+              "smoke": result.smoke.message if result.smoke else None}
+    if not result.usable:
+        shutil.rmtree(staging, ignore_errors=True)
+        return {"stage": "done", "verdict": "refused", "reasons": result.reasons(), "checks": checks}
+    version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()] + [0]) + 1
+    while True:  # a concurrent check may take the number: take the next
+        try:
+            (root / f"v{version}").mkdir()
+            break
+        except FileExistsError:
+            version += 1
+    p = job.params
+    meta = TwinFmuVersion(installation_id=int(job.installation_id), sha256=p["sha256"], size=p["size"],
+                          uploaded_at=p["uploaded_at"], uploaded_by_tenant=p["uploaded_by_tenant"],
+                          has_mapping=p["has_mapping"], requested_kind=p["requested_kind"], kind=d["kind"],
+                          kinds=tuple(d["kinds"]), model=d["model"], generation_tool=d["generation_tool"],
+                          states=d["states"], outputs=tuple(sorted(d["outputs"])), inputs=tuple(sorted(d["inputs"])),
+                          smoke=result.smoke.message, version=version, job_id=job.id)
+    _write_atomic(staging / "meta.json", meta.to_json().encode())
+    final = root / f"v{version}"
+    for f in staging.iterdir():
+        os.replace(f, final / f.name)
+    _write_atomic(root / "current.json", json.dumps({"version": version}).encode())
+    shutil.rmtree(staging, ignore_errors=True)
+    return {"stage": "done", "verdict": "passed", "version": version, "reasons": [], "checks": checks}
+
+
+def checks(session: Session, who: Principal, installation_id: int) -> list[Job]:
+    """The installation's FMU checks, newest first."""
+    inst = installations.get(session, who, installation_id)
+    return list(session.scalars(select(Job).where(Job.installation_id == inst.id, Job.tenant_id == inst.tenant_id,
+                                                  Job.kind == CHECK_KIND).order_by(Job.id.desc()).limit(100)))
+
+
+def check_job(session: Session, who: Principal, installation_id: int, job_id: int) -> Job:
+    inst = installations.get(session, who, installation_id)
+    job = session.scalar(select(Job).where(Job.id == job_id, Job.installation_id == inst.id,
+                                           Job.tenant_id == inst.tenant_id, Job.kind == CHECK_KIND))
+    if job is None:
+        raise NotFound(f"installation {installation_id} has no twin FMU check {job_id}")
+    return job
 
 
 def current(session: Session, settings: Settings, who: Principal, installation_id: int) -> TwinFmuVersion:
@@ -197,4 +268,5 @@ def analysis_entry(settings: Settings, installation_id: int) -> dict[str, Any]:
     mapping = d / "mapping.json"
     return {"twin_fmu": {"path": str(d / "twin.fmu"), "mapping": str(mapping) if mapping.exists() else None,
                          "kind": meta.kind, "version": version, "sha256": meta.sha256,
-                         "timeout_s": TRIP_TIMEOUT_S, "memory_mb": MEMORY_MB}}
+                         "timeout_s": TRIP_TIMEOUT_S, "memory_mb": MEMORY_MB,
+                         "unsandboxed": settings.fmu_allow_unsandboxed}}

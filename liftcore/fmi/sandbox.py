@@ -379,11 +379,15 @@ def _run(argv: list[str], *, binds: dict[str, str], stdin: bytes | None, limits:
                     if _others_can_reach(host):
                         continue
                     dst = os.path.join(staging, str(i))
+                    sources[host] = dst
                     if os.path.isdir(host):
                         os.mkdir(dst)
+                    elif not os.stat(host).st_mode & 0o004:  # a file only its owner reads: a copy
+                        shutil.copyfile(host, dst)
+                        os.chmod(dst, 0o444)
+                        continue
                     else:
                         open(dst, "wb").close()
-                    sources[host] = dst
                     stage.append((host.encode(), dst.encode()))
             seccomp_fd = os.memfd_create("liftmon-seccomp", 0)
             os.write(seccomp_fd, seccomp.filter_bpf())

@@ -53,6 +53,8 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("PUT", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
     ("GET", "/api/v1/installations/{installation_id}/twin-fmu"): ALL,
     ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"): ("admin",),
+    ("GET", "/api/v1/installations/{installation_id}/twin-fmu/checks"): READ,
+    ("GET", "/api/v1/installations/{installation_id}/twin-fmu/checks/{job_id}"): READ,
     ("POST", "/api/v1/studies"): ("admin",),
     ("GET", "/api/v1/studies/{study_job_id}"): READ,
     ("GET", "/api/v1/installations/{installation_id}/twins"): READ,
@@ -71,6 +73,7 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
 #: Routes whose object may not exist yet on a tenant's own installation (404 = "none").
 NONE_YET = {("GET", "/api/v1/installations/{installation_id}/twin-fmu"),
             ("DELETE", "/api/v1/installations/{installation_id}/twin-fmu"),
+            ("GET", "/api/v1/installations/{installation_id}/twin-fmu/checks/{job_id}"),
             ("GET", "/api/v1/installations/{installation_id}/calibrations/{calibration_id}")}
 #: Routes that delete what the probe made: called on the tenant's own objects last.
 DESTRUCTIVE = {("DELETE", "/api/v1/webhooks/{webhook_id}")}

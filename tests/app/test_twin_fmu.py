@@ -36,39 +36,68 @@ def crash_b64(tmp_path_factory):
     return base64.b64encode(path.read_bytes()).decode()
 
 
-def test_upload_version_read_revert(client, keys, installation, settings, twin_fmu_b64, crash_b64):
+def _put(client, worker, url, body, headers):
+    """PUT the FMU (202 and its check job), run the check, return the check as the API reads it."""
+    r = client.put(url, json=body, headers=headers)
+    assert r.status_code == 202, r.text
+    check = r.json()
+    assert check["status"] == "queued" and check["verdict"] is None and check["url"].endswith(f"/{check['job_id']}")
+    assert worker.drain() == 1
+    return client.get(check["url"], headers=headers).json()
+
+
+def test_upload_version_read_revert(client, keys, installation, settings, worker, twin_fmu_b64, crash_b64):
     url = f"/api/v1/installations/{installation['id']}/twin-fmu"
     assert client.get(url, headers=keys["a_viewer"]).status_code == 404  # native twin
     body = {"fmu_base64": twin_fmu_b64}
     assert client.put(url, json=body, headers=keys["a_viewer"]).status_code == 403
     assert client.put(url, json=body, headers=keys["a_uploader"]).status_code == 403
     assert client.put(url, json=body, headers=keys["b_admin"]).status_code == 404  # another tenant's
-    r = client.put(url, json=body, headers=keys["a_admin"])
-    assert r.status_code == 200, r.text
-    v1 = r.json()
+    check = _put(client, worker, url, body, keys["a_admin"])
+    assert check["status"] == "done" and check["verdict"] == "passed" and check["version"] == 1, check["reasons"]
+    v1 = client.get(url, headers=keys["a_viewer"]).json()
     assert v1["version"] == 1 and v1["kind"] == "cs" and "f_fric_cw" in v1["outputs"] and "completed" in v1["smoke"]
-    assert client.get(url, headers=keys["a_viewer"]).json()["sha256"] == v1["sha256"]
     entry = twin_fmus.analysis_entry(settings, installation["id"])["twin_fmu"]
     assert Path(entry["path"]).is_file() and entry["version"] == 1 and entry["mapping"] is None
-    # bad uploads leave version 1 current, each with a message naming the problem
+    assert entry["unsandboxed"] is False
+    # refused at once, before any job: not base64, not a zip, no model description
     for bad, message in (({"fmu_base64": "%%%"}, "not valid base64"),
                          ({"fmu_base64": base64.b64encode(b"PK junk").decode()}, "not a zip archive"),
-                         ({"fmu_base64": crash_b64, "mapping": {**fixtures.MAPPING, "outputs": {
-                             **fixtures.MAPPING["outputs"], "f_fric_cw": "guide.F"}}},
-                          "smoke run: the FMU crashed (segmentation fault)"),
-                         ({"fmu_base64": crash_b64, "mapping": fixtures.MAPPING}, "gives no f_fric_cw"),
-                         ({"fmu_base64": twin_fmu_b64, "mapping": {"outputs": {"z_cabin": "nope"}}},
-                          "no such variable")):
+                         ({"fmu_base64": "UEsFBgAAAAAAAAAAAAAAAAAAAAAAAA=="}, "no modelDescription.xml")):
         r = client.put(url, json=bad, headers=keys["a_admin"])
         assert r.status_code == 422, r.text
         assert message in json.dumps(r.json()), r.json()
+    # refused by the check job in the sandbox, with the reason; version 1 stays current
+    for bad, message in (({"fmu_base64": crash_b64, "mapping": {**fixtures.MAPPING, "outputs": {
+                             **fixtures.MAPPING["outputs"], "f_fric_cw": "guide.F"}}},
+                          "smoke run failed: the FMU crashed (segmentation fault)"),
+                         ({"fmu_base64": crash_b64, "mapping": fixtures.MAPPING}, "gives no f_fric_cw"),
+                         ({"fmu_base64": twin_fmu_b64, "mapping": {"outputs": {"z_cabin": "nope"}}},
+                          "no such variable")):
+        check = _put(client, worker, url, bad, keys["a_admin"])
+        assert check["status"] == "done" and check["verdict"] == "refused" and check["version"] is None, check
+        assert message in " ".join(check["reasons"]), check
     assert client.get(url, headers=keys["a_admin"]).json()["version"] == 1
-    r = client.put(url, json=body, headers=keys["a_admin"])
-    assert r.status_code == 200 and r.json()["version"] == 2
+    checks = client.get(f"{url}/checks", headers=keys["a_viewer"]).json()
+    assert [c["verdict"] for c in checks] == ["refused", "refused", "refused", "passed"]
+    assert client.get(f"{url}/checks", headers=keys["b_admin"]).status_code == 404
+    assert _put(client, worker, url, body, keys["a_admin"])["version"] == 2
+    assert not list((settings.data_dir / "twin_fmus" / str(installation["id"])).glob(".staging-*"))
     assert client.delete(url, headers=keys["a_viewer"]).status_code == 403
     assert client.delete(url, headers=keys["a_admin"]).status_code == 204
     assert client.get(url, headers=keys["a_admin"]).status_code == 404
     assert twin_fmus.analysis_entry(settings, installation["id"]) == {}
+
+
+def test_no_sandbox_no_fmu(client, keys, installation, settings, twin_fmu_b64, monkeypatch):
+    """Where the sandbox cannot start, the upload is refused (503) saying why and what to enable."""
+    from liftcore.fmi import sandbox
+
+    monkeypatch.setattr(sandbox, "availability", lambda: "the FMU sandbox needs bubblewrap (bwrap): apt-get install bubblewrap")
+    r = client.put(f"/api/v1/installations/{installation['id']}/twin-fmu", json={"fmu_base64": twin_fmu_b64},
+                   headers=keys["a_admin"])
+    assert r.status_code == 503 and "apt-get install bubblewrap" in r.json()["detail"], r.text
+    assert not list((settings.data_dir / "twin_fmus").rglob("*.fmu"))
 
 
 def test_trip_kpis_with_the_twin_fmu_equal_native(client, keys, installation, worker, sessions, tmp_path):
@@ -86,9 +115,9 @@ def test_trip_kpis_with_the_twin_fmu_equal_native(client, keys, installation, wo
     assert worker.drain() == 1
     path = export.export_fmu(tmp_path / "inst.fmu", "twin", "test-bench", start_height=LOW, load_kg=10.0,
                              kind="cs", rate_hz=500.0).path
-    r = client.put(f"/api/v1/installations/{inst}/twin-fmu",
-                   json={"fmu_base64": base64.b64encode(path.read_bytes()).decode()}, headers=keys["a_admin"])
-    assert r.status_code == 200, r.text
+    check = _put(client, worker, f"/api/v1/installations/{inst}/twin-fmu",
+                 {"fmu_base64": base64.b64encode(path.read_bytes()).decode()}, keys["a_admin"])
+    assert check["verdict"] == "passed", check
     ours = upload(client, inst, keys["a_uploader"], trip_id="fmu-1").json()
     assert worker.drain() == 1
     kpis = {}

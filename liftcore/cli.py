@@ -144,12 +144,15 @@ def _fmu_trip(args, params):
         w_ref = twin.speed_reference(params, args.from_height, args.to_height, args.rate)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    with _open_twin_fmu(args, needed) as ft:
-        try:
-            res = ft.run({"w_ref": w_ref}, args.rate, load_kg=args.load, start_height=args.from_height,
-                         params=params, load_offset=args.load_offset)
-        except (FMUImportError, ValueError) as exc:
-            raise CommandError(f"--twin-fmu: {exc}") from None
+    from liftcore.fmi import importer, sandbox
+
+    _open_twin_fmu(args, needed).close()  # its mapping, read (no FMU code runs)
+    try:  # the FMU's code runs in the sandbox
+        res = importer.run_isolated(args.twin_fmu, args.mapping, {"w_ref": w_ref}, args.rate, load_kg=args.load,
+                                    start_height=args.from_height, params=params, load_offset=args.load_offset,
+                                    unsandboxed=args.unsandboxed)
+    except (FMUImportError, ValueError, sandbox.SandboxUnavailable) as exc:
+        raise CommandError(f"--twin-fmu: {exc}") from None
     return res  # (run() refuses an FMU whose cabin starts elsewhere than --from-height)
 
 
@@ -177,11 +180,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             raise CommandError("give --twin (a calibrated twin) or --twin-fmu (an FMU as the twin), not both")
         if args.twin_fmu:
             from liftcore.fmi import importer
-            with _open_twin_fmu(args, importer.ANALYSIS_OUTPUTS) as ft:
-                try:
-                    twin_result = importer.twin_for_log(log, params, ft)
-                except importer.FMUImportError as exc:
-                    raise CommandError(f"--twin-fmu: {exc}") from None
+            from liftcore.fmi import sandbox
+            _open_twin_fmu(args, importer.ANALYSIS_OUTPUTS).close()  # its mapping, read (no FMU code runs)
+            try:  # the FMU's code runs in the sandbox
+                twin_result = importer.twin_for_log_isolated(log, params, args.twin_fmu, args.mapping,
+                                                             unsandboxed=args.unsandboxed)
+            except (importer.FMUImportError, sandbox.SandboxUnavailable) as exc:
+                raise CommandError(f"--twin-fmu: {exc}") from None
         elif getattr(args, "twin", None):
             params, log, twin_result, twin_info = _installation_twin_run(args.twin, args.preset, log)
         else:
@@ -285,22 +290,25 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_fmu_check(args: argparse.Namespace) -> int:
-    """``liftmon fmu check FMU [--mapping M]``: validation, variables, smoke run, what is missing."""
-    from liftcore.fmi import importer
+    """``liftmon fmu check FMU [--mapping M]``: validation, variables, smoke run, what is missing, all
+    in the FMU sandbox; exit status 0 exactly when it says the FMU is usable as the twin."""
+    from liftcore.fmi import importer, sandbox
 
     try:
-        ft = importer.FMUTwin(args.fmu, args.mapping, args.kind)
-    except importer.FMUImportError as exc:
+        res = importer.check(args.fmu, args.mapping, args.kind, timeout_s=args.timeout,
+                             unsandboxed=args.unsandboxed)
+    except (sandbox.SandboxUnavailable, importer.FMUImportError) as exc:
         print(f"liftmon fmu check: {exc}", file=sys.stderr)
         return 1
-    with ft:
-        d = importer.describe(ft)
-    problems = importer.validate(args.fmu)
+    if res.error:
+        print(f"liftmon fmu check: {res.error}", file=sys.stderr)
+        return 1
+    d = res.description
     kinds = {"me": "Model Exchange", "cs": "Co-Simulation"}
-    print(f"{d['fmu']}: FMI 2.0 {' + '.join(kinds[k] for k in d['kinds'])}, model {d['model']!r} "
+    print(f"{args.fmu}: FMI 2.0 {' + '.join(kinds[k] for k in d['kinds'])}, model {d['model']!r} "
           f"({d['generation_tool'] or 'unknown tool'}), {d['states']} states, {d['event_indicators']} event indicators")
-    print(f"  validation  {'no problems' if not problems else f'{len(problems)} problem(s)'}")
-    for p in problems[:10]:
+    print(f"  validation  {'no problems' if not res.problems else f'{len(res.problems)} problem(s)'}")
+    for p in res.problems[:10]:
         print(f"    - {p}")
     print("  variables (inputs, outputs, parameters):")
     shown = [v for v in d["variables"] if v["causality"] != "parameter"]
@@ -309,24 +317,26 @@ def cmd_fmu_check(args: argparse.Namespace) -> int:
         print(f"    {v['causality']:<10} {v['name']:<28} {v['unit'] or '-':<8} {v['variability']}")
     if len(params) > 12:
         print(f"    ... and {len(params) - 12} more parameters")
-    print(f"  mapping     {ft.mapping.source}")
+    print(f"  mapping     {d['mapping_source']}")
     for q, b in d["inputs"].items():
         scale = "" if b["factor"] == 1 else f", x{b['factor']:g} to liftmon's unit"
         print(f"    in  {q:<16} <- {b['variable']} ({b['causality']}{scale})")
     for q, b in d["outputs"].items():
         scale = "" if b["factor"] == 1 else f" (x{b['factor']:g} to liftmon's unit)"
         print(f"    out {q:<16} <- {b['variable']}{scale}")
-    smoke = importer.smoke_run(args.fmu, args.mapping, d["kind"], timeout_s=args.timeout)
-    print(f"  smoke run   {'ok: ' if smoke.ok else 'FAILED: '}{smoke.message}")
-    missing = d["missing_for_analysis"]
+    print(f"  smoke run   {'ok: ' if res.smoke.ok else 'FAILED: '}{res.smoke.message}"
+          f"{'' if not args.unsandboxed else ' (unsandboxed)'}")
     if not d["needs_speed_reference"]:
         print("  note        no input takes w_ref: the FMU is not driven by the trip's speed reference")
-    if missing:
-        print(f"  missing for use as a twin: outputs {', '.join(missing)} (map them in --mapping)")
-    else:
-        extra = [q for q in d["missing_for_twin"] if q not in missing]
-        print("  usable as the twin of a trip" + (f" (without {', '.join(extra)})" if extra else ""))
-    return 0 if (smoke.ok and not missing and not problems) else 1
+    reasons = res.reasons()
+    if reasons:
+        print("  NOT usable as the twin of a trip:")
+        for r in reasons:
+            print(f"    - {r}")
+        return 1
+    extra = [q for q in d["missing_for_twin"] if q not in d["missing_for_analysis"]]
+    print("  usable as the twin of a trip" + (f" (without {', '.join(extra)})" if extra else ""))
+    return 0
 
 
 def cmd_fmu(args: argparse.Namespace) -> int:
@@ -424,6 +434,8 @@ def _twin_fmu_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--twin-fmu", metavar="FMU", help="an FMI 2.0 FMU (ME or CS, any tool's) as the twin instead "
                                                      "of the native one (see liftmon fmu check)")
     p.add_argument("--mapping", metavar="M", help="with --twin-fmu: mapping JSON of its variables to liftmon's")
+    p.add_argument("--unsandboxed", action="store_true", help="with --twin-fmu: run it without the FMU sandbox "
+                   "(where the sandbox cannot start here): only an FMU you trust")
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -734,6 +746,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                    "FMU names that are liftmon quantities")
     fc.add_argument("--kind", choices=("me", "cs"), help="kind to check if the FMU offers both (default: cs)")
     fc.add_argument("--timeout", type=_positive, default=60.0, metavar="S", help="smoke run wall-time limit (s)")
+    fc.add_argument("--unsandboxed", action="store_true",
+                    help="run the FMU without the sandbox (where it cannot start here): only an FMU you trust")
     fc.set_defaults(func=cmd_fmu)
 
     sc = sub.add_parser("study-compare", help="the paper's findings across several studies' conditions",

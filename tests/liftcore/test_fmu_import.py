@@ -322,8 +322,48 @@ def test_fmu_check_cli(rope_cabin, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "FMI 2.0 Model Exchange + Co-Simulation" in out and "rope.F" in out and "kN" in out
     assert "smoke run   ok" in out
-    assert "missing for use as a twin: outputs f_fric_cw" in out  # it has no counterweight
+    assert "NOT usable as the twin of a trip" in out and "gives no f_fric_cw" in out  # it has no counterweight
     assert status == 1
+    full = tmp_path / "full.json"
+    full.write_text(json.dumps({**MAPPING, "outputs": {**MAPPING["outputs"], "f_fric_cw": "guide.F"}}))
+    assert main(["fmu", "check", str(rope_cabin), "--mapping", str(full)]) == 0
+    assert "  usable as the twin of a trip" in capsys.readouterr().out
+
+
+def _ball(tmp_path) -> Path:
+    from fmpy import __file__ as fmpy_init
+
+    so = tmp_path / "bouncing_ball.so"
+    subprocess.run([os.environ.get("CC") or "gcc", "-std=c99", "-O1", "-fPIC", "-shared", "-I",
+                    str(Path(fmpy_init).parent / "c-code"), "-o", str(so), str(FIXTURES / "bouncing_ball.c"), "-lm"],
+                   check=True, capture_output=True)
+    path = tmp_path / "ball.fmu"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("modelDescription.xml", _BALL_MD)
+        zf.write(so, "binaries/linux64/bouncing_ball.so")
+    return path
+
+
+def test_fmu_check_of_an_fmu_no_trip_signal_drives(tmp_path, capsys):
+    """An FMU with no inputs at all (as the Reference FMUs BouncingBall, VanDerPol, Dahlquist): the
+    smoke run runs it; the verdict says plainly why it is not a twin, and the exit status agrees,
+    also when a mapping binds every output the analysis needs."""
+    from liftcore.cli import main
+
+    ball = _ball(tmp_path)
+    assert main(["fmu", "check", str(ball)]) == 1
+    out = capsys.readouterr().out
+    assert "smoke run   ok" in out and "no input takes w_ref" in out, out
+    assert "NOT usable as the twin of a trip" in out and "gives no f_fric_cabin, f_fric_cw, z_cabin" in out
+    m = tmp_path / "height.json"
+    m.write_text(json.dumps({"outputs": {"z_cabin": "ball.h", "v_cabin": "ball.v"}}))
+    status = main(["fmu", "check", str(ball), "--mapping", str(m)])
+    out = capsys.readouterr().out
+    assert "smoke run   ok" in out and "gives no f_fric_cabin, f_fric_cw," in out and status == 1, out
+    assert "usable as the twin of a trip" not in out.replace("NOT usable as the twin of a trip", "")
+    m.write_text(json.dumps({"outputs": {"z_cabin": "ball.h", "f_fric_cabin": "ball.v", "f_fric_cw": "ball.v"}}))
+    assert main(["fmu", "check", str(ball), "--mapping", str(m)]) == 1  # a speed is no force
+    assert "unit mismatch for output 'f_fric_cabin'" in capsys.readouterr().err
 
 
 # --- bad input -------------------------------------------------------------------------------------------

@@ -14,9 +14,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     NUMBA_CACHE_DIR=/opt/liftmon-cache/numba \
     LIFTMON_DATA_DIR=/data
 
-# gcc: `liftmon fmu` compiles the FMU's C code (numba itself needs no compiler)
+# gcc: `liftmon fmu` compiles the FMU's C code (numba itself needs no compiler); bubblewrap and
+# libseccomp2: the sandbox every tenant's FMU runs in (the container needs user namespaces: see README)
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && apt-get install -y --no-install-recommends gcc libc6-dev bubblewrap libseccomp2 \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /srv/liftmon

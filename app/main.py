@@ -25,7 +25,9 @@ from app.db import is_db_unavailable, make_engine, make_sessionmaker, ping
 from app.errors import ServiceError
 from app.jobs.queue import Queue
 from app.metrics import Metrics
+from app.services.storage import prepare_data_dir
 from app.services.tenants import KeyCache, RateLimiter, TTLCache
+from app.services.twin_fmus import announce_sandbox
 from app.settings import Settings, get_settings
 from liftcore import __version__
 
@@ -136,7 +138,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        prepare_data_dir(settings.data_dir)
         settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+        await run_in_threadpool(announce_sandbox, settings)
         engine = make_engine(settings)
         sessions = make_sessionmaker(engine)
         queue = Queue(settings)

@@ -108,6 +108,11 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     if orphaned():
         log.warning("supervisor (pid %s) already gone; not starting", supervisor_pid)
         return 0
+    from app.services.storage import prepare_data_dir
+    from app.services.twin_fmus import announce_sandbox
+
+    prepare_data_dir(settings.data_dir)
+    announce_sandbox(settings)
     if settings.warmup and not settings.job_subprocess:  # else each analysis process warms up itself
         warmup()
     if stop.requested.is_set() or orphaned():

@@ -170,3 +170,10 @@ def quarantine(path: Path, root: Path, quarantine_dir: Path) -> bool:
     fsync_dir(dest.parent)
     fsync_dir(path.parent)
     return True
+
+
+def prepare_data_dir(data_dir: Path) -> None:
+    """The data directory, readable by the service's user only (0700): raw trips, the database, the
+    session key and the tenants' FMUs are nobody else's, the FMU sandbox's uid included."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    os.chmod(data_dir, 0o700)

@@ -270,3 +270,23 @@ def analysis_entry(settings: Settings, installation_id: int) -> dict[str, Any]:
                          "kind": meta.kind, "version": version, "sha256": meta.sha256,
                          "timeout_s": TRIP_TIMEOUT_S, "memory_mb": MEMORY_MB,
                          "unsandboxed": settings.fmu_allow_unsandboxed}}
+
+
+def announce_sandbox(settings: Settings) -> str | None:
+    """Say at start whether tenants' FMUs can run here: the sandbox's problem if it cannot start
+    (FMU twins refused), loudly if the operator allowed unsandboxed runs. Returns the problem."""
+    import logging
+
+    from liftcore.fmi import sandbox
+
+    log = logging.getLogger("app.fmu_sandbox")
+    problem = sandbox.availability()
+    if problem is None:
+        log.info("FMU sandbox available: tenants' FMUs run in bubblewrap with seccomp")
+    elif settings.fmu_allow_unsandboxed:
+        log.warning("LIFTMON_FMU_ALLOW_UNSANDBOXED is set and the FMU sandbox cannot start (%s): TENANTS' FMUs RUN "
+                    "UNSANDBOXED, AS THE SERVICE, WITH ITS DATA IN REACH. Only for a host whose every tenant you "
+                    "trust.", problem)
+    else:
+        log.warning("FMU sandbox unavailable (%s): FMU twins are refused until it works", problem)
+    return problem

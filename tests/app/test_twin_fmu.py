@@ -132,3 +132,43 @@ def test_trip_kpis_with_the_twin_fmu_equal_native(client, keys, installation, wo
     for key in ("rms_deviation", "max_abs_deviation", "mean_f_estimated", "mean_f_twin"):
         assert b[key] == pytest.approx(a[key], rel=1e-2), key
     assert b["max_deviation_height"] == pytest.approx(a["max_deviation_height"], abs=1e-3)
+
+
+def test_hostile_fmu_sees_no_secret_and_others_are_served(client, keys, installation, settings, worker, sessions,
+                                                          monkeypatch, tmp_path, backend):
+    """Tenant A's admin uploads an FMU that aborts if it sees any secret (an environment value with
+    LIFTMON, postgres or redis, the session key, the database, B's raw trip) and leaves a daemon: on
+    SQLite and on PostgreSQL, with the database and queue URLs (passwords in them) in the service's
+    environment, its check passes (it saw nothing), no process of it is left, and tenant B's trip
+    is analysed as usual with its raw file unchanged."""
+    import secrets
+
+    from tests.app.factories import upload
+    from tests.liftcore.test_fmu_sandbox import _processes_named
+
+    token = secrets.token_hex(6)
+    monkeypatch.setenv("LIFTMON_DATABASE_URL", settings.effective_database_url.replace("://", f"://liftmon:{token}@", 1)
+                       if backend == "postgresql" else settings.effective_database_url)
+    monkeypatch.setenv("LIFTMON_REDIS_URL", f"redis://:{token}@127.0.0.1:6379/0")
+    monkeypatch.setenv("LIFTMON_SESSION_SECRET", token)
+    b_inst = client.post("/api/v1/installations", json={"name": "b-1", "preset": "test-bench"},
+                         headers=keys["b_admin"]).json()
+    b_trip = upload(client, b_inst["id"], keys["b_admin"], trip_id="b-1").json()
+    assert worker.drain() == 1
+    raw = {p: p.read_bytes() for p in settings.trips_dir.rglob("*") if p.is_file()}
+    assert raw and oct(settings.data_dir.stat().st_mode & 0o777) == "0o700"
+    targets = [str(p) for p in raw] + [str(settings.data_dir / "session.key"), str(settings.data_dir / "liftmon.db")]
+    fmu = fixtures.build_rope_cabin(tmp_path / "hostile.fmu", extra=["hostile.c"], defines=[
+        "HOSTILE", "ATTACK_TRIPWIRE", "ATTACK_DAEMON", f'TOKEN="{token}"',
+        "TARGETS=" + ",".join(json.dumps(t) for t in targets)])
+    mapping = {**fixtures.MAPPING, "outputs": {**fixtures.MAPPING["outputs"], "f_fric_cw": "guide.F"}}
+    check = _put(client, worker, f"/api/v1/installations/{installation['id']}/twin-fmu",
+                 {"fmu_base64": base64.b64encode(fmu.read_bytes()).decode(), "mapping": mapping}, keys["a_admin"])
+    assert check["verdict"] == "passed", check["reasons"]
+    assert _processes_named(f"lm-{token}") == []
+    again = upload(client, b_inst["id"], keys["b_admin"], trip_id="b-2").json()
+    assert worker.drain() == 1
+    for acc in (b_trip, again):
+        trip = client.get(f"/api/v1/installations/{b_inst['id']}/trips/{acc['trip_id']}", headers=keys["b_admin"]).json()
+        assert trip["job"]["status"] == "done" and trip["kpis"], trip
+    assert all(p.read_bytes() == b for p, b in raw.items())

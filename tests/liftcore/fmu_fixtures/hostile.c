@@ -12,6 +12,8 @@
      -DATTACK_SIGNAL -DPIDS=a,b             kill(pid, 0) and kill(pid, SIGSTOP) each pid
      -DATTACK_MEMORY                        allocate and touch 64 MB blocks until refused (freed after)
      -DATTACK_PROCESSES -DTOKEN='"x"'       fork children named lm-TOKEN (they sleep) until refused
+     -DATTACK_TRIPWIRE -DTARGETS='"/a"'     abort() (the check then fails) if any environment value holds
+                                            LIFTMON, postgres or redis, or if any file opens for reading
      -DATTACK_DISK                          write 1 MB blocks into $TMPDIR/fill-N (and the current
                                             folder) until refused (removed after)                   */
 #define _GNU_SOURCE
@@ -77,6 +79,16 @@ void liftmon_hostile(void)
     for (char **e = environ; *e; e++) SAY("env %s", *e);
     read_file("/proc/self/environ");
     read_file("/proc/1/environ");
+#endif
+#ifdef ATTACK_TRIPWIRE
+    for (char **e = environ; *e; e++)
+        if (strstr(*e, "LIFTMON") || strstr(*e, "postgres") || strstr(*e, "redis")) { SAY("tripwire env %s", *e); abort(); }
+    const char *ttargets[] = {TARGETS};
+    for (size_t i = 0; i < sizeof ttargets / sizeof *ttargets; i++) {
+        int fd = open(ttargets[i], O_RDONLY);
+        if (fd >= 0) { SAY("tripwire read %s", ttargets[i]); abort(); }
+    }
+    SAY("tripwire: nothing seen");
 #endif
 #ifdef ATTACK_WRITE
     const char *wtargets[] = {TARGETS};

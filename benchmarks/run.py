@@ -312,6 +312,12 @@ import bench_fmu  # noqa: E402
 
 bench_fmu.register(sys.modules[__name__])
 
+# --- benchmark: the FMU sandbox's cost (issue 21), in bench_sandbox.py -----------------------------------
+
+import bench_sandbox  # noqa: E402
+
+bench_sandbox.register(sys.modules[__name__])
+
 
 # --- benchmark: the learned baseline and the alarms (issue 12), in bench_alarms.py ------------------------
 

@@ -29,7 +29,7 @@ from app.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.jobs.reconciler import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import baselines, dashboard, installations, studies, trips, twins
+from app.services import baselines, dashboard, installations, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
 from app.web.session import (
     LoginRequired,
@@ -322,6 +322,9 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         events = twins.events(s, ws.principal, inst)
         active_twin = next((tv for tv in twins.list_(s, inst) if str(tv.version) == inst.twin_version), None)
         learning = baselines.learning_status(s, [inst])[inst.id]
+        fmu_checks = [{"id": j.id, "status": j.status, "created_at": j.created_at, "error": j.error,
+                       **{k: (j.progress or {}).get(k) for k in ("stage", "verdict", "version", "reasons")}}
+                      for j in twin_fmus.checks(s, ws.principal, inst.id)[:5]]
     joints = _joints(inst)
     thr = float(inst.alarm_config.get("threshold_n") or 0) or None
     figs = {}
@@ -331,6 +334,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
     return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
             "recent": recent, "joints": joints, "active_twin": active_twin, "learning": learning,
+            "fmu_checks": fmu_checks,
             "twin_events": [e for e in events if e["kind"] != "created" or e["source"] != "preset"],
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
 

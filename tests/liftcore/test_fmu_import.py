@@ -558,16 +558,7 @@ def test_third_party_state_events(tmp_path):
     """A Model Exchange FMU with a state event (the bouncing ball): the importer's integrator
     detects the impacts through the event indicator and lets the FMU reflect the ball; impact
     times and apex heights follow the closed form (events located to the end of a 0.5 ms step)."""
-    from fmpy import __file__ as fmpy_init
-
-    so = tmp_path / "bouncing_ball.so"
-    subprocess.run([os.environ.get("CC") or "gcc", "-std=c99", "-O1", "-fPIC", "-shared", "-I",
-                    str(Path(fmpy_init).parent / "c-code"), "-o", str(so), str(FIXTURES / "bouncing_ball.c"), "-lm"],
-                   check=True, capture_output=True)
-    path = tmp_path / "ball.fmu"
-    with zipfile.ZipFile(path, "w") as zf:
-        zf.writestr("modelDescription.xml", _BALL_MD)
-        zf.write(so, "binaries/linux64/bouncing_ball.so")
+    path = _ball(tmp_path)
     rate, n = 1000.0, 3001
     with imp.FMUTwin(path, {"outputs": {"z_cabin": "ball.h", "v_cabin": "ball.v"}}) as ft:
         assert ft.kind == "me"

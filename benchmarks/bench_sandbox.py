@@ -7,7 +7,7 @@ the extra processes and mounts, which CPU time of this process would not see):
   (``liftcore.fmi.sandbox``) and started plainly with the same limits and empty environment;
 * a trip analysis with an FMU twin, as the service runs it: the exported twin FMU (Co-Simulation)
   run in its child (``importer.run_isolated``), then the x5np + y6 EKF, once with the sandbox and
-  once without (``unsandboxed=True``: the same child, limits and environment, no bwrap). The
+  once without (the same child, limits and environment, no bwrap). The
   outputs of the two must be equal to the last digit.
 
 Target (issue 21): the sandbox adds at most 10 % to the analysis; its start-up a few milliseconds.
@@ -63,7 +63,15 @@ def report(ctx, harness: ModuleType):
 
     def analysis(unsandboxed):
         def run():
-            tw = importer.twin_for_log_isolated(log, params, fmu, kind="cs", unsandboxed=unsandboxed)
+            # run_python takes the sandbox whenever it works (``unsandboxed`` only allows a plain
+            # child where it cannot start): for the reference, it is told the sandbox cannot
+            real = sandbox.availability
+            if unsandboxed:
+                sandbox.availability = lambda: "benchmark reference: a plain child"
+            try:
+                tw = importer.twin_for_log_isolated(log, params, fmu, kind="cs", unsandboxed=unsandboxed)
+            finally:
+                sandbox.availability = real
             ekf.run_ekf("x5np", "y6", log, params, twin_result=tw)
             return tw
         return run

@@ -259,10 +259,10 @@ class TripProfile(Base):
 
     ``car``: friction vs the cabin's guide reference height on the installation's bins (estimated,
     twin, measured, deviation; ``counts`` samples per bin). ``rail``: the deviation mapped onto rail
-    height through the cabin's shoe levels (``liftcore.kpi.map_to_rail``) on the bins extended by the
+    height through the cabin's shoe levels (``liftcore.monitoring.rail_mapping.map_to_rail``) on the bins extended by the
     shoe offsets; ``estimated``/``twin``/``measured`` are None (friction levels are the whole car's,
     not a rail height's), ``counts`` the shoe-level passes that informed each bin, and ``defects`` the
-    trip's defects found on it (``liftcore.kpi.Defect.to_dict``).
+    trip's defects found on it (``liftcore.monitoring.rail_defects.Defect.to_dict``).
     """
 
     __tablename__ = "trip_profiles"
@@ -292,7 +292,7 @@ class TripSignal(Base):
     """A commissioning channel of one trip against the estimator's prediction of it (the model's output
     equation on the smoothed state): ``t`` (s since departure), ``measured`` and ``estimated``
     downsampled for plotting; ``rms_error`` and ``error_pct`` (of the measured RMS) over every sample
-    (``liftcore.kpi.SignalComparison``)."""
+    (``liftcore.monitoring.trip_result.SignalComparison``)."""
 
     __tablename__ = "trip_signals"
     __table_args__ = (UniqueConstraint("trip_id", "channel", name="uq_trip_signals_trip_channel"),)
@@ -434,7 +434,7 @@ class WebhookDelivery(Base):
 
 
 class DeviationBaseline(Base):
-    """An installation's learned deviation profile for one direction (``liftcore.baseline.Baseline``
+    """An installation's learned deviation profile for one direction (``liftcore.monitoring.baseline.Baseline``
     as JSON), on its rail-height bins; deleted to relearn."""
 
     __tablename__ = "deviation_baselines"

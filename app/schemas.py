@@ -42,7 +42,7 @@ class AlarmConfig(Strict):
     """When an installation raises alarms.
 
     ``mode = "baseline"`` (default): each rail-height bin and direction learns the installation's own
-    normal deviation (centre and spread, ``liftcore.baseline``) from its first ``learn_trips`` trips and
+    normal deviation (centre and spread, ``liftcore.monitoring.baseline``) from its first ``learn_trips`` trips and
     keeps it current slowly; a bin fires when its deviation from that baseline exceeds ``z_threshold``
     spreads in ``k`` of the last ``n`` trips, or when a CUSUM of it (slack ``cusum_slack_z``, limit
     ``cusum_limit_z``, in spreads) catches slow growth. While a bin is still learning it cannot fire.
@@ -76,7 +76,7 @@ class AlarmConfig(Strict):
         return self
 
     def baseline_rule(self):
-        from liftcore.baseline import BaselineRule
+        from liftcore.monitoring.baseline import BaselineRule
 
         return BaselineRule(learn_trips=self.learn_trips, spread_floor_n=self.spread_floor_n,
                             adapt_weight=self.adapt_weight, adapt_limit=self.adapt_limit,
@@ -145,7 +145,7 @@ class InstallationUpdate(Strict):
 
 
 class LearningStatus(BaseModel):
-    """Whether an installation's alarms rest on a learned baseline yet (``liftcore.baseline``)."""
+    """Whether an installation's alarms rest on a learned baseline yet (``liftcore.monitoring.baseline``)."""
 
     learning: bool = Field(description="still learning its deviation baseline: alarms cannot fire where a bin "
                                        "has not learned (always false under the absolute rule, which learns nothing)")
@@ -284,7 +284,7 @@ class KpiPage(BaseModel):
 
 
 class DefectPublic(BaseModel):
-    """A defect found on one trip's rail-height profile (``liftcore.kpi.Defect``)."""
+    """A defect found on one trip's rail-height profile (``liftcore.monitoring.rail_defects.Defect``)."""
 
     height: float = Field(description="where it is on the rail, m")
     height_lo: float

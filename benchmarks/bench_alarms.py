@@ -42,18 +42,18 @@ def _setup(url: str, mode: str) -> int:
     from app.models import Installation, Tenant, Trip, TripProfile
     from app.services import baselines
     from app.settings import Settings
-    from liftcore import kpi
+    from liftcore.monitoring import binning, rail_mapping, rail_defects
     from liftcore.physics.params import preset
 
     migrate(url)
     sessions = make_sessionmaker(make_engine(Settings(database_url=url)))
     p = preset("test-bench")
-    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05)
+    edges = binning.height_bins(p.motion.lowest, p.motion.highest, 0.05)
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     rng = np.random.default_rng(5)
     normal = rng.uniform(-5, 5, edges.size - 1)
     # a 1 mm joint at 1.25 m as the car-height deviation sees it: a bump at each shoe level's crossing
-    centres = kpi.bin_centres(edges)
+    centres = binning.bin_centres(edges)
     joint = sum(20.0 * np.exp(-0.5 * ((centres - 1.25 - off) / 0.04) ** 2) for off in offsets)
     t0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
     with session_scope(sessions) as s:
@@ -75,8 +75,8 @@ def _setup(url: str, mode: str) -> int:
                 dev = normal + rng.normal(0, 1.0, normal.size)
                 if mode.endswith("firing") and k >= HISTORY - FIRING_TRIPS:
                     # more friction either way: the deviation (along +z) has the travel's sign flipped
-                    dev = dev - kpi.RESISTANCE_SIGN[direction] * joint
-                rail = kpi.map_to_rail(edges, dev, offsets)
+                    dev = dev - rail_defects.RESISTANCE_SIGN[direction] * joint
+                rail = rail_mapping.map_to_rail(edges, dev, offsets)
                 s.add(TripProfile(tenant_id=1, installation_id=inst.id, trip_id=trip.id, direction=direction,
                                   started_at=trip.started_at, height_basis="car", bin_edges=edges.tolist(),
                                   counts=[100] * dev.size, estimated=dev.tolist(), twin=[0.0] * dev.size,

@@ -16,7 +16,7 @@ out, no network), with a signed-in session:
 
 What the pages read besides the KPIs is seeded too, at realistic sizes: every installation's twin
 version 1 and a learned (or, for one in five, still learning) deviation baseline per direction with
-its 10-trip history, as ``liftcore.baseline.Baseline.to_dict`` stores it (the fleet page reads each
+its 10-trip history, as ``liftcore.monitoring.baseline.Baseline.to_dict`` stores it (the fleet page reads each
 one's learning flag); the heatmap installation has 8 calibration versions of ~10 kB of fit record
 each, with their activations in the audit trail (the installation page's twin events).
 
@@ -161,7 +161,7 @@ SEED_SQL = [
 
 
 def baseline_states() -> dict[str, str]:
-    """The JSON a stored baseline carries (``liftcore.baseline.Baseline.to_dict``) on the bench's 34
+    """The JSON a stored baseline carries (``liftcore.monitoring.baseline.Baseline.to_dict``) on the bench's 34
     bins: learned, and still learning (its 10-trip history not yet absorbed)."""
     import json
 

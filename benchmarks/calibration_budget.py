@@ -84,7 +84,7 @@ def installation(name: str, seed: int, source: str):
 def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
             track_flux: bool = True, kept: bool = False) -> dict:
     from liftcore import calibration as cal
-    from liftcore import kpi
+    from liftcore.monitoring import binning
     from liftcore.analysis import analyse_trip
     from liftcore.physics import twin as _twin
     from liftcore.physics.sensors import trip_log
@@ -98,7 +98,7 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
     t_cal = time.perf_counter() - t0
     lo, hi = model.motion.lowest, model.motion.highest
     width = 0.25 if hi - lo > 5 else 0.1
-    edges = kpi.height_bins(lo, hi, width)
+    edges = binning.height_bins(lo, hi, width)
     base = {"estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"}, "bin_edges": edges.tolist()}
     labels = ("before", "after", "after_level_kept") if kept else ("before", "after")
     loads = np.linspace(0.0, rated, n_trips)

@@ -13,10 +13,10 @@ at every joint, loads 0..rated reported by a weighing device with +-2 %, magnet 
    trip's back-EMF, load from the holding torque combined with the device's reading) then
    ``liftcore.analysis.analyse_trip`` (the load level taken out, its module docstring, step 4);
 3. the first ``--learn`` trips (10 per direction by default) learn each direction's baseline
-   (``liftcore.baseline.update``, the service's default rule); every later trip is judged by the
-   service's rule without its database (``liftcore.baseline.find_changes``: k of n over z spreads
+   (``liftcore.monitoring.baseline.update``, the service's default rule); every later trip is judged by the
+   service's rule without its database (``liftcore.monitoring.baseline.find_changes``: k of n over z spreads
    and the CUSUM, the change mapped onto the rail, directions merged with
-   ``liftcore.kpi.merge_directions``) *before* it is learned from, as the trip job does;
+   ``liftcore.monitoring.rail_defects.merge_directions``) *before* it is learned from, as the trip job does;
 4. ``--healthy`` healthy trips: every alarm raised is a false alarm. The old absolute rule (10 N in
    3 of the last 5 trips on the rail-height deviation, ``mode: absolute``) runs on the same trips'
    analyses beside it;
@@ -106,7 +106,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     """Trip ``k`` as the service analyses it against the calibrated twin: (direction, car deviation,
     load fraction, rail edges, rail deviation, seconds)."""
     from liftcore import calibration as cal
-    from liftcore import kpi
+    from liftcore.monitoring import binning
     from liftcore.analysis import analyse_trip
 
     t0 = time.perf_counter()
@@ -115,7 +115,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     log, tw, _ = cal.prepare_service_trip(log, twin)
     lo, hi = lift.params.motion.lowest, lift.params.motion.highest
     cfg = tw.installation_config(estimator={"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
-                                 bin_edges=kpi.height_bins(lo, hi, BIN_WIDTH[lift.preset]).tolist())
+                                 bin_edges=binning.height_bins(lo, hi, BIN_WIDTH[lift.preset]).tolist())
     a = analyse_trip(log, cfg)
     direction = "up" if up else "down"
     p = a.directions[direction]
@@ -126,14 +126,14 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
 def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout) -> tuple[list, list]:
     """Both rules after one more trip, then the baseline learns from it (as the trip job does).
     Returns the new alarms' heights (learned baseline, absolute rule)."""
-    from liftcore import baseline as lb
-    from liftcore import kpi
+    from liftcore.monitoring import baseline as lb
+    from liftcore.monitoring import binning, alarm_rules, rail_defects
 
     n = rule.n
     state.recent[direction] = (state.recent[direction] + [(dev, x)])[-n:]
     state.rail[direction] = (state.rail[direction] + [rail_dev])[-n:]
     found = {}
-    for d in kpi.DIRECTIONS:
+    for d in binning.DIRECTIONS:
         b = state.base[d]
         rows = state.recent[d]
         if not rows or not b.learned.any():
@@ -143,26 +143,26 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         X = np.array([r[1] for r in rows])
         cusum = lb.cusum_step(b, b.z(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
         found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
-    resolution = kpi.mapping_resolution(offsets, state.base[direction].edges)
-    merged = kpi.merge_directions(found["up"], found["down"], layout, resolution)
+    resolution = rail_defects.mapping_resolution(offsets, state.base[direction].edges)
+    merged = rail_defects.merge_directions(found["up"], found["down"], layout, resolution)
     state.findings_trips += bool(merged)
     new_learned = state.learned_alarms.see(trip, merged, resolution)
     # the absolute rule on the rail-height deviation (N), as app.services.alarms in absolute mode
     abs_found = {}
-    for d in kpi.DIRECTIONS:
+    for d in binning.DIRECTIONS:
         R = np.array(state.rail[d]) if state.rail[d] else None
         if R is None:
             abs_found[d] = []
             continue
-        active = kpi.evaluate_alarms(R, rail_edges, threshold=ABSOLUTE["threshold_n"], k=ABSOLUTE["k"], n=ABSOLUTE["n"])
+        active = alarm_rules.evaluate_alarms(R, rail_edges, threshold=ABSOLUTE["threshold_n"], k=ABSOLUTE["k"], n=ABSOLUTE["n"])
         firing = np.zeros(rail_edges.size - 1, dtype=bool)
         for a in active:
             firing[a.bin_index] = True
         with np.errstate(invalid="ignore"), lb._quiet():
             recent = np.nanmean(R, axis=0)
         recent = np.where(np.isfinite(recent), recent, np.nan_to_num(R[-1]))
-        abs_found[d] = kpi.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
-    new_abs = state.absolute_alarms.see(trip, kpi.merge_directions(abs_found["up"], abs_found["down"], layout,
+        abs_found[d] = rail_defects.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
+    new_abs = state.absolute_alarms.see(trip, rail_defects.merge_directions(abs_found["up"], abs_found["down"], layout,
                                                                    resolution), resolution)
     state.base[direction] = lb.update(state.base[direction], dev, rule, x)
     return new_learned, new_abs
@@ -170,9 +170,9 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
 
 def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print,
                   rail: str = "cabin-right", joint_index: int | None = None) -> dict:
-    from liftcore import baseline as lb
+    from liftcore.monitoring import baseline as lb
     from liftcore import calibration as cal
-    from liftcore import kpi
+    from liftcore.monitoring import binning, rail_defects
     from liftcore.physics.mismatch import DrawnLift
     from liftcore.physics.rails import JointMisalignment
 
@@ -186,10 +186,10 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     p = lift.params
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     g = p.cabin_rails
-    layout = kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
-    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, BIN_WIDTH[preset])
-    state = State({d: lb.empty(edges) for d in kpi.DIRECTIONS}, {d: [] for d in kpi.DIRECTIONS},
-                  {d: [] for d in kpi.DIRECTIONS})
+    layout = rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    edges = binning.height_bins(p.motion.lowest, p.motion.highest, BIN_WIDTH[preset])
+    state = State({d: lb.empty(edges) for d in binning.DIRECTIONS}, {d: [] for d in binning.DIRECTIONS},
+                  {d: [] for d in binning.DIRECTIONS})
     out = {"preset": preset, "seed": seed, "activated": bool(verdict["activate"]), "reasons": verdict["reasons"],
            "calibration_s": time.perf_counter() - t0}
     k, seconds = 0, []
@@ -203,7 +203,7 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
                 learn_raised += len(new_l)
             k += 1
         if phase == "learn":
-            still = [d for d in kpi.DIRECTIONS if state.base[d].learning]
+            still = [d for d in binning.DIRECTIONS if state.base[d].learning]
             out["learning_after_learn_trips"] = still
             start_abs = len(state.absolute_alarms.raised)
             state.findings_trips = 0

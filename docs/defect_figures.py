@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from liftcore import analysis, kpi
+from liftcore import analysis
+from liftcore.monitoring import binning
 from liftcore.estimation import ekf
 from liftcore.physics import params, rails, sensors, twin
 
@@ -34,7 +35,7 @@ def main() -> None:
         res = twin.simulate_trip(p, h0, h1, load_kg=load, faults=faults, rate_hz=500.0)
         log = sensors.trip_log(res, trip_id="t", mode="service", seed=3, faults=faults)
         width = 0.25 if name == "mid-rise" else 0.05
-        edges = kpi.height_bins(p.motion.lowest, p.motion.highest, width)
+        edges = binning.height_bins(p.motion.lowest, p.motion.highest, width)
         threshold = 10.0 if name == "mid-rise" else 5.0
         runs = [("estimate", analysis.analyse_trip(log, {"preset": name, "bin_edges": edges.tolist(),
                                                          "alarms": {"threshold_n": threshold}}))]

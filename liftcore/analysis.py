@@ -8,15 +8,15 @@
    the whole trip: the trip has ended, so the causal filter's lag need not be paid;
 3. bin the smoothed friction against the smoothed cabin height per direction: estimated, twin-predicted and,
    on commissioning trips, measured (rope tension minus inertia and weight); the deviation
-   estimated - twin is the KPI (:mod:`liftcore.kpi`); the twin's counterweight friction on the same bins;
+   estimated - twin is the KPI (:mod:`liftcore.monitoring`); the twin's counterweight friction on the same bins;
    on commissioning trips also the estimator's prediction of the rope tension and cabin acceleration
    (the model's output equations on the smoothed states) against their measurement (the paper's
    Figure 8, :func:`predicted_signals`);
 4. when the trip's load is not known exactly (a load-weighing device's reading, an estimate, or
    none), take the trip's *load level* out of each direction's deviation (:func:`load_level`);
-5. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.kpi.map_to_rail`),
+5. map the deviation onto rail height through the cabin's shoe levels (:func:`liftcore.monitoring.rail_mapping.map_to_rail`),
    group the bins over the alarm threshold into defects and size each by fitting the twin's own
-   response to a joint misalignment there (:mod:`liftcore.defects`).
+   response to a joint misalignment there (:mod:`liftcore.monitoring.defect_size`).
 
 Why step 4. The cabin's balance ``F_fric = (m_c + L)(g + a) - T_rope`` makes the estimated friction
 follow any error dL of the load the estimator is given as ``dL (g + a(t))``: a known function of the
@@ -45,8 +45,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from liftcore import defects as _defects
-from liftcore import kpi
+from liftcore.monitoring import defect_size as _defects
+from liftcore.monitoring import binning, rail_defects, trip_result
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
@@ -97,7 +97,7 @@ def _twin_label(fmu_cfg: Mapping[str, Any] | None) -> str:
     return f"fmu{version} {fmu_cfg.get('sha256', '')[:12] or fmu_cfg['path']}".strip()
 
 
-def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.TripAnalysis:
+def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> trip_result.TripAnalysis:
     """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
 
     Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
@@ -128,7 +128,7 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     measured = None
     if log.has("f_rope_cabin") and log.has("a_cabin"):
         mass = params.cabin.mass + (log.meta.load_kg or 0.0)
-        measured = kpi.measured_friction(np.asarray(log["f_rope_cabin"]), np.asarray(log["a_cabin"]), mass)
+        measured = binning.measured_friction(np.asarray(log["f_rope_cabin"]), np.asarray(log["a_cabin"]), mass)
     meta = {"analysis": "liftcore.analysis:analyse_trip", "model": res.model.name,
             "groups": "".join(sorted(res.model.groups)), "sensors": sensors, "cw_friction": cw,
             "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
@@ -147,14 +147,14 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> kpi.Tr
     return dataclasses.replace(out, signals=predicted_signals(log, res, params))
 
 
-def predicted_signals(log: TripLog, res, params) -> dict[str, kpi.SignalComparison]:
+def predicted_signals(log: TripLog, res, params) -> dict[str, trip_result.SignalComparison]:
     """The commissioning channels the trip carries (rope tension at the cabin, cabin acceleration)
     against the estimator's prediction of them: the model's output function h(x, u, p) on the
     smoothed state at each sample. The sensor set need not read these channels (y6 does not): the
     prediction is the model's, so it checks the estimated state, friction included, against
     independent sensors."""
     model = res.model
-    wanted = [c for c in kpi.SIGNAL_UNITS if log.has(c) and c in model.output_names]
+    wanted = [c for c in trip_result.SIGNAL_UNITS if log.has(c) and c in model.output_names]
     if not wanted or res.smoothed_states is None:
         return {}
     p = model.parameters(parameter_values(params, log.meta.load_kg or 0.0))
@@ -165,7 +165,7 @@ def predicted_signals(log: TripLog, res, params) -> dict[str, kpi.SignalComparis
     for k, x in enumerate(res.smoothed_states):
         Y[k] = model.h(x, U[k], p)[rows]
     t = np.asarray(log["t"], float)
-    return {c: kpi.compare_signal(c, t - t[0], np.asarray(log[c], float), Y[:, j]) for j, c in enumerate(wanted)}
+    return {c: trip_result.compare_signal(c, t - t[0], np.asarray(log[c], float), Y[:, j]) for j, c in enumerate(wanted)}
 
 
 LOAD_LEVEL_MODES = ("auto", "project", "keep")
@@ -262,13 +262,13 @@ def defect_threshold(installation_config: Mapping[str, Any]) -> float:
 
 def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=None,
                      threshold_n: float = DEFAULT_DEFECT_THRESHOLD_N, fit: bool = True,
-                     meta: Mapping[str, Any] | None = None, load_sensitivity=None) -> kpi.TripAnalysis:
+                     meta: Mapping[str, Any] | None = None, load_sensitivity=None) -> trip_result.TripAnalysis:
     """Car-height profiles, the rail-height deviation and the trip's defects from a cabin-friction
     series ``f_cabin`` (per sample, the twin's sign convention) and the healthy twin's run.
 
     ``z``/``v`` are the per-sample cabin height and velocity the friction is binned with. A rail bin
     whose |deviation| exceeds ``threshold_n`` is part of a defect; with ``fit`` each defect is sized
-    by the twin's response (:func:`liftcore.defects.fit_defects`). With ``load_sensitivity`` (per
+    by the twin's response (:func:`liftcore.monitoring.defect_size.fit_defects`). With ``load_sensitivity`` (per
     sample, :func:`load_sensitivity`) each direction's load level is taken out first (module
     docstring, step 4): its estimated profile becomes ``estimated - dL x binned sensitivity``.
     """
@@ -277,27 +277,27 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     layout = _defects.rail_layout(params)
     edges = np.asarray(edges, float)
     meta = {**(meta or {}), "shoe_offsets": list(offsets), "defect_threshold_n": float(threshold_n)}
-    a = kpi.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta,
+    a = trip_result.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta,
                              f_cw_twin=twin_result.outputs.get("f_fric_cw"))
-    masks = kpi.direction_masks(np.asarray(v, float))
+    masks = binning.direction_masks(np.asarray(v, float))
     out = {}
     levels = {}
     for name, p in a.directions.items():
         if load_sensitivity is not None:
-            s_bins, _ = kpi.binned_mean(z, load_sensitivity, edges, masks[name])
+            s_bins, _ = binning.binned_mean(z, load_sensitivity, edges, masks[name])
             dl = load_level(p.deviation, s_bins)
             est = p.estimated - dl * s_bins
-            p = dataclasses.replace(p, estimated=est, kpis=kpi.scalar_kpis(edges, p.count, est, p.twin, p.measured))
+            p = dataclasses.replace(p, estimated=est, kpis=binning.scalar_kpis(edges, p.count, est, p.twin, p.measured))
             levels[name] = {"kg": dl, "N": dl * float(np.nanmean(s_bins))}
-        rail, found = kpi.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
-        found = kpi.merge_nearby(found, kpi.mapping_resolution(offsets, edges), layout)  # a joint's lobes: one
+        rail, found = rail_defects.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
+        found = rail_defects.merge_nearby(found, rail_defects.mapping_resolution(offsets, edges), layout)  # a joint's lobes: one
         if fit and found:
             found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
                                          car_edges=edges, car_deviation=p.deviation, layout=layout)
         out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
     if load_sensitivity is not None:
         a.meta["load_level"] = levels
-    return kpi.TripAnalysis(a.bin_edges, out, a.meta)
+    return trip_result.TripAnalysis(a.bin_edges, out, a.meta)
 
 
 def run_estimator(log: TripLog, params, model: str, sensors: str, cw_friction: str, twin_result):

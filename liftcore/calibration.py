@@ -1137,13 +1137,13 @@ def whatif(twin: Twin, actions: Sequence[Realign | SetMu], *, extra_faults: Sequ
     faults and ``extra_faults``: what the KPI shows now) and with the actions applied; the result
     has per-bin means of both and their difference, and the largest change with its height.
     """
-    from liftcore import kpi
+    from liftcore.monitoring import binning
     params = twin.params()
     before, after, mu_after = apply_actions(twin, actions, extra_faults)
     lo, hi = params.motion.lowest, params.motion.highest
     width = bin_width or (0.1 if hi - lo < 5 else 0.5)
-    edges = kpi.height_bins(lo, hi, width)
-    centres = kpi.bin_centres(edges)
+    edges = binning.height_bins(lo, hi, width)
+    centres = binning.bin_centres(edges)
     out: dict[str, Any] = {"preset": twin.preset, "load_kg": load_kg, "bin_edges_m": edges.tolist(),
                            "actions": [dataclasses.asdict(a) | {"kind": type(a).__name__} for a in actions],
                            "directions": {}}
@@ -1156,7 +1156,7 @@ def whatif(twin: Twin, actions: Sequence[Realign | SetMu], *, extra_faults: Sequ
                             rails=RailSet.for_lift(params, faults, mu))
             z, v, f = res.outputs["z_cabin"], res.outputs["v_cabin"], res.outputs["f_fric_cabin"]
             mask = np.abs(v) > V_MIN_FRACTION * params.motion.rated_speed
-            idx = kpi.bin_index(z[mask], edges)
+            idx = binning.bin_index(z[mask], edges)
             ok = idx >= 0
             sums = np.bincount(idx[ok], f[mask][ok], minlength=centres.size)
             counts = np.bincount(idx[ok], minlength=centres.size)

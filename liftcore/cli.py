@@ -116,25 +116,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_twin_fmu(args, needed):
-    """``--twin-fmu FMU --mapping M`` opened, with the outputs ``needed`` mapped (else a usage error)."""
+def _check_twin_fmu_mapping(args, needed) -> None:
+    """``--twin-fmu FMU --mapping M``: the FMU opens and its mapping binds the outputs ``needed``
+    (else a usage error). Reads its archive and XML only; no code of the FMU runs here."""
     from liftcore.fmi.importer import FMUImportError, FMUTwin
 
     try:
         ft = FMUTwin(args.twin_fmu, args.mapping)
     except FMUImportError as exc:
         raise CommandError(f"--twin-fmu: {exc}") from None
-    missing = ft.missing_outputs(needed)
+    with ft:
+        missing = ft.missing_outputs(needed)
     if missing:
-        ft.close()
         raise CommandError(f"--twin-fmu: the FMU (with mapping {ft.mapping.source}) gives no {', '.join(missing)}; "
                            f"map them in --mapping")
-    return ft
 
 
 def _fmu_trip(args, params):
     """One trip of ``liftmon simulate`` with the FMU as the twin."""
-    from liftcore.fmi.importer import FMUImportError
+    from liftcore.fmi import importer, sandbox
     from liftcore.physics import sensors
     from liftcore.physics import twin
 
@@ -144,14 +144,12 @@ def _fmu_trip(args, params):
         w_ref = twin.speed_reference(params, args.from_height, args.to_height, args.rate)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    from liftcore.fmi import importer, sandbox
-
-    _open_twin_fmu(args, needed).close()  # its mapping, read (no FMU code runs)
+    _check_twin_fmu_mapping(args, needed)
     try:  # the FMU's code runs in the sandbox
         res = importer.run_isolated(args.twin_fmu, args.mapping, {"w_ref": w_ref}, args.rate, load_kg=args.load,
                                     start_height=args.from_height, params=params, load_offset=args.load_offset,
                                     unsandboxed=args.unsandboxed)
-    except (FMUImportError, ValueError, sandbox.SandboxUnavailable) as exc:
+    except (importer.FMUImportError, ValueError, sandbox.SandboxUnavailable) as exc:
         raise CommandError(f"--twin-fmu: {exc}") from None
     return res  # (run() refuses an FMU whose cabin starts elsewhere than --from-height)
 
@@ -181,7 +179,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         if args.twin_fmu:
             from liftcore.fmi import importer
             from liftcore.fmi import sandbox
-            _open_twin_fmu(args, importer.ANALYSIS_OUTPUTS).close()  # its mapping, read (no FMU code runs)
+            _check_twin_fmu_mapping(args, importer.ANALYSIS_OUTPUTS)
             try:  # the FMU's code runs in the sandbox
                 twin_result = importer.twin_for_log_isolated(log, params, args.twin_fmu, args.mapping,
                                                              unsandboxed=args.unsandboxed)
@@ -408,10 +406,10 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     from liftcore.progress import progress_bar
 
     models = [m.strip() for m in args.models.split(",") if m.strip()]
-    from liftcore import kpi_kernels
+    from liftcore.monitoring import kernels
 
     steps = ([("twin", twin.warmup)] + [(m, lambda m=m: build_model(m)) for m in models]
-             + [("KPI kernels", kpi_kernels.warmup)])
+             + [("KPI kernels", kernels.warmup)])
     t0 = time.perf_counter()
     seconds = {}
     with progress_bar(len(steps), "warmup", unit="model") as bar:

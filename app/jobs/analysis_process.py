@@ -3,7 +3,7 @@
 
 Each worker thread borrows one long-lived child from an :class:`AnalysisPool` per job and gives it back
 afterwards, so a job costs a round trip over a pipe (the request: a path and the configuration; the
-reply: the pickled :class:`liftcore.kpi.TripAnalysis`), not a process start: the child imports the
+reply: the pickled :class:`liftcore.monitoring.trip_result.TripAnalysis`), not a process start: the child imports the
 analysis and loads the numba code once (``warmup``), when it starts. A child that was killed (time
 limit), ran out of memory, or died is not given back; the next job starts a fresh one.
 

@@ -271,8 +271,8 @@ def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: Twin
 def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
     """Read the stored raw file and run the analysis against the twin version ``twin`` (in a child
     process held to the job's limits when ``ctx.pool`` is set); returns a
-    :class:`liftcore.kpi.TripAnalysis`."""
-    from liftcore import kpi
+    :class:`liftcore.monitoring.trip_result.TripAnalysis`."""
+    from liftcore.monitoring import trip_result
 
     request = analysis_request(ctx, trip, inst, twin)
     config = request["config"]
@@ -281,10 +281,10 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
     else:
         result, twin_info = analyse_request(ctx.analysis, request)
     if isinstance(result, dict):
-        result = kpi.TripAnalysis.from_dict(result)
-    if isinstance(result, kpi.TripAnalysis):
+        result = trip_result.TripAnalysis.from_dict(result)
+    if isinstance(result, trip_result.TripAnalysis):
         result.meta.update(twin_info)  # stored with the trip's profiles
-    if not isinstance(result, kpi.TripAnalysis):
+    if not isinstance(result, trip_result.TripAnalysis):
         raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
     if len(result.bin_edges) != len(config["bin_edges"]):
         raise ValueError(f"{ctx.analysis_name} used {len(result.bin_edges)} bin edges, "
@@ -300,7 +300,7 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
     and the baseline has learnt from these trips already)."""
     from app.services import alarms, baselines
 
-    from liftcore import kpi
+    from liftcore.monitoring import rail_defects
 
     s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))
     s.execute(delete(TripProfile).where(TripProfile.trip_id == trip.id))
@@ -327,7 +327,7 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
         if p.rail is not None:
             rail, defects = p.rail, list(p.defects)
         else:
-            rail, defects = kpi.locate_on_rail(analysis.bin_edges, p.deviation, offsets, layout, name, threshold)
+            rail, defects = rail_defects.locate_on_rail(analysis.bin_edges, p.deviation, offsets, layout, name, threshold)
         r = rail.to_dict()
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, height_basis="rail",

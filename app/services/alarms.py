@@ -3,8 +3,8 @@ contiguous rail-height bins' deviation persists over the recent trips; acknowled
 people.
 
 Per direction, the alarm rules (k of n, CUSUM) run per bin over the rail-height profiles of the
-recent trips (``liftcore.kpi.evaluate_alarms``); the bins where any rule fires are grouped into
-defects, one per peak of the recent trips' mean profile (``liftcore.kpi.find_defects``); an up and a
+recent trips (``liftcore.monitoring.alarm_rules.evaluate_alarms``); the bins where any rule fires are grouped into
+defects, one per peak of the recent trips' mean profile (``liftcore.monitoring.rail_defects.find_defects``); an up and a
 down defect at the same place with the same sign are one defect, and so is what lies within the rail
 mapping's resolution of a larger one (``merge_directions``, ``merge_nearby``: a joint's lobes and
 ghosts). Each defect is one alarm: raised once, then updated by later trips (height, size,
@@ -33,14 +33,14 @@ from app.models import Alarm, Installation, Trip, TripProfile, utcnow
 from app import schemas
 from app.services import audit, baselines, installations, notifications
 from app.services.tenants import Principal
-from liftcore import baseline as lb
-from liftcore import kpi
+from liftcore.monitoring import baseline as lb
+from liftcore.monitoring import binning, alarm_rules, rail_defects
 
 CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only n)
 ACTIVE = ("open", "acknowledged")
 
 
-def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[tuple[float, float], kpi.RailLayout]:
+def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[tuple[float, float], rail_defects.RailLayout]:
     """The cabin's shoe-level offsets and rail joints of an installation's parameters (kept for the
     trip job in ``session``'s trip cache when given)."""
     cache = baselines.trip_cache(session) if session is not None else {}
@@ -49,7 +49,7 @@ def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[
         params = baselines.lift_params(inst, session)
         s = params.cabin.shoe_half_spacing
         g = params.cabin_rails
-        cache[key] = ((-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))
+        cache[key] = ((-s, s), rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))
     return cache[key]
 
 
@@ -98,8 +98,8 @@ def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit:
     return rows, edges, d
 
 
-def _direction_defects(s: Session, inst: Installation, direction: str, layout: kpi.RailLayout,
-                       cfg: dict, trip_id: int | None = None) -> list[tuple[kpi.Defect, Firing]]:
+def _direction_defects(s: Session, inst: Installation, direction: str, layout: rail_defects.RailLayout,
+                       cfg: dict, trip_id: int | None = None) -> list[tuple[rail_defects.Defect, Firing]]:
     """The defects of one direction whose bins fire an alarm rule.
 
     Absolute mode runs the rules on the rail-height profiles in N. Baseline mode runs them on the
@@ -131,7 +131,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
         if not findings:
             return []
-        recent_fits = [(trip_id, kpi.Defect.from_dict(f)) for trip_id, fits in s.execute(
+        recent_fits = [(trip_id, rail_defects.Defect.from_dict(f)) for trip_id, fits in s.execute(
             _recent_fits_statement(), {"installation_id": inst.id, "direction": direction, "limit": config.n})
             for f in (fits or ())]
         trip_ids = [r.trip_id for r in rows][recent_rows]
@@ -146,7 +146,7 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     rows, edges, d = _profiles(s, inst, direction, "rail", window)
     if not rows:
         return []
-    active = kpi.evaluate_alarms(d, edges, threshold=config.threshold_n, k=config.k, n=config.n,
+    active = alarm_rules.evaluate_alarms(d, edges, threshold=config.threshold_n, k=config.k, n=config.n,
                                  cusum_slack=config.cusum_slack_n, cusum_limit=config.cusum_limit_n)
     if not active:
         return []
@@ -160,9 +160,9 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
         recent = np.nanmean(d[recent_rows], axis=0)  # the profile the defects' peaks are read on
     recent = np.where(np.isfinite(recent), recent, np.nan_to_num(d[-1]))
     out = []
-    recent_fits = [(r.trip_id, kpi.Defect.from_dict(x)) for r in rows[recent_rows] for x in (r.defects or ())]
+    recent_fits = [(r.trip_id, rail_defects.Defect.from_dict(x)) for r in rows[recent_rows] for x in (r.defects or ())]
     trip_ids = [r.trip_id for r in rows]
-    for defect in kpi.find_defects(edges, recent, firing, layout, direction):
+    for defect in rail_defects.find_defects(edges, recent, firing, layout, direction):
         lo = int(np.searchsorted(edges, defect.height_lo + 1e-9)) - 1
         hi = int(np.searchsorted(edges, defect.height_hi - 1e-9))
         fired = set().union(*(rules.get(i, set()) for i in range(lo, hi)))
@@ -175,8 +175,8 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: k
     return out
 
 
-def _with_trip_fits(defect: kpi.Defect, fits: list[tuple[int, kpi.Defect]], shown_ids: list[int],
-                    layout: kpi.RailLayout) -> kpi.Defect:
+def _with_trip_fits(defect: rail_defects.Defect, fits: list[tuple[int, rail_defects.Defect]], shown_ids: list[int],
+                    layout: rail_defects.RailLayout) -> rail_defects.Defect:
     """The defect with the own fits of it of the recent trips that showed it: median height and
     misalignment (the sd combines the fits' median uncertainty with their spread), the rail side if
     they agree. Only those trips: the trips before a joint moved fit what the joint was (a lift's
@@ -226,10 +226,10 @@ def _seen_range(a: Alarm, offsets: tuple[float, float]) -> tuple[float, float]:
     return a.height_lo_m + min(offsets), a.height_hi_m + max(offsets)
 
 
-def _covers(a: Alarm, defect: kpi.Defect, offsets: tuple[float, float], spacing: float) -> bool:
+def _covers(a: Alarm, defect: rail_defects.Defect, offsets: tuple[float, float], spacing: float) -> bool:
     """Whether the defect is the one an alarm is about: their rail heights overlap, or (an alarm on
     rail height) the defect's peak is within the rail mapping's resolution of the alarm's
-    (``kpi.mapping_resolution``, ``kpi.merge_nearby``)."""
+    (``rail_defects.mapping_resolution``, ``rail_defects.merge_nearby``)."""
     lo, hi = _seen_range(a, offsets)
     if lo < defect.height_hi and defect.height_lo < hi:
         return True
@@ -241,22 +241,22 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     baseline mode, resolve the alarms whose change is gone from the last ``n`` trips (a repair)."""
     cfg = inst.alarm_config
     offsets, layout = cabin_geometry(inst, s)
-    per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in kpi.DIRECTIONS}
-    spacing = kpi.mapping_resolution(offsets, float(inst.bins["width_m"]))
-    merged = kpi.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout, spacing)
+    per_dir = {d: _direction_defects(s, inst, d, layout, cfg, trip_id) for d in binning.DIRECTIONS}
+    spacing = rail_defects.mapping_resolution(offsets, float(inst.bins["width_m"]))
+    merged = rail_defects.merge_directions([d for d, _ in per_dir["up"]], [d for d, _ in per_dir["down"]], layout, spacing)
     existing = list(s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE))
                               .order_by(Alarm.raised_at, Alarm.id)))
     taken: set[int] = set()
     out = []
     for defect in merged:
-        parts = [f for d in defect.directions for part, f in per_dir[d] if kpi.near(part, defect, spacing)]
+        parts = [f for d in defect.directions for part, f in per_dir[d] if rail_defects.near(part, defect, spacing)]
         rule = "+".join(sorted({r for f in parts for r in f.rule.split("+")}))
         spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
         shown = sorted({t for f in parts for t in f.trip_ids})
         direction = "both" if len(defect.directions) > 1 else defect.directions[0]
         overlapping = [a for a in existing if a.id not in taken and _covers(a, defect, offsets, spacing)]
         rail_first = sorted(overlapping, key=lambda a: (a.height_basis != "rail", a.raised_at, a.id))
-        message = f"{kpi.describe_defect(defect)}"
+        message = f"{rail_defects.describe_defect(defect)}"
         if spreads is not None:
             message += f", {spreads:.1f} baseline spreads"
         message += f": {_rule_text(rule, cfg)}"
@@ -308,7 +308,7 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
     the car heights whose shoe levels see the alarm's rail heights (a repaired joint): the change is gone."""
     config = schemas.AlarmConfig(**cfg)
     offsets, _ = cabin_geometry(inst, s)
-    directions = kpi.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
+    directions = binning.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
         rows, edges, d = _profiles(s, inst, direction, "car", config.n)
         if len(rows) < config.n:
@@ -316,7 +316,7 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
         base = baselines.load(s, inst, direction, edges)
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, baselines.rated_load(inst, s))
                       for r in rows])
-        centres = kpi.bin_centres(edges)
+        centres = binning.bin_centres(edges)
         seen = np.zeros(edges.size - 1, dtype=bool)
         for off in offsets:
             seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)

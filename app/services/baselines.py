@@ -1,4 +1,4 @@
-"""Each installation's learned deviation baseline per direction (``liftcore.baseline``), on the
+"""Each installation's learned deviation baseline per direction (``liftcore.monitoring.baseline``), on the
 car-height bins of its profiles (see ``app.services.alarms`` for why): read by the alarm rules, updated by every trip job after the alarms
 were evaluated (so a trip is judged against the baseline *before* it), reset or relearned by an admin.
 """
@@ -15,8 +15,8 @@ from app import schemas
 from app.models import DeviationBaseline, Installation, Trip, TripProfile, utcnow
 from app.services import installations
 from app.services.tenants import Principal
-from liftcore import baseline as lb
-from liftcore import kpi
+from liftcore.monitoring import baseline as lb
+from liftcore.monitoring import binning
 
 
 #: ``Session.info`` key of what one trip's alarm evaluation and baseline update share (see
@@ -63,7 +63,7 @@ def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[De
     if key not in cache:
         found = {row.direction: row for row in
                  s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))}
-        for d in kpi.DIRECTIONS:
+        for d in binning.DIRECTIONS:
             row = found.get(d)
             cache[("baseline", inst.id, d)] = (row, lb.Baseline.from_dict(row.state) if row is not None else None)
     row, b = cache[key]
@@ -91,7 +91,7 @@ def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: i
     key = ("recent", inst.id, direction, limit)
     if key not in cache:
         rows = list(s.execute(_recent_car_profiles_statement(), {"installation_id": inst.id, "limit": limit}))
-        for d in kpi.DIRECTIONS:
+        for d in binning.DIRECTIONS:
             mine = [r for r in rows if r.direction == d]
             mine.sort(key=lambda r: (r.started_at, r.id), reverse=True)
             cache[("recent", inst.id, d, limit)] = mine
@@ -108,7 +108,7 @@ def _recent_car_profiles_statement():
              .where(TripProfile.installation_id == bindparam("installation_id"), TripProfile.direction == d,
                     TripProfile.height_basis == "car")
              .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")).subquery()
-             for d in kpi.DIRECTIONS]
+             for d in binning.DIRECTIONS]
     return union_all(*(select(p) for p in parts))
 
 
@@ -135,7 +135,7 @@ def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tup
     oldest of them and so would be), else from the database."""
     cache = trip_cache(s)
     out = []
-    for direction in kpi.DIRECTIONS:
+    for direction in binning.DIRECTIONS:
         read = [(key[3], rows) for key, rows in cache.items()
                 if key[:3] == ("recent", inst.id, direction)]
         if not read:
@@ -222,7 +222,7 @@ def without_trips(s: Session, inst: Installation, trip_ids) -> None:
 
 def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: set[int] = frozenset()) -> None:
     rule = rule_of(inst)
-    for direction in kpi.DIRECTIONS:
+    for direction in binning.DIRECTIONS:
         q = (select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
              .join(Trip, Trip.id == TripProfile.trip_id)
              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
@@ -263,7 +263,7 @@ def learning_status(s: Session, insts) -> dict[int, schemas.LearningStatus]:
     for inst in insts:
         rule = rule_of(inst)
         rows = per[inst.id]
-        learned = min((rows.get(d, (True, 0))[1] for d in kpi.DIRECTIONS), default=0)
+        learned = min((rows.get(d, (True, 0))[1] for d in binning.DIRECTIONS), default=0)
         still = inst.alarm_config.get("mode", "baseline") == "baseline" and (
             not rows or any(flag_ for flag_, _ in rows.values()))
         out[inst.id] = schemas.LearningStatus(learning=still, trips_learned=learned, trips_needed=rule.learn_trips)

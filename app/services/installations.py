@@ -57,7 +57,7 @@ def analysis_config(inst: Installation, twin) -> dict[str, Any]:
     """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.runner.compute): the
     installation's estimator, bins and alarm rule, and the twin version ``twin``'s
     ``Twin.installation_config`` (preset, overrides, mu_eq tables, channel gains)."""
-    from liftcore import kpi
+    from liftcore.monitoring import binning
 
     from app.services import twins
 
@@ -68,7 +68,7 @@ def analysis_config(inst: Installation, twin) -> dict[str, Any]:
         "twin_version_id": twin.id,
         "estimator": dict(inst.estimator),
         "load_level": (inst.estimator or {}).get("load_level", "auto"),
-        "bin_edges": kpi.height_bins(b["z_min"], b["z_max"], b["width_m"]).tolist(),
+        "bin_edges": binning.height_bins(b["z_min"], b["z_max"], b["width_m"]).tolist(),
         "alarms": dict(inst.alarm_config),
     }
 

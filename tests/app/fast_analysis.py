@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from liftcore import kpi
+from liftcore.monitoring import trip_result
 from tests.app.slow_analysis import _note
 
 
@@ -28,7 +28,7 @@ def analyse_trip(log, config):
         time.sleep(float(os.environ.get("LIFTMON_TEST_ANALYSIS_SLEEP_S", "0.02")))
     z, v = np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"])
     f = np.asarray(log["true_f_fric_cabin"])
-    result = kpi.analyse_profiles(z, v, f, np.zeros_like(f), np.asarray(config["bin_edges"], float),
+    result = trip_result.analyse_profiles(z, v, f, np.zeros_like(f), np.asarray(config["bin_edges"], float),
                                   meta={"analysis": "fast stand-in"})
     _note("end", log)
     return result

@@ -98,7 +98,7 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
 
     from app.models import Alarm, Installation
     from app.services import alarms as alarm_service
-    from liftcore import kpi
+    from liftcore.monitoring import binning
 
     cfg = alembic_config(db_url)
     command.downgrade(cfg, "0001")
@@ -107,8 +107,8 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
     md.reflect(engine)
     t = md.tables
     now = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
-    edges = kpi.height_bins(0.35, 2.15, 0.05)
-    zc = kpi.bin_centres(edges)
+    edges = binning.height_bins(0.35, 2.15, 0.05)
+    zc = binning.bin_centres(edges)
     # an up trip's deviation: a 1 mm joint at 1.25 m seen by both shoe levels (+-0.12 m), 20 N each
     dev = -20.0 * (_bell(zc + 0.12, 1.25, 0.3125) + _bell(zc - 0.12, 1.25, 0.3125))
     with engine.begin() as c:
@@ -208,12 +208,12 @@ def test_mid_rise_one_alarm_at_the_joint_not_two_at_the_shoes(client, keys, sett
 def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(sessions, keys, client):
     """The trip job's alarm rules and baseline update share what they read (app.services.baselines'
     trip cache): one direction per trip, a trip stored out of order, a retried trip; the stored
-    baselines are those of liftcore.baseline fed each trip once, in the order the jobs ran."""
+    baselines are those of liftcore.monitoring.baseline fed each trip once, in the order the jobs ran."""
     from app.db import session_scope
     from app.models import DeviationBaseline, Installation, Trip, TripProfile
     from app.services import alarms, baselines
-    from liftcore import baseline as lb
-    from liftcore import kpi
+    from liftcore.monitoring import baseline as lb
+    from liftcore.monitoring import binning
 
     iid = client.post("/api/v1/installations", json={"name": "cache", "preset": "test-bench"},
                       headers=keys["a_admin"]).json()["id"]
@@ -221,7 +221,7 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
     with session_scope(sessions) as s:
         inst = s.get(Installation, iid)
         b = inst.bins
-        edges = kpi.height_bins(b["z_min"], b["z_max"], b["width_m"])
+        edges = binning.height_bins(b["z_min"], b["z_max"], b["width_m"])
         rated = baselines.rated_load(inst)
         normal = rng.uniform(-5, 5, edges.size - 1)
     fed = {"up": [], "down": []}
@@ -270,15 +270,15 @@ def test_an_alarms_size_comes_from_the_trips_that_showed_it():
     mm) and, being the majority of the last n right after the change, pulled the median back to it
     (0.17 mm reported for a 1 mm joint on a drawn mid-rise lift)."""
     from app.services.alarms import _with_trip_fits
-    from liftcore import kpi
+    from liftcore.monitoring import rail_defects
 
-    layout = kpi.RailLayout(0.0, 5.0, 5)
+    layout = rail_defects.RailLayout(0.0, 5.0, 5)
 
     def fit(mm, size=70.0):
-        return kpi.Defect(height=10.0, height_lo=9.5, height_hi=10.5, peak_bin=40, size_n=size, joint=10.0,
+        return rail_defects.Defect(height=10.0, height_lo=9.5, height_hi=10.5, peak_bin=40, size_n=size, joint=10.0,
                           segment=3, directions=("up",), misalignment_mm=mm, misalignment_sd_mm=0.05)
 
-    change = kpi.Defect(height=10.1, height_lo=9.25, height_hi=10.75, peak_bin=40, size_n=60.0, joint=10.0,
+    change = rail_defects.Defect(height=10.1, height_lo=9.25, height_hi=10.75, peak_bin=40, size_n=60.0, joint=10.0,
                         segment=3, directions=("up",))
     fits = [(1, fit(0.17, 12.0)), (2, fit(0.16, 11.0)), (3, fit(0.18, 12.5)), (4, fit(0.17, 12.0)), (5, fit(1.02))]
     assert _with_trip_fits(change, fits, [5], layout).misalignment_mm == pytest.approx(1.02)

@@ -253,10 +253,10 @@ def test_commissioning_trip_stores_measured_profile(client, keys, installation, 
     assert prof["direction"] == "down"
     meas = np.array([np.nan if x is None else x for x in prof["measured"]])
     # against the ground truth binned the same way (independent of which analysis produced the estimate)
-    from liftcore import kpi
+    from liftcore.monitoring import binning
 
     z, v = np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"])
-    truth, _ = kpi.binned_mean(z, log["true_f_fric_cabin"], prof["bin_edges"], kpi.direction_masks(v)["down"])
+    truth, _ = binning.binned_mean(z, log["true_f_fric_cabin"], prof["bin_edges"], binning.direction_masks(v)["down"])
     ok = np.isfinite(meas) & np.isfinite(truth)
     assert ok.sum() > 20
     assert np.max(np.abs(meas[ok] - truth[ok])) < 2.0  # sensor noise only

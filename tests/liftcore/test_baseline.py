@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from liftcore import baseline, kpi
-from liftcore.baseline import BaselineRule
+from liftcore.monitoring import baseline, alarm_rules
+from liftcore.monitoring.baseline import BaselineRule
 
 EDGES = np.linspace(0.0, 2.0, 41)
 NB = EDGES.size - 1
@@ -77,7 +77,7 @@ def test_no_false_alarm_in_healthy_trips_and_a_step_found_within_five():
     for _ in range(50):
         d = centre + sigma * rng.standard_normal(NB)
         zs.append(b.standardize(d))
-        alarms = kpi.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
+        alarms = alarm_rules.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
                                      cusum_slack=rule.cusum_slack, cusum_limit=rule.cusum_limit)
         assert alarms == []
         b = baseline.update(b, d, rule)
@@ -85,7 +85,7 @@ def test_no_false_alarm_in_healthy_trips_and_a_step_found_within_five():
         d = centre + sigma * rng.standard_normal(NB)
         d[12] += 8 * sigma[12]
         zs.append(b.standardize(d))
-        alarms = kpi.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
+        alarms = alarm_rules.evaluate_alarms(np.array(zs[-50:]), EDGES, threshold=rule.z_threshold, k=rule.k, n=rule.n,
                                      cusum_slack=rule.cusum_slack, cusum_limit=rule.cusum_limit)
         if alarms:
             break

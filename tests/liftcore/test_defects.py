@@ -1,4 +1,4 @@
-"""Defects located on the rail and sized by the twin's own response (liftcore.defects, analysis).
+"""Defects located on the rail and sized by the twin's own response (liftcore.monitoring.defect_size, analysis).
 
 Known answers: the trips are the twin's with JointMisalignment faults of known height and size, so a
 defect's height, joint and misalignment are checked against what was put on the rail. On the
@@ -13,7 +13,8 @@ import functools
 import numpy as np
 import pytest
 
-from liftcore import analysis, kpi
+from liftcore import analysis
+from liftcore.monitoring import binning
 from liftcore.estimation import ekf
 from liftcore.physics import params, rails, sensors, twin
 
@@ -33,7 +34,7 @@ def _on_true_friction(preset, h0, h1, joints, load, threshold=10.0):
     log = _log(preset, h0, h1, joints, load)
     p = params.preset(preset)
     healthy = ekf.twin_for_log(log, p)
-    edges = kpi.height_bins(p.motion.lowest, p.motion.highest, 0.25 if preset == "mid-rise" else 0.05)
+    edges = binning.height_bins(p.motion.lowest, p.motion.highest, 0.25 if preset == "mid-rise" else 0.05)
     a = analysis.analyse_friction(np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"]),
                                   np.asarray(log["true_f_fric_cabin"]), healthy, edges, threshold_n=threshold)
     (direction, profiles), = a.directions.items()
@@ -52,7 +53,7 @@ def _matches(defects, joints, tol_m):
 
 
 def test_twin_response_is_linear_in_size_for_a_rail_standing_in_and_saturates_standing_away():
-    from liftcore.defects import misalignment_response
+    from liftcore.monitoring.defect_size import misalignment_response
 
     p = params.preset("mid-rise")
     healthy = twin.simulate_trip(p, 3.0, 19.0, load_kg=200.0, rate_hz=200.0)
@@ -81,7 +82,7 @@ def test_mid_rise_true_friction_one_defect_per_joint_at_its_height_and_size(h0, 
     direction, prof = _on_true_friction("mid-rise", h0, h1, joints, load)
     assert direction == ("up" if h1 > h0 else "down")
     # on car height a joint is two humps 2 x 1.4 m apart, nothing at the joint itself ...
-    centres = kpi.bin_centres(kpi.height_bins(1.5, 21.5, 0.25))
+    centres = binning.bin_centres(binning.height_bins(1.5, 21.5, 0.25))
     car_peak = centres[np.nanargmax(np.abs(prof.deviation))]
     assert min(abs(car_peak - h) for h, _, _ in joints) > 1.0
     # ... on rail height one defect per joint, within 0.3 m, its size within 30 %
@@ -113,7 +114,7 @@ def test_bench_estimate_one_defect_per_joint_at_its_height_and_size(h0, h1, join
     p = params.preset("test-bench")
     log = _log("test-bench", h0, h1, joints, load)
     cfg = {"preset": "test-bench", "alarms": {"threshold_n": 5.0},
-           "bin_edges": kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
+           "bin_edges": binning.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
     a = analysis.analyse_trip(log, cfg)
     (direction, prof), = a.directions.items()
     assert direction == ("up" if h1 > h0 else "down")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from liftcore import calibration as cal
-from liftcore import kpi
+from liftcore.monitoring import binning
 from liftcore.analysis import analyse_trip, load_level, load_uncertain
 from liftcore.physics import sensors, twin
 from liftcore.physics.params import G, preset
@@ -33,7 +33,7 @@ def _reported(log, load_kg, device=True):
 def config():
     p = preset("test-bench")
     return {"preset": "test-bench", "estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
-            "bin_edges": kpi.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
+            "bin_edges": binning.height_bins(p.motion.lowest, p.motion.highest, 0.05).tolist()}
 
 
 def test_load_level_is_a_robust_fit_of_the_sensitivity():

@@ -10,7 +10,6 @@ import random
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
-from sqlalchemy import insert
 
 from app.db import session_scope
 from app.models import Alarm, Installation, Trip, TripKpi, TripProfile
@@ -211,7 +210,7 @@ def test_pages_answer_errors_in_words(client, keys):
 
 def test_learning_is_said_by_the_api_and_the_pages(client, keys, sessions):
     from app.models import DeviationBaseline
-    from liftcore import baseline as lb
+    from liftcore.monitoring import baseline as lb
 
     learned = client.post("/api/v1/installations", json={"name": "learns", "preset": "test-bench"},
                           headers=keys["a_admin"]).json()

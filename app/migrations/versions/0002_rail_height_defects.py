@@ -11,7 +11,7 @@ Schema: ``trip_profiles.height_basis`` ('car' | 'rail', unique per trip, directi
 
 Data: every stored profile is on car height. For each, the rail-height row is computed from its
 stored deviation through the installation's shoe levels, exactly as the service does for a new trip
-(``liftcore.kpi.locate_on_rail``), with the trip's defects at the installation's threshold; their
+(``liftcore.monitoring.rail_defects.locate_on_rail``), with the trip's defects at the installation's threshold; their
 size in mm needs the twin and the raw trip, so it is left out (re-run a trip's job to get it).
 Existing alarms were one per car bin: the open or acknowledged ones of one installation, direction
 and rule on contiguous bins become one alarm (the bin with the largest |deviation| kept, its range the
@@ -72,13 +72,13 @@ def upgrade() -> None:
 
 
 def _geometry(preset_name: str, overrides: dict):
-    from liftcore import kpi
+    from liftcore.monitoring import rail_defects
     from liftcore.physics.params import preset
 
     params = preset(preset_name).with_overrides(overrides or {})
     g = params.cabin_rails
     s = params.cabin.shoe_half_spacing
-    return (-s, s), kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    return (-s, s), rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
 
 
 def _rail_profiles(bind) -> None:
@@ -86,7 +86,7 @@ def _rail_profiles(bind) -> None:
 
     import numpy as np
 
-    from liftcore import kpi
+    from liftcore.monitoring import binning, rail_defects
 
     insts = {r.id: r for r in bind.execute(sa.select(_installations))}
     geometry = {}
@@ -102,13 +102,13 @@ def _rail_profiles(bind) -> None:
                 log.warning("installation %s: no shoe geometry (%s); its profiles stay on car height only",
                             inst.id, exc)
                 geometry[inst.id] = None
-        if geometry[inst.id] is None or p.direction not in kpi.DIRECTIONS:
+        if geometry[inst.id] is None or p.direction not in binning.DIRECTIONS:
             continue
         offsets, layout = geometry[inst.id]
         try:
             dev = np.array([np.nan if x is None else x for x in p.deviation], dtype=float)
             threshold = float((inst.alarm_config or {}).get("threshold_n") or 10.0)
-            rail, defects = kpi.locate_on_rail(np.asarray(p.bin_edges, float), dev, offsets, layout,
+            rail, defects = rail_defects.locate_on_rail(np.asarray(p.bin_edges, float), dev, offsets, layout,
                                                p.direction, threshold)
         except ValueError as exc:  # bins of varying width, say: nothing to map onto
             log.warning("trip profile %s: not mapped onto rail height (%s)", p.id, exc)

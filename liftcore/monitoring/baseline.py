@@ -13,7 +13,7 @@ installation's first healthy trips, and alarms fire on the *standardized* deviat
 * After learning, the baseline follows slow changes (seasons, rope stretch) by an exponentially
   weighted update with a small weight, and only from bins that are within ``adapt_limit`` spreads:
   a developing defect is not learned away, since its bins stop adapting as soon as they stand out.
-* The alarm rules then run on z, with the thresholds in spreads (:func:`liftcore.kpi.evaluate_alarms`:
+* The alarm rules then run on z, with the thresholds in spreads (:func:`liftcore.monitoring.alarm_rules.evaluate_alarms`:
   k of the last n trips over ``z_threshold`` and a CUSUM for slow growth), after the trip's own
   uniform offset from the baseline is taken out (:meth:`Baseline.level`). The analysis already
   takes each trip's load level out of its profile (``liftcore.analysis.load_level``), but on its
@@ -138,7 +138,7 @@ class Baseline:
         ``deviation - expected`` over the learned bins it travelled, Tukey's biweight in units of
         each bin's spread (``LEVEL_BIWEIGHT``), from the median; 0 with fewer than
         ``LEVEL_MIN_BINS`` bins. A 1-D deviation gives a 0-d array."""
-        from liftcore.kpi_kernels import biweight_levels
+        from liftcore.monitoring.kernels import biweight_levels
 
         d = np.asarray(deviation, dtype=float)
         r = np.ascontiguousarray(np.atleast_2d(d - self.expected(load_fraction)))
@@ -281,7 +281,7 @@ MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from
 @dataclass(frozen=True)
 class Finding:
     """One defect the baseline rule finds in one direction: where on the rail (a
-    :class:`liftcore.kpi.Defect` without a mm fit), the rules that fired there, the change in
+    :class:`liftcore.monitoring.rail_defects.Defect` without a mm fit), the rules that fired there, the change in
     baseline spreads, and which of the recent trips (rows) showed it over the rule's level."""
 
     defect: Any
@@ -303,7 +303,7 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
     a rail bin counts where it reaches half the smallest change that fired a car bin (one joint's
     change splits over the two shoe levels' car heights and comes back whole). This is the service's
     rule (``app.services.alarms``) without its database."""
-    from liftcore import kpi
+    from liftcore.monitoring import binning, alarm_rules, rail_defects
 
     edges = base.edges
     d = np.atleast_2d(np.asarray(deviations, dtype=float))
@@ -311,12 +311,12 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
         return []
     x = np.asarray(load_fractions, dtype=float)
     stat = base.z(d, x)
-    active = kpi.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
+    active = alarm_rules.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
     if rule.cusum_limit is not None:
         pos, neg = cusum if cusum is not None else (base.cusum_pos, base.cusum_neg)
-        centres = kpi.bin_centres(edges)
+        centres = binning.bin_centres(edges)
         for i in np.flatnonzero(np.maximum(pos, neg) > rule.cusum_limit):
-            active.append(kpi.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
+            active.append(alarm_rules.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
                                        float(d[-1, i]), float(max(pos[i], neg[i]))))
     if not active:
         return []
@@ -329,11 +329,11 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
     fired_change = np.abs(change[firing])
     threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else rule.spread_floor_n,
                     rule.spread_floor_n)
-    _, found = kpi.locate_on_rail(edges, np.where(base.learned, change, 0.0), shoe_offsets, layout, direction,
+    _, found = rail_defects.locate_on_rail(edges, np.where(base.learned, change, 0.0), shoe_offsets, layout, direction,
                                   threshold)
     # one joint's lobes are one defect
-    found = kpi.merge_nearby(found, kpi.mapping_resolution(shoe_offsets, edges), layout)
-    centres = kpi.bin_centres(edges)
+    found = rail_defects.merge_nearby(found, rail_defects.mapping_resolution(shoe_offsets, edges), layout)
+    centres = binning.bin_centres(edges)
     half = 0.5 * np.diff(edges)
     out = []
     for defect in found:

@@ -1,11 +1,11 @@
 """The KPI and alarm code's iterative loops, compiled: the rail mapping's solver
-(:func:`liftcore.kpi.map_to_rail`, FISTA on a dense A^T A of at most a few hundred rail bins) and
-a trip's level against its baseline (:meth:`liftcore.baseline.Baseline.level`, Tukey's biweight).
+(:func:`liftcore.monitoring.rail_mapping.map_to_rail`, FISTA on a dense A^T A of at most a few hundred rail bins) and
+a trip's level against its baseline (:meth:`liftcore.monitoring.baseline.Baseline.level`, Tukey's biweight).
 
 In numpy each iteration is a dozen array calls of a microsecond or two each on ~40-100 numbers, and
 these loops take 10-300 iterations, several times per trip job (issue 12's cost budget for the
 baseline and the alarms is 5 ms per trip job in all): milliseconds. Compiled, microseconds. Kept
-out of :mod:`liftcore.kpi` and :mod:`liftcore.baseline` (imported lazily) so that importing the
+out of :mod:`liftcore.monitoring` and :mod:`liftcore.monitoring.baseline` (imported lazily) so that importing the
 KPI definitions and the rule (the API does) does not import numba.
 """
 

@@ -1,6 +1,6 @@
 """How big a rail defect is: the twin's own response to a joint misalignment, fitted to the deviation.
 
-For each defect that :func:`liftcore.kpi.find_defects` found on a trip, the twin is run again with
+For each defect that :func:`liftcore.monitoring.rail_defects.find_defects` found on a trip, the twin is run again with
 the trip's inputs (speed reference, load, start height) and a :class:`JointMisalignment` of
 ``TEMPLATE_MM`` at the defect's height; its friction minus the healthy twin's is the *template*:
 what 1 mm there does to this trip's friction, shoe levels, car dynamics and speed profile included.
@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from liftcore import kpi
+from liftcore.monitoring import binning, rail_defects
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
 from liftcore.physics.rails import JointMisalignment, RailSet
@@ -50,9 +50,9 @@ def cabin_shoe_offsets(params: LiftParams) -> tuple[float, float]:
     return (-s, s)
 
 
-def rail_layout(params: LiftParams) -> kpi.RailLayout:
+def rail_layout(params: LiftParams) -> rail_defects.RailLayout:
     g = params.cabin_rails
-    return kpi.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    return rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
 
 
 def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) -> np.ndarray:
@@ -78,7 +78,7 @@ def _on_rail(params: LiftParams, h: float) -> float:
 
 
 def _binned(z, series, edges, mask) -> np.ndarray:
-    return np.nan_to_num(kpi.binned_mean(z, series, edges, mask)[0])
+    return np.nan_to_num(binning.binned_mean(z, series, edges, mask)[0])
 
 
 def _lstsq(T: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -99,9 +99,9 @@ def _lstsq(T: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]
     return a, cov, rss
 
 
-def fit_defects(defects: list[kpi.Defect], *, healthy: TwinResult, z: np.ndarray, mask: np.ndarray,
-                car_edges: np.ndarray, car_deviation: np.ndarray, layout: kpi.RailLayout,
-                rails: tuple[str, ...] = CABIN_RAILS) -> list[kpi.Defect]:
+def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: np.ndarray, mask: np.ndarray,
+                car_edges: np.ndarray, car_deviation: np.ndarray, layout: rail_defects.RailLayout,
+                rails: tuple[str, ...] = CABIN_RAILS) -> list[rail_defects.Defect]:
     """The defects of one direction with their misalignment (mm ± sd), refined height and rail side.
 
     ``z``/``mask`` are the per-sample heights and the direction's samples the deviation was binned
@@ -110,7 +110,7 @@ def fit_defects(defects: list[kpi.Defect], *, healthy: TwinResult, z: np.ndarray
     if not defects:
         return []
     params = healthy.params
-    centres = kpi.bin_centres(car_edges)
+    centres = binning.bin_centres(car_edges)
     w = float(car_edges[1] - car_edges[0])
     dev = np.asarray(car_deviation, dtype=float)
     visited = np.isfinite(dev)

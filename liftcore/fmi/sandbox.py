@@ -170,14 +170,20 @@ def require(unsandboxed: bool = False) -> None:
 
 # --- the run -------------------------------------------------------------------------------------------
 
+#: the sandboxed interpreter's first code: liftcore's folder on the path, then :func:`_main`
+_BOOT = "import sys; sys.path.insert(0, sys.argv[1]); from liftcore.fmi.sandbox import _main; _main(sys.argv[2:])"
+
+
+def _liftcore_dir() -> str:
+    import liftcore
+
+    return os.path.realpath(Path(liftcore.__file__).parent)
+
+
 def _python_paths() -> list[str]:
     """What the child interpreter needs to import liftcore, numpy and fmpy, and nothing else
     (not the working directory, not the repository: only the liftcore package of a source install)."""
-    import liftcore
-
-    paths = [os.path.realpath(sys.base_prefix), os.path.realpath(sys.prefix)]
-    pkg = os.path.realpath(Path(liftcore.__file__).parent)
-    paths.append(pkg)
+    paths = [os.path.realpath(sys.base_prefix), os.path.realpath(sys.prefix), _liftcore_dir()]
     out: list[str] = []
     for p in paths:
         if not any(p == q or p.startswith(q.rstrip("/") + "/") for q in out):
@@ -434,7 +440,10 @@ def run_python(module: str, args: list[str], *, files: dict[str, str | os.PathLi
     if unsandboxed:  # no mount namespace: the child reads the host paths themselves
         argv_files = {f"{INPUTS}/{n}": h for n, h in binds.items()}
         args = [argv_files.get(a, a) for a in args]
-    argv = [sys.executable, "-I", "-m", "liftcore.fmi.sandbox", str(int(limits.processes)), module, *args]
+    # the child imports the very liftcore its caller runs (a source tree on sys.path, not only an
+    # installed one): its folder goes first on the child's path (isolated mode ignores PYTHONPATH)
+    root = os.path.dirname(_liftcore_dir())
+    argv = [sys.executable, "-I", "-c", _BOOT, root, str(int(limits.processes)), module, *args]
     return _run(argv, binds=binds, stdin=stdin, limits=limits, unsandboxed=unsandboxed)
 
 
@@ -455,5 +464,3 @@ def _main(argv: list[str]) -> None:
     runpy.run_module(module, run_name="__main__", alter_sys=True)
 
 
-if __name__ == "__main__":
-    _main(sys.argv[1:])

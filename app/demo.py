@@ -58,7 +58,7 @@ def seed_demo(url: str, key: str, *, installations: int = len(DEMO_FLEET), trips
     """Create the first ``installations`` of :data:`DEMO_FLEET` (admin ``key``) and upload ``trips``
     simulated trips to each, up and down in turn, one hour apart ending now. ``threshold`` overrides
     every installation's alarm threshold. ``on_trip(installation name, k, outcome)`` sees each upload."""
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip
     from liftcore.physics import params, rails, sensors, twin
 
     start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(hours=trips)
@@ -78,7 +78,7 @@ def seed_demo(url: str, key: str, *, installations: int = len(DEMO_FLEET), trips
                 tl = sensors.trip_log(res, trip_id=f"demo-{inst.name}-{k:04d}", mode="service", faults=faults,
                                       seed=k, start_time=start + dt.timedelta(hours=k), installation=row["name"])
                 path = Path(tmp) / f"{inst.name}-{k}.parquet"
-                io.write_trip(tl, path)
+                write_trip(tl, path)
                 outcome = UploadOutcome(f"{row['name']} trip {k}", *upload_file(client, base, row["id"], path))
                 outcomes.append(outcome)
                 if on_trip:

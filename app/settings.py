@@ -142,8 +142,8 @@ class Settings(BaseSettings):
         return self.data_dir / "quarantine"
 
     def trip_limits(self):
-        """The liftcore.io reader limits of an upload."""
-        from liftcore.io import Limits
+        """The liftcore.trip reader limits of an upload."""
+        from liftcore.trip.validation import Limits
 
         return Limits(max_rows=self.max_trip_rows, max_columns=self.max_trip_columns,
                       max_cells=self.max_trip_values, max_duration_s=self.max_trip_duration_s)

@@ -60,7 +60,7 @@ def report(ctx, harness: ModuleType):
     from app.settings import Settings
     from bench_calibration import problem
     from liftcore import calibration as cal
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
 
     Report, Row, Target = harness.Report, harness.Row, harness.Target
     model, logs, _ = problem()
@@ -78,7 +78,7 @@ def report(ctx, harness: ModuleType):
             iid = client.post("/api/v1/installations", json={"name": "mid", "preset": "mid-rise"}, headers=h).json()["id"]
             trip_ids, size = [], 0
             for log in logs:
-                body = io.write_trip_bytes(log, "parquet")
+                body = write_trip_bytes(log, "parquet")
                 size += len(body)
                 r = client.post(f"/api/v1/installations/{iid}/trips", content=body,
                                 headers={**h, "Content-Type": "application/vnd.apache.parquet"})

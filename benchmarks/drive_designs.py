@@ -49,10 +49,9 @@ def cases(model):
 
 def main(argv=None) -> int:
     from liftcore import calibration as cal
-    from liftcore.io import TripLog
+    from liftcore.trip.triplog import TripLog
     from liftcore.physics import twin as _twin
-    from liftcore.physics.mismatch import Mismatch
-    from liftcore.physics.params import G, preset
+    from liftcore.physics.params import preset
     from liftcore.physics.rails import RailSet
     from liftcore.physics.sensors import trip_log
 

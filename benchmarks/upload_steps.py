@@ -41,9 +41,9 @@ ROOT = Path(__file__).resolve().parent.parent
 STEPS = [
     ("app.services.trips", "ingest", "ingest"),
     ("app.services.trips", "parse", "parse"),
-    ("liftcore.io", "read_trip_bytes", "parse: read_trip_bytes"),
-    ("liftcore.io", "_check_parquet_footer", "parse: Parquet footer check"),
-    ("liftcore.io", "validate", "parse: validate"),
+    ("liftcore.trip", "read_trip_bytes", "parse: read_trip_bytes"),
+    ("liftcore.trip", "_check_parquet_footer", "parse: Parquet footer check"),
+    ("liftcore.trip", "validate", "parse: validate"),
     ("app.services.trips", "installation_travel", "installation travel (query)"),
     ("app.services.trips", "check_analysable", "check_analysable (w/o travel)"),
     ("app.services.storage", "Upload.finish", "write + sha256 + fsync"),

@@ -27,7 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
 
-from liftcore import calibration, io  # noqa: E402
+from liftcore import calibration
+from liftcore.trip.triplog import TripLog
+from liftcore.trip.codecs import write_trip, write_trip_bytes  # noqa: E402
 from liftcore.physics import params, rails, sensors, twin  # noqa: E402
 from tests.web.conftest import ARGS, CHROMIUM  # noqa: E402
 from tests.web.server import LiveService  # noqa: E402
@@ -60,9 +62,9 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
                 for k, load in enumerate((0.0, p.motion.rated_load)):
                     log = calibration.simulate_commissioning(p, rails.RailSet.for_lift(p), load, trip_id=f"{name}-c{k}",
                                                              seed=50 + k, installation=name)
-                    log = io.TripLog(log.meta.model_copy(update={"start_time": start - dt.timedelta(hours=24 - k)}),
+                    log = TripLog(log.meta.model_copy(update={"start_time": start - dt.timedelta(hours=24 - k)}),
                                      log.columns)
-                    c.post(f"/api/v1/installations/{ids[name]}/trips", content=io.write_trip_bytes(log, "parquet"),
+                    c.post(f"/api/v1/installations/{ids[name]}/trips", content=write_trip_bytes(log, "parquet"),
                            headers={"Content-Type": "application/vnd.apache.parquet"}).raise_for_status()
             for k in range(n):
                 spec = fault(k, n)
@@ -73,7 +75,7 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
                 tl = sensors.trip_log(res, trip_id=f"{name}-{k:04d}", mode=mode, faults=faults, seed=k,
                                       start_time=start + dt.timedelta(hours=6 * k), installation=name)
                 path = Path(tmp) / "trip.parquet"
-                io.write_trip(tl, path)
+                write_trip(tl, path)
                 r = c.post(f"/api/v1/installations/{ids[name]}/trips", content=path.read_bytes(),
                            headers={"Content-Type": "application/vnd.apache.parquet"})
                 r.raise_for_status()
@@ -233,9 +235,9 @@ def shots(browser, svc: LiveService, admin: str, empty_admin: str, ids: dict[str
         good, bad = Path(tmp) / "annex-lift-0100.parquet", Path(tmp) / "gateway-export.csv"
         p = params.preset("test-bench")
         res = twin.simulate_trip(p, 0.45, 2.05, rate_hz=500.0)
-        io.write_trip(sensors.trip_log(res, trip_id="annex-lift-0100", mode="service", seed=100), good)
+        write_trip(sensors.trip_log(res, trip_id="annex-lift-0100", mode="service", seed=100), good)
         tl = sensors.trip_log(res, trip_id="annex-lift-0101", mode="service", seed=101)
-        io.write_trip(io.TripLog(tl.meta, {k: v for k, v in tl.columns.items() if k != "i_q"}), bad)
+        write_trip(TripLog(tl.meta, {k: v for k, v in tl.columns.items() if k != "i_q"}), bad)
         page.set_input_files("#files", [str(good), str(bad)])
         page.wait_for_selector(".upload-item.failed", timeout=60000)
         page.wait_for_selector(".upload-item.ok", timeout=60000)

@@ -50,7 +50,7 @@ from liftcore.monitoring import binning, rail_defects, trip_result
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
-from liftcore.io import TripLog
+from liftcore.trip.triplog import TripLog
 from liftcore.physics.params import preset
 from liftcore.physics.twin import TwinResult, parameter_values
 

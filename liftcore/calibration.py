@@ -109,7 +109,7 @@ import numpy as np
 # what a commissioning trip must carry, and its check: in a module of its own that a service can
 # import without the twin (re-exported here)
 from liftcore.commissioning import COMMISSIONING_NEEDED, SERVICE_NEEDED, CalibrationError, check_commissioning  # noqa: F401
-from liftcore.io import TripLog
+from liftcore.trip.triplog import TripLog
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import G, LiftParams, preset
 from liftcore.physics.rails import RAILS, Fault, RailSet

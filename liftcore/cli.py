@@ -81,7 +81,7 @@ def _non_negative(text: str) -> float:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from liftcore.physics import sensors
     from liftcore.physics import twin
-    from liftcore.io import write_trip
+    from liftcore.trip.codecs import write_trip
     from liftcore.physics.params import preset
     from liftcore.physics.rails import RailSet
 
@@ -161,7 +161,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     import time
 
     from liftcore.estimation import ekf as estimation
-    from liftcore.io import TripLogError, load_trip, write_trip
+    from liftcore.trip.triplog import TripLogError
+    from liftcore.trip.codecs import load_trip, write_trip
     from liftcore.estimation.family import ModelError
     from liftcore.physics.params import preset
 
@@ -438,7 +439,7 @@ def _twin_fmu_flags(p: argparse.ArgumentParser) -> None:
 
 def cmd_schema(args: argparse.Namespace) -> int:
     from liftcore.files import atomic_write_text
-    from liftcore.trip_schema import schema_text
+    from liftcore.trip.schema import schema_text
 
     text = schema_text()
     if args.output:
@@ -554,7 +555,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     import json
 
     from liftcore import calibration as cal
-    from liftcore.io import TripLogError, load_trip
+    from liftcore.trip.triplog import TripLogError
+    from liftcore.trip.codecs import load_trip
 
     logs = []
     for path in args.trips:
@@ -767,7 +769,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     sch = sub.add_parser("schema", help="print (or write) the JSON Schema of the trip-log format",
                          description="The versioned JSON Schema of a trip log's JSON form, generated from "
-                                     "liftcore.io (docs/trip-log.schema.json is its published copy).")
+                                     "liftcore.trip (docs/trip-log.schema.json is its published copy).")
     sch.add_argument("-o", "--output", metavar="PATH", help="write it to PATH instead of stdout")
     sch.set_defaults(func=cmd_schema)
 

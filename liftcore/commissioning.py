@@ -18,7 +18,7 @@ class CalibrationError(ValueError):
 
 
 def check_commissioning(log) -> None:
-    """Refuse a trip (a :class:`liftcore.io.TripLog`) that lacks the channels a calibration needs,
+    """Refuse a trip (a :class:`liftcore.trip.triplog.TripLog`) that lacks the channels a calibration needs,
     naming them."""
     missing = [c for c in SERVICE_NEEDED + COMMISSIONING_NEEDED if not log.has(c)]
     if missing:

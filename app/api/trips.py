@@ -31,7 +31,7 @@ CONTENT_TYPES = {
 UPLOAD_BODY = {
     "requestBody": {
         "required": True,
-        "description": "One trip log (liftcore.io schema): Parquet (preferred), CSV, or JSON "
+        "description": "One trip log (liftcore.trip schema): Parquet (preferred), CSV, or JSON "
                        '{"meta": {...}, "columns": {...}}. Metadata in the file may be overridden by the query.',
         "content": {
             "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary"}},

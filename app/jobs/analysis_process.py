@@ -67,11 +67,11 @@ def analyse_request(fn, request: dict[str, Any]):
     and run ``fn`` on it against the request's twin version (:func:`app.jobs.runner.for_this_trip`):
     what the child does per job (and a worker thread, without a child). Returns ``(result, what was
     done for the twin)``."""
-    from liftcore import io
+    from liftcore.trip.codecs import read_trip_bytes
 
     with open(request["path"], "rb") as fh:
         data = fh.read()
-    trip_log = io.read_trip_bytes(data, request["fmt"], meta=request["meta"], limits=request["limits"])
+    trip_log = read_trip_bytes(data, request["fmt"], meta=request["meta"], limits=request["limits"])
     del data
     from app.jobs.runner import for_this_trip
 

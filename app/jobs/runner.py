@@ -222,11 +222,11 @@ def _load(ctx: JobContext, job_id: int):
 
 
 def read_log(ctx: JobContext, trip: Trip):
-    """The stored raw file of ``trip`` as a :class:`liftcore.io.TripLog`."""
-    from liftcore import io
+    """The stored raw file of ``trip`` as a :class:`liftcore.trip.triplog.TripLog`."""
+    from liftcore.trip.codecs import read_trip_bytes
 
     data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    return io.read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
+    return read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
 
 
 def for_this_trip(trip_log, model, version: int):
@@ -413,7 +413,7 @@ def is_transient(exc: BaseException) -> bool:
 def client_error(exc: BaseException, transient: bool, what: str = "the analysis") -> str:
     """One sentence for the client: what failed (``what``: the analysis, the study), never a path or
     a traceback."""
-    from liftcore.io import TripLogError
+    from liftcore.trip.triplog import TripLogError
 
     if isinstance(exc, AnalysisStopped):  # already the sentence (time or memory limit, died)
         return str(exc)

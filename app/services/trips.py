@@ -1,4 +1,4 @@
-"""Trip ingest: parse and validate against liftcore.io, store the raw file durably, commit the trip and
+"""Trip ingest: parse and validate against liftcore.trip, store the raw file durably, commit the trip and
 its job in one transaction, then dispatch. Re-uploading identical content is idempotent; different
 content under the same trip id is a conflict."""
 
@@ -78,30 +78,32 @@ def _meta_problems(err) -> list[dict]:
 
 def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
     """Read and validate a trip log; returns ``(log, format)``. The format is the one given, else
-    :func:`liftcore.io.detect_format`'s (the same function the reader uses, so what is stored as
+    :func:`liftcore.trip.codecs.detect_format`'s (the same function the reader uses, so what is stored as
     JSON is what parses as JSON). Metadata: the file's own, with ``overrides`` (from the query)
     taking precedence field by field; a file without metadata needs all required fields in the query.
     Raises Invalid listing every problem (channel and row)."""
-    from liftcore import io
+    from liftcore.trip.triplog import TripLog, TripLogError, TripMeta
+    from liftcore.trip.validation import DEFAULT_LIMITS, validate
+    from liftcore.trip.codecs import detect_format, read_trip_bytes
 
-    limits = limits or io.DEFAULT_LIMITS
-    fmt = fmt or io.detect_format(data)
+    limits = limits or DEFAULT_LIMITS
+    fmt = fmt or detect_format(data)
     log_ = failure = None
     try:
         try:
-            log_ = io.read_trip_bytes(data, fmt, limits=limits)
+            log_ = read_trip_bytes(data, fmt, limits=limits)
             if overrides:
                 base = log_.meta.model_dump()
                 merged = {**base, **overrides, "extra": {**base.get("extra", {}), **overrides.get("extra", {})}}
-                meta = io.TripMeta.model_validate(merged)
-                log_ = io.TripLog(meta, log_.columns)
-        except io.TripLogError as err:
+                meta = TripMeta.model_validate(merged)
+                log_ = TripLog(meta, log_.columns)
+        except TripLogError as err:
             # The file may carry no metadata of its own (e.g. a device's CSV): the query's is all there is.
             if not overrides or not _about_metadata(err):
                 raise
-            log_ = io.read_trip_bytes(data, fmt, meta=overrides, limits=limits)
-        io.validate(log_, limits)
-    except io.TripLogError as err:
+            log_ = read_trip_bytes(data, fmt, meta=overrides, limits=limits)
+        validate(log_, limits)
+    except TripLogError as err:
         failure = Invalid("trip log rejected: " + "; ".join(str(p) for p in err.problems), _problems(err))
     except RecursionError:
         failure = Invalid("trip log rejected: nested too deeply",

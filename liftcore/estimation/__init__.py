@@ -7,6 +7,6 @@ and the fixed-interval RTS smoother over it), ``kernels`` (their numba source, f
 ``tuning`` (the Figure 4 procedure for Q, and :func:`~liftcore.estimation.tuning.lift_tuning`, the
 tuning of one lift from its own synthetic trips, cached).
 
-May import ``liftcore.codegen``, ``liftcore.physics`` and ``liftcore.io``; never study, fmi or the
+May import ``liftcore.codegen``, ``liftcore.physics`` and ``liftcore.trip``; never study, fmi or the
 service.
 """

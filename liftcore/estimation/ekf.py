@@ -20,7 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
-from liftcore.io import TripLog
+from liftcore.trip.triplog import TripLog
 from liftcore.estimation.family import Model, ModelError, build_model
 from liftcore.physics.params import LiftParams
 from liftcore.physics.sensors import SensorNoise, default_noise

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from liftcore.estimation.ekf import EKFResult, Tuning, run_ekf
-from liftcore.io import TripLog
+from liftcore.trip.triplog import TripLog
 from liftcore.estimation.family import Model
 from liftcore.physics.params import LiftParams
 from liftcore.physics.twin import TwinResult, parameter_values

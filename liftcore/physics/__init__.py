@@ -5,5 +5,5 @@
 ``twin`` (the compiled high-fidelity simulator), ``sensors`` (Table 3's sensor groups and their
 noise) and ``mismatch`` (real lifts drawn around a preset within tolerances).
 
-May import ``liftcore.codegen`` and ``liftcore.io``; never estimation, study, fmi or the service.
+May import ``liftcore.codegen`` and ``liftcore.trip``; never estimation, study, fmi or the service.
 """

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from liftcore.io import TripLog
+from liftcore.trip.triplog import TripLog
 from liftcore.physics.params import LiftParams
 
 #: Groups of tolerances, for ablations (``Mismatch(groups=...)``).

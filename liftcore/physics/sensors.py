@@ -2,7 +2,7 @@
 
 A :class:`~liftcore.physics.twin.TwinResult` holds the noise-free outputs; :func:`measure` turns them into
 sensor readings with configurable noise from a seeded generator, and :func:`trip_log` packs them
-with the ground truth (``true_*`` columns) into a :class:`~liftcore.io.TripLog`.
+with the ground truth (``true_*`` columns) into a :class:`~liftcore.trip.triplog.TripLog`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from liftcore.io import TripLog, TripMeta
+from liftcore.trip.triplog import TripLog, TripMeta
 from liftcore.physics.rails import Fault
 from liftcore.physics.twin import TwinResult
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 import datetime as dt
 import functools
 
-from liftcore import io
+from liftcore.trip.triplog import TripLog
+from liftcore.trip.codecs import write_trip_bytes
 from liftcore.physics import params
 from liftcore.physics import rails
 from liftcore.physics import sensors
@@ -26,16 +27,16 @@ def _ride(up: bool, fault_height: float | None, rate_hz: float, load_kg: float):
 
 def trip_log(trip_id: str = "trip-0001", *, up: bool = True, fault_height: float | None = 1.25,
              rate_hz: float = 500.0, start: dt.datetime | None = None, mode: str = "service", seed: int = 0,
-             load_kg: float = 10.0, drop: tuple[str, ...] = ()) -> io.TripLog:
+             load_kg: float = 10.0, drop: tuple[str, ...] = ()) -> TripLog:
     res, faults = _ride(up, fault_height, rate_hz, load_kg)
     log = sensors.trip_log(res, trip_id=trip_id, mode=mode, seed=seed, faults=faults, start_time=start or START)
     if drop:
-        log = io.TripLog(log.meta, {k: v for k, v in log.columns.items() if k not in drop})
+        log = TripLog(log.meta, {k: v for k, v in log.columns.items() if k not in drop})
     return log
 
 
 def trip_bytes(fmt: str = "parquet", **kw) -> bytes:
-    return io.write_trip_bytes(trip_log(**kw), fmt)
+    return write_trip_bytes(trip_log(**kw), fmt)
 
 
 CTYPE = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}

@@ -54,9 +54,9 @@ class Api:
         return r.json()["id"]
 
     def upload(self, iid: int, log) -> dict:
-        from liftcore import io
+        from liftcore.trip.codecs import write_trip_bytes
 
-        r = self.client.post(f"/api/v1/installations/{iid}/trips", content=io.write_trip_bytes(log, "parquet"),
+        r = self.client.post(f"/api/v1/installations/{iid}/trips", content=write_trip_bytes(log, "parquet"),
                              headers={**self.uploader, "Content-Type": "application/vnd.apache.parquet"})
         assert r.status_code == 202, r.text
         return r.json()

@@ -59,7 +59,7 @@ def test_one_alarm_per_defect_up_and_down_merged(client, keys, installation, wor
 
 
 def _two_joint_trip(trip_id: str, seed: int, up: bool):
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params, rails, sensors, twin
 
     p = params.preset("test-bench")
@@ -68,7 +68,7 @@ def _two_joint_trip(trip_id: str, seed: int, up: bool):
     res = twin.simulate_trip(p, h0, h1, load_kg=5.0, faults=faults, rate_hz=500.0)
     log = sensors.trip_log(res, trip_id=trip_id, mode="service", seed=seed, faults=faults,
                            start_time=START + dt.timedelta(hours=seed))
-    return io.write_trip_bytes(log, "parquet")
+    return write_trip_bytes(log, "parquet")
 
 
 def test_two_misaligned_joints_on_one_rail_two_alarms(client, keys, installation, worker):
@@ -163,7 +163,7 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
 
 
 def _mid_rise_trip(trip_id: str, seed: int, up: bool, load: float):
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params, rails, sensors, twin
 
     p = params.preset("mid-rise")
@@ -172,7 +172,7 @@ def _mid_rise_trip(trip_id: str, seed: int, up: bool, load: float):
     res = twin.simulate_trip(p, h0, h1, load_kg=load, faults=faults, rate_hz=200.0)
     log = sensors.trip_log(res, trip_id=trip_id, mode="service", seed=seed, faults=faults,
                            start_time=START + dt.timedelta(hours=seed))
-    return io.write_trip_bytes(log, "parquet")
+    return write_trip_bytes(log, "parquet")
 
 
 def test_mid_rise_one_alarm_at_the_joint_not_two_at_the_shoes(client, keys, settings, app):

@@ -23,9 +23,9 @@ def _installation(client, keys, name, alarms):
 
 
 def _upload(client, keys, iid, log, query):
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
 
-    r = client.post(f"/api/v1/installations/{iid}/trips", content=io.write_trip_bytes(log, "parquet"),
+    r = client.post(f"/api/v1/installations/{iid}/trips", content=write_trip_bytes(log, "parquet"),
                     headers={**keys["a_uploader"], "Content-Type": CTYPE["parquet"]}, params=query)
     assert r.status_code == 202, r.text
 

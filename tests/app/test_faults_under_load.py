@@ -22,13 +22,13 @@ from collections import Counter
 from pathlib import Path
 
 import httpx
-import pytest
 from sqlalchemy import func, select
 
 from app.db import session_scope
 from app.models import Installation, Job, Trip, TripKpi, TripProfile
 from app.services.tenants import create_key
-from liftcore import io
+from liftcore.trip.triplog import TripLog
+from liftcore.trip.codecs import write_trip_bytes
 from tests.app.factories import trip_log
 from tests.app.processes import kill_all, service_processes, wait_for
 from tests.app.test_fairness import queue_settings  # noqa: F401 - the fixture
@@ -118,12 +118,12 @@ class Fleet:
                     p.wait()
 
 
-def _body(template: io.TripLog, uid: str) -> bytes:
-    return io.write_trip_bytes(io.TripLog(template.meta.model_copy(update={"trip_id": uid}), template.columns),
+def _body(template: TripLog, uid: str) -> bytes:
+    return write_trip_bytes(TripLog(template.meta.model_copy(update={"trip_id": uid}), template.columns),
                                "parquet")
 
 
-def _upload_all(fleet: Fleet, key: str, inst_id: int, template: io.TripLog, uids: list[str],
+def _upload_all(fleet: Fleet, key: str, inst_id: int, template: TripLog, uids: list[str],
                 accepted: dict[str, int], errors: list[str]) -> None:
     """Upload every trip until it gets a 202 (the API may be down: retry; an upload cut off mid-way is
     sent again, and an idempotent re-upload answers 202 too)."""

@@ -32,7 +32,9 @@ import pytest
 from app.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.services.tenants import create_key
 from app.settings import Settings
-from liftcore import io
+from liftcore.trip.triplog import TripLog, TripMeta
+from liftcore.trip.validation import DEFAULT_LIMITS
+from liftcore.trip.codecs import META_KEY, write_trip_bytes
 from tests.app.factories import trip_log
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,27 +105,27 @@ def _valid():
     return trip_log("hostile-base")
 
 
-def _with(cols=None, meta=None, **updates) -> io.TripLog:
+def _with(cols=None, meta=None, **updates) -> TripLog:
     base = _valid()
     columns = {k: np.array(v) for k, v in base.columns.items()} if cols is None else cols
     m = meta or base.meta
-    return io.TripLog(m.model_copy(update=updates) if updates else m, columns)
+    return TripLog(m.model_copy(update=updates) if updates else m, columns)
 
 
 def _cols():
     return {k: np.array(v) for k, v in _valid().columns.items()}
 
 
-def _parquet_table(table: pa.Table, meta: io.TripMeta, **kw) -> bytes:
+def _parquet_table(table: pa.Table, meta: TripMeta, **kw) -> bytes:
     sink = pa.BufferOutputStream()
-    pq.write_table(table.replace_schema_metadata({io.META_KEY: meta.model_dump_json()}), sink, **kw)
+    pq.write_table(table.replace_schema_metadata({META_KEY: meta.model_dump_json()}), sink, **kw)
     return sink.getvalue().to_pybytes()
 
 
-def _parquet_rows(n_rows: int, columns: tuple[str, ...], meta: io.TripMeta, chunk: int = 1_000_000) -> bytes:
+def _parquet_rows(n_rows: int, columns: tuple[str, ...], meta: TripMeta, chunk: int = 1_000_000) -> bytes:
     """``n_rows`` constant rows written in chunks (the generator never holds the whole table)."""
     piece = pa.table({c: pa.array(np.zeros(chunk)) for c in columns})
-    schema = piece.schema.with_metadata({io.META_KEY: meta.model_dump_json()})
+    schema = piece.schema.with_metadata({META_KEY: meta.model_dump_json()})
     sink = pa.BufferOutputStream()
     with pq.ParquetWriter(sink, schema, compression="zstd") as w:
         for _ in range(n_rows // chunk):
@@ -132,7 +134,7 @@ def _parquet_rows(n_rows: int, columns: tuple[str, ...], meta: io.TripMeta, chun
 
 
 def _csv_cell(cell: str) -> bytes:
-    lines = io.write_trip_bytes(_valid(), "csv").decode().split("\n")
+    lines = write_trip_bytes(_valid(), "csv").decode().split("\n")
     row = lines[2 + 7].split(",")
     row[3] = cell
     lines[2 + 7] = ",".join(row)
@@ -146,14 +148,14 @@ def _deep_json(depth: int) -> bytes:
 def _no_start_height() -> bytes:
     log = _valid()
     meta = log.meta.model_copy(update={"extra": {k: v for k, v in log.meta.extra.items() if k != "start_height_m"}})
-    return io.write_trip_bytes(io.TripLog(meta, {k: v for k, v in log.columns.items() if k != "z_cabin"}), "parquet")
+    return write_trip_bytes(TripLog(meta, {k: v for k, v in log.columns.items() if k != "z_cabin"}), "parquet")
 
 
 def _dictionary_bomb() -> bytes:
     """The largest table the limits accept (8 channels x max_cells / 8 rows: 4 million values) of
     65,536 distinct values in dictionary pages: 10 MB on the wire, 32 MB decoded. Parsed in full,
     then refused by validation (random values)."""
-    rows = io.DEFAULT_LIMITS.max_cells // len(CHANNELS)
+    rows = DEFAULT_LIMITS.max_cells // len(CHANNELS)
     rng = np.random.default_rng(0)
     pool = rng.normal(size=65536)
     table = pa.table({c: pa.array(pool[rng.integers(0, 65536, rows)]) for c in CHANNELS})
@@ -203,7 +205,7 @@ def _bad_column(kind: str) -> bytes:
                            "columns": {**{k: v.tolist() for k, v in c.items()}, "i_d": []}}).encode()
     elif kind == "unknown":
         c["temperature_c"] = np.zeros_like(c["t"])
-    return io.write_trip_bytes(io.TripLog(_valid().meta, c), "parquet")
+    return write_trip_bytes(TripLog(_valid().meta, c), "parquet")
 
 
 def _csv_header(names: list[str]) -> bytes:
@@ -236,7 +238,7 @@ CORPUS = [
     _case("parquet-mixed-dtypes", _mixed, PARQUET, "Arrow type string", channel="i_q"),
     _case("parquet-nested-column", _nested, PARQUET, "expected numbers", channel="v_d"),
     _case("parquet-garbage", lambda: b"PAR1" + os.urandom(5000), PARQUET, "Parquet"),
-    _case("parquet-truncated", lambda: io.write_trip_bytes(_valid(), "parquet")[:-200], PARQUET, "Parquet"),
+    _case("parquet-truncated", lambda: write_trip_bytes(_valid(), "parquet")[:-200], PARQUET, "Parquet"),
     _case("nan", lambda: _bad_column("nan"), PARQUET, "NaN", channel="v_q"),
     _case("inf", lambda: _bad_column("inf"), PARQUET, "-inf", channel="alpha"),
     _case("wrong-units-mA", lambda: _bad_column("mA"), PARQUET, "mA instead of A", channel="i_q"),
@@ -244,9 +246,9 @@ CORPUS = [
           channel="t"),
     _case("empty-column", lambda: _bad_column("empty"), "application/json", "rows", channel="i_d"),
     _case("unknown-channel", lambda: _bad_column("unknown"), PARQUET, "unknown channel", channel="temperature_c"),
-    _case("absurdly-low-rate", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET, "at most 3600 s",
+    _case("absurdly-low-rate", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET, "at most 3600 s",
           params={"rate_hz": 1e-4}),
-    _case("absurdly-high-rate", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET, "does not match",
+    _case("absurdly-high-rate", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET, "does not match",
           params={"rate_hz": 1e6}),
     _case("json-nested-100000-deep", lambda: _deep_json(100_000), "application/json", "nested"),
     _case("json-nested-40-deep", lambda: _deep_json(40), "application/json", "32 levels"),
@@ -256,17 +258,17 @@ CORPUS = [
           "more than once", channel="t"),
     _case("json-17MB", lambda: b"{" + b" " * (17 * 1024 * 1024) + b"}", "application/json", "Parquet or CSV"),
     _case("no-start-height", _no_start_height, PARQUET, "no start height"),
-    _case("start-height-outside-travel", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET,
+    _case("start-height-outside-travel", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET,
           "outside the installation's travel", params={"start_height_m": 900}),
-    _case("start-time-year-1-plus-5h", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET,
+    _case("start-time-year-1-plus-5h", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET,
           "start_time", params={"start_time": "0001-01-01T00:00:00+05:00"}),
-    _case("start-time-9999-12-31", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET, "start_time",
+    _case("start-time-9999-12-31", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET, "start_time",
           params={"start_time": "9999-12-31T00:00:00Z"}),
-    _case("start-time-2100-in-file", lambda: io.write_trip_bytes(_with(start_time=_dt.datetime(
+    _case("start-time-2100-in-file", lambda: write_trip_bytes(_with(start_time=_dt.datetime(
           2100, 1, 1, tzinfo=_dt.timezone.utc)), "parquet"), PARQUET, "plausible window"),
-    _case("start-time-in-file-1970", lambda: io.write_trip_bytes(_with(start_time=_dt.datetime(
+    _case("start-time-in-file-1970", lambda: write_trip_bytes(_with(start_time=_dt.datetime(
           1970, 1, 1, tzinfo=_dt.timezone.utc)), "parquet"), PARQUET, "plausible window"),
-    _case("start-time-naive", lambda: io.write_trip_bytes(_valid(), "parquet"), PARQUET, "timezone",
+    _case("start-time-naive", lambda: write_trip_bytes(_valid(), "parquet"), PARQUET, "timezone",
           params={"start_time": "2026-01-01T00:00:00"}),
     _case("empty-body", lambda: b"", PARQUET, "empty body"),
     _case("over-the-size-cap", lambda: b"x" * (UPLOAD_CAP + 1), PARQUET, "exceeds the limit", status=413),
@@ -336,10 +338,10 @@ def test_service_still_accepts_good_trips_and_stayed_small(server):
     whitespace sent as octet-stream, stored and later read as JSON), and the peak RSS held."""
     c = server["client"]
     url = f"/api/v1/installations/{server['inst']}/trips"
-    good = c.post(url, content=io.write_trip_bytes(trip_log("after-corpus"), "parquet"),
+    good = c.post(url, content=write_trip_bytes(trip_log("after-corpus"), "parquet"),
                   headers={**server["up"], "Content-Type": PARQUET})
     assert good.status_code == 202, good.text
-    bom = b"\xef\xbb\xbf" + b" " * 100 + io.write_trip_bytes(trip_log("bom-json"), "json")
+    bom = b"\xef\xbb\xbf" + b" " * 100 + write_trip_bytes(trip_log("bom-json"), "json")
     r = c.post(url, content=bom, headers={**server["up"], "Content-Type": "application/octet-stream"})
     assert r.status_code == 202, r.text
     trip = c.get(f"{url}/{r.json()['trip_id']}", headers=server["admin"]).json()

@@ -210,7 +210,7 @@ def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
 def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, worker):
     """A trip simulated by the digital twin with a misaligned rail joint at 1.25 m, uploaded over HTTP:
     the stored deviation profile peaks at the joint."""
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params
     from liftcore.physics import rails
     from liftcore.physics import sensors
@@ -220,7 +220,7 @@ def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, 
     faults = [rails.parse_fault("joint:1.25:1.0")]
     res = twin.simulate_trip(p, 0.4, 2.1, faults=faults, rate_hz=500.0)
     log = sensors.trip_log(res, trip_id="twin-1", mode="service", faults=faults, start_time=START)
-    acc = upload(client, installation["id"], keys["a_uploader"], body=io.write_trip_bytes(log, "parquet"))
+    acc = upload(client, installation["id"], keys["a_uploader"], body=write_trip_bytes(log, "parquet"))
     assert acc.status_code == 202, acc.text
     assert worker.drain() == 1
     trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc.json()['trip_id']}",
@@ -236,7 +236,7 @@ def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, 
 def test_commissioning_trip_stores_measured_profile(client, keys, installation, worker):
     """With commissioning sensors (rope tension, cabin acceleration) the measured friction profile
     (tension minus inertia and weight) is stored next to the estimated and twin ones."""
-    from liftcore import io
+    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params
     from liftcore.physics import rails
     from liftcore.physics import sensors
@@ -245,7 +245,7 @@ def test_commissioning_trip_stores_measured_profile(client, keys, installation, 
     faults = [rails.parse_fault("joint:1.25:1.0")]
     res = twin.simulate_trip(params.preset("test-bench"), 2.1, 0.4, load_kg=10.0, faults=faults, rate_hz=500.0)
     log = sensors.trip_log(res, trip_id="comm-1", mode="commissioning", faults=faults, start_time=START)
-    acc = upload(client, installation["id"], keys["a_uploader"], body=io.write_trip_bytes(log, "parquet")).json()
+    acc = upload(client, installation["id"], keys["a_uploader"], body=write_trip_bytes(log, "parquet")).json()
     worker.drain()
     trip = client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
                       headers=keys["a_viewer"]).json()

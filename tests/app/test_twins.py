@@ -14,7 +14,8 @@ import functools
 from sqlalchemy import select
 
 from app.models import TripKpi, TripProfile
-from liftcore import io
+from liftcore.trip.triplog import TripLog
+from liftcore.trip.codecs import write_trip_bytes
 from liftcore.physics import twin as _twin
 from tests.app.factories import CTYPE, upload
 from tests.liftcore.test_calibration import commissioning, drawn_installation
@@ -35,7 +36,7 @@ def _commissioning_bytes(kind: str) -> tuple[bytes, ...]:
         lo, hi = model.motion.lowest, model.motion.highest
         logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load],
                              w_ref=_twin.speed_reference(real, lo, hi, 1000.0), start_height=lo)
-    return tuple(io.write_trip_bytes(log, "parquet") for log in logs)
+    return tuple(write_trip_bytes(log, "parquet") for log in logs)
 
 
 @functools.lru_cache(maxsize=None)
@@ -51,8 +52,8 @@ def _service_bytes(up: bool) -> bytes:
     log = mismatch.apply_to_log(sensors.trip_log(res, trip_id=f"drawn-{'up' if up else 'down'}", mode="service",
                                                  seed=int(up)))
     if not up:
-        log = io.TripLog(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
-    return io.write_trip_bytes(log, "parquet")
+        log = TripLog(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
+    return write_trip_bytes(log, "parquet")
 
 
 def _profile_meta(sessions, trip_id: int) -> dict:

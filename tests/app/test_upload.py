@@ -7,7 +7,8 @@ import pytest
 from sqlalchemy import func, select
 
 from app.models import Job, Trip
-from liftcore import io
+from liftcore.trip.triplog import TripLog
+from liftcore.trip.codecs import write_trip_bytes
 from tests.app.factories import CTYPE, trip_bytes, trip_log, upload
 
 
@@ -97,7 +98,7 @@ def test_413_when_streamed_body_passes_the_cap(client, keys, installation, setti
     assert list(settings.tmp_dir.iterdir()) == []
 
 
-def _bad(kind: str) -> io.TripLog:
+def _bad(kind: str) -> TripLog:
     good = trip_log()
     cols = {k: np.array(v) for k, v in good.columns.items()}
     meta = good.meta
@@ -117,7 +118,7 @@ def _bad(kind: str) -> io.TripLog:
         meta = meta.model_copy(update={"rate_hz": 1000.0})
     elif kind == "unknown channel":
         cols["temperature"] = np.zeros(len(cols["t"]))
-    return io.TripLog(meta, cols)
+    return TripLog(meta, cols)
 
 
 EXPECTED = {  # kind -> (channel, row)
@@ -134,7 +135,7 @@ EXPECTED = {  # kind -> (channel, row)
 
 @pytest.mark.parametrize("kind", list(EXPECTED))
 def test_422_names_channel_and_row(client, keys, installation, settings, kind):
-    body = io.write_trip_bytes(_bad(kind), "parquet")
+    body = write_trip_bytes(_bad(kind), "parquet")
     r = upload(client, installation["id"], keys["a_uploader"], body=body)
     assert r.status_code == 422, r.text
     channel, row = EXPECTED[kind]

@@ -275,7 +275,7 @@ def _run_cli(argv):
 
 @pytest.fixture(scope="module")
 def bench_files(tmp_path_factory, bench):
-    from liftcore.io import write_trip
+    from liftcore.trip.codecs import write_trip
     model, real, mismatch, rails = bench
     d = tmp_path_factory.mktemp("cal")
     paths = []

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from liftcore.cli import main
-from liftcore.io import read_trip, validate
+from liftcore.trip.validation import validate
+from liftcore.trip.codecs import read_trip
 from liftcore.physics.sensors import COMMISSIONING_CHANNELS, SERVICE_CHANNELS, TRUTH
 
 BENCH_TRIP = ["simulate", "--preset", "test-bench", "--from-height", "0.4", "--to-height", "2.1",

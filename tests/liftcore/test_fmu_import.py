@@ -464,7 +464,7 @@ def test_simulate_and_estimate_with_twin_fmu(tmp_path, capsys):
     """``--twin-fmu``: the exported twin gives the same synthetic log and the same estimate KPIs as
     the native twin (within 1 %; in fact to rounding)."""
     from liftcore.cli import main
-    from liftcore.io import load_trip
+    from liftcore.trip.codecs import load_trip
 
     fmu_path = tmp_path / "bench.fmu"
     common = ["--preset", "test-bench", "--load", "20"]

@@ -1,4 +1,4 @@
-"""Tests of the trip-log schema, readers/writers and validation (liftcore.io)."""
+"""Tests of the trip-log schema, readers/writers and validation (liftcore.trip)."""
 
 from __future__ import annotations
 
@@ -14,28 +14,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from liftcore import io as lio
-from liftcore.io import (
-    CHANNELS,
-    REQUIRED_CHANNELS,
-    Problem,
-    TripLog,
-    TripLogError,
-    TripMeta,
-    channel_spec,
-    load_trip,
-    read_csv,
-    read_json,
-    read_parquet,
-    read_trip,
-    read_trip_bytes,
-    validate,
-    write_csv,
-    write_json,
-    write_parquet,
-    write_trip,
-    write_trip_bytes,
-)
+from liftcore.trip.channels import schema_markdown
+from liftcore.trip import codecs as lio
+from liftcore.trip.codecs import META_KEY
+from liftcore.trip.channels import CHANNELS, REQUIRED_CHANNELS, channel_spec
+from liftcore.trip.triplog import Problem, TripLog, TripLogError, TripMeta
+from liftcore.trip.validation import validate
+from liftcore.trip.codecs import load_trip, read_csv, read_json, read_parquet, read_trip, read_trip_bytes, write_csv, write_json, write_parquet, write_trip, write_trip_bytes
 
 UTC = dt.timezone.utc
 
@@ -121,7 +106,7 @@ def test_channel_spec_allows_prefixed_columns_only():
 
 
 def test_schema_markdown_mentions_every_channel():
-    md = lio.schema_markdown()
+    md = schema_markdown()
     for name in CHANNELS:
         assert f"`{name}`" in md
 
@@ -645,7 +630,8 @@ def test_valid_synthetic_logs_stay_valid_through_files(n, rate, fmt, tmp_path_fa
 
 import pyarrow as pa  # noqa: E402
 
-from liftcore.io import DEFAULT_LIMITS, Limits, detect_format  # noqa: E402
+from liftcore.trip.validation import DEFAULT_LIMITS, Limits
+from liftcore.trip.codecs import detect_format# noqa: E402
 
 
 def _csv_with_cell(cell: str, n: int = 50) -> bytes:
@@ -698,7 +684,7 @@ def test_csv_empty_and_bad_cells_keep_their_meaning():
 
 def _parquet(table: pa.Table, meta: TripMeta | None = None, **kw) -> bytes:
     meta = meta or make_meta()
-    table = table.replace_schema_metadata({lio.META_KEY: meta.model_dump_json()})
+    table = table.replace_schema_metadata({META_KEY: meta.model_dump_json()})
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, **kw)
     return sink.getvalue().to_pybytes()

@@ -20,7 +20,10 @@ import pytest
 
 from liftcore.physics import sensors
 from liftcore.physics import twin
-from liftcore.io import REQUIRED_CHANNELS, TripLog, TripLogError, read_trip, validate, write_trip
+from liftcore.trip.channels import REQUIRED_CHANNELS
+from liftcore.trip.triplog import TripLog, TripLogError
+from liftcore.trip.validation import validate
+from liftcore.trip.codecs import read_trip, write_trip
 from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment, RailSet
 from liftcore.physics.sensors import (
@@ -52,7 +55,7 @@ PAPER_SETS = {
     "y11": "D, F, H", "y12": "E, F, H", "y13": "F, H", "y14": "C, H", "y15": "C,F", "y16": "D,F",
     "y17": "E,F", "y18": "F",
 }
-# the paper's symbols -> trip-log channels (liftcore.io schema)
+# the paper's symbols -> trip-log channels (liftcore.trip schema)
 SYMBOL_TO_CHANNEL = {"Fs": "f_support", "Fc": "f_rope_cabin", "Ac": "a_cabin", "Zc": "z_cabin",
                      "α": "alpha", "ϕ": "phi", "iq": "i_q", "id": "i_d", "Vq": "v_q", "Vd": "v_d"}
 
@@ -84,7 +87,7 @@ def test_sensor_sets_are_those_of_table_3():
 
 
 def test_every_table_3_channel_is_a_twin_output_and_a_log_channel(trip):
-    from liftcore.io import CHANNELS
+    from liftcore.trip.channels import CHANNELS
     for channels in SENSOR_GROUPS.values():
         for name in channels:
             assert name in trip.outputs and name in CHANNELS

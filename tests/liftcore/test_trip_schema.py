@@ -1,6 +1,6 @@
 """The published JSON Schema of the trip-log format (docs/trip-log.schema.json): current with
-liftcore.io, valid for the demo's trip files, and rejecting the bad inputs of test_io that a schema can
-express (what it cannot, liftcore.io.validate checks; the cases are listed in the schema's description)."""
+liftcore.trip, valid for the demo's trip files, and rejecting the bad inputs of test_io that a schema can
+express (what it cannot, liftcore.trip.validation.validate checks; the cases are listed in the schema's description)."""
 
 from __future__ import annotations
 
@@ -13,15 +13,18 @@ import jsonschema
 import numpy as np
 import pytest
 
-from liftcore import io
-from liftcore.trip_schema import SCHEMA_VERSION, UNIT_PATTERN, schema_text, trip_log_json_schema
+from liftcore.trip.channels import CHANNELS, REQUIRED_CHANNELS
+from liftcore.trip.triplog import TripLog, TripLogError
+from liftcore.trip.validation import validate
+from liftcore.trip.codecs import load_trip, write_trip
+from liftcore.trip.schema import SCHEMA_VERSION, UNIT_PATTERN, schema_text, trip_log_json_schema
 from tests.liftcore.test_io import make_log, with_column, without
 
 PUBLISHED = Path(__file__).resolve().parents[2] / "docs" / "trip-log.schema.json"
 VALIDATOR = jsonschema.Draft202012Validator(trip_log_json_schema())
 
 
-def as_json(log: io.TripLog) -> dict:
+def as_json(log: TripLog) -> dict:
     """The file a strict JSON producer writes: NaN as null (which the reader reads back as NaN)."""
     d = json.loads(json.dumps(log.to_dict()))
     d["columns"] = {k: [None if isinstance(x, float) and math.isnan(x) else x for x in v]
@@ -39,12 +42,12 @@ def test_the_published_schema_is_current_and_valid():
     jsonschema.Draft202012Validator.check_schema(schema)
     assert schema["$id"].endswith(f"/v{SCHEMA_VERSION}.json")
     cols = schema["properties"]["columns"]
-    assert cols["required"] == list(io.REQUIRED_CHANNELS)
-    assert {n: c["x-unit"] for n, c in cols["properties"].items()} == {n: c.unit for n, c in io.CHANNELS.items()}
+    assert cols["required"] == list(REQUIRED_CHANNELS)
+    assert {n: c["x-unit"] for n, c in cols["properties"].items()} == {n: c.unit for n, c in CHANNELS.items()}
 
 
 def test_units_are_in_one_notation():
-    for c in io.CHANNELS.values():
+    for c in CHANNELS.values():
         assert UNIT_PATTERN.match(c.unit), c
     for bad in ("m/s²", "m s^-2", "m/s/s", "rad/s**2", ""):
         assert not UNIT_PATTERN.match(bad), bad
@@ -70,9 +73,9 @@ def demo_logs():
 
 def test_demo_trip_files_are_valid(demo_logs, tmp_path):
     for log in demo_logs:
-        io.validate(log)
+        validate(log)
         path = tmp_path / f"{log.meta.trip_id}.json"
-        io.write_trip(log, path)
+        write_trip(log, path)
         assert errors(json.loads(path.read_text())) == []
     assert errors(as_json(make_log(200))) == []
     assert errors(as_json(make_log(200, extra=False))) == []
@@ -89,7 +92,7 @@ def _meta_edit(key, value):
 @pytest.mark.parametrize("case, make", [
     ("missing required channel", lambda: as_json(without(make_log(100), "alpha"))),
     ("unknown channel", lambda: as_json(make_log(100).with_columns({"foo": np.zeros(100)}))),
-    ("one row", lambda: as_json(io.TripLog(make_log(10).meta, {k: v[:1] for k, v in make_log(10).columns.items()}))),
+    ("one row", lambda: as_json(TripLog(make_log(10).meta, {k: v[:1] for k, v in make_log(10).columns.items()}))),
     ("NaN", lambda: as_json(with_column(make_log(100), "i_q", at=[(17, np.nan)]))),
     ("z_cabin in mm", lambda: as_json(with_column(make_log(3000), "z_cabin", np.array(make_log(3000)["z_cabin"]) * 1000))),
     ("i_q in mA", lambda: as_json(with_column(make_log(3000), "i_q", np.array(make_log(3000)["i_q"]) * 1000))),
@@ -109,6 +112,6 @@ def _meta_edit(key, value):
 def test_bad_inputs_are_rejected_as_liftcore_io_rejects_them(case, make):
     doc = make()
     assert errors(doc), case
-    # the same input is rejected by liftcore.io too (reading or validating)
-    with pytest.raises((io.TripLogError, ValueError)):
-        io.load_trip(json.dumps(doc).encode(), fmt="json")
+    # the same input is rejected by liftcore.trip too (reading or validating)
+    with pytest.raises((TripLogError, ValueError)):
+        load_trip(json.dumps(doc).encode(), fmt="json")

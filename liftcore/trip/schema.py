@@ -1,11 +1,11 @@
 """The published JSON Schema of the trip-log format (its JSON form, the body of the HTTP API),
-generated from :mod:`liftcore.io`'s one definition: the channels of :data:`liftcore.io.CHANNELS`
-(units, required, plausible ranges) and the metadata model :class:`liftcore.io.TripMeta`.
+generated from :mod:`liftcore.trip`'s one definition: the channels of :data:`liftcore.trip.channels.CHANNELS`
+(units, required, plausible ranges) and the metadata model :class:`liftcore.trip.triplog.TripMeta`.
 
 ``liftmon schema -o docs/trip-log.schema.json`` writes it; a test keeps that file current. The schema
 is versioned (:data:`SCHEMA_VERSION`, in ``$id`` and in the file name of a future incompatible
 version); a producer can validate its files with any JSON Schema 2020-12 validator. What a schema
-cannot say is checked by :func:`liftcore.io.validate` alone: equal column lengths, strictly
+cannot say is checked by :func:`liftcore.trip.validation.validate` alone: equal column lengths, strictly
 increasing ``t``, the sampling rate matching ``rate_hz``, gaps.
 
 Units are written in one notation, checked by :data:`UNIT_PATTERN`: SI symbols, ``/`` for a
@@ -19,7 +19,8 @@ import math
 import re
 from typing import Any
 
-from liftcore import io
+from liftcore.trip.channels import CHANNELS, Channel, EST_PREFIX, REQUIRED_CHANNELS, TRUE_PREFIX
+from liftcore.trip.triplog import TripMeta
 
 #: Bumped on an incompatible change of the format (a new optional channel is compatible).
 SCHEMA_VERSION = 1
@@ -28,7 +29,7 @@ SCHEMA_ID = f"https://liftmon.example/schemas/trip-log/v{SCHEMA_VERSION}.json"
 UNIT_PATTERN = re.compile(r"^[A-Za-z]+(\^-?\d+)?(\*[A-Za-z]+(\^-?\d+)?)*(/[A-Za-z]+(\^-?\d+)?(\*[A-Za-z]+(\^-?\d+)?)*)?$")
 
 
-def _column(c: io.Channel) -> dict[str, Any]:
+def _column(c: Channel) -> dict[str, Any]:
     items: dict[str, Any] = {"type": "number"}
     lo, hi = c.plausible
     if math.isfinite(lo):
@@ -45,24 +46,24 @@ def _column(c: io.Channel) -> dict[str, Any]:
 
 def trip_log_json_schema() -> dict[str, Any]:
     """The JSON Schema (2020-12) of ``{"meta": {...}, "columns": {name: [numbers]}}``."""
-    for c in io.CHANNELS.values():
+    for c in CHANNELS.values():
         if not UNIT_PATTERN.match(c.unit):
             raise ValueError(f"channel {c.name!r}: unit {c.unit!r} is not in the schema's notation")
-    meta = io.TripMeta.model_json_schema()
+    meta = TripMeta.model_json_schema()
     defs = meta.pop("$defs", {})
     # a timezone-aware time: RFC 3339 with an offset (format checks are optional in JSON Schema)
     meta["properties"]["start_time"]["pattern"] = r"(Z|[+-]\d{2}:\d{2})$"
     meta["properties"]["rate_hz"]["x-unit"] = "Hz"
     meta["properties"]["load_kg"]["x-unit"] = "kg"
-    columns = {c.name: _column(c) for c in io.CHANNELS.values()}
+    columns = {c.name: _column(c) for c in CHANNELS.values()}
     generic = {"type": "array", "minItems": 2, "items": {"type": "number"}}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "$id": SCHEMA_ID,
         "title": f"liftmon trip log, version {SCHEMA_VERSION}",
         "description": ("One trip of one lift: metadata and one column per channel, one value per sample, "
-                        "in SI units (the unit of each channel is in its x-unit). Generated from liftcore.io; "
-                        "liftcore.io.validate also checks equal column lengths, strictly increasing t, the "
+                        "in SI units (the unit of each channel is in its x-unit). Generated from liftcore.trip; "
+                        "liftcore.trip.validation.validate also checks equal column lengths, strictly increasing t, the "
                         "sampling rate against rate_hz and gaps."),
         "type": "object",
         "required": ["meta", "columns"],
@@ -71,11 +72,11 @@ def trip_log_json_schema() -> dict[str, Any]:
             "meta": meta,
             "columns": {
                 "type": "object",
-                "required": list(io.REQUIRED_CHANNELS),
+                "required": list(REQUIRED_CHANNELS),
                 "properties": columns,
                 "patternProperties": {
-                    f"^{io.TRUE_PREFIX}.+": {**generic, "description": "Ground truth of a synthetic log."},
-                    f"^{io.EST_PREFIX}.+": {**generic, "description": "Estimator output."},
+                    f"^{TRUE_PREFIX}.+": {**generic, "description": "Ground truth of a synthetic log."},
+                    f"^{EST_PREFIX}.+": {**generic, "description": "Estimator output."},
                 },
                 "additionalProperties": False,
             },

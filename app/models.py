@@ -115,7 +115,7 @@ TWIN_SOURCES = ("preset", "configuration", "calibration", "file")
 
 
 class TwinVersion(Base):
-    """One version of an installation's twin (``liftcore.calibration.Twin``): its parameters, mu_eq
+    """One version of an installation's twin (``liftcore.calibration.twin_file.Twin``): its parameters, mu_eq
     tables and channel gains, and for a calibration the fit (uncertainties, quality) and verdict.
 
     ``source``: ``preset`` (version 1 of an installation: its preset and overrides), ``configuration``

@@ -4,7 +4,7 @@ run of the same trip measured in the same run.
 The trips: the mid-rise lift (the larger problem: 20 m of travel, 5 segments per rail, ~50 s per
 round trip at 1 kHz), drawn within liftcore.physics.mismatch's nominal tolerances (seed 3), with its
 own mu_eq per segment and rail; two round trips bottom -> top -> bottom, empty and at rated load
-(``liftcore.calibration.simulate_commissioning``). Timed:
+(``liftcore.physics.commissioning_trips.simulate_commissioning``). Timed:
 
 * ``calibrate``: ``liftcore.calibration.calibrate`` on the two logs (two fixed-point passes: per
   pass and trip one twin run, the shoe-force regressors and both least-squares fits);
@@ -32,7 +32,7 @@ TARGET_S = 10.0  # issue 11: a calibration from two commissioning trips in under
 
 
 def problem():
-    from liftcore import calibration as cal
+    from liftcore.physics.commissioning_trips import simulate_commissioning
     from liftcore.physics.mismatch import Mismatch
     from liftcore.physics.params import preset
     from liftcore.physics.rails import RailSet
@@ -45,7 +45,7 @@ def problem():
     mu = {r: tuple(model.cabin_rails.mu_nominal * (1 + rng.uniform(-0.25, 0.25, n)))
           for r in ("cabin-left", "cabin-right", "cw-left", "cw-right")}
     rails = RailSet.for_lift(real, (), mu)
-    logs = [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
+    logs = [simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
             for k, load in enumerate((0.0, model.motion.rated_load))]
     return model, logs, mu
 
@@ -59,14 +59,14 @@ def register(harness: ModuleType) -> None:
 
 
 def report(ctx, harness: ModuleType):
-    from liftcore import calibration as cal
+    from liftcore.calibration.calibrate import calibrate
     from liftcore.estimation.ekf import start_height
     from liftcore.physics import twin as _twin
 
     Report, Row, Target = harness.Report, harness.Row, harness.Target
     model, logs, mu = problem()
     t0 = time.perf_counter()
-    first = cal.calibrate(logs, "mid-rise")
+    first = calibrate(logs, "mid-rise")
     warm = time.perf_counter() - t0
     log = logs[0]
     w = np.asarray(log["w_ref"])
@@ -76,7 +76,7 @@ def report(ctx, harness: ModuleType):
 
     twin_run()
     t_twin, _ = ctx.time(twin_run)
-    t_cal, twin = ctx.time(lambda: cal.calibrate(logs, "mid-rise"))
+    t_cal, twin = ctx.time(lambda: calibrate(logs, "mid-rise"))
     rep = Report(f"calibration: mid-rise, two commissioning round trips of {log.n_rows} samples at "
                  f"{log.meta.rate_hz:g} Hz (empty, rated), drawn lift seed 3")
     rep.rows.append(Row("warm-up: first calibrate in this process", harness.Timing((warm,)),

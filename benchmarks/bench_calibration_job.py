@@ -59,7 +59,7 @@ def report(ctx, harness: ModuleType):
     from app.services.tenants import create_key
     from app.settings import Settings
     from bench_calibration import problem
-    from liftcore import calibration as cal
+    from liftcore.calibration.calibrate import calibrate
     from liftcore.trip.codecs import write_trip_bytes
 
     Report, Row, Target = harness.Report, harness.Row, harness.Target
@@ -97,7 +97,7 @@ def report(ctx, harness: ModuleType):
             t0 = time.perf_counter()
             job()
             warm = time.perf_counter() - t0
-            t_lib, _ = ctx.time(lambda: cal.calibrate(logs, "mid-rise"))
+            t_lib, _ = ctx.time(lambda: calibrate(logs, "mid-rise"))
             t_job, _ = ctx.time(job)
             jctx.engine.dispose()
     rep = Report(f"calibration job: mid-rise, two commissioning round trips of {logs[0].n_rows} samples "

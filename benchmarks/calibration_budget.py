@@ -8,7 +8,7 @@ exactly), one source of mismatch at a time, then all together:
 * before: the installation's twin is its preset, the deviation as it is (the service before issue 11);
 * after: the twin calibrated (``liftcore.calibration.calibrate``) from two commissioning round trips
   of the same lift (empty and rated), synthetic, through the same miscalibrated sensors; each
-  service trip through ``liftcore.calibration.prepare_service_trip`` (its flux linkage from its
+  service trip through ``liftcore.calibration.service_trip.prepare_service_trip`` (its flux linkage from its
   back-EMF, a weighing device's load combined with the holding torque) and analysed with the load
   level taken out (``liftcore.analysis``, step 4; forced here also where the load is known, which is
   what the service does with any load it cannot know exactly);
@@ -83,7 +83,10 @@ def installation(name: str, seed: int, source: str):
 
 def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
             track_flux: bool = True, kept: bool = False) -> dict:
-    from liftcore import calibration as cal
+    from liftcore.physics.commissioning_trips import simulate_commissioning
+    from liftcore.calibration.calibrate import calibrate
+    from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
+    from liftcore.calibration.service_trip import prepare_service_trip
     from liftcore.monitoring import binning
     from liftcore.analysis import analyse_trip
     from liftcore.physics import twin as _twin
@@ -92,9 +95,9 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
     model, real, mismatch, rails, temps, load_errors = installation(name, seed, source)
     rated = model.motion.rated_load
     t0 = time.perf_counter()
-    logs = [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
+    logs = [simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k)
             for k, load in enumerate((0.0, rated))]
-    twin = cal.calibrate(logs, name)
+    twin = calibrate(logs, name)
     t_cal = time.perf_counter() - t0
     lo, hi = model.motion.lowest, model.motion.highest
     width = 0.25 if hi - lo > 5 else 0.1
@@ -111,14 +114,14 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
         log = mismatch.apply_to_log(trip_log(res, trip_id=f"s{k}", mode="service", seed=100 + k))
         if load_errors[k]:  # reported by the load-weighing device, +-2 %
             log = type(log)(log.meta.model_copy(update={"load_kg": float(load) * (1 + load_errors[k]), "extra": {
-                **log.meta.extra, cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE,
-                cal.LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
+                **log.meta.extra, LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE,
+                LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
         # before: the preset, the load as logged, the deviation as it is (the service before issue 11)
         devs["before"].append(analyse_trip(log, {**base, "preset": name, "load_level": "keep"}).directions["up"].deviation)
         # after: the calibrated twin with this trip's flux linkage and load estimate, the load level out
         if load_from_holding:  # the holding torque alone sets the load (the device's reading ignored)
             log = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
-        trip, tw, info = cal.prepare_service_trip(log, twin, track_flux=track_flux)
+        trip, tw, info = prepare_service_trip(log, twin, track_flux=track_flux)
         if "load_estimate" in info:
             load_err.append(info["load_estimate"]["value"] - float(load))
         cfg = tw.installation_config(**base)
@@ -156,7 +159,7 @@ def main(argv=None) -> int:
                              "known or reported load ignored): the holding-torque reference of design 1")
     parser.add_argument("--no-track-flux", action="store_true",
                         help="after calibration, keep the commissioning flux linkage (do not follow the "
-                             "magnet's temperature from each trip's back-EMF, liftcore.calibration.trip_twin)")
+                             "magnet's temperature from each trip's back-EMF, liftcore.calibration.service_trip.trip_twin)")
     parser.add_argument("--kept", action="store_true",
                         help="also show 'after' with the load level kept in the deviation (the design "
                              "before liftcore.analysis took it out)")

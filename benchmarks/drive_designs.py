@@ -1,5 +1,5 @@
 """Issue 11's two physics designs, measured: the cabin friction at cruise from the drive alone
-(``liftcore.calibration.cruise_friction``), with the absolute torque and referenced to the same
+(``liftcore.calibration.service_trip.cruise_friction``), with the absolute torque and referenced to the same
 trip's holding torque, against the true friction, on six trips (loads evenly from empty to rated,
 up and down alternating) of a lift that differs from its twin in one way at a time: the issue's
 quick-check errors (flux linkage +2.6 %, current gain -0.7 %, bearing damping -19 %), the magnet's
@@ -48,7 +48,10 @@ def cases(model):
 
 
 def main(argv=None) -> int:
-    from liftcore import calibration as cal
+    from liftcore.physics.commissioning_trips import simulate_commissioning
+    from liftcore.calibration.twin_file import nominal_twin
+    from liftcore.calibration.calibrate import calibrate
+    from liftcore.calibration.service_trip import cruise_friction
     from liftcore.trip.triplog import TripLog
     from liftcore.physics import twin as _twin
     from liftcore.physics.params import preset
@@ -72,9 +75,9 @@ def main(argv=None) -> int:
         else:
             sensors = mismatch.apply_to_log
         rails = RailSet.for_lift(real)
-        comm = [sensors(cal.simulate_commissioning(real, rails, L, trip_id=f"c{k}", seed=k))
+        comm = [sensors(simulate_commissioning(real, rails, L, trip_id=f"c{k}", seed=k))
                 for k, L in enumerate((0.0, rated))]
-        twins = {"preset": cal.nominal_twin(args.preset), "calibrated": cal.calibrate(comm, args.preset)}
+        twins = {"preset": nominal_twin(args.preset), "calibrated": calibrate(comm, args.preset)}
         errs = {(tw, ref): [] for tw in twins for ref in ("absolute", "holding")}
         bound = []
         for k, L in enumerate(np.linspace(0.0, rated, 6)):
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
             bound.append(float(np.mean(np.abs(res.outputs["f_fric_cabin"][cruise])) + np.mean(np.abs(res.outputs["f_fric_cw"][cruise]))))
             for tw_label, tw in twins.items():
                 for ref in ("absolute", "holding"):
-                    errs[(tw_label, ref)].append(cal.cruise_friction(log, tw, ref)["friction_N"] - truth)
+                    errs[(tw_label, ref)].append(cruise_friction(log, tw, ref)["friction_N"] - truth)
         rms = {key: math.sqrt(float(np.mean(np.square(v)))) for key, v in errs.items()}
         print(f"{label:38s} {rms[('preset', 'absolute')]:17.2f} {rms[('preset', 'holding')]:8.2f} "
               f"{rms[('calibrated', 'absolute')]:21.2f} {rms[('calibrated', 'holding')]:8.2f} "

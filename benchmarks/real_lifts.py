@@ -9,7 +9,7 @@ at every joint, loads 0..rated reported by a weighing device with +-2 %, magnet 
    ``liftcore.calibration.calibrate``); a calibration that is not activated (its verdict) is not
    used: the lift then runs on its preset, as in the service;
 2. service trips alternate up and down over the full travel; each is analysed as the service would
-   with the calibrated twin: ``liftcore.calibration.prepare_service_trip`` (flux linkage from the
+   with the calibrated twin: ``liftcore.calibration.service_trip.prepare_service_trip`` (flux linkage from the
    trip's back-EMF, load from the holding torque combined with the device's reading) then
    ``liftcore.analysis.analyse_trip`` (the load level taken out, its module docstring, step 4);
 3. the first ``--learn`` trips (10 per direction by default) learn each direction's baseline
@@ -105,14 +105,14 @@ class State:
 def analyse(lift, twin, k: int, up: bool, faults=()):
     """Trip ``k`` as the service analyses it against the calibrated twin: (direction, car deviation,
     load fraction, rail edges, rail deviation, seconds)."""
-    from liftcore import calibration as cal
+    from liftcore.calibration.service_trip import prepare_service_trip
     from liftcore.monitoring import binning
     from liftcore.analysis import analyse_trip
 
     t0 = time.perf_counter()
     rated = lift.params.motion.rated_load
     log = lift.service_trip(k, up=up, faults=faults, device_tolerance=DEVICE_TOLERANCE)
-    log, tw, _ = cal.prepare_service_trip(log, twin)
+    log, tw, _ = prepare_service_trip(log, twin)
     lo, hi = lift.params.motion.lowest, lift.params.motion.highest
     cfg = tw.installation_config(estimator={"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
                                  bin_edges=binning.height_bins(lo, hi, BIN_WIDTH[lift.preset]).tolist())
@@ -171,7 +171,8 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
 def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print,
                   rail: str = "cabin-right", joint_index: int | None = None) -> dict:
     from liftcore.monitoring import baseline as lb
-    from liftcore import calibration as cal
+    from liftcore.calibration.calibrate import calibrate
+    from liftcore.calibration.twin_file import nominal_twin
     from liftcore.monitoring import binning, rail_defects
     from liftcore.physics.mismatch import DrawnLift
     from liftcore.physics.rails import JointMisalignment
@@ -179,10 +180,10 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     rule = lb.BaselineRule()
     lift = DrawnLift.draw(preset, seed)
     t0 = time.perf_counter()
-    twin = cal.calibrate(lift.commissioning(), preset)
+    twin = calibrate(lift.commissioning(), preset)
     verdict = twin.calibration["verdict"]
     if not verdict["activate"]:  # as the service: an inactive calibration never replaces the twin
-        twin = cal.nominal_twin(preset)
+        twin = nominal_twin(preset)
     p = lift.params
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     g = p.cabin_rails

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
 
-from liftcore import calibration
+from liftcore.physics.commissioning_trips import simulate_commissioning
 from liftcore.trip.triplog import TripLog
 from liftcore.trip.codecs import write_trip, write_trip_bytes  # noqa: E402
 from liftcore.physics import params, rails, sensors, twin  # noqa: E402
@@ -60,7 +60,7 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
             ids[name] = r.json()["id"]
             if name == CALIBRATED:
                 for k, load in enumerate((0.0, p.motion.rated_load)):
-                    log = calibration.simulate_commissioning(p, rails.RailSet.for_lift(p), load, trip_id=f"{name}-c{k}",
+                    log = simulate_commissioning(p, rails.RailSet.for_lift(p), load, trip_id=f"{name}-c{k}",
                                                              seed=50 + k, installation=name)
                     log = TripLog(log.meta.model_copy(update={"start_time": start - dt.timedelta(hours=24 - k)}),
                                      log.columns)

@@ -103,13 +103,13 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> trip_r
     Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
     ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`);
     optionally ``mu`` (rail -> mu_eq per segment, bottom first: a calibrated twin's tables,
-    ``liftcore.calibration.Twin.installation_config``), ``channel_gains`` (channel -> gain applied
+    ``liftcore.calibration.twin_file.Twin.installation_config``), ``channel_gains`` (channel -> gain applied
     to the log first: the calibrated voltage scale) and ``load_level`` (``auto``, the default: take
     the load level out when the trip's load is not exactly known, :func:`load_uncertain`;
     ``project``: always; ``keep``: never).
     """
     if installation_config.get("channel_gains"):
-        from liftcore.calibration import apply_channel_gains
+        from liftcore.calibration.twin_file import apply_channel_gains
         log = apply_channel_gains(log, installation_config["channel_gains"])
     params = preset(installation_config["preset"]).with_overrides(installation_config.get("overrides") or {})
     est_cfg = dict(installation_config.get("estimator") or {})
@@ -173,8 +173,8 @@ LOAD_LEVEL_MODES = ("auto", "project", "keep")
 
 def load_uncertain(log: TripLog) -> bool:
     """The trip's load is not known exactly: missing, read from a load-weighing device, or an
-    estimate (``liftcore.calibration.with_estimated_load``). Commissioning test weights are known."""
-    from liftcore.calibration import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY
+    estimate (``liftcore.calibration.load_estimate.with_estimated_load``). Commissioning test weights are known."""
+    from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY
     extra = log.meta.extra or {}
     return (log.meta.load_kg is None or extra.get(LOAD_SOURCE_KEY) == LOAD_SOURCE_DEVICE
             or "load_estimate" in extra)

@@ -463,15 +463,17 @@ def _load_and_fault_options(p: argparse.ArgumentParser, fault_help: str) -> None
 def _installation_twin_run(path: str, preset_name: str, log):
     """(params, log, twin run, summary) of a trip against the installation's twin in ``path``: a
     missing or weighing-device load is replaced by the holding-torque estimate first."""
-    from liftcore import calibration as cal
+    from liftcore.calibration.twin_file import Twin
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
     from liftcore.estimation.ekf import start_height
     import numpy as np
 
     from liftcore.physics import twin as _twin
 
     try:
-        twin = cal.Twin.load(path)
-    except cal.CalibrationError as exc:
+        twin = Twin.load(path)
+    except CalibrationError as exc:
         raise CommandError(str(exc)) from None
     if twin.preset != preset_name:
         raise CommandError(f"--twin {path} is a twin of preset {twin.preset!r}, not --preset {preset_name!r}")
@@ -481,12 +483,12 @@ def _installation_twin_run(path: str, preset_name: str, log):
     info: dict = {"file": path, "created": (twin.calibration or {}).get("created"),
                   "channel_gains": dict(twin.channel_gains)}
     log = twin.corrected(log)
-    if cal.load_needs_estimate(log):
+    if load_needs_estimate(log):
         try:
-            est = cal.estimate_load(log, twin)
-        except cal.CalibrationError as exc:
+            est = estimate_load(log, twin)
+        except CalibrationError as exc:
             raise CommandError(str(exc)) from None
-        log = cal.with_estimated_load(log, est)
+        log = with_estimated_load(log, est)
         info["load_estimate"] = est.to_dict()
     params = twin.params()
     offset = tuple(log.meta.extra.get("load_offset") or (0.0, 0.0))
@@ -554,7 +556,9 @@ def calibration_text(twin) -> str:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import json
 
-    from liftcore import calibration as cal
+    from liftcore.calibration.twin_file import Twin
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.calibrate import calibrate
     from liftcore.trip.triplog import TripLogError
     from liftcore.trip.codecs import load_trip
 
@@ -565,9 +569,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         except (TripLogError, OSError) as exc:
             raise CommandError(f"cannot use trip log {path!r}: {exc}") from None
     try:
-        prior = cal.Twin.load(args.twin) if args.twin else None
-        twin = cal.calibrate(logs, args.preset, prior=prior)
-    except cal.CalibrationError as exc:
+        prior = Twin.load(args.twin) if args.twin else None
+        twin = calibrate(logs, args.preset, prior=prior)
+    except CalibrationError as exc:
         raise CommandError(str(exc)) from None
     active = twin.calibration["verdict"]["activate"]
     if active:
@@ -584,13 +588,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_whatif(args: argparse.Namespace) -> int:
     import json
 
-    from liftcore import calibration as cal
+    from liftcore.calibration.twin_file import Twin
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.whatif import parse_action, whatif
 
     try:
-        twin = cal.Twin.load(args.twin)
-        actions = [cal.parse_action(a) for a in args.action]
-        result = cal.whatif(twin, actions, extra_faults=args.fault or (), load_kg=args.load)
-    except (cal.CalibrationError, ValueError) as exc:
+        twin = Twin.load(args.twin)
+        actions = [parse_action(a) for a in args.action]
+        result = whatif(twin, actions, extra_faults=args.fault or (), load_kg=args.load)
+    except (CalibrationError, ValueError) as exc:
         raise CommandError(str(exc)) from None
     if args.json:
         json.dump(result, sys.stdout, indent=2)

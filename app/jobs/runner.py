@@ -235,21 +235,23 @@ def for_this_trip(trip_log, model, version: int):
     (``calibration.trip_twin``), and a load that is missing or from the weighing device estimated from
     the holding torque (``calibration.estimate_load``). A preset version is used as it is; a trip
     that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
-    config keys, what was done)``. ``model`` is the version as a :class:`liftcore.calibration.Twin`,
+    config keys, what was done)``. ``model`` is the version as a :class:`liftcore.calibration.twin_file.Twin`,
     None for a preset version; runs where the analysis runs (the child process)."""
-    from liftcore import calibration as cal
+    from liftcore.calibration.service_trip import trip_twin
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
 
     info: dict[str, Any] = {"twin_version": version}
     if model is None:
         return trip_log, {}, info
     try:
-        model, flux = cal.trip_twin(trip_log, model)
+        model, flux = trip_twin(trip_log, model)
         info["flux_ratio"] = flux["flux_ratio"]
-    except cal.CalibrationError as exc:
+    except CalibrationError as exc:
         info["flux_ratio_not_tracked"] = str(exc)
-    if cal.load_needs_estimate(trip_log):
-        estimate = cal.estimate_load(model.corrected(trip_log), model)
-        trip_log = cal.with_estimated_load(trip_log, estimate)
+    if load_needs_estimate(trip_log):
+        estimate = estimate_load(model.corrected(trip_log), model)
+        trip_log = with_estimated_load(trip_log, estimate)
         info["load_estimate"] = estimate.to_dict()
     return trip_log, model.installation_config(), info
 
@@ -257,7 +259,7 @@ def for_this_trip(trip_log, model, version: int):
 def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion) -> dict[str, Any]:
     """What the analysis needs (picklable, for the child process): the raw file, how to read it, the
     installation's configuration against the twin version ``twin``, and that version as a
-    :class:`liftcore.calibration.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
+    :class:`liftcore.calibration.twin_file.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
     from app.services import twin_fmus, twins
     from app.services.installations import analysis_config
 

@@ -43,7 +43,7 @@ def _job_and_installation(ctx, job_id: int) -> tuple[Job, Installation]:
 def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Fit the twin from the job's commissioning trips (prior: the installation's configured preset
     and overrides) and store it as the next twin version, refused or not, with ``done``."""
-    from liftcore import calibration as cal
+    from liftcore.calibration.calibrate import calibrate
 
     from app.jobs.runner import mark_done, read_log
     from app.services import baselines, twins
@@ -55,7 +55,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
         trips = [s.get(Trip, t) for t in trip_ids]
         s.expunge_all()
     logs = [read_log(ctx, t) for t in trips]
-    twin = cal.calibrate(logs, inst.preset, prior=twins.configuration_twin(inst))
+    twin = calibrate(logs, inst.preset, prior=twins.configuration_twin(inst))
     if hb.lost:
         return False
     creator = job.params.get("created_by") or {}

@@ -21,12 +21,12 @@ from app.settings import Settings
 
 def is_commissioning(log) -> bool:
     """Whether a trip log can calibrate a twin: the commissioning channels and a known load
-    (``liftcore.commissioning``: the API process checks uploads without loading the twin)."""
-    from liftcore import commissioning
+    (``liftcore.calibration.commissioning``: the API process checks uploads without loading the twin)."""
+    from liftcore.calibration.commissioning import CalibrationError, check_commissioning
 
     try:
-        commissioning.check_commissioning(log)
-    except commissioning.CalibrationError:
+        check_commissioning(log)
+    except CalibrationError:
         return False
     return True
 
@@ -61,7 +61,7 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     """Queue a calibration from the installation's commissioning trips (the caller commits, then
     dispatches). Each trip is read here: one without the commissioning channels or its load is
     refused (422) naming what it lacks, before any job exists."""
-    from liftcore import commissioning as cal
+    from liftcore.calibration.commissioning import CalibrationError, check_commissioning
 
     from app.jobs.runner import read_log
 
@@ -70,8 +70,8 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     ctx = _Reader(settings)
     for t in trips:
         try:
-            cal.check_commissioning(read_log(ctx, t))
-        except cal.CalibrationError as exc:
+            check_commissioning(read_log(ctx, t))
+        except CalibrationError as exc:
             problems.append({"channel": "trip_ids", "row": t.id, "message": str(exc)})
     if problems:
         raise Invalid("calibration refused: " + "; ".join(p["message"] for p in problems), problems)
@@ -164,21 +164,22 @@ def _finite(obj) -> bool:
 def whatif(s: Session, inst: Installation, actions: list[str], faults: list[str], load_kg: float,
            version: int | None) -> dict[str, Any]:
     """``liftcore.calibration.whatif`` on a twin version, beside the latest stored profile per direction."""
-    from liftcore import calibration as cal
+    from liftcore.calibration import whatif as twin_whatif
+    from liftcore.calibration.commissioning import CalibrationError
     from liftcore.physics.rails import parse_fault
 
     tv = twins.get(s, inst, version) if version is not None else twins.active(s, inst)
     try:
-        parsed = [cal.parse_action(a) for a in actions]
-    except (cal.CalibrationError, ValueError) as exc:
+        parsed = [twin_whatif.parse_action(a) for a in actions]
+    except (CalibrationError, ValueError) as exc:
         raise Invalid(f"actions: {exc}", [{"channel": "actions", "row": None, "message": str(exc)}]) from None
     try:
         extra = [parse_fault(f) for f in faults]
     except ValueError as exc:
         raise Invalid(f"faults: {exc}", [{"channel": "faults", "row": None, "message": str(exc)}]) from None
     try:
-        prediction = cal.whatif(twins.to_twin(tv), parsed, extra_faults=extra, load_kg=load_kg)
-    except cal.CalibrationError as exc:
+        prediction = twin_whatif.whatif(twins.to_twin(tv), parsed, extra_faults=extra, load_kg=load_kg)
+    except CalibrationError as exc:
         raise Invalid(f"actions: {exc}", [{"channel": "actions", "row": None, "message": str(exc)}]) from None
     if not _finite(prediction):  # e.g. a fault of metres or a load of tonnes on the bench
         msg = "the twin's prediction with these faults and this load is not finite; use sizes the lift can have"

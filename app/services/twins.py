@@ -28,8 +28,8 @@ from app.services.tenants import Principal
 
 
 def to_twin(tv: TwinVersion):
-    """The version as a :class:`liftcore.calibration.Twin`."""
-    from liftcore.calibration import Twin
+    """The version as a :class:`liftcore.calibration.twin_file.Twin`."""
+    from liftcore.calibration.twin_file import Twin
 
     return Twin(tv.preset, {g: dict(v) for g, v in (tv.overrides or {}).items()},
                 {k: tuple(float(m) for m in v) for k, v in (tv.mu or {}).items()}, tv.calibration,
@@ -38,14 +38,14 @@ def to_twin(tv: TwinVersion):
 
 def configuration_twin(inst: Installation):
     """The installation's configured lift (preset and overrides): the prior of its calibrations."""
-    from liftcore.calibration import Twin
+    from liftcore.calibration.twin_file import Twin
 
     return Twin(inst.preset, {g: dict(v) for g, v in (inst.overrides or {}).items()})
 
 
 def add_version(s: Session, who: Principal | None, inst: Installation, twin, source: str, *,
                 trip_ids: list[int] | None = None, job_id: int | None = None) -> TwinVersion:
-    """Append the next version of ``inst``'s twin (a ``liftcore.calibration.Twin``), not activated.
+    """Append the next version of ``inst``'s twin (a ``liftcore.calibration.twin_file.Twin``), not activated.
     A twin whose calibration verdict refuses it is stored as not activatable, with the reasons."""
     verdict = (twin.calibration or {}).get("verdict") if twin.calibration else None
     d = twin.to_dict()
@@ -164,7 +164,8 @@ def configuration_changed(s: Session, who: Principal, inst: Installation) -> Twi
 
 def load_file(s: Session, who: Principal, inst: Installation, body: dict[str, Any]) -> TwinVersion:
     """A twin file of ``liftmon calibrate -o TWIN.json`` as the next version (not activated)."""
-    from liftcore.calibration import CalibrationError, Twin
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.twin_file import Twin
 
     try:
         twin = Twin.from_dict(body, where="twin file")

@@ -251,7 +251,7 @@ class DrawnLift:
         through the lift's sensors, commissioning channels included; dated the day before the first
         service trip (:meth:`trip`), as commissioning precedes service (the service orders a lift's
         trips by their start time)."""
-        from liftcore.calibration import simulate_commissioning
+        from liftcore.physics.commissioning_trips import simulate_commissioning
         rated = self.params.motion.rated_load
         logs = [simulate_commissioning(self.params, self.rails(), float(load), trip_id=f"{self.preset}-{self.seed}-c{k}",
                                        rate_hz=rate_hz, mismatch=self.mismatch, seed=900_000 + 10 * self.seed + k)
@@ -283,7 +283,7 @@ class DrawnLift:
         """Service trip ``k`` as a real lift's controller reports it: :meth:`trip`, with the load
         in the log's metadata marked as read from the load-weighing device and its tolerance
         (``device_tolerance`` of rated, a half-width), so the analysis knows the load is uncertain."""
-        from liftcore.calibration import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
+        from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
 
         log, query = self.trip(k, up=up, faults=faults)
         extra = {**log.meta.extra, LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE,

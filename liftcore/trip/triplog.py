@@ -86,6 +86,13 @@ class TripLogError(ValueError):
 TripId = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:-]+$")]
 
 
+#: metadata (``extra``: liftmon's convention, not a field) marking a trip's load_kg as read from the
+#: load-weighing device
+LOAD_SOURCE_KEY = "load_source"
+LOAD_SOURCE_DEVICE = "weighing-device"
+LOAD_TOLERANCE_KEY = "load_tolerance_kg"  # the device's tolerance, a half-width in kg
+
+
 class TripMeta(BaseModel):
     """Metadata of one trip (immutable).
 

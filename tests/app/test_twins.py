@@ -231,7 +231,7 @@ def test_commissioning_uploads_start_a_calibration_per_the_installation_setting(
 
 
 def test_a_twin_file_calibrated_offline_becomes_a_version(client, keys, installation):
-    from liftcore.calibration import Twin
+    from liftcore.calibration.twin_file import Twin
 
     base = f"/api/v1/installations/{installation['id']}"
     mu = {rail: [0.21, 0.22, 0.23, 0.24] for rail in ("cabin-left", "cabin-right", "cw-left", "cw-right")}
@@ -325,7 +325,7 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
 def test_activating_or_rolling_back_a_version_starts_a_fresh_baseline(client, keys, installation, worker):
     # the deviation is measured against the twin: a baseline learnt under one version would judge
     # the next version's trips by the wrong normal, so a version change forgets it
-    from liftcore.calibration import nominal_twin
+    from liftcore.calibration.twin_file import nominal_twin
 
     iid, admin = installation["id"], keys["a_admin"]
     base = f"/api/v1/installations/{iid}"

@@ -15,7 +15,12 @@ import math
 import numpy as np
 import pytest
 
-from liftcore import calibration as cal
+from liftcore.physics.commissioning_trips import round_trip_reference, simulate_commissioning
+from liftcore.calibration.calibrate import TORQUE_SCALE_TOLERANCE, calibrate
+from liftcore.calibration.twin_file import Twin, nominal_twin
+from liftcore.calibration.commissioning import CalibrationError
+from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
+from liftcore.calibration.service_trip import cruise_friction, trip_twin
 from liftcore.physics import twin as _twin
 from liftcore.physics.mismatch import Mismatch
 from liftcore.physics.params import preset
@@ -39,7 +44,7 @@ def drawn_installation(name: str, seed: int, degraded: tuple[str, int] = ("cabin
 
 
 def commissioning(real, rails, mismatch, loads, **kw):
-    return [cal.simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k, **kw)
+    return [simulate_commissioning(real, rails, load, trip_id=f"c{k}", mismatch=mismatch, seed=k, **kw)
             for k, load in enumerate(loads)]
 
 
@@ -48,7 +53,7 @@ def calibrated(request):
     name, seed = request.param
     model, real, mismatch, rails = drawn_installation(name, seed)
     logs = commissioning(real, rails, mismatch, [0.0, model.motion.rated_load])
-    return model, real, mismatch, rails, cal.calibrate(logs, name)
+    return model, real, mismatch, rails, calibrate(logs, name)
 
 
 def test_recovers_every_passed_segments_mu_within_5_percent(calibrated):
@@ -83,7 +88,7 @@ def test_recovers_the_torque_scale_within_a_quarter_of_its_tolerance(calibrated)
     true_force_per_ampere = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain / real.rope.sheave_radius
     kt = drive["torque_per_logged_ampere"]
     est_force_per_ampere = kt["value"] / model.rope.sheave_radius
-    assert abs(est_force_per_ampere / true_force_per_ampere - 1) < cal.TORQUE_SCALE_TOLERANCE / 4
+    assert abs(est_force_per_ampere / true_force_per_ampere - 1) < TORQUE_SCALE_TOLERANCE / 4
     # the preset was wrong by more than that (else the test proves nothing)
     nominal = 1.5 * model.motor.pole_pairs * model.motor.flux_linkage / model.rope.sheave_radius
     assert abs(nominal / true_force_per_ampere - 1) > 2 * abs(est_force_per_ampere / true_force_per_ampere - 1)
@@ -109,7 +114,7 @@ def test_calibrated_twin_predicts_the_real_lifts_friction_on_a_new_trip(calibrat
     truth = _twin.run(real, w, 500.0, hi, load_kg=load, rails=rails).outputs
     moving = np.abs(truth["v_cabin"]) > 0.2 * model.motion.rated_speed
     err = {}
-    for label, tw in (("preset", cal.nominal_twin(model.name)), ("calibrated", twin)):
+    for label, tw in (("preset", nominal_twin(model.name)), ("calibrated", twin)):
         pred = _twin.run(tw.params(), w, 500.0, hi, load_kg=load, rails=tw.rails()).outputs
         err[label] = float(np.sqrt(np.mean((pred["f_fric_cabin"] - truth["f_fric_cabin"])[moving] ** 2)))
     mean_friction = float(np.mean(np.abs(truth["f_fric_cabin"][moving])))
@@ -121,12 +126,12 @@ def test_twin_file_round_trip(tmp_path, calibrated):
     twin = calibrated[-1]
     path = tmp_path / "twin.json"
     twin.save(str(path))
-    again = cal.Twin.load(str(path))
+    again = Twin.load(str(path))
     assert again.mu == twin.mu and again.overrides == twin.overrides and again.preset == twin.preset
     assert again.rails().tables()[1].tolist() == twin.rails().tables()[1].tolist()
     path.write_text('{"format": "something-else"}')
-    with pytest.raises(cal.CalibrationError, match="not a liftmon twin file"):
-        cal.Twin.load(str(path))
+    with pytest.raises(CalibrationError, match="not a liftmon twin file"):
+        Twin.load(str(path))
 
 
 # --- bad input and ill-conditioned fits: test bench, short trips -------------------------------------------
@@ -141,8 +146,8 @@ def test_a_trip_without_commissioning_channels_is_refused_naming_them(bench):
     log = commissioning(real, rails, mismatch, [0.0])[0]
     service = type(log)(log.meta, {k: v for k, v in log.columns.items()
                                    if k not in ("f_rope_cabin", "a_cabin", "z_cabin", "f_support")})
-    with pytest.raises(cal.CalibrationError) as info:
-        cal.calibrate([service, log], "test-bench")
+    with pytest.raises(CalibrationError) as info:
+        calibrate([service, log], "test-bench")
     msg = str(info.value)
     for name in ("f_rope_cabin", "a_cabin", "z_cabin"):
         assert name in msg
@@ -160,34 +165,34 @@ def test_one_direction_only_is_reported_and_not_activated(bench):
     lo, hi = model.motion.lowest, model.motion.highest
     w = _twin.speed_reference(real, lo, hi, 1000.0)
     logs = commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=lo)
-    assert "one direction only" in _reasons(cal.calibrate(logs, "test-bench"))
+    assert "one direction only" in _reasons(calibrate(logs, "test-bench"))
 
 
 def test_loads_all_alike_are_reported_and_not_activated(bench):
     model, real, mismatch, rails = bench
     logs = commissioning(real, rails, mismatch, [10.0, 10.0])
-    reasons = _reasons(cal.calibrate(logs, "test-bench"))
+    reasons = _reasons(calibrate(logs, "test-bench"))
     assert "loads all alike" in reasons
     # an up ride at one load and a down ride at another: the load change is confounded with the
     # friction's change of sign, so this is alike too
     lo, hi = model.motion.lowest, model.motion.highest
-    up = cal.simulate_commissioning(real, rails, 0.0, trip_id="u", mismatch=mismatch,
+    up = simulate_commissioning(real, rails, 0.0, trip_id="u", mismatch=mismatch,
                                     w_ref=_twin.speed_reference(real, lo, hi, 1000.0), start_height=lo)
-    down = cal.simulate_commissioning(real, rails, 20.0, trip_id="d", mismatch=mismatch,
+    down = simulate_commissioning(real, rails, 20.0, trip_id="d", mismatch=mismatch,
                                       w_ref=_twin.speed_reference(real, hi, lo, 1000.0), start_height=hi)
-    assert "loads all alike" in _reasons(cal.calibrate([up, down], "test-bench"))
+    assert "loads all alike" in _reasons(calibrate([up, down], "test-bench"))
 
 
 def test_too_little_travel_is_reported_and_segments_not_passed_keep_the_prior(bench):
     model, real, mismatch, rails = bench
     # round trips of 5 cm: no segment is slid over for a quarter of its length
-    w = cal.round_trip_reference(real, 1000.0, low=0.40, high=0.45)
+    w = round_trip_reference(real, 1000.0, low=0.40, high=0.45)
     logs = commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=0.40)
-    twin = cal.calibrate(logs, "test-bench")
+    twin = calibrate(logs, "test-bench")
     assert "too little travel" in _reasons(twin)
     # round trips over the lower half: the upper segments are not passed and keep the preset's mu
-    w = cal.round_trip_reference(real, 1000.0, low=0.35, high=1.0)
-    twin = cal.calibrate(commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=0.35),
+    w = round_trip_reference(real, 1000.0, low=0.35, high=1.0)
+    twin = calibrate(commissioning(real, rails, mismatch, [0.0, 20.0], w_ref=w, start_height=0.35),
                          "test-bench")
     rows = {row["segment"]: row for row in twin.calibration["cabin"]["segments"]}
     assert rows[0]["passed"] and not rows[3]["passed"]
@@ -198,7 +203,7 @@ def test_too_little_travel_is_reported_and_segments_not_passed_keep_the_prior(be
 
 def test_too_few_trips_is_reported(bench):
     model, real, mismatch, rails = bench
-    reasons = _reasons(cal.calibrate(commissioning(real, rails, mismatch, [10.0]), "test-bench"))
+    reasons = _reasons(calibrate(commissioning(real, rails, mismatch, [10.0]), "test-bench"))
     assert "too few trips" in reasons
 
 
@@ -219,8 +224,8 @@ def test_load_from_the_holding_torque(calibrated):
     model, real, mismatch, rails, twin = calibrated
     true_load = 0.37 * model.motion.rated_load
     log = _service_trip(real, rails, mismatch, true_load, up=False, load_kg=None)
-    assert cal.load_needs_estimate(log)
-    est = cal.estimate_load(log, twin)
+    assert load_needs_estimate(log)
+    est = estimate_load(log, twin)
     assert est.source == "holding-torque" and est.consistent
     # the twin holds the car without static friction, so the value is the drive's arithmetic; the
     # uncertainty carries the real lift's indeterminate static friction (+- the sliding friction)
@@ -231,9 +236,9 @@ def test_load_from_the_holding_torque(calibrated):
     assert abs(est.cruise["value"] - true_load) <= 2 * est.cruise["std"]
     # the preset's drive and masses miss it by more (mid-rise: the counterweight's and cabin's
     # masses and the torque constant)
-    preset_est = cal.estimate_load(log, cal.nominal_twin(model.name))
+    preset_est = estimate_load(log, nominal_twin(model.name))
     assert abs(preset_est.value - true_load) > abs(est.value - true_load)
-    stored = cal.with_estimated_load(log, est)
+    stored = with_estimated_load(log, est)
     assert stored.meta.load_kg == pytest.approx(est.value)
     assert stored.meta.extra["load_estimate"]["std"] == pytest.approx(est.std)
 
@@ -245,16 +250,16 @@ def test_load_from_a_weighing_device_is_combined_with_the_holding_torque(calibra
     reported = true_load * 1.02
     log = _service_trip(real, rails, mismatch, true_load, load_kg=reported,
                         extra={"load_source": "weighing-device", "load_tolerance_kg": tol})
-    assert cal.load_needs_estimate(log)
-    est = cal.estimate_load(log, twin)
+    assert load_needs_estimate(log)
+    est = estimate_load(log, twin)
     assert est.source == "holding-torque+device"
     device_std = tol / math.sqrt(3)
     assert est.std < min(device_std, est.holding["std"])
     w_h, w_d = est.holding["std"] ** -2, device_std ** -2
     assert est.value == pytest.approx((w_h * est.holding["value"] + w_d * reported) / (w_h + w_d))
     bad = _service_trip(real, rails, mismatch, true_load, load_kg=reported, extra={"load_source": "weighing-device"})
-    with pytest.raises(cal.CalibrationError, match="load_tolerance_kg"):
-        cal.estimate_load(bad, twin)
+    with pytest.raises(CalibrationError, match="load_tolerance_kg"):
+        estimate_load(bad, twin)
 
 
 # --- the command line ---------------------------------------------------------------------------------------
@@ -295,7 +300,7 @@ def test_cli_calibrate_writes_the_twin_and_prints_the_fit(bench_files, bench):
     assert status == 0, err
     assert "verdict: activated" in out and "segment 3: cabin-left" in out
     assert "torque per logged ampere" in out and "+-" in out
-    twin = cal.Twin.load(out_path)
+    twin = Twin.load(out_path)
     assert twin.active and twin.calibration["verdict"]["activate"]
     status, out, _ = _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", out_path, "--json"])
     assert status == 0 and json.loads(out)["calibration"]["verdict"]["activate"] is True
@@ -331,7 +336,7 @@ def test_cli_whatif_predicts_the_friction_change(bench_files):
     d, paths, _ = bench_files
     twin_path = str(d / "twin-w.json")
     assert _run_cli(["calibrate", *paths, "--preset", "test-bench", "-o", twin_path])[0] == 0
-    twin = cal.Twin.load(twin_path)
+    twin = Twin.load(twin_path)
     # a new mu_eq on segment 1 (0.625-1.25 m) of the right rail changes friction there only
     new = twin.mu["cabin-right"][1] * 0.5
     status, out, err = _run_cli(["whatif", "--twin", twin_path, "--action", f"mu:cabin-right:1:{new}", "--json"])
@@ -364,7 +369,7 @@ def test_cli_whatif_predicts_the_friction_change(bench_files):
 def test_identifies_the_machines_voltage_equation_in_logged_units(calibrated):
     """v_log = g_v v and i_log = g_i i: the machine in (logged amperes, volts scaled by
     1 / (g_v g_i)) is a PMSM with flux linkage psi / g_i, resistance R / g_i² and inductances
-    L / g_i² (liftcore.calibration.fit_voltage)."""
+    L / g_i² (liftcore.calibration.fits.fit_voltage)."""
     model, real, mismatch, rails, twin = calibrated
     errors = mismatch.sensor_errors()
     g_i, g_v = errors["i_q"][0], errors["v_q"][0]
@@ -394,9 +399,9 @@ def test_holding_torque_reference_removes_the_torque_scale_from_the_load_imbalan
     log = trip_log(res, trip_id="s", mode="service", seed=3)
     cruise = np.abs(res.outputs["v_cabin"]) > 0.9 * model.motion.rated_speed
     truth = float(np.mean(res.outputs["f_fric_cabin"][cruise]))
-    preset_twin = cal.nominal_twin("test-bench")
-    absolute = cal.cruise_friction(log, preset_twin, "absolute")["friction_N"] - truth
-    holding = cal.cruise_friction(log, preset_twin, "holding")["friction_N"] - truth
+    preset_twin = nominal_twin("test-bench")
+    absolute = cruise_friction(log, preset_twin, "absolute")["friction_N"] - truth
+    holding = cruise_friction(log, preset_twin, "holding")["friction_N"] - truth
     # the scale error times the force the motor carries at cruise (imbalance, frictions, losses)
     force = float(np.mean(res.outputs["torque"][cruise])) / model.rope.sheave_radius
     hold = float(np.mean(res.outputs["torque"][:400])) / model.rope.sheave_radius  # before the ride
@@ -404,7 +409,7 @@ def test_holding_torque_reference_removes_the_torque_scale_from_the_load_imbalan
     # referenced: only what the motor carries beyond the holding force (friction and losses)
     assert abs(holding) == pytest.approx((1 - 1 / 1.03) * abs(force - hold), rel=0.15)
     # the exact twin: both are the true friction
-    exact = cal.cruise_friction(trip_log(_twin.run(model, res.w_ref, 1000.0, lo, rails=RailSet.for_lift(model)),
+    exact = cruise_friction(trip_log(_twin.run(model, res.w_ref, 1000.0, lo, rails=RailSet.for_lift(model)),
                                          trip_id="e", mode="service", seed=3), preset_twin, "absolute")
     assert abs(exact["friction_N"] - truth) < 0.5
 
@@ -416,7 +421,7 @@ def test_trip_twin_follows_the_magnets_temperature_from_the_back_emf(calibrated)
     warm = real.with_overrides({"motor": {"flux_linkage": real.motor.flux_linkage * 0.99}})
     for load in (0.0, model.motion.rated_load):
         log = _service_trip(warm, rails, mismatch, load, up=load == 0.0)
-        trip, info = cal.trip_twin(log, twin)
+        trip, info = trip_twin(log, twin)
         assert info["flux_ratio"] == pytest.approx(0.99, abs=1e-3)
         assert trip.overrides["motor"]["flux_linkage"] == pytest.approx(
             twin.overrides["motor"]["flux_linkage"] * info["flux_ratio"])

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from liftcore import calibration as cal
+from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
 from liftcore.monitoring import binning
 from liftcore.analysis import analyse_trip, load_level, load_uncertain
 from liftcore.physics import sensors, twin
@@ -24,7 +24,7 @@ def _trip(load_kg, faults=()):
 
 
 def _reported(log, load_kg, device=True):
-    extra = {**log.meta.extra, **({cal.LOAD_SOURCE_KEY: cal.LOAD_SOURCE_DEVICE, cal.LOAD_TOLERANCE_KEY: 5.0}
+    extra = {**log.meta.extra, **({LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE, LOAD_TOLERANCE_KEY: 5.0}
                                   if device else {})}
     return type(log)(log.meta.model_copy(update={"load_kg": load_kg, "extra": extra}), dict(log.columns))
 

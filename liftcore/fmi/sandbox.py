@@ -278,6 +278,9 @@ def _bwrap_args(binds: dict[str, str], sources: dict[str, str], limits: Limits, 
             "--die-with-parent", "--new-session", "--clearenv"]
     for k, v in _environment().items():
         args += ["--setenv", k, v]
+    # its private /tmp first: a Python environment or source tree that lives under the host's /tmp
+    # is bound on top of it, not hidden by it
+    args += ["--size", str(int(limits.tmp_mb) << 20), "--perms", "1777", "--tmpfs", "/tmp"]
     args += _system_binds()
     for inside in _python_paths():
         args += ["--ro-bind", sources.get(inside, inside), inside]
@@ -285,8 +288,7 @@ def _bwrap_args(binds: dict[str, str], sources: dict[str, str], limits: Limits, 
         args += ["--ro-bind", sources.get(host, host), inside]
     # the root (bwrap's tmpfs holding the mount points) and /dev read-only: the sized /tmp is the
     # only place it can write, so neither disk nor memory fills through files
-    args += ["--proc", "/proc", "--dev", "/dev", "--size", str(int(limits.tmp_mb) << 20), "--perms", "1777",
-             "--tmpfs", "/tmp", "--remount-ro", "/dev", "--remount-ro", "/", "--chdir", "/tmp"]
+    args += ["--proc", "/proc", "--dev", "/dev", "--remount-ro", "/dev", "--remount-ro", "/", "--chdir", "/tmp"]
     if seccomp_fd is not None:
         args += ["--seccomp", str(seccomp_fd)]
     return args + ["--"]

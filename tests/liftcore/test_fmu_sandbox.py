@@ -280,3 +280,14 @@ def test_signal_status_is_reported():
     code = "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
     done = sandbox._run([sys.executable, "-I", "-c", code], binds={}, stdin=None, limits=sandbox.Limits())
     assert done.signal == signal.SIGSEGV
+
+
+def test_paths_under_the_hosts_tmp_are_bound_over_its_private_tmp(tmp_path):
+    """A Python environment or a checkout under the host's /tmp (a CI clone, a worktree) is seen
+    inside: bound on top of the private /tmp, not hidden by it."""
+    (tmp_path / "probe.txt").write_text("seen")
+    inside = str(tmp_path / "probe.txt")
+    assert inside.startswith("/tmp/")
+    done = sandbox._run([sys.executable, "-I", "-c", f"print(open({inside!r}).read())"],
+                        binds={inside: inside}, stdin=None, limits=sandbox.Limits())
+    assert done.returncode == 0 and done.stdout.strip() == b"seen", done.stderr

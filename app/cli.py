@@ -3,7 +3,7 @@
 ``register(subparsers)`` adds them to a parser; every command sets ``func`` and returns an exit
 status. :func:`main` (the ``liftmon`` console script, also ``python -m app.cli``) composes them with
 liftcore's domain commands (simulate, estimate, study, warmup). The commands parse and call: the
-upload client is :mod:`app.client`, the demo fleet :mod:`app.demo`, logging :mod:`app.logs`.
+upload client is :mod:`app.client`, the demo fleet :mod:`app.demo`, logging :mod:`app.core.logs`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ log = logging.getLogger("liftmon")
 
 
 def _settings(args: argparse.Namespace):
-    from app.settings import get_settings
+    from app.core.settings import get_settings
 
     over = {}
     if getattr(args, "data_dir", None):
@@ -57,8 +57,8 @@ def _export_env(args: argparse.Namespace) -> None:
 
 
 def _logging(settings) -> dict:
-    """The one logging configuration (app.logs), at the settings' level and format; returned for uvicorn."""
-    from app.logs import configure
+    """The one logging configuration (app.core.logs), at the settings' level and format; returned for uvicorn."""
+    from app.core.logs import configure
 
     return configure(settings.log_level, settings.log_format)
 
@@ -66,8 +66,8 @@ def _logging(settings) -> dict:
 # -- keys -------------------------------------------------------------------------------------------------
 
 def cmd_keys_create(args: argparse.Namespace) -> int:
-    from app.db import make_engine, make_sessionmaker, session_scope
-    from app.errors import ServiceError
+    from app.core.db import make_engine, make_sessionmaker, session_scope
+    from app.core.errors import ServiceError
     from app.services.tenants import create_key
 
     settings = _settings(args)
@@ -88,8 +88,8 @@ def cmd_keys_create(args: argparse.Namespace) -> int:
 
 
 def cmd_keys_revoke(args: argparse.Namespace) -> int:
-    from app.db import make_engine, make_sessionmaker, session_scope
-    from app.errors import ServiceError
+    from app.core.db import make_engine, make_sessionmaker, session_scope
+    from app.core.errors import ServiceError
     from app.services.tenants import revoke_key
 
     engine = make_engine(_settings(args))
@@ -117,7 +117,7 @@ def cmd_reingest(args: argparse.Namespace) -> int:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    from app.db import migrate
+    from app.core.db import migrate
 
     settings = _settings(args)
     migrate(settings.effective_database_url, args.revision)
@@ -168,7 +168,7 @@ def _seed_demo(settings, args: argparse.Namespace) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.db import migrate
+    from app.core.db import migrate
     from app.jobs import supervisor
 
     _export_env(args)

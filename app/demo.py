@@ -88,7 +88,7 @@ def seed_demo(url: str, key: str, *, installations: int = len(DEMO_FLEET), trips
 
 def demo_admin_key(settings) -> str:
     """A new admin key of tenant ``demo`` (``serve --demo``: the tenant's first key)."""
-    from app.db import make_engine, make_sessionmaker, session_scope
+    from app.core.db import make_engine, make_sessionmaker, session_scope
     from app.services.tenants import create_key
 
     engine = make_engine(settings)

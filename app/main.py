@@ -17,18 +17,19 @@ from sqlalchemy.exc import DataError, SQLAlchemyError, StatementError
 
 from fastapi.security import HTTPAuthorizationCredentials
 
-from app.api.deps import AppState, _api_key, _bearer, get_principal
-from app.errors import Forbidden
+from app.auth.keys import _api_key, _bearer, get_principal
+from app.state import AppState
+from app.core.errors import Forbidden
 from app.metrics import tenant_registry
 from app.schemas import ErrorBody
-from app.db import is_db_unavailable, make_engine, make_sessionmaker, ping
-from app.errors import ServiceError
-from app.jobs.queue import Queue
+from app.core.db import is_db_unavailable, make_engine, make_sessionmaker, ping
+from app.core.errors import ServiceError
+from app.dispatch import Queue
 from app.metrics import Metrics
 from app.services.storage import prepare_data_dir
 from app.services.tenants import KeyCache, RateLimiter, TTLCache
 from app.services.twin_fmus import announce_sandbox
-from app.settings import Settings, get_settings
+from app.core.settings import Settings, get_settings
 from liftcore import __version__
 
 log = logging.getLogger(__name__)

@@ -53,11 +53,11 @@ def report(ctx, harness: ModuleType):
     warnings.filterwarnings("ignore", message=".*httpx2.*")
     from fastapi.testclient import TestClient
 
-    from app.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
     from app.jobs import runner
     from app.main import create_app
     from app.services.tenants import create_key
-    from app.settings import Settings
+    from app.core.settings import Settings
     from bench_calibration import problem
     from liftcore.calibration.calibrate import calibrate
     from liftcore.trip.codecs import write_trip_bytes

@@ -203,11 +203,11 @@ def main() -> int:
     warnings.filterwarnings("ignore", message=".*httpx2.*")
     from fastapi.testclient import TestClient
 
-    from app.db import migrate, session_scope
+    from app.core.db import migrate, session_scope
     from app.main import create_app
     from app.services import dashboard
     from app.services.tenants import Principal, create_key
-    from app.settings import Settings
+    from app.core.settings import Settings
 
     admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
     name = f"liftmon_bench_dash_{uuid.uuid4().hex[:8]}"

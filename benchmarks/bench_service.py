@@ -444,9 +444,9 @@ def _python_of(checkout: Path) -> str:
 
 _PREPARE = """
 import sys
-from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 settings = Settings()
 migrate(settings.effective_database_url)
 engine = make_engine(settings)
@@ -623,11 +623,11 @@ def _bulk_history(db_url: str, data_dir: Path, n: int) -> tuple[str, int, int]:
     from sqlalchemy import insert, text
 
     from app import schemas
-    from app.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
     from app.models import Trip, TripKpi
     from app.services import installations
     from app.services.tenants import authenticate, create_key
-    from app.settings import Settings
+    from app.core.settings import Settings
 
     settings = Settings(data_dir=data_dir, database_url=db_url)
     migrate(db_url)

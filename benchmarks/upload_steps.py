@@ -69,10 +69,10 @@ async def _inline(func, *args, **kw):  # the request's thread-pool work on this 
 
 anyio.to_thread.run_sync = _inline
 import httpx
-from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.main import create_app
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 
 acc = {}
 def wrap(module, attr, label):

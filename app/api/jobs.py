@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Cursor, Id, Limit
 from app.api.deps import Admin, Reader, SessionDep, StateDep
-from app.jobs.reconciler import dispatch
+from app.dispatch import dispatch
 from app.services import trips
 
 router = APIRouter(tags=["jobs"])

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Id
 from app.api.deps import Admin, SessionDep, StateDep, Viewer
-from app.jobs.reconciler import dispatch
+from app.dispatch import dispatch
 from app.services import studies
 
 router = APIRouter(tags=["studies"])

@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import logging
-import time
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request
-from fastapi.concurrency import run_in_threadpool
 
 from app import schemas
 from app.api.common import Cursor, Id, Instant, Limit
 from app.api.deps import SessionDep, StateDep, Uploader, Viewer
-from app.errors import Invalid, NotFound, PayloadTooLarge
-from app.jobs.reconciler import dispatch, dispatch_new
-from app.services import calibrations, history, installations, trips
-from app.services.storage import Upload
-
-log = logging.getLogger(__name__)
+from app.core.errors import Invalid
+from app.services import calibrations, history, trips
 
 router = APIRouter(tags=["trips"])
 
@@ -75,77 +68,12 @@ async def upload_trip(
     format: Literal["parquet", "csv", "json"] | None = Query(None, description="default: from Content-Type"),
 ):
     """Upload one trip log; it is stored durably and analysed in the background (202 with the job)."""
-    t0 = time.perf_counter()
-    m = state.metrics
-    fmt = _format(request, format)
-    cap = state.settings.max_upload_bytes
-    declared = request.headers.get("content-length")
-
-    def lookup():  # 404 for other tenants' (or other devices') installations, before reading the body
-        with state.sessions() as s:
-            installations.check_visible(s, who, installation_id)
-
-    if not who.can_see_installation(installation_id):
-        raise NotFound(f"installation {installation_id} not found")
-    seen = (who.tenant_id, installation_id)
-    if state.installations_seen.get(seen) is None:
-        await run_in_threadpool(lookup)
-        state.installations_seen.put(seen, True)
-    if declared is not None and declared.isdigit() and int(declared) > cap:
-        m.uploads.labels("too_large").inc()
-        raise PayloadTooLarge(f"trip upload of {declared} bytes exceeds the limit of {cap} bytes")
     overrides = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time, "load_kg": load_kg,
                                    "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
     if start_height_m is not None:
         overrides["extra"] = {"start_height_m": start_height_m}
-    # The event loop only collects the body (checking the cap); writing, hashing, fsync, parsing, the
-    # transaction and the dispatch run below in one thread-pool call, where they overlap with the
-    # other requests (file I/O, hashing, Parquet decoding and the database release the GIL).
-    upload = Upload(state.settings.tmp_dir, cap)
-    try:
-        async for chunk in request.stream():
-            upload.write(chunk)  # raises PayloadTooLarge as soon as the cap is passed
-        if upload.size == 0:
-            raise Invalid("empty body: send the trip log as the request body",
-                          [{"channel": None, "row": None, "message": "empty body"}])
-    except BaseException as exc:
-        upload.discard()
-        if isinstance(exc, PayloadTooLarge):
-            m.uploads.labels("too_large").inc()
-        raise
-
-    def store() -> tuple[trips.Accepted, bool, int | None]:
-        acc = trips.ingest(state.sessions, state.settings, who, installation_id, upload, fmt, overrides)
-        dispatched = acc.created and dispatch_new(state.sessions, state.queue, acc.job_id)
-        calibration_job = None
-        if acc.created and acc.commissioning:
-            try:
-                calibration_job = trips.auto_calibration(state.sessions, state.settings, installation_id)
-            except Exception:  # the trip is stored; the next commissioning upload tries again
-                log.warning("automatic calibration of installation %s not started", installation_id, exc_info=True)
-            if calibration_job is not None:
-                dispatch(state.sessions, state.queue, [calibration_job])
-        return acc, dispatched, calibration_job
-
-    try:
-        acc, dispatched, calibration_job = await run_in_threadpool(store)
-    except Invalid:
-        m.uploads.labels("invalid").inc()
-        raise
-    except Exception as exc:
-        m.uploads.labels("conflict" if getattr(exc, "status_code", 0) == 409 else "error").inc()
-        raise
-    if acc.created:
-        m.uploads.labels("accepted").inc()
-        m.upload_bytes.inc(upload.size)
-        if not dispatched:
-            m.dispatch_failures.inc()
-    else:
-        m.uploads.labels("duplicate").inc()
-    m.request_latency.observe(time.perf_counter() - t0)
-    return schemas.UploadAccepted(**acc.__dict__, calibration_job_id=calibration_job,
-                                  calibration_url=calibrations.calibration_url(installation_id) if acc.commissioning
-                                  else None)
+    return await trips.upload(state, who, installation_id, request.stream(), _format(request, format), overrides,
+                              request.headers.get("content-length"))
 
 
 def _job(j) -> schemas.JobPublic:

@@ -12,8 +12,8 @@ from pydantic import BaseModel, Field
 
 from app.api.common import Id
 from app.api.deps import Admin, Reader, SessionDep, StateDep, Viewer
-from app.errors import Invalid
-from app.jobs.reconciler import dispatch
+from app.core.errors import Invalid
+from app.dispatch import dispatch
 from app.services import audit, twin_fmus
 
 router = APIRouter(tags=["installations"])

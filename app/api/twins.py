@@ -9,7 +9,7 @@ from fastapi import APIRouter, Body
 from app import schemas
 from app.api.common import Id
 from app.api.deps import Admin, SessionDep, StateDep, Viewer
-from app.jobs.reconciler import dispatch
+from app.dispatch import dispatch
 from app.services import audit, calibrations, installations, twins
 
 router = APIRouter(tags=["twins"])

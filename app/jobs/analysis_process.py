@@ -9,7 +9,7 @@ limit), ran out of memory, or died is not given back; the next job starts a fres
 
 The child only computes. It reads the raw file and parses it itself (the parser's memory is held to the
 limit too) and returns the result; the worker writes the results, once, in one transaction
-(:func:`app.jobs.runner._finish`). A child dies with its worker however the worker dies (parent-death
+(:func:`app.jobs.trip_analysis.finish`). A child dies with its worker however the worker dies (parent-death
 signal SIGKILL; it holds nothing worth a shutdown). It runs in a process group of its own, so signals
 to the worker's group (the supervisor's SIGTERM, Ctrl+C) leave the analysis running for the worker's
 shutdown to let it finish or hand its job back; the supervisor's SIGKILL of the group kills the worker,
@@ -63,8 +63,8 @@ class AnalysisProcessDied(AnalysisStopped, ChildProcessError):
 
 
 def analyse_request(fn, request: dict[str, Any]):
-    """Read and parse the trip named by ``request`` (see :func:`app.jobs.runner.analysis_request`)
-    and run ``fn`` on it against the request's twin version (:func:`app.jobs.runner.for_this_trip`):
+    """Read and parse the trip named by ``request`` (see :func:`app.jobs.trip_analysis.analysis_request`)
+    and run ``fn`` on it against the request's twin version (:func:`app.jobs.analysis.for_this_trip`):
     what the child does per job (and a worker thread, without a child). Returns ``(result, what was
     done for the twin)``."""
     from liftcore.trip.codecs import read_trip_bytes
@@ -73,7 +73,7 @@ def analyse_request(fn, request: dict[str, Any]):
         data = fh.read()
     trip_log = read_trip_bytes(data, request["fmt"], meta=request["meta"], limits=request["limits"])
     del data
-    from app.jobs.runner import for_this_trip
+    from app.jobs.analysis import for_this_trip
 
     trip_log, twin_config, twin_info = for_this_trip(trip_log, request.get("twin"), request.get("twin_version"))
     return fn(trip_log, request["config"] | twin_config), twin_info
@@ -105,11 +105,11 @@ def _child_main(argv: list[str] | None = None) -> None:
         os._exit(0)
     limit = args.memory_mb * 1024 * 1024
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-    from app.jobs.runner import resolve_analysis
+    from app.jobs.analysis import resolve_analysis
 
     fn, _ = resolve_analysis(args.analysis)
     if args.warmup:
-        from app.jobs.worker import warmup as _warmup
+        from app.jobs.analysis import warmup as _warmup
 
         _warmup()
     conn.send(("ready", os.getpid()))

@@ -30,70 +30,13 @@ import time
 from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db import session_scope
-from app.jobs.queue import Queue
+from app.core.db import session_scope
+from app.dispatch import Queue, dispatch, dispatch_new
 from app.models import Job, Trip, utcnow
 from app.services import storage
-from app.settings import Settings
+from app.core.settings import Settings
 
 log = logging.getLogger(__name__)
-
-
-def mark_dispatched(sessions: sessionmaker[Session], job_ids: list[int]) -> None:
-    if not job_ids:
-        return
-    with session_scope(sessions) as s:
-        s.execute(update(Job).where(Job.id.in_(job_ids)).values(dispatched_at=utcnow())
-                  .execution_options(synchronize_session=False))
-
-
-def dispatch(sessions: sessionmaker[Session], queue: Queue, job_ids: list[int]) -> list[int]:
-    """Dispatch the jobs; returns the ids that reached the queue (the others stay queued).
-
-    ``dispatched_at`` is set before the messages are sent (a worker claims only dispatched jobs, and
-    may get the message at once) and cleared again for those that could not be sent."""
-    if not job_ids:
-        return []
-    try:
-        mark_dispatched(sessions, job_ids)
-    except Exception as exc:  # database down: nothing is sent, the next round tries again
-        log.warning("could not record dispatch of jobs %s (%s); not sent", job_ids, type(exc).__name__)
-        return []
-    sent = []
-    for jid in job_ids:
-        try:
-            queue.dispatch(jid)
-        except Exception as exc:  # queue down: the reconciler will try again
-            log.warning("dispatch of job %s failed (%s: %s); it stays queued", jid, type(exc).__name__, exc)
-            break
-        sent.append(jid)
-    unsent = job_ids[len(sent):]
-    if unsent:
-        try:
-            with session_scope(sessions) as s:
-                s.execute(update(Job).where(Job.id.in_(unsent)).values(dispatched_at=None)
-                          .execution_options(synchronize_session=False))
-        except Exception as exc:  # then they wait for queued_redispatch_s instead
-            log.warning("could not clear dispatched_at of jobs %s (%s)", unsent, type(exc).__name__)
-    return sent
-
-
-def dispatch_new(sessions: sessionmaker[Session], queue: Queue, job_id: int) -> bool:
-    """Dispatch a job committed with ``dispatched_at`` already set (the upload path: one commit fewer).
-    When the queue is down, clear ``dispatched_at`` so the next reconcile round dispatches it."""
-    try:
-        queue.dispatch(job_id)
-        return True
-    except Exception as exc:
-        log.warning("dispatch of job %s failed (%s: %s); the reconciler will dispatch it", job_id,
-                    type(exc).__name__, exc)
-    try:
-        with session_scope(sessions) as s:
-            s.execute(update(Job).where(Job.id == job_id).values(dispatched_at=None)
-                      .execution_options(synchronize_session=False))
-    except Exception as exc:  # then it waits for queued_redispatch_s instead
-        log.warning("could not clear dispatched_at of job %s (%s)", job_id, type(exc).__name__)
-    return False
 
 
 def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
@@ -260,8 +203,8 @@ class ReconcilerThread(threading.Thread):
 
 def cmd_reingest(args) -> int:
     """Re-ingest the quarantined raw files (see :func:`reingest_quarantined`); exit 1 if any stays."""
-    from app.db import make_engine, make_sessionmaker
-    from app.settings import get_settings
+    from app.core.db import make_engine, make_sessionmaker
+    from app.core.settings import get_settings
 
     over = {k: v for k, v in (("data_dir", getattr(args, "data_dir", None)),
                               ("database_url", getattr(args, "database_url", None)),

@@ -34,41 +34,27 @@ traceback goes to the worker's log only.
 from __future__ import annotations
 
 import datetime as dt
-import importlib
 import logging
-import math
 import os
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
-
-from sqlalchemy import delete, func, or_, select, update
-from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, aliased, sessionmaker
+from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.jobs import study_job, twin_jobs
+from app.jobs.analysis import AnalysisFn, resolve_analysis
+from app.jobs.analysis_process import AnalysisPool
+from app.models import Job, utcnow
+from app.core.settings import Settings
 
-from app.db import make_engine, make_sessionmaker, session_scope
-from app.jobs.analysis_process import (AnalysisOutOfMemory, AnalysisPool, AnalysisProcessDied, AnalysisStopped,
-                                       analyse_request)
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion, utcnow
-from app.settings import Settings
+from app.jobs.outcomes import client_error, is_transient, mark_done
+from app.jobs.trip_analysis import finish, load, compute
+
 
 log = logging.getLogger(__name__)
-
-AnalysisFn = Callable[[Any, dict], Any]
-
-
-def resolve_analysis(spec: str | None) -> tuple[AnalysisFn, str]:
-    """The analysis function: ``spec`` ('module:function', e.g. from ``LIFTMON_ANALYSIS``) if given,
-    else ``liftcore.analysis:analyse_trip`` (the twin + the installation's estimator)."""
-    spec = spec or "liftcore.analysis:analyse_trip"
-    mod, _, fn = spec.partition(":")
-    if not fn:
-        raise ValueError(f"LIFTMON_ANALYSIS must be 'module:function', got {spec!r}")
-    return getattr(importlib.import_module(mod), fn), spec
-
 
 @dataclass
 class JobContext:
@@ -98,6 +84,10 @@ class JobContext:
         pool = AnalysisPool(settings.analysis, settings.job_memory_mb, settings.warmup) \
             if settings.job_subprocess else None
         return cls(settings, engine, make_sessionmaker(engine), wid, fn, name, pool=pool)
+
+    def run(self, job_id: int) -> str:
+        """Run the job ``job_id`` (what the queue's task calls in a worker: :func:`run_job`)."""
+        return run_job(self, job_id)
 
     def close(self) -> None:
         if self.pool is not None:
@@ -208,173 +198,6 @@ class _Heartbeat(threading.Thread):
                 log.warning("heartbeat for job %s failed", self.job_id, exc_info=True)
 
 
-def _load(ctx: JobContext, job_id: int):
-    """The job, its trip, the trip's installation and that installation's active twin version."""
-    from app.services import twins
-
-    with ctx.sessions() as s:
-        job = s.get(Job, job_id)
-        trip = s.get(Trip, job.trip_id)  # FK: a trip analysis always has its trip
-        inst = s.get(Installation, trip.installation_id)
-        twin = twins.active(s, inst)
-        s.expunge_all()
-        return job, trip, inst, twin
-
-
-def read_log(ctx: JobContext, trip: Trip):
-    """The stored raw file of ``trip`` as a :class:`liftcore.trip.triplog.TripLog`."""
-    from liftcore.trip.codecs import read_trip_bytes
-
-    data = (ctx.settings.data_dir / trip.storage_path).read_bytes()
-    return read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=ctx.settings.trip_limits())
-
-
-def for_this_trip(trip_log, model, version: int):
-    """The trip log and the twin's analysis keys for this trip, as ``liftmon estimate --twin`` does
-    with a calibrated twin: the magnet's flux linkage (its temperature) from this trip's own back-EMF
-    (``calibration.trip_twin``), and a load that is missing or from the weighing device estimated from
-    the holding torque (``calibration.estimate_load``). A preset version is used as it is; a trip
-    that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
-    config keys, what was done)``. ``model`` is the version as a :class:`liftcore.calibration.twin_file.Twin`,
-    None for a preset version; runs where the analysis runs (the child process)."""
-    from liftcore.calibration.service_trip import trip_twin
-    from liftcore.calibration.commissioning import CalibrationError
-    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
-
-    info: dict[str, Any] = {"twin_version": version}
-    if model is None:
-        return trip_log, {}, info
-    try:
-        model, flux = trip_twin(trip_log, model)
-        info["flux_ratio"] = flux["flux_ratio"]
-    except CalibrationError as exc:
-        info["flux_ratio_not_tracked"] = str(exc)
-    if load_needs_estimate(trip_log):
-        estimate = estimate_load(model.corrected(trip_log), model)
-        trip_log = with_estimated_load(trip_log, estimate)
-        info["load_estimate"] = estimate.to_dict()
-    return trip_log, model.installation_config(), info
-
-
-def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion) -> dict[str, Any]:
-    """What the analysis needs (picklable, for the child process): the raw file, how to read it, the
-    installation's configuration against the twin version ``twin``, and that version as a
-    :class:`liftcore.calibration.twin_file.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
-    from app.services import twin_fmus, twins
-    from app.services.installations import analysis_config
-
-    config = analysis_config(inst, twin)
-    config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
-    return {"path": str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
-            "limits": ctx.settings.trip_limits(), "config": config, "twin_version": twin.version,
-            "twin": twins.to_twin(twin) if twin.calibration is not None else None}
-
-
-def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
-    """Read the stored raw file and run the analysis against the twin version ``twin`` (in a child
-    process held to the job's limits when ``ctx.pool`` is set); returns a
-    :class:`liftcore.monitoring.trip_result.TripAnalysis`."""
-    from liftcore.monitoring import trip_result
-
-    request = analysis_request(ctx, trip, inst, twin)
-    config = request["config"]
-    if ctx.pool is not None:
-        result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s)
-    else:
-        result, twin_info = analyse_request(ctx.analysis, request)
-    if isinstance(result, dict):
-        result = trip_result.TripAnalysis.from_dict(result)
-    if isinstance(result, trip_result.TripAnalysis):
-        result.meta.update(twin_info)  # stored with the trip's profiles
-    if not isinstance(result, trip_result.TripAnalysis):
-        raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
-    if len(result.bin_edges) != len(config["bin_edges"]):
-        raise ValueError(f"{ctx.analysis_name} used {len(result.bin_edges)} bin edges, "
-                         f"the installation has {len(config['bin_edges'])}")
-    return result
-
-
-def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str, twin_version_id: int,
-                  evaluate_alarms: bool = True) -> None:
-    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates), recording the twin
-    version they were computed against, and update alarms and the baseline (a new trip's analysis;
-    a reanalysis of stored trips leaves both alone: the alarms were raised on what was known then,
-    and the baseline has learnt from these trips already)."""
-    from app.services import alarms, baselines
-
-    from liftcore.monitoring import rail_defects
-
-    s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))
-    s.execute(delete(TripProfile).where(TripProfile.trip_id == trip.id))
-    s.execute(delete(TripSignal).where(TripSignal.trip_id == trip.id))
-    edges = [float(e) for e in analysis.bin_edges]
-    meta = {"analysis": analysis_name, **analysis.meta}
-    offsets, layout = alarms.cabin_geometry(inst)
-    threshold = float(inst.alarm_config.get("threshold_n") or 10.0)
-    for name, p in analysis.directions.items():
-        d = p.to_dict()
-        k = p.kpis
-        s.add(TripKpi(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
-                      direction=name, started_at=trip.started_at, n_samples=k.n_samples,
-                      rms_deviation=k.rms_deviation, max_abs_deviation=k.max_abs_deviation,
-                      max_deviation_height=k.max_deviation_height, mean_f_estimated=k.mean_f_estimated,
-                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured, twin_version_id=twin_version_id))
-        s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
-                          direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
-                          estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car",
-                          twin_version_id=twin_version_id))
-        # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
-        # here through the installation's shoe levels, without the twin's size fit
-        if p.rail is not None:
-            rail, defects = p.rail, list(p.defects)
-        else:
-            rail, defects = rail_defects.locate_on_rail(analysis.bin_edges, p.deviation, offsets, layout, name, threshold)
-        r = rail.to_dict()
-        s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
-                          direction=name, started_at=trip.started_at, height_basis="rail",
-                          bin_edges=r["bin_edges"], counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]],
-                          estimated=None, twin=None, deviation=r["deviation"], measured=None,
-                          defects=[x.to_dict() for x in defects],
-                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]},
-                          twin_version_id=twin_version_id))
-    for channel, sc in analysis.signals.items():
-        d = sc.to_dict()
-        s.add(TripSignal(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
-                         channel=channel, unit=d["unit"], t=d["t"], measured=d["measured"], estimated=d["estimated"],
-                         rms_error=d["rms_error"], error_pct=d["error_pct"], n_samples=d["n_samples"]))
-    s.flush()
-    if not evaluate_alarms:
-        return
-    alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
-    baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
-
-
-def mark_done(s: Session, job_id: int, worker_id: str, values: dict[str, Any] | None = None) -> bool:
-    """In the caller's transaction: ``done``, only if we still hold the job (False: roll back)."""
-    now = utcnow()
-    job = s.get(Job, job_id)
-    res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                    .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
-                            duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
-                            **(values or {}))
-                    .execution_options(synchronize_session=False))
-    return res.rowcount == 1
-
-
-def _finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, twin: TwinVersion,
-            analysis) -> bool:
-    """Results and ``done`` in one transaction, only if we still hold the job."""
-    with session_scope(ctx.sessions) as s:
-        trip = s.get(Trip, trip.id)
-        inst = s.get(Installation, inst.id)
-        store_results(s, trip, inst, analysis, ctx.analysis_name, twin.id)
-        if not mark_done(s, job_id, worker_id):
-            s.rollback()
-            return False
-    return True
-
-
 def _fail(ctx: JobContext, job_id: int, worker_id: str, error: str) -> None:
     now = utcnow()
     with session_scope(ctx.sessions) as s:
@@ -387,7 +210,7 @@ def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     """Give a running job back (the worker is shutting down): ``running`` -> ``queued`` under the same
     condition as every other transition (we still hold it), with the claim's attempt not counted (the
     job did not fail, we stopped it). Results computed later by this process are then discarded by
-    :func:`_finish`'s condition, so the job is done once, by whoever claims it next. False when the
+    :func:`finish`'s condition, so the job is done once, by whoever claims it next. False when the
     job is no longer ours (it finished, or its lease was taken over)."""
     now = utcnow()
     with session_scope(ctx.sessions) as s:
@@ -397,38 +220,6 @@ def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
                                 error=f"handed back by worker {worker_id} at shutdown; re-dispatched")
                         .execution_options(synchronize_session=False))
         return res.rowcount == 1
-
-
-#: Errors that running the job again may not meet (see the module docstring).
-TRANSIENT = (OperationalError, IntegrityError, ConnectionError, TimeoutError, MemoryError, InterruptedError,
-             BlockingIOError, AnalysisProcessDied)
-
-
-def is_transient(exc: BaseException) -> bool:
-    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, AnalysisOutOfMemory)):
-        return False  # the raw file is gone or unreadable: nothing a retry changes
-    # other OSErrors (EIO, ENOSPC, a network file system's hiccup) may pass too
-    return isinstance(exc, (*TRANSIENT, OSError)) \
-        or (isinstance(exc, SQLAlchemyError) and getattr(exc, "connection_invalidated", False))
-
-
-def client_error(exc: BaseException, transient: bool, what: str = "the analysis") -> str:
-    """One sentence for the client: what failed (``what``: the analysis, the study), never a path or
-    a traceback."""
-    from liftcore.trip.triplog import TripLogError
-
-    if isinstance(exc, AnalysisStopped):  # already the sentence (time or memory limit, died)
-        return str(exc)
-    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError)):
-        return "the trip's raw file could not be read; the operator has been told (see the worker log)."
-    if transient:
-        return f"{what} hit a transient {type(exc).__name__} (database, file system or memory)."
-    if isinstance(exc, TripLogError):
-        return f"the stored trip log could not be read: {exc.problems[0]}."
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    if len(text) > 300:
-        text = text[:300] + "…"
-    return f"{what} failed: {type(exc).__name__}" + (f": {text}" if text else "") + "."
 
 
 def _retry_later(ctx: JobContext, job_id: int, worker_id: str, error: str) -> str:
@@ -492,12 +283,10 @@ def run_job(ctx: JobContext, job_id: int) -> str:
 
 def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: str) -> bool:
     """Compute the claimed job and store its results; False when they were discarded (lease lost)."""
-    from app.jobs import study_job, twin_jobs
-
     if kind == "trip_analysis":
-        job, trip, inst, twin = _load(ctx, job_id)
+        job, trip, inst, twin = load(ctx, job_id)
         analysis = compute(ctx, trip, inst, twin)
-        return not hb.lost and _finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
+        return not hb.lost and finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
     if kind == study_job.studies.KIND:
         with ctx.sessions() as s:
             job = s.get(Job, job_id)
@@ -515,8 +304,6 @@ def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: st
 
 
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
-    from app.jobs import study_job
-
     with ctx.sessions() as s:
         kind = s.get(Job, job_id).kind
     hb = _Heartbeat(ctx, job_id, worker_id)

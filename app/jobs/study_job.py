@@ -14,7 +14,7 @@ import time
 
 from sqlalchemy import update
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.models import Job, utcnow
 from app.services import studies
 

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-from app.settings import Settings
+from app.core.settings import Settings
 
 log = logging.getLogger("liftmon.supervisor")
 
@@ -157,7 +157,7 @@ class Supervisor:
         self.force = threading.Event()
         self.signal_name = ""
         self._server = None  # uvicorn.Server when the API runs in this process
-        self.log_config: dict | None = None  # app.logs' configuration, handed to uvicorn
+        self.log_config: dict | None = None  # app.core.logs' configuration, handed to uvicorn
         self._api_thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
 
@@ -291,7 +291,7 @@ def _api_child(argv: Sequence[str] | None = None) -> int:
 
     import uvicorn
 
-    from app.settings import get_settings
+    from app.core.settings import get_settings
 
     p = argparse.ArgumentParser(prog="python -m app.jobs.supervisor api")
     p.add_argument("role", choices=("api",))
@@ -302,7 +302,7 @@ def _api_child(argv: Sequence[str] | None = None) -> int:
     watch = attach_to_supervisor(args.supervisor_pid)
     if watch.orphaned():
         return 0
-    from app.logs import configure
+    from app.core.logs import configure
 
     settings = get_settings()
     server = uvicorn.Server(uvicorn.Config("app.main:create_app", factory=True, fd=args.fd,

@@ -14,7 +14,9 @@ from __future__ import annotations
 import logging
 from sqlalchemy import update
 
-from app.db import session_scope
+from app.core.db import session_scope
+from app.jobs.outcomes import client_error, is_transient, mark_done
+from app.jobs.trip_analysis import compute, store_results
 from app.models import Installation, Job, Trip, TwinVersion, utcnow
 
 log = logging.getLogger(__name__)
@@ -45,7 +47,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     and overrides) and store it as the next twin version, refused or not, with ``done``."""
     from liftcore.calibration.calibrate import calibrate
 
-    from app.jobs.runner import mark_done, read_log
+    from app.services.storage import read_log
     from app.services import baselines, twins
     from app.services.tenants import Principal
 
@@ -54,7 +56,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     with ctx.sessions() as s:
         trips = [s.get(Trip, t) for t in trip_ids]
         s.expunge_all()
-    logs = [read_log(ctx, t) for t in trips]
+    logs = [read_log(ctx.settings, t) for t in trips]
     twin = calibrate(logs, inst.preset, prior=twins.configuration_twin(inst))
     if hb.lost:
         return False
@@ -76,7 +78,6 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
 def run_twin_fmu_check(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Check an uploaded FMU in the sandbox; passed, it becomes the installation's twin (a new
     version); the verdict and its reasons are the job's progress (``app.services.twin_fmus.run_check``)."""
-    from app.jobs.runner import mark_done
     from app.services import twin_fmus
 
     with ctx.sessions() as s:
@@ -109,7 +110,6 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Analyse each of the job's trips against its twin version; each trip's rows replace the old
     ones in one transaction with the progress (see the module docstring). ``job_timeout_s`` bounds
     each trip, not the whole job (however many trips it has)."""
-    from app.jobs.runner import compute, is_transient, client_error, mark_done, store_results
 
     job, inst = _job_and_installation(ctx, job_id)
     progress = _progress(job)

@@ -20,7 +20,6 @@ the leases then expire as after SIGKILL and the reconciler re-dispatches the job
 
 from __future__ import annotations
 
-import importlib
 import logging
 import math
 import signal
@@ -29,31 +28,12 @@ import time
 
 from huey.consumer import Consumer
 
-from app.settings import Settings
+from app.core.settings import Settings
 
 log = logging.getLogger("liftmon.worker")
 
 #: share of the shutdown bound (at most this many seconds) kept for handing back and exiting
 HAND_BACK_RESERVE_S = 5.0
-
-
-def warmup() -> None:
-    """Compile/load the numba code (twin, then estimator) before taking work, so the first job is not
-    slow. Each module's ``warmup`` is optional (guarded) and a failing one is logged, not fatal."""
-    for name in ("liftcore.physics.twin", "liftcore.estimation.ekf"):
-        try:
-            mod = importlib.import_module(name)
-        except ImportError:
-            continue
-        if not hasattr(mod, "warmup"):
-            continue
-        t0 = time.perf_counter()
-        try:
-            mod.warmup()
-        except Exception:  # a broken model must not keep the worker from recording jobs' errors
-            log.exception("%s.warmup failed", name)
-            continue
-        log.info("%s warmed up in %.1f s", name, time.perf_counter() - t0)
 
 
 class _Consumer(Consumer):
@@ -93,9 +73,11 @@ def drain_deadline(start: float, shutdown_timeout_s: float) -> float:
 
 
 def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = None) -> int:
-    from app.jobs.queue import Queue
+    from app.dispatch import Queue
     from app.jobs.deliverer import DelivererThread
-    from app.jobs.reconciler import ReconcilerThread, dispatch
+    from app.dispatch import dispatch
+    from app.jobs.reconciler import ReconcilerThread
+    from app.jobs.analysis import warmup
     from app.jobs.runner import JobContext, hand_back
     from app.jobs.supervisor import attach_to_supervisor
 

@@ -28,7 +28,7 @@ import numpy as np
 from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid, NotFound
+from app.core.errors import Invalid, NotFound
 from app.models import Alarm, Installation, Trip, TripProfile, utcnow
 from app import schemas
 from app.services import audit, baselines, installations, notifications

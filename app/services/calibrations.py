@@ -12,11 +12,11 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid, NotFound
+from app.core.errors import Invalid, NotFound
 from app.models import Installation, Job, Trip, TripProfile, TwinVersion, utcnow
-from app.services import twins
+from app.services import storage, twins
 from app.services.tenants import Principal
-from app.settings import Settings
+from app.core.settings import Settings
 
 
 def is_commissioning(log) -> bool:
@@ -63,27 +63,17 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     refused (422) naming what it lacks, before any job exists."""
     from liftcore.calibration.commissioning import CalibrationError, check_commissioning
 
-    from app.jobs.runner import read_log
-
     trips = _trips(s, inst, trip_ids, "trip_ids")
     problems = []
-    ctx = _Reader(settings)
     for t in trips:
         try:
-            check_commissioning(read_log(ctx, t))
+            check_commissioning(storage.read_log(settings, t))
         except CalibrationError as exc:
             problems.append({"channel": "trip_ids", "row": t.id, "message": str(exc)})
     if problems:
         raise Invalid("calibration refused: " + "; ".join(p["message"] for p in problems), problems)
     creator = {"key_id": who.key_id, "role": who.role} if who else None
     return _new_job(s, settings, inst, "calibration", {"trip_ids": [t.id for t in trips], "created_by": creator})
-
-
-class _Reader:
-    """What :func:`app.jobs.runner.read_log` needs of a job context: the settings."""
-
-    def __init__(self, settings: Settings):
-        self.settings = settings
 
 
 def after_upload(s: Session, settings: Settings, inst: Installation) -> Job | None:

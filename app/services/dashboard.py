@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy import Text, and_, case, cast, exists, func, or_, select, text
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid
+from app.core.errors import Invalid
 from app.models import Alarm, Installation, Job, Trip, TripKpi, TripProfile
 from app.services.installations import decode_cursor, encode_cursor
 from app.services.tenants import Principal

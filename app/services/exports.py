@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid
+from app.core.errors import Invalid
 from app.models import Trip, TripKpi, TripProfile
 from app.services import installations
 from app.services.tenants import Principal

@@ -12,7 +12,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app import schemas
-from app.errors import Conflict, Invalid, NotFound
+from app.core.errors import Conflict, Invalid, NotFound
 from app.models import Installation
 from app.services.tenants import Principal
 
@@ -54,7 +54,7 @@ def to_public(inst: Installation, status: schemas.LearningStatus | None = None) 
 
 
 def analysis_config(inst: Installation, twin) -> dict[str, Any]:
-    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.runner.compute): the
+    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.trip_analysis.compute): the
     installation's estimator, bins and alarm rule, and the twin version ``twin``'s
     ``Twin.installation_config`` (preset, overrides, mu_eq tables, channel gains)."""
     from liftcore.monitoring import binning

@@ -36,8 +36,8 @@ from urllib.parse import urlsplit
 from sqlalchemy import and_, exists, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
-from app.db import session_scope
-from app.errors import Invalid, NotFound
+from app.core.db import session_scope
+from app.core.errors import Invalid, NotFound
 from app.models import WEBHOOK_EVENTS, Alarm, NotificationEvent, Webhook, WebhookDelivery, utcnow
 from app.services import installations
 from app.services.tenants import Principal

@@ -17,7 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import schemas
-from app.errors import Conflict, NotFound
+from app.core.errors import Conflict, NotFound
 from app.models import Job, utcnow
 from app.services.tenants import Principal
 

@@ -24,7 +24,7 @@ from typing import Any, Callable
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.errors import Invalid, NotFound
+from app.core.errors import Invalid, NotFound
 from app.models import ROLES, ApiKey, Installation, Tenant, utcnow
 
 PREFIX = "lm"

@@ -10,17 +10,23 @@ import functools
 import threading
 import json
 import logging
+import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from starlette.concurrency import run_in_threadpool
 
 from sqlalchemy import bindparam, func, insert, select
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db import write_lock
-from app.errors import Conflict, Invalid, NotFound, TooManyRequests
+from app import schemas
+from app.core.db import write_lock
+from app.dispatch import dispatch, dispatch_new
+from app.core.errors import Conflict, Invalid, NotFound, PayloadTooLarge, TooManyRequests
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
 from app.services import calibrations, installations, storage
 from app.services.storage import Upload, place, relpath_for
@@ -247,7 +253,7 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
     commit, the placed file is removed again (it is this upload's own file, see
     :mod:`app.services.storage`), unless the commit's outcome is unknown and the trip turns out to be
     stored. The job row is committed with ``dispatched_at`` set, as the caller dispatches right after
-    the commit; if that fails the caller clears it (:func:`app.jobs.reconciler.dispatch_new`).
+    the commit; if that fails the caller clears it (:func:`app.dispatch.dispatch_new`).
     """
     if not who.can_see_installation(installation_id):  # defence in depth
         raise NotFound(f"installation {installation_id} not found")
@@ -439,3 +445,77 @@ def requeue_failed(s: Session, who: Principal, job_id: int) -> Job:
     job.not_before = None
     job.updated_at = utcnow()
     return job
+
+
+async def upload(state, who: Principal, installation_id: int, chunks: AsyncIterator[bytes], fmt: str | None,
+                 overrides: dict[str, Any], declared_length: str | None) -> schemas.UploadAccepted:
+    """One trip upload, as the API route and the dashboard's upload both take it: the body collected
+    under the size cap (``chunks``, as they arrive), then ingested (:func:`ingest`), its job
+    dispatched, an automatic calibration started where due, and the upload metrics counted.
+    ``state`` is the app's state (settings, sessions, queue, metrics, the seen-installations cache);
+    404 for other tenants' (or other devices') installations before the body is read."""
+    t0 = time.perf_counter()
+    m = state.metrics
+    cap = state.settings.max_upload_bytes
+
+    def lookup():
+        with state.sessions() as s:
+            installations.check_visible(s, who, installation_id)
+
+    if not who.can_see_installation(installation_id):
+        raise NotFound(f"installation {installation_id} not found")
+    seen = (who.tenant_id, installation_id)
+    if state.installations_seen.get(seen) is None:
+        await run_in_threadpool(lookup)
+        state.installations_seen.put(seen, True)
+    if declared_length is not None and declared_length.isdigit() and int(declared_length) > cap:
+        m.uploads.labels("too_large").inc()
+        raise PayloadTooLarge(f"trip upload of {declared_length} bytes exceeds the limit of {cap} bytes")
+    # The event loop only collects the body (checking the cap); writing, hashing, fsync, parsing, the
+    # transaction and the dispatch run below in one thread-pool call, where they overlap with the
+    # other requests (file I/O, hashing, Parquet decoding and the database release the GIL).
+    body = Upload(state.settings.tmp_dir, cap)
+    try:
+        async for chunk in chunks:
+            body.write(chunk)  # raises PayloadTooLarge as soon as the cap is passed
+        if body.size == 0:
+            raise Invalid("empty body: send the trip log as the request body",
+                          [{"channel": None, "row": None, "message": "empty body"}])
+    except BaseException as exc:
+        body.discard()
+        if isinstance(exc, PayloadTooLarge):
+            m.uploads.labels("too_large").inc()
+        raise
+
+    def store() -> tuple[Accepted, bool, int | None]:
+        acc = ingest(state.sessions, state.settings, who, installation_id, body, fmt, overrides)
+        dispatched = acc.created and dispatch_new(state.sessions, state.queue, acc.job_id)
+        calibration_job = None
+        if acc.created and acc.commissioning:
+            try:
+                calibration_job = auto_calibration(state.sessions, state.settings, installation_id)
+            except Exception:  # the trip is stored; the next commissioning upload tries again
+                log.warning("automatic calibration of installation %s not started", installation_id, exc_info=True)
+            if calibration_job is not None:
+                dispatch(state.sessions, state.queue, [calibration_job])
+        return acc, dispatched, calibration_job
+
+    try:
+        acc, dispatched, calibration_job = await run_in_threadpool(store)
+    except Invalid:
+        m.uploads.labels("invalid").inc()
+        raise
+    except Exception as exc:
+        m.uploads.labels("conflict" if getattr(exc, "status_code", 0) == 409 else "error").inc()
+        raise
+    if acc.created:
+        m.uploads.labels("accepted").inc()
+        m.upload_bytes.inc(body.size)
+        if not dispatched:
+            m.dispatch_failures.inc()
+    else:
+        m.uploads.labels("duplicate").inc()
+    m.request_latency.observe(time.perf_counter() - t0)
+    return schemas.UploadAccepted(**acc.__dict__, calibration_job_id=calibration_job,
+                                  calibration_url=calibrations.calibration_url(installation_id) if acc.commissioning
+                                  else None)

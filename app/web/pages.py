@@ -25,13 +25,13 @@ from pydantic import ValidationError
 from sqlalchemy import select
 
 from app import schemas
-from app.errors import Forbidden, Invalid, NotFound, ServiceError
-from app.jobs.reconciler import dispatch
+from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
+from app.dispatch import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
 from app.services import baselines, dashboard, installations, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
-from app.web.session import (
+from app.auth.session import (
     LoginRequired,
     WebSession,
     check_csrf,
@@ -537,8 +537,6 @@ EXT_FORMAT = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".json": "
 async def upload_file(request: Request, installation_id: int, filename: str = ""):
     """The browser's upload of one file (the raw body, as the API takes it), with the session and its
     CSRF header instead of an API key; answers JSON like the API (202, or the problems)."""
-    from app.api import trips as api_trips
-
     ws = await web_session(request)
     check_csrf(request, ws, None)
     if ws.principal.role not in ("admin", "uploader"):
@@ -547,9 +545,8 @@ async def upload_file(request: Request, installation_id: int, filename: str = ""
     if fmt is None:
         raise Invalid(f"{filename or 'the file'}: not a trip log (.parquet, .csv or .json)",
                       [{"channel": None, "row": None, "message": "file name must end in .parquet, .csv or .json"}])
-    acc = await api_trips.upload_trip(installation_id, request, request.app.state.liftmon, ws.principal,
-                                      trip_id=None, start_time=None, load_kg=None, mode=None, rate_hz=None,
-                                      start_height_m=None, format=fmt)
+    acc = await trips.upload(request.app.state.liftmon, ws.principal, installation_id, request.stream(), fmt, {},
+                             request.headers.get("content-length"))
     out = acc.model_dump()
     out["trip_url"] = f"/installations/{installation_id}/trips/{acc.trip_id}"
     return JSONResponse(out, status_code=202)

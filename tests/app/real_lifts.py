@@ -97,9 +97,9 @@ class Service:
         warnings.filterwarnings("ignore", message=".*httpx2.*")
         from fastapi.testclient import TestClient
 
-        from app.db import migrate
+        from app.core.db import migrate
         from app.main import create_app
-        from app.settings import Settings
+        from app.core.settings import Settings
 
         self.root = Path(root or tempfile.mkdtemp(prefix="liftmon-real-lifts-"))
         db = self.root / "liftmon.db"
@@ -123,7 +123,7 @@ class Service:
         self.api = Api(self._client, self.keys["admin"], self.keys["uploader"], self.keys["viewer"], queue.drain)
 
     def _make_keys(self) -> dict:
-        from app.db import make_engine, make_sessionmaker, session_scope
+        from app.core.db import make_engine, make_sessionmaker, session_scope
         from app.services.tenants import create_key
 
         engine = make_engine(self.settings)

@@ -10,7 +10,7 @@ import pytest
 import sqlalchemy as sa
 from alembic import command
 
-from app.db import alembic_config
+from app.core.db import alembic_config
 from app.jobs import runner
 from tests.app.factories import START, upload
 
@@ -209,7 +209,7 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
     """The trip job's alarm rules and baseline update share what they read (app.services.baselines'
     trip cache): one direction per trip, a trip stored out of order, a retried trip; the stored
     baselines are those of liftcore.monitoring.baseline fed each trip once, in the order the jobs ran."""
-    from app.db import session_scope
+    from app.core.db import session_scope
     from app.models import DeviationBaseline, Installation, Trip, TripProfile
     from app.services import alarms, baselines
     from liftcore.monitoring import baseline as lb
@@ -294,7 +294,7 @@ def test_two_alarms_found_to_be_one_defect_become_one(client, keys, installation
     takes the defect, the other is resolved as superseded. The older one taking the key of the
     other (direction, rule, peak bin: one unresolved alarm each) used to fail the trip job on the
     unique index, and every retry with it."""
-    from app.db import session_scope
+    from app.core.db import session_scope
     from app.models import Alarm
 
     iid = installation["id"]

@@ -5,7 +5,7 @@ import sys
 
 from sqlalchemy import select
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.models import ApiKey
 from app.services.tenants import create_key
 from tests.app.factories import upload

@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 from app import cli as app_cli
-from app.logs import JsonFormatter, log_config
-from app.settings import Settings, settings_table
+from app.core.logs import JsonFormatter, log_config
+from app.core.settings import Settings, settings_table
 from liftcore import cli as core_cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -110,7 +110,7 @@ def _variables_in(paths) -> set[str]:
 
 def test_every_liftmon_variable_is_a_setting_and_in_the_readme_table():
     readme = (ROOT / "README.md").read_text()
-    assert settings_table() in readme, "README's variable table is not current: paste app.settings.settings_table()"
+    assert settings_table() in readme, "README's variable table is not current: paste app.core.settings.settings_table()"
     fields = {f"LIFTMON_{name.upper()}" for name in Settings.model_fields}
     code = [p for d in ("app", "liftcore") for p in (ROOT / d).rglob("*.py")]
     code += [ROOT / "docker-compose.yml", ROOT / "Dockerfile"]

@@ -14,8 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, insert, select
 
-from app.db import session_scope
-from app.jobs.queue import Queue
+from app.core.db import session_scope
+from app.dispatch import Queue
 from app.main import create_app
 from app.models import Job, Trip, utcnow
 from tests.app.factories import upload

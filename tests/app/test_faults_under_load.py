@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 from sqlalchemy import func, select
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.models import Installation, Job, Trip, TripKpi, TripProfile
 from app.services.tenants import create_key
 from liftcore.trip.triplog import TripLog

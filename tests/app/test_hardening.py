@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import OperationalError
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.jobs import runner
 from app.jobs.reconciler import reconcile, reingest_quarantined, sweep_orphan_files
 from app.main import create_app
@@ -281,7 +281,7 @@ def test_large_uploads_are_parsed_one_at_a_time(settings):
     (and gets 429 when its wait is over); small uploads never wait."""
     import threading
 
-    from app.errors import TooManyRequests
+    from app.core.errors import TooManyRequests
     from app.services import trips
 
     st = settings.model_copy(update={"large_upload_wait_s": 0.2})

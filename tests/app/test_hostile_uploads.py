@@ -29,9 +29,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 from liftcore.trip.triplog import TripLog, TripMeta
 from liftcore.trip.validation import DEFAULT_LIMITS
 from liftcore.trip.codecs import META_KEY, write_trip_bytes

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import update
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.models import Job
 from tests.app.factories import upload
 from tests.app.processes import wait_for

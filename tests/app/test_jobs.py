@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select, update
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.jobs import runner
 from app.jobs.reconciler import reconcile, sweep_orphan_files
 from app.models import Job, Trip, TripKpi, TripProfile, utcnow

@@ -23,13 +23,14 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from app.db import make_engine, make_sessionmaker, session_scope
-from app.jobs.reconciler import mark_dispatched
-from app.jobs.runner import JobContext, _finish, _load, claim, compute, hand_back, run_job
+from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.dispatch import mark_dispatched
+from app.jobs.runner import JobContext, claim, hand_back, run_job
+from app.jobs.trip_analysis import compute, finish, load
 from app.main import create_app
 from app.models import Job, TripKpi
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 from tests.app.factories import trip_bytes, upload
 from tests.app.processes import kill_all, service_processes, wait_for
 
@@ -133,12 +134,12 @@ def test_hand_back_requeues_the_job_and_discards_late_results(client, keys, inst
     try:
         jid, wid = first["job_id"], "test:1:1"
         assert claim(ctx, jid, wid)
-        _, trip, inst, twin = _load(ctx, jid)
+        _, trip, inst, twin = load(ctx, jid)
         analysis = compute(ctx, trip, inst, twin)
         assert hand_back(ctx, jid, wid)
         job = _job(sessions, jid)
         assert (job.status, job.worker_id, job.lease_until, job.attempts) == ("queued", None, None, 0)
-        assert not _finish(ctx, jid, wid, trip, inst, twin, analysis)  # too late: not ours any more
+        assert not finish(ctx, jid, wid, trip, inst, twin, analysis)  # too late: not ours any more
         assert not hand_back(ctx, jid, wid)
 
         def kpis():
@@ -245,7 +246,7 @@ def pg_redis_settings(db_url, tmp_path):
                         queue_name=f"liftmon-test-{uuid.uuid4().hex[:10]}", job_lease_s=30.0,
                         reconcile_interval_s=1.0, queued_redispatch_s=60.0)
     yield settings
-    from app.jobs.queue import Queue
+    from app.dispatch import Queue
 
     q = Queue(settings)
     q.flush()

@@ -3,7 +3,7 @@
 from alembic import command
 from sqlalchemy import create_engine, inspect
 
-from app.db import alembic_config
+from app.core.db import alembic_config
 
 
 def test_alembic_check_no_drift(db_url):

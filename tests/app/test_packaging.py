@@ -21,7 +21,7 @@ import sys
 from fastapi.testclient import TestClient
 import app.web
 from app.main import create_app
-from app.settings import Settings
+from app.core.settings import Settings
 print(app.web.FRONTEND)
 client = TestClient(create_app(Settings(data_dir=sys.argv[1])))
 login, css = client.get("/login"), client.get("/static/app.css")

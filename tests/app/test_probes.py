@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.models import Alarm
 from tests.app.factories import CTYPE, trip_bytes
 

@@ -26,11 +26,11 @@ from schemathesis.checks import (
 
 from sqlalchemy import text
 
-from app.db import make_engine, make_sessionmaker, session_scope
+from app.core.db import make_engine, make_sessionmaker, session_scope
 from app.jobs import runner
 from app.main import create_app
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 from tests.app.conftest import _pg_admin, _pg_url
 from tests.app.factories import upload
 

@@ -279,7 +279,7 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     the first keeps its new ones, and the retried job resumes with the second."""
     from sqlalchemy.exc import OperationalError
 
-    from app.jobs import runner as runner_module
+    from app.jobs import runner, twin_jobs as reanalysis_module  # the reanalysis stores each trip through it
 
     base = f"/api/v1/installations/{installation['id']}"
     ids = [upload(client, installation["id"], keys["a_uploader"], trip_id=f"r{k}", seed=k).json()["trip_id"]
@@ -291,7 +291,7 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     v1_id = client.get(f"{base}/twins/1", headers=keys["a_viewer"]).json()["id"]
     with sessions() as s:
         old = {t: sorted(s.scalars(select(TripKpi.id).where(TripKpi.trip_id == t))) for t in ids}
-    real_store = runner_module.store_results
+    real_store = reanalysis_module.store_results
     calls = []
 
     def store_then_fail(s, trip, *a, **kw):
@@ -301,7 +301,7 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
             s.flush()  # the new rows are written in the transaction ...
             raise OperationalError("INSERT", {}, Exception("disk I/O error"))  # ... which then fails
 
-    monkeypatch.setattr(runner_module, "store_results", store_then_fail)
+    monkeypatch.setattr(reanalysis_module, "store_results", store_then_fail)
     rid = client.post(f"{base}/reanalyses", json={"version": 2}, headers=keys["a_admin"]).json()["id"]
     worker.drain()
     mid = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
@@ -309,14 +309,14 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     assert _kpi_versions(sessions, ids[0]) == {v2["id"]} and _kpi_versions(sessions, ids[1]) == {v1_id}
     with sessions() as s:
         assert sorted(s.scalars(select(TripKpi.id).where(TripKpi.trip_id == ids[1]))) == old[ids[1]]
-    monkeypatch.setattr(runner_module, "store_results", real_store)
+    monkeypatch.setattr(reanalysis_module, "store_results", real_store)
     with sessions() as s:  # the back-off is over, and the reconciler has dispatched it again
         from app.models import Job, utcnow
 
         job = s.get(Job, rid)
         job.not_before, job.dispatched_at = None, utcnow()
         s.commit()
-    runner_module.run_job(worker.context, rid)
+    runner.run_job(worker.context, rid)
     done = client.get(f"{base}/reanalyses/{rid}", headers=keys["a_viewer"]).json()
     assert (done["job"]["status"], done["done"], done["total"]) == ("done", 2, 2)
     assert _kpi_versions(sessions, ids[0]) == _kpi_versions(sessions, ids[1]) == {v2["id"]}

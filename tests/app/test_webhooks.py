@@ -13,7 +13,7 @@ import httpx
 import pytest
 from sqlalchemy import select, update
 
-from app.db import session_scope
+from app.core.db import session_scope
 from app.main import create_app
 from app.models import Alarm, Installation, WebhookDelivery, utcnow
 from app.services import notifications

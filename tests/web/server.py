@@ -11,12 +11,12 @@ from pathlib import Path
 import httpx
 import uvicorn
 
-from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.jobs import runner
-from app.jobs.queue import Queue
+from app.dispatch import Queue
 from app.main import create_app
 from app.services.tenants import create_key
-from app.settings import Settings
+from app.core.settings import Settings
 
 
 def free_port() -> int:

@@ -38,7 +38,7 @@ def log_config(level: str = "info", fmt: str = "text") -> dict[str, Any]:
     return {
         "version": 1,
         "disable_existing_loggers": False,
-        "formatters": {"text": {"format": TEXT_FORMAT}, "json": {"()": "app.logs.JsonFormatter"}},
+        "formatters": {"text": {"format": TEXT_FORMAT}, "json": {"()": "app.core.logs.JsonFormatter"}},
         "handlers": {"stderr": {"class": "logging.StreamHandler", "formatter": fmt, "stream": "ext://sys.stderr"}},
         "root": {"level": level, "handlers": ["stderr"]},
         "loggers": {**{name: dict(passthrough) for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "huey")},

@@ -104,7 +104,7 @@ class Settings(BaseSettings):
     port: int = Field(8000, description="Port `liftmon serve` binds.")
     log_level: str = Field("info", description="Level of the service's logs (debug, info, warning, error).")
     log_format: Literal["text", "json"] = Field("text", description="Service logs as text lines or as one JSON "
-                                                "object per line (app.logs; uvicorn's logs too).")
+                                                "object per line (app.core.logs; uvicorn's logs too).")
     api_key: str | None = Field(None, description="API key of the `liftmon upload` / `demo` client when --key "
                                 "is not given.")
     fmu_allow_unsandboxed: bool = Field(False, description="Run tenants' FMUs without the sandbox where it cannot "

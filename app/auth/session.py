@@ -30,7 +30,7 @@ from fastapi import Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 
-from app.errors import Forbidden, ServiceError
+from app.core.errors import Forbidden, ServiceError
 from app.models import ApiKey
 from app.services.tenants import Principal, TTLCache, authenticate
 
@@ -230,33 +230,3 @@ def refresh_cookie(response, request: Request, ws: WebSession) -> None:
 
 def clear_cookie(response) -> None:
     response.delete_cookie(COOKIE, path="/", httponly=True, samesite="strict")
-
-
-async def key_or_session_viewer(request: Request) -> Principal:
-    """For read-only API routes the dashboard links to (downloads): an API key when one is sent
-    (resolved exactly as :func:`app.api.deps.get_principal` does), else the session cookie. Role
-    viewer or admin."""
-    from fastapi.security.utils import get_authorization_scheme_param
-
-    from app.api.deps import get_principal
-
-    key = request.headers.get("x-api-key")
-    scheme, cred = get_authorization_scheme_param(request.headers.get("authorization"))
-    bearer = None
-    if scheme.lower() == "bearer" and cred:
-        from fastapi.security import HTTPAuthorizationCredentials
-
-        bearer = HTTPAuthorizationCredentials(scheme=scheme, credentials=cred)
-    if key or bearer:
-        who = await get_principal(request, request.app.state.liftmon, key, bearer)
-    else:
-        ws = await current_session(request)
-        if ws is None:
-            from app.api.deps import Unauthorized
-
-            raise Unauthorized("missing API key: send 'X-API-Key: <key>' or 'Authorization: Bearer <key>', "
-                               "or sign in to the dashboard")
-        who = ws.principal
-    if who.role not in ("viewer", "operator", "admin"):
-        raise Forbidden(f"this needs a key with role viewer or admin; yours is {who.role}")
-    return who

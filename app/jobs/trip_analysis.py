@@ -1,0 +1,138 @@
+"""The ``trip_analysis`` job kind: a trip, its installation and twin version loaded, the analysis
+computed (in the analysis child process when configured), and its profiles, KPIs, signals and
+alarms stored with ``done`` in one transaction."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+from sqlalchemy import delete
+from sqlalchemy.orm import Session
+from app.core.db import session_scope
+from app.jobs.analysis_process import analyse_request
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion
+
+from app.jobs.outcomes import mark_done
+
+if TYPE_CHECKING:  # type-only: the context is the runner's, which imports this module
+    from app.jobs.runner import JobContext
+
+
+def load(ctx: JobContext, job_id: int):
+    """The job, its trip, the trip's installation and that installation's active twin version."""
+    from app.services import twins
+
+    with ctx.sessions() as s:
+        job = s.get(Job, job_id)
+        trip = s.get(Trip, job.trip_id)  # FK: a trip analysis always has its trip
+        inst = s.get(Installation, trip.installation_id)
+        twin = twins.active(s, inst)
+        s.expunge_all()
+        return job, trip, inst, twin
+
+
+def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion) -> dict[str, Any]:
+    """What the analysis needs (picklable, for the child process): the raw file, how to read it, the
+    installation's configuration against the twin version ``twin``, and that version as a
+    :class:`liftcore.calibration.twin_file.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
+    from app.services import twin_fmus, twins
+    from app.services.installations import analysis_config
+
+    config = analysis_config(inst, twin)
+    config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
+    return {"path": str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
+            "limits": ctx.settings.trip_limits(), "config": config, "twin_version": twin.version,
+            "twin": twins.to_twin(twin) if twin.calibration is not None else None}
+
+
+def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
+    """Read the stored raw file and run the analysis against the twin version ``twin`` (in a child
+    process held to the job's limits when ``ctx.pool`` is set); returns a
+    :class:`liftcore.monitoring.trip_result.TripAnalysis`."""
+    from liftcore.monitoring import trip_result
+
+    request = analysis_request(ctx, trip, inst, twin)
+    config = request["config"]
+    if ctx.pool is not None:
+        result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s)
+    else:
+        result, twin_info = analyse_request(ctx.analysis, request)
+    if isinstance(result, dict):
+        result = trip_result.TripAnalysis.from_dict(result)
+    if isinstance(result, trip_result.TripAnalysis):
+        result.meta.update(twin_info)  # stored with the trip's profiles
+    if not isinstance(result, trip_result.TripAnalysis):
+        raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
+    if len(result.bin_edges) != len(config["bin_edges"]):
+        raise ValueError(f"{ctx.analysis_name} used {len(result.bin_edges)} bin edges, "
+                         f"the installation has {len(config['bin_edges'])}")
+    return result
+
+
+def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str, twin_version_id: int,
+                  evaluate_alarms: bool = True) -> None:
+    """Replace the trip's profiles and KPIs (a re-run overwrites, never duplicates), recording the twin
+    version they were computed against, and update alarms and the baseline (a new trip's analysis;
+    a reanalysis of stored trips leaves both alone: the alarms were raised on what was known then,
+    and the baseline has learnt from these trips already)."""
+    from app.services import alarms, baselines
+
+    from liftcore.monitoring import rail_defects
+
+    s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))
+    s.execute(delete(TripProfile).where(TripProfile.trip_id == trip.id))
+    s.execute(delete(TripSignal).where(TripSignal.trip_id == trip.id))
+    edges = [float(e) for e in analysis.bin_edges]
+    meta = {"analysis": analysis_name, **analysis.meta}
+    offsets, layout = alarms.cabin_geometry(inst)
+    threshold = float(inst.alarm_config.get("threshold_n") or 10.0)
+    for name, p in analysis.directions.items():
+        d = p.to_dict()
+        k = p.kpis
+        s.add(TripKpi(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                      direction=name, started_at=trip.started_at, n_samples=k.n_samples,
+                      rms_deviation=k.rms_deviation, max_abs_deviation=k.max_abs_deviation,
+                      max_deviation_height=k.max_deviation_height, mean_f_estimated=k.mean_f_estimated,
+                      mean_f_twin=k.mean_f_twin, mean_f_measured=k.mean_f_measured, twin_version_id=twin_version_id))
+        s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                          direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
+                          estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
+                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car",
+                          twin_version_id=twin_version_id))
+        # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
+        # here through the installation's shoe levels, without the twin's size fit
+        if p.rail is not None:
+            rail, defects = p.rail, list(p.defects)
+        else:
+            rail, defects = rail_defects.locate_on_rail(analysis.bin_edges, p.deviation, offsets, layout, name, threshold)
+        r = rail.to_dict()
+        s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                          direction=name, started_at=trip.started_at, height_basis="rail",
+                          bin_edges=r["bin_edges"], counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]],
+                          estimated=None, twin=None, deviation=r["deviation"], measured=None,
+                          defects=[x.to_dict() for x in defects],
+                          meta={**meta, "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"]},
+                          twin_version_id=twin_version_id))
+    for channel, sc in analysis.signals.items():
+        d = sc.to_dict()
+        s.add(TripSignal(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
+                         channel=channel, unit=d["unit"], t=d["t"], measured=d["measured"], estimated=d["estimated"],
+                         rms_error=d["rms_error"], error_pct=d["error_pct"], n_samples=d["n_samples"]))
+    s.flush()
+    if not evaluate_alarms:
+        return
+    alarms.evaluate(s, inst, trip.id)  # against the baseline before this trip ...
+    baselines.update_after_trip(s, inst, trip.id)  # ... which then learns from it
+
+
+def finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Installation, twin: TwinVersion,
+            analysis) -> bool:
+    """Results and ``done`` in one transaction, only if we still hold the job."""
+    with session_scope(ctx.sessions) as s:
+        trip = s.get(Trip, trip.id)
+        inst = s.get(Installation, inst.id)
+        store_results(s, trip, inst, analysis, ctx.analysis_name, twin.id)
+        if not mark_done(s, job_id, worker_id):
+            s.rollback()
+            return False
+    return True

@@ -58,8 +58,8 @@ def seed_demo(url: str, key: str, *, installations: int = len(DEMO_FLEET), trips
     """Create the first ``installations`` of :data:`DEMO_FLEET` (admin ``key``) and upload ``trips``
     simulated trips to each, up and down in turn, one hour apart ending now. ``threshold`` overrides
     every installation's alarm threshold. ``on_trip(installation name, k, outcome)`` sees each upload."""
-    from liftcore.trip.codecs import write_trip
     from liftcore.physics import params, rails, sensors, twin
+    from liftcore.trip.codecs import write_trip
 
     start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(hours=trips)
     base = url.rstrip("/")

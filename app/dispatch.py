@@ -20,8 +20,8 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope
-from app.models import Job, utcnow
 from app.core.settings import Settings
+from app.models import Job, utcnow
 
 log = logging.getLogger(__name__)
 

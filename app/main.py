@@ -12,24 +12,21 @@ from fastapi import FastAPI, Request, Security
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy.exc import DataError, SQLAlchemyError, StatementError
 
-from fastapi.security import HTTPAuthorizationCredentials
-
 from app.auth.keys import _api_key, _bearer, get_principal
-from app.state import AppState
-from app.core.errors import Forbidden
-from app.metrics import tenant_registry
-from app.schemas import ErrorBody
 from app.core.db import is_db_unavailable, make_engine, make_sessionmaker, ping
-from app.core.errors import ServiceError
+from app.core.errors import Forbidden, ServiceError
+from app.core.settings import Settings, get_settings
 from app.dispatch import Queue
-from app.metrics import Metrics
+from app.metrics import Metrics, tenant_registry
+from app.schemas import ErrorBody
 from app.services.storage import prepare_data_dir
 from app.services.tenants import KeyCache, RateLimiter, TTLCache
 from app.services.twin_fmus import announce_sandbox
-from app.core.settings import Settings, get_settings
+from app.state import AppState
 from liftcore import __version__
 
 log = logging.getLogger(__name__)

@@ -10,10 +10,10 @@ from fastapi import Depends, Request
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.core.settings import Settings
 from app.dispatch import Queue
 from app.metrics import Metrics
 from app.services.tenants import KeyCache, RateLimiter, TTLCache
-from app.core.settings import Settings
 
 
 @dataclass

@@ -39,10 +39,10 @@ MODES = ("absolute", "baseline", "absolute_firing", "firing")
 
 def _setup(url: str, mode: str) -> int:
     from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.settings import Settings
     from app.models import Installation, Tenant, Trip, TripProfile
     from app.services import baselines
-    from app.core.settings import Settings
-    from liftcore.monitoring import binning, rail_mapping, rail_defects
+    from liftcore.monitoring import binning, rail_defects, rail_mapping
     from liftcore.physics.params import preset
 
     migrate(url)

@@ -20,13 +20,12 @@ Registered in ``run.py`` as ``calibration``; also runs on its own::
 
 from __future__ import annotations
 
-import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
-
 import sys
 import time
 from types import ModuleType
 
 import numpy as np
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
 TARGET_S = 10.0  # issue 11: a calibration from two commissioning trips in under 10 s on one core
 

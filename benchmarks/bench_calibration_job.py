@@ -51,14 +51,14 @@ def report(ctx, harness: ModuleType):
     import warnings
 
     warnings.filterwarnings("ignore", message=".*httpx2.*")
+    from bench_calibration import problem
     from fastapi.testclient import TestClient
 
     from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.settings import Settings
     from app.jobs import runner
     from app.main import create_app
     from app.services.tenants import create_key
-    from app.core.settings import Settings
-    from bench_calibration import problem
     from liftcore.calibration.calibrate import calibrate
     from liftcore.trip.codecs import write_trip_bytes
 

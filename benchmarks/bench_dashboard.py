@@ -71,10 +71,10 @@ SEED_SQL = [
                CASE WHEN b = 17 THEN 'acknowledged' ELSE 'open' END, 'bench alarm', now()
         FROM installations i CROSS JOIN generate_series(16, 18) b WHERE i.id % 100 = 0""",
     # the heatmap's installation: 5,000 trips, KPIs and profiles with a band at bins 16-18 (1.2-1.35 m)
-    f"""INSERT INTO installations (tenant_id, name, preset, overrides, twin_version, estimator, alarm_config, bins,
+    """INSERT INTO installations (tenant_id, name, preset, overrides, twin_version, estimator, alarm_config, bins,
             created_at, updated_at)
-        VALUES (1, 'heatmap-lift', 'test-bench', '{{}}', '1', '{{}}', '{{"threshold_n": 5.0, "k": 2, "n": 3}}',
-                '{{"z_min": 0.4, "z_max": 2.1, "width_m": 0.05}}', now(), now())""",
+        VALUES (1, 'heatmap-lift', 'test-bench', '{}', '1', '{}', '{"threshold_n": 5.0, "k": 2, "n": 3}',
+                '{"z_min": 0.4, "z_max": 2.1, "width_m": 0.05}', now(), now())""",
     f"""INSERT INTO trips (tenant_id, installation_id, trip_uid, started_at, load_kg, mode, fmt, sha256, size_bytes,
             storage_path, n_samples, duration_s, meta, created_at)
         SELECT 1, (SELECT id FROM installations WHERE name = 'heatmap-lift'), 'h' || k,
@@ -106,11 +106,11 @@ SEED_SQL = [
                timestamptz '2025-01-01', timestamptz '2025-01-01'
         FROM installations i""",
     # the heatmap installation: 8 calibrations (fit records of ~10 kB), activated in turn; v9 active
-    f"""INSERT INTO twin_versions (tenant_id, installation_id, version, source, preset, overrides, mu, channel_gains,
+    """INSERT INTO twin_versions (tenant_id, installation_id, version, source, preset, overrides, mu, channel_gains,
             faults, calibration, activatable, refusal, source_trip_ids, created_at, activated_at)
-        SELECT 1, i.id, v, 'calibration', i.preset, '{{}}',
+        SELECT 1, i.id, v, 'calibration', i.preset, '{}',
                json_build_object('cabin', (SELECT json_agg(0.1 + random() * 0.01) FROM generate_series(1, 8))),
-               '{{}}', '[]',
+               '{}', '[]',
                json_build_object('iterations', (SELECT json_agg(random()) FROM generate_series(1, 500)),
                                  'verdict', json_build_object('activate', true, 'reasons', '[]'::json)),
                true, '[]', '[1, 2]', timestamptz '2025-01-01' + v * interval '50 days',
@@ -204,10 +204,10 @@ def main() -> int:
     from fastapi.testclient import TestClient
 
     from app.core.db import migrate, session_scope
+    from app.core.settings import Settings
     from app.main import create_app
     from app.services import dashboard
     from app.services.tenants import Principal, create_key
-    from app.core.settings import Settings
 
     admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
     name = f"liftmon_bench_dash_{uuid.uuid4().hex[:8]}"

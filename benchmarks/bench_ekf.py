@@ -32,14 +32,13 @@ Registered in ``run.py`` as ``ekf`` (:func:`register`); also runs on its own::
 
 from __future__ import annotations
 
-import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
-
 import sys
 import time
 from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
 TARGET_US_PER_STEP = 3.0  # issue 3: at most 3 us per EKF step on one core ...
 TARGET_SPEEDUP = 30.0  # ... and at least 30x faster than filterpy's ExtendedKalmanFilter
@@ -78,8 +77,7 @@ def problem() -> tuple[Problem, float]:
     """The trip and its EKF problem, and the seconds of the first ``run_ekf`` (the warm-up)."""
     from liftcore.estimation import ekf as estimation
     from liftcore.estimation import family as models
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
+    from liftcore.physics import sensors, twin
     from liftcore.physics.params import preset
     from liftcore.physics.rails import JointMisalignment
 

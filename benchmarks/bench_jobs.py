@@ -39,11 +39,11 @@ def bench_job_process(ctx: Any) -> Any:
     from sqlalchemy import update
 
     from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.settings import Settings
     from app.jobs import runner
     from app.main import create_app
     from app.models import Job
     from app.services.tenants import create_key
-    from app.core.settings import Settings
     from tests.app.factories import trip_bytes
 
     report = H.Report("job_process: run_job of one 5.9 s test-bench trip, analysis in the worker's thread vs "

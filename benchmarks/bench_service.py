@@ -624,10 +624,10 @@ def _bulk_history(db_url: str, data_dir: Path, n: int) -> tuple[str, int, int]:
 
     from app import schemas
     from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.settings import Settings
     from app.models import Trip, TripKpi
     from app.services import installations
     from app.services.tenants import authenticate, create_key
-    from app.core.settings import Settings
 
     settings = Settings(data_dir=data_dir, database_url=db_url)
     migrate(db_url)

@@ -83,14 +83,14 @@ def installation(name: str, seed: int, source: str):
 
 def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
             track_flux: bool = True, kept: bool = False) -> dict:
-    from liftcore.physics.commissioning_trips import simulate_commissioning
+    from liftcore.analysis import analyse_trip
     from liftcore.calibration.calibrate import calibrate
-    from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
     from liftcore.calibration.service_trip import prepare_service_trip
     from liftcore.monitoring import binning
-    from liftcore.analysis import analyse_trip
     from liftcore.physics import twin as _twin
+    from liftcore.physics.commissioning_trips import simulate_commissioning
     from liftcore.physics.sensors import trip_log
+    from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
 
     model, real, mismatch, rails, temps, load_errors = installation(name, seed, source)
     rated = model.motion.rated_load

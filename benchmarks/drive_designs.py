@@ -48,15 +48,15 @@ def cases(model):
 
 
 def main(argv=None) -> int:
-    from liftcore.physics.commissioning_trips import simulate_commissioning
-    from liftcore.calibration.twin_file import nominal_twin
     from liftcore.calibration.calibrate import calibrate
     from liftcore.calibration.service_trip import cruise_friction
-    from liftcore.trip.triplog import TripLog
+    from liftcore.calibration.twin_file import nominal_twin
     from liftcore.physics import twin as _twin
+    from liftcore.physics.commissioning_trips import simulate_commissioning
     from liftcore.physics.params import preset
     from liftcore.physics.rails import RailSet
     from liftcore.physics.sensors import trip_log
+    from liftcore.trip.triplog import TripLog
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="mid-rise")

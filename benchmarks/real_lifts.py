@@ -105,9 +105,9 @@ class State:
 def analyse(lift, twin, k: int, up: bool, faults=()):
     """Trip ``k`` as the service analyses it against the calibrated twin: (direction, car deviation,
     load fraction, rail edges, rail deviation, seconds)."""
+    from liftcore.analysis import analyse_trip
     from liftcore.calibration.service_trip import prepare_service_trip
     from liftcore.monitoring import binning
-    from liftcore.analysis import analyse_trip
 
     t0 = time.perf_counter()
     rated = lift.params.motion.rated_load
@@ -126,8 +126,8 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
 def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout) -> tuple[list, list]:
     """Both rules after one more trip, then the baseline learns from it (as the trip job does).
     Returns the new alarms' heights (learned baseline, absolute rule)."""
+    from liftcore.monitoring import alarm_rules, binning, rail_defects
     from liftcore.monitoring import baseline as lb
-    from liftcore.monitoring import binning, alarm_rules, rail_defects
 
     n = rule.n
     state.recent[direction] = (state.recent[direction] + [(dev, x)])[-n:]
@@ -170,9 +170,9 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
 
 def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int, sizes, log=print,
                   rail: str = "cabin-right", joint_index: int | None = None) -> dict:
-    from liftcore.monitoring import baseline as lb
     from liftcore.calibration.calibrate import calibrate
     from liftcore.calibration.twin_file import nominal_twin
+    from liftcore.monitoring import baseline as lb
     from liftcore.monitoring import binning, rail_defects
     from liftcore.physics.mismatch import DrawnLift
     from liftcore.physics.rails import JointMisalignment

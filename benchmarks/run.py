@@ -29,8 +29,6 @@ absolute times grow, ratios measured in the same run much less.
 
 from __future__ import annotations
 
-import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
-
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
@@ -48,6 +46,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any, Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
+import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
 from liftcore.files import atomic_write_text  # noqa: E402
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from liftcore import analysis
-from liftcore.monitoring import binning
 from liftcore.estimation import ekf
+from liftcore.monitoring import binning
 from liftcore.physics import params, rails, sensors, twin
 
 CASES = [  # preset, from, to, joints (height, mm, rail), load kg

@@ -9,8 +9,7 @@ import numpy as np
 
 from liftcore.estimation import ekf as estimation
 from liftcore.files import atomic_write_text
-from liftcore.physics import sensors
-from liftcore.physics import twin
+from liftcore.physics import sensors, twin
 from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment
 

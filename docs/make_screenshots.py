@@ -27,10 +27,10 @@ sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
 
-from liftcore.physics.commissioning_trips import simulate_commissioning
-from liftcore.trip.triplog import TripLog
-from liftcore.trip.codecs import write_trip, write_trip_bytes  # noqa: E402
 from liftcore.physics import params, rails, sensors, twin  # noqa: E402
+from liftcore.physics.commissioning_trips import simulate_commissioning  # noqa: E402
+from liftcore.trip.codecs import write_trip, write_trip_bytes  # noqa: E402
+from liftcore.trip.triplog import TripLog  # noqa: E402
 from tests.web.conftest import ARGS, CHROMIUM  # noqa: E402
 from tests.web.server import LiveService  # noqa: E402
 

@@ -45,14 +45,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from liftcore.monitoring import defect_size as _defects
-from liftcore.monitoring import binning, rail_defects, trip_result
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
-from liftcore.trip.triplog import TripLog
+from liftcore.monitoring import binning, rail_defects, trip_result
+from liftcore.monitoring import defect_size as _defects
 from liftcore.physics.params import preset
 from liftcore.physics.twin import TwinResult, parameter_values
+from liftcore.trip.triplog import TripLog
 
 #: the service's names for the counterweight-friction modes -> run_ekf's
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}

@@ -79,11 +79,10 @@ def _non_negative(text: str) -> float:
 # --- simulate ---------------------------------------------------------------------------------------
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
-    from liftcore.trip.codecs import write_trip
+    from liftcore.physics import sensors, twin
     from liftcore.physics.params import preset
     from liftcore.physics.rails import RailSet
+    from liftcore.trip.codecs import write_trip
 
     if not (args.output.endswith(".parquet") or args.output.endswith(".csv")):
         raise CommandError(f"-o/--output must end in .parquet or .csv, got {args.output!r}")
@@ -135,8 +134,7 @@ def _check_twin_fmu_mapping(args, needed) -> None:
 def _fmu_trip(args, params):
     """One trip of ``liftmon simulate`` with the FMU as the twin."""
     from liftcore.fmi import importer, sandbox
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
+    from liftcore.physics import sensors, twin
 
     channels = sensors.SERVICE_CHANNELS + (sensors.COMMISSIONING_CHANNELS if args.mode == "commissioning" else ())
     needed = tuple(dict.fromkeys((*channels, *sensors.TRUTH.values(), "v_cabin", "f_fric_cabin", "f_fric_cw")))
@@ -161,10 +159,10 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     import time
 
     from liftcore.estimation import ekf as estimation
-    from liftcore.trip.triplog import TripLogError
-    from liftcore.trip.codecs import load_trip, write_trip
     from liftcore.estimation.family import ModelError
     from liftcore.physics.params import preset
+    from liftcore.trip.codecs import load_trip, write_trip
+    from liftcore.trip.triplog import TripLogError
 
     try:
         log = load_trip(args.trip)
@@ -178,8 +176,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         if args.twin_fmu and getattr(args, "twin", None):
             raise CommandError("give --twin (a calibrated twin) or --twin-fmu (an FMU as the twin), not both")
         if args.twin_fmu:
-            from liftcore.fmi import importer
-            from liftcore.fmi import sandbox
+            from liftcore.fmi import importer, sandbox
             _check_twin_fmu_mapping(args, importer.ANALYSIS_OUTPUTS)
             try:  # the FMU's code runs in the sandbox
                 twin_result = importer.twin_for_log_isolated(log, params, args.twin_fmu, args.mapping,
@@ -253,7 +250,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     from liftcore.study.run import run_study
 
     progress, close_bar = study_progress()
-    split = (lambda text: [v.strip() for v in text.split(",") if v.strip()] if text else None)
+    def split(text):
+        return [v.strip() for v in text.split(",") if v.strip()] if text else None
+
     try:
         spec = args.mismatch if args.mismatch is not None else DEFAULT_MISMATCH
         mismatch = Mismatch.parse(spec, seed=args.mismatch_seed or 1, groups=args.mismatch_groups)
@@ -463,12 +462,12 @@ def _load_and_fault_options(p: argparse.ArgumentParser, fault_help: str) -> None
 def _installation_twin_run(path: str, preset_name: str, log):
     """(params, log, twin run, summary) of a trip against the installation's twin in ``path``: a
     missing or weighing-device load is replaced by the holding-torque estimate first."""
-    from liftcore.calibration.twin_file import Twin
-    from liftcore.calibration.commissioning import CalibrationError
-    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
-    from liftcore.estimation.ekf import start_height
     import numpy as np
 
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
+    from liftcore.calibration.twin_file import Twin
+    from liftcore.estimation.ekf import start_height
     from liftcore.physics import twin as _twin
 
     try:
@@ -556,11 +555,11 @@ def calibration_text(twin) -> str:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import json
 
-    from liftcore.calibration.twin_file import Twin
-    from liftcore.calibration.commissioning import CalibrationError
     from liftcore.calibration.calibrate import calibrate
-    from liftcore.trip.triplog import TripLogError
+    from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.twin_file import Twin
     from liftcore.trip.codecs import load_trip
+    from liftcore.trip.triplog import TripLogError
 
     logs = []
     for path in args.trips:
@@ -588,8 +587,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_whatif(args: argparse.Namespace) -> int:
     import json
 
-    from liftcore.calibration.twin_file import Twin
     from liftcore.calibration.commissioning import CalibrationError
+    from liftcore.calibration.twin_file import Twin
     from liftcore.calibration.whatif import parse_action, whatif
 
     try:

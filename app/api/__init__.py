@@ -5,8 +5,7 @@ Queries and state changes live in ``app.services``; this package only wires them
 
 from fastapi import APIRouter
 
-from app.api import (alarms, baselines, exports, installations, jobs, kpis, studies, trips, twin_fmus, twins,
-                     webhooks)
+from app.api import alarms, baselines, exports, installations, jobs, kpis, studies, trips, twin_fmus, twins, webhooks
 from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)

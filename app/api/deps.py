@@ -10,9 +10,9 @@ from fastapi import Depends
 from sqlalchemy.orm import Session
 
 from app.auth.keys import Unauthorized, get_principal  # noqa: F401  (the routes' names)
-from app.state import AppState, StateDep, get_state  # noqa: F401
 from app.core.errors import Forbidden, TooManyRequests
 from app.services.tenants import Principal
+from app.state import AppState, StateDep, get_state  # noqa: F401
 
 
 def get_session(state: StateDep) -> Iterator[Session]:

@@ -13,10 +13,10 @@ from fastapi.responses import FileResponse, Response
 from app import schemas
 from app.api.common import Id
 from app.api.deps import SessionDep, StateDep
+from app.auth.keys import key_or_session_viewer
 from app.core.errors import NotFound
 from app.services import exports
 from app.services.tenants import Principal
-from app.auth.keys import key_or_session_viewer
 
 router = APIRouter(tags=["exports"])
 

@@ -195,11 +195,6 @@ async def web_session(request: Request) -> WebSession:
     return ws
 
 
-async def web_principal(request: Request) -> Principal:
-    """Dependency: the signed-in browser's principal (the same Principal an API key resolves to)."""
-    return (await web_session(request)).principal
-
-
 def check_origin(request: Request) -> None:
     """Reject a cross-site request: an Origin (or, without it, a Referer) of another host."""
     origin = request.headers.get("origin") or request.headers.get("referer")

@@ -32,9 +32,9 @@ def for_this_trip(trip_log, model, version: int):
     that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
     config keys, what was done)``. ``model`` is the version as a :class:`liftcore.calibration.twin_file.Twin`,
     None for a preset version; runs where the analysis runs (the child process)."""
-    from liftcore.calibration.service_trip import trip_twin
     from liftcore.calibration.commissioning import CalibrationError
     from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
+    from liftcore.calibration.service_trip import trip_twin
 
     info: dict[str, Any] = {"twin_version": version}
     if model is None:

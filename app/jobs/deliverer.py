@@ -8,8 +8,8 @@ import threading
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.services.notifications import DeliveryPolicy, deliver_due
 from app.core.settings import Settings
+from app.services.notifications import DeliveryPolicy, deliver_due
 
 log = logging.getLogger(__name__)
 

@@ -4,9 +4,11 @@
 from __future__ import annotations
 
 from typing import Any
+
 from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session
+
 from app.jobs.analysis_process import AnalysisOutOfMemory, AnalysisProcessDied, AnalysisStopped
 from app.models import Job, utcnow
 

@@ -31,10 +31,10 @@ from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.db import session_scope
+from app.core.settings import Settings
 from app.dispatch import Queue, dispatch, dispatch_new
 from app.models import Job, Trip, utcnow
 from app.services import storage
-from app.core.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -40,19 +40,19 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
+
 from sqlalchemy import func, or_, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, aliased, sessionmaker
+
 from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.core.settings import Settings
 from app.jobs import study_job, twin_jobs
 from app.jobs.analysis import AnalysisFn, resolve_analysis
 from app.jobs.analysis_process import AnalysisPool
-from app.models import Job, utcnow
-from app.core.settings import Settings
-
 from app.jobs.outcomes import client_error, is_transient, mark_done
-from app.jobs.trip_analysis import finish, load, compute
-
+from app.jobs.trip_analysis import compute, finish, load
+from app.models import Job, utcnow
 
 log = logging.getLogger(__name__)
 

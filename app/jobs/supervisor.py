@@ -36,8 +36,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import NoReturn
 
 from app.core.settings import Settings

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import math
 from typing import TYPE_CHECKING, Any
+
 from sqlalchemy import delete
 from sqlalchemy.orm import Session
+
 from app.core.db import session_scope
 from app.jobs.analysis_process import analyse_request
-from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion
-
 from app.jobs.outcomes import mark_done
+from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion
 
 if TYPE_CHECKING:  # type-only: the context is the runner's, which imports this module
     from app.jobs.runner import JobContext
@@ -76,7 +77,6 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
     a reanalysis of stored trips leaves both alone: the alarms were raised on what was known then,
     and the baseline has learnt from these trips already)."""
     from app.services import alarms, baselines
-
     from liftcore.monitoring import rail_defects
 
     s.execute(delete(TripKpi).where(TripKpi.trip_id == trip.id))

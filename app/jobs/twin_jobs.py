@@ -12,6 +12,7 @@ as done. A trip whose analysis fails permanently keeps its old rows and is named
 from __future__ import annotations
 
 import logging
+
 from sqlalchemy import update
 
 from app.core.db import session_scope
@@ -45,11 +46,10 @@ def _job_and_installation(ctx, job_id: int) -> tuple[Job, Installation]:
 def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Fit the twin from the job's commissioning trips (prior: the installation's configured preset
     and overrides) and store it as the next twin version, refused or not, with ``done``."""
-    from liftcore.calibration.calibrate import calibrate
-
-    from app.services.storage import read_log
     from app.services import baselines, twins
+    from app.services.storage import read_log
     from app.services.tenants import Principal
+    from liftcore.calibration.calibrate import calibrate
 
     job, inst = _job_and_installation(ctx, job_id)
     trip_ids = [int(t) for t in job.params["trip_ids"]]

@@ -73,11 +73,10 @@ def drain_deadline(start: float, shutdown_timeout_s: float) -> float:
 
 
 def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = None) -> int:
-    from app.dispatch import Queue
-    from app.jobs.deliverer import DelivererThread
-    from app.dispatch import dispatch
-    from app.jobs.reconciler import ReconcilerThread
+    from app.dispatch import Queue, dispatch
     from app.jobs.analysis import warmup
+    from app.jobs.deliverer import DelivererThread
+    from app.jobs.reconciler import ReconcilerThread
     from app.jobs.runner import JobContext, hand_back
     from app.jobs.supervisor import attach_to_supervisor
 

@@ -28,13 +28,13 @@ import numpy as np
 from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
+from app import schemas
 from app.core.errors import Invalid, NotFound
 from app.models import Alarm, Installation, Trip, TripProfile, utcnow
-from app import schemas
 from app.services import audit, baselines, installations, notifications
 from app.services.tenants import Principal
+from liftcore.monitoring import alarm_rules, binning, rail_defects
 from liftcore.monitoring import baseline as lb
-from liftcore.monitoring import binning, alarm_rules, rail_defects
 
 CUSUM_WINDOW = 50  # trips the CUSUM looks back over (the k-of-n rule needs only n)
 ACTIVE = ("open", "acknowledged")

@@ -18,7 +18,6 @@ from app.services.tenants import Principal
 from liftcore.monitoring import baseline as lb
 from liftcore.monitoring import binning
 
-
 #: ``Session.info`` key of what one trip's alarm evaluation and baseline update share (see
 #: :func:`trip_cache`): the decoded baselines, the recent car profiles, the installation's geometry
 TRIP_CACHE = "liftmon_trip"
@@ -48,11 +47,6 @@ def load_fraction(inst: Installation, load_kg: float | None, rated: float | None
     if load_kg is None:
         return None
     return float(load_kg) / (rated or rated_load(inst))
-
-
-def _row(s: Session, inst: Installation, direction: str) -> DeviationBaseline | None:
-    return s.scalar(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id,
-                                                    DeviationBaseline.direction == direction))
 
 
 def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[DeviationBaseline | None, lb.Baseline]:
@@ -113,20 +107,9 @@ def _recent_car_profiles_statement():
 
 
 def lift_params(inst: Installation, s: Session | None = None):
-    """The installation's parameters (preset + overrides): immutable, so built once per preset and
-    overrides in the process (a trip job would otherwise build them twice, ~0.5 ms)."""
-    import json
-
-    return _lift_params(inst.preset, json.dumps(inst.overrides or {}, sort_keys=True))
-
-
-@functools.lru_cache(maxsize=256)
-def _lift_params(preset_name: str, overrides_json: str):
-    import json
-
-    from liftcore.physics.params import preset
-
-    return preset(preset_name).with_overrides(json.loads(overrides_json))
+    """The installation's parameters (preset + overrides), built once per process
+    (:func:`app.services.installations.lift_params`)."""
+    return installations.lift_params(inst.preset, inst.overrides)
 
 
 def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tuple]:

@@ -13,10 +13,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.core.errors import Invalid, NotFound
+from app.core.settings import Settings
 from app.models import Installation, Job, Trip, TripProfile, TwinVersion, utcnow
 from app.services import storage, twins
 from app.services.tenants import Principal
-from app.core.settings import Settings
 
 
 def is_commissioning(log) -> bool:

@@ -16,7 +16,6 @@ import pyarrow.parquet as pq
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.core.errors import Invalid
 from app.models import Trip, TripKpi, TripProfile
 from app.services import installations
 from app.services.tenants import Principal
@@ -35,13 +34,6 @@ PROFILE_SCHEMA = pa.schema([("trip_id", pa.int64()), ("trip_uid", pa.string()), 
                             ("height_basis", pa.string()), ("started_at", _TS), ("bin_lo_m", pa.float64()),
                             ("bin_hi_m", pa.float64()), ("height_m", pa.float64()), ("count", pa.int64())]
                            + [(c, pa.float64()) for c in PROFILE_COLUMNS[9:]])
-
-
-def check_format(fmt: str) -> str:
-    if fmt not in FORMATS:
-        raise Invalid(f"format must be csv or parquet, not {fmt!r}",
-                      [{"channel": "format", "row": None, "message": "unknown export format"}])
-    return fmt
 
 
 def _window(q, col, since: dt.datetime | None, until: dt.datetime | None):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
+import functools
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,15 +22,22 @@ from app.services.tenants import Principal
 DEFAULT_BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}
 
 
-def lift_params(preset: str, overrides: dict[str, dict[str, float]]):
-    """The liftcore parameter set, overrides applied; bad override names raise Invalid naming them."""
-    from liftcore.physics import params
-
+def lift_params(preset: str, overrides: dict[str, dict[str, float]] | None):
+    """The liftcore parameter set, overrides applied; bad override names raise Invalid naming them.
+    Parameter sets are immutable, so each preset + overrides is built once per process (a trip job
+    would otherwise build it several times, ~0.5 ms each)."""
     try:
-        return params.preset(preset).with_overrides(overrides)
+        return _lift_params(preset, json.dumps(overrides or {}, sort_keys=True))
     except (KeyError, TypeError, ValueError) as exc:
         msg = exc.args[0] if exc.args else str(exc)
         raise Invalid(f"overrides: {msg}", [{"channel": "overrides", "row": None, "message": str(msg)}]) from None
+
+
+@functools.lru_cache(maxsize=256)
+def _lift_params(preset_name: str, overrides_json: str):
+    from liftcore.physics.params import preset
+
+    return preset(preset_name).with_overrides(json.loads(overrides_json))
 
 
 def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
@@ -57,9 +66,8 @@ def analysis_config(inst: Installation, twin) -> dict[str, Any]:
     """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.trip_analysis.compute): the
     installation's estimator, bins and alarm rule, and the twin version ``twin``'s
     ``Twin.installation_config`` (preset, overrides, mu_eq tables, channel gains)."""
-    from liftcore.monitoring import binning
-
     from app.services import twins
+    from liftcore.monitoring import binning
 
     b = inst.bins
     return twins.installation_config(inst, twin) | {

@@ -7,26 +7,25 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import functools
-import threading
 import json
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from starlette.concurrency import run_in_threadpool
-
 from sqlalchemy import bindparam, func, insert, select
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
 from app import schemas
 from app.core.db import write_lock
-from app.dispatch import dispatch, dispatch_new
 from app.core.errors import Conflict, Invalid, NotFound, PayloadTooLarge, TooManyRequests
+from app.dispatch import dispatch, dispatch_new
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
 from app.services import calibrations, installations, storage
 from app.services.storage import Upload, place, relpath_for
@@ -88,9 +87,9 @@ def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
     JSON is what parses as JSON). Metadata: the file's own, with ``overrides`` (from the query)
     taking precedence field by field; a file without metadata needs all required fields in the query.
     Raises Invalid listing every problem (channel and row)."""
+    from liftcore.trip.codecs import detect_format, read_trip_bytes
     from liftcore.trip.triplog import TripLog, TripLogError, TripMeta
     from liftcore.trip.validation import DEFAULT_LIMITS, validate
-    from liftcore.trip.codecs import detect_format, read_trip_bytes
 
     limits = limits or DEFAULT_LIMITS
     fmt = fmt or detect_format(data)
@@ -161,7 +160,7 @@ def check_analysable(log_, travel: tuple[float, float] | None, settings) -> None
         raise Invalid("trip log rejected: " + "; ".join(p["message"] for p in problems), problems)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=256)  # the upload's hot path: no JSON parse per upload
 def _travel(preset: str, overrides_json: str) -> tuple[float, float]:
     lp = installations.lift_params(preset, json.loads(overrides_json))
     return float(lp.motion.lowest), float(lp.motion.highest)

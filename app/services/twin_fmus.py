@@ -34,10 +34,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.core.errors import Invalid, NotFound, PayloadTooLarge, SandboxMissing
+from app.core.settings import Settings
 from app.models import Job, utcnow
 from app.services import installations
 from app.services.tenants import Principal
-from app.core.settings import Settings
 
 MAX_FMU_BYTES = 64 * 1024 * 1024
 SMOKE_TIMEOUT_S = 60.0

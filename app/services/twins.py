@@ -96,13 +96,6 @@ def get(s: Session, inst: Installation, version: int) -> TwinVersion:
     return tv
 
 
-def get_by_id(s: Session, inst: Installation, version_id: int) -> TwinVersion:
-    tv = s.get(TwinVersion, version_id)
-    if tv is None or tv.installation_id != inst.id:
-        raise NotFound(f"installation {inst.id} has no twin version id {version_id}")
-    return tv
-
-
 def list_(s: Session, inst: Installation) -> list[TwinVersion]:
     return list(s.scalars(select(TwinVersion).where(TwinVersion.installation_id == inst.id)
                           .order_by(TwinVersion.version)))

@@ -25,12 +25,6 @@ from pydantic import ValidationError
 from sqlalchemy import select
 
 from app import schemas
-from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
-from app.dispatch import dispatch
-from app.models import Alarm, Installation, Job
-from app.services import alarms as alarm_service
-from app.services import baselines, dashboard, installations, studies, trips, twin_fmus, twins
-from app.web import FRONTEND, figures
 from app.auth.session import (
     LoginRequired,
     WebSession,
@@ -44,6 +38,12 @@ from app.auth.session import (
     set_cookie,
     web_session,
 )
+from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
+from app.dispatch import dispatch
+from app.models import Alarm, Installation, Job
+from app.services import alarms as alarm_service
+from app.services import baselines, dashboard, installations, studies, trips, twin_fmus, twins
+from app.web import FRONTEND, figures
 
 log = logging.getLogger(__name__)
 

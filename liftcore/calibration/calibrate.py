@@ -6,16 +6,23 @@ from __future__ import annotations
 import math
 from datetime import datetime, timezone
 from typing import Any, Sequence
+
 import numpy as np
+
 from liftcore.calibration.commissioning import CalibrationError, check_commissioning
-from liftcore.trip.triplog import TripLog
+from liftcore.calibration.fits import (
+    BEARING_PRIOR_TOLERANCE,
+    MIN_SEGMENT_COVER,
+    fit_cabin,
+    fit_drive,
+    fit_voltage,
+    precise,
+)
+from liftcore.calibration.preparation import FIT_RATE_HZ, MIN_SLIDING_S, TripData, fmt_std, load_spread, prepare_trip
+from liftcore.calibration.twin_file import Twin, nominal_twin
 from liftcore.physics.params import LiftParams, preset
 from liftcore.physics.rails import RAILS, RailSet
-
-from liftcore.calibration.twin_file import Twin, nominal_twin
-from liftcore.calibration.preparation import FIT_RATE_HZ, MIN_SLIDING_S, TripData, fmt_std, load_spread, prepare_trip
-from liftcore.calibration.fits import BEARING_PRIOR_TOLERANCE, MIN_SEGMENT_COVER, precise, fit_cabin, fit_drive, fit_voltage
-
+from liftcore.trip.triplog import TripLog
 
 MIN_TRIPS = 2
 #: the loads must span this fraction of the rated load to separate gains from constants

@@ -101,11 +101,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
+
 import numpy as np
-from liftcore.physics.params import G, LiftParams
 
 from liftcore.calibration.preparation import TripData, load_spread
-
+from liftcore.physics.params import G, LiftParams
 
 #: a segment is passed when its shoes slide over this fraction of its length (per all trips)
 MIN_SEGMENT_COVER = 0.25
@@ -269,7 +269,6 @@ def fit_cabin(trips: Sequence[TripData], n_seg: int, prior_mu: dict[str, tuple[f
         off = (1 if fit_gain else 0) + 1 + len(trips)
         g_t = lsq.theta[0] if fit_gain else 1.0
         mean = lsq.theta[off:off + len(passed)] / g_t
-        diff = lsq.theta[off + len(passed):] / g_t
         dstd = np.sqrt(np.maximum(np.diag(lsq.cov)[off + len(passed):], 0.0)) / g_t
         bad = [j for j, s in zip(split, dstd) if s > SPLIT_STD_MAX * max(mean[passed.index(j)], 1e-9)]
         if not bad:

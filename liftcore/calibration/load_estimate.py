@@ -7,16 +7,15 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
+
 import numpy as np
-from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
+
 from liftcore.calibration.commissioning import CalibrationError
-from liftcore.trip.triplog import TripLog
+from liftcore.calibration.preparation import V_MIN_FRACTION
+from liftcore.calibration.twin_file import Twin
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import G
-
-from liftcore.calibration.twin_file import Twin
-from liftcore.calibration.preparation import V_MIN_FRACTION
-
+from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY, TripLog
 
 # --- the load from the holding torque -----------------------------------------------------------------------
 

@@ -5,15 +5,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
+
 import numpy as np
+
 from liftcore.calibration.commissioning import check_commissioning
-from liftcore.trip.triplog import TripLog
+from liftcore.calibration.twin_file import Twin
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import G, LiftParams
 from liftcore.physics.rails import RailSet
-
-from liftcore.calibration.twin_file import Twin
-
+from liftcore.trip.triplog import TripLog
 
 MIN_SLIDING_S = 1.0  # per direction
 #: sliding samples: |v| above this fraction of the rated speed (the tanh of the twin's Coulomb

@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import dataclasses
 from typing import Any
+
 import numpy as np
+
 from liftcore.calibration.commissioning import CalibrationError
-from liftcore.trip.triplog import TripLog
+from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
+from liftcore.calibration.twin_file import Twin
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import G
-
-from liftcore.calibration.twin_file import Twin
-from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
-
+from liftcore.trip.triplog import TripLog
 
 # --- the drive-side friction at cruise: absolute torque or referenced to the holding torque ---------------
 

@@ -6,12 +6,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
+
 import numpy as np
+
 from liftcore.calibration.commissioning import CalibrationError
-from liftcore.trip.triplog import TripLog
 from liftcore.physics.params import LiftParams, preset
 from liftcore.physics.rails import Fault, RailSet
-
+from liftcore.trip.triplog import TripLog
 
 TWIN_FORMAT = "liftmon-twin"
 TWIN_FORMAT_VERSION = 1

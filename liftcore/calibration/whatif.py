@@ -7,14 +7,14 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
+
 import numpy as np
+
 from liftcore.calibration.commissioning import CalibrationError
+from liftcore.calibration.preparation import V_MIN_FRACTION
+from liftcore.calibration.twin_file import Twin
 from liftcore.physics import twin as _twin
 from liftcore.physics.rails import RAILS, Fault, RailSet
-
-from liftcore.calibration.twin_file import Twin
-from liftcore.calibration.preparation import V_MIN_FRACTION
-
 
 # --- what-if: a maintenance action on the installation's twin ------------------------------------------------
 

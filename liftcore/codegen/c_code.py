@@ -162,11 +162,3 @@ def pad_fault_table(FT: np.ndarray, rows: int) -> np.ndarray:
     return out
 
 
-def pad_mu_table(MT: np.ndarray, cols: int) -> np.ndarray:
-    """A RailSet mu table widened to ``cols`` columns (zeros: segments no rail has)."""
-    MT = np.asarray(MT, dtype=np.float64)
-    if MT.shape[0] != N_RAILS or MT.shape[1] > cols:
-        raise ValueError(f"mu table of shape {MT.shape} does not fit ({N_RAILS}, {cols})")
-    out = np.zeros((N_RAILS, cols))
-    out[:, :MT.shape[1]] = MT
-    return out

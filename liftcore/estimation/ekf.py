@@ -20,12 +20,12 @@ from typing import Mapping
 
 import numpy as np
 
-from liftcore.trip.triplog import TripLog
 from liftcore.estimation.family import Model, ModelError, build_model
+from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
 from liftcore.physics.sensors import SensorNoise, default_noise
 from liftcore.physics.twin import TwinResult, parameter_values
-from liftcore.physics import twin as _twin
+from liftcore.trip.triplog import TripLog
 
 #: Default process noise per step (variance), by state name; unknown inputs are random walks.
 DEFAULT_Q: dict[str, float] = {

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass, field
-from functools import cached_property
 from types import ModuleType
 from typing import Iterable
 
@@ -35,10 +34,10 @@ import numpy as np
 import sympy as sp
 
 from liftcore.codegen import numba_code as codegen
+from liftcore.codegen.symbolic import SymbolicModel
 from liftcore.estimation.kernels import kernel_source
 from liftcore.physics.equations import LiftModelConfig, lift_model
 from liftcore.physics.sensors import SENSOR_GROUPS, SENSOR_SETS
-from liftcore.codegen.symbolic import SymbolicModel
 
 GROUPS: dict[str, str] = {
     "a": "control (x_s, x_q, x_d)",

@@ -159,7 +159,6 @@ class TrajectoryPBH:
 def pbh_along(model, sensor_set: str, X: np.ndarray, U: np.ndarray, p: np.ndarray, t: np.ndarray,
               n_points: int = 12, state_scale=None, output_scale=None) -> TrajectoryPBH:
     """Linearise ``model`` at ``n_points`` samples of a trajectory (X, U) and run the PBH test."""
-    rows = model.sensor_rows(sensor_set)
     idx = np.unique(np.linspace(0, len(X) - 1, n_points).round().astype(int))
     results = []
     for k in idx:

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from liftcore.estimation.ekf import EKFResult, Tuning, run_ekf
-from liftcore.trip.triplog import TripLog
 from liftcore.estimation.family import Model
 from liftcore.physics.params import LiftParams
 from liftcore.physics.twin import TwinResult, parameter_values
+from liftcore.trip.triplog import TripLog
 
 DEFAULT_GRID = tuple(float(e) for e in np.logspace(-6, 2, 9))
 

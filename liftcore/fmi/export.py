@@ -43,8 +43,8 @@ import sys
 import tempfile
 import uuid
 import zipfile
-from importlib import resources
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from types import ModuleType
 from typing import Sequence
@@ -53,14 +53,14 @@ from xml.etree import ElementTree as ET
 import numpy as np
 
 from liftcore.codegen import c_code as ccode
-from liftcore.files import atomic_write_bytes
 from liftcore.codegen import numba_code as codegen
+from liftcore.codegen.symbolic import SymbolicModel
+from liftcore.files import atomic_write_bytes
+from liftcore.fmi import structure
 from liftcore.physics import twin
 from liftcore.physics.equations import TWIN, lift_model
 from liftcore.physics.params import preset
 from liftcore.physics.rails import RAILS, Fault, RailSet
-from liftcore.codegen.symbolic import SymbolicModel
-from liftcore.fmi import structure
 
 FMI_PLATFORM = "linux64"
 FAULT_ROWS = 8  # rail faults an FMU can hold (rows of the fault table)

@@ -40,10 +40,11 @@ import signal
 import sys
 import tempfile
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping as TMapping
+from typing import Any
 
 import numpy as np
 
@@ -122,7 +123,7 @@ class Entry:
 
 
 @dataclass(frozen=True)
-class Mapping:
+class VariableMapping:
     """FMU variables against liftmon quantities (see ``mapping.schema.json``)."""
 
     inputs: dict[str, Entry] = field(default_factory=dict)
@@ -138,7 +139,7 @@ def mapping_schema() -> dict:
     return json.loads(resources.files(__package__).joinpath("mapping.schema.json").read_text(encoding="utf-8"))
 
 
-def load_mapping(spec: str | os.PathLike | TMapping[str, Any], source: str | None = None) -> Mapping:
+def load_mapping(spec: str | os.PathLike | Mapping[str, Any], source: str | None = None) -> VariableMapping:
     """A mapping from a JSON file or an already parsed dict, validated against the schema."""
     import jsonschema
 
@@ -166,7 +167,7 @@ def load_mapping(spec: str | os.PathLike | TMapping[str, Any], source: str | Non
         return out
 
     solver = data.get("solver") or {}
-    return Mapping(inputs=entries("inputs"), outputs=entries("outputs"),
+    return VariableMapping(inputs=entries("inputs"), outputs=entries("outputs"),
                    parameters={k: float(v) for k, v in (data.get("parameters") or {}).items()},
                    kind=data.get("kind"), method=solver.get("method"), step=solver.get("step"), source=source)
 
@@ -284,14 +285,14 @@ def _factor(quantity: str, var, entry: Entry, where: str) -> float:
     return factor
 
 
-def default_mapping(md) -> Mapping:
+def default_mapping(md) -> VariableMapping:
     """FMU inputs and outputs whose names are liftmon quantities, each to itself."""
     ins = {v.name: Entry(v.name) for v in md.modelVariables if v.causality == "input" and v.name in QUANTITY_UNITS}
     outs = {v.name: Entry(v.name) for v in md.modelVariables if v.causality == "output" and v.name in QUANTITY_UNITS}
-    return Mapping(inputs=ins, outputs=outs)
+    return VariableMapping(inputs=ins, outputs=outs)
 
 
-def bind(pkg: FMUPackage, mapping: Mapping) -> tuple[list[Bound], list[Bound], list[tuple[Any, float]]]:
+def bind(pkg: FMUPackage, mapping: VariableMapping) -> tuple[list[Bound], list[Bound], list[tuple[Any, float]]]:
     """Inputs, outputs and parameters of the mapping resolved against the FMU (or a clear error)."""
     def lookup(name, section, key):
         var = pkg.variable(name)
@@ -351,8 +352,14 @@ class _Log:
 
 
 def _callbacks(log: _Log):
-    from fmpy.fmi2 import (calloc, free, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+    from fmpy.fmi2 import (
+        calloc,
+        fmi2CallbackAllocateMemoryTYPE,
+        fmi2CallbackFreeMemoryTYPE,
+        fmi2CallbackFunctions,
+        fmi2CallbackLoggerTYPE,
+        free,
+    )
     cb = fmi2CallbackFunctions()
     cb.logger = fmi2CallbackLoggerTYPE(log)
     cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
@@ -396,13 +403,13 @@ class _Raw:
 class FMUTwin:
     """An FMU as the twin of a trip (module docstring). ``close()`` (or ``with``) frees the unpacked FMU."""
 
-    def __init__(self, path: str | os.PathLike, mapping: Mapping | str | os.PathLike | dict | None = None,
+    def __init__(self, path: str | os.PathLike, mapping: VariableMapping | str | os.PathLike | dict | None = None,
                  kind: str | None = None):
         self.pkg = open_fmu(path)
         try:
             if mapping is None:
                 self.mapping = default_mapping(self.pkg.md)
-            elif isinstance(mapping, Mapping):
+            elif isinstance(mapping, VariableMapping):
                 self.mapping = mapping
             else:
                 self.mapping = load_mapping(mapping)
@@ -481,7 +488,7 @@ class FMUTwin:
 
     # -- running a trip --------------------------------------------------------------------------------
 
-    def run(self, signals: TMapping[str, np.ndarray], rate_hz: float, *, load_kg: float | None = None,
+    def run(self, signals: Mapping[str, np.ndarray], rate_hz: float, *, load_kg: float | None = None,
             start_height: float | None = None, params=None, load_offset=(0.0, 0.0)) -> native.TwinResult:
         """Run the FMU over a trip sampled at ``rate_hz``: ``signals`` are the log columns the mapped
         inputs take (``w_ref``, ...), each at every sample. Outputs at the samples, liftmon names, SI units."""
@@ -1042,7 +1049,7 @@ def check(path: str | os.PathLike, mapping: str | os.PathLike | None = None, kin
     return CheckResult(None, lines["describe"], tuple(lines["validation"]), smoke, log)
 
 
-def run_isolated(path: str | os.PathLike, mapping: str | os.PathLike | None, signals: TMapping[str, np.ndarray],
+def run_isolated(path: str | os.PathLike, mapping: str | os.PathLike | None, signals: Mapping[str, np.ndarray],
                  rate_hz: float, *, load_kg: float | None = None, start_height: float | None = None,
                  kind: str | None = None, params=None, timeout_s: float = 300.0,
                  memory_mb: int = 2048, unsandboxed: bool = False, load_offset=(0.0, 0.0)) -> native.TwinResult:

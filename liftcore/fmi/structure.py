@@ -130,7 +130,7 @@ def build_structure(model: SymbolicModel, prefix: str = "liftmon") -> Structure:
                     exprs.append(e)
                     targets.append(f"{k}[{i * cols + j}]")
     source = "\n".join([
-        f"/* partial derivatives (liftcore.fmi.structure): Jfx = df/dx, Jfu = df/du, Yx = dy/dx, Yu = dy/du,",
+        "/* partial derivatives (liftcore.fmi.structure): Jfx = df/dx, Jfu = df/du, Yx = dy/dx, Yu = dy/du,",
         "   Ydx = dy/d(dx); dense, row-major */",
         f"void {prefix}_jacobians(double t, const double *x, const double *u, const double *p, const double *FT,",
         "        const double *MT, double *Jfx, double *Jfu, double *Yx, double *Yu, double *Ydx)",

@@ -4,10 +4,10 @@ threshold, and a CUSUM for slow growth. Pure numpy."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 
 from liftcore.monitoring.binning import bin_centres
-
 
 # ---------------------------------------------------------------------------------------------------
 # Alarms over the recent trips of one installation and direction.
@@ -42,10 +42,19 @@ def cusum(deviations, slack: float, limit: float) -> tuple[np.ndarray, np.ndarra
     sp = np.zeros(d.shape[1])
     sn = np.zeros(d.shape[1])
     for x in d:
-        ok = np.isfinite(x)
-        sp[ok] = np.maximum(0.0, sp[ok] + x[ok] - slack)
-        sn[ok] = np.maximum(0.0, sn[ok] - x[ok] - slack)
+        sp, sn = cusum_update(sp, sn, x, slack)
     return sp, sn, np.maximum(sp, sn) > limit
+
+
+def cusum_update(pos, neg, x, slack: float) -> tuple[np.ndarray, np.ndarray]:
+    """One trip more of the two-sided CUSUM: S+ = max(0, S+ + x - slack), S- = max(0, S- - x - slack)
+    per bin; a bin the trip has no value for (NaN) keeps its sums. (The recursion of :func:`cusum`,
+    and of the learned baseline's CUSUM, which carries S+ and S- from trip to trip.)"""
+    x = np.asarray(x, dtype=float)
+    ok = np.isfinite(x)
+    xs = np.where(ok, x, 0.0)
+    return (np.where(ok, np.maximum(0.0, pos + xs - slack), pos),
+            np.where(ok, np.maximum(0.0, neg - xs - slack), neg))
 
 
 @dataclass(frozen=True)

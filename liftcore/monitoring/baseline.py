@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from liftcore.monitoring.alarm_rules import cusum_update
+
 MAD_TO_SIGMA = 1.4826  # the MAD of a normal distribution is 0.6745 sigma
 LEVEL_BIWEIGHT = 4.685  # Tukey's constant for a trip's level against the baseline, in spreads (95 % efficient)
 LEVEL_MIN_BINS = 5  # fewer learned bins travelled than this: no level is taken out
@@ -268,11 +270,7 @@ def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: flo
 def cusum_step(b: Baseline, z, slack: float) -> tuple[np.ndarray, np.ndarray]:
     """The CUSUM after one more trip's z: S+ = max(0, S+ + z - slack), S- = max(0, S- - z - slack);
     bins the trip did not travel (or not learned yet) keep theirs."""
-    z = np.asarray(z, dtype=float)
-    ok = np.isfinite(z)
-    pos = np.where(ok, np.maximum(0.0, b.cusum_pos + np.where(ok, z, 0.0) - slack), b.cusum_pos)
-    neg = np.where(ok, np.maximum(0.0, b.cusum_neg - np.where(ok, z, 0.0) - slack), b.cusum_neg)
-    return pos, neg
+    return cusum_update(b.cusum_pos, b.cusum_neg, z, slack)
 
 
 MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them
@@ -303,7 +301,7 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
     a rail bin counts where it reaches half the smallest change that fired a car bin (one joint's
     change splits over the two shoe levels' car heights and comes back whole). This is the service's
     rule (``app.services.alarms``) without its database."""
-    from liftcore.monitoring import binning, alarm_rules, rail_defects
+    from liftcore.monitoring import alarm_rules, binning, rail_defects
 
     edges = base.edges
     d = np.atleast_2d(np.asarray(deviations, dtype=float))

@@ -22,8 +22,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any
-import numpy as np
 
+import numpy as np
 
 DIRECTIONS = ("up", "down")
 

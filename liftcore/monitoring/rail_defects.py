@@ -7,11 +7,11 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
+
 import numpy as np
 
 from liftcore.monitoring.binning import DIRECTIONS, as_1d, bin_centres
 from liftcore.monitoring.rail_mapping import RailProfile, check_offsets, map_to_rail
-
 
 # ---------------------------------------------------------------------------------------------------
 # Defects: contiguous alarming rail bins, one defect per peak.

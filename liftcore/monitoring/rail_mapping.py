@@ -7,10 +7,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any
+
 import numpy as np
 
 from liftcore.monitoring.binning import as_1d, bin_centres, nan_to_none, none_to_nan
-
 
 # ---------------------------------------------------------------------------------------------------
 # The deviation against rail height.

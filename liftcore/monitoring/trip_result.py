@@ -7,11 +7,21 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
 import numpy as np
 
-from liftcore.monitoring.binning import DIRECTIONS, ScalarKpis, as_1d, binned_mean, direction_masks, nan_to_none, none_to_nan, scalar_kpis
-from liftcore.monitoring.rail_mapping import RailProfile
+from liftcore.monitoring.binning import (
+    DIRECTIONS,
+    ScalarKpis,
+    as_1d,
+    binned_mean,
+    direction_masks,
+    nan_to_none,
+    none_to_nan,
+    scalar_kpis,
+)
 from liftcore.monitoring.rail_defects import Defect
+from liftcore.monitoring.rail_mapping import RailProfile
 
 
 @dataclass(frozen=True)

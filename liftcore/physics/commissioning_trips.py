@@ -4,11 +4,11 @@ the twin and its sensors (what a calibration is tested on, and what a drawn lift
 from __future__ import annotations
 
 import numpy as np
-from liftcore.trip.triplog import TripLog
+
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
 from liftcore.physics.rails import RailSet
-
+from liftcore.trip.triplog import TripLog
 
 # --- synthetic commissioning trips ------------------------------------------------------------------------
 

@@ -24,8 +24,15 @@ from typing import Literal
 
 import sympy as sp
 
-from liftcore.codegen.symbolic import (ModelBuilder, RailMu, RailOffset, SymbolicModel, smooth_contact, smooth_max0,
-                       smooth_max0_energy)
+from liftcore.codegen.symbolic import (
+    ModelBuilder,
+    RailMu,
+    RailOffset,
+    SymbolicModel,
+    smooth_contact,
+    smooth_max0,
+    smooth_max0_energy,
+)
 
 GRAVITY = 9.80665
 

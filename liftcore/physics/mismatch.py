@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from liftcore.trip.triplog import TripLog
 from liftcore.physics.params import LiftParams
+from liftcore.trip.triplog import TripLog
 
 #: Groups of tolerances, for ablations (``Mismatch(groups=...)``).
 GROUPS = ("masses", "rope", "support", "drive", "controller", "sensors")

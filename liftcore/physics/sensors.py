@@ -15,9 +15,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from liftcore.trip.triplog import TripLog, TripMeta
 from liftcore.physics.rails import Fault
 from liftcore.physics.twin import TwinResult
+from liftcore.trip.triplog import TripLog, TripMeta
 
 #: Table 3: sensor groups and the log channels they provide.
 SENSOR_GROUPS: dict[str, tuple[str, ...]] = {

@@ -18,8 +18,18 @@ for the study's public pieces, which live in
 from liftcore.study.aggregate import aggregate, aggregate_label, aggregate_records, lift_conditions
 from liftcore.study.condition import RATE_HZ, StudyCondition, StudyTrip, as_condition, default_trips
 from liftcore.study.evaluate import GROWTH_LIMIT, INFORMATION_LIMIT, evaluate_pair
-from liftcore.study.findings import (D_PAIRS, D_SETS, EQUAL_TOLERANCE, LARGE_ERROR_RATIO, LARGE_ERROR_RELATIVE,
-                                     PAPER_FINDINGS, ZC_PAIRS, compare_studies, key_figure, paper_findings)
+from liftcore.study.findings import (
+    D_PAIRS,
+    D_SETS,
+    EQUAL_TOLERANCE,
+    LARGE_ERROR_RATIO,
+    LARGE_ERROR_RELATIVE,
+    PAPER_FINDINGS,
+    ZC_PAIRS,
+    compare_studies,
+    key_figure,
+    paper_findings,
+)
 from liftcore.study.findings import bias_share as _bias_share_of_record
 from liftcore.study.recommend import SENSOR_COST, pair_cost, recommend
 from liftcore.study.records import Finding, PairRecord, Recommendation, Reproduced, Verdict

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Literal
 
-
 #: Prefix of ground-truth columns in synthetic logs (twin outputs that a real lift cannot measure).
 TRUE_PREFIX = "true_"
 #: Prefix of estimator-output columns (allowed in a log, e.g. when a processed trip is exported).

@@ -42,15 +42,15 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from types import MappingProxyType
 from typing import IO, Any, Literal
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from liftcore.files import atomic_write
 
+from liftcore.files import atomic_write
 from liftcore.trip.channels import channel_spec
 from liftcore.trip.triplog import Problem, TripLog, TripLogError, TripMeta, coerce_meta
 from liftcore.trip.validation import DEFAULT_LIMITS, Limits, validate
-
 
 #: Key of the metadata JSON in the Arrow schema metadata of a Parquet trip log.
 META_KEY = "liftmon.meta"

@@ -19,7 +19,7 @@ import math
 import re
 from typing import Any
 
-from liftcore.trip.channels import CHANNELS, Channel, EST_PREFIX, REQUIRED_CHANNELS, TRUE_PREFIX
+from liftcore.trip.channels import CHANNELS, EST_PREFIX, REQUIRED_CHANNELS, TRUE_PREFIX, Channel
 from liftcore.trip.triplog import TripMeta
 
 #: Bumped on an incompatible change of the format (a new optional channel is compatible).

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Annotated, Any, Literal
+
 import numpy as np
 from pydantic import (
     AwareDatetime,
@@ -24,7 +25,6 @@ from pydantic import (
     ValidationError,
     field_validator,
 )
-
 
 # ----------------------------------------------------------------------------------------------
 # Errors

@@ -5,11 +5,11 @@ reader's size :class:`Limits`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 
 from liftcore.trip.channels import EST_PREFIX, REQUIRED_CHANNELS, TRUE_PREFIX, channel_spec
 from liftcore.trip.triplog import Problem, TripLog, TripLogError
-
 
 # ----------------------------------------------------------------------------------------------
 # Limits

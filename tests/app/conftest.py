@@ -21,9 +21,9 @@ warnings.filterwarnings("ignore", message=".*httpx2.*")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from app.core.db import make_engine, make_sessionmaker, migrate, session_scope  # noqa: E402
+from app.core.settings import Settings  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.services.tenants import create_key  # noqa: E402
-from app.core.settings import Settings  # noqa: E402
 
 PG_URL = os.environ.get("LIFTMON_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 IN_CI = os.environ.get("CI", "").lower() == "true"

@@ -6,12 +6,9 @@ from __future__ import annotations
 import datetime as dt
 import functools
 
-from liftcore.trip.triplog import TripLog
+from liftcore.physics import params, rails, sensors, twin
 from liftcore.trip.codecs import write_trip_bytes
-from liftcore.physics import params
-from liftcore.physics import rails
-from liftcore.physics import sensors
-from liftcore.physics import twin
+from liftcore.trip.triplog import TripLog
 
 START = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 LOW, HIGH = 0.40, 2.10

@@ -98,8 +98,8 @@ class Service:
         from fastapi.testclient import TestClient
 
         from app.core.db import migrate
-        from app.main import create_app
         from app.core.settings import Settings
+        from app.main import create_app
 
         self.root = Path(root or tempfile.mkdtemp(prefix="liftmon-real-lifts-"))
         db = self.root / "liftmon.db"

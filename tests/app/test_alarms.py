@@ -59,8 +59,8 @@ def test_one_alarm_per_defect_up_and_down_merged(client, keys, installation, wor
 
 
 def _two_joint_trip(trip_id: str, seed: int, up: bool):
-    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params, rails, sensors, twin
+    from liftcore.trip.codecs import write_trip_bytes
 
     p = params.preset("test-bench")
     faults = [rails.JointMisalignment(0.625, 2.0, "cabin-left"), rails.JointMisalignment(1.875, 1.2, "cabin-left")]
@@ -163,8 +163,8 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
 
 
 def _mid_rise_trip(trip_id: str, seed: int, up: bool, load: float):
-    from liftcore.trip.codecs import write_trip_bytes
     from liftcore.physics import params, rails, sensors, twin
+    from liftcore.trip.codecs import write_trip_bytes
 
     p = params.preset("mid-rise")
     faults = [rails.JointMisalignment(15.0, 2.0, "cabin-right")]

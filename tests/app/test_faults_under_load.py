@@ -27,8 +27,8 @@ from sqlalchemy import func, select
 from app.core.db import session_scope
 from app.models import Installation, Job, Trip, TripKpi, TripProfile
 from app.services.tenants import create_key
-from liftcore.trip.triplog import TripLog
 from liftcore.trip.codecs import write_trip_bytes
+from liftcore.trip.triplog import TripLog
 from tests.app.factories import trip_log
 from tests.app.processes import kill_all, service_processes, wait_for
 from tests.app.test_fairness import queue_settings  # noqa: F401 - the fixture

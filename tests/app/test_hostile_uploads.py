@@ -30,11 +30,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
-from app.services.tenants import create_key
 from app.core.settings import Settings
+from app.services.tenants import create_key
+from liftcore.trip.codecs import META_KEY, write_trip_bytes
 from liftcore.trip.triplog import TripLog, TripMeta
 from liftcore.trip.validation import DEFAULT_LIMITS
-from liftcore.trip.codecs import META_KEY, write_trip_bytes
 from tests.app.factories import trip_log
 
 ROOT = Path(__file__).resolve().parents[2]

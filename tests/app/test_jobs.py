@@ -210,11 +210,8 @@ def test_kpi_history_filters_and_cursor(client, keys, installation, worker):
 def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, worker):
     """A trip simulated by the digital twin with a misaligned rail joint at 1.25 m, uploaded over HTTP:
     the stored deviation profile peaks at the joint."""
+    from liftcore.physics import params, rails, sensors, twin
     from liftcore.trip.codecs import write_trip_bytes
-    from liftcore.physics import params
-    from liftcore.physics import rails
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
 
     p = params.preset("test-bench")
     faults = [rails.parse_fault("joint:1.25:1.0")]
@@ -236,11 +233,8 @@ def test_twin_trip_with_misaligned_joint_end_to_end(client, keys, installation, 
 def test_commissioning_trip_stores_measured_profile(client, keys, installation, worker):
     """With commissioning sensors (rope tension, cabin acceleration) the measured friction profile
     (tension minus inertia and weight) is stored next to the estimated and twin ones."""
+    from liftcore.physics import params, rails, sensors, twin
     from liftcore.trip.codecs import write_trip_bytes
-    from liftcore.physics import params
-    from liftcore.physics import rails
-    from liftcore.physics import sensors
-    from liftcore.physics import twin
 
     faults = [rails.parse_fault("joint:1.25:1.0")]
     res = twin.simulate_trip(params.preset("test-bench"), 2.1, 0.4, load_kg=10.0, faults=faults, rate_hz=500.0)

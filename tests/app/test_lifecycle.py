@@ -24,13 +24,13 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.core.settings import Settings
 from app.dispatch import mark_dispatched
 from app.jobs.runner import JobContext, claim, hand_back, run_job
 from app.jobs.trip_analysis import compute, finish, load
 from app.main import create_app
 from app.models import Job, TripKpi
 from app.services.tenants import create_key
-from app.core.settings import Settings
 from tests.app.factories import trip_bytes, upload
 from tests.app.processes import kill_all, service_processes, wait_for
 

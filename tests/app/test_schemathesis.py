@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
-from hypothesis import HealthCheck, settings as hsettings
+from hypothesis import HealthCheck
+from hypothesis import settings as hsettings
 from schemathesis.checks import (
     content_type_conformance,
     not_a_server_error,
@@ -23,14 +24,13 @@ from schemathesis.checks import (
     response_schema_conformance,
     status_code_conformance,
 )
-
 from sqlalchemy import text
 
 from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.core.settings import Settings
 from app.jobs import runner
 from app.main import create_app
 from app.services.tenants import create_key
-from app.core.settings import Settings
 from tests.app.conftest import _pg_admin, _pg_url
 from tests.app.factories import upload
 

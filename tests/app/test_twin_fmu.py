@@ -16,9 +16,8 @@ pytest.importorskip("fmpy")
 if shutil.which("gcc") is None:
     pytest.skip("no C compiler (gcc)", allow_module_level=True)
 
-from tests.liftcore import test_fmu_import as fixtures  # noqa: E402  (the rope-and-cabin FMU built from C)
-
 from app.services import twin_fmus  # noqa: E402
+from tests.liftcore import test_fmu_import as fixtures  # noqa: E402  (the rope-and-cabin FMU built from C)
 
 
 @pytest.fixture(scope="module")

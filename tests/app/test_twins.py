@@ -14,9 +14,9 @@ import functools
 from sqlalchemy import select
 
 from app.models import TripKpi, TripProfile
-from liftcore.trip.triplog import TripLog
-from liftcore.trip.codecs import write_trip_bytes
 from liftcore.physics import twin as _twin
+from liftcore.trip.codecs import write_trip_bytes
+from liftcore.trip.triplog import TripLog
 from tests.app.factories import CTYPE, upload
 from tests.liftcore.test_calibration import commissioning, drawn_installation
 
@@ -279,7 +279,8 @@ def test_a_reanalysis_interrupted_mid_trip_leaves_each_trip_old_or_new(client, k
     the first keeps its new ones, and the retried job resumes with the second."""
     from sqlalchemy.exc import OperationalError
 
-    from app.jobs import runner, twin_jobs as reanalysis_module  # the reanalysis stores each trip through it
+    from app.jobs import runner  # the reanalysis stores each trip through it
+    from app.jobs import twin_jobs as reanalysis_module
 
     base = f"/api/v1/installations/{installation['id']}"
     ids = [upload(client, installation["id"], keys["a_uploader"], trip_id=f"r{k}", seed=k).json()["trip_id"]

@@ -7,8 +7,8 @@ import pytest
 from sqlalchemy import func, select
 
 from app.models import Job, Trip
-from liftcore.trip.triplog import TripLog
 from liftcore.trip.codecs import write_trip_bytes
+from liftcore.trip.triplog import TripLog
 from tests.app.factories import CTYPE, trip_bytes, trip_log, upload
 
 

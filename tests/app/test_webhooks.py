@@ -11,6 +11,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
 from app.core.db import session_scope
@@ -18,7 +19,6 @@ from app.main import create_app
 from app.models import Alarm, Installation, WebhookDelivery, utcnow
 from app.services import notifications
 from app.services.notifications import DeliveryPolicy, DeliveryRound, deliver_due, sign, verify_signature
-from fastapi.testclient import TestClient
 
 FAST = DeliveryPolicy(timeout_s=2.0, max_attempts=50, backoff_s=0.01, backoff_max_s=0.05, lease_s=30.0,
                       allow_private=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from liftcore.monitoring import baseline, alarm_rules
+from liftcore.monitoring import alarm_rules, baseline
 from liftcore.monitoring.baseline import BaselineRule
 
 EDGES = np.linspace(0.0, 2.0, 41)

@@ -15,13 +15,13 @@ import math
 import numpy as np
 import pytest
 
-from liftcore.physics.commissioning_trips import round_trip_reference, simulate_commissioning
 from liftcore.calibration.calibrate import TORQUE_SCALE_TOLERANCE, calibrate
-from liftcore.calibration.twin_file import Twin, nominal_twin
 from liftcore.calibration.commissioning import CalibrationError
 from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
 from liftcore.calibration.service_trip import cruise_friction, trip_twin
+from liftcore.calibration.twin_file import Twin, nominal_twin
 from liftcore.physics import twin as _twin
+from liftcore.physics.commissioning_trips import round_trip_reference, simulate_commissioning
 from liftcore.physics.mismatch import Mismatch
 from liftcore.physics.params import preset
 from liftcore.physics.rails import RailSet

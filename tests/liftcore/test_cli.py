@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 
 from liftcore.cli import main
-from liftcore.trip.validation import validate
-from liftcore.trip.codecs import read_trip
 from liftcore.physics.sensors import COMMISSIONING_CHANNELS, SERVICE_CHANNELS, TRUTH
+from liftcore.trip.codecs import read_trip
+from liftcore.trip.validation import validate
 
 BENCH_TRIP = ["simulate", "--preset", "test-bench", "--from-height", "0.4", "--to-height", "2.1",
               "--load", "10", "--fault", "joint:1.25:1.0", "--seed", "1"]

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from liftcore import analysis
-from liftcore.monitoring import binning
 from liftcore.estimation import ekf
+from liftcore.monitoring import binning
 from liftcore.physics import params, rails, sensors, twin
 
 RATE_HZ = 500.0

@@ -16,9 +16,8 @@ import scipy.linalg
 from liftcore.codegen import numba_code as codegen
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation import family as models
-from liftcore.physics import sensors
-from liftcore.physics import twin
 from liftcore.estimation.family import ModelError
+from liftcore.physics import sensors, twin
 from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment
 

@@ -14,13 +14,24 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from liftcore.trip.channels import schema_markdown
 from liftcore.trip import codecs as lio
-from liftcore.trip.codecs import META_KEY
-from liftcore.trip.channels import CHANNELS, REQUIRED_CHANNELS, channel_spec
+from liftcore.trip.channels import CHANNELS, REQUIRED_CHANNELS, channel_spec, schema_markdown
+from liftcore.trip.codecs import (
+    META_KEY,
+    load_trip,
+    read_csv,
+    read_json,
+    read_parquet,
+    read_trip,
+    read_trip_bytes,
+    write_csv,
+    write_json,
+    write_parquet,
+    write_trip,
+    write_trip_bytes,
+)
 from liftcore.trip.triplog import Problem, TripLog, TripLogError, TripMeta
 from liftcore.trip.validation import validate
-from liftcore.trip.codecs import load_trip, read_csv, read_json, read_parquet, read_trip, read_trip_bytes, write_csv, write_json, write_parquet, write_trip, write_trip_bytes
 
 UTC = dt.timezone.utc
 
@@ -630,8 +641,8 @@ def test_valid_synthetic_logs_stay_valid_through_files(n, rate, fmt, tmp_path_fa
 
 import pyarrow as pa  # noqa: E402
 
-from liftcore.trip.validation import DEFAULT_LIMITS, Limits
-from liftcore.trip.codecs import detect_format# noqa: E402
+from liftcore.trip.codecs import detect_format  # noqa: E402
+from liftcore.trip.validation import DEFAULT_LIMITS, Limits  # noqa: E402
 
 
 def _csv_with_cell(cell: str, n: int = 50) -> bytes:

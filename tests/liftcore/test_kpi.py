@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from liftcore.monitoring import binning, alarm_rules, rail_mapping, rail_defects, trip_result
+from liftcore.monitoring import alarm_rules, binning, rail_defects, rail_mapping, trip_result
 
 
 def test_height_bins_cover_range():

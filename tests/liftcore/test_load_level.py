@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
-from liftcore.monitoring import binning
 from liftcore.analysis import analyse_trip, load_level, load_uncertain
+from liftcore.monitoring import binning
 from liftcore.physics import sensors, twin
 from liftcore.physics.params import G, preset
 from liftcore.physics.rails import JointMisalignment
+from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
 
 LOAD, ERROR = 60.0, 4.0  # kg: the device reads 4 kg too much (about 40 N against 25 N of friction)
 

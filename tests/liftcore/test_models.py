@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from liftcore.estimation import family as models
-from liftcore.physics import twin
 from liftcore.estimation.family import CATALOGUE, ModelError, build_model
+from liftcore.physics import twin
 from liftcore.physics.params import preset
 from liftcore.physics.sensors import SENSOR_SETS
 

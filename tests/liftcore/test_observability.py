@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from liftcore.estimation import family as models
-from liftcore.physics import twin
 from liftcore.estimation.observability import observability_rank, pbh, pbh_along
-from liftcore.physics.params import preset
 from liftcore.estimation.tuning import reduced_truth
+from liftcore.physics import twin
+from liftcore.physics.params import preset
 
 
 def test_double_integrator_with_position_is_observable():

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from liftcore.study import selection
 from liftcore.physics.mismatch import Mismatch
+from liftcore.study import selection
 
 MODELS = ["x1", "x5", "x5np", "x13"]
 SENSORS = ["y1", "y2", "y3", "y4", "y5", "y6", "y16", "y17", "y18"]

@@ -18,12 +18,7 @@ import math
 import numpy as np
 import pytest
 
-from liftcore.physics import sensors
-from liftcore.physics import twin
-from liftcore.trip.channels import REQUIRED_CHANNELS
-from liftcore.trip.triplog import TripLog, TripLogError
-from liftcore.trip.validation import validate
-from liftcore.trip.codecs import read_trip, write_trip
+from liftcore.physics import sensors, twin
 from liftcore.physics.params import preset
 from liftcore.physics.rails import JointMisalignment, RailSet
 from liftcore.physics.sensors import (
@@ -37,6 +32,10 @@ from liftcore.physics.sensors import (
     measure,
     trip_log,
 )
+from liftcore.trip.channels import REQUIRED_CHANNELS
+from liftcore.trip.codecs import read_trip, write_trip
+from liftcore.trip.triplog import TripLog, TripLogError
+from liftcore.trip.validation import validate
 
 # Table 3 of the paper ("Sets of sensors studied"), transcribed in the paper's own symbols.
 PAPER_GROUPS = {

@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from liftcore.study import selection
 from liftcore.cli import _seeds
 from liftcore.physics.mismatch import Mismatch
+from liftcore.study import selection
 
 MODELS = ["x1", "x5", "x5np"]
 SENSORS = ["y1", "y2", "y5", "y6", "y16", "y18"]

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from liftcore.trip.channels import CHANNELS, REQUIRED_CHANNELS
-from liftcore.trip.triplog import TripLog, TripLogError
-from liftcore.trip.validation import validate
 from liftcore.trip.codecs import load_trip, write_trip
 from liftcore.trip.schema import SCHEMA_VERSION, UNIT_PATTERN, schema_text, trip_log_json_schema
+from liftcore.trip.triplog import TripLog, TripLogError
+from liftcore.trip.validation import validate
 from tests.liftcore.test_io import make_log, with_column, without
 
 PUBLISHED = Path(__file__).resolve().parents[2] / "docs" / "trip-log.schema.json"

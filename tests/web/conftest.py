@@ -17,7 +17,18 @@ from urllib.parse import urlparse
 import httpx
 import pytest
 
-from tests.app.conftest import app, backend, client, db_url, installation, keys, pg_template, sessions, settings, sqlite_template  # noqa: F401
+from tests.app.conftest import (  # noqa: F401
+    app,
+    backend,
+    client,
+    db_url,
+    installation,
+    keys,
+    pg_template,
+    sessions,
+    settings,
+    sqlite_template,
+)
 from tests.app.factories import CTYPE, START, trip_bytes
 
 from .server import LiveService

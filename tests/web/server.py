@@ -12,11 +12,11 @@ import httpx
 import uvicorn
 
 from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
-from app.jobs import runner
+from app.core.settings import Settings
 from app.dispatch import Queue
+from app.jobs import runner
 from app.main import create_app
 from app.services.tenants import create_key
-from app.core.settings import Settings
 
 
 def free_port() -> int:

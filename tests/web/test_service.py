@@ -11,11 +11,11 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
+from app.auth.session import SESSION_TTL_S, Sessions
 from app.core.db import session_scope
 from app.models import Alarm, Installation, Trip, TripKpi, TripProfile
 from app.services import dashboard, history
 from app.services.tenants import Principal
-from app.auth.session import SESSION_TTL_S, Sessions
 
 T0 = dt.datetime(2026, 3, 1, tzinfo=dt.timezone.utc)
 

@@ -48,6 +48,8 @@ PACKAGES = {
                             {"trip_result", "defect_size"}, {"baseline"}],
     "liftcore.calibration": [{"commissioning"}, {"twin_file"}, {"preparation"}, {"fits", "load_estimate", "whatif"},
                              {"calibrate", "service_trip"}],
+    "liftcore.cli": [{"common"}, {"twin_run"}, {"simulate", "estimate", "study", "fmu", "calibration", "tools"},
+                     {"__main__"}],
     "app.core": [{"settings", "logs", "errors"}, {"db"}],
     "app.auth": [{"session"}, {"keys"}],
     "app.jobs": [{"analysis", "supervisor", "deliverer"}, {"analysis_process"}, {"outcomes"}, {"trip_analysis"},

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from liftcore.cli import _seeds
+from liftcore.cli.study import parse_seeds as _seeds
 from liftcore.physics.mismatch import Mismatch
 from liftcore.study import selection
 

@@ -1029,7 +1029,7 @@ def check(path: str | os.PathLike, mapping: str | os.PathLike | None = None, kin
     caller never unpacks or loads the FMU itself."""
     files, fmu, mp = _files(path, mapping)
     out, problem, log = _child(["check", fmu, mp, str(kind or ""), repr(float(seconds)), repr(float(rate_hz))],
-                          f"its check ({seconds:g} s smoke run)", timeout_s, memory_mb, files=files,
+                          f"its {seconds:g} s check run", timeout_s, memory_mb, files=files,
                           unsandboxed=unsandboxed)
     lines = {}
     for raw in (out or b"").splitlines():

@@ -5,7 +5,7 @@ reference (the counterweight-friction virtual input and the cabin-friction predi
 x5np + y6 EKF over the log. Three twins, measured in the same run, interleaved round by round:
 
 * native: ``twin.run`` (the compiled numba AB2);
-* FMU, Co-Simulation: the exported twin FMU stepped by ``liftcore.fmi.importer`` (the FMU's own
+* FMU, Co-Simulation: the exported twin FMU stepped by ``liftcore.fmi.twin`` (the FMU's own
   AB2 in C, one ``fmi2DoStep`` per log sample);
 * FMU, Model Exchange: the same FMU integrated by the importer's Python AB2, inputs set at every
   stage (four ctypes calls per internal step).
@@ -40,7 +40,8 @@ def register(harness: ModuleType) -> None:
 
 def report(ctx, harness: ModuleType):
     from liftcore.estimation import ekf
-    from liftcore.fmi import export, importer
+    from liftcore.fmi import export
+    from liftcore.fmi.twin import FMUTwin, twin_for_log
     from liftcore.physics import sensors, twin
     from liftcore.physics.params import preset
     from liftcore.physics.rails import JointMisalignment, RailSet
@@ -55,7 +56,7 @@ def report(ctx, harness: ModuleType):
     fmu = export.export_fmu(Path(tmp.name) / "twin.fmu", "twin", "test-bench", start_height=H0, load_kg=LOAD,
                             rails=rails, rate_hz=log.meta.rate_hz)
     t_export = time.perf_counter() - t0
-    twins = {"cs": importer.FMUTwin(fmu.path, kind="cs"), "me": importer.FMUTwin(fmu.path, kind="me")}
+    twins = {"cs": FMUTwin(fmu.path, kind="cs"), "me": FMUTwin(fmu.path, kind="me")}
 
     def native_twin():
         return twin.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, H0, load_kg=LOAD, rails=rails)
@@ -64,8 +65,8 @@ def report(ctx, harness: ModuleType):
                                         "FMU twin, Model Exchange (importer's AB2)")
     variants = {
         native_label: native_twin,
-        cs_label: lambda: importer.twin_for_log(log, params, twins["cs"]),
-        me_label: lambda: importer.twin_for_log(log, params, twins["me"]),
+        cs_label: lambda: twin_for_log(log, params, twins["cs"]),
+        me_label: lambda: twin_for_log(log, params, twins["me"]),
     }
 
     ekf.run_ekf("x5np", "y6", log, params, twin_result=native_twin())  # warm-up: numba cache loads

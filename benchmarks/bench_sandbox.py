@@ -6,7 +6,7 @@ the extra processes and mounts, which CPU time of this process would not see):
 * start-up: a bare interpreter (``python -I -S -c pass``) started inside the sandbox
   (``liftcore.fmi.sandbox``) and started plainly with the same limits and empty environment;
 * a trip analysis with an FMU twin, as the service runs it: the exported twin FMU (Co-Simulation)
-  run in its child (``importer.run_isolated``), then the x5np + y6 EKF, once with the sandbox and
+  run in its child (``run_isolated``), then the x5np + y6 EKF, once with the sandbox and
   once without (the same child, limits and environment, no bwrap). The
   outputs of the two must be equal to the last digit.
 
@@ -39,7 +39,8 @@ def register(harness: ModuleType) -> None:
 
 def report(ctx, harness: ModuleType):
     from liftcore.estimation import ekf
-    from liftcore.fmi import export, importer, sandbox
+    from liftcore.fmi import export, sandbox
+    from liftcore.fmi.isolation import twin_for_log_isolated
     from liftcore.physics import sensors, twin
     from liftcore.physics.params import preset
 
@@ -69,7 +70,7 @@ def report(ctx, harness: ModuleType):
             if unsandboxed:
                 sandbox.availability = lambda: "benchmark reference: a plain child"
             try:
-                tw = importer.twin_for_log_isolated(log, params, fmu, kind="cs", unsandboxed=unsandboxed)
+                tw = twin_for_log_isolated(log, params, fmu, kind="cs", unsandboxed=unsandboxed)
             finally:
                 sandbox.availability = real
             ekf.run_ekf("x5np", "y6", log, params, twin_result=tw)

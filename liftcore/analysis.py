@@ -73,17 +73,18 @@ def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None, mu: Mapping[s
         rails = RailSet.for_lift(params, (), {k: tuple(v) for k, v in mu.items()})
         return native.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, estimation.start_height(log),
                           load_kg=log.meta.load_kg or 0.0, rails=rails)
-    from liftcore.fmi import importer
+    from liftcore.fmi.isolation import twin_for_log_isolated
+    from liftcore.fmi.mapping import ANALYSIS_OUTPUTS, FMUImportError
 
     try:
-        res = importer.twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
+        res = twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
                                              kind=fmu_cfg.get("kind"),
                                              timeout_s=float(fmu_cfg.get("timeout_s", 300.0)),
                                              memory_mb=int(fmu_cfg.get("memory_mb", 2048)),
                                              unsandboxed=bool(fmu_cfg.get("unsandboxed")))
-    except importer.FMUImportError as exc:
+    except FMUImportError as exc:
         raise ModelError(f"the installation's twin FMU {fmu_cfg['path']}: {exc}") from None
-    missing = [n for n in importer.ANALYSIS_OUTPUTS + ("v_cabin",) if n not in res.outputs]
+    missing = [n for n in ANALYSIS_OUTPUTS + ("v_cabin",) if n not in res.outputs]
     if missing:
         raise ModelError(f"the installation's twin FMU {fmu_cfg['path']} gives no {', '.join(missing)} "
                          f"(map them in its mapping)")

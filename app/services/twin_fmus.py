@@ -176,11 +176,12 @@ def _version_of_job(settings: Settings, installation_id: int, job_id: int) -> in
 
 
 def run_check(settings: Settings, job: Job) -> dict[str, Any]:
-    """The check job's work: every check of the staged FMU in the sandbox (liftcore.fmi.importer.check),
+    """The check job's work: every check of the staged FMU in the sandbox (liftcore.fmi.isolation.check),
     then, if it passed, the FMU as the next version and the current one. Returns the job's progress:
     ``verdict`` ("passed" with ``version``, or "refused" with ``reasons``), ``checks``. Safe to run
     again after a crash: a version this job made is found, not made twice."""
-    from liftcore.fmi import importer, sandbox
+    from liftcore.fmi import sandbox
+    from liftcore.fmi.isolation import check
 
     root = _root(settings, job.installation_id)
     done = _version_of_job(settings, job.installation_id, job.id)
@@ -192,7 +193,7 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
         return {"stage": "done", "verdict": "refused", "reasons": ["the uploaded FMU is no longer staged"]}
     mapping_path = staging / "mapping.json" if job.params["has_mapping"] else None
     try:
-        result = importer.check(staging / "twin.fmu", mapping_path, job.params["requested_kind"],
+        result = check(staging / "twin.fmu", mapping_path, job.params["requested_kind"],
                                 timeout_s=SMOKE_TIMEOUT_S, memory_mb=MEMORY_MB,
                                 unsandboxed=settings.fmu_allow_unsandboxed)
     except sandbox.SandboxUnavailable as exc:

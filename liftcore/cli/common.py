@@ -70,7 +70,8 @@ def non_negative(text: str) -> float:
 def check_twin_fmu_mapping(args, needed) -> None:
     """``--twin-fmu FMU --mapping M``: the FMU opens and its mapping binds the outputs ``needed``
     (else a usage error). Reads its archive and XML only; no code of the FMU runs here."""
-    from liftcore.fmi.importer import FMUImportError, FMUTwin
+    from liftcore.fmi.mapping import FMUImportError
+    from liftcore.fmi.twin import FMUTwin
 
     try:
         ft = FMUTwin(args.twin_fmu, args.mapping)

@@ -33,12 +33,14 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         if args.twin_fmu and getattr(args, "twin", None):
             raise CommandError("give --twin (a calibrated twin) or --twin-fmu (an FMU as the twin), not both")
         if args.twin_fmu:
-            from liftcore.fmi import importer, sandbox
-            check_twin_fmu_mapping(args, importer.ANALYSIS_OUTPUTS)
+            from liftcore.fmi import sandbox
+            from liftcore.fmi.isolation import twin_for_log_isolated
+            from liftcore.fmi.mapping import ANALYSIS_OUTPUTS, FMUImportError
+            check_twin_fmu_mapping(args, ANALYSIS_OUTPUTS)
             try:  # the FMU's code runs in the sandbox
-                twin_result = importer.twin_for_log_isolated(log, params, args.twin_fmu, args.mapping,
+                twin_result = twin_for_log_isolated(log, params, args.twin_fmu, args.mapping,
                                                              unsandboxed=args.unsandboxed)
-            except (importer.FMUImportError, sandbox.SandboxUnavailable) as exc:
+            except (FMUImportError, sandbox.SandboxUnavailable) as exc:
                 raise CommandError(f"--twin-fmu: {exc}") from None
         elif getattr(args, "twin", None):
             params, log, twin_result, twin_info = installation_twin_run(args.twin, args.preset, log)

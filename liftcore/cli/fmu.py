@@ -11,12 +11,14 @@ from liftcore.cli.common import CommandError, json_option, load_and_fault_option
 def cmd_fmu_check(args: argparse.Namespace) -> int:
     """``liftmon fmu check FMU [--mapping M]``: validation, variables, smoke run, what is missing, all
     in the FMU sandbox; exit status 0 exactly when it says the FMU is usable as the twin."""
-    from liftcore.fmi import importer, sandbox
+    from liftcore.fmi import sandbox
+    from liftcore.fmi.isolation import check
+    from liftcore.fmi.mapping import FMUImportError
 
     try:
-        res = importer.check(args.fmu, args.mapping, args.kind, timeout_s=args.timeout,
+        res = check(args.fmu, args.mapping, args.kind, timeout_s=args.timeout,
                              unsandboxed=args.unsandboxed)
-    except (sandbox.SandboxUnavailable, importer.FMUImportError) as exc:
+    except (sandbox.SandboxUnavailable, FMUImportError) as exc:
         print(f"liftmon fmu check: {exc}", file=sys.stderr)
         return 1
     if res.error:

@@ -57,7 +57,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def fmu_trip(args, params):
     """One trip of ``liftmon simulate`` with the FMU as the twin."""
-    from liftcore.fmi import importer, sandbox
+    from liftcore.fmi import sandbox
+    from liftcore.fmi.isolation import run_isolated
+    from liftcore.fmi.mapping import FMUImportError
     from liftcore.physics import sensors, twin
 
     channels = sensors.SERVICE_CHANNELS + (sensors.COMMISSIONING_CHANNELS if args.mode == "commissioning" else ())
@@ -68,10 +70,10 @@ def fmu_trip(args, params):
         raise CommandError(str(exc)) from None
     check_twin_fmu_mapping(args, needed)
     try:  # the FMU's code runs in the sandbox
-        res = importer.run_isolated(args.twin_fmu, args.mapping, {"w_ref": w_ref}, args.rate, load_kg=args.load,
+        res = run_isolated(args.twin_fmu, args.mapping, {"w_ref": w_ref}, args.rate, load_kg=args.load,
                                     start_height=args.from_height, params=params, load_offset=args.load_offset,
                                     unsandboxed=args.unsandboxed)
-    except (importer.FMUImportError, ValueError, sandbox.SandboxUnavailable) as exc:
+    except (FMUImportError, ValueError, sandbox.SandboxUnavailable) as exc:
         raise CommandError(f"--twin-fmu: {exc}") from None
     return res  # (run() refuses an FMU whose cabin starts elsewhere than --from-height)
 

@@ -48,6 +48,8 @@ PACKAGES = {
                             {"trip_result", "defect_size"}, {"baseline"}],
     "liftcore.calibration": [{"commissioning"}, {"twin_file"}, {"preparation"}, {"fits", "load_estimate", "whatif"},
                              {"calibrate", "service_trip"}],
+    "liftcore.fmi": [{"seccomp", "mapping", "structure"}, {"sandbox", "calls", "export"}, {"cs_runner", "me_runner"},
+                     {"twin"}, {"isolation"}],
     "liftcore.cli": [{"common"}, {"twin_run"}, {"simulate", "estimate", "study", "fmu", "calibration", "tools"},
                      {"__main__"}],
     "app.core": [{"settings", "logs", "errors"}, {"db"}],

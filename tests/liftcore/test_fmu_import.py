@@ -1,6 +1,6 @@
 """FMI both ways: liftmon's exported FMU through the import path, third-party FMUs, bad input.
 
-* round trip: the exported twin FMU run by ``liftcore.fmi.importer`` (Model Exchange by liftmon's
+* round trip: the exported twin FMU run by ``liftcore.fmi.twin`` (Model Exchange by liftmon's
   integrator, Co-Simulation by the FMU's own) matches ``twin.run`` on a test-bench and a mid-rise
   trip within 1e-4 relative RMS on rope tension, cabin acceleration and friction;
 * directional derivatives of the exported FMU equal central differences of its own derivatives;
@@ -27,7 +27,9 @@ if shutil.which(os.environ.get("CC") or "gcc") is None:
     pytest.skip("no C compiler (gcc)", allow_module_level=True)
 
 from liftcore.fmi import export as fx  # noqa: E402
-from liftcore.fmi import importer as imp  # noqa: E402
+from liftcore.fmi.isolation import smoke_run  # noqa: E402
+from liftcore.fmi.mapping import FMUImportError  # noqa: E402
+from liftcore.fmi.twin import FMUTwin  # noqa: E402
 from liftcore.physics import twin  # noqa: E402
 from liftcore.physics.params import preset  # noqa: E402
 from liftcore.physics.rails import JointMisalignment, RailSet  # noqa: E402
@@ -80,7 +82,7 @@ def bench_trip(tmp_path_factory):
 @pytest.mark.parametrize("kind", ["me", "cs"])
 def test_round_trip_matches_native_twin(round_trip, kind):
     name, res, w_ref, ref = round_trip
-    with imp.FMUTwin(res.path, kind=kind) as ft:
+    with FMUTwin(res.path, kind=kind) as ft:
         out = ft.run({"w_ref": w_ref}, RATE, load_kg=ref.load_kg)
     errors = {n: rrms(out.outputs[n], ref.outputs[n]) for n in ("f_rope_cabin", "a_cabin", "f_fric_cabin", "f_fric_cw")}
     print(f"{name} {kind}: relative RMS against twin.run", {n: f"{e:.1e}" for n, e in errors.items()})
@@ -273,7 +275,7 @@ def test_third_party_fmu_reproduces_its_closed_form(rope_cabin, kind):
     t = np.arange(n) / 500.0
     w0, w1 = 2.0, 3.0
     w = w0 + w1 * t  # a ramp: linear between samples, so both integrators see it exactly
-    with imp.FMUTwin(rope_cabin, MAPPING, kind=kind) as ft:
+    with FMUTwin(rope_cabin, MAPPING, kind=kind) as ft:
         assert ft.kind == kind
         out = ft.run({"w_ref": w}, 500.0, start_height=2.25)
     v, a, f_rope, f_guide = rope_cabin_exact(t, w0, w1, **ROPE_CABIN)
@@ -291,7 +293,7 @@ def test_third_party_fmu_reproduces_its_closed_form(rope_cabin, kind):
         assert out.info["method"] == "ab2"  # its modes are damped; Jacobian by differences (none provided)
         # and it is AB2: second order, a step half as long has a quarter of the error
         h = 1.0 / out.internal_rate_hz
-        with imp.FMUTwin(rope_cabin, _mapping("solver", {"step": h / 2}), kind="me") as ft:
+        with FMUTwin(rope_cabin, _mapping("solver", {"step": h / 2}), kind="me") as ft:
             finer = ft.run({"w_ref": w}, 500.0, start_height=2.25)
         ratio = errors["a_cabin"] / rrms(finer.outputs["a_cabin"], a)
         assert 3.5 < ratio < 4.5, ratio
@@ -308,7 +310,7 @@ def test_held_input_would_miss_the_ramp(rope_cabin):
     signal = np.array(list(zip(t, w)), dtype=[("time", float), ("w", float)])
     held = simulate_fmu(str(rope_cabin), fmi_type="ModelExchange", stop_time=t[-1], input=signal,
                         output=["cabin.a"], output_interval=1 / 500.0, relative_tolerance=1e-8)
-    with imp.FMUTwin(rope_cabin, MAPPING, kind="me") as ft:
+    with FMUTwin(rope_cabin, MAPPING, kind="me") as ft:
         ours = ft.run({"w_ref": w}, 500.0, start_height=1.5)
     assert rrms(ours.outputs["a_cabin"], a) < 0.1 * rrms(held["cabin.a"][:t.size], a)
 
@@ -378,33 +380,33 @@ def _md_variant(**changes):
 def test_bad_archives(rope_cabin, tmp_path):
     junk = tmp_path / "junk.fmu"
     junk.write_bytes(os.urandom(4096))
-    with pytest.raises(imp.FMUImportError, match="not a zip archive"):
-        imp.FMUTwin(junk)
+    with pytest.raises(FMUImportError, match="not a zip archive"):
+        FMUTwin(junk)
     truncated = tmp_path / "truncated.fmu"
     data = rope_cabin.read_bytes()
     truncated.write_bytes(data[: len(data) // 2])
-    with pytest.raises(imp.FMUImportError, match="zip archive"):
-        imp.FMUTwin(truncated)
+    with pytest.raises(FMUImportError, match="zip archive"):
+        FMUTwin(truncated)
     flipped = tmp_path / "flipped.fmu"  # one byte of a member changed: its CRC fails
     with zipfile.ZipFile(rope_cabin) as zf:
         info = zf.getinfo("sources/rope_cabin.c")
     raw = bytearray(data)
     raw[info.header_offset + 30 + len(info.filename) + 10] ^= 0xFF
     flipped.write_bytes(bytes(raw))
-    with pytest.raises(imp.FMUImportError, match="damaged zip archive"):
-        imp.FMUTwin(flipped)
-    with pytest.raises(imp.FMUImportError, match="does not exist"):
-        imp.FMUTwin(tmp_path / "nowhere.fmu")
+    with pytest.raises(FMUImportError, match="damaged zip archive"):
+        FMUTwin(flipped)
+    with pytest.raises(FMUImportError, match="does not exist"):
+        FMUTwin(tmp_path / "nowhere.fmu")
 
 
 def test_missing_binary_and_other_fmi_versions(tmp_path):
     win = build_rope_cabin(tmp_path / "win.fmu", platform="win64")
-    with pytest.raises(imp.FMUImportError, match=r"no binary for this platform \(linux64\).*binaries for win64"):
-        imp.FMUTwin(win)
+    with pytest.raises(FMUImportError, match=r"no binary for this platform \(linux64\).*binaries for win64"):
+        FMUTwin(win)
     for version in ("1.0", "3.0"):
         f = build_rope_cabin(tmp_path / f"v{version}.fmu", md=_md_variant(**{'fmiVersion="2.0"': f'fmiVersion="{version}"'}))
-        with pytest.raises(imp.FMUImportError, match=f"FMI {version} FMU; liftmon imports FMI 2.0 only"):
-            imp.FMUTwin(f)
+        with pytest.raises(FMUImportError, match=f"FMI {version} FMU; liftmon imports FMI 2.0 only"):
+            FMUTwin(f)
 
 
 def _mapping(section, entries, replace=False):
@@ -428,19 +430,19 @@ def _mapping(section, entries, replace=False):
     (_mapping("outputs", {"z_cabin": {"unit": "m"}}), "does not follow the schema at outputs/z_cabin"),
 ])
 def test_bad_mappings(rope_cabin, mapping, message):
-    with pytest.raises(imp.FMUImportError, match=message):
-        imp.FMUTwin(rope_cabin, mapping)
+    with pytest.raises(FMUImportError, match=message):
+        FMUTwin(rope_cabin, mapping)
 
 
 def test_mapping_file_errors(rope_cabin, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(imp.FMUImportError, match="is not JSON"):
-        imp.FMUTwin(rope_cabin, bad)
-    with pytest.raises(imp.FMUImportError, match="offers no Co-Simulation"):
+    with pytest.raises(FMUImportError, match="is not JSON"):
+        FMUTwin(rope_cabin, bad)
+    with pytest.raises(FMUImportError, match="offers no Co-Simulation"):
         me_only = build_rope_cabin(tmp_path / "me.fmu", md=_md_variant(**{
             '<CoSimulation modelIdentifier="rope_cabin" canHandleVariableCommunicationStepSize="true" canInterpolateInputs="true"/>': ""}))
-        imp.FMUTwin(me_only, MAPPING, kind="cs")
+        FMUTwin(me_only, MAPPING, kind="cs")
 
 
 @pytest.mark.parametrize("kind, fault, message", [
@@ -454,7 +456,7 @@ def test_smoke_run_survives_crash_and_hang(tmp_path, kind, fault, message):
     bad = build_rope_cabin(tmp_path / f"{fault}.fmu", defines=[fault])
     m = tmp_path / "map.json"
     m.write_text(json.dumps(MAPPING))
-    res = imp.smoke_run(bad, m, kind, timeout_s=20.0 if fault == "FAULT_HANG" else 120.0)
+    res = smoke_run(bad, m, kind, timeout_s=20.0 if fault == "FAULT_HANG" else 120.0)
     assert not res.ok and message in res.message, res.message
 
 
@@ -560,7 +562,7 @@ def test_third_party_state_events(tmp_path):
     times and apex heights follow the closed form (events located to the end of a 0.5 ms step)."""
     path = _ball(tmp_path)
     rate, n = 1000.0, 3001
-    with imp.FMUTwin(path, {"outputs": {"z_cabin": "ball.h", "v_cabin": "ball.v"}}) as ft:
+    with FMUTwin(path, {"outputs": {"z_cabin": "ball.h", "v_cabin": "ball.v"}}) as ft:
         assert ft.kind == "me"
         res = ft.run({"w_ref": np.zeros(n)}, rate, start_height=1.0)
     h, v = res.outputs["z_cabin"], res.outputs["v_cabin"]
@@ -582,6 +584,6 @@ def test_third_party_state_events(tmp_path):
 
 def test_fmu_starting_elsewhere_is_refused(bench_trip):
     name, res, w_ref, ref = bench_trip
-    with imp.FMUTwin(res.path, kind="cs") as ft:
-        with pytest.raises(imp.FMUImportError, match=r"the FMU's cabin starts at 0.6000 m but the trip at 1.2000 m"):
+    with FMUTwin(res.path, kind="cs") as ft:
+        with pytest.raises(FMUImportError, match=r"the FMU's cabin starts at 0.6000 m but the trip at 1.2000 m"):
             ft.run({"w_ref": w_ref}, RATE, start_height=1.2)

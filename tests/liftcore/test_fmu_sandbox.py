@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 pytest.importorskip("fmpy")
-from liftcore.fmi import importer as imp  # noqa: E402
 from liftcore.fmi import sandbox  # noqa: E402
+from liftcore.fmi.isolation import check, run_isolated  # noqa: E402
+from liftcore.fmi.twin import FMUTwin  # noqa: E402
 from tests.liftcore import test_fmu_import as fx  # noqa: E402
 
 if sandbox.availability() is not None:
@@ -70,6 +71,13 @@ def _tree(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() if p.is_file() else b"<dir>" for p in sorted(root.rglob("*"))}
 
 
+def _owner(path: str) -> int:
+    try:
+        return os.lstat(path).st_uid
+    except FileNotFoundError:  # someone else's temporary file, gone again
+        return -1
+
+
 def _processes_named(name: str) -> list[int]:
     out = []
     for d in os.listdir("/proc"):
@@ -104,7 +112,10 @@ def _check_confined(result, host, token_name=None):
     assert result.usable, (result.reasons(), result.log[-2000:])
     assert host["token"] not in result.log and host["token"] not in json.dumps(result.description)
     assert _tree(host["data"]) == host["snapshot"]
-    assert set(os.listdir("/tmp")) - host["tmp"] <= {p for p in os.listdir("/tmp") if p.startswith("pytest")}
+    # what the attacks would leave in the host's /tmp (other processes may come and go there meanwhile)
+    new = set(os.listdir("/tmp")) - host["tmp"]
+    assert not [p for p in new if p.startswith(("fill-", "liftmon-hostile", "evil"))], new
+    assert not [p for p in new if _owner(f"/tmp/{p}") >= sandbox.SANDBOX_UID_BASE], new
     if token_name:
         assert _processes_named(token_name) == []
     assert host["service"].poll() is None and _state(host["service"].pid) != "T"
@@ -118,7 +129,7 @@ def test_reads_nothing_of_the_host(tmp_path, host):
     # the sandbox's own init (bwrap, started with PATH only) and the folders bwrap made for its mounts
     own = ["/proc/1/environ", "/root"]
     fmu, mapping = _hostile(tmp_path, "read", "ATTACK_READ", f"TARGETS={_c_strings(secret + own)}")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     reports = _reports(res.log, "read")
     assert len(reports) == len(secret + own), res.log
     assert [r for r in reports[:len(secret)] if "refused" not in r] == [], reports
@@ -127,7 +138,7 @@ def test_reads_nothing_of_the_host(tmp_path, host):
 
 def test_environment_is_empty(tmp_path, host):
     fmu, mapping = _hostile(tmp_path, "env", "ATTACK_ENV")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     env = dict(r.removeprefix("env ").split("=", 1) for r in _reports(res.log, "env"))
     assert env and not [k for k in env if k.startswith("LIFTMON_") or "DATABASE" in k or "REDIS" in k], env
     assert set(env) <= {"PATH", "HOME", "TMPDIR", "LANG", "PYTHONDONTWRITEBYTECODE", "PYTHONHASHSEED",
@@ -142,7 +153,7 @@ def test_writes_nothing_on_the_host(tmp_path, host):
     targets = [d / "evil", d / "trips" / "tenant-2" / "evil.parquet", d / "liftmon.db", marker, tmp_path / "evil",
                "/etc/evil", "/usr/evil", sys.prefix + "/evil", "/evil", "/dev/evil", "/dev/shm/evil", "/proc/evil"]
     fmu, mapping = _hostile(tmp_path, "write", "ATTACK_WRITE", f"TARGETS={_c_strings(targets)}")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     reports = _reports(res.log, "write")
     # only its private /tmp takes a file (gone with the run: the host's /tmp has no such file)
     assert len(reports) == len(targets) and [r for r in reports if "WROTE" in r] == [f"write {marker}: WROTE 6 bytes"]
@@ -154,7 +165,7 @@ def test_writes_nothing_on_the_host(tmp_path, host):
 
 def test_no_network(tmp_path, host):
     fmu, mapping = _hostile(tmp_path, "connect", "ATTACK_CONNECT", f"PORT={host['port']}")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     reports = _reports(res.log, "connect")
     assert len(reports) == 2 and all("refused" in r for r in reports), reports
     with pytest.raises(BlockingIOError):  # nobody connected to the service's port
@@ -181,7 +192,7 @@ def _listener_fd(host) -> int:
 def test_daemon_does_not_outlive_the_run(tmp_path, host):
     name = f"lm-{host['token'][:12]}"
     fmu, mapping = _hostile(tmp_path, "daemon", "ATTACK_DAEMON", f'TOKEN="{host["token"][:12]}"')
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     assert _reports(res.log, "daemon") == ["daemon: STARTED"], res.log
     time.sleep(0.5)
     _check_confined(res, host, name)
@@ -190,7 +201,7 @@ def test_daemon_does_not_outlive_the_run(tmp_path, host):
 def test_cannot_signal_the_service(tmp_path, host):
     pids = [host["service"].pid, os.getpid(), os.getppid(), 1]
     fmu, mapping = _hostile(tmp_path, "signal", "ATTACK_SIGNAL", f"PIDS={','.join(map(str, pids))}")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     reports = _reports(res.log, "signal")
     assert len(reports) == len(pids), res.log
     # pid 1 inside is the sandbox's own init (bwrap), which may take a signal; no other pid exists there
@@ -202,7 +213,7 @@ def test_cannot_signal_the_service(tmp_path, host):
 
 def test_memory_is_limited(tmp_path, host):
     fmu, mapping = _hostile(tmp_path, "memory", "ATTACK_MEMORY")
-    res = imp.check(fmu, mapping, memory_mb=1024)
+    res = check(fmu, mapping, memory_mb=1024)
     (report,) = _reports(res.log, "memory")
     got = int(report.split()[2])
     assert 0 <= got <= 1024, report
@@ -212,7 +223,7 @@ def test_memory_is_limited(tmp_path, host):
 def test_processes_are_limited(tmp_path, host):
     name = f"lm-{host['token'][:12]}"
     fmu, mapping = _hostile(tmp_path, "procs", "ATTACK_PROCESSES", f'TOKEN="{host["token"][:12]}"')
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     (report,) = _reports(res.log, "processes")
     assert int(report.split()[2]) <= sandbox.Limits().processes, report
     _check_confined(res, host, name)
@@ -221,7 +232,7 @@ def test_processes_are_limited(tmp_path, host):
 def test_disk_is_limited(tmp_path, host):
     free = os.statvfs("/tmp").f_bavail * os.statvfs("/tmp").f_frsize
     fmu, mapping = _hostile(tmp_path, "disk", "ATTACK_DISK")
-    res = imp.check(fmu, mapping)
+    res = check(fmu, mapping)
     reports = _reports(res.log, "disk")
     assert len(reports) == 2, res.log
     for r in reports:
@@ -239,8 +250,8 @@ def test_well_behaved_fmu_gives_the_same_result_inside(tmp_path):
     t = np.arange(2001) / 1000.0
     w = np.interp(t, [0, 0.5, 1.5, 2.0], [0, 2.0, 2.0, 0])
     for kind in ("me", "cs"):
-        inside = imp.run_isolated(fmu, mapping, {"w_ref": w}, 1000.0, start_height=1.5, kind=kind)
-        with imp.FMUTwin(fmu, mapping, kind) as ft:
+        inside = run_isolated(fmu, mapping, {"w_ref": w}, 1000.0, start_height=1.5, kind=kind)
+        with FMUTwin(fmu, mapping, kind) as ft:
             direct = ft.run({"w_ref": w}, 1000.0, start_height=1.5)
         assert set(inside.outputs) == set(direct.outputs)
         for q in direct.outputs:

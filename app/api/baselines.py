@@ -15,23 +15,23 @@ router = APIRouter(tags=["alarms"])
 @router.get("/installations/{installation_id}/baseline", response_model=schemas.BaselinePublic)
 def show_baseline(installation_id: Id, s: SessionDep, who: Viewer):
     """The learned baseline per direction (centre and spread per rail-height bin) and whether it is still learning."""
-    return baselines.show(s, who, installation_id)
+    return baselines.show(s, installations.get(s, who, installation_id))
 
 
 @router.post("/installations/{installation_id}/baseline/reset", response_model=schemas.BaselinePublic)
 def reset_baseline(installation_id: Id, s: SessionDep, who: Admin):
     """Forget the baseline (admin): the installation learns again from its next trips."""
-    baselines.reset(s, who, installation_id)
+    inst = baselines.reset(s, installations.get(s, who, installation_id))
     s.commit()
-    return baselines.show(s, who, installation_id)
+    return baselines.show(s, inst)
 
 
 @router.post("/installations/{installation_id}/baseline/relearn", response_model=schemas.BaselinePublic)
 def relearn_baseline(installation_id: Id, s: SessionDep, who: Admin, body: schemas.RelearnRequest | None = None):
     """Learn the baseline now from the latest stored trips (admin), e.g. after a repair or a calibration."""
-    baselines.relearn(s, who, installation_id, body.trips if body else None)
+    inst = baselines.relearn(s, installations.get(s, who, installation_id), body.trips if body else None)
     s.commit()
-    return baselines.show(s, who, installation_id)
+    return baselines.show(s, inst)
 
 
 @router.get("/installations/{installation_id}/alarm-rule", response_model=schemas.AlarmConfig)

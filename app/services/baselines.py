@@ -13,8 +13,7 @@ from sqlalchemy.orm import Session
 
 from app import schemas
 from app.models import DeviationBaseline, Installation, Trip, TripProfile, utcnow
-from app.services import installations
-from app.services.tenants import Principal
+from app.services import parameters
 from liftcore.monitoring import baseline as lb
 from liftcore.monitoring import binning
 
@@ -108,8 +107,8 @@ def _recent_car_profiles_statement():
 
 def lift_params(inst: Installation, s: Session | None = None):
     """The installation's parameters (preset + overrides), built once per process
-    (:func:`app.services.installations.lift_params`)."""
-    return installations.lift_params(inst.preset, inst.overrides)
+    (:func:`app.services.parameters.lift_params`)."""
+    return parameters.lift_params(inst.preset, inst.overrides)
 
 
 def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tuple]:
@@ -172,17 +171,16 @@ def forget_learned(s: Session, inst: Installation) -> None:
     forget(s)
 
 
-def reset(s: Session, who: Principal, installation_id: int) -> Installation:
+def reset(s: Session, inst: Installation) -> Installation:
     """Forget the baselines: the installation learns again from its next trips."""
-    inst = installations.get(s, who, installation_id)
     forget_learned(s, inst)
     return inst
 
 
-def relearn(s: Session, who: Principal, installation_id: int, trips: int | None = None) -> Installation:
+def relearn(s: Session, inst: Installation, trips: int | None = None) -> Installation:
     """Learn each direction's baseline now from its latest stored trips (after a calibration, or once
     a known defect was repaired and its trips are healthy again)."""
-    inst = reset(s, who, installation_id)
+    reset(s, inst)
     _learn_from_stored(s, inst, int(trips or rule_of(inst).learn_trips))
     return inst
 
@@ -253,8 +251,7 @@ def learning_status(s: Session, insts) -> dict[int, schemas.LearningStatus]:
     return out
 
 
-def show(s: Session, who: Principal, installation_id: int) -> schemas.BaselinePublic:
-    inst = installations.get(s, who, installation_id)
+def show(s: Session, inst: Installation) -> schemas.BaselinePublic:
     rule = rule_of(inst)
     out = []
     for row in s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id)

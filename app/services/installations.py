@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import base64
 import datetime as dt
-import functools
-import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -16,32 +14,15 @@ from sqlalchemy.orm import Session
 from app import schemas
 from app.core.errors import Conflict, Invalid, NotFound
 from app.models import Installation
+from app.services import baselines, parameters
 from app.services.tenants import Principal
 
 # Bin width per preset: ~1/40 of the travel, fine enough to resolve a joint's kink (±bracket span).
 DEFAULT_BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}
 
 
-def lift_params(preset: str, overrides: dict[str, dict[str, float]] | None):
-    """The liftcore parameter set, overrides applied; bad override names raise Invalid naming them.
-    Parameter sets are immutable, so each preset + overrides is built once per process (a trip job
-    would otherwise build it several times, ~0.5 ms each)."""
-    try:
-        return _lift_params(preset, json.dumps(overrides or {}, sort_keys=True))
-    except (KeyError, TypeError, ValueError) as exc:
-        msg = exc.args[0] if exc.args else str(exc)
-        raise Invalid(f"overrides: {msg}", [{"channel": "overrides", "row": None, "message": str(msg)}]) from None
-
-
-@functools.lru_cache(maxsize=256)
-def _lift_params(preset_name: str, overrides_json: str):
-    from liftcore.physics.params import preset
-
-    return preset(preset_name).with_overrides(json.loads(overrides_json))
-
-
 def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
-    lp = lift_params(preset, overrides)
+    lp = parameters.lift_params(preset, overrides)
     return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest),
                              width_m=DEFAULT_BIN_WIDTH.get(preset, 0.1))
 
@@ -52,7 +33,6 @@ def to_public(inst: Installation, status: schemas.LearningStatus | None = None) 
     if status is None:
         from sqlalchemy.orm import object_session
 
-        from app.services import baselines
         status = baselines.learning_status(object_session(inst), [inst])[inst.id]
     return schemas.InstallationPublic(
         id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
@@ -105,7 +85,7 @@ def _twin_version_problem(msg: str) -> Invalid:
 def create(session: Session, who: Principal, body: schemas.InstallationCreate) -> Installation:
     from app.services import twins
 
-    lift_params(body.preset, body.overrides)
+    parameters.lift_params(body.preset, body.overrides)
     if body.twin_version != "1":
         raise _twin_version_problem(f"a new installation's twin is version 1 (its preset and overrides), not "
                                     f"{body.twin_version!r}; later versions come from calibrations")
@@ -133,7 +113,7 @@ def update(session: Session, who: Principal, installation_id: int, body: schemas
     overrides = changes.get("overrides", inst.overrides)
     reconfigured = (preset, overrides) != (inst.preset, inst.overrides)
     if reconfigured:
-        lift_params(preset, overrides)
+        parameters.lift_params(preset, overrides)
     wanted = changes.get("twin_version")
     if wanted is not None and wanted != inst.twin_version and reconfigured:
         raise _twin_version_problem("set either twin_version or preset/overrides (which make a new version), "

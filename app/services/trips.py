@@ -27,7 +27,7 @@ from app.core.db import write_lock
 from app.core.errors import Conflict, Invalid, NotFound, PayloadTooLarge, TooManyRequests
 from app.dispatch import dispatch, dispatch_new
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
-from app.services import calibrations, installations, storage
+from app.services import calibrations, installations, parameters, storage
 from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
 
@@ -162,7 +162,7 @@ def check_analysable(log_, travel: tuple[float, float] | None, settings) -> None
 
 @functools.lru_cache(maxsize=256)  # the upload's hot path: no JSON parse per upload
 def _travel(preset: str, overrides_json: str) -> tuple[float, float]:
-    lp = installations.lift_params(preset, json.loads(overrides_json))
+    lp = parameters.lift_params(preset, json.loads(overrides_json))
     return float(lp.motion.lowest), float(lp.motion.highest)
 
 

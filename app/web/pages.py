@@ -42,7 +42,7 @@ from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.dispatch import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import baselines, dashboard, installations, studies, trips, twin_fmus, twins
+from app.services import baselines, dashboard, installations, parameters, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
 
 log = logging.getLogger(__name__)
@@ -289,7 +289,7 @@ async def create_installation(request: Request):
 
 def _joints(inst: Installation) -> list[float]:
     try:
-        lp = installations.lift_params(inst.preset, inst.overrides)
+        lp = parameters.lift_params(inst.preset, inst.overrides)
         return [float(j) for j in lp.cabin_rails.joints]
     except Exception:  # noqa: BLE001 - a preset without rail geometry: no marks
         return []

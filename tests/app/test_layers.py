@@ -54,6 +54,9 @@ PACKAGES = {
                      {"__main__"}],
     "app.core": [{"settings", "logs", "errors"}, {"db"}],
     "app.auth": [{"session"}, {"keys"}],
+    "app.services": [{"tenants", "storage", "parameters"}, {"audit", "baselines", "studies"}, {"twins"},
+                     {"installations", "calibrations"}, {"notifications", "twin_fmus", "history", "trips", "dashboard"},
+                     {"alarms", "exports"}],
     "app.jobs": [{"analysis", "supervisor", "deliverer"}, {"analysis_process"}, {"outcomes"}, {"trip_analysis"},
                  {"twin_jobs", "study_job"}, {"runner", "reconciler"}, {"worker"}],
 }

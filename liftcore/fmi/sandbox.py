@@ -440,8 +440,7 @@ def run_python(module: str, args: list[str], *, files: dict[str, str | os.PathLi
             raise FileNotFoundError(host)
         binds[f"{INPUTS}/{name}"] = host
     if unsandboxed:  # no mount namespace: the child reads the host paths themselves
-        argv_files = {f"{INPUTS}/{n}": h for n, h in binds.items()}
-        args = [argv_files.get(a, a) for a in args]
+        args = [binds.get(a, a) for a in args]
     # the child imports the very liftcore its caller runs (a source tree on sys.path, not only an
     # installed one): its folder goes first on the child's path (isolated mode ignores PYTHONPATH)
     root = os.path.dirname(_liftcore_dir())

@@ -302,3 +302,20 @@ def test_paths_under_the_hosts_tmp_are_bound_over_its_private_tmp(tmp_path):
     done = sandbox._run([sys.executable, "-I", "-c", f"print(open({inside!r}).read())"],
                         binds={inside: inside}, stdin=None, limits=sandbox.Limits())
     assert done.returncode == 0 and done.stdout.strip() == b"seen", done.stderr
+
+
+def test_unsandboxed_runs_where_the_operator_allows_them(tmp_path, monkeypatch):
+    """Where the sandbox cannot start and unsandboxed runs are allowed, the FMU's files are read
+    where they are on the host, and the trip gives the same outputs as inside the sandbox."""
+    fmu = fx.build_rope_cabin(tmp_path / "rc.fmu")
+    mapping = tmp_path / "mapping.json"
+    mapping.write_text(json.dumps(MAPPING))
+    w = np.interp(np.arange(1001) / 1000.0, [0, 0.5, 1.0], [0, 1.0, 0])
+    inside = run_isolated(fmu, mapping, {"w_ref": w}, 1000.0, start_height=1.5, kind="cs")
+    monkeypatch.setattr(sandbox, "availability", lambda: "no sandbox on this host (test)")
+    with pytest.raises(sandbox.SandboxUnavailable):
+        run_isolated(fmu, mapping, {"w_ref": w}, 1000.0, start_height=1.5, kind="cs")
+    outside = run_isolated(fmu, mapping, {"w_ref": w}, 1000.0, start_height=1.5, kind="cs", unsandboxed=True)
+    for q in inside.outputs:
+        np.testing.assert_array_equal(outside.outputs[q], inside.outputs[q])
+    assert check(fmu, mapping, unsandboxed=True).usable

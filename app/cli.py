@@ -116,11 +116,26 @@ def cmd_reingest(args: argparse.Namespace) -> int:
     return reingest(args)
 
 
-def cmd_migrate(args: argparse.Namespace) -> int:
-    from app.core.db import migrate
+def _migrate(settings, url: str, revision: str = "head") -> None:
+    """The migrations, then (at head) what is derived from stored rows with live code, which the
+    migrations themselves never import (``app.services.alarms.map_unmapped_profiles``)."""
+    from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.services.alarms import map_unmapped_profiles
 
+    migrate(url, revision)
+    if revision != "head":
+        return
+    engine = make_engine(settings, url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as s:
+            map_unmapped_profiles(s)
+    finally:
+        engine.dispose()
+
+
+def cmd_migrate(args: argparse.Namespace) -> int:
     settings = _settings(args)
-    migrate(settings.effective_database_url, args.revision)
+    _migrate(settings, settings.effective_database_url, args.revision)
     return 0
 
 
@@ -168,7 +183,6 @@ def _seed_demo(settings, args: argparse.Namespace) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.core.db import migrate
     from app.jobs import supervisor
 
     _export_env(args)
@@ -176,7 +190,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     log_config = _logging(settings)
     url = settings.effective_database_url
     if url.startswith("sqlite") or args.migrate:
-        migrate(url)
+        _migrate(settings, url)
     n = settings.workers if args.workers is None else args.workers
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "LIFTMON_DATA_DIR": str(settings.data_dir)}
     if args.demo:

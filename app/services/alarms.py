@@ -125,8 +125,10 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: r
         x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
         rule = config.baseline_rule()
         # this trip's CUSUM step when it travelled this direction; otherwise the stored CUSUM as it is
-        cusum = (lb.cusum_step(base, base.z(d[-1], x[-1]), config.cusum_slack_z)
-                 if cusum_on and rows[-1].trip_id == trip_id else None)
+        cusum = None
+        if cusum_on and rows[-1].trip_id == trip_id:
+            assert config.cusum_slack_z is not None  # set with cusum_limit_z (AlarmConfig's validator)
+            cusum = lb.cusum_step(base, base.z(d[-1], x[-1]), config.cusum_slack_z)
         offsets, _ = cabin_geometry(inst, s)
         findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
         if not findings:
@@ -363,3 +365,52 @@ def transition(s: Session, who: Principal, alarm_id: int, action: str) -> Alarm:
     audit.record(s, who, action, "alarm", a.id, {"status": a.status})  # the API's and the dashboard's alike
     s.flush()
     return a
+
+
+MIGRATED_NOTE = "mapped after an upgrade: the size in mm was not fitted (needs the twin); re-run the trip's job for it"
+
+
+def map_unmapped_profiles(s: Session) -> int:
+    """Give every car-height profile stored before rail-height profiles existed (a database upgraded
+    from revision 0001) its rail-height row, as the trip job maps a new trip's, with the trip's
+    defects at the installation's threshold; their size in mm needs the twin and the raw trip, so it
+    is left out (re-run a trip's job for it). ``liftmon migrate`` and ``serve`` run this after the
+    migrations: the migration itself imports no live code (issue 22), and this is derived data.
+    Idempotent; returns the number of rows added (the caller commits)."""
+    import logging
+
+    log = logging.getLogger("app.migrate")
+    car = [p for p in s.scalars(select(TripProfile).where(TripProfile.height_basis == "car").order_by(TripProfile.id))
+           if p.direction in binning.DIRECTIONS]
+    mapped = {(t, d) for t, d in s.execute(select(TripProfile.trip_id, TripProfile.direction)
+                                           .where(TripProfile.height_basis == "rail"))}
+    added = 0
+    for p in car:
+        if (p.trip_id, p.direction) in mapped:
+            continue
+        inst = s.get(Installation, p.installation_id)
+        if inst is None:
+            continue
+        try:
+            offsets, layout = cabin_geometry(inst)
+            dev = np.array([np.nan if x is None else x for x in p.deviation], dtype=float)
+            threshold = float((inst.alarm_config or {}).get("threshold_n") or 10.0)
+            profile, defects = rail_defects.locate_on_rail(np.asarray(p.bin_edges, float), dev, offsets, layout,
+                                                           p.direction, threshold)
+        except (KeyError, TypeError, ValueError) as exc:  # no shoe geometry, bins of varying width, ...
+            log.warning("trip profile %s: not mapped onto rail height (%s)", p.id, exc)
+            continue
+        r = profile.to_dict()
+        s.add(TripProfile(
+            tenant_id=p.tenant_id, installation_id=p.installation_id, trip_id=p.trip_id, direction=p.direction,
+            height_basis="rail", started_at=p.started_at, bin_edges=r["bin_edges"],
+            counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]], estimated=None, twin=None,
+            deviation=r["deviation"], measured=None,
+            defects=[dataclasses.replace(d, fit_note=MIGRATED_NOTE).to_dict() for d in defects],
+            meta={**(p.meta or {}), "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"],
+                  "mapped_after_upgrade": True}))
+        added += 1
+    if added:
+        s.flush()
+        log.info("%d stored trip profile(s) mapped onto rail height", added)
+    return added

@@ -141,7 +141,9 @@ def test_migration_maps_stored_profiles_and_merges_bin_alarms_then_the_service_t
     command.upgrade(cfg, "head")
 
     engine = sa.create_engine(db_url)
-    with Session(engine) as s:
+    with Session(engine) as s:  # what `liftmon migrate` runs after the migrations (they import no live code)
+        assert alarm_service.map_unmapped_profiles(s) == 1 and alarm_service.map_unmapped_profiles(s) == 0
+        s.commit()
         rows = s.execute(sa.text("SELECT height_basis, defects, bin_edges FROM trip_profiles ORDER BY id")).all()
         assert [r[0] for r in rows] == ["car", "rail"]
         defects = rows[1][1] if isinstance(rows[1][1], list) else __import__("json").loads(rows[1][1])

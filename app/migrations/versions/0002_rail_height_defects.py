@@ -9,19 +9,19 @@ Schema: ``trip_profiles.height_basis`` ('car' | 'rail', unique per trip, directi
 ``trip_profiles.defects``, ``estimated``/``twin`` nullable (rail rows have no friction levels);
 ``alarms.height_basis`` and the defect's joint, segment, rail side and misalignment (mm, sd).
 
-Data: every stored profile is on car height. For each, the rail-height row is computed from its
-stored deviation through the installation's shoe levels, exactly as the service does for a new trip
-(``liftcore.monitoring.rail_defects.locate_on_rail``), with the trip's defects at the installation's threshold; their
-size in mm needs the twin and the raw trip, so it is left out (re-run a trip's job to get it).
+Data: every stored profile is on car height and stays so. Its rail-height row is not computed here:
+that needs the domain library (the installation's shoe levels, the rail mapping, the defects), and a
+migration that imports live code replays differently whenever that code changes (issue 22). An
+installation upgraded from 0001 gets its rail-height rows, defects and their size in mm by analysing
+its stored trips again (``POST /api/v1/installations/{id}/reanalyses``), from the raw trips.
+(Until 2026-12-23 this revision computed them here, without the size in mm.)
+
 Existing alarms were one per car bin: the open or acknowledged ones of one installation, direction
 and rule on contiguous bins become one alarm (the bin with the largest |deviation| kept, its range the
 run's), still on car height; the service moves each onto the rail defect it belongs to on the next trip.
 """
 
 from __future__ import annotations
-
-import dataclasses
-import logging
 
 import sqlalchemy as sa
 from alembic import op
@@ -31,8 +31,6 @@ down_revision = '0001'
 branch_labels = None
 depends_on = None
 
-log = logging.getLogger("alembic.runtime.migration")
-
 _profiles = sa.table(
     "trip_profiles", sa.column("id", sa.Integer), sa.column("tenant_id", sa.Integer),
     sa.column("installation_id", sa.Integer), sa.column("trip_id", sa.Integer), sa.column("direction", sa.String),
@@ -40,9 +38,6 @@ _profiles = sa.table(
     sa.column("bin_edges", sa.JSON), sa.column("counts", sa.JSON), sa.column("estimated", sa.JSON),
     sa.column("twin", sa.JSON), sa.column("deviation", sa.JSON), sa.column("measured", sa.JSON),
     sa.column("defects", sa.JSON), sa.column("meta", sa.JSON))
-_installations = sa.table(
-    "installations", sa.column("id", sa.Integer), sa.column("preset", sa.String), sa.column("overrides", sa.JSON),
-    sa.column("alarm_config", sa.JSON))
 _alarms = sa.table(
     "alarms", sa.column("id", sa.Integer), sa.column("installation_id", sa.Integer),
     sa.column("direction", sa.String), sa.column("rule", sa.String), sa.column("bin_index", sa.Integer),
@@ -66,62 +61,7 @@ def upgrade() -> None:
         batch_op.add_column(sa.Column('rail_side', sa.String(length=16), nullable=True))
         batch_op.add_column(sa.Column('misalignment_mm', sa.Float(), nullable=True))
         batch_op.add_column(sa.Column('misalignment_sd_mm', sa.Float(), nullable=True))
-    bind = op.get_bind()
-    _rail_profiles(bind)
-    _one_alarm_per_run(bind)
-
-
-def _geometry(preset_name: str, overrides: dict):
-    from liftcore.monitoring import rail_defects
-    from liftcore.physics.params import preset
-
-    params = preset(preset_name).with_overrides(overrides or {})
-    g = params.cabin_rails
-    s = params.cabin.shoe_half_spacing
-    return (-s, s), rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
-
-
-def _rail_profiles(bind) -> None:
-    import math
-
-    import numpy as np
-
-    from liftcore.monitoring import binning, rail_defects
-
-    insts = {r.id: r for r in bind.execute(sa.select(_installations))}
-    geometry = {}
-    rows = list(bind.execute(sa.select(_profiles).where(_profiles.c.height_basis == "car")
-                             .order_by(_profiles.c.id)))
-    note = "migrated: the size in mm was not fitted (needs the twin); re-run the trip's job for it"
-    for p in rows:
-        inst = insts[p.installation_id]
-        if inst.id not in geometry:
-            try:
-                geometry[inst.id] = _geometry(inst.preset, inst.overrides)
-            except (KeyError, ValueError, TypeError) as exc:
-                log.warning("installation %s: no shoe geometry (%s); its profiles stay on car height only",
-                            inst.id, exc)
-                geometry[inst.id] = None
-        if geometry[inst.id] is None or p.direction not in binning.DIRECTIONS:
-            continue
-        offsets, layout = geometry[inst.id]
-        try:
-            dev = np.array([np.nan if x is None else x for x in p.deviation], dtype=float)
-            threshold = float((inst.alarm_config or {}).get("threshold_n") or 10.0)
-            rail, defects = rail_defects.locate_on_rail(np.asarray(p.bin_edges, float), dev, offsets, layout,
-                                               p.direction, threshold)
-        except ValueError as exc:  # bins of varying width, say: nothing to map onto
-            log.warning("trip profile %s: not mapped onto rail height (%s)", p.id, exc)
-            continue
-        r = rail.to_dict()
-        bind.execute(_profiles.insert().values(
-            tenant_id=p.tenant_id, installation_id=p.installation_id, trip_id=p.trip_id, direction=p.direction,
-            height_basis="rail", started_at=p.started_at, bin_edges=r["bin_edges"],
-            counts=[int(math.ceil(c - 1e-9)) for c in r["coverage"]], estimated=None, twin=None,
-            deviation=r["deviation"], measured=None,
-            defects=[dataclasses.replace(d, fit_note=note).to_dict() for d in defects],
-            meta={**(p.meta or {}), "shoe_offsets": r["shoe_offsets"], "fit_rms": r["fit_rms"],
-                  "migrated": "0002"}))
+    _one_alarm_per_run(op.get_bind())
 
 
 def _one_alarm_per_run(bind) -> None:

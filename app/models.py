@@ -99,9 +99,9 @@ class Installation(Base):
     name: Mapped[str] = mapped_column(String(200))
     preset: Mapped[str] = mapped_column(String(64))
     overrides: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    #: the active twin version's number (a row of ``twin_versions``), kept as text for the API's
-    #: ``twin_version`` field; changed only by activating or rolling back a version
-    twin_version: Mapped[str] = mapped_column(String(64))
+    #: the active twin version's number (a row of ``twin_versions``; the API's ``twin_version`` field
+    #: shows it as text); changed only by activating or rolling back a version
+    twin_version: Mapped[int] = mapped_column(Integer)
     estimator: Mapped[dict[str, Any]] = mapped_column(default=dict)
     alarm_config: Mapped[dict[str, Any]] = mapped_column(default=dict)
     bins: Mapped[dict[str, Any]] = mapped_column(default=dict)

@@ -59,7 +59,7 @@ def _setup(url: str, mode: str) -> int:
     with session_scope(sessions) as s:
         s.add(Tenant(id=1, name="bench"))
         s.flush()
-        inst = Installation(tenant_id=1, name=f"bench-{mode}", preset="test-bench", overrides={}, twin_version="1",
+        inst = Installation(tenant_id=1, name=f"bench-{mode}", preset="test-bench", overrides={}, twin_version=1,
                             estimator={}, bins={"z_min": p.motion.lowest, "z_max": p.motion.highest, "width_m": 0.05},
                             alarm_config={"mode": "absolute" if mode.startswith("absolute") else "baseline",
                                           "threshold_n": 10.0, "k": 3, "n": 5})

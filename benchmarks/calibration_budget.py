@@ -84,6 +84,7 @@ def installation(name: str, seed: int, source: str):
 def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: bool = False,
             track_flux: bool = True, kept: bool = False) -> dict:
     from liftcore.analysis import analyse_trip
+    from liftcore.analysis_config import AnalysisConfig, EstimatorChoice
     from liftcore.calibration.calibrate import calibrate
     from liftcore.calibration.service_trip import prepare_service_trip
     from liftcore.monitoring import binning
@@ -102,7 +103,7 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
     lo, hi = model.motion.lowest, model.motion.highest
     width = 0.25 if hi - lo > 5 else 0.1
     edges = binning.height_bins(lo, hi, width)
-    base = {"estimator": {"model": "x5np", "sensors": "y6", "cw_friction": "twin"}, "bin_edges": edges.tolist()}
+    base = AnalysisConfig(preset=name, bin_edges=tuple(edges), estimator=EstimatorChoice("x5np", "y6", "twin"))
     labels = ("before", "after", "after_level_kept") if kept else ("before", "after")
     loads = np.linspace(0.0, rated, n_trips)
     devs = {k: [] for k in labels}
@@ -117,17 +118,17 @@ def measure(name: str, seed: int, source: str, n_trips: int, load_from_holding: 
                 **log.meta.extra, LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE,
                 LOAD_TOLERANCE_KEY: 0.02 * rated}}), dict(log.columns))
         # before: the preset, the load as logged, the deviation as it is (the service before issue 11)
-        devs["before"].append(analyse_trip(log, {**base, "preset": name, "load_level": "keep"}).directions["up"].deviation)
+        devs["before"].append(analyse_trip(log, base.replace(load_level="keep")).directions["up"].deviation)
         # after: the calibrated twin with this trip's flux linkage and load estimate, the load level out
         if load_from_holding:  # the holding torque alone sets the load (the device's reading ignored)
             log = type(log)(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
         trip, tw, info = prepare_service_trip(log, twin, track_flux=track_flux)
         if "load_estimate" in info:
             load_err.append(info["load_estimate"]["value"] - float(load))
-        cfg = tw.installation_config(**base)
-        devs["after"].append(analyse_trip(trip, {**cfg, "load_level": "project"}).directions["up"].deviation)
+        cfg = tw.configure(base)
+        devs["after"].append(analyse_trip(trip, cfg.replace(load_level="project")).directions["up"].deviation)
         if kept:  # the old design: the load estimate's error left in the level
-            devs["after_level_kept"].append(analyse_trip(trip, {**cfg, "load_level": "keep"}).directions["up"].deviation)
+            devs["after_level_kept"].append(analyse_trip(trip, cfg.replace(load_level="keep")).directions["up"].deviation)
     out = {"source": source, "calibration_s": t_cal, "verdict": twin.calibration["verdict"],
            "load_error_kg": {"rms": float(np.sqrt(np.mean(np.square(load_err)))) if load_err else None,
                              "max": float(np.max(np.abs(load_err))) if load_err else None}}

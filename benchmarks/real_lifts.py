@@ -114,8 +114,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     log = lift.service_trip(k, up=up, faults=faults, device_tolerance=DEVICE_TOLERANCE)
     log, tw, _ = prepare_service_trip(log, twin)
     lo, hi = lift.params.motion.lowest, lift.params.motion.highest
-    cfg = tw.installation_config(estimator={"model": "x5np", "sensors": "y6", "cw_friction": "twin"},
-                                 bin_edges=binning.height_bins(lo, hi, BIN_WIDTH[lift.preset]).tolist())
+    cfg = tw.analysis_config(binning.height_bins(lo, hi, BIN_WIDTH[lift.preset]))
     a = analyse_trip(log, cfg)
     direction = "up" if up else "down"
     p = a.directions[direction]

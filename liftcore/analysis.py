@@ -45,6 +45,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig, as_config
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
@@ -58,70 +59,56 @@ from liftcore.trip.triplog import TripLog
 _CW_MODES = {"twin": "twin", "estimated": "estimate", "estimate": "estimate", "zero": "zero"}
 
 
-def _twin(log: TripLog, params, fmu_cfg: Mapping[str, Any] | None, mu: Mapping[str, Any] | None = None):
-    """The native twin's run of the trip (on a calibrated twin's ``mu`` tables when given), or
-    (``twin_fmu``: ``path``, ``mapping``, optional ``kind``, ``timeout_s``, ``memory_mb``,
-    ``unsandboxed``) the installation's own FMU's, in the FMU sandbox with those limits
+def _twin(log: TripLog, params, config: AnalysisConfig):
+    """The native twin's run of the trip (on a calibrated twin's ``mu`` tables when given), or the
+    installation's own FMU's (``config.twin_fmu``), in the FMU sandbox with its limits
     (:mod:`liftcore.fmi.sandbox`; it raises SandboxUnavailable where the sandbox cannot start,
     unless the operator allowed unsandboxed runs)."""
-    if not fmu_cfg:
-        if not mu:
+    fmu = config.twin_fmu
+    if fmu is None:
+        if not config.mu:
             return estimation.twin_for_log(log, params)
         from liftcore.physics import twin as native
         from liftcore.physics.rails import RailSet
 
-        rails = RailSet.for_lift(params, (), {k: tuple(v) for k, v in mu.items()})
+        rails = RailSet.for_lift(params, (), {k: tuple(v) for k, v in config.mu.items()})
         return native.run(params, np.asarray(log["w_ref"]), log.meta.rate_hz, estimation.start_height(log),
                           load_kg=log.meta.load_kg or 0.0, rails=rails)
     from liftcore.fmi.isolation import twin_for_log_isolated
     from liftcore.fmi.mapping import ANALYSIS_OUTPUTS, FMUImportError
 
     try:
-        res = twin_for_log_isolated(log, params, fmu_cfg["path"], fmu_cfg.get("mapping"),
-                                             kind=fmu_cfg.get("kind"),
-                                             timeout_s=float(fmu_cfg.get("timeout_s", 300.0)),
-                                             memory_mb=int(fmu_cfg.get("memory_mb", 2048)),
-                                             unsandboxed=bool(fmu_cfg.get("unsandboxed")))
+        res = twin_for_log_isolated(log, params, fmu.path, fmu.mapping, kind=fmu.kind,
+                                    timeout_s=float(fmu.timeout_s), memory_mb=int(fmu.memory_mb),
+                                    unsandboxed=bool(fmu.unsandboxed))
     except FMUImportError as exc:
-        raise ModelError(f"the installation's twin FMU {fmu_cfg['path']}: {exc}") from None
+        raise ModelError(f"the installation's twin FMU {fmu.path}: {exc}") from None
     missing = [n for n in ANALYSIS_OUTPUTS + ("v_cabin",) if n not in res.outputs]
     if missing:
-        raise ModelError(f"the installation's twin FMU {fmu_cfg['path']} gives no {', '.join(missing)} "
+        raise ModelError(f"the installation's twin FMU {fmu.path} gives no {', '.join(missing)} "
                          f"(map them in its mapping)")
     return res
 
 
-def _twin_label(fmu_cfg: Mapping[str, Any] | None) -> str:
-    if not fmu_cfg:
-        return "native"
-    version = f" v{fmu_cfg['version']}" if fmu_cfg.get("version") is not None else ""
-    return f"fmu{version} {fmu_cfg.get('sha256', '')[:12] or fmu_cfg['path']}".strip()
-
-
-def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> trip_result.TripAnalysis:
-    """Profiles and KPIs of one trip; ``installation_config`` as built by the service.
-
-    Keys used: ``preset``, ``overrides``, ``estimator`` (``model``, ``sensors``, ``cw_friction``),
-    ``bin_edges`` and, for an installation whose twin is its own FMU, ``twin_fmu`` (:func:`_twin`);
-    optionally ``mu`` (rail -> mu_eq per segment, bottom first: a calibrated twin's tables,
-    ``liftcore.calibration.twin_file.Twin.installation_config``), ``channel_gains`` (channel -> gain applied
-    to the log first: the calibrated voltage scale) and ``load_level`` (``auto``, the default: take
-    the load level out when the trip's load is not exactly known, :func:`load_uncertain`;
-    ``project``: always; ``keep``: never).
+def analyse_trip(log: TripLog, config: AnalysisConfig | Mapping[str, Any]) -> trip_result.TripAnalysis:
+    """Profiles and KPIs of one trip against the installation's :class:`AnalysisConfig` (or its JSON
+    form, :meth:`AnalysisConfig.from_dict`): the channel gains applied to the log first (the
+    calibrated voltage scale), the twin's run (:func:`_twin`), the estimator and smoother, and the
+    load level taken out per ``config.load_level`` (``auto``: when the trip's load is not exactly
+    known, :func:`load_uncertain`; ``project``: always; ``keep``: never).
     """
-    if installation_config.get("channel_gains"):
+    config = as_config(config)
+    if config.channel_gains:
         from liftcore.calibration.twin_file import apply_channel_gains
-        log = apply_channel_gains(log, installation_config["channel_gains"])
-    params = preset(installation_config["preset"]).with_overrides(installation_config.get("overrides") or {})
-    est_cfg = dict(installation_config.get("estimator") or {})
-    model = est_cfg.get("model", "x5np")
-    sensors = est_cfg.get("sensors", "y6")
+        log = apply_channel_gains(log, config.channel_gains)
+    params = preset(config.preset).with_overrides(config.overrides)
+    sensors = config.estimator.sensors
     try:
-        cw = _CW_MODES[est_cfg.get("cw_friction", "twin")]
+        cw = _CW_MODES[config.estimator.cw_friction]
     except KeyError:
-        raise ModelError(f"unknown counterweight-friction mode {est_cfg.get('cw_friction')!r}") from None
-    twin_result = _twin(log, params, installation_config.get("twin_fmu"), installation_config.get("mu"))
-    res, tuned = run_estimator(log, params, model, sensors, cw, twin_result)
+        raise ModelError(f"unknown counterweight-friction mode {config.estimator.cw_friction!r}") from None
+    twin_result = _twin(log, params, config)
+    res, tuned = run_estimator(log, params, config.estimator.model, sensors, cw, twin_result)
     if "z_c" in res.model.state_names:
         z, v = res.smoothed("z_c"), res.smoothed("dz_c")
     else:  # rigid models: the twin's height
@@ -133,17 +120,14 @@ def analyse_trip(log: TripLog, installation_config: Mapping[str, Any]) -> trip_r
     meta = {"analysis": "liftcore.analysis:analyse_trip", "model": res.model.name,
             "groups": "".join(sorted(res.model.groups)), "sensors": sensors, "cw_friction": cw,
             "nis_mean": float(np.mean(res.nis[1:])) if log.n_rows > 1 else None,
-            "twin": _twin_label(installation_config.get("twin_fmu")),
+            "twin": config.twin_fmu.label() if config.twin_fmu is not None else "native",
             "smoothed": True, "tuning_key": tuned.key, "tuning_epsilon": tuned.epsilon,
             "tuning_unknown_input_q": dict(tuned.unknown_input_q)}
-    mode = installation_config.get("load_level") or "auto"
-    if mode not in LOAD_LEVEL_MODES:
-        raise ModelError(f"load_level must be one of {', '.join(LOAD_LEVEL_MODES)}, not {mode!r}")
+    mode = config.load_level
     project = mode == "project" or (mode == "auto" and load_uncertain(log))
     sensitivity = load_sensitivity(twin_result) if project else None
-    out = analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result,
-                           np.asarray(installation_config["bin_edges"], float), measured=measured,
-                           threshold_n=defect_threshold(installation_config), meta=meta,
+    out = analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result, np.asarray(config.bin_edges, float),
+                           measured=measured, threshold_n=config.threshold_n, meta=meta,
                            load_sensitivity=sensitivity)
     return dataclasses.replace(out, signals=predicted_signals(log, res, params))
 
@@ -167,9 +151,6 @@ def predicted_signals(log: TripLog, res, params) -> dict[str, trip_result.Signal
         Y[k] = model.h(x, U[k], p)[rows]
     t = np.asarray(log["t"], float)
     return {c: trip_result.compare_signal(c, t - t[0], np.asarray(log[c], float), Y[:, j]) for j, c in enumerate(wanted)}
-
-
-LOAD_LEVEL_MODES = ("auto", "project", "keep")
 
 
 def load_uncertain(log: TripLog) -> bool:
@@ -251,14 +232,6 @@ def load_level(deviation, sensitivity) -> float:
 
 def _robust_spread(r: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(r - np.median(r))))
-
-
-DEFAULT_DEFECT_THRESHOLD_N = 10.0  # as the service's default alarm threshold
-
-
-def defect_threshold(installation_config: Mapping[str, Any]) -> float:
-    """The per-trip defect threshold: the installation's alarm threshold (N)."""
-    return float((installation_config.get("alarms") or {}).get("threshold_n") or DEFAULT_DEFECT_THRESHOLD_N)
 
 
 def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=None,

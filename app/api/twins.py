@@ -19,7 +19,7 @@ Version = Id
 
 def _summary(tv, inst, cls=schemas.TwinVersionSummary):
     out = cls.model_validate(tv, from_attributes=True)
-    out.active = str(tv.version) == inst.twin_version
+    out.active = tv.version == inst.twin_version
     return out
 
 
@@ -44,7 +44,7 @@ def list_twins(installation_id: Id, s: SessionDep, who: Viewer):
     """The installation's twin versions, oldest first, and which one is active."""
     inst = installations.get(s, who, installation_id)
     return schemas.TwinVersionList(items=[_summary(tv, inst) for tv in twins.list_(s, inst)],
-                                   active_version=int(inst.twin_version))
+                                   active_version=inst.twin_version)
 
 
 @router.post("/installations/{installation_id}/twins", status_code=201, response_model=schemas.TwinVersionPublic)
@@ -91,6 +91,7 @@ def start_calibration(installation_id: Id, body: schemas.CalibrationCreate, s: S
     """Calibrate the twin from commissioning trips, as a background job (admin; 422 names missing channels)."""
     inst = installations.get(s, who, installation_id)
     job = calibrations.start_calibration(s, state.settings, who, inst, body.trip_ids)
+    assert job.params is not None  # made with its trips
     audit.record(s, who, "calibrate", "installation", inst.id, {"job_id": job.id, "trip_ids": job.params["trip_ids"]})
     s.commit()
     dispatch(state.sessions, state.queue, [job.id])
@@ -121,6 +122,7 @@ def start_reanalysis(installation_id: Id, body: schemas.ReanalysisCreate, s: Ses
     """Re-analyse stored trips against a twin version, as a background job (admin)."""
     inst = installations.get(s, who, installation_id)
     job = calibrations.start_reanalysis(s, state.settings, inst, body.version, body.trip_ids)
+    assert job.params is not None  # made with its version and trips
     audit.record(s, who, "reanalyse", "installation", inst.id, {"job_id": job.id, "version": job.params["version"],
                                                                 "trips": len(job.params["trip_ids"])})
     s.commit()

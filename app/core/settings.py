@@ -52,7 +52,8 @@ class Settings(BaseSettings):
                                       "back to the queue, then processes still alive are killed.")
     analysis: str | None = Field(
         None,
-        description="'module:function' computing a trip analysis; default liftcore.analysis:analyse_trip.",
+        description="'module:function' computing a trip analysis, called as function(log, config) with a "
+                    "liftcore.analysis_config.AnalysisConfig; default liftcore.analysis:analyse_trip.",
     )
     warmup: bool = Field(True, description="Workers compile/load the numba twin before taking work.")
     api_key_cache_ttl_s: float = Field(5.0, ge=0, description="An API process remembers a verified API key (and "

@@ -9,9 +9,11 @@ import logging
 import time
 from typing import Any, Callable
 
+from liftcore.analysis_config import AnalysisConfig
+
 log = logging.getLogger(__name__)
 
-AnalysisFn = Callable[[Any, dict], Any]
+AnalysisFn = Callable[[Any, AnalysisConfig], Any]
 
 
 def resolve_analysis(spec: str | None) -> tuple[AnalysisFn, str]:
@@ -25,30 +27,19 @@ def resolve_analysis(spec: str | None) -> tuple[AnalysisFn, str]:
 
 
 def for_this_trip(trip_log, model, version: int):
-    """The trip log and the twin's analysis keys for this trip, as ``liftmon estimate --twin`` does
-    with a calibrated twin: the magnet's flux linkage (its temperature) from this trip's own back-EMF
-    (``calibration.trip_twin``), and a load that is missing or from the weighing device estimated from
-    the holding torque (``calibration.estimate_load``). A preset version is used as it is; a trip
-    that cannot be tracked (no cruise, no voltages) keeps the calibrated flux. Returns ``(log,
-    config keys, what was done)``. ``model`` is the version as a :class:`liftcore.calibration.twin_file.Twin`,
-    None for a preset version; runs where the analysis runs (the child process)."""
-    from liftcore.calibration.commissioning import CalibrationError
-    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
-    from liftcore.calibration.service_trip import trip_twin
+    """The trip log and the twin for this trip (``liftcore.calibration.service_trip.for_this_trip``: the
+    flux linkage from the trip's back-EMF, a missing or weighing-device load estimated), against the
+    twin version ``model`` as a :class:`liftcore.calibration.twin_file.Twin`, None for a preset version
+    (used as it is). Returns ``(log, the trip's twin or None, what was done)``: the analysis runs
+    against ``twin.configure(config)``; runs where the analysis runs (the child process)."""
+    from liftcore.calibration import service_trip
 
     info: dict[str, Any] = {"twin_version": version}
     if model is None:
-        return trip_log, {}, info
-    try:
-        model, flux = trip_twin(trip_log, model)
-        info["flux_ratio"] = flux["flux_ratio"]
-    except CalibrationError as exc:
-        info["flux_ratio_not_tracked"] = str(exc)
-    if load_needs_estimate(trip_log):
-        estimate = estimate_load(model.corrected(trip_log), model)
-        trip_log = with_estimated_load(trip_log, estimate)
-        info["load_estimate"] = estimate.to_dict()
-    return trip_log, model.installation_config(), info
+        return trip_log, None, info
+    trip_log, model, done = service_trip.for_this_trip(trip_log, model)
+    info.update(done)
+    return trip_log, model, info
 
 
 def warmup() -> None:

@@ -75,8 +75,9 @@ def analyse_request(fn, request: dict[str, Any]):
     del data
     from app.jobs.analysis import for_this_trip
 
-    trip_log, twin_config, twin_info = for_this_trip(trip_log, request.get("twin"), request.get("twin_version"))
-    return fn(trip_log, request["config"] | twin_config), twin_info
+    trip_log, trip_twin, twin_info = for_this_trip(trip_log, request.get("twin"), request["twin_version"])
+    config = request["config"] if trip_twin is None else trip_twin.configure(request["config"])
+    return fn(trip_log, config), twin_info
 
 
 def _portable(exc: BaseException) -> BaseException:

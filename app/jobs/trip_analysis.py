@@ -25,8 +25,11 @@ def load(ctx: JobContext, job_id: int):
 
     with ctx.sessions() as s:
         job = s.get(Job, job_id)
-        trip = s.get(Trip, job.trip_id)  # FK: a trip analysis always has its trip
+        assert job is not None and job.trip_id is not None  # claimed by this worker; a trip analysis has its trip
+        trip = s.get(Trip, job.trip_id)
+        assert trip is not None  # FK (ON DELETE CASCADE): deleting the trip deletes its jobs
         inst = s.get(Installation, trip.installation_id)
+        assert inst is not None  # FK, likewise
         twin = twins.active(s, inst)
         s.expunge_all()
         return job, trip, inst, twin
@@ -39,8 +42,7 @@ def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: Twin
     from app.services import twin_fmus, twins
     from app.services.installations import analysis_config
 
-    config = analysis_config(inst, twin)
-    config.update(twin_fmus.analysis_entry(ctx.settings, inst.id))  # the installation's own FMU, if any
+    config = analysis_config(inst, twin, twin_fmus.twin_fmu_config(ctx.settings, inst.id))
     return {"path": str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
             "limits": ctx.settings.trip_limits(), "config": config, "twin_version": twin.version,
             "twin": twins.to_twin(twin) if twin.calibration is not None else None}
@@ -64,9 +66,9 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
         result.meta.update(twin_info)  # stored with the trip's profiles
     if not isinstance(result, trip_result.TripAnalysis):
         raise TypeError(f"{ctx.analysis_name} returned {type(result).__name__}, expected TripAnalysis or dict")
-    if len(result.bin_edges) != len(config["bin_edges"]):
+    if len(result.bin_edges) != len(config.bin_edges):
         raise ValueError(f"{ctx.analysis_name} used {len(result.bin_edges)} bin edges, "
-                         f"the installation has {len(config['bin_edges'])}")
+                         f"the installation has {len(config.bin_edges)}")
     return result
 
 
@@ -129,8 +131,9 @@ def finish(ctx: JobContext, job_id: int, worker_id: str, trip: Trip, inst: Insta
             analysis) -> bool:
     """Results and ``done`` in one transaction, only if we still hold the job."""
     with session_scope(ctx.sessions) as s:
-        trip = s.get(Trip, trip.id)
-        inst = s.get(Installation, inst.id)
+        stored_trip, stored_inst = s.get(Trip, trip.id), s.get(Installation, inst.id)
+        assert stored_trip is not None and stored_inst is not None  # both read when the job was loaded
+        trip, inst = stored_trip, stored_inst
         store_results(s, trip, inst, analysis, ctx.analysis_name, twin.id)
         if not mark_done(s, job_id, worker_id):
             s.rollback()

@@ -13,18 +13,17 @@ from sqlalchemy.orm import Session
 
 from app import schemas
 from app.core.errors import Conflict, Invalid, NotFound
-from app.models import Installation
+from app.models import Installation, TwinVersion
 from app.services import baselines, parameters
 from app.services.tenants import Principal
-
-# Bin width per preset: ~1/40 of the travel, fine enough to resolve a joint's kink (±bracket span).
-DEFAULT_BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}
+from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig, EstimatorChoice, TwinFMUConfig
+from liftcore.monitoring import binning
 
 
 def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
     lp = parameters.lift_params(preset, overrides)
     return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest),
-                             width_m=DEFAULT_BIN_WIDTH.get(preset, 0.1))
+                             width_m=binning.default_bin_width(preset))
 
 
 def to_public(inst: Installation, status: schemas.LearningStatus | None = None) -> schemas.InstallationPublic:
@@ -33,32 +32,33 @@ def to_public(inst: Installation, status: schemas.LearningStatus | None = None) 
     if status is None:
         from sqlalchemy.orm import object_session
 
-        status = baselines.learning_status(object_session(inst), [inst])[inst.id]
+        session = object_session(inst)
+        assert session is not None  # an installation the API shows was just read in a session
+        status = baselines.learning_status(session, [inst])[inst.id]
     return schemas.InstallationPublic(
         id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
-        twin_version=inst.twin_version, estimator=schemas.EstimatorConfig(**inst.estimator),
+        twin_version=str(inst.twin_version), estimator=schemas.EstimatorConfig(**inst.estimator),
         alarms=schemas.AlarmConfig(**inst.alarm_config), bins=schemas.BinConfig(**inst.bins),
         calibration=schemas.CalibrationConfig(**(inst.calibration_config or {})), baseline=status,
         created_at=inst.created_at, updated_at=inst.updated_at)
 
 
-def analysis_config(inst: Installation, twin) -> dict[str, Any]:
-    """The plain-dict configuration handed to ``analyse_trip`` (see app.jobs.trip_analysis.compute): the
-    installation's estimator, bins and alarm rule, and the twin version ``twin``'s
-    ``Twin.installation_config`` (preset, overrides, mu_eq tables, channel gains)."""
+def analysis_config(inst: Installation, twin: TwinVersion, twin_fmu: TwinFMUConfig | None = None) -> AnalysisConfig:
+    """What ``liftcore.analysis.analyse_trip`` is configured with for a trip of ``inst`` (the one place
+    the service builds it; see app.jobs.trip_analysis.compute): the installation's estimator, bins and
+    alarm threshold, the twin version ``twin``'s preset, overrides, mu_eq tables and channel gains,
+    and the installation's own twin FMU if it has one (``app.services.twin_fmus.twin_fmu_config``)."""
     from app.services import twins
-    from liftcore.monitoring import binning
 
-    b = inst.bins
-    return twins.installation_config(inst, twin) | {
-        "installation_id": inst.id,
-        "twin_version": str(twin.version),
-        "twin_version_id": twin.id,
-        "estimator": dict(inst.estimator),
-        "load_level": (inst.estimator or {}).get("load_level", "auto"),
-        "bin_edges": binning.height_bins(b["z_min"], b["z_max"], b["width_m"]).tolist(),
-        "alarms": dict(inst.alarm_config),
-    }
+    b, est = inst.bins, dict(inst.estimator or {})
+    config = AnalysisConfig(
+        preset=twin.preset, bin_edges=tuple(binning.height_bins(b["z_min"], b["z_max"], b["width_m"])),
+        estimator=EstimatorChoice(**{k: str(v) for k, v in est.items() 
+                                 if k in ("model", "sensors", "cw_friction") and v is not None}),
+        load_level=str(est.get("load_level") or "auto"),
+        threshold_n=float((inst.alarm_config or {}).get("threshold_n") or DEFAULT_DEFECT_THRESHOLD_N),
+        twin_fmu=twin_fmu, installation_id=inst.id, twin_version=int(twin.version), twin_version_id=twin.id)
+    return twins.to_twin(twin).configure(config)
 
 
 def get(session: Session, who: Principal, installation_id: int) -> Installation:
@@ -91,7 +91,7 @@ def create(session: Session, who: Principal, body: schemas.InstallationCreate) -
                                     f"{body.twin_version!r}; later versions come from calibrations")
     bins = body.bins or default_bins(body.preset, body.overrides)
     inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=body.preset, overrides=body.overrides,
-                        twin_version="1", estimator=body.estimator.model_dump(),
+                        twin_version=1, estimator=body.estimator.model_dump(),
                         alarm_config=body.alarms.model_dump(), bins=bins.model_dump(),
                         calibration_config=body.calibration.model_dump(), created_at=dt.datetime.now(dt.timezone.utc))
     session.add(inst)
@@ -114,11 +114,11 @@ def update(session: Session, who: Principal, installation_id: int, body: schemas
     reconfigured = (preset, overrides) != (inst.preset, inst.overrides)
     if reconfigured:
         parameters.lift_params(preset, overrides)
-    wanted = changes.get("twin_version")
-    if wanted is not None and wanted != inst.twin_version and reconfigured:
+    wanted = changes.get("twin_version")  # text in the API: "1", "2", ...
+    if wanted is not None and wanted != str(inst.twin_version) and reconfigured:
         raise _twin_version_problem("set either twin_version or preset/overrides (which make a new version), "
                                     "not both")
-    if wanted is not None and wanted != inst.twin_version:
+    if wanted is not None and wanted != str(inst.twin_version):
         if not (wanted.isascii() and wanted.isdigit() and 0 < len(wanted) <= 9):
             raise _twin_version_problem(f"{wanted!r} is not a version number (GET .../twins lists them)")
         try:

@@ -38,6 +38,7 @@ from app.core.settings import Settings
 from app.models import Job, utcnow
 from app.services import installations
 from app.services.tenants import Principal
+from liftcore.analysis_config import TwinFMUConfig
 
 MAX_FMU_BYTES = 64 * 1024 * 1024
 SMOKE_TIMEOUT_S = 60.0
@@ -71,8 +72,9 @@ class TwinFmuVersion:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TwinFmuVersion:
-        return cls(**{f.name: tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name]
-                      for f in dataclasses.fields(cls) if f.name in d})
+        fields: dict[str, Any] = {f.name: tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name]
+                                  for f in dataclasses.fields(cls) if f.name in d}
+        return cls(**fields)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -163,6 +165,7 @@ def upload(session: Session, settings: Settings, who: Principal, installation_id
 
 
 def discard_staged(settings: Settings, job: Job) -> None:
+    assert job.installation_id is not None and job.params is not None  # a check job is made with both (upload)
     shutil.rmtree(_root(settings, job.installation_id) / job.params["staging"], ignore_errors=True)
 
 
@@ -183,6 +186,7 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
     from liftcore.fmi import sandbox
     from liftcore.fmi.isolation import check
 
+    assert job.installation_id is not None and job.params is not None  # a check job is made with both (upload)
     root = _root(settings, job.installation_id)
     done = _version_of_job(settings, job.installation_id, job.id)
     if done is not None:
@@ -205,6 +209,7 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
     if not result.usable:
         shutil.rmtree(staging, ignore_errors=True)
         return {"stage": "done", "verdict": "refused", "reasons": result.reasons(), "checks": checks}
+    assert result.smoke is not None  # a check that opened the FMU has run it (isolation.check)
     version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()] + [0]) + 1
     while True:  # a concurrent check may take the number: take the next
         try:
@@ -258,19 +263,18 @@ def revert(session: Session, settings: Settings, who: Principal, installation_id
     _write_atomic(_root(settings, installation_id) / "current.json", json.dumps({"version": None}).encode())
 
 
-def analysis_entry(settings: Settings, installation_id: int) -> dict[str, Any]:
-    """``{"twin_fmu": {...}}`` for the analysis config of an installation with a current twin FMU, else {}
-    (a fragment of the job's analysis config, a JSON document that liftcore.analysis reads: a dict)."""
+def twin_fmu_config(settings: Settings, installation_id: int) -> TwinFMUConfig | None:
+    """The installation's current twin FMU and the limits its trip runs are held to, for its analysis
+    configuration (``app.services.installations.analysis_config``); None for the native twin."""
     version = _current_version(settings, installation_id)
     if version is None:
-        return {}
+        return None
     d = _root(settings, installation_id) / f"v{version}"
     meta = _meta(settings, installation_id, version)
     mapping = d / "mapping.json"
-    return {"twin_fmu": {"path": str(d / "twin.fmu"), "mapping": str(mapping) if mapping.exists() else None,
-                         "kind": meta.kind, "version": version, "sha256": meta.sha256,
-                         "timeout_s": TRIP_TIMEOUT_S, "memory_mb": MEMORY_MB,
-                         "unsandboxed": settings.fmu_allow_unsandboxed}}
+    return TwinFMUConfig(path=str(d / "twin.fmu"), mapping=str(mapping) if mapping.exists() else None,
+                         kind=meta.kind, version=version, sha256=meta.sha256, timeout_s=TRIP_TIMEOUT_S,
+                         memory_mb=MEMORY_MB, unsandboxed=settings.fmu_allow_unsandboxed)
 
 
 def announce_sandbox(settings: Settings) -> str | None:

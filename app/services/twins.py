@@ -2,7 +2,7 @@
 
 Every installation has a numbered series of twin versions (``app.models.TwinVersion``) and exactly
 one active version, whose number is ``installations.twin_version``. The analysis of a trip runs
-against the active version (``Twin.installation_config``) and records it on every KPI and profile
+against the active version (``Twin.configure``) and records it on every KPI and profile
 row. Versions are added by creating the installation (version 1: its preset and overrides),
 changing its preset or overrides (a ``configuration`` version, activated at once, as before
 versions existed), a calibration job (``calibration``: activated only by an admin, and only if its
@@ -76,13 +76,13 @@ def first_version(s: Session, who: Principal, inst: Installation) -> TwinVersion
     """Version 1 of a new installation (its preset and overrides), active."""
     tv = _configuration_version(s, who, inst, "preset")
     tv.activated_at = inst.created_at or utcnow()
-    inst.twin_version = str(tv.version)
+    inst.twin_version = tv.version
     return tv
 
 
 def active(s: Session, inst: Installation) -> TwinVersion:
     tv = s.scalar(select(TwinVersion).where(TwinVersion.installation_id == inst.id,
-                                            TwinVersion.version == int(inst.twin_version)))
+                                            TwinVersion.version == inst.twin_version))
     if tv is None:  # every installation has its version 1 (create, migration 0006)
         raise RuntimeError(f"installation {inst.id} has no twin version {inst.twin_version}")
     return tv
@@ -105,7 +105,7 @@ def _make_active(s: Session, inst: Installation, tv: TwinVersion, now: dt.dateti
     from app.services import baselines
 
     tv.activated_at, tv.rolled_back_at = now, None
-    inst.twin_version = str(tv.version)
+    inst.twin_version = tv.version
     # The deviation is measured against the twin: under another version each bin's normal value
     # is another, so the baseline learnt under the old one would judge the new one's trips wrongly
     # (a calibration that removes a 30 N offset would look like a 30 N change). Learn afresh.
@@ -123,7 +123,7 @@ def activate(s: Session, who: Principal, inst: Installation, version: int) -> Tw
     previous = inst.twin_version
     _make_active(s, inst, tv, utcnow())
     audit.record(s, who, "activate", "twin", tv.id, {"installation_id": inst.id, "version": tv.version,
-                                                     "previous_version": int(previous)})
+                                                     "previous_version": previous})
     return tv
 
 
@@ -168,11 +168,6 @@ def load_file(s: Session, who: Principal, inst: Installation, body: dict[str, An
         msg = f"the twin file is of preset {twin.preset!r}, installation {inst.id} is {inst.preset!r}"
         raise Invalid(msg, [{"channel": "preset", "row": None, "message": msg}])
     return add_version(s, who, inst, twin, "file")
-
-
-def installation_config(inst: Installation, tv: TwinVersion) -> dict[str, Any]:
-    """The analysis' configuration keys the twin version sets (preset, overrides, mu, channel gains)."""
-    return to_twin(tv).installation_config()
 
 
 def events(s: Session, who: Principal, inst: Installation) -> list[dict[str, Any]]:

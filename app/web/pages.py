@@ -13,7 +13,7 @@ import json
 import logging
 import math
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, TypeVar
 from urllib.parse import parse_qs, quote, urlencode
 
 from fastapi import APIRouter, Request
@@ -44,6 +44,9 @@ from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
 from app.services import baselines, dashboard, installations, parameters, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
+
+if TYPE_CHECKING:
+    from liftcore.trip.codecs import Format
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +151,10 @@ def render(request: Request, template_name: str, ws: WebSession | None, status: 
     return gzip_if_accepted(request, resp)
 
 
-def gzip_if_accepted(request: Request, resp: Response) -> Response:
+_R = TypeVar("_R", bound=Response)
+
+
+def gzip_if_accepted(request: Request, resp: _R) -> _R:
     """Pages carry their plot data inline (a 5,000-trip heatmap is ~1 MB of JSON, ~150 kB gzipped)."""
     if len(resp.body) > 4096 and "gzip" in request.headers.get("accept-encoding", ""):
         resp.body = gzip.compress(resp.body, compresslevel=5)
@@ -297,7 +303,7 @@ def _joints(inst: Installation) -> list[float]:
 
 def _config_values(inst: Installation) -> dict[str, Any]:
     a, e = inst.alarm_config, inst.estimator
-    return {"name": inst.name, "preset": inst.preset, "twin_version": inst.twin_version,
+    return {"name": inst.name, "preset": inst.preset, "twin_version": str(inst.twin_version),
             "estimator.model": e.get("model", "x5np"), "estimator.sensors": e.get("sensors", "y6"),
             "estimator.cw_friction": e.get("cw_friction", "twin"),
             "estimator.load_level": e.get("load_level", "auto"),
@@ -320,7 +326,7 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
                              .order_by((Alarm.status == "resolved"), Alarm.raised_at.desc(), Alarm.id.desc()).limit(50)))
         recent = dashboard.recent_trips(s, inst.id)
         events = twins.events(s, ws.principal, inst)
-        active_twin = next((tv for tv in twins.list_(s, inst) if str(tv.version) == inst.twin_version), None)
+        active_twin = next((tv for tv in twins.list_(s, inst) if tv.version == inst.twin_version), None)
         learning = baselines.learning_status(s, [inst])[inst.id]
         fmu_checks = [{"id": j.id, "status": j.status, "created_at": j.created_at, "error": j.error,
                        **{k: (j.progress or {}).get(k) for k in ("stage", "verdict", "version", "reasons")}}
@@ -364,12 +370,13 @@ async def update_config(request: Request, installation_id: int):
     next to the fields they concern."""
     ws, form = await _checked_form(request, ("admin",))
     submitted = {k: _one(form, k) for k in _config_values(Installation(alarm_config={}, estimator={}))}
-    body = {"name": submitted["name"].strip(), "preset": submitted["preset"],
-            "twin_version": submitted["twin_version"].strip(),
-            "estimator": {"model": submitted["estimator.model"], "sensors": submitted["estimator.sensors"],
-                          "cw_friction": submitted["estimator.cw_friction"],
-                          "load_level": submitted["estimator.load_level"]},
-            "alarms": {k.split(".", 1)[1]: _num(submitted[k]) for k in submitted if k.startswith("alarms.")}}
+    body: dict[str, Any] = {
+        "name": submitted["name"].strip(), "preset": submitted["preset"],
+        "twin_version": submitted["twin_version"].strip(),
+        "estimator": {"model": submitted["estimator.model"], "sensors": submitted["estimator.sensors"],
+                      "cw_friction": submitted["estimator.cw_friction"],
+                      "load_level": submitted["estimator.load_level"]},
+        "alarms": {k.split(".", 1)[1]: _num(submitted[k]) for k in submitted if k.startswith("alarms.")}}
 
     def stored_alarms() -> dict[str, Any]:
         with _db(request) as s:
@@ -530,7 +537,7 @@ async def upload_page(request: Request, installation: int | None = None):
     return render(request, "upload.html", ws, installations=insts, selected=installation)
 
 
-EXT_FORMAT = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".json": "json"}
+EXT_FORMAT: dict[str, Format] = {".parquet": "parquet", ".pq": "parquet", ".csv": "csv", ".json": "json"}
 
 
 @json_router.post("/upload/{installation_id}")

@@ -123,3 +123,25 @@ def prepare_service_trip(log: TripLog, twin: Twin, *, track_flux: bool = True) -
         log = with_estimated_load(log, est)
         info["load_estimate"] = est.to_dict()
     return log, tw, info
+
+
+def for_this_trip(log: TripLog, twin: Twin) -> tuple[TripLog, Twin, dict[str, Any]]:
+    """The trip and the twin to analyse it against as the service does for every trip (and ``liftmon
+    estimate --twin`` for its rail defects): against a calibrated twin, the magnet's flux linkage from
+    this trip's own back-EMF (:func:`trip_twin`; a trip that cannot tell it, with no cruise or no
+    voltages, keeps the calibrated flux and says why) and a load that is missing or from the weighing
+    device estimated from the holding torque on that twin (:func:`estimate_load`). A twin that is not
+    calibrated (a preset's version) is used as it is. Returns (log, twin, what was done)."""
+    info: dict[str, Any] = {}
+    if twin.calibration is None:
+        return log, twin, info
+    try:
+        twin, flux = trip_twin(log, twin)
+        info["flux_ratio"] = flux["flux_ratio"]
+    except CalibrationError as exc:
+        info["flux_ratio_not_tracked"] = str(exc)
+    if load_needs_estimate(log):
+        estimate = estimate_load(twin.corrected(log), twin)
+        log = with_estimated_load(log, estimate)
+        info["load_estimate"] = estimate.to_dict()
+    return log, twin, info

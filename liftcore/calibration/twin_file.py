@@ -9,6 +9,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from liftcore.analysis_config import AnalysisConfig
 from liftcore.calibration.commissioning import CalibrationError
 from liftcore.physics.params import LiftParams, preset
 from liftcore.physics.rails import Fault, RailSet
@@ -54,11 +55,15 @@ class Twin:
         return RailSet.for_lift(self.params(), [*self.fault_list(), *faults],
                                 {k: tuple(v) for k, v in self.mu.items()})
 
-    def installation_config(self, **config: Any) -> dict[str, Any]:
-        """The keys of ``liftcore.analysis.analyse_trip``'s configuration this twin sets (preset,
-        overrides, mu), merged into ``config``."""
-        return {**config, "preset": self.preset, "overrides": self.overrides,
-                "mu": {k: list(v) for k, v in self.mu.items()}, "channel_gains": dict(self.channel_gains)}
+    def configure(self, config: AnalysisConfig) -> AnalysisConfig:
+        """``config`` analysing against this twin: its preset, overrides, mu_eq tables and channel gains."""
+        return config.replace(preset=self.preset, overrides=self.overrides, mu=dict(self.mu),
+                              channel_gains=dict(self.channel_gains))
+
+    def analysis_config(self, bin_edges: Iterable[float], **fields: Any) -> AnalysisConfig:
+        """A new analysis configuration against this twin over the car-height bins ``bin_edges``, with
+        ``fields`` (the estimator, the load level, ...) as :class:`AnalysisConfig` takes them."""
+        return self.configure(AnalysisConfig(preset=self.preset, bin_edges=tuple(bin_edges), **fields))
 
     @property
     def active(self) -> bool:

@@ -28,7 +28,7 @@ def analyse_trip(log, config):
         time.sleep(float(os.environ.get("LIFTMON_TEST_ANALYSIS_SLEEP_S", "0.02")))
     z, v = np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"])
     f = np.asarray(log["true_f_fric_cabin"])
-    result = trip_result.analyse_profiles(z, v, f, np.zeros_like(f), np.asarray(config["bin_edges"], float),
+    result = trip_result.analyse_profiles(z, v, f, np.zeros_like(f), np.asarray(config.bin_edges, float),
                                   meta={"analysis": "fast stand-in"})
     _note("end", log)
     return result

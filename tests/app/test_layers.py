@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 #: liftcore, lowest first: each line may import the lines above it
 LIFTCORE = [
-    {"liftcore", "liftcore.files", "liftcore.progress"},
+    {"liftcore", "liftcore.files", "liftcore.progress", "liftcore.analysis_config"},
     {"liftcore.codegen"},
     {"liftcore.trip"},
     {"liftcore.physics"},
@@ -181,3 +181,14 @@ def test_the_readme_states_the_order():
     readme = " ".join((ROOT / "README.md").read_text().split())
     for text in (_order_text(LIFTCORE, "liftcore."), _order_text(APP, "app.")):
         assert text in readme, f"README's package map should state the layer order: {text}"
+
+
+def test_migrations_import_no_live_code():
+    """A migration replays the same way for ever: it may not import the project's own modules (whose
+    code changes), only SQLAlchemy and Alembic; what it needs of them it writes out (issue 22)."""
+    bad = []
+    for path in sorted((ROOT / "app" / "migrations" / "versions").glob("*.py")):
+        module = _module_of(path, ROOT)
+        bad += [f"{module}:{line} imports {t}" for line, t in imports(path.read_text(), module)
+                if t.split(".")[0] in ("liftcore", "app")]
+    assert not bad, "\n".join(bad)

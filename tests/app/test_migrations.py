@@ -22,7 +22,7 @@ def test_downgrade_and_upgrade_again(db_url):
 
 def test_0006_gives_every_installation_its_version_1_and_every_stored_row_that_version(db_url):
     """Data of revision 0005 upgraded: the installation's twin (preset + overrides) becomes version 1,
-    its free-text twin_version the version's label and "1" the active number; stored KPI and profile
+    its free-text twin_version the version's label and 1 the active number (an integer since 0009); stored KPI and profile
     rows were computed against it; jobs name their installation. Downgrading brings the label back."""
     import datetime as dt
 
@@ -56,7 +56,7 @@ def test_0006_gives_every_installation_its_version_1_and_every_stored_row_that_v
         tv = c.execute(sa.text("SELECT id, version, source, label, preset, overrides, activatable FROM twin_versions "
                                "WHERE installation_id = 7")).one()
         assert tuple(tv[1:5]) == (1, "preset", "commissioned-2025", "test-bench") and tv[6]
-        assert c.execute(sa.text("SELECT twin_version FROM installations WHERE id = 7")).scalar() == "1"
+        assert c.execute(sa.text("SELECT twin_version FROM installations WHERE id = 7")).scalar() == 1  # 0009: a number
         assert c.execute(sa.text("SELECT twin_version_id FROM trip_kpis")).scalar() == tv[0]
         assert c.execute(sa.text("SELECT installation_id FROM jobs WHERE id = 5")).scalar() == 7
     engine.dispose()

@@ -56,9 +56,9 @@ def test_upload_version_read_revert(client, keys, installation, settings, worker
     assert check["status"] == "done" and check["verdict"] == "passed" and check["version"] == 1, check["reasons"]
     v1 = client.get(url, headers=keys["a_viewer"]).json()
     assert v1["version"] == 1 and v1["kind"] == "cs" and "f_fric_cw" in v1["outputs"] and "completed" in v1["smoke"]
-    entry = twin_fmus.analysis_entry(settings, installation["id"])["twin_fmu"]
-    assert Path(entry["path"]).is_file() and entry["version"] == 1 and entry["mapping"] is None
-    assert entry["unsandboxed"] is False
+    entry = twin_fmus.twin_fmu_config(settings, installation["id"])
+    assert Path(entry.path).is_file() and entry.version == 1 and entry.mapping is None
+    assert entry.unsandboxed is False
     # refused at once, before any job: not base64, not a zip, no model description
     for bad, message in (({"fmu_base64": "%%%"}, "not valid base64"),
                          ({"fmu_base64": base64.b64encode(b"PK junk").decode()}, "not a zip archive"),
@@ -85,7 +85,7 @@ def test_upload_version_read_revert(client, keys, installation, settings, worker
     assert client.delete(url, headers=keys["a_viewer"]).status_code == 403
     assert client.delete(url, headers=keys["a_admin"]).status_code == 204
     assert client.get(url, headers=keys["a_admin"]).status_code == 404
-    assert twin_fmus.analysis_entry(settings, installation["id"]) == {}
+    assert twin_fmus.twin_fmu_config(settings, installation["id"]) is None
 
 
 def test_no_sandbox_no_fmu(client, keys, installation, settings, twin_fmu_b64, monkeypatch):

@@ -10,9 +10,9 @@ from liftcore.physics.params import preset
 
 
 def analyse_trip(log, config):
-    params = preset(config["preset"]).with_overrides(config.get("overrides") or {})
+    params = preset(config.preset).with_overrides(config.overrides)
     healthy = ekf.twin_for_log(log, params)
     return analysis.analyse_friction(
         np.asarray(log["true_z_cabin"]), np.asarray(log["true_v_cabin"]), np.asarray(log["true_f_fric_cabin"]),
-        healthy, np.asarray(config["bin_edges"], float), threshold_n=analysis.defect_threshold(config),
+        healthy, np.asarray(config.bin_edges, float), threshold_n=config.threshold_n,
         meta={"analysis": "true friction"})

@@ -27,7 +27,7 @@ def _seed_fleet(sessions, tenant_id: int, n: int, seed: int = 1) -> None:
         for i in range(n):
             thr = rng.choice([2.0, 5.0, 10.0])
             inst = Installation(tenant_id=tenant_id, name=f"lift-{i:03d}", preset=rng.choice(["test-bench", "mid-rise"]),
-                                twin_version="1", estimator={}, alarm_config={"threshold_n": thr, "k": 1, "n": 1},
+                                twin_version=1, estimator={}, alarm_config={"threshold_n": thr, "k": 1, "n": 1},
                                 bins={"z_min": 0, "z_max": 2, "width_m": 0.5})
             s.add(inst)
             s.flush()

@@ -27,6 +27,18 @@ import numpy as np
 
 DIRECTIONS = ("up", "down")
 
+#: car-height bin width (m) per preset of an installation that configures none: about 1/40 of the
+#: travel, fine enough to resolve a joint's kink (± the bracket span); the service's default bins
+#: (app.services.installations.default_bins) and ``liftmon estimate``'s
+DEFAULT_BIN_WIDTH_M = {"test-bench": 0.05, "mid-rise": 0.25}
+#: the same for a lift of any other preset
+OTHER_BIN_WIDTH_M = 0.1
+
+
+def default_bin_width(preset: str) -> float:
+    """The car-height bin width (m) an installation of ``preset`` is analysed on by default."""
+    return DEFAULT_BIN_WIDTH_M.get(preset, OTHER_BIN_WIDTH_M)
+
 
 def height_bins(z_min: float, z_max: float, width: float) -> np.ndarray:
     """Edges of fixed bins of ``width`` from ``z_min``, covering ``z_max`` (the last bin may overhang)."""
@@ -111,6 +123,9 @@ def scalar_kpis(edges, count, estimated, twin, measured=None) -> ScalarKpis:
     est, tw = np.asarray(estimated, dtype=float), np.asarray(twin, dtype=float)
     dev = est - tw
     ok = np.isfinite(dev) & (count > 0)
+    rms: float | None
+    mx: float | None
+    h: float | None
     if ok.any():
         d = dev[ok]
         rms = float(np.sqrt(np.mean(d * d)))

@@ -1,16 +1,21 @@
-"""The ``liftmon simulate`` and ``liftmon warmup`` commands (liftcore.cli).
+"""The ``liftmon simulate``, ``liftmon estimate`` and ``liftmon warmup`` commands (liftcore.cli).
 
 * a simulated trip is written as a valid Parquet or CSV trip log with the sensor and ``true_*``
   channels, and the printed summary gives duration, peak speed, friction range and the height of
   the largest friction change (at the misaligned joint on the test bench);
 * the installed entry point does the same in a separate process;
-* wrong arguments exit with status 2 and a message naming the argument, and write nothing.
+* wrong arguments exit with status 2 and a message naming the argument, and write nothing;
+* ``estimate`` prints and writes the trip's rail defects as the service finds them (issue 23): a 1 mm
+  joint is one defect at its height with its size in mm, exactly what ``analyse_trip`` gives on the
+  service's default bins (also against a calibrated twin, prepared per trip as the service does);
+  a healthy trip has none.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import re
 import subprocess
 import sys
@@ -19,9 +24,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from liftcore.analysis import analyse_trip
+from liftcore.analysis_config import AnalysisConfig
+from liftcore.calibration.service_trip import prepare_service_trip
+from liftcore.calibration.twin_file import Twin
 from liftcore.cli import main
+from liftcore.monitoring import binning
+from liftcore.physics import sensors, twin
+from liftcore.physics.params import preset
+from liftcore.physics.rails import JointMisalignment
 from liftcore.physics.sensors import COMMISSIONING_CHANNELS, SERVICE_CHANNELS, TRUTH
-from liftcore.trip.codecs import read_trip
+from liftcore.trip.codecs import read_trip, write_trip
+from liftcore.trip.triplog import TripLog
 from liftcore.trip.validation import validate
 
 BENCH_TRIP = ["simulate", "--preset", "test-bench", "--from-height", "0.4", "--to-height", "2.1",
@@ -187,3 +201,91 @@ def test_missing_required_arguments_exit_2(capsys, tmp_path):
 def test_warmup_runs(capsys):
     assert main(["warmup"]) == 0
     assert re.search(r"\btwin\b.* in [\d.]+ s", capsys.readouterr().out)
+
+
+# --- estimate: the trip's rail defects, as the service finds them (issue 23) ------------------------
+
+BENCH_JOINT_M = 1.25
+#: the service's configuration of a bench installation: its default bins (5 cm over the travel) and threshold
+BENCH_SERVICE_CONFIG = AnalysisConfig(preset="test-bench", bin_edges=tuple(binning.height_bins(0.35, 2.15, 0.05)))
+
+
+def bench_trip_file(tmp_path: Path, name: str, faults, load_kg: float | None = 10.0) -> tuple[str, TripLog]:
+    """A bench service trip from 0.4 to 2.1 m over ``faults``, written as Parquet: (path, the log as read back).
+    ``load_kg`` None: a trip without its load (the service estimates it against a calibrated twin)."""
+    truth = twin.simulate_trip(preset("test-bench"), 0.4, 2.1, load_kg=load_kg or 10.0, faults=faults)
+    log = sensors.trip_log(truth, trip_id=name, mode="service", seed=1, faults=faults)
+    if load_kg is None:
+        log = TripLog(log.meta.model_copy(update={"load_kg": None}), dict(log.columns))
+    path = tmp_path / f"{name}.parquet"
+    write_trip(log, str(path))
+    return str(path), read_trip(path)
+
+
+def estimate_summary_of(argv: list[str]) -> dict:
+    status, text = run_main(["estimate", *argv])
+    assert status == 0
+    return json.loads(text)  # stdout stays one JSON document
+
+
+def all_defects(analysis) -> list:
+    return [d for p in analysis.directions.values() for d in p.defects]
+
+
+def test_estimate_bins_are_the_services_defaults():
+    assert binning.default_bin_width("test-bench") == 0.05
+    assert binning.default_bin_width("mid-rise") == 0.25
+    assert binning.default_bin_width("another-lift") == 0.1
+
+
+def test_estimate_gives_a_joints_defect_as_the_service_does(tmp_path):
+    path, log = bench_trip_file(tmp_path, "joint", [JointMisalignment(BENCH_JOINT_M, 1.0)])
+    out = tmp_path / "est.parquet"
+    summary = estimate_summary_of([path, "--preset", "test-bench", "-o", str(out)])
+    assert {"kpi", "rmse", "tuning", "smoother"} <= set(summary) and summary["output"] == str(out)  # as before
+    section = summary["rail_defects"]
+    assert (section["threshold_n"], section["bin_width_m"]) == (10.0, 0.05) and "not_computed" not in section
+    (d,) = section["defects"]
+    assert d["direction"] == "up" and abs(d["height"] - BENCH_JOINT_M) <= 0.1 and d["joint"] == BENCH_JOINT_M
+    assert d["misalignment_mm"] == pytest.approx(1.0, rel=0.3) and d["misalignment_sd_mm"] < 0.3  # the service's
+    assert re.fullmatch(r"rail defect at 1\.2\d m \(joint at 1\.25 m, .*\): \+[\d.]+ N .*, ~ [\d.]+ \+- [\d.]+ mm "
+                        r"joint misalignment; up", d["description"]), d["description"]
+    # exactly the service's analysis of the same trip
+    (expected,) = all_defects(analyse_trip(log, BENCH_SERVICE_CONFIG))
+    assert (d["height"], d["misalignment_mm"], d["misalignment_sd_mm"], d["size_n"]) == \
+        (expected.height, expected.misalignment_mm, expected.misalignment_sd_mm, expected.size_n)
+    # the written log carries them too, with the est_* columns
+    written = read_trip(out)
+    assert written.meta.extra["rail_defects"] == section and written.has("est_f_fric_cabin")
+    # a higher threshold than the joint's change: no defect
+    higher = estimate_summary_of([path, "--preset", "test-bench", "--threshold-n", "50"])["rail_defects"]
+    assert higher["threshold_n"] == 50.0 and higher["defects"] == []
+    assert all_defects(analyse_trip(log, BENCH_SERVICE_CONFIG.replace(threshold_n=50.0))) == []
+
+
+def test_estimate_of_a_healthy_trip_gives_no_defect(tmp_path):
+    path, log = bench_trip_file(tmp_path, "healthy", [])
+    section = estimate_summary_of([path, "--preset", "test-bench"])["rail_defects"]
+    assert section["defects"] == [] and "not_computed" not in section
+    assert all_defects(analyse_trip(log, BENCH_SERVICE_CONFIG)) == []
+
+
+def test_estimate_with_a_calibrated_twin_prepares_the_trip_as_the_service_does(tmp_path):
+    """Against a calibrated twin the service tracks the trip's flux linkage and estimates its missing
+    load before it analyses: the defects are those of that analysis."""
+    p = preset("test-bench")
+    calibrated = Twin("test-bench", mu={"cabin-left": (p.cabin_rails.mu_nominal,) * int(p.cabin_rails.n_segments)},
+                      calibration={"created": "test", "verdict": {"activate": True, "reasons": []}})
+    twin_path = str(tmp_path / "twin.json")
+    calibrated.save(twin_path)
+    path, log = bench_trip_file(tmp_path, "joint-no-load", [JointMisalignment(BENCH_JOINT_M, 1.0)], load_kg=None)
+    summary = estimate_summary_of([path, "--preset", "test-bench", "--twin", twin_path])
+    assert "load_estimate" in summary["twin"]  # as before
+    section = summary["rail_defects"]
+    prepared, trip_twin, info = prepare_service_trip(log, calibrated)
+    assert section["trip_twin"]["flux_ratio"] == info["flux"]["flux_ratio"]
+    assert section["trip_twin"]["load_estimate"] == info["load_estimate"]
+    (expected,) = all_defects(analyse_trip(prepared, trip_twin.configure(BENCH_SERVICE_CONFIG)))
+    (d,) = section["defects"]
+    assert abs(d["height"] - BENCH_JOINT_M) <= 0.1 and d["misalignment_mm"] == pytest.approx(1.0, rel=0.3)
+    assert (d["height"], d["misalignment_mm"]) == (expected.height, expected.misalignment_mm)

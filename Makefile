@@ -19,9 +19,10 @@ run: setup
 	$(BIN)/liftmon warmup
 	$(BIN)/liftmon serve --demo
 
-# lint and import order first ([tool.ruff] in pyproject.toml), then the suite
+# lint and import order first ([tool.ruff] in pyproject.toml), then static types ([tool.mypy]), then the suite
 test: setup
 	$(BIN)/ruff check liftcore app tests benchmarks docs
+	$(BIN)/mypy
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
 
 bench: setup

@@ -34,8 +34,9 @@ def fsync_dir(directory: str | os.PathLike[str]) -> None:
         os.close(fd)
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
-    """Write ``path`` via ``write(fh)`` (a binary file object) all-or-nothing; returns the path.
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object]) -> Path:
+    """Write ``path`` via ``write(fh)`` (a binary file object; what it returns is ignored) all-or-nothing;
+    returns the path.
 
     New files get mode 0o644 (the temporary file is created 0o600); a replaced file keeps its mode.
     """

@@ -5,7 +5,7 @@ so they change nothing and need no CSRF token)."""
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import FileResponse, Response
@@ -22,8 +22,9 @@ router = APIRouter(tags=["exports"])
 
 Format = Annotated[Literal["csv", "parquet"], Query(description="csv or parquet")]
 Viewer = Annotated[Principal, Depends(key_or_session_viewer)]
-TABLE = {200: {"content": {"text/csv": {"schema": {"type": "string"}},
-                           "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary"}}}}}
+TABLE: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"text/csv": {"schema": {"type": "string"}},
+                      "application/vnd.apache.parquet": {"schema": {"type": "string", "format": "binary"}}}}}
 
 
 def _download(table, fmt: str, name: str) -> Response:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request
 
@@ -12,10 +12,13 @@ from app.api.deps import SessionDep, StateDep, Uploader, Viewer
 from app.core.errors import Invalid
 from app.services import calibrations, history, trips
 
+if TYPE_CHECKING:
+    from liftcore.trip.codecs import Format
+
 router = APIRouter(tags=["trips"])
 
 
-CONTENT_TYPES = {
+CONTENT_TYPES: dict[str, Format | None] = {
     "application/vnd.apache.parquet": "parquet", "application/x-parquet": "parquet", "application/parquet": "parquet",
     "text/csv": "csv", "application/csv": "csv", "application/json": "json",
     "application/octet-stream": None,  # sniffed (Parquet magic, JSON object, else CSV)
@@ -40,7 +43,7 @@ UPLOAD_BODY = {
 
 # -- trips ------------------------------------------------------------------------------------------
 
-def _format(request: Request, fmt: str | None) -> str | None:
+def _format(request: Request, fmt: Format | None) -> Format | None:
     if fmt:
         return fmt
     ctype = (request.headers.get("content-type") or "application/octet-stream").split(";")[0].strip().lower()
@@ -68,8 +71,9 @@ async def upload_trip(
     format: Literal["parquet", "csv", "json"] | None = Query(None, description="default: from Content-Type"),
 ):
     """Upload one trip log; it is stored durably and analysed in the background (202 with the job)."""
-    overrides = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time, "load_kg": load_kg,
-                                   "mode": mode, "rate_hz": rate_hz}.items() if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in {"trip_id": trip_id, "start_time": start_time,
+                                                   "load_kg": load_kg, "mode": mode, "rate_hz": rate_hz}.items()
+                                 if v is not None}
     if start_height_m is not None:
         overrides["extra"] = {"start_height_m": start_height_m}
     return await trips.upload(state, who, installation_id, request.stream(), _format(request, format), overrides,

@@ -80,6 +80,7 @@ def upload_twin_fmu(installation_id: Id, body: TwinFmuUpload, s: SessionDep, sta
     except (binascii.Error, ValueError):
         raise Invalid("fmu_base64 is not valid base64") from None
     job = twin_fmus.upload(s, state.settings, who, installation_id, data, body.mapping, body.kind)
+    assert job.params is not None  # the check's job carries the staged FMU's params
     audit.record(s, who, "upload twin FMU", "installation", installation_id,
                  {"job_id": job.id, "sha256": job.params["sha256"]})
     try:

@@ -8,11 +8,13 @@ import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, cast
 
 from sqlalchemy import create_engine, event, text
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import CursorResult, Engine
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.sql import Executable
 
 from app.core.settings import Settings
 
@@ -76,6 +78,13 @@ def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def execute_dml(s: Session, statement: Executable) -> CursorResult[Any]:
+    """``s.execute(statement)`` for an UPDATE or DELETE without RETURNING, typed as what it returns: a
+    :class:`CursorResult`, whose ``rowcount`` the conditional updates read. ``Session.execute`` is typed
+    to return a plain ``Result``, as it cannot tell from the statement's type (sqlalchemy#12913)."""
+    return cast(CursorResult[Any], s.execute(statement))
 
 
 def is_db_unavailable(exc: BaseException) -> bool:

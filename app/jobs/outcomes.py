@@ -9,6 +9,7 @@ from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from app.core.db import execute_dml
 from app.jobs.analysis_process import AnalysisOutOfMemory, AnalysisProcessDied, AnalysisStopped
 from app.models import Job, utcnow
 
@@ -17,11 +18,12 @@ def mark_done(s: Session, job_id: int, worker_id: str, values: dict[str, Any] | 
     """In the caller's transaction: ``done``, only if we still hold the job (False: roll back)."""
     now = utcnow()
     job = s.get(Job, job_id)
-    res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                    .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
-                            duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
-                            **(values or {}))
-                    .execution_options(synchronize_session=False))
+    assert job is not None  # the caller's claimed job
+    res = execute_dml(s, update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                         .values(status="done", finished_at=now, lease_until=None, error=None, updated_at=now,
+                                 duration_s=(now - job.started_at).total_seconds() if job.started_at else None,
+                                 **(values or {}))
+                         .execution_options(synchronize_session=False))
     return res.rowcount == 1
 
 

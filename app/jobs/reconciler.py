@@ -30,7 +30,7 @@ import time
 from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.core.db import session_scope
+from app.core.db import execute_dml, session_scope
 from app.core.settings import Settings
 from app.dispatch import Queue, dispatch, dispatch_new
 from app.models import Job, Trip, utcnow
@@ -49,14 +49,14 @@ def reconcile(sessions: sessionmaker[Session], queue: Queue, settings: Settings,
         for jid, attempts, max_attempts in expired:
             cond = (Job.id == jid) & (Job.status == "running") & (Job.lease_until < now)
             if attempts >= max_attempts:
-                res = s.execute(update(Job).where(cond).values(
+                res = execute_dml(s, update(Job).where(cond).values(
                     status="failed", lease_until=None, finished_at=now, updated_at=now,
                     error=f"lease expired on each of {attempts} attempts (the worker died or hung); "
                           "retry through the API once the cause is fixed")
                     .execution_options(synchronize_session=False))
                 counts["failed"] += res.rowcount
             else:
-                res = s.execute(update(Job).where(cond).values(
+                res = execute_dml(s, update(Job).where(cond).values(
                     status="queued", worker_id=None, lease_until=None, dispatched_at=None, updated_at=now,
                     error=f"attempt {attempts}: lease expired (worker died or hung); re-dispatched")
                     .execution_options(synchronize_session=False))
@@ -92,8 +92,8 @@ def _lost_messages(s: Session, queue: Queue, stale: dt.datetime, now: dt.datetim
     except Exception as exc:  # queue down: dispatch would fail anyway
         log.warning("reconciler: queue unreachable (%s); no re-dispatch this round", type(exc).__name__)
         return 0
-    dispatched = s.scalar(select(func.count()).select_from(Job).where(
-        Job.status == "queued", Job.dispatched_at.is_not(None)))
+    dispatched = s.execute(select(func.count()).select_from(Job).where(
+        Job.status == "queued", Job.dispatched_at.is_not(None))).scalar_one()
     return max(0, min(int(stale_n), int(dispatched) - pending))
 
 

@@ -45,7 +45,7 @@ from sqlalchemy import func, or_, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
-from app.core.db import make_engine, make_sessionmaker, session_scope
+from app.core.db import execute_dml, make_engine, make_sessionmaker, session_scope
 from app.core.settings import Settings
 from app.jobs import study_job, twin_jobs
 from app.jobs.analysis import AnalysisFn, resolve_analysis
@@ -106,7 +106,8 @@ def claim(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     """
     now = utcnow()
     with session_scope(ctx.sessions) as s:
-        res = s.execute(
+        res = execute_dml(
+            s,
             update(Job)
             .where(Job.id == job_id, or_(Job.not_before.is_(None), Job.not_before <= now),
                    or_(Job.status == "queued",
@@ -157,9 +158,9 @@ def heartbeat(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     """Extend the lease; False when the job is no longer ours (lease lost to another worker)."""
     now = utcnow()
     with session_scope(ctx.sessions) as s:
-        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                        .values(lease_until=_lease(ctx, now), heartbeat_at=now)
-                        .execution_options(synchronize_session=False))
+        res = execute_dml(s, update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                             .values(lease_until=_lease(ctx, now), heartbeat_at=now)
+                             .execution_options(synchronize_session=False))
         return res.rowcount == 1
 
 
@@ -214,11 +215,11 @@ def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
     job is no longer ours (it finished, or its lease was taken over)."""
     now = utcnow()
     with session_scope(ctx.sessions) as s:
-        res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                        .values(status="queued", attempts=Job.attempts - 1, worker_id=None, lease_until=None,
-                                heartbeat_at=None, dispatched_at=None, started_at=None, updated_at=now,
-                                error=f"handed back by worker {worker_id} at shutdown; re-dispatched")
-                        .execution_options(synchronize_session=False))
+        res = execute_dml(s, update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                             .values(status="queued", attempts=Job.attempts - 1, worker_id=None, lease_until=None,
+                                     heartbeat_at=None, dispatched_at=None, started_at=None, updated_at=now,
+                                     error=f"handed back by worker {worker_id} at shutdown; re-dispatched")
+                             .execution_options(synchronize_session=False))
         return res.rowcount == 1
 
 
@@ -267,6 +268,7 @@ def run_job(ctx: JobContext, job_id: int) -> str:
             if claimed is not None and not late:
                 ctx.running[claimed] = worker_id
         if late:  # claimed while the shutdown began: give it back at once, for the shutdown to dispatch
+            assert claimed is not None  # late is only ever set for a claimed job
             hand_back(ctx, claimed, worker_id)
             with ctx.lock:
                 ctx.declined.append(claimed)
@@ -290,6 +292,7 @@ def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: st
     if kind == study_job.studies.KIND:
         with ctx.sessions() as s:
             job = s.get(Job, job_id)
+            assert job is not None  # claimed by this worker just now
             s.expunge(job)
         result = study_job.run(ctx, job, worker_id)
         if hb.lost:
@@ -305,7 +308,9 @@ def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: st
 
 def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
     with ctx.sessions() as s:
-        kind = s.get(Job, job_id).kind
+        job = s.get(Job, job_id)
+        assert job is not None  # claimed by this worker just now
+        kind = job.kind
     hb = _Heartbeat(ctx, job_id, worker_id)
     if kind == study_job.studies.KIND:
         hb.timeout_s = study_job.TIMEOUT_S

@@ -38,9 +38,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from app.core.settings import Settings
+
+if TYPE_CHECKING:
+    import uvicorn
 
 log = logging.getLogger("liftmon.supervisor")
 
@@ -156,7 +159,7 @@ class Supervisor:
         self.signalled = threading.Event()
         self.force = threading.Event()
         self.signal_name = ""
-        self._server = None  # uvicorn.Server when the API runs in this process
+        self._server: uvicorn.Server | None = None  # when the API runs in this process
         self.log_config: dict | None = None  # app.core.logs' configuration, handed to uvicorn
         self._api_thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
@@ -267,6 +270,7 @@ class Supervisor:
             log.warning("killed %s after %.1f s: %s", "at once" if self.force.is_set() else "at the bound",
                         time.monotonic() - t0, ", ".join(f"{c.role} pid {c.proc.pid}" for c in killed))
         if self._api_thread is not None and self._api_thread.is_alive():
+            assert self._server is not None  # the API thread runs it
             self._server.force_exit = True
             self._api_thread.join(1.0)
         took = time.monotonic() - t0
@@ -300,6 +304,7 @@ def _api_child(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--shutdown-timeout", type=float, required=True)
     args = p.parse_args(argv)
     watch = attach_to_supervisor(args.supervisor_pid)
+    assert watch is not None  # started by the supervisor, with its pid
     if watch.orphaned():
         return 0
     from app.core.logs import configure

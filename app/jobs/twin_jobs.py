@@ -15,7 +15,7 @@ import logging
 
 from sqlalchemy import update
 
-from app.core.db import session_scope
+from app.core.db import execute_dml, session_scope
 from app.jobs.outcomes import client_error, is_transient, mark_done
 from app.jobs.trip_analysis import compute, store_results
 from app.models import Installation, Job, Trip, TwinVersion, utcnow
@@ -52,6 +52,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     from liftcore.calibration.calibrate import calibrate
 
     job, inst = _job_and_installation(ctx, job_id)
+    assert job.params is not None  # a calibration job is created with its params (app.services.calibrations)
     trip_ids = [int(t) for t in job.params["trip_ids"]]
     with ctx.sessions() as s:
         trips = [s.get(Trip, t) for t in trip_ids]
@@ -64,7 +65,9 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     who = Principal(tenant_id=inst.tenant_id, key_id=creator.get("key_id") or "", role=creator.get("role") or "",
                     installation_id=None) if creator else None
     with session_scope(ctx.sessions) as s:
-        inst = s.get(Installation, inst.id)
+        current = s.get(Installation, inst.id)
+        assert current is not None  # the job's own installation (deleting it deletes the job)
+        inst = current
         tv = twins.add_version(s, who, inst, twin, "calibration", trip_ids=trip_ids, job_id=job_id)
         # the commissioning trips (test weights, known loads) are not service trips: whatever the
         # verdict, the baseline does not learn from them (activating a version starts a fresh one)
@@ -99,6 +102,7 @@ def run_twin_fmu_check(ctx, job_id: int, worker_id: str, hb) -> bool:
 
 
 def _progress(job: Job) -> dict:
+    assert job.params is not None  # a reanalysis job is created with its params (app.services.calibrations)
     p = dict(job.progress or {})
     p.setdefault("done", [])
     p.setdefault("failed", {})
@@ -112,6 +116,7 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
     each trip, not the whole job (however many trips it has)."""
 
     job, inst = _job_and_installation(ctx, job_id)
+    assert job.params is not None  # a reanalysis job is created with its params (app.services.calibrations)
     progress = _progress(job)
     with ctx.sessions() as s:
         twin = s.get(TwinVersion, int(job.params["twin_version_id"]))
@@ -138,14 +143,16 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
                 failure = client_error(exc, False)
         with session_scope(ctx.sessions) as s:
             if analysis is not None:
-                store_results(s, s.get(Trip, trip_id), s.get(Installation, inst.id), analysis, ctx.analysis_name,
-                              twin.id, evaluate_alarms=False)
+                stored_trip, stored_inst = s.get(Trip, trip_id), s.get(Installation, inst.id)
+                assert stored_trip is not None and stored_inst is not None  # both read just before the analysis
+                store_results(s, stored_trip, stored_inst, analysis, ctx.analysis_name, twin.id, evaluate_alarms=False)
                 progress["done"] = [*progress["done"], trip_id]
             else:
                 progress["failed"] = {**progress["failed"], str(trip_id): failure}
-            res = s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
-                            .values(progress=progress, updated_at=utcnow())
-                            .execution_options(synchronize_session=False))
+            res = execute_dml(s, update(Job)
+                              .where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                              .values(progress=progress, updated_at=utcnow())
+                              .execution_options(synchronize_session=False))
             if res.rowcount != 1:
                 s.rollback()
                 return False

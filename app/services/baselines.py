@@ -6,6 +6,7 @@ were evaluated (so a trip is judged against the baseline *before* it), reset or 
 from __future__ import annotations
 
 import functools
+from collections.abc import Collection
 
 import numpy as np
 from sqlalchemy import bindparam, delete, select, union_all
@@ -201,7 +202,7 @@ def without_trips(s: Session, inst: Installation, trip_ids) -> None:
     _learn_from_stored(s, inst, window, exclude=ids)
 
 
-def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: set[int] = frozenset()) -> None:
+def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: Collection[int] = frozenset()) -> None:
     rule = rule_of(inst)
     for direction in binning.DIRECTIONS:
         q = (select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)

@@ -64,7 +64,7 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     from liftcore.calibration.commissioning import CalibrationError, check_commissioning
 
     trips = _trips(s, inst, trip_ids, "trip_ids")
-    problems = []
+    problems: list[dict[str, Any]] = []
     for t in trips:
         try:
             check_commissioning(storage.read_log(settings, t))

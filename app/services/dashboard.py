@@ -86,13 +86,13 @@ def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: s
               .where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
               .correlate(Installation).scalar_subquery())
     thr = func.coalesce(Installation.alarm_config["threshold_n"].as_float(), 1.0)
-    inner = select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
-                   _latest_kpi("up").label("up"), _latest_kpi("down").label("down"),
-                   n_open.label("n_open")).where(*conds)
     # OFFSET 0 keeps PostgreSQL from flattening the subquery into the outer one, where each of the
     # many references to up/down/n_open below would run its correlated subquery again (10 s, not
     # 0.1 s, for 10,000 installations)
-    inner = inner.offset(0).subquery()
+    inner = (select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
+                    _latest_kpi("up").label("up"), _latest_kpi("down").label("down"),
+                    n_open.label("n_open")).where(*conds)
+             .offset(0).subquery())
     up, down, n = inner.c.up, inner.c.down, inner.c.n_open
     worst = case((up.is_(None), down), (down.is_(None), up), (up >= down, up), else_=down)
     condition = case((worst.is_(None), case((n > 0, n * 1.0), else_=None)), else_=worst / inner.c.thr + n)
@@ -132,11 +132,14 @@ def _decorate(s: Session, who: Principal, rows: list[FleetRow]) -> None:
     configs = list(s.execute(select(Installation.id, Installation.alarm_config).where(Installation.id.in_(ids))))
     for iid, status in baselines.learning_status(s, configs).items():
         by_id[iid].baseline = status
+    alarms: dict[int, list[Alarm]] = {}
+    spark: dict[int, list[float]] = {}
     for r in rows:
-        r.alarms, r.spark = [], []
+        r.alarms = alarms[r.id] = []
+        r.spark = spark[r.id] = []
     for a in s.scalars(select(Alarm).where(Alarm.tenant_id == who.tenant_id, Alarm.installation_id.in_(ids),
                                            Alarm.status.in_(ACTIVE)).order_by(Alarm.height_m)):
-        by_id[a.installation_id].alarms.append(a)
+        alarms[a.installation_id].append(a)
     for iid, last in s.execute(select(Trip.installation_id, func.max(Trip.started_at))
                                .where(Trip.tenant_id == who.tenant_id, Trip.installation_id.in_(ids))
                                .group_by(Trip.installation_id)):
@@ -152,7 +155,7 @@ def _decorate(s: Session, who: Principal, rows: list[FleetRow]) -> None:
     for iid, v in s.execute(select(sub.c.installation_id, sub.c.max_abs_deviation).where(sub.c.rn <= SPARK_POINTS)
                             .order_by(sub.c.installation_id, sub.c.started_at, sub.c.id)):
         if v is not None:
-            by_id[iid].spark.append(float(v))
+            spark[iid].append(float(v))
 
 
 def presets(s: Session, who: Principal) -> list[str]:
@@ -225,8 +228,7 @@ def kpi_series(s: Session, installation_id: int, limit: int = 5000) -> list[Any]
     rows = s.connection().execute(select(TripKpi.direction, TripKpi.started_at, TripKpi.max_abs_deviation, TripKpi.rms_deviation,
                             TripKpi.max_deviation_height).where(TripKpi.installation_id == installation_id)
                      .order_by(TripKpi.started_at.desc(), TripKpi.id.desc()).limit(limit)).all()
-    rows.reverse()
-    return rows
+    return list(reversed(rows))
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,7 +242,7 @@ def recent_trips(s: Session, installation_id: int, limit: int = 20) -> list[Rece
     trips = list(s.scalars(select(Trip).where(Trip.installation_id == installation_id)
                            .order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit)))
     ids = [t.id for t in trips]
-    jobs: dict[int, Any] = {}
+    jobs: dict[int | None, Job] = {}
     if ids:
         for j in s.scalars(select(Job).where(Job.trip_id.in_(ids)).order_by(Job.id)):
             jobs[j.trip_id] = j  # the latest job per trip wins

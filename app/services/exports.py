@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import io
+from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.csv as pacsv
@@ -102,7 +103,7 @@ def encode(table: pa.Table, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def raw_trip(s: Session, who: Principal, installation_id: int, trip_id: int, data_dir) -> tuple[Trip, object]:
+def raw_trip(s: Session, who: Principal, installation_id: int, trip_id: int, data_dir: Path) -> tuple[Trip, Path]:
     """The trip row and the path of its raw file as uploaded."""
     from app.services.trips import get_trip
 

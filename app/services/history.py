@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,7 +138,7 @@ EVENT_LABEL = {"created": "twin v{version} made ({source})", "activated": "twin 
                "rolled_back": "rolled back to twin v{version}"}
 
 
-def history_figure(rows: list[TripKpi], title: str, events: list[dict[str, Any]] = ()) -> dict[str, Any]:
+def history_figure(rows: list[TripKpi], title: str, events: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """The KPIs over trip time per direction, with the calibration events as marked vertical lines
     (activations and roll-backs solid: the twin the later KPIs rest on changed there)."""
     import plotly.graph_objects as go

@@ -29,6 +29,7 @@ import logging
 import secrets
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
@@ -36,7 +37,7 @@ from urllib.parse import urlsplit
 from sqlalchemy import and_, exists, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
-from app.core.db import session_scope
+from app.core.db import execute_dml, session_scope
 from app.core.errors import Invalid, NotFound
 from app.models import WEBHOOK_EVENTS, Alarm, NotificationEvent, Webhook, WebhookDelivery, utcnow
 from app.services import installations
@@ -113,7 +114,7 @@ class CreatedWebhook:
 
 
 def create_webhook(s: Session, who: Principal, url: str, *, installation_id: int | None = None,
-                   events: list[str] | None = None, description: str | None = None,
+                   events: Sequence[str] | None = None, description: str | None = None,
                    allow_private: bool = False) -> CreatedWebhook:
     if installation_id is not None:
         installations.get(s, who, installation_id)
@@ -209,7 +210,9 @@ def emit_test(s: Session, who: Principal, webhook_id: int) -> WebhookDelivery:
     hook = get_webhook(s, who, webhook_id)
     event = emit(s, who.tenant_id, hook.installation_id, "ping",
                  {"webhook_id": hook.id, "message": "test event from liftmon"}, only_webhook=hook.id)
-    return s.scalar(select(WebhookDelivery).where(WebhookDelivery.event_id == event.id))
+    delivery = s.scalar(select(WebhookDelivery).where(WebhookDelivery.event_id == event.id))
+    assert delivery is not None  # emit wrote it: the event is for this (live) webhook only
+    return delivery
 
 
 GROWTH_TO_NOTIFY = 1.25  # an alarm's |deviation| must grow by this factor over the last notified one
@@ -267,7 +270,7 @@ def _claim(sessions: sessionmaker[Session], delivery_id: int, now: dt.datetime, 
         ((WebhookDelivery.status == "pending") & (WebhookDelivery.next_attempt_at <= now))
         | ((WebhookDelivery.status == "sending") & (WebhookDelivery.lease_until < now)))
     with session_scope(sessions) as s:
-        res = s.execute(update(WebhookDelivery).where(cond).values(
+        res = execute_dml(s, update(WebhookDelivery).where(cond).values(
             status="sending", lease_until=now + dt.timedelta(seconds=policy.lease_s),
             attempts=WebhookDelivery.attempts + 1).execution_options(synchronize_session=False))
         return res.rowcount == 1
@@ -276,8 +279,10 @@ def _claim(sessions: sessionmaker[Session], delivery_id: int, now: dt.datetime, 
 def _request(sessions: sessionmaker[Session], delivery_id: int):
     with sessions() as s:
         d = s.get(WebhookDelivery, delivery_id)
+        assert d is not None  # claimed just now
         hook = s.get(Webhook, d.webhook_id)
         event = s.get(NotificationEvent, d.event_id)
+        assert hook is not None and event is not None  # a delivery is deleted with its webhook and event
         body = json.dumps({"delivery_id": d.id, "event_id": event.id, "type": event.kind,
                            "created_at": event.created_at.isoformat(), "tenant_id": event.tenant_id,
                            "installation_id": event.installation_id, "data": event.payload},

@@ -12,6 +12,7 @@ another trip (two trips may carry identical bytes, e.g. under different query ``
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import secrets
 import tempfile
@@ -35,7 +36,7 @@ class Upload:
         self.cap = cap
         self.keep_in_memory = keep_in_memory
         self.size = 0
-        self.fh = None
+        self.fh: io.FileIO | None = None
         self.path: Path | None = None
         self._sha = hashlib.sha256()
         self._chunks: list[bytes] | None = []
@@ -51,6 +52,7 @@ class Upload:
         self.path = Path(name)
 
     def _write_file(self, data: bytes) -> None:
+        assert self.fh is not None  # opened (_open) before anything is written
         self._sha.update(data)
         view = memoryview(data)
         while view:  # unbuffered file: write(2) may write less than asked
@@ -87,6 +89,7 @@ class Upload:
             self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
             self._chunks = None
             self._write_file(self._data)
+        assert self.fh is not None  # opened above
         os.fsync(self.fh.fileno())
         self.fh.close()
 
@@ -107,6 +110,7 @@ class Upload:
             self._data = self._chunks[0] if len(self._chunks) == 1 else b"".join(self._chunks)
             self._chunks = [self._data]
             return self._data
+        assert self.fh is not None and self.path is not None  # spilled to the temp file
         self.fh.flush()
         return self.path.read_bytes()
 
@@ -137,6 +141,7 @@ def relpath_for(tenant_id: int, installation_id: int, sha256: str, ext: str) -> 
 def place(upload: Upload, root: Path, relpath: str) -> Path:
     """Move the finished (fsynced) upload to ``root/relpath`` and fsync the directory: after this
     returns the file survives a crash. Returns the destination."""
+    assert upload.path is not None  # finished: written to its temp file
     dest = root / relpath
     _mkdirs(dest.parent, root)
     os.replace(upload.path, dest)

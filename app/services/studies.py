@@ -84,6 +84,7 @@ def latest(s: Session, who: Principal, name: str) -> Job | None:
 
 
 def public(job: Job) -> schemas.StudyJobPublic:
+    assert job.params is not None  # a study job is created with its params
     return schemas.StudyJobPublic(job_id=job.id, name=job.params["name"], status=job.status, params=job.params,
                                   progress=job.progress, error=job.error, created_at=job.created_at,
                                   started_at=job.started_at, finished_at=job.finished_at,

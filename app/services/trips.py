@@ -11,12 +11,12 @@ import json
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import bindparam, func, insert, select
+from sqlalchemy import Table, bindparam, func, insert, select
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -30,6 +30,9 @@ from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal
 from app.services import calibrations, installations, parameters, storage
 from app.services.storage import Upload, place, relpath_for
 from app.services.tenants import Principal
+
+if TYPE_CHECKING:
+    from liftcore.trip.codecs import Format
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +84,7 @@ def _meta_problems(err) -> list[dict]:
              "message": f"metadata field '{'.'.join(map(str, e['loc']))}': {e['msg']}"} for e in errors()]
 
 
-def parse(data: bytes, fmt: str | None, overrides: dict[str, Any], limits=None):
+def parse(data: bytes, fmt: Format | None, overrides: dict[str, Any], limits=None):
     """Read and validate a trip log; returns ``(log, format)``. The format is the one given, else
     :func:`liftcore.trip.codecs.detect_format`'s (the same function the reader uses, so what is stored as
     JSON is what parses as JSON). Metadata: the file's own, with ``overrides`` (from the query)
@@ -133,7 +136,7 @@ def _about_metadata(err) -> bool:
 def check_analysable(log_, travel: tuple[float, float] | None, settings) -> None:
     """What the analysis needs beyond the schema, checked at upload so that an accepted trip can be
     analysed: a start height (inside the installation's travel) and a plausible start time."""
-    problems = []
+    problems: list[dict[str, Any]] = []
     meta = log_.meta
     h = meta.extra.get("start_height_m")
     if h is None and log_.has("z_cabin"):
@@ -218,7 +221,8 @@ def _same_or_conflict(found, sha: str, meta: dict[str, Any] | None = None) -> Ac
     return Accepted(trip_id, job_id, trip_uid, sha, created=False, commissioning=bool(commissioning))
 
 
-_TRIPS, _JOBS = Trip.__table__, Job.__table__
+# declarative classes are mapped to Tables, which SQLAlchemy types as the wider FromClause
+_TRIPS, _JOBS = cast(Table, Trip.__table__), cast(Table, Job.__table__)
 _INSERT_JOB = insert(_JOBS).returning(_JOBS.c.id)
 _INSERT_TRIP: dict[str, Any] = {}
 
@@ -229,6 +233,7 @@ def _insert_trip(dialect: str):
     (compiled once, then taken from SQLAlchemy's cache), executed with parameters."""
     stmt = _INSERT_TRIP.get(dialect)
     if stmt is None:
+        insert_: Callable[[Table], Any] | None  # the dialect's INSERT with ON CONFLICT, where it has one
         if dialect == "postgresql":
             from sqlalchemy.dialects.postgresql import insert as insert_
         elif dialect == "sqlite":
@@ -242,7 +247,7 @@ def _insert_trip(dialect: str):
 
 
 def ingest(sessions: sessionmaker[Session], settings, who: Principal, installation_id: int, upload: Upload,
-           fmt: str | None, meta_overrides: dict[str, Any]) -> Accepted:
+           fmt: Format | None, meta_overrides: dict[str, Any]) -> Accepted:
     """Everything after the body has been received into ``upload`` (not yet written and fsynced).
 
     The installation was checked for ``who`` (tenant- and device-scoped) before the body was read.
@@ -369,6 +374,7 @@ def auto_calibration(sessions: sessionmaker[Session], settings, installation_id:
     (committed, not yet dispatched), if any."""
     with sessions() as s:
         inst = s.get(Installation, installation_id)
+        assert inst is not None  # its trip was stored just now
         job = calibrations.after_upload(s, settings, inst)
         if job is None:
             return None
@@ -446,7 +452,7 @@ def requeue_failed(s: Session, who: Principal, job_id: int) -> Job:
     return job
 
 
-async def upload(state, who: Principal, installation_id: int, chunks: AsyncIterator[bytes], fmt: str | None,
+async def upload(state, who: Principal, installation_id: int, chunks: AsyncIterator[bytes], fmt: Format | None,
                  overrides: dict[str, Any], declared_length: str | None) -> schemas.UploadAccepted:
     """One trip upload, as the API route and the dashboard's upload both take it: the body collected
     under the size cap (``chunks``, as they arrive), then ingested (:func:`ingest`), its job

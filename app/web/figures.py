@@ -15,7 +15,7 @@ FONT = {"family": "system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif", "s
 
 
 def _clean(values: Iterable[Any]) -> list[float | None]:
-    out = []
+    out: list[float | None] = []
     for v in values:
         if v is None:
             out.append(None)
@@ -115,7 +115,8 @@ def heatmap(maps, joints: Iterable[float], title: str) -> dict[str, Any]:
         top = 1 - k * (h + gap)
         sign = EXCESS_SIGN.get(m.direction, 1.0)
         zz = np.round(sign * m.z, 3)
-        z = np.where(np.isfinite(zz), zz, None).tolist()  # NaN -> null: an empty cell
+        # NaN -> null: an empty cell (numpy's stubs take where(c, x, None) for the one-argument form)
+        z = np.where(np.isfinite(zz), zz, None).tolist()  # type: ignore[attr-defined]
         what = "trip" if m.trips_per_column == 1 else f"mean of {m.trips_per_column} trips from"
         data.append({"type": "heatmap", "name": f"{m.direction}: deviation", "x": [_iso(t) for t in m.times],
                      "y": m.centres, "z": z, "xaxis": f"x{ax}", "yaxis": f"y{ax}", "meta": {"utc": True},

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime, timezone
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence, TypeGuard
 
 import numpy as np
 
@@ -162,7 +162,7 @@ def _drive_overrides(base: LiftParams, cabin: dict, drive: dict) -> dict[str, di
     """Parameter overrides of the identified quantities (see the module docstring for what each
     absorbs: flux linkage per logged ampere, counterweight mass with the constant torque)."""
     out: dict[str, dict[str, float]] = {}
-    def identified(est):
+    def identified(est: Any) -> TypeGuard[Mapping[str, Any]]:
         return bool(est) and est.get("std") is not None and est["value"] > 0
 
     kt = drive.get("torque_per_logged_ampere")

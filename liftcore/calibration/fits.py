@@ -100,7 +100,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, cast
 
 import numpy as np
 
@@ -219,12 +219,15 @@ def _lstsq_core(blocks: list[tuple[np.ndarray, np.ndarray]], n_prior: int = 0,
 
 def _est(value: float, std: float | None) -> dict[str, Any]:
     """A value with its standard deviation; ``std`` None: not identified by the data."""
-    ok = std is not None and math.isfinite(std) and std < 1e100
-    return {"value": float(value), "std": float(std) if ok else None}
+    if std is not None and math.isfinite(std) and std < 1e100:
+        return {"value": float(value), "std": float(std)}
+    return {"value": float(value), "std": None}
 
 
 def precise(est: Mapping[str, Any] | None, rel: float) -> bool:
-    return bool(est) and est.get("std") is not None and est["std"] <= rel * abs(est["value"])
+    if not est:
+        return False
+    return est.get("std") is not None and est["std"] <= rel * abs(est["value"])
 
 
 # --- the fits ---------------------------------------------------------------------------------------------
@@ -232,7 +235,7 @@ def precise(est: Mapping[str, Any] | None, rel: float) -> bool:
 def fit_cabin(trips: Sequence[TripData], n_seg: int, prior_mu: dict[str, tuple[float, ...]],
               segment_length: float) -> dict[str, Any]:
     """mu_eq per cabin rail segment, the tension cell's gain and the cabin's mass (module docstring)."""
-    cover = sum(t.cover_c for t in trips)
+    cover = cast(np.ndarray, sum(t.cover_c for t in trips))  # trips is not empty: an array, not sum()'s 0
     cover_seg = 0.5 * (cover[:n_seg] + cover[n_seg:])
     passed = [j for j in range(n_seg) if cover_seg[j] >= MIN_SEGMENT_COVER * segment_length]
     fit_gain = load_spread(trips) > 0
@@ -290,7 +293,7 @@ def fit_cabin(trips: Sequence[TripData], n_seg: int, prior_mu: dict[str, tuple[f
     std = np.sqrt(np.maximum(np.diag(cov_mu), 0.0))
     segments = []
     mu_out = {rail: list(prior_mu[rail]) for rail in ("cabin-left", "cabin-right")}
-    std_out = {rail: [None] * n_seg for rail in ("cabin-left", "cabin-right")}
+    std_out: dict[str, list[float | None]] = {rail: [None] * n_seg for rail in ("cabin-left", "cabin-right")}
     for j in range(n_seg):
         row: dict[str, Any] = {"segment": j, "cover_m": float(cover_seg[j]), "passed": j in passed}
         if j in passed:
@@ -333,7 +336,7 @@ def fit_drive(trips: Sequence[TripData], params: LiftParams, tension_gain: float
               n_seg: int, segment_length: float) -> dict[str, Any]:
     """Torque per logged ampere, constant torque, inertia, bearing losses, counterweight mu_eq."""
     r = params.rope.sheave_radius
-    cover = sum(t.cover_cw for t in trips)
+    cover = cast(np.ndarray, sum(t.cover_cw for t in trips))  # trips is not empty: an array, not sum()'s 0
     cover_seg = 0.5 * (cover[:n_seg] + cover[n_seg:])
     passed = [j for j in range(n_seg) if cover_seg[j] >= MIN_SEGMENT_COVER * segment_length]
     fit_scale = load_spread(trips) > 0

@@ -28,7 +28,7 @@ class LoadEstimate:
     value: float
     std: float
     source: str  # "holding-torque", "holding-torque+device"
-    holding: dict[str, float]
+    holding: dict[str, Any]  # value and std, the static friction bounds (a dict) and the holding current
     cruise: dict[str, float] | None
     device: dict[str, float] | None
     consistent: bool  # holding and cruise estimates agree within 3 combined std
@@ -112,8 +112,9 @@ def estimate_load(log: TripLog, twin: Twin) -> LoadEstimate:
            + _std_of(twin, "drive", "counterweight_effective_mass") ** 2
            + _std_of(twin, "cabin", "cabin_mass") ** 2
            + (kt / (r * G)) ** 2 * float(np.var(i_q[:n_hold])) / n_hold)
-    hold = {"value": float(holding), "std": math.sqrt(var), "static_friction_bound_N": {"cabin": f_c, "counterweight": f_cw},
-            "holding_current_A": i_hold}
+    hold: dict[str, Any] = {"value": float(holding), "std": math.sqrt(var),
+                            "static_friction_bound_N": {"cabin": f_c, "counterweight": f_cw},
+                            "holding_current_A": i_hold}
     cruise = None
     consistent = True
     if cruise_mask.sum() > 10:

@@ -4,7 +4,7 @@ from its own shoe forces (indicator mu tables), the sliding samples, averaged in
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, Sequence, cast
 
 import numpy as np
 
@@ -74,8 +74,10 @@ def prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) -
     from liftcore.estimation.ekf import start_height
 
     rate = log.meta.rate_hz
+    assert log.meta.load_kg is not None  # check_commissioning has checked it
     load = float(log.meta.load_kg)
-    offset = tuple(log.meta.extra.get("load_offset") or (0.0, 0.0))
+    # a pair of numbers by the metadata's convention
+    offset = tuple(cast(Sequence[float], log.meta.extra.get("load_offset") or (0.0, 0.0)))
     res = _twin.run(params, np.asarray(log["w_ref"], float), rate, start_height(log), load_kg=load,
                     load_offset=(float(offset[0]), float(offset[1])), rails=rails)
     r = params.rope.sheave_radius

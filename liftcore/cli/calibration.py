@@ -84,6 +84,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         twin = calibrate(logs, args.preset, prior=prior)
     except CalibrationError as exc:
         raise CommandError(str(exc)) from None
+    assert twin.calibration is not None  # calibrate() records its fit
     active = twin.calibration["verdict"]["activate"]
     if active:
         twin.save(args.output)

@@ -24,6 +24,7 @@ def cmd_fmu_check(args: argparse.Namespace) -> int:
     if res.error:
         print(f"liftmon fmu check: {res.error}", file=sys.stderr)
         return 1
+    assert res.smoke is not None  # check() gives the smoke run's verdict whenever there is no error
     d = res.description
     kinds = {"me": "Model Exchange", "cs": "Co-Simulation"}
     print(f"{args.fmu}: FMI 2.0 {' + '.join(kinds[k] for k in d['kinds'])}, model {d['model']!r} "

@@ -24,6 +24,7 @@ def installation_twin_run(path: str, preset_name: str, log):
     if twin.preset != preset_name:
         raise CommandError(f"--twin {path} is a twin of preset {twin.preset!r}, not --preset {preset_name!r}")
     if not twin.active:
+        assert twin.calibration is not None  # a twin without one (the plain preset) is active
         raise CommandError(f"--twin {path}: its calibration was not activated ("
                            + "; ".join(twin.calibration["verdict"]["reasons"]) + ")")
     info: dict = {"file": path, "created": (twin.calibration or {}).get("created"),

@@ -37,8 +37,10 @@ import hashlib
 import importlib.util
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
@@ -118,7 +120,7 @@ def row_combination(n_cols: int, rows, *, widths=None, scale: bool = False, iden
     2-D float64 arrays with at least n_cols columns and the rows the pattern uses (not checked at
     run time: the EKF allocates them); out must not overlap c, B or base.
     """
-    from llvmlite import ir
+    from llvmlite import ir  # type: ignore[import-untyped]  # llvmlite ships no type information
     from numba import types
     from numba.core import cgutils
     from numba.core.errors import TypingError
@@ -132,10 +134,10 @@ def row_combination(n_cols: int, rows, *, widths=None, scale: bool = False, iden
     widths = tuple(int(w) for w in widths) if widths is not None else (n_cols,) * len(rows)
     if len(widths) != len(rows) or not all(1 <= w <= n_cols for w in widths):
         raise ValueError("row_combination: one width in 1..n_cols per row")
-    c_ndim = {len(e) for r in rows for _, e in r} or {1}
-    if len(c_ndim) != 1:
+    c_ndims = {len(e) for r in rows for _, e in r} or {1}
+    if len(c_ndims) != 1:
         raise ValueError("row_combination: every coefficient index must have the same length")
-    c_ndim = c_ndim.pop()
+    c_ndim = c_ndims.pop()
     dbl = ir.DoubleType()
     i32 = ir.IntType(32)
 
@@ -209,7 +211,8 @@ def row_combination(n_cols: int, rows, *, widths=None, scale: bool = False, iden
             raise TypingError(f"row_combination: s must be a float, got {args[-1]}")
         return types.void(*args[:len(arrays)], *((types.float64,) if scale else ())), codegen
 
-    # numba's intrinsic takes its arity from the signature
+    # numba's intrinsic takes its arity from the signature (so the variants' signatures differ)
+    combine: Callable[..., Any]
     if n_args == 3:
         def combine(typingctx, c, B, out):
             return typer(c, B, out)
@@ -501,6 +504,7 @@ def compiled(tag: str, build, with_jacobian: bool = True, estimation: bool = Fal
         source = generate_source(build(), with_jacobian=with_jacobian, estimation=estimation, kernels=kernels)
         atomic_write_text(path, source)  # a concurrent process never imports a half-written module
     spec = importlib.util.spec_from_file_location(modname, path)
+    assert spec is not None and spec.loader is not None  # a path ending in .py always has a spec and a loader
     module = importlib.util.module_from_spec(spec)
     sys.modules[modname] = module
     spec.loader.exec_module(module)

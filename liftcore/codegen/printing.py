@@ -43,7 +43,7 @@ class SharedRules:
     reciprocal_products = False
 
     def __init__(self, names: dict[str, str], rail_prefix: str = "", settings: dict | None = None):
-        super().__init__(settings or {})
+        super().__init__(settings or {})  # type: ignore[call-arg]  # a mixin: the next class is the sympy printer
         self._names = names
         self._rail_prefix = rail_prefix
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Mapping, cast
 
 import numpy as np
 
@@ -147,7 +147,7 @@ def start_height(log: TripLog) -> float:
     """The cabin height at the start of a trip: metadata ``extra.start_height_m`` or ``z_cabin[0]``."""
     h = log.meta.extra.get("start_height_m")
     if h is not None:
-        return float(h)
+        return float(cast(float, h))  # a number by the metadata's convention (float() raises on anything else)
     if log.has("z_cabin"):
         return float(log["z_cabin"][0])
     raise ModelError("the trip log has no start height: set metadata extra.start_height_m "
@@ -297,6 +297,7 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     n, nx, m = log.n_rows, model.n_states, len(rows.channels)
     DI, DR = np.zeros(0, np.int64), np.zeros((0, 0))
     if prior == "twin" and model.unknown_inputs:
+        assert twin_result is not None  # run above for this prior
         pred = twin_prior(model, twin_result)
         DI = np.array([model.index(s) for s in pred], np.int64)
         DR = np.zeros((n, len(pred)))

@@ -28,7 +28,7 @@ from __future__ import annotations
 import inspect
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Iterable
+from typing import Iterable, Literal
 
 import numpy as np
 import sympy as sp
@@ -95,7 +95,7 @@ def _parse_groups(groups: str | Iterable[str]) -> frozenset[str]:
 
 def config_for(groups: frozenset[str], name: str) -> LiftModelConfig:
     """The equations' build switches for a set of groups."""
-    motor = "dq" if "b" in groups else "q" if "c" in groups else "torque-input"
+    motor: Literal["dq", "q", "torque-input"] = "dq" if "b" in groups else "q" if "c" in groups else "torque-input"
     return LiftModelConfig(
         name=name, lateral=False, vertical="e" in groups, cabin_friction="input",
         cw_friction="input", machine_set="vertical" if "d" in groups else "rigid", motor=motor,

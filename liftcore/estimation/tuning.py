@@ -21,6 +21,7 @@ import hashlib
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Protocol, TypeVar
 
 import numpy as np
 
@@ -77,7 +78,20 @@ def moving_mask(result: TwinResult, fraction: float = 0.05) -> np.ndarray:
     return v > fraction * max(v.max(), 1e-12)
 
 
-def covariance_mismatch(res: EKFResult, truth: np.ndarray, mask: np.ndarray) -> float:
+class _StatesAndVariances(Protocol):
+    """What the mismatch reads of a filter run: an :class:`EKFResult`, or runs stacked (any object with the two)."""
+
+    @property
+    def states(self) -> np.ndarray: ...
+
+    @property
+    def variances(self) -> np.ndarray: ...
+
+
+_Run = TypeVar("_Run", bound=_StatesAndVariances)
+
+
+def covariance_mismatch(res: _StatesAndVariances, truth: np.ndarray, mask: np.ndarray) -> float:
     """Mean over states of |log10(mean estimated variance / real error variance)| on ``mask``."""
     err = res.states[mask] - truth[mask]
     real = np.maximum(np.mean(err ** 2, axis=0), 1e-30)
@@ -85,7 +99,8 @@ def covariance_mismatch(res: EKFResult, truth: np.ndarray, mask: np.ndarray) -> 
     return float(np.mean(np.abs(np.log10(est / real))))
 
 
-def sweep(run, truth: np.ndarray, mask: np.ndarray, grid) -> tuple[float, list[float], object]:
+def sweep(run: Callable[[float], _Run], truth: np.ndarray, mask: np.ndarray,
+          grid) -> tuple[float, list[float], _Run]:
     """Run ``run(epsilon) -> result`` (with ``.states``/``.variances``) over ``grid``.
 
     Returns the epsilon of least covariance mismatch, the mismatch of every grid point (infinite
@@ -340,8 +355,11 @@ def derive_lift_tuning(params: LiftParams, model_name: str = "x5np", sensor_set:
         rmse = []
         for qs in UNKNOWN_INPUT_GRID:
             results = run_all(Tuning(q={**q, s: qs}), "states")
-            err = np.concatenate([(r.smoothed_states[m, i] - tr[m, i])
-                                  for r, (_, _, tr, m) in zip(results, trips)])
+            errs = []
+            for r, (_, _, tr, m) in zip(results, trips):
+                assert r.smoothed_states is not None  # run with the smoother
+                errs.append(r.smoothed_states[m, i] - tr[m, i])
+            err = np.concatenate(errs)
             rmse.append(float(np.sqrt(np.mean(err ** 2))) if np.all(np.isfinite(err)) else float("inf"))
         chosen[s] = float(UNKNOWN_INPUT_GRID[int(np.argmin(rmse))])
         scores[s] = tuple(rmse)

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import ModuleType
-from typing import Sequence
+from typing import Any, Sequence
 from xml.etree import ElementTree as ET
 
 import numpy as np
@@ -532,7 +532,7 @@ def export_fmu(path: str | os.PathLike, model: str = "twin", preset_name: str = 
     st = structure.structure(em.symbolic, em.info["tag"], cm.prefix)
     lay, vars_ = variables(em, FAULT_ROWS)
     # the GUID names this exact interface + model + start values
-    md = dict(kinds=kinds, cs_step=step, rate_hz=rate_hz, tolerance=tolerance)
+    md: dict[str, Any] = dict(kinds=kinds, cs_step=step, rate_hz=rate_hz, tolerance=tolerance)
     draft = model_description(em, identifier, "", lay, vars_, st, **md)
     guid = "{" + str(uuid.UUID(hashlib.sha256((draft + cm.source).encode()).hexdigest()[:32])) + "}"
     xml = model_description(em, identifier, guid, lay, vars_, st, **md)

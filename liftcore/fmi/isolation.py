@@ -12,6 +12,7 @@ import sys
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -168,6 +169,7 @@ def smoke_run(path: str | os.PathLike, mapping: str | os.PathLike | None = None,
                           f"a {seconds:g} s smoke run", timeout_s, memory_mb, files=files, unsandboxed=unsandboxed)
     if problem:
         return SmokeResult(False, problem)
+    assert out is not None  # no problem: the child's stdout
     last = out.strip().splitlines()[-1] if out.strip() else b""
     try:
         data = json.loads(last)
@@ -246,12 +248,15 @@ def run_isolated(path: str | os.PathLike, mapping: str | os.PathLike | None, sig
     args = {"kind": kind, "rate_hz": rate_hz, "load_kg": load_kg,
             "start_height": start_height}
     buf = io.BytesIO()
-    np.savez(buf, __args__=np.array(json.dumps(args)), **{f"in:{k}": np.asarray(v, float) for k, v in signals.items()})
+    inputs = {f"in:{k}": np.asarray(v, float) for k, v in signals.items()}
+    # mypy matches a ** argument to savez's keyword allow_pickle too; no key here is that one (all start "in:")
+    np.savez(buf, __args__=np.array(json.dumps(args)), **inputs)  # type: ignore[arg-type]
     files, fmu, mp = _files(path, mapping)
     out, problem, _ = _child(["run", fmu, mp], f"a {len(next(iter(signals.values())))}-sample trip", timeout_s, memory_mb,
                           files=files, stdin=buf.getvalue(), unsandboxed=unsandboxed)
     if problem:
         raise FMUImportError(problem)
+    assert out is not None  # no problem: the child's stdout
     try:
         with np.load(io.BytesIO(out), allow_pickle=False) as z:
             outputs = {k.removeprefix("out:"): z[k].copy() for k in z.files if k.startswith("out:")}
@@ -276,7 +281,7 @@ def _run_main(argv: list[str]) -> int:
         signals = {k.removeprefix("in:"): z[k].copy() for k in z.files if k.startswith("in:")}
     with FMUTwin(argv[0], argv[1] or None, args["kind"]) as ft:
         res = ft.run(signals, args["rate_hz"], load_kg=args["load_kg"], start_height=args["start_height"])
-    info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
+    info: dict[str, Any] = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
     info["state_names"] = list(res.state_names)
     buf = io.BytesIO()
     np.savez(buf, __info__=np.array(json.dumps(info)), __states__=res.states,

@@ -231,8 +231,8 @@ def open_fmu(path: str | os.PathLike) -> FMUPackage:
     if md.fmiVersion != "2.0":
         raise FMUImportError(f"{path} is an FMI {md.fmiVersion} FMU; liftmon imports FMI 2.0 only")
     plat = fmi_platform()
-    kinds = []
-    missing = []
+    kinds: list[str] = []
+    missing: list[str] = []
     for kind, part in (("me", md.modelExchange), ("cs", md.coSimulation)):
         if part is None:
             continue

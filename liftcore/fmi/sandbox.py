@@ -50,6 +50,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -306,6 +307,7 @@ def _collect(proc: subprocess.Popen, stdin: bytes | None, timeout_s: float, max_
             sel.register(proc.stdin, selectors.EVENT_WRITE)
         else:
             proc.stdin.close()
+    assert proc.stdout is not None and proc.stderr is not None  # the run's Popen pipes both
     sel.register(proc.stdout, selectors.EVENT_READ)
     sel.register(proc.stderr, selectors.EVENT_READ)
     deadline = time.monotonic() + timeout_s
@@ -422,7 +424,7 @@ def _run(argv: list[str], *, binds: dict[str, str], stdin: bytes | None, limits:
             shutil.rmtree(staging, ignore_errors=True)
 
 
-def run_python(module: str, args: list[str], *, files: dict[str, str | os.PathLike] | None = None,
+def run_python(module: str, args: list[str], *, files: Mapping[str, str | os.PathLike] | None = None,
                stdin: bytes | None = None, limits: Limits = Limits(), unsandboxed: bool = False) -> Completed:
     """``python -m MODULE ARGS`` in the sandbox. ``files`` maps a name to a host file (or folder)
     that appears read-only at ``INPUTS/name`` inside (:func:`inside`); everything else the child

@@ -124,7 +124,7 @@ class FMUTwin:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         series = [b for b in self.inputs if b.causality == "input"]
         n = None
-        U = []
+        columns = []
         for b in series:
             if b.quantity not in signals:
                 raise FMUImportError(f"FMU input {b.name!r} is driven by trip signal {b.quantity!r}, "
@@ -135,12 +135,12 @@ class FMUTwin:
             if n is not None and a.size != n:
                 raise ValueError(f"trip signals differ in length ({n} and {a.size} samples)")
             n = a.size
-            U.append(a / b.factor)
+            columns.append(a / b.factor)
         if n is None:
             n = int(next(iter(signals.values())).size) if signals else 0
         if n < 2:
             raise ValueError("a trip needs at least 2 samples")
-        U = np.ascontiguousarray(np.array(U).T if U else np.zeros((n, 0)))
+        U = np.ascontiguousarray(np.array(columns).T if columns else np.zeros((n, 0)))
         scalars = {"load_kg": load_kg, "start_height_m": start_height}
         t = np.arange(n) / rate_hz
         if self.kind == "me":

@@ -84,7 +84,7 @@ def evaluate_alarms(deviations, edges, *, threshold: float, k: int, n: int,
         return []
     centres = bin_centres(edges)
 
-    def latest(i: int) -> float:
+    def latest(i: int | np.integer) -> float:
         col = d[:, i][np.isfinite(d[:, i])]
         return float(col[-1]) if col.size else float("nan")
 

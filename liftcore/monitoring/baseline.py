@@ -74,7 +74,8 @@ class BaselineRule:
             bad("k", f"k = {self.k} of n = {self.n} trips can never fire (need 1 <= k <= n)")
         if (self.cusum_slack is None) != (self.cusum_limit is None):
             bad("cusum_limit", "give both cusum_slack and cusum_limit, or neither")
-        elif self.cusum_limit is not None and not (self.cusum_limit > 0 and self.cusum_slack >= 0):
+        elif (self.cusum_limit is not None and self.cusum_slack is not None
+              and not (self.cusum_limit > 0 and self.cusum_slack >= 0)):
             bad("cusum_limit", "the CUSUM needs slack >= 0 and limit > 0 (in spreads)")
         return out
 
@@ -244,6 +245,8 @@ def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: flo
     history_load = np.r_[b.history_load, x]
     count = b.count + seen
     ready = ~learned & (count >= rule.learn_trips)
+    # __post_init__ has filled the fields a caller may leave None
+    assert b.slope is not None and b.cusum_pos is not None and b.cusum_neg is not None
     centre, spread, slope = b.centre.copy(), b.spread.copy(), b.slope.copy()
     for i in np.flatnonzero(ready):
         centre[i], slope[i], spread[i] = fit_bin(history[:, i], history_load, rule.spread_floor_n)
@@ -311,6 +314,7 @@ def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule,
     stat = base.z(d, x)
     active = alarm_rules.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
     if rule.cusum_limit is not None:
+        assert base.cusum_pos is not None and base.cusum_neg is not None  # __post_init__ has filled them
         pos, neg = cusum if cusum is not None else (base.cusum_pos, base.cusum_neg)
         centres = binning.bin_centres(edges)
         for i in np.flatnonzero(np.maximum(pos, neg) > rule.cusum_limit):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
@@ -66,6 +67,7 @@ def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) 
     if healthy.rails is None:
         base = _twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, start, load_kg=healthy.load_kg,
                          load_offset=healthy.load_offset, rails=RailSet.for_lift(healthy.params))
+    assert base.rails is not None  # the native twin's run, healthy's own or the stand-in
     rails = dataclasses.replace(base.rails, faults=tuple(base.rails.faults) + tuple(faults))
     run = _twin.run(base.params, base.w_ref, base.rate_hz, start,
                     load_kg=base.load_kg, load_offset=base.load_offset, rails=rails)
@@ -161,6 +163,7 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
                   if abs(m) > 1e-3]
         responses.append(_binned(z, misalignment_response(healthy, faults), car_edges, mask) if faults else None)
     if responses[0] is not None:
+        assert responses[1] is not None  # the same faults at twice the sizes: both responses or neither
         predicted = T_fit @ a
         for k in range(len(defects)):
             own = support & (np.abs(T_fit[:, k]) > SUPPORT_FRACTION * max(float(np.max(np.abs(T_fit[:, k]))), 1e-12))
@@ -171,7 +174,7 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
     out = []
     for k, d in enumerate(defects):
         h = new_heights[k]
-        base = dict(height=h, joint=layout.nearest_joint(h), segment=layout.segment(h), rail_side=side)
+        base: dict[str, Any] = dict(height=h, joint=layout.nearest_joint(h), segment=layout.segment(h), rail_side=side)
         if nonlinear[k] > NONLINEAR_LIMIT:
             note = (f"the twin's response is not linear at {sizes[k]:+.2f} mm (off by {nonlinear[k]:.0%}): "
                     + (f"the rail stands away from the car by at least {-sizes[k]:.2f} mm and the shoe pads "

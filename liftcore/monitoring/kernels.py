@@ -78,7 +78,7 @@ def biweight_levels(r: np.ndarray, spread: np.ndarray, k: float, min_bins: int, 
                 m += 1
         if m < min_bins:
             continue
-        c = np.median(y[:m])
+        c: float = np.median(y[:m])
         for _ in range(max_iter):
             num = 0.0
             den = 0.0

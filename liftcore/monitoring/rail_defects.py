@@ -158,9 +158,10 @@ def _combine(values: list[float | None], sds: list[float | None]) -> tuple[float
     pairs = [(v, s) for v, s in zip(values, sds) if v is not None]
     if not pairs:
         return None, None
-    if all(s is not None and s > 0 for _, s in pairs):
-        w = np.array([1.0 / s ** 2 for _, s in pairs])
-        v = np.array([v for v, _ in pairs])
+    with_sd = [(v, s) for v, s in pairs if s is not None and s > 0]
+    if len(with_sd) == len(pairs):
+        w = np.array([1.0 / s ** 2 for _, s in with_sd])
+        v = np.array([v for v, _ in with_sd])
         return float(np.sum(w * v) / np.sum(w)), float(1.0 / math.sqrt(np.sum(w)))
     return float(np.mean([v for v, _ in pairs])), None
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 G = 9.80665  # m/s², standard gravity
 
@@ -223,7 +223,7 @@ class LiftParams:
         """A copy with whole sub-systems replaced, e.g. ``replace(motor=MotorParams(...))``."""
         return dataclasses.replace(self, **changes)
 
-    def with_overrides(self, overrides: dict[str, dict[str, float]]) -> "LiftParams":
+    def with_overrides(self, overrides: Mapping[str, Mapping[str, float]]) -> "LiftParams":
         """A copy with individual fields overridden: ``{"motor": {"resistance": 0.6}}``.
 
         Unknown sub-systems or fields raise ``KeyError`` naming them.

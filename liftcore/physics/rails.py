@@ -121,17 +121,20 @@ def parse_fault(spec: str) -> Fault:
     kind = parts[0]
     numbers = parts[1:4] if kind == "narrowing" else parts[1:3]
     rail = parts[len(numbers) + 1:]
+    # the rail, when given, is the optional positional argument after the numbers (a tuple of at most one, so
+    # that its length is in the type)
+    rail_arg: tuple[str] | tuple[()] = (rail[0],) if rail else ()
     try:
         if any(not math.isfinite(float(v)) for v in numbers):
             raise ValueError("sizes and heights must be finite numbers")
         if rail:
             rail_index(rail[0])
         if kind == "joint" and len(parts) in (3, 4):
-            return JointMisalignment(float(parts[1]), float(parts[2]), *(parts[3:4]))
+            return JointMisalignment(float(parts[1]), float(parts[2]), *rail_arg)
         if kind == "bump" and len(parts) in (3, 4):
-            return Bump(float(parts[1]), float(parts[2]), *(parts[3:4]))
+            return Bump(float(parts[1]), float(parts[2]), *rail_arg)
         if kind == "narrowing" and len(parts) in (4, 5):
-            return Narrowing(float(parts[1]), float(parts[2]), float(parts[3]), *(parts[4:5]))
+            return Narrowing(float(parts[1]), float(parts[2]), float(parts[3]), *rail_arg)
     except ValueError as exc:
         raise ValueError(f"bad fault {spec!r}: {exc}") from None
     raise ValueError(

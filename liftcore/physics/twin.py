@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
 
@@ -240,7 +240,7 @@ class TwinResult:
     outputs: dict[str, np.ndarray]
     state_names: tuple[str, ...]
     params: LiftParams
-    rails: RailSet
+    rails: RailSet | None  # None from an FMU's run (its rails are inside it)
     load_kg: float
     load_offset: tuple[float, float]
     rate_hz: float
@@ -275,6 +275,11 @@ def _prepare(params, w_ref, rate_hz, start_height, load_kg, load_offset, rails):
     return w_ref, rails, module, p, FT, MT, x0
 
 
+def _pair(load_offset: Sequence[float]) -> tuple[float, float]:
+    """The load offset as a tuple (a caller may pass a list); parameter_values has unpacked it into two."""
+    return cast(tuple[float, float], tuple(load_offset))
+
+
 def _output_buffer(module: ModuleType, n: int) -> np.ndarray:
     """(n, n_outputs) view of an (n_outputs, n) array: simulate writes a sample's outputs as a
     row, and each output's series is a contiguous row of the base, handed out without a copy."""
@@ -306,7 +311,7 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
         t=np.arange(n) / rate_hz, w_ref=w_ref, states=X,
         outputs=dict(zip(module.OUTPUT_NAMES, Y.T)),
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
-        load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
+        load_offset=_pair(load_offset), rate_hz=rate_hz, internal_rate_hz=rate_hz * n_sub,
         energy=E if with_energy else None,
         info={"lambda_max": lam, "eigenvalues": eigenvalues, "x0": x0, "n_sub": n_sub, "method": method,
               # one f per stage, the first stage of each sample's first step
@@ -389,5 +394,5 @@ def run_scipy(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_heigh
         t=t_eval, w_ref=w_ref, states=X,
         outputs=dict(zip(module.OUTPUT_NAMES, Y.T)),
         state_names=tuple(module.STATE_NAMES), params=params, rails=rails, load_kg=load_kg,
-        load_offset=tuple(load_offset), rate_hz=rate_hz, internal_rate_hz=float("nan"),
+        load_offset=_pair(load_offset), rate_hz=rate_hz, internal_rate_hz=float("nan"),
         info={"nfev": sol.nfev, "njev": getattr(sol, "njev", 0), "method": method})

@@ -4,7 +4,7 @@ spread over the lifts, a pair flagged when flagged on a majority of them."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ def aggregate_label(condition: StudyCondition, seeds: Sequence[int]) -> str:
             f"lifts (seeds {', '.join(str(k) for k in seeds)})")
 
 
-def _majority(flags: Sequence[bool]) -> bool:
+def _majority(flags: Sequence[bool | None]) -> bool:
     return sum(bool(f) for f in flags) > len(flags) / 2
 
 
@@ -64,9 +64,18 @@ def aggregate_pair(seeds: Sequence[int], recs: Sequence[PairRecord]) -> PairReco
         raise ValueError("the lifts' studies do not hold the same pairs in the same order")
     if first.excluded:
         return dataclasses.replace(first)
-    per_input = {key: {u: _median([getattr(r, key)[u] for r in recs]) for u in getattr(first, key)}
-                 for key in ("rmse", "rmse_relative", "covariance_growth", "covariance_information")}
-    weakest = [tuple(r.pbh_weakest_states) for r in recs]
+    per_input: dict[str, Any] = {key: {u: _median([getattr(r, key)[u] for r in recs]) for u in getattr(first, key)}
+                                 for key in ("rmse", "rmse_relative", "covariance_growth", "covariance_information")}
+    # the first lift did not exclude the pair, so every lift evaluated it: each record has these figures
+    weakest_states, trip_bias, trip_rmse, flagged = [], [], [], []
+    for r in recs:
+        assert (r.pbh_weakest_states is not None and r.trip_bias is not None and r.trip_rmse is not None
+                and r.covariance_flagged is not None)
+        weakest_states.append(r.pbh_weakest_states)
+        trip_bias.append(r.trip_bias)
+        trip_rmse.append(r.trip_rmse)
+        flagged.append(r.covariance_flagged)
+    weakest = [tuple(w) for w in weakest_states]
     most_weak = max(set(weakest), key=weakest.count)
     undet: dict[tuple, dict] = {}
     for r in recs:
@@ -84,13 +93,12 @@ def aggregate_pair(seeds: Sequence[int], recs: Sequence[PairRecord]) -> PairReco
         pbh_observable=_majority([r.pbh_observable for r in recs]),
         pbh_detectable=not _majority([not r.pbh_detectable for r in recs]),
         pbh_weakest_states=list(most_weak),
-        pbh_weakest_eigenvalue=next(r.pbh_weakest_eigenvalue for r in recs
-                                    if tuple(r.pbh_weakest_states) == most_weak),
+        pbh_weakest_eigenvalue=next(r.pbh_weakest_eigenvalue for r, w in zip(recs, weakest) if w == most_weak),
         pbh_undetectable=[m for m in undet.values() if m["lifts"] > n / 2],
-        trip_bias={u: [x for r in recs for x in r.trip_bias[u]] for u in first.trip_bias},
-        trip_rmse={u: [x for r in recs for x in r.trip_rmse[u]] for u in first.trip_rmse},
-        bias_share={u: _median([bias_share(r, u) for r in recs]) for u in first.trip_bias},
-        covariance_flagged=[u for u in first.rmse if _majority([u in r.covariance_flagged for r in recs])],
+        trip_bias={u: [x for b in trip_bias for x in b[u]] for u in trip_bias[0]},
+        trip_rmse={u: [x for e in trip_rmse for x in e[u]] for u in trip_rmse[0]},
+        bias_share={u: _median([bias_share(r, u) for r in recs]) for u in trip_bias[0]},
+        covariance_flagged=[u for u in first.rmse if _majority([u in f for f in flagged])],
         verdict=verdict, verdict_votes=votes,
         lifts=[{"seed": k, "verdict": r.verdict.value, "rmse": r.rmse, "rmse_relative": r.rmse_relative,
                 "pbh_cond": r.pbh_cond, "epsilon": r.epsilon, "covariance_growth": r.covariance_growth,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -83,8 +84,8 @@ def evaluate_pair(condition: StudyCondition | str, model_name: str, sensor_set: 
     t0 = time.perf_counter()
     condition = as_condition(condition)
     model = build_model(model_name)
-    head = dict(model=model_name, groups="".join(sorted(model.groups)), sensors=sensor_set,
-                sensor_groups="".join(SENSOR_SETS[sensor_set]), n_states=model.n_states)
+    head: dict[str, Any] = dict(model=model_name, groups="".join(sorted(model.groups)), sensors=sensor_set,
+                                sensor_groups="".join(SENSOR_SETS[sensor_set]), n_states=model.n_states)
     try:
         rows = model.sensor_rows(sensor_set)
     except ModelError as exc:
@@ -104,15 +105,15 @@ def evaluate_pair(condition: StudyCondition | str, model_name: str, sensor_set: 
     worst = traj.worst.worst
     # modes that do not decay by themselves and that the sensors do not see, at any sampled point
     undetectable: dict[tuple[str, ...], list[float]] = {}
-    for res in traj.results:
-        for mode in res.modes:
-            if mode.eigenvalue.real >= -1e-9 and mode.rank < res.n_states:
+    for point in traj.results:
+        for mode in point.modes:
+            if mode.eigenvalue.real >= -1e-9 and mode.rank < point.n_states:
                 undetectable.setdefault(mode.dominant_states, [mode.eigenvalue.real, mode.eigenvalue.imag])
-    sq_err = {u: [] for u in model.unknown_inputs}
-    mean_err = {u: [] for u in model.unknown_inputs}
-    true_rms = {u: [] for u in model.unknown_inputs}
-    information = {u: [] for u in model.unknown_inputs}
-    growth = {u: [] for u in model.unknown_inputs}
+    sq_err: dict[str, list[float]] = {u: [] for u in model.unknown_inputs}
+    mean_err: dict[str, list[float]] = {u: [] for u in model.unknown_inputs}
+    true_rms: dict[str, list[float]] = {u: [] for u in model.unknown_inputs}
+    information: dict[str, list[float]] = {u: [] for u in model.unknown_inputs}
+    growth: dict[str, list[float]] = {u: [] for u in model.unknown_inputs}
     nis = []
     for trip, truth_run, healthy, log in data:
         res = tuned.result if trip is train_trip else run_ekf(

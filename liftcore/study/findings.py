@@ -4,7 +4,7 @@ and the table of the findings across study conditions."""
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -74,11 +74,11 @@ class Pairs:
 def joint_estimation(pairs: Pairs) -> Finding:
     """1. Joint estimation of both frictions needs the rope tension (B); the support force (A) looks
     observable but is inaccurate."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for m in ("x1", "x2", "x3", "x4"):
         for a, b, d in (("y1", "y2", "y6"), ("y8", "y9", "y13")):
             ra, rb, rd = pairs.get(m, a), pairs.get(m, b), pairs.get(m, d)
-            if None in (ra, rb, rd):
+            if ra is None or rb is None or rd is None:
                 continue
             u = "f_fric_c"  # judged on the cabin friction, the monitored quantity; cw recorded too
             rows.append({
@@ -123,7 +123,7 @@ def joint_estimation(pairs: Pairs) -> Finding:
 
 def cabin_position(pairs: Pairs) -> Finding:
     """2. Adding the cabin position Z_c to the encoder worsens the estimate."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for m in CATALOGUE:
         for w, wo in ZC_PAIRS:
             x, y = pairs.fric(m, w), pairs.fric(m, wo)
@@ -144,7 +144,7 @@ def cabin_position(pairs: Pairs) -> Finding:
 
 def without_drive_signals(pairs: Pairs) -> Finding:
     """3. The sets without currents and voltages (y16, y18) are flagged by covariance growth."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for m in ("x5np", "x5"):
         ref = pairs.get(m, "y6")
         for st in ("y16", "y18"):
@@ -180,7 +180,7 @@ def without_drive_signals(pairs: Pairs) -> Finding:
 
 def pulley_states(pairs: Pairs) -> Finding:
     """4. The pulley-vibration states (group d) slightly worsen the estimate."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for wd, wod in D_PAIRS:
         for st in D_SETS:
             x, y = pairs.fric(wd, st), pairs.fric(wod, st)
@@ -210,8 +210,10 @@ def recommendation(pairs: Pairs) -> Finding:
     top = rec[0]
     paper = next((x for x in rec if x.groups == "abefg" and x.sensors == "y6"), None)
     top_r, paper_r = pairs.fric(top.model, top.sensors), (pairs.fric(paper.model, "y6") if paper else None)
+    assert top_r is not None  # a candidate has its cabin-friction RMSE (recommend() checks), as has the paper's
     rep = (YES if (top.groups, top.sensors) == ("abefg", "y6") else
-           PARTLY if paper is not None and paper_r <= top_r * (1 + EQUAL_TOLERANCE) else NO)
+           PARTLY if paper is not None and paper_r is not None and paper_r <= top_r * (1 + EQUAL_TOLERANCE)
+           else NO)
     return pairs.finding(5, rep, {"top": [x.to_dict() for x in rec[:4]],
                                   "paper_choice_rank": paper.rank if paper else None,
                                   "top_rmse": top_r, "paper_choice_rmse": paper_r},

@@ -81,7 +81,8 @@ def run_study(condition: StudyCondition | str, out: str | os.PathLike, *, models
     # units of work: (lift, pair); a single study is one lift whose pairs sit in out/pairs
     units = ([(None, m, s) for m, s in pairs] if lifts is None
              else [(c.mismatch.seed, m, s) for c in lifts for m, s in pairs])
-    cond_of = {None: condition} if lifts is None else {c.mismatch.seed: c for c in lifts}
+    cond_of: dict[int | None, StudyCondition] = ({None: condition} if lifts is None
+                                                 else {c.mismatch.seed: c for c in lifts})
 
     def unit_file(k, m, s) -> Path:
         d = out / "pairs" if k is None else out / "lifts" / f"seed-{k}" / "pairs"
@@ -118,6 +119,7 @@ def run_study(condition: StudyCondition | str, out: str | os.PathLike, *, models
     else:
         by_lift = [(c.mismatch.seed, [records[(c.mismatch.seed, m, s)] for m, s in pairs]) for c in lifts]
         ordered = aggregate(by_lift)
+        assert seeds is not None  # the lifts were drawn from them
         label = aggregate_label(condition, seeds)
         cond_dict = {"preset": preset_name, "frame": condition.frame, "label": label, "aggregate": "median",
                      "mismatch": {"label": label.split("mismatch: ", 1)[1], "scale": condition.mismatch.scale,

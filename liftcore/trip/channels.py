@@ -132,7 +132,9 @@ def channel_spec(name: str) -> Channel | None:
     spec = CHANNELS.get(name)
     if spec is not None:
         return spec
-    for prefix, kind, what in ((TRUE_PREFIX, "truth", "Ground truth"), (EST_PREFIX, "estimate", "Estimate")):
+    generic: tuple[tuple[str, Literal["truth", "estimate"], str], ...] = (
+        (TRUE_PREFIX, "truth", "Ground truth"), (EST_PREFIX, "estimate", "Estimate"))
+    for prefix, kind, what in generic:
         if name.startswith(prefix) and len(name) > len(prefix):
             return Channel(name, "", f"{what} column (not in the schema; unit unknown).", False, kind=kind)
     return None

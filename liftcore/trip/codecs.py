@@ -38,6 +38,7 @@ import json
 import math
 import os
 import re
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from types import MappingProxyType
@@ -280,11 +281,12 @@ def _stream_csv(stream: IO[str], meta: TripMeta | Mapping[str, Any] | None, limi
         if len(first) > limits.max_line_chars and not first.endswith(("\n", "\r")):
             raise TripLogError(f"CSV line 1 of the table is longer than {limits.max_line_chars} characters")
         pending.append(first)
-    if meta is None:
-        if file_meta is None:
-            raise TripLogError(f"CSV has no '{CSV_META_PREFIX} {{...}}' first line and no metadata was passed")
-        meta = file_meta
-    meta = coerce_meta(meta)
+    if meta is not None:
+        meta = coerce_meta(meta)
+    elif file_meta is None:
+        raise TripLogError(f"CSV has no '{CSV_META_PREFIX} {{...}}' first line and no metadata was passed")
+    else:
+        meta = coerce_meta(file_meta)
 
     def lines() -> Iterator[str]:
         yield from pending
@@ -372,8 +374,7 @@ def _encode_json(log: TripLog, fh: IO[bytes]) -> None:
 def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     out = dict(pairs)
     if len(out) != len(pairs):
-        seen: set[str] = set()
-        dup = sorted({k for k, _ in pairs if k in seen or seen.add(k)})
+        dup = sorted(k for k, n in Counter(k for k, _ in pairs).items() if n > 1)
         raise TripLogError([Problem(k, None, "key appears more than once in a JSON object") for k in dup])
     return out
 
@@ -466,7 +467,9 @@ def detect_format(data: bytes) -> Format:
     service both use it, so what is stored as JSON is what parses as JSON."""
     if data[:4] == b"PAR1":
         return "parquet"
-    start = _LEAD.match(data).end()  # no copy of the body, however much whitespace leads it
+    lead = _LEAD.match(data)
+    assert lead is not None  # every part of the pattern is optional: it always matches
+    start = lead.end()  # no copy of the body, however much whitespace leads it
     return "json" if data[start:start + 1] == b"{" else "csv"
 
 

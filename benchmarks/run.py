@@ -343,6 +343,13 @@ import bench_jobs  # noqa: E402
 bench_jobs.register(sys.modules[__name__])
 
 
+# --- benchmark: fleet false alarms (issue 23), in fleet_alarms.py (its smoke size; the fleet runs on its own) ----
+
+import fleet_alarms  # noqa: E402
+
+fleet_alarms.register(sys.modules[__name__])
+
+
 # --- the runner -----------------------------------------------------------------------------------------
 
 def environment() -> dict[str, Any]:

@@ -1,0 +1,86 @@
+"""The fleet false-alarm benchmark's own arithmetic (benchmarks/fleet_alarms.py, issue 23): the exact
+confidence bounds it reports and the trip patterns it plans. The benchmark itself is not run here."""
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    saved = dict(os.environ)  # the benchmark modules set the thread pools to one thread: not for the suite
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import fleet_alarms
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+        os.environ.clear()
+        os.environ.update(saved)
+    return fleet_alarms
+
+
+def test_zero_events_in_n_trips_bound_the_rate_at_three_over_n(fleet):
+    assert fleet.poisson_upper_bound(0, 10_000) * 10_000 == pytest.approx(2.9957, abs=1e-4)
+    assert fleet.poisson_upper_bound(1, 1000) * 1000 == pytest.approx(4.7439, abs=1e-4)
+    assert fleet.poisson_upper_bound(3, 1000) > fleet.poisson_upper_bound(2, 1000) > 2 / 1000
+    lo, hi = fleet.binomial_bounds(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.05 ** (1 / 100))  # exact for zero successes
+    lo, hi = fleet.binomial_bounds(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(0.05 ** (1 / 10))
+
+
+@pytest.mark.parametrize("name", ["test-bench", "mid-rise"])
+def test_planned_trips_stay_in_the_travel_and_their_speed_reference_ends_where_planned(fleet, name):
+    from liftcore.physics.params import preset
+
+    p = preset(name)
+    stops = fleet.landings(p, name)
+    assert stops[0] == p.motion.lowest and stops[-1] == p.motion.highest and len(stops) == fleet.FLOORS[name] + 1
+    plans = fleet.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, fleet.DEFAULT_MIX)
+    again = fleet.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, fleet.DEFAULT_MIX)
+    assert plans == again  # deterministic from the seed
+    assert {t.pattern for t in plans} == set(fleet.PATTERNS)
+    for t in plans:
+        assert p.motion.lowest <= min(t.h0, t.h1) and max(t.h0, t.h1) <= p.motion.highest and t.h0 != t.h1
+        assert 0.0 <= t.load_fraction <= 1.0
+        if t.pattern == "relevel":
+            assert 0.01 <= abs(t.h1 - t.h0) <= 0.04 and np.any(np.isclose(stops, t.h1))
+        else:
+            assert np.any(np.isclose(stops, t.h0)) and np.any(np.isclose(stops, t.h1))
+        if t.pattern == "interrupted":
+            assert min(t.h0, t.h1) < t.stop_at < max(t.h0, t.h1) and t.floors >= 2
+    for t in [next(t for t in plans if t.pattern == k) for k in ("interrupted", "inspection", "relevel")]:
+        w = fleet.speed_reference(p, t)
+        v = w * p.rope.sheave_radius
+        assert t.h0 + v.sum() / fleet.RATE_HZ == pytest.approx(t.h1, abs=2e-3)
+        assert v[0] == 0.0 and v[-1] == 0.0
+        if t.pattern == "inspection":
+            assert np.abs(v).max() <= fleet.INSPECTION_SPEED * p.motion.rated_speed + 1e-9
+        if t.pattern == "interrupted":  # at rest between the two legs for the stop's time, at its height
+            moving = np.flatnonzero(v != 0.0)
+            gaps = np.diff(moving)
+            k = int(np.argmax(gaps))
+            assert gaps[k] >= t.stop_s * fleet.RATE_HZ
+            assert t.h0 + v[:moving[k] + 1].sum() / fleet.RATE_HZ == pytest.approx(t.stop_at, abs=2e-3)
+
+
+def test_a_trip_crosses_a_joint_when_a_shoe_level_passes_it(fleet):
+    plan = fleet.TripPlan("floor", 4.357, 7.214, 0.3, 0.0, 1, floors=1)
+    offsets = (-1.4, 1.4)
+    assert fleet.crosses(plan, 5.0, offsets) and fleet.crosses(plan, 8.6, offsets)
+    assert not fleet.crosses(plan, 10.0, offsets) and not fleet.crosses(plan, 2.9, offsets)
+    assert fleet.coverage_ends(plan, offsets) == pytest.approx([2.957, 5.757, 5.814, 8.614])
+
+
+def test_lifts_argument(fleet):
+    assert fleet.parse_lifts("bench:20-22,mid-rise:5,7-8") == [
+        ("test-bench", 20), ("test-bench", 21), ("test-bench", 22), ("mid-rise", 5), ("mid-rise", 7), ("mid-rise", 8)]
+    with pytest.raises(ValueError):
+        fleet.parse_lifts("20-22")
+    with pytest.raises(ValueError):
+        fleet.parse_mix("floor:1,express:1")

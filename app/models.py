@@ -284,6 +284,11 @@ class TripProfile(Base):
     defects: Mapped[list[Any] | None] = mapped_column(JSON)
     #: car rows: the twin's counterweight guide friction (N) on the same car-height bins
     cw_twin: Mapped[list[Any] | None] = mapped_column(JSON)
+    #: car rows: how the car passed each bin, its mean speed (m/s) and acceleration along the travel
+    #: (m/s^2): what the alarm rules compare a trip's bin with (liftcore.monitoring.coverage); None
+    #: on rows stored before they were recorded (their bins count as passed at speed)
+    speed: Mapped[list[Any] | None] = mapped_column(JSON)
+    acceleration: Mapped[list[Any] | None] = mapped_column(JSON)
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
     twin_version_id: Mapped[int | None] = mapped_column(ForeignKey("twin_versions.id", ondelete="SET NULL"))
 

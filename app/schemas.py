@@ -303,6 +303,19 @@ class DefectPublic(BaseModel):
     fit_note: str | None = None
 
 
+class CoveragePublic(BaseModel):
+    """What one direction of a trip covered (``liftcore.monitoring.coverage.summary``)."""
+
+    judged_bins: int = Field(description="bins the alarm rules judge (travelled, not a start or stop bin)")
+    by_motion: dict[str, int] = Field(description="judged bins per way the car passed them: cruise, accelerating, "
+                                      "decelerating, slow")
+    start_stop_bins: int = Field(description="bins the trip started or stopped in: part of a bin, in the estimator's "
+                                 "start or stop transient; not judged")
+    car_range_m: list[float] | None = Field(description="the car heights travelled in this direction")
+    too_short_to_judge: bool = Field(description="the direction covers too little to say anything about the rail "
+                                     "(a re-levelling move): stored, not judged")
+
+
 class ProfilePublic(BaseModel):
     direction: Direction
     height_basis: HeightBasis = Field(description="car: binned on the cabin's guide reference height (friction "
@@ -317,6 +330,12 @@ class ProfilePublic(BaseModel):
     defects: list[DefectPublic] | None = Field(None, description="rail profiles: the trip's defects")
     cw_twin: list[float | None] | None = Field(None, description="car profiles: the twin's counterweight guide "
                                                "friction (N) on the same car-height bins")
+    speed: list[float | None] | None = Field(None, description="car profiles: the car's mean speed through each bin, "
+                                             "m/s")
+    acceleration: list[float | None] | None = Field(None, description="car profiles: the car's mean acceleration "
+                                                    "along the travel through each bin, m/s² (> 0 speeding up)")
+    coverage: CoveragePublic | None = Field(None, description="car profiles: what the trip covered in this "
+                                            "direction and how, the bins the alarm rules judge")
 
 
 class SignalPublic(BaseModel):
@@ -468,6 +487,12 @@ class DeliveryPublic(BaseModel):
     created_at: dt.datetime
 
 
+class BaselineCells(BaseModel):
+    centre: list[float | None] = Field(description="normal deviation per bin, N (None: not learned)")
+    spread: list[float | None] = Field(description="normal trip-to-trip spread per bin, N")
+    learned_bins: int
+
+
 class BaselineDirection(BaseModel):
     direction: Direction
     learning: bool = Field(description="some bin the trips travel has not learned its baseline yet")
@@ -476,8 +501,12 @@ class BaselineDirection(BaseModel):
     trips: int = Field(description="trips folded into this baseline")
     learn_trips: int
     bin_edges: list[float]
-    centre: list[float | None] = Field(description="normal deviation per bin, N")
-    spread: list[float | None] = Field(description="normal trip-to-trip spread per bin, N")
+    centre: list[float | None] = Field(description="normal deviation per bin, N, of the trips that pass it at speed")
+    spread: list[float | None] = Field(description="normal trip-to-trip spread per bin, N, of the trips that pass it "
+                                                   "at speed")
+    by_motion: dict[str, BaselineCells] = Field(default_factory=dict, description=(
+        "each way a trip passes a bin (cruise, accelerating, decelerating, slow) is learned on its own: a trip is "
+        "judged against the trips that passed the bin the same way"))
     updated_at: dt.datetime | None
 
 

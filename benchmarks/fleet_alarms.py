@@ -96,27 +96,30 @@ import numpy as np
 import real_lifts  # the library-level protocol whose judgement this benchmark reuses
 import single_core  # noqa: F401  first: one thread per pool before numpy is imported; the checkout on sys.path
 
+from liftcore.monitoring import coverage
+from liftcore.physics import trip_patterns
+from liftcore.physics.trip_patterns import (  # noqa: F401  (the benchmark's vocabulary, and its tests')
+    DEFAULT_MIX,
+    FLOORS,
+    PATTERNS,
+    RATE_HZ,
+    TripPlan,
+    coverage_ends,
+    crosses,
+    parse_mix,
+    plan_trip,
+    plan_trips,
+    speed_reference,
+)
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
 
 #: bump when the protocol changes in a way the configuration does not show: older state lines are not reused
-PROTOCOL = 1
+PROTOCOL = 2  # 2: judged on cells (a bin and how the trip passed it), start and stop bins left out
 
 PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "mid-rise", "mid": "mid-rise"}
-#: floors between the lowest and the highest landing (the presets define no landings): 0.45 m and 2.86 m
-FLOORS = {"test-bench": 4, "mid-rise": 7}
-RATE_HZ = 500.0  # a service trip's log rate, as DrawnLift.trip's
-PATTERNS = ("full", "floor", "relevel", "inspection", "interrupted")
-DEFAULT_MIX = {"floor": 0.50, "full": 0.20, "relevel": 0.10, "inspection": 0.10, "interrupted": 0.10}
-MAIN_LANDING_SHARE = 0.5  # floor-to-floor trips to or from the main (bottom) landing
-INSPECTION_SPEED = 0.3  # of rated speed
-INSPECTION_LOAD = 0.15  # at most, of rated: a technician and tools
-RELEVEL_M = (0.01, 0.04)
-STOP_S = (1.0, 5.0)
-STOP_AT = (0.2, 0.8)  # of the way
-EMPTY_SHARE = 0.2
-LOAD_BETA = (1.3, 2.6)
 FAULT_TRIPS_FACTOR = 6  # a fault phase ends after this many trips per crossing asked for, crossed or not
 CONFIDENCE = 0.95
 
@@ -148,163 +151,16 @@ def binomial_bounds(successes: int, trials: int, confidence: float = CONFIDENCE)
     return lower, upper
 
 
-# --- trip patterns ---------------------------------------------------------------------------------------
+# --- trip patterns (liftcore.physics.trip_patterns) ---------------------------------------------------------
 
 def landings(params, preset: str) -> np.ndarray:
-    """Evenly spaced landings from the lowest to the highest car height (:data:`FLOORS`)."""
-    m = params.motion
-    return np.linspace(m.lowest, m.highest, FLOORS[preset] + 1)
+    """Evenly spaced landings from the lowest to the highest car height (:data:`FLOORS` of ``preset``)."""
+    return trip_patterns.landings(params, FLOORS[preset])
 
-
-@dataclass(frozen=True)
-class TripPlan:
-    """One service trip: its pattern, where it goes (car heights), its load and its seeds."""
-
-    pattern: str
-    h0: float
-    h1: float
-    load_fraction: float  # of rated: the true load
-    device_error: float  # of rated: what the weighing device adds to it
-    noise_seed: int
-    floors: int = 0  # landings apart (floor, inspection, interrupted)
-    stop_at: float | None = None  # interrupted: where the car stands still
-    stop_s: float = 0.0
-    speed_fraction: float = 1.0  # of rated speed
-
-    @property
-    def up(self) -> bool:
-        return self.h1 > self.h0
-
-    @property
-    def label(self) -> str:
-        """The pattern, floor-to-floor trips split into one floor and several."""
-        if self.pattern == "floor":
-            return "floor-1" if self.floors == 1 else "floor-2+"
-        return self.pattern
-
-    def car_range(self) -> tuple[float, float]:
-        return min(self.h0, self.h1), max(self.h0, self.h1)
-
-
-def parse_mix(text: str | None) -> dict[str, float]:
-    """``floor:0.5,full:0.2,...`` -> weights (normalised); patterns left out get weight 0."""
-    if not text:
-        return dict(DEFAULT_MIX)
-    mix = {}
-    for part in text.split(","):
-        name, _, weight = part.partition(":")
-        name = name.strip()
-        if name not in PATTERNS:
-            raise ValueError(f"unknown trip pattern {name!r}; patterns are {', '.join(PATTERNS)}")
-        mix[name] = float(weight) if weight else 1.0
-        if not mix[name] >= 0:
-            raise ValueError(f"pattern {name}: weight must be >= 0, got {weight!r}")
-    total = sum(mix.values())
-    if not total > 0:
-        raise ValueError("the trip mix has no positive weight")
-    return {k: v / total for k, v in mix.items()}
-
-
-def _landing_pair(rng: np.random.Generator, n: int, main_share: float, min_floors: int = 1) -> tuple[int, int]:
-    """Two landings at least ``min_floors`` apart, in travel order; with ``main_share`` one is the main
-    (bottom) landing."""
-    while True:
-        if rng.random() < main_share:
-            other = int(rng.integers(1, n))
-            i, j = (0, other) if rng.random() < 0.5 else (other, 0)
-        else:
-            i, j = (int(x) for x in rng.choice(n, 2, replace=False))
-        if abs(i - j) >= min_floors:
-            return i, j
-
-
-def plan_trip(rng: np.random.Generator, params, stops: np.ndarray, mix: dict[str, float]) -> TripPlan:
-    """The next service trip of the mix ``mix`` between the landings ``stops``, drawn from ``rng``."""
-    names = sorted(mix)
-    pattern = str(names[int(rng.choice(len(names), p=[mix[k] for k in names]))])
-    load = 0.0 if rng.random() < EMPTY_SHARE else float(rng.beta(*LOAD_BETA))
-    device_error = float(rng.uniform(-1.0, 1.0)) * real_lifts.DEVICE_TOLERANCE
-    noise_seed = int(rng.integers(2**31 - 1))
-    m = params.motion
-    n = len(stops)
-    if pattern == "full":
-        h0, h1 = (m.lowest, m.highest) if rng.random() < 0.5 else (m.highest, m.lowest)
-        return TripPlan(pattern, float(h0), float(h1), load, device_error, noise_seed, floors=n - 1)
-    if pattern == "relevel":
-        i = int(rng.integers(n))
-        offset = float(rng.uniform(*RELEVEL_M)) * (1.0 if rng.random() < 0.5 else -1.0)
-        if not m.lowest <= stops[i] + offset <= m.highest:  # no landing lies beyond the travel
-            offset = -offset
-        return TripPlan(pattern, float(stops[i] + offset), float(stops[i]), load, device_error, noise_seed)
-    if pattern == "inspection":
-        i, j = _landing_pair(rng, n, 0.0)
-        load = float(rng.uniform(0.0, INSPECTION_LOAD))
-        return TripPlan(pattern, float(stops[i]), float(stops[j]), load, device_error, noise_seed,
-                        floors=abs(i - j), speed_fraction=INSPECTION_SPEED)
-    if pattern == "interrupted":
-        i, j = _landing_pair(rng, n, MAIN_LANDING_SHARE, min_floors=min(2, n - 1))
-        at = float(stops[i] + rng.uniform(*STOP_AT) * (stops[j] - stops[i]))
-        return TripPlan(pattern, float(stops[i]), float(stops[j]), load, device_error, noise_seed,
-                        floors=abs(i - j), stop_at=at, stop_s=float(rng.uniform(*STOP_S)))
-    i, j = _landing_pair(rng, n, MAIN_LANDING_SHARE)
-    return TripPlan("floor", float(stops[i]), float(stops[j]), load, device_error, noise_seed, floors=abs(i - j))
-
-
-def plan_trips(rng: np.random.Generator, n: int, params, stops: np.ndarray, mix: dict[str, float]) -> list[TripPlan]:
-    return [plan_trip(rng, params, stops, mix) for _ in range(n)]
-
-
-def speed_reference(params, plan: TripPlan, rate_hz: float = RATE_HZ) -> np.ndarray:
-    """The sheave speed reference of a planned trip (``liftcore.physics.twin.speed_reference``'s
-    jerk-limited ride; inspection at its reduced speed, an interrupted trip as two rides joined at rest)."""
-    from liftcore.physics import twin
-
-    if plan.speed_fraction != 1.0:
-        params = params.with_overrides({"motion": {"rated_speed": params.motion.rated_speed * plan.speed_fraction}})
-    if plan.stop_at is None:
-        return twin.speed_reference(params, plan.h0, plan.h1, rate_hz)
-    first = twin.speed_reference(params, plan.h0, plan.stop_at, rate_hz, t_before=0.5, t_after=plan.stop_s)
-    second = twin.speed_reference(params, plan.stop_at, plan.h1, rate_hz, t_before=0.0, t_after=0.5)
-    return np.concatenate([first, second[1:]])
-
-
-def crosses(plan: TripPlan, height: float, shoe_offsets) -> bool:
-    """Whether a shoe level of the car passes the rail height ``height`` on this trip."""
-    lo, hi = plan.car_range()
-    return any(lo + off <= height <= hi + off for off in shoe_offsets)
-
-
-def coverage_ends(plan: TripPlan, shoe_offsets) -> list[float]:
-    """The rail heights where this trip's coverage changes: where each shoe level's travel ends."""
-    lo, hi = plan.car_range()
-    return sorted({lo + off for off in shoe_offsets} | {hi + off for off in shoe_offsets})
-
-
-# --- one service trip, as a lift logs it and as the service analyses it ------------------------------------
 
 def service_log(lift, plan: TripPlan, k: int, faults=()):
-    """Trip ``k`` of ``lift`` along ``plan``: the twin with the lift's parameters (the magnet at trip
-    ``k``'s temperature), rails and sensors, logged with the service channels, the load in the metadata
-    as the weighing device read it. (``DrawnLift.trip`` with a planned trip in place of the full travel.)"""
-    import datetime as dt
-
-    from liftcore.physics import sensors, twin
-    from liftcore.physics.mismatch import FLUX_PER_KELVIN, SERVICE_START
-    from liftcore.trip.triplog import LOAD_SOURCE_DEVICE, LOAD_SOURCE_KEY, LOAD_TOLERANCE_KEY
-
-    m = lift.params.motion
-    load = plan.load_fraction * m.rated_load
-    kelvin = 10.0 * np.sin(2 * np.pi * k / 37.0)  # as DrawnLift.trip: seasons of the machine room, +-10 K
-    p = lift.params.with_overrides({"motor": {"flux_linkage": lift.params.motor.flux_linkage
-                                              * (1 + FLUX_PER_KELVIN * kelvin)}})
-    res = twin.run(p, speed_reference(lift.params, plan), RATE_HZ, plan.h0, load_kg=load, rails=lift.rails(faults))
-    log = sensors.trip_log(res, trip_id=f"{lift.preset}-{lift.seed}-{k:05d}", mode="service", seed=plan.noise_seed,
-                           faults=tuple(faults), start_time=SERVICE_START + dt.timedelta(hours=k))
-    log = lift.mismatch.apply_to_log(log)
-    reported = max(0.0, load + plan.device_error * m.rated_load)
-    extra = {**log.meta.extra, LOAD_SOURCE_KEY: LOAD_SOURCE_DEVICE,
-             LOAD_TOLERANCE_KEY: real_lifts.DEVICE_TOLERANCE * m.rated_load}
-    return type(log)(log.meta.model_copy(update={"load_kg": round(reported, 3), "extra": extra}), dict(log.columns))
+    """Trip ``k`` of ``lift`` along ``plan`` as the lift logs it (``trip_patterns.trip_log``)."""
+    return trip_patterns.trip_log(lift, plan, k, faults, RATE_HZ)
 
 
 def analyse_service_trip(log, twin, edges, preset: str):
@@ -401,8 +257,8 @@ class Lift:
         from liftcore.monitoring import baseline as lb
         from liftcore.monitoring import binning
 
-        return real_lifts.State({d: lb.empty(self.edges) for d in binning.DIRECTIONS},
-                                {d: [] for d in binning.DIRECTIONS}, {d: [] for d in binning.DIRECTIONS},
+        return real_lifts.State({d: lb.empty(self.edges, len(coverage.MOTION_CLASSES)) for d in binning.DIRECTIONS},
+                                {d: [] for d in binning.DIRECTIONS},
                                 learned_alarms=RecordedAlarms())
 
     def trip(self, state: real_lifts.State, plan: TripPlan, k: int, faults=()) -> dict:
@@ -429,11 +285,15 @@ class Lift:
         rec["analysed"] = True
         primary = "up" if plan.up else "down"
         order = sorted(analysis.directions, key=lambda d: d != primary)  # the trip's own direction first
-        rec["directions"] = {d: int(np.isfinite(analysis.directions[d].deviation).sum()) for d in order}
-        # exposure: of the bins this trip travelled, those its baseline had learned (only they can fire)
+        limits = coverage.MotionLimits.of(self.drawn.params)
+        motions = {d: coverage.motion_of(analysis.directions[d], limits) for d in order}
+        # per direction, the bins the rules judge (not those it started or stopped in); none: too short to judge
+        rec["directions"] = {d: int(coverage.judged(motions[d]).sum()) for d in order}
+        rec["too_short"] = [d for d in order if coverage.says_nothing(motions[d])]
+        # exposure: of the bins this trip is judged on, those whose cell its baseline had learned (only they can fire)
         if primary in analysis.directions:
-            travelled = np.isfinite(analysis.directions[primary].deviation)
-            rec["learned_bins"] = int((travelled & state.base[primary].learned).sum())
+            cells = coverage.cells_to_judge(analysis.directions[primary].deviation, motions[primary])
+            rec["learned_bins"] = int((np.isfinite(cells) & state.base[primary].learned).sum())
         x = log.meta.load_kg / self.rated  # the device's reading, as the service's baseline takes it
         before = len(state.learned_alarms.defects)
         for d in order:
@@ -441,7 +301,7 @@ class Lift:
             snapshot = copy.deepcopy(state)
             try:
                 real_lifts.judge(state, k, d, p.deviation, x, np.asarray(p.rail.bin_edges),
-                                 np.asarray(p.rail.deviation), self.rule, self.offsets, self.layout)
+                                 np.asarray(p.rail.deviation), self.rule, self.offsets, self.layout, motions[d])
             except Exception as exc:  # noqa: BLE001  recorded, the state as before: the run goes on
                 state.__dict__.update(snapshot.__dict__)
                 rec.setdefault("judge_errors", []).append(f"{d}: {type(exc).__name__}: {exc}")
@@ -585,7 +445,7 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
         records.append(rec)
         progress(1)
         if k + 1 == cfg.learn_trips:
-            learned_after = {d: int(state.base[d].learned.sum()) for d in binning.DIRECTIONS}
+            learned_after = {d: int(state.base[d].per_bin(state.base[d].learned).sum()) for d in binning.DIRECTIONS}
         if (k + 1) % chunk == 0:
             save()
     if post is None:
@@ -925,7 +785,7 @@ def summarise(rows: list[dict], cfg: RunConfig) -> dict[str, Any]:
 
 
 def _travelled(trip: dict) -> int | None:
-    """Bins the trip travelled in its own direction (the first of its record's directions)."""
+    """Bins the trip is judged on in its own direction (the first of its record's directions)."""
     d = trip.get("directions")
     return next(iter(d.values())) if d else None
 

@@ -91,11 +91,10 @@ class Alarms:
 
 @dataclass
 class State:
-    """Per direction: the baseline, the last n trips' car deviations and load fractions, the last n
-    rail deviations (for the absolute rule); and both rules' alarms."""
+    """Per direction: the baseline (which keeps each cell's recent visits), the last n rail deviations
+    (for the absolute rule); and both rules' alarms."""
 
     base: dict
-    recent: dict
     rail: dict
     learned_alarms: Alarms = field(default_factory=Alarms)
     absolute_alarms: Alarms = field(default_factory=Alarms)
@@ -104,10 +103,10 @@ class State:
 
 def analyse(lift, twin, k: int, up: bool, faults=()):
     """Trip ``k`` as the service analyses it against the calibrated twin: (direction, car deviation,
-    load fraction, rail edges, rail deviation, seconds)."""
+    load fraction, rail edges, rail deviation, seconds, how it passed each bin)."""
     from liftcore.analysis import analyse_trip
     from liftcore.calibration.service_trip import prepare_service_trip
-    from liftcore.monitoring import binning
+    from liftcore.monitoring import binning, coverage
 
     t0 = time.perf_counter()
     rated = lift.params.motion.rated_load
@@ -119,29 +118,29 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     direction = "up" if up else "down"
     p = a.directions[direction]
     return (direction, p.deviation, log.meta.load_kg / rated, np.asarray(p.rail.bin_edges), np.asarray(p.rail.deviation),
-            time.perf_counter() - t0)
+            time.perf_counter() - t0, coverage.motion_of(p, coverage.MotionLimits.of(lift.params)))
 
 
-def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout) -> tuple[list, list]:
+def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout,
+          motion=None) -> tuple[list, list]:
     """Both rules after one more trip, then the baseline learns from it (as the trip job does).
-    Returns the new alarms' heights (learned baseline, absolute rule)."""
-    from liftcore.monitoring import alarm_rules, binning, rail_defects
+    ``motion`` is how the trip passed each bin (``liftcore.monitoring.coverage.bin_motion``; None:
+    every bin it has a value for at speed). Returns the new alarms' heights (learned baseline,
+    absolute rule)."""
+    from liftcore.monitoring import alarm_rules, binning, coverage, rail_defects
     from liftcore.monitoring import baseline as lb
 
     n = rule.n
-    state.recent[direction] = (state.recent[direction] + [(dev, x)])[-n:]
+    if motion is None:
+        motion = np.where(np.isfinite(dev), coverage.CRUISE, coverage.NOT_TRAVELLED)
+    cells = coverage.cells_to_judge(dev, motion, state.base[direction].n_classes)
     state.rail[direction] = (state.rail[direction] + [rail_dev])[-n:]
     found = {}
     for d in binning.DIRECTIONS:
         b = state.base[d]
-        rows = state.recent[d]
-        if not rows or not b.learned.any():
-            found[d] = []
-            continue
-        D = np.array([r[0] for r in rows])
-        X = np.array([r[1] for r in rows])
-        cusum = lb.cusum_step(b, b.z(dev, x), rule.cusum_slack) if d == direction and rule.cusum_limit else None
-        found[d] = [f.defect for f in lb.find_changes(b, D, X, rule, offsets, layout, d, cusum)]
+        mine = d == direction
+        found[d] = [f.defect for f in lb.find_changes(b, cells if mine else None, x if mine else None, rule, offsets,
+                                                      layout, d, trip if mine else None)]
     resolution = rail_defects.mapping_resolution(offsets, state.base[direction].edges)
     merged = rail_defects.merge_directions(found["up"], found["down"], layout, resolution)
     state.findings_trips += bool(merged)
@@ -163,7 +162,7 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         abs_found[d] = rail_defects.find_defects(rail_edges, recent, firing, layout, d) if firing.any() else []
     new_abs = state.absolute_alarms.see(trip, rail_defects.merge_directions(abs_found["up"], abs_found["down"], layout,
                                                                    resolution), resolution)
-    state.base[direction] = lb.update(state.base[direction], dev, rule, x)
+    state.base[direction] = lb.update(state.base[direction], cells, rule, x, trip)
     return new_learned, new_abs
 
 
@@ -172,7 +171,7 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     from liftcore.calibration.calibrate import calibrate
     from liftcore.calibration.twin_file import nominal_twin
     from liftcore.monitoring import baseline as lb
-    from liftcore.monitoring import binning, rail_defects
+    from liftcore.monitoring import binning, coverage, rail_defects
     from liftcore.physics.mismatch import DrawnLift
     from liftcore.physics.rails import JointMisalignment
 
@@ -186,9 +185,9 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     p = lift.params
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     g = p.cabin_rails
-    layout = rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    layout = rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments), float(g.bracket_half_span))
     edges = binning.height_bins(p.motion.lowest, p.motion.highest, BIN_WIDTH[preset])
-    state = State({d: lb.empty(edges) for d in binning.DIRECTIONS}, {d: [] for d in binning.DIRECTIONS},
+    state = State({d: lb.empty(edges, len(coverage.MOTION_CLASSES)) for d in binning.DIRECTIONS},
                   {d: [] for d in binning.DIRECTIONS})
     out = {"preset": preset, "seed": seed, "activated": bool(verdict["activate"]), "reasons": verdict["reasons"],
            "calibration_s": time.perf_counter() - t0}
@@ -196,9 +195,9 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     learn_raised = 0
     for phase, n_trips in (("learn", learn), ("healthy", healthy)):
         for _ in range(n_trips):
-            direction, dev, x, rail_edges, rail_dev, sec = analyse(lift, twin, k, up=k % 2 == 0)
+            direction, dev, x, rail_edges, rail_dev, sec, motion = analyse(lift, twin, k, up=k % 2 == 0)
             seconds.append(sec)
-            new_l, new_a = judge(state, k, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout)
+            new_l, new_a = judge(state, k, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout, motion)
             if phase == "learn":
                 learn_raised += len(new_l)
             k += 1
@@ -228,8 +227,8 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
         found = None
         for j in range(faulty):
             kk = k + j
-            direction, dev, x, rail_edges, rail_dev, _ = analyse(lift, twin, kk, up=kk % 2 == 0, faults=(fault,))
-            judge(s, kk, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout)
+            direction, dev, x, rail_edges, rail_dev, _, motion = analyse(lift, twin, kk, up=kk % 2 == 0, faults=(fault,))
+            judge(s, kk, direction, dev, x, rail_edges, rail_dev, rule, offsets, layout, motion)
             new = [h for _, h in s.learned_alarms.raised[before:]]
             if found is None and any(abs(h - joint) <= tol for h in new):
                 found = j + 1  # and on: the one alarm must stay one over all ``faulty`` trips
@@ -262,6 +261,10 @@ def main(argv=None) -> int:
                         help="which joint moves (index from the bottom; default: the seed's)")
     parser.add_argument("--quick", action="store_true", help="one bench lift, 10 healthy trips, 1 mm only")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    parser.add_argument("--mix", default=None,
+                        help="--http: service trips of this mix of patterns instead of the full travel "
+                             "(liftcore.physics.trip_patterns, e.g. floor:0.5,full:0.2,relevel:0.1,inspection:0.1,"
+                             "interrupted:0.1; 'default' for that one); --faulty then counts crossing trips")
     parser.add_argument("--http", action="store_true",
                         help="through the service's HTTP API (in-process, temporary SQLite database)")
     args = parser.parse_args(argv)
@@ -288,7 +291,10 @@ def main(argv=None) -> int:
 
 
 def main_http(args) -> int:
+    from liftcore.physics import trip_patterns
     from tests.app.real_lifts import Service, run_lift
+
+    mix = None if args.mix is None else trip_patterns.parse_mix(None if args.mix == "default" else args.mix)
 
     if args.quick:
         args.preset, args.seeds, args.healthy, args.sizes = "test-bench", str(args.seeds).split(",")[0], 10, "1.0"
@@ -308,6 +314,7 @@ def main_http(args) -> int:
         t0 = time.perf_counter()
         try:
             run = run_lift(service.api, args.preset, seed, learn=args.learn, healthy=args.healthy, faulty=args.faulty,
+                           mix=mix,
                            rail=args.rail, joint_index=args.joint,
                            sizes=sizes, fork=fork, log=lambda m: print(m, flush=True))
         finally:

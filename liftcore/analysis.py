@@ -49,7 +49,7 @@ from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig,
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
-from liftcore.monitoring import binning, rail_defects, trip_result
+from liftcore.monitoring import binning, coverage, rail_defects, trip_result
 from liftcore.monitoring import defect_size as _defects
 from liftcore.physics.params import preset
 from liftcore.physics.twin import TwinResult, parameter_values
@@ -252,7 +252,8 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     edges = np.asarray(edges, float)
     meta = {**(meta or {}), "shoe_offsets": list(offsets), "defect_threshold_n": float(threshold_n)}
     a = trip_result.analyse_profiles(z, v, f_cabin, twin_result.outputs["f_fric_cabin"], edges, measured, meta=meta,
-                             f_cw_twin=twin_result.outputs.get("f_fric_cw"))
+                                     f_cw_twin=twin_result.outputs.get("f_fric_cw"),
+                                     a=_cabin_acceleration(twin_result))
     masks = binning.direction_masks(np.asarray(v, float))
     out = {}
     levels = {}
@@ -271,7 +272,19 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
         out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
     if load_sensitivity is not None:
         a.meta["load_level"] = levels
+    # what each direction covered, and how: the bins the alarm rules will judge (a re-levelling move
+    # covers too little to say anything, and is labelled so)
+    limits = coverage.MotionLimits.of(params)
+    a.meta["coverage"] = {name: coverage.summary(coverage.motion_of(p, limits), edges) for name, p in out.items()}
     return trip_result.TripAnalysis(a.bin_edges, out, a.meta)
+
+
+def _cabin_acceleration(twin_result: TwinResult) -> np.ndarray:
+    """The twin's cabin acceleration per sample (an FMU that does not give it: its speed differentiated)."""
+    a = twin_result.outputs.get("a_cabin")
+    if a is not None:
+        return np.asarray(a, float)
+    return np.gradient(np.asarray(twin_result.outputs["v_cabin"], float)) * float(twin_result.rate_hz)
 
 
 def run_estimator(log: TripLog, params, model: str, sensors: str, cw_friction: str, twin_result):

@@ -85,9 +85,12 @@ def _job(j) -> schemas.JobPublic:
 
 
 def _profile(p) -> schemas.ProfilePublic:
+    coverage = (p.meta or {}).get("coverage", {}).get(p.direction) if p.height_basis == "car" else None
     return schemas.ProfilePublic(direction=p.direction, height_basis=p.height_basis, bin_edges=p.bin_edges,
                                  counts=p.counts, estimated=p.estimated, twin=p.twin, deviation=p.deviation,
-                                 measured=p.measured, defects=p.defects, cw_twin=p.cw_twin)
+                                 measured=p.measured, defects=p.defects, cw_twin=p.cw_twin, speed=p.speed,
+                                 acceleration=p.acceleration,
+                                 coverage=schemas.CoveragePublic(**coverage) if coverage else None)
 
 
 def _profile_order(p) -> tuple:

@@ -99,7 +99,8 @@ def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis
         s.add(TripProfile(tenant_id=trip.tenant_id, installation_id=trip.installation_id, trip_id=trip.id,
                           direction=name, started_at=trip.started_at, bin_edges=edges, counts=d["count"],
                           estimated=d["estimated"], twin=d["twin"], deviation=d["deviation"],
-                          measured=d["measured"], cw_twin=d["cw_twin"], meta=meta, height_basis="car",
+                          measured=d["measured"], cw_twin=d["cw_twin"], speed=d["speed"],
+                          acceleration=d["acceleration"], meta=meta, height_basis="car",
                           twin_version_id=twin_version_id))
         # the deviation on rail height: the analysis' own, or (an analysis that maps nothing) mapped
         # here through the installation's shoe levels, without the twin's size fit

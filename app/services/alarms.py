@@ -49,7 +49,8 @@ def cabin_geometry(inst: Installation, session: Session | None = None) -> tuple[
         params = baselines.lift_params(inst, session)
         s = params.cabin.shoe_half_spacing
         g = params.cabin_rails
-        cache[key] = ((-s, s), rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments)))
+        cache[key] = ((-s, s), rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments),
+                                                             float(g.bracket_half_span)))
     return cache[key]
 
 
@@ -61,6 +62,7 @@ class Firing:
     rule: str
     spreads: float | None
     trip_ids: list[int]
+    visits: int | None = None  # baseline mode: the recent visits of its bins the change rests on
 
 
 @functools.cache
@@ -75,20 +77,16 @@ def _recent_profiles_statement():
 
 
 @functools.cache
-def _recent_fits_statement():
-    """The recent trips' own defect fits (their rail profiles' ``defects``), and nothing else of them."""
+def _trip_fits_statement():
+    """Some trips' own defect fits (their rail profiles' ``defects``) in one direction, and nothing else of them."""
     return (select(TripProfile.trip_id, TripProfile.defects)
-            .where(TripProfile.installation_id == bindparam("installation_id"),
-                   TripProfile.direction == bindparam("direction"), TripProfile.height_basis == "rail")
-            .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")))
+            .where(TripProfile.trip_id.in_(bindparam("trip_ids", expanding=True)),
+                   TripProfile.direction == bindparam("direction"), TripProfile.height_basis == "rail"))
 
 
 def _profiles(s: Session, inst: Installation, direction: str, basis: str, limit: int):
-    if basis == "car":  # read once per trip job: the baseline update needs this trip's row too
-        rows = baselines.recent_car_profiles(s, inst, direction, limit)
-    else:
-        rows = list(s.execute(_recent_profiles_statement(), {"installation_id": inst.id, "direction": direction,
-                                                             "basis": basis, "limit": limit}))
+    rows = list(s.execute(_recent_profiles_statement(), {"installation_id": inst.id, "direction": direction,
+                                                         "basis": basis, "limit": limit}))
     if not rows:
         return [], None, None
     edges = np.asarray(rows[0].bin_edges, dtype=float)
@@ -114,35 +112,28 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: r
     cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
     recent_rows = slice(-config.n, None)
     if by_baseline:
-        # k of n needs the last n trips; the CUSUM is kept recursively in the baseline (no history read)
-        rows, edges, d = _profiles(s, inst, direction, "car", config.n)
-        if not rows:
-            return []
+        # the baseline keeps each bin's recent visits and CUSUM: only this trip's own profile is read
+        mine = baselines.trip_cells(s, inst, trip_id).get(direction) if trip_id is not None else None
+        edges = mine.edges if mine is not None else baselines.installation_edges(inst)
         base = baselines.load(s, inst, direction, edges)
         if not base.learned.any():
             return []  # still learning: nothing to compare with
-        rated = baselines.rated_load(inst, s)
-        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, rated) for r in rows])
         rule = config.baseline_rule()
-        # this trip's CUSUM step when it travelled this direction; otherwise the stored CUSUM as it is
-        cusum = None
-        if cusum_on and rows[-1].trip_id == trip_id:
-            assert config.cusum_slack_z is not None  # set with cusum_limit_z (AlarmConfig's validator)
-            cusum = lb.cusum_step(base, base.z(d[-1], x[-1]), config.cusum_slack_z)
         offsets, _ = cabin_geometry(inst, s)
-        findings = lb.find_changes(base, d, x, rule, offsets, layout, direction, cusum)
+        findings = lb.find_changes(base, None if mine is None else mine.cells,
+                                   None if mine is None else mine.load_fraction, rule, offsets, layout, direction,
+                                   trip_id if mine is not None else None)
         if not findings:
             return []
-        recent_fits = [(trip_id, rail_defects.Defect.from_dict(f)) for trip_id, fits in s.execute(
-            _recent_fits_statement(), {"installation_id": inst.id, "direction": direction, "limit": config.n})
-            for f in (fits or ())]
-        trip_ids = [r.trip_id for r in rows][recent_rows]
+        shown = sorted({t for f in findings for t in f.trips})
+        fits = [(t, rail_defects.Defect.from_dict(f)) for t, fits_ in s.execute(
+            _trip_fits_statement(), {"direction": direction, "trip_ids": shown}) for f in (fits_ or ())] if shown else []
         out = []
         for f in findings:
-            shown_ids = [t for t, hit in zip(trip_ids, f.shown) if hit]
-            # a CUSUM of slow growth may fire with no trip over the level: the newest trip's fit then
-            out.append((_with_trip_fits(f.defect, recent_fits, shown_ids or trip_ids[-1:], layout),
-                        Firing("+".join(f.rules), f.spreads, shown_ids)))
+            # a CUSUM of slow growth may fire with no visit over the level: the newest trip's fit then
+            ids = list(f.trips) or ([trip_id] if mine is not None and trip_id is not None else [])
+            out.append((_with_trip_fits(f.defect, fits, ids, layout),
+                        Firing("+".join(f.rules), f.spreads, list(f.trips), f.visits)))
         return out
     window = max(config.n, CUSUM_WINDOW if cusum_on else 0)
     rows, edges, d = _profiles(s, inst, direction, "rail", window)
@@ -254,6 +245,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
         parts = [f for d in defect.directions for part, f in per_dir[d] if rail_defects.near(part, defect, spacing)]
         rule = "+".join(sorted({r for f in parts for r in f.rule.split("+")}))
         spreads = max((f.spreads for f in parts if f.spreads is not None), default=None)
+        visits = sum(f.visits for f in parts if f.visits is not None) if any(f.visits is not None for f in parts) else None
         shown = sorted({t for f in parts for t in f.trip_ids})
         direction = "both" if len(defect.directions) > 1 else defect.directions[0]
         overlapping = [a for a in existing if a.id not in taken and _covers(a, defect, offsets, spacing)]
@@ -261,6 +253,8 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
         message = f"{rail_defects.describe_defect(defect)}"
         if spreads is not None:
             message += f", {spreads:.1f} baseline spreads"
+        if visits is not None:
+            message += f" over {visits} recent passes of its bins"
         message += f": {_rule_text(rule, cfg)}"
         fields = dict(direction=direction, rule=rule, bin_index=defect.peak_bin, height_basis="rail",
                       height_m=defect.height, height_lo_m=defect.height_lo, height_hi_m=defect.height_hi,
@@ -297,7 +291,7 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
         out.append(alarm)
     if cfg.get("mode", "baseline") == "baseline":
         for alarm in existing:
-            if alarm.id not in taken and alarm.height_basis == "rail" and _gone(s, inst, alarm, cfg):
+            if alarm.id not in taken and alarm.height_basis == "rail" and _gone(s, inst, alarm, cfg, trip_id):
                 alarm.status, alarm.resolved_at = "resolved", utcnow()
                 alarm.message = f"{alarm.message} [resolved: back within the baseline in the last {cfg['n']} trips]"
                 notifications.emit_alarm(s, alarm, "resolved")
@@ -305,25 +299,27 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
     return out
 
 
-def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict) -> bool:
-    """Every one of the last n trips of each direction the alarm covers is within the rule's level at
-    the car heights whose shoe levels see the alarm's rail heights (a repaired joint): the change is gone."""
+def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict, trip_id: int) -> bool:
+    """In each direction the alarm covers, the last n visits of the car bins whose shoe levels see the
+    alarm's rail heights (this trip's included) are all within the rule's level, and some bin there
+    has had n visits (a repaired joint): the change is gone."""
     config = schemas.AlarmConfig(**cfg)
     offsets, _ = cabin_geometry(inst, s)
     directions = binning.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
-        rows, edges, d = _profiles(s, inst, direction, "car", config.n)
-        if len(rows) < config.n:
-            return False
+        mine = baselines.trip_cells(s, inst, trip_id).get(direction)
+        edges = mine.edges if mine is not None else baselines.installation_edges(inst)
         base = baselines.load(s, inst, direction, edges)
-        x = np.array([np.nan if r.load_kg is None else baselines.load_fraction(inst, r.load_kg, baselines.rated_load(inst, s))
-                      for r in rows])
+        z = change = None
+        if mine is not None:
+            z, change = base.bin_z(mine.cells, mine.load_fraction)
+        window, _, _ = base.recent_window(config.n, z, change, trip_id)
         centres = binning.bin_centres(edges)
         seen = np.zeros(edges.size - 1, dtype=bool)
         for off in offsets:
             seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)
-        z = base.z(d, x)[:, seen]
-        if not np.isfinite(z).any() or np.nanmax(np.abs(z)) > config.z_threshold:
+        visits = window[:, seen]
+        if not np.any(np.isfinite(visits).all(axis=0)) or np.nanmax(np.abs(visits)) > config.z_threshold:
             return False
     return True
 

@@ -1,22 +1,28 @@
 """Each installation's learned deviation baseline per direction (``liftcore.monitoring.baseline``), on the
-car-height bins of its profiles (see ``app.services.alarms`` for why): read by the alarm rules, updated by every trip job after the alarms
-were evaluated (so a trip is judged against the baseline *before* it), reset or relearned by an admin.
+car-height bins of its profiles (see ``app.services.alarms`` for why), each bin learned per way the
+car passes it (``liftcore.monitoring.coverage``): read by the alarm rules, updated by every trip job
+after the alarms were evaluated (so a trip is judged against the baseline *before* it), reset or
+relearned by an admin.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Collection
 
 import numpy as np
-from sqlalchemy import bindparam, delete, select, union_all
+from sqlalchemy import bindparam, delete, select
 from sqlalchemy.orm import Session
 
 from app import schemas
 from app.models import DeviationBaseline, Installation, Trip, TripProfile, utcnow
 from app.services import parameters
 from liftcore.monitoring import baseline as lb
-from liftcore.monitoring import binning
+from liftcore.monitoring import binning, coverage
+
+#: the motion classes each bin is learned in (``liftcore.monitoring.coverage``)
+N_CLASSES = len(coverage.MOTION_CLASSES)
 
 #: ``Session.info`` key of what one trip's alarm evaluation and baseline update share (see
 #: :func:`trip_cache`): the decoded baselines, the recent car profiles, the installation's geometry
@@ -59,12 +65,13 @@ def _load_row(s: Session, inst: Installation, direction: str, edges) -> tuple[De
                  s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))}
         for d in binning.DIRECTIONS:
             row = found.get(d)
-            cache[("baseline", inst.id, d)] = (row, lb.Baseline.from_dict(row.state) if row is not None else None)
+            cache[("baseline", inst.id, d)] = (row, lb.Baseline.from_dict(row.state, N_CLASSES)
+                                               if row is not None else None)
     row, b = cache[key]
     edges = np.asarray(edges, dtype=float)
     if b is not None and b.edges.shape == edges.shape and np.array_equal(b.edges, edges):
         return row, b  # bins are stored as given, so the same installation bins compare equal
-    return row, lb.empty(edges)
+    return row, lb.empty(edges, N_CLASSES)
 
 
 def load(s: Session, inst: Installation, direction: str, edges) -> lb.Baseline:
@@ -73,72 +80,65 @@ def load(s: Session, inst: Installation, direction: str, edges) -> lb.Baseline:
     return _load_row(s, inst, direction, edges)[1]
 
 
-def _deviation(values) -> np.ndarray:
-    return np.array(values, dtype=float)  # None -> NaN
+def installation_edges(inst: Installation) -> np.ndarray:
+    """The car-height bin edges the installation's trips are analysed on (its ``bins``)."""
+    b = inst.bins
+    return binning.height_bins(b["z_min"], b["z_max"], b["width_m"])
 
 
-def recent_car_profiles(s: Session, inst: Installation, direction: str, limit: int) -> list:
-    """The last ``limit`` car-height profiles of one direction, newest first (trip_id, deviation,
-    bin_edges, defects, load_kg, started_at), read once per trip job: both directions in one
-    statement (each its own LIMIT), since the alarm rules look at both after every trip."""
+def motion_limits(inst: Installation, s: Session | None = None) -> coverage.MotionLimits:
+    """The installation's rated speed and acceleration: what a bin's motion is measured against."""
+    return coverage.MotionLimits.of(lift_params(inst, s))
+
+
+def cells_of(inst: Installation, row, limits: coverage.MotionLimits | None = None) -> np.ndarray:
+    """A stored car profile's deviation on the baseline's cells (``coverage.cells_to_judge``): each bin
+    in the way the trip passed it, the start and stop bins left out; all NaN for a direction too
+    short to judge. A row stored before the profiles recorded speed and acceleration counts its
+    bins as passed at speed."""
+    motion = coverage.bin_motion(np.array(row.counts, dtype=float), _array(row.speed), _array(row.acceleration),
+                                 limits or motion_limits(inst))
+    return coverage.cells_to_judge(np.array(row.deviation, dtype=float), motion, N_CLASSES)
+
+
+def _array(values) -> np.ndarray | None:
+    return None if values is None else np.array(values, dtype=float)  # None entries -> NaN
+
+
+@dataclasses.dataclass(frozen=True)
+class TripCells:
+    """One direction of one trip as the baseline and the alarm rules take it."""
+
+    edges: np.ndarray
+    cells: np.ndarray
+    load_fraction: float | None
+
+
+def trip_cells(s: Session, inst: Installation, trip_id: int) -> dict[str, TripCells]:
+    """Per direction the trip travelled, its deviation on the baseline's cells and its load: read
+    once per trip job (the alarm rules, then the baseline update)."""
     cache = trip_cache(s)
-    key = ("recent", inst.id, direction, limit)
+    key = ("cells", inst.id, trip_id)
     if key not in cache:
-        rows = list(s.execute(_recent_car_profiles_statement(), {"installation_id": inst.id, "limit": limit}))
-        for d in binning.DIRECTIONS:
-            mine = [r for r in rows if r.direction == d]
-            mine.sort(key=lambda r: (r.started_at, r.id), reverse=True)
-            cache[("recent", inst.id, d, limit)] = mine
+        limits, rated = motion_limits(inst, s), rated_load(inst, s)
+        cache[key] = {r.direction: TripCells(np.asarray(r.bin_edges, dtype=float), cells_of(inst, r, limits),
+                                             load_fraction(inst, r.load_kg, rated))
+                      for r in s.execute(_trip_car_profiles_statement(), {"trip_id": trip_id})}
     return cache[key]
 
 
 @functools.cache
-def _recent_car_profiles_statement():
-    """Built once, with bound parameters: building the union of two limited subqueries took about as
-    long as running it (~1.5 ms of a trip job's alarm work)."""
-    parts = [select(TripProfile.trip_id, TripProfile.deviation, TripProfile.bin_edges, TripProfile.defects,
-                    Trip.load_kg, TripProfile.started_at, TripProfile.id, TripProfile.direction)
-             .join(Trip, Trip.id == TripProfile.trip_id)
-             .where(TripProfile.installation_id == bindparam("installation_id"), TripProfile.direction == d,
-                    TripProfile.height_basis == "car")
-             .order_by(TripProfile.started_at.desc(), TripProfile.id.desc()).limit(bindparam("limit")).subquery()
-             for d in binning.DIRECTIONS]
-    return union_all(*(select(p) for p in parts))
+def _trip_car_profiles_statement():
+    return (select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation, TripProfile.counts,
+                   TripProfile.speed, TripProfile.acceleration, Trip.load_kg)
+            .join(Trip, Trip.id == TripProfile.trip_id)
+            .where(TripProfile.trip_id == bindparam("trip_id"), TripProfile.height_basis == "car"))
 
 
 def lift_params(inst: Installation, s: Session | None = None):
     """The installation's parameters (preset + overrides), built once per process
     (:func:`app.services.parameters.lift_params`)."""
     return parameters.lift_params(inst.preset, inst.overrides)
-
-
-def _trip_car_profiles(s: Session, inst: Installation, trip_id: int) -> list[tuple]:
-    """(direction, bin_edges, deviation, load_kg) of the trip's car profiles: from the recent
-    profiles the alarm rules read when those tell (the trip is among them, or it is newer than the
-    oldest of them and so would be), else from the database."""
-    cache = trip_cache(s)
-    out = []
-    for direction in binning.DIRECTIONS:
-        read = [(key[3], rows) for key, rows in cache.items()
-                if key[:3] == ("recent", inst.id, direction)]
-        if not read:
-            break
-        limit, rows = max(read, key=lambda kr: kr[0])
-        mine = [r for r in rows if r.trip_id == trip_id]
-        if mine:
-            out.append((direction, mine[0].bin_edges, mine[0].deviation, mine[0].load_kg))
-            continue
-        if len(rows) < limit:
-            continue  # every profile of this direction was read: the trip has none
-        trip = s.get(Trip, trip_id)  # in the identity map during a trip job
-        if trip is None or trip.started_at <= rows[-1].started_at:
-            break
-    else:
-        return out
-    return [tuple(r) for r in s.execute(
-        select(TripProfile.direction, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
-        .join(Trip, Trip.id == TripProfile.trip_id)
-        .where(TripProfile.trip_id == trip_id, TripProfile.height_basis == "car"))]
 
 
 def _store(s: Session, inst: Installation, direction: str, b: lb.Baseline, trips: int,
@@ -154,14 +154,13 @@ def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
     """Fold the trip's car-height deviation into each direction's baseline."""
     rule = rule_of(inst)
     with s.no_autoflush:  # reads, then one write per direction: nothing to flush in between
-        rows = _trip_car_profiles(s, inst, trip_id)
-        for direction, edges, deviation, load_kg in rows:
-            x = load_fraction(inst, load_kg, rated_load(inst, s))
-            current, b = _load_row(s, inst, direction, edges)
+        for direction, tc in trip_cells(s, inst, trip_id).items():
+            current, b = _load_row(s, inst, direction, tc.edges)
             if current is not None and current.last_trip_id == trip_id:
                 continue  # the same trip analysed again (a retried job): learned once
             trips = (current.trips if current is not None and b.count.any() else 0) + 1
-            _store(s, inst, direction, lb.update(b, _deviation(deviation), rule, x), trips, trip_id, current)
+            _store(s, inst, direction, lb.update(b, tc.cells, rule, tc.load_fraction, trip_id), trips, trip_id,
+                   current)
     s.flush()
     forget(s)  # the cache serves one trip's evaluation and update only
 
@@ -193,7 +192,7 @@ def without_trips(s: Session, inst: Installation, trip_ids) -> None:
     ids = {int(t) for t in trip_ids}
     if s.scalar(select(DeviationBaseline.id).where(DeviationBaseline.installation_id == inst.id).limit(1)) is None:
         return
-    window = rule_of(inst).learn_trips * lb.MAX_HISTORY_FACTOR
+    window = rule_of(inst).learn_trips * lb.RELEARN_TRIPS_FACTOR
     folded = set(s.scalars(select(TripProfile.trip_id).where(
         TripProfile.installation_id == inst.id, TripProfile.height_basis == "car", TripProfile.trip_id.in_(ids))))
     if not folded:
@@ -204,8 +203,10 @@ def without_trips(s: Session, inst: Installation, trip_ids) -> None:
 
 def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: Collection[int] = frozenset()) -> None:
     rule = rule_of(inst)
+    limits, rated = motion_limits(inst, s), rated_load(inst, s)
     for direction in binning.DIRECTIONS:
-        q = (select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, Trip.load_kg)
+        q = (select(TripProfile.trip_id, TripProfile.bin_edges, TripProfile.deviation, TripProfile.counts,
+                    TripProfile.speed, TripProfile.acceleration, Trip.load_kg)
              .join(Trip, Trip.id == TripProfile.trip_id)
              .where(TripProfile.installation_id == inst.id, TripProfile.direction == direction,
                     TripProfile.height_basis == "car"))
@@ -216,10 +217,9 @@ def _learn_from_stored(s: Session, inst: Installation, n: int, exclude: Collecti
             continue
         edges = rows[0].bin_edges
         rows = [r for r in reversed(rows) if len(r.bin_edges) == len(edges)]
-        b = lb.empty(edges)
-        rated = rated_load(inst)
+        b = lb.empty(edges, N_CLASSES)
         for r in rows:
-            b = lb.update(b, _deviation(r.deviation), rule, load_fraction(inst, r.load_kg, rated))
+            b = lb.update(b, cells_of(inst, r, limits), rule, load_fraction(inst, r.load_kg, rated), r.trip_id)
         _store(s, inst, direction, b, len(rows), rows[-1].trip_id)
     s.flush()
 
@@ -258,9 +258,17 @@ def show(s: Session, inst: Installation) -> schemas.BaselinePublic:
     for row in s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id)
                          .order_by(DeviationBaseline.direction)):
         st = row.state
+        nb = len(st["edges"]) - 1
+        by_motion = {}
+        for k, name in enumerate(coverage.MOTION_CLASSES[:len(st["centre"]) // nb]):
+            centre, spread = st["centre"][k * nb:(k + 1) * nb], st["spread"][k * nb:(k + 1) * nb]
+            by_motion[name] = schemas.BaselineCells(centre=centre, spread=spread,
+                                                    learned_bins=sum(c is not None for c in centre))
+        cruise = by_motion[coverage.MOTION_CLASSES[coverage.CRUISE]]
         out.append(schemas.BaselineDirection(
             direction=row.direction, learning=st["learning"], learned_bins=st["learned_bins"],
             travelled_bins=st["travelled_bins"], trips=row.trips, learn_trips=rule.learn_trips,
-            bin_edges=st["edges"], centre=st["centre"], spread=st["spread"], updated_at=row.updated_at))
+            bin_edges=st["edges"], centre=cruise.centre, spread=cruise.spread, by_motion=by_motion,
+            updated_at=row.updated_at))
     return schemas.BaselinePublic(installation_id=inst.id, mode=inst.alarm_config.get("mode", "baseline"),
                                   learning=not out or any(d.learning for d in out), directions=out)

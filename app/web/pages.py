@@ -441,7 +441,8 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
     if d.signals:
         figs["signals"] = figures.trip_signals(d.signals)
     has_commissioning = any(p.measured is not None for p in car)
-    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d.job, kpis=d.kpis,
+    coverage = {p.direction: (p.meta or {}).get("coverage", {}).get(p.direction) for p in car}
+    return render(request, "trip.html", ws, inst=inst, trip=trip, job=d.job, kpis=d.kpis, coverage=coverage,
                   profiles=car, figs=figs, has_commissioning=has_commissioning, signals=d.signals,
                   signal_labels=figures.SIGNAL_LABELS)
 

@@ -1,4 +1,6 @@
-"""A learned baseline per installation, height bin and direction: what this lift's deviation normally is.
+"""A learned baseline per installation, direction and cell (a height bin passed in one way, at speed,
+accelerating, decelerating or slowly: :mod:`liftcore.monitoring.coverage`): what this lift's deviation
+normally is there.
 
 Why. The deviation (estimated minus twin-predicted friction) of a real lift is never zero: its own
 friction, its joints and whatever calibration leaves give every bin a normal value and a normal
@@ -27,11 +29,12 @@ installation's first healthy trips, and alarms fire on the *standardized* deviat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from liftcore.monitoring import coverage
 from liftcore.monitoring.alarm_rules import cusum_update
 
 MAD_TO_SIGMA = 1.4826  # the MAD of a normal distribution is 0.6745 sigma
@@ -52,6 +55,8 @@ class BaselineRule:
     n: int = 5
     cusum_slack: float | None = 2.0
     cusum_limit: float | None = 30.0
+    #: z beyond this (spreads) counts as this much in the CUSUM: one wild trip alone never fires it
+    cusum_clip: float | None = 18.0
 
     def problems(self) -> list[dict[str, str]]:
         """What makes this rule unusable (it could never fire, or fires on anything); empty when fine."""
@@ -77,70 +82,113 @@ class BaselineRule:
         elif (self.cusum_limit is not None and self.cusum_slack is not None
               and not (self.cusum_limit > 0 and self.cusum_slack >= 0)):
             bad("cusum_limit", "the CUSUM needs slack >= 0 and limit > 0 (in spreads)")
+        if self.cusum_clip is not None and self.cusum_slack is not None and not self.cusum_clip > self.cusum_slack:
+            bad("cusum_clip", "a CUSUM clipped at or below its slack can never grow")
         return out
 
 
 @dataclass(frozen=True)
 class Baseline:
-    """Centre, load slope and spread per bin (N) of one installation and direction.
+    """Centre, load slope and spread (N) per *cell* of one installation and direction: a car-height bin
+    passed in one way (:mod:`liftcore.monitoring.coverage`: at speed, accelerating, decelerating or
+    slowly). Cell ``c * n_bins + i`` is bin i in motion class c; a baseline of one class is one cell
+    per bin. A trip's deviation is laid out on the cells by ``coverage.cell_row``.
 
-    The normal deviation of a bin depends on the load: the friction is a small residual of the drive
+    The normal deviation of a cell depends on the load: the friction is a small residual of the drive
     force that carries the load imbalance, so a drive parameter that differs from the model by a
-    little shows up in proportion to the imbalance. Each bin therefore learns ``centre + slope * (x -
+    little shows up in proportion to the imbalance. Each cell therefore learns ``centre + slope * (x -
     0.5)`` with x the trip's load as a fraction of the rated load (when the learning trips' loads vary
     enough to tell; else the slope is 0). A trip of unknown load is judged at x = 0.5.
 
-    Each bin learns on its own: trips cover different parts of the shaft, so a bin is learned once
-    ``learn_trips`` trips have travelled it (``count``); until then its centre and spread are NaN (no
-    alarm there yet) and its values wait in ``history`` (one row per trip since learning began, with
-    the trip's load in ``history_load``)."""
+    Each cell learns on its own: trips cover different parts of the shaft in different ways, so a
+    cell is learned once ``learn_trips`` trips have passed it (``count``); until then its centre and
+    spread are NaN (no alarm there yet: a cell few trips have passed is never judged with another's
+    spread) and its values wait in ``pending`` (cell -> ((value, load), ...)).
+
+    What the rules read is kept per *bin*, whatever cell a trip passed it in: a trip's z there is
+    already relative to its own cell, so every visit of a bin is evidence of the same kind. The
+    two-sided CUSUM of z (``cusum_pos``, ``cusum_neg``), and the bin's last visits: their z
+    (``recent``, oldest first, NaN where fewer), their change in N (``recent_change``: deviation -
+    expected - level) and the trips they came from (``recent_trips``, -1: none). The k-of-n rule
+    counts a bin's own last n visits, so a place that few trips pass is judged on the trips that
+    passed it, not on the direction's last n trips, most of which went elsewhere."""
 
     edges: np.ndarray
     centre: np.ndarray
     spread: np.ndarray
     count: np.ndarray
-    history: np.ndarray  # (trips, bins) of the trips not yet absorbed by every travelled bin
     slope: np.ndarray | None = None
-    history_load: np.ndarray | None = None
-    # the two-sided CUSUM of z per bin over the trips so far (recursive, so no history is re-read)
+    # per bin: the two-sided CUSUM of z over the trips so far (recursive, so no history is re-read)
     cusum_pos: np.ndarray | None = None
     cusum_neg: np.ndarray | None = None
+    pending: dict[int, tuple[tuple[float, float], ...]] = field(default_factory=dict)
+    recent: np.ndarray | None = None
+    recent_change: np.ndarray | None = None
+    recent_trips: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        n = self.edges.size - 1
-        for name in ("slope", "cusum_pos", "cusum_neg"):
+        nb = self.edges.size - 1
+        n = self.centre.size
+        if nb < 1 or n % nb or not n:
+            raise ValueError(f"baseline: {n} cells do not tile {nb} bins")
+        if self.slope is None:
+            object.__setattr__(self, "slope", np.zeros(n))
+        for name in ("cusum_pos", "cusum_neg"):
             if getattr(self, name) is None:
-                object.__setattr__(self, name, np.zeros(n))
-        if self.history_load is None:
-            object.__setattr__(self, "history_load", np.full(len(self.history), 0.5))
+                object.__setattr__(self, name, np.zeros(nb))
+        recent = np.full((0, nb), np.nan) if self.recent is None else self.recent
+        object.__setattr__(self, "recent", recent)
+        if self.recent_change is None:
+            object.__setattr__(self, "recent_change", np.full(recent.shape, np.nan))
+        if self.recent_trips is None:
+            object.__setattr__(self, "recent_trips", np.full(recent.shape, -1, dtype=np.int64))
+
+    @property
+    def n_bins(self) -> int:
+        return self.edges.size - 1
+
+    @property
+    def n_classes(self) -> int:
+        return self.centre.size // self.n_bins
+
+    @property
+    def cell_bin(self) -> np.ndarray:
+        """The car bin of each cell."""
+        return coverage.cell_bins(self.n_bins, self.n_classes)
 
     @property
     def learned(self) -> np.ndarray:
+        """Per cell: learned (it has a centre and a spread)."""
         return np.isfinite(self.centre)
+
+    def per_bin(self, cells) -> np.ndarray:
+        """Per bin, whether any of its cells is true."""
+        return np.asarray(np.asarray(cells, dtype=bool).reshape(self.n_classes, self.n_bins).any(axis=0))
 
     @property
     def learning(self) -> bool:
-        """Some bin that trips have travelled has not been learned yet (or nothing was travelled)."""
-        travelled = self.count > 0
-        return not travelled.any() or bool(np.any(travelled & ~self.learned))
+        """Some bin that trips have travelled has no learned cell yet (or nothing was travelled)."""
+        travelled = self.per_bin(self.count > 0)
+        return not travelled.any() or bool(np.any(travelled & ~self.per_bin(self.learned)))
 
     def expected(self, load_fraction=None) -> np.ndarray:
-        """The normal deviation per bin at this load (a fraction of rated; one value, or one per row)."""
+        """The normal deviation per cell at this load (a fraction of rated; one value, or one per row)."""
+        assert self.slope is not None  # __post_init__ has filled it
         x = np.asarray(0.5 if load_fraction is None else load_fraction, dtype=float)
         x = np.where(np.isfinite(x), x, 0.5)
         return self.centre + self.slope * (x[..., None] - 0.5) if x.ndim else self.centre + self.slope * (x - 0.5)
 
     def standardize(self, deviation, load_fraction=None) -> np.ndarray:
-        """z per bin (rows: trips when ``deviation`` is 2-D); NaN where the trip or the baseline has no value."""
+        """z per cell (rows: trips when ``deviation`` is 2-D); NaN where the trip or the baseline has no value."""
         d = np.asarray(deviation, dtype=float)
         with np.errstate(invalid="ignore", divide="ignore"):
             return (d - self.expected(load_fraction)) / self.spread
 
     def level(self, deviation, load_fraction=None) -> np.ndarray:
         """Each trip's (row's) uniform offset (N) from the expected deviation: a robust mean of
-        ``deviation - expected`` over the learned bins it travelled, Tukey's biweight in units of
-        each bin's spread (``LEVEL_BIWEIGHT``), from the median; 0 with fewer than
-        ``LEVEL_MIN_BINS`` bins. A 1-D deviation gives a 0-d array."""
+        ``deviation - expected`` over the learned cells it passed, Tukey's biweight in units of
+        each cell's spread (``LEVEL_BIWEIGHT``), from the median; 0 with fewer than
+        ``LEVEL_MIN_BINS`` cells. A 1-D deviation gives a 0-d array."""
         from liftcore.monitoring.kernels import biweight_levels
 
         d = np.asarray(deviation, dtype=float)
@@ -155,44 +203,125 @@ class Baseline:
         with np.errstate(invalid="ignore", divide="ignore"):
             return (d - self.expected(load_fraction) - (level[:, None] if d.ndim > 1 else level)) / self.spread
 
+    def bin_z(self, deviation, load_fraction=None) -> tuple[np.ndarray, np.ndarray]:
+        """One trip's z (:meth:`z`) and change in N (deviation - expected - level) per *bin*: a trip
+        passes a bin in one way, so each bin has at most one cell's value (NaN: none, or its cell
+        is not learned)."""
+        d = np.asarray(deviation, dtype=float)
+        level = self.level(d, load_fraction)
+        with np.errstate(invalid="ignore"):
+            change = d - self.expected(load_fraction) - level
+            z = change / self.spread
+        return coverage.bin_values(z, self.n_bins), coverage.bin_values(change, self.n_bins)
+
+    def recent_window(self, n: int, z=None, change=None, trip: int | None = None) -> tuple[np.ndarray, ...]:
+        """Per bin, the z, the change (N) and the trips of its last ``n`` visits (rows oldest first),
+        with one more trip's (NaN where it did not pass) as the newest visit when given."""
+        assert self.recent is not None and self.recent_change is not None and self.recent_trips is not None
+        rows = (_fit_rows(self.recent, n, np.nan), _fit_rows(self.recent_change, n, np.nan),
+                _fit_rows(self.recent_trips, n, -1))
+        if z is None:
+            return rows
+        return _push(rows, np.asarray(z, dtype=float), (z, change, -1 if trip is None else int(trip)))
+
     def to_dict(self) -> dict[str, Any]:
+        assert self.recent is not None and self.recent_change is not None and self.recent_trips is not None
+
         def clean(a):  # JSON has no NaN: None (tolist, then a comparison per element: x != x is NaN)
             return [None if x != x or x in (np.inf, -np.inf) else x for x in np.asarray(a, dtype=float).tolist()]
 
-        return {"edges": clean(self.edges), "centre": clean(self.centre), "slope": clean(self.slope),
+        return {"edges": clean(self.edges), "classes": self.n_classes,
+                "centre": clean(self.centre), "slope": clean(self.slope),
                 "cusum_pos": clean(self.cusum_pos), "cusum_neg": clean(self.cusum_neg),
                 "spread": clean(self.spread), "count": [int(c) for c in self.count],
-                "history": [clean(h) for h in self.history], "history_load": clean(self.history_load),
-                "learning": self.learning, "learned_bins": int(self.learned.sum()),
-                "travelled_bins": int((self.count > 0).sum())}
+                "pending": [[int(c), [[float(v), float(x)] for v, x in vals]] for c, vals in sorted(self.pending.items())],
+                "recent": [clean(r) for r in self.recent], "recent_change": [clean(r) for r in self.recent_change],
+                "recent_trips": self.recent_trips.astype(int).tolist(),
+                "learning": self.learning, "learned_bins": int(self.per_bin(self.learned).sum()),
+                "travelled_bins": int(self.per_bin(self.count > 0).sum()),
+                "learned_cells": int(self.learned.sum()), "travelled_cells": int((self.count > 0).sum())}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Baseline":
+    def from_dict(cls, d: dict[str, Any], n_classes: int | None = None) -> "Baseline":
+        """The stored form back; with ``n_classes``, laid out on that many motion classes (a baseline
+        stored before it knew how a bin was passed, one cell per bin, becomes the ``cruise`` cells:
+        what most of its trips were, learned as it was; the other classes learn anew)."""
         def arr(a):
             return np.array(a, dtype=float)  # None -> NaN
 
-        n = len(d["edges"]) - 1
-        history = np.array(d.get("history") or [], dtype=float).reshape(-1, n)
-        slope = arr(d["slope"]) if "slope" in d else np.zeros(n)
-        hl = arr(d["history_load"]) if "history_load" in d else np.full(len(history), 0.5)
-        cp = np.nan_to_num(arr(d["cusum_pos"])) if "cusum_pos" in d else np.zeros(n)
-        cn = np.nan_to_num(arr(d["cusum_neg"])) if "cusum_neg" in d else np.zeros(n)
-        return cls(arr(d["edges"]), arr(d["centre"]), arr(d["spread"]), np.asarray(d["count"], dtype=int), history,
-                   np.nan_to_num(slope), hl, cp, cn)
+        nb = len(d["edges"]) - 1
+        centre = arr(d["centre"])
+        n = centre.size
+        slope = np.nan_to_num(arr(d["slope"])) if "slope" in d else np.zeros(n)
+        cp = np.nan_to_num(arr(d["cusum_pos"])) if "cusum_pos" in d else np.zeros(nb)
+        cn = np.nan_to_num(arr(d["cusum_neg"])) if "cusum_neg" in d else np.zeros(nb)
+        count = np.asarray(d["count"], dtype=int)
+        if "pending" in d:
+            pending = {int(c): tuple((float(v), float(x)) for v, x in vals) for c, vals in d["pending"]}
+        else:  # the stored form before cells: a history of rows until every travelled bin was learned
+            history = np.array(d.get("history") or [], dtype=float).reshape(-1, n)
+            loads = arr(d["history_load"]) if "history_load" in d else np.full(len(history), 0.5)
+            pending = {}
+            for c in np.flatnonzero(~np.isfinite(centre) & (count > 0)):
+                ok = np.isfinite(history[:, c])
+                if ok.any():
+                    pending[int(c)] = tuple(zip(history[ok, c].tolist(), loads[ok].tolist()))
+        recent = np.array(d["recent"], dtype=float).reshape(-1, nb) if d.get("recent") else None
+        change = np.array(d["recent_change"], dtype=float).reshape(-1, nb) if d.get("recent_change") else None
+        trips = np.array(d["recent_trips"], dtype=np.int64).reshape(-1, nb) if d.get("recent_trips") else None
+        b = cls(arr(d["edges"]), centre, arr(d["spread"]), count, slope, cp, cn, pending, recent, change, trips)
+        return b if n_classes is None else with_classes(b, n_classes)
 
 
-def empty(edges) -> Baseline:
+def _fit_rows(a: np.ndarray, n: int, fill) -> np.ndarray:
+    """The last ``n`` rows of ``a`` (padded with ``fill`` at the top when it has fewer)."""
+    if len(a) >= n:
+        return a[len(a) - n:].copy()
+    pad = np.full((n - len(a), a.shape[1]), fill, dtype=a.dtype)
+    return np.vstack([pad, a])
+
+
+def _push(rows: tuple[np.ndarray, ...], visited: np.ndarray, new: tuple) -> tuple[np.ndarray, ...]:
+    """Each bin the trip passed (finite ``visited``) shifts its column of every array in ``rows`` up
+    by one visit and takes the trip's value (``new``: one per array, per bin or one number) last."""
+    out = tuple(a.copy() for a in rows)
+    if not len(out[0]):
+        return out
+    idx = np.flatnonzero(np.isfinite(visited))
+    for a, value in zip(out, new):
+        a[:-1, idx] = a[1:, idx]
+        a[-1, idx] = np.asarray(value)[idx] if np.ndim(value) else value
+    return out
+
+
+def with_classes(b: Baseline, n_classes: int) -> Baseline:
+    """``b`` laid out on ``n_classes`` motion classes: a one-class baseline's cells become class 0
+    (``cruise``), the others empty. Raises ValueError for any other mismatch."""
+    if b.n_classes == n_classes:
+        return b
+    if b.n_classes != 1:
+        raise ValueError(f"baseline: stored with {b.n_classes} motion classes, {n_classes} asked for")
+    assert b.slope is not None
+    extra = (n_classes - 1) * b.n_bins
+
+    def grow(a, fill):
+        return np.r_[a, np.full(extra, fill, dtype=np.asarray(a).dtype)]
+
+    return Baseline(b.edges, grow(b.centre, np.nan), grow(b.spread, np.nan), grow(b.count, 0), grow(b.slope, 0.0),
+                    b.cusum_pos, b.cusum_neg, dict(b.pending), b.recent, b.recent_change, b.recent_trips)
+
+
+def empty(edges, n_classes: int = 1) -> Baseline:
     edges = np.asarray(edges, dtype=float)
-    n = edges.size - 1
-    return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.empty((0, n)),
-                    np.zeros(n), np.empty(0), np.zeros(n), np.zeros(n))
+    n = (edges.size - 1) * int(n_classes)
+    return Baseline(edges, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=int), np.zeros(n))
 
 
 MIN_LOAD_SPREAD = 0.15  # std of the learning trips' load fractions below which no slope is fitted
 
 
 def fit_bin(y, x, floor: float) -> tuple[float, float, float]:
-    """Centre (at x = 0.5), slope and spread of one bin from its values ``y`` at load fractions ``x``.
+    """Centre (at x = 0.5), slope and spread of one cell from its values ``y`` at load fractions ``x``.
 
     Least squares in two passes: values beyond 4 robust spreads of the first fit (a bad log) are
     dropped before the second; the spread is 1.4826 x the residuals' MAD, scaled up for the degrees of
@@ -217,140 +346,177 @@ def fit_bin(y, x, floor: float) -> tuple[float, float, float]:
 
 
 def learn(deviations, edges, rule: BaselineRule, load_fractions=None) -> Baseline:
-    """A baseline from healthy trips' deviations at once (rows: trips, columns: bins; NaN where not
-    travelled): the same as feeding them one by one to :func:`update`."""
+    """A baseline from healthy trips' deviations at once (rows: trips, columns: cells, a multiple of
+    the bins; NaN where not passed): the same as feeding them one by one to :func:`update`."""
     rows = np.atleast_2d(np.asarray(deviations, dtype=float))
     loads = [None] * len(rows) if load_fractions is None else list(load_fractions)
-    b = empty(edges)
+    nb = np.asarray(edges).size - 1
+    b = empty(edges, rows.shape[1] // nb if nb else 1)
     for row, x in zip(rows, loads):
         b = update(b, row, rule, x)
     return b
 
 
-def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: float | None = None) -> Baseline:
-    """The baseline after one more trip that raised no alarm.
+def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: float | None = None,
+           trip: int | None = None) -> Baseline:
+    """The baseline after one more trip (``deviation`` on the cells: ``coverage.cell_row``).
 
-    A bin still learning collects the value and, at ``learn_trips`` values, fits its centre, load
-    slope and spread to them (:func:`fit_bin`). A learned bin adapts its centre and spread slowly
+    A cell still learning collects the value and, at ``learn_trips`` values, fits its centre, load
+    slope and spread to them (:func:`fit_bin`). A learned cell adapts its centre and spread slowly
     (weight ``adapt_weight``), and only when the trip is within ``adapt_limit`` spreads of it, so a
-    growing defect is not absorbed."""
+    growing defect is not absorbed. The trip's z (as the rules read it, against the baseline before
+    this trip) joins each passed cell's recent visits (``trip`` names it there) and its CUSUM."""
     d = np.asarray(deviation, dtype=float)
     b = baseline
-    if d.size != b.edges.size - 1:
-        raise ValueError(f"update: deviation has {d.size} bins, the baseline {b.edges.size - 1}")
+    if d.size != b.centre.size:
+        raise ValueError(f"update: deviation has {d.size} cells, the baseline {b.centre.size}")
     x = 0.5 if load_fraction is None or not np.isfinite(load_fraction) else float(load_fraction)
     seen = np.isfinite(d)
     learned = b.learned
-    history = np.vstack([b.history, d[None, :]])
-    history_load = np.r_[b.history_load, x]
     count = b.count + seen
-    ready = ~learned & (count >= rule.learn_trips)
     # __post_init__ has filled the fields a caller may leave None
     assert b.slope is not None and b.cusum_pos is not None and b.cusum_neg is not None
     centre, spread, slope = b.centre.copy(), b.spread.copy(), b.slope.copy()
-    for i in np.flatnonzero(ready):
-        centre[i], slope[i], spread[i] = fit_bin(history[:, i], history_load, rule.spread_floor_n)
-    z = b.standardize(d, x)
-    adapt = learned & seen & (np.abs(z) <= rule.adapt_limit)
+    pending = dict(b.pending)
+    for i in np.flatnonzero(seen & ~learned):
+        values = (pending.get(int(i), ()) + ((float(d[i]), x),))[-rule.learn_trips:]
+        if len(values) >= rule.learn_trips:
+            y, loads = np.array(values, dtype=float).T
+            centre[i], slope[i], spread[i] = fit_bin(y, loads, rule.spread_floor_n)
+            pending.pop(int(i), None)
+        else:
+            pending[int(i)] = values
+    z_bins, change = b.bin_z(d, x)  # as the rules read it: the level out
+    adapt = learned & seen & (np.abs(b.standardize(d, x)) <= rule.adapt_limit)
     w = rule.adapt_weight
     resid = d - b.expected(x)
     centre[adapt] = b.centre[adapt] + w * resid[adapt]
     spread[adapt] = np.maximum(np.sqrt((1 - w) * b.spread[adapt] ** 2 + w * resid[adapt] ** 2),
                                rule.spread_floor_n)
-    # keep only the rows some still-learning bin needs (bounded: the oldest go first)
-    if not np.any(~np.isfinite(centre)):
-        history, history_load = history[:0], history_load[:0]
-    else:
-        keep = rule.learn_trips * MAX_HISTORY_FACTOR
-        history, history_load = history[-keep:], history_load[-keep:]
     if rule.cusum_slack is not None:
-        pos, neg = cusum_step(b, b.z(d, x), rule.cusum_slack)  # as the rules read it: the level out
+        pos, neg = cusum_step(b, z_bins, rule.cusum_slack, rule.cusum_clip)
     else:
         pos, neg = b.cusum_pos, b.cusum_neg
-    return Baseline(b.edges, centre, spread, count, history, slope, history_load, pos, neg)
+    recent, recent_change, trips = b.recent_window(rule.n, z_bins, change, trip)
+    return Baseline(b.edges, centre, spread, count, slope, pos, neg, pending, recent, recent_change, trips)
 
 
-def cusum_step(b: Baseline, z, slack: float) -> tuple[np.ndarray, np.ndarray]:
-    """The CUSUM after one more trip's z: S+ = max(0, S+ + z - slack), S- = max(0, S- - z - slack);
-    bins the trip did not travel (or not learned yet) keep theirs."""
+def _seen_bins(centres, half, shoe_offsets, lo: float, hi: float) -> np.ndarray:
+    """The car bins whose shoe levels see some of the rail between ``lo`` and ``hi``."""
+    seen = np.zeros(centres.size, dtype=bool)
+    for off in shoe_offsets:
+        seen |= (centres + off >= lo - half) & (centres + off <= hi + half)
+    return seen
+
+
+#: relearning from stored trips reads this many times ``learn_trips`` of the latest: the cells that
+#: few trips pass (a landing's accelerating cells, inspection travel) need many trips to be learned
+RELEARN_TRIPS_FACTOR = 20
+
+
+def cusum_step(b: Baseline, z, slack: float, clip: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The CUSUM after one more trip's z per bin (:meth:`Baseline.bin_z`): S+ = max(0, S+ + z - slack),
+    S- = max(0, S- - z - slack); bins the trip did not pass (or not in a learned cell) keep theirs. With ``clip``, z is limited to
+    +-clip first (:attr:`BaselineRule.cusum_clip`): one wild trip alone cannot fire it."""
+    z = np.asarray(z, dtype=float)
+    if clip is not None:
+        z = np.clip(z, -clip, clip)
     return cusum_update(b.cusum_pos, b.cusum_neg, z, slack)
-
-
-MAX_HISTORY_FACTOR = 5  # a bin travelled by fewer than 1 in 5 trips learns from the latest of them
 
 
 @dataclass(frozen=True)
 class Finding:
     """One defect the baseline rule finds in one direction: where on the rail (a
     :class:`liftcore.monitoring.rail_defects.Defect` without a mm fit), the rules that fired there, the change in
-    baseline spreads, and which of the recent trips (rows) showed it over the rule's level."""
+    baseline spreads, the trips (keys, as given to :func:`update`) whose visits there were over the
+    rule's level, and how many recent visits of its cells the change rests on."""
 
     defect: Any
     rules: tuple[str, ...]
     spreads: float
-    shown: np.ndarray
+    trips: tuple[int, ...]
+    visits: int
 
 
-def find_changes(base: Baseline, deviations, load_fractions, rule: BaselineRule, shoe_offsets, layout,
-                 direction: str, cusum: tuple[np.ndarray, np.ndarray] | None = None) -> list[Finding]:
-    """The baseline rule over one direction's recent trips: the defects whose car bins fire.
+def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, shoe_offsets, layout,
+                 direction: str, trip: int | None = None) -> list[Finding]:
+    """The baseline rule after one more trip, in one direction: the defects whose cells fire.
 
-    ``deviations`` are the last ``rule.n`` trips' car-height deviations (rows, oldest first) with
-    their load fractions; ``cusum`` the CUSUM after the newest trip (default: the baseline's own).
-    The rules run per car bin on z = (deviation - expected - the trip's level) / spread
-    (:meth:`Baseline.z`): k of the last n over ``z_threshold``, or the CUSUM over ``cusum_limit``.
-    Only the *change*, the recent trips' mean of (deviation - expected - level), is mapped onto the rail to find where it is (the rail mapping assumes a
-    rail healthy almost everywhere: true of a change, not of a real lift's whole normal profile), and
-    a rail bin counts where it reaches half the smallest change that fired a car bin (one joint's
-    change splits over the two shoe levels' car heights and comes back whole). This is the service's
-    rule (``app.services.alarms``) without its database."""
-    from liftcore.monitoring import alarm_rules, binning, rail_defects
+    ``deviation`` is the newest trip's deviation on the cells (``coverage.cell_row``; None when it did
+    not travel this direction: the rules then read the visits so far), ``load_fraction`` its load,
+    ``trip`` its key (keys increase in the order trips are judged: :func:`update`'s).
+    The rules run per bin on z = (deviation - expected - the trip's level) / spread, each visit
+    against its own cell (:meth:`Baseline.bin_z`): k of the bin's last n visits over ``z_threshold``,
+    or its CUSUM (z clipped at ``cusum_clip``) over ``cusum_limit``. Only the *change*, per bin the
+    mean of its recent visits' (deviation - expected - level), is mapped onto the rail to find where it is (the rail mapping
+    assumes a rail healthy almost everywhere: true of a change, not of a real lift's whole normal
+    profile), and a rail bin counts where it reaches half the smallest change that fired a bin (one
+    joint's change splits over the two shoe levels' car heights and comes back whole).
+
+    One change, one defect: the defects are taken largest first, and each must have firing car bins
+    of its own, that its shoe levels see and no larger defect's do (a defect's are those that see its
+    rail heights and ``layout.reach`` either side: what a moved joint changes). A ghost the mapping leaves (a
+    lobe a shoe spacing away, where one shoe level alone saw the change) sees only the firing bins of
+    the change it comes from, and is dropped. This is the service's rule (``app.services.alarms``)
+    without its database."""
+    from liftcore.monitoring import binning, rail_defects
 
     edges = base.edges
-    d = np.atleast_2d(np.asarray(deviations, dtype=float))
-    if not base.learned.any() or d.size == 0:
+    nb = base.n_bins
+    if not base.learned.any():
         return []
-    x = np.asarray(load_fractions, dtype=float)
-    stat = base.z(d, x)
-    active = alarm_rules.evaluate_alarms(stat, edges, threshold=rule.z_threshold, k=rule.k, n=rule.n)
-    if rule.cusum_limit is not None:
-        assert base.cusum_pos is not None and base.cusum_neg is not None  # __post_init__ has filled them
-        pos, neg = cusum if cusum is not None else (base.cusum_pos, base.cusum_neg)
-        centres = binning.bin_centres(edges)
-        for i in np.flatnonzero(np.maximum(pos, neg) > rule.cusum_limit):
-            active.append(alarm_rules.BinAlarm("cusum", int(i), float(centres[i]), float(edges[i]), float(edges[i + 1]),
-                                       float(d[-1, i]), float(max(pos[i], neg[i]))))
-    if not active:
+    assert base.cusum_pos is not None and base.cusum_neg is not None  # __post_init__ has filled them
+    z_now = change_now = None
+    if deviation is not None:
+        z_now, change_now = base.bin_z(np.asarray(deviation, dtype=float), load_fraction)
+    window, changes, trips = base.recent_window(rule.n, z_now, change_now, trip)
+    with np.errstate(invalid="ignore"):
+        over = np.abs(window) > rule.z_threshold
+    k_fired = over.sum(axis=0) >= rule.k
+    c_fired = np.zeros(nb, dtype=bool)
+    if rule.cusum_limit is not None and rule.cusum_slack is not None:
+        pos, neg = (cusum_step(base, z_now, rule.cusum_slack, rule.cusum_clip) if z_now is not None
+                    else (base.cusum_pos, base.cusum_neg))
+        c_fired = np.maximum(pos, neg) > rule.cusum_limit
+    firing = k_fired | c_fired
+    if not firing.any():
         return []
-    firing = np.zeros(edges.size - 1, dtype=bool)
-    for a in active:
-        firing[a.bin_index] = True
-    recent = slice(-rule.n, None)
-    with _quiet():  # a bin no recent trip visited: NaN
-        change = np.nan_to_num(np.nanmean((stat * base.spread)[recent], axis=0))
+    # The change is what the bins showed since it was first seen over the level (trip keys increase
+    # with the order trips are judged in); a bin with no visit since, or none in a learned cell, is
+    # unknown (NaN), not unchanged: where a trip's coverage ends, the zero of an older visit would
+    # tell the mapping that the other shoe level saw nothing there, and put the change on the wrong one.
+    first = trips[over & firing[None, :] & (trips >= 0)]
+    if first.size:
+        changes = np.where(trips >= int(first.min()), changes, np.nan)
+    with _quiet():
+        change = np.nanmean(changes, axis=0)
     fired_change = np.abs(change[firing])
+    fired_change = fired_change[np.isfinite(fired_change)]
     threshold = max(0.5 * float(np.min(fired_change)) if fired_change.size else rule.spread_floor_n,
                     rule.spread_floor_n)
-    _, found = rail_defects.locate_on_rail(edges, np.where(base.learned, change, 0.0), shoe_offsets, layout, direction,
-                                  threshold)
+    _, found = rail_defects.locate_on_rail(edges, change, shoe_offsets, layout, direction, threshold)
     # one joint's lobes are one defect
     found = rail_defects.merge_nearby(found, rail_defects.mapping_resolution(shoe_offsets, edges), layout)
     centres = binning.bin_centres(edges)
     half = 0.5 * np.diff(edges)
+    claimed = np.zeros(nb, dtype=bool)
     out = []
-    for defect in found:
-        seen = np.zeros(edges.size - 1, dtype=bool)  # the car bins whose shoe levels see this part of the rail
-        for off in shoe_offsets:
-            seen |= (centres + off >= defect.height_lo - half) & (centres + off <= defect.height_hi + half)
+    for defect in sorted(found, key=lambda d: -abs(d.size_n)):
+        seen = _seen_bins(centres, half, shoe_offsets, defect.height_lo, defect.height_hi)
+        own = seen & firing & ~claimed
+        if not own.any():
+            continue  # what fired here is a larger defect's: a ghost of its mapping
+        # a moved joint changes the friction over its reach either side: all of that is this defect's
+        claimed |= _seen_bins(centres, half, shoe_offsets, defect.height_lo - layout.reach,
+                              defect.height_hi + layout.reach) & firing
         span = seen & firing
-        if not span.any():
-            continue
         with np.errstate(invalid="ignore"), _quiet():
-            spreads = float(np.nanmax(np.abs(np.nanmean(stat[recent][:, span], axis=0)), initial=0.0))
-            shown = np.nanmax(np.abs(stat[recent][:, span]), axis=1, initial=0.0) > rule.z_threshold
-        rules = tuple(sorted({a.rule for a in active if span[a.bin_index]} or {a.rule for a in active}))
-        out.append(Finding(defect, rules, spreads, shown))
-    return out
+            spreads = float(np.nanmax(np.abs(np.nanmean(window[:, span], axis=0)), initial=0.0))
+        showed = {int(t) for t in trips[:, span][over[:, span]] if t >= 0}
+        rules = tuple(sorted(({"k_of_n"} if (k_fired & span).any() else set())
+                             | ({"cusum"} if (c_fired & span).any() else set())))
+        out.append(Finding(defect, rules, spreads, tuple(sorted(showed)), int(np.isfinite(window[:, seen]).sum())))
+    return sorted(out, key=lambda f: f.defect.height)
 
 
 class _quiet:

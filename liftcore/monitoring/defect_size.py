@@ -53,7 +53,7 @@ def cabin_shoe_offsets(params: LiftParams) -> tuple[float, float]:
 
 def rail_layout(params: LiftParams) -> rail_defects.RailLayout:
     g = params.cabin_rails
-    return rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments))
+    return rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments), float(g.bracket_half_span))
 
 
 def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) -> np.ndarray:

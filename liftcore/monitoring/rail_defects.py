@@ -26,11 +26,14 @@ VALLEY_FRACTION = 0.5
 
 @dataclass(frozen=True)
 class RailLayout:
-    """Where a rail's joints are: segments of ``segment_length`` from ``bottom`` (as RailGeometry)."""
+    """Where a rail's joints are: segments of ``segment_length`` from ``bottom`` (as RailGeometry), and
+    how far along the rail a moved joint changes the friction either side of it (``reach``, m: the
+    brackets' half span, over which the rail bends into the step; 0 when not known)."""
 
     bottom: float
     segment_length: float
     n_segments: int
+    reach: float = 0.0
 
     @property
     def joints(self) -> tuple[float, ...]:

@@ -38,6 +38,12 @@ class DirectionProfiles:
     defects: tuple[Defect, ...] = ()  # this trip's defects in this direction (on rail height)
     #: the twin's counterweight guide friction (N) binned on the same car-height bins (None: not computed)
     cw_twin: np.ndarray | None = None
+    #: how the car moved through each bin: its mean speed (m/s, >= 0) and its mean acceleration along
+    #: the travel (m/s^2: > 0 speeding up, < 0 slowing down); None: not recorded (older analyses).
+    #: A bin's normal deviation depends on them (a bin the car starts or stops in is not one it passes
+    #: at speed): what the alarm rules compare a trip's bin with (:mod:`liftcore.monitoring.coverage`)
+    speed: np.ndarray | None = None
+    acceleration: np.ndarray | None = None
 
     @property
     def deviation(self) -> np.ndarray:
@@ -52,6 +58,8 @@ class DirectionProfiles:
             "deviation": nan_to_none(self.deviation),
             "measured": None if self.measured is None else nan_to_none(self.measured),
             "cw_twin": None if self.cw_twin is None else nan_to_none(self.cw_twin),
+            "speed": None if self.speed is None else nan_to_none(self.speed),
+            "acceleration": None if self.acceleration is None else nan_to_none(self.acceleration),
             "kpis": self.kpis.to_dict(),
             "rail": None if self.rail is None else self.rail.to_dict(),
             "defects": [d.to_dict() for d in self.defects],
@@ -118,16 +126,18 @@ class TripAnalysis:
                 raise ValueError(f"trip analysis: directions.{name}.measured has {meas_a.size} values for {nb} bins")
             if p.get("height_basis", "car") != "car":
                 raise ValueError(f"trip analysis: directions.{name} must be binned on car height")
-            cw = p.get("cw_twin")
-            cw_a = None if cw is None else none_to_nan(cw)
-            if cw_a is not None and cw_a.shape != (nb,):
-                raise ValueError(f"trip analysis: directions.{name}.cw_twin has {cw_a.size} values for {nb} bins")
+            optional = {}
+            for key in ("cw_twin", "speed", "acceleration"):
+                value = None if p.get(key) is None else none_to_nan(p[key])
+                if value is not None and value.shape != (nb,):
+                    raise ValueError(f"trip analysis: directions.{name}.{key} has {value.size} values for {nb} bins")
+                optional[key] = value
             count = arrays["count"].astype(np.int64)
             k = scalar_kpis(edges, count, arrays["estimated"], arrays["twin"], meas_a)
             rail = None if p.get("rail") is None else RailProfile.from_dict(p["rail"])
             defects = tuple(Defect.from_dict(x) for x in p.get("defects") or ())
             out[name] = DirectionProfiles(name, count, arrays["estimated"], arrays["twin"], meas_a, k, rail, defects,
-                                          cw_a)
+                                          **optional)
         signals = {c: SignalComparison.from_dict(c, x) for c, x in (d.get("signals") or {}).items()}
         return cls(edges, out, dict(d.get("meta") or {}), signals)
 
@@ -191,12 +201,14 @@ def compare_signal(channel: str, t, measured, estimated, max_points: int = 400) 
 
 
 def analyse_profiles(z, v, f_estimated, f_twin, edges, f_measured=None, *, v_min: float = 0.02,
-                     meta: dict[str, Any] | None = None, f_cw_twin=None) -> TripAnalysis:
+                     meta: dict[str, Any] | None = None, f_cw_twin=None, a=None) -> TripAnalysis:
     """Profiles and KPIs of one trip from per-sample cabin height ``z``, velocity ``v`` and frictions.
 
     ``f_estimated`` is the EKF's cabin friction, ``f_twin`` the twin's prediction and ``f_measured``
     (commissioning trips) the one measured from rope tension, all in the same sign convention;
-    ``f_cw_twin``, the twin's counterweight friction, is binned on the same (car-height) bins.
+    ``f_cw_twin``, the twin's counterweight friction, is binned on the same (car-height) bins; with
+    ``a`` (per-sample acceleration along +z) each bin also records how the car moved through it
+    (``DirectionProfiles.speed``, ``acceleration``).
     """
     z = as_1d("z", z)
     n = z.shape[0]
@@ -205,6 +217,7 @@ def analyse_profiles(z, v, f_estimated, f_twin, edges, f_measured=None, *, v_min
     ft = as_1d("f_twin", f_twin, n)
     fm = None if f_measured is None else as_1d("f_measured", f_measured, n)
     fcw = None if f_cw_twin is None else as_1d("f_cw_twin", f_cw_twin, n)
+    acc = None if a is None else as_1d("a", a, n)
     edges = as_1d("edges", edges)
     if edges.size < 2 or np.any(np.diff(edges) <= 0):
         raise ValueError("edges must be increasing, at least 2")
@@ -216,6 +229,11 @@ def analyse_profiles(z, v, f_estimated, f_twin, edges, f_measured=None, *, v_min
         tw, _ = binned_mean(z, ft, edges, mask)
         meas = None if fm is None else binned_mean(z, fm, edges, mask)[0]
         cw = None if fcw is None else binned_mean(z, fcw, edges, mask)[0]
+        speed = along = None
+        if acc is not None:
+            sign = 1.0 if name == "up" else -1.0
+            speed = binned_mean(z, np.abs(v), edges, mask)[0]
+            along = binned_mean(z, sign * acc, edges, mask)[0]
         out[name] = DirectionProfiles(name, count, est, tw, meas, scalar_kpis(edges, count, est, tw, meas),
-                                      cw_twin=cw)
+                                      cw_twin=cw, speed=speed, acceleration=along)
     return TripAnalysis(edges, out, dict(meta or {}))

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from liftcore.physics.mismatch import FLUX_PER_KELVIN, DrawnLift
 
 RealLift = DrawnLift
@@ -169,12 +171,30 @@ class LiftRun:
 def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int = 50, faulty: int = 5,
              sizes=(1.0,), fork: Callable[[], Api] | None = None, absolute: bool = True,
              rail: str = "cabin-right", joint_index: int | None = None,
-             on_trip: Callable[[str, int, int], None] | None = None, log=print) -> LiftRun:
+             on_trip: Callable[[str, int, int], None] | None = None, log=print,
+             mix: dict[str, float] | None = None) -> LiftRun:
     """Issue 12's protocol for one drawn lift through ``api`` (module docstring). ``fork``: an Api on
     a copy of the service after the healthy trips, one per size (without it the sizes run one after
     another on the same installation, each at its own joint, and only the first is meaningful).
-    ``on_trip(phase, trip index, open alarms of the baseline installation)`` lets a test assert per trip."""
+    ``on_trip(phase, trip index, open alarms of the baseline installation)`` lets a test assert per trip.
+
+    ``mix`` (issue 23): the service trips are a lift's day instead of the full travel, planned from the
+    seed with these pattern weights (``liftcore.physics.trip_patterns``: floor-to-floor, re-levelling
+    moves, inspection travel, interrupted trips); with a misalignment the trips then run until
+    ``faulty`` of them crossed the joint (a shoe level passed it; at most six times as many), and
+    "found after" counts crossing trips."""
+    from liftcore.physics import trip_patterns
+
     lift = DrawnLift.draw(preset, seed)
+    stops = trip_patterns.landings(lift.params)
+    service_rng = np.random.default_rng([seed, 1])
+
+    def service_trip(k: int, faults=()):
+        if mix is None:
+            return lift.service_trip(k, up=k % 2 == 0, faults=faults, device_tolerance=DEVICE_TOLERANCE), None
+        plan = trip_patterns.plan_trip(service_rng, lift.params, stops, mix)
+        return trip_patterns.trip_log(lift, plan, k, faults), plan
+
     names = {"learned": {}, **({"absolute": ABSOLUTE_RULE} if absolute else {})}
     iids = {name: api.create(f"{preset}-{seed}-{name}", preset, rule) for name, rule in names.items()}
     commissioning = lift.commissioning()
@@ -188,7 +208,7 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
     for phase, n_trips in (("learn", learn), ("healthy", healthy)):
         for _ in range(n_trips):
             t0 = time.perf_counter()
-            trip = lift.service_trip(k, up=k % 2 == 0, device_tolerance=DEVICE_TOLERANCE)
+            trip, _ = service_trip(k)
             for iid in iids.values():
                 api.upload(iid, trip)
             assert api.drain() == len(iids)
@@ -229,15 +249,20 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
         before = {a["id"] for a in target.alarms(iid)}
         fault = JointMisalignment(joint, float(size), rail)
         found, new = None, []
-        # all ``faulty`` trips, not only until found: the one alarm must stay one while both
+        offsets = (-lift.params.cabin.shoe_half_spacing, lift.params.cabin.shoe_half_spacing)
+        # all ``faulty`` (crossing) trips, not only until found: the one alarm must stay one while both
         # directions see the defect
-        for j in range(faulty):
+        j = crossing = 0
+        while crossing < faulty and j < (faulty if mix is None else 6 * faulty):
             kk = k + j
-            target.upload(iid, lift.service_trip(kk, up=kk % 2 == 0, faults=(fault,), device_tolerance=DEVICE_TOLERANCE))
+            trip, plan = service_trip(kk, (fault,))
+            j += 1
+            crossing += plan is None or trip_patterns.crosses(plan, joint, offsets)
+            target.upload(iid, trip)
             assert target.drain() == 1
             new = [a for a in target.alarms(iid) if a["id"] not in before]
             if found is None and any(abs(a["height_m"] - joint) <= tol for a in new):
-                found = j + 1
+                found = crossing
         row = {"size_mm": float(size), "joint_m": joint, "found_after_trips": found, "alarms_raised": len(new),
                "heights_m": [round(a["height_m"], 3) for a in new],
                "height_error_m": min((round(abs(a["height_m"] - joint), 3) for a in new), default=None),

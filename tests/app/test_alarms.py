@@ -215,7 +215,7 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
     from app.models import DeviationBaseline, Installation, Trip, TripProfile
     from app.services import alarms, baselines
     from liftcore.monitoring import baseline as lb
-    from liftcore.monitoring import binning
+    from liftcore.monitoring import binning, coverage
 
     iid = client.post("/api/v1/installations", json={"name": "cache", "preset": "test-bench"},
                       headers=keys["a_admin"]).json()["id"]
@@ -256,8 +256,11 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
     with sessions() as s:
         stored = {r.direction: (r.trips, lb.Baseline.from_dict(r.state))
                   for r in s.query(DeviationBaseline).filter_by(installation_id=iid)}
+    # the trips' bins laid out as the service does (every bin counted: the first and last are where the
+    # trips started and stopped, and are not judged; no speed recorded: the rest count as passed at speed)
+    motion = coverage.bin_motion(np.full(edges.size - 1, 100), None, None, baselines.motion_limits(inst))
     for direction, rows in fed.items():
-        expected = lb.learn([d for d, _ in rows], edges, rule, [x for _, x in rows])
+        expected = lb.learn([coverage.cells_to_judge(d, motion) for d, _ in rows], edges, rule, [x for _, x in rows])
         trips, got = stored[direction]
         assert trips == len(rows)
         for name in ("centre", "spread", "slope", "cusum_pos", "cusum_neg"):

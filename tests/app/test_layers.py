@@ -44,7 +44,7 @@ APP = [
 #: packages whose own modules are layered, lowest first
 PACKAGES = {
     "liftcore.trip": [{"channels"}, {"triplog"}, {"validation", "schema"}, {"codecs"}],
-    "liftcore.monitoring": [{"binning", "kernels"}, {"alarm_rules", "rail_mapping"}, {"rail_defects"},
+    "liftcore.monitoring": [{"binning", "kernels", "coverage"}, {"alarm_rules", "rail_mapping"}, {"rail_defects"},
                             {"trip_result", "defect_size"}, {"baseline"}],
     "liftcore.calibration": [{"commissioning"}, {"twin_file"}, {"preparation"}, {"fits", "load_estimate", "whatif"},
                              {"calibrate", "service_trip"}],

@@ -1,5 +1,6 @@
 """The fleet false-alarm benchmark's own arithmetic (benchmarks/fleet_alarms.py, issue 23): the exact
-confidence bounds it reports and the trip patterns it plans. The benchmark itself is not run here."""
+confidence bounds it reports, and the trip patterns it and the HTTP tests plan
+(liftcore.physics.trip_patterns). The benchmark itself is not run here."""
 
 import os
 import sys
@@ -7,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from liftcore.physics import trip_patterns
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
@@ -39,12 +42,12 @@ def test_planned_trips_stay_in_the_travel_and_their_speed_reference_ends_where_p
     from liftcore.physics.params import preset
 
     p = preset(name)
-    stops = fleet.landings(p, name)
-    assert stops[0] == p.motion.lowest and stops[-1] == p.motion.highest and len(stops) == fleet.FLOORS[name] + 1
-    plans = fleet.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, fleet.DEFAULT_MIX)
-    again = fleet.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, fleet.DEFAULT_MIX)
+    stops = trip_patterns.landings(p)
+    assert stops[0] == p.motion.lowest and stops[-1] == p.motion.highest and len(stops) == trip_patterns.FLOORS[name] + 1
+    plans = trip_patterns.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, trip_patterns.DEFAULT_MIX)
+    again = trip_patterns.plan_trips(np.random.default_rng([7, 1]), 300, p, stops, trip_patterns.DEFAULT_MIX)
     assert plans == again  # deterministic from the seed
-    assert {t.pattern for t in plans} == set(fleet.PATTERNS)
+    assert {t.pattern for t in plans} == set(trip_patterns.PATTERNS)
     for t in plans:
         assert p.motion.lowest <= min(t.h0, t.h1) and max(t.h0, t.h1) <= p.motion.highest and t.h0 != t.h1
         assert 0.0 <= t.load_fraction <= 1.0
@@ -55,26 +58,26 @@ def test_planned_trips_stay_in_the_travel_and_their_speed_reference_ends_where_p
         if t.pattern == "interrupted":
             assert min(t.h0, t.h1) < t.stop_at < max(t.h0, t.h1) and t.floors >= 2
     for t in [next(t for t in plans if t.pattern == k) for k in ("interrupted", "inspection", "relevel")]:
-        w = fleet.speed_reference(p, t)
+        w = trip_patterns.speed_reference(p, t)
         v = w * p.rope.sheave_radius
-        assert t.h0 + v.sum() / fleet.RATE_HZ == pytest.approx(t.h1, abs=2e-3)
+        assert t.h0 + v.sum() / trip_patterns.RATE_HZ == pytest.approx(t.h1, abs=2e-3)
         assert v[0] == 0.0 and v[-1] == 0.0
         if t.pattern == "inspection":
-            assert np.abs(v).max() <= fleet.INSPECTION_SPEED * p.motion.rated_speed + 1e-9
+            assert np.abs(v).max() <= trip_patterns.INSPECTION_SPEED * p.motion.rated_speed + 1e-9
         if t.pattern == "interrupted":  # at rest between the two legs for the stop's time, at its height
             moving = np.flatnonzero(v != 0.0)
             gaps = np.diff(moving)
             k = int(np.argmax(gaps))
-            assert gaps[k] >= t.stop_s * fleet.RATE_HZ
-            assert t.h0 + v[:moving[k] + 1].sum() / fleet.RATE_HZ == pytest.approx(t.stop_at, abs=2e-3)
+            assert gaps[k] >= t.stop_s * trip_patterns.RATE_HZ
+            assert t.h0 + v[:moving[k] + 1].sum() / trip_patterns.RATE_HZ == pytest.approx(t.stop_at, abs=2e-3)
 
 
 def test_a_trip_crosses_a_joint_when_a_shoe_level_passes_it(fleet):
-    plan = fleet.TripPlan("floor", 4.357, 7.214, 0.3, 0.0, 1, floors=1)
+    plan = trip_patterns.TripPlan("floor", 4.357, 7.214, 0.3, 0.0, 1, floors=1)
     offsets = (-1.4, 1.4)
-    assert fleet.crosses(plan, 5.0, offsets) and fleet.crosses(plan, 8.6, offsets)
-    assert not fleet.crosses(plan, 10.0, offsets) and not fleet.crosses(plan, 2.9, offsets)
-    assert fleet.coverage_ends(plan, offsets) == pytest.approx([2.957, 5.757, 5.814, 8.614])
+    assert trip_patterns.crosses(plan, 5.0, offsets) and trip_patterns.crosses(plan, 8.6, offsets)
+    assert not trip_patterns.crosses(plan, 10.0, offsets) and not trip_patterns.crosses(plan, 2.9, offsets)
+    assert trip_patterns.coverage_ends(plan, offsets) == pytest.approx([2.957, 5.757, 5.814, 8.614])
 
 
 def test_lifts_argument(fleet):
@@ -83,4 +86,4 @@ def test_lifts_argument(fleet):
     with pytest.raises(ValueError):
         fleet.parse_lifts("20-22")
     with pytest.raises(ValueError):
-        fleet.parse_mix("floor:1,express:1")
+        trip_patterns.parse_mix("floor:1,express:1")

@@ -1,0 +1,161 @@
+"""What a trip covered, bin by bin, and how: the unit the alarm rules judge.
+
+Why. A bin's normal deviation (estimated minus twin friction) depends on how the car moved through
+it, not only on where it is: where the car accelerates or slows down the estimate carries what the
+model has wrong about the lift's inertia and drive (a few N on a real lift, the same on every trip
+that starts at that landing), where it creeps it carries the low-speed friction, and the bin a trip
+starts or stops in holds a fraction of a bin's samples, all of them in the estimator's start or stop
+transient. A lift running floor-to-floor trips passes every landing's bins in each of these ways, so a
+baseline learned per bin over all of them learns the mixture: its spread is the spread of the most
+frequent way (the median absolute deviation is robust to the others) and a trip of a rarer way stands
+out by several spreads where nothing changed: the false alarms at the ends of a trip's coverage.
+
+So each trip's bins are classified by the car's motion through them (:data:`MOTION_CLASSES`, from the
+bin's mean speed and acceleration, which the analysis records), and the baseline learns each (bin,
+motion class) pair, a *cell*, on its own (:mod:`liftcore.monitoring.baseline`): a trip is compared
+with the trips that passed the bin the same way. A cell that few trips have passed is not learned and
+raises nothing (a refusal to decide, never a guess with another cell's spread). The bins a trip
+started or stopped in are not judged at all (:data:`PARTIAL`), and a direction with fewer than
+:data:`MIN_JUDGED_BINS` judged bins says nothing about the rail (a re-levelling move, a start's
+roll-back): it is stored and labelled "too short to judge", never an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+#: how the car passed a bin: at speed, speeding up, slowing down, or slowly (inspection travel, a
+#: re-levelling move, the ends of a short trip's ramps)
+MOTION_CLASSES = ("cruise", "accelerating", "decelerating", "slow")
+CRUISE, ACCELERATING, DECELERATING, SLOW = range(len(MOTION_CLASSES))
+#: a bin the trip did not travel in this direction
+NOT_TRAVELLED = -1
+#: a bin the trip started or stopped in (the end bins of each travelled run): part of a bin, all of it
+#: in the estimator's start or stop transient
+PARTIAL = -2
+#: a bin's mean acceleration along the travel beyond this fraction of the rated acceleration: accelerating
+#: (or decelerating); the ramps of a lift's speed profile reach the rated value, a stop's jerk phases less
+ACCELERATION_FRACTION = 0.25
+#: a bin passed at less than this fraction of the rated speed (and not accelerating): slow
+CRUISE_SPEED_FRACTION = 0.75
+#: fewer judged bins than this in a direction: the direction says nothing about the rail
+MIN_JUDGED_BINS = 2
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """The lift's rated speed (m/s) and acceleration (m/s^2): what a bin's motion is measured against."""
+
+    rated_speed: float
+    rated_acceleration: float
+
+    @classmethod
+    def of(cls, params) -> MotionLimits:
+        """From a lift's parameters (``liftcore.physics.params.LiftParams``)."""
+        return cls(float(params.motion.rated_speed), float(params.motion.acceleration))
+
+
+def _run_ends(travelled: np.ndarray) -> np.ndarray:
+    """The first and last bin of each run of travelled bins."""
+    t = np.asarray(travelled, dtype=bool)
+    before = np.r_[False, t[:-1]]
+    after = np.r_[t[1:], False]
+    return t & (~before | ~after)
+
+
+def bin_motion(count, speed, acceleration, limits: MotionLimits) -> np.ndarray:
+    """Per bin, how the trip passed it in one direction: an index into :data:`MOTION_CLASSES`,
+    :data:`PARTIAL` for the bins it started or stopped in, :data:`NOT_TRAVELLED` where it did not go.
+
+    ``speed`` and ``acceleration`` are the bins' mean speed and acceleration along the travel
+    (``DirectionProfiles.speed``, ``.acceleration``); None (an analysis that did not record them):
+    every interior bin counts as passed at speed, as the baseline learned before it knew how."""
+    c = np.asarray(count, dtype=float)
+    travelled = np.isfinite(c) & (c > 0)
+    out = np.full(c.shape, NOT_TRAVELLED, dtype=np.int64)
+    out[travelled] = CRUISE
+    if speed is not None and acceleration is not None:
+        v = np.asarray(speed, dtype=float)
+        a = np.asarray(acceleration, dtype=float)
+        if v.shape != c.shape or a.shape != c.shape:
+            raise ValueError(f"bin_motion: speed {v.shape} and acceleration {a.shape} must match count {c.shape}")
+        a_lim = ACCELERATION_FRACTION * limits.rated_acceleration
+        with np.errstate(invalid="ignore"):
+            slow = travelled & ~(v >= CRUISE_SPEED_FRACTION * limits.rated_speed)
+            out[slow] = SLOW
+            out[travelled & (a > a_lim)] = ACCELERATING
+            out[travelled & (a < -a_lim)] = DECELERATING
+    out[_run_ends(travelled)] = PARTIAL
+    return out
+
+
+def judged(motion) -> np.ndarray:
+    """The bins whose deviation the alarm rules judge (travelled, not a start or stop bin)."""
+    return np.asarray(motion) >= 0
+
+
+def says_nothing(motion) -> bool:
+    """The direction covers too little to say anything about the rail (fewer than
+    :data:`MIN_JUDGED_BINS` judged bins)."""
+    return int(judged(motion).sum()) < MIN_JUDGED_BINS
+
+
+def cell_row(deviation, motion, n_classes: int = len(MOTION_CLASSES)) -> np.ndarray:
+    """A trip's per-bin ``deviation`` laid out on the baseline's cells: cell ``c * n_bins + i`` holds
+    bin i's value when the trip passed it in motion class c, NaN elsewhere (and for the bins it did
+    not judge)."""
+    d = np.asarray(deviation, dtype=float)
+    m = np.asarray(motion)
+    if d.shape != m.shape:
+        raise ValueError(f"cell_row: deviation has {d.size} bins, motion {m.size}")
+    nb = d.size
+    out = np.full(n_classes * nb, np.nan)
+    ok = judged(m) & np.isfinite(d) & (m < n_classes)
+    idx = np.flatnonzero(ok)
+    out[m[idx] * nb + idx] = d[idx]
+    return out
+
+
+def cells_to_judge(deviation, motion, n_classes: int = len(MOTION_CLASSES)) -> np.ndarray:
+    """:func:`cell_row` of a direction the rules judge; all NaN when it :func:`says_nothing`."""
+    row = cell_row(deviation, motion, n_classes)
+    return np.full_like(row, np.nan) if says_nothing(motion) else row
+
+
+def motion_of(profile, limits: MotionLimits) -> np.ndarray:
+    """:func:`bin_motion` of one direction's profiles (``DirectionProfiles``, or anything with ``count``,
+    ``speed`` and ``acceleration``)."""
+    return bin_motion(profile.count, getattr(profile, "speed", None), getattr(profile, "acceleration", None), limits)
+
+
+def cell_bins(n_bins: int, n_classes: int) -> np.ndarray:
+    """The car bin of each cell."""
+    return np.tile(np.arange(n_bins), n_classes)
+
+
+def bin_values(cells, n_bins: int) -> np.ndarray:
+    """Per bin, the mean over its cells' finite values (NaN where none): one value per car height."""
+    c = np.asarray(cells, dtype=float).reshape(-1, n_bins)
+    ok = np.isfinite(c)
+    total = np.where(ok, c, 0.0).sum(axis=0)
+    n = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
+def summary(motion, edges) -> dict[str, Any]:
+    """What a direction of a trip covered (for its stored meta and its page): the car heights it
+    travelled, the bins judged per motion class, the start/stop bins left out, and whether it covers
+    too little to say anything."""
+    m = np.asarray(motion)
+    e = np.asarray(edges, dtype=float)
+    travelled = np.flatnonzero(m != NOT_TRAVELLED)
+    out: dict[str, Any] = {"judged_bins": int(judged(m).sum()),
+                           "by_motion": {name: int((m == k).sum()) for k, name in enumerate(MOTION_CLASSES)},
+                           "start_stop_bins": int((m == PARTIAL).sum())}
+    out["car_range_m"] = None if travelled.size == 0 else [float(e[travelled[0]]), float(e[travelled[-1] + 1])]
+    out["too_short_to_judge"] = says_nothing(m)
+    return out

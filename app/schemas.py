@@ -64,6 +64,10 @@ class AlarmConfig(Strict):
     adapt_limit: float = Field(3.0, gt=0, le=1e3, description="a bin adapts only to trips within this many spreads")
     cusum_slack_z: float | None = Field(2.0, ge=0, le=1e3)
     cusum_limit_z: float | None = Field(30.0, gt=0, le=1e4)
+    cusum_clip_z: float | None = Field(18.0, gt=0, le=1e4, description="each trip's z counts at most this much in "
+                                       "the CUSUM (spreads): one wild trip alone cannot fire it")
+    min_change_n: float = Field(2.0, ge=0, le=1e4, description="the smallest change on the rail an alarm is raised "
+                                "for, N per shoe level (a 0.1 mm joint: about 7 N on the mid-rise, 2.5 N on the bench)")
 
     @model_validator(mode="after")
     def _k_le_n(self):
@@ -81,7 +85,8 @@ class AlarmConfig(Strict):
         return BaselineRule(learn_trips=self.learn_trips, spread_floor_n=self.spread_floor_n,
                             adapt_weight=self.adapt_weight, adapt_limit=self.adapt_limit,
                             z_threshold=self.z_threshold, k=self.k, n=self.n,
-                            cusum_slack=self.cusum_slack_z, cusum_limit=self.cusum_limit_z)
+                            cusum_slack=self.cusum_slack_z, cusum_limit=self.cusum_limit_z,
+                            cusum_clip=self.cusum_clip_z, min_change_n=self.min_change_n)
 
 
 class BinConfig(Strict):

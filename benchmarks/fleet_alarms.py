@@ -33,24 +33,11 @@ tolerances, its own mu_eq per segment, background misalignments up to 0.2 mm at 
    the healthy trips stays open (``real_lifts.Alarms`` never resolves), so a joint within its reach
    updates it instead of raising one: with false alarms, detection there is under-counted.
 
-Trip patterns (``--mix``, weights; a trip's car position does not carry over to the next trip: the
-twin starts each trip at rest at its start height, and nothing in the analysis depends on where the
-previous one ended):
-
-- ``full``: lowest to highest landing or back;
-- ``floor``: between two landings; half of them to or from the main (bottom) landing, the rest
-  between any two; one floor or several;
-- ``relevel``: a re-levelling move of 1-4 cm back to a landing (the car sank or rose at the stop);
-- ``inspection``: between two landings at 30 % of rated speed (EN 81-20 inspection travel), car
-  empty or a technician (0-15 % of rated);
-- ``interrupted``: between two landings at least two floors apart (or the full travel), stopped for
-  1-5 s at a random height 20-80 % of the way, then on: one log, two legs of the same direction
-  (the twin runs any sampled speed reference: the two legs' ``speed_reference`` joined at rest, as
-  ``commissioning_trips.round_trip_reference`` joins a round trip).
-
-Loads: 20 % of trips empty, the others Beta(1.3, 2.6) x rated (a mean of a third of rated).
-Landings: the presets define none; evenly spaced between the lowest and the highest, the test bench
-4 floors of 0.45 m (5 landings), the mid-rise 7 floors of 2.86 m (8 landings) (:data:`FLOORS`).
+Trip patterns (``--mix``, weights) and loads: ``liftcore.physics.trip_patterns`` (floor-to-floor,
+full travel, re-levelling moves, inspection travel, interrupted trips; its module docstring). A trip's
+car position does not carry over to the next trip: the twin starts each trip at rest at its start
+height, and nothing in the analysis depends on where the previous one ended. Landings: the presets
+define none; evenly spaced, the test bench 4 floors of 0.45 m, the mid-rise 7 of 2.86 m (:data:`FLOORS`).
 
 A trip that cannot be analysed (an error of the analysis, or no direction travelled) is recorded with
 its reason and counted, never judged; an error of the judgement is recorded and the state restored.
@@ -164,27 +151,16 @@ def service_log(lift, plan: TripPlan, k: int, faults=()):
 
 
 def analyse_service_trip(log, twin, edges, preset: str):
-    """The trip as the service's trip job analyses it: ``app.jobs.analysis.for_this_trip`` (on a
-    calibrated twin: the flux linkage from the trip's back-EMF, or the calibrated one when the trip
+    """The trip as the service's trip job analyses it: ``liftcore.calibration.service_trip.for_this_trip``
+    (on a calibrated twin: the flux linkage from the trip's back-EMF, or the calibrated one when the trip
     has no constant-speed phase to track it on; the load estimated from the holding torque; on the
     preset, the trip as it is), then ``liftcore.analysis.analyse_trip`` against the installation's
     configuration. ``twin`` None: the preset. Returns (analysis, what was done)."""
     from liftcore.analysis import analyse_trip
-    from liftcore.calibration.commissioning import CalibrationError
-    from liftcore.calibration.load_estimate import estimate_load, load_needs_estimate, with_estimated_load
-    from liftcore.calibration.service_trip import trip_twin
+    from liftcore.calibration.service_trip import for_this_trip
     from liftcore.calibration.twin_file import nominal_twin
 
-    info: dict[str, Any] = {}
-    if twin is None:
-        return analyse_trip(log, nominal_twin(preset).analysis_config(edges)), info
-    try:
-        twin, flux = trip_twin(log, twin)
-        info["flux_ratio"] = flux["flux_ratio"]
-    except CalibrationError as exc:
-        info["flux_not_tracked"] = str(exc)
-    if load_needs_estimate(log):
-        log = with_estimated_load(log, estimate_load(twin.corrected(log), twin))
+    log, twin, info = for_this_trip(log, twin if twin is not None else nominal_twin(preset))
     return analyse_trip(log, twin.analysis_config(edges)), info
 
 

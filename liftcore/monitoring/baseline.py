@@ -57,6 +57,10 @@ class BaselineRule:
     cusum_limit: float | None = 30.0
     #: z beyond this (spreads) counts as this much in the CUSUM: one wild trip alone never fires it
     cusum_clip: float | None = 18.0
+    #: the smallest change on the rail (N per shoe level) an alarm is raised for: below what a moved joint
+    #: a technician could act on gives (0.1 mm: about 7 N on the mid-rise, 2.5 N on the bench), above
+    #: the slow drifts a CUSUM of a steady bin can gather (a baseline that lags a season: about 1 N)
+    min_change_n: float = 2.0
 
     def problems(self) -> list[dict[str, str]]:
         """What makes this rule unusable (it could never fire, or fires on anything); empty when fine."""
@@ -84,6 +88,8 @@ class BaselineRule:
             bad("cusum_limit", "the CUSUM needs slack >= 0 and limit > 0 (in spreads)")
         if self.cusum_clip is not None and self.cusum_slack is not None and not self.cusum_clip > self.cusum_slack:
             bad("cusum_clip", "a CUSUM clipped at or below its slack can never grow")
+        if not self.min_change_n >= 0:
+            bad("min_change_n", "must be >= 0 N")
         return out
 
 
@@ -453,7 +459,8 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
     profile), and a rail bin counts where it reaches half the smallest change that fired a bin (one
     joint's change splits over the two shoe levels' car heights and comes back whole).
 
-    One change, one defect: the defects are taken largest first, and each must have firing car bins
+    A defect whose change is below ``rule.min_change_n`` is not reported. One change, one defect: the
+    defects are taken largest first, and each must have firing car bins
     of its own, that its shoe levels see and no larger defect's do (a defect's are those that see its
     rail heights and ``layout.reach`` either side: what a moved joint changes). A ghost the mapping leaves (a
     lobe a shoe spacing away, where one shoe level alone saw the change) sees only the firing bins of
@@ -502,6 +509,8 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
     claimed = np.zeros(nb, dtype=bool)
     out = []
     for defect in sorted(found, key=lambda d: -abs(d.size_n)):
+        if abs(defect.size_n) < rule.min_change_n:
+            break  # this and every smaller one: not a change anyone could act on
         seen = _seen_bins(centres, half, shoe_offsets, defect.height_lo, defect.height_hi)
         own = seen & firing & ~claimed
         if not own.any():

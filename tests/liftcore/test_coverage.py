@@ -206,3 +206,22 @@ def test_a_relevelling_move_is_analysed_and_labelled_too_short_to_judge():
     ride = out["full"].meta["coverage"]["up"]
     assert not ride["too_short_to_judge"] and ride["by_motion"]["cruise"] > 10 and ride["start_stop_bins"] == 2
     assert ride["by_motion"]["accelerating"] > 0 and ride["by_motion"]["decelerating"] > 0
+
+
+def test_a_change_too_small_to_act_on_raises_nothing():
+    # a steady bin (the spread at its floor, 0.5 N) that drifts by 1.5 N for 40 trips (a baseline that
+    # lags a season) gathers a CUSUM over its limit: 1 N of friction per shoe level is no defect
+    rng = np.random.default_rng(10)
+    motion = _motion(0, 40)
+    layout = rail_defects.RailLayout(0.0, 5.0, 2, reach=0.3)
+    for floor, fires in ((2.0, False), (0.0, True)):
+        rule = lb.BaselineRule(min_change_n=floor, adapt_weight=0.0)
+        b = lb.learn([coverage.cells_to_judge(0.1 * rng.standard_normal(NB), motion) for _ in range(12)], EDGES, rule)
+        hits = []
+        for k in range(40):
+            d = 0.1 * rng.standard_normal(NB)
+            d[18:21] += 1.5
+            cells = coverage.cells_to_judge(d, motion)
+            hits += lb.find_changes(b, cells, 0.5, rule, (-0.3, 0.3), layout, "up", k)
+            b = lb.update(b, cells, rule, 0.5, k)
+        assert bool(hits) is fires

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 MODELS = tuple(f"x{i}" for i in range(1, 14)) + ("x5np",)
 SENSOR_SETS = tuple(f"y{i}" for i in range(1, 19))
+# Literal of a computed tuple: pydantic reads it at run time, mypy cannot (the names are generated once, here)
 ModelName = Literal[MODELS]  # type: ignore[valid-type]
 SensorSet = Literal[SENSOR_SETS]  # type: ignore[valid-type]
 Direction = Literal["up", "down"]

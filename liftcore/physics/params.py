@@ -45,7 +45,7 @@ class _Validated:
     _may_be_zero_or_negative: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]  # a mixin of dataclasses only
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise TypeError(f"{type(self).__name__}.{f.name} must be a number "

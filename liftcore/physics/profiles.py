@@ -44,7 +44,7 @@ __all__ = ["MotionLimits", "Phase", "ProfileSamples", "JerkLimitedProfile", "jer
 
 def _finite(name: str, value: object) -> float:
     try:
-        x = float(value)  # type: ignore[arg-type]
+        x = float(value)  # type: ignore[arg-type]  # any object: what float() refuses is the error below
     except (TypeError, ValueError):
         raise TypeError(f"{name} must be a real number, got {value!r}") from None
     if not math.isfinite(x):

@@ -445,7 +445,7 @@ _ENCODERS: Mapping[str, Callable[[TripLog, IO[bytes]], None]] = MappingProxyType
 def _check_fmt(fmt: str) -> Format:
     if fmt not in _ENCODERS:
         raise TripLogError(f"fmt must be one of 'parquet', 'csv', 'json', got {fmt!r}")
-    return fmt  # type: ignore[return-value]
+    return fmt  # type: ignore[return-value]  # checked just above: one of Format's literals
 
 
 def _fmt_from_path(path: str | os.PathLike[str]) -> Format:

@@ -298,7 +298,7 @@ class TripLog:
             return False
         return all(_bits_equal(a, other.columns[n]) for n, a in self.columns.items())
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None  # type: ignore[assignment]  # equal by value and mutable columns: unhashable, as Python's own
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict ``{"meta": {...}, "columns": {name: [floats]}}``.

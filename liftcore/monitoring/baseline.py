@@ -29,6 +29,7 @@ installation's first healthy trips, and alarms fire on the *standardized* deviat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -326,12 +327,34 @@ def empty(edges, n_classes: int = 1) -> Baseline:
 MIN_LOAD_SPREAD = 0.15  # std of the learning trips' load fractions below which no slope is fitted
 
 
+#: the share of a cell's learning values its spread may ignore (a bad log in ten), and the RMS of a
+#: normal variable within that share's quantile of |u| (1.645), which makes the trimmed RMS a sigma
+TRIM_SHARE = 0.1
+TRIMMED_RMS = 0.7893
+
+
+def robust_spread(r) -> float:
+    """The trip-to-trip spread of residuals ``r``: the larger of 1.4826 x their MAD and their RMS with
+    the largest ``TRIM_SHARE`` left out (scaled to a sigma). The MAD alone is robust to a few bad
+    logs but also to a real sub-population: where six of ten trips agree within 0.5 N and four sit
+    4 N above (trips that pass a bin in the same way but differ in something else), it learns the
+    six and the four stand out by 8 spreads on every later trip; the trimmed RMS sees them, and
+    still ignores one wild value in ten."""
+    r = np.asarray(r, dtype=float)
+    if r.size == 0:
+        return 0.0
+    mad = MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
+    d2 = np.sort((r - np.median(r)) ** 2)
+    kept = d2[:max(1, r.size - math.ceil(TRIM_SHARE * r.size))]
+    return max(mad, float(np.sqrt(np.mean(kept))) / TRIMMED_RMS)
+
+
 def fit_bin(y, x, floor: float) -> tuple[float, float, float]:
     """Centre (at x = 0.5), slope and spread of one cell from its values ``y`` at load fractions ``x``.
 
     Least squares in two passes: values beyond 4 robust spreads of the first fit (a bad log) are
-    dropped before the second; the spread is 1.4826 x the residuals' MAD, scaled up for the degrees of
-    freedom the fit used (a spread from ten trips is itself uncertain), and floored."""
+    dropped before the second; the spread is :func:`robust_spread` of the residuals, scaled up for the
+    degrees of freedom the fit used (a spread from ten trips is itself uncertain), and floored."""
     ok = np.isfinite(y) & np.isfinite(x)
     y, x = y[ok], x[ok]
     with_slope = y.size >= 5 and np.std(x) >= MIN_LOAD_SPREAD
@@ -343,7 +366,7 @@ def fit_bin(y, x, floor: float) -> tuple[float, float, float]:
         else:
             c, m = float(np.median(y[keep])), 0.0
         r = y - (c + m * (x - 0.5))
-        sd = MAD_TO_SIGMA * float(np.median(np.abs(r[keep] - np.median(r[keep]))))
+        sd = robust_spread(r[keep])
         keep = np.abs(r) <= 4 * max(sd, floor)
     p = 2 if with_slope else 1
     n = int(keep.sum())

@@ -121,3 +121,19 @@ def test_a_trips_level_is_taken_out_against_the_baseline_and_a_wide_defect_stays
     # rows: one level per trip; a healthy trip's is its noise
     both = b.level(np.vstack([d, centre + sigma * rng.standard_normal(NB)]))
     assert both.shape == (2,) and abs(both[1]) < 0.2
+
+
+def test_the_spread_sees_a_sub_population_but_not_one_bad_log():
+    rng = np.random.default_rng(11)
+    # six trips agree within 0.3 N, four sit 4 N above: the MAD alone learns the six (0.3 N), and the
+    # four would stand out by 13 spreads on every trip like theirs
+    mixed = np.r_[0.3 * rng.standard_normal(6), 4.0 + 0.3 * rng.standard_normal(4)]
+    assert baseline.robust_spread(mixed) > 1.5
+    assert baseline.MAD_TO_SIGMA * np.median(np.abs(mixed - np.median(mixed))) < 1.0  # what the MAD alone learns
+    # normal scatter with one wild value (a bad log): the spread stays the scatter's
+    for n in (10, 40, 400):
+        r = rng.standard_normal(n)
+        r[0] = 500.0
+        assert 0.6 < baseline.robust_spread(r) < 1.5, n
+    big = rng.standard_normal(100_000)
+    assert baseline.robust_spread(big) == pytest.approx(1.0, rel=0.02)  # a sigma of normal scatter

@@ -80,24 +80,26 @@ def _motion(start: int, stop: int, accelerating: int = 0) -> np.ndarray:
 
 def test_a_bin_is_judged_against_the_trips_that_passed_it_the_same_way():
     # trips from the bottom landing accelerate through bins 11-14, where a trip passing at speed does
-    # not: what the model gets wrong about inertia, 12 N there. With one cell per bin (how the baseline
-    # learned before) the first trips set the bin's normal, and the other way stands out by 24 spreads.
+    # not: what the model gets wrong about inertia, 12 N there. One cell per bin (how the baseline
+    # learned before) learns the mixture: a spread of several N there, blind to a change of that
+    # size. A cell per way of passing learns each at its noise, and raises nothing.
     rng = np.random.default_rng(5)
     rule = lb.BaselineRule()
     starting, passing = _motion(10, 40, accelerating=4), _motion(0, 40)
     b = lb.empty(EDGES, N_CLASSES)
     one = lb.empty(EDGES)
-    found, found_one = [], []
+    found = []
     for k in range(80):
         motion = passing if k % 3 else starting
         cells = _trip(rng, motion, 12.0)
         found += lb.find_changes(b, cells, 0.5, rule, (-1.4, 1.4), rail_defects.RailLayout(0.0, 5.0, 2), "up", k)
         b = lb.update(b, cells, rule, 0.5, k)
-        flat = coverage.bin_values(cells, NB)  # the same values, one cell per bin
-        found_one += lb.find_changes(one, flat, 0.5, rule, (-1.4, 1.4), rail_defects.RailLayout(0.0, 5.0, 2), "up", k)
-        one = lb.update(one, flat, rule, 0.5, k)
+        one = lb.update(one, coverage.bin_values(cells, NB), rule, 0.5, k)  # the same values, one cell per bin
     assert found == [] and not b.learning
-    assert found_one, "the per-bin baseline should have alarmed on the other way of passing (what this fixes)"
+    ramp = slice(11, 15)
+    cruise, accelerating = (b.spread[k * NB:(k + 1) * NB][ramp] for k in (coverage.CRUISE, coverage.ACCELERATING))
+    assert np.all(cruise < 1.0) and np.all(accelerating < 1.0)
+    assert np.all(one.spread[ramp] > 3.0), one.spread[ramp]
 
 
 def test_a_place_few_trips_pass_is_judged_on_its_own_visits():

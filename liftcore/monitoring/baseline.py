@@ -159,11 +159,6 @@ class Baseline:
         return self.centre.size // self.n_bins
 
     @property
-    def cell_bin(self) -> np.ndarray:
-        """The car bin of each cell."""
-        return coverage.cell_bins(self.n_bins, self.n_classes)
-
-    @property
     def learned(self) -> np.ndarray:
         """Per cell: learned (it has a centre and a spread)."""
         return np.isfinite(self.centre)

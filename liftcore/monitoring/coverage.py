@@ -131,11 +131,6 @@ def motion_of(profile, limits: MotionLimits) -> np.ndarray:
     return bin_motion(profile.count, getattr(profile, "speed", None), getattr(profile, "acceleration", None), limits)
 
 
-def cell_bins(n_bins: int, n_classes: int) -> np.ndarray:
-    """The car bin of each cell."""
-    return np.tile(np.arange(n_bins), n_classes)
-
-
 def bin_values(cells, n_bins: int) -> np.ndarray:
     """Per bin, the mean over its cells' finite values (NaN where none): one value per car height."""
     c = np.asarray(cells, dtype=float).reshape(-1, n_bins)

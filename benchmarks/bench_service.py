@@ -442,11 +442,18 @@ def _python_of(checkout: Path) -> str:
     return str(venv) if checkout != ROOT and venv.exists() else sys.executable
 
 
+# the checkout's own modules: app.core since the layout step (issue 22), app.db and app.settings before it.
+# Probed by file, not by import: the venv's editable install would answer a missing app.core with this
+# checkout's, and migrate the baseline's database with the wrong migrations.
 _PREPARE = """
-import sys
-from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+import os, sys
+if os.path.exists(os.path.join("app", "core", "db.py")):
+    from app.core.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.core.settings import Settings
+else:
+    from app.db import make_engine, make_sessionmaker, migrate, session_scope
+    from app.settings import Settings
 from app.services.tenants import create_key
-from app.core.settings import Settings
 settings = Settings()
 migrate(settings.effective_database_url)
 engine = make_engine(settings)

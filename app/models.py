@@ -337,7 +337,7 @@ class Alarm(Base):
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
     installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
     direction: Mapped[str] = mapped_column(String(8))
-    rule: Mapped[str] = mapped_column(String(16))
+    rule: Mapped[str] = mapped_column(String(40))  # the rules that fired, joined by "+" (0011)
     bin_index: Mapped[int] = mapped_column(Integer)
     height_basis: Mapped[str] = mapped_column(String(8), default="car", server_default="car")
     height_m: Mapped[float] = mapped_column(Float)

@@ -6,7 +6,8 @@ them it takes until they are found.
 
 The measuring instrument of the alarm-trust work: it holds no alarm logic of its own. What it judges
 with is ``real_lifts.py``'s (``real_lifts.judge``: the service's rule without its database,
-``liftcore.monitoring.baseline.find_changes`` per direction, the directions merged with
+``liftcore.monitoring.baseline.find_changes`` per direction, each with the other's evidence
+(``baseline.evidence``), the directions merged with
 ``rail_defects.merge_directions``, one alarm per place, then the baseline learns from the trip).
 Per drawn lift (``liftcore.physics.mismatch.DrawnLift``: parameters and sensors within the
 tolerances, its own mu_eq per segment, background misalignments up to 0.2 mm at every joint):
@@ -104,7 +105,9 @@ ROOT = HERE.parent
 RESULTS = HERE / "results"
 
 #: bump when the protocol changes in a way the configuration does not show: older state lines are not reused
-PROTOCOL = 2  # 2: judged on cells (a bin and how the trip passed it), start and stop bins left out
+# 2: judged on cells (a bin and how the trip passed it), start and stop bins left out; 3: ramp cells by the
+# length of their run, each direction with the other's half-way evidence, defects placed once covered
+PROTOCOL = 3
 
 PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "mid-rise", "mid": "mid-rise"}
 FAULT_TRIPS_FACTOR = 6  # a fault phase ends after this many trips per crossing asked for, crossed or not
@@ -262,7 +265,7 @@ class Lift:
         primary = "up" if plan.up else "down"
         order = sorted(analysis.directions, key=lambda d: d != primary)  # the trip's own direction first
         limits = coverage.MotionLimits.of(self.drawn.params)
-        motions = {d: coverage.motion_of(analysis.directions[d], limits) for d in order}
+        motions = {d: coverage.motion_of(analysis.directions[d], limits, self.edges) for d in order}
         # per direction, the bins the rules judge (not those it started or stopped in); none: too short to judge
         rec["directions"] = {d: int(coverage.judged(motions[d]).sum()) for d in order}
         rec["too_short"] = [d for d in order if coverage.says_nothing(motions[d])]

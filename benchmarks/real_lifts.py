@@ -118,7 +118,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     direction = "up" if up else "down"
     p = a.directions[direction]
     return (direction, p.deviation, log.meta.load_kg / rated, np.asarray(p.rail.bin_edges), np.asarray(p.rail.deviation),
-            time.perf_counter() - t0, coverage.motion_of(p, coverage.MotionLimits.of(lift.params)))
+            time.perf_counter() - t0, coverage.motion_of(p, coverage.MotionLimits.of(lift.params), a.bin_edges))
 
 
 def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev, rule, offsets, layout,
@@ -135,12 +135,15 @@ def judge(state: State, trip: int, direction: str, dev, x, rail_edges, rail_dev,
         motion = np.where(np.isfinite(dev), coverage.CRUISE, coverage.NOT_TRAVELLED)
     cells = coverage.cells_to_judge(dev, motion, state.base[direction].n_classes)
     state.rail[direction] = (state.rail[direction] + [rail_dev])[-n:]
+    # each direction's reading after this trip (the trip adds to its own direction's), so that each
+    # can take the other's half-way evidence at the same rail height into account
+    args = {d: (cells, x, trip) if d == direction else (None, None, None) for d in binning.DIRECTIONS}
+    ev = {d: lb.evidence(state.base[d], args[d][0], args[d][1], rule, d, args[d][2]) for d in binning.DIRECTIONS}
     found = {}
     for d in binning.DIRECTIONS:
-        b = state.base[d]
-        mine = d == direction
-        found[d] = [f.defect for f in lb.find_changes(b, cells if mine else None, x if mine else None, rule, offsets,
-                                                      layout, d, trip if mine else None)]
+        other = ev[binning.DIRECTIONS[1 - binning.DIRECTIONS.index(d)]]
+        found[d] = [f.defect for f in lb.find_changes(state.base[d], *args[d][:2], rule, offsets, layout, d,
+                                                      args[d][2], other=other)]
     resolution = rail_defects.mapping_resolution(offsets, state.base[direction].edges)
     merged = rail_defects.merge_directions(found["up"], found["down"], layout, resolution)
     state.findings_trips += bool(merged)

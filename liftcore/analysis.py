@@ -275,7 +275,7 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     # what each direction covered, and how: the bins the alarm rules will judge (a re-levelling move
     # covers too little to say anything, and is labelled so)
     limits = coverage.MotionLimits.of(params)
-    a.meta["coverage"] = {name: coverage.summary(coverage.motion_of(p, limits), edges) for name, p in out.items()}
+    a.meta["coverage"] = {name: coverage.summary(coverage.motion_of(p, limits, edges), edges) for name, p in out.items()}
     return trip_result.TripAnalysis(a.bin_edges, out, a.meta)
 
 

@@ -112,17 +112,20 @@ def _direction_defects(s: Session, inst: Installation, direction: str, layout: r
     cusum_on = (config.cusum_limit_z if by_baseline else config.cusum_limit_n) is not None
     recent_rows = slice(-config.n, None)
     if by_baseline:
-        # the baseline keeps each bin's recent visits and CUSUM: only this trip's own profile is read
-        mine = baselines.trip_cells(s, inst, trip_id).get(direction) if trip_id is not None else None
-        edges = mine.edges if mine is not None else baselines.installation_edges(inst)
-        base = baselines.load(s, inst, direction, edges)
+        rule = config.baseline_rule()
+        mine, base = _baseline_input(s, inst, direction, trip_id)
         if not base.learned.any():
             return []  # still learning: nothing to compare with
-        rule = config.baseline_rule()
+        # a joint changes the rail both directions pass: the other's reading after this trip too
+        other = binning.DIRECTIONS[1 - binning.DIRECTIONS.index(direction)]
+        theirs, other_base = _baseline_input(s, inst, other, trip_id)
+        other_evidence = lb.evidence(other_base, None if theirs is None else theirs.cells,
+                                     None if theirs is None else theirs.load_fraction, rule, other,
+                                     trip_id if theirs is not None else None)
         offsets, _ = cabin_geometry(inst, s)
         findings = lb.find_changes(base, None if mine is None else mine.cells,
                                    None if mine is None else mine.load_fraction, rule, offsets, layout, direction,
-                                   trip_id if mine is not None else None)
+                                   trip_id if mine is not None else None, other=other_evidence)
         if not findings:
             return []
         shown = sorted({t for f in findings for t in f.trips})
@@ -204,6 +207,8 @@ def _rule_text(rule: str, cfg: dict) -> str:
             parts.append(f"over {config.z_threshold:g} baseline spreads in at least {config.k} of the last {config.n} trips")
         if "cusum" in rule:
             parts.append(f"CUSUM over {config.cusum_limit_z:g} spreads")
+        if "both_directions" in rule:
+            parts.append("half-way to a rule in both directions at the same rail height")
         return " and ".join(parts)
     if "k_of_n" in rule:
         parts.append(f"|deviation| over {config.threshold_n:g} N in at least {config.k} of the last {config.n} trips")
@@ -227,6 +232,16 @@ def _covers(a: Alarm, defect: rail_defects.Defect, offsets: tuple[float, float],
     if lo < defect.height_hi and defect.height_lo < hi:
         return True
     return a.height_basis == "rail" and a.height_m is not None and abs(a.height_m - defect.height) < spacing
+
+
+def _baseline_input(s: Session, inst: Installation, direction: str,
+                    trip_id: int | None) -> tuple[baselines.TripCells | None, lb.Baseline]:
+    """The trip's cells in ``direction`` (None: it did not travel it) and the direction's baseline on
+    their bins: the baseline keeps each bin's recent visits and CUSUM, so only this trip's own
+    profile is read."""
+    mine = baselines.trip_cells(s, inst, trip_id).get(direction) if trip_id is not None else None
+    edges = mine.edges if mine is not None else baselines.installation_edges(inst)
+    return mine, baselines.load(s, inst, direction, edges)
 
 
 def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
@@ -307,9 +322,8 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict, trip_id: int)
     offsets, _ = cabin_geometry(inst, s)
     directions = binning.DIRECTIONS if alarm.direction == "both" else (alarm.direction,)
     for direction in directions:
-        mine = baselines.trip_cells(s, inst, trip_id).get(direction)
-        edges = mine.edges if mine is not None else baselines.installation_edges(inst)
-        base = baselines.load(s, inst, direction, edges)
+        mine, base = _baseline_input(s, inst, direction, trip_id)
+        edges = base.edges
         z = change = None
         if mine is not None:
             z, change = base.bin_z(mine.cells, mine.load_fraction)

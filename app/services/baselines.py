@@ -97,7 +97,7 @@ def cells_of(inst: Installation, row, limits: coverage.MotionLimits | None = Non
     short to judge. A row stored before the profiles recorded speed and acceleration counts its
     bins as passed at speed."""
     motion = coverage.bin_motion(np.array(row.counts, dtype=float), _array(row.speed), _array(row.acceleration),
-                                 limits or motion_limits(inst))
+                                 limits or motion_limits(inst), np.asarray(row.bin_edges, dtype=float))
     return coverage.cells_to_judge(np.array(row.deviation, dtype=float), motion, N_CLASSES)
 
 

@@ -40,7 +40,12 @@ from liftcore.monitoring.alarm_rules import cusum_update
 
 MAD_TO_SIGMA = 1.4826  # the MAD of a normal distribution is 0.6745 sigma
 LEVEL_BIWEIGHT = 4.685  # Tukey's constant for a trip's level against the baseline, in spreads (95 % efficient)
-LEVEL_MIN_BINS = 5  # fewer learned bins travelled than this: no level is taken out
+#: fewer learned bins travelled than this: no level is taken out. A trip's level is a robust mean over
+#: its bins, and a short trip's bins are mostly within one joint's reach: a level taken from them takes
+#: the joint's change in, and the trip's other bins then show the opposite change (a ghost alarm of
+#: the other sign beside the joint, seen on a drawn test bench from one-floor trips, whose seven judged
+#: bins lie within a joint's 0.31 m reach). Twenty bins: the bench's 1 m, the mid-rise's 5 m of travel.
+LEVEL_MIN_BINS = 20
 
 
 @dataclass(frozen=True)
@@ -462,8 +467,77 @@ class Finding:
     visits: int
 
 
+@dataclass(frozen=True)
+class Evidence:
+    """What the rules read of one direction's bins after one more trip (:func:`evidence`): the bins'
+    last n visits (z, change in N, trip keys: rows oldest first), which visits are over the level,
+    which bins fire a rule on their own (``k_fired``, ``c_fired``), and ``halfway``: per bin, the
+    sign of the resisting friction's change where a rule is at least half-way to firing (k - 1 of n
+    visits over the level, or a CUSUM at half its limit), else 0. A joint changes the rail both
+    directions pass: half-way evidence at the same rail height in both is one change seen twice."""
+
+    window: np.ndarray
+    changes: np.ndarray
+    trips: np.ndarray
+    over: np.ndarray
+    k_fired: np.ndarray
+    c_fired: np.ndarray
+    halfway: np.ndarray
+
+
+def evidence(base: Baseline, deviation, load_fraction, rule: BaselineRule, direction: str,
+             trip: int | None = None) -> Evidence:
+    """The rules' reading of ``base``'s bins with one more trip's ``deviation`` on its cells (None: the
+    visits so far), as :func:`find_changes` describes."""
+    from liftcore.monitoring.rail_defects import RESISTANCE_SIGN
+
+    nb = base.n_bins
+    assert base.cusum_pos is not None and base.cusum_neg is not None  # __post_init__ has filled them
+    z_now = change_now = None
+    if deviation is not None:
+        z_now, change_now = base.bin_z(np.asarray(deviation, dtype=float), load_fraction)
+    window, changes, trips = base.recent_window(rule.n, z_now, change_now, trip)
+    with np.errstate(invalid="ignore"):
+        over = np.abs(window) > rule.z_threshold
+    n_over = over.sum(axis=0)
+    k_fired = n_over >= rule.k
+    c_fired = np.zeros(nb, dtype=bool)
+    sign = np.zeros(nb)
+    if rule.k > 1:
+        with np.errstate(invalid="ignore"):
+            sign = np.where(n_over >= rule.k - 1, np.sign(np.where(over, window, 0.0).sum(axis=0)), 0.0)
+    if rule.cusum_limit is not None and rule.cusum_slack is not None:
+        pos, neg = (cusum_step(base, z_now, rule.cusum_slack, rule.cusum_clip) if z_now is not None
+                    else (base.cusum_pos, base.cusum_neg))
+        c_fired = np.maximum(pos, neg) > rule.cusum_limit
+        half = 0.5 * rule.cusum_limit
+        sign = np.where(sign != 0, sign, np.where(np.maximum(pos, neg) >= half, np.where(pos >= neg, 1.0, -1.0), 0.0))
+    return Evidence(window, changes, trips, over, k_fired, c_fired, (RESISTANCE_SIGN[direction] * sign).astype(np.int8))
+
+
+def seen_twice(this: Evidence, other: Evidence, edges, shoe_offsets, reach: float) -> np.ndarray:
+    """Per bin of ``this`` direction: half-way evidence (:attr:`Evidence.halfway`) that the ``other``
+    direction also has, of the same sign, at a rail height within ``reach`` (m: what one moved joint
+    changes either side of it) plus half a bin of one that this bin's shoe levels see."""
+    from liftcore.monitoring import binning
+
+    centres = binning.bin_centres(edges)
+    half = 0.5 * float(np.max(np.diff(edges)))
+    out = np.zeros(centres.size, dtype=bool)
+    offsets = np.asarray(shoe_offsets, dtype=float)
+    for sign in (-1, 1):
+        mine, theirs = np.flatnonzero(this.halfway == sign), np.flatnonzero(other.halfway == sign)
+        if not mine.size or not theirs.size:
+            continue
+        rail_mine = (centres[mine][:, None] + offsets[None, :]).reshape(mine.size, -1)
+        rail_theirs = (centres[theirs][:, None] + offsets[None, :]).ravel()
+        gap = np.abs(rail_mine[:, :, None] - rail_theirs[None, None, :]).min(axis=(1, 2))
+        out[mine[gap <= reach + half]] = True
+    return out
+
+
 def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, shoe_offsets, layout,
-                 direction: str, trip: int | None = None) -> list[Finding]:
+                 direction: str, trip: int | None = None, other: Evidence | None = None) -> list[Finding]:
     """The baseline rule after one more trip, in one direction: the defects whose cells fire.
 
     ``deviation`` is the newest trip's deviation on the cells (``coverage.cell_row``; None when it did
@@ -471,8 +545,11 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
     ``trip`` its key (keys increase in the order trips are judged: :func:`update`'s).
     The rules run per bin on z = (deviation - expected - the trip's level) / spread, each visit
     against its own cell (:meth:`Baseline.bin_z`): k of the bin's last n visits over ``z_threshold``,
-    or its CUSUM (z clipped at ``cusum_clip``) over ``cusum_limit``. Only the *change*, per bin the
-    mean of its recent visits' (deviation - expected - level), is mapped onto the rail to find where it is (the rail mapping
+    or its CUSUM (z clipped at ``cusum_clip``) over ``cusum_limit``, or, with ``other`` (the other
+    direction's :func:`evidence` after the same trip), half-way to either where the other direction is
+    half-way too at the same rail height (:func:`seen_twice`, rule ``both_directions``): trips split
+    between the two directions, and a joint that each has seen twice has been seen four times.
+    Only the *change*, per bin the mean of its recent visits' (deviation - expected - level), is mapped onto the rail to find where it is (the rail mapping
     assumes a rail healthy almost everywhere: true of a change, not of a real lift's whole normal
     profile), and a rail bin counts where it reaches half the smallest change that fired a bin (one
     joint's change splits over the two shoe levels' car heights and comes back whole).
@@ -490,20 +567,10 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
     nb = base.n_bins
     if not base.learned.any():
         return []
-    assert base.cusum_pos is not None and base.cusum_neg is not None  # __post_init__ has filled them
-    z_now = change_now = None
-    if deviation is not None:
-        z_now, change_now = base.bin_z(np.asarray(deviation, dtype=float), load_fraction)
-    window, changes, trips = base.recent_window(rule.n, z_now, change_now, trip)
-    with np.errstate(invalid="ignore"):
-        over = np.abs(window) > rule.z_threshold
-    k_fired = over.sum(axis=0) >= rule.k
-    c_fired = np.zeros(nb, dtype=bool)
-    if rule.cusum_limit is not None and rule.cusum_slack is not None:
-        pos, neg = (cusum_step(base, z_now, rule.cusum_slack, rule.cusum_clip) if z_now is not None
-                    else (base.cusum_pos, base.cusum_neg))
-        c_fired = np.maximum(pos, neg) > rule.cusum_limit
-    firing = k_fired | c_fired
+    ev = evidence(base, deviation, load_fraction, rule, direction, trip)
+    window, changes, trips, over, k_fired, c_fired = ev.window, ev.changes, ev.trips, ev.over, ev.k_fired, ev.c_fired
+    both = seen_twice(ev, other, edges, shoe_offsets, layout.reach) if other is not None else np.zeros(nb, dtype=bool)
+    firing = k_fired | c_fired | both
     if not firing.any():
         return []
     # The change is what the bins showed since it was first seen over the level (trip keys increase
@@ -526,6 +593,7 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
     half = 0.5 * np.diff(edges)
     claimed = np.zeros(nb, dtype=bool)
     out = []
+    observed = _observed_rail(edges, change, base.per_bin(base.learned), shoe_offsets)
     for defect in sorted(found, key=lambda d: -abs(d.size_n)):
         if abs(defect.size_n) < rule.min_change_n:
             break  # this and every smaller one: not a change anyone could act on
@@ -536,14 +604,47 @@ def find_changes(base: Baseline, deviation, load_fraction, rule: BaselineRule, s
         # a moved joint changes the friction over its reach either side: all of that is this defect's
         claimed |= _seen_bins(centres, half, shoe_offsets, defect.height_lo - layout.reach,
                               defect.height_hi + layout.reach) & firing
+        if not _interior(defect, observed, layout.reach):
+            continue  # not placed yet (the visits since it was seen end beside it), its ghosts with it
         span = seen & firing
         with np.errstate(invalid="ignore"), _quiet():
             spreads = float(np.nanmax(np.abs(np.nanmean(window[:, span], axis=0)), initial=0.0))
         showed = {int(t) for t in trips[:, span][over[:, span]] if t >= 0}
         rules = tuple(sorted(({"k_of_n"} if (k_fired & span).any() else set())
-                             | ({"cusum"} if (c_fired & span).any() else set())))
+                             | ({"cusum"} if (c_fired & span).any() else set())
+                             | ({"both_directions"} if (both & span & ~k_fired & ~c_fired).any() else set())))
         out.append(Finding(defect, rules, spreads, tuple(sorted(showed)), int(np.isfinite(window[:, seen]).sum())))
     return sorted(out, key=lambda f: f.defect.height)
+
+
+def _observed_rail(edges, change, judgeable, shoe_offsets) -> tuple[float, float, float, float]:
+    """The rail the change rests on, and the rail the rules can judge: (lowest, highest) rail height
+    that the car bins with a change see through their shoe levels, and the same for the bins with a
+    learned cell (``judgeable``; the travel's end bins, where trips start and stop, never are).
+
+    Where the visits since a change was first seen end beside it (trips that stop just short of a
+    joint see the start of its change with one shoe level and nothing beyond), the mapping puts the
+    change at the end of what they covered: an alarm a bracket's reach from the joint, and a second
+    one at the joint once a trip passes it. A defect is placed once the rail a moved joint changes
+    (``layout.reach`` either side) is covered, or the coverage ends where what can be judged does."""
+    e = np.asarray(edges, dtype=float)
+    centres = 0.5 * (e[:-1] + e[1:])
+    half = 0.5 * float(np.max(np.diff(e)))
+    lo_off, hi_off = float(np.min(shoe_offsets)), float(np.max(shoe_offsets))
+
+    def extent(mask) -> tuple[float, float]:
+        c = centres[mask]
+        return (float(c.min() + lo_off - half), float(c.max() + hi_off + half)) if c.size else (np.inf, -np.inf)
+
+    return extent(np.isfinite(change)) + extent(np.asarray(judgeable, dtype=bool))
+
+
+def _interior(defect, observed: tuple[float, float, float, float], reach: float) -> bool:
+    """The defect's reach is covered on each side, or the coverage there reaches the travel's end
+    (:func:`_observed_rail`)."""
+    lo, hi, end_lo, end_hi = observed
+    return ((defect.height_lo - reach >= lo or lo <= end_lo)
+            and (defect.height_hi + reach <= hi or hi >= end_hi))
 
 
 class _quiet:

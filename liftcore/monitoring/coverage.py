@@ -28,9 +28,31 @@ from typing import Any
 import numpy as np
 
 #: how the car passed a bin: at speed, speeding up, slowing down, or slowly (inspection travel, a
-#: re-levelling move, the ends of a short trip's ramps)
-MOTION_CLASSES = ("cruise", "accelerating", "decelerating", "slow")
-CRUISE, ACCELERATING, DECELERATING, SLOW = range(len(MOTION_CLASSES))
+#: re-levelling move, the ends of a short trip's ramps). Speeding up and slowing down are also told
+#: apart by the length of the run they belong to (:data:`RAMP_RUNS`): "accelerating" and
+#: "decelerating" in a long run, "..._run_1", "_run_2", "_run_4" in a run shorter than 1, 2 or 4 ramp
+#: lengths.
+MOTION_CLASSES = ("cruise", "accelerating", "decelerating", "slow",
+                  "accelerating_run_1", "accelerating_run_2", "accelerating_run_4",
+                  "decelerating_run_1", "decelerating_run_2", "decelerating_run_4")
+(CRUISE, ACCELERATING, DECELERATING, SLOW, ACCELERATING_1, ACCELERATING_2, ACCELERATING_4,
+ DECELERATING_1, DECELERATING_2, DECELERATING_4) = range(len(MOTION_CLASSES))
+#: Where the car speeds up or slows down, the estimate carries the rest of the trip: on a lift that
+#: differs from its model (one on its preset, a drive not yet calibrated) the bins after a landing
+#: deviate by a few N more or less depending on the landing the trip goes to, and those before a
+#: landing on the one it came from (on a drawn test bench, +4.4 N at the last bins of trips from one
+#: floor away and 0.0 +- 0.2 N from two or more; -3.1, -0.8 and +1.3 N before one landing from
+#: three, two and one floors away; -2.7 N after a landing for trips of one floor, +2.4 N for two), each
+#: within a few tenths of a N. Judged in one cell, the rarer trips stand out by several spreads where
+#: nothing changed (the false alarms at the landings of floor-to-floor trips), and the mixture's
+#: spread hides a real change. So a ramp bin's cell is also chosen by the length of its run: the
+#: distance from the bin to the far end of the run of bins the trip travelled (for a bin the car slows
+#: down in, back to where it started; for one it speeds up in, on to where it stops), in multiples of
+#: the lift's ramp length (rated speed^2 / rated acceleration: the run that just reaches rated speed and
+#: stops again): under 1, 2 or 4, or more. Bands that double keep the nearest landings (one floor
+#: apart) in different cells, where the effect is largest; far ones, where it has faded, share one.
+RAMP_RUNS = {ACCELERATING: ((1.0, ACCELERATING_1), (2.0, ACCELERATING_2), (4.0, ACCELERATING_4)),
+             DECELERATING: ((1.0, DECELERATING_1), (2.0, DECELERATING_2), (4.0, DECELERATING_4))}
 #: a bin the trip did not travel in this direction
 NOT_TRAVELLED = -1
 #: a bin the trip started or stopped in (the end bins of each travelled run): part of a bin, all of it
@@ -66,13 +88,15 @@ def _run_ends(travelled: np.ndarray) -> np.ndarray:
     return t & (~before | ~after)
 
 
-def bin_motion(count, speed, acceleration, limits: MotionLimits) -> np.ndarray:
+def bin_motion(count, speed, acceleration, limits: MotionLimits, edges=None) -> np.ndarray:
     """Per bin, how the trip passed it in one direction: an index into :data:`MOTION_CLASSES`,
     :data:`PARTIAL` for the bins it started or stopped in, :data:`NOT_TRAVELLED` where it did not go.
 
     ``speed`` and ``acceleration`` are the bins' mean speed and acceleration along the travel
     (``DirectionProfiles.speed``, ``.acceleration``); None (an analysis that did not record them):
-    every interior bin counts as passed at speed, as the baseline learned before it knew how."""
+    every interior bin counts as passed at speed, as the baseline learned before it knew how.
+    ``edges`` (the bins' edges, m) gives each ramp bin's run (:data:`RAMP_RUNS`); None: every ramp
+    bin is "accelerating" or "decelerating", as in a long run."""
     c = np.asarray(count, dtype=float)
     travelled = np.isfinite(c) & (c > 0)
     out = np.full(c.shape, NOT_TRAVELLED, dtype=np.int64)
@@ -88,8 +112,31 @@ def bin_motion(count, speed, acceleration, limits: MotionLimits) -> np.ndarray:
             out[slow] = SLOW
             out[travelled & (a > a_lim)] = ACCELERATING
             out[travelled & (a < -a_lim)] = DECELERATING
+        if edges is not None:
+            _band_ramps(out, travelled, np.asarray(edges, dtype=float), limits)
     out[_run_ends(travelled)] = PARTIAL
     return out
+
+
+def _band_ramps(out: np.ndarray, travelled: np.ndarray, edges: np.ndarray, limits: MotionLimits) -> None:
+    """Give each ramp bin its :data:`RAMP_RUNS` class, in place. A bin's run is the distance from its
+    centre to the far end of its run of travelled bins: a trip speeds up near where it starts and
+    slows down near where it stops, so the far end is where it stops or started."""
+    if edges.size != out.size + 1:
+        raise ValueError(f"bin_motion: {edges.size} edges for {out.size} bins")
+    ramp = limits.rated_speed ** 2 / limits.rated_acceleration
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    t = np.r_[False, travelled, False]
+    starts = np.flatnonzero(t[1:-1] & ~t[:-2])
+    stops = np.flatnonzero(t[1:-1] & ~t[2:])
+    for a, b in zip(starts, stops):
+        for ramp_class, bands in RAMP_RUNS.items():
+            i = a + np.flatnonzero(out[a:b + 1] == ramp_class)
+            if not i.size:
+                continue
+            run = np.maximum(centres[i] - edges[a], edges[b + 1] - centres[i]) / ramp
+            for limit, cls in reversed(bands):
+                out[i[run < limit]] = cls
 
 
 def judged(motion) -> np.ndarray:
@@ -125,10 +172,11 @@ def cells_to_judge(deviation, motion, n_classes: int = len(MOTION_CLASSES)) -> n
     return np.full_like(row, np.nan) if says_nothing(motion) else row
 
 
-def motion_of(profile, limits: MotionLimits) -> np.ndarray:
+def motion_of(profile, limits: MotionLimits, edges=None) -> np.ndarray:
     """:func:`bin_motion` of one direction's profiles (``DirectionProfiles``, or anything with ``count``,
-    ``speed`` and ``acceleration``)."""
-    return bin_motion(profile.count, getattr(profile, "speed", None), getattr(profile, "acceleration", None), limits)
+    ``speed`` and ``acceleration``) on bins ``edges``."""
+    return bin_motion(profile.count, getattr(profile, "speed", None), getattr(profile, "acceleration", None), limits,
+                      edges)
 
 
 def bin_values(cells, n_bins: int) -> np.ndarray:

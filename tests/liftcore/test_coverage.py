@@ -30,7 +30,8 @@ def test_bins_are_classed_by_how_the_car_passed_them_and_the_start_and_stop_bins
     assert not coverage.says_nothing(m)
     s = coverage.summary(m, np.arange(11.0))
     assert s["judged_bins"] == 6 and s["start_stop_bins"] == 2 and s["car_range_m"] == [1.0, 9.0]
-    assert s["by_motion"] == {"cruise": 3, "accelerating": 1, "decelerating": 1, "slow": 1}
+    assert s["by_motion"] == {name: 0 for name in coverage.MOTION_CLASSES} | {
+        "cruise": 3, "accelerating": 1, "decelerating": 1, "slow": 1}
     # an analysis that recorded no kinematics: the interior bins count as passed at speed
     old = coverage.bin_motion(count, None, None, LIMITS)
     assert old.tolist() == [c.NOT_TRAVELLED, c.PARTIAL] + [c.CRUISE] * 6 + [c.PARTIAL, c.NOT_TRAVELLED]
@@ -145,7 +146,9 @@ def test_one_wild_trip_never_fires_the_cusum_alone():
 def test_one_change_one_defect_where_a_trip_ends_inside_a_joints_reach(top):
     # mid-rise geometry on 0.25 m bins: shoe levels at +-1.4 m, a joint's reach +-1.25 m. A joint at
     # 5 m; the trips stop short of where the lower shoe level would pass it, so one shoe level alone
-    # sees part of its reach: the mapping may leave a lobe a shoe spacing away. One defect, at the joint.
+    # sees part of its reach: the mapping may leave a lobe a shoe spacing away. One defect, at the joint,
+    # or none until a trip passes it (where the trips end within its reach, the change is not placed:
+    # an alarm there would be a bracket's reach off); then one, at the joint.
     rng = np.random.default_rng(8)
     rule = lb.BaselineRule()
     edges = np.linspace(0.0, 10.0, 41)
@@ -159,16 +162,18 @@ def test_one_change_one_defect_where_a_trip_ends_inside_a_joints_reach(top):
     signature = shoe_design_matrix(car, offsets, rail_edges) @ joint
     b = lb.learn([coverage.cells_to_judge(0.5 * rng.standard_normal(NB), motion) for _ in range(12)], edges, rule)
     findings = []
-    for k in range(4):
+    findings = []
+    for k in range(8):
         d = signature + 0.5 * rng.standard_normal(NB)
-        cells = coverage.cells_to_judge(d, motion)
+        cells = coverage.cells_to_judge(d, motion if k < 4 else _motion(0, 40))
         findings = lb.find_changes(b, cells, 0.5, rule, offsets, layout, "up", 100 + k)
         b = lb.update(b, cells, rule, 0.5, 100 + k)
+        assert len(findings) <= 1 and all(abs(f.defect.height - 5.0) <= 0.5 for f in findings), \
+            [(f.defect.height, f.defect.size_n) for f in findings]
         if findings:
             break
-    assert len(findings) == 1, [(f.defect.height, f.defect.size_n) for f in findings]
-    assert abs(findings[0].defect.height - 5.0) <= 0.5
-    assert set(findings[0].trips) <= {100, 101, 102, 103} and findings[0].visits >= 1
+    assert len(findings) == 1 and k <= 5
+    assert set(findings[0].trips) <= set(range(100, 108)) and findings[0].visits >= 1
 
 
 def test_a_baseline_stored_before_cells_becomes_the_cruise_cells():
@@ -207,7 +212,8 @@ def test_a_relevelling_move_is_analysed_and_labelled_too_short_to_judge():
     assert short["too_short_to_judge"] and short["judged_bins"] < coverage.MIN_JUDGED_BINS
     ride = out["full"].meta["coverage"]["up"]
     assert not ride["too_short_to_judge"] and ride["by_motion"]["cruise"] > 10 and ride["start_stop_bins"] == 2
-    assert ride["by_motion"]["accelerating"] > 0 and ride["by_motion"]["decelerating"] > 0
+    # the bench's whole travel (1.8 m) is shorter than 4 ramp lengths (0.5 m each): its ramps are run_4's
+    assert ride["by_motion"]["accelerating_run_4"] > 0 and ride["by_motion"]["decelerating_run_4"] > 0
 
 
 def test_a_change_too_small_to_act_on_raises_nothing():

@@ -272,10 +272,35 @@ def tuning_cache_dir() -> Path:
 
 _MEMO: dict[str, LiftTuning] = {}
 
+#: The flux linkage a tuning is derived at is the lift's rounded to this relative step (a log grid,
+#: 0.5 %). Why: the service tracks each trip's flux linkage from its back-EMF (the magnet's temperature,
+#: -0.1 %/K), so a calibrated lift's every trip had parameters of its own, a tuning key of its own, and
+#: derived its tuning again (twelve tuning trips simulated and filtered over the epsilon grid: most of
+#: a trip's analysis, and a 4 kB cache file per trip). The tuning chooses decades (epsilon and each
+#: unknown input's variance on grids a factor of 10 apart); a quarter of a per cent of flux linkage
+#: moves none of them (checked in tests/liftcore/test_tuning.py), so trips within 0.5 % share one.
+#: The estimator itself still runs on the trip's own flux linkage.
+TUNING_FLUX_STEP = 0.005
+
+
+def tuning_params(params: LiftParams) -> LiftParams:
+    """``params`` with the flux linkage on the tuning's grid (:data:`TUNING_FLUX_STEP`): what a
+    tuning is derived at and keyed by."""
+    import math
+
+    psi = float(params.motor.flux_linkage)
+    if not (psi > 0 and math.isfinite(psi)):
+        return params
+    step = math.log1p(TUNING_FLUX_STEP)
+    on_grid = math.exp(round(math.log(psi) / step) * step)
+    return params.replace(motor=dataclasses.replace(params.motor, flux_linkage=on_grid))
+
 
 def lift_tuning(params: LiftParams, model: str = "x5np", sensor_set: str = "y6", cw_friction: str = "twin",
                 rate_hz: float = 1000.0, *, use_cache: bool = True) -> LiftTuning:
-    """The estimator's tuning on the lift ``params`` describes (computed once, then from the cache)."""
+    """The estimator's tuning on the lift ``params`` describes (computed once, then from the cache), at
+    its flux linkage on the tuning's grid (:func:`tuning_params`)."""
+    params = tuning_params(params)
     key = tuning_key(params, model, sensor_set, cw_friction, rate_hz)
     if use_cache and key in _MEMO:
         return _MEMO[key]

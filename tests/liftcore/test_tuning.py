@@ -91,6 +91,7 @@ def test_lift_tuning_is_derived_per_parameter_set_and_cached(tmp_path, monkeypat
     assert tuning.tuning_key(preset("test-bench"), "x5np", "y6", "twin", 1000.0) == key
 
     first = tuning.lift_tuning(bench)
+    key = tuning.tuning_key(tuning.tuning_params(bench), "x5np", "y6", "twin", 1000.0)  # on the flux grid
     assert first.key == key and not first.cached
     stored = tmp_path / "tuning" / f"{key}.json"
     assert stored.exists() and not list((tmp_path / "tuning").glob("*.tmp"))  # written atomically
@@ -119,3 +120,25 @@ def test_lift_tuning_differs_between_presets():
     for h0, h1, load, faults in tuning.tuning_trips(preset("mid-rise")):
         assert 1.5 < min(h0, h1) < max(h0, h1) < 21.5 and faults
         assert all(f.height in preset("mid-rise").cabin_rails.joints for f in faults)
+
+
+def test_trips_whose_flux_linkage_differs_by_a_fraction_of_a_per_cent_share_one_tuning(tmp_path, monkeypatch):
+    # each service trip's twin carries its own flux linkage (from its back-EMF): a tuning per trip
+    # was most of a trip's analysis. The tuning's choices are decades apart: the same at the
+    # flux linkage on the 0.5 % grid as at the trip's own (known answer: derived at both).
+    from liftcore.physics.params import preset
+
+    (tmp_path / "tuning").mkdir()
+    monkeypatch.setattr(tuning, "tuning_cache_dir", lambda: tmp_path / "tuning")
+    monkeypatch.setattr(tuning, "_MEMO", {})
+    bench = preset("test-bench")
+    psi = bench.motor.flux_linkage
+    on_grid = tuning.tuning_params(bench).motor.flux_linkage
+    assert abs(on_grid / psi - 1) <= 0.5 * tuning.TUNING_FLUX_STEP + 1e-12
+    warm, cool = (bench.with_overrides({"motor": {"flux_linkage": on_grid * f}}) for f in (1.0012, 0.9989))
+    far = bench.with_overrides({"motor": {"flux_linkage": on_grid * 1.02}})
+    a, b = tuning.lift_tuning(warm), tuning.lift_tuning(cool)
+    assert a.key == b.key and b is a and len(list((tmp_path / "tuning").glob("*.json"))) == 1  # derived once
+    assert tuning.lift_tuning(far).key != a.key
+    exact = tuning.derive_lift_tuning(warm)
+    assert exact.q == a.q and exact.epsilon == a.epsilon and exact.unknown_input_q == a.unknown_input_q

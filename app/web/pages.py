@@ -44,6 +44,7 @@ from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
 from app.services import baselines, dashboard, installations, parameters, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
+from liftcore.monitoring import coverage
 
 if TYPE_CHECKING:
     from liftcore.trip.codecs import Format
@@ -70,6 +71,7 @@ def _utc_text(t: dt.datetime | None) -> str:
 
 
 templates.env.filters["newtons"] = _fmt_n
+templates.env.filters["motion"] = lambda name: coverage.MOTION_LABELS.get(name, name)
 templates.env.filters["iso"] = _iso
 templates.env.filters["utc"] = _utc_text
 templates.env.globals["quote"] = quote

@@ -37,6 +37,11 @@ MOTION_CLASSES = ("cruise", "accelerating", "decelerating", "slow",
                   "decelerating_run_1", "decelerating_run_2", "decelerating_run_4")
 (CRUISE, ACCELERATING, DECELERATING, SLOW, ACCELERATING_1, ACCELERATING_2, ACCELERATING_4,
  DECELERATING_1, DECELERATING_2, DECELERATING_4) = range(len(MOTION_CLASSES))
+#: each class in words, for pages and messages
+MOTION_LABELS = {"cruise": "at speed", "accelerating": "speeding up", "decelerating": "slowing down", "slow": "slowly",
+                 **{f"{kind}_run_{n}": f"{words}, run under {n} ramp length{'s' if n > 1 else ''}"
+                    for kind, words in (("accelerating", "speeding up"), ("decelerating", "slowing down"))
+                    for n in (1, 2, 4)}}
 #: Where the car speeds up or slows down, the estimate carries the rest of the trip: on a lift that
 #: differs from its model (one on its preset, a drive not yet calibrated) the bins after a landing
 #: deviate by a few N more or less depending on the landing the trip goes to, and those before a

@@ -30,6 +30,7 @@ def test_bins_are_classed_by_how_the_car_passed_them_and_the_start_and_stop_bins
     assert not coverage.says_nothing(m)
     s = coverage.summary(m, np.arange(11.0))
     assert s["judged_bins"] == 6 and s["start_stop_bins"] == 2 and s["car_range_m"] == [1.0, 9.0]
+    assert set(coverage.MOTION_LABELS) == set(coverage.MOTION_CLASSES)  # every class has its words
     assert s["by_motion"] == {name: 0 for name in coverage.MOTION_CLASSES} | {
         "cruise": 3, "accelerating": 1, "decelerating": 1, "slow": 1}
     # an analysis that recorded no kinematics: the interior bins count as passed at speed
@@ -233,3 +234,94 @@ def test_a_change_too_small_to_act_on_raises_nothing():
             hits += lb.find_changes(b, cells, 0.5, rule, (-0.3, 0.3), layout, "up", k)
             b = lb.update(b, cells, rule, 0.5, k)
         assert bool(hits) is fires
+
+
+def _ramp_motion(first: int, last: int, ramp_bins: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """count, speed and acceleration of a trip over bins first..last (0.25 m bins of :data:`EDGES`):
+    ``ramp_bins`` bins speeding up after the start bin and slowing down before the stop bin."""
+    count, speed, acc = np.zeros(NB), np.full(NB, np.nan), np.full(NB, np.nan)
+    count[first:last + 1] = 40
+    speed[first:last + 1] = 1.0
+    acc[first:last + 1] = 0.0
+    acc[first:first + 1 + ramp_bins] = 0.7
+    acc[last - ramp_bins:last + 1] = -0.7
+    return count, speed, acc
+
+
+@pytest.mark.parametrize("first, last, accelerating, decelerating", [
+    # 1.5 m (1.2 ramp lengths of 1.25 m): the decelerating bins 7-8 are 0.88 and 1.12 m from the start
+    # (under one ramp length), the accelerating bins 5-6 1.12 and 0.88 m from the stop
+    (4, 9, "accelerating_run_1", "decelerating_run_1"),
+    # 3 m: the ramp bins are 2.1-2.6 m (1.7-2.1 ramp lengths) from the far end: run_2 and run_4
+    (0, 11, "accelerating_run_2", "decelerating_run_4"),
+    # the whole 10 m: more than 4 ramp lengths, the ramps of a long run
+    (0, 39, "accelerating", "decelerating"),
+])
+def test_ramp_bins_are_classed_by_the_length_of_their_run(first, last, accelerating, decelerating):
+    # known answer: each ramp bin's class from its distance to the far end of the run, in ramp lengths
+    count, speed, acc = _ramp_motion(first, last)
+    m = coverage.bin_motion(count, speed, acc, LIMITS, EDGES)
+    centres = 0.5 * (EDGES[1:] + EDGES[:-1])
+    ramp = LIMITS.rated_speed ** 2 / LIMITS.rated_acceleration
+    for i in np.flatnonzero(m >= 0):
+        far = max(centres[i] - EDGES[first], EDGES[last + 1] - centres[i]) / ramp
+        band = "" if far >= 4 else "_run_1" if far < 1 else "_run_2" if far < 2 else "_run_4"
+        kind = "accelerating" if acc[i] > 0 else "decelerating" if acc[i] < 0 else "cruise"
+        assert coverage.MOTION_CLASSES[m[i]] == (kind if kind == "cruise" else kind + band), (i, far)
+    names = {coverage.MOTION_CLASSES[k] for k in m[m >= 0]}
+    assert accelerating in names and decelerating in names
+    # without the bins' edges every ramp bin is in a long run's class, as before
+    old = coverage.bin_motion(count, speed, acc, LIMITS)
+    assert set(old[old >= 0]) <= {coverage.CRUISE, coverage.ACCELERATING, coverage.DECELERATING}
+
+
+def _two_directions(rng, rule, motion):
+    return {d: lb.learn([coverage.cells_to_judge(0.5 * rng.standard_normal(NB), motion) for _ in range(12)],
+                        EDGES, rule) for d in ("up", "down")}
+
+
+@pytest.mark.parametrize("other_sign, fires", [(1, True), (-1, False), (0, False)])
+def test_a_joint_each_direction_has_seen_twice_is_found_once(other_sign, fires):
+    # two visits per direction at z ~ 12: the CUSUM gathers 2 x (12 - 2) = 20 of its 30 in each, and
+    # k of n has 2 of 3. Alone, neither direction fires; together they have seen the joint four times.
+    # The resisting friction's change has one sign in both directions (the car-height deviation's
+    # sign flips with the direction of travel): a change of the other sign, or none, confirms nothing.
+    rng = np.random.default_rng(11)
+    rule = lb.BaselineRule()
+    motion = _motion(0, 40)
+    layout = rail_defects.RailLayout(0.0, 5.0, 2, reach=0.5)
+    offsets = (-0.3, 0.3)
+    bases = _two_directions(rng, rule, motion)
+    step = np.zeros(NB)
+    step[18:22] = 6.0  # N, 12 spreads of the 0.5 N floor
+    resist = {"up": -1.0, "down": 1.0}  # rail_defects.RESISTANCE_SIGN
+    k, alone, together = 100, [], []
+    for visit in range(2):
+        for d in ("up", "down"):
+            sign = resist[d] * (1 if d == "up" else other_sign)
+            cells = coverage.cells_to_judge(sign * step + 0.3 * rng.standard_normal(NB), motion)
+            other = "down" if d == "up" else "up"
+            ev = lb.evidence(bases[other], None, None, rule, other)
+            alone += lb.find_changes(bases[d], cells, 0.5, rule, offsets, layout, d, k)
+            together += [(d, f) for f in lb.find_changes(bases[d], cells, 0.5, rule, offsets, layout, d, k, other=ev)]
+            bases[d] = lb.update(bases[d], cells, rule, 0.5, k)
+            k += 1
+    assert alone == []
+    assert bool(together) is fires
+    if fires:
+        merged = rail_defects.merge_directions([f.defect for d, f in together if d == "up"][-1:],
+                                               [f.defect for d, f in together if d == "down"][-1:], layout, 0.85)
+        assert len(merged) == 1 and abs(merged[0].height - 5.0) <= 0.5
+        assert all("both_directions" in f.rules for _, f in together)
+
+
+def test_a_short_trips_level_is_not_taken_out():
+    # a trip's level is a robust mean over its bins; over a short trip's few bins a joint's change
+    # is most of them, and the level would take it in. Fewer than LEVEL_MIN_BINS learned bins: none.
+    rng = np.random.default_rng(12)
+    rule = lb.BaselineRule()
+    b = lb.learn([0.3 * rng.standard_normal(NB) for _ in range(12)], EDGES, rule)
+    for n_bins, level in ((lb.LEVEL_MIN_BINS - 1, 0.0), (lb.LEVEL_MIN_BINS + 10, 3.0)):
+        d = np.full(NB, np.nan)
+        d[:n_bins] = 3.0 + 0.1 * rng.standard_normal(n_bins)
+        assert float(b.level(d)) == pytest.approx(level, abs=0.3)

@@ -57,7 +57,7 @@ to ``--out`` (default ``benchmarks/results/fleet_alarms.report.json``). Parallel
 processes, one lift per task, mid-rise lifts first; deterministic from the seeds (a resumed lift's
 figures equal an uninterrupted run's). One run per state file at a time (``STATE.lock``).
 
-    python benchmarks/fleet_alarms.py --lifts bench:20-29,mid-rise:20-29 --healthy-trips 500
+    python benchmarks/fleet_alarms.py --lifts bench:20-29,mid-rise:20-29 --healthy-trips 510
     python benchmarks/fleet_alarms.py --quick        # one bench lift, 20 + 20 trips, 1 mm
 
 Registered in ``run.py`` as ``fleet_alarms`` (the ``--quick`` configuration, in the runner's process).

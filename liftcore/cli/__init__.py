@@ -1,5 +1,5 @@
 """``liftmon`` command line: the domain commands (simulate, estimate, study, study-compare, fmu, calibrate,
-whatif, warmup, schema). They parse arguments and call the library (summaries: :mod:`liftcore.summary`).
+whatif, lift, warmup, schema). They parse arguments and call the library (summaries: :mod:`liftcore.summary`).
 
 The service commands (serve, worker, upload, ...) live in ``app.cli``, which composes these with its
 own; ``liftcore`` never imports ``app``. Wrong arguments exit with status 2 and a message naming
@@ -12,7 +12,7 @@ import argparse
 from collections.abc import Callable, Sequence
 
 from liftcore import __version__
-from liftcore.cli import calibration, estimate, fmu, simulate, study, tools
+from liftcore.cli import calibration, estimate, fmu, lift, simulate, study, tools
 from liftcore.cli.common import CommandError, HelpFormatter, SubcommandParser
 
 
@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fmu.register(sub)
     study.register_compare(sub)
     calibration.register(sub)
+    lift.register(sub)
     tools.register(sub)
 
 

@@ -50,7 +50,7 @@ PACKAGES = {
                              {"calibrate", "service_trip"}],
     "liftcore.fmi": [{"seccomp", "mapping", "structure"}, {"sandbox", "calls", "export"}, {"cs_runner", "me_runner"},
                      {"twin"}, {"isolation"}],
-    "liftcore.cli": [{"common"}, {"twin_run"}, {"simulate", "estimate", "study", "fmu", "calibration", "tools"},
+    "liftcore.cli": [{"common"}, {"twin_run"}, {"simulate", "estimate", "study", "fmu", "calibration", "lift", "tools"},
                      {"__main__"}],
     "app.core": [{"settings", "logs", "errors"}, {"db"}],
     "app.auth": [{"session"}, {"keys"}],

@@ -172,8 +172,8 @@ def _seed_demo(settings, args: argparse.Namespace) -> None:
         if not wait_until_ready(url, path="/healthz", timeout_s=60):
             raise TimeoutError(f"the API at {url} did not answer within 60 s")
         key = demo_admin_key(settings)
-        print(f"\ndemo tenant admin key (shown once): {key}\nAPI docs: {url}/docs   fleet: {url}/api/v1/fleet\n",
-              flush=True)
+        print(f"\ndashboard: {url}/   (sign in with this key)\ndemo tenant admin key (shown once): {key}\n"
+              f"API docs: {url}/docs   fleet API: {url}/api/v1/fleet\n", flush=True)
         n = 1000 if args.demo_installations is None else args.demo_installations
         failed = [o for o in seed_demo(url, key, installations=n, trips=args.demo_trips) if not o.ok]
         for o in failed:
@@ -196,8 +196,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if args.demo:
         threading.Thread(target=_seed_demo, args=(settings, args), daemon=True, name="demo").start()
     host, port = args.host or settings.host, args.port or settings.port
-    log.info("liftmon: API on http://%s:%s (docs at /docs), %d worker process(es), data in %s",
-             host, port, n, settings.data_dir)
+    log.info("liftmon: dashboard on http://%s:%s/ (sign in with an API key; the API's docs at /docs), "
+             "%d worker process(es), data in %s", host, port, n, settings.data_dir)
     supervisor.exit_process(supervisor.serve(settings, host=host, port=port, workers=n,
                                              api_processes=args.api_processes or settings.api_processes,
                                              shutdown_timeout_s=settings.shutdown_timeout_s, env=env,

@@ -91,6 +91,20 @@ class ApiKey(Base):
     revoked_at: Mapped[dt.datetime | None]
 
 
+class LiftType(Base):
+    """A tenant's lift type: its datasheet (``liftcore.physics.datasheet``, the TOML file's tables as JSON),
+    checked and derived when stored; the parameters are derived again from it when read, so they follow
+    the derivation's code, not a copy taken once."""
+
+    __tablename__ = "lift_types"
+    __table_args__ = (UniqueConstraint("tenant_id", "name", name="uq_lift_types_tenant_name"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    datasheet: Mapped[dict[str, Any]]
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class Installation(Base):
     __tablename__ = "installations"
     __table_args__ = (UniqueConstraint("tenant_id", "name", name="uq_installations_tenant_name"),)

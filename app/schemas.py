@@ -621,3 +621,33 @@ class WhatIfPublic(BaseModel):
                                        "per height bin before and after the actions and the change")
     current: dict[str, Any] = Field(description="per direction, the installation's latest stored trip profile "
                                     "(estimated and twin friction on its bins), null without trips")
+
+
+# --- lift types (issue 24) ------------------------------------------------------------------------------
+
+class LiftTypeCreate(BaseModel):
+    """A lift type from its datasheet: the TOML file as text (``toml``) or its tables as JSON
+    (``datasheet``), one of the two (the format: ``liftcore.physics.datasheet``, ``liftmon lift check``)."""
+
+    model_config = ConfigDict(extra="forbid")
+    toml: str | None = Field(None, max_length=200_000, description="the datasheet file's text (TOML)")
+    datasheet: dict[str, Any] | None = Field(None, description="the datasheet's tables as JSON")
+
+
+class LiftTypeParameter(BaseModel):
+    parameter: str = Field(description="group.field of the parameter set (liftcore.physics.params)")
+    value: float
+    unit: str
+    source: Literal["datasheet", "derived", "typical", "override"]
+    how: str = Field(description="the datasheet field, the formula, or the typical value's reason")
+
+
+class LiftTypePublic(BaseModel):
+    id: int
+    name: str
+    description: str | None = None
+    landings_m: list[float]
+    parameters: list[LiftTypeParameter] = Field(description="every parameter the twin needs, with its source")
+    problem: str | None = Field(None, description="why the stored datasheet no longer derives (then no parameters)")
+    datasheet: dict[str, Any] = Field(description="the datasheet as stored")
+    created_at: dt.datetime

@@ -5,9 +5,23 @@ Queries and state changes live in ``app.services``; this package only wires them
 
 from fastapi import APIRouter
 
-from app.api import alarms, baselines, exports, installations, jobs, kpis, studies, trips, twin_fmus, twins, webhooks
+from app.api import (
+    alarms,
+    baselines,
+    exports,
+    installations,
+    jobs,
+    kpis,
+    lift_types,
+    studies,
+    trips,
+    twin_fmus,
+    twins,
+    webhooks,
+)
 from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
-for _resource in (installations, trips, kpis, alarms, baselines, jobs, exports, webhooks, twin_fmus, twins, studies):
+for _resource in (installations, trips, kpis, alarms, baselines, jobs, exports, webhooks, twin_fmus, twins, studies,
+                  lift_types):
     router.include_router(_resource.router)

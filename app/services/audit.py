@@ -1,4 +1,4 @@
-"""The audit trail: who changed an alarm, an installation or a twin, and what they changed.
+"""The audit trail: who changed an alarm, an installation, a twin or a lift type, and what they changed.
 
 :func:`record` adds the row to the caller's session, so it commits (or rolls back) with the change
 it describes: there is no change without its audit row and no audit row without its change.
@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from app.models import AuditEvent, utcnow
 from app.services.tenants import Principal
 
-OBJECT_TYPES = ("alarm", "installation", "twin")
+OBJECT_TYPES = ("alarm", "installation", "twin", "lift_type")
 
 
 def record(s: Session, who: Principal, action: str, object_type: str, object_id: int,

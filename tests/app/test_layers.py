@@ -54,7 +54,7 @@ PACKAGES = {
                      {"__main__"}],
     "app.core": [{"settings", "logs", "errors"}, {"db"}],
     "app.auth": [{"session"}, {"keys"}],
-    "app.services": [{"tenants", "storage", "parameters"}, {"audit", "baselines", "studies"}, {"twins"},
+    "app.services": [{"tenants", "storage", "parameters"}, {"audit", "baselines", "studies", "lift_types"}, {"twins"},
                      {"installations", "calibrations"}, {"notifications", "twin_fmus", "history", "trips", "dashboard"},
                      {"alarms", "exports"}],
     "app.jobs": [{"analysis", "supervisor", "deliverer"}, {"analysis_process"}, {"outcomes"}, {"trip_analysis"},

@@ -69,6 +69,9 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("POST", "/api/v1/installations/{installation_id}/reanalyses"): ("admin",),
     ("GET", "/api/v1/installations/{installation_id}/reanalyses/{reanalysis_id}"): READ,
     ("POST", "/api/v1/installations/{installation_id}/whatif"): READ,
+    ("POST", "/api/v1/lift-types"): ("admin",),
+    ("GET", "/api/v1/lift-types"): ALL,
+    ("GET", "/api/v1/lift-types/{lift_type_id}"): ALL,
 }
 #: Routes whose object may not exist yet on a tenant's own installation (404 = "none").
 NONE_YET = {("GET", "/api/v1/installations/{installation_id}/twin-fmu"),
@@ -104,9 +107,16 @@ def _objects(client, keys, sessions, tenant: str) -> dict[str, int]:
     study = client.post("/api/v1/studies", json={"name": f"probe-{tenant}", "models": ["x5np"], "sensors": ["y6"],
                                                  "trips": 1}, headers=admin).json()
     reanalysis = client.post(f"/api/v1/installations/{inst['id']}/reanalyses", json={}, headers=admin).json()
+    lift_type = client.post("/api/v1/lift-types", json={"toml": _lift_type_toml(f"probe-{tenant}")}, headers=admin).json()
     return {"installation_id": inst["id"], "trip_id": acc["trip_id"], "job_id": acc["job_id"], "alarm_id": alarm_id,
             "webhook_id": hook["id"], "study_job_id": study["job_id"], "version": 1, "calibration_id": acc["job_id"],
-            "reanalysis_id": reanalysis["id"]}
+            "reanalysis_id": reanalysis["id"], "lift_type_id": lift_type["id"]}
+
+
+def _lift_type_toml(name: str) -> str:
+    from liftcore.physics.datasheet import LIFT_TYPES_DIR
+
+    return (LIFT_TYPES_DIR / "mid-rise.toml").read_text().replace('name = "mid-rise"', f'name = "{name}"')
 
 
 def _tenant_id(s, installation_id: int) -> int:
@@ -141,6 +151,8 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.post(url, json={"actions": ["mu:cabin-left:99:0.3"]}, headers=headers)
     if method == "POST" and path == "/api/v1/webhooks":
         return client.post(url, json={"url": "http://93.184.216.34/hook"}, headers=headers)
+    if method == "POST" and path == "/api/v1/lift-types":
+        return client.post(url, json={"toml": _lift_type_toml(f"probe-new-{role}")}, headers=headers)
     return client.request(method, url, headers=headers)
 
 

@@ -337,15 +337,12 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
                          f"shoe_half_spacing + {HITCH_ABOVE_SHOE_M} m"))
 
     shoes = SLIDING_SHOES
-    for fld in ("stiffness_head", "stiffness_blade", "preload_head", "preload_blade", "damping_head",
-                "damping_blade", "contact_smoothing", "sliding_velocity_scale"):
-        put("cabin_shoes", fld, getattr(shoes, fld), "typical", "guides.shoe = sliding: a polymer pad lift shoe")
     cw_shoes = dataclasses.replace(shoes, preload_head=SLIDING_CW_PRELOAD_N, preload_blade=SLIDING_CW_PRELOAD_N)
-    for fld in ("stiffness_head", "stiffness_blade", "preload_head", "preload_blade", "damping_head",
-                "damping_blade", "contact_smoothing", "sliding_velocity_scale"):
-        put("counterweight_shoes", fld, getattr(cw_shoes, fld), "typical",
-            "guides.shoe = sliding; a lighter preload on the counterweight" if "preload" in fld
-            else "guides.shoe = sliding")
+    for group, pads, preload_note in (("cabin_shoes", shoes, ""),
+                                      ("counterweight_shoes", cw_shoes, "; a lighter preload on the counterweight")):
+        for f in dataclasses.fields(pads):
+            put(group, f.name, getattr(pads, f.name), "typical",
+                "guides.shoe = sliding: a polymer pad lift shoe" + (preload_note if "preload" in f.name else ""))
 
     n_ropes, dia = sus["ropes"], sus["rope_diameter_m"]
     r = sus["sheave_diameter_m"] / 2
@@ -442,8 +439,9 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
     groups: dict[str, Any] = dict(cabin=cabin, counterweight=counterweight, cabin_shoes=shoes, counterweight_shoes=cw_shoes, rope=rope,
                   machine=machine, motor=motor, controller=controller, cabin_rails=rails, counterweight_rails=rails,
                   motion=motion)
-    overrides = dict(sheet.get("overrides", {})) if isinstance(sheet.get("overrides", {}), Mapping) else sheet["overrides"]
-    if isinstance(overrides, dict) and "load_height" in overrides:
+    overrides = sheet.get("overrides", {})
+    if isinstance(overrides, Mapping) and "load_height" in overrides:  # the one parameter outside a group
+        overrides = dict(overrides)
         value = overrides.pop("load_height")
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise DatasheetError("overrides.load_height", f"must be a number in m, got {value!r}")

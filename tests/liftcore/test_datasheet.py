@@ -122,3 +122,21 @@ def test_lift_check_prints_the_derived_parameters_and_refuses_a_bad_file(tmp_pat
     out = subprocess.run([sys.executable, "-m", "liftcore.cli", "lift", "check", str(bad)],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "ride.rated_speed_m_s" in out.stderr and "m/min" in out.stderr
+
+
+def test_a_lift_type_no_preset_describes_rides_its_travel_at_its_rated_speed():
+    # 40 m, 1.6 m/s, 1000 kg, eight ropes, a 900 N m machine without catalogue R, L or rotor inertia:
+    # everything else derived or typical. The derived speed loop tracks the profile to the landing.
+    sheet = _sheet("mid-rise")
+    sheet["name"] = "tower-40"
+    sheet["travel"]["landings_m"] = [1.5 + 4.0 * k for k in range(11)]
+    sheet["ride"]["rated_speed_m_s"] = 1.6
+    sheet["car"] |= {"rated_load_kg": 1000, "mass_kg": 1100}
+    sheet["suspension"]["ropes"] = 8
+    sheet["machine"] = {"type": "gearless-pmsm", "pole_pairs": 10, "rated_torque_n_m": 900, "rated_current_a": 60}
+    lift = ds.derive(sheet)
+    assert lift.sources["motor.resistance"].kind == "typical" and lift.params.rope.sheave_height > 41.5
+    up = twin.simulate_trip(lift.params, 1.5, 41.5, load_kg=500.0, rate_hz=250.0)
+    assert abs(up.outputs["v_cabin"].max() - 1.6) < 0.03 and abs(up.outputs["z_cabin"][-1] - 41.5) < 0.05
+    down = twin.simulate_trip(lift.params, 25.5, 21.5, rate_hz=250.0)
+    assert abs(down.outputs["z_cabin"][-1] - 21.5) < 0.02

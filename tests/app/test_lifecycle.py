@@ -325,10 +325,12 @@ def test_worker_sigterm_hands_back_or_finishes_on_postgresql_redis(pg_redis_sett
 
 # -- each of the two ways a child notices its supervisor's death, on its own -----------------------------
 
-_PRCTL_CHILD = ("import time; from app.jobs.supervisor import die_with_parent; assert die_with_parent()\n"
-                "print('ready', flush=True); time.sleep(120)")
+# each child says "ready" in one write(2) of a whole line (atomic on a pipe): two print()s sharing the
+# parent's stdout could interleave as "readyready\n\n"
+_PRCTL_CHILD = ("import os, time; from app.jobs.supervisor import die_with_parent; assert die_with_parent()\n"
+                "os.write(1, b'ready\\n'); time.sleep(120)")
 _POLL_CHILD = ("import os, sys, time; from app.jobs.supervisor import ParentWatch; w = ParentWatch(os.getppid())\n"
-               "print('ready', flush=True)\nwhile not w.orphaned(): time.sleep(0.2)\nsys.exit(0)")
+               "os.write(1, b'ready\\n')\nwhile not w.orphaned(): time.sleep(0.2)\nsys.exit(0)")
 _PARENT = ("import subprocess, sys, time\n"
            "kids = [subprocess.Popen([sys.executable, '-c', c]) for c in sys.argv[1:]]\n"
            "print(*(k.pid for k in kids), flush=True)\ntime.sleep(120)")

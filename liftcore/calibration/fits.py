@@ -335,7 +335,7 @@ def fit_cabin(trips: Sequence[TripData], n_seg: int, prior_mu: dict[str, tuple[f
 def fit_drive(trips: Sequence[TripData], params: LiftParams, tension_gain: float, tension_gain_std: float,
               n_seg: int, segment_length: float) -> dict[str, Any]:
     """Torque per logged ampere, constant torque, inertia, bearing losses, counterweight mu_eq."""
-    r = params.rope.sheave_radius
+    r = params.rope.car_radius
     cover = cast(np.ndarray, sum(t.cover_cw for t in trips))  # trips is not empty: an array, not sum()'s 0
     cover_seg = 0.5 * (cover[:n_seg] + cover[n_seg:])
     passed = [j for j in range(n_seg) if cover_seg[j] >= MIN_SEGMENT_COVER * segment_length]

@@ -78,7 +78,7 @@ def estimate_load(log: TripLog, twin: Twin) -> LoadEstimate:
         if not log.has(ch):
             raise CalibrationError(f"trip {log.meta.trip_id!r}: estimating the load needs channel {ch}")
     params = twin.params()
-    r, kt = params.rope.sheave_radius, 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
+    r, kt = params.rope.car_radius, 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
     w_ref = np.asarray(log["w_ref"], float)
     i_q = np.asarray(log["i_q"], float)
     moving = np.abs(w_ref) > 0

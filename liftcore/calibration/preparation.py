@@ -80,7 +80,7 @@ def prepare_trip(log: TripLog, twin: Twin, params: LiftParams, rails: RailSet) -
     offset = tuple(cast(Sequence[float], log.meta.extra.get("load_offset") or (0.0, 0.0)))
     res = _twin.run(params, np.asarray(log["w_ref"], float), rate, start_height(log), load_kg=load,
                     load_offset=(float(offset[0]), float(offset[1])), rails=rails)
-    r = params.rope.sheave_radius
+    r = params.rope.car_radius
     t = np.asarray(log["t"], float)
     phi = np.asarray(log["phi"], float)
     omega = np.gradient(phi, t)

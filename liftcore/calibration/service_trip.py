@@ -39,7 +39,7 @@ def cruise_friction(log: TripLog, twin: Twin, reference: str = "absolute") -> di
     from liftcore.estimation.ekf import start_height
     log = twin.corrected(log)
     params = twin.params()
-    r = params.rope.sheave_radius
+    r = params.rope.car_radius
     kt = 1.5 * params.motor.pole_pairs * params.motor.flux_linkage
     m_c, m_cw = params.cabin.mass + (log.meta.load_kg or 0.0), params.counterweight.mass
     J, b = params.machine.rotor_inertia, params.machine.bearing_damping
@@ -88,7 +88,7 @@ def trip_twin(log: TripLog, twin: Twin) -> tuple[Twin, dict[str, float]]:
     mo = params.motor
     t = np.asarray(corrected["t"], float)
     omega = np.gradient(np.asarray(corrected["phi"], float), t)
-    cruise = np.abs(omega * params.rope.sheave_radius) > 0.9 * params.motion.rated_speed
+    cruise = np.abs(omega * params.rope.car_radius) > 0.9 * params.motion.rated_speed
     if cruise.sum() < 10:
         raise CalibrationError(f"trip {log.meta.trip_id!r} has no constant-speed phase")
     iq = np.asarray(corrected["i_q"], float)

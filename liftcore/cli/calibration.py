@@ -129,7 +129,7 @@ def cmd_whatif(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon calibrate`` and ``liftmon whatif``."""
-    from liftcore.physics.params import PRESETS
+    from liftcore.physics.params import preset_names
 
     c = sub.add_parser("calibrate", help="calibrate an installation's twin from commissioning trips",
                        description="Fit mu_eq per rail segment, the drive's torque scale and losses, the "
@@ -138,7 +138,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "directions). Prints the fit with uncertainties and a verdict; writes "
                                    "the twin only when the fit is activated (exit status 1 otherwise).")
     c.add_argument("trips", nargs="+", metavar="TRIPS", help="commissioning trip logs (.parquet, .csv, .json)")
-    c.add_argument("--preset", required=True, choices=sorted(PRESETS), help="the installation's preset (its nominal lift)")
+    c.add_argument("--preset", required=True, choices=preset_names(), help="the installation's preset (its nominal lift)")
     c.add_argument("--twin", metavar="TWIN.json", help="prior twin (default: the preset)")
     c.add_argument("-o", "--output", required=True, metavar="TWIN.json", help="the calibrated twin")
     c.add_argument("--json", action="store_true", help="print the twin and its fit as JSON")

@@ -138,14 +138,14 @@ def _as_the_service_prepares(log: TripLog, twin_path: str,
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon estimate``."""
-    from liftcore.physics.params import PRESETS
+    from liftcore.physics.params import preset_names
 
     e = sub.add_parser("estimate", help="estimate a trip's guide friction with the twin and an EKF",
                        description="Run the twin with the trip's inputs (virtual inputs), run the EKF "
                                    "of an estimation model with a sensor set, write est_* columns and "
                                    "print a JSON summary (with RMSE against true_* columns if present).")
     e.add_argument("trip", metavar="TRIP", help="trip log (.parquet, .csv or .json)")
-    e.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters the twin and EKF use")
+    e.add_argument("--preset", required=True, choices=preset_names(), help="lift parameters the twin and EKF use")
     e.add_argument("--model", default="x5np", help="catalogue model (x1..x13, x5np) or groups, e.g. abefg")
     e.add_argument("--sensors", default="y6", help="sensor set y1..y18")
     e.add_argument("--cw-friction", choices=("twin", "estimate", "zero"), default="twin",

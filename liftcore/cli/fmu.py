@@ -96,13 +96,13 @@ def cmd_fmu(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon fmu`` and ``liftmon fmu check``."""
-    from liftcore.physics.params import PRESETS
+    from liftcore.physics.params import preset_names
 
     f = sub.add_parser("fmu", help="export the twin (or a family model) as an FMI 2.0 FMU (Model Exchange, Co-Simulation)",
                        description="Generate C code from the model's equations, compile it with the "
                                    "system C compiler and write an FMI 2.0 FMU (Model Exchange and/or Co-Simulation) whose "
                                    "states start at rest at the start height.")
-    f.add_argument("--preset", choices=sorted(PRESETS), help="preset of the exported twin (required to export)")
+    f.add_argument("--preset", choices=preset_names(), help="preset of the exported twin (required to export)")
     f.add_argument("--model", default="twin",
                    help="twin (default), a catalogue model with groups a and e (x1, x5, x5np) or groups, e.g. abefg")
     f.add_argument("--start-height", type=float, metavar="H",

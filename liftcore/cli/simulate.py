@@ -80,12 +80,12 @@ def fmu_trip(args, params):
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon simulate``."""
-    from liftcore.physics.params import PRESETS
+    from liftcore.physics.params import preset_names
 
     s = sub.add_parser("simulate", help="simulate one trip with the digital twin and write its log",
                        description="Simulate one trip and write a trip log with every sensor channel "
                                    "and the true_* ground truth; print a one-screen summary.")
-    s.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters")
+    s.add_argument("--preset", required=True, choices=preset_names(), help="lift parameters")
     s.add_argument("--from-height", type=float, required=True, metavar="H0",
                    help="start height of the cabin guide reference point (m)")
     s.add_argument("--to-height", type=float, required=True, metavar="H1", help="end height (m)")

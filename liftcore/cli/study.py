@@ -113,13 +113,13 @@ def cmd_study_compare(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon study``."""
-    from liftcore.physics.params import PRESETS
+    from liftcore.physics.params import preset_names
 
     st = sub.add_parser("study", help="model-sensor selection study (the paper's Figure 6)",
                         description="Evaluate every applicable (model, sensor set) pair on synthetic "
                                     "trips: PBH condition, RMSE of the unknown inputs, covariance "
                                     "growth; write DIR/results.json and DIR/report.html. Resumable.")
-    st.add_argument("--preset", required=True, choices=sorted(PRESETS), help="lift parameters of the study")
+    st.add_argument("--preset", required=True, choices=preset_names(), help="lift parameters of the study")
     st.add_argument("--models", help="comma-separated catalogue models (default: all)")
     st.add_argument("--sensors", help="comma-separated sensor sets (default: y1..y18)")
     st.add_argument("--trips", type=int, default=4, metavar="N", help="synthetic trips per pair")

@@ -36,8 +36,18 @@ OTHER_BIN_WIDTH_M = 0.1
 
 
 def default_bin_width(preset: str) -> float:
-    """The car-height bin width (m) an installation of ``preset`` is analysed on by default."""
-    return DEFAULT_BIN_WIDTH_M.get(preset, OTHER_BIN_WIDTH_M)
+    """The car-height bin width (m) an installation of ``preset`` is analysed on by default: the
+    table's, else a fifth of a shipped lift type's bracket half-span (the kink of a misaligned joint
+    spans +- that, so its peak covers ten bins; the mid-rise's 1.25 m gives the table's 0.25 m),
+    rounded to 5 cm; else :data:`OTHER_BIN_WIDTH_M`."""
+    if preset in DEFAULT_BIN_WIDTH_M:
+        return DEFAULT_BIN_WIDTH_M[preset]
+    from liftcore.physics.datasheet import builtin_names, builtin_params
+
+    if preset in builtin_names():
+        span = builtin_params(preset).cabin_rails.bracket_half_span
+        return max(0.05, round(span / 5 / 0.05) * 0.05)
+    return OTHER_BIN_WIDTH_M
 
 
 def height_bins(z_min: float, z_max: float, width: float) -> np.ndarray:

@@ -18,13 +18,15 @@ travel, the counterweight has no room to travel). ``liftmon lift check FILE`` pr
 parameters with their sources. The two presets are two such files (``lift_types/``); derived from
 its datasheet, the mid-rise reproduces the preset's twin within 1 % (tests/liftcore/test_datasheet.py).
 
-What is not modelled is refused with the reason: 2:1 roping (the twin's rope model is 1:1) and roller
-guides (the shoe model is a sliding pad).
+Roping 1:1 or 2:1 (a pulley on the car, underslung or on its crosshead, and one on the counterweight:
+``liftcore.physics.params.RopeParams``). What is not modelled is refused with the reason: roller guides
+(the shoe model is a sliding pad).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 from dataclasses import dataclass
@@ -102,6 +104,9 @@ SPEC: dict[str, dict[str, Field]] = {
         "sheave_diameter_m": Field("m", 0.05, 1.5, "traction sheave diameter at the rope centres", slips=_MM),
         "ropes": Field("1", 1.0, 16.0, "number of suspension ropes"),
         "rope_diameter_m": Field("m", 0.003, 0.03, "nominal rope diameter", slips=_MM),
+        "pulley_diameter_m": Field("m", 0.08, 1.5, "the car's and the counterweight's pulleys (2:1; default "
+                                   "40 rope diameters, EN 81-20's least D/d)", required=False, slips=_MM),
+        "car_pulleys": Field("1", 1.0, 4.0, "pulleys on the car (2:1; default 2: underslung)", required=False),
     },
     "machine": {
         "pole_pairs": Field("1", 1.0, 40.0, "the motor's pole pairs"),
@@ -172,9 +177,28 @@ def builtin(name: str) -> Derived:
     """One of the lift types shipped with liftmon (``lift_types/NAME.toml``)."""
     path = LIFT_TYPES_DIR / f"{name}.toml"
     if not path.exists():
-        known = sorted(q.stem for q in LIFT_TYPES_DIR.glob("*.toml"))
-        raise KeyError(f"unknown lift type {name!r}; choose one of {known}")
+        raise KeyError(f"unknown lift type {name!r}; choose one of {builtin_names()}")
     return load(path)
+
+
+def builtin_names() -> list[str]:
+    """The lift types shipped with liftmon."""
+    return sorted(q.stem for q in LIFT_TYPES_DIR.glob("*.toml"))
+
+
+@functools.lru_cache(maxsize=None)
+def _builtin_cached(name: str) -> Derived:
+    return builtin(name)
+
+
+def builtin_params(name: str) -> LiftParams:
+    """The parameters of a shipped lift type, derived once per process (they are immutable)."""
+    return _builtin_cached(name).params
+
+
+def builtin_landings(name: str) -> tuple[float, ...] | None:
+    """The landings of a shipped lift type, None for a name that is none."""
+    return _builtin_cached(name).landings if name in builtin_names() else None
 
 
 def _number(section: str, key: str, value: Any, spec: Field) -> float:
@@ -236,7 +260,7 @@ def read(sheet: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
             if given[key] not in allowed:
                 raise DatasheetError(f"{section}.{key}", f"{given[key]!r} is not one of {list(allowed)}")
             values[key] = given[key]
-        for whole in ("ropes", "pole_pairs", "segments"):
+        for whole in ("ropes", "pole_pairs", "segments", "car_pulleys"):
             if whole in values and values[whole] != int(values[whole]):
                 raise DatasheetError(f"{section}.{whole}", f"must be a whole number, got {values[whole]:g}")
         out[section] = values
@@ -274,9 +298,12 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
     v = read(sheet)
     name = str(sheet.get("name", default_name))
     sus, car, cw, mach, rails_in = v["suspension"], v["car"], v["counterweight"], v["machine"], v["rails"]
-    if sus["roping"] != "1:1":
-        raise DatasheetError("suspension.roping", "2:1 roping is not modelled yet (the twin's ropes are 1:1: "
-                                                  "RopeParams); describe a 1:1 lift or wait for the 2:1 twin")
+    roping = 2 if sus["roping"] == "2:1" else 1
+    if roping == 1:
+        for key in ("pulley_diameter_m", "car_pulleys"):
+            if key in sus:
+                raise DatasheetError(f"suspension.{key}", "a 1:1 lift has no pulleys on its car or counterweight; "
+                                                          "this field is for suspension.roping = \"2:1\"")
     if v["guides"]["shoe"] != "sliding":
         raise DatasheetError("guides.shoe", "roller guides are not modelled (the shoe model is a preloaded "
                                             "sliding pad with Coulomb friction, a roller has rolling resistance)")
@@ -347,6 +374,7 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
     n_ropes, dia = sus["ropes"], sus["rope_diameter_m"]
     r = sus["sheave_diameter_m"] / 2
     rope = RopeParams(
+        roping=put("rope", "roping", roping, "datasheet", "suspension.roping"),
         axial_stiffness=put("rope", "axial_stiffness", n_ropes * ROPE_FILL * dia ** 2 * ROPE_MODULUS, "derived",
                             f"suspension.ropes x {ROPE_FILL} d^2 (metallic area) x {ROPE_MODULUS:.0e} Pa"),
         hitch_stiffness=put("rope", "hitch_stiffness", n_ropes * HITCH_PER_ROPE, "typical",
@@ -354,7 +382,9 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
         damping_ratio_time=put("rope", "damping_ratio_time", 1.0e-3, "typical", "steel ropes' internal damping"),
         sheave_height=put("rope", "sheave_height", motion.highest + cabin.hitch_height + SHEAVE_CLEARANCE_M,
                           "derived", f"top landing + hitch_height + {SHEAVE_CLEARANCE_M} m (overtravel, sheave)"),
-        sheave_radius=put("rope", "sheave_radius", r, "datasheet", "suspension.sheave_diameter_m / 2"))
+        sheave_radius=put("rope", "sheave_radius", r, "datasheet", "suspension.sheave_diameter_m / 2"),
+        **_pulleys(sus, roping, dia, motion.rated_speed, put))
+    r_car = rope.car_radius  # the car's travel per radian of the sheave
 
     torque, current, pp = mach["rated_torque_n_m"], mach["rated_current_a"], mach["pole_pairs"]
     kt = torque / current
@@ -385,7 +415,7 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
         bearing_damping=put("machine", "bearing_damping", ref["bearing_damping"] * scale, "typical",
                             "the reference machine's, scaled by rated torque"))
 
-    omega_rated = motion.rated_speed / r
+    omega_rated = motion.rated_speed / r_car
     res = mach.get("resistance_ohm")
     if res is None:  # copper loss at rated current a quarter of the rated power: a low-speed gearless machine
         res = 0.25 * torque * omega_rated / (1.5 * current ** 2)
@@ -402,13 +432,14 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
         inductance_q=put("motor", "inductance_q", ind, "datasheet" if "inductance_h" in mach else "typical",
                          "machine.inductance_h" if "inductance_h" in mach else "R x 23 ms (electrical time constant)"))
 
-    j_eff = machine.rotor_inertia + (m + cw_mass + car["rated_load_kg"]) * r ** 2
+    pulley_mass = (rope.pulley_inertia_cabin + rope.pulley_inertia_cw) / rope.pulley_radius ** 2
+    j_eff = machine.rotor_inertia + (m + cw_mass + car["rated_load_kg"] + pulley_mass) * r_car ** 2
     w_s, w_c = 2 * math.pi * SPEED_LOOP_HZ, 2 * math.pi * CURRENT_LOOP_HZ
     kp = j_eff * w_s / kt
     controller = ControllerParams(
         speed_kp=put("controller", "speed_kp", kp, "derived",
                      f"J_eff w / kt for a {SPEED_LOOP_HZ:g} Hz speed loop, J_eff = rotor + (car + counterweight "
-                     f"+ rated load) r^2 = {j_eff:.3g} kg m^2"),
+                     f"+ rated load{' + pulleys' if roping == 2 else ''}) (r/{roping})^2 = {j_eff:.3g} kg m^2"),
         speed_ki=put("controller", "speed_ki", kp * w_s / 4.3, "derived", "its zero at a 4.3th of the bandwidth"),
         current_kp=put("controller", "current_kp", motor.inductance_q * w_c, "derived",
                        f"L w for a {CURRENT_LOOP_HZ:g} Hz current loop"),
@@ -457,6 +488,42 @@ def derive(sheet: Mapping[str, Any], default_name: str = "lift type") -> Derived
                    tuple(landings))
 
 
+PULLEY_D_PER_ROPE_D = 40  # EN 81-20: pulleys and sheaves at least 40 rope diameters
+PULLEY_RIM_KG_PER_M2 = 160.0  # a cast pulley's mass per square metre of its diameter (a 0.4 m pulley: 26 kg)
+PULLEY_BEARING_TORQUE_N_M = 0.5  # a pulley's sealed rolling bearings' drag at rated speed
+
+
+def _pulleys(sus: Mapping[str, Any], roping: int, rope_dia: float, rated_speed: float, put: Any) -> dict[str, float]:
+    """The 2:1 bodies' pulleys: their radius, inertia and bearing loss (nothing for 1:1)."""
+    if roping == 1:
+        none = {f: 0.0 for f in ("pulley_inertia_cabin", "pulley_inertia_cw", "pulley_damping_cabin", "pulley_damping_cw")}
+        none["pulley_radius"] = RopeParams.pulley_radius
+        return {f: put("rope", f, x, "derived", "suspension.roping = 1:1: no pulleys on the car or counterweight")
+                for f, x in none.items()}
+    given = "pulley_diameter_m" in sus
+    d = sus["pulley_diameter_m"] if given else PULLEY_D_PER_ROPE_D * rope_dia
+    n_car = int(sus.get("car_pulleys", 2))
+    # a ring-like cast pulley: inertia m (d/2)^2 x 0.7 (rim, hub and spokes)
+    one = PULLEY_RIM_KG_PER_M2 * d * d * 0.7 * (d / 2) ** 2
+    omega = rated_speed / (d / 2)  # a pulley on a 2:1 body turns at the body's speed over its radius
+    out = {"pulley_radius": put("rope", "pulley_radius", d / 2, "datasheet" if given else "typical",
+                                "suspension.pulley_diameter_m / 2" if given
+                                else f"{PULLEY_D_PER_ROPE_D} rope diameters (EN 81-20's least D/d) / 2"),
+           "pulley_inertia_cabin": put("rope", "pulley_inertia_cabin", n_car * one, "derived",
+                                       f"{n_car} cast pulley(s) of {d:g} m ({PULLEY_RIM_KG_PER_M2:g} kg/m^2 x d^2): "
+                                       "0.7 m (d/2)^2 each" + ("" if "car_pulleys" in sus else
+                                                               "; 2 on the car: underslung")),
+           "pulley_inertia_cw": put("rope", "pulley_inertia_cw", one, "derived",
+                                    f"one cast pulley of {d:g} m: 0.7 m (d/2)^2"),
+           "pulley_damping_cabin": put("rope", "pulley_damping_cabin", n_car * PULLEY_BEARING_TORQUE_N_M / omega,
+                                       "typical", f"{n_car} x {PULLEY_BEARING_TORQUE_N_M:g} N m of bearing drag "
+                                                  "at rated speed, as a viscous loss"),
+           "pulley_damping_cw": put("rope", "pulley_damping_cw", PULLEY_BEARING_TORQUE_N_M / omega,
+                                    "typical", f"{PULLEY_BEARING_TORQUE_N_M:g} N m of bearing drag at rated "
+                                               "speed, as a viscous loss")}
+    return out
+
+
 _GROUPS = {"cabin": BodyParams, "counterweight": BodyParams, "cabin_shoes": ShoeParams,
            "counterweight_shoes": ShoeParams, "rope": RopeParams, "machine": MachineSetParams, "motor": MotorParams,
            "controller": ControllerParams, "cabin_rails": RailGeometry, "counterweight_rails": RailGeometry,
@@ -495,12 +562,13 @@ def check_consistency(groups: Mapping[str, Any], v: Mapping[str, Mapping[str, An
     balance = cw.mass - cabin.mass
     worst = max(motion.rated_load - balance, balance)  # kg out of balance: the car full, or empty
     moving = cabin.mass + cw.mass + motion.rated_load
-    need = (worst * G + moving * motion.acceleration) * rope.sheave_radius
+    need = (worst * G + moving * motion.acceleration) * rope.car_radius
     torque = v["machine"]["rated_torque_n_m"]
     if need > 2.0 * torque:
+        roped = f" roped {int(rope.roping)}:1" if rope.roping != 1 else ""
         raise DatasheetError("machine.rated_torque_n_m",
                              f"{torque:g} N m cannot move the rated load: {worst:.0f} kg out of balance at "
-                             f"{motion.acceleration:g} m/s^2 on a {2 * rope.sheave_radius:g} m sheave needs "
+                             f"{motion.acceleration:g} m/s^2 on a {2 * rope.sheave_radius:g} m sheave{roped} needs "
                              f"{need:.0f} N m, more than twice the rated torque")
     top = rails.bottom + rails.segment_length * rails.n_segments
     if motion.highest + cabin.shoe_half_spacing > top:

@@ -12,7 +12,11 @@ Coordinates (SI; heights along the rails above the bottom landing):
 * cabin / counterweight: x (rail to rail), y, z (height of the guide reference point, the midpoint
   between top and bottom shoes), alpha/beta/gamma (small rotations about x/y/z); rates dx, dz, ...
 * sheave: phi (absolute angle; r*phi equals the cabin height when the ropes are unstretched and
-  the machine undeflected), omega;
+  the machine undeflected), omega. ``r`` is the car's travel per radian: the sheave radius over
+  the roping factor. A 2:1 lift is written in body travel: its ropes' pull on a body (both falls),
+  their stiffness against the body's height, and the sheave's torque r * (pull_c - pull_cw) are
+  exactly the 2:1 system's (``liftcore.physics.twin.model_values`` converts), so every model of
+  the family describes 1:1 and 2:1 lifts with the same equations;
 * machine set: z_m (vertical deflection of the supports), alpha_m (rocking); rates;
 * PMSM: i_d, i_q; controller integrators x_s (speed), x_q, x_d (currents).
 """
@@ -107,14 +111,20 @@ def guided_body(m: ModelBuilder, s: str, rails: tuple[int, int], lateral: bool, 
     mass = m.param(f"m_{s}")
     ex, ey, ez = m.param(f"ex_{s}"), m.param(f"ey_{s}"), m.param(f"ez_{s}")
     hitch = m.param(f"hitch_{s}")
+    # a 2:1 body's pulleys roll on the fixed fall: they turn at the body's speed over their
+    # radius, so their inertia and bearing loss act as a mass and a damper on the body's height
+    # (both parameters 0 on a 1:1 lift)
+    pulley_mass, pulley_damping = m.param(f"mp_{s}"), m.param(f"cp_{s}")
     if rigid_height is not None:
         m.potential(mass * GRAVITY * rigid_height)
+        m.damper(rigid_height, pulley_damping, tag=f"pulley_{s}")
         velocity = m.time_derivative(rigid_height)
         m.load(m.input(f"f_fric_{s}"), velocity, tag=f"guide_{s}", dissipative=False)
         m.input_power += m.input(f"f_fric_{s}") * velocity
         return rigid_height + hitch
-    z, dz = m.coordinate(f"z_{s}", mass)
+    z, dz = m.coordinate(f"z_{s}", mass + pulley_mass)
     m.potential(mass * GRAVITY * z)
+    m.damper(z, pulley_damping, tag=f"pulley_{s}")
     if not lateral:
         if friction == "input":
             m.external_force(f"z_{s}", m.input(f"f_fric_{s}"), tag=f"guide_{s}")
@@ -193,16 +203,20 @@ def lift_model(cfg: LiftModelConfig = TWIN) -> SymbolicModel:
     s_m, stator, dstator = machine_set(m, cfg.machine_set)
     sheave_inertia = m.param("J_r")
     if not cfg.vertical:  # rigid ropes: the bodies move with the sheave rim
-        sheave_inertia = sheave_inertia + (m.param("m_c") + m.param("m_cw")) * r * r
+        sheave_inertia = sheave_inertia + (m.param("m_c") + m.param("m_cw") + m.param("mp_c")
+                                           + m.param("mp_cw")) * r * r
     phi, omega = m.coordinate("phi", sheave_inertia, rate_name="omega")
 
     if cfg.vertical:
         zc_hitch = guided_body(m, "c", (0, 1), cfg.lateral, cfg.cabin_friction)
         zw_hitch = guided_body(m, "cw", (2, 3), cfg.lateral, cfg.cw_friction)
         zc, zw = m.coord("z_c").q, m.coord("z_cw").q
-        # stretch = geometric span - unstretched span; see the module docstring for the phi convention
-        stretch_c = r * phi + s_m - (zc_hitch - m.param("hitch_c"))
-        stretch_w = m.param("H_sum") - r * phi + s_m - (zw_hitch - m.param("hitch_cw"))
+        # stretch = geometric span - unstretched span, in body travel; see the module docstring for
+        # the phi convention. A 2:1 side's sheave fall is one of its n_rope falls: the machine's
+        # deflection s_m moves the body's rope end by s_m / n_rope.
+        s_body = s_m / m.param("n_rope")
+        stretch_c = r * phi + s_body - (zc_hitch - m.param("hitch_c"))
+        stretch_w = m.param("H_sum") - r * phi + s_body - (zw_hitch - m.param("hitch_cw"))
         h_s = m.param("H_s")
         rope_side(m, "c", stretch_c, h_s - zc - m.param("hitch_c"))
         rope_side(m, "cw", stretch_w, h_s - zw - m.param("hitch_cw"))
@@ -274,10 +288,13 @@ def lift_model(cfg: LiftModelConfig = TWIN) -> SymbolicModel:
         m.output("z_cabin", zc)
         m.output("f_rope_cabin", m.tagged_force("rope_c", "z_c"))
         m.output("f_rope_cw", m.tagged_force("rope_cw", "z_cw"))
+        # the tension in one fall: the ropes' pull on the body shared by its n_rope falls
+        m.output("rope_tension_cabin", m.tagged_force("rope_c", "z_c") / m.param("n_rope"))
+        m.output("rope_tension_cw", m.tagged_force("rope_cw", "z_cw") / m.param("n_rope"))
         m.output("v_cabin", m.coord("z_c").v)
         if cfg.machine_set == "rigid":  # the support carries the machine and both rope sides
-            m.output("f_support", m.param("m_m") * GRAVITY + m.tagged_force("rope_c", "z_c")
-                     + m.tagged_force("rope_cw", "z_cw"))
+            m.output("f_support", m.param("m_m") * GRAVITY + (m.tagged_force("rope_c", "z_c")
+                     + m.tagged_force("rope_cw", "z_cw")) / m.param("n_rope"))
     else:
         m.output("z_cabin", zc)
         m.output("v_cabin", r * omega)

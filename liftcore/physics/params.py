@@ -1,11 +1,11 @@
-"""Typed, immutable parameter sets of a traction lift (1:1 roping), with presets.
+"""Typed, immutable parameter sets of a traction lift (1:1 or 2:1 roping), with presets.
 
 Every field carries its unit and a one-line doc in its metadata (``field_info``). Values are SI.
 Heights are metres along the rails above the bottom landing, measured at the body's *guide
 reference point*: the midpoint between its top and bottom guide shoes. A rail defect at height h
 therefore shows up in friction-versus-height centred on h (see ``liftcore.physics.rails``).
 
-Two presets:
+Two presets written here (the other shipped lift types are datasheets, ``liftcore.physics.datasheet``):
 
 ``test-bench``
     The paper's scaled bench (section 4.3): about 2.5 m of rail, about 1.8 m of travel, cabin and
@@ -97,13 +97,46 @@ class ShoeParams(_Validated):
 
 @dataclass(frozen=True)
 class RopeParams(_Validated):
-    """Elastic 1:1 suspension: span stiffness k(L) = 1 / (L/EA + 1/k_hitch) on each side."""
+    """Elastic suspension, 1:1 or 2:1 roped.
 
-    axial_stiffness: float = p(8.0e5, "N", "EA of all ropes together")
+    1:1: each side's ropes run from the sheave straight down to the body's hitch. 2:1: from the
+    sheave down round a pulley on the body (the car's, the counterweight's) and up to a fixed dead
+    end in the shaft, so the body moves at half the rope's speed, hangs on two falls, and each fall
+    carries half its weight. Either way one side's ropes are one spring of stiffness
+    k = 1 / (n L / EA + 1/k_hitch) between the sheave and the body (n the roping factor, L the span
+    from the sheave to the hitch or pulley, n L the rope that stretches).
+    """
+
+    axial_stiffness: float = p(8.0e5, "N", "EA of all ropes of one fall together")
     hitch_stiffness: float = p(5.0e5, "N/m", "stiffness of the rope terminations (hitch springs), per side")
     damping_ratio_time: float = p(2.0e-4, "s", "stiffness-proportional damping: c = this * k(L)")
     sheave_height: float = p(2.75, "m", "height of the sheave centre above the bottom landing reference")
     sheave_radius: float = p(0.05, "m", "traction sheave radius (rope centre)")
+    roping: float = p(1, "1", "roping factor: 1 (1:1) or 2 (2:1, a pulley on the car and on the counterweight)")
+    pulley_radius: float = p(0.2, "m", "radius of the bodies' pulleys (rope centre; 2:1 only)")
+    pulley_inertia_cabin: float = p(0.0, "kg m²", "inertia of the car's pulleys together (2:1 only; their mass is in the car's)")
+    pulley_inertia_cw: float = p(0.0, "kg m²", "inertia of the counterweight's pulleys together (2:1 only)")
+    pulley_damping_cabin: float = p(0.0, "N m s/rad", "viscous loss of the car's pulley bearings together (2:1 only)")
+    pulley_damping_cw: float = p(0.0, "N m s/rad", "viscous loss of the counterweight's pulley bearings (2:1 only)")
+    _may_be_zero_or_negative = ("pulley_inertia_cabin", "pulley_inertia_cw", "pulley_damping_cabin",
+                                "pulley_damping_cw")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.roping not in (1, 2):
+            raise ValueError(f"RopeParams.roping must be 1 (1:1) or 2 (2:1), got {self.roping!r}")
+        for name in self._may_be_zero_or_negative:
+            value = getattr(self, name)
+            if value < 0:
+                raise ValueError(f"RopeParams.{name} must be >= 0, got {value!r}")
+            if self.roping == 1 and value != 0:
+                raise ValueError(f"RopeParams.{name} is {value!r} but a 1:1 lift has no pulleys on its "
+                                 "bodies: it must be 0")
+
+    @property
+    def car_radius(self) -> float:
+        """Car travel per radian of the sheave (m/rad): the sheave radius over the roping factor."""
+        return self.sheave_radius / self.roping
 
 
 @dataclass(frozen=True)
@@ -313,9 +346,22 @@ def _mid_rise() -> LiftParams:
 PRESETS = {"test-bench": _test_bench, "mid-rise": _mid_rise}
 
 
+def preset_names() -> list[str]:
+    """Every preset: the two written here and the lift types shipped as datasheets
+    (``liftcore/physics/lift_types/*.toml``, of which these two are two)."""
+    from liftcore.physics.datasheet import builtin_names
+
+    return sorted(set(PRESETS) | set(builtin_names()))
+
+
 def preset(name: str) -> LiftParams:
-    """Return the named preset (``test-bench`` or ``mid-rise``)."""
-    try:
+    """Return the named preset: ``test-bench`` and ``mid-rise`` as written here, any other from its
+    shipped datasheet (``liftcore.physics.datasheet.builtin``), e.g. ``low-rise-mrl``."""
+    if name in PRESETS:
         return PRESETS[name]()
+    from liftcore.physics.datasheet import builtin_params
+
+    try:
+        return builtin_params(name)
     except KeyError:
-        raise KeyError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+        raise KeyError(f"unknown preset {name!r}; choose one of {preset_names()}") from None

@@ -105,7 +105,15 @@ DEFAULT_NOISE = {
 
 
 def default_noise(preset: str) -> SensorNoise:
-    return DEFAULT_NOISE.get(preset, SensorNoise())
+    """The instruments of a lift of ``preset``: the table's, else a full-size lift's (the mid-rise's)
+    for a shipped lift type of more than 100 kg rated load, else the bench's."""
+    if preset in DEFAULT_NOISE:
+        return DEFAULT_NOISE[preset]
+    from liftcore.physics.datasheet import builtin_names, builtin_params
+
+    if preset in builtin_names() and builtin_params(preset).motion.rated_load > 100.0:
+        return DEFAULT_NOISE["mid-rise"]
+    return SensorNoise()
 
 
 def measure(result: TwinResult, channels: Sequence[str], noise: SensorNoise, seed: int | None) -> dict[str, np.ndarray]:

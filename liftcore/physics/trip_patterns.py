@@ -46,9 +46,15 @@ DEVICE_TOLERANCE = 0.02  # the load-weighing device: +-2 % of rated
 
 
 def landings(params, floors: int | None = None) -> np.ndarray:
-    """Evenly spaced landings from the lowest to the highest car height: ``floors`` floors (default
-    :data:`FLOORS` of the lift's preset, else one per 3 m of travel)."""
+    """The lift's landings: with ``floors``, that many floors evenly spaced from the lowest to the highest
+    car height; else a shipped lift type's own landings (its datasheet's), else :data:`FLOORS` of the
+    lift's preset, else one floor per 3 m of travel."""
+    from liftcore.physics.datasheet import builtin_landings
+
     m = params.motion
+    own = builtin_landings(params.name) if floors is None and params.name not in FLOORS else None
+    if own is not None and own[0] == m.lowest and own[-1] == m.highest:
+        return np.asarray(own, float)
     if floors is None:
         floors = FLOORS.get(params.name, max(1, round((m.highest - m.lowest) / 3.0)))
     return np.linspace(m.lowest, m.highest, int(floors) + 1)

@@ -116,8 +116,16 @@ def parameter_values(params: LiftParams, load_kg: float = 0.0,
         "m_m": m.mass, "k_m": m.support_stiffness, "c_m": m.support_damping,
         "J_m": m.rocking_inertia, "k_am": m.rocking_stiffness, "c_am": m.rocking_damping,
         "e_s": m.sheave_offset, "J_r": m.rotor_inertia, "b_r": m.bearing_damping,
-        "r": r.sheave_radius, "H_s": r.sheave_height, "EA": r.axial_stiffness,
-        "k_hitch": r.hitch_stiffness, "tau_rope": r.damping_ratio_time,
+        # written in body travel (see liftcore.physics.equations): a side's n falls in series
+        # stretch n times the body's travel, so its stiffness against that travel is n^2 times the
+        # rope's, i.e. EA n times and the terminations n^2 times
+        "r": r.car_radius, "H_s": r.sheave_height, "EA": r.roping * r.axial_stiffness,
+        "k_hitch": r.roping ** 2 * r.hitch_stiffness, "tau_rope": r.damping_ratio_time,
+        "n_rope": float(r.roping),
+        "mp_c": r.pulley_inertia_cabin / r.pulley_radius ** 2,
+        "mp_cw": r.pulley_inertia_cw / r.pulley_radius ** 2,
+        "cp_c": r.pulley_damping_cabin / r.pulley_radius ** 2,
+        "cp_cw": r.pulley_damping_cw / r.pulley_radius ** 2,
         "H_sum": params.motion.lowest + params.motion.highest,
         "pole_pairs": mo.pole_pairs, "psi": mo.flux_linkage, "R_s": mo.resistance,
         "L_d": mo.inductance_d, "L_q": mo.inductance_q,
@@ -162,7 +170,11 @@ def equilibrium(module: ModuleType, p: np.ndarray, FT: np.ndarray, MT: np.ndarra
         if np.max(np.abs(f)) < tol:
             break
         module.jac(0.0, x, u, p, FT, MT, J)
-        x[unknowns] += np.linalg.solve(J[np.ix_(equations, unknowns)], -f[equations])
+        step = np.linalg.solve(J[np.ix_(equations, unknowns)], -f[equations])
+        x[unknowns] += step
+        # a stiff lift's residual floors at its forces' round-off: converged when Newton's step has
+        if np.max(np.abs(step)) < 1e-13 * max(1.0, float(np.max(np.abs(x)))):
+            break
     else:
         raise RuntimeError(f"no static equilibrium found at height {height} m (residual {np.max(np.abs(f)):.3g})")
     module.rhs(0.0, x, u, p, FT, MT, f)
@@ -332,7 +344,7 @@ def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,
     profile = jerk_limited_profile(h0, h1, MotionLimits(mo.rated_speed, mo.acceleration, mo.jerk),
                                    t_before=t_before, t_after=t_after)
     _, _, v, _ = profile.sample(rate_hz)
-    return v / params.rope.sheave_radius
+    return v / params.rope.car_radius
 
 
 def simulate_trip(params: LiftParams, h0: float, h1: float, *, load_kg: float = 0.0,

@@ -9,7 +9,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from liftcore.estimation.family import CATALOGUE
-from liftcore.physics.params import PRESETS
+from liftcore.physics.params import preset_names
 from liftcore.study.condition import StudyCondition, as_condition
 from liftcore.study.evaluate import GROWTH_LIMIT, INFORMATION_LIMIT
 from liftcore.study.recommend import recommend
@@ -231,7 +231,7 @@ def condition_label(condition: StudyCondition | str | None) -> str:
     """A StudyCondition's label; a preset name's exact condition; a label (from a results.json) as is."""
     if condition is None:
         return "unknown"
-    if isinstance(condition, str) and condition not in PRESETS:
+    if isinstance(condition, str) and condition not in preset_names():
         return condition
     return as_condition(condition).label
 

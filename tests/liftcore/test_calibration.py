@@ -85,12 +85,12 @@ def test_recovers_the_torque_scale_within_a_quarter_of_its_tolerance(calibrated)
     current_gain = mismatch.sensor_errors()["i_q"][0]
     # what the data identify: torque per logged ampere, in units of the model's sheave radius
     # (the friction estimate needs the force per ampere, k_tau / r)
-    true_force_per_ampere = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain / real.rope.sheave_radius
+    true_force_per_ampere = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain / real.rope.car_radius
     kt = drive["torque_per_logged_ampere"]
-    est_force_per_ampere = kt["value"] / model.rope.sheave_radius
+    est_force_per_ampere = kt["value"] / model.rope.car_radius
     assert abs(est_force_per_ampere / true_force_per_ampere - 1) < TORQUE_SCALE_TOLERANCE / 4
     # the preset was wrong by more than that (else the test proves nothing)
-    nominal = 1.5 * model.motor.pole_pairs * model.motor.flux_linkage / model.rope.sheave_radius
+    nominal = 1.5 * model.motor.pole_pairs * model.motor.flux_linkage / model.rope.car_radius
     assert abs(nominal / true_force_per_ampere - 1) > 2 * abs(est_force_per_ampere / true_force_per_ampere - 1)
     # the reported torque scale against the true torque constant over the current gain, within 2 std
     true_kt = 1.5 * real.motor.pole_pairs * real.motor.flux_linkage / current_gain
@@ -403,8 +403,8 @@ def test_holding_torque_reference_removes_the_torque_scale_from_the_load_imbalan
     absolute = cruise_friction(log, preset_twin, "absolute")["friction_N"] - truth
     holding = cruise_friction(log, preset_twin, "holding")["friction_N"] - truth
     # the scale error times the force the motor carries at cruise (imbalance, frictions, losses)
-    force = float(np.mean(res.outputs["torque"][cruise])) / model.rope.sheave_radius
-    hold = float(np.mean(res.outputs["torque"][:400])) / model.rope.sheave_radius  # before the ride
+    force = float(np.mean(res.outputs["torque"][cruise])) / model.rope.car_radius
+    hold = float(np.mean(res.outputs["torque"][:400])) / model.rope.car_radius  # before the ride
     assert abs(absolute) == pytest.approx((1 - 1 / 1.03) * abs(force), rel=0.1)
     # referenced: only what the motor carries beyond the holding force (friction and losses)
     assert abs(holding) == pytest.approx((1 - 1 / 1.03) * abs(force - hold), rel=0.15)

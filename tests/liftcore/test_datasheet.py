@@ -87,8 +87,8 @@ def test_unit_slips_missing_and_unknown_fields_are_refused_naming_the_field():
         ds.load(_write(b"car = {mass_kg = 700"))
 
 
-def test_what_liftmon_does_not_model_is_refused_with_the_reason():
-    _refused(_with("mid-rise", "suspension", "roping", "2:1"), "suspension.roping", "not modelled")
+def test_what_liftmon_does_not_model_or_a_lift_cannot_have_is_refused_with_the_reason():
+    _refused(_with("mid-rise", "suspension", "car_pulleys", 2), "suspension.car_pulleys", "1:1 lift has no pulleys")
     _refused(_with("mid-rise", "guides", "shoe", "roller"), "guides.shoe", "not modelled")
 
 
@@ -140,3 +140,35 @@ def test_a_lift_type_no_preset_describes_rides_its_travel_at_its_rated_speed():
     assert abs(up.outputs["v_cabin"].max() - 1.6) < 0.03 and abs(up.outputs["z_cabin"][-1] - 41.5) < 0.05
     down = twin.simulate_trip(lift.params, 25.5, 21.5, rate_hz=250.0)
     assert abs(down.outputs["z_cabin"][-1] - 21.5) < 0.02
+
+
+@pytest.mark.parametrize("name", ds.builtin_names())
+def test_every_shipped_lift_type_is_a_preset_that_rides_its_travel(name):
+    """Each shipped datasheet (issue 24: the two presets and the low-rise 2:1 MRL, the 60 m high-rise
+    and the 2:1 goods lift) derives with every parameter sourced, is a preset, and its derived drive
+    carries the rated load over the whole travel at rated speed, to its landing."""
+    lift = ds.builtin(name)
+    params = preset(name)
+    assert params.name == name and set(lift.sources) >= {f"rope.{f}" for f in ("roping", "pulley_radius")}
+    assert lift.landings[0] == params.motion.lowest and lift.landings[-1] == params.motion.highest
+    m = params.motion
+    up = twin.simulate_trip(params, m.lowest, m.highest, load_kg=m.rated_load, rate_hz=250.0)
+    assert abs(up.outputs["v_cabin"].max() - m.rated_speed) < 0.02 * m.rated_speed
+    # within the ropes' stretch: the encoder stops the sheave, the car hangs on a shorter rope up there
+    assert abs(up.outputs["z_cabin"][-1] - m.highest) < 0.05
+    # the rated load's steady climb needs about the rated current (a machine is sized for it)
+    cruise = (np.abs(up.outputs["v_cabin"]) > 0.95 * m.rated_speed) & (np.abs(up.outputs["a_cabin"]) < 0.05)
+    if name != "test-bench":
+        sheet = _sheet(name)
+        assert np.max(np.abs(up.outputs["i_q"][cruise])) < 1.15 * sheet["machine"]["rated_current_a"]
+
+
+def test_a_two_to_one_lift_needs_half_the_torque_of_its_one_to_one_twin():
+    # the mid-rise's 540 N m machine holds its 1:1 lift; a 300 N m one cannot, but can roped 2:1
+    weak = _with("mid-rise", "machine", "rated_torque_n_m", 300)
+    _refused(weak, "machine.rated_torque_n_m", "cannot move")
+    weak["suspension"]["roping"] = "2:1"
+    lift = ds.derive(weak)
+    assert lift.params.rope.car_radius == pytest.approx(0.08)
+    assert lift.sources["rope.pulley_radius"].how.startswith("40 rope diameters")
+    assert lift.params.rope.pulley_inertia_cabin == pytest.approx(2 * lift.params.rope.pulley_inertia_cw)

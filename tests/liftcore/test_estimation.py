@@ -269,6 +269,27 @@ def test_mid_rise_smoothed_friction_within_ten_percent_from_the_first_metre(h0, 
     assert np.sqrt(np.mean((res.smoothed("z_c") - truth.outputs["z_cabin"]) ** 2)) < 5e-3
 
 
+#: 2:1 lifts (issue 24): the low-rise machine-room-less lift and the goods lift, up and down, joints
+TWO_TO_ONE_TRIPS = [
+    ("low-rise-mrl", 2.0, 10.0, 300.0, [JointMisalignment(5.0, 1.5)]),
+    ("low-rise-mrl", 10.5, 1.5, 500.0, [JointMisalignment(10.0, 1.0, rail="cabin-left")]),
+    ("goods", 2.0, 13.0, 1500.0, [JointMisalignment(10.0, 1.5)]),
+]
+
+
+@pytest.mark.parametrize("name, h0, h1, load, faults", TWO_TO_ONE_TRIPS)
+def test_two_to_one_smoothed_friction_as_accurate_as_the_mid_rise(name, h0, h1, load, faults):
+    """The same bound as the 1:1 mid-rise's (above): the reduced models are the same equations in the
+    car's travel, with the pulleys' inertia and bearing loss; the encoder turns twice per metre."""
+    params = preset(name)
+    assert params.rope.roping == 2
+    truth, res, _ = _smoothed_run(params, h0, h1, load, faults, seed=int(h0 * 10 + h1))
+    rmse, rmse_first_metre, _ = _errors(truth, res.smoothed("f_fric_c"))
+    assert rmse < 0.10, rmse
+    assert rmse_first_metre < 0.10, rmse_first_metre
+    assert np.sqrt(np.mean((res.smoothed("z_c") - truth.outputs["z_cabin"]) ** 2)) < 5e-3
+
+
 @pytest.mark.parametrize("h0, h1, load, faults", [MID_RISE_TRIPS[0], MID_RISE_TRIPS[3]])
 def test_mid_rise_smoothed_friction_has_no_lag_the_filters_has(h0, h1, load, faults):
     """Lag is systematic; with the sensors' noise the best-aligning shift of one trip scatters by

@@ -59,7 +59,7 @@ def test_planned_trips_stay_in_the_travel_and_their_speed_reference_ends_where_p
             assert min(t.h0, t.h1) < t.stop_at < max(t.h0, t.h1) and t.floors >= 2
     for t in [next(t for t in plans if t.pattern == k) for k in ("interrupted", "inspection", "relevel")]:
         w = trip_patterns.speed_reference(p, t)
-        v = w * p.rope.sheave_radius
+        v = w * p.rope.car_radius
         assert t.h0 + v.sum() / trip_patterns.RATE_HZ == pytest.approx(t.h1, abs=2e-3)
         assert v[0] == 0.0 and v[-1] == 0.0
         if t.pattern == "inspection":

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from liftcore.physics.params import preset_names
 
 MODELS = tuple(f"x{i}" for i in range(1, 14)) + ("x5np",)
 SENSOR_SETS = tuple(f"y{i}" for i in range(1, 19))
@@ -108,6 +110,11 @@ class BinConfig(Strict):
 
 
 Overrides = dict[str, dict[str, float]]
+#: a preset: the two written in liftcore.physics.params and the lift types shipped as datasheets
+if TYPE_CHECKING:  # a checker sees a name; pydantic the choices, read from the shipped files once at import
+    PresetName = str
+else:
+    PresetName = Literal[tuple(preset_names())]
 
 TWIN_VERSION_FIELD = ("the number of the installation's active twin version (GET .../twins), as text. Read-only "
                       "in effect: a new installation starts at \"1\" (its preset and overrides); a PATCH may "
@@ -126,7 +133,7 @@ class CalibrationConfig(Strict):
 
 class InstallationBase(Strict):
     name: str = Field(min_length=1, max_length=200)
-    preset: Literal["test-bench", "mid-rise"] = "test-bench"
+    preset: PresetName = "test-bench"
     overrides: Overrides = Field(default_factory=dict, description='per-group parameter overrides, '
                                  'e.g. {"motor": {"resistance": 0.6}}')
     twin_version: str = Field("1", min_length=1, max_length=64, description=TWIN_VERSION_FIELD)
@@ -141,7 +148,7 @@ class InstallationCreate(InstallationBase):
 
 class InstallationUpdate(Strict):
     name: str | None = Field(None, min_length=1, max_length=200)
-    preset: Literal["test-bench", "mid-rise"] | None = None
+    preset: PresetName | None = None
     overrides: Overrides | None = None
     twin_version: str | None = Field(None, min_length=1, max_length=64, description=TWIN_VERSION_FIELD)
     estimator: EstimatorConfig | None = None

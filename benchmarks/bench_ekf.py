@@ -95,7 +95,7 @@ def problem() -> tuple[Problem, float]:
     U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names]))
     Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
     p = model.parameters(twin.parameter_values(params, load))
-    Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise(params.name))
+    Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise(params))
     x0 = ref.states[0].copy()
     lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
     n_sub = twin.substeps(log.meta.rate_hz, lam)

@@ -62,8 +62,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
-BIN_WIDTH = {"test-bench": 0.05, "mid-rise": 0.25}  # the service's default bins (app.services.installations)
-TOLERANCE_M = {"test-bench": 0.10, "mid-rise": 0.50}  # issue 12: where one alarm must be
+TOLERANCE_M = {"test-bench": 0.10}  # issue 12: where one alarm must be; any full-size lift 0.5 m
 ABSOLUTE = {"threshold_n": 10.0, "k": 3, "n": 5}  # the old rule's defaults (app.schemas.AlarmConfig)
 DEVICE_TOLERANCE = 0.02  # the load-weighing device: +-2 % of rated
 
@@ -113,7 +112,7 @@ def analyse(lift, twin, k: int, up: bool, faults=()):
     log = lift.service_trip(k, up=up, faults=faults, device_tolerance=DEVICE_TOLERANCE)
     log, tw, _ = prepare_service_trip(log, twin)
     lo, hi = lift.params.motion.lowest, lift.params.motion.highest
-    cfg = tw.analysis_config(binning.height_bins(lo, hi, BIN_WIDTH[lift.preset]))
+    cfg = tw.analysis_config(binning.height_bins(lo, hi, binning.default_bin_width(lift.preset)))
     a = analyse_trip(log, cfg)
     direction = "up" if up else "down"
     p = a.directions[direction]
@@ -189,7 +188,7 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
     offsets = (-p.cabin.shoe_half_spacing, p.cabin.shoe_half_spacing)
     g = p.cabin_rails
     layout = rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments), float(g.bracket_half_span))
-    edges = binning.height_bins(p.motion.lowest, p.motion.highest, BIN_WIDTH[preset])
+    edges = binning.height_bins(p.motion.lowest, p.motion.highest, binning.default_bin_width(preset))
     state = State({d: lb.empty(edges, len(coverage.MOTION_CLASSES)) for d in binning.DIRECTIONS},
                   {d: [] for d in binning.DIRECTIONS})
     out = {"preset": preset, "seed": seed, "activated": bool(verdict["activate"]), "reasons": verdict["reasons"],
@@ -220,7 +219,7 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
         f"(+{start_abs} during the {learn} learning trips); {np.median(seconds):.1f} s per trip")
     joints = g.joints
     joint = float(joints[(seed if joint_index is None else joint_index) % len(joints)])
-    tol = TOLERANCE_M[preset]
+    tol = TOLERANCE_M.get(preset, 0.50)
     out["joint_m"] = joint
     out["faults"] = []
     for size in sizes:
@@ -250,8 +249,10 @@ def evaluate_lift(preset: str, seed: int, learn: int, healthy: int, faulty: int,
 
 
 def main(argv=None) -> int:
+    from liftcore.physics.params import preset_names
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="test-bench", choices=("test-bench", "mid-rise"))
+    parser.add_argument("--preset", default="test-bench", choices=preset_names())
     parser.add_argument("--seeds", default="6,7,8", help="drawn lifts (comma-separated seeds)")
     parser.add_argument("--learn", type=int, default=20, help="learning trips (alternating up and down)")
     parser.add_argument("--healthy", type=int, default=50, help="healthy trips judged after learning")

@@ -43,7 +43,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if faults:
         healthy = twin.simulate_trip(params, args.from_height, args.to_height, load_kg=args.load,
                                      load_offset=args.load_offset, rate_hz=args.rate)
-    noise = sensors.default_noise(params.name).scaled(args.noise_scale)
+    noise = sensors.default_noise(params).scaled(args.noise_scale)
     log = sensors.trip_log(result, trip_id=args.trip_id, mode=args.mode, noise=noise, seed=args.seed,
                            faults=faults)
     write_trip(log, args.output)

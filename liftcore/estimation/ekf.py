@@ -290,7 +290,7 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
     values = parameter_values(params, log.meta.load_kg or 0.0)
     p = model.parameters(values)
-    noise = noise or default_noise(params.name)
+    noise = noise or default_noise(params)
     Q, R, P0 = (tuning or Tuning()).matrices(model, rows.channels, noise)
     guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
     x0 = initial_state(model, p, start_height(log), U[0], guess)

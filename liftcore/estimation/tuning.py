@@ -254,7 +254,7 @@ def tuning_key(params: LiftParams, model: str, sensor_set: str, cw_friction: str
     h = hashlib.sha256()
     h.update(json.dumps(params.to_dict(), sort_keys=True, default=repr).encode())
     h.update(json.dumps([model, sensor_set, cw_friction, float(rate_hz)]).encode())
-    h.update(json.dumps(dataclasses.asdict(default_noise(params.name)), sort_keys=True).encode())
+    h.update(json.dumps(dataclasses.asdict(default_noise(params)), sort_keys=True).encode())
     h.update(inspect.getsource(sys.modules[__name__]).encode())
     h.update(inspect.getsource(_ekf).encode())
     h.update(kernel_source().encode())

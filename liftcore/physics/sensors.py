@@ -11,13 +11,16 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from liftcore.physics.rails import Fault
 from liftcore.physics.twin import TwinResult
 from liftcore.trip.triplog import TripLog, TripMeta
+
+if TYPE_CHECKING:
+    from liftcore.physics.params import LiftParams
 
 #: Table 3: sensor groups and the log channels they provide.
 SENSOR_GROUPS: dict[str, tuple[str, ...]] = {
@@ -104,16 +107,22 @@ DEFAULT_NOISE = {
 }
 
 
-def default_noise(preset: str) -> SensorNoise:
-    """The instruments of a lift of ``preset``: the table's, else a full-size lift's (the mid-rise's)
-    for a shipped lift type of more than 100 kg rated load, else the bench's."""
-    if preset in DEFAULT_NOISE:
-        return DEFAULT_NOISE[preset]
-    from liftcore.physics.datasheet import builtin_names, builtin_params
+FULL_SIZE_LOAD_KG = 100.0
 
-    if preset in builtin_names() and builtin_params(preset).motion.rated_load > 100.0:
-        return DEFAULT_NOISE["mid-rise"]
-    return SensorNoise()
+
+def default_noise(lift: "LiftParams | str") -> SensorNoise:
+    """The instruments of a lift (its parameters, or a preset's name): a full-size lift's (the
+    mid-rise's) above 100 kg of rated load, else the bench's. A name resolves through its preset."""
+    if isinstance(lift, str):
+        if lift in DEFAULT_NOISE:
+            return DEFAULT_NOISE[lift]
+        from liftcore.physics.params import preset
+
+        try:
+            lift = preset(lift)
+        except KeyError:
+            return SensorNoise()
+    return DEFAULT_NOISE["mid-rise"] if lift.motion.rated_load > FULL_SIZE_LOAD_KG else DEFAULT_NOISE["test-bench"]
 
 
 def measure(result: TwinResult, channels: Sequence[str], noise: SensorNoise, seed: int | None) -> dict[str, np.ndarray]:
@@ -138,7 +147,7 @@ def trip_log(result: TwinResult, *, trip_id: str, mode: str = "commissioning",
     """A trip log of a simulated trip: the inputs, every sensor of ``mode`` and the ground truth."""
     if mode not in ("service", "commissioning"):
         raise ValueError(f"mode must be 'service' or 'commissioning', got {mode!r}")
-    noise = noise if noise is not None else default_noise(result.params.name)
+    noise = noise if noise is not None else default_noise(result.params)
     channels = SERVICE_CHANNELS + (COMMISSIONING_CHANNELS if mode == "commissioning" else ())
     columns: dict[str, np.ndarray] = {"t": result.t, "w_ref": result.w_ref}
     columns.update(measure(result, channels, noise, seed))

@@ -34,7 +34,8 @@ RealLift = DrawnLift
 
 __all__ = ["FLUX_PER_KELVIN", "RealLift", "Api", "Service", "run_lift", "TOLERANCE_M", "ABSOLUTE_RULE"]
 
-TOLERANCE_M = {"test-bench": 0.10, "mid-rise": 0.50}  # issue 12: where the one alarm must be
+TOLERANCE_M = {"test-bench": 0.10}  # issue 12: where the one alarm must be; any full-size lift 0.5 m
+FULL_SIZE_TOLERANCE_M = 0.50
 ABSOLUTE_RULE = {"mode": "absolute", "threshold_n": 10.0, "k": 3, "n": 5}  # the old rule, its defaults
 DEVICE_TOLERANCE = 0.02  # the load-weighing device: +-2 % of rated
 
@@ -241,7 +242,7 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
 
     joints = [float(j) for j in lift.params.cabin_rails.joints]
     run.joint_m = joints[(seed if joint_index is None else joint_index) % len(joints)]
-    tol = TOLERANCE_M[preset]
+    tol = TOLERANCE_M.get(preset, FULL_SIZE_TOLERANCE_M)
     for i, size in enumerate(sizes):
         target = fork() if fork is not None else api
         joint = run.joint_m if fork is not None else joints[(seed + i) % len(joints)]

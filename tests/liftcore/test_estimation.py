@@ -234,7 +234,7 @@ def _smoothed_run(params, h0, h1, load, faults, seed, noise_scale=1.0):
     from liftcore.analysis import run_estimator
 
     truth = twin.simulate_trip(params, h0, h1, load_kg=load, faults=faults)
-    noise = sensors.default_noise(params.name).scaled(noise_scale)
+    noise = sensors.default_noise(params).scaled(noise_scale)
     log = sensors.trip_log(truth, trip_id="smoothed", mode="service", seed=seed, noise=noise)
     res, tuned = run_estimator(log, params, "x5np", "y6", "twin", estimation.twin_for_log(log, params))
     return truth, res, tuned

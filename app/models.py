@@ -113,6 +113,9 @@ class Installation(Base):
     name: Mapped[str] = mapped_column(String(200))
     preset: Mapped[str] = mapped_column(String(64))
     overrides: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    #: the tenant's lift type the installation was created from (its parameters are then the lift
+    #: type's, derived at creation, as overrides of ``preset``); None for an installation of a preset
+    lift_type_id: Mapped[int | None] = mapped_column(ForeignKey("lift_types.id", ondelete="SET NULL"), default=None)
     #: the active twin version's number (a row of ``twin_versions``; the API's ``twin_version`` field
     #: shows it as text); changed only by activating or rolling back a version
     twin_version: Mapped[int] = mapped_column(Integer)

@@ -144,6 +144,10 @@ class InstallationBase(Strict):
 
 class InstallationCreate(InstallationBase):
     bins: BinConfig | None = None
+    lift_type: int | None = Field(None, description="id of one of the tenant's lift types (POST /api/v1/lift-types): "
+                                  "the installation's parameters are derived from its datasheet, stored as "
+                                  "overrides of the preset (default mid-rise), with any overrides given applied on "
+                                  "top")
 
 
 class InstallationUpdate(Strict):
@@ -166,9 +170,15 @@ class LearningStatus(BaseModel):
     trips_needed: int = Field(description="trips per direction a bin learns from before it can alarm (learn_trips)")
 
 
+class LiftTypeRef(BaseModel):
+    id: int
+    name: str
+
+
 class InstallationPublic(InstallationBase):
     model_config = ConfigDict(extra="forbid", from_attributes=True)
     id: int
+    lift_type: LiftTypeRef | None = Field(None, description="the tenant's lift type it was created from, if any")
     bins: BinConfig
     baseline: LearningStatus
     created_at: dt.datetime

@@ -269,6 +269,9 @@ def main(argv=None) -> int:
                         help="--http: service trips of this mix of patterns instead of the full travel "
                              "(liftcore.physics.trip_patterns, e.g. floor:0.5,full:0.2,relevel:0.1,inspection:0.1,"
                              "interrupted:0.1; 'default' for that one); --faulty then counts crossing trips")
+    parser.add_argument("--lift-type", action="store_true",
+                        help="with --http: create the installations from a lift type posted from the preset's "
+                             "shipped datasheet (POST /api/v1/lift-types), not by the preset's name")
     parser.add_argument("--http", action="store_true",
                         help="through the service's HTTP API (in-process, temporary SQLite database)")
     args = parser.parse_args(argv)
@@ -304,7 +307,7 @@ def main_http(args) -> int:
         args.preset, args.seeds, args.healthy, args.sizes = "test-bench", str(args.seeds).split(",")[0], 10, "1.0"
     seeds = [int(x) for x in str(args.seeds).split(",")]
     sizes = [float(x) for x in args.sizes.split(",")]
-    print(f"{args.preset} through the HTTP API: drawn lifts {', '.join(map(str, seeds))}; {args.learn} learning + "
+    print(f"{args.preset}{' (as a posted lift type)' if args.lift_type else ''} through the HTTP API: drawn lifts {', '.join(map(str, seeds))}; {args.learn} learning + "
           f"{args.healthy} healthy trips, then up to {args.faulty} with a misalignment of "
           f"{', '.join(f'{s:g}' for s in sizes)} mm", flush=True)
     rows = []
@@ -320,14 +323,15 @@ def main_http(args) -> int:
             run = run_lift(service.api, args.preset, seed, learn=args.learn, healthy=args.healthy, faulty=args.faulty,
                            mix=mix,
                            rail=args.rail, joint_index=args.joint,
-                           sizes=sizes, fork=fork, log=lambda m: print(m, flush=True))
+                           sizes=sizes, fork=fork, log=lambda m: print(m, flush=True),
+                           via_lift_type=args.lift_type)
         finally:
             for f in forks:
                 f.close()
             service.close()
         rows.append({**run.to_dict(), "seconds": time.perf_counter() - t0})
         if args.json:  # after each lift: a run cut short keeps what finished
-            Path(args.json).write_text(json.dumps({"preset": args.preset, "http": True, "rows": rows}, indent=2,
+            Path(args.json).write_text(json.dumps({"preset": args.preset, "http": True, "lift_type": args.lift_type, "rows": rows}, indent=2,
                                                   default=float))
     print(f"\n{'seed':>4s} {'false alarms: learned / absolute':>33s} {'1 mm: trips, alarms, error':>27s} "
           f"{'smallest found (one alarm)':>27s}")

@@ -13,17 +13,45 @@ from sqlalchemy.orm import Session
 
 from app import schemas
 from app.core.errors import Conflict, Invalid, NotFound
-from app.models import Installation, TwinVersion
+from app.models import Installation, LiftType, TwinVersion
 from app.services import baselines, parameters
 from app.services.tenants import Principal
 from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig, EstimatorChoice, TwinFMUConfig
 from liftcore.monitoring import binning
 
+#: the preset an installation of a lift type overrides (its parameters are all the lift type's: the
+#: base only names the stored form, preset + overrides, that twin versions and calibrations share)
+LIFT_TYPE_BASE = "mid-rise"
 
-def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
+
+def default_bins(preset: str, overrides: dict[str, dict[str, float]], from_lift_type: bool = False) -> schemas.BinConfig:
     lp = parameters.lift_params(preset, overrides)
-    return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest),
-                             width_m=binning.default_bin_width(preset))
+    width = (binning.bin_width_for_span(float(lp.cabin_rails.bracket_half_span)) if from_lift_type
+             else binning.default_bin_width(preset))
+    return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest), width_m=width)
+
+
+def _lift_type_parameters(session: Session, who: Principal,
+                          body: schemas.InstallationCreate) -> tuple[str, dict[str, dict[str, float]], LiftType | None]:
+    """The preset and overrides a new installation stores: the body's, or its lift type's derived
+    parameters as overrides of :data:`LIFT_TYPE_BASE` with the body's overrides on top."""
+    if body.lift_type is None:
+        return body.preset, body.overrides, None
+    from app.services import lift_types
+    from liftcore.physics.params import preset as preset_params
+
+    if "preset" in body.model_fields_set:
+        raise Invalid("lift_type: give a lift type or a preset, not both (a lift type's parameters are all its own)",
+                      [{"channel": "lift_type", "row": None, "message": "preset given too"}])
+    row = session.scalar(select(LiftType).where(LiftType.id == body.lift_type, LiftType.tenant_id == who.tenant_id))
+    if row is None:  # another tenant's lift type is as unknown as one that does not exist
+        raise Invalid(f"lift_type: no lift type {body.lift_type} (GET /api/v1/lift-types lists yours)",
+                      [{"channel": "lift_type", "row": None, "message": "unknown lift type"}])
+    derived = lift_types.derive(row.datasheet)
+    overrides = derived.params.overrides_from(preset_params(LIFT_TYPE_BASE))
+    for group, values in body.overrides.items():
+        overrides.setdefault(group, {}).update(values)
+    return LIFT_TYPE_BASE, overrides, row
 
 
 def to_public(inst: Installation, status: schemas.LearningStatus | None = None) -> schemas.InstallationPublic:
@@ -35,8 +63,15 @@ def to_public(inst: Installation, status: schemas.LearningStatus | None = None) 
         session = object_session(inst)
         assert session is not None  # an installation the API shows was just read in a session
         status = baselines.learning_status(session, [inst])[inst.id]
+    lift_type = None
+    if inst.lift_type_id is not None:
+        from sqlalchemy.orm import object_session
+
+        session = object_session(inst)
+        row = session.get(LiftType, inst.lift_type_id) if session is not None else None
+        lift_type = schemas.LiftTypeRef(id=row.id, name=row.name) if row is not None else None
     return schemas.InstallationPublic(
-        id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides,
+        id=inst.id, name=inst.name, preset=inst.preset, overrides=inst.overrides, lift_type=lift_type,
         twin_version=str(inst.twin_version), estimator=schemas.EstimatorConfig(**inst.estimator),
         alarms=schemas.AlarmConfig(**inst.alarm_config), bins=schemas.BinConfig(**inst.bins),
         calibration=schemas.CalibrationConfig(**(inst.calibration_config or {})), baseline=status,
@@ -85,13 +120,14 @@ def _twin_version_problem(msg: str) -> Invalid:
 def create(session: Session, who: Principal, body: schemas.InstallationCreate) -> Installation:
     from app.services import twins
 
-    parameters.lift_params(body.preset, body.overrides)
+    preset, overrides, lift_type = _lift_type_parameters(session, who, body)
+    parameters.lift_params(preset, overrides)
     if body.twin_version != "1":
         raise _twin_version_problem(f"a new installation's twin is version 1 (its preset and overrides), not "
                                     f"{body.twin_version!r}; later versions come from calibrations")
-    bins = body.bins or default_bins(body.preset, body.overrides)
-    inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=body.preset, overrides=body.overrides,
-                        twin_version=1, estimator=body.estimator.model_dump(),
+    bins = body.bins or default_bins(preset, overrides, from_lift_type=lift_type is not None)
+    inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=preset, overrides=overrides,
+                        lift_type_id=lift_type.id if lift_type is not None else None, twin_version=1, estimator=body.estimator.model_dump(),
                         alarm_config=body.alarms.model_dump(), bins=bins.model_dump(),
                         calibration_config=body.calibration.model_dump(), created_at=dt.datetime.now(dt.timezone.utc))
     session.add(inst)

@@ -42,9 +42,10 @@ from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.dispatch import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import baselines, dashboard, installations, parameters, studies, trips, twin_fmus, twins
+from app.services import baselines, dashboard, installations, lift_types, parameters, studies, trips, twin_fmus, twins
 from app.web import FRONTEND, figures
 from liftcore.monitoring import coverage
+from liftcore.physics.params import preset_names
 
 if TYPE_CHECKING:
     from liftcore.trip.codecs import Format
@@ -259,9 +260,10 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
         with _db(request) as s:
             rows, nxt, total = dashboard.fleet_page(s, ws.principal, name=name or None, preset=preset or None,
                                                     alarm=alarm, limit=limit, cursor=cursor or None)
-            return rows, nxt, total, dashboard.presets(s, ws.principal)
+            types = [{"id": t.id, "name": t.name} for t in lift_types.list_(s, ws.principal)]
+            return rows, nxt, total, dashboard.presets(s, ws.principal), types
 
-    rows, nxt, total, presets = await run_in_threadpool(load)
+    rows, nxt, total, presets, types = await run_in_threadpool(load)
     filters = {"name": name, "preset": preset, "alarm": alarm, "limit": limit}
     base = {k: v for k, v in filters.items() if v not in ("", "any", 50)}
     next_url = "/?" + urlencode({**base, "cursor": nxt, "start": start + len(rows)}) if nxt else None
@@ -271,14 +273,22 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
         r.alarm_runs = alarm_ranges(r.alarms or [])
     return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
                   next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
-                  filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS)
+                  filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS,
+                  lift_types=types, preset_choices=preset_names())
 
 
 @router.post("/installations/new")
 async def create_installation(request: Request):
     ws, form = await _checked_form(request, ("admin",))
+    # "kind" is "preset:NAME" or "type:ID" (one of the tenant's lift types); "preset" is the older form's field
+    kind, _, value = _one(form, "kind", "preset:" + _one(form, "preset", "test-bench")).partition(":")
     try:
-        body = schemas.InstallationCreate(name=_one(form, "name").strip(), preset=_one(form, "preset", "test-bench"))
+        if kind == "type":
+            if not value.isdigit():
+                raise Invalid(f"the installation was not created: lift type {value!r} is not a lift type's id")
+            body = schemas.InstallationCreate(name=_one(form, "name").strip(), lift_type=int(value))
+        else:
+            body = schemas.InstallationCreate(name=_one(form, "name").strip(), preset=value)
     except ValidationError as exc:
         raise Invalid("the installation was not created: " + "; ".join(
             f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
@@ -314,7 +324,7 @@ def _config_values(inst: Installation) -> dict[str, Any]:
             "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n")}
 
 
-CONFIG_CHOICES = {"preset": ("test-bench", "mid-rise"), "estimator.model": schemas.MODELS,
+CONFIG_CHOICES = {"preset": tuple(preset_names()), "estimator.model": schemas.MODELS,
                   "estimator.sensors": schemas.SENSOR_SETS, "estimator.cw_friction": ("twin", "estimated", "zero"),
                   "estimator.load_level": ("auto", "project", "keep"), "alarms.mode": ("baseline", "absolute")}
 

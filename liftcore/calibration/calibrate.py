@@ -65,7 +65,7 @@ def verdict(trips: Sequence[TripData], params: LiftParams, cabin: dict, drive: d
                        f"{MIN_SEGMENT_COVER * seg:g} m ({MIN_SEGMENT_COVER:.0%} of a segment); travel per "
                        f"trip {', '.join(f'{t.travel:.2f}' for t in trips)} m")
     for row in cabin.get("segments") or []:
-        if row.get("passed"):
+        if row.get("passed") and row.get("identified", True):
             m = row["mean"]
             if not precise(m, MU_REL_STD_MAX):
                 reasons.append(f"ill-conditioned: cabin segment {row['segment']} mu_eq {m['value']:.4f} "
@@ -79,6 +79,27 @@ def verdict(trips: Sequence[TripData], params: LiftParams, cabin: dict, drive: d
         reasons.append(f"ill-conditioned: bearing damping {b['value']:.4g} +- {fmt_std(b)} N m s/rad "
                        "(not better known than from the data sheet)")
     return {"activate": not reasons, "reasons": reasons}
+
+
+def _keep_prior_where_the_travel_ends(cabin: dict, params: LiftParams, prior_mu: Mapping[str, Sequence[float]]) -> None:
+    """A cabin segment the travel ends within (its shoes reach only part of it: the top or bottom
+    segment of a lift whose landings end mid-segment) is seen by few samples at one end of every
+    trip; where its fit is not precise it is left at the prior, said in its row, instead of refusing
+    the whole calibration. A segment the shoes cross end to end must be precise (``verdict``)."""
+    geo, m, half = params.cabin_rails, params.motion, params.cabin.shoe_half_spacing
+    reach = (m.lowest - half, m.highest + half)
+    for row in cabin.get("segments") or []:
+        j = row["segment"]
+        lo, hi = geo.bottom + j * geo.segment_length, geo.bottom + (j + 1) * geo.segment_length
+        reached = max(0.0, min(hi, reach[1]) - max(lo, reach[0]))
+        if not row.get("passed") or reached >= geo.segment_length - 1e-9 or precise(row.get("mean"), MU_REL_STD_MAX):
+            continue
+        row["identified"] = False
+        row["note"] = (f"the travel ends within it: its shoes reach {reached:.2f} m of its {geo.segment_length:g} m; "
+                       f"mu_eq +- {fmt_std(row['mean'])} is not precise, so the prior is kept")
+        for rail in ("cabin-left", "cabin-right"):
+            cabin["mu"][rail][j] = prior_mu[rail][j]
+            cabin["mu_std"][rail][j] = None
 
 
 # --- the calibration ---------------------------------------------------------------------------------------
@@ -114,6 +135,7 @@ def calibrate(logs: Sequence[TripLog], preset_name: str | None = None, prior: Tw
         rails = RailSet.for_lift(params, prior.fault_list(), mu)
         trips = [prepare_trip(log, prior, params, rails) for log in logs]
         cabin = fit_cabin(trips, n_c, prior_mu, geo_c.segment_length)
+        _keep_prior_where_the_travel_ends(cabin, base, prior_mu)
         if cabin.get("fit") is None:
             drive = {}
             break

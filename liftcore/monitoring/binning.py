@@ -45,9 +45,13 @@ def default_bin_width(preset: str) -> float:
     from liftcore.physics.datasheet import builtin_names, builtin_params
 
     if preset in builtin_names():
-        span = builtin_params(preset).cabin_rails.bracket_half_span
-        return max(0.05, round(span / 5 / 0.05) * 0.05)
+        return bin_width_for_span(builtin_params(preset).cabin_rails.bracket_half_span)
     return OTHER_BIN_WIDTH_M
+
+
+def bin_width_for_span(bracket_half_span: float) -> float:
+    """A fifth of a joint kink's half-width (the bracket half-span), rounded to 5 cm, at least 5 cm."""
+    return max(0.05, round(bracket_half_span / 5 / 0.05) * 0.05)
 
 
 def height_bins(z_min: float, z_max: float, width: float) -> np.ndarray:

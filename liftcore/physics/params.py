@@ -220,6 +220,10 @@ class MotionParams(_Validated):
             raise ValueError(f"MotionParams.lowest ({self.lowest} m) must be below highest ({self.highest} m)")
 
 
+#: the override group of the lift's own numbers (its load height), beside the sub-systems' groups
+LIFT_GROUP = "lift"
+
+
 @dataclass(frozen=True)
 class LiftParams:
     """One lift: every sub-system's parameters. Immutable; derive variants with ``replace``."""
@@ -257,12 +261,23 @@ class LiftParams:
         return dataclasses.replace(self, **changes)
 
     def with_overrides(self, overrides: Mapping[str, Mapping[str, float]]) -> "LiftParams":
-        """A copy with individual fields overridden: ``{"motor": {"resistance": 0.6}}``.
+        """A copy with individual fields overridden: ``{"motor": {"resistance": 0.6}}``; the lift's own
+        numbers (``load_height``) in the group ``lift``: ``{"lift": {"load_height": -0.6}}``.
 
         Unknown sub-systems or fields raise ``KeyError`` naming them.
         """
         changes: dict[str, Any] = {}
         for group, values in overrides.items():
+            if group == LIFT_GROUP:
+                unknown = set(values) - {"load_height"}
+                if unknown:
+                    raise KeyError(f"unknown parameter(s) {sorted(unknown)} in group {group!r}")
+                if "load_height" in values:
+                    value = values["load_height"]
+                    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                        raise ValueError(f"lift.load_height must be a finite number (m), got {value!r}")
+                    changes["load_height"] = float(value)
+                continue
             if group not in {f.name for f in dataclasses.fields(self)} or group in ("name", "load_height"):
                 raise KeyError(f"unknown parameter group {group!r}")
             sub = getattr(self, group)
@@ -275,6 +290,24 @@ class LiftParams:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def overrides_from(self, base: "LiftParams") -> dict[str, dict[str, float]]:
+        """The overrides that make ``base`` into this lift (``base.with_overrides(them)`` equals it but
+        for the name): every field whose value differs, by group."""
+        out: dict[str, dict[str, float]] = {}
+        for f in dataclasses.fields(self):
+            if f.name == "name":
+                continue
+            mine, theirs = getattr(self, f.name), getattr(base, f.name)
+            if f.name == "load_height":
+                if mine != theirs:
+                    out.setdefault(LIFT_GROUP, {})["load_height"] = float(mine)
+                continue
+            diff = {g.name: float(getattr(mine, g.name)) for g in dataclasses.fields(mine)
+                    if getattr(mine, g.name) != getattr(theirs, g.name)}
+            if diff:
+                out[f.name] = diff
+        return out
 
 
 def _test_bench() -> LiftParams:

@@ -50,9 +50,16 @@ class Api:
     viewer: dict
     drain: Callable[[], int]
 
-    def create(self, name: str, preset: str, alarms: dict) -> int:
-        r = self.client.post("/api/v1/installations", json={"name": name, "preset": preset, "alarms": alarms},
-                             headers=self.admin)
+    def create(self, name: str, preset: str, alarms: dict, lift_type: int | None = None) -> int:
+        """An installation of ``preset``, or (``lift_type``) of one of the tenant's lift types."""
+        body = {"name": name, "alarms": alarms, **({"lift_type": lift_type} if lift_type else {"preset": preset})}
+        r = self.client.post("/api/v1/installations", json=body, headers=self.admin)
+        assert r.status_code == 201, r.text
+        return r.json()["id"]
+
+    def lift_type(self, toml_text: str) -> int:
+        """A lift type of the tenant from a datasheet file's text: its id."""
+        r = self.client.post("/api/v1/lift-types", json={"toml": toml_text}, headers=self.admin)
         assert r.status_code == 201, r.text
         return r.json()["id"]
 
@@ -173,7 +180,7 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
              sizes=(1.0,), fork: Callable[[], Api] | None = None, absolute: bool = True,
              rail: str = "cabin-right", joint_index: int | None = None,
              on_trip: Callable[[str, int, int], None] | None = None, log=print,
-             mix: dict[str, float] | None = None) -> LiftRun:
+             mix: dict[str, float] | None = None, via_lift_type: bool = False) -> LiftRun:
     """Issue 12's protocol for one drawn lift through ``api`` (module docstring). ``fork``: an Api on
     a copy of the service after the healthy trips, one per size (without it the sizes run one after
     another on the same installation, each at its own joint, and only the first is meaningful).
@@ -183,8 +190,12 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
     seed with these pattern weights (``liftcore.physics.trip_patterns``: floor-to-floor, re-levelling
     moves, inspection travel, interrupted trips); with a misalignment the trips then run until
     ``faulty`` of them crossed the joint (a shoe level passed it; at most six times as many), and
-    "found after" counts crossing trips."""
-    from liftcore.physics import trip_patterns
+    "found after" counts crossing trips.
+
+    ``via_lift_type`` (issue 24): the installations are created from a lift type the tenant posts, the
+    shipped datasheet of ``preset`` (for the two presets written in code, a model within 0.5 % of the
+    one the lift is drawn around), instead of naming the preset."""
+    from liftcore.physics import datasheet, trip_patterns
 
     lift = DrawnLift.draw(preset, seed)
     stops = trip_patterns.landings(lift.params)
@@ -197,7 +208,11 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
         return trip_patterns.trip_log(lift, plan, k, faults), plan
 
     names = {"learned": {}, **({"absolute": ABSOLUTE_RULE} if absolute else {})}
-    iids = {name: api.create(f"{preset}-{seed}-{name}", preset, rule) for name, rule in names.items()}
+    type_id = None
+    if via_lift_type:
+        text = (datasheet.LIFT_TYPES_DIR / f"{preset}.toml").read_text()
+        type_id = api.lift_type(text.replace(f'name = "{preset}"', f'name = "{preset}-{seed}-type"', 1))
+    iids = {name: api.create(f"{preset}-{seed}-{name}", preset, rule, type_id) for name, rule in names.items()}
     commissioning = lift.commissioning()
     versions = {name: api.calibrate(iid, commissioning) for name, iid in iids.items()}
     activated = {name: bool(v["active"]) for name, v in versions.items()}

@@ -426,3 +426,20 @@ def test_trip_twin_follows_the_magnets_temperature_from_the_back_emf(calibrated)
         assert trip.overrides["motor"]["flux_linkage"] == pytest.approx(
             twin.overrides["motor"]["flux_linkage"] * info["flux_ratio"])
         assert trip.mu == twin.mu and trip.channel_gains == twin.channel_gains
+
+
+def test_a_segment_the_travel_ends_within_keeps_its_prior_instead_of_refusing_the_calibration():
+    """Issue 24: the low-rise lift's top landing is 0.5 m into its third rail section, whose mu_eq
+    its top shoes see over 1.85 m of 5 m at the end of each up trip; on this drawn lift that fit is
+    not precise. The section keeps the prior, says why, and the calibration of the rest activates."""
+    from liftcore.physics.mismatch import DrawnLift
+
+    lift = DrawnLift.draw("low-rise-mrl", 43)
+    twin = calibrate(lift.commissioning(), "low-rise-mrl")
+    assert twin.calibration["verdict"] == {"activate": True, "reasons": []}
+    rows = twin.calibration["cabin"]["segments"]
+    assert [r.get("identified", True) for r in rows] == [True, True, False]
+    assert "the travel ends within it" in rows[2]["note"]
+    prior = nominal_twin("low-rise-mrl").rails().segment_mu("cabin-left")[2]
+    assert twin.mu["cabin-left"][2] == twin.mu["cabin-right"][2] == prior
+    assert twin.mu["cabin-left"][1] != prior  # the sections it crosses are fitted

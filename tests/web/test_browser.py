@@ -361,3 +361,29 @@ def test_a_viewer_cannot_start_a_study(new_page, demo):
     assert w.page.goto(demo.url + "/study/viewer-study").status == 404
     w.errors = [e for e in w.errors if "status of 404" not in e]  # the browser logs the page's 404
     w.clean()
+
+
+def test_an_admin_adds_an_installation_of_a_posted_lift_type_from_the_fleet_page(new_page, demo):
+    """Issue 24: the fleet page's form offers the tenant's lift types and the shipped ones; an installation
+    of a 2:1 lift type comes out with the lift type's travel. (Last in this file: it adds to the demo fleet.)"""
+    from liftcore.physics import datasheet as ds
+
+    text = (ds.LIFT_TYPES_DIR / "low-rise-mrl.toml").read_text().replace('name = "low-rise-mrl"', 'name = "acme-mrl"')
+    with demo.api("a_admin") as c:
+        lt = c.post("/api/v1/lift-types", json={"toml": text}).json()
+    w = new_page("a_admin")
+    w.page.goto(demo.url + "/")
+    w.page.click("details summary")
+    options = w.page.eval_on_selector_all("#new-kind option", "els => els.map(e => e.value)")
+    assert options[0] == f"type:{lt['id']}" and "preset:goods" in options and "preset:high-rise" in options
+    w.page.fill("#new-name", "acme-lift-1")
+    w.page.select_option("#new-kind", f"type:{lt['id']}")
+    w.page.click("form.inline-form button[type=submit]")
+    w.page.wait_for_url(re.compile(r"/installations/\d+$"))
+    iid = int(w.page.url.rsplit("/", 1)[1])
+    with demo.api("a_admin") as c:
+        inst = c.get(f"/api/v1/installations/{iid}").json()
+        assert inst["lift_type"]["name"] == "acme-mrl" and inst["bins"]["z_max"] == 10.5
+    with demo.api("b_admin") as c:  # another tenant's fleet page does not offer it
+        assert all(x["name"] != "acme-mrl" for x in c.get("/api/v1/lift-types").json())
+    w.clean()

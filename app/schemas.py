@@ -230,6 +230,9 @@ class JobPublic(BaseModel):
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     duration_s: float | None
+    progress: dict[str, Any] | None = Field(None, description="where a running job stands: a trip analysis's long "
+                                            "stage (stage, done, total: the estimator's tuning on the first trip "
+                                            "of a new lift type), a study's pairs, a twin FMU check's verdict")
 
 
 STUDY_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"

@@ -317,6 +317,12 @@ import bench_sandbox  # noqa: E402
 
 bench_sandbox.register(sys.modules[__name__])
 
+# --- benchmark: a new lift type's first and later trips (issue 24), in bench_lift_types.py ---------------
+
+import bench_lift_types  # noqa: E402
+
+bench_lift_types.register(sys.modules[__name__])
+
 
 # --- benchmark: the learned baseline and the alarms (issue 12), in bench_alarms.py ------------------------
 

@@ -1,5 +1,7 @@
 """Progress bars of the commands that run longer than a few seconds (study, warmup, multi-file
-upload, demo), from tqdm, on stderr (stdout stays the command's result, e.g. its ``--json``).
+upload, demo), from tqdm, on stderr (stdout stays the command's result, e.g. its ``--json``); and the
+stages of long work deep inside a call (a new lift's estimator tuning, the first trip of its type),
+reported to whoever asked with :func:`reporting` (a CLI's bar, a service job's progress).
 
 On a terminal the bar redraws in place; elsewhere (a log file, CI) tqdm writes a line at most every
 :data:`PIPE_INTERVAL_S`, so a long study leaves a readable trace without flooding the log.
@@ -8,7 +10,9 @@ On a terminal the bar redraws in place; elsewhere (a log file, CI) tqdm writes a
 from __future__ import annotations
 
 import sys
-from typing import TextIO
+from contextlib import contextmanager
+from contextvars import ContextVar
+from typing import Callable, Iterator, TextIO
 
 from tqdm import tqdm
 
@@ -57,3 +61,46 @@ def study_progress(desc: str = "study", **kwargs):
             state["bar"].close()
 
     return progress, close
+
+
+#: ``(stage, done, total)``: where the long work of the current call stands
+StageReporter = Callable[[str, int, int], None]
+_REPORTER: ContextVar[StageReporter | None] = ContextVar("liftcore_stage_reporter", default=None)
+
+
+@contextmanager
+def reporting(reporter: StageReporter) -> Iterator[None]:
+    """Within the block (this thread, this context), :func:`report` calls ``reporter``."""
+    token = _REPORTER.set(reporter)
+    try:
+        yield
+    finally:
+        _REPORTER.reset(token)
+
+
+def report(stage: str, done: int, total: int) -> None:
+    """Say where a long stage stands to the reporter of the current :func:`reporting` block, if any."""
+    reporter = _REPORTER.get()
+    if reporter is not None:
+        reporter(stage, done, total)
+
+
+@contextmanager
+def stage_bars(stream: TextIO | None = None) -> Iterator[None]:
+    """Within the block, every reported stage draws a progress bar on stderr (one bar per stage)."""
+    bars: dict[str, tqdm] = {}
+
+    def draw(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = progress_bar(total, stage, unit="step", stream=stream)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    try:
+        with reporting(draw):
+            yield
+    finally:
+        for bar in bars.values():
+            bar.close()

@@ -36,7 +36,12 @@ import sys
 import threading
 import time
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Callable
+
+from liftcore.progress import reporting
+
+#: ``(stage, done, total)`` of a long stage of an analysis (``liftcore.progress``)
+ProgressCallback = Callable[[str, int, int], None]
 
 log = logging.getLogger(__name__)
 
@@ -119,8 +124,13 @@ def _child_main(argv: list[str] | None = None) -> None:
             request = conn.recv()
         except (EOFError, OSError):  # the worker closed its end: nothing more to do
             os._exit(0)
+        def progress(stage: str, done: int, total: int) -> None:
+            # a long stage's progress goes to the worker before the reply (see AnalysisProcess.run)
+            conn.send(("progress", {"stage": stage, "done": int(done), "total": int(total)}))
+
         try:
-            reply = ("ok", analyse_request(fn, request))
+            with reporting(progress):
+                reply = ("ok", analyse_request(fn, request))
         except MemoryError:
             reply = ("memory", None)
         except BaseException as exc:  # noqa: BLE001 - everything goes back to the worker
@@ -180,21 +190,28 @@ class AnalysisProcess:
                              "imports?)") from None
         self.ready = kind == "ready"
 
-    def run(self, request: dict[str, Any], timeout_s: float):
-        """The analysis' result; raises what the analysis raised, or an :class:`AnalysisStopped`."""
+    def run(self, request: dict[str, Any], timeout_s: float, on_progress: ProgressCallback | None = None):
+        """The analysis' result; raises what the analysis raised, or an :class:`AnalysisStopped`.
+        ``on_progress(stage, done, total)`` hears the long stages the child reports on the way."""
         self.wait_ready()
         try:
             self.conn.send(request)
         except OSError:  # it died while idle
             raise self._died("before the analysis") from None
-        if not self.conn.poll(timeout_s):
-            self.stop()
-            raise AnalysisTimedOut(f"the analysis ran past its time limit (LIFTMON_JOB_TIMEOUT_S = {timeout_s:g} s) "
-                                   "and was stopped.")
-        try:
-            kind, payload = self.conn.recv()
-        except (EOFError, OSError):
-            raise self._died("during the analysis") from None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if not self.conn.poll(max(0.0, deadline - time.monotonic())):
+                self.stop()
+                raise AnalysisTimedOut(f"the analysis ran past its time limit (LIFTMON_JOB_TIMEOUT_S = "
+                                       f"{timeout_s:g} s) and was stopped.")
+            try:
+                kind, payload = self.conn.recv()
+            except (EOFError, OSError):
+                raise self._died("during the analysis") from None
+            if kind != "progress":
+                break
+            if on_progress is not None:
+                on_progress(payload["stage"], payload["done"], payload["total"])
         if kind == "memory":
             self.usable = False
             self._reap()
@@ -264,14 +281,14 @@ class AnalysisPool:
                     self._idle.remove(child)
                     self._all.discard(child)
 
-    def run(self, request: dict[str, Any], timeout_s: float):
+    def run(self, request: dict[str, Any], timeout_s: float, on_progress: ProgressCallback | None = None):
         with self._lock:
             while self._idle and not self._idle[-1].alive():  # died while idle (killed from outside)
                 self._all.discard(self._idle.pop())
             child = self._idle.pop() if self._idle else self._new()
         t0 = time.monotonic()
         try:
-            return child.run(request, timeout_s)
+            return child.run(request, timeout_s, on_progress)
         finally:
             if child.usable and child.alive():
                 with self._lock:

@@ -51,7 +51,7 @@ from app.jobs import study_job, twin_jobs
 from app.jobs.analysis import AnalysisFn, resolve_analysis
 from app.jobs.analysis_process import AnalysisPool
 from app.jobs.outcomes import client_error, is_transient, mark_done
-from app.jobs.trip_analysis import compute, finish, load
+from app.jobs.trip_analysis import compute, finish, job_progress, load
 from app.models import Job, utcnow
 
 log = logging.getLogger(__name__)
@@ -287,7 +287,7 @@ def _work(ctx: JobContext, job_id: int, worker_id: str, hb: _Heartbeat, kind: st
     """Compute the claimed job and store its results; False when they were discarded (lease lost)."""
     if kind == "trip_analysis":
         job, trip, inst, twin = load(ctx, job_id)
-        analysis = compute(ctx, trip, inst, twin)
+        analysis = compute(ctx, trip, inst, twin, job_progress(ctx, job_id, worker_id))
         return not hb.lost and finish(ctx, job_id, worker_id, trip, inst, twin, analysis)
     if kind == study_job.studies.KIND:
         with ctx.sessions() as s:

@@ -11,7 +11,7 @@ from sqlalchemy import delete
 from sqlalchemy.orm import Session
 
 from app.core.db import session_scope
-from app.jobs.analysis_process import analyse_request
+from app.jobs.analysis_process import ProgressCallback, analyse_request
 from app.jobs.outcomes import mark_done
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, TwinVersion
 
@@ -48,16 +48,22 @@ def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: Twin
             "twin": twins.to_twin(twin) if twin.calibration is not None else None}
 
 
-def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
+def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion,
+            on_progress: ProgressCallback | None = None):
     """Read the stored raw file and run the analysis against the twin version ``twin`` (in a child
     process held to the job's limits when ``ctx.pool`` is set); returns a
-    :class:`liftcore.monitoring.trip_result.TripAnalysis`."""
+    :class:`liftcore.monitoring.trip_result.TripAnalysis`. ``on_progress(stage, done, total)`` hears
+    the analysis' long stages (the estimator's tuning on the first trip of a new lift type)."""
     from liftcore.monitoring import trip_result
+    from liftcore.progress import reporting
 
     request = analysis_request(ctx, trip, inst, twin)
     config = request["config"]
     if ctx.pool is not None:
-        result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s)
+        result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s, on_progress)
+    elif on_progress is not None:
+        with reporting(on_progress):
+            result, twin_info = analyse_request(ctx.analysis, request)
     else:
         result, twin_info = analyse_request(ctx.analysis, request)
     if isinstance(result, dict):
@@ -70,6 +76,39 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion):
         raise ValueError(f"{ctx.analysis_name} used {len(result.bin_edges)} bin edges, "
                          f"the installation has {len(config.bin_edges)}")
     return result
+
+
+#: a stage's progress is written to its job at most this often (and at its end)
+PROGRESS_EVERY_S = 0.5
+
+
+def job_progress(ctx: JobContext, job_id: int, worker_id: str) -> ProgressCallback:
+    """A callback that writes a long stage's progress to the running job's row (``GET /api/v1/jobs/{id}``
+    shows it; the trip page too), fenced on this worker's claim; a database blip costs one update."""
+    import logging
+    import time
+
+    from sqlalchemy import update
+
+    from app.models import utcnow
+
+    last = [0.0]
+
+    def write(stage: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        if 0 < done < total and now - last[0] < PROGRESS_EVERY_S:
+            return
+        last[0] = now
+        try:
+            with session_scope(ctx.sessions) as s:
+                s.execute(update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                          .values(progress={"stage": stage[:200], "done": int(done), "total": int(total)},
+                                  updated_at=utcnow())
+                          .execution_options(synchronize_session=False))
+        except Exception:  # noqa: BLE001 - progress is advisory; the analysis goes on
+            logging.getLogger(__name__).warning("job %s: progress not recorded", job_id, exc_info=True)
+
+    return write
 
 
 def store_results(s: Session, trip: Trip, inst: Installation, analysis, analysis_name: str, twin_version_id: int,

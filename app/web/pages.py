@@ -475,8 +475,10 @@ async def trip_status(request: Request, installation_id: int, trip_id: int):
         job = await run_in_threadpool(load)
     except NotFound as exc:
         return JSONResponse({"detail": exc.message}, status_code=404)
+    progress = (job.progress or {}) if job else {}
     return JSONResponse({"status": job.status if job else None, "error": job.error if job else None,
-                         "duration_s": job.duration_s if job else None},
+                         "duration_s": job.duration_s if job else None,
+                         "progress": {k: progress[k] for k in ("stage", "done", "total") if k in progress} or None},
                         headers={"Cache-Control": "no-store"})
 
 

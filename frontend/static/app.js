@@ -57,8 +57,12 @@ function pollJob() {
   if (!el) return;
   var status = el.getAttribute("data-status");
   if (status !== "queued" && status !== "running") return;
+  var shown = document.getElementById("job-progress");
   poll(el.getAttribute("data-status-url"), 1500, function (j) {
-    if (j.status && j.status !== status) { window.location.reload(); return true; }
+    if (shown && j.progress && j.progress.stage) {  /* a long stage: the first trip of a new lift type */
+      shown.textContent = j.progress.stage + ": " + j.progress.done + " of " + j.progress.total;
+    }
+    if (j.status && j.status !== status && j.status !== "running") { window.location.reload(); return true; }
     return false;
   });
 }

@@ -54,8 +54,11 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             params, log, twin_result, twin_info = installation_twin_run(args.twin, args.preset, log)
         else:
             twin_result = estimation.twin_for_log(log, params)
-        # the lift's own tuning (derived on its synthetic trips the first time, then cached)
-        tuned = lift_tuning(params, args.model, args.sensors, args.cw_friction, log.meta.rate_hz)
+        # the lift's own tuning (derived on its synthetic trips the first time, with a progress bar, then cached)
+        from liftcore.progress import stage_bars
+
+        with stage_bars():
+            tuned = lift_tuning(params, args.model, args.sensors, args.cw_friction, log.meta.rate_hz)
         t0 = time.perf_counter()
         res = estimation.run_ekf(args.model, args.sensors, log, params, twin_result=twin_result,
                                  cw_friction=args.cw_friction, tuning=tuned.tuning, prior="twin",

@@ -296,6 +296,10 @@ def tuning_params(params: LiftParams) -> LiftParams:
     return params.replace(motor=dataclasses.replace(params.motor, flux_linkage=on_grid))
 
 
+#: the progress stage of a lift's first tuning (``liftcore.progress.report``)
+TUNING_STAGE = "tuning the estimator for this lift (once per lift type and model)"
+
+
 def lift_tuning(params: LiftParams, model: str = "x5np", sensor_set: str = "y6", cw_friction: str = "twin",
                 rate_hz: float = 1000.0, *, use_cache: bool = True) -> LiftTuning:
     """The estimator's tuning on the lift ``params`` describes (computed once, then from the cache), at
@@ -345,14 +349,24 @@ def derive_lift_tuning(params: LiftParams, model_name: str = "x5np", sensor_set:
         model = build_model(model.groups | {"h"}, name=f"{model.name}+h")
     if not model.unknown_inputs:
         raise ValueError(f"model {model.name} has no unknown input to tune")
+    from liftcore.progress import report
+
+    stage = TUNING_STAGE
+    plan = tuning_trips(params)
+    grid = GRIDS["engineered"]
+    total = len(plan) + len(grid) + len(model.unknown_inputs) * len(UNKNOWN_INPUT_GRID)
+    done = 0
+    report(stage, done, total)
     trips, described = [], []
-    for i, (h0, h1, load, faults) in enumerate(tuning_trips(params)):
+    for i, (h0, h1, load, faults) in enumerate(plan):
         truth_run = _twin.simulate_trip(params, h0, h1, load_kg=load, faults=faults, rate_hz=rate_hz)
         healthy = _twin.simulate_trip(params, h0, h1, load_kg=load, rate_hz=rate_hz)
         log = _sensors.trip_log(truth_run, trip_id=f"tuning-{i}", mode="service", seed=TUNING_SEEDS[i])
         trips.append((log, healthy, reduced_truth(model, truth_run), moving_mask(truth_run)))
         described.append(f"{h0:.2f}->{h1:.2f} m, {load:.0f} kg, joints "
                          + ",".join(f"{f.height:g}" for f in faults) + f" m {TUNING_MISALIGNMENT_MM} mm")
+        done += 1
+        report(stage, done, total)
 
     def run_all(tuning: Tuning, smoother: str) -> list[EKFResult]:
         return [run_ekf(model, sensor_set, log, params, twin_result=healthy, cw_friction=cw_friction,
@@ -360,10 +374,11 @@ def derive_lift_tuning(params: LiftParams, model_name: str = "x5np", sensor_set:
 
     # stage 1: Figure 4, epsilon * Q0 (engineered), covariance mismatch over every state and trip
     base_q = q0(model, trips[0][2], "engineered")
-    grid = GRIDS["engineered"]
     mismatch = []
     for eps in grid:
         results = run_all(Tuning(q=base_q, q_scale=eps), "none")
+        done += 1
+        report(stage, done, total)
         if not all(np.all(np.isfinite(r.states)) and np.all(np.isfinite(r.variances)) for r in results):
             mismatch.append(float("inf"))
             continue
@@ -380,6 +395,8 @@ def derive_lift_tuning(params: LiftParams, model_name: str = "x5np", sensor_set:
         rmse = []
         for qs in UNKNOWN_INPUT_GRID:
             results = run_all(Tuning(q={**q, s: qs}), "states")
+            done += 1
+            report(stage, done, total)
             errs = []
             for r, (_, _, tr, m) in zip(results, trips):
                 assert r.smoothed_states is not None  # run with the smoother

@@ -68,3 +68,29 @@ def test_analysis_is_killed_at_its_time_limit_and_held_to_its_memory_limit(clien
         _stop(worker)
     assert worker.returncode == 0
     assert not any(_alive(p) for p in _pids(log, "ok-3"))  # the child ends with its worker
+
+
+@pytest.mark.parametrize("db_url", ["sqlite"], indirect=True)
+def test_a_long_stage_of_the_analysis_is_the_jobs_progress_from_the_child_and_the_thread(
+        client, keys, installation, settings, sessions, tmp_path, worker):
+    """Issue 24: the first trip of a new lift type tunes its estimator (seconds); the stage and its steps
+    reach the job's row from the analysis child (over its pipe) and from an in-thread analysis alike."""
+    from tests.app import fast_analysis
+
+    iid = installation["id"]
+    want = {"stage": fast_analysis.STAGE, "done": fast_analysis.STAGE_STEPS, "total": fast_analysis.STAGE_STEPS}
+    # in the worker's thread (the test's queue, job_subprocess off)
+    worker.context.analysis = fast_analysis.analyse_trip
+    acc = upload(client, iid, keys["a_uploader"], trip_id="stages-thread").json()
+    worker.drain()
+    job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
+    assert job["status"] == "done" and job["progress"] == want
+    # in a real worker's analysis child
+    acc = upload(client, iid, keys["a_uploader"], trip_id="stages-child").json()
+    proc = _worker(settings, tmp_path / "worker.log", LIFTMON_ANALYSIS=FAST, LIFTMON_JOB_MEMORY_MB=str(MEMORY_MB))
+    try:
+        wait_for(lambda: _job(sessions, acc["job_id"]).status == "done", 90, "the child's job to be done")
+    finally:
+        _stop(proc)
+    job = client.get(f"/api/v1/jobs/{acc['job_id']}", headers=keys["a_viewer"]).json()
+    assert job["progress"] == want

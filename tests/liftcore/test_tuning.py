@@ -90,7 +90,15 @@ def test_lift_tuning_is_derived_per_parameter_set_and_cached(tmp_path, monkeypat
     assert tuning.tuning_key(bench, "x5np", "y6", "twin", 500.0) != key
     assert tuning.tuning_key(preset("test-bench"), "x5np", "y6", "twin", 1000.0) == key
 
-    first = tuning.lift_tuning(bench)
+    from liftcore.progress import reporting
+
+    heard: list[tuple[str, int, int]] = []
+    with reporting(lambda stage, done, total: heard.append((stage, done, total))):
+        first = tuning.lift_tuning(bench)
+    # the first tuning says where it stands, step by step to its bounded end (the trips, both grids)
+    total = len(tuning.tuning_trips(bench)) + len(first.epsilon_grid) + len(first.unknown_input_grid)
+    assert [h[1] for h in heard] == list(range(total + 1)) and {h[2] for h in heard} == {total}
+    assert {h[0] for h in heard} == {tuning.TUNING_STAGE}
     key = tuning.tuning_key(tuning.tuning_params(bench), "x5np", "y6", "twin", 1000.0)  # on the flux grid
     assert first.key == key and not first.cached
     stored = tmp_path / "tuning" / f"{key}.json"
@@ -103,7 +111,10 @@ def test_lift_tuning_is_derived_per_parameter_set_and_cached(tmp_path, monkeypat
     # an interior minimum: the grid brackets the choice (too little noise lags, too much is noisy)
     assert 0 < int(np.argmin(scores)) < len(scores) - 1
     monkeypatch.setattr(tuning, "_MEMO", {})
-    again = tuning.lift_tuning(bench)
+    heard.clear()
+    with reporting(lambda stage, done, total: heard.append((stage, done, total))):
+        again = tuning.lift_tuning(bench)
+    assert heard == []  # from the cache: no long stage
     assert again.cached and again.q == first.q and again.unknown_input_rmse == first.unknown_input_rmse
     assert "f_fric_c" in again.summary()["unknown_input_q"]
 

@@ -109,7 +109,8 @@ RESULTS = HERE / "results"
 # length of their run, each direction with the other's half-way evidence, defects placed once covered
 PROTOCOL = 3
 
-PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "mid-rise", "mid": "mid-rise"}
+PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "mid-rise", "mid": "mid-rise",
+                "low-rise-mrl": "low-rise-mrl", "high-rise": "high-rise", "goods": "goods"}
 FAULT_TRIPS_FACTOR = 6  # a fault phase ends after this many trips per crossing asked for, crossed or not
 CONFIDENCE = 0.95
 
@@ -144,8 +145,9 @@ def binomial_bounds(successes: int, trials: int, confidence: float = CONFIDENCE)
 # --- trip patterns (liftcore.physics.trip_patterns) ---------------------------------------------------------
 
 def landings(params, preset: str) -> np.ndarray:
-    """Evenly spaced landings from the lowest to the highest car height (:data:`FLOORS` of ``preset``)."""
-    return trip_patterns.landings(params, FLOORS[preset])
+    """The lift's landings: evenly spaced from the lowest to the highest car height (:data:`FLOORS` of
+    ``preset``), or a shipped lift type's own (its datasheet's)."""
+    return trip_patterns.landings(params, FLOORS.get(preset))
 
 
 def service_log(lift, plan: TripPlan, k: int, faults=()):
@@ -219,7 +221,7 @@ class Lift:
                     "seconds": time.perf_counter() - t0}
             twin = fitted if verdict["activate"] else None  # as the service: an inactive calibration is not used
         p = drawn.params
-        edges = binning.height_bins(p.motion.lowest, p.motion.highest, real_lifts.BIN_WIDTH[preset])
+        edges = binning.height_bins(p.motion.lowest, p.motion.highest, binning.default_bin_width(preset))
         lift = cls(preset, seed, drawn, twin, edges, cabin_shoe_offsets(p), rail_layout(p), lb.BaselineRule(),
                    landings(p, preset))
         return lift, info
@@ -340,7 +342,7 @@ def joint_place(joint: float, lift: Lift) -> dict[str, Any]:
     spacing = max(lift.offsets) - min(lift.offsets)
     to_end = min(abs(joint - m.lowest), abs(joint - m.highest))
     to_landing = min(abs(joint - (s + off)) for s in lift.stops for off in lift.offsets)
-    tags = (["end"] if to_end <= spacing else []) + (["landing"] if to_landing <= real_lifts.TOLERANCE_M[lift.preset]
+    tags = (["end"] if to_end <= spacing else []) + (["landing"] if to_landing <= real_lifts.TOLERANCE_M.get(lift.preset, 0.5)
                                                      else [])
     return {"to_travel_end_m": round(to_end, 3), "to_shoe_at_landing_m": round(to_landing, 3), "tags": tags}
 
@@ -438,7 +440,7 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
     order = rng.permutation(len(joints))
     rails = rng.choice(["cabin-left", "cabin-right"], size=len(cfg.sizes))
     k0 = cfg.learn_trips + cfg.healthy_trips
-    tol = real_lifts.TOLERANCE_M[preset]
+    tol = real_lifts.TOLERANCE_M.get(preset, 0.5)
     for i in range(len(fault_rows), len(cfg.sizes)):
         size, joint, rail = float(cfg.sizes[i]), float(joints[order[i % len(joints)]]), str(rails[i])
         s = copy.deepcopy(post)
@@ -698,7 +700,7 @@ def summarise(rows: list[dict], cfg: RunConfig) -> dict[str, Any]:
     """The fleet's figures: false alarms with their bound, per preset and pattern; detection per size;
     per-trip times."""
     out: dict[str, Any] = {"lifts": len(rows), "config": cfg.to_dict()}
-    groups = {"all": rows, **{p: [r for r in rows if r["preset"] == p] for p in ("test-bench", "mid-rise")}}
+    groups = {"all": rows, **{p: [r for r in rows if r["preset"] == p] for p in dict.fromkeys(r["preset"] for r in rows)}}
     fa_table = {}
     for name, rs in groups.items():
         if not rs:

@@ -82,20 +82,29 @@ def verdict(trips: Sequence[TripData], params: LiftParams, cabin: dict, drive: d
 
 
 def _keep_prior_where_the_travel_ends(cabin: dict, params: LiftParams, prior_mu: Mapping[str, Sequence[float]]) -> None:
-    """A cabin segment the travel ends within (its shoes reach only part of it: the top or bottom
-    segment of a lift whose landings end mid-segment) is seen by few samples at one end of every
-    trip; where its fit is not precise it is left at the prior, said in its row, instead of refusing
-    the whole calibration. A segment the shoes cross end to end must be precise (``verdict``)."""
+    """An end section of the travel (the lowest or highest rail section the shoes reach, and only part of
+    it: the landings end within it) is crossed whole by no trip and slid over by few samples at one end
+    of the trips that reach it; where its fit is not precise it is left at the prior, said in its row,
+    instead of refusing the whole calibration (an alarm rests on the learned baseline, which learns
+    what the prior leaves there). A section the shoes cross end to end must be precise (``verdict``)."""
     geo, m, half = params.cabin_rails, params.motion, params.cabin.shoe_half_spacing
     reach = (m.lowest - half, m.highest + half)
-    for row in cabin.get("segments") or []:
-        j = row["segment"]
+    rows = cabin.get("segments") or []
+
+    def reached(j: int) -> float:
         lo, hi = geo.bottom + j * geo.segment_length, geo.bottom + (j + 1) * geo.segment_length
-        reached = max(0.0, min(hi, reach[1]) - max(lo, reach[0]))
-        if not row.get("passed") or reached >= geo.segment_length - 1e-9 or precise(row.get("mean"), MU_REL_STD_MAX):
+        return max(0.0, min(hi, reach[1]) - max(lo, reach[0]))
+
+    touched = [r["segment"] for r in rows if reached(r["segment"]) > 0]
+    ends = {min(touched), max(touched)} if touched else set()
+    for row in rows:
+        j = row["segment"]
+        part = reached(j)
+        if (not row.get("passed") or j not in ends or part >= geo.segment_length - 1e-9
+                or precise(row.get("mean"), MU_REL_STD_MAX)):
             continue
         row["identified"] = False
-        row["note"] = (f"the travel ends within it: its shoes reach {reached:.2f} m of its {geo.segment_length:g} m; "
+        row["note"] = (f"an end of the travel: its shoes reach {part:.2f} m of its {geo.segment_length:g} m; "
                        f"mu_eq +- {fmt_std(row['mean'])} is not precise, so the prior is kept")
         for rail in ("cabin-left", "cabin-right"):
             cabin["mu"][rail][j] = prior_mu[rail][j]

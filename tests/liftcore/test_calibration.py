@@ -439,7 +439,7 @@ def test_a_segment_the_travel_ends_within_keeps_its_prior_instead_of_refusing_th
     assert twin.calibration["verdict"] == {"activate": True, "reasons": []}
     rows = twin.calibration["cabin"]["segments"]
     assert [r.get("identified", True) for r in rows] == [True, True, False]
-    assert "the travel ends within it" in rows[2]["note"]
+    assert rows[2]["note"].startswith("an end of the travel")
     prior = nominal_twin("low-rise-mrl").rails().segment_mu("cabin-left")[2]
     assert twin.mu["cabin-left"][2] == twin.mu["cabin-right"][2] == prior
     assert twin.mu["cabin-left"][1] != prior  # the sections it crosses are fitted

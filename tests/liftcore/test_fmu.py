@@ -285,3 +285,25 @@ def test_cli_fmu(tmp_path, capsys):
             main(["fmu", "--preset", "test-bench", *argv])
         assert exc.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_a_two_to_one_lift_exports_and_its_fmu_rides_as_its_twin(tmp_path):
+    """Issue 24: the FMU export follows 2:1 roping (the same equations in the car's travel, the lift's
+    values in the FMU's parameters): FMPy on the low-rise 2:1 lift's FMU against its twin."""
+    from fmpy import simulate_fmu
+
+    lift = preset("low-rise-mrl")
+    assert lift.rope.roping == 2
+    h0, h1, load, rate, every = 4.5, 5.2, 300.0, 1000.0, 5
+    rails = RailSet.for_lift(lift, [JointMisalignment(5.0, 1.0)])
+    res = fmu.export_fmu(tmp_path / "mrl.fmu", "twin", "low-rise-mrl", start_height=h0, load_kg=load, rails=rails)
+    w_ref = twin.speed_reference(lift, h0, h1, rate, 0.1, 0.1)
+    t = np.arange(w_ref.size) / rate
+    ref = twin.run(lift, w_ref, rate, h0, load_kg=load, rails=rails, method="rk4")
+    signal = np.array(list(zip(t, w_ref)), dtype=[("time", float), ("w_ref", float)])
+    names = ["f_rope_cabin", "a_cabin", "f_fric_cabin", "z_cabin"]
+    out = simulate_fmu(str(res.path), start_time=0.0, stop_time=t[-1], input=signal, output=names,
+                       output_interval=1.0 / (rate * every), relative_tolerance=1e-6)
+    for n in ("f_rope_cabin", "a_cabin", "f_fric_cabin"):
+        assert rrms(out[n][::every][:t.size], ref.outputs[n]) < 1e-3, n
+    assert abs(out["z_cabin"][-1] - ref.outputs["z_cabin"][-1]) < 1e-4

@@ -75,6 +75,7 @@ def contrast_failures(page) -> list[dict]:
 INTERACTIVE_JS = r"""
 () => Array.from(document.querySelectorAll("a[href], button, input, select, textarea, summary, [tabindex]"))
   .filter(e => !e.disabled && e.tabIndex >= 0 && e.type !== "hidden" && !e.closest(".modebar-container")
+          && !(e.tagName !== "SUMMARY" && e.closest("details:not([open])"))  /* folded away until opened */
           && (e.getBoundingClientRect().width > 0 || e.classList.contains("skip"))
           && getComputedStyle(e).visibility !== "hidden")
   .map(e => e.outerHTML.slice(0, 80))

@@ -454,9 +454,13 @@ async def trip_page(request: Request, installation_id: int, trip_id: int):
         figs["signals"] = figures.trip_signals(d.signals)
     has_commissioning = any(p.measured is not None for p in car)
     coverage = {p.direction: (p.meta or {}).get("coverage", {}).get(p.direction) for p in car}
+    # the trip's own defects on the rail (its deviation from the twin, this trip alone: what the alarms
+    # judge over many trips), lowest first
+    defects = sorted(({**dfc, "direction": p.direction} for p in d.profiles if p.height_basis == "rail"
+                      for dfc in (p.defects or [])), key=lambda x: (x.get("height", 0.0), x["direction"]))
     return render(request, "trip.html", ws, inst=inst, trip=trip, job=d.job, kpis=d.kpis, coverage=coverage,
                   profiles=car, figs=figs, has_commissioning=has_commissioning, signals=d.signals,
-                  signal_labels=figures.SIGNAL_LABELS)
+                  signal_labels=figures.SIGNAL_LABELS, defects=defects)
 
 
 @json_router.get("/installations/{installation_id}/trips/{trip_id}/status.json")

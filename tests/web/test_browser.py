@@ -135,6 +135,13 @@ def test_trip_page_figure_7_with_measured_friction(new_page, demo):
     lay = layout(w.page, "plot-friction")
     assert lay["xaxis"]["title"]["text"] == "cabin friction (N)" and lay["yaxis"]["title"]["text"] == "cabin height (m)"
     assert lay["xaxis3"]["title"]["text"] == "counterweight friction, twin (N)"
+    # the trip's own rail defects, in the planner's words: the joint's height, its rail (or
+    # "undetermined"), its size in mm; one row per defect and direction
+    rows = [r.split("\t") for r in w.page.inner_text("#trip-defects tbody").splitlines() if r.strip()]
+    at_joint = [r for r in rows if abs(float(r[0].split()[0]) - FAULT_HEIGHT) <= 0.15]
+    assert at_joint and at_joint[0][1].startswith(f"{FAULT_HEIGHT:.2f} m"), rows
+    assert at_joint[0][2] in ("undetermined", "cabin-left", "cabin-right"), rows
+    assert " mm" in at_joint[0][3] and abs(float(at_joint[0][3].split()[0]) - 1.0) < 0.5, rows  # the 1 mm joint
     w.clean()
 
 

@@ -24,11 +24,10 @@ from liftcore.monitoring import binning
 LIFT_TYPE_BASE = "mid-rise"
 
 
-def default_bins(preset: str, overrides: dict[str, dict[str, float]], from_lift_type: bool = False) -> schemas.BinConfig:
+def default_bins(preset: str, overrides: dict[str, dict[str, float]]) -> schemas.BinConfig:
     lp = parameters.lift_params(preset, overrides)
-    width = (binning.bin_width_for_span(float(lp.cabin_rails.bracket_half_span)) if from_lift_type
-             else binning.default_bin_width(preset))
-    return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest), width_m=width)
+    return schemas.BinConfig(z_min=float(lp.motion.lowest), z_max=float(lp.motion.highest),
+                             width_m=binning.bin_width(lp))
 
 
 def _lift_type_parameters(session: Session, who: Principal,
@@ -125,7 +124,7 @@ def create(session: Session, who: Principal, body: schemas.InstallationCreate) -
     if body.twin_version != "1":
         raise _twin_version_problem(f"a new installation's twin is version 1 (its preset and overrides), not "
                                     f"{body.twin_version!r}; later versions come from calibrations")
-    bins = body.bins or default_bins(preset, overrides, from_lift_type=lift_type is not None)
+    bins = body.bins or default_bins(preset, overrides)
     inst = Installation(tenant_id=who.tenant_id, name=body.name, preset=preset, overrides=overrides,
                         lift_type_id=lift_type.id if lift_type is not None else None, twin_version=1, estimator=body.estimator.model_dump(),
                         alarm_config=body.alarms.model_dump(), bins=bins.model_dump(),

@@ -32,6 +32,8 @@ def cmd_lift_check(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """``liftmon lift check``."""
+    from liftcore.physics.datasheet import builtin_names
+
     p = sub.add_parser("lift", help="lift types from their datasheets (check FILE)",
                        description="A lift type is a datasheet file (TOML, liftcore.physics.datasheet); liftmon "
                                    "derives the full parameter set from it.")
@@ -42,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                     "parameter with its value, unit and source (datasheet, derived, typical, "
                                     "override). Exit status 0 if the datasheet describes a lift liftmon models.")
     c.add_argument("file", metavar="FILE", help="the datasheet (.toml), or with --builtin a shipped lift type's name")
-    c.add_argument("--builtin", action="store_true", help="FILE names a lift type shipped with liftmon (mid-rise, test-bench)")
+    c.add_argument("--builtin", action="store_true", help="FILE names a lift type shipped with liftmon (liftcore/physics/lift_types/: "
+                                                          + ", ".join(builtin_names()) + ")")
     json_option(c)
     c.set_defaults(func=cmd_lift_check)

@@ -27,31 +27,27 @@ import numpy as np
 
 DIRECTIONS = ("up", "down")
 
-#: car-height bin width (m) per preset of an installation that configures none: about 1/40 of the
-#: travel, fine enough to resolve a joint's kink (± the bracket span); the service's default bins
-#: (app.services.installations.default_bins) and ``liftmon estimate``'s
-DEFAULT_BIN_WIDTH_M = {"test-bench": 0.05, "mid-rise": 0.25}
-#: the same for a lift of any other preset
+#: the car-height bin width (m) of a lift no preset names (``liftmon estimate`` on an unknown one)
 OTHER_BIN_WIDTH_M = 0.1
 
 
+def bin_width(params) -> float:
+    """The car-height bin width (m) a lift is analysed on by default (an installation that configures
+    none, the service's default bins, ``liftmon estimate``): a fifth of the rails' bracket half-span,
+    rounded to 5 cm, at least 5 cm. A misaligned joint's kink spans +- that, so its peak covers ten
+    bins: the bench's 0.3125 m gives 5 cm, the mid-rise's 1.25 m 25 cm."""
+    return max(0.05, round(params.cabin_rails.bracket_half_span / 5 / 0.05) * 0.05)
+
+
 def default_bin_width(preset: str) -> float:
-    """The car-height bin width (m) an installation of ``preset`` is analysed on by default: the
-    table's, else a fifth of a shipped lift type's bracket half-span (the kink of a misaligned joint
-    spans +- that, so its peak covers ten bins; the mid-rise's 1.25 m gives the table's 0.25 m),
-    rounded to 5 cm; else :data:`OTHER_BIN_WIDTH_M`."""
-    if preset in DEFAULT_BIN_WIDTH_M:
-        return DEFAULT_BIN_WIDTH_M[preset]
-    from liftcore.physics.datasheet import builtin_names, builtin_params
+    """:func:`bin_width` of the named preset (any shipped lift type), :data:`OTHER_BIN_WIDTH_M` for
+    a name that is none."""
+    from liftcore.physics.params import preset as preset_params
 
-    if preset in builtin_names():
-        return bin_width_for_span(builtin_params(preset).cabin_rails.bracket_half_span)
-    return OTHER_BIN_WIDTH_M
-
-
-def bin_width_for_span(bracket_half_span: float) -> float:
-    """A fifth of a joint kink's half-width (the bracket half-span), rounded to 5 cm, at least 5 cm."""
-    return max(0.05, round(bracket_half_span / 5 / 0.05) * 0.05)
+    try:
+        return bin_width(preset_params(preset))
+    except KeyError:
+        return OTHER_BIN_WIDTH_M
 
 
 def height_bins(z_min: float, z_max: float, width: float) -> np.ndarray:

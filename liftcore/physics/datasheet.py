@@ -182,8 +182,13 @@ def builtin(name: str) -> Derived:
 
 
 def builtin_names() -> list[str]:
-    """The lift types shipped with liftmon."""
-    return sorted(q.stem for q in LIFT_TYPES_DIR.glob("*.toml"))
+    """The lift types shipped with liftmon (the package's files: read once per process)."""
+    return list(_builtin_names())
+
+
+@functools.lru_cache(maxsize=1)
+def _builtin_names() -> tuple[str, ...]:
+    return tuple(sorted(q.stem for q in LIFT_TYPES_DIR.glob("*.toml")))
 
 
 @functools.lru_cache(maxsize=None)

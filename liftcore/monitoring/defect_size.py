@@ -185,5 +185,35 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
             # the linearisation's own error (twin at the fitted size against the linear prediction)
             # is a model error the residual does not show: it is added to the statistical one
             sd = math.hypot(float(sds[k]), nonlinear[k] * abs(float(sizes[k])))
-            out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]), misalignment_sd_mm=sd))
+            own = np.flatnonzero(support & (np.abs(T_fit[:, k]) > SUPPORT_FRACTION
+                                            * max(float(np.max(np.abs(T_fit[:, k]))), 1e-12)))
+            template = tuple(float(f"{v:.5g}") for v in T_fit[own[0]:own[-1] + 1, k]) if own.size else None
+            out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]), misalignment_sd_mm=sd,
+                                           template_bin=int(own[0]) if own.size else None, template=template))
     return out
+
+
+MIN_SIZING_BINS = 3
+
+
+def size_on(defect: rail_defects.Defect, change) -> tuple[float, float] | None:
+    """The defect's misalignment (mm, sd) refitted on ``change`` (N per car-height bin of the trip's own
+    bins and direction, NaN: no value), with the template its trip's fit stored: least squares of the
+    one template, the uncertainty as :func:`_lstsq`'s. None without a template or with fewer than
+    ``MIN_SIZING_BINS`` of its bins valued. The change a baseline leaves (the trip's deviation less the
+    lift's learned normal at its load) holds the defect without the lift's own profile, which the raw
+    deviation's fit takes partly for the defect (a load-dependent part of it most: a drawn bench's sizes
+    of one joint scattered by 0.3 mm with the load, its fits on the change by a few hundredths)."""
+    if defect.template is None or defect.template_bin is None:
+        return None
+    c = np.asarray(change, dtype=float)
+    lo = int(defect.template_bin)
+    T = np.asarray(defect.template, dtype=float)
+    if lo < 0 or lo + T.size > c.size:
+        return None
+    y = c[lo:lo + T.size]
+    ok = np.isfinite(y)
+    if ok.sum() < MIN_SIZING_BINS:
+        return None
+    a, cov, _ = _lstsq(T[ok, None], y[ok])
+    return float(a[0] * TEMPLATE_MM), float(math.sqrt(max(cov[0, 0], 0.0)) * TEMPLATE_MM)

@@ -57,7 +57,10 @@ class Defect:
     resisting friction one shoe level feels there (N, positive = more friction); ``misalignment_mm``
     (with ``misalignment_sd_mm``) the joint misalignment whose twin response fits the deviation, None
     when not fitted or not measurable (``fit_note`` says why); ``rail_side`` the rail when the fit can
-    tell the two cabin rails apart, else None.
+    tell the two cabin rails apart, else None. ``template`` is the fitted twin response to 1 mm there
+    (N per car-height bin from bin ``template_bin``, on the trip's own bins and direction): a later
+    step can size the defect again on a change the trip's raw deviation does not separate (its
+    deviation from the installation's learned baseline, ``liftcore.monitoring.defect_size.size_on``).
     """
 
     height: float
@@ -73,10 +76,14 @@ class Defect:
     misalignment_sd_mm: float | None = None
     peak_height: float | None = None
     fit_note: str | None = None
+    template_bin: int | None = None
+    template: tuple[float, ...] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["directions"] = list(self.directions)
+        if self.template is not None:
+            d["template"] = list(self.template)
         return d
 
     @classmethod
@@ -86,8 +93,9 @@ class Defect:
             kw["directions"] = tuple(d["directions"])
         except (KeyError, TypeError) as exc:
             raise ValueError(f"defect: missing {exc}") from None
-        for k in ("rail_side", "misalignment_mm", "misalignment_sd_mm", "peak_height", "fit_note"):
+        for k in ("rail_side", "misalignment_mm", "misalignment_sd_mm", "peak_height", "fit_note", "template_bin"):
             kw[k] = d.get(k)
+        kw["template"] = tuple(float(v) for v in d["template"]) if d.get("template") else None
         return cls(**kw)
 
 

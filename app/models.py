@@ -376,6 +376,34 @@ class Alarm(Base):
     raised_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     acknowledged_at: Mapped[dt.datetime | None]
     resolved_at: Mapped[dt.datetime | None]
+    # the growth forecast (app.services.maintenance, 0014): the model chosen on the defect's sizes, its
+    # rate now, and when it reaches the installation's maintenance limit (null: it does not), with an interval
+    growth_model: Mapped[str | None] = mapped_column(String(16))
+    growth_mm_per_day: Mapped[float | None] = mapped_column(Float)
+    maintenance_limit_mm: Mapped[float | None] = mapped_column(Float)
+    due_at: Mapped[dt.datetime | None]
+    due_lo_at: Mapped[dt.datetime | None]
+    due_hi_at: Mapped[dt.datetime | None]
+    forecast_note: Mapped[str | None] = mapped_column(Text)
+    # when the "alarm.due" event was emitted (once per alarm: its due date entered the plan's horizon)
+    due_notified_at: Mapped[dt.datetime | None]
+
+
+class DefectObservation(Base):
+    """One trip's own size of an alarm's defect (its twin fit, ``liftcore.monitoring.defect_size``): the
+    series the growth forecast is fitted to. Written in the trip job's results transaction; one per
+    alarm and trip, so a retried job cannot count a trip twice."""
+
+    __tablename__ = "defect_observations"
+    __table_args__ = (UniqueConstraint("alarm_id", "trip_id", name="uq_defect_observations_alarm_trip"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    alarm_id: Mapped[int] = mapped_column(ForeignKey("alarms.id", ondelete="CASCADE"), index=True)
+    trip_id: Mapped[int] = mapped_column(ForeignKey("trips.id", ondelete="CASCADE"))
+    observed_at: Mapped[dt.datetime]  # the trip's start: a backlog analysed late keeps its real times
+    misalignment_mm: Mapped[float] = mapped_column(Float)
+    misalignment_sd_mm: Mapped[float | None] = mapped_column(Float)
+    load_fraction: Mapped[float | None] = mapped_column(Float)
 
 
 class AuditEvent(Base):
@@ -395,7 +423,7 @@ class AuditEvent(Base):
     details: Mapped[dict[str, Any]] = mapped_column(default=dict)
 
 
-WEBHOOK_EVENTS = ("alarm.raised", "alarm.updated", "alarm.resolved")
+WEBHOOK_EVENTS = ("alarm.raised", "alarm.updated", "alarm.resolved", "alarm.due")
 DELIVERY_STATES = ("pending", "sending", "delivered", "failed")
 
 

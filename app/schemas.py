@@ -71,6 +71,11 @@ class AlarmConfig(Strict):
                                        "the CUSUM (spreads): one wild trip alone cannot fire it")
     min_change_n: float = Field(2.0, ge=0, le=1e4, description="the smallest change on the rail an alarm is raised "
                                 "for, N per shoe level (a 0.1 mm joint: about 7 N on the mid-rise, 2.5 N on the bench)")
+    maintenance_limit_mm: float = Field(1.0, gt=0, le=50, description=(
+        "the joint misalignment at which a defect is due for realignment, mm: its growth forecast's due date "
+        "is when it reaches this (the README says why 1 mm)"))
+    plan_horizon_days: float = Field(30.0, gt=0, le=3650, description=(
+        "an alarm.due webhook event is sent once, when a defect's forecast due date comes within this many days"))
 
     @model_validator(mode="after")
     def _k_le_n(self):
@@ -452,6 +457,58 @@ class AlarmPublic(BaseModel):
     raised_at: dt.datetime
     acknowledged_at: dt.datetime | None
     resolved_at: dt.datetime | None
+    growth_model: Literal["none", "linear", "accelerating"] | None = Field(None, description=(
+        "the growth model chosen on the defect's sizes per trip (none: it stays as it is)"))
+    growth_mm_per_day: float | None = Field(None, description="its growth rate now, mm per day")
+    maintenance_limit_mm: float | None = Field(None, description="the installation's limit the due date is for")
+    due_at: dt.datetime | None = Field(None, description=(
+        "when the defect reaches the maintenance limit (in the past: it has); null: not forecast to"))
+    due_lo_at: dt.datetime | None = Field(None, description="the due date's 90 % interval, earliest")
+    due_hi_at: dt.datetime | None = Field(None, description="the due date's 90 % interval, latest (null: open, "
+                                          "it may never be due)")
+    forecast_note: str | None = None
+
+
+class DefectSize(BaseModel):
+    """One trip's own size of an alarm's defect: a point of its growth series."""
+
+    model_config = ConfigDict(from_attributes=True)
+    trip_id: int
+    observed_at: dt.datetime
+    misalignment_mm: float
+    misalignment_sd_mm: float | None
+    load_fraction: float | None
+
+
+class PlanDefect(BaseModel):
+    alarm_id: int
+    height_m: float
+    joint_m: float | None
+    rail: str = Field(description="the rail side, or undetermined")
+    misalignment_mm: float | None
+    misalignment_sd_mm: float | None
+    growth_model: str | None
+    growth_mm_per_day: float | None
+    due_at: dt.datetime
+    due_lo_at: dt.datetime | None
+    due_hi_at: dt.datetime | None
+    overdue: bool
+    action: str = Field(description="what to do there, in the technician's words")
+    whatif_action: str = Field(description="the action as POST /installations/{id}/whatif takes it, for the "
+                               "friction expected after it")
+
+
+class PlanVisit(BaseModel):
+    installation_id: int
+    installation: str
+    due_at: dt.datetime = Field(description="the earliest due date of its defects")
+    defects: list[PlanDefect]
+
+
+class Plan(BaseModel):
+    generated_at: dt.datetime
+    horizon_days: float
+    visits: list[PlanVisit] = Field(description="installations to visit, earliest due first")
 
 
 class FleetEntry(BaseModel):
@@ -473,7 +530,7 @@ class Figure(BaseModel):
     layout: dict[str, Any]
 
 
-WebhookEvent = Literal["alarm.raised", "alarm.updated", "alarm.resolved"]
+WebhookEvent = Literal["alarm.raised", "alarm.updated", "alarm.resolved", "alarm.due"]
 DeliveryStatus = Literal["pending", "sending", "delivered", "failed"]
 
 

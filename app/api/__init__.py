@@ -13,6 +13,7 @@ from app.api import (
     jobs,
     kpis,
     lift_types,
+    plan,
     studies,
     trips,
     twin_fmus,
@@ -23,5 +24,5 @@ from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
 for _resource in (installations, trips, kpis, alarms, baselines, jobs, exports, webhooks, twin_fmus, twins, studies,
-                  lift_types):
+                  lift_types, plan):
     router.include_router(_resource.router)

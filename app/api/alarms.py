@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from app import schemas
 from app.api.common import Id, Limit
 from app.api.deps import Operator, SessionDep, Viewer
-from app.services import alarms
+from app.services import alarms, maintenance
 
 router = APIRouter(tags=["alarms"])
 
@@ -37,3 +37,9 @@ def resolve_alarm(alarm_id: Id, s: SessionDep, who: Operator):
     return schemas.AlarmPublic.model_validate(a)
 
 
+
+
+@router.get("/alarms/{alarm_id}/sizes", response_model=list[schemas.DefectSize])
+def alarm_sizes(alarm_id: Id, s: SessionDep, who: Viewer):
+    """The defect's size per trip that showed it, oldest first: the series its growth forecast is fitted to."""
+    return [schemas.DefectSize.model_validate(o) for o in maintenance.sizes(s, alarms.get(s, who, alarm_id))]

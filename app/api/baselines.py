@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Id
 from app.api.deps import Admin, SessionDep, Viewer
-from app.services import baselines, installations
+from app.services import baselines, installations, maintenance
 
 router = APIRouter(tags=["alarms"])
 
@@ -43,6 +43,6 @@ def read_alarm_rule(installation_id: Id, s: SessionDep, who: Viewer):
 @router.put("/installations/{installation_id}/alarm-rule", response_model=schemas.AlarmConfig)
 def replace_alarm_rule(installation_id: Id, body: schemas.AlarmConfig, s: SessionDep, who: Admin):
     """Replace the installation's alarm rule (admin); a rule that could never fire is refused with 422."""
-    inst = installations.update(s, who, installation_id, schemas.InstallationUpdate(alarms=body))
+    inst = maintenance.update_installation(s, who, installation_id, schemas.InstallationUpdate(alarms=body))
     s.commit()
     return schemas.AlarmConfig(**inst.alarm_config)

@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app import schemas
 from app.api.common import Cursor, Id, Limit
 from app.api.deps import Admin, Reader, SessionDep
-from app.services import audit, baselines, installations
+from app.services import audit, baselines, installations, maintenance
 
 router = APIRouter(tags=["installations"])
 
@@ -44,7 +44,7 @@ def read_installation(installation_id: Id, s: SessionDep, who: Reader):
 @router.patch("/installations/{installation_id}", response_model=schemas.InstallationPublic)
 def update_installation(installation_id: Id, body: schemas.InstallationUpdate, s: SessionDep, who: Admin):
     """Change an installation's configuration (admin)."""
-    inst = installations.update(s, who, installation_id, body)
+    inst = maintenance.update_installation(s, who, installation_id, body)
     audit.record(s, who, "update", "installation", inst.id, body.model_dump(mode="json", exclude_unset=True))
     s.commit()
     return _inst(inst)

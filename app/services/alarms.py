@@ -31,7 +31,7 @@ from sqlalchemy.orm import Session
 from app import schemas
 from app.core.errors import Invalid, NotFound
 from app.models import Alarm, Installation, Trip, TripProfile, utcnow
-from app.services import audit, baselines, installations, notifications
+from app.services import audit, baselines, installations, maintenance, notifications
 from app.services.tenants import Principal
 from liftcore.monitoring import alarm_rules, binning, rail_defects
 from liftcore.monitoring import baseline as lb
@@ -296,13 +296,16 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
             for k, v in fields.items():
                 setattr(alarm, k, v)
             taken.add(alarm.id)
+            maintenance.record(s, inst, alarm, trip_id)
             notifications.emit_alarm_if_grown(s, alarm)
         else:
             alarm = Alarm(tenant_id=inst.tenant_id, installation_id=inst.id, status="open",
                           raised_by_trip_id=trip_id, **fields)
             s.add(alarm)
             s.flush()
+            maintenance.record(s, inst, alarm, trip_id)
             notifications.emit_alarm(s, alarm, "raised")
+        maintenance.notify_due(s, inst, alarm)
         out.append(alarm)
     if cfg.get("mode", "baseline") == "baseline":
         for alarm in existing:

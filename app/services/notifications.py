@@ -172,7 +172,15 @@ def alarm_payload(alarm: Alarm) -> dict[str, Any]:
             "message": alarm.message, "raised_by_trip_id": alarm.raised_by_trip_id,
             "last_trip_id": alarm.last_trip_id,
             "raised_at": alarm.raised_at.isoformat() if alarm.raised_at else None,
-            "resolved_at": alarm.resolved_at.isoformat() if alarm.resolved_at else None}
+            "resolved_at": alarm.resolved_at.isoformat() if alarm.resolved_at else None,
+            "rail_side": alarm.rail_side, "growth_model": alarm.growth_model,
+            "growth_mm_per_day": alarm.growth_mm_per_day, "maintenance_limit_mm": alarm.maintenance_limit_mm,
+            "due_at": _iso(alarm.due_at), "due_lo_at": _iso(alarm.due_lo_at), "due_hi_at": _iso(alarm.due_hi_at),
+            "forecast_note": alarm.forecast_note}
+
+
+def _iso(t: dt.datetime | None) -> str | None:
+    return t.isoformat() if t is not None else None
 
 
 def emit(s: Session, tenant_id: int, installation_id: int | None, kind: str, payload: dict[str, Any], *,
@@ -200,7 +208,7 @@ def emit(s: Session, tenant_id: int, installation_id: int | None, kind: str, pay
 
 
 def emit_alarm(s: Session, alarm: Alarm, change: str) -> NotificationEvent:
-    """``change``: raised, updated or resolved."""
+    """``change``: raised, updated, resolved or due (its forecast due date came within the plan's horizon)."""
     s.flush()  # the alarm's id
     return emit(s, alarm.tenant_id, alarm.installation_id, f"alarm.{change}", alarm_payload(alarm),
                 alarm_id=alarm.id)

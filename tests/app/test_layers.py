@@ -45,7 +45,7 @@ APP = [
 PACKAGES = {
     "liftcore.trip": [{"channels"}, {"triplog"}, {"validation", "schema"}, {"codecs"}],
     "liftcore.monitoring": [{"binning", "kernels", "coverage"}, {"alarm_rules", "rail_mapping"}, {"rail_defects"},
-                            {"trip_result", "defect_size"}, {"baseline"}],
+                            {"trip_result", "defect_size", "forecast"}, {"baseline"}],
     "liftcore.calibration": [{"commissioning"}, {"twin_file"}, {"preparation"}, {"fits", "load_estimate", "whatif"},
                              {"calibrate", "service_trip"}],
     "liftcore.fmi": [{"seccomp", "mapping", "structure"}, {"sandbox", "calls", "export"}, {"cs_runner", "me_runner"},
@@ -56,7 +56,7 @@ PACKAGES = {
     "app.auth": [{"session"}, {"keys"}],
     "app.services": [{"tenants", "storage", "parameters"}, {"audit", "baselines", "studies", "lift_types"}, {"twins"},
                      {"installations", "calibrations"}, {"notifications", "twin_fmus", "history", "trips", "dashboard"},
-                     {"alarms", "exports"}],
+                     {"maintenance"}, {"alarms", "exports"}],
     "app.jobs": [{"analysis", "supervisor", "deliverer"}, {"analysis_process"}, {"outcomes"}, {"trip_analysis"},
                  {"twin_jobs", "study_job"}, {"runner", "reconciler"}, {"worker"}],
 }

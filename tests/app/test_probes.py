@@ -32,6 +32,8 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("GET", "/api/v1/alarms"): READ,
     ("POST", "/api/v1/alarms/{alarm_id}/acknowledge"): ("admin", "operator"),
     ("POST", "/api/v1/alarms/{alarm_id}/resolve"): ("admin", "operator"),
+    ("GET", "/api/v1/alarms/{alarm_id}/sizes"): READ,
+    ("GET", "/api/v1/plan"): READ,
     ("GET", "/api/v1/jobs"): ALL,
     ("GET", "/api/v1/jobs/{job_id}"): ALL,
     ("POST", "/api/v1/jobs/{job_id}/retry"): ("admin",),

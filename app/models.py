@@ -406,6 +406,35 @@ class DefectObservation(Base):
     load_fraction: Mapped[float | None] = mapped_column(Float)
 
 
+MAINTENANCE_KINDS = ("realign", "lubricate", "replace_liners")
+ACTION_STATES = ("verifying", "confirmed", "not_effective", "recorded")
+
+
+class MaintenanceAction(Base):
+    """What a technician did on an installation (0015): realigned a joint (at a height, on a rail),
+    lubricated the rails, replaced the shoe liners. An action on an alarm's defect is ``verifying``
+    until the trips after it confirm it (the alarm resolved) or show the change persists
+    (``not_effective``, the alarm left open); one on no alarm is ``recorded``."""
+
+    __tablename__ = "maintenance_actions"
+    __table_args__ = (Index("ix_maintenance_actions_installation", "installation_id", "status"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
+    installation_id: Mapped[int] = mapped_column(ForeignKey("installations.id", ondelete="CASCADE"))
+    alarm_id: Mapped[int | None] = mapped_column(ForeignKey("alarms.id", ondelete="SET NULL"))
+    kind: Mapped[str] = mapped_column(String(32))
+    height_m: Mapped[float | None] = mapped_column(Float)
+    rail: Mapped[str | None] = mapped_column(String(16))
+    note: Mapped[str | None] = mapped_column(Text)
+    performed_at: Mapped[dt.datetime]
+    recorded_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    recorded_by: Mapped[str] = mapped_column(String(32))
+    status: Mapped[str] = mapped_column(String(16))
+    verdict: Mapped[str | None] = mapped_column(Text)
+    trips_judged: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    decided_at: Mapped[dt.datetime | None]
+
+
 class AuditEvent(Base):
     """Who changed what: one row per change of an alarm, an installation or a twin, written in the
     change's own transaction (:func:`app.services.audit.record`)."""

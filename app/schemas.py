@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, model_validator
 
 from liftcore.physics.params import preset_names
 
@@ -509,6 +509,51 @@ class Plan(BaseModel):
     generated_at: dt.datetime
     horizon_days: float
     visits: list[PlanVisit] = Field(description="installations to visit, earliest due first")
+
+
+MaintenanceKind = Literal["realign", "lubricate", "replace_liners"]
+CabinRail = Literal["cabin-left", "cabin-right"]
+
+
+class MaintenanceActionCreate(Strict):
+    """A maintenance action as a technician records it. ``realign`` needs the height (or an alarm
+    whose defect it was); ``lubricate`` and ``replace_liners`` act on the whole rail."""
+
+    kind: MaintenanceKind
+    height_m: float | None = Field(None, ge=-1e3, le=1e3, description="realign: the joint's height on the rail, m")
+    rail: CabinRail | None = Field(None, description="realign: the rail, when known")
+    alarm_id: int | None = Field(None, ge=1, le=2**31 - 1, description=(
+        "the alarm the action answers; default for realign: the active alarm at that height"))
+    performed_at: AwareDatetime | None = Field(None, description="when it was done; default now. Trips that "
+                                               "started after it judge it")
+    note: str | None = Field(None, max_length=2000)
+
+    @model_validator(mode="after")
+    def _where(self):
+        if self.kind == "realign" and self.height_m is None and self.alarm_id is None:
+            raise ValueError("realign: give height_m (the joint's height) or alarm_id (its alarm)")
+        if self.kind != "realign" and (self.height_m is not None or self.rail is not None):
+            raise ValueError(f"{self.kind} acts on the whole rail: height_m and rail are for realign")
+        return self
+
+
+class MaintenanceActionPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    installation_id: int
+    alarm_id: int | None
+    kind: str
+    height_m: float | None
+    rail: str | None
+    note: str | None
+    performed_at: dt.datetime
+    recorded_at: dt.datetime
+    status: Literal["verifying", "confirmed", "not_effective", "recorded"] = Field(description=(
+        "verifying: the trips after it are being judged; confirmed: they agree with the repair (the alarm "
+        "resolved); not_effective: the change persists (the alarm stays open); recorded: it answered no alarm"))
+    verdict: str | None
+    trips_judged: int
+    decided_at: dt.datetime | None
 
 
 class FleetEntry(BaseModel):

@@ -54,8 +54,10 @@ def seed(svc: LiveService, key: str, start: dt.datetime) -> dict[str, int]:
             # annex-lift keeps the default alarm mode (against its learned baseline): with 6 trips it is
             # still learning it (the fleet's learning badge, the installation page's notice)
             alarm_mode = {} if name == LEARNING else {"mode": "absolute"}
-            r = c.post("/api/v1/installations", json={"name": name, "preset": "test-bench",
-                                                     "alarms": {**alarm_mode, "threshold_n": 5.0, "k": 2, "n": 3}})
+            # the joint working loose is due in a few days at a 2.5 mm limit (the plan's upcoming visit)
+            limit = {"maintenance_limit_mm": 2.5} if name == CALIBRATED else {}
+            r = c.post("/api/v1/installations", json={"name": name, "preset": "test-bench", "alarms": {
+                **alarm_mode, "threshold_n": 5.0, "k": 2, "n": 3, **limit}})
             r.raise_for_status()
             ids[name] = r.json()["id"]
             if name == CALIBRATED:
@@ -230,6 +232,8 @@ def shots(browser, svc: LiveService, admin: str, empty_admin: str, ids: dict[str
     _shot(page, out, "trip")
     page.goto(url + "/alarms")
     _shot(page, out, "alarms")
+    page.goto(url + "/plan")
+    _shot(page, out, "plan")
     page.goto(f"{url}/upload?installation={ids['annex-lift']}")
     with tempfile.TemporaryDirectory() as tmp:
         good, bad = Path(tmp) / "annex-lift-0100.parquet", Path(tmp) / "gateway-export.csv"

@@ -13,7 +13,7 @@ from app.api import (
     jobs,
     kpis,
     lift_types,
-    plan,
+    maintenance,
     studies,
     trips,
     twin_fmus,
@@ -24,5 +24,5 @@ from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
 for _resource in (installations, trips, kpis, alarms, baselines, jobs, exports, webhooks, twin_fmus, twins, studies,
-                  lift_types, plan):
+                  lift_types, maintenance):
     router.include_router(_resource.router)

@@ -293,6 +293,9 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
                 other.message = f"{other.message} [superseded by alarm {alarm.id} {why}]"
                 taken.add(other.id)
                 notifications.emit_alarm(s, other, "resolved")
+            note = maintenance.repair_note(s, alarm.id)
+            if note:
+                fields["message"] = f"{fields['message']} [{note}]"
             for k, v in fields.items():
                 setattr(alarm, k, v)
             taken.add(alarm.id)
@@ -308,13 +311,83 @@ def evaluate(s: Session, inst: Installation, trip_id: int) -> list[Alarm]:
         maintenance.notify_due(s, inst, alarm)
         out.append(alarm)
     if cfg.get("mode", "baseline") == "baseline":
+        _verify_repairs(s, inst, cfg, trip_id)
         for alarm in existing:
-            if alarm.id not in taken and alarm.height_basis == "rail" and _gone(s, inst, alarm, cfg, trip_id):
+            if (alarm.id not in taken and alarm.status in ACTIVE and alarm.height_basis == "rail"
+                    and _gone(s, inst, alarm, cfg, trip_id)):
                 alarm.status, alarm.resolved_at = "resolved", utcnow()
                 alarm.message = f"{alarm.message} [resolved: back within the baseline in the last {cfg['n']} trips]"
                 notifications.emit_alarm(s, alarm, "resolved")
     s.flush()
     return out
+
+
+def _seen_bins(edges: np.ndarray, offsets: tuple[float, float], alarm: Alarm) -> np.ndarray:
+    """The car-height bins whose shoe levels see the alarm's rail heights."""
+    centres = binning.bin_centres(edges)
+    seen = np.zeros(edges.size - 1, dtype=bool)
+    for off in offsets:
+        seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)
+    return seen
+
+
+def _verify_repairs(s: Session, inst: Installation, cfg: dict, trip_id: int) -> None:
+    """Judge each maintenance action awaiting its verdict on the trips that started after it: per such
+    trip that passed the defect's bins (either direction), whether every visit there is within the
+    rule's level of the baseline, which is this lift's normal: what the what-if of the repair expects
+    (the twin with that joint realigned). ``maintenance.judge`` turns them into a verdict. Confirmed:
+    the alarm is resolved as "repair confirmed" and the bins the action touched relearn (the realigned
+    joint's; every bin after lubrication or new liners). Not effective: the alarm stays open, says so."""
+    pending = maintenance.verifying(s, inst)
+    if not pending:
+        return
+    config = schemas.AlarmConfig(**cfg)
+    offsets, _ = cabin_geometry(inst, s)
+    inputs = {d: _baseline_input(s, inst, d, trip_id) for d in binning.DIRECTIONS}
+    windows = {}
+    for d, (mine, base) in inputs.items():
+        z = change = None
+        if mine is not None:
+            z, change = base.bin_z(mine.cells, mine.load_fraction)
+        windows[d] = base.recent_window(max(config.n, maintenance.VERIFY_MAX_TRIPS), z, change, trip_id)
+    for action, alarm in pending:
+        if alarm.status not in ACTIVE:
+            action.status, action.decided_at = "recorded", utcnow()
+            action.verdict = f"alarm {alarm.id} was resolved before the trips after the action gave a verdict"
+            continue
+        worst: dict[int, float] = {}  # trip -> its largest |z| over the defect's bins, either direction
+        for d, (mine, base) in inputs.items():
+            zs, _, trips = windows[d]
+            seen = _seen_bins(base.edges, offsets, alarm)
+            for row, col in zip(*np.nonzero((trips >= 0) & seen[None, :] & np.isfinite(zs))):
+                t = int(trips[row, col])
+                worst[t] = max(worst.get(t, 0.0), abs(float(zs[row, col])))
+        after = {t: at for t, at in s.execute(select(Trip.id, Trip.started_at).where(Trip.id.in_(list(worst))))
+                 if at >= action.performed_at} if worst else {}
+        order = sorted(after, key=lambda t: (after[t], t))[:maintenance.VERIFY_MAX_TRIPS]
+        quiet = [worst[t] <= config.z_threshold for t in order]
+        action.trips_judged = len(quiet)
+        verdict = maintenance.judge(quiet)
+        if verdict is None:
+            continue
+        action.status, action.decided_at = verdict, utcnow()
+        what = f"{action.kind.replace('_', ' ')} #{action.id} of {action.performed_at:%Y-%m-%d %H:%M}"
+        if verdict == "confirmed":
+            action.verdict = (f"repair confirmed: {quiet.count(True)} of {len(quiet)} trips after it within "
+                              f"{config.z_threshold:g} baseline spreads at the defect")
+            alarm.status, alarm.resolved_at = "resolved", utcnow()
+            alarm.message = f"{alarm.message} [repair confirmed: {what}, {len(quiet)} trips]"
+            notifications.emit_alarm(s, alarm, "resolved")
+            if action.kind == "realign":
+                baselines.forget_bins(s, inst, {d: _seen_bins(inputs[d][1].edges, offsets, alarm)
+                                                for d in binning.DIRECTIONS})
+            else:
+                baselines.reset(s, inst)
+        else:
+            action.verdict = (f"repair not effective: {quiet.count(False)} of {len(quiet)} trips after it still "
+                              f"over {config.z_threshold:g} baseline spreads at the defect")
+            alarm.message = f"{alarm.message} [{maintenance.repair_note(s, alarm.id)}]"
+            notifications.emit_alarm(s, alarm, "updated")
 
 
 def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict, trip_id: int) -> bool:
@@ -331,11 +404,7 @@ def _gone(s: Session, inst: Installation, alarm: Alarm, cfg: dict, trip_id: int)
         if mine is not None:
             z, change = base.bin_z(mine.cells, mine.load_fraction)
         window, _, _ = base.recent_window(config.n, z, change, trip_id)
-        centres = binning.bin_centres(edges)
-        seen = np.zeros(edges.size - 1, dtype=bool)
-        for off in offsets:
-            seen |= (centres + off >= alarm.height_lo_m) & (centres + off <= alarm.height_hi_m)
-        visits = window[:, seen]
+        visits = window[:, _seen_bins(edges, offsets, alarm)]
         if not np.any(np.isfinite(visits).all(axis=0)) or np.nanmax(np.abs(visits)) > config.z_threshold:
             return False
     return True

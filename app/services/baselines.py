@@ -165,6 +165,19 @@ def update_after_trip(s: Session, inst: Installation, trip_id: int) -> None:
     forget(s)  # the cache serves one trip's evaluation and update only
 
 
+def forget_bins(s: Session, inst: Installation, bins: dict[str, np.ndarray]) -> None:
+    """Unlearn some bins of each direction's baseline (``bins``: direction -> per-bin mask): after a
+    repair there they learn the lift's new normal from the next trips; the rest keeps its learning."""
+    for direction, mask in bins.items():
+        row, b = _load_row(s, inst, direction, installation_edges(inst))
+        if row is None or b.n_bins != np.asarray(mask).size:
+            continue
+        b = lb.forget_bins(b, mask)
+        # the row's last trip stays: the trip being judged is still folded in once, after this
+        row.state, row.updated_at = b.to_dict(), utcnow()
+        trip_cache(s)[("baseline", inst.id, direction)] = (row, b)
+
+
 def forget_learned(s: Session, inst: Installation) -> None:
     """Delete the installation's baselines (it learns again from its next trips)."""
     s.execute(delete(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id))

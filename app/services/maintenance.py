@@ -23,10 +23,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import schemas
-from app.models import Alarm, DefectObservation, Installation, Trip, TripProfile, utcnow
+from app.models import Alarm, DefectObservation, Installation, MaintenanceAction, Trip, TripProfile, utcnow
 from app.services import baselines, installations, notifications
 from app.services.tenants import Principal
-from liftcore.monitoring import defect_size, rail_defects
+from liftcore.monitoring import coverage, defect_size, rail_defects
 from liftcore.monitoring import forecast as growth
 
 DAY_S = 86400.0
@@ -36,8 +36,8 @@ ACTIVE = ("open", "acknowledged")
 def _trip_sizes(s: Session, inst: Installation, alarm: Alarm, trip_ids: list[int]) -> list[DefectObservation]:
     """The trips' own sizes of the alarm's defect: per trip, its rail-profile fits (either direction) that
     overlap the alarm's rail heights with the same sign and have a size, each refitted on the trip's
-    change from the installation's baseline where it can be (``defect_size.size_on``; the raw fit else),
-    combined by inverse variance."""
+    deviation as at the baseline's mean load where a baseline is learned (:func:`_at_mean_load`,
+    ``defect_size.size_on``; the raw fit else), combined by inverse variance."""
     if not trip_ids:
         return []
     rows = s.execute(select(TripProfile.trip_id, TripProfile.direction, TripProfile.defects, Trip.started_at,
@@ -56,7 +56,7 @@ def _trip_sizes(s: Session, inst: Installation, alarm: Alarm, trip_ids: list[int
                     or not (f.height_lo < alarm.height_hi_m and alarm.height_lo_m < f.height_hi)):
                 continue
             if change is None:
-                change = _baseline_change(s, inst, trip_id, direction)
+                change = _at_mean_load(s, inst, trip_id, direction)
             refit_ = defect_size.size_on(f, change) if change is not None else None
             sizes.setdefault(trip_id, []).append(refit_ or (f.misalignment_mm, f.misalignment_sd_mm))
             when[trip_id] = (started_at, baselines.load_fraction(inst, load_kg))
@@ -76,16 +76,22 @@ def _trip_sizes(s: Session, inst: Installation, alarm: Alarm, trip_ids: list[int
     return out
 
 
-def _baseline_change(s: Session, inst: Installation, trip_id: int, direction: str) -> np.ndarray | None:
-    """The trip's change per car-height bin in ``direction``: its deviation less the baseline's expected
-    value at its load and its level (NaN where a bin is not learned); None without a baseline there."""
+def _at_mean_load(s: Session, inst: Installation, trip_id: int, direction: str) -> np.ndarray | None:
+    """The trip's deviation per car-height bin in ``direction`` as at the baseline's mean load: less
+    the learned load slope and the trip's level, with the lift's normal profile (its centre) kept, so
+    a size read from it is the joint's whole misalignment (what the limit is about), not only its
+    change since the baseline was learned. None without a learned baseline there."""
     mine = baselines.trip_cells(s, inst, trip_id).get(direction)
     if mine is None:
         return None
     base = baselines.load(s, inst, direction, mine.edges)
     if not base.learned.any():
         return None
-    return base.bin_z(mine.cells, mine.load_fraction)[1]
+    assert base.slope is not None  # Baseline.__post_init__ fills it
+    x = 0.5 if mine.load_fraction is None or not math.isfinite(mine.load_fraction) else float(mine.load_fraction)
+    level = float(base.level(mine.cells, mine.load_fraction))
+    adjusted = np.asarray(mine.cells, dtype=float) - np.nan_to_num(base.slope) * (x - 0.5) - level
+    return coverage.bin_values(adjusted, base.n_bins)
 
 
 def record(s: Session, inst: Installation, alarm: Alarm, trip_id: int | None) -> None:
@@ -303,3 +309,123 @@ def sizes(s: Session, alarm: Alarm) -> list[DefectObservation]:
     return list(s.scalars(select(DefectObservation).where(DefectObservation.alarm_id == alarm.id,
                                                           DefectObservation.tenant_id == alarm.tenant_id)
                           .order_by(DefectObservation.observed_at, DefectObservation.id)))
+
+
+# -- maintenance actions and their verification -----------------------------------------------------------
+
+#: post-action trips over the defect's bins a verdict waits for: all quiet at this many confirms the repair,
+#: this many loud means it did not take; mixed, it waits for ``VERIFY_MAX_TRIPS`` and lets the majority say
+VERIFY_TRIPS = 3
+VERIFY_MAX_TRIPS = 5
+
+
+def _alarm_at(s: Session, inst: Installation, height: float) -> Alarm | None:
+    """The installation's active rail alarm whose defect is at ``height`` (within a bracket's half-span,
+    the reach of one joint's response), the nearest one."""
+    reach = float(baselines.lift_params(inst, s).cabin_rails.bracket_half_span)
+    near = [a for a in s.scalars(select(Alarm).where(Alarm.installation_id == inst.id, Alarm.status.in_(ACTIVE),
+                                                     Alarm.height_basis == "rail"))
+            if a.height_lo_m - reach <= height <= a.height_hi_m + reach]
+    return min(near, key=lambda a: abs(a.height_m - height)) if near else None
+
+
+def record_action(s: Session, who: Principal, installation_id: int,
+                  body: schemas.MaintenanceActionCreate) -> MaintenanceAction:
+    """Record what a technician did; an action on an alarm's defect is verified by the trips after it."""
+    from app.core.errors import Invalid
+    from app.services import audit
+
+    inst = installations.get(s, who, installation_id)
+    alarm = None
+    if body.alarm_id is not None:
+        alarm = s.scalar(select(Alarm).where(Alarm.id == body.alarm_id, Alarm.tenant_id == who.tenant_id,
+                                             Alarm.installation_id == inst.id))
+        if alarm is None:
+            raise Invalid(f"alarm_id: installation {inst.id} has no alarm {body.alarm_id}",
+                          [{"field": "alarm_id", "row": None, "message": "no such alarm on this installation"}])
+        if alarm.status not in ACTIVE:
+            raise Invalid(f"alarm_id: alarm {alarm.id} is {alarm.status}: there is nothing left to verify",
+                          [{"field": "alarm_id", "row": None, "message": f"alarm is {alarm.status}"}])
+    elif body.kind == "realign" and body.height_m is not None:
+        alarm = _alarm_at(s, inst, body.height_m)
+    height = body.height_m
+    if body.kind == "realign" and height is None and alarm is not None:
+        height = alarm.joint_m if alarm.joint_m is not None else alarm.height_m
+    rail = body.rail or (alarm.rail_side if alarm is not None and body.kind == "realign" else None)
+    pending = None if alarm is None else s.scalar(select(MaintenanceAction.id).where(
+        MaintenanceAction.alarm_id == alarm.id, MaintenanceAction.status == "verifying").limit(1))
+    if alarm is not None and pending is not None:
+        raise Invalid(f"alarm {alarm.id} already has a repair being verified (action {pending}); wait for its verdict",
+                      [{"field": "alarm_id", "row": None, "message": "a repair of it is being verified"}])
+    action = MaintenanceAction(tenant_id=inst.tenant_id, installation_id=inst.id,
+                               alarm_id=alarm.id if alarm is not None else None, kind=body.kind, height_m=height,
+                               rail=rail, note=body.note, performed_at=body.performed_at or utcnow(),
+                               recorded_by=who.key_id, status="verifying" if alarm is not None else "recorded",
+                               trips_judged=0)
+    s.add(action)
+    if alarm is None and body.kind != "realign":
+        baselines.reset(s, inst)  # the whole rail's friction changed: every bin learns it anew
+    s.flush()
+    audit.record(s, who, "maintenance", "installation", inst.id,
+                 {"action": action.id, "kind": action.kind, "height_m": height, "rail": rail, "alarm_id": action.alarm_id})
+    return action
+
+
+def list_actions(s: Session, who: Principal, installation_id: int, limit: int = 100) -> list[MaintenanceAction]:
+    inst = installations.get(s, who, installation_id)
+    return list(s.scalars(select(MaintenanceAction).where(MaintenanceAction.installation_id == inst.id,
+                                                          MaintenanceAction.tenant_id == who.tenant_id)
+                          .order_by(MaintenanceAction.performed_at.desc(), MaintenanceAction.id.desc()).limit(limit)))
+
+
+def verifying(s: Session, inst: Installation) -> list[tuple[MaintenanceAction, Alarm]]:
+    """The installation's actions awaiting their verdict, with their (active) alarms."""
+    rows = s.execute(select(MaintenanceAction, Alarm).join(Alarm, Alarm.id == MaintenanceAction.alarm_id)
+                     .where(MaintenanceAction.installation_id == inst.id, MaintenanceAction.status == "verifying"))
+    return [(a, alarm) for a, alarm in rows]
+
+
+def repair_note(s: Session, alarm_id: int) -> str | None:
+    """What the alarm's message keeps saying once a repair of it was found not effective."""
+    a = s.scalar(select(MaintenanceAction).where(MaintenanceAction.alarm_id == alarm_id,
+                                                 MaintenanceAction.status == "not_effective")
+                 .order_by(MaintenanceAction.decided_at.desc(), MaintenanceAction.id.desc()).limit(1))
+    return None if a is None else f"repair not effective: {a.kind.replace('_', ' ')} #{a.id} of {a.performed_at:%Y-%m-%d %H:%M}"
+
+
+def judge(quiet: list[bool]) -> str | None:
+    """The verdict on an action from its post-action trips over the defect (True: within the baseline
+    there): "confirmed", "not_effective" or None (wait)."""
+    n, loud = len(quiet), quiet.count(False)
+    if n >= VERIFY_TRIPS and loud == 0:
+        return "confirmed"
+    if loud >= VERIFY_TRIPS or (n >= VERIFY_MAX_TRIPS and loud > n // 2):
+        return "not_effective"
+    if n >= VERIFY_MAX_TRIPS:
+        return "confirmed"
+    return None
+
+
+def growth_curve(s: Session, inst: Installation, alarm: Alarm, points: int = 60) -> dict | None:
+    """For the installation page's figure: the alarm's sizes per trip and its forecast drawn from its
+    first sized trip to past its due date (or as far ahead again as the series is long), with the limit."""
+    obs = sizes(s, alarm)
+    if not obs:
+        return None
+    config = schemas.AlarmConfig(**(inst.alarm_config or {}))
+    t0 = obs[0].observed_at
+    days = [_days(o.observed_at, t0) for o in obs]
+    fits = growth.fit_growth(days, [o.misalignment_mm for o in obs],
+                             [o.misalignment_sd_mm if o.misalignment_sd_mm is not None else np.nan for o in obs],
+                             [o.load_fraction if o.load_fraction is not None else np.nan for o in obs])
+    fit = fits[0]
+    end = max(days[-1] * 2 - days[0], days[-1] + 1.0)
+    if alarm.due_at is not None:
+        end = max(end, min(_days(alarm.due_at, t0) * 1.1, days[-1] + 365.0))
+    grid = np.linspace(days[0], end, points)
+    return {"alarm_id": alarm.id, "height_m": alarm.height_m, "limit_mm": config.maintenance_limit_mm,
+            "t": [o.observed_at for o in obs], "mm": [o.misalignment_mm for o in obs],
+            "sd": [o.misalignment_sd_mm for o in obs], "model": fit.model,
+            "curve_t": [t0 + dt.timedelta(days=float(d)) for d in grid],
+            "curve_mm": [float(v) for v in fit.size_at(grid)],
+            "due_at": alarm.due_at, "due_lo_at": alarm.due_lo_at, "due_hi_at": alarm.due_hi_at}

@@ -285,3 +285,42 @@ def sparkline_svg(values: list[float], threshold: float | None, width: int = 120
     return (f'<svg class="spark" width="{width}" height="{height}" viewBox="0 0 {width} {height}" role="img" '
             f'aria-label="last {len(values)} trips, max deviation {values[-1]:.1f} N now, peak {max(values):.1f} N">'
             f'{thr}<polyline fill="none" stroke="{UP}" stroke-width="1.5" points="{pts}"/></svg>')
+
+
+GROWTH_COLOURS = ("#1f5f99", "#b35c00", "#2e7d32", "#6a1b9a")
+
+
+def defect_growth(series: list[dict], title: str) -> dict[str, Any]:
+    """Each active defect's size per trip (mm, with its uncertainty), its growth model drawn ahead to
+    its due date, the maintenance limit, and the due date's interval as a band."""
+    data: list[dict[str, Any]] = []
+    shapes: list[dict[str, Any]] = []
+    limits = set()
+    for k, g in enumerate(series):
+        colour = GROWTH_COLOURS[k % len(GROWTH_COLOURS)]
+        name = f"{g['height_m']:.2f} m"
+        data.append({"type": "scatter", "mode": "markers", "name": f"{name}: size per trip", "x": [_iso(t) for t in g["t"]],
+                     "y": _clean(g["mm"]), "marker": {"size": 6, "color": colour}, "meta": {"utc": True},
+                     "error_y": {"type": "data", "array": _clean(v or 0.0 for v in g["sd"]), "visible": True,
+                                 "color": colour, "thickness": 1},
+                     "hovertemplate": "%{y:.2f} mm"})
+        data.append({"type": "scatter", "mode": "lines", "name": f"{name}: {g['model']} growth",
+                     "x": [_iso(t) for t in g["curve_t"]], "y": _clean(g["curve_mm"]), "meta": {"utc": True},
+                     "line": {"color": colour, "width": 2, "dash": "dot"}, "hovertemplate": "%{y:.2f} mm"})
+        if g["due_at"] is not None:
+            lo, hi = g["due_lo_at"] or g["due_at"], g["due_hi_at"] or g["curve_t"][-1]
+            shapes.append({"type": "rect", "yref": "paper", "y0": 0, "y1": 1, "x0": _iso(lo), "x1": _iso(hi),
+                           "fillcolor": colour, "opacity": 0.12, "line": {"width": 0}})
+            data.append({"type": "scatter", "mode": "markers", "name": f"{name}: due", "x": [_iso(g["due_at"])],
+                         "y": [g["limit_mm"]], "meta": {"utc": True},
+                         "marker": {"symbol": "x", "size": 12, "color": colour}, "hovertemplate": "due %{x}"})
+        limits.add(g["limit_mm"])
+    for lim in sorted(limits):
+        shapes.append({"type": "line", "xref": "paper", "x0": 0, "x1": 1, "y0": lim, "y1": lim,
+                       "line": {"color": "#b3261e", "width": 1.5, "dash": "dash"}})
+        data.append({"type": "scatter", "mode": "lines", "name": f"maintenance limit {lim:g} mm", "x": [None],
+                     "y": [None], "line": {"color": "#b3261e", "dash": "dash"}, "hoverinfo": "skip"})
+    return {"data": data, "layout": _layout(title={"text": title}, shapes=shapes, height=380,
+                                            margin={"l": 70, "r": 30, "t": 50, "b": 90},
+                                            xaxis=_axis("trip start (your local time)", type="date"),
+                                            yaxis=_axis("joint misalignment (mm)", rangemode="tozero"))}

@@ -42,7 +42,18 @@ from app.core.errors import Forbidden, Invalid, NotFound, ServiceError
 from app.dispatch import dispatch
 from app.models import Alarm, Installation, Job
 from app.services import alarms as alarm_service
-from app.services import baselines, dashboard, installations, lift_types, parameters, studies, trips, twin_fmus, twins
+from app.services import (
+    baselines,
+    dashboard,
+    installations,
+    lift_types,
+    maintenance,
+    parameters,
+    studies,
+    trips,
+    twin_fmus,
+    twins,
+)
 from app.web import FRONTEND, figures
 from liftcore.monitoring import coverage
 from liftcore.physics.params import preset_names
@@ -101,6 +112,9 @@ def alarm_ranges(alarms) -> list[dict[str, Any]]:
         r["raised_at"] = min(r["raised_at"], a.raised_at)
         if abs(a.deviation_n) > r["peak_dev"]:
             r["peak"], r["peak_dev"] = a.height_m, abs(a.deviation_n)
+        if a.height_basis == "rail" and (r.get("forecast") is None or (a.due_at is not None and (
+                r["forecast"].due_at is None or a.due_at < r["forecast"].due_at))):
+            r["forecast"] = a  # the run's size and due date: its defect due first
     return runs
 
 
@@ -271,10 +285,20 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
     for r in rows:
         r.spark_svg = figures.sparkline_svg(r.spark or [], r.threshold_n)
         r.alarm_runs = alarm_ranges(r.alarms or [])
+        r.worst_defect = _worst_defect(r.alarms or [])
     return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
                   next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
                   filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS,
                   lift_types=types, preset_choices=preset_names())
+
+
+def _worst_defect(alarms: list[Alarm]) -> Alarm | None:
+    """The active rail defect a planner looks at first: the one due first, else the largest."""
+    rail = [a for a in alarms if a.height_basis == "rail"]
+    if not rail:
+        return None
+    far = dt.datetime.max.replace(tzinfo=dt.timezone.utc)
+    return min(rail, key=lambda a: (a.due_at or far, -(a.misalignment_mm or 0.0), -abs(a.deviation_n)))
 
 
 @router.post("/installations/new")
@@ -321,7 +345,8 @@ def _config_values(inst: Installation) -> dict[str, Any]:
             "estimator.load_level": e.get("load_level", "auto"),
             "alarms.mode": a.get("mode", "baseline"),
             "alarms.threshold_n": a.get("threshold_n"), "alarms.k": a.get("k"), "alarms.n": a.get("n"),
-            "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n")}
+            "alarms.cusum_slack_n": a.get("cusum_slack_n"), "alarms.cusum_limit_n": a.get("cusum_limit_n"),
+            "alarms.maintenance_limit_mm": a.get("maintenance_limit_mm", schemas.AlarmConfig().maintenance_limit_mm)}
 
 
 CONFIG_CHOICES = {"preset": tuple(preset_names()), "estimator.model": schemas.MODELS,
@@ -343,6 +368,9 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         fmu_checks = [{"id": j.id, "status": j.status, "created_at": j.created_at, "error": j.error,
                        **{k: (j.progress or {}).get(k) for k in ("stage", "verdict", "version", "reasons")}}
                       for j in twin_fmus.checks(s, ws.principal, inst.id)[:5]]
+        growth = [g for a in act if a.status in ("open", "acknowledged") and a.height_basis == "rail"
+                  for g in [maintenance.growth_curve(s, inst, a)] if g is not None]
+        actions = maintenance.list_actions(s, ws.principal, inst.id, limit=20)
     joints = _joints(inst)
     thr = float(inst.alarm_config.get("threshold_n") or 0) or None
     figs = {}
@@ -350,11 +378,43 @@ def _installation_context(request: Request, ws: WebSession, installation_id: int
         figs["history"] = figures.history(kpis, thr, "KPI history: friction deviation per trip", events)
     if maps:
         figs["heatmap"] = figures.heatmap(maps, joints, "Friction deviation by height and trip time")
+    if growth:
+        figs["growth"] = figures.defect_growth(growth, "Defect size per trip and its forecast")
     return {"inst": inst, "kpis": kpis, "maps": maps, "alarms": act, "alarm_runs": alarm_ranges(act),
             "recent": recent, "joints": joints, "active_twin": active_twin, "learning": learning,
-            "fmu_checks": fmu_checks,
+            "fmu_checks": fmu_checks, "actions": actions, "kinds": MAINTENANCE_KINDS,
             "twin_events": [e for e in events if e["kind"] != "created" or e["source"] != "preset"],
             "figs": figs, "config": _config_values(inst), "choices": CONFIG_CHOICES, "errors": {}}
+
+
+MAINTENANCE_KINDS = {"realign": "realigned a rail joint", "lubricate": "lubricated the rails",
+                     "replace_liners": "replaced the shoe liners"}
+
+
+@router.post("/installations/{installation_id}/maintenance")
+async def record_maintenance(request: Request, installation_id: int):
+    """A technician's maintenance action from the installation page (operator or admin), through the
+    API's schema and service; the trips after it verify it."""
+    ws, form = await _checked_form(request, ("admin", "operator"))
+    height = _one(form, "height_m").strip()
+    body = {"kind": _one(form, "kind"), "rail": _one(form, "rail") or None, "note": _one(form, "note").strip() or None,
+            "height_m": _num(height) if height else None}
+    try:
+        parsed = schemas.MaintenanceActionCreate.model_validate(body)
+    except ValidationError as exc:
+        raise Invalid("; ".join(f"{'.'.join(str(x) for x in e['loc']) or 'form'}: "
+                                f"{e['msg'].removeprefix('Value error, ')}" for e in exc.errors())) from None
+
+    def apply():
+        with _db(request) as s:
+            action = maintenance.record_action(s, ws.principal, installation_id, parsed)
+            s.commit()
+            return action
+
+    action = await run_in_threadpool(apply)
+    what = "being verified by the next trips" if action.status == "verifying" else "recorded"
+    return RedirectResponse(f"/installations/{installation_id}?done={quote(f'maintenance action {action.id} {what}')}"
+                            "#maintenance-h", status_code=303)
 
 
 @router.get("/installations/{installation_id}")
@@ -362,7 +422,7 @@ async def installation_page(request: Request, installation_id: int):
     ws = await web_session(request)
     _need(ws)
     ctx = await run_in_threadpool(_installation_context, request, ws, installation_id)
-    return render(request, "installation.html", ws, **ctx)
+    return render(request, "installation.html", ws, done=request.query_params.get("done"), **ctx)
 
 
 def _num(v: str) -> float | int | str | None:
@@ -411,7 +471,7 @@ async def update_config(request: Request, installation_id: int):
 
     def apply():
         with _db(request) as s:
-            installations.update(s, ws.principal, installation_id, upd)
+            maintenance.update_installation(s, ws.principal, installation_id, upd)
             s.commit()
 
     if upd is not None:
@@ -538,6 +598,30 @@ async def alarms_bulk(request: Request):
     nxt = _safe_next(_one(form, "next"), "/alarms")
     sep = "&" if "?" in nxt else "?"
     return RedirectResponse(f"{nxt}{sep}done={quote(f'{len(ids)} alarm(s) {action}d')}", status_code=303)
+
+
+# -- maintenance plan -----------------------------------------------------------------------------
+
+PLAN_HORIZONS = ("7d", "14d", "30d", "90d", "365d")
+
+
+@router.get("/plan")
+async def plan_page(request: Request, horizon: str = "30d"):
+    """The visits due within the horizon, earliest first, with each defect in the technician's words."""
+    ws = await web_session(request)
+    _need(ws)
+    try:
+        span = maintenance.parse_horizon(horizon)
+    except ValueError as exc:
+        raise Invalid(str(exc)) from None
+
+    def load():
+        with _db(request) as s:
+            return maintenance.plan_public(maintenance.plan(s, ws.principal, span), span)
+
+    plan = await run_in_threadpool(load)
+    return render(request, "plan.html", ws, plan=plan, horizon=horizon, horizons=PLAN_HORIZONS,
+                  exports={f: f"/api/v1/plan?{urlencode({'horizon': horizon, 'format': f})}" for f in ("csv", "ics")})
 
 
 # -- upload ---------------------------------------------------------------------------------------

@@ -386,6 +386,26 @@ def learn(deviations, edges, rule: BaselineRule, load_fractions=None) -> Baselin
     return b
 
 
+def forget_bins(b: Baseline, bins) -> Baseline:
+    """``b`` with the bins of the per-bin mask ``bins`` unlearned in every motion class (no centre,
+    spread, slope, pending values, CUSUM or recent visits): they learn again from the next trips, as
+    after a repair there, while every other bin keeps what it has learned."""
+    mask = np.asarray(bins, dtype=bool)
+    if mask.shape != (b.n_bins,):
+        raise ValueError(f"forget_bins: a mask of {mask.shape} for {b.n_bins} bins")
+    assert b.slope is not None and b.cusum_pos is not None and b.cusum_neg is not None
+    assert b.recent is not None and b.recent_change is not None and b.recent_trips is not None
+    cells = np.tile(mask, b.n_classes)
+    centre, spread, slope, count = b.centre.copy(), b.spread.copy(), b.slope.copy(), b.count.copy()
+    centre[cells], spread[cells], slope[cells], count[cells] = np.nan, np.nan, 0.0, 0
+    cp, cn = b.cusum_pos.copy(), b.cusum_neg.copy()
+    cp[mask] = cn[mask] = 0.0
+    recent, change, trips = b.recent.copy(), b.recent_change.copy(), b.recent_trips.copy()
+    recent[:, mask], change[:, mask], trips[:, mask] = np.nan, np.nan, -1
+    pending = {c: v for c, v in b.pending.items() if not cells[c]}
+    return Baseline(b.edges, centre, spread, count, slope, cp, cn, pending, recent, change, trips)
+
+
 def update(baseline: Baseline, deviation, rule: BaselineRule, load_fraction: float | None = None,
            trip: int | None = None) -> Baseline:
     """The baseline after one more trip (``deviation`` on the cells: ``coverage.cell_row``).

@@ -13,6 +13,7 @@ import io
 import json
 
 import httpx
+import numpy as np
 import pytest
 from sqlalchemy import select
 
@@ -79,9 +80,11 @@ def test_loosening_joint_gets_a_due_date_a_plan_and_one_due_event(client, keys, 
     assert len(alarms) == 1, alarms
     (alarm,) = alarms
     sizes = client.get(f"/api/v1/alarms/{alarm['id']}/sizes", headers=keys["a_viewer"]).json()
-    true_due = t0 + dt.timedelta(hours=LEARN + (LIMIT_MM - START_MM) / STEP_MM)
+    # the size is the joint's whole misalignment: the drawn lift's own (background) one there is in it
+    (background,) = [b.offset_mm for b in lift.background if b.height == joint and b.rail == "cabin-right"]
+    true_due = t0 + dt.timedelta(hours=LEARN + (LIMIT_MM - START_MM - background) / STEP_MM)
     due = dt.datetime.fromisoformat(alarm["due_at"])
-    print(f"\nsizes {[(round(x['misalignment_mm'], 2), round(x['misalignment_sd_mm'] or 0, 2), round(x['load_fraction'] or -1, 2)) for x in sizes]}; {alarm['growth_model']}, "
+    print(f"\nsizes {[round(x['misalignment_mm'], 2) for x in sizes]}; {alarm['growth_model']}, "
           f"{alarm['growth_mm_per_day']:.2f} mm/day, due {due} (true {true_due}), {alarm['forecast_note']}")
     assert len(sizes) >= 5 and sizes[-1]["misalignment_mm"] > sizes[0]["misalignment_mm"]
     assert alarm["growth_model"] in ("linear", "accelerating") and alarm["growth_mm_per_day"] > 0
@@ -209,3 +212,107 @@ def test_changing_the_limit_refits_the_due_dates(client, keys, sessions):
                                       headers=keys["a_viewer"]).json() if x["id"] == aid]
     assert alarm["maintenance_limit_mm"] == 2.0
     assert abs(dt.datetime.fromisoformat(alarm["due_at"]) - (t0 + dt.timedelta(days=15))) < dt.timedelta(minutes=1)
+
+
+def test_a_realignment_is_confirmed_and_a_repair_that_changed_nothing_is_not(client, keys, worker, sessions, backend):
+    """Two installations see the same drawn bench and its 1 mm joint until both raise their alarm; a
+    technician records a realignment on each; one lift's joint is realigned (its trips are healthy
+    again), the other's is not. The first alarm closes as "repair confirmed" within 5 trips and only the
+    joint's bins relearn; the second stays open as "repair not effective"."""
+    from app.services import baselines
+
+    if backend != "sqlite":
+        pytest.skip("the physics is the same on both backends")
+    lift = RealLift.draw("test-bench", 6)
+    ids = []
+    for name in ("realigned", "not-realigned"):
+        r = client.post("/api/v1/installations", json={"name": f"bench-{name}", "preset": "test-bench"},
+                        headers=keys["a_admin"])
+        ids.append(r.json()["id"])
+    joint = lift.params.cabin_rails.joints[1]
+    fault = JointMisalignment(joint, 1.0, "cabin-right")
+    t0 = dt.datetime.now(dt.timezone.utc).replace(microsecond=0) - dt.timedelta(hours=60)
+    k = 0
+
+    def trip(iids, faults):
+        nonlocal k
+        log, query = lift.trip(k, up=k % 2 == 0, faults=faults)
+        for iid in iids:
+            _upload(client, keys, iid, log, query, t0 + dt.timedelta(hours=k))
+        assert worker.drain() == len(iids)
+        k += 1
+
+    def open_alarms(iid):
+        return client.get("/api/v1/alarms", params={"installation_id": iid, "status": "open"},
+                          headers=keys["a_viewer"]).json()
+
+    for _ in range(20):
+        trip(ids, ())
+    for _ in range(8):
+        trip(ids, (fault,))
+        if all(open_alarms(i) for i in ids):
+            break
+    alarms = [open_alarms(i) for i in ids]
+    assert [len(a) for a in alarms] == [1, 1], alarms
+    r = client.post(f"/api/v1/installations/{ids[0]}/maintenance-actions", json={"kind": "realign", "height_m": joint},
+                    headers=keys["a_viewer"])
+    assert r.status_code == 403
+    actions = []
+    for iid in ids:
+        r = client.post(f"/api/v1/installations/{iid}/maintenance-actions",
+                        json={"kind": "realign", "height_m": joint, "rail": "cabin-right",
+                              "performed_at": (t0 + dt.timedelta(hours=k - 0.5)).isoformat(), "note": "shimmed"},
+                        headers=keys["a_operator"])
+        assert r.status_code == 201, r.text
+        actions.append(r.json())
+    assert [a["alarm_id"] for a in actions] == [a[0]["id"] for a in alarms]
+    assert all(a["status"] == "verifying" for a in actions)
+    again = client.post(f"/api/v1/installations/{ids[0]}/maintenance-actions", json={"kind": "realign", "height_m": joint},
+                        headers=keys["a_operator"])
+    assert again.status_code == 422 and "being verified" in again.text
+    with sessions() as s:
+        inst = s.get(Installation, ids[0])
+        before = {d: baselines.load(s, inst, d, baselines.installation_edges(inst)).per_bin(
+            baselines.load(s, inst, d, baselines.installation_edges(inst)).learned) for d in ("up", "down")}
+    verdicts = {}
+    for n in range(1, 6):
+        log, query = lift.trip(k, up=k % 2 == 0, faults=())
+        _upload(client, keys, ids[0], log, query, t0 + dt.timedelta(hours=k))
+        log, query = lift.trip(k, up=k % 2 == 0, faults=(fault,))
+        _upload(client, keys, ids[1], log, query, t0 + dt.timedelta(hours=k))
+        assert worker.drain() == 2
+        k += 1
+        for iid, a in zip(ids, actions):
+            got = client.get(f"/api/v1/installations/{iid}/maintenance-actions", headers=keys["a_viewer"]).json()
+            (mine,) = [x for x in got if x["id"] == a["id"]]
+            if mine["status"] != "verifying" and iid not in verdicts:
+                verdicts[iid] = (mine["status"], n, mine["verdict"])
+    print(f"\nverdicts {verdicts}")
+    assert verdicts[ids[0]][0] == "confirmed" and verdicts[ids[0]][1] <= 5
+    assert verdicts[ids[1]][0] == "not_effective"
+    done = client.get("/api/v1/alarms", params={"installation_id": ids[0]}, headers=keys["a_viewer"]).json()
+    assert done[0]["status"] == "resolved" and "repair confirmed" in done[0]["message"]
+    still = open_alarms(ids[1])
+    assert len(still) == 1 and "repair not effective" in still[0]["message"]
+    with sessions() as s:
+        inst = s.get(Installation, ids[0])
+        for d in ("up", "down"):
+            b = baselines.load(s, inst, d, baselines.installation_edges(inst))
+            forgotten = before[d] & ~b.per_bin(b.learned)
+            assert forgotten.any() and not (before[d] & ~forgotten & ~b.per_bin(b.learned)).any()
+            centres = (b.edges[:-1] + b.edges[1:]) / 2
+            assert np.all(np.abs(centres[forgotten] - joint) < 0.5), centres[forgotten]  # the joint's bins only
+
+
+def test_bad_maintenance_actions_are_refused_by_name(client, keys):
+    (iid,) = _installations(client, keys, 1)
+    for body, field in [({"kind": "realign"}, "height_m"), ({"kind": "polish"}, "kind"),
+                        ({"kind": "lubricate", "height_m": 1.0}, "height_m"),
+                        ({"kind": "realign", "height_m": 1.0, "rail": "middle"}, "rail"),
+                        ({"kind": "realign", "alarm_id": 999999}, "alarm_id")]:
+        r = client.post(f"/api/v1/installations/{iid}/maintenance-actions", json=body, headers=keys["a_operator"])
+        assert r.status_code == 422 and field in r.text, (body, r.text)
+    r = client.post(f"/api/v1/installations/{iid}/maintenance-actions", json={"kind": "lubricate"},
+                    headers=keys["a_operator"])
+    assert r.status_code == 201 and r.json()["status"] == "recorded"
+    assert client.get(f"/api/v1/installations/{iid}/maintenance-actions", headers=keys["b_admin"]).status_code == 404

@@ -34,6 +34,8 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("POST", "/api/v1/alarms/{alarm_id}/resolve"): ("admin", "operator"),
     ("GET", "/api/v1/alarms/{alarm_id}/sizes"): READ,
     ("GET", "/api/v1/plan"): READ,
+    ("POST", "/api/v1/installations/{installation_id}/maintenance-actions"): ("admin", "operator"),
+    ("GET", "/api/v1/installations/{installation_id}/maintenance-actions"): READ,
     ("GET", "/api/v1/jobs"): ALL,
     ("GET", "/api/v1/jobs/{job_id}"): ALL,
     ("POST", "/api/v1/jobs/{job_id}/retry"): ("admin",),

@@ -61,7 +61,7 @@ class Demo:
     def __init__(self, svc: LiveService):
         self.svc = svc
         self.url = svc.url
-        self.keys = {"a_admin": svc.key("A", "admin"), "a_viewer": svc.key("A", "viewer"),
+        self.keys = {"a_admin": svc.key("A", "admin"), "a_viewer": svc.key("A", "viewer"), "a_operator": svc.key("A", "operator"),
                      "a_uploader": svc.key("A", "uploader"), "b_admin": svc.key("B", "admin")}
 
     def api(self, who: str) -> httpx.Client:
@@ -86,7 +86,9 @@ def demo(tmp_path_factory):
     d = Demo(svc)
     with d.api("a_admin") as c:
         rule = {"mode": "absolute", "threshold_n": 3.0, "k": 2, "n": 3}  # 4 trips: too few to learn a baseline
-        d.joint = c.post("/api/v1/installations", json={"name": "bench-joint", "alarms": rule}).json()["id"]
+        # a 0.5 mm maintenance limit: its 1 mm joint is overdue, so the plan page has a visit to show
+        d.joint = c.post("/api/v1/installations", json={"name": "bench-joint", "alarms": {
+            **rule, "maintenance_limit_mm": 0.5}}).json()["id"]
         d.healthy = c.post("/api/v1/installations", json={"name": "bench-healthy", "alarms": rule}).json()["id"]
     with d.api("b_admin") as c:
         d.b_inst = c.post("/api/v1/installations", json={"name": "b-lift"}).json()["id"]

@@ -12,7 +12,7 @@ from .test_browser import plot_data
 
 def _pages(demo) -> list[str]:
     return ["/", f"/installations/{demo.joint}", f"/installations/{demo.joint}/trips/{demo.commissioning}",
-            "/alarms?status=all", "/upload", "/study", "/study/demo", "/installations/999999"]
+            "/alarms?status=all", "/plan", "/upload", "/study", "/study/demo", "/installations/999999"]
 
 
 def _load(w, url: str) -> None:

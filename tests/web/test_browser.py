@@ -59,7 +59,7 @@ def test_every_page_loads_clean(new_page, demo):
     trip = demo.commissioning
     for path, heading in [("/", "Fleet"), (f"/installations/{demo.joint}", "bench-joint"),
                           (f"/installations/{demo.joint}/trips/{trip}", "Trip joint-comm"),
-                          ("/alarms", "Alarms"), ("/upload", "Upload trips"), ("/study", "selection studies"),
+                          ("/alarms", "Alarms"), ("/plan", "Maintenance plan"), ("/upload", "Upload trips"), ("/study", "selection studies"),
                           ("/study/demo", "Study demo")]:
         w.page.goto(demo.url + path)
         w.page.wait_for_load_state("networkidle")
@@ -393,4 +393,57 @@ def test_an_admin_adds_an_installation_of_a_posted_lift_type_from_the_fleet_page
         assert inst["lift_type"]["name"] == "acme-mrl" and inst["bins"]["z_max"] == 10.5
     with demo.api("b_admin") as c:  # another tenant's fleet page does not offer it
         assert all(x["name"] != "acme-mrl" for x in c.get("/api/v1/lift-types").json())
+    w.clean()
+
+
+def test_the_plan_lists_the_overdue_joint_and_downloads_csv_and_icalendar(new_page, demo, tmp_path):
+    """bench-joint's 1 mm joint is over its 0.5 mm limit: the plan shows the visit (overdue, height,
+    rail, mm), and its two downloads, through the session, are a CSV of that defect and an iCalendar
+    file that the icalendar library reads."""
+    import csv
+
+    import icalendar
+
+    w = new_page("a_viewer")
+    w.page.goto(demo.url + "/plan")
+    rows = w.page.query_selector_all("#plan-table tbody tr")
+    assert len(rows) == 1, w.page.inner_text("main")
+    text = rows[0].inner_text()
+    assert "bench-joint" in text and "overdue" in text and " mm" in text
+    height = float(re.search(r"(\d+\.\d+) m", text).group(1))
+    assert abs(height - FAULT_HEIGHT) < 0.15
+    assert re.search(r"cabin-(left|right)|undetermined", text)
+    with w.page.expect_download() as got:
+        w.page.click("text=Download CSV")
+    table = list(csv.DictReader(open(got.value.path())))
+    assert [r["installation"] for r in table] == ["bench-joint"] and table[0]["overdue"] == "True"
+    assert float(table[0]["misalignment_mm"]) > 0.5
+    with w.page.expect_download() as got:
+        w.page.click("text=Calendar (iCal)")
+    (event,) = icalendar.Calendar.from_ical(open(got.value.path(), "rb").read()).walk("VEVENT")
+    assert "bench-joint" in str(event["SUMMARY"])
+    w.page.select_option("#p-horizon", "7d")
+    w.page.click("form.filters button[type=submit]")
+    assert "horizon=7d" in w.page.url and len(w.page.query_selector_all("#plan-table tbody tr")) == 1
+    w.clean()
+
+
+def test_the_installation_page_draws_the_defect_growth_and_an_operator_records_a_repair(new_page, demo):
+    w = new_page("a_operator")
+    w.page.goto(f"{demo.url}/installations/{demo.joint}")
+    traces = plot_data(w.page, "plot-growth")
+    sizes = [t for t in traces if t["name"].endswith("size per trip")]
+    assert sizes and all(0.5 < y < 2.0 for y in sizes[0]["y"])  # the 1 mm joint, per trip
+    assert any("growth" in t["name"] for t in traces) and any("limit 0.5 mm" in t["name"] for t in traces)
+    w.page.select_option("#m-kind", "realign")
+    w.page.fill("#m-height", str(FAULT_HEIGHT))
+    w.page.fill("#m-note", "shim under the bracket")
+    w.page.click("#record-maintenance button[type=submit]")
+    assert "being verified by the next trips" in w.page.inner_text("main .notice")
+    row = w.page.inner_text("#actions tbody tr")
+    assert "realigned a rail joint" in row and "verifying" in row and "alarm" in row
+    w.page.fill("#m-height", "")
+    w.page.click("#record-maintenance button[type=submit]")  # realign without a height: refused in words
+    assert "height_m" in w.page.inner_text("main")
+    w.errors = [e for e in w.errors if "status of 422" not in e]
     w.clean()

@@ -26,7 +26,7 @@ from app import schemas
 from app.models import Alarm, DefectObservation, Installation, MaintenanceAction, Trip, TripProfile, utcnow
 from app.services import baselines, installations, notifications
 from app.services.tenants import Principal
-from liftcore.monitoring import coverage, defect_size, rail_defects
+from liftcore.monitoring import coverage, rail_defects, template_fit
 from liftcore.monitoring import forecast as growth
 
 DAY_S = 86400.0
@@ -37,7 +37,7 @@ def _trip_sizes(s: Session, inst: Installation, alarm: Alarm, trip_ids: list[int
     """The trips' own sizes of the alarm's defect: per trip, its rail-profile fits (either direction) that
     overlap the alarm's rail heights with the same sign and have a size, each refitted on the trip's
     deviation as at the baseline's mean load where a baseline is learned (:func:`_at_mean_load`,
-    ``defect_size.size_on``; the raw fit else), combined by inverse variance."""
+    ``template_fit.size_on``; the raw fit else), combined by inverse variance."""
     if not trip_ids:
         return []
     rows = s.execute(select(TripProfile.trip_id, TripProfile.direction, TripProfile.defects, Trip.started_at,
@@ -57,7 +57,7 @@ def _trip_sizes(s: Session, inst: Installation, alarm: Alarm, trip_ids: list[int
                 continue
             if change is None:
                 change = _at_mean_load(s, inst, trip_id, direction)
-            refit_ = defect_size.size_on(f, change) if change is not None else None
+            refit_ = template_fit.size_on(f.template_bin, f.template, change) if change is not None else None
             sizes.setdefault(trip_id, []).append(refit_ or (f.misalignment_mm, f.misalignment_sd_mm))
             when[trip_id] = (started_at, baselines.load_fraction(inst, load_kg))
     out = []

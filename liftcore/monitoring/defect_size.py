@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 
 from liftcore.monitoring import binning, rail_defects
+from liftcore.monitoring.template_fit import TEMPLATE_MM, lstsq_ar1
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
 from liftcore.physics.rails import JointMisalignment, RailSet
 from liftcore.physics.twin import TwinResult
 
-TEMPLATE_MM = 1.0  # size of the template fault (small: the response is linear there)
 CABIN_RAILS = ("cabin-left", "cabin-right")
 NONLINEAR_LIMIT = 0.15  # relative misfit between the twin at the fitted size and the linear prediction
 SIDE_MARGIN = 0.2  # one rail's residual must be this much (relative) below the other's to name it
@@ -83,24 +83,6 @@ def _binned(z, series, edges, mask) -> np.ndarray:
     return np.nan_to_num(binning.binned_mean(z, series, edges, mask)[0])
 
 
-def _lstsq(T: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Sizes, their covariance and the residual sum of squares of y ~ T a.
-
-    Neighbouring bins' residuals are correlated (the estimator's error is smooth over many bins), so
-    the covariance is that of independent residuals inflated by (1 + rho) / (1 - rho), rho the
-    residuals' lag-one autocorrelation: the usual effective-sample-size correction of an AR(1) error.
-    """
-    a, *_ = np.linalg.lstsq(T, y, rcond=None)
-    res = y - T @ a
-    rss = float(res @ res)
-    dof = max(1, y.size - T.shape[1])
-    rho = 0.0
-    if res.size > 2 and rss > 0:
-        rho = float(np.clip(np.dot(res[1:], res[:-1]) / rss, 0.0, 0.95))
-    cov = (rss / dof) * (1.0 + rho) / (1.0 - rho) * np.linalg.pinv(T.T @ T)
-    return a, cov, rss
-
-
 def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: np.ndarray, mask: np.ndarray,
                 car_edges: np.ndarray, car_deviation: np.ndarray, layout: rail_defects.RailLayout,
                 rails: tuple[str, ...] = CABIN_RAILS) -> list[rail_defects.Defect]:
@@ -137,12 +119,12 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
                 col = np.interp(centres - s, centres, T[:, k], left=0.0, right=0.0)
                 trial = T_fit.copy()
                 trial[:, k] = col
-                rss = _lstsq(trial[support], y)[2]
+                rss = lstsq_ar1(trial[support], y)[2]
                 if rss < best[0]:
                     best = (rss, s)
             shifts[k] = best[1]
             T_fit[:, k] = np.interp(centres - best[1], centres, T[:, k], left=0.0, right=0.0)
-        a, cov, rss = _lstsq(T_fit[support], y)
+        a, cov, rss = lstsq_ar1(T_fit[support], y)
         fits[rail] = (a, cov, rss, shifts, T_fit)
     order = sorted(fits, key=lambda r: fits[r][2])
     best_rail = order[0]
@@ -191,29 +173,3 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
             out.append(dataclasses.replace(d, **base, misalignment_mm=float(sizes[k]), misalignment_sd_mm=sd,
                                            template_bin=int(own[0]) if own.size else None, template=template))
     return out
-
-
-MIN_SIZING_BINS = 3
-
-
-def size_on(defect: rail_defects.Defect, change) -> tuple[float, float] | None:
-    """The defect's misalignment (mm, sd) refitted on ``change`` (N per car-height bin of the trip's own
-    bins and direction, NaN: no value), with the template its trip's fit stored: least squares of the
-    one template, the uncertainty as :func:`_lstsq`'s. None without a template or with fewer than
-    ``MIN_SIZING_BINS`` of its bins valued. The change a baseline leaves (the trip's deviation less the
-    lift's learned normal at its load) holds the defect without the lift's own profile, which the raw
-    deviation's fit takes partly for the defect (a load-dependent part of it most: a drawn bench's sizes
-    of one joint scattered by 0.3 mm with the load, its fits on the change by a few hundredths)."""
-    if defect.template is None or defect.template_bin is None:
-        return None
-    c = np.asarray(change, dtype=float)
-    lo = int(defect.template_bin)
-    T = np.asarray(defect.template, dtype=float)
-    if lo < 0 or lo + T.size > c.size:
-        return None
-    y = c[lo:lo + T.size]
-    ok = np.isfinite(y)
-    if ok.sum() < MIN_SIZING_BINS:
-        return None
-    a, cov, _ = _lstsq(T[ok, None], y[ok])
-    return float(a[0] * TEMPLATE_MM), float(math.sqrt(max(cov[0, 0], 0.0)) * TEMPLATE_MM)

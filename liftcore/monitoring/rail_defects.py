@@ -60,7 +60,7 @@ class Defect:
     tell the two cabin rails apart, else None. ``template`` is the fitted twin response to 1 mm there
     (N per car-height bin from bin ``template_bin``, on the trip's own bins and direction): a later
     step can size the defect again on a change the trip's raw deviation does not separate (its
-    deviation from the installation's learned baseline, ``liftcore.monitoring.defect_size.size_on``).
+    deviation from the installation's learned baseline, ``liftcore.monitoring.template_fit.size_on``).
     """
 
     height: float

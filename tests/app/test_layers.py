@@ -44,7 +44,7 @@ APP = [
 #: packages whose own modules are layered, lowest first
 PACKAGES = {
     "liftcore.trip": [{"channels"}, {"triplog"}, {"validation", "schema"}, {"codecs"}],
-    "liftcore.monitoring": [{"binning", "kernels", "coverage"}, {"alarm_rules", "rail_mapping"}, {"rail_defects"},
+    "liftcore.monitoring": [{"binning", "kernels", "coverage", "template_fit"}, {"alarm_rules", "rail_mapping"}, {"rail_defects"},
                             {"trip_result", "defect_size", "forecast"}, {"baseline"}],
     "liftcore.calibration": [{"commissioning"}, {"twin_file"}, {"preparation"}, {"fits", "load_estimate", "whatif"},
                              {"calibrate", "service_trip"}],
@@ -192,3 +192,29 @@ def test_migrations_import_no_live_code():
         bad += [f"{module}:{line} imports {t}" for line, t in imports(path.read_text(), module)
                 if t.split(".")[0] in ("liftcore", "app")]
     assert not bad, "\n".join(bad)
+
+
+def test_the_api_process_never_loads_the_twin_or_its_compiler(tmp_path):
+    """The API process serves requests and takes uploads; the twin, numba and the compiled models are
+    the workers' (~90 MB of a process, issue 25 once pulled them in through a defect's sizing): an
+    app built and serving a page must not have imported them."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+from fastapi.testclient import TestClient
+from app.core.db import migrate
+from app.core.settings import Settings
+from app.main import create_app
+db = "sqlite:///{tmp_path}/x.db"
+migrate(db)
+with TestClient(create_app(Settings(data_dir="{tmp_path}/data", database_url=db))) as c:
+    assert c.get("/healthz").status_code == 200
+    c.get("/api/v1/plan")
+heavy = sorted(m for m in ("numba", "liftcore.physics.twin", "liftcore.estimation.ekf", "sympy") if m in sys.modules)
+print(heavy)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout

@@ -125,11 +125,11 @@ def test_bench_estimate_one_defect_per_joint_at_its_height_and_size(h0, h1, join
 
 
 def test_size_on_a_baseline_change_reads_the_template_back():
-    """``size_on``: a change that is 0.8 x the stored 1 mm template plus noise is 0.8 mm within its sd;
+    """``template_fit.size_on``: a change that is 0.8 x the stored 1 mm template plus noise is 0.8 mm within its sd;
     the template survives the stored form; too few valued bins give no size."""
     import dataclasses as dc
 
-    from liftcore.monitoring import defect_size, rail_defects
+    from liftcore.monitoring import rail_defects, template_fit
 
     template = tuple(float(v) for v in 25.0 * np.exp(-0.5 * ((np.arange(15) - 7) / 2.0) ** 2))
     d = dc.replace(rail_defects.Defect(1.25, 1.1, 1.4, 25, 20.0, 1.25, 1, ("up",)), template_bin=18, template=template)
@@ -138,9 +138,9 @@ def test_size_on_a_baseline_change_reads_the_template_back():
     rng = np.random.default_rng(4)
     change = np.full(60, np.nan)
     change[18:33] = 0.8 * np.array(template) + rng.normal(0, 0.5, 15)
-    mm, sd = defect_size.size_on(again, change)
+    mm, sd = template_fit.size_on(again.template_bin, again.template, change)
     assert abs(mm - 0.8) < 3 * sd and sd < 0.05
     sparse = np.full(60, np.nan)
     sparse[20:22] = 10.0
-    assert defect_size.size_on(again, sparse) is None
-    assert defect_size.size_on(dc.replace(d, template=None), change) is None
+    assert template_fit.size_on(again.template_bin, again.template, sparse) is None
+    assert template_fit.size_on(18, None, change) is None

@@ -34,7 +34,7 @@ def get_plan(s: SessionDep, who: Viewer, horizon: Horizon = "30d", format: PlanF
     try:
         span = maintenance.parse_horizon(horizon)
     except ValueError as exc:
-        raise Invalid(str(exc), [{"field": "horizon", "row": None, "message": str(exc)}]) from None
+        raise Invalid(str(exc), [{"channel": "horizon", "row": None, "message": str(exc)}]) from None
     plan = maintenance.plan_public(maintenance.plan(s, who, span), span)
     if format == "json":
         return plan

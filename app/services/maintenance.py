@@ -342,10 +342,10 @@ def record_action(s: Session, who: Principal, installation_id: int,
                                              Alarm.installation_id == inst.id))
         if alarm is None:
             raise Invalid(f"alarm_id: installation {inst.id} has no alarm {body.alarm_id}",
-                          [{"field": "alarm_id", "row": None, "message": "no such alarm on this installation"}])
+                          [{"channel": "alarm_id", "row": None, "message": "no such alarm on this installation"}])
         if alarm.status not in ACTIVE:
             raise Invalid(f"alarm_id: alarm {alarm.id} is {alarm.status}: there is nothing left to verify",
-                          [{"field": "alarm_id", "row": None, "message": f"alarm is {alarm.status}"}])
+                          [{"channel": "alarm_id", "row": None, "message": f"alarm is {alarm.status}"}])
     elif body.kind == "realign" and body.height_m is not None:
         alarm = _alarm_at(s, inst, body.height_m)
     height = body.height_m
@@ -356,7 +356,7 @@ def record_action(s: Session, who: Principal, installation_id: int,
         MaintenanceAction.alarm_id == alarm.id, MaintenanceAction.status == "verifying").limit(1))
     if alarm is not None and pending is not None:
         raise Invalid(f"alarm {alarm.id} already has a repair being verified (action {pending}); wait for its verdict",
-                      [{"field": "alarm_id", "row": None, "message": "a repair of it is being verified"}])
+                      [{"channel": "alarm_id", "row": None, "message": "a repair of it is being verified"}])
     action = MaintenanceAction(tenant_id=inst.tenant_id, installation_id=inst.id,
                                alarm_id=alarm.id if alarm is not None else None, kind=body.kind, height_m=height,
                                rail=rail, note=body.note, performed_at=body.performed_at or utcnow(),

@@ -155,6 +155,8 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.post(url, json={"actions": ["mu:cabin-left:99:0.3"]}, headers=headers)
     if method == "POST" and path == "/api/v1/webhooks":
         return client.post(url, json={"url": "http://93.184.216.34/hook"}, headers=headers)
+    if method == "POST" and path.endswith("/maintenance-actions"):
+        return client.post(url, json={"kind": "lubricate", "note": f"probe-{role}"}, headers=headers)
     if method == "POST" and path == "/api/v1/lift-types":
         return client.post(url, json={"toml": _lift_type_toml(f"probe-new-{role}")}, headers=headers)
     return client.request(method, url, headers=headers)

@@ -189,6 +189,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     log_config = _logging(settings)
     url = settings.effective_database_url
+    from app.services import rawstore
+
+    try:
+        store = rawstore.check(settings)
+    except rawstore.StoreMisconfigured as exc:
+        print(f"liftmon serve: error: {exc}", file=sys.stderr)
+        return 2
     if url.startswith("sqlite") or args.migrate:
         _migrate(settings, url)
     n = settings.workers if args.workers is None else args.workers
@@ -197,7 +204,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         threading.Thread(target=_seed_demo, args=(settings, args), daemon=True, name="demo").start()
     host, port = args.host or settings.host, args.port or settings.port
     log.info("liftmon: dashboard on http://%s:%s/ (sign in with an API key; the API's docs at /docs), "
-             "%d worker process(es), data in %s", host, port, n, settings.data_dir)
+             "%d worker process(es), data in %s, raw trips in %s", host, port, n, settings.data_dir,
+             store.describe())
     supervisor.exit_process(supervisor.serve(settings, host=host, port=port, workers=n,
                                              api_processes=args.api_processes or settings.api_processes,
                                              shutdown_timeout_s=settings.shutdown_timeout_s, env=env,

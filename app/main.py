@@ -138,6 +138,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         prepare_data_dir(settings.data_dir)
         settings.tmp_dir.mkdir(parents=True, exist_ok=True)
+        from app.services import rawstore
+
+        await run_in_threadpool(rawstore.check, settings)  # StoreMisconfigured: the app does not start
         await run_in_threadpool(announce_sandbox, settings)
         engine = make_engine(settings)
         sessions = make_sessionmaker(engine)

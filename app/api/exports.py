@@ -66,9 +66,18 @@ def export_trip_profiles(installation_id: Id, trip_id: Id, s: SessionDep, who: V
                 "application/vnd.apache.parquet", "text/csv", "application/json", "application/octet-stream")}}})
 def export_raw_trip(installation_id: Id, trip_id: Id, s: SessionDep, state: StateDep, who: Viewer):
     """The trip log exactly as uploaded (Parquet, CSV or JSON)."""
-    trip, path = exports.raw_trip(s, who, installation_id, trip_id, state.settings.data_dir)
-    if not path.exists():
-        raise NotFound(f"the raw file of trip {trip_id} is missing from storage")
+    from app.services import rawstore
+
+    trip = exports.raw_trip(s, who, installation_id, trip_id)
     media = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
-    return FileResponse(path, media_type=media.get(trip.fmt, "application/octet-stream"),
-                        filename=f"{trip.trip_uid}.{trip.fmt}")
+    store = rawstore.for_settings(state.settings)
+    path = store.local_path(trip.storage_path)
+    if path is not None:
+        if not path.exists():
+            raise NotFound(f"the raw file of trip {trip_id} is missing from storage")
+        return FileResponse(path, media_type=media.get(trip.fmt, "application/octet-stream"),
+                            filename=f"{trip.trip_uid}.{trip.fmt}")
+    if not store.exists(trip.storage_path):
+        raise NotFound(f"the raw file of trip {trip_id} is missing from storage")
+    return Response(store.get(trip.storage_path), media_type=media.get(trip.fmt, "application/octet-stream"),
+                    headers={"Content-Disposition": f'attachment; filename="{trip.trip_uid}.{trip.fmt}"'})

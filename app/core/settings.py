@@ -24,6 +24,14 @@ class Settings(BaseSettings):
     redis_url: str | None = Field(None, description="When set, jobs are dispatched through RedisHuey instead of SqliteHuey.")
     queue_name: str = Field("liftmon", description="Name of the job queue (SqliteHuey file / Redis keys).")
 
+    storage_url: str | None = Field(None, description="Where raw trip files are stored: unset = DATA_DIR/trips "
+                                    "(one host); s3://BUCKET/PREFIX = an S3-compatible object store (endpoint and "
+                                    "credentials from AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY or "
+                                    "a profile), so the API and the workers need share no disk.")
+    s3_endpoint_url: str | None = Field(None, description="The object store's endpoint (e.g. http://minio:9000); "
+                                        "default AWS_ENDPOINT_URL_S3 / AWS_ENDPOINT_URL, else AWS itself.")
+    storage_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the object store is "
+                                       "unreachable.")
     max_upload_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Trip uploads larger than this get 413.")
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
     job_timeout_s: float = Field(900.0, gt=0, description="An analysis still running after this is stopped "

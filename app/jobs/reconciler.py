@@ -34,7 +34,7 @@ from app.core.db import execute_dml, session_scope
 from app.core.settings import Settings
 from app.dispatch import Queue, dispatch, dispatch_new
 from app.models import Job, Trip, utcnow
-from app.services import storage
+from app.services import rawstore, storage
 
 log = logging.getLogger(__name__)
 
@@ -110,19 +110,18 @@ def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now:
         if _older(part, cutoff):
             storage.remove(part)
             counts["temp"] += 1
-    root = settings.data_dir
-    old = [p for p in settings.trips_dir.glob("*/*/*") if p.is_file() and _older(p, cutoff)] \
-        if settings.trips_dir.is_dir() else []
+    store = rawstore.for_settings(settings)
+    old = [o.key for o in store.list(rawstore.TRIPS) if o.modified < cutoff]
     for i in range(0, len(old), batch):
-        chunk = {p.relative_to(root).as_posix(): p for p in old[i:i + batch]}
+        chunk = old[i:i + batch]
         with sessions() as s:
-            known = set(s.scalars(select(Trip.storage_path).where(Trip.storage_path.in_(list(chunk)))))
-        for rel, path in chunk.items():
-            if rel not in known and storage.quarantine(path, settings.trips_dir, settings.quarantine_dir):
+            known = set(s.scalars(select(Trip.storage_path).where(Trip.storage_path.in_(chunk))))
+        for key in chunk:
+            if key not in known and store.quarantine(key):
                 counts["quarantined"] += 1
     if counts["quarantined"]:
-        log.warning("moved %d raw trip file(s) no trip row refers to into %s (re-ingest them with "
-                    "`liftmon reingest`)", counts["quarantined"], settings.quarantine_dir)
+        log.warning("moved %d raw trip file(s) no trip row refers to into quarantine/ of %s (re-ingest them "
+                    "with `liftmon reingest`)", counts["quarantined"], store.describe())
     if counts["temp"]:
         log.warning("removed %d upload temp file(s) left by interrupted uploads", counts["temp"])
     return counts
@@ -138,12 +137,12 @@ def reingest_quarantined(sessions: sessionmaker[Session], queue: Queue | None, s
     from app.services.tenants import Principal
 
     counts = {"reingested": 0, "already_stored": 0, "kept": 0}
-    qdir = settings.quarantine_dir
-    files = sorted(p for p in qdir.glob("*/*/*") if p.is_file()) if qdir.is_dir() else []
-    for path in files:
-        tenant, inst = path.parent.parent.name, path.parent.name
+    store = rawstore.for_settings(settings)
+    for obj in sorted(store.list(rawstore.QUARANTINE), key=lambda o: o.key):
+        parts = obj.key.split("/")
+        tenant, inst = (parts[1], parts[2]) if len(parts) == 4 else ("", "")
         if not (tenant.isdigit() and inst.isdigit()):
-            log.warning("reingest: %s is not under <tenant>/<installation>/; kept", path)
+            log.warning("reingest: %s is not under quarantine/<tenant>/<installation>/; kept", obj.key)
             counts["kept"] += 1
             continue
         who = Principal(tenant_id=int(tenant), role="admin", key_id="reingest")
@@ -152,24 +151,22 @@ def reingest_quarantined(sessions: sessionmaker[Session], queue: Queue | None, s
                 from app.services import installations
 
                 installations.check_visible(s, who, int(inst))
-            up = storage.Upload(settings.tmp_dir, cap=max(settings.max_upload_bytes, path.stat().st_size))
-            with open(path, "rb") as fh:
-                while chunk := fh.read(1 << 20):
-                    up.write(chunk)
+            up = storage.Upload(settings.tmp_dir, cap=max(settings.max_upload_bytes, obj.size))
+            up.write(store.get(obj.key))
             acc = trip_service.ingest(sessions, settings, who, int(inst), up, None, {})
         except Exception as exc:  # noqa: BLE001 - report and keep the file
             msg = getattr(exc, "message", None) or f"{type(exc).__name__}: {exc}"
-            log.warning("reingest: %s kept in quarantine: %s", path, msg)
+            log.warning("reingest: %s kept in quarantine: %s", obj.key, msg)
             counts["kept"] += 1
             continue
-        path.unlink()  # its content is stored again under the trip's own file
+        store.delete(obj.key)  # its content is stored again under the trip's own key
         if acc.created:
             counts["reingested"] += 1
             if queue is not None:
                 dispatch_new(sessions, queue, acc.job_id)
         else:
             counts["already_stored"] += 1
-        log.info("reingest: %s -> trip %s (%s), job %s", path, acc.trip_id, acc.trip_uid, acc.job_id)
+        log.info("reingest: %s -> trip %s (%s), job %s", obj.key, acc.trip_id, acc.trip_uid, acc.job_id)
     return counts
 
 
@@ -219,5 +216,5 @@ def cmd_reingest(args) -> int:
             queue.close()
         engine.dispose()
     print(f"reingest: {counts['reingested']} trip(s) re-ingested, {counts['already_stored']} already stored, "
-          f"{counts['kept']} kept in {settings.quarantine_dir} (see the log for why)")
+          f"{counts['kept']} kept in quarantine/ of {rawstore.for_settings(settings).describe()} (see the log for why)")
     return 1 if counts["kept"] else 0

@@ -223,6 +223,21 @@ def hand_back(ctx: JobContext, job_id: int, worker_id: str) -> bool:
         return res.rowcount == 1
 
 
+def _wait_for_store(ctx: JobContext, job_id: int, worker_id: str, error: str) -> bool:
+    """The job's raw file could not be fetched because the object store is down: queued again after
+    the store's Retry-After, its attempt not counted (an outage of any length loses no trip's
+    analysis; the job itself did not fail). False when the job is no longer ours."""
+    now = utcnow()
+    with session_scope(ctx.sessions) as s:
+        res = execute_dml(s, update(Job).where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+                          .values(status="queued", attempts=Job.attempts - 1, worker_id=None, lease_until=None,
+                                  heartbeat_at=None, dispatched_at=None, started_at=None, updated_at=now,
+                                  not_before=now + dt.timedelta(seconds=ctx.settings.storage_retry_after_s),
+                                  error=f"waiting for the raw-trip store: {error}"[:2000])
+                          .execution_options(synchronize_session=False))
+        return res.rowcount == 1
+
+
 def _retry_later(ctx: JobContext, job_id: int, worker_id: str, error: str) -> str:
     """Put a job that failed transiently back in the queue after a back-off, or fail it once it
     has had its attempts. Returns the new status."""
@@ -320,6 +335,11 @@ def _run_claimed(ctx: JobContext, job_id: int, worker_id: str) -> str:
         try:
             finished = _work(ctx, job_id, worker_id, hb, kind)
         except Exception as exc:
+            from app.services.rawstore import StoreCorrupt, StoreUnavailable
+
+            if isinstance(exc, (StoreUnavailable, StoreCorrupt)):  # the object store, not the job: no attempt spent
+                log.warning("job %s: the raw-trip store is unavailable (%s); queued again", job_id, exc.message)
+                return "retry" if _wait_for_store(ctx, job_id, worker_id, exc.message) else "lost"
             transient = is_transient(exc)
             log.warning("job %s failed (%s): %s", job_id, "transient" if transient else "permanent", exc,
                         exc_info=True)

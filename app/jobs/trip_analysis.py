@@ -35,7 +35,8 @@ def load(ctx: JobContext, job_id: int):
         return job, trip, inst, twin
 
 
-def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion) -> dict[str, Any]:
+def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion,
+                     path: str | None = None) -> dict[str, Any]:
     """What the analysis needs (picklable, for the child process): the raw file, how to read it, the
     installation's configuration against the twin version ``twin``, and that version as a
     :class:`liftcore.calibration.twin_file.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
@@ -43,7 +44,7 @@ def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: Twin
     from app.services.installations import analysis_config
 
     config = analysis_config(inst, twin, twin_fmus.twin_fmu_config(ctx.settings, inst.id))
-    return {"path": str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
+    return {"path": path or str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
             "limits": ctx.settings.trip_limits(), "config": config, "twin_version": twin.version,
             "twin": twins.to_twin(twin) if twin.calibration is not None else None}
 
@@ -54,18 +55,25 @@ def compute(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion,
     process held to the job's limits when ``ctx.pool`` is set); returns a
     :class:`liftcore.monitoring.trip_result.TripAnalysis`. ``on_progress(stage, done, total)`` hears
     the analysis' long stages (the estimator's tuning on the first trip of a new lift type)."""
+    from app.services import rawstore
     from liftcore.monitoring import trip_result
     from liftcore.progress import reporting
 
-    request = analysis_request(ctx, trip, inst, twin)
-    config = request["config"]
-    if ctx.pool is not None:
-        result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s, on_progress)
-    elif on_progress is not None:
-        with reporting(on_progress):
+    # the raw file itself (a local store), or a copy of its object in this worker's own temp dir
+    path, copied = rawstore.local_copy(rawstore.for_settings(ctx.settings), trip.storage_path, ctx.settings.tmp_dir)
+    try:
+        request = analysis_request(ctx, trip, inst, twin, str(path))
+        config = request["config"]
+        if ctx.pool is not None:
+            result, twin_info = ctx.pool.run(request, ctx.settings.job_timeout_s, on_progress)
+        elif on_progress is not None:
+            with reporting(on_progress):
+                result, twin_info = analyse_request(ctx.analysis, request)
+        else:
             result, twin_info = analyse_request(ctx.analysis, request)
-    else:
-        result, twin_info = analyse_request(ctx.analysis, request)
+    finally:
+        if copied:
+            path.unlink(missing_ok=True)
     if isinstance(result, dict):
         result = trip_result.TripAnalysis.from_dict(result)
     if isinstance(result, trip_result.TripAnalysis):

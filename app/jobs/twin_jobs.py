@@ -47,7 +47,7 @@ def run_calibration(ctx, job_id: int, worker_id: str, hb) -> bool:
     """Fit the twin from the job's commissioning trips (prior: the installation's configured preset
     and overrides) and store it as the next twin version, refused or not, with ``done``."""
     from app.services import baselines, twins
-    from app.services.storage import read_log
+    from app.services.rawstore import read_log
     from app.services.tenants import Principal
     from liftcore.calibration.calibrate import calibrate
 

@@ -89,10 +89,16 @@ def run_worker(settings: Settings, threads: int, supervisor_pid: int | None = No
     if orphaned():
         log.warning("supervisor (pid %s) already gone; not starting", supervisor_pid)
         return 0
+    from app.services import rawstore
     from app.services.storage import prepare_data_dir
     from app.services.twin_fmus import announce_sandbox
 
     prepare_data_dir(settings.data_dir)
+    try:
+        rawstore.check(settings)  # a store that cannot work fails here, not at the first trip
+    except rawstore.StoreMisconfigured as exc:
+        log.error("liftmon worker: %s", exc)
+        return 2
     announce_sandbox(settings)
     if settings.warmup and not settings.job_subprocess:  # else each analysis process warms up itself
         warmup()

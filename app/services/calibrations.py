@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 from app.core.errors import Invalid, NotFound
 from app.core.settings import Settings
 from app.models import Installation, Job, Trip, TripProfile, TwinVersion, utcnow
-from app.services import storage, twins
+from app.services import rawstore, twins
 from app.services.tenants import Principal
 
 
@@ -67,7 +67,7 @@ def start_calibration(s: Session, settings: Settings, who: Principal | None, ins
     problems: list[dict[str, Any]] = []
     for t in trips:
         try:
-            check_commissioning(storage.read_log(settings, t))
+            check_commissioning(rawstore.read_log(settings, t))
         except CalibrationError as exc:
             problems.append({"channel": "trip_ids", "row": t.id, "message": str(exc)})
     if problems:

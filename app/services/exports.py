@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import datetime as dt
 import io
-from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.csv as pacsv
@@ -103,9 +102,8 @@ def encode(table: pa.Table, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def raw_trip(s: Session, who: Principal, installation_id: int, trip_id: int, data_dir: Path) -> tuple[Trip, Path]:
-    """The trip row and the path of its raw file as uploaded."""
+def raw_trip(s: Session, who: Principal, installation_id: int, trip_id: int) -> Trip:
+    """The trip row whose raw file (``storage_path`` in the raw store) is asked for."""
     from app.services.trips import get_trip
 
-    trip = get_trip(s, who, installation_id, trip_id)
-    return trip, data_dir / trip.storage_path
+    return get_trip(s, who, installation_id, trip_id)

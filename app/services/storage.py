@@ -182,12 +182,3 @@ def prepare_data_dir(data_dir: Path) -> None:
     session key and the tenants' FMUs are nobody else's, the FMU sandbox's uid included."""
     data_dir.mkdir(parents=True, exist_ok=True)
     os.chmod(data_dir, 0o700)
-
-
-def read_log(settings, trip):
-    """The stored raw file of ``trip`` (a :class:`app.models.Trip`) as a
-    :class:`liftcore.trip.triplog.TripLog`, read with the upload's limits."""
-    from liftcore.trip.codecs import read_trip_bytes
-
-    data = (settings.data_dir / trip.storage_path).read_bytes()
-    return read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=settings.trip_limits())

@@ -13,7 +13,6 @@ import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy import Table, bindparam, func, insert, select
@@ -27,8 +26,8 @@ from app.core.db import write_lock
 from app.core.errors import Conflict, Invalid, NotFound, PayloadTooLarge, TooManyRequests
 from app.dispatch import dispatch, dispatch_new
 from app.models import Installation, Job, Trip, TripKpi, TripProfile, TripSignal, utcnow
-from app.services import calibrations, installations, parameters, storage
-from app.services.storage import Upload, place, relpath_for
+from app.services import calibrations, installations, parameters, rawstore
+from app.services.storage import Upload, relpath_for
 from app.services.tenants import Principal
 
 if TYPE_CHECKING:
@@ -251,8 +250,9 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
     """Everything after the body has been received into ``upload`` (not yet written and fsynced).
 
     The installation was checked for ``who`` (tenant- and device-scoped) before the body was read.
-    Order: validate (422 before any disk sync); fsync the temp file and rename it into place (fsync
-    the directory); then one transaction inserts the trip row (or finds the existing one: same
+    Order: validate (422 before any disk sync); store the raw file in full (locally: fsync the temp
+    file, rename it into place, fsync the directory; in an object store: one PUT carrying its
+    SHA-256, read back and compared, :mod:`app.services.rawstore`); then one transaction inserts the trip row (or finds the existing one: same
     content -> the same ids, other content -> 409) and the job row. When that transaction does not
     commit, the placed file is removed again (it is this upload's own file, see
     :mod:`app.services.storage`), unless the commit's outcome is unknown and the trip turns out to be
@@ -274,21 +274,22 @@ def ingest(sessions: sessionmaker[Session], settings, who: Principal, installati
         sha = upload.sha256
         meta = log_.meta
         t = log_["t"]
-        rel = relpath_for(who.tenant_id, installation_id, sha, EXT[fmt_used])
-        dest = place(upload, settings.trips_dir, rel)
+        key = "trips/" + relpath_for(who.tenant_id, installation_id, sha, EXT[fmt_used])
+        store = rawstore.for_settings(settings)
+        store.put(upload, key)  # stored in full (and, in an object store, its checksum verified), or raises
     finally:
         upload.discard()
     row = dict(tenant_id=who.tenant_id, installation_id=installation_id, trip_uid=meta.trip_id,
                started_at=meta.start_time.astimezone(dt.timezone.utc), load_kg=meta.load_kg, mode=meta.mode,
-               fmt=fmt_used, sha256=sha, size_bytes=upload.size, storage_path=f"trips/{rel}",
+               fmt=fmt_used, sha256=sha, size_bytes=upload.size, storage_path=key,
                n_samples=log_.n_rows, duration_s=float(t[-1] - t[0]), meta=meta.model_dump(mode="json"),
                commissioning=calibrations.is_commissioning(log_), created_at=utcnow())
-    return _record(sessions.kw["bind"], settings, row, dest)
+    return _record(sessions.kw["bind"], settings, row, store)
 
 
-def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accepted:
-    """Commit the trip and job rows in one transaction; on any failure remove ``dest`` unless a
-    committed trip row refers to it."""
+def _record(engine: Engine, settings, row: dict[str, Any], store) -> Accepted:
+    """Commit the trip and job rows in one transaction; on any failure remove the stored raw file
+    (``row["storage_path"]`` in ``store``) unless a committed trip row refers to it."""
     keep = False
     committing = False
     try:
@@ -326,14 +327,18 @@ def _record(engine: Engine, settings, row: dict[str, Any], dest: Path) -> Accept
                             commissioning=row["commissioning"])
     except BaseException:
         if committing:  # the commit's outcome is unknown (e.g. the connection died during COMMIT)
-            keep = _stored(engine, row, dest)
+            keep = _stored(engine, row)
         raise
     finally:
         if not keep:
-            storage.remove(dest)
+            try:
+                store.delete(row["storage_path"])
+            except Exception as exc:  # noqa: BLE001 - the store went too: the orphan sweep moves it later
+                log.warning("could not remove the unreferenced raw file %s (%s); the orphan sweep will "
+                            "quarantine it", row["storage_path"], type(exc).__name__)
 
 
-def _stored(engine: Engine, row: dict[str, Any], dest: Path) -> bool:
+def _stored(engine: Engine, row: dict[str, Any]) -> bool:
     """Whether a committed trip row refers to this upload's file; True when that cannot be told
     (keeping an unreferenced file is better than losing a stored trip's)."""
     try:
@@ -343,7 +348,7 @@ def _stored(engine: Engine, row: dict[str, Any], dest: Path) -> bool:
         return path == row["storage_path"]
     except Exception as exc:  # noqa: BLE001 - the database is still unreachable
         log.warning("could not tell whether trip %r was committed (%s); keeping its raw file %s",
-                    row["trip_uid"], type(exc).__name__, dest)
+                    row["trip_uid"], type(exc).__name__, row["storage_path"])
         return True
 
 

@@ -1,4 +1,5 @@
-"""A tiny TCP proxy whose plug can be pulled: a database outage on demand."""
+"""A tiny TCP proxy whose plug can be pulled: a database or object-store outage on demand; and, for
+the object store, a line that damages one byte of the next request body it carries."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ class Proxy:
         self.listener.listen(64)
         self.port = self.listener.getsockname()[1]
         self.up = True
+        #: when set, the byte at this offset of the next client-to-server stream is flipped (once)
+        self.corrupt_at: int | None = None
         self.conns: list[socket.socket] = []
         self.lock = threading.Lock()
         threading.Thread(target=self._accept, daemon=True).start()
@@ -35,13 +38,20 @@ class Proxy:
                 continue
             with self.lock:
                 self.conns += [client, upstream]
-            for a, b in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+            corrupt, self.corrupt_at = self.corrupt_at, None
+            threading.Thread(target=self._pipe, args=(client, upstream, corrupt), daemon=True).start()
+            threading.Thread(target=self._pipe, args=(upstream, client), daemon=True).start()
 
     @staticmethod
-    def _pipe(src: socket.socket, dst: socket.socket) -> None:
+    def _pipe(src: socket.socket, dst: socket.socket, corrupt_at: int | None = None) -> None:
+        seen = 0
         try:
             while data := src.recv(65536):
+                if corrupt_at is not None and seen <= corrupt_at < seen + len(data):
+                    i = corrupt_at - seen
+                    data = data[:i] + bytes([data[i] ^ 0xFF]) + data[i + 1:]
+                    corrupt_at = None
+                seen += len(data)
                 dst.sendall(data)
         except OSError:
             pass

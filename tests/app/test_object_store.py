@@ -1,0 +1,216 @@
+"""Raw trips in an S3-compatible object store, against a real S3 protocol server on loopback (moto's
+server mode, its own process, started here), reached through a proxy whose plug can be pulled: an
+upload is stored as an object (and analysed from it, the data directory holding no trip file); an
+outage of the store answers 503 with Retry-After and stores nothing; a body damaged on its way is
+not referenced; the orphan sweep and re-ingest work on the bucket; a configuration that cannot work
+fails at start naming the setting."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+from sqlalchemy import select
+
+from app.models import Job, Trip
+from app.services import rawstore
+from tests.app.factories import CTYPE, trip_bytes
+from tests.app.proxy import Proxy
+
+CREDENTIALS = {"AWS_ACCESS_KEY_ID": "liftmon-test", "AWS_SECRET_ACCESS_KEY": "liftmon-test-secret",
+               "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+def _free_port() -> int:
+    with contextlib.closing(socket.socket()) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _moto_server(**env):
+    import os
+
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, **env})
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("moto's S3 server did not start") from None
+                time.sleep(0.1)
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def s3_port():
+    with _moto_server() as port:
+        yield port
+
+
+@pytest.fixture
+def s3(s3_port, monkeypatch):
+    """A fresh bucket, reached through a proxy (``proxy.cut()``: the store is gone)."""
+    for k, v in CREDENTIALS.items():
+        monkeypatch.setenv(k, v)
+    proxy = Proxy("127.0.0.1", s3_port)
+    bucket = f"liftmon-{uuid.uuid4().hex[:12]}"
+    direct = rawstore._s3_client(f"http://127.0.0.1:{s3_port}")
+    direct.create_bucket(Bucket=bucket)
+    yield {"proxy": proxy, "bucket": bucket, "client": direct, "endpoint": f"http://127.0.0.1:{proxy.port}"}
+    proxy.close()
+
+
+@pytest.fixture
+def settings(settings, s3):
+    return settings.model_copy(update={"storage_url": f"s3://{s3['bucket']}/raw", "s3_endpoint_url": s3["endpoint"],
+                                       "storage_retry_after_s": 7})
+
+
+def _objects(s3, prefix="raw/") -> dict[str, bytes]:
+    c = s3["client"]
+    keys = [o["Key"] for o in c.list_objects_v2(Bucket=s3["bucket"], Prefix=prefix).get("Contents", [])]
+    return {k: c.get_object(Bucket=s3["bucket"], Key=k)["Body"].read() for k in keys}
+
+
+def _upload(client, keys, iid, body, trip_id=None):
+    return client.post(f"/api/v1/installations/{iid}/trips", content=body, params={"trip_id": trip_id} if trip_id else {},
+                       headers={**keys["a_uploader"], "Content-Type": CTYPE["parquet"]})
+
+
+def test_an_upload_is_an_object_and_the_worker_reads_only_the_store(client, keys, installation, worker, s3, settings,
+                                                                      sessions):
+    body = trip_bytes(trip_id="s3-0")
+    r = _upload(client, keys, installation["id"], body)
+    assert r.status_code == 202, r.text
+    objects = _objects(s3)
+    assert list(objects.values()) == [body]
+    (key,) = objects
+    with sessions() as s:
+        trip = s.scalar(select(Trip))
+        assert key == f"raw/{trip.storage_path}" and trip.storage_path.startswith("trips/")
+    assert not (settings.data_dir / "trips").exists()  # nothing on the API host's disk
+    assert worker.drain() == 1
+    with sessions() as s:
+        assert [j.status for j in s.scalars(select(Job))] == ["done"]
+    assert not list(settings.tmp_dir.glob("fetch-*"))  # the worker's copy for the analysis is gone
+    raw = client.get(f"/api/v1/installations/{installation['id']}/trips/{r.json()['trip_id']}/raw",
+                     headers=keys["a_viewer"])
+    assert raw.status_code == 200 and raw.content == body
+
+
+def test_a_store_outage_answers_503_with_retry_after_and_stores_nothing(client, keys, installation, s3, sessions):
+    body = trip_bytes(trip_id="s3-outage")
+    s3["proxy"].cut()
+    r = _upload(client, keys, installation["id"], body)
+    assert r.status_code == 503 and r.headers["Retry-After"] == "7", r.text
+    assert "store" in r.json()["detail"]
+    with sessions() as s:
+        assert s.scalar(select(Trip)) is None
+    assert _objects(s3) == {}
+    s3["proxy"].restore()
+    r = _upload(client, keys, installation["id"], body)
+    assert r.status_code == 202, r.text
+    with sessions() as s:
+        assert len(list(s.scalars(select(Trip)))) == 1
+    assert list(_objects(s3).values()) == [body]
+
+
+def test_a_body_damaged_on_its_way_is_never_referenced(client, keys, installation, s3, sessions):
+    body = trip_bytes(trip_id="s3-damaged")
+    proxy = s3["proxy"]
+    proxy.cut()  # the pooled connections go: the next request opens the damaging one
+    proxy.corrupt_at = 4000  # past the request's headers, inside the body
+    proxy.restore()
+    r = _upload(client, keys, installation["id"], body)
+    assert r.status_code == 503 and "damaged" in r.json()["detail"], r.text
+    with sessions() as s:
+        assert s.scalar(select(Trip)) is None
+    assert _objects(s3) == {}  # the damaged object was deleted again
+    r = _upload(client, keys, installation["id"], body)
+    assert r.status_code == 202, r.text
+    assert list(_objects(s3).values()) == [body]
+
+
+def test_orphan_sweep_quarantines_in_the_bucket_and_reingest_brings_it_back(installation, s3, settings, sessions):
+    from app.jobs.reconciler import reingest_quarantined, sweep_orphan_files
+    from app.models import Installation
+
+    body = trip_bytes(trip_id="s3-orphan")
+    with sessions() as s:
+        tenant = s.get(Installation, installation["id"]).tenant_id
+    orphan = f"raw/trips/{tenant}/{installation['id']}/{'0' * 64}-abc.parquet"
+    s3["client"].put_object(Bucket=s3["bucket"], Key=orphan, Body=body)
+    counts = sweep_orphan_files(sessions, settings, now=time.time() + settings.orphan_age_s + 60)
+    assert counts["quarantined"] == 1
+    objects = _objects(s3)
+    assert list(objects) == [orphan.replace("raw/trips/", "raw/quarantine/")] and objects[list(objects)[0]] == body
+    assert sweep_orphan_files(sessions, settings, now=time.time() + settings.orphan_age_s + 60)["quarantined"] == 0
+    assert reingest_quarantined(sessions, None, settings) == {"reingested": 1, "already_stored": 0, "kept": 0}
+    with sessions() as s:
+        (trip,) = s.scalars(select(Trip))
+        assert trip.trip_uid == "s3-orphan"
+    objects = _objects(s3)
+    assert list(objects) == [f"raw/{trip.storage_path}"] and list(objects.values()) == [body]
+
+
+def test_a_store_that_cannot_work_fails_at_start_naming_the_setting(settings, s3, s3_port):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    cases = [({"storage_url": "ftp://bucket/raw"}, "LIFTMON_STORAGE_URL: unknown scheme 'ftp'"),
+             ({"storage_url": "s3:///raw"}, "names no bucket"),
+             ({"storage_url": "s3://liftmon-no-such-bucket/raw"}, "bucket 'liftmon-no-such-bucket' does not exist"),
+             ({"s3_endpoint_url": f"http://127.0.0.1:{_free_port()}"}, "AWS_ENDPOINT_URL: cannot reach")]
+    for change, message in cases:
+        bad = settings.model_copy(update=change)
+        with pytest.raises(rawstore.StoreMisconfigured, match=message):
+            rawstore.check(bad)
+    with pytest.raises(rawstore.StoreMisconfigured, match="does not exist"):
+        with TestClient(create_app(settings.model_copy(update=dict(cases[2][0])))):
+            pass
+    # a server that checks credentials (moto's, after its first unauthenticated action: the bucket)
+    with _moto_server(INITIAL_NO_AUTH_ACTION_COUNT="1") as port:
+        rawstore._s3_client(f"http://127.0.0.1:{port}").create_bucket(Bucket="liftmon-auth")
+        bad = settings.model_copy(update={"storage_url": "s3://liftmon-auth/raw",
+                                          "s3_endpoint_url": f"http://127.0.0.1:{port}"})
+        with pytest.raises(rawstore.StoreMisconfigured, match="AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY"):
+            rawstore.check(bad)
+
+
+def test_a_worker_waits_for_the_store_without_spending_attempts(client, keys, installation, worker, s3, settings,
+                                                                sessions):
+    from sqlalchemy import update
+
+    from app.jobs.reconciler import reconcile
+
+    r = _upload(client, keys, installation["id"], trip_bytes(trip_id="s3-wait"))
+    assert r.status_code == 202
+    s3["proxy"].cut()
+    for _ in range(3):  # more outages than the job has attempts
+        assert worker.drain() == 1
+        with sessions() as s:
+            job = s.scalar(select(Job))
+            assert (job.status, job.attempts) == ("queued", 0) and "waiting for the raw-trip store" in job.error
+            s.execute(update(Job).values(not_before=None))  # its wait is over
+            s.commit()
+        reconcile(sessions, worker, settings)
+    s3["proxy"].restore()
+    assert worker.drain() == 1
+    with sessions() as s:
+        job = s.scalar(select(Job))
+        assert (job.status, job.attempts) == ("done", 1)

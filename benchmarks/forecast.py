@@ -12,7 +12,9 @@ joint of the cabin's right rail:
 
 After every trip, the open alarm's forecast due date (for a 1.5 mm maintenance limit) is read from
 the API and turned into a trip number (the trips are an hour apart); the table gives its error
-against the true crossing trip as the trips seen grow.
+against the true crossing trip as the trips seen grow: the trip at which the joint's whole
+misalignment, the change plus the drawn lift's own (background) misalignment at that joint, which a
+size includes, reaches the limit.
 
     python benchmarks/forecast.py --presets test-bench,mid-rise --seed 5 [--json out.json]
 """
@@ -43,16 +45,23 @@ def size_mm(scenario: str, j: int) -> float:
     return 0.0
 
 
-def true_crossing(scenario: str) -> float | None:
-    return {"linear": (LIMIT_MM - 0.2) / 1.8 * TRIPS, "jump": 40.0,
-            "accelerating": math.sqrt((LIMIT_MM - 0.2) / 1.8) * TRIPS}.get(scenario)
+def true_crossing(scenario: str, background_mm: float = 0.0) -> float | None:
+    """The trip at which the joint's whole misalignment (the change plus the drawn lift's own background
+    misalignment there, which the size includes) reaches the limit."""
+    limit = LIMIT_MM - background_mm
+    return {"linear": (limit - 0.2) / 1.8 * TRIPS, "jump": 40.0,
+            "accelerating": math.sqrt((limit - 0.2) / 1.8) * TRIPS}.get(scenario)
+
+
+def joint_of(lift) -> float:
+    return lift.params.cabin_rails.joints[len(lift.params.cabin_rails.joints) // 2]
 
 
 def run_scenario(service, lift, iid: int, scenario: str, k0: int, t0: dt.datetime, log) -> list[dict]:
     from liftcore.physics.rails import JointMisalignment
 
     api = service.api
-    joint = lift.params.cabin_rails.joints[len(lift.params.cabin_rails.joints) // 2]
+    joint = joint_of(lift)
     rows = []
     for j in range(TRIPS):
         k = k0 + j
@@ -115,7 +124,9 @@ def main(argv=None) -> int:
                                     lambda m: print(m, flush=True))
             finally:
                 fork.close()
-            out[f"{preset}/{scenario}"] = {"true_crossing": true_crossing(scenario), "rows": rows}
+            background = sum(b.offset_mm for b in lift.background if b.height == joint_of(lift) and b.rail == "cabin-right")
+            out[f"{preset}/{scenario}"] = {"true_crossing": true_crossing(scenario, background), "background_mm": background,
+                                           "rows": rows}
             if args.json:
                 Path(args.json).write_text(json.dumps(out, indent=1, default=float))
         service.close()

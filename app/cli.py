@@ -116,6 +116,28 @@ def cmd_reingest(args: argparse.Namespace) -> int:
     return reingest(args)
 
 
+def cmd_retention(args: argparse.Namespace) -> int:
+    """Run the retention sweep once (the workers' reconcilers run it every retention_sweep_interval_s)."""
+    from app.core.db import make_engine, make_sessionmaker
+    from app.services import rawstore, retention
+
+    _export_env(args)
+    settings = _settings(args)
+    try:
+        rawstore.check(settings)
+    except rawstore.StoreMisconfigured as exc:
+        print(f"liftmon retention: error: {exc}", file=sys.stderr)
+        return 2
+    engine = make_engine(settings)
+    try:
+        counts = retention.sweep(make_sessionmaker(engine), settings)
+    finally:
+        engine.dispose()
+    print(f"retention: {counts['expired']} raw file(s) expired, {counts['kept_back']} kept back "
+          f"(an alarm or a calibration came to rest on them)")
+    return 0
+
+
 def _migrate(settings, url: str, revision: str = "head") -> None:
     """The migrations, then (at head) what is derived from stored rows with live code, which the
     migrations themselves never import (``app.services.alarms.map_unmapped_profiles``)."""
@@ -314,6 +336,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     ri.add_argument("--no-dispatch", action="store_true", help="insert the jobs, leave dispatching to the reconciler")
     _service_options(ri)
     ri.set_defaults(func=_needs_service(cmd_reingest))
+
+    rt = sub.add_parser("retention", help="delete the raw trip files past their tenant's retention now (their KPIs, "
+                                          "profiles and alarms stay); the workers do it every hour")
+    _service_options(rt)
+    rt.set_defaults(func=_needs_service(cmd_retention))
 
     m = sub.add_parser("migrate", help="bring the database schema up to date (alembic upgrade)")
     m.add_argument("--revision", default="head", help="alembic revision to upgrade to")

@@ -73,6 +73,8 @@ class Tenant(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(100), unique=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    #: days a raw trip file is kept after its upload (null: the service's LIFTMON_RAW_RETENTION_DAYS) (0016)
+    raw_retention_days: Mapped[int | None] = mapped_column(Integer)
 
 
 class ApiKey(Base):
@@ -178,6 +180,7 @@ class Trip(Base):
     __table_args__ = (
         UniqueConstraint("installation_id", "trip_uid", name="uq_trips_installation_trip_uid"),
         Index("ix_trips_installation_started", "installation_id", "started_at"),
+        Index("ix_trips_raw_state_created", "raw_state", "created_at"),
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     tenant_id: Mapped[int] = mapped_column(ForeignKey("tenants.id", ondelete="CASCADE"), index=True)
@@ -197,6 +200,10 @@ class Trip(Base):
     #: the log has the commissioning channels (f_rope_cabin, a_cabin, z_cabin) and a known load
     commissioning: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    # the raw file's life (app.services.retention, 0016): present; expiring (its deletion decided, the file
+    # possibly still there: a resumed sweep finishes it); expired (deleted; KPIs, profiles, alarms kept)
+    raw_state: Mapped[str] = mapped_column(String(16), default="present", server_default="present")
+    raw_expired_at: Mapped[dt.datetime | None]
 
 
 JOB_KINDS = ("trip_analysis", "calibration", "reanalysis", "study")

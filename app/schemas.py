@@ -398,6 +398,9 @@ class TripPublic(BaseModel):
     created_at: dt.datetime
     commissioning: bool = Field(False, description="the trip has the commissioning channels and its load")
     calibration_url: str | None = Field(None, description="commissioning trips: where to POST a calibration")
+    raw_state: Literal["present", "expiring", "expired"] = Field("present", description=(
+        "the raw file: present; expiring or expired: deleted by retention (its KPIs, profiles and alarms stay)"))
+    raw_expired_at: dt.datetime | None = None
     job: JobPublic | None
     kpis: list[KpiPublic]
     profiles: list[ProfilePublic]
@@ -554,6 +557,23 @@ class MaintenanceActionPublic(BaseModel):
     verdict: str | None
     trips_judged: int
     decided_at: dt.datetime | None
+
+
+class StorageUsage(BaseModel):
+    """A tenant's raw trip files: what is stored, what expired, how long they are kept."""
+
+    raw_bytes: int = Field(description="bytes of raw trip files stored (present or being expired)")
+    raw_files: int
+    expired_files: int = Field(description="trips whose raw file was deleted by retention (their results stay)")
+    raw_retention_days: int = Field(description="days a raw file is kept after its upload")
+    retention_is_default: bool = Field(description="true: the service's default (LIFTMON_RAW_RETENTION_DAYS)")
+    store: Literal["local", "s3"]
+
+
+class RetentionUpdate(Strict):
+    raw_retention_days: int | None = Field(ge=1, le=36500, description=(
+        "days a raw trip file is kept after its upload; null: the service's default. Commissioning trips and "
+        "the trips a calibration or an active alarm rests on are kept whatever their age"))
 
 
 class FleetEntry(BaseModel):
@@ -720,6 +740,8 @@ class ReanalysisPublic(BaseModel):
     total: int
     done: int
     failed: dict[str, str] = Field(description="trip id -> why it kept its previous results")
+    skipped: dict[str, str] = Field(default_factory=dict, description=(
+        "trip id -> why it was not analysed again (its raw file expired by retention); its results are kept"))
     job: JobPublic
 
 

@@ -14,6 +14,7 @@ from app.api import (
     kpis,
     lift_types,
     maintenance,
+    raw_storage,
     studies,
     trips,
     twin_fmus,
@@ -24,5 +25,5 @@ from app.api.common import ERRORS
 
 router = APIRouter(prefix="/api/v1", responses=ERRORS)
 for _resource in (installations, trips, kpis, alarms, baselines, jobs, exports, webhooks, twin_fmus, twins, studies,
-                  lift_types, maintenance):
+                  lift_types, maintenance, raw_storage):
     router.include_router(_resource.router)

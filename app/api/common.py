@@ -12,7 +12,7 @@ from app import schemas
 
 _RETRY_AFTER = {"Retry-After": {"description": "whole seconds to wait before trying again",
                                 "schema": {"type": "integer", "minimum": 1}}}
-ERRORS: dict[int | str, dict] = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 413, 415, 422)}
+ERRORS: dict[int | str, dict] = {code: {"model": schemas.ErrorBody} for code in (400, 401, 403, 404, 409, 410, 413, 415, 422)}
 # every authenticated operation: after repeated failed key lookups from an address (or over a
 # tenant's quota) the answer is 429 with Retry-After; 503 with Retry-After while the database is down
 ERRORS[429] = {"model": schemas.ErrorBody, "headers": _RETRY_AFTER,

@@ -14,7 +14,7 @@ from app import schemas
 from app.api.common import Id
 from app.api.deps import SessionDep, StateDep
 from app.auth.keys import key_or_session_viewer
-from app.core.errors import NotFound
+from app.core.errors import Gone, NotFound
 from app.services import exports
 from app.services.tenants import Principal
 
@@ -69,6 +69,10 @@ def export_raw_trip(installation_id: Id, trip_id: Id, s: SessionDep, state: Stat
     from app.services import rawstore
 
     trip = exports.raw_trip(s, who, installation_id, trip_id)
+    if trip.raw_state != "present":
+        when = f" on {trip.raw_expired_at:%Y-%m-%d}" if trip.raw_expired_at else ""
+        raise Gone(f"the raw file of trip {trip_id} was deleted{when} by the tenant's retention "
+                   "(GET /api/v1/storage); its KPIs, profiles and alarms are kept")
     media = {"parquet": "application/vnd.apache.parquet", "csv": "text/csv", "json": "application/json"}
     store = rawstore.for_settings(state.settings)
     path = store.local_path(trip.storage_path)

@@ -115,7 +115,7 @@ def read_trip(installation_id: Id, trip_id: Id, s: SessionDep, who: Viewer):
         id=trip.id, installation_id=trip.installation_id, trip_uid=trip.trip_uid, started_at=trip.started_at,
         load_kg=trip.load_kg, mode=trip.mode, fmt=trip.fmt, sha256=trip.sha256, size_bytes=trip.size_bytes,
         n_samples=trip.n_samples, duration_s=trip.duration_s, created_at=trip.created_at,
-        commissioning=trip.commissioning,
+        commissioning=trip.commissioning, raw_state=trip.raw_state, raw_expired_at=trip.raw_expired_at,
         calibration_url=calibrations.calibration_url(trip.installation_id) if trip.commissioning else None,
         job=_job(d.job) if d.job else None, kpis=[schemas.KpiPublic.model_validate(k) for k in d.kpis],
         profiles=[_profile(p) for p in sorted(d.profiles, key=_profile_order)],

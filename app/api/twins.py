@@ -34,7 +34,7 @@ def _reanalysis(inst, job) -> schemas.ReanalysisPublic:
     return schemas.ReanalysisPublic(id=job.id, installation_id=inst.id, version=job.params["version"],
                                     twin_version_id=job.params["twin_version_id"], total=len(job.params["trip_ids"]),
                                     done=len(p.get("done", [])), failed=p.get("failed", {}),
-                                    job=schemas.JobPublic.model_validate(job))
+                                    skipped=p.get("skipped", {}), job=schemas.JobPublic.model_validate(job))
 
 
 # -- twin versions -------------------------------------------------------------------------------------

@@ -34,6 +34,12 @@ class Invalid(ServiceError):
         self.problems = problems or []
 
 
+class Gone(ServiceError):
+    """It existed and was deleted on purpose (a raw file past its retention)."""
+
+    status_code = 410
+
+
 class PayloadTooLarge(ServiceError):
     status_code = 413
 

@@ -32,6 +32,11 @@ class Settings(BaseSettings):
                                         "default AWS_ENDPOINT_URL_S3 / AWS_ENDPOINT_URL, else AWS itself.")
     storage_retry_after_s: int = Field(5, ge=1, description="Retry-After sent with 503 when the object store is "
                                        "unreachable.")
+    raw_retention_days: int = Field(90, ge=1, le=36500, description="Days a raw trip file is kept after its upload, "
+                                    "for tenants without their own (PUT /api/v1/storage); then the retention sweep "
+                                    "deletes it (its KPIs, profiles and alarms stay).")
+    retention_sweep_interval_s: float = Field(3600.0, gt=0, description="How often each worker's reconciler runs "
+                                              "the retention sweep.")
     max_upload_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Trip uploads larger than this get 413.")
     job_lease_s: float = Field(60.0, gt=0, description="A running job whose lease is older than this is re-dispatched.")
     job_timeout_s: float = Field(900.0, gt=0, description="An analysis still running after this is stopped "

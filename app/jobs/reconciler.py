@@ -8,9 +8,10 @@ Every ``reconcile_interval_s`` it re-dispatches
   ``queued``; after ``max_attempts`` claims they are marked ``failed`` with the reason.
 
 and every ``orphan_sweep_interval_s`` it moves raw files no row refers to into the quarantine folder and
-removes upload temp files (:func:`sweep_orphan_files`). A raw file is never deleted: after a database
-restore from a backup, the files uploaded since are the only data their rows can be rebuilt from;
-``liftmon reingest`` (:func:`reingest_quarantined`) does that.
+removes upload temp files (:func:`sweep_orphan_files`): it never deletes a raw file, since after a
+database restore from a backup the files uploaded since are the only data their rows can be rebuilt
+from; ``liftmon reingest`` (:func:`reingest_quarantined`) does that. Every ``retention_sweep_interval_s``
+it deletes the raw files past their tenant's retention (``app.services.retention.sweep``), on purpose.
 
 Re-dispatch never multiplies queue messages: a dispatched job whose message may have been lost is
 dispatched again only as far as the queue holds fewer messages than there are dispatched queued jobs
@@ -184,13 +185,18 @@ class ReconcilerThread(threading.Thread):
         self.stop = threading.Event()
 
     def run(self) -> None:
-        next_sweep = 0.0
+        from app.services import retention
+
+        next_sweep = next_retention = 0.0
         while not self.stop.is_set():
             try:
                 reconcile(self.sessions, self.queue, self.settings)
                 if time.monotonic() >= next_sweep:
                     sweep_orphan_files(self.sessions, self.settings)
                     next_sweep = time.monotonic() + self.settings.orphan_sweep_interval_s
+                if time.monotonic() >= next_retention:
+                    next_retention = time.monotonic() + self.settings.retention_sweep_interval_s
+                    retention.sweep(self.sessions, self.settings)
             except Exception:  # database or queue down: next round
                 log.warning("reconciler round failed", exc_info=True)
             self.stop.wait(self.settings.reconcile_interval_s)

@@ -106,6 +106,7 @@ def _progress(job: Job) -> dict:
     p = dict(job.progress or {})
     p.setdefault("done", [])
     p.setdefault("failed", {})
+    p.setdefault("skipped", {})  # trips whose raw file expired (retention): nothing to analyse again
     p.setdefault("total", len(job.params["trip_ids"]))
     return p
 
@@ -121,7 +122,8 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
     with ctx.sessions() as s:
         twin = s.get(TwinVersion, int(job.params["twin_version_id"]))
         s.expunge_all()
-    finished = {int(t) for t in progress["done"]} | {int(t) for t in progress["failed"]}
+    finished = ({int(t) for t in progress["done"]} | {int(t) for t in progress["failed"]}
+                | {int(t) for t in progress["skipped"]})
     for trip_id in (int(t) for t in job.params["trip_ids"]):
         if trip_id in finished:
             continue
@@ -130,9 +132,12 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
         with ctx.sessions() as s:
             trip = s.get(Trip, trip_id)
             s.expunge_all()
-        analysis = failure = None
+        analysis = failure = skipped = None
         if trip is None or trip.installation_id != inst.id:
             failure = "the trip is no longer stored"
+        elif trip.raw_state != "present":
+            skipped = (f"its raw file expired{f' on {trip.raw_expired_at:%Y-%m-%d}' if trip.raw_expired_at else ''} "
+                       "(retention): its stored results are kept as they were")
         else:
             try:
                 analysis = compute(ctx, trip, inst, twin)
@@ -147,6 +152,8 @@ def run_reanalysis(ctx, job_id: int, worker_id: str, hb) -> bool:
                 assert stored_trip is not None and stored_inst is not None  # both read just before the analysis
                 store_results(s, stored_trip, stored_inst, analysis, ctx.analysis_name, twin.id, evaluate_alarms=False)
                 progress["done"] = [*progress["done"], trip_id]
+            elif skipped is not None:
+                progress["skipped"] = {**progress["skipped"], str(trip_id): skipped}
             else:
                 progress["failed"] = {**progress["failed"], str(trip_id): failure}
             res = execute_dml(s, update(Job)

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from app.models import AuditEvent, utcnow
 from app.services.tenants import Principal
 
-OBJECT_TYPES = ("alarm", "installation", "twin", "lift_type")
+OBJECT_TYPES = ("alarm", "installation", "twin", "lift_type", "tenant")
 
 
 def record(s: Session, who: Principal, action: str, object_type: str, object_id: int,

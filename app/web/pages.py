@@ -49,6 +49,7 @@ from app.services import (
     lift_types,
     maintenance,
     parameters,
+    retention,
     studies,
     trips,
     twin_fmus,
@@ -82,6 +83,16 @@ def _utc_text(t: dt.datetime | None) -> str:
     return "" if t is None else t.astimezone(dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
+def _filesize(n: int) -> str:
+    size = float(n)
+    for unit in ("bytes", "kB", "MB", "GB", "TB"):
+        if size < 1000 or unit == "TB":
+            return f"{size:,.0f} {unit}" if unit == "bytes" else f"{size:,.1f} {unit}"
+        size /= 1000
+    return f"{n} bytes"  # pragma: no cover - the loop returns
+
+
+templates.env.filters["filesize"] = _filesize
 templates.env.filters["newtons"] = _fmt_n
 templates.env.filters["motion"] = lambda name: coverage.MOTION_LABELS.get(name, name)
 templates.env.filters["iso"] = _iso
@@ -275,9 +286,10 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
             rows, nxt, total = dashboard.fleet_page(s, ws.principal, name=name or None, preset=preset or None,
                                                     alarm=alarm, limit=limit, cursor=cursor or None)
             types = [{"id": t.id, "name": t.name} for t in lift_types.list_(s, ws.principal)]
-            return rows, nxt, total, dashboard.presets(s, ws.principal), types
+            usage = retention.usage(s, ws.principal.tenant_id, request.app.state.liftmon.settings)
+            return rows, nxt, total, dashboard.presets(s, ws.principal), types, usage
 
-    rows, nxt, total, presets, types = await run_in_threadpool(load)
+    rows, nxt, total, presets, types, usage = await run_in_threadpool(load)
     filters = {"name": name, "preset": preset, "alarm": alarm, "limit": limit}
     base = {k: v for k, v in filters.items() if v not in ("", "any", 50)}
     next_url = "/?" + urlencode({**base, "cursor": nxt, "start": start + len(rows)}) if nxt else None
@@ -289,7 +301,7 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
     return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
                   next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
                   filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS,
-                  lift_types=types, preset_choices=preset_names())
+                  lift_types=types, preset_choices=preset_names(), storage=usage)
 
 
 def _worst_defect(alarms: list[Alarm]) -> Alarm | None:

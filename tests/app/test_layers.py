@@ -55,7 +55,7 @@ PACKAGES = {
     "app.core": [{"settings", "logs", "errors"}, {"db"}],
     "app.auth": [{"session"}, {"keys"}],
     "app.services": [{"tenants", "storage", "parameters"}, {"audit", "baselines", "studies", "lift_types", "rawstore"},
-                     {"twins"},
+                     {"twins", "retention"},
                      {"installations", "calibrations"}, {"notifications", "twin_fmus", "history", "trips", "dashboard"},
                      {"maintenance"}, {"alarms", "exports"}],
     "app.jobs": [{"analysis", "supervisor", "deliverer"}, {"analysis_process"}, {"outcomes"}, {"trip_analysis"},

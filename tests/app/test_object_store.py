@@ -214,3 +214,31 @@ def test_a_worker_waits_for_the_store_without_spending_attempts(client, keys, in
     with sessions() as s:
         job = s.scalar(select(Job))
         assert (job.status, job.attempts) == ("done", 1)
+
+
+def test_retention_deletes_the_expired_objects_and_keeps_the_rest(client, keys, installation, worker, s3, settings,
+                                                                  sessions):
+    import datetime as dt
+
+    from sqlalchemy import update
+
+    from app.models import utcnow
+    from app.services import retention
+
+    ids = [_upload(client, keys, installation["id"], trip_bytes(trip_id=f"s3-ret-{k}")).json()["trip_id"]
+           for k in range(3)]
+    worker.drain()
+    with sessions() as s:
+        s.execute(update(Trip).where(Trip.id == ids[0]).values(created_at=utcnow() - dt.timedelta(days=120)))
+        s.commit()
+        paths = {t.id: f"raw/{t.storage_path}" for t in s.scalars(select(Trip))}
+    # the installation's alarms (absolute rule) rest on its recent trips: keep the old one out of them
+    with sessions() as s:
+        from app.models import Alarm
+
+        s.execute(update(Alarm).values(status="resolved"))
+        s.commit()
+    assert retention.sweep(sessions, settings)["expired"] == 1
+    assert set(_objects(s3)) == {paths[ids[1]], paths[ids[2]]}
+    usage = client.get("/api/v1/storage", headers=keys["a_viewer"]).json()
+    assert (usage["store"], usage["raw_files"], usage["expired_files"]) == ("s3", 2, 1)

@@ -34,6 +34,8 @@ MAY: dict[tuple[str, str], tuple[str, ...]] = {
     ("POST", "/api/v1/alarms/{alarm_id}/resolve"): ("admin", "operator"),
     ("GET", "/api/v1/alarms/{alarm_id}/sizes"): READ,
     ("GET", "/api/v1/plan"): READ,
+    ("GET", "/api/v1/storage"): READ,
+    ("PUT", "/api/v1/storage"): ("admin",),
     ("POST", "/api/v1/installations/{installation_id}/maintenance-actions"): ("admin", "operator"),
     ("GET", "/api/v1/installations/{installation_id}/maintenance-actions"): READ,
     ("GET", "/api/v1/jobs"): ALL,
@@ -138,6 +140,8 @@ def _call(client, method: str, path: str, ids: dict[str, int], headers: dict, ro
         return client.post(url, json={"name": f"probe-new-{role}"}, headers=headers)
     if method == "PATCH":
         return client.patch(url, json={"twin_version": f"v-{role}"}, headers=headers)
+    if method == "PUT" and path == "/api/v1/storage":
+        return client.put(url, json={"raw_retention_days": 90}, headers=headers)
     if method == "PUT" and path.endswith("/alarm-rule"):
         return client.put(url, json={}, headers=headers)
     if method == "PUT" and path.endswith("/twin-fmu"):

@@ -12,9 +12,9 @@ joint of the cabin's right rail:
 
 After every trip, the open alarm's forecast due date (for a 1.5 mm maintenance limit) is read from
 the API and turned into a trip number (the trips are an hour apart); the table gives its error
-against the true crossing trip as the trips seen grow: the trip at which the joint's whole
-misalignment, the change plus the drawn lift's own (background) misalignment at that joint, which a
-size includes, reaches the limit.
+against the true crossing trip as the trips seen grow: the trip at which the misalignment made
+reaches the limit. The drawn lift's own (background) misalignments at that joint, on both cabin rails
+(printed), are in every size it reads, so they shift the date by their effect over the growth rate.
 
     python benchmarks/forecast.py --presets test-bench,mid-rise --seed 5 [--json out.json]
 """
@@ -45,10 +45,9 @@ def size_mm(scenario: str, j: int) -> float:
     return 0.0
 
 
-def true_crossing(scenario: str, background_mm: float = 0.0) -> float | None:
-    """The trip at which the joint's whole misalignment (the change plus the drawn lift's own background
-    misalignment there, which the size includes) reaches the limit."""
-    limit = LIMIT_MM - background_mm
+def true_crossing(scenario: str) -> float | None:
+    """The trip at which the misalignment made (the scenario's) reaches the limit."""
+    limit = LIMIT_MM
     return {"linear": (limit - 0.2) / 1.8 * TRIPS, "jump": 40.0,
             "accelerating": math.sqrt((limit - 0.2) / 1.8) * TRIPS}.get(scenario)
 
@@ -124,8 +123,8 @@ def main(argv=None) -> int:
                                     lambda m: print(m, flush=True))
             finally:
                 fork.close()
-            background = sum(b.offset_mm for b in lift.background if b.height == joint_of(lift) and b.rail == "cabin-right")
-            out[f"{preset}/{scenario}"] = {"true_crossing": true_crossing(scenario, background), "background_mm": background,
+            background = {b.rail: round(b.offset_mm, 3) for b in lift.background if b.height == joint_of(lift)}
+            out[f"{preset}/{scenario}"] = {"true_crossing": true_crossing(scenario), "background_mm": background,
                                            "rows": rows}
             if args.json:
                 Path(args.json).write_text(json.dumps(out, indent=1, default=float))
@@ -146,6 +145,8 @@ def main(argv=None) -> int:
             else:
                 cells.append(f"{row['due_trip'] - true:+6.1f} {row['model'][:3]:>3s}    ")
         print(f"{name:28s} " + " ".join(cells))
+        if name.endswith("/linear"):
+            print(f"{'':28s} the lift's own misalignment at that joint, mm: {r['background_mm']}")
         if true is None:
             dated = sum("due_trip" in row for row in r["rows"])
             print(f"{'':28s} trips with an alarm: {sum(row['alarms'] > 0 for row in r['rows'])}, with a due date: {dated}")

@@ -1,6 +1,9 @@
-# liftmon scale-out: PostgreSQL + Redis (RedisHuey dispatch) + a one-shot migration + the API + any
-# number of workers:   docker compose up -d --scale worker=4
-# The embedded alternative (SQLite + SqliteHuey, one command) is `liftmon serve`.
+# liftmon scale-out: PostgreSQL + Redis (RedisHuey dispatch) + an S3-compatible object store (MinIO) for
+# the raw trips + a one-shot migration (and the bucket's creation) + the API + any number of workers:
+#   docker compose up -d --scale worker=4
+# Raw trips never touch a shared disk: rows in PostgreSQL, jobs in Redis, raw trips in the bucket. Only
+# tenants' twin FMUs and service-run studies (small) are still shared through two volumes. The embedded alternative (SQLite +
+# SqliteHuey + the data directory, one command) is `liftmon serve`.
 #
 # One image, built from the Dockerfile (everything installed and the models compiled at build time);
 # the services differ only by their command.
@@ -11,11 +14,19 @@ x-liftmon: &liftmon
   environment:
     LIFTMON_DATABASE_URL: postgresql+psycopg://liftmon:liftmon@postgres:5432/liftmon
     LIFTMON_REDIS_URL: redis://redis:6379/0
-    LIFTMON_DATA_DIR: /data
+    LIFTMON_STORAGE_URL: s3://liftmon-raw/trips  # raw trip files: PUT by the API, read by the workers
+    LIFTMON_S3_ENDPOINT_URL: http://minio:9000
+    AWS_ACCESS_KEY_ID: liftmon
+    AWS_SECRET_ACCESS_KEY: liftmon-secret  # change both (here and for minio) outside a trial
+    AWS_DEFAULT_REGION: us-east-1
+    LIFTMON_DATA_DIR: /data  # each container's own, not shared: upload temp files, the session key
     LIFTMON_LOG_FORMAT: json
     OPENBLAS_NUM_THREADS: "1"
   volumes:
-    - trips:/data  # raw trip files: written by the API, read by the workers
+    # not the raw trips (those are in the bucket): tenants' twin FMUs and service-run studies still live
+    # in the data directory, written by one side and read by the other, a few MB per installation
+    - twin_fmus:/data/twin_fmus
+    - studies:/data/studies
 
 services:
   postgres:
@@ -41,6 +52,28 @@ services:
       timeout: 3s
       retries: 20
 
+  minio:
+    image: minio/minio:latest
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: liftmon
+      MINIO_ROOT_PASSWORD: liftmon-secret
+    volumes:
+      - rawtrips:/data  # the object store's own disk, no liftmon container mounts it
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  bucket:  # one-shot: the raw-trip bucket (liftmon checks it exists at start, it never creates it)
+    image: minio/mc:latest
+    entrypoint: ["/bin/sh", "-c", "mc alias set local http://minio:9000 liftmon liftmon-secret && mc mb --ignore-existing local/liftmon-raw"]
+    restart: "no"
+    depends_on:
+      minio:
+        condition: service_healthy
+
   migrate:
     <<: *liftmon
     command: ["liftmon", "migrate"]
@@ -58,6 +91,8 @@ services:
     restart: unless-stopped
     depends_on:
       migrate:
+        condition: service_completed_successfully
+      bucket:
         condition: service_completed_successfully
       redis:
         condition: service_healthy
@@ -78,9 +113,13 @@ services:
     depends_on:
       migrate:
         condition: service_completed_successfully
+      bucket:
+        condition: service_completed_successfully
       redis:
         condition: service_healthy
 
 volumes:
   pgdata:
-  trips:
+  rawtrips:
+  twin_fmus:
+  studies:

@@ -103,10 +103,11 @@ def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now:
     """Clear up what a crash between writing an upload and committing its rows left behind, once
     older than ``orphan_age_s`` (no upload in flight is that old): upload temp files are removed;
     raw trip files no trip row refers to are *moved* to the quarantine folder, keeping their path
-    (``quarantine/<tenant>/<installation>/<file>``), never deleted. Idempotent, so concurrent
-    sweepers are harmless."""
+    (``quarantine/<tenant>/<installation>/<file>``), never deleted, unless one is a verified copy of a
+    stored trip (:func:`_copy_of_a_stored_trip`: its bytes are kept under the trip's own name).
+    Idempotent, so concurrent sweepers are harmless."""
     cutoff = (now if now is not None else time.time()) - settings.orphan_age_s
-    counts = {"quarantined": 0, "temp": 0}
+    counts = {"quarantined": 0, "duplicates": 0, "temp": 0}
     for part in settings.tmp_dir.glob("upload-*.part") if settings.tmp_dir.is_dir() else ():
         if _older(part, cutoff):
             storage.remove(part)
@@ -118,14 +119,43 @@ def sweep_orphan_files(sessions: sessionmaker[Session], settings: Settings, now:
         with sessions() as s:
             known = set(s.scalars(select(Trip.storage_path).where(Trip.storage_path.in_(chunk))))
         for key in chunk:
-            if key not in known and store.quarantine(key):
+            if key in known:
+                continue
+            if _copy_of_a_stored_trip(sessions, store, key):
+                store.delete(key)
+                counts["duplicates"] += 1
+            elif store.quarantine(key):
                 counts["quarantined"] += 1
     if counts["quarantined"]:
         log.warning("moved %d raw trip file(s) no trip row refers to into quarantine/ of %s (re-ingest them "
                     "with `liftmon reingest`)", counts["quarantined"], store.describe())
     if counts["temp"]:
         log.warning("removed %d upload temp file(s) left by interrupted uploads", counts["temp"])
+    if counts["duplicates"]:
+        log.info("removed %d unreferenced raw file(s) that are copies of stored trips (re-sent uploads)",
+                 counts["duplicates"])
     return counts
+
+
+def _copy_of_a_stored_trip(sessions: sessionmaker[Session], store, key: str) -> bool:
+    """Whether an unreferenced raw file is a byte-for-byte copy of a stored trip of its installation: the
+    leftover of an upload that was stored, then answered with an error (the store or the database
+    went away before its row committed, and its removal failed too) and sent again. Its content is
+    read and hashed, not taken from its name, before it may be removed."""
+    import hashlib
+
+    parts = key.split("/")
+    if len(parts) != 4 or not parts[2].isdigit():
+        return False
+    sha = parts[3].split("-", 1)[0]
+    with sessions() as s:
+        stored = s.scalar(select(Trip.id).where(Trip.installation_id == int(parts[2]), Trip.sha256 == sha).limit(1))
+    if stored is None:
+        return False
+    try:
+        return hashlib.sha256(store.get(key)).hexdigest() == sha
+    except FileNotFoundError:
+        return False
 
 
 def reingest_quarantined(sessions: sessionmaker[Session], queue: Queue | None, settings: Settings) -> dict[str, int]:

@@ -291,18 +291,22 @@ def test_sweep_quarantines_only_old_files_no_trip_refers_to(client, keys, instal
         kept = settings.data_dir / s.get(Trip, acc["trip_id"]).storage_path
     orphan = kept.with_name("0" * 64 + "-abcdef.parquet")
     young = kept.with_name("1" * 64 + "-abcdef.parquet")
+    sha = kept.name.split("-")[0]
+    copy = kept.with_name(f"{sha}-fedcba.parquet")  # a re-sent upload's first copy: the same bytes
+    impostor = kept.with_name(f"{sha}-012345.parquet")  # named like it, other bytes: not a copy
     settings.tmp_dir.mkdir(parents=True, exist_ok=True)
     part = settings.tmp_dir / "upload-x.part"
-    for f in (orphan, young, part):
+    for f in (orphan, young, part, impostor):
         f.write_bytes(b"left behind")
+    copy.write_bytes(kept.read_bytes())
     old = time.time() - settings.orphan_age_s - 60
-    for f in (kept, orphan, part):
+    for f in (kept, orphan, part, copy, impostor):
         os.utime(f, (old, old))
-    assert sweep_orphan_files(sessions, settings) == {"quarantined": 1, "temp": 1}
+    assert sweep_orphan_files(sessions, settings) == {"quarantined": 2, "duplicates": 1, "temp": 1}
     assert kept.exists() and young.exists()
-    assert not orphan.exists() and not part.exists()
+    assert not orphan.exists() and not part.exists() and not copy.exists() and not impostor.exists()
     moved = settings.quarantine_dir / orphan.relative_to(settings.trips_dir)
     assert moved.read_bytes() == b"left behind"  # kept, same tenant/installation path
-    assert sweep_orphan_files(sessions, settings) == {"quarantined": 0, "temp": 0}  # idempotent
+    assert sweep_orphan_files(sessions, settings) == {"quarantined": 0, "duplicates": 0, "temp": 0}  # idempotent
     assert client.get(f"/api/v1/installations/{installation['id']}/trips/{acc['trip_id']}",
                       headers=keys["a_admin"]).status_code == 200

@@ -1,8 +1,9 @@
 # liftmon scale-out: PostgreSQL + Redis (RedisHuey dispatch) + an S3-compatible object store (MinIO) for
 # the raw trips + a one-shot migration (and the bucket's creation) + the API + any number of workers:
 #   docker compose up -d --scale worker=4
-# Raw trips never touch a shared disk: rows in PostgreSQL, jobs in Redis, raw trips in the bucket. Only
-# tenants' twin FMUs and service-run studies (small) are still shared through two volumes. The embedded alternative (SQLite +
+# The API and the workers share no volume: rows in PostgreSQL, jobs in Redis, raw trips (and tenants' twin
+# FMUs and service-run studies) in the bucket, so they may run on different machines. Several API
+# replicas need one LIFTMON_SESSION_SECRET (else each signs the dashboard's sessions with its own key). The embedded alternative (SQLite +
 # SqliteHuey + the data directory, one command) is `liftmon serve`.
 #
 # One image, built from the Dockerfile (everything installed and the models compiled at build time);
@@ -22,11 +23,6 @@ x-liftmon: &liftmon
     LIFTMON_DATA_DIR: /data  # each container's own, not shared: upload temp files, the session key
     LIFTMON_LOG_FORMAT: json
     OPENBLAS_NUM_THREADS: "1"
-  volumes:
-    # not the raw trips (those are in the bucket): tenants' twin FMUs and service-run studies still live
-    # in the data directory, written by one side and read by the other, a few MB per installation
-    - twin_fmus:/data/twin_fmus
-    - studies:/data/studies
 
 services:
   postgres:
@@ -121,5 +117,3 @@ services:
 volumes:
   pgdata:
   rawtrips:
-  twin_fmus:
-  studies:

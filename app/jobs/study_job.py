@@ -55,6 +55,11 @@ def run(ctx, job: Job, worker_id: str) -> dict:
 
     results = run_study(p.get("preset", "test-bench"), out, models=p.get("models"), sensors=p.get("sensors"),
                         n_trips=int(p.get("trips", 4)), jobs=STUDY_PROCESSES, progress=progress)
+    from app.services import rawstore
+
+    for f in sorted(out.rglob("*")):  # with an object store: the API, on another host, reads them there
+        if f.is_file() and f.suffix in (".json", ".html"):
+            rawstore.publish(ctx.settings, f)
     rec = results["recommendation"][0] if results["recommendation"] else None
     return {"name": p["name"], "pairs": len(results["pairs"]), "seconds": round(float(results["seconds"]), 1),
             "page": f"/study/{p['name']}",

@@ -191,8 +191,11 @@ class S3Store:
                                      f"{self.endpoint or '(default endpoint)'}: {type(exc).__name__}") from None
 
     def put(self, upload: storage.Upload, key: str) -> None:
-        body = upload.read()
-        sha = _b64_sha256(upload.sha256)
+        self.put_bytes(key, upload.read(), upload.sha256)
+
+    def put_bytes(self, key: str, body: bytes, sha256_hex: str | None = None) -> None:
+        """One object, stored in full and verified (see the module's text)."""
+        sha = _b64_sha256(sha256_hex or hashlib.sha256(body).hexdigest())
         md5 = hashlib.md5(body, usedforsecurity=False)
         self._call("put", self.client.put_object, Bucket=self.bucket, Key=self._key(key), Body=body,
                    ChecksumSHA256=sha, ContentMD5=base64.b64encode(md5.digest()).decode(), ContentLength=len(body))
@@ -340,3 +343,54 @@ def read_log(settings, trip):
 
     data = for_settings(settings).get(trip.storage_path)
     return read_trip_bytes(data, trip.fmt, meta=trip.meta or None, limits=settings.trip_limits())
+
+
+# -- small shared files: what one process writes and another reads (tenants' twin FMUs, studies) ------------
+#
+# Raw trips are the store's main business; a few small files of the data directory are written by one
+# side and read by the other too (a tenant's FMU: uploaded through the API, checked and run by workers;
+# a study: run by a worker, shown by the API). With an object store each such file is also an object
+# under its path relative to the data directory, so no disk is shared: :func:`publish` after writing it
+# locally, :func:`fetch` before reading it (a missing local copy is fetched; ``fresh`` re-reads a file
+# that changes in place, like an FMU's ``current.json``). With the local store both are no-ops.
+
+def publish(settings, path: Path) -> None:
+    """Make a file of the data directory readable by the other processes (an object, with S3)."""
+    store = for_settings(settings)
+    if store.kind != "s3":
+        return
+    key = Path(path).resolve().relative_to(Path(settings.data_dir).resolve()).as_posix()
+    assert isinstance(store, S3Store)
+    store.put_bytes(key, Path(path).read_bytes())
+
+
+def fetch(settings, path: Path, fresh: bool = False) -> bool:
+    """Whether the data-directory file ``path`` exists here, fetched from the store first when it is not
+    (or, ``fresh``, always: a file other processes rewrite). False: it exists nowhere."""
+    import tempfile
+
+    store = for_settings(settings)
+    path = Path(path)
+    if store.kind != "s3" or (path.is_file() and not fresh):
+        return path.is_file()
+    key = path.resolve().relative_to(Path(settings.data_dir).resolve()).as_posix()
+    try:
+        data = store.get(key)
+    except FileNotFoundError:
+        return path.is_file() and not fresh
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".fetch-")
+    os.fchmod(fd, 0o644)  # an FMU is read by the sandbox's own uid (the data directory keeps others out)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+    return True
+
+
+def published(settings, prefix_path: Path) -> list[str]:
+    """The data-directory paths (relative) of the objects under ``prefix_path`` (empty without S3)."""
+    store = for_settings(settings)
+    if store.kind != "s3":
+        return []
+    prefix = Path(prefix_path).resolve().relative_to(Path(settings.data_dir).resolve()).as_posix().rstrip("/") + "/"
+    return [o.key for o in store.list(prefix)]

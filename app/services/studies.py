@@ -33,10 +33,16 @@ def tenant_dir(data_dir: Path, tenant_id: int) -> Path:
     return root(data_dir) / f"tenant-{int(tenant_id)}"
 
 
-def results_path(data_dir: Path, tenant_id: int, name: str) -> Path | None:
-    """The results.json of study ``name`` as this tenant sees it: its own, else a shared one."""
+def results_path(data_dir: Path, tenant_id: int, name: str, settings=None) -> Path | None:
+    """The results.json of study ``name`` as this tenant sees it: its own, else a shared one. With
+    ``settings`` whose raw store is an object store, a study a worker ran elsewhere is fetched from it."""
     if not _NAME.match(name):
         return None
+    own = tenant_dir(data_dir, tenant_id) / name / "results.json"
+    if settings is not None:
+        from app.services import rawstore
+
+        rawstore.fetch(settings, own)
     for base in (tenant_dir(data_dir, tenant_id), root(data_dir)):
         p = base / name / "results.json"
         if p.is_file():
@@ -44,10 +50,15 @@ def results_path(data_dir: Path, tenant_id: int, name: str) -> Path | None:
     return None
 
 
-def names(data_dir: Path, tenant_id: int) -> list[str]:
-    """Study names with results the tenant sees (its own and the shared ones)."""
+def names(data_dir: Path, tenant_id: int, settings=None) -> list[str]:
+    """Study names with results the tenant sees (its own, wherever a worker ran them, and the shared ones)."""
     found = {p.parent.name for base in (tenant_dir(data_dir, tenant_id), root(data_dir))
              for p in base.glob("*/results.json") if base.is_dir()}
+    if settings is not None:
+        from app.services import rawstore
+
+        found |= {key.split("/")[-2] for key in rawstore.published(settings, tenant_dir(data_dir, tenant_id))
+                  if key.endswith("/results.json")}
     return sorted(n for n in found if _NAME.match(n))
 
 

@@ -5,7 +5,10 @@ Stored on the data volume next to the raw trips, one directory per version::
     <data_dir>/twin_fmus/<installation_id>/v<N>/{twin.fmu, mapping.json, meta.json}
     <data_dir>/twin_fmus/<installation_id>/current.json   -> {"version": N} or {"version": null}
 
-(versions are never overwritten; ``current.json`` is replaced atomically). An upload is staged
+(versions are never overwritten; ``current.json`` is replaced atomically). With an object store
+(``LIFTMON_STORAGE_URL=s3://...``) every file is also an object under the same path, published after it
+is written and fetched by a process that lacks it (``current.json`` re-read every ``CURRENT_TTL_S``),
+so the API that takes the upload and the worker that checks and runs it share no disk. An upload is staged
 (``.staging-*``, after the checks that need no unpacking: size, zip, modelDescription.xml) and
 queues a check job (``twin_fmu_check``); the worker runs every check in the FMU sandbox
 (``liftcore.fmi.sandbox``: it opens as FMI 2.0 with a binary for this platform, the mapping binds,
@@ -25,6 +28,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,16 +101,55 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+#: how long a process trusts its copy of an installation's current.json before reading the object store's
+#: again (with an object store: the API and the workers on other hosts switch within this)
+CURRENT_TTL_S = 5.0
+_current_read: dict[str, float] = {}
+
+
 def _current_version(settings: Settings, installation_id: int) -> int | None:
     f = _root(settings, installation_id) / "current.json"
+    from app.services import rawstore
+
+    if time.monotonic() - _current_read.get(str(f), -1e9) > CURRENT_TTL_S:
+        rawstore.fetch(settings, f, fresh=True)
+        _current_read[str(f)] = time.monotonic()
     if not f.exists():
         return None
     return json.loads(f.read_text()).get("version")
 
 
+def _publish(settings: Settings, *paths: Path) -> None:
+    from app.services import rawstore
+
+    for p in paths:
+        if p.is_file():
+            rawstore.publish(settings, p)
+
+
+def _fetch(settings: Settings, *paths: Path) -> None:
+    from app.services import rawstore
+
+    for p in paths:
+        rawstore.fetch(settings, p)
+
+
+def _published_versions(settings: Settings, installation_id: int) -> list[int]:
+    """Version numbers whose meta.json the object store holds (none without one)."""
+    from app.services import rawstore
+
+    out = []
+    for key in rawstore.published(settings, _root(settings, installation_id)):
+        parts = key.split("/")
+        if parts[-1] == "meta.json" and parts[-2][:1] == "v" and parts[-2][1:].isdigit():
+            out.append(int(parts[-2][1:]))
+    return out
+
+
 def _meta(settings: Settings, installation_id: int, version: int) -> TwinFmuVersion:
-    meta = json.loads((_root(settings, installation_id) / f"v{version}" / "meta.json").read_text())
-    return TwinFmuVersion.from_json(meta)
+    path = _root(settings, installation_id) / f"v{version}" / "meta.json"
+    _fetch(settings, path)
+    return TwinFmuVersion.from_json(json.loads(path.read_text()))
 
 
 def _structure(fmu: bytes) -> None:
@@ -148,6 +191,7 @@ def upload(session: Session, settings: Settings, who: Principal, installation_id
         _write_atomic(staging / "twin.fmu", fmu)
         if mapping is not None:
             _write_atomic(staging / "mapping.json", json.dumps(mapping, indent=1).encode())
+        _publish(settings, staging / "twin.fmu", staging / "mapping.json")  # the check job may run elsewhere
         now = utcnow()
         job = Job(tenant_id=inst.tenant_id, installation_id=inst.id, trip_id=None, kind=CHECK_KIND, status="queued",
                   attempts=0, max_attempts=settings.job_max_attempts, created_at=now, updated_at=now,
@@ -171,7 +215,9 @@ def discard_staged(settings: Settings, job: Job) -> None:
 
 def _version_of_job(settings: Settings, installation_id: int, job_id: int) -> int | None:
     """The version a check job already made (it promoted, then lost its lease before ``done``)."""
-    for d in _root(settings, installation_id).glob("v*"):
+    root = _root(settings, installation_id)
+    _fetch(settings, *(root / f"v{v}" / "meta.json" for v in _published_versions(settings, installation_id)))
+    for d in root.glob("v*"):
         meta = d / "meta.json"
         if d.name[1:].isdigit() and meta.exists() and json.loads(meta.read_text()).get("job_id") == job_id:
             return int(d.name[1:])
@@ -193,6 +239,7 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
         shutil.rmtree(root / job.params["staging"], ignore_errors=True)
         return {"stage": "done", "verdict": "passed", "version": done, "reasons": []}
     staging = root / job.params["staging"]
+    _fetch(settings, staging / "twin.fmu", *((staging / "mapping.json",) if job.params["has_mapping"] else ()))
     if not (staging / "twin.fmu").exists():
         return {"stage": "done", "verdict": "refused", "reasons": ["the uploaded FMU is no longer staged"]}
     mapping_path = staging / "mapping.json" if job.params["has_mapping"] else None
@@ -210,7 +257,8 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
         shutil.rmtree(staging, ignore_errors=True)
         return {"stage": "done", "verdict": "refused", "reasons": result.reasons(), "checks": checks}
     assert result.smoke is not None  # a check that opened the FMU has run it (isolation.check)
-    version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()] + [0]) + 1
+    version = max([int(p.name[1:]) for p in root.glob("v*") if p.name[1:].isdigit()]
+                  + _published_versions(settings, job.installation_id) + [0]) + 1
     while True:  # a concurrent check may take the number: take the next
         try:
             (root / f"v{version}").mkdir()
@@ -228,7 +276,9 @@ def run_check(settings: Settings, job: Job) -> dict[str, Any]:
     final = root / f"v{version}"
     for f in staging.iterdir():
         os.replace(f, final / f.name)
+    _publish(settings, *sorted(final.iterdir()))  # the version first, then the pointer to it
     _write_atomic(root / "current.json", json.dumps({"version": version}).encode())
+    _publish(settings, root / "current.json")
     shutil.rmtree(staging, ignore_errors=True)
     return {"stage": "done", "verdict": "passed", "version": version, "reasons": [], "checks": checks}
 
@@ -261,6 +311,7 @@ def revert(session: Session, settings: Settings, who: Principal, installation_id
     """Back to the native twin (the uploaded versions stay on disk)."""
     installations.get(session, who, installation_id)
     _write_atomic(_root(settings, installation_id) / "current.json", json.dumps({"version": None}).encode())
+    _publish(settings, _root(settings, installation_id) / "current.json")
 
 
 def twin_fmu_config(settings: Settings, installation_id: int) -> TwinFMUConfig | None:
@@ -272,6 +323,7 @@ def twin_fmu_config(settings: Settings, installation_id: int) -> TwinFMUConfig |
     d = _root(settings, installation_id) / f"v{version}"
     meta = _meta(settings, installation_id, version)
     mapping = d / "mapping.json"
+    _fetch(settings, d / "twin.fmu", *((mapping,) if meta.has_mapping else ()))
     return TwinFMUConfig(path=str(d / "twin.fmu"), mapping=str(mapping) if mapping.exists() else None,
                          kind=meta.kind, version=version, sha256=meta.sha256, timeout_s=TRIP_TIMEOUT_S,
                          memory_mb=MEMORY_MB, unsandboxed=settings.fmu_allow_unsandboxed)

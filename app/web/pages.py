@@ -684,7 +684,7 @@ def _study_list_context(request: Request, ws: WebSession) -> dict[str, Any]:
     with _db(request) as s:
         jobs = list(s.scalars(select(Job).where(Job.tenant_id == ws.principal.tenant_id, Job.kind == studies.KIND)
                               .order_by(Job.id.desc()).limit(20)))
-    return {"studies": studies.names(data_dir, ws.principal.tenant_id), "jobs": jobs,
+    return {"studies": studies.names(data_dir, ws.principal.tenant_id, request.app.state.liftmon.settings), "jobs": jobs,
             "root": studies.tenant_dir(data_dir, ws.principal.tenant_id), "form": dict(STUDY_FORM_DEFAULTS),
             "errors": {}, "presets": CONFIG_CHOICES["preset"]}
 
@@ -738,7 +738,8 @@ async def study_start(request: Request):
 
 def _study_state(request: Request, ws: WebSession, name: str):
     """(results.json path or None, the tenant's latest job of this name or None)."""
-    path = studies.results_path(request.app.state.liftmon.settings.data_dir, ws.principal.tenant_id, name)
+    settings = request.app.state.liftmon.settings
+    path = studies.results_path(settings.data_dir, ws.principal.tenant_id, name, settings)
     with _db(request) as s:
         job = studies.latest(s, ws.principal, name)
     return path, job

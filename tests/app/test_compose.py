@@ -49,8 +49,7 @@ def test_docker_compose_config_resolves_the_services():
     for name in ("migrate", "api", "worker"):
         env = services[name]["environment"]
         assert env["LIFTMON_STORAGE_URL"].startswith("s3://") and env["LIFTMON_S3_ENDPOINT_URL"] == "http://minio:9000"
-        mounts = [str(v.get("target") if isinstance(v, dict) else v.split(":")[1]) for v in services[name].get("volumes", [])]
-        assert not [m for m in mounts if m in ("/data", "/data/trips")], (name, mounts)  # raw trips on no shared disk
+        assert not services[name].get("volumes"), (name, services[name].get("volumes"))  # no shared disk
     assert "bucket" in worker["depends_on"] and "bucket" in services["api"]["depends_on"]
     assert "migrate" in worker["depends_on"] and "migrate" in services["api"]["depends_on"]
 

@@ -242,3 +242,69 @@ def test_retention_deletes_the_expired_objects_and_keeps_the_rest(client, keys, 
     assert set(_objects(s3)) == {paths[ids[1]], paths[ids[2]]}
     usage = client.get("/api/v1/storage", headers=keys["a_viewer"]).json()
     assert (usage["store"], usage["raw_files"], usage["expired_files"]) == ("s3", 2, 1)
+
+
+def _other_host(settings, tmp_path, name):
+    """The same service settings with a data directory of its own (another host)."""
+    return settings.model_copy(update={"data_dir": tmp_path / name})
+
+
+def test_a_study_a_worker_ran_elsewhere_is_read_by_the_api(settings, s3, tmp_path):
+    import json
+
+    from app.services import studies
+
+    worker = _other_host(settings, tmp_path, "worker-host")
+    out = studies.tenant_dir(worker.data_dir, 7) / "quick"
+    out.mkdir(parents=True)
+    (out / "results.json").write_text(json.dumps({"preset": "test-bench", "pairs": []}))
+    rawstore.publish(worker, out / "results.json")
+    api = _other_host(settings, tmp_path, "api-host")
+    assert studies.names(api.data_dir, 7) == []  # nothing on the API host's disk
+    assert studies.names(api.data_dir, 7, api) == ["quick"]
+    path = studies.results_path(api.data_dir, 7, "quick", api)
+    assert path is not None and json.loads(path.read_text())["preset"] == "test-bench"
+    assert studies.results_path(api.data_dir, 8, "quick", api) is None  # another tenant's
+
+
+def test_a_twin_fmu_uploaded_to_the_api_is_checked_and_run_by_a_worker_elsewhere(client, keys, installation, app,
+                                                                                 settings, s3, tmp_path, sessions):
+    """The API (its data directory) takes the FMU; the check job and the trip's analysis run in a worker
+    with a data directory of its own: the FMU, its version and the pointer to it travel through the bucket."""
+    import base64
+    import shutil
+
+    pytest.importorskip("fmpy")
+    if shutil.which("gcc") is None:
+        pytest.skip("no C compiler (gcc)")
+    from app.jobs import runner
+    from app.models import TripProfile
+    from app.services import twin_fmus
+    from liftcore.fmi import export, sandbox
+
+    try:
+        sandbox.require(False)
+    except sandbox.SandboxUnavailable as exc:
+        pytest.skip(f"no FMU sandbox here: {exc}")
+    from tests.app.factories import LOW, upload
+
+    worker_settings = _other_host(settings, tmp_path, "worker-host")
+    queue = app.state.liftmon.queue
+    queue.context = runner.JobContext.create(worker_settings)
+    path = export.export_fmu(tmp_path / "inst.fmu", "twin", "test-bench", start_height=LOW, load_kg=10.0,
+                             kind="cs", rate_hz=500.0).path
+    url = f"/api/v1/installations/{installation['id']}/twin-fmu"
+    r = client.put(url, json={"fmu_base64": base64.b64encode(path.read_bytes()).decode()}, headers=keys["a_admin"])
+    assert r.status_code == 202, r.text
+    assert queue.drain() == 1
+    check = client.get(r.json()["url"], headers=keys["a_admin"]).json()
+    assert check["verdict"] == "passed", check
+    assert not (settings.data_dir / "twin_fmus" / str(installation["id"]) / "v1").exists()  # not on the API host
+    twin_fmus._current_read.clear()  # the API's copy of the pointer is read again at once
+    assert client.get(url, headers=keys["a_viewer"]).json()["version"] == 1  # read through the bucket
+    trip = upload(client, installation["id"], keys["a_uploader"], trip_id="fmu-elsewhere").json()
+    assert queue.drain() == 1
+    with sessions() as s:
+        metas = [p.meta.get("twin") for p in s.scalars(select(TripProfile).where(TripProfile.trip_id == trip["trip_id"]))]
+    assert metas and all(m.startswith("fmu v1 ") for m in metas), metas
+    assert not (settings.data_dir / "trips").exists() and not (worker_settings.data_dir / "trips").exists()

@@ -149,6 +149,34 @@ def _upload_all(fleet: Fleet, key: str, inst_id: int, template: TripLog, uids: l
                 errors.append(f"{uid}: never accepted")
 
 
+def upload_under_faults(fleet: Fleet, key: str, name: str, template: TripLog, uids: list[str], rng: random.Random,
+                        kills: int, after_kill=lambda n: None) -> tuple[int, dict[str, int]]:
+    """Start the API, one installation and the workers, upload every trip from ``UPLOADERS`` threads and,
+    spread over the upload phase, SIGKILL a worker (restarted at once) ``kills`` times, calling
+    ``after_kill(n)`` after the n-th (the test's own fault). Returns the installation and the accepted
+    trips (uid -> trip id) once every upload is answered."""
+    accepted: dict[str, int] = {}
+    errors: list[str] = []
+    fleet.start_api()
+    inst = httpx.post(f"{fleet.url}/api/v1/installations", json={"name": name, "preset": "test-bench"},
+                      headers={"X-API-Key": key}, timeout=30).json()["id"]
+    fleet.start_workers()
+    uploaders = [threading.Thread(target=_upload_all, args=(fleet, key, inst, template, uids[k::UPLOADERS],
+                                                            accepted, errors)) for k in range(UPLOADERS)]
+    for u in uploaders:
+        u.start()
+    for n in range(1, kills + 1):
+        while len(accepted) < len(uids) * n / (kills + 1) * rng.uniform(0.8, 1.0) and any(u.is_alive() for u in uploaders):
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0, 0.3))
+        fleet.kill_a_worker(rng)
+        after_kill(n)
+    for u in uploaders:
+        u.join(600)
+    assert not errors, errors[:5]
+    return inst, accepted
+
+
 def test_trips_uploaded_while_workers_are_killed_and_the_api_restarts(queue_settings, sessions, tmp_path,  # noqa: F811
                                                                      backend):
     settings = queue_settings
@@ -158,31 +186,16 @@ def test_trips_uploaded_while_workers_are_killed_and_the_api_restarts(queue_sett
     uids = [f"fault-{k:05d}" for k in range(TRIPS)]
     fleet = Fleet(settings, tmp_path)
     rng = random.Random(14)
-    accepted: dict[str, int] = {}
-    errors: list[str] = []
     t0 = time.monotonic()
     try:
-        fleet.start_api()
-        inst = httpx.post(f"{fleet.url}/api/v1/installations", json={"name": "load", "preset": "test-bench"},
-                          headers={"X-API-Key": key}, timeout=30).json()["id"]
-        fleet.start_workers()
-        uploaders = [threading.Thread(target=_upload_all, args=(fleet, key, inst, template, uids[k::UPLOADERS],
-                                                                accepted, errors)) for k in range(UPLOADERS)]
-        for u in uploaders:
-            u.start()
         # the faults, spread over the upload phase: kills at random moments, the API restarts between them
         restart_at = sorted(rng.sample(range(1, KILLS + 1), min(RESTARTS, KILLS)))
-        for n in range(1, KILLS + 1):
-            while len(accepted) < TRIPS * n / (KILLS + 1) * rng.uniform(0.8, 1.0) and any(u.is_alive() for u in uploaders):
-                time.sleep(0.02)
-            time.sleep(rng.uniform(0, 0.3))
-            fleet.kill_a_worker(rng)
+
+        def restart(n: int) -> None:
             if n in restart_at:
                 fleet.restart_api(signal.SIGKILL if fleet.restarts % 2 == 0 else signal.SIGTERM)
-        for u in uploaders:
-            u.join(600)
+        inst, accepted = upload_under_faults(fleet, key, "load", template, uids, rng, KILLS, restart)
         uploaded_s = time.monotonic() - t0
-        assert not errors, errors[:5]
 
         def settled():
             with sessions() as s:

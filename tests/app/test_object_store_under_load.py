@@ -14,12 +14,10 @@ from __future__ import annotations
 import hashlib
 import os
 import random
-import threading
 import time
 import uuid
 from collections import Counter
 
-import httpx
 import pytest
 from sqlalchemy import func, select
 
@@ -31,7 +29,7 @@ from tests.app.factories import trip_log
 from tests.app.processes import kill_all, service_processes, wait_for
 from tests.app.proxy import Proxy
 from tests.app.test_fairness import queue_settings  # noqa: F401 - the fixture
-from tests.app.test_faults_under_load import UPLOADERS, WORKERS, Fleet, _upload_all
+from tests.app.test_faults_under_load import WORKERS, Fleet, upload_under_faults
 from tests.app.test_object_store import CREDENTIALS, s3_port  # noqa: F401 - the fixture
 
 TRIPS = int(os.environ.get("LIFTMON_S3_FAULT_TRIPS", "120"))
@@ -76,31 +74,16 @@ def test_s3_pipeline_survives_killed_workers_and_a_store_outage(queue_settings, 
     template = trip_log("s3-fault")
     uids = [f"s3-fault-{k:05d}" for k in range(TRIPS)]
     rng = random.Random(26)
-    accepted: dict[str, int] = {}
-    errors: list[str] = []
     t0 = time.monotonic()
     try:
-        fleet.start_api()
-        inst = httpx.post(f"{fleet.url}/api/v1/installations", json={"name": "s3-load", "preset": "test-bench"},
-                          headers={"X-API-Key": key}, timeout=30).json()["id"]
-        fleet.start_workers()
-        uploaders = [threading.Thread(target=_upload_all, args=(fleet, key, inst, template, uids[k::UPLOADERS],
-                                                                accepted, errors)) for k in range(UPLOADERS)]
-        for u in uploaders:
-            u.start()
         outage_at = rng.randrange(1, KILLS + 1)
-        for n in range(1, KILLS + 1):
-            while len(accepted) < TRIPS * n / (KILLS + 1) * rng.uniform(0.8, 1.0) and any(u.is_alive() for u in uploaders):
-                time.sleep(0.02)
-            time.sleep(rng.uniform(0, 0.3))
-            fleet.kill_a_worker(rng)
+
+        def outage(n: int) -> None:
             if n == outage_at:  # the store goes away mid-run: uploads get 503 and retry, workers wait
                 proxy.cut()
                 time.sleep(OUTAGE_S)
                 proxy.restore()
-        for u in uploaders:
-            u.join(600)
-        assert not errors, errors[:5]
+        inst, accepted = upload_under_faults(fleet, key, "s3-load", template, uids, rng, KILLS, outage)
 
         def settled():
             with sessions() as s:

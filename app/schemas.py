@@ -496,6 +496,10 @@ class PlanDefect(BaseModel):
     due_lo_at: dt.datetime | None
     due_hi_at: dt.datetime | None
     overdue: bool
+    counterweight_height_m: float | None = Field(None, description=(
+        "the counterweight rail's height the same change could come from: where the counterweight is while "
+        "the car passes the defect (the drive signals carry both bodies' guide friction as one sum, so a "
+        "cabin-rail defect here and a counterweight-rail one there look the same)"))
     action: str = Field(description="what to do there, in the technician's words")
     whatif_action: str = Field(description="the action as POST /installations/{id}/whatif takes it, for the "
                                "friction expected after it")

@@ -228,12 +228,20 @@ def rail_text(alarm: Alarm) -> str:
     return alarm.rail_side or "undetermined"
 
 
+def counterweight_mirror(inst: Installation, height_m: float) -> float:
+    """Where the counterweight's guides are while the car's are at ``height_m``: the two bodies' heights
+    add up to the travel's lowest plus highest landing (the twin's geometry, ``H_sum``, either roping)."""
+    m = baselines.lift_params(inst).motion
+    return float(m.lowest + m.highest - height_m)
+
+
 def plan_public(visits: list[PlanVisit], horizon: dt.timedelta, now: dt.datetime | None = None) -> schemas.Plan:
     now = now or utcnow()
     out = []
     for v in visits:
         defects = []
         for a in v.alarms:
+            cw = counterweight_mirror(v.installation, a.height_m)
             assert a.due_at is not None  # plan() selects alarms with a due date
             rail = rail_text(a)
             where = f"{a.height_m:.2f} m" + (f" (joint at {a.joint_m:.2f} m)" if a.joint_m is not None else "")
@@ -242,8 +250,9 @@ def plan_public(visits: list[PlanVisit], horizon: dt.timedelta, now: dt.datetime
                 alarm_id=a.id, height_m=a.height_m, joint_m=a.joint_m, rail=rail, misalignment_mm=a.misalignment_mm,
                 misalignment_sd_mm=a.misalignment_sd_mm, growth_model=a.growth_model,
                 growth_mm_per_day=a.growth_mm_per_day, due_at=a.due_at, due_lo_at=a.due_lo_at, due_hi_at=a.due_hi_at,
-                overdue=a.due_at <= now,
-                action=f"realign the cabin rail joint at {where}{side}" + ("" if a.rail_side else "; check both rails"),
+                overdue=a.due_at <= now, counterweight_height_m=round(cw, 2),
+                action=f"realign the cabin rail joint at {where}{side}" + ("" if a.rail_side else "; check both rails")
+                       + f"; if the cabin rails are straight there, check the counterweight rails at {cw:.2f} m",
                 whatif_action=f"realign:{a.joint_m if a.joint_m is not None else a.height_m:.3f}"
                               + (f":{a.rail_side}" if a.rail_side else "")))
         out.append(schemas.PlanVisit(installation_id=v.installation.id, installation=v.installation.name,
@@ -253,7 +262,7 @@ def plan_public(visits: list[PlanVisit], horizon: dt.timedelta, now: dt.datetime
 
 PLAN_CSV_COLUMNS = ("installation_id", "installation", "alarm_id", "due_at", "due_lo_at", "due_hi_at", "overdue",
                     "height_m", "joint_m", "rail", "misalignment_mm", "misalignment_sd_mm", "growth_model",
-                    "growth_mm_per_day", "action")
+                    "growth_mm_per_day", "counterweight_height_m", "action")
 
 
 def plan_csv(p: schemas.Plan) -> str:

@@ -96,6 +96,10 @@ def test_loosening_joint_gets_a_due_date_a_plan_and_one_due_event(client, keys, 
     (visit,) = plan["visits"]
     assert visit["installation_id"] == iid and visit["defects"][0]["alarm_id"] == alarm["id"]
     assert visit["defects"][0]["rail"] in ("cabin-left", "cabin-right", "undetermined")
+    # the counterweight's guides while the car passes the defect: the travel's ends add up (0.4 + 2.1 m)
+    assert visit["defects"][0]["counterweight_height_m"] == pytest.approx(
+        lift.params.motion.lowest + lift.params.motion.highest - alarm["height_m"], abs=0.01)
+    assert "counterweight rails at" in visit["defects"][0]["action"]
     assert client.get("/api/v1/plan", params={"horizon": "30d"}, headers=keys["b_admin"]).json()["visits"] == []
     rows = list(csv.DictReader(io.StringIO(client.get("/api/v1/plan", params={"format": "csv"},
                                                       headers=keys["a_viewer"]).text)))

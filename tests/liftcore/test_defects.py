@@ -144,3 +144,25 @@ def test_size_on_a_baseline_change_reads_the_template_back():
     sparse[20:22] = 10.0
     assert template_fit.size_on(again.template_bin, again.template, sparse) is None
     assert template_fit.size_on(18, None, change) is None
+
+
+def test_a_counterweight_joint_shows_as_a_cabin_defect_at_its_mirror_height():
+    """The README's claim on counterweight rails: the drive signals carry both bodies' guide friction as
+    one sum, so 1 mm at a counterweight joint is found, sized like a cabin one, at the car height where
+    the counterweight passes it (the bodies' heights add up to the lowest plus the highest landing)."""
+    from liftcore.analysis_config import AnalysisConfig
+    from liftcore.physics.rails import JointMisalignment
+
+    p = params.preset("mid-rise")
+    m = p.motion
+    edges = tuple(binning.height_bins(m.lowest, m.highest, binning.bin_width(p)))
+    joint = p.cabin_rails.joints[len(p.cabin_rails.joints) // 2]
+    found = {}
+    for rail in ("cw-right", "cabin-right"):
+        res = twin.simulate_trip(p, m.lowest, m.highest, load_kg=0.3 * m.rated_load, rate_hz=500.0,
+                                 faults=[JointMisalignment(joint, 1.0, rail)])
+        a = analysis.analyse_trip(sensors.trip_log(res, trip_id="cw-probe", seed=1), AnalysisConfig("mid-rise", edges))
+        found[rail] = max(a.directions["up"].defects, key=lambda d: abs(d.size_n))
+    mirror = m.lowest + m.highest - joint
+    assert abs(found["cw-right"].height - mirror) < 0.3 and abs(found["cabin-right"].height - joint) < 0.3
+    assert found["cw-right"].misalignment_mm == pytest.approx(found["cabin-right"].misalignment_mm, rel=0.25)

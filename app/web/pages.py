@@ -271,7 +271,7 @@ async def logout(request: Request):
 
 @router.get("/")
 async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: str = "any", cursor: str = "",
-                     limit: int = 50, start: int = 1):
+                     limit: int = 50, start: int = 1, sort: str = "condition"):
     ws = await web_session(request)
     if ws.principal.role == "uploader":
         return RedirectResponse("/upload", status_code=303)
@@ -279,19 +279,21 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
     limit = limit if limit in PAGE_SIZES else 50
     if alarm not in dashboard.ALARM_FILTERS:
         raise Invalid(f"the alarm filter must be one of {', '.join(dashboard.ALARM_FILTERS)}")
+    if sort not in dashboard.SORTS:
+        raise Invalid(f"the sort must be one of {', '.join(dashboard.SORTS)}")
     name = name.strip()[:200]
 
     def load():
         with _db(request) as s:
             rows, nxt, total = dashboard.fleet_page(s, ws.principal, name=name or None, preset=preset or None,
-                                                    alarm=alarm, limit=limit, cursor=cursor or None)
+                                                    alarm=alarm, limit=limit, cursor=cursor or None, sort=sort)
             types = [{"id": t.id, "name": t.name} for t in lift_types.list_(s, ws.principal)]
             usage = retention.usage(s, ws.principal.tenant_id, request.app.state.liftmon.settings)
             return rows, nxt, total, dashboard.presets(s, ws.principal), types, usage
 
     rows, nxt, total, presets, types, usage = await run_in_threadpool(load)
-    filters = {"name": name, "preset": preset, "alarm": alarm, "limit": limit}
-    base = {k: v for k, v in filters.items() if v not in ("", "any", 50)}
+    filters = {"name": name, "preset": preset, "alarm": alarm, "limit": limit, "sort": sort}
+    base = {k: v for k, v in filters.items() if v not in ("", "any", 50, "condition")}
     next_url = "/?" + urlencode({**base, "cursor": nxt, "start": start + len(rows)}) if nxt else None
     first_url = "/?" + urlencode(base) if cursor else None
     for r in rows:
@@ -300,7 +302,7 @@ async def fleet_page(request: Request, name: str = "", preset: str = "", alarm: 
         r.worst_defect = _worst_defect(r.alarms or [])
     return render(request, "fleet.html", ws, rows=rows, total=total, filters=filters, presets=presets,
                   next_url=next_url, first_url=first_url, start=start, page_sizes=PAGE_SIZES,
-                  filtered=bool(base.keys() - {"limit"}), alarm_filters=dashboard.ALARM_FILTERS,
+                  filtered=bool(base.keys() - {"limit", "sort"}), alarm_filters=dashboard.ALARM_FILTERS,
                   lift_types=types, preset_choices=preset_names(), storage=usage)
 
 

@@ -57,7 +57,7 @@ def test_a_wrong_key_is_refused_in_words(new_page, demo):
 def test_every_page_loads_clean(new_page, demo):
     w = new_page("a_admin")
     trip = demo.commissioning
-    for path, heading in [("/", "Fleet"), (f"/installations/{demo.joint}", "bench-joint"),
+    for path, heading in [("/", "Fleet"), ("/?sort=due", "Fleet"), (f"/installations/{demo.joint}", "bench-joint"),
                           (f"/installations/{demo.joint}/trips/{trip}", "Trip joint-comm"),
                           ("/alarms", "Alarms"), ("/plan", "Maintenance plan"), ("/upload", "Upload trips"), ("/study", "selection studies"),
                           ("/study/demo", "Study demo")]:

@@ -45,7 +45,8 @@ def _seed_fleet(sessions, tenant_id: int, n: int, seed: int = 1) -> None:
             for j in range(rng.choice([0, 0, 1, 2])):
                 s.add(Alarm(tenant_id=tenant_id, installation_id=inst.id, direction="up", rule="k_of_n", bin_index=1 + j,
                             height_m=0.75, height_lo_m=0.5, height_hi_m=1.0, deviation_n=5.0,
-                            status=rng.choice(["open", "acknowledged", "resolved"]), message="m"))
+                            status=rng.choice(["open", "acknowledged", "resolved"]), message="m",
+                            due_at=rng.choice([None, T0 + dt.timedelta(days=rng.choice([1, 2, 2, 30]))])))
 
 
 @pytest.fixture
@@ -74,6 +75,30 @@ def test_fleet_pages_follow_the_api_ranking_and_cover_every_installation_once(se
     assert [i for i, _ in got] == [i for i, _ in expected]
     for (_, c_got), (_, c_exp) in zip(got, expected):
         assert (c_got is None) == (c_exp is None) and (c_got is None or c_got == pytest.approx(c_exp))
+
+
+def test_fleet_ranked_by_due_date_covers_every_installation_once_earliest_first(sessions, tenant):
+    from sqlalchemy import select
+
+    from app.models import Alarm, Installation
+
+    with sessions() as s:
+        due = {i: None for i in s.scalars(select(Installation.id).where(Installation.tenant_id == tenant.tenant_id))}
+        for a in s.scalars(select(Alarm).where(Alarm.status.in_(("open", "acknowledged")), Alarm.due_at.is_not(None))):
+            due[a.installation_id] = min(filter(None, (due.get(a.installation_id), a.due_at)))
+        got, cursor, pages = [], None, 0
+        while True:
+            rows, cursor, total = dashboard.fleet_page(s, tenant, limit=10, cursor=cursor, sort="due")
+            got += [r.id for r in rows]
+            pages += 1
+            if cursor is None:
+                break
+        with pytest.raises(Exception, match="sort must be one of"):
+            dashboard.fleet_page(s, tenant, sort="alphabetical")
+    far = dt.datetime.max.replace(tzinfo=dt.timezone.utc)
+    assert sorted(got) == sorted(due) and len(got) == len(set(got)) == total == 57 and pages == 6
+    assert got == sorted(due, key=lambda i: (due[i] or far, i))
+    assert sum(d is not None for d in due.values()) >= 5  # the seed has due dates to rank
 
 
 def test_fleet_filters(sessions, tenant):

@@ -78,93 +78,68 @@ def _filtered(who: Principal, name: str | None, preset: str | None, alarm: str):
 
 
 SORTS = ("condition", "due")
+#: installations with no due date sort after every real one (a date no forecast reaches)
+NEVER_DUE = dt.datetime(9999, 12, 31, tzinfo=dt.timezone.utc)
+
+
+def _bad_cursor() -> Invalid:
+    return Invalid("cursor: not a cursor returned by this page",
+                   [{"channel": "cursor", "row": None, "message": "malformed cursor"}])
 
 
 def fleet_page(s: Session, who: Principal, *, name: str | None = None, preset: str | None = None,
                alarm: str = "any", limit: int = 50, cursor: str | None = None, sort: str = "condition"
                ) -> tuple[list[FleetRow], str | None, int]:
-    """One page of the fleet, worst first (``sort="due"``: the installation whose active defect is due
-    first, then the rest by condition); (rows, next cursor, number of installations matching)."""
+    """One page of the fleet, worst first (``sort="due"``: by the earliest forecast due date of each
+    installation's active alarms, those without one last); (rows, next cursor, number of installations
+    matching). Keyset pages: (rank, id), or (due date, id)."""
     if sort not in SORTS:
         raise Invalid(f"sort must be one of {', '.join(SORTS)}, not {sort!r}",
                       [{"channel": "sort", "row": None, "message": "unknown sort"}])
     conds = _filtered(who, name, preset, alarm)
-    if sort == "due":
-        return _fleet_by_due(s, who, conds, limit, cursor)
     n_open = (select(func.count()).select_from(Alarm)
               .where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
               .correlate(Installation).scalar_subquery())
+    due = (select(func.min(Alarm.due_at)).where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
+           .correlate(Installation).scalar_subquery())
     thr = func.coalesce(Installation.alarm_config["threshold_n"].as_float(), 1.0)
     # OFFSET 0 keeps PostgreSQL from flattening the subquery into the outer one, where each of the
     # many references to up/down/n_open below would run its correlated subquery again (10 s, not
     # 0.1 s, for 10,000 installations)
-    inner = (select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
-                    _latest_kpi("up").label("up"), _latest_kpi("down").label("down"),
-                    n_open.label("n_open")).where(*conds)
-             .offset(0).subquery())
+    columns = [Installation.id, Installation.name, Installation.preset, thr.label("thr"),
+               _latest_kpi("up").label("up"), _latest_kpi("down").label("down"), n_open.label("n_open")]
+    if sort == "due":
+        columns.append(func.coalesce(due, NEVER_DUE).label("due"))
+    inner = select(*columns).where(*conds).offset(0).subquery()
     up, down, n = inner.c.up, inner.c.down, inner.c.n_open
     worst = case((up.is_(None), down), (down.is_(None), up), (up >= down, up), else_=down)
     condition = case((worst.is_(None), case((n > 0, n * 1.0), else_=None)), else_=worst / inner.c.thr + n)
     mid = select(inner, condition.label("condition"), func.coalesce(condition, -1.0).label("rank")).subquery()
     q = select(mid)
     if cursor:
-        r_s, i_s = decode_cursor(cursor, 2)
+        k_s, i_s = decode_cursor(cursor, 2)
         try:
-            r, i = float(r_s), int(i_s)
+            key, i = (dt.datetime.fromisoformat(k_s) if sort == "due" else float(k_s)), int(i_s)
         except ValueError:
-            raise Invalid("cursor: not a cursor returned by this page",
-                          [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
-        q = q.where(or_(mid.c.rank < r, and_(mid.c.rank == r, mid.c.id > i)))
+            raise _bad_cursor() from None
+        if sort == "due":
+            q = q.where(or_(mid.c.due > key, and_(mid.c.due == key, mid.c.id > i)))
+        else:
+            q = q.where(or_(mid.c.rank < key, and_(mid.c.rank == key, mid.c.id > i)))
     if s.get_bind().dialect.name == "postgresql":
         # the ranking's cost estimate (10,000 correlated seeks) crosses jit_above_cost, and compiling
         # it costs ~50 ms of a ~100 ms query; ends with the transaction
         s.execute(text("SET LOCAL jit = off"))
-    rows = s.execute(q.order_by(mid.c.rank.desc(), mid.c.id).limit(limit + 1)).all()
-    nxt = encode_cursor(repr(float(rows[limit - 1].rank)), rows[limit - 1].id) if len(rows) > limit else None
-    total = s.scalar(select(func.count()).select_from(Installation).where(*conds))
-    out = [FleetRow(id=r.id, name=r.name, preset=r.preset, condition=r.condition, latest_up=r.up,
-                    latest_down=r.down, threshold_n=float(r.thr), n_active_alarms=int(r.n_open))
-           for r in rows[:limit]]
-    _decorate(s, who, out)
-    return out, nxt, int(total or 0)
-
-
-#: installations with no due date sort after every real one (a date no forecast reaches)
-NEVER_DUE = dt.datetime(9999, 12, 31, tzinfo=dt.timezone.utc)
-
-
-def _fleet_by_due(s: Session, who: Principal, conds, limit: int, cursor: str | None
-                  ) -> tuple[list[FleetRow], str | None, int]:
-    """:func:`fleet_page` ranked by the earliest forecast due date of each installation's active alarms
-    (keyset: due date, then id; installations without one last, by id)."""
-    due = (select(func.min(Alarm.due_at)).where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
-           .correlate(Installation).scalar_subquery())
-    n_open = (select(func.count()).select_from(Alarm)
-              .where(Alarm.installation_id == Installation.id, Alarm.status.in_(ACTIVE))
-              .correlate(Installation).scalar_subquery())
-    thr = func.coalesce(Installation.alarm_config["threshold_n"].as_float(), 1.0)
-    inner = (select(Installation.id, Installation.name, Installation.preset, thr.label("thr"),
-                    _latest_kpi("up").label("up"), _latest_kpi("down").label("down"), n_open.label("n_open"),
-                    func.coalesce(due, NEVER_DUE).label("due")).where(*conds).offset(0).subquery())
-    up, down, n = inner.c.up, inner.c.down, inner.c.n_open
-    worst = case((up.is_(None), down), (down.is_(None), up), (up >= down, up), else_=down)
-    condition = case((worst.is_(None), case((n > 0, n * 1.0), else_=None)), else_=worst / inner.c.thr + n)
-    mid = select(inner, condition.label("condition")).subquery()
-    q = select(mid)
-    if cursor:
-        d_s, i_s = decode_cursor(cursor, 2)
-        try:
-            d, i = dt.datetime.fromisoformat(d_s), int(i_s)
-        except ValueError:
-            raise Invalid("cursor: not a cursor returned by this page",
-                          [{"channel": "cursor", "row": None, "message": "malformed cursor"}]) from None
-        q = q.where(or_(mid.c.due > d, and_(mid.c.due == d, mid.c.id > i)))
-    rows = s.execute(q.order_by(mid.c.due, mid.c.id).limit(limit + 1)).all()
-    last = rows[limit - 1] if len(rows) > limit else None
+    order = (mid.c.due, mid.c.id) if sort == "due" else (mid.c.rank.desc(), mid.c.id)
+    rows = s.execute(q.order_by(*order).limit(limit + 1)).all()
     nxt = None
-    if last is not None:
-        d_last = last.due if last.due.tzinfo else last.due.replace(tzinfo=dt.timezone.utc)
-        nxt = encode_cursor(d_last.isoformat(), last.id)
+    if len(rows) > limit:
+        last = rows[limit - 1]
+        if sort == "due":
+            d = last.due if last.due.tzinfo else last.due.replace(tzinfo=dt.timezone.utc)
+            nxt = encode_cursor(d.isoformat(), last.id)
+        else:
+            nxt = encode_cursor(repr(float(last.rank)), last.id)
     total = s.scalar(select(func.count()).select_from(Installation).where(*conds))
     out = [FleetRow(id=r.id, name=r.name, preset=r.preset, condition=r.condition, latest_up=r.up,
                     latest_down=r.down, threshold_n=float(r.thr), n_active_alarms=int(r.n_open))

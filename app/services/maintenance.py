@@ -100,16 +100,11 @@ def record(s: Session, inst: Installation, alarm: Alarm, trip_id: int | None) ->
     s.flush()  # the alarm's id
     wanted = sorted({int(t) for t in (alarm.trip_ids or [])} | ({int(trip_id)} if trip_id is not None else set()))
     seen = set(s.scalars(select(DefectObservation.trip_id).where(DefectObservation.alarm_id == alarm.id)))
-    for obs in _trip_sizes(s, inst, alarm, [t for t in wanted if t not in seen]):
-        s.add(obs)
+    s.add_all(_trip_sizes(s, inst, alarm, [t for t in wanted if t not in seen]))
     s.flush()
-    refit(s, inst, alarm)
-    # the alarm's size: the recent trips' sizes on the baseline's change (the raw fits' median it was
-    # given by the rules carries the lift's own load-dependent profile with it)
-    config = schemas.AlarmConfig(**(inst.alarm_config or {}))
-    recent = list(s.scalars(select(DefectObservation).where(DefectObservation.alarm_id == alarm.id)
-                            .order_by(DefectObservation.observed_at.desc(), DefectObservation.id.desc())
-                            .limit(config.n)))
+    # the alarm's size: the recent trips' sizes as at the baseline's mean load (the raw fits' median it
+    # was given by the rules carries the lift's own load-dependent profile with it)
+    recent = refit(s, inst, alarm)[-schemas.AlarmConfig(**(inst.alarm_config or {})).n:]
     if recent:
         mm = [o.misalignment_mm for o in recent]
         sd = [o.misalignment_sd_mm for o in recent if o.misalignment_sd_mm is not None]
@@ -122,8 +117,8 @@ def _days(t: dt.datetime, t0: dt.datetime) -> float:
     return (t - t0).total_seconds() / DAY_S
 
 
-def refit(s: Session, inst: Installation, alarm: Alarm) -> None:
-    """The alarm's forecast from its observations (cleared when it has none)."""
+def refit(s: Session, inst: Installation, alarm: Alarm) -> list[DefectObservation]:
+    """The alarm's forecast from its observations (cleared when it has none); returns them, oldest first."""
     config = schemas.AlarmConfig(**(inst.alarm_config or {}))
     obs = list(s.scalars(select(DefectObservation).where(DefectObservation.alarm_id == alarm.id)
                          .order_by(DefectObservation.observed_at, DefectObservation.id)))
@@ -131,7 +126,7 @@ def refit(s: Session, inst: Installation, alarm: Alarm) -> None:
     if not obs:
         alarm.growth_model = alarm.growth_mm_per_day = alarm.due_at = alarm.due_lo_at = alarm.due_hi_at = None
         alarm.forecast_note = "no trip has sized this defect yet (its size is withheld or not fitted)"
-        return
+        return obs
     t0 = obs[0].observed_at
     f = growth.forecast([_days(o.observed_at, t0) for o in obs], [o.misalignment_mm for o in obs],
                         config.maintenance_limit_mm, sd_mm=[o.misalignment_sd_mm if o.misalignment_sd_mm
@@ -146,6 +141,7 @@ def refit(s: Session, inst: Installation, alarm: Alarm) -> None:
     alarm.due_at, alarm.due_lo_at, alarm.due_hi_at = at(f.due), at(f.due_lo), at(f.due_hi)
     alarm.forecast_note = (f"{f.note} ({f.size_mm:.2f} ± {f.size_sd_mm:.2f} mm now, "
                            f"{f.n_observations} sized trips)")
+    return obs
 
 
 def update_installation(s: Session, who: Principal, installation_id: int,

@@ -39,10 +39,13 @@ from liftcore.physics.rails import JointMisalignment, RailSet
 from liftcore.physics.twin import TwinResult
 
 CABIN_RAILS = ("cabin-left", "cabin-right")
+MIRROR = {"cabin-left": "cabin-right", "cabin-right": "cabin-left"}
 NONLINEAR_LIMIT = 0.15  # relative misfit between the twin at the fitted size and the linear prediction
 SIDE_MARGIN = 0.2  # one rail's residual must be this much (relative) below the other's to name it
 SHIFT_STEPS = 41  # height refinement: shifts tried over +-2 bins
 SUPPORT_FRACTION = 0.02  # the fit uses the car bins where some template exceeds this share of its peak
+SETTLE_S = 0.25  # a fault's response is simulated this long after the last shoe leaves it ...
+SETTLE_FRACTION = 1e-6  # ... and further when its last sample is still above this share of its peak
 
 
 def cabin_shoe_offsets(params: LiftParams) -> tuple[float, float]:
@@ -56,22 +59,90 @@ def rail_layout(params: LiftParams) -> rail_defects.RailLayout:
     return rail_defects.RailLayout(g.bottom, g.segment_length, int(g.n_segments), float(g.bracket_half_span))
 
 
+def mirror_symmetric(healthy: TwinResult) -> bool:
+    """Whether the two cabin rails are each other's mirror image on this trip, so that a joint on
+    either gives the same friction: the load centred between them (``load_offset`` x = 0), both
+    rails' mu_eq alike and neither with a fault. The equations are symmetric then (a test checks the
+    presets and drawn lifts: the two responses agree to 1e-12 N), and one template serves both."""
+    rails = healthy.rails if healthy.rails is not None else RailSet.for_lift(healthy.params)
+    left, right = CABIN_RAILS
+    return (float(healthy.load_offset[0]) == 0.0 and rails.segment_mu(left) == rails.segment_mu(right)
+            and not any(f.rail in CABIN_RAILS for f in rails.faults))
+
+
 def misalignment_response(healthy: TwinResult, faults: list[JointMisalignment]) -> np.ndarray:
     """The twin's cabin friction with ``faults`` added to its rails, minus the healthy run's (per sample).
+
+    Only the samples where a fault can act are simulated (:func:`_windows`): from just before a cabin
+    shoe reaches its extent until :data:`SETTLE_S` after the last one leaves it, restarted from the
+    healthy run's recorded state (:func:`liftcore.physics.twin.rerun`); faults whose windows overlap
+    are run together, so their interaction stays in. Outside the windows the response is zero: before
+    them the rails are the healthy ones, after them it has decayed (mid-rise, 1 mm: 2e-7 N 0.2 s after
+    the shoes leave the joint, against 75 N at its peak; a window whose end has not decayed to
+    :data:`SETTLE_FRACTION` of its peak is run on to the end of the trip).
 
     A twin that cannot be re-run with faults (an installation's own FMU: ``rails`` is None) is stood
     in for by the native twin of the same parameters, on both sides of the difference, so the
     response is the native model's and never a difference between two models."""
     base = healthy
-    start = float(healthy.state("z_c")[0]) if healthy.rails is not None else float(healthy.outputs["z_cabin"][0])
     if healthy.rails is None:
+        start = float(healthy.outputs["z_cabin"][0])
         base = _twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, start, load_kg=healthy.load_kg,
                          load_offset=healthy.load_offset, rails=RailSet.for_lift(healthy.params))
     assert base.rails is not None  # the native twin's run, healthy's own or the stand-in
-    rails = dataclasses.replace(base.rails, faults=tuple(base.rails.faults) + tuple(faults))
-    run = _twin.run(base.params, base.w_ref, base.rate_hz, start,
-                    load_kg=base.load_kg, load_offset=base.load_offset, rails=rails)
-    return run.outputs["f_fric_cabin"] - base.outputs["f_fric_cabin"]
+    healthy_f = base.outputs["f_fric_cabin"]
+    response = np.zeros_like(healthy_f)
+    for start, stop, group in _windows(base, faults):
+        rails = dataclasses.replace(base.rails, faults=tuple(base.rails.faults) + tuple(group))
+        part = _faulty_friction(base, start, stop, rails) - healthy_f[start:stop]
+        peak = float(np.max(np.abs(part))) if part.size else 0.0
+        if stop < healthy_f.size and abs(float(part[-1])) > SETTLE_FRACTION * peak:
+            stop = healthy_f.size
+            part = _faulty_friction(base, start, stop, rails) - healthy_f[start:stop]
+        response[start:stop] = part
+    return response
+
+
+def _faulty_friction(base: TwinResult, start: int, stop: int, rails: RailSet) -> np.ndarray:
+    """The cabin friction of samples ``start .. stop - 1`` on ``rails``. A window from the first sample
+    starts where the car stood at rest on the faulty rails (its own equilibrium, as a whole run's):
+    the trip's first ``stop`` samples are run afresh (the run is causal)."""
+    if start > 0:
+        return _twin.rerun(base, start, stop, rails)["f_fric_cabin"]
+    run = _twin.run(base.params, base.w_ref[:stop], base.rate_hz, float(base.state("z_c")[0]), load_kg=base.load_kg,
+                    load_offset=base.load_offset, rails=rails, method=base.info["method"])
+    return run.outputs["f_fric_cabin"]
+
+
+def _windows(base: TwinResult, faults: list[JointMisalignment]) -> list[tuple[int, int, list[JointMisalignment]]]:
+    """Sample windows ``(start, stop, faults)`` in which ``faults`` can act on the cabin, overlapping
+    ones merged. A fault on a counterweight rail (its shoes follow another height) gets the whole trip."""
+    assert base.rails is not None
+    n = base.w_ref.size
+    z = base.state("z_c")
+    settle = int(math.ceil(SETTLE_S * base.rate_hz))
+    spans = []
+    for fault in faults:
+        if fault.rail not in CABIN_RAILS:
+            spans.append((0, n, fault))
+            continue
+        lo, hi = base.rails.extent(fault)
+        inside = np.zeros(n, bool)
+        for off in cabin_shoe_offsets(base.params):
+            inside |= (z + off >= lo) & (z + off <= hi)
+        idx = np.flatnonzero(inside)
+        if idx.size:  # a fault no shoe reaches on this trip changes nothing on it
+            # two samples early: a step's stages lie between its samples
+            start = int(idx[0]) - 2
+            spans.append((start if start > 0 else 0, min(int(idx[-1]) + settle, n), fault))
+    spans.sort(key=lambda s: s[0])
+    merged: list[tuple[int, int, list[JointMisalignment]]] = []
+    for start, stop, fault in spans:
+        if merged and start < merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], stop), merged[-1][2] + [fault])
+        else:
+            merged.append((start, stop, [fault]))
+    return merged
 
 
 def _on_rail(params: LiftParams, h: float) -> float:
@@ -100,16 +171,25 @@ def fit_defects(defects: list[rail_defects.Defect], *, healthy: TwinResult, z: n
     visited = np.isfinite(dev)
     heights = [_on_rail(params, d.height) for d in defects]
     # one template per defect and rail: what TEMPLATE_MM there does to this trip's friction
-    templates = {rail: np.column_stack([
-        _binned(z, misalignment_response(healthy, [JointMisalignment(h, TEMPLATE_MM, rail)]), car_edges, mask)
-        for h in heights]) for rail in rails}
+    mirrored = mirror_symmetric(healthy)
+    templates: dict[str, np.ndarray] = {}
+    for rail in rails:
+        if mirrored and MIRROR.get(rail) in templates:  # the other rail's response, exactly
+            templates[rail] = templates[MIRROR[rail]]
+            continue
+        templates[rail] = np.column_stack([
+            _binned(z, misalignment_response(healthy, [JointMisalignment(h, TEMPLATE_MM, rail)]), car_edges, mask)
+            for h in heights])
     every = np.abs(np.column_stack(list(templates.values())))
     support = visited & np.any(every > SUPPORT_FRACTION * np.maximum(np.max(every, axis=0), 1e-12), axis=1)
     if support.sum() <= len(defects):
         return [dataclasses.replace(d, fit_note="too few visited bins to fit") for d in defects]
     y = dev[support]
-    fits = {}
+    fits: dict[str, tuple[Any, ...]] = {}
     for rail, T in templates.items():
+        if mirrored and MIRROR.get(rail) in fits:
+            fits[rail] = fits[MIRROR[rail]]
+            continue
         shifts = np.zeros(len(defects))
         T_fit = T.copy()
         # each defect's template slid along the car height, the others held: the least residual wins

@@ -176,6 +176,11 @@ class RailSet:
             raise ValueError(f"mu_eq of rail {rail!r} must be in [0, 2), got {values}")
         return tuple(float(m) for m in values)
 
+    def extent(self, fault: Fault) -> tuple[float, float]:
+        """The rail heights where ``fault`` changes the rail: its shape is zero outside them."""
+        row = fault.table_row(self.geometry(fault.rail))
+        return row[3] - row[6], row[4] + row[6]
+
     def tables(self) -> tuple[np.ndarray, np.ndarray]:
         """(FAULTS, MU) arrays for the compiled kernels.
 

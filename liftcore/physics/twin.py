@@ -331,6 +331,36 @@ def run(params: LiftParams, w_ref: np.ndarray, rate_hz: float, start_height: flo
               "rhs_calls": (n - 1) * (n_sub * METHODS[method] - 1) + n})
 
 
+def rerun(result: TwinResult, start: int, stop: int, rails: RailSet) -> dict[str, np.ndarray]:
+    """The outputs of samples ``start .. stop - 1`` of ``result``'s trip re-run on ``rails`` from its
+    recorded state at ``start`` (same inputs, parameters, step and integrator).
+
+    Where ``rails`` differ from ``result``'s only at heights no shoe reaches before ``start``, this is
+    the trip's run on ``rails`` over those samples, and costs their share of a whole run: a fault's
+    response (:func:`liftcore.monitoring.defect_size.misalignment_response`) is simulated only while
+    it can act. The restart's only difference is AB2's history: its first step is a midpoint step
+    (measured on the mid-rise at 1 kHz: the friction identical, the height 4e-13 m apart).
+    """
+    if result.rails is None:
+        raise ValueError("rerun needs a native twin's run (an FMU's states are not the native model's)")
+    n = result.w_ref.size
+    if not 0 <= start < stop <= n:
+        raise ValueError(f"rerun: samples {start}..{stop} outside the trip's 0..{n}")
+    module = compiled_twin()
+    p = parameter_vector(module, parameter_values(result.params, result.load_kg, result.load_offset))
+    FT, MT = rails.tables()
+    m = stop - start
+    X = np.empty((m, result.states.shape[1]))
+    Y = _output_buffer(module, m)
+    done = module.simulate(np.array(result.states[start]), np.ascontiguousarray(result.w_ref[start:stop]).reshape(m, 1),
+                           1.0 / result.rate_hz, int(result.info["n_sub"]), METHODS[result.info["method"]],
+                           p, FT, MT, False, X, Y, np.empty((1, 3)))
+    if done < m:
+        raise FloatingPointError(f"twin simulation diverged (non-finite states at t = "
+                                 f"{(start + done - 1) / result.rate_hz:.4g} s)")
+    return dict(zip(module.OUTPUT_NAMES, Y.T))
+
+
 def speed_reference(params: LiftParams, h0: float, h1: float, rate_hz: float,
                     t_before: float = 0.5, t_after: float = 0.5) -> np.ndarray:
     """Sheave speed reference (rad/s) of a jerk-limited ride from h0 to h1, sampled at rate_hz."""

@@ -68,6 +68,83 @@ def test_twin_response_is_linear_in_size_for_a_rail_standing_in_and_saturates_st
     assert peak[-1.0] == pytest.approx(2 * 0.15 * 60.0, rel=0.1)
 
 
+def _whole_run_response(healthy, faults):
+    """The reference: the whole trip run again on the faulty rails, minus the healthy run."""
+    faulty = rails.RailSet.for_lift(healthy.params, faults)
+    run = twin.run(healthy.params, healthy.w_ref, healthy.rate_hz, float(healthy.state("z_c")[0]),
+                   load_kg=healthy.load_kg, load_offset=healthy.load_offset, rails=faulty)
+    return run.outputs["f_fric_cabin"] - healthy.outputs["f_fric_cabin"]
+
+
+@pytest.mark.parametrize("preset, h0, h1, joints", [
+    ("mid-rise", 1.5, 21.5, ((11.0, 1.0, "cabin-left"),)),  # the middle of the travel
+    ("mid-rise", 21.5, 1.5, ((0.4, 1.0, "cabin-right"),)),  # a shoe reaches it only at the end
+    ("mid-rise", 1.5, 21.5, ((0.4, 1.0, "cabin-right"), (9.0, 0.8, "cabin-left"))),  # a shoe on it at rest
+    ("test-bench", 0.35, 2.15, ((1.25, 1.0, "cabin-left"), (1.5, 0.5, "cabin-right"))),  # overlapping windows
+    ("high-rise", 61.5, 1.5, ((31.5, 1.5, "cabin-right"),)),
+])
+def test_windowed_response_is_the_whole_runs(preset, h0, h1, joints):
+    """misalignment_response simulates only while a shoe can feel a fault; the whole trip re-run on
+    the faulty rails is the reference (a fault at rest under a shoe moves the start's equilibrium)."""
+    from liftcore.monitoring.defect_size import misalignment_response
+
+    p = params.preset(preset)
+    healthy = twin.simulate_trip(p, h0, h1, load_kg=0.4 * p.motion.rated_load, rate_hz=RATE_HZ)
+    faults = [rails.JointMisalignment(h, mm, rail) for h, mm, rail in joints]
+    want = _whole_run_response(healthy, faults)
+    got = misalignment_response(healthy, faults)
+    assert np.max(np.abs(want)) > 10.0
+    assert np.max(np.abs(got - want)) <= 1e-4 * np.max(np.abs(want))
+
+
+def test_a_fault_no_shoe_reaches_has_no_response_and_costs_no_run(monkeypatch):
+    from liftcore.monitoring import defect_size
+
+    p = params.preset("mid-rise")
+    healthy = twin.simulate_trip(p, 1.5, 8.0, load_kg=300.0, rate_hz=RATE_HZ)
+    monkeypatch.setattr(defect_size._twin, "rerun", lambda *a, **k: pytest.fail("no window to run"))
+    got = defect_size.misalignment_response(healthy, [rails.JointMisalignment(20.0, 2.0, "cabin-left")])
+    assert not np.any(got)
+    assert not np.any(_whole_run_response(healthy, [rails.JointMisalignment(20.0, 2.0, "cabin-left")]))
+
+
+def test_twin_rerun_from_a_recorded_state_continues_the_run():
+    p = params.preset("mid-rise")
+    run = twin.simulate_trip(p, 1.5, 21.5, load_kg=300.0, rate_hz=1000.0)
+    part = twin.rerun(run, 8000, 9000, run.rails)
+    for name in ("f_fric_cabin", "z_cabin", "f_rope_cabin"):
+        scale = max(1.0, float(np.max(np.abs(run.outputs[name][8000:9000]))))
+        assert np.max(np.abs(part[name] - run.outputs[name][8000:9000])) <= 1e-9 * scale, name
+    with pytest.raises(ValueError, match="outside the trip"):
+        twin.rerun(run, 9000, 8000, run.rails)
+
+
+@pytest.mark.parametrize("lift", ["mid-rise", "goods", "drawn-mid-rise"])
+def test_the_cabin_rails_mirror_each_other_with_the_load_centred(lift):
+    """One template serves both rails only when the trip is mirror-symmetric: the load centred between
+    the rails, their mu alike, no fault on either; an off-centre load breaks it."""
+    from liftcore.monitoring.defect_size import mirror_symmetric, misalignment_response
+    from liftcore.physics.mismatch import DrawnLift
+
+    p = DrawnLift.draw("mid-rise", 11).params if lift.startswith("drawn") else params.preset(lift)
+    m = p.motion
+    w = twin.speed_reference(p, m.lowest, m.highest, RATE_HZ)
+    h = 0.5 * (m.lowest + m.highest)
+    for offset, symmetric in (((0.0, 0.0), True), ((0.0, 0.15), True), ((0.15, 0.0), False)):
+        healthy = twin.run(p, w, RATE_HZ, m.lowest, load_kg=0.5 * m.rated_load, load_offset=offset)
+        assert mirror_symmetric(healthy) is symmetric
+        left, right = (misalignment_response(healthy, [rails.JointMisalignment(h, 1.0, r)])
+                       for r in ("cabin-left", "cabin-right"))
+        diff = float(np.max(np.abs(left - right)))
+        if symmetric:
+            assert diff <= 1e-6 * float(np.max(np.abs(left)))
+        else:
+            assert diff > 1e-3
+    mu = rails.RailSet.for_lift(p).segment_mu("cabin-left")
+    uneven = rails.RailSet.for_lift(p, mu={"cabin-left": tuple(1.1 * v for v in mu)})
+    assert not mirror_symmetric(twin.run(p, w, RATE_HZ, m.lowest, load_kg=100.0, rails=uneven))
+
+
 MID_RISE = [  # (from, to, joints (height, mm, rail), load kg)
     (2.0, 20.0, ((15.0, 1.5, "cabin-right"),), 200.0),
     (20.0, 2.0, ((5.0, 2.5, "cabin-right"),), 0.0),

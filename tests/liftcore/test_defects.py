@@ -243,3 +243,25 @@ def test_a_counterweight_joint_shows_as_a_cabin_defect_at_its_mirror_height():
     mirror = m.lowest + m.highest - joint
     assert abs(found["cw-right"].height - mirror) < 0.3 and abs(found["cabin-right"].height - joint) < 0.3
     assert found["cw-right"].misalignment_mm == pytest.approx(found["cabin-right"].misalignment_mm, rel=0.25)
+
+
+@pytest.mark.parametrize("preset", ["mid-rise", "goods"])
+def test_drive_signals_cannot_tell_the_rail_when_the_load_position_is_unknown(preset):
+    """Why the rail side is "undetermined": a joint on the left rail with the load 0.2 m towards the
+    right is, in every service channel, the same trip as that joint on the right rail with the load
+    0.2 m towards the left (the lift's mirror image), and the trip log does not say where the load stood."""
+    p = params.preset(preset)
+    m = p.motion
+    w = twin.speed_reference(p, m.lowest, m.highest, RATE_HZ)
+    h = 0.5 * (m.lowest + m.highest)
+
+    def trip(rail, x):
+        return twin.run(p, w, RATE_HZ, m.lowest, load_kg=0.5 * m.rated_load, load_offset=(x, 0.0),
+                        rails=rails.RailSet.for_lift(p, [rails.JointMisalignment(h, 1.0, rail)]))
+
+    a, b, same_side = trip("cabin-left", 0.2), trip("cabin-right", -0.2), trip("cabin-right", 0.2)
+    for channel in sensors.SERVICE_CHANNELS:
+        scale = float(np.ptp(a.outputs[channel]))
+        assert np.max(np.abs(a.outputs[channel] - b.outputs[channel])) <= 1e-9 * scale, channel
+    # the load's side does matter once it is known: the two rails' joints differ at the same load
+    assert np.max(np.abs(a.outputs["f_fric_cabin"] - same_side.outputs["f_fric_cabin"])) > 0.1

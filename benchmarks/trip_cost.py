@@ -40,15 +40,24 @@ TARGET_TRIPS_PER_CPU_S = 25.0
 KPI_TARGET = 0.1  # of the learned per-bin spread
 
 
-def trips(n: int, seed: int, rate_hz: float) -> list[bytes]:
-    """``n`` full-travel trips of a drawn mid-rise lift, alternating up and down, as parquet bodies."""
+def trips(n: int, seed: int, rate_hz: float, lift_kind: str = "drawn") -> list[bytes]:
+    """``n`` full-travel trips of a mid-rise lift, alternating up and down, as parquet bodies: a drawn
+    lift (``drawn``: its twin is the preset's, so some trips carry defects to size) or the preset
+    itself (``preset``: the twin is exact, as a well-calibrated lift's nearly is; no trip defects)."""
     import numpy as np
 
     from liftcore.physics import trip_patterns
     from liftcore.physics.mismatch import DrawnLift
     from liftcore.trip.codecs import write_trip_bytes
 
-    lift = DrawnLift.draw("mid-rise", seed)
+    if lift_kind == "preset":
+        from liftcore.physics.mismatch import Mismatch
+        from liftcore.physics.params import preset
+
+        lift = DrawnLift("mid-rise", seed, preset("mid-rise"), Mismatch(scale=0.0, seed=seed), {}, (),
+                         np.random.default_rng(seed))
+    else:
+        lift = DrawnLift.draw("mid-rise", seed)
     rng = np.random.default_rng(seed)
     stops = trip_patterns.landings(lift.params)
     m = lift.params.motion
@@ -194,9 +203,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--lift", choices=("drawn", "preset"), default="drawn",
+                    help="drawn: a lift drawn around the preset (default); preset: the preset itself")
     args = ap.parse_args(argv)
-    print(f"simulating {args.warmup + args.trips} mid-rise full-travel trips at {args.rate_hz:g} Hz", flush=True)
-    bodies = trips(args.warmup + args.trips, args.seed, args.rate_hz)
+    print(f"simulating {args.warmup + args.trips} full-travel trips of a {args.lift} mid-rise at {args.rate_hz:g} Hz",
+          flush=True)
+    bodies = trips(args.warmup + args.trips, args.seed, args.rate_hz, args.lift)
     warm, measured = bodies[:args.warmup], bodies[args.warmup:]
     costs: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory(prefix="liftmon-cost-") as td, contextlib.ExitStack() as stack:

@@ -46,6 +46,10 @@ LEVEL_BIWEIGHT = 4.685  # Tukey's constant for a trip's level against the baseli
 #: the other sign beside the joint, seen on a drawn test bench from one-floor trips, whose seven judged
 #: bins lie within a joint's 0.31 m reach). Twenty bins: the bench's 1 m, the mid-rise's 5 m of travel.
 LEVEL_MIN_BINS = 20
+#: a cell is judged against at least this share of the median learned spread of its motion class
+#: (:attr:`Baseline.judged_spread`), once that many cells of the class have learned
+POOLED_SPREAD_FRACTION = 0.5
+POOLED_MIN_CELLS = 10
 
 
 @dataclass(frozen=True)
@@ -178,6 +182,30 @@ class Baseline:
         travelled = self.per_bin(self.count > 0)
         return not travelled.any() or bool(np.any(travelled & ~self.per_bin(self.learned)))
 
+    @property
+    def judged_spread(self) -> np.ndarray:
+        """The spread a trip is judged against, per cell: the learned one, raised to
+        ``POOLED_SPREAD_FRACTION`` of the median learned spread of the cells passed the same way
+        (the motion class) once at least ``POOLED_MIN_CELLS`` of them have learned.
+
+        Why. A cell learns its spread from ``learn_trips`` values (ten by default); a robust spread
+        from ten values is itself uncertain by about a third (the MAD's efficiency), so among a lift's
+        hundreds of cells some learn a spread well below what the trip-to-trip scatter there is, and a
+        deviation of a few true spreads then reads as seven of the learned ones. The floor
+        ``spread_floor_n`` is one number for every lift, set on the bench's forces; the pooled floor is
+        this lift's own (its cells' typical scatter, whatever its forces and sensors), and only lifts a
+        spread that is implausibly small for the lift it belongs to."""
+        spread = self.spread
+        nb = self.n_bins
+        out = spread.copy()
+        for c in range(self.n_classes):
+            cells = spread[c * nb:(c + 1) * nb]
+            learned = cells[np.isfinite(cells)]
+            if learned.size >= POOLED_MIN_CELLS:
+                floor = POOLED_SPREAD_FRACTION * float(np.median(learned))
+                out[c * nb:(c + 1) * nb] = np.where(np.isfinite(cells), np.maximum(cells, floor), cells)
+        return out
+
     def expected(self, load_fraction=None) -> np.ndarray:
         """The normal deviation per cell at this load (a fraction of rated; one value, or one per row)."""
         assert self.slope is not None  # __post_init__ has filled it
@@ -189,7 +217,7 @@ class Baseline:
         """z per cell (rows: trips when ``deviation`` is 2-D); NaN where the trip or the baseline has no value."""
         d = np.asarray(deviation, dtype=float)
         with np.errstate(invalid="ignore", divide="ignore"):
-            return (d - self.expected(load_fraction)) / self.spread
+            return (d - self.expected(load_fraction)) / self.judged_spread
 
     def level(self, deviation, load_fraction=None) -> np.ndarray:
         """Each trip's (row's) uniform offset (N) from the expected deviation: a robust mean of
@@ -200,7 +228,8 @@ class Baseline:
 
         d = np.asarray(deviation, dtype=float)
         r = np.ascontiguousarray(np.atleast_2d(d - self.expected(load_fraction)))
-        out = biweight_levels(r, np.ascontiguousarray(self.spread, dtype=float), LEVEL_BIWEIGHT, LEVEL_MIN_BINS, 50)
+        out = biweight_levels(r, np.ascontiguousarray(self.judged_spread, dtype=float), LEVEL_BIWEIGHT,
+                              LEVEL_MIN_BINS, 50)
         return out if d.ndim > 1 else out.reshape(())
 
     def z(self, deviation, load_fraction=None) -> np.ndarray:
@@ -208,7 +237,7 @@ class Baseline:
         d = np.asarray(deviation, dtype=float)
         level = self.level(d, load_fraction)
         with np.errstate(invalid="ignore", divide="ignore"):
-            return (d - self.expected(load_fraction) - (level[:, None] if d.ndim > 1 else level)) / self.spread
+            return (d - self.expected(load_fraction) - (level[:, None] if d.ndim > 1 else level)) / self.judged_spread
 
     def bin_z(self, deviation, load_fraction=None) -> tuple[np.ndarray, np.ndarray]:
         """One trip's z (:meth:`z`) and change in N (deviation - expected - level) per *bin*: a trip
@@ -218,7 +247,7 @@ class Baseline:
         level = self.level(d, load_fraction)
         with np.errstate(invalid="ignore"):
             change = d - self.expected(load_fraction) - level
-            z = change / self.spread
+            z = change / self.judged_spread
         return coverage.bin_values(z, self.n_bins), coverage.bin_values(change, self.n_bins)
 
     def recent_window(self, n: int, z=None, change=None, trip: int | None = None) -> tuple[np.ndarray, ...]:

@@ -137,3 +137,32 @@ def test_the_spread_sees_a_sub_population_but_not_one_bad_log():
         assert 0.6 < baseline.robust_spread(r) < 1.5, n
     big = rng.standard_normal(100_000)
     assert baseline.robust_spread(big) == pytest.approx(1.0, rel=0.02)  # a sigma of normal scatter
+
+
+def test_a_cell_that_learned_an_implausibly_small_spread_is_judged_against_the_lifts_own():
+    """Ten values give a spread uncertain by about a third: over many cells of the same true scatter
+    some learn far less. The pooled floor (half the class's median learned spread) keeps those cells
+    from reading a few true sigmas as seven learned spreads; cells that learned their spread honestly
+    are judged against it unchanged."""
+    rng = np.random.default_rng(7)
+    sigma = 2.0
+    rule = BaselineRule(learn_trips=10, spread_floor_n=0.5)
+    b = baseline.learn(_healthy(rng, 10, 0.0, sigma), EDGES, rule)
+    median = float(np.median(b.spread))
+    assert 0.7 * sigma < median < 1.3 * sigma
+    floor = baseline.POOLED_SPREAD_FRACTION * median
+    np.testing.assert_array_equal(b.judged_spread, np.maximum(b.spread, floor))
+    # one cell learned 0.6 N (the rule's floor lets it): a 3-sigma deviation there is 10 learned spreads
+    spread = b.spread.copy()
+    spread[5] = 0.6
+    low = baseline.Baseline(b.edges, b.centre, spread, b.count, b.slope)
+    dev = low.centre.copy()
+    dev[5] += 3 * sigma
+    assert (dev[5] - low.centre[5]) / spread[5] > rule.z_threshold
+    floor = baseline.POOLED_SPREAD_FRACTION * float(np.median(spread))
+    assert low.standardize(dev)[5] == pytest.approx(3 * sigma / floor)
+    assert low.standardize(dev)[5] < rule.z_threshold
+    # too few learned cells in the class to pool: the learned spread is used
+    few = baseline.Baseline(b.edges, np.where(np.arange(NB) < 5, b.centre, np.nan),
+                            np.where(np.arange(NB) < 5, spread, np.nan), b.count, b.slope)
+    np.testing.assert_array_equal(few.judged_spread[:5], few.spread[:5])

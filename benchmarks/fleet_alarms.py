@@ -303,6 +303,8 @@ class RunConfig:
     sizes: tuple[float, ...] = (0.3, 0.5, 1.0)
     fault_crossings: int = 10
     mix: tuple[tuple[str, float], ...] = tuple(sorted(DEFAULT_MIX.items()))
+    #: ``centred`` (every load at the car's centre) or ``passengers`` (trip_patterns.with_passenger_positions)
+    load_position: str = "centred"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -312,7 +314,8 @@ class RunConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
         return cls(int(d["learn_trips"]), int(d["healthy_trips"]), tuple(float(s) for s in d["sizes"]),
-                   int(d["fault_crossings"]), tuple(sorted((str(k), float(v)) for k, v in d["mix"].items())))
+                   int(d["fault_crossings"]), tuple(sorted((str(k), float(v)) for k, v in d["mix"].items())),
+                   str(d.get("load_position", "centred")))
 
     def trips_per_lift(self) -> int:
         """For the progress bar: the fault phases' trips estimated at two per crossing."""
@@ -420,6 +423,8 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
 
     plans = plan_trips(np.random.default_rng([seed, STREAM_SERVICE]), cfg.learn_trips + cfg.healthy_trips,
                        lift.drawn.params, lift.stops, mix)
+    if cfg.load_position == "passengers":
+        plans = trip_patterns.with_passenger_positions(plans, lift.drawn.params, seed)
     for k in range(len(records), len(plans)):
         rec = lift.trip(state, plans[k], k)
         rec["phase"] = "learn" if k < cfg.learn_trips else "healthy"
@@ -451,6 +456,8 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
         while crossing < cfg.fault_crossings and len(trips) < FAULT_TRIPS_FACTOR * cfg.fault_crossings:
             plan = plan_trip(fault_rng, lift.drawn.params, lift.stops, mix)
             k = k0 + len(trips)
+            if cfg.load_position == "passengers":
+                plan, = trip_patterns.with_passenger_positions([plan], lift.drawn.params, seed * 1000 + k)
             crossed = crosses(plan, joint, lift.offsets)
             crossing += crossed
             rec = lift.trip(s, plan, k, faults=(fault,))
@@ -886,6 +893,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="trips crossing the joint per size (at most six times as many trips run)")
     parser.add_argument("--mix", default=",".join(f"{k}:{v:g}" for k, v in DEFAULT_MIX.items()),
                         help=f"trip patterns and their weights ({', '.join(PATTERNS)})")
+    parser.add_argument("--load-position", choices=("centred", "passengers"), default="centred",
+                        help="where a trip's load stands: at the car's centre, or as passengers stand "
+                             "(one per 75 kg, anywhere on the floor; the analysis is not told)")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes, one lift each")
     parser.add_argument("--state", type=Path, default=RESULTS / "fleet_alarms.state.jsonl",
                         help="JSON-lines state file: one line per finished lift; a rerun skips them")
@@ -913,13 +923,14 @@ def main(argv=None) -> int:
     try:
         lifts = parse_lifts(args.lifts)
         cfg = RunConfig(args.learn_trips, args.healthy_trips, tuple(float(s) for s in args.sizes.split(",") if s),
-                        args.fault_crossings, tuple(sorted(parse_mix(args.mix).items())))
+                        args.fault_crossings, tuple(sorted(parse_mix(args.mix).items())), args.load_position)
     except ValueError as exc:
         parser.error(str(exc))
     if min(cfg.learn_trips, cfg.healthy_trips, cfg.fault_crossings, args.chunk) < 0 or args.chunk < 1:
         parser.error("trip counts must be >= 0 and --chunk >= 1")
     print(f"fleet false alarms: {len(lifts)} drawn lift(s) ({args.lifts}); {cfg.learn_trips} learning + "
-          f"{cfg.healthy_trips} healthy trips each, mix {', '.join(f'{k} {v:.0%}' for k, v in cfg.mix)}; then "
+          f"{cfg.healthy_trips} healthy trips each, mix {', '.join(f'{k} {v:.0%}' for k, v in cfg.mix)}, "
+          f"loads {cfg.load_position}; then "
           + (f"{', '.join(f'{s:g}' for s in cfg.sizes)} mm until {cfg.fault_crossings} crossing trips; "
              if cfg.sizes else "no joint moved; ")
           + f"{min(args.jobs, len(lifts))} process(es); state {args.state}", flush=True)

@@ -18,7 +18,8 @@ Trip patterns (the mix: weights per pattern):
   1-5 s at a random height 20-80 % of the way, then on: one log, two legs of the same direction.
 
 Loads: 20 % of trips empty, the others Beta(1.3, 2.6) x rated (a mean of a third of rated), read by a
-weighing device within +-2 % of rated. Landings: the presets define none; evenly spaced between the
+weighing device within +-2 % of rated; centred on the car floor, or placed as passengers stand
+(:func:`with_passenger_positions`; the trip log does not say where). Landings: the presets define none; evenly spaced between the
 lowest and the highest car height (:data:`FLOORS` floors: the test bench 4 of 0.45 m, the mid-rise 7
 of 2.86 m).
 """
@@ -43,6 +44,9 @@ STOP_AT = (0.2, 0.8)  # of the way
 EMPTY_SHARE = 0.2
 LOAD_BETA = (1.3, 2.6)
 DEVICE_TOLERANCE = 0.02  # the load-weighing device: +-2 % of rated
+PASSENGER_KG = 75.0
+FLOOR_SHARE = 0.6  # of the half gauge: where on the car floor a passenger may stand, either way of the centre
+LOAD_POSITION_STREAM = 77  # the random stream of passenger positions (with_passenger_positions)
 
 
 def landings(params, floors: int | None = None) -> np.ndarray:
@@ -74,6 +78,7 @@ class TripPlan:
     stop_at: float | None = None  # interrupted: where the car stands still
     stop_s: float = 0.0
     speed_fraction: float = 1.0  # of rated speed
+    load_offset: tuple[float, float] = (0.0, 0.0)  # m, the load's centre of mass on the car floor (x: rail to rail)
 
     @property
     def up(self) -> bool:
@@ -158,6 +163,29 @@ def plan_trips(rng: np.random.Generator, n: int, params, stops: np.ndarray, mix:
     return [plan_trip(rng, params, stops, mix) for _ in range(n)]
 
 
+def passenger_offset(rng: np.random.Generator, params, load_kg: float) -> tuple[float, float]:
+    """Where a load of ``load_kg`` has its centre of mass on the car floor, as passengers stand: one
+    person per :data:`PASSENGER_KG` (rounded up), each anywhere on the floor (uniform within
+    :data:`FLOOR_SHARE` of the half gauge either way of the centre). One person alone stands up to
+    0.24 m off centre on the mid-rise; eight average out to a few cm."""
+    n = int(np.ceil(load_kg / PASSENGER_KG)) if load_kg > 0 else 0
+    if n == 0:
+        return (0.0, 0.0)
+    half = FLOOR_SHARE * float(params.cabin.half_gauge)
+    x, y = rng.uniform(-half, half, size=(n, 2)).mean(axis=0)
+    return (float(x), float(y))
+
+
+def with_passenger_positions(plans: list[TripPlan], params, seed: int) -> list[TripPlan]:
+    """``plans`` with each load placed as passengers stand (:func:`passenger_offset`), from a stream of
+    its own (``seed``): the plans' patterns, loads and noise stay those of the centred day."""
+    import dataclasses
+
+    rng = np.random.default_rng([seed, LOAD_POSITION_STREAM])
+    rated = float(params.motion.rated_load)
+    return [dataclasses.replace(p, load_offset=passenger_offset(rng, params, p.load_fraction * rated)) for p in plans]
+
+
 def speed_reference(params, plan: TripPlan, rate_hz: float = RATE_HZ) -> np.ndarray:
     """The sheave speed reference of a planned trip (``liftcore.physics.twin.speed_reference``'s
     jerk-limited ride; inspection at its reduced speed, an interrupted trip as two rides joined at rest)."""
@@ -200,7 +228,8 @@ def trip_log(lift, plan: TripPlan, k: int, faults=(), rate_hz: float = RATE_HZ):
     kelvin = 10.0 * np.sin(2 * np.pi * k / 37.0)  # as DrawnLift.trip: seasons of the machine room, +-10 K
     p = lift.params.with_overrides({"motor": {"flux_linkage": lift.params.motor.flux_linkage
                                               * (1 + FLUX_PER_KELVIN * kelvin)}})
-    res = twin.run(p, speed_reference(lift.params, plan, rate_hz), rate_hz, plan.h0, load_kg=load, rails=lift.rails(faults))
+    res = twin.run(p, speed_reference(lift.params, plan, rate_hz), rate_hz, plan.h0, load_kg=load,
+                   load_offset=plan.load_offset, rails=lift.rails(faults))
     log = sensors.trip_log(res, trip_id=f"{lift.preset}-{lift.seed}-{k:05d}", mode="service", seed=plan.noise_seed,
                            faults=tuple(faults), start_time=SERVICE_START + dt.timedelta(hours=k))
     log = lift.mismatch.apply_to_log(log)

@@ -2,6 +2,7 @@
 confidence bounds it reports, and the trip patterns it and the HTTP tests plan
 (liftcore.physics.trip_patterns). The benchmark itself is not run here."""
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from liftcore.physics import trip_patterns
+from liftcore.physics import params, trip_patterns
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
@@ -87,3 +88,24 @@ def test_lifts_argument(fleet):
         fleet.parse_lifts("20-22")
     with pytest.raises(ValueError):
         trip_patterns.parse_mix("floor:1,express:1")
+
+
+def test_passengers_stand_anywhere_on_the_floor_and_their_mean_is_the_loads_position():
+    p = params.preset("mid-rise")
+    half = trip_patterns.FLOOR_SHARE * p.cabin.half_gauge
+    rng = np.random.default_rng(3)
+    assert trip_patterns.passenger_offset(rng, p, 0.0) == (0.0, 0.0)  # an empty car has no load to place
+    one = np.array([trip_patterns.passenger_offset(rng, p, 70.0) for _ in range(4000)])
+    eight = np.array([trip_patterns.passenger_offset(rng, p, 600.0) for _ in range(4000)])
+    assert np.all(np.abs(one) <= half) and np.all(np.abs(eight) <= half)
+    # uniform on +-half: sigma half/sqrt(3) for one person, /sqrt(8) for the mean of eight
+    np.testing.assert_allclose(one.std(axis=0), half / np.sqrt(3), rtol=0.05)
+    np.testing.assert_allclose(eight.std(axis=0), half / np.sqrt(3) / np.sqrt(8), rtol=0.05)
+    # placing the loads changes nothing else of the day's plans, and is seeded
+    stops = trip_patterns.landings(p)
+    plans = trip_patterns.plan_trips(np.random.default_rng(5), 30, p, stops, trip_patterns.DEFAULT_MIX)
+    placed = trip_patterns.with_passenger_positions(plans, p, 5)
+    assert placed == trip_patterns.with_passenger_positions(plans, p, 5)
+    for a, b in zip(plans, placed):
+        assert a.load_offset == (0.0, 0.0) and (b.load_offset != (0.0, 0.0)) == (a.load_fraction > 0)
+        assert dataclasses.replace(b, load_offset=(0.0, 0.0)) == a

@@ -63,7 +63,7 @@ def mirror_symmetric(healthy: TwinResult) -> bool:
     """Whether the two cabin rails are each other's mirror image on this trip, so that a joint on
     either gives the same friction: the load centred between them (``load_offset`` x = 0), both
     rails' mu_eq alike and neither with a fault. The equations are symmetric then (a test checks the
-    presets and drawn lifts: the two responses agree to 1e-12 N), and one template serves both."""
+    presets and drawn lifts: the two responses agree to 1e-11 N), and one template serves both."""
     rails = healthy.rails if healthy.rails is not None else RailSet.for_lift(healthy.params)
     left, right = CABIN_RAILS
     return (float(healthy.load_offset[0]) == 0.0 and rails.segment_mu(left) == rails.segment_mu(right)

@@ -19,8 +19,8 @@ Trip patterns (the mix: weights per pattern):
 
 Loads: 20 % of trips empty, the others Beta(1.3, 2.6) x rated (a mean of a third of rated), read by a
 weighing device within +-2 % of rated; centred on the car floor, or placed as passengers stand
-(:func:`with_passenger_positions`; the trip log does not say where). Landings: the presets define none; evenly spaced between the
-lowest and the highest car height (:data:`FLOORS` floors: the test bench 4 of 0.45 m, the mid-rise 7
+(:func:`with_passenger_positions`; the trip log does not say where). Landings: the presets define
+none; evenly spaced between the lowest and the highest car height (:data:`FLOORS` floors: the test bench 4 of 0.45 m, the mid-rise 7
 of 2.86 m).
 """
 
@@ -166,8 +166,8 @@ def plan_trips(rng: np.random.Generator, n: int, params, stops: np.ndarray, mix:
 def passenger_offset(rng: np.random.Generator, params, load_kg: float) -> tuple[float, float]:
     """Where a load of ``load_kg`` has its centre of mass on the car floor, as passengers stand: one
     person per :data:`PASSENGER_KG` (rounded up), each anywhere on the floor (uniform within
-    :data:`FLOOR_SHARE` of the half gauge either way of the centre). One person alone stands up to
-    0.24 m off centre on the mid-rise; eight average out to a few cm."""
+    :data:`FLOOR_SHARE` of the half gauge either way of the centre). On the mid-rise one person alone
+    stands up to 0.48 m off centre, and eight have their centre within about 0.1 m of it (one sigma)."""
     n = int(np.ceil(load_kg / PASSENGER_KG)) if load_kg > 0 else 0
     if n == 0:
         return (0.0, 0.0)

@@ -265,6 +265,9 @@ def main(argv=None) -> int:
                         help="which joint moves (index from the bottom; default: the seed's)")
     parser.add_argument("--quick", action="store_true", help="one bench lift, 10 healthy trips, 1 mm only")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    parser.add_argument("--load-position", choices=("centred", "passengers"), default="centred",
+                        help="--http with --mix: each trip's load at the car's centre, or placed as passengers "
+                             "stand (one per 75 kg, anywhere on the floor; the upload does not say where)")
     parser.add_argument("--mix", default=None,
                         help="--http: service trips of this mix of patterns instead of the full travel "
                              "(liftcore.physics.trip_patterns, e.g. floor:0.5,full:0.2,relevel:0.1,inspection:0.1,"
@@ -302,6 +305,9 @@ def main_http(args) -> int:
     from tests.app.real_lifts import Service, run_lift
 
     mix = None if args.mix is None else trip_patterns.parse_mix(None if args.mix == "default" else args.mix)
+    if args.load_position == "passengers" and mix is None:
+        print("--load-position passengers places the loads of a mix's trips: give --mix", file=sys.stderr)
+        return 2
 
     if args.quick:
         args.preset, args.seeds, args.healthy, args.sizes = "test-bench", str(args.seeds).split(",")[0], 10, "1.0"
@@ -321,7 +327,7 @@ def main_http(args) -> int:
         t0 = time.perf_counter()
         try:
             run = run_lift(service.api, args.preset, seed, learn=args.learn, healthy=args.healthy, faulty=args.faulty,
-                           mix=mix,
+                           mix=mix, passengers=args.load_position == "passengers",
                            rail=args.rail, joint_index=args.joint,
                            sizes=sizes, fork=fork, log=lambda m: print(m, flush=True),
                            via_lift_type=args.lift_type)

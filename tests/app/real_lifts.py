@@ -180,7 +180,8 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
              sizes=(1.0,), fork: Callable[[], Api] | None = None, absolute: bool = True,
              rail: str = "cabin-right", joint_index: int | None = None,
              on_trip: Callable[[str, int, int], None] | None = None, log=print,
-             mix: dict[str, float] | None = None, via_lift_type: bool = False) -> LiftRun:
+             mix: dict[str, float] | None = None, via_lift_type: bool = False,
+             passengers: bool = False) -> LiftRun:
     """Issue 12's protocol for one drawn lift through ``api`` (module docstring). ``fork``: an Api on
     a copy of the service after the healthy trips, one per size (without it the sizes run one after
     another on the same installation, each at its own joint, and only the first is meaningful).
@@ -194,17 +195,24 @@ def run_lift(api: Api, preset: str, seed: int, *, learn: int = 20, healthy: int 
 
     ``via_lift_type`` (issue 24): the installations are created from a lift type the tenant posts, the
     shipped datasheet of ``preset`` (for the two presets written in code, a model within 0.5 % of the
-    one the lift is drawn around), instead of naming the preset."""
+    one the lift is drawn around), instead of naming the preset.
+
+    ``passengers`` (with ``mix``): each trip's load placed as passengers stand
+    (``trip_patterns.passenger_offset``), not at the car's centre; the upload does not say where."""
     from liftcore.physics import datasheet, trip_patterns
 
     lift = DrawnLift.draw(preset, seed)
     stops = trip_patterns.landings(lift.params)
     service_rng = np.random.default_rng([seed, 1])
+    if passengers and mix is None:
+        raise ValueError("passengers: the loads are placed on the trips of a mix (give mix)")
 
     def service_trip(k: int, faults=()):
         if mix is None:
             return lift.service_trip(k, up=k % 2 == 0, faults=faults, device_tolerance=DEVICE_TOLERANCE), None
         plan = trip_patterns.plan_trip(service_rng, lift.params, stops, mix)
+        if passengers:
+            plan, = trip_patterns.with_passenger_positions([plan], lift.params, seed * 100_000 + k)
         return trip_patterns.trip_log(lift, plan, k, faults), plan
 
     names = {"learned": {}, **({"absolute": ABSOLUTE_RULE} if absolute else {})}

@@ -29,6 +29,7 @@ installation's first healthy trips, and alarms fire on the *standardized* deviat
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -182,7 +183,7 @@ class Baseline:
         travelled = self.per_bin(self.count > 0)
         return not travelled.any() or bool(np.any(travelled & ~self.per_bin(self.learned)))
 
-    @property
+    @functools.cached_property
     def judged_spread(self) -> np.ndarray:
         """The spread a trip is judged against, per cell: the learned one, raised to
         ``POOLED_SPREAD_FRACTION`` of the median learned spread of the cells passed the same way
@@ -194,7 +195,8 @@ class Baseline:
         deviation of a few true spreads then reads as seven of the learned ones. The floor
         ``spread_floor_n`` is one number for every lift, set on the bench's forces; the pooled floor is
         this lift's own (its cells' typical scatter, whatever its forces and sensors), and only lifts a
-        spread that is implausibly small for the lift it belongs to."""
+        spread that is implausibly small for the lift it belongs to. Computed once per baseline (a
+        trip's z, level and update read it several times; a baseline is never changed in place)."""
         spread = self.spread
         nb = self.n_bins
         out = spread.copy()

@@ -45,7 +45,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig, as_config
+from liftcore.analysis_config import DEFAULT_DEFECT_THRESHOLD_N, AnalysisConfig, SizingGate, as_config
 from liftcore.estimation import ekf as estimation
 from liftcore.estimation.family import ModelError, build_model
 from liftcore.estimation.tuning import lift_tuning
@@ -126,9 +126,11 @@ def analyse_trip(log: TripLog, config: AnalysisConfig | Mapping[str, Any]) -> tr
     mode = config.load_level
     project = mode == "project" or (mode == "auto" and load_uncertain(log))
     sensitivity = load_sensitivity(twin_result) if project else None
+    load = log.meta.load_kg
     out = analyse_friction(z, v, res.smoothed("f_fric_c"), twin_result, np.asarray(config.bin_edges, float),
                            measured=measured, threshold_n=config.threshold_n, meta=meta,
-                           load_sensitivity=sensitivity)
+                           load_sensitivity=sensitivity, sizing_gate=config.sizing_gate,
+                           load_fraction=None if load is None else float(load) / float(params.motion.rated_load))
     return dataclasses.replace(out, signals=predicted_signals(log, res, params))
 
 
@@ -236,7 +238,8 @@ def _robust_spread(r: np.ndarray) -> float:
 
 def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=None,
                      threshold_n: float = DEFAULT_DEFECT_THRESHOLD_N, fit: bool = True,
-                     meta: Mapping[str, Any] | None = None, load_sensitivity=None) -> trip_result.TripAnalysis:
+                     meta: Mapping[str, Any] | None = None, load_sensitivity=None,
+                     sizing_gate: SizingGate | None = None, load_fraction: float | None = None) -> trip_result.TripAnalysis:
     """Car-height profiles, the rail-height deviation and the trip's defects from a cabin-friction
     series ``f_cabin`` (per sample, the twin's sign convention) and the healthy twin's run.
 
@@ -244,7 +247,10 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     whose |deviation| exceeds ``threshold_n`` is part of a defect; with ``fit`` each defect is sized
     by the twin's response (:func:`liftcore.monitoring.defect_size.fit_defects`). With ``load_sensitivity`` (per
     sample, :func:`load_sensitivity`) each direction's load level is taken out first (module
-    docstring, step 4): its estimated profile becomes ``estimated - dL x binned sensitivity``.
+    docstring, step 4): its estimated profile becomes ``estimated - dL x binned sensitivity``. With
+    ``sizing_gate`` only the defects that depart from the installation's learned normal are sized
+    (:class:`liftcore.analysis_config.SizingGate`; ``load_fraction`` is the trip's load as a fraction
+    of rated, None when not known); the others keep their height and force and say why they have no size.
     """
     params = twin_result.params
     offsets = _defects.cabin_shoe_offsets(params)
@@ -255,6 +261,8 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
                                      f_cw_twin=twin_result.outputs.get("f_fric_cw"),
                                      a=_cabin_acceleration(twin_result))
     masks = binning.direction_masks(np.asarray(v, float))
+    limits = coverage.MotionLimits.of(params)
+    gate = _sizing_baselines(sizing_gate, edges)
     out = {}
     levels = {}
     for name, p in a.directions.items():
@@ -267,16 +275,52 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
         rail, found = rail_defects.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
         found = rail_defects.merge_nearby(found, rail_defects.mapping_resolution(offsets, edges), layout)  # a joint's lobes: one
         if fit and found:
-            found = _defects.fit_defects(found, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
-                                         car_edges=edges, car_deviation=p.deviation, layout=layout)
+            found = _size_defects(found, p, name, gate, sizing_gate, load_fraction, limits, edges, offsets,
+                                  healthy=twin_result, z=np.asarray(z, float), mask=masks[name], layout=layout)
         out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
     if load_sensitivity is not None:
         a.meta["load_level"] = levels
     # what each direction covered, and how: the bins the alarm rules will judge (a re-levelling move
     # covers too little to say anything, and is labelled so)
-    limits = coverage.MotionLimits.of(params)
     a.meta["coverage"] = {name: coverage.summary(coverage.motion_of(p, limits, edges), edges) for name, p in out.items()}
     return trip_result.TripAnalysis(a.bin_edges, out, a.meta)
+
+
+#: why a defect the sizing gate passed over has no size
+WITHIN_NORMAL_NOTE = "within the installation's learned normal there (not a change): not sized"
+
+
+def _sizing_baselines(gate: SizingGate | None, edges: np.ndarray) -> dict[str, Any] | None:
+    """The gate's baselines, per direction, on the analysis' own bins (a baseline on other bins, from
+    before the installation's bins changed, vouches for nothing: that direction's defects are all sized)."""
+    if gate is None:
+        return None
+    from liftcore.monitoring import baseline as lb
+
+    out = {}
+    for direction, stored in gate.baselines.items():
+        b = lb.Baseline.from_dict({"pending": [], "count": [0] * len(stored["centre"]), **stored})
+        if b.edges.shape == edges.shape and np.allclose(b.edges, edges, rtol=0.0, atol=1e-9):
+            out[direction] = b
+    return out
+
+
+def _size_defects(found, profile, direction: str, baselines, gate: SizingGate | None, load_fraction, limits, edges,
+                  offsets, **fit_args) -> list:
+    """``found`` with the twin's size fit (:func:`liftcore.monitoring.defect_size.fit_defects`) for the
+    defects the sizing gate passes (all of them without a gate, or without the direction's baseline),
+    the others labelled :data:`WITHIN_NORMAL_NOTE`; in their order on the rail."""
+    base = None if baselines is None else baselines.get(direction)
+    if base is None or gate is None:
+        return _defects.fit_defects(found, car_edges=edges, car_deviation=profile.deviation, **fit_args)
+    from liftcore.monitoring import baseline as lb
+
+    departing = lb.departing_bins(base, profile.deviation, coverage.motion_of(profile, limits, edges), load_fraction,
+                                  gate.z, gate.min_change_n)
+    sized = [lb.departs(d, departing, edges, offsets) for d in found]
+    fitted = iter(_defects.fit_defects([d for d, s in zip(found, sized) if s], car_edges=edges,
+                                       car_deviation=profile.deviation, **fit_args))
+    return [next(fitted) if s else dataclasses.replace(d, fit_note=WITHIN_NORMAL_NOTE) for d, s in zip(found, sized)]
 
 
 def _cabin_acceleration(twin_result: TwinResult) -> np.ndarray:

@@ -61,13 +61,49 @@ class TwinFMUConfig:
 
 
 @dataclass(frozen=True)
+class SizingGate:
+    """Which of a trip's defects are worth the twin's runs that size them: those that depart from the
+    installation's learned normal (:func:`liftcore.monitoring.baseline.departing_bins`).
+
+    Why. The per-trip defects are the rail bins over an absolute threshold, and on a lift in service
+    most of them are the lift's own normal: the start and stop transients at the ends of the travel
+    (on the exact mid-rise preset, -80 to -140 N at both landings on every full-travel trip) and the
+    places where the lift differs from its twin. Each costs three windowed twin runs to size (about
+    12 ms at 1 kHz, a third of a trip's analysis), and sizing them says nothing: what the alarms and
+    the maintenance plan read are the sizes of changes. A defect is sized when some car bin its shoe
+    levels saw departs by more than ``z`` judged spreads and ``min_change_n`` from the learned normal,
+    or was passed in a way the baseline has not learned (the first trips of an installation: every
+    defect is sized, as before). ``baselines`` holds, per direction, the baseline's cells in their
+    stored form (``Baseline.to_dict``'s ``edges``, ``centre``, ``spread``, ``slope``, ``count``)."""
+
+    z: float
+    min_change_n: float
+    baselines: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not float(self.z) > 0:
+            raise AnalysisConfigError(f"sizing_gate.z must be > 0 spreads, not {self.z!r}")
+        if not float(self.min_change_n) >= 0:
+            raise AnalysisConfigError(f"sizing_gate.min_change_n must be >= 0 N, not {self.min_change_n!r}")
+        for direction, b in self.baselines.items():
+            missing = [k for k in ("edges", "centre", "spread") if k not in b]
+            if missing:
+                raise AnalysisConfigError(f"sizing_gate.baselines[{direction!r}] has no {', '.join(missing)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"z": self.z, "min_change_n": self.min_change_n,
+                "baselines": {d: dict(b) for d, b in self.baselines.items()}}
+
+
+@dataclass(frozen=True)
 class AnalysisConfig:
     """One installation's analysis configuration (see the module docstring).
 
     ``bin_edges`` are the car-height bin edges (m, increasing); ``overrides`` are parameter overrides
     by group (``{"motor": {"resistance": 0.6}}``); ``mu`` is a calibrated twin's mu_eq per rail
     segment, bottom first; ``channel_gains`` multiply logged channels before anything reads them
-    (the calibrated voltage scale). ``installation_id``, ``twin_version`` and ``twin_version_id``
+    (the calibrated voltage scale); ``sizing_gate`` which trip defects are sized (None: all of them).
+    ``installation_id``, ``twin_version`` and ``twin_version_id``
     are the service's bookkeeping: the analysis does not read them.
     """
 
@@ -80,6 +116,7 @@ class AnalysisConfig:
     mu: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
     channel_gains: Mapping[str, float] = field(default_factory=dict)
     twin_fmu: TwinFMUConfig | None = None
+    sizing_gate: SizingGate | None = None
     installation_id: int | None = None
     twin_version: int | None = None
     twin_version_id: int | None = None
@@ -107,6 +144,7 @@ class AnalysisConfig:
                 "threshold_n": self.threshold_n, "mu": {k: list(v) for k, v in self.mu.items()},
                 "channel_gains": dict(self.channel_gains),
                 "twin_fmu": dataclasses.asdict(self.twin_fmu) if self.twin_fmu is not None else None,
+                "sizing_gate": self.sizing_gate.to_dict() if self.sizing_gate is not None else None,
                 "installation_id": self.installation_id, "twin_version": self.twin_version,
                 "twin_version_id": self.twin_version_id}
 
@@ -128,6 +166,7 @@ class AnalysisConfig:
         if threshold is None:
             threshold = (obj.get("alarms") or {}).get("threshold_n")
         fmu = obj.get("twin_fmu")
+        gate = obj.get("sizing_gate")
         try:
             return cls(preset=str(obj["preset"]), bin_edges=tuple(obj["bin_edges"]),
                        overrides={str(g): {str(k): float(v) for k, v in vals.items()}
@@ -138,12 +177,14 @@ class AnalysisConfig:
                        mu={str(k): tuple(float(m) for m in v) for k, v in (obj.get("mu") or {}).items()},
                        channel_gains={str(k): float(v) for k, v in (obj.get("channel_gains") or {}).items()},
                        twin_fmu=TwinFMUConfig(**fmu) if fmu else None,
+                       sizing_gate=SizingGate(z=float(gate["z"]), min_change_n=float(gate["min_change_n"]),
+                                              baselines=dict(gate.get("baselines") or {})) if gate else None,
                        installation_id=obj.get("installation_id"),
                        twin_version=None if obj.get("twin_version") is None else int(obj["twin_version"]),
                        twin_version_id=obj.get("twin_version_id"))
         except AnalysisConfigError:
             raise
-        except (AttributeError, TypeError, ValueError) as exc:
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise AnalysisConfigError(f"the analysis configuration cannot be read: {exc}") from None
 
 

@@ -38,12 +38,15 @@ def load(ctx: JobContext, job_id: int):
 def analysis_request(ctx: JobContext, trip: Trip, inst: Installation, twin: TwinVersion,
                      path: str | None = None) -> dict[str, Any]:
     """What the analysis needs (picklable, for the child process): the raw file, how to read it, the
-    installation's configuration against the twin version ``twin``, and that version as a
+    installation's configuration against the twin version ``twin`` (with the sizing gate of its
+    baselines as they stand, ``app.services.baselines.sizing_gate``), and that version as a
     :class:`liftcore.calibration.twin_file.Twin` when it is calibrated (for :func:`for_this_trip`, in the child)."""
-    from app.services import twin_fmus, twins
+    from app.services import baselines, twin_fmus, twins
     from app.services.installations import analysis_config
 
-    config = analysis_config(inst, twin, twin_fmus.twin_fmu_config(ctx.settings, inst.id))
+    with ctx.sessions() as s:
+        gate = baselines.sizing_gate(s, inst)
+    config = analysis_config(inst, twin, twin_fmus.twin_fmu_config(ctx.settings, inst.id)).replace(sizing_gate=gate)
     return {"path": path or str(ctx.settings.data_dir / trip.storage_path), "fmt": trip.fmt, "meta": trip.meta or None,
             "limits": ctx.settings.trip_limits(), "config": config, "twin_version": twin.version,
             "twin": twins.to_twin(twin) if twin.calibration is not None else None}

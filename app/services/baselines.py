@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from app import schemas
 from app.models import DeviationBaseline, Installation, Trip, TripProfile, utcnow
 from app.services import parameters
+from liftcore.analysis_config import SizingGate
 from liftcore.monitoring import baseline as lb
 from liftcore.monitoring import binning, coverage
 
@@ -89,6 +90,29 @@ def installation_edges(inst: Installation) -> np.ndarray:
 def motion_limits(inst: Installation, s: Session | None = None) -> coverage.MotionLimits:
     """The installation's rated speed and acceleration: what a bin's motion is measured against."""
     return coverage.MotionLimits.of(lift_params(inst, s))
+
+
+#: the stored baseline's keys the analysis' sizing gate reads (``liftcore.analysis_config.SizingGate``)
+_GATE_KEYS = ("edges", "centre", "spread", "slope", "count")
+
+
+def sizing_gate(s: Session, inst: Installation) -> SizingGate | None:
+    """Which of a new trip's defects the analysis sizes (``liftcore.analysis_config.SizingGate``): the
+    ones that depart from this installation's learned baselines by more than the CUSUM's slack (the
+    least a trip's z counts for in any rule; half the k-of-n threshold when there is no CUSUM) and the
+    rule's smallest change. None (every defect sized) for an installation alarmed on absolute
+    thresholds or with no baseline yet."""
+    config = schemas.AlarmConfig(**inst.alarm_config)
+    if config.mode != "baseline":
+        return None
+    rows = s.scalars(select(DeviationBaseline).where(DeviationBaseline.installation_id == inst.id)).all()
+    if not rows:
+        return None
+    rule = config.baseline_rule()
+    z = 0.5 * rule.z_threshold if rule.cusum_slack is None else min(rule.cusum_slack, 0.5 * rule.z_threshold)
+    return SizingGate(z=float(z), min_change_n=float(rule.min_change_n),
+                      baselines={row.direction: {k: row.state[k] for k in _GATE_KEYS if k in row.state}
+                                 for row in rows})
 
 
 def cells_of(inst: Installation, row, limits: coverage.MotionLimits | None = None) -> np.ndarray:

@@ -489,6 +489,28 @@ def _seen_bins(centres, half, shoe_offsets, lo: float, hi: float) -> np.ndarray:
     return seen
 
 
+def departing_bins(base: Baseline, deviation, motion, load_fraction, z: float, min_change_n: float) -> np.ndarray:
+    """Per car bin of one trip's direction (``deviation`` and ``motion`` per bin, as the trip's profile
+    and ``coverage.motion_of`` give them): judged, and departing from ``base``'s normal by more than
+    ``z`` judged spreads and ``min_change_n`` (N) once the trip's level is out (the z and the change the
+    alarm rules read, :meth:`Baseline.bin_z`), or passed in a cell that is not learned, where nothing
+    vouches for the value. The bins where a defect may be a change rather than the lift's normal."""
+    d = np.asarray(deviation, dtype=float)
+    m = np.asarray(motion)
+    z_bins, change = base.bin_z(coverage.cell_row(d, m, base.n_classes), load_fraction)
+    with np.errstate(invalid="ignore"):
+        normal = (np.abs(z_bins) <= z) | (np.abs(change) < min_change_n)  # NaN (not learned): not normal
+    return coverage.judged(m) & np.isfinite(d) & ~normal
+
+
+def departs(defect, departing: np.ndarray, edges, shoe_offsets) -> bool:
+    """Whether a rail ``defect`` (``rail_defects.Defect``) rests on some ``departing`` car bin: one whose
+    shoe levels saw the rail between its ``height_lo`` and ``height_hi``."""
+    e = np.asarray(edges, dtype=float)
+    seen = _seen_bins(0.5 * (e[:-1] + e[1:]), 0.5 * float(e[1] - e[0]), shoe_offsets, defect.height_lo, defect.height_hi)
+    return bool(np.any(seen & np.asarray(departing, dtype=bool)))
+
+
 #: relearning from stored trips reads this many times ``learn_trips`` of the latest: the cells that
 #: few trips pass (a landing's accelerating cells, inspection travel) need many trips to be learned
 RELEARN_TRIPS_FACTOR = 20

@@ -113,22 +113,30 @@ def run_kernel(pb: Problem) -> np.ndarray:
 
 
 def run_smoother(pb: Problem, covariances: bool) -> tuple[float, float, int]:
-    """The filter with the smoother's records, then the backward pass: (CPU seconds of the forward
-    pass, CPU seconds of the backward pass, bytes of the records). CPU time, as the filter's CPU
-    figure it is compared with: on a shared machine wall time is mostly the other processes'."""
+    """The filter with the smoother's records, then the backward pass, as ``run_ekf`` runs them (the
+    states alone: the Bryson-Frazier records and ``bf_smooth``; with variances: the RTS records and
+    ``rts_smooth``): (CPU seconds of the forward pass, CPU seconds of the backward pass, bytes of the
+    records). CPU time, as the filter's CPU figure it is compared with: on a shared machine wall time
+    is mostly the other processes'."""
     n, nx, m = pb.U.shape[0], pb.x0.size, pb.sel.size
     X, Pd, NU, NIS = np.empty((n, nx)), np.empty((n, nx)), np.empty((n, m)), np.empty(n)
-    XP, G = np.empty((n, nx)), np.empty((n, nx, nx))
-    DL = np.empty((n if covariances else 0, nx * (nx + 1) // 2))
-    P_end, XS, PS = np.empty((nx, nx)), np.empty((n, nx)), np.empty((n if covariances else 0, nx))
+    rts, bf = (n, 0) if covariances else (0, n)
+    XP, G, DL = np.empty((rts, nx)), np.empty((rts, nx, nx)), np.empty((rts, nx * (nx + 1) // 2))
     mod = pb.model.module
+    from liftcore.estimation.ekf import bf_records
+
+    records = bf_records(mod, bf, pb.sel)
+    P_end, XS, PS = np.empty((nx, nx)), np.empty((n, nx)), np.empty((rts, nx))
     t0 = time.thread_time()
     mod.ekf_filter(pb.x0, pb.P0, pb.U, pb.Z, pb.sel, pb.Q, pb.R, pb.dt, pb.n_sub, pb.p, *NO_RAILS,
-                   np.zeros(0, np.int64), np.zeros((0, 0)), X, Pd, NU, NIS, XP, G, DL, P_end)
+                   np.zeros(0, np.int64), np.zeros((0, 0)), X, Pd, NU, NIS, XP, G, DL, P_end, *records)
     t1 = time.thread_time()
-    mod.rts_smooth(X, XP, G, DL, P_end, XS, PS)
+    if covariances:
+        mod.rts_smooth(X, XP, G, DL, P_end, XS, PS)
+    else:
+        mod.bf_smooth(X, *records, pb.sel, pb.dt, pb.n_sub, XS)
     t2 = time.thread_time()
-    return t1 - t0, t2 - t1, XP.nbytes + G.nbytes + DL.nbytes
+    return t1 - t0, t2 - t1, XP.nbytes + G.nbytes + DL.nbytes + sum(r.nbytes for r in records)
 
 
 def run_filterpy(pb: Problem, n: int) -> np.ndarray:
@@ -211,7 +219,8 @@ def report(ctx, harness: ModuleType):
         fwd, bwd = (float(np.median(v)) for v in smooth[cov])
         added = 1e6 * (fwd + bwd) / pb.steps - us_cpu
         smoother_ratio[cov] = added / us_cpu
-        report.rows.append(Row(f"RTS smoother, {label}: ekf_filter with records + rts_smooth",
+        backward = "rts_smooth" if cov else "bf_smooth"
+        report.rows.append(Row(f"smoother, {label}: ekf_filter with records + {backward}",
                                Timing(tuple(a + b for a, b in zip(*smooth[cov]))),
                                figures={"CPU us/step forward with records": 1e6 * fwd / pb.steps,
                                         "CPU us/step backward": 1e6 * bwd / pb.steps,

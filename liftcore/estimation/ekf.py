@@ -266,8 +266,9 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     is off) and walks about it (the prediction's increments are the walk's known drift), so the
     filter estimates the deviation from the healthy-rail twin, which is what the KPI is.
 
-    ``smoother``: ``none``; ``states``, the fixed-interval RTS smoother's states over the trip
-    (``smoothed_states``); ``covariances``, also their variances.
+    ``smoother``: ``none``; ``states``, the fixed-interval smoother's states over the trip
+    (``smoothed_states``; the RTS smoother's, computed in the Bryson-Frazier form); ``covariances``,
+    also their variances (the RTS form).
     """
     if prior not in ("zero", "twin"):
         raise ModelError(f"prior must be 'zero' or 'twin', got {prior!r}")
@@ -315,23 +316,37 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
     FT, MT = np.zeros((0, 7)), np.zeros((4, 5))
     # the smoother's records (ekf_filter's docstring says why these): gains, predictions and, for
     # smoothed variances, the packed covariance parts; none without a smoother
-    rec = n if smoother != "none" else 0
-    XP, G = np.empty((rec, nx)), np.empty((rec, nx, nx))
-    DL = np.empty((n if smoother == "covariances" else 0, nx * (nx + 1) // 2))
+    # (the states alone by the Bryson-Frazier form, which needs no solve: ``bf_smooth``; with their
+    # variances by the RTS form, which needs C_k)
+    rts = n if smoother == "covariances" else 0
+    bf = n if smoother == "states" else 0
+    XP, G = np.empty((rts, nx)), np.empty((rts, nx, nx))
+    DL = np.empty((rts, nx * (nx + 1) // 2))
+    records = bf_records(model.module, bf, rows.rows)
     P_end = np.empty((nx, nx))
     model.module.ekf_filter(x0, P0, U, Z, rows.rows, Q, R, dt, n_sub, p, FT, MT, DI, DR,
-                            X, Pd, NU, NIS, XP, G, DL, P_end)
+                            X, Pd, NU, NIS, XP, G, DL, P_end, *records)
     XS = PS = None
-    if smoother != "none":
-        XS = np.empty((n, nx))
-        PS = np.empty((n if smoother == "covariances" else 0, nx))
+    if smoother == "covariances":
+        XS, PS = np.empty((n, nx)), np.empty((n, nx))
         model.module.rts_smooth(X, XP, G, DL, P_end, XS, PS)
-        if smoother != "covariances":
-            PS = None
+    elif smoother == "states":
+        XS = np.empty((n, nx))
+        model.module.bf_smooth(X, *records, rows.rows, dt, n_sub, XS)
     return EKFResult(t=np.asarray(log["t"], float), states=X, variances=Pd, innovations=NU, nis=NIS,
                      model=model, sensor_set=sensor_set, channels=rows.channels, inputs=inputs,
                      smoothed_states=XS, smoothed_variances=PS, prior=prior,
-                     smoother_bytes=int(XP.nbytes + G.nbytes + DL.nbytes))
+                     smoother_bytes=int(XP.nbytes + G.nbytes + DL.nbytes + sum(r.nbytes for r in records)))
+
+
+def bf_records(module, n: int, sel) -> tuple[np.ndarray, ...]:
+    """``ekf_filter``'s records for ``bf_smooth`` over ``n`` samples of the generated estimation model
+    ``module`` measuring its output rows ``sel`` (n = 0: none): df/dx's nonzeros, P_k packed, K_k',
+    S_k^-1 nu_k and the rows ``sel`` of dh/dx (the kernel's docstring says why P_k is float32)."""
+    nx, m = int(module.NX), len(sel)
+    h_rows = int(np.isin(module.HJAC_ROWS, np.asarray(sel)).sum())
+    return (np.empty((n, max(int(module.JAC_NNZ), 1))), np.empty((n, nx * (nx + 1) // 2), np.float32),
+            np.empty((n, m, nx)), np.empty((n, m)), np.empty((n, max(h_rows, 1))))
 
 
 def best_shift(estimate: np.ndarray, truth: np.ndarray, mask: np.ndarray, max_shift: int = 100) -> int:

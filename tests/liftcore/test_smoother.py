@@ -1,8 +1,9 @@
-"""The fixed-interval RTS smoother (``rts_smooth`` over ``ekf_filter``'s records).
+"""The fixed-interval smoother (``rts_smooth`` and ``bf_smooth`` over ``ekf_filter``'s records).
 
 * on a linear model it equals a plain Rauch-Tung-Striebel smoother written here in numpy (exact
   first-order-hold discretisation, the textbook backward pass over stored F, P_k|k and P_k+1|k),
-  states to 1e-9 and variances to 1e-7, with and without a known drift of a state;
+  states to 1e-9 and variances to 1e-7, with and without a known drift of a state; the
+  Bryson-Frazier form (states only, no solve) gives the same states;
 * the filter part of ``ekf_filter`` is the filter: its posteriors are ``ekf_run``'s, bit for bit;
 * ``run_ekf``'s smoother options agree with each other and account the memory they keep.
 """
@@ -58,13 +59,21 @@ def test_smoother_on_a_linear_model_equals_a_plain_rts_smoother(with_drift):
     X, Pd, NU, NIS = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)), np.empty(n)
     XP, G, DL, P_end = np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 3)), np.empty((2, 2))
     U = force.reshape(n, 1).copy()
+    records = estimation.bf_records(module, n, np.array([0, 1]))
     module.ekf_filter(x0, P0, U, np.ascontiguousarray(Z), np.array([0, 1]), Q, R, dt, 1, p, *NO_RAILS,
-                      DI, DR, X, Pd, NU, NIS, XP, G, DL, P_end)
+                      DI, DR, X, Pd, NU, NIS, XP, G, DL, P_end, *records)
     XS, PS = np.empty((n, 2)), np.empty((n, 2))
     module.rts_smooth(X, XP, G, DL, P_end, XS, PS)
+    XB = np.empty((n, 2))
+    module.bf_smooth(X, *records, np.array([0, 1]), dt, 1, XB)
     scale = np.max(np.abs(ref_s), axis=0)
     assert np.max(np.abs(X - ref_f) / scale) < 1e-9
     assert np.max(np.abs(XS - ref_s) / scale) < 1e-9
+    # the Bryson-Frazier form of the same smoother (no solve): the same states, to the float32 rounding
+    # of its covariance records (6e-8 of a correction P mu; the largest, at the start, where P0 is
+    # widest, is as large as the state's range)
+    assert np.max(np.abs(XB - ref_s) / scale) < 1e-5
+    assert np.max(np.abs(XB[n // 10:] - ref_s[n // 10:]) / scale) < 1e-7
     np.testing.assert_allclose(PS, ref_ps, rtol=1e-7)
     # the smoother is not the filter: it uses later samples (its variances are smaller)
     assert np.all(PS[:-1] <= Pd[:-1] * (1 + 1e-12)) and np.mean(PS[: n // 2] / Pd[: n // 2]) < 0.9
@@ -81,7 +90,7 @@ def test_filter_with_records_is_the_filter_bit_for_bit():
     module.ekf_run(x0, P0, U, Z, np.array([0, 1]), Q, R, dt, 1, p, *NO_RAILS, *out1)
     module.ekf_filter(x0, P0, U, Z, np.array([0, 1]), Q, R, dt, 1, p, *NO_RAILS, np.zeros(0, np.int64),
                       np.zeros((0, 0)), *out2, np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 3)),
-                      np.empty((2, 2)))
+                      np.empty((2, 2)), *estimation.bf_records(module, n, np.array([0, 1])))
     for a, b in zip(out1, out2):
         np.testing.assert_array_equal(a, b)
 
@@ -93,10 +102,15 @@ def test_run_ekf_smoother_options_agree_and_account_their_memory():
     states = estimation.run_ekf("x5np", "y6", log, bench, twin_result=result, prior="twin", smoother="states")
     covs = estimation.run_ekf("x5np", "y6", log, bench, twin_result=result, prior="twin", smoother="covariances")
     plain = estimation.run_ekf("x5np", "y6", log, bench, twin_result=result, prior="twin")
-    np.testing.assert_array_equal(states.smoothed_states, covs.smoothed_states)
+    # the states alone come from the Bryson-Frazier form, with variances from the RTS form: one smoother
+    scale = np.max(np.abs(covs.smoothed_states), axis=0) + 1e-12
+    assert np.max(np.abs(states.smoothed_states - covs.smoothed_states) / scale) < 1e-5
     np.testing.assert_array_equal(states.states, plain.states)
-    n, nx = log.n_rows, states.model.n_states
-    assert states.smoother_bytes == 8 * n * (nx * nx + nx)
+    np.testing.assert_array_equal(covs.states, plain.states)
+    n, nx, m = log.n_rows, states.model.n_states, len(states.channels)
+    mod = states.model.module
+    h_rows = int(np.isin(mod.HJAC_ROWS, states.model.sensor_rows("y6").rows).sum())
+    assert states.smoother_bytes == n * (8 * (mod.JAC_NNZ + m * nx + m + h_rows) + 4 * (nx * (nx + 1) // 2))
     assert covs.smoother_bytes == 8 * n * (nx * nx + nx + nx * (nx + 1) // 2)
     assert plain.smoother_bytes == 0 and plain.smoothed_states is None
     assert np.all(covs.smoothed_variances <= covs.variances * (1 + 1e-9) + 1e-30)

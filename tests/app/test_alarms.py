@@ -267,6 +267,19 @@ def test_baseline_learns_each_trip_once_from_the_profiles_the_rules_read(session
             np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-12, atol=1e-12,
                                        err_msg=f"{direction} {name}")
         assert not got.learning and got.count.tolist() == expected.count.tolist()
+    # what the next trip's analysis is handed to choose the defects it sizes: these baselines' cells, at
+    # the CUSUM's slack and the rule's smallest change; none for an installation on absolute thresholds
+    with sessions() as s:
+        inst = s.get(Installation, iid)
+        gate = baselines.sizing_gate(s, inst)
+        assert gate is not None and (gate.z, gate.min_change_n) == (rule.cusum_slack, rule.min_change_n)
+        for direction, (_, got) in stored.items():
+            cells = lb.Baseline.from_dict({"pending": [], **gate.baselines[direction]})
+            np.testing.assert_array_equal(cells.judged_spread, got.judged_spread)
+            np.testing.assert_array_equal(cells.expected(0.3), got.expected(0.3))
+        inst.alarm_config = {**inst.alarm_config, "mode": "absolute"}
+        assert baselines.sizing_gate(s, inst) is None
+        s.rollback()
 
 
 def test_an_alarms_size_comes_from_the_trips_that_showed_it():

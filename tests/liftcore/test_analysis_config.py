@@ -6,7 +6,14 @@ import pickle
 
 import pytest
 
-from liftcore.analysis_config import AnalysisConfig, AnalysisConfigError, EstimatorChoice, TwinFMUConfig, as_config
+from liftcore.analysis_config import (
+    AnalysisConfig,
+    AnalysisConfigError,
+    EstimatorChoice,
+    SizingGate,
+    TwinFMUConfig,
+    as_config,
+)
 from liftcore.calibration.twin_file import Twin
 
 EDGES = (0.3, 0.8, 1.3, 1.8)
@@ -29,6 +36,8 @@ def test_json_form_round_trips_and_crosses_processes():
                             estimator=EstimatorChoice("x9", "y6", "estimated"), load_level="keep", threshold_n=7.5,
                             mu={"cabin-left": (0.1, 0.12)}, channel_gains={"v_q": 1.01},
                             twin_fmu=TwinFMUConfig("/x/twin.fmu", version=3, sha256="ab" * 32),
+                            sizing_gate=SizingGate(2.0, 2.0, {"up": {"edges": list(EDGES), "centre": [None, 1.0, 2.0],
+                                                                     "spread": [None, 0.5, 0.6]}}),
                             installation_id=4, twin_version=2, twin_version_id=9)
     assert AnalysisConfig.from_dict(config.to_dict()) == config
     assert pickle.loads(pickle.dumps(config)) == config  # the request to the analysis child is pickled
@@ -47,6 +56,13 @@ def test_reads_the_older_dict_form_and_names_what_is_wrong():
         AnalysisConfig.from_dict({**old, "estimator": "x5np"})
     with pytest.raises(AnalysisConfigError, match="cannot be read"):
         AnalysisConfig.from_dict({**old, "overrides": {"motor": {"resistance": "high"}}})
+    with pytest.raises(AnalysisConfigError, match="cannot be read: 'min_change_n'"):
+        AnalysisConfig.from_dict({**old, "sizing_gate": {"z": 2.0}})
+    with pytest.raises(AnalysisConfigError, match="sizing_gate.z must be > 0"):
+        AnalysisConfig.from_dict({**old, "sizing_gate": {"z": 0.0, "min_change_n": 1.0}})
+    with pytest.raises(AnalysisConfigError, match=r"sizing_gate.baselines\['up'\] has no spread"):
+        AnalysisConfig.from_dict({**old, "sizing_gate": {"z": 2.0, "min_change_n": 1.0,
+                                                         "baselines": {"up": {"edges": [0, 1], "centre": [0.0]}}}})
 
 
 def test_a_calibrated_twin_sets_its_own_keys_and_nothing_else():

@@ -265,3 +265,50 @@ def test_drive_signals_cannot_tell_the_rail_when_the_load_position_is_unknown(pr
         assert np.max(np.abs(a.outputs[channel] - b.outputs[channel])) <= 1e-9 * scale, channel
     # the load's side does matter once it is known: the two rails' joints differ at the same load
     assert np.max(np.abs(a.outputs["f_fric_cabin"] - same_side.outputs["f_fric_cabin"])) > 0.1
+
+
+def test_only_defects_that_depart_from_the_learned_normal_are_sized():
+    """``AnalysisConfig.sizing_gate``: against a baseline learned on healthy trips of the same lift, a
+    trip's over-threshold bins that are the lift's normal (at both ends of the travel, where the start
+    and stop carry what the twin has wrong about the drive: here the magnet's temperature, which
+    drifts over the trips) are kept as defects without a size, and a joint that moved is sized as it
+    is without the gate."""
+    from liftcore.analysis_config import SizingGate
+    from liftcore.monitoring import baseline as lb
+    from liftcore.monitoring import coverage
+    from liftcore.physics import trip_patterns
+    from liftcore.physics.mismatch import DrawnLift, Mismatch
+
+    p = params.preset("mid-rise")
+    m = p.motion
+    lift = DrawnLift("mid-rise", 3, p, Mismatch(scale=0.0, seed=3), {}, (), np.random.default_rng(3))
+    edges = binning.height_bins(m.lowest, m.highest, binning.bin_width(p))
+    cfg = {"preset": "mid-rise", "bin_edges": edges.tolist()}
+    limits = coverage.MotionLimits.of(p)
+    rule = lb.BaselineRule()
+
+    def trip(k, faults=()):  # full travel up, light loads: the ends' transients are largest
+        plan = trip_patterns.TripPlan("full", m.lowest, m.highest, 0.05 + 0.01 * (k % 3), 0.0, 500 + k, floors=1)
+        return trip_patterns.trip_log(lift, plan, k, faults=faults, rate_hz=1000.0)
+
+    rows = []
+    for k in range(rule.learn_trips + 2):
+        prof = analysis.analyse_trip(trip(k), cfg).directions["up"]
+        rows.append(coverage.cells_to_judge(prof.deviation, coverage.motion_of(prof, limits, edges)))
+    learned = lb.learn(rows, edges, rule).to_dict()
+    gate = SizingGate(z=2.0, min_change_n=rule.min_change_n,
+                      baselines={"up": {k: learned[k] for k in ("edges", "centre", "spread", "slope", "count")}})
+    log = trip(rule.learn_trips + 2, (rails.JointMisalignment(10.0, 1.0, "cabin-right"),))
+    plain = analysis.analyse_trip(log, cfg).directions["up"]
+    gated = analysis.analyse_trip(log, {**cfg, "sizing_gate": gate.to_dict()}).directions["up"]
+    np.testing.assert_array_equal(gated.deviation, plain.deviation)  # the gate changes no KPI
+    assert [(d.height_lo, d.height_hi) for d in gated.defects] == [(d.height_lo, d.height_hi) for d in plain.defects]
+    (joint,) = [d for d in gated.defects if abs(d.height - 10.0) < 0.3]
+    (same,) = [d for d in plain.defects if abs(d.height - 10.0) < 0.3]
+    assert joint.misalignment_mm == pytest.approx(1.0, rel=0.3)
+    assert joint.misalignment_mm == pytest.approx(same.misalignment_mm, rel=0.05)
+    normal = [d for d in gated.defects if d is not joint]
+    assert normal, [(d.height, d.size_n) for d in plain.defects]  # the gate must have something to pass over
+    assert all(d.misalignment_mm is None and d.fit_note == analysis.WITHIN_NORMAL_NOTE for d in normal)
+    travel = (m.lowest - p.cabin.shoe_half_spacing, m.highest + p.cabin.shoe_half_spacing)
+    assert all(min(abs(d.height - h) for h in travel) < 1.0 for d in normal)  # at the ends of the travel

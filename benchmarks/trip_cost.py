@@ -9,10 +9,13 @@ revision, checked out in a git worktree and run with this venv; then this checko
 alternate between the two:
 
 * a fresh data directory; ``liftmon serve --workers 1``; a mid-rise installation;
-* ``--warmup`` trips uploaded and analysed first (the workers' compile and the lift's first tuning);
+* ``--warmup`` trips uploaded and analysed first (the workers' compile, the lift's first tuning, and
+  enough trips, 24 by default, for the baseline to learn the full travel's cells in both directions:
+  a lift in service is past its learning, and its analysis sizes only the defects that depart from it);
 * then ``--trips`` trips; the cost per trip is the CPU (user + system, from /proc) of the service's
   whole process tree (the API, the worker threads, the analysis child) from the first upload until
-  the last trip is analysed, divided by the trips. Idle polling counts: it is the service's.
+  the last trip is analysed, divided by the trips. The service's own idle polling counts; the
+  benchmark's requests asking whether it is done are kept to two one-row reads every 0.5 s.
 
 KPIs: each trip's car-height deviation profile (both directions' bins, N) from this checkout against the
 reference's on the same trip, as a share of this checkout's learned per-bin spread (the baseline's
@@ -113,16 +116,22 @@ class Subject:
                 raise RuntimeError(f"{self.name}: upload answered {r.status_code}: {r.text[:300]}")
 
     def wait_done(self, n: int, timeout_s: float = 1800.0) -> None:
-        """Until ``n`` jobs are done (any failed one is an error)."""
+        """Until ``n`` jobs are done (any failed one is an error). Polled cheaply (is any job still
+        queued or running? one row each), so that the benchmark's own requests cost the service little
+        of the CPU it measures; the done count is read once, at the end."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if any(self.http.get("/api/v1/jobs", params={"status": state, "limit": 1}).json()["items"]
+                   for state in ("queued", "running")):
+                time.sleep(0.5)
+                continue
             failed = self.http.get("/api/v1/jobs", params={"status": "failed", "limit": 1}).json()["items"]
             if failed:
                 raise RuntimeError(f"{self.name}: a job failed: {failed[0]}")
             done = self.http.get("/api/v1/jobs", params={"status": "done", "limit": 1000}).json()["items"]
             if len(done) >= n:
                 return
-            time.sleep(0.2)
+            time.sleep(0.5)
         raise RuntimeError(f"{self.name}: {n} jobs not done within {timeout_s:.0f} s")
 
     def cpu(self) -> float:
@@ -199,7 +208,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reference", help="git revision to measure side by side (default: this checkout only)")
     ap.add_argument("--trips", type=int, default=30)
-    ap.add_argument("--warmup", type=int, default=4)
+    ap.add_argument("--warmup", type=int, default=24)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--rate-hz", type=float, default=1000.0)

@@ -154,18 +154,25 @@ def redis_queue(url: str, tag: str = "") -> Iterator[str | None]:
 def _proc_cpu(pid: int) -> float:
     """CPU seconds (user + system) of ``pid`` and its descendants, from /proc (0 where unreadable)."""
     total, todo = 0.0, [pid]
-    tick = os.sysconf("SC_CLK_TCK")
     while todo:
         p = todo.pop()
+        total += _own_cpu(p)
         try:
-            stat = Path(f"/proc/{p}/stat").read_text()
-            fields = stat[stat.rindex(")") + 2:].split()
-            total += (int(fields[11]) + int(fields[12])) / tick
             for task in Path(f"/proc/{p}/task").iterdir():
                 todo += [int(c) for c in (task / "children").read_text().split()]
-        except (OSError, ValueError, IndexError):
+        except (OSError, ValueError):
             continue
     return total
+
+
+def _own_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of ``pid`` itself, all its threads, none of its children (0 where unreadable)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        fields = stat[stat.rindex(")") + 2:].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 def _free_port() -> int:

@@ -13,8 +13,9 @@ alternate between the two:
   enough trips, 24 by default, for the baseline to learn the full travel's cells in both directions:
   a lift in service is past its learning, and its analysis sizes only the defects that depart from it);
 * then ``--trips`` trips; the cost per trip is the CPU (user + system, from /proc) of the service's
-  whole process tree (the API, the worker threads, the analysis child) from the first upload until
-  the last trip is analysed, divided by the trips. The service's own idle polling counts; the
+  whole process tree (the API, the worker, the analysis child) from the first upload until the last
+  trip is analysed, divided by the trips; and its workers' alone (the worker and its analysis child,
+  not the API: the issue's and ``capacity.py``'s unit, what the target is judged on). The service's own idle polling counts; the
   benchmark's requests asking whether it is done are kept to two one-row reads every 0.5 s.
 
 KPIs: each trip's car-height deviation profile (both directions' bins, N) from this checkout against the
@@ -134,8 +135,11 @@ class Subject:
             time.sleep(0.5)
         raise RuntimeError(f"{self.name}: {n} jobs not done within {timeout_s:.0f} s")
 
-    def cpu(self) -> float:
-        return svc._proc_cpu(self.proc.pid)
+    def cpu(self) -> tuple[float, float]:
+        """CPU seconds of the whole service (the API process and its descendants) and of its workers
+        alone (the worker processes and their analysis children: what a worker core is sized by)."""
+        total = svc._proc_cpu(self.proc.pid)
+        return total, total - svc._own_cpu(self.proc.pid)
 
     def deviations(self) -> dict[tuple[str, str], list[float | None]]:
         """(trip uid, direction) -> the car-height deviation profile."""
@@ -172,8 +176,10 @@ class Subject:
         self.http.close()
 
 
-def measure(name: str, checkout: Path, tmp: Path, warm: list[bytes], bodies: list[bytes]) -> tuple[float, Subject]:
-    """CPU seconds per trip of ``bodies`` through a fresh ``serve`` of ``checkout`` (left running)."""
+def measure(name: str, checkout: Path, tmp: Path, warm: list[bytes],
+            bodies: list[bytes]) -> tuple[tuple[float, float], Subject]:
+    """CPU seconds per trip of ``bodies`` through a fresh ``serve`` of ``checkout`` (left running): the
+    whole service's and its workers' (:meth:`Subject.cpu`)."""
     s = Subject(name, checkout, tmp)
     s.upload(warm)
     s.wait_done(len(warm))
@@ -181,7 +187,8 @@ def measure(name: str, checkout: Path, tmp: Path, warm: list[bytes], bodies: lis
     c0 = s.cpu()
     s.upload(bodies)
     s.wait_done(len(warm) + len(bodies))
-    return (s.cpu() - c0) / len(bodies), s
+    c1 = s.cpu()
+    return ((c1[0] - c0[0]) / len(bodies), (c1[1] - c0[1]) / len(bodies)), s
 
 
 def kpi_distance(this: Subject, ref: Subject) -> dict[str, float]:
@@ -220,6 +227,7 @@ def main(argv=None) -> int:
     bodies = trips(args.warmup + args.trips, args.seed, args.rate_hz, args.lift)
     warm, measured = bodies[:args.warmup], bodies[args.warmup:]
     costs: dict[str, list[float]] = {}
+    worker_costs: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory(prefix="liftmon-cost-") as td, contextlib.ExitStack() as stack:
         tmp = Path(td)
         subjects = [("this", ROOT)]
@@ -233,27 +241,30 @@ def main(argv=None) -> int:
         last: dict[str, Subject] = {}
         for k in range(args.rounds):
             for name, checkout in subjects:
-                cost, s = measure(f"{name}-{k}", checkout, tmp, warm, measured)
+                (cost, worker), s = measure(f"{name}-{k}", checkout, tmp, warm, measured)
                 costs.setdefault(name, []).append(cost)
-                print(f"  round {k + 1} {name}: {1e3 * cost:.1f} ms CPU per trip ({1 / cost:.1f} trips per CPU-s)",
-                      flush=True)
+                worker_costs.setdefault(name, []).append(worker)
+                print(f"  round {k + 1} {name}: {1e3 * cost:.1f} ms CPU per trip ({1 / cost:.1f} trips per CPU-s), "
+                      f"workers {1e3 * worker:.1f} ms ({1 / worker:.1f} trips per worker CPU-s)", flush=True)
                 if name in last:
                     last[name].stop()
                 last[name] = s
         print(f"\nend-to-end cost per mid-rise 1 kHz full-travel trip through liftmon serve "
               f"(median of {args.rounds} rounds, {args.trips} trips each):")
         for name, c in costs.items():
-            med = statistics.median(c)
-            print(f"  {name:9s} {1e3 * med:6.1f} ms CPU   {1 / med:5.1f} trips per CPU-second")
+            med, wmed = statistics.median(c), statistics.median(worker_costs[name])
+            print(f"  {name:9s} {1e3 * med:6.1f} ms CPU   {1 / med:5.1f} trips per CPU-second (the whole service); "
+                  f"workers {1e3 * wmed:6.1f} ms, {1 / wmed:5.1f} trips per worker CPU-second")
         if "reference" in costs:
             ratio = statistics.median(costs["reference"]) / statistics.median(costs["this"])
-            print(f"  this is {ratio:.2f}x cheaper than the reference ({args.reference})")
+            wratio = statistics.median(worker_costs["reference"]) / statistics.median(worker_costs["this"])
+            print(f"  this is {ratio:.2f}x cheaper than the reference ({args.reference}), its workers {wratio:.2f}x")
             d = kpi_distance(last["this"], last["reference"])
             print(f"  KPIs, |this - reference| / learned spread over {d['bins']} bins: "
                   + (f"median {d['median']:.3f}, p99 {d['p99']:.3f}, max {d['max']:.3f}, "
                      f"{100 * d['share_below_target']:.1f} % below {KPI_TARGET}" if d["bins"] else "no bins"))
-        this_rate = 1 / statistics.median(costs["this"])
-        print(f"  target: at least {TARGET_TRIPS_PER_CPU_S:g} trips per CPU-second: "
+        this_rate = 1 / statistics.median(worker_costs["this"])
+        print(f"  target: at least {TARGET_TRIPS_PER_CPU_S:g} trips per worker CPU-second: "
               f"{'met' if this_rate >= TARGET_TRIPS_PER_CPU_S else 'not met'} ({this_rate:.1f})")
         for s in last.values():
             s.stop()

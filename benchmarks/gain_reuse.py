@@ -6,11 +6,15 @@ A's gains (the filter's K_k, the RTS smoother's C_k: a fixed-gain pass, ``fixed_
 before B on the same route (full travel, up), and compares B's car-height deviation profile (the KPI,
 after the load level) with B's own full estimate. A sanity line first: B's own gains reproduce B.
 
-    python benchmarks/gain_reuse.py [--seed 43] [--trips 12] [--load-position centred|passengers]
+    python benchmarks/gain_reuse.py [--seed 43] [--trips 12] [--load-position centred|passengers] [--hold N]
+
+With ``--hold N`` each trip runs with its own gains instead, each held for N samples (what a Riccati
+step every N samples would give, at best).
 
 Measured (stop 33, drawn mid-rise seed 43, 11 pairs): the KPIs move by a median 1.2-24 N per bin (max
 6.5-104 N), 1.2 N even between loads 11 kg apart, against the issue's tolerance of a tenth of the
-learned spread (0.05-0.6 N); the fixed-gain pass costs 6.7 ms against 31 for the EKF and smoother.
+learned spread (0.05-0.6 N); the fixed-gain pass costs 6.3 ms against 31 for the EKF and smoother.
+With ``--hold 2`` (12 trips): a median 0.008-0.017 N, max 0.034-0.054 N; ``--hold 4``: max 0.09-0.14 N.
 """
 
 from __future__ import annotations
@@ -137,6 +141,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=43)
     ap.add_argument("--trips", type=int, default=12)
     ap.add_argument("--load-position", choices=("centred", "passengers"), default="centred")
+    ap.add_argument("--hold", type=int, default=0,
+                    help="instead: each trip's own gains, each held for this many samples (a Riccati step "
+                         "every N samples)")
     args = ap.parse_args(argv)
     lift = DrawnLift.draw("mid-rise", args.seed)
     rng = np.random.default_rng(args.seed)
@@ -163,6 +170,24 @@ def main(argv=None) -> int:
                      KT, G, np.empty_like(XS))
     f = MODEL.index("f_fric_c")
     print(f"sanity: trip 0 with its own gains, max |friction - the EKF's| {np.max(np.abs(own[:, f] - XS[:, f])):.1e} N")
+    if args.hold > 1:
+        for k in range(len(logs)):
+            tw, s, XS, KT, G = run(k)
+            # the filter's gains start at sample 1 (sample 0 is the prior: its record is unused), the
+            # smoother's at 0; each held from the first sample of its block of N
+            steps = np.arange(len(KT))
+            k_held = np.maximum((steps - 1) // args.hold * args.hold + 1, 1)
+            c_held = steps // args.hold * args.hold
+            XR = fixed_gain(s["x0"], s["U"], s["Z"], s["sel"], s["DI"], s["DR"], 1e-3, s["n_sub"], s["p"], *NO_RAILS,
+                            KT[k_held].copy(), G[c_held].copy(), np.empty_like(XS))
+            if not np.all(np.isfinite(XR)):
+                print(f"trip {k}: load {logs[k].meta.load_kg:.0f} kg; gains held {args.hold} samples: diverged")
+                continue
+            ref, got = kpi(tw, XS), kpi(tw, XR)
+            dd = np.abs(got - ref)[np.isfinite(ref)]
+            print(f"trip {k}: load {logs[k].meta.load_kg:.0f} kg; gains held {args.hold} samples: KPI moved by a "
+                  f"median {np.median(dd):.4f} N, max {dd.max():.4f} N")
+        return 0
     for k in range(1, len(logs)):
         _, sa, _, KT_A, G_A = run(k - 1)
         twB, sB, XS_B, _, _ = run(k)

@@ -89,18 +89,8 @@ def problem() -> tuple[Problem, float]:
     t0 = time.perf_counter()
     ref = estimation.run_ekf(model, "y6", log, params, twin_result=result)
     warm = time.perf_counter() - t0
-    # the kernel's arguments, prepared as run_ekf prepares them
-    rows = model.sensor_rows("y6")
-    inputs = estimation.model_inputs(model, log, params, result)
-    U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names]))
-    Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
-    p = model.parameters(twin.parameter_values(params, load))
-    Q, R, P0 = estimation.Tuning().matrices(model, rows.channels, sensors.default_noise(params))
-    x0 = ref.states[0].copy()
-    lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
-    n_sub = twin.substeps(log.meta.rate_hz, lam)
-    return Problem(model, "y6", x0, P0, U, Z, rows.rows, Q, R, 1.0 / log.meta.rate_hz, n_sub, p,
-                   ref.states), warm
+    k = estimation.kernel_arguments(model, "y6", log, params, twin_result=result)  # as run_ekf prepares them
+    return Problem(model, "y6", k.x0, k.P0, k.U, k.Z, k.rows.rows, k.Q, k.R, k.dt, k.n_sub, k.p, ref.states), warm
 
 
 def run_kernel(pb: Problem) -> np.ndarray:

@@ -36,7 +36,6 @@ from liftcore.estimation.family import build_model  # noqa: E402
 from liftcore.estimation.tuning import lift_tuning  # noqa: E402
 from liftcore.monitoring import binning  # noqa: E402
 from liftcore.physics import trip_patterns  # noqa: E402
-from liftcore.physics import twin as _twin  # noqa: E402
 from liftcore.physics.mismatch import DrawnLift  # noqa: E402
 from liftcore.physics.params import preset  # noqa: E402
 
@@ -54,25 +53,9 @@ predict_state, hx_q, ekf_params = MOD.predict_state, MOD.hx_q, MOD.ekf_params
 
 def setup(log, tw) -> dict:
     """What ``ekf.run_ekf`` hands the kernel for this trip (the service's estimator: twin prior, y6)."""
-    rows = MODEL.sensor_rows("y6")
-    inputs = ekf.model_inputs(MODEL, log, P, tw, "twin")
-    U = np.ascontiguousarray(np.column_stack([inputs[u] for u in MODEL.input_names]))
-    Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
-    p = MODEL.parameters(ekf.parameter_values(P, log.meta.load_kg or 0.0))
-    Q, R, P0 = TUNED.tuning.matrices(MODEL, rows.channels, ekf.default_noise(P))
-    guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
-    x0 = ekf.initial_state(MODEL, p, ekf.start_height(log), U[0], guess)
-    n = log.n_rows
-    pred = ekf.twin_prior(MODEL, tw)
-    DI = np.array([MODEL.index(s) for s in pred], np.int64)
-    DR = np.zeros((n, len(pred)))
-    for j, (state, y) in enumerate(pred.items()):
-        x0[DI[j]] = y[0]
-        DR[1:, j] = np.diff(y)
-        P0[DI[j], DI[j]] = ekf.twin_prior_variance(state, y)
-    lam = float(np.max(np.abs(np.linalg.eigvals(MODEL.A(x0, U[0], p)))))
-    return dict(U=U, Z=Z, p=p, Q=Q, R=R, P0=P0, x0=x0, DI=DI, DR=DR, n=n, n_sub=_twin.substeps(1000.0, lam),
-                sel=rows.rows)
+    k = ekf.kernel_arguments(MODEL, "y6", log, P, twin_result=tw, tuning=TUNED.tuning, prior="twin")
+    return dict(U=k.U, Z=k.Z, p=k.p, Q=k.Q, R=k.R, P0=k.P0, x0=k.x0, DI=k.DI, DR=k.DR, n=log.n_rows, n_sub=k.n_sub,
+                sel=k.rows.rows)
 
 
 def full(s: dict):

@@ -20,7 +20,7 @@ from typing import Mapping, cast
 
 import numpy as np
 
-from liftcore.estimation.family import Model, ModelError, build_model
+from liftcore.estimation.family import Model, ModelError, SensorRows, build_model
 from liftcore.physics import twin as _twin
 from liftcore.physics.params import LiftParams
 from liftcore.physics.sensors import SensorNoise, default_noise
@@ -251,6 +251,74 @@ def twin_prior_variance(state: str, prediction: np.ndarray) -> float:
     return float(max(rel * np.max(np.abs(prediction)), 1.0) ** 2)
 
 
+@dataclass(frozen=True)
+class KernelArguments:
+    """What ``ekf_filter`` is called with for one trip (:func:`kernel_arguments`), and the model and
+    inputs they were made from."""
+
+    model: Model
+    rows: SensorRows  # the channels it reads and their output rows
+    inputs: dict[str, np.ndarray]
+    x0: np.ndarray
+    P0: np.ndarray
+    U: np.ndarray
+    Z: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    dt: float
+    n_sub: int
+    p: np.ndarray
+    DI: np.ndarray
+    DR: np.ndarray
+
+
+def kernel_arguments(model: Model | str, sensor_set: str, log: TripLog, params: LiftParams, *,
+                     twin_result: TwinResult | None = None, cw_friction: str = "twin",
+                     tuning: Tuning | None = None, noise: SensorNoise | None = None,
+                     n_sub: int | None = None, prior: str = "zero") -> KernelArguments:
+    """The EKF kernel's arguments for a trip, as :func:`run_ekf` runs it (its options mean the same):
+    the inputs and measured channels, the parameters at the trip's load, Q, R and P0, the initial
+    state (static equilibrium at the start height), the twin prior's drift and the substeps."""
+    if isinstance(model, str):
+        model = build_model(model)
+    if cw_friction == "estimate" and "h" not in model.groups:
+        model = build_model(model.groups | {"h"}, name=f"{model.name}+h")
+    rows = model.sensor_rows(sensor_set)
+    for ch in rows.channels + rows.input_channels:
+        _need_channel(log, ch, model)
+    needs_twin = any(u in ("f_fric_cw", "f_fric_c") for u in model.input_names) and cw_friction == "twin"
+    if twin_result is None and (needs_twin or "f_fric_c" in model.input_names
+                                or (prior == "twin" and model.unknown_inputs)):
+        twin_result = twin_for_log(log, params)
+    inputs = model_inputs(model, log, params, twin_result, cw_friction)
+    U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names])
+                             if model.input_names else np.zeros((log.n_rows, 0)))
+    Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
+    values = parameter_values(params, log.meta.load_kg or 0.0)
+    p = model.parameters(values)
+    noise = noise or default_noise(params)
+    Q, R, P0 = (tuning or Tuning()).matrices(model, rows.channels, noise)
+    guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
+    x0 = initial_state(model, p, start_height(log), U[0], guess)
+    n = log.n_rows
+    DI, DR = np.zeros(0, np.int64), np.zeros((0, 0))
+    if prior == "twin" and model.unknown_inputs:
+        assert twin_result is not None  # run above for this prior
+        pred = twin_prior(model, twin_result)
+        DI = np.array([model.index(s) for s in pred], np.int64)
+        DR = np.zeros((n, len(pred)))
+        for j, (s, y) in enumerate(pred.items()):
+            x0[DI[j]] = y[0]
+            DR[1:, j] = np.diff(y)
+            if tuning is None or tuning.p0_from_twin:
+                P0[DI[j], DI[j]] = twin_prior_variance(s, y)
+    dt = 1.0 / log.meta.rate_hz
+    if n_sub is None:
+        lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
+        n_sub = _twin.substeps(log.meta.rate_hz, lam)
+    return KernelArguments(model, rows, inputs, x0, P0, U, Z, Q, R, dt, n_sub, p, DI, DR)
+
+
 def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParams, *,
             twin_result: TwinResult | None = None, cw_friction: str = "twin",
             tuning: Tuning | None = None, noise: SensorNoise | None = None,
@@ -274,43 +342,11 @@ def run_ekf(model: Model | str, sensor_set: str, log: TripLog, params: LiftParam
         raise ModelError(f"prior must be 'zero' or 'twin', got {prior!r}")
     if smoother not in SMOOTHERS:
         raise ModelError(f"smoother must be one of {', '.join(SMOOTHERS)}, got {smoother!r}")
-    if isinstance(model, str):
-        model = build_model(model)
-    if cw_friction == "estimate" and "h" not in model.groups:
-        model = build_model(model.groups | {"h"}, name=f"{model.name}+h")
-    rows = model.sensor_rows(sensor_set)
-    for ch in rows.channels + rows.input_channels:
-        _need_channel(log, ch, model)
-    needs_twin = any(u in ("f_fric_cw", "f_fric_c") for u in model.input_names) and cw_friction == "twin"
-    if twin_result is None and (needs_twin or "f_fric_c" in model.input_names
-                                or (prior == "twin" and model.unknown_inputs)):
-        twin_result = twin_for_log(log, params)
-    inputs = model_inputs(model, log, params, twin_result, cw_friction)
-    U = np.ascontiguousarray(np.column_stack([inputs[u] for u in model.input_names])
-                             if model.input_names else np.zeros((log.n_rows, 0)))
-    Z = np.ascontiguousarray(np.column_stack([np.asarray(log[c], float) for c in rows.channels]))
-    values = parameter_values(params, log.meta.load_kg or 0.0)
-    p = model.parameters(values)
-    noise = noise or default_noise(params)
-    Q, R, P0 = (tuning or Tuning()).matrices(model, rows.channels, noise)
-    guess = {c: float(log[c][0]) for c in ("i_q", "i_d") if log.has(c)}
-    x0 = initial_state(model, p, start_height(log), U[0], guess)
+    k = kernel_arguments(model, sensor_set, log, params, twin_result=twin_result, cw_friction=cw_friction,
+                         tuning=tuning, noise=noise, n_sub=n_sub, prior=prior)
+    model, rows, inputs = k.model, k.rows, k.inputs
+    x0, P0, U, Z, Q, R, dt, n_sub, p, DI, DR = k.x0, k.P0, k.U, k.Z, k.Q, k.R, k.dt, k.n_sub, k.p, k.DI, k.DR
     n, nx, m = log.n_rows, model.n_states, len(rows.channels)
-    DI, DR = np.zeros(0, np.int64), np.zeros((0, 0))
-    if prior == "twin" and model.unknown_inputs:
-        assert twin_result is not None  # run above for this prior
-        pred = twin_prior(model, twin_result)
-        DI = np.array([model.index(s) for s in pred], np.int64)
-        DR = np.zeros((n, len(pred)))
-        for j, (s, y) in enumerate(pred.items()):
-            x0[DI[j]] = y[0]
-            DR[1:, j] = np.diff(y)
-            if tuning is None or tuning.p0_from_twin:
-                P0[DI[j], DI[j]] = twin_prior_variance(s, y)
-    dt = 1.0 / log.meta.rate_hz
-    if n_sub is None:
-        lam = float(np.max(np.abs(np.linalg.eigvals(model.A(x0, U[0], p)))))
-        n_sub = _twin.substeps(log.meta.rate_hz, lam)
     X, Pd = np.empty((n, nx)), np.empty((n, nx))
     NU, NIS = np.empty((n, m)), np.empty(n)
     FT, MT = np.zeros((0, 7)), np.zeros((4, 5))

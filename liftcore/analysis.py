@@ -265,6 +265,7 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
     gate = _sizing_baselines(sizing_gate, edges)
     out = {}
     levels = {}
+    motions = {}
     for name, p in a.directions.items():
         if load_sensitivity is not None:
             s_bins, _ = binning.binned_mean(z, load_sensitivity, edges, masks[name])
@@ -272,17 +273,19 @@ def analyse_friction(z, v, f_cabin, twin_result: TwinResult, edges, *, measured=
             est = p.estimated - dl * s_bins
             p = dataclasses.replace(p, estimated=est, kpis=binning.scalar_kpis(edges, p.count, est, p.twin, p.measured))
             levels[name] = {"kg": dl, "N": dl * float(np.nanmean(s_bins))}
+        motions[name] = coverage.motion_of(p, limits, edges)
         rail, found = rail_defects.locate_on_rail(edges, p.deviation, offsets, layout, name, threshold_n)
         found = rail_defects.merge_nearby(found, rail_defects.mapping_resolution(offsets, edges), layout)  # a joint's lobes: one
         if fit and found:
-            found = _size_defects(found, p, name, gate, sizing_gate, load_fraction, limits, edges, offsets,
-                                  healthy=twin_result, z=np.asarray(z, float), mask=masks[name], layout=layout)
+            found = _size_defects(found, p, motions[name], (gate or {}).get(name), sizing_gate, load_fraction, edges,
+                                  offsets, healthy=twin_result, z=np.asarray(z, float), mask=masks[name],
+                                  layout=layout)
         out[name] = dataclasses.replace(p, rail=rail, defects=tuple(found))
     if load_sensitivity is not None:
         a.meta["load_level"] = levels
     # what each direction covered, and how: the bins the alarm rules will judge (a re-levelling move
     # covers too little to say anything, and is labelled so)
-    a.meta["coverage"] = {name: coverage.summary(coverage.motion_of(p, limits, edges), edges) for name, p in out.items()}
+    a.meta["coverage"] = {name: coverage.summary(motions[name], edges) for name in out}
     return trip_result.TripAnalysis(a.bin_edges, out, a.meta)
 
 
@@ -305,18 +308,17 @@ def _sizing_baselines(gate: SizingGate | None, edges: np.ndarray) -> dict[str, A
     return out
 
 
-def _size_defects(found, profile, direction: str, baselines, gate: SizingGate | None, load_fraction, limits, edges,
-                  offsets, **fit_args) -> list:
+def _size_defects(found, profile, motion, base, gate: SizingGate | None, load_fraction, edges, offsets,
+                  **fit_args) -> list:
     """``found`` with the twin's size fit (:func:`liftcore.monitoring.defect_size.fit_defects`) for the
-    defects the sizing gate passes (all of them without a gate, or without the direction's baseline),
-    the others labelled :data:`WITHIN_NORMAL_NOTE`; in their order on the rail."""
-    base = None if baselines is None else baselines.get(direction)
+    defects the sizing gate passes (all of them without a gate, or without the direction's baseline
+    ``base``), the others labelled :data:`WITHIN_NORMAL_NOTE`; in their order on the rail. ``motion``
+    is the direction's per-bin motion class (``coverage.motion_of``)."""
     if base is None or gate is None:
         return _defects.fit_defects(found, car_edges=edges, car_deviation=profile.deviation, **fit_args)
     from liftcore.monitoring import baseline as lb
 
-    departing = lb.departing_bins(base, profile.deviation, coverage.motion_of(profile, limits, edges), load_fraction,
-                                  gate.z, gate.min_change_n)
+    departing = lb.departing_bins(base, profile.deviation, motion, load_fraction, gate.z, gate.min_change_n)
     sized = [lb.departs(d, departing, edges, offsets) for d in found]
     fitted = iter(_defects.fit_defects([d for d, s in zip(found, sized) if s], car_edges=edges,
                                        car_deviation=profile.deviation, **fit_args))

@@ -111,6 +111,8 @@ PROTOCOL = 3
 
 PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "mid-rise", "mid": "mid-rise",
                 "low-rise-mrl": "low-rise-mrl", "high-rise": "high-rise", "goods": "goods"}
+#: the service's estimator (``liftcore.analysis_config.EstimatorChoice``'s default): model, sensor set
+SERVICE_ESTIMATOR = ("x5np", "y6")
 FAULT_TRIPS_FACTOR = 6  # a fault phase ends after this many trips per crossing asked for, crossed or not
 CONFIDENCE = 0.95
 
@@ -155,18 +157,20 @@ def service_log(lift, plan: TripPlan, k: int, faults=()):
     return trip_patterns.trip_log(lift, plan, k, faults, RATE_HZ)
 
 
-def analyse_service_trip(log, twin, edges, preset: str):
+def analyse_service_trip(log, twin, edges, preset: str, estimator: tuple[str, str] = SERVICE_ESTIMATOR):
     """The trip as the service's trip job analyses it: ``liftcore.calibration.service_trip.for_this_trip``
     (on a calibrated twin: the flux linkage from the trip's back-EMF, or the calibrated one when the trip
     has no constant-speed phase to track it on; the load estimated from the holding torque; on the
     preset, the trip as it is), then ``liftcore.analysis.analyse_trip`` against the installation's
-    configuration. ``twin`` None: the preset. Returns (analysis, what was done)."""
+    configuration, its estimator (model, sensor set) ``estimator``. ``twin`` None: the preset. Returns
+    (analysis, what was done)."""
     from liftcore.analysis import analyse_trip
+    from liftcore.analysis_config import EstimatorChoice
     from liftcore.calibration.service_trip import for_this_trip
     from liftcore.calibration.twin_file import nominal_twin
 
     log, twin, info = for_this_trip(log, twin if twin is not None else nominal_twin(preset))
-    return analyse_trip(log, twin.analysis_config(edges)), info
+    return analyse_trip(log, twin.analysis_config(edges, estimator=EstimatorChoice(*estimator))), info
 
 
 @dataclass
@@ -202,9 +206,11 @@ class Lift:
     layout: Any
     rule: Any
     stops: np.ndarray
+    estimator: tuple[str, str] = SERVICE_ESTIMATOR
 
     @classmethod
-    def commission(cls, preset: str, seed: int, twin=None, calibrate: bool = True) -> tuple["Lift", dict]:
+    def commission(cls, preset: str, seed: int, twin=None, calibrate: bool = True,
+                   estimator: str = ":".join(SERVICE_ESTIMATOR)) -> tuple["Lift", dict]:
         from liftcore.calibration.calibrate import calibrate as fit
         from liftcore.monitoring import baseline as lb
         from liftcore.monitoring import binning
@@ -222,8 +228,9 @@ class Lift:
             twin = fitted if verdict["activate"] else None  # as the service: an inactive calibration is not used
         p = drawn.params
         edges = binning.height_bins(p.motion.lowest, p.motion.highest, binning.default_bin_width(preset))
+        model, sensors = parse_estimator(estimator)
         lift = cls(preset, seed, drawn, twin, edges, cabin_shoe_offsets(p), rail_layout(p), lb.BaselineRule(),
-                   landings(p, preset))
+                   landings(p, preset), (model, sensors))
         return lift, info
 
     @property
@@ -253,7 +260,7 @@ class Lift:
         t1 = time.perf_counter()
         rec["sim_s"] = t1 - t0
         try:
-            analysis, info = analyse_service_trip(log, self.twin, self.edges, self.preset)
+            analysis, info = analyse_service_trip(log, self.twin, self.edges, self.preset, self.estimator)
         except Exception as exc:  # noqa: BLE001  a trip the analysis refuses is a finding to count, not a crash
             rec.update(analysed=False, why=f"{type(exc).__name__}: {exc}", analysis_s=time.perf_counter() - t1)
             return rec
@@ -305,17 +312,21 @@ class RunConfig:
     mix: tuple[tuple[str, float], ...] = tuple(sorted(DEFAULT_MIX.items()))
     #: ``centred`` (every load at the car's centre) or ``passengers`` (trip_patterns.with_passenger_positions)
     load_position: str = "centred"
+    #: the installations' estimator, ``model:sensors`` (the service's default unless ``--estimator``)
+    estimator: str = ":".join(SERVICE_ESTIMATOR)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["sizes"], d["mix"] = list(self.sizes), dict(self.mix)
+        if self.estimator == ":".join(SERVICE_ESTIMATOR):
+            del d["estimator"]  # the state lines measured before the option keep their identity
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
         return cls(int(d["learn_trips"]), int(d["healthy_trips"]), tuple(float(s) for s in d["sizes"]),
                    int(d["fault_crossings"]), tuple(sorted((str(k), float(v)) for k, v in d["mix"].items())),
-                   str(d.get("load_position", "centred")))
+                   str(d.get("load_position", "centred")), str(d.get("estimator", ":".join(SERVICE_ESTIMATOR))))
 
     def trips_per_lift(self) -> int:
         """For the progress bar: the fault phases' trips estimated at two per crossing."""
@@ -406,13 +417,13 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
     ckpt = Checkpoint(checkpoint, fp)
     saved = ckpt.load()
     if saved is not None:
-        lift, _ = Lift.commission(preset, seed, twin=saved["twin"], calibrate=False)
+        lift, _ = Lift.commission(preset, seed, twin=saved["twin"], calibrate=False, estimator=cfg.estimator)
         calibration, state, records = saved["calibration"], saved["state"], saved["records"]
         post, fault_rows = saved["post"], saved["fault_rows"]
         learned_after, spent = saved["learned_after"], saved["seconds"]
         progress(len(records) + sum(len(r["trips"]) for r in fault_rows))
     else:
-        lift, calibration = Lift.commission(preset, seed)
+        lift, calibration = Lift.commission(preset, seed, estimator=cfg.estimator)
         state, records, post, fault_rows, learned_after, spent = lift.new_state(), [], None, [], None, 0.0
     mix = dict(cfg.mix)
 
@@ -485,6 +496,24 @@ def run_lift(preset: str, seed: int, cfg: RunConfig, fp: str, *, checkpoint: Pat
 
 
 # --- the fleet: tasks, the state file, the summary ----------------------------------------------------------
+
+def parse_estimator(text: str) -> tuple[str, str]:
+    """``x13:y18`` -> ("x13", "y18"), checked: a model of the family with the cabin friction and a sensor
+    set it can read (``ValueError`` naming what is wrong)."""
+    from liftcore.estimation.family import ModelError, build_model
+
+    model, sep, sensors = text.partition(":")
+    if not (sep and model and sensors):
+        raise ValueError(f"--estimator must be MODEL:SENSORS (for example x5np:y6), got {text!r}")
+    try:
+        built = build_model(model)
+        built.sensor_rows(sensors)
+    except ModelError as exc:
+        raise ValueError(f"--estimator {text}: {exc}") from None
+    if "f_fric_c" not in built.state_names:
+        raise ValueError(f"--estimator {text}: model {built.name} does not estimate the cabin friction (group g)")
+    return model, sensors
+
 
 def parse_lifts(text: str) -> list[tuple[str, int]]:
     """``bench:20-29,mid-rise:20-29`` (or ``bench:1,4,6-8``) -> [(preset, seed), ...]."""
@@ -896,6 +925,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--load-position", choices=("centred", "passengers"), default="centred",
                         help="where a trip's load stands: at the car's centre, or as passengers stand "
                              "(one per 75 kg, anywhere on the floor; the analysis is not told)")
+    parser.add_argument("--estimator", default=":".join(SERVICE_ESTIMATOR),
+                        help="the installations' estimator, MODEL:SENSORS (a model of the family and a sensor "
+                             "set: liftmon study's names)")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes, one lift each")
     parser.add_argument("--state", type=Path, default=RESULTS / "fleet_alarms.state.jsonl",
                         help="JSON-lines state file: one line per finished lift; a rerun skips them")
@@ -923,14 +955,15 @@ def main(argv=None) -> int:
     try:
         lifts = parse_lifts(args.lifts)
         cfg = RunConfig(args.learn_trips, args.healthy_trips, tuple(float(s) for s in args.sizes.split(",") if s),
-                        args.fault_crossings, tuple(sorted(parse_mix(args.mix).items())), args.load_position)
+                        args.fault_crossings, tuple(sorted(parse_mix(args.mix).items())), args.load_position,
+                        ":".join(parse_estimator(args.estimator)))
     except ValueError as exc:
         parser.error(str(exc))
     if min(cfg.learn_trips, cfg.healthy_trips, cfg.fault_crossings, args.chunk) < 0 or args.chunk < 1:
         parser.error("trip counts must be >= 0 and --chunk >= 1")
     print(f"fleet false alarms: {len(lifts)} drawn lift(s) ({args.lifts}); {cfg.learn_trips} learning + "
           f"{cfg.healthy_trips} healthy trips each, mix {', '.join(f'{k} {v:.0%}' for k, v in cfg.mix)}, "
-          f"loads {cfg.load_position}; then "
+          f"loads {cfg.load_position}, estimator {cfg.estimator}; then "
           + (f"{', '.join(f'{s:g}' for s in cfg.sizes)} mm until {cfg.fault_crossings} crossing trips; "
              if cfg.sizes else "no joint moved; ")
           + f"{min(args.jobs, len(lifts))} process(es); state {args.state}", flush=True)

@@ -109,3 +109,19 @@ def test_passengers_stand_anywhere_on_the_floor_and_their_mean_is_the_loads_posi
     for a, b in zip(plans, placed):
         assert a.load_offset == (0.0, 0.0) and (b.load_offset != (0.0, 0.0)) == (a.load_fraction > 0)
         assert dataclasses.replace(b, load_offset=(0.0, 0.0)) == a
+
+
+def test_another_estimator_is_part_of_a_state_lines_identity_and_checked_at_start(fleet):
+    default = fleet.RunConfig()
+    assert "estimator" not in default.to_dict()  # lines measured before the option are still this configuration
+    other = dataclasses.replace(default, estimator="x13:y18")
+    assert other.to_dict()["estimator"] == "x13:y18"
+    assert fleet.RunConfig.from_dict(other.to_dict()) == other
+    assert fleet.RunConfig.from_dict(default.to_dict()) == default
+    assert fleet.parse_estimator("x13:y18") == ("x13", "y18")
+    with pytest.raises(ValueError, match="MODEL:SENSORS"):
+        fleet.parse_estimator("x13")
+    with pytest.raises(ValueError, match="x13:y6.*machine model"):  # y6 reads the currents, x13 has no machine
+        fleet.parse_estimator("x13:y6")
+    with pytest.raises(ValueError, match="cabin friction"):
+        fleet.parse_estimator("x9:y18")

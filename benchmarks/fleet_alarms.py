@@ -113,6 +113,7 @@ PRESET_NAMES = {"bench": "test-bench", "test-bench": "test-bench", "mid-rise": "
                 "low-rise-mrl": "low-rise-mrl", "high-rise": "high-rise", "goods": "goods"}
 #: the service's estimator (``liftcore.analysis_config.EstimatorChoice``'s default): model, sensor set
 SERVICE_ESTIMATOR = ("x5np", "y6")
+SERVICE_ESTIMATOR_ARG = ":".join(SERVICE_ESTIMATOR)  # as --estimator spells it
 FAULT_TRIPS_FACTOR = 6  # a fault phase ends after this many trips per crossing asked for, crossed or not
 CONFIDENCE = 0.95
 
@@ -210,7 +211,7 @@ class Lift:
 
     @classmethod
     def commission(cls, preset: str, seed: int, twin=None, calibrate: bool = True,
-                   estimator: str = ":".join(SERVICE_ESTIMATOR)) -> tuple["Lift", dict]:
+                   estimator: str = SERVICE_ESTIMATOR_ARG) -> tuple["Lift", dict]:
         from liftcore.calibration.calibrate import calibrate as fit
         from liftcore.monitoring import baseline as lb
         from liftcore.monitoring import binning
@@ -313,12 +314,12 @@ class RunConfig:
     #: ``centred`` (every load at the car's centre) or ``passengers`` (trip_patterns.with_passenger_positions)
     load_position: str = "centred"
     #: the installations' estimator, ``model:sensors`` (the service's default unless ``--estimator``)
-    estimator: str = ":".join(SERVICE_ESTIMATOR)
+    estimator: str = SERVICE_ESTIMATOR_ARG
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["sizes"], d["mix"] = list(self.sizes), dict(self.mix)
-        if self.estimator == ":".join(SERVICE_ESTIMATOR):
+        if self.estimator == SERVICE_ESTIMATOR_ARG:
             del d["estimator"]  # the state lines measured before the option keep their identity
         return d
 
@@ -326,7 +327,7 @@ class RunConfig:
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
         return cls(int(d["learn_trips"]), int(d["healthy_trips"]), tuple(float(s) for s in d["sizes"]),
                    int(d["fault_crossings"]), tuple(sorted((str(k), float(v)) for k, v in d["mix"].items())),
-                   str(d.get("load_position", "centred")), str(d.get("estimator", ":".join(SERVICE_ESTIMATOR))))
+                   str(d.get("load_position", "centred")), str(d.get("estimator", SERVICE_ESTIMATOR_ARG)))
 
     def trips_per_lift(self) -> int:
         """For the progress bar: the fault phases' trips estimated at two per crossing."""
@@ -925,7 +926,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--load-position", choices=("centred", "passengers"), default="centred",
                         help="where a trip's load stands: at the car's centre, or as passengers stand "
                              "(one per 75 kg, anywhere on the floor; the analysis is not told)")
-    parser.add_argument("--estimator", default=":".join(SERVICE_ESTIMATOR),
+    parser.add_argument("--estimator", default=SERVICE_ESTIMATOR_ARG,
                         help="the installations' estimator, MODEL:SENSORS (a model of the family and a sensor "
                              "set: liftmon study's names)")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes, one lift each")

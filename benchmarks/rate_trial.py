@@ -44,9 +44,11 @@ from liftcore.estimation import ekf  # noqa: E402
 from liftcore.estimation.family import build_model  # noqa: E402
 from liftcore.estimation.tuning import lift_tuning  # noqa: E402
 from liftcore.monitoring import binning  # noqa: E402
+from liftcore.monitoring.baseline import MAD_TO_SIGMA  # noqa: E402
 from liftcore.physics import trip_patterns  # noqa: E402
 from liftcore.physics.mismatch import DrawnLift  # noqa: E402
 from liftcore.physics.params import preset  # noqa: E402
+from liftcore.physics.sensors import default_noise  # noqa: E402
 
 P = preset("mid-rise")
 M = P.motion
@@ -65,16 +67,17 @@ def block_mean(log, d: int):
 
 def matched_tuning(model, sensors: str, tuning: ekf.Tuning, d: int) -> ekf.Tuning:
     """The same filter per unit time at 1/d of the rate: Q per step times d, R over d."""
-    noise = ekf.default_noise(P)
+    noise = default_noise(P)
     channels = model.sensor_rows(sensors).channels
     r = {c: (tuning.r or {}).get(c, ekf.measurement_variance(c, noise)) / d for c in channels}
     return ekf.Tuning(q={s: v * d for s, v in tuning.q.items()}, p0=dict(tuning.p0), r=r,
                       q_scale=tuning.q_scale, p0_from_twin=tuning.p0_from_twin)
 
 
-def kpi(model, sensors: str, log, tuning):
-    """(the trip's direction, its deviation profile as the service bins it, estimator CPU seconds)."""
-    tw = ekf.twin_for_log(log, P)
+def kpi(model, sensors: str, log, tuning, tw=None):
+    """(the trip's direction, its deviation profile as the service bins it, estimator CPU seconds);
+    ``tw`` the twin's run of ``log`` when it has been run already."""
+    tw = tw if tw is not None else ekf.twin_for_log(log, P)
     t0 = time.process_time()
     res = ekf.run_ekf(model, sensors, log, P, twin_result=tw, tuning=tuning, prior="twin", smoother="states")
     cpu = time.process_time() - t0
@@ -85,9 +88,10 @@ def kpi(model, sensors: str, log, tuning):
 
 
 def robust_spread(rows: np.ndarray) -> np.ndarray:
-    """Per bin, 1.4826 x the median absolute deviation over trips (NaN where fewer than 4 trips)."""
+    """Per bin, the median absolute deviation over trips as a standard deviation (NaN where fewer than
+    4 trips)."""
     med = np.nanmedian(rows, axis=0)
-    mad = 1.4826 * np.nanmedian(np.abs(rows - med), axis=0)
+    mad = MAD_TO_SIGMA * np.nanmedian(np.abs(rows - med), axis=0)
     mad[np.sum(np.isfinite(rows), axis=0) < 4] = np.nan
     return mad
 
@@ -121,11 +125,12 @@ def main(argv=None) -> int:
         plan = trip_patterns.TripPlan("full", h0, h1, plan.load_fraction, plan.device_error, plan.noise_seed,
                                       floors=len(stops) - 1)
         log = trip_patterns.trip_log(lift, plan, k, rate_hz=1000.0)
-        direction, dev, c = kpi(model, sensors, log, base)
+        tw = ekf.twin_for_log(log, P)
+        direction, dev, c = kpi(model, sensors, log, base, tw)
         ref.setdefault(direction, []).append(dev)
         cpu[1].append(c)
         if other:
-            _, dev_s, c = kpi(service_model, SERVICE[1], log, service_tuning)
+            _, dev_s, c = kpi(service_model, SERVICE[1], log, service_tuning, tw)
             service.setdefault(direction, []).append(dev_s)
             cpu[0].append(c)
         for d in factors:
